@@ -1,0 +1,53 @@
+# World Pilot: `make demo` runs the main job on the embedded default, `make test` runs the tests.
+# Both create .venv when missing and install what they need; a second run is quick (stamp files).
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+GL_STAMP := $(VENV)/.gl-ok
+DEBIAN_GL := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
+DEMO_PRESET ?= default
+DEMO_OUT ?= runs/demo
+
+.PHONY: demo test install gl lint clean
+
+install: $(STAMP) $(GL_STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -m pip install -q --upgrade pip
+	@# torch is pinned exactly (torch==2.13.0, the CPU wheel on local disk); install it first so nothing
+	@# pulls a CUDA build through a looser spec
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $@
+
+# MuJoCo renders on the CPU through EGL (or OSMesa); install Debian's GL libraries when missing.
+$(GL_STAMP): $(STAMP)
+	@if $(PY) -c "import mujoco; mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8)" 2>/dev/null; then \
+	  touch $@; \
+	elif [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+	  echo "installing Debian GL libraries: $(DEBIAN_GL)"; \
+	  (apt-get install -y -q $(DEBIAN_GL) >/dev/null || (apt-get update -q >/dev/null && apt-get install -y -q $(DEBIAN_GL) >/dev/null)) \
+	  && touch $@; \
+	else \
+	  echo "MuJoCo cannot render with MUJOCO_GL=$(MUJOCO_GL). Install the GL libraries as root:"; \
+	  echo "  sudo apt-get install -y $(DEBIAN_GL)"; exit 1; \
+	fi
+
+gl: $(GL_STAMP)
+
+test: install
+	$(PY) -m pytest tests
+
+demo: install
+	$(VENV)/bin/worldpilot demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)
+
+lint: install
+	$(VENV)/bin/ruff check worldpilot tests benchmarks
+
+clean:
+	rm -rf $(VENV) .pytest_cache

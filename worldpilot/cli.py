@@ -1,0 +1,72 @@
+"""The `worldpilot` command (DESIGN.md section 6).
+
+Each subcommand lives in a module exposing `add_arguments(parser)` and `run(args) -> int`; this file
+only wires them. A subcommand whose module is not built yet says so and exits non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("worldpilot.sim.collect", "run the scripted experts and write a LeRobot v3.0 dataset"),
+    "train-wam": ("worldpilot.wam.train", "train the tiny world-action model (VAE + latent DiT)"),
+    "precompute": ("worldpilot.wam.precompute", "run the frozen WAM over a dataset into the prior cache"),
+    "import-priors": ("worldpilot.wam.external", "import priors computed elsewhere into the prior cache"),
+    "train": ("worldpilot.train.trainer", "train a World Pilot policy (any preset) on a dataset + prior cache"),
+    "eval": ("worldpilot.eval.suite", "evaluate a checkpoint on the tabletop suite and its 7 perturbation axes"),
+    "demo": ("worldpilot.demo", "the whole chain on the embedded default: collect, WAM, priors, train, eval"),
+    "serve": ("worldpilot.serve.server", "serve a checkpoint over websocket + msgpack (openpi-compatible)"),
+}
+
+
+def _not_built(name: str, err: Exception):
+    def run(args) -> int:
+        print(f"worldpilot {name}: not built yet ({err.__class__.__name__}: {err})", file=sys.stderr)
+        return 2
+
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="worldpilot",
+        description="World Pilot: train VLA policies steered by a frozen world-action model.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run `worldpilot <command> --help` for a command's options.",
+    )
+    parser.add_argument("--version", action="version", version=f"worldpilot {__import__('worldpilot').__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="<command>")
+    for name, (module, help_) in COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+            add, run = mod.add_arguments, mod.run
+        except (ImportError, AttributeError) as err:  # a module not built yet
+            p = sub.add_parser(name, help=f"{help_} [not built yet]")
+            p.set_defaults(func=_not_built(name, err))
+            continue
+        p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip().split("\n\n")[0],
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        add(p)
+        p.set_defaults(func=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted; finished work is kept and a re-run resumes", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

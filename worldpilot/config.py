@@ -1,0 +1,187 @@
+"""Frozen configuration dataclasses, one per component, and the named presets of paper tables 2-5.
+
+Every ablation row is a preset of the same `ModelConfig` (DESIGN.md section 3); invariants are checked
+in `__post_init__` so a bad combination fails where it is written, not deep inside a forward pass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+ACTION_MODES = ("off", "token", "per-step", "flow-init", "raw")
+LATENT_SOURCES = ("off", "latent", "decoded-image")
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """The VLA backbone that turns (images, instruction, state) into hidden states H (B, L, d)."""
+
+    kind: str = "tiny"  # "tiny" | "hf"
+    width: int = 128  # d, the width of H
+    depth: int = 2  # fusion transformer layers (tiny)
+    heads: int = 4
+    num_views: int = 2
+    image_size: int = 64
+    patch: int = 8  # tiny image encoder: a CNN stem down to (image_size / patch)^2 tokens per view
+    text_vocab: int = 4096  # tiny: hashed word vocabulary
+    text_len: int = 24  # tiny: max instruction tokens
+    hf_path: str | None = None  # hf: local directory of a transformers VLM (Qwen3-VL first)
+    freeze: bool = False  # freeze the backbone (it is trainable by default, part of theta)
+
+    def __post_init__(self):
+        if self.kind not in ("tiny", "hf"):
+            raise ValueError(f"BackboneConfig.kind: expected 'tiny' or 'hf', found {self.kind!r}")
+        if self.kind == "hf" and not self.hf_path:
+            raise ValueError("BackboneConfig.hf_path: the 'hf' backbone needs a local model directory")
+        if self.kind == "tiny":
+            if self.width % self.heads:
+                raise ValueError(f"BackboneConfig.width ({self.width}) must be divisible by heads ({self.heads})")
+            if self.image_size % self.patch:
+                raise ValueError(f"BackboneConfig.image_size ({self.image_size}) must be divisible by patch "
+                                 f"({self.patch})")
+
+
+@dataclass(frozen=True)
+class SteeringConfig:
+    """How the WAM prior enters the policy: Latent Steering (perception) and Action Steering (generator)."""
+
+    latent: str = "latent"  # one of LATENT_SOURCES
+    action: str = "token"  # one of ACTION_MODES
+    latent_dim: int = 16  # Cz of the WAM latent
+    heads: int = 4  # Latent Steering cross-attention heads
+    dropout: float = 0.3  # condition dropout per sample, training only; dropped -> learned null embedding
+    flow_init_noise: float = 0.5  # flow-init: std of the noise added to Align_K(Ã) at tau = 0
+
+    def __post_init__(self):
+        if self.latent not in LATENT_SOURCES:
+            raise ValueError(f"SteeringConfig.latent: expected one of {LATENT_SOURCES}, found {self.latent!r}")
+        if self.action not in ACTION_MODES:
+            raise ValueError(f"SteeringConfig.action: expected one of {ACTION_MODES}, found {self.action!r}")
+        if not 0.0 <= self.dropout <= 1.0:
+            raise ValueError(f"SteeringConfig.dropout: expected a probability in [0, 1], found {self.dropout}")
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """The flow-matching DiT action head g_theta."""
+
+    width: int = 128
+    depth: int = 3
+    heads: int = 4
+    num_queries: int = 8  # learned future-query tokens Q (32 in ABot-M0; fewer for CPU)
+    use_state: bool = True  # state token u
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Flow-matching conventions (DESIGN.md section 2)."""
+
+    num_steps: int = 4  # Euler steps at inference
+    tau_alpha: float = 1.5  # tau ~ Beta(alpha, beta)
+    tau_beta: float = 1.0
+    min_one_minus_tau: float = 0.05  # clamp of (1 - tau) in w(tau) and in the velocity
+
+    def __post_init__(self):
+        if self.num_steps < 1:
+            raise ValueError(f"FlowConfig.num_steps: expected >= 1, found {self.num_steps}")
+        if not 0 < self.min_one_minus_tau < 1:
+            raise ValueError(f"FlowConfig.min_one_minus_tau: expected in (0, 1), found {self.min_one_minus_tau}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The whole World Pilot policy. `preset` names the ablation row it came from."""
+
+    preset: str = "full"
+    action_dim: int = 5  # A
+    action_horizon: int = 10  # K
+    state_dim: int = 8  # S (0 = no state)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    steering: SteeringConfig = field(default_factory=SteeringConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    wam_only: bool = False  # execute Align_K(Ã) itself (Cosmos Policy analogue); no trainable policy
+
+    def __post_init__(self):
+        for name in ("action_dim", "action_horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig.{name}: expected >= 1, found {getattr(self, name)}")
+        if self.state_dim < 0:
+            raise ValueError(f"ModelConfig.state_dim: expected >= 0, found {self.state_dim}")
+
+    @property
+    def needs_latent(self) -> bool:
+        return self.steering.latent == "latent"
+
+    @property
+    def needs_trajectory(self) -> bool:
+        return self.wam_only or self.steering.action != "off"
+
+    @property
+    def needs_image(self) -> bool:
+        return self.steering.latent == "decoded-image"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> ModelConfig:
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(ModelConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+        sub = {"backbone": BackboneConfig, "steering": SteeringConfig, "head": HeadConfig, "flow": FlowConfig}
+        for k, cls in sub.items():
+            if k in d and isinstance(d[k], dict):
+                d[k] = cls(**d[k])
+        return ModelConfig(**d)
+
+
+# preset name -> (latent source, action mode, wam_only); DESIGN.md section 3
+PRESETS: dict[str, tuple[str, str, bool]] = {
+    "baseline": ("off", "off", False),
+    "latent": ("latent", "off", False),
+    "action": ("off", "token", False),
+    "full": ("latent", "token", False),
+    "latent-predict-only": ("latent", "off", False),  # same model; the prior comes from an action-free WAM
+    "decoded-image": ("decoded-image", "token", False),
+    "per-step": ("latent", "per-step", False),
+    "flow-init": ("latent", "flow-init", False),
+    "raw-prior": ("latent", "raw", False),
+    "wam-only": ("off", "off", True),
+}
+
+# presets whose prior must come from the action-free WAM (paper table 3)
+ACTION_FREE_PRESETS = ("latent-predict-only",)
+
+# model sizes (DiT_models style): backbone width/depth, head width/depth
+SIZES: dict[str, dict] = {
+    "tiny": dict(backbone=dict(width=128, depth=2, heads=4), head=dict(width=128, depth=3, heads=4)),
+    "small": dict(backbone=dict(width=256, depth=4, heads=8), head=dict(width=256, depth=4, heads=8)),
+}
+
+
+def make_config(preset: str = "full", size: str = "tiny", **overrides) -> ModelConfig:
+    """Build the ModelConfig of a named preset. `overrides` may set top-level fields, or sub-configs as dicts:
+    make_config("full", action_dim=7, steering=dict(dropout=0.1), backbone=dict(kind="hf", hf_path=...))."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, found {preset!r}")
+    if size not in SIZES:
+        raise ValueError(f"size: expected one of {sorted(SIZES)}, found {size!r}")
+    latent, action, wam_only = PRESETS[preset]
+    parts = {k: dict(v) for k, v in SIZES[size].items()}
+    parts.setdefault("steering", {}).update(latent=latent, action=action)
+    for k in ("backbone", "steering", "head", "flow"):
+        if k in overrides:
+            parts.setdefault(k, {}).update(overrides.pop(k))
+    return ModelConfig(
+        preset=preset,
+        wam_only=wam_only,
+        backbone=BackboneConfig(**parts.get("backbone", {})),
+        steering=SteeringConfig(**parts.get("steering", {})),
+        head=HeadConfig(**parts.get("head", {})),
+        flow=FlowConfig(**parts.get("flow", {})),
+        **overrides,
+    )
