@@ -28,6 +28,9 @@ class BackboneConfig:
     text_len: int = 24  # tiny: max instruction tokens
     hf_path: str | None = None  # hf: local directory of a transformers VLM (Qwen3-VL first)
     freeze: bool = False  # freeze the backbone (it is trainable by default, part of theta)
+    hf_dtype: str = "float32"  # hf: weight dtype ("float32" | "bfloat16")
+    hf_attn: str = "sdpa"  # hf: attention implementation
+    hf_grad_checkpointing: bool = False  # hf: trade compute for memory on big VLMs
 
     def __post_init__(self):
         if self.kind not in ("tiny", "hf"):
@@ -51,13 +54,17 @@ class SteeringConfig:
     latent_dim: int = 16  # Cz of the WAM latent
     heads: int = 4  # Latent Steering cross-attention heads
     dropout: float = 0.3  # condition dropout per sample, training only; dropped -> learned null embedding
-    flow_init_noise: float = 0.5  # flow-init: std of the noise added to Align_K(Ã) at tau = 0
+    flow_init_tau: float = 0.5  # flow-init: the sampler starts at this tau from tau*Align_K(Ã) + (1-tau)*eps
+    trajectory_rate: float | None = None  # Align_K time grid: None stretches Tw over K (paper); r = WAM steps
+    #                                       per policy step (1.0: same control rate, crop/pad in time)
 
     def __post_init__(self):
         if self.latent not in LATENT_SOURCES:
             raise ValueError(f"SteeringConfig.latent: expected one of {LATENT_SOURCES}, found {self.latent!r}")
         if self.action not in ACTION_MODES:
             raise ValueError(f"SteeringConfig.action: expected one of {ACTION_MODES}, found {self.action!r}")
+        if not 0.0 <= self.flow_init_tau < 1.0:
+            raise ValueError(f"SteeringConfig.flow_init_tau: expected in [0, 1), found {self.flow_init_tau}")
         if not 0.0 <= self.dropout <= 1.0:
             raise ValueError(f"SteeringConfig.dropout: expected a probability in [0, 1], found {self.dropout}")
 
@@ -78,13 +85,18 @@ class FlowConfig:
     """Flow-matching conventions (DESIGN.md section 2)."""
 
     num_steps: int = 4  # Euler steps at inference
-    tau_alpha: float = 1.5  # tau ~ Beta(alpha, beta)
+    tau_alpha: float = 1.5  # Beta(alpha, beta) draws the flow time ...
     tau_beta: float = 1.0
+    # ... for the noise level 1 - tau ("noise", as GR00T and pi0 apply Beta(1.5, 1): it favours noisy samples,
+    # which the first Euler steps need) or for tau itself ("tau", which favours nearly clean samples)
+    beta_on: str = "noise"
     min_one_minus_tau: float = 0.05  # clamp of (1 - tau) in w(tau) and in the velocity
 
     def __post_init__(self):
         if self.num_steps < 1:
             raise ValueError(f"FlowConfig.num_steps: expected >= 1, found {self.num_steps}")
+        if self.beta_on not in ("noise", "tau"):
+            raise ValueError(f"FlowConfig.beta_on: expected 'noise' or 'tau', found {self.beta_on!r}")
         if not 0 < self.min_one_minus_tau < 1:
             raise ValueError(f"FlowConfig.min_one_minus_tau: expected in (0, 1), found {self.min_one_minus_tau}")
 

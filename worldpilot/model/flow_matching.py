@@ -21,11 +21,12 @@ class FlowMatching:
         self.cfg = cfg or FlowConfig()
 
     def sample_tau(self, batch_size: int, device=None, generator: torch.Generator | None = None) -> torch.Tensor:
-        """tau ~ Beta(alpha, beta) on (0, 1), shape (B,). Beta(1.5, 1) leans towards clean samples."""
+        """Flow times (B,) on (0, 1): 1 - tau ~ Beta(alpha, beta) (`beta_on="noise"`, default) or tau ~ Beta."""
         # Beta via two Gammas so a generator can be passed (torch.distributions takes none)
         a = torch._standard_gamma(torch.full((batch_size,), self.cfg.tau_alpha, device=device), generator=generator)
         b = torch._standard_gamma(torch.full((batch_size,), self.cfg.tau_beta, device=device), generator=generator)
-        return (a / (a + b)).clamp(1e-4, 1 - 1e-4)
+        x = a / (a + b)
+        return (1 - x if self.cfg.beta_on == "noise" else x).clamp(1e-4, 1 - 1e-4)
 
     @staticmethod
     def interpolate(clean: torch.Tensor, noise: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:

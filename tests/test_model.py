@@ -1,0 +1,203 @@
+"""World Pilot's pathways, dropout, presets and a tiny overfit."""
+
+import time
+
+import pytest
+import torch
+
+from helpers import synthetic_batch
+from worldpilot.config import PRESETS, make_config
+from worldpilot.model.action_steering import align_k
+from worldpilot.model.world_pilot import WorldPilot
+from worldpilot.types import Observation, ShapeError, WamPrior
+
+
+def model(preset, **kw):
+    torch.manual_seed(0)
+    return WorldPilot(make_config(preset, **kw))
+
+
+def randomize_steering_output(m):
+    """initialize_weights zero-inits the Latent Steering output (H̄ = H at init); undo that to probe it."""
+    torch.nn.init.normal_(m.latent_steering.cross_attn.out_proj.weight, std=0.2)
+
+
+def make_head_live(m):
+    """The zero-initialised head predicts 0 whatever its input; give it weights so inputs matter."""
+    torch.nn.init.normal_(m.head.out.weight, std=0.1)
+    for blk in m.head.blocks:
+        torch.nn.init.normal_(blk.ada[-1].weight, std=0.05)
+    return m
+
+
+def test_latent_steering_off_is_the_identity():
+    b = synthetic_batch()
+    for preset in ("baseline", "action"):
+        m = model(preset).eval()
+        h, _ = m.backbone.encode(b.obs)
+        assert m.steer_latents(h, b.obs, b.prior) is h  # exactly H, not a copy that could drift
+
+
+def test_latent_steering_keeps_shape_and_order_and_depends_on_z():
+    b = synthetic_batch()
+    m = model("full").eval()
+    randomize_steering_output(m)
+    h, _ = m.backbone.encode(b.obs)
+    h1 = m.steer_latents(h, b.obs, b.prior)
+    assert h1.shape == h.shape
+    other = WamPrior(b.prior.latent + 1.0, b.prior.trajectory)
+    h2 = m.steer_latents(h, b.obs, other)
+    assert not torch.allclose(h1, h2)
+    # token order is kept: permuting H's tokens permutes H̄'s the same way (attention is per query)
+    perm = torch.randperm(h.shape[1])
+    torch.testing.assert_close(m.steer_latents(h[:, perm], b.obs, b.prior), h1[:, perm], rtol=1e-4, atol=1e-5)
+
+
+def test_action_steering_adds_exactly_one_token_outside_the_chunk():
+    b = synthetic_batch()
+    with_token, without = model("full").eval(), model("latent").eval()
+    _, _, p1 = with_token.context(b.obs, b.prior)
+    _, _, p0 = without.context(b.obs, b.prior)
+    assert p1.shape[1] == p0.shape[1] + 1
+    out = with_token.sample_actions(b.obs, b.prior, noise=torch.zeros(8, 10, 5))
+    assert out.shape == (8, 10, 5)  # the prior token is a prefix, never denoised or returned
+    make_head_live(with_token)
+    x = torch.zeros(8, 10, 5)
+    a1 = with_token.sample_actions(b.obs, b.prior, noise=x)
+    a2 = with_token.sample_actions(b.obs, WamPrior(b.prior.latent, b.prior.trajectory * 3 + 1), noise=x)
+    assert not torch.allclose(a1, a2)
+
+
+def test_per_step_and_raw_make_k_tokens():
+    b = synthetic_batch()
+    base = model("latent").context(b.obs, b.prior)[2].shape[1]
+    for preset in ("per-step", "raw-prior"):
+        assert model(preset).eval().context(b.obs, b.prior)[2].shape[1] == base + 10
+
+
+def test_align_k_resamples_time_and_pads_or_crops_dims():
+    line = torch.linspace(0, 1, 4).view(1, 4, 1).repeat(1, 1, 3)  # Tw=4 < K=10, Aw=3 < A=5
+    out, mask = align_k(line, 10, 5)
+    assert out.shape == mask.shape == (1, 10, 5)
+    torch.testing.assert_close(out[0, :, 0], torch.linspace(0, 1, 10))  # linear interpolation is exact on a line
+    assert mask[..., :3].all() and not mask[..., 3:].any() and (out[..., 3:] == 0).all()
+    long = torch.linspace(0, 1, 16).view(1, 16, 1).repeat(2, 1, 7)  # Tw=16 > K, Aw=7 > A
+    out, mask = align_k(long, 10, 5)
+    assert out.shape == (2, 10, 5) and mask.all()
+    torch.testing.assert_close(out[0, :, 4], torch.linspace(0, 1, 10))
+    # same control rate: crop in time, pad past the end and mark it invalid
+    out, mask = align_k(long[:, :6], 10, 5, rate=1.0)
+    torch.testing.assert_close(out[0, :6, 0], long[0, :6, 0])
+    assert mask[:, :6].all() and not mask[:, 6:].any()
+    # a trajectory mask shortens the valid prefix
+    tm = torch.tensor([[True] * 8 + [False] * 8] * 2)
+    out, _ = align_k(long, 10, 5, tm)
+    torch.testing.assert_close(out[0, -1, 0], long[0, 7, 0])
+
+
+def test_condition_dropout_only_in_training():
+    b = synthetic_batch()
+    m = model("full", steering=dict(dropout=1.0))
+    randomize_steering_output(m)
+    h, _ = m.backbone.encode(b.obs)
+    shifted = WamPrior(b.prior.latent + 5, b.prior.trajectory + 5)
+    m.train()  # p = 1: every prior dropped, replaced by the null embedding
+    torch.testing.assert_close(m.steer_latents(h, b.obs, b.prior), m.steer_latents(h, b.obs, shifted))
+    torch.testing.assert_close(m.prior_tokens(b.prior, 8), m.prior_tokens(shifted, 8))
+    torch.testing.assert_close(m.prior_tokens(b.prior, 8), m.action_steering.null.expand(8, 1, -1))
+    m.eval()  # eval: never dropped
+    assert not torch.allclose(m.steer_latents(h, b.obs, b.prior), m.steer_latents(h, b.obs, shifted))
+    m0 = model("full", steering=dict(dropout=0.0)).train()
+    assert not torch.allclose(m0.prior_tokens(b.prior, 8), m0.prior_tokens(shifted, 8))
+    mp = model("full", steering=dict(dropout=0.3)).train()
+    torch.manual_seed(1)
+    drops = torch.stack([mp._drop_mask(1000, "cpu") for _ in range(5)]).float().mean()
+    assert abs(drops.item() - 0.3) < 0.03
+
+
+def test_every_preset_runs_loss_and_sampling():
+    b = synthetic_batch()
+    for preset in PRESETS:
+        m = model(preset)
+        if preset != "wam-only":
+            loss, logs = m.compute_loss(b)
+            loss.backward()
+            assert torch.isfinite(loss) and logs["loss"] > 0
+        out = m.eval().sample_actions(b.obs, b.prior, noise=torch.randn(8, 10, 5))
+        assert out.shape == (8, 10, 5) and torch.isfinite(out).all()
+
+
+def test_flow_init_starts_from_the_prior():
+    b = synthetic_batch()
+    m = make_head_live(model("flow-init").eval())
+    x = torch.zeros(8, 10, 5)
+    a1 = m.sample_actions(b.obs, b.prior, noise=x)
+    a2 = m.sample_actions(b.obs, WamPrior(b.prior.latent, b.prior.trajectory + 1), noise=x)
+    assert not torch.allclose(a1, a2)
+    # with no trajectory it samples from the given noise at tau = 0, like the other presets
+    m0 = model("flow-init").eval()  # zero-init head: predicts 0 from any start
+    assert m0.sample_actions(b.obs, WamPrior(b.prior.latent), noise=torch.randn(8, 10, 5)).abs().max() < 1e-6
+
+
+def test_wam_only_executes_the_aligned_trajectory():
+    b = synthetic_batch()
+    m = model("wam-only")
+    torch.testing.assert_close(m.sample_actions(b.obs, b.prior), align_k(b.prior.trajectory, 10, 5)[0])
+    with pytest.raises(RuntimeError, match="wam-only"):
+        m.compute_loss(b)
+
+
+def test_missing_prior_uses_the_null_embedding():
+    b = synthetic_batch()
+    m = model("full").eval()
+    out = m.sample_actions(b.obs, WamPrior(), noise=torch.zeros(8, 10, 5))
+    assert out.shape == (8, 10, 5)
+
+
+def test_boundary_errors_name_the_field():
+    with pytest.raises(ShapeError, match=r"Observation.images.*\(B, V, H, W, 3\)"):
+        Observation(torch.zeros(2, 64, 64, 3, dtype=torch.uint8), ["a", "b"])
+    with pytest.raises(ShapeError, match="Observation.instruction"):
+        Observation(torch.zeros(2, 1, 64, 64, 3, dtype=torch.uint8), ["a"])
+    with pytest.raises(ShapeError, match="WamPrior.trajectory"):
+        WamPrior(torch.zeros(2, 4, 16), torch.zeros(3, 16, 5))
+    with pytest.raises(ValueError, match="preset"):
+        make_config("nonsense")
+    with pytest.raises(ValueError, match="SteeringConfig.dropout"):
+        make_config("full", steering=dict(dropout=1.5))
+
+
+def test_instruction_changes_the_hidden_states():
+    b = synthetic_batch()
+    m = model("baseline").eval()
+    h1, _ = m.backbone.encode(b.obs)
+    other = Observation(b.obs.images, ["open the drawer"] * 8, b.obs.state)
+    h2, _ = m.backbone.encode(other)
+    n_img = 2 * 64
+    assert not torch.allclose(h1[:, :n_img], h2[:, :n_img])  # FiLM: the image tokens themselves change
+
+
+def test_overfit_full_model_on_a_fixed_batch():
+    """The `full` model fits 8 fixed samples: sampled chunks reach MSE < 0.05 (from ~1.3) within 250 steps, < 60 s."""
+    torch.manual_seed(0)
+    b = synthetic_batch(seed=3, image_size=32)
+    m = WorldPilot(make_config("full", steering=dict(dropout=0.0), backbone=dict(image_size=32)))
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    steps = 250
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps, pct_start=0.1)
+    noise = torch.randn(8, 10, 5, generator=torch.Generator().manual_seed(0))
+    initial = (m.eval().sample_actions(b.obs, b.prior, noise=noise) - b.actions).pow(2).mean().item()
+    t0 = time.time()
+    m.train()
+    for _ in range(steps):
+        loss, _ = m.compute_loss(b)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(m.parameters(), 1.0)  # w(tau) reaches 400: clipping keeps Adam stable
+        opt.step()
+        sched.step()
+    elapsed = time.time() - t0
+    final = (m.eval().sample_actions(b.obs, b.prior, noise=noise) - b.actions).pow(2).mean().item()
+    assert initial > 0.5
+    assert final < 0.05, (initial, final)
+    assert elapsed < 60, elapsed

@@ -1,0 +1,373 @@
+"""Reading LeRobot datasets from local disk (v3.0, and v2.0/v2.1 where the layout allows).
+
+`LeRobotDataset` loads everything once: vectors from the data parquet files, camera frames decoded
+from each mp4 (or PNG column) exactly once and kept as uint8 arrays (the datasets here are small).
+`ds[i]` is the training sample of docs/INTERFACES.md: the frame's images and state, and the action
+chunk of `action_horizon` steps starting at frame i, padded past the episode's end by repeating its
+last action (`action_mask` False there). Every unreadable or inconsistent file raises `DatasetError`
+naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import av
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from worldpilot.data.lerobot_format import CAMERA_DTYPES, CHUNKS_SIZE, DatasetError
+from worldpilot.data.stats import aggregate_stats, compute_stats, stats_from_json, stats_to_json
+
+__all__ = ["DatasetError", "LeRobotDataset", "compute_stats", "decode_video", "read_meta"]
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path}: not valid JSON (truncated or corrupted?): {err}") from None
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    try:
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path}: not valid JSON lines (truncated or corrupted?): {err}") from None
+
+
+def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    if not path.exists():
+        raise DatasetError(f"{path}: missing")
+    try:
+        with pq.ParquetFile(path) as f:  # not pq.read_table: that imports pyarrow.dataset (~1 s)
+            return f.read(columns=columns)
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(f"{path}: unreadable parquet (truncated or corrupted?): {err}") from None
+
+
+def decode_video(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """All frames of the first video stream: ((F, H, W, 3) uint8 RGB, (F,) presentation times in seconds)."""
+    if not path.exists():
+        raise DatasetError(f"{path}: missing")
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            frames, times = [], []
+            for frame in container.decode(stream):
+                frames.append(frame.to_ndarray(format="rgb24"))
+                times.append(float(frame.pts * stream.time_base))
+    except (av.FFmpegError, IndexError) as err:
+        raise DatasetError(f"{path}: undecodable video (truncated or corrupted?): {err}") from None
+    if not frames:
+        raise DatasetError(f"{path}: video holds no frames")
+    return np.stack(frames), np.asarray(times)
+
+
+def _to_numpy(column: pa.ChunkedArray, path: Path, name: str) -> np.ndarray:
+    """Scalar column -> (N,); fixed or equal-length list column -> (N, n)."""
+    col = column.combine_chunks()
+    if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        n = len(col)
+        if n and flat.size % n:
+            raise DatasetError(f"{path}: column {name!r} has rows of different lengths")
+        return flat.reshape(n, -1 if n else 0)
+    return col.to_numpy(zero_copy_only=False)
+
+
+@dataclass
+class Meta:
+    """The metadata of one dataset, the same shape whichever version wrote it."""
+
+    root: Path
+    info: dict
+    tasks: dict[str, int]  # instruction -> task_index
+    episode_rows: list[dict]  # finished episodes, by episode_index; v3 rows are meta/episodes rows verbatim
+    version: str = field(init=False)
+
+    def __post_init__(self):
+        self.version = str(self.info.get("codebase_version", ""))
+
+    @property
+    def v3(self) -> bool:
+        return self.version.startswith("v3")
+
+    def data_file(self, row: dict) -> Path:
+        if self.v3:
+            return self.root / self.info["data_path"].format(chunk_index=row["data/chunk_index"],
+                                                             file_index=row["data/file_index"])
+        ep = row["episode_index"]
+        return self.root / self.info["data_path"].format(episode_chunk=ep // self.info.get("chunks_size", CHUNKS_SIZE),
+                                                         episode_index=ep)
+
+    def video_file(self, row: dict, key: str) -> tuple[Path, float]:
+        """The mp4 holding `key` for episode `row`, and the episode's start time in it."""
+        if self.v3:
+            path = self.info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+                                                  file_index=row[f"videos/{key}/file_index"])
+            return self.root / path, float(row[f"videos/{key}/from_timestamp"])
+        ep = row["episode_index"]
+        path = self.info["video_path"].format(episode_chunk=ep // self.info.get("chunks_size", CHUNKS_SIZE),
+                                              video_key=key, episode_index=ep)
+        return self.root / path, 0.0
+
+    def read_episodes(self, rows: list[dict], columns: list[str]) -> list[pa.Table]:
+        """One table per row, in frame order, each file read once; row counts checked against `length`."""
+        by_file: dict[Path, list[int]] = {}
+        for j, row in enumerate(rows):
+            by_file.setdefault(self.data_file(row), []).append(j)
+        out: list[pa.Table | None] = [None] * len(rows)
+        for path, js in by_file.items():
+            table = _read_parquet(path)
+            missing = [c for c in [*columns, "episode_index", "frame_index"] if c not in table.column_names]
+            if missing:
+                raise DatasetError(f"{path}: missing columns {missing}")
+            eps = table.column("episode_index").to_numpy()
+            for j in js:
+                ep = rows[j]["episode_index"]
+                take = np.flatnonzero(eps == ep)
+                part = table.take(take)
+                part = part.take(np.argsort(part.column("frame_index").to_numpy(), kind="stable"))
+                if part.num_rows != rows[j]["length"]:
+                    raise DatasetError(f"{path}: episode {ep} has {part.num_rows} rows, its metadata says "
+                                       f"{rows[j]['length']} (truncated or mixed-up file?)")
+                out[j] = part.select(columns)
+        return out
+
+    def load_numeric(self) -> list[dict[str, np.ndarray]]:
+        """Per finished episode, every non-camera feature as numpy (what the writer needs to resume)."""
+        feats = self.info["features"]
+        keys = [k for k, f in feats.items() if f["dtype"] not in CAMERA_DTYPES]
+        tables = self.read_episodes(self.episode_rows, keys)
+        return [{k: _to_numpy(t.column(k), self.data_file(r), k) for k in keys}
+                for t, r in zip(tables, self.episode_rows)]
+
+    def stats(self) -> dict | None:
+        path = self.root / "meta" / "stats.json"
+        if path.exists():
+            return stats_from_json(_read_json(path))
+        per_ep: dict[str, list[dict]] = {}
+        if self.v3:
+            for j, row in enumerate(self.episode_rows):
+                for col, v in row.items():
+                    if col.startswith("stats/"):
+                        feat, stat = col[len("stats/"):].rsplit("/", 1)
+                        per_ep.setdefault(feat, [{} for _ in self.episode_rows])[j][stat] = np.asarray(v)
+        elif (self.root / "meta" / "episodes_stats.jsonl").exists():
+            lines = _read_jsonl(self.root / "meta" / "episodes_stats.jsonl")
+            for line in lines:
+                for feat, st in line["stats"].items():
+                    per_ep.setdefault(feat, []).append({k: np.asarray(v) for k, v in st.items()})
+        if not per_ep:
+            return None
+        return stats_from_json(stats_to_json({f: aggregate_stats(s) for f, s in per_ep.items()}))
+
+
+def read_meta(root) -> Meta:
+    """info.json, tasks and the finished episodes of a dataset (v3.0; v2.x via meta/*.jsonl)."""
+    root = Path(root)
+    info_path = root / "meta" / "info.json"
+    info = _read_json(info_path)
+    for key in ("fps", "features", "data_path"):
+        if key not in info:
+            raise DatasetError(f"{info_path}: no {key!r} entry")
+    version = str(info.get("codebase_version", ""))
+    total = int(info.get("total_episodes", 0))
+    if version.startswith("v3"):
+        rows = []
+        if total:
+            files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+            if not files:
+                raise DatasetError(f"{root / 'meta/episodes'}: no episode metadata, info.json says {total} episodes")
+            for path in files:
+                rows += _read_parquet(path).to_pylist()
+            rows.sort(key=lambda r: r["episode_index"])
+            rows = rows[:total]  # info.json is the commit point: later rows are an interrupted flush
+            if len(rows) < total:
+                raise DatasetError(f"{root / 'meta/episodes'}: {len(rows)} episodes, info.json says {total}")
+        tasks_path = root / "meta" / "tasks.parquet"
+        tasks = {}
+        if total:
+            df = _read_parquet(tasks_path).to_pandas()
+            names = df["task"] if "task" in df.columns else df.index
+            tasks = {str(t): int(i) for t, i in zip(names, df["task_index"])}
+    elif version.startswith("v2"):
+        rows = _read_jsonl(root / "meta" / "episodes.jsonl")[:total] if total else []
+        start = 0
+        for r in rows:
+            r["dataset_from_index"], r["dataset_to_index"] = start, start + r["length"]
+            start += r["length"]
+        tasks = {str(t["task"]): int(t["task_index"]) for t in _read_jsonl(root / "meta" / "tasks.jsonl")}
+    else:
+        raise DatasetError(f"{info_path}: unsupported codebase_version {version!r} (expected v3.0 or v2.x)")
+    return Meta(root, info, tasks, rows)
+
+
+class LeRobotDataset:
+    """Frames of a LeRobot dataset as training samples (see the module docstring).
+
+    `ds[i]`, `ds.frame_images(i)` and `ds.future_frame_index(i, k)` take positions 0..len-1 over the
+    selected episodes; with all episodes loaded a position equals the frame's global `index`.
+    """
+
+    def __init__(self, root, action_horizon: int = 10, camera_keys: list[str] | None = None,
+                 episodes: list[int] | None = None, state_key: str | None = None, action_key: str | None = None):
+        self.root = Path(root)
+        self.meta = read_meta(self.root)
+        self.info, self.fps = self.meta.info, int(self.meta.info["fps"])
+        self.features, self.action_horizon = self.info["features"], int(action_horizon)
+        if not self.meta.episode_rows:
+            raise DatasetError(f"{self.root / 'meta/info.json'}: the dataset has no finished episodes")
+        all_cams = [k for k, f in self.features.items() if f["dtype"] in CAMERA_DTYPES]
+        self.camera_keys = all_cams if camera_keys is None else [self._camera_key(k, all_cams) for k in camera_keys]
+        self.state_key = state_key or next((k for k in ("observation.state", "state") if k in self.features), None)
+        self.action_key = action_key or next((k for k in ("action", "actions") if k in self.features), None)
+        if self.action_key is None:
+            raise DatasetError(f"{self.root / 'meta/info.json'}: no 'action' feature among {list(self.features)}")
+
+        rows = self.meta.episode_rows
+        if episodes is not None:
+            known = {r["episode_index"] for r in rows}
+            unknown = sorted(set(episodes) - known)
+            if unknown:
+                raise ValueError(f"episodes {unknown} are not in {self.root} (it has {len(rows)} episodes)")
+            wanted = set(episodes)
+            rows = [r for r in rows if r["episode_index"] in wanted]
+        self._rows = rows
+
+        vec_keys = [k for k in (self.state_key, self.action_key) if k] + ["task_index", "index", "timestamp"]
+        img_cols = [k for k in self.camera_keys if self.features[k]["dtype"] == "image"]
+        tables = self.meta.read_episodes(rows, [*vec_keys, *img_cols])
+        cols = {k: np.concatenate([_to_numpy(t.column(k), self.meta.data_file(r), k) for t, r in zip(tables, rows)])
+                for k in vec_keys}
+        self._actions = cols[self.action_key].astype(np.float32).reshape(len(cols["index"]), -1)  # (N, A)
+        n = len(self._actions)
+        self._state = (cols[self.state_key].astype(np.float32).reshape(n, -1) if self.state_key
+                       else np.zeros((n, 0), np.float32))  # (N, S)
+        self._task_index, self._index = cols["task_index"].astype(np.int64), cols["index"].astype(np.int64)
+        self._timestamp = cols["timestamp"].astype(np.float64)
+        self.num_frames, self.state_dim, self.action_dim = n, self._state.shape[1], self._actions.shape[1]
+        self._task_names = {i: t for t, i in self.meta.tasks.items()}
+
+        self.episodes, self._episode_index, self._frame_index = [], np.empty(n, np.int64), np.empty(n, np.int64)
+        self._ep_end = np.empty(n, np.int64)  # position of the last frame of each frame's episode
+        start = 0
+        for r in rows:
+            length = int(r["length"])
+            tasks = r.get("tasks") or [self._task_names.get(int(self._task_index[start]), "")]
+            self.episodes.append({"episode_index": int(r["episode_index"]), "from": start, "to": start + length,
+                                  "task": str(tasks[0]), "tasks": [str(t) for t in tasks], "length": length,
+                                  "dataset_from_index": int(r["dataset_from_index"]),
+                                  "dataset_to_index": int(r["dataset_to_index"])})
+            self._episode_index[start:start + length] = r["episode_index"]
+            self._frame_index[start:start + length] = np.arange(length)
+            self._ep_end[start:start + length] = start + length - 1
+            start += length
+
+        self._images = {k: self._load_camera(k, tables) for k in self.camera_keys}  # key -> (N, H, W, 3) uint8
+        shapes = {k: v.shape[1:] for k, v in self._images.items()}
+        if len(set(shapes.values())) > 1:
+            raise ValueError(f"cameras differ in shape {shapes}; pass camera_keys= to pick same-shaped ones")
+        self.image_shape = next(iter(shapes.values()), (0, 0, 3))
+        stats = self.meta.stats()
+        if stats is None:  # a foreign dataset without stats: compute the vectors' from the data
+            stats = {k: compute_stats(cols[k]) for k in (self.state_key, self.action_key) if k}
+            stats = stats_from_json(stats_to_json(stats))
+        self.stats: dict[str, dict[str, np.ndarray]] = stats
+        self.fingerprint = self._fingerprint()
+
+    # ------------------------------------------------------------------ loading
+    @staticmethod
+    def _camera_key(key: str, all_cams: list[str]) -> str:
+        for cand in (key, f"observation.images.{key}"):
+            if cand in all_cams:
+                return cand
+        raise ValueError(f"camera {key!r} not in dataset cameras {all_cams}")
+
+    def _load_camera(self, key: str, tables: list[pa.Table]) -> np.ndarray:
+        h, w, c = self.features[key]["shape"]
+        out = np.empty((self.num_frames, h, w, c), np.uint8)
+        if self.features[key]["dtype"] == "image":
+            from PIL import Image
+
+            for ep, row, t in zip(self.episodes, self._rows, tables):
+                path = self.meta.data_file(row)
+                for j, cell in enumerate(t.column(key).to_pylist()):
+                    try:
+                        img = np.asarray(Image.open(io.BytesIO(cell["bytes"])).convert("RGB"))
+                    except (OSError, ValueError, TypeError, SyntaxError) as err:  # what PIL raises for bad bytes
+                        raise DatasetError(f"{path}: {key} of episode {ep['episode_index']} frame {j} is not a "
+                                           f"decodable image: {err}") from None
+                    if img.shape != (h, w, c):
+                        raise DatasetError(f"{path}: {key} image is {img.shape}, info.json says {(h, w, c)}")
+                    out[ep["from"] + j] = img
+            return out
+        by_file: dict[Path, list[tuple[dict, float]]] = {}
+        for ep, row in zip(self.episodes, self._rows):
+            path, t0 = self.meta.video_file(row, key)
+            by_file.setdefault(path, []).append((ep, t0))
+        tol = 0.4 / self.fps
+        for path, eps in by_file.items():
+            frames, times = decode_video(path)  # each file decoded once
+            if frames.shape[1:] != (h, w, c):
+                raise DatasetError(f"{path}: frames are {frames.shape[1:]}, info.json says {(h, w, c)}")
+            for ep, t0 in eps:
+                want = t0 + self._timestamp[ep["from"]:ep["to"]]  # (T,) seconds into the file
+                k = np.clip(np.searchsorted(times, want - tol), 0, len(times) - 1)
+                bad = np.abs(times[k] - want) > tol
+                if bad.any():
+                    raise DatasetError(f"{path}: no frame at t={want[bad][0]:.3f}s for episode {ep['episode_index']}"
+                                       f" (the file has {len(times)} frames up to {times[-1]:.3f}s; truncated?)")
+                out[ep["from"]:ep["to"]] = frames[k]
+        return out
+
+    def _fingerprint(self) -> str:
+        blob = json.dumps([self.info, self.meta.episode_rows, sorted(self.meta.tasks.items(), key=lambda t: t[1])],
+                          sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    # ------------------------------------------------------------------ access
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def frame_images(self, i: int) -> np.ndarray:
+        """(V, H, W, 3) uint8, cameras in `camera_keys` order."""
+        if not self.camera_keys:
+            return np.zeros((0, *self.image_shape), np.uint8)
+        return np.stack([self._images[k][i] for k in self.camera_keys])
+
+    def future_frame_index(self, i, offset):
+        """Position `offset` frames after i within i's episode, clamped to its last frame (int, or array for arrays)."""
+        out = np.minimum(np.asarray(i) + np.asarray(offset), self._ep_end[i])
+        return int(out) if out.ndim == 0 else out
+
+    def __getitem__(self, i: int) -> dict:
+        if not -self.num_frames <= i < self.num_frames:
+            raise IndexError(f"frame {i} out of range for {self.num_frames} frames")
+        i = int(i) % self.num_frames
+        steps = np.arange(i, i + self.action_horizon)  # (K,)
+        end = self._ep_end[i]
+        task_index = int(self._task_index[i])
+        return {
+            "images": self.frame_images(i),  # (V, H, W, 3) uint8
+            "state": self._state[i],  # (S,)
+            "actions": self._actions[np.minimum(steps, end)],  # (K, A), last action repeated past the end
+            "action_mask": steps <= end,  # (K,)
+            "instruction": self._task_names.get(task_index, self.episodes[self._episode_of(i)]["task"]),
+            "episode_index": int(self._episode_index[i]),
+            "frame_index": int(self._frame_index[i]),
+            "index": int(self._index[i]),
+        }
+
+    def _episode_of(self, i: int) -> int:
+        return int(np.searchsorted([e["to"] for e in self.episodes], i, side="right"))

@@ -1,0 +1,443 @@
+"""Writing LeRobot v3.0 datasets (layout: ../shared/notes/lerobot-v3-format.md), crash-safe and resumable.
+
+`LeRobotWriter` buffers finished episodes and flushes every `flush_every` of them into a NEW data
+parquet and NEW mp4 per camera (file-000, file-001, ...), then rewrites the metadata, each file
+through tmp + os.replace with `meta/info.json` last. info.json is the commit point: its
+`total_episodes` says which episodes are finished, readers ignore anything beyond it, and
+`LeRobotWriter.open` deletes the leftovers of an interrupted flush. `finalize` merges the files
+losslessly (parquet concat, mp4 packet remux) back into file-000 within LeRobot's size limits.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from pathlib import Path
+from typing import Self
+
+import av
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from worldpilot.data.stats import STAT_KEYS, aggregate_stats, compute_stats, sample_indices, stats_to_json
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000
+DATA_FILES_SIZE_IN_MB = 100
+VIDEO_FILES_SIZE_IN_MB = 200
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DEFAULT_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+CAMERA_DTYPES = ("video", "image")
+# encoder -> (info.json "video.codec", options). AV1 as LeRobot writes it; x264 as the fallback.
+CODECS = {"libsvtav1": "av1", "libx264": "h264"}
+CODEC_OPTIONS = {"libsvtav1": {"g": "2", "crf": "30"}, "libx264": {"g": "2", "crf": "23", "preset": "veryfast"}}
+os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise
+
+
+class DatasetError(Exception):
+    """A dataset file is missing, truncated or inconsistent; the message names the file."""
+
+
+def atomic_write(path: Path, write) -> None:
+    """Run `write(tmp_path)` then move the result over `path`, so readers see the old or the new file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, obj) -> None:
+    atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=4) + "\n"))
+
+
+def encode_video(path: Path, frames: np.ndarray, fps: int, codec: str) -> None:
+    """(N, H, W, 3) uint8 -> mp4 at `path` (yuv420p, frame k at pts k/fps), written atomically."""
+
+    def write(tmp: Path) -> None:
+        with av.open(str(tmp), "w", format="mp4") as out:
+            stream = out.add_stream(codec, rate=fps, options=CODEC_OPTIONS[codec])
+            stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
+            for img in frames:
+                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
+                    out.mux(packet)
+            for packet in stream.encode():
+                out.mux(packet)
+
+    atomic_write(path, write)
+
+
+def remux_videos(inputs: list[Path], starts: list[float], out_path: Path) -> None:
+    """Concatenate single-stream mp4s without re-encoding; input j starts at `starts[j]` seconds."""
+    with av.open(str(out_path), "w", format="mp4") as out:
+        ostream = None
+        for path, start in zip(inputs, starts):
+            with av.open(str(path)) as inp:
+                istream = inp.streams.video[0]
+                if ostream is None:
+                    ostream = out.add_stream_from_template(istream, opaque=True)  # no decoder-named encoder
+                shift = round(start / istream.time_base)  # in the input's time base; mux() rescales
+                for packet in inp.demux(istream):
+                    if packet.dts is None:  # the demuxer's end-of-stream marker
+                        continue
+                    packet.pts += shift
+                    packet.dts += shift
+                    packet.stream = ostream
+                    out.mux(packet)
+
+
+def _split(flat: int) -> tuple[int, int]:
+    """Flat file number -> (chunk_index, file_index), at most CHUNKS_SIZE files per chunk."""
+    return flat // CHUNKS_SIZE, flat % CHUNKS_SIZE
+
+
+def _png(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _arrow_column(x: np.ndarray, shape: list[int]) -> pa.Array:
+    """(N,) or (N, n) numpy -> scalar column for shape [1], fixed_size_list<dtype>[n] otherwise."""
+    if list(shape) == [1]:
+        return pa.array(x.reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), int(shape[0]))
+
+
+class LeRobotWriter:
+    """Episode-by-episode writer: `create` or `open`, then `add_frame`... `save_episode(task)`, `finalize()`."""
+
+    def __init__(self, root: Path, info: dict, tasks: dict[str, int], episodes: list[dict],
+                 numeric: list[dict[str, np.ndarray]], codec: str, flush_every: int):
+        self.root, self.info, self.tasks, self.episodes = root, info, tasks, episodes
+        self.codec, self.flush_every = codec, max(1, int(flush_every))
+        self._numeric = numeric  # per committed episode: non-camera feature -> (T, ...) array
+        self._pending: list[dict] = []  # finished, not yet flushed
+        self._frames: list[dict] = []  # the episode being recorded
+        self._closed = False
+        feats = info["features"]
+        self.camera_keys = [k for k, f in feats.items() if f["dtype"] in CAMERA_DTYPES]
+        self.video_keys = [k for k in self.camera_keys if feats[k]["dtype"] == "video"]
+        self.user_keys = [k for k in feats if k not in DEFAULT_FEATURES]
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def create(cls, root, fps: int, features: dict, robot_type: str = "worldpilot_tabletop", use_videos: bool = True,
+               codec: str = "libsvtav1", flush_every: int = 10, resume: bool = False) -> LeRobotWriter:
+        """New dataset at `root` (must be absent or empty); with `resume=True` an existing one is continued.
+
+        features: {name: {"dtype", "shape", "names"}}; camera features have dtype "video" or "image" and
+        shape (H, W, 3) and are stored as mp4 when `use_videos`, as PNG structs in the parquet otherwise.
+        """
+        root = Path(root)
+        if (root / "meta" / "info.json").exists():
+            if not resume:
+                raise FileExistsError(f"{root} already holds a dataset; use LeRobotWriter.open(root) to continue it")
+            writer = cls.open(root, flush_every=flush_every)
+            writer._check_same(fps, features, use_videos)
+            return writer
+        if root.exists() and any(root.iterdir()):
+            raise FileExistsError(f"{root} exists and is not an empty directory")
+        if codec not in CODECS:
+            raise ValueError(f"codec must be one of {sorted(CODECS)}, got {codec!r}")
+        feats = {}
+        for name, ft in features.items():
+            if name in DEFAULT_FEATURES:
+                raise ValueError(f"feature {name!r} is written by the writer itself")
+            ft = {"dtype": ft["dtype"], "shape": [int(s) for s in ft["shape"]], "names": ft.get("names")}
+            if ft["dtype"] in CAMERA_DTYPES:
+                h, w, c = ft["shape"]
+                if c != 3:
+                    raise ValueError(f"camera feature {name!r} must have shape (H, W, 3), got {ft['shape']}")
+                ft["dtype"] = "video" if use_videos else "image"
+                ft["names"] = ft["names"] or ["height", "width", "channels"]
+                if use_videos:
+                    ft["info"] = {"video.height": h, "video.width": w, "video.codec": CODECS[codec],
+                                  "video.pix_fmt": "yuv420p", "video.fps": fps, "video.channels": 3,
+                                  "has_audio": False}
+            elif len(ft["shape"]) != 1:
+                raise ValueError(f"feature {name!r}: only 1-D vectors and cameras are supported, got {ft['shape']}")
+            feats[name] = ft
+        info = {
+            "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": 0, "total_frames": 0,
+            "total_tasks": 0, "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB, "fps": int(fps), "splits": {},
+            "data_path": DATA_PATH, "video_path": VIDEO_PATH if use_videos and any(
+                f["dtype"] == "video" for f in feats.values()) else None,
+            "features": {**feats, **DEFAULT_FEATURES},
+        }
+        root.mkdir(parents=True, exist_ok=True)
+        write_json(root / "meta" / "info.json", info)
+        return cls(root, info, {}, [], [], codec, flush_every)
+
+    @classmethod
+    def open(cls, root, flush_every: int = 10) -> LeRobotWriter:
+        """Continue a v3.0 dataset after its last finished episode, removing leftovers of an interrupted flush."""
+        from worldpilot.data.dataset import read_meta  # the reader owns parsing and its error messages
+
+        root = Path(root)
+        meta = read_meta(root)
+        info = meta.info
+        if info.get("codebase_version") != CODEBASE_VERSION:
+            raise DatasetError(f"{root / 'meta/info.json'}: can only append to {CODEBASE_VERSION}, "
+                               f"found {info.get('codebase_version')!r}")
+        video_codec = next((f["info"].get("video.codec") for f in info["features"].values()
+                            if f["dtype"] == "video" and "info" in f), "av1")
+        codec = {v: k for k, v in CODECS.items()}.get(video_codec, "libsvtav1")
+        numeric = meta.load_numeric()
+        writer = cls(root, info, dict(meta.tasks), meta.episode_rows, numeric, codec, flush_every)
+        writer._remove_unreferenced()
+        writer._commit()
+        return writer
+
+    def _check_same(self, fps: int, features: dict, use_videos: bool) -> None:
+        mine = {k: (f["shape"], f["dtype"] in CAMERA_DTYPES) for k, f in self.info["features"].items()
+                if k not in DEFAULT_FEATURES}
+        theirs = {k: ([int(s) for s in f["shape"]], f["dtype"] in CAMERA_DTYPES) for k, f in features.items()}
+        if mine != theirs or int(fps) != self.info["fps"] or bool(self.video_keys) != (
+                use_videos and any(c for _, c in theirs.values())):
+            raise DatasetError(f"{self.root / 'meta/info.json'}: existing dataset has fps={self.info['fps']} and "
+                               f"features {mine}; asked to continue with fps={fps} and {theirs}")
+
+    # ------------------------------------------------------------------ recording
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episodes) + len(self._pending)
+
+    @property
+    def num_frames(self) -> int:
+        return sum(e["length"] for e in self.episodes) + sum(p["length"] for p in self._pending)
+
+    def add_frame(self, frame: dict) -> None:
+        """One time step: every user feature, vectors (n,) and camera images (H, W, 3) uint8."""
+        if self._closed:
+            raise RuntimeError("writer is finalized")
+        feats = self.info["features"]
+        if set(frame) != set(self.user_keys):
+            raise ValueError(f"frame keys {sorted(frame)} != dataset features {sorted(self.user_keys)}")
+        out = {}
+        for k in self.user_keys:
+            ft, v = feats[k], np.asarray(frame[k])
+            if ft["dtype"] in CAMERA_DTYPES:
+                if v.dtype != np.uint8 or list(v.shape) != ft["shape"]:
+                    raise ValueError(f"{k}: expected uint8 {tuple(ft['shape'])}, got {v.dtype} {v.shape}")
+            else:
+                v = v.astype(ft["dtype"]).reshape(-1)
+                if list(v.shape) != ft["shape"]:
+                    raise ValueError(f"{k}: expected shape {tuple(ft['shape'])}, got {v.shape}")
+            out[k] = v
+        self._frames.append(out)
+
+    def clear_episode(self) -> None:
+        """Drop the frames of the episode being recorded (a failed rollout)."""
+        self._frames = []
+
+    def save_episode(self, task: str) -> int:
+        """Close the episode being recorded under instruction `task`; returns its episode_index."""
+        if not self._frames:
+            raise ValueError("save_episode() with no frames; call add_frame() first")
+        n, ep, start = len(self._frames), self.num_episodes, self.num_frames
+        task_index = self.tasks.setdefault(task, len(self.tasks))
+        data = {k: np.stack([f[k] for f in self._frames]) for k in self.user_keys}
+        data["timestamp"] = (np.arange(n) / self.info["fps"]).astype(np.float32)
+        data["frame_index"] = np.arange(n, dtype=np.int64)
+        data["episode_index"] = np.full(n, ep, dtype=np.int64)
+        data["index"] = np.arange(start, start + n, dtype=np.int64)
+        data["task_index"] = np.full(n, task_index, dtype=np.int64)
+        stats = {}
+        for k, v in data.items():
+            if k in self.camera_keys:
+                stats[k] = compute_stats(v[sample_indices(n)], image=True)
+            else:
+                stats[k] = compute_stats(v)
+        self._pending.append({"episode_index": ep, "task": task, "length": n, "data": data, "stats": stats,
+                              "from": start})
+        self._frames = []
+        if len(self._pending) >= self.flush_every:
+            self.flush()
+        return ep
+
+    # ------------------------------------------------------------------ flushing
+    def _last_file(self, kind: str) -> int:
+        """Highest flat file number referenced for `kind` ("data" or a video key); -1 when none."""
+        prefix = "data" if kind == "data" else f"videos/{kind}"
+        nums = [e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] for e in self.episodes]
+        return max(nums, default=-1)
+
+    def _path(self, kind: str, flat: int) -> Path:
+        ci, fi = _split(flat)
+        if kind == "data":
+            return self.root / DATA_PATH.format(chunk_index=ci, file_index=fi)
+        return self.root / VIDEO_PATH.format(video_key=kind, chunk_index=ci, file_index=fi)
+
+    def flush(self) -> None:
+        """Write the finished, buffered episodes into new files and commit them."""
+        if not self._pending:
+            return
+        feats, rows = self.info["features"], [{} for _ in self._pending]
+        for key in self.video_keys:  # videos first: nothing references them until the commit
+            flat = self._last_file(key) + 1
+            frames = np.concatenate([p["data"][key] for p in self._pending])  # (sum T, H, W, 3)
+            encode_video(self._path(key, flat), frames, self.info["fps"], self.codec)
+            ci, fi = _split(flat)
+            before = 0  # frames of this file before the episode; times from counts, not running float sums
+            for row, p in zip(rows, self._pending):
+                row.update({f"videos/{key}/chunk_index": ci, f"videos/{key}/file_index": fi,
+                            f"videos/{key}/from_timestamp": before / self.info["fps"],
+                            f"videos/{key}/to_timestamp": (before + p["length"]) / self.info["fps"]})
+                before += p["length"]
+        flat = self._last_file("data") + 1
+        columns = {}
+        for k in [k for k in feats if k not in self.video_keys]:
+            x = np.concatenate([p["data"][k] for p in self._pending])
+            if feats[k]["dtype"] == "image":
+                columns[k] = pa.StructArray.from_arrays(
+                    [pa.array([_png(im) for im in x], pa.binary()), pa.array([None] * len(x), pa.string())],
+                    names=["bytes", "path"])
+            else:
+                columns[k] = _arrow_column(x, feats[k]["shape"])
+        table = pa.table(columns)
+        atomic_write(self._path("data", flat), lambda p: pq.write_table(table, p, compression="snappy"))
+        for row, p in zip(rows, self._pending):
+            ci, fi = _split(flat)
+            head = {"episode_index": p["episode_index"], "tasks": [p["task"]], "length": p["length"],
+                    "data/chunk_index": ci, "data/file_index": fi, "dataset_from_index": p["from"],
+                    "dataset_to_index": p["from"] + p["length"]}
+            stats = {f"stats/{k}/{s}": np.asarray(v).tolist() for k, st in p["stats"].items() for s, v in st.items()}
+            self.episodes.append({**head, **row, **stats, "meta/episodes/chunk_index": 0,
+                                  "meta/episodes/file_index": 0})
+            self._numeric.append({k: v for k, v in p["data"].items() if k not in self.camera_keys})
+        self._pending = []
+        self._commit()
+
+    def _dataset_stats(self) -> dict:
+        out = {}
+        for k in self.info["features"]:
+            if k in self.camera_keys:
+                per_ep = [{s: np.asarray(e[f"stats/{k}/{s}"]) for s in STAT_KEYS} for e in self.episodes]
+                out[k] = aggregate_stats(per_ep)
+            else:
+                out[k] = compute_stats(np.concatenate([n[k] for n in self._numeric]))
+        return stats_to_json(out)
+
+    def _commit(self) -> None:
+        """Rewrite the metadata for the flushed episodes; info.json last, as the commit point."""
+        import pandas as pd
+
+        meta = self.root / "meta"
+        if self.episodes:
+            names = sorted(self.tasks, key=self.tasks.get)
+            df = pd.DataFrame({"task_index": np.arange(len(names), dtype=np.int64)},
+                              index=pd.Index(names, name="task", dtype=object))
+            atomic_write(meta / "tasks.parquet", lambda p: df.to_parquet(p))
+            table = pa.Table.from_pylist(self.episodes)
+            atomic_write(self.root / EPISODES_PATH.format(chunk_index=0, file_index=0),
+                         lambda p: pq.write_table(table, p, compression="snappy"))
+            write_json(meta / "stats.json", self._dataset_stats())
+        n = len(self.episodes)
+        self.info.update(total_episodes=n, total_frames=sum(e["length"] for e in self.episodes),
+                         total_tasks=len(self.tasks), splits={"train": f"0:{n}"} if n else {})
+        write_json(meta / "info.json", self.info)
+
+    def _remove_unreferenced(self) -> None:
+        """Delete data/video files no committed episode points at (an interrupted flush) and stray tmp files."""
+        keep = set()
+        for e in self.episodes:
+            keep.add(self._path("data", e["data/chunk_index"] * CHUNKS_SIZE + e["data/file_index"]))
+            for key in self.video_keys:
+                keep.add(self._path(key, e[f"videos/{key}/chunk_index"] * CHUNKS_SIZE + e[f"videos/{key}/file_index"]))
+        for pattern in ("data/chunk-*/file-*.parquet", "videos/*/chunk-*/file-*.mp4", "**/*.tmp"):
+            for p in self.root.glob(pattern):
+                if p not in keep:
+                    p.unlink()
+
+    # ------------------------------------------------------------------ finalize
+    def finalize(self) -> None:
+        """Flush, then merge the per-flush files into as few as the size limits allow (file-000, ...)."""
+        if self._closed:
+            return
+        self.flush()
+        self._consolidate()
+        self._closed = True
+
+    def _consolidate(self) -> None:
+        kinds = ["data", *self.video_keys]
+        plans = {}
+        for kind in kinds:
+            prefix = "data" if kind == "data" else f"videos/{kind}"
+            files = sorted({e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] for e in self.episodes})
+            limit = (DATA_FILES_SIZE_IN_MB if kind == "data" else VIDEO_FILES_SIZE_IN_MB) * 2**20
+            groups, size = [], 0
+            for f in files:
+                s = self._path(kind, f).stat().st_size
+                if not groups or size + s > limit:
+                    groups.append([])
+                    size = 0
+                groups[-1].append(f)
+                size += s
+            if groups != [[i] for i in range(len(groups))]:
+                plans[kind] = (prefix, groups, max(files) + 1)
+        if not plans:
+            return
+        # 1. merged files under fresh numbers, then commit: the old files are still intact until it lands
+        for kind, (prefix, groups, temp0) in plans.items():
+            for g, members in enumerate(groups):
+                offsets = self._merge(kind, members, self._path(kind, temp0 + g))
+                for e in self.episodes:
+                    old = e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"]
+                    if old in members:
+                        e[f"{prefix}/chunk_index"], e[f"{prefix}/file_index"] = _split(temp0 + g)
+                        if kind != "data":
+                            e[f"{prefix}/from_timestamp"] += offsets[members.index(old)]
+                            e[f"{prefix}/to_timestamp"] += offsets[members.index(old)]
+        self._commit()
+        self._remove_unreferenced()
+        # 2. give the merged files the low numbers (a hard link, so both names are valid meanwhile)
+        for kind, (prefix, groups, temp0) in plans.items():
+            for g in range(len(groups)):
+                src, dst = self._path(kind, temp0 + g), self._path(kind, g)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.link(src, dst)
+                for e in self.episodes:
+                    if e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] == temp0 + g:
+                        e[f"{prefix}/chunk_index"], e[f"{prefix}/file_index"] = _split(g)
+        self._commit()
+        self._remove_unreferenced()
+
+    def _merge(self, kind: str, members: list[int], out: Path) -> list[float]:
+        """Concatenate files `members` of `kind` into `out`; returns each member's start time (videos)."""
+        paths = [self._path(kind, m) for m in members]
+        if kind == "data":
+            table = pa.concat_tables([pq.ParquetFile(p).read() for p in paths])
+            atomic_write(out, lambda p: pq.write_table(table, p, compression="snappy"))
+            return [0.0] * len(members)
+        prefix = f"videos/{kind}"
+        frames = [sum(e["length"] for e in self.episodes
+                      if e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] == m) for m in members]
+        starts = list(np.cumsum([0, *frames[:-1]]) / self.info["fps"])
+        atomic_write(out, lambda p: remux_videos(paths, starts, p))
+        return [float(s) for s in starts]
+
+    # ------------------------------------------------------------------ context manager
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.finalize()
+        else:  # keep the finished episodes; the one being recorded is dropped
+            self._frames = []
+            self.flush()

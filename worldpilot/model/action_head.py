@@ -1,0 +1,100 @@
+"""The flow-matching DiT action head g_theta (paper section 3.4).
+
+Self-attention over [u ; s ; Q ; X_tau] (state token, prior token(s), learned future queries, the noisy
+chunk), cross-attention to H̄, adaLN-Zero conditioning on the flow time tau (DiT). It predicts the clean
+chunk Â from the X_tau positions; the prior tokens condition it through self-attention without being denoised.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+
+from worldpilot.config import HeadConfig
+from worldpilot.model.backbone import sinusoidal
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+class TimeEmbedding(nn.Module):
+    """tau in [0, 1] -> (B, d) through a sinusoidal code and an MLP."""
+
+    def __init__(self, width: int, freq_dim: int = 128):
+        super().__init__()
+        self.freq_dim = freq_dim
+        self.mlp = nn.Sequential(nn.Linear(freq_dim, width), nn.SiLU(), nn.Linear(width, width))
+
+    def forward(self, tau: torch.Tensor) -> torch.Tensor:
+        half = self.freq_dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device) / half)
+        args = (tau.float() * 1000.0)[:, None] * freqs[None]
+        return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))
+
+
+class DiTBlock(nn.Module):
+    """adaLN-Zero self-attention, cross-attention to the condition, and MLP."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.norm_ctx = nn.LayerNorm(width)
+        self.cross = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm3 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(approximate="tanh"), nn.Linear(4 * width, width))
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 9 * width))
+
+    def forward(self, x, c, ctx, ctx_pad):
+        s1, g1, b1, s2, g2, b2, s3, g3, b3 = self.ada(c).chunk(9, dim=-1)  # (B, d) each
+        h = modulate(self.norm1(x), s1, b1)
+        x = x + g1.unsqueeze(1) * self.attn(h, h, h, need_weights=False)[0]
+        h = modulate(self.norm2(x), s2, b2)
+        x = x + g2.unsqueeze(1) * self.cross(h, ctx, ctx, key_padding_mask=ctx_pad, need_weights=False)[0]
+        h = modulate(self.norm3(x), s3, b3)
+        return x + g3.unsqueeze(1) * self.mlp(h)
+
+
+class ActionHead(nn.Module):
+    def __init__(self, cfg: HeadConfig, action_dim: int, horizon: int, state_dim: int, cond_width: int):
+        super().__init__()
+        d = cfg.width
+        self.cfg, self.horizon = cfg, horizon
+        self.use_state = cfg.use_state and state_dim > 0
+        self.state_proj = nn.Linear(state_dim, d) if self.use_state else None
+        self.queries = nn.Parameter(torch.zeros(1, cfg.num_queries, d))
+        self.action_in = nn.Linear(action_dim, d)
+        self.register_buffer("action_pos", sinusoidal(horizon, d), persistent=False)
+        self.ctx_proj = nn.Linear(cond_width, d) if cond_width != d else nn.Identity()
+        self.time = TimeEmbedding(d)
+        self.blocks = nn.ModuleList(DiTBlock(d, cfg.heads) for _ in range(cfg.depth))
+        self.final_norm = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
+        self.final_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
+        self.out = nn.Linear(d, action_dim)
+
+    def prefix(self, state: torch.Tensor | None, prior_tokens: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """[u ; s ; Q] (B, P, d): built once per decision step, reused at every Euler step."""
+        parts = []
+        if self.use_state:
+            parts.append(self.state_proj(state).unsqueeze(1))  # (B, 1, d) u
+        if prior_tokens is not None:
+            parts.append(prior_tokens)  # (B, 1 or K, d) s
+        parts.append(self.queries.expand(batch, -1, -1))  # (B, Nq, d) Q
+        return torch.cat(parts, dim=1)
+
+    def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, prefix: torch.Tensor, ctx: torch.Tensor,
+                ctx_mask: torch.Tensor) -> torch.Tensor:
+        """x_tau (B, K, A), tau (B,), prefix (B, P, d), ctx H̄ (B, L, dc), ctx_mask (B, L) -> Â (B, K, A)."""
+        x = self.action_in(x_tau) + self.action_pos  # (B, K, d)
+        h = torch.cat([prefix, x], dim=1)  # (B, P + K, d)
+        c = self.time(tau)  # (B, d)
+        ctx = self.ctx_proj(ctx)  # (B, L, d)
+        for block in self.blocks:
+            h = block(h, c, ctx, ~ctx_mask)
+        shift, scale = self.final_ada(c).chunk(2, dim=-1)
+        h = modulate(self.final_norm(h[:, -self.horizon:]), shift, scale)  # only the chunk positions
+        return self.out(h)  # (B, K, A) clean action chunk

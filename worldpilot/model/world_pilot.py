@@ -1,0 +1,180 @@
+"""World Pilot (paper Figure 2), in data-flow order: encode, steer latents, build the prior token, integrate the flow.
+
+    H, mask = backbone(O, l)                       # semantic pathway         (B, L, d)
+    H̄ = H + CrossAttn(H, f_dyn(Z) + rho_fut)       # Latent Steering          (B, L, d)
+    s = f_act(Align_K(Ã))                          # Action Steering          (B, 1, d)
+    Â = g_theta(X_tau, tau, [u ; s ; Q] | H̄)        # flow-matching DiT head   (B, K, A)
+
+Every ablation preset (config.PRESETS) is a switch in this one class. The WAM is not part of theta: when
+attached it is frozen (requires_grad False, eval mode, called under no_grad) and excluded from checkpoints.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from worldpilot.config import ModelConfig
+from worldpilot.model.action_head import ActionHead
+from worldpilot.model.action_steering import ActionSteering, align_k
+from worldpilot.model.backbone import build_backbone
+from worldpilot.model.flow_matching import FlowMatching
+from worldpilot.model.latent_steering import LatentSteering
+from worldpilot.types import Batch, Observation, WamPrior
+
+
+class WorldPilot(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.flow = FlowMatching(cfg.flow)
+        self.wam = None
+        if cfg.wam_only:  # Cosmos Policy analogue: executes Align_K(Ã); nothing to learn
+            return
+        st = cfg.steering
+        self.backbone = build_backbone(cfg.backbone)
+        d = self.backbone.width
+        self.latent_steering = None
+        if st.latent != "off":
+            in_dim = st.latent_dim if st.latent == "latent" else d  # decoded images arrive as backbone tokens
+            self.latent_steering = LatentSteering(in_dim, d, st.heads)
+        self.action_steering = None
+        if st.action in ("token", "per-step", "raw"):
+            self.action_steering = ActionSteering(st.action, cfg.action_horizon, cfg.action_dim, cfg.head.width,
+                                                  st.trajectory_rate)
+        self.head = ActionHead(cfg.head, cfg.action_dim, cfg.action_horizon, cfg.state_dim, d)
+        self.initialize_weights()
+
+    def initialize_weights(self):
+        # 1. every linear layer: Xavier-uniform weights, zero bias (DiT) -- but never a pretrained VLM's
+        pretrained = "backbone." if self.cfg.backbone.kind == "hf" else None
+        for name, m in self.named_modules():
+            if pretrained and name.startswith(pretrained):
+                continue
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        # 2. learned tokens: small normal
+        for p in (self.head.queries,):
+            nn.init.normal_(p, std=0.02)
+        # 3. adaLN-Zero: every block starts as the identity; the output layer predicts 0
+        for block in self.head.blocks:
+            nn.init.zeros_(block.ada[-1].weight)
+            nn.init.zeros_(block.ada[-1].bias)
+        nn.init.zeros_(self.head.final_ada[-1].weight)
+        nn.init.zeros_(self.head.final_ada[-1].bias)
+        nn.init.zeros_(self.head.out.weight)
+        nn.init.zeros_(self.head.out.bias)
+        # 4. Latent Steering starts as the identity (H̄ = H) and learns how much of the prior to let in
+        if self.latent_steering is not None:
+            nn.init.zeros_(self.latent_steering.cross_attn.out_proj.weight)
+            nn.init.zeros_(self.latent_steering.cross_attn.out_proj.bias)
+            nn.init.normal_(self.latent_steering.rho_fut, std=0.02)
+            nn.init.normal_(self.latent_steering.null, std=0.02)
+        if self.action_steering is not None:
+            nn.init.normal_(self.action_steering.null, std=0.02)
+
+    # ---- the frozen world-action model -------------------------------------------------------------
+    def attach_wam(self, wam: nn.Module) -> WorldPilot:
+        """Attach W_phi for online priors. It is frozen and stays in eval mode whatever train() is called."""
+        wam.requires_grad_(False)
+        wam.eval()
+        self.wam = wam
+        return self
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.wam is not None:
+            self.wam.eval()
+        return self
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        """theta only: the attached WAM is saved with its own checkpoint, never with the policy."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("wam.")}
+
+    @torch.no_grad()
+    def wam_prior(self, obs: Observation, **kwargs) -> WamPrior:
+        if self.wam is None:
+            raise RuntimeError("wam_prior: no WAM attached (call attach_wam, or pass a cached WamPrior)")
+        return self.wam.predict(obs, **kwargs)
+
+    # ---- the forward pass, in data-flow order -----------------------------------------------------
+    def _drop_mask(self, batch: int, device) -> torch.Tensor | None:
+        """Per-sample condition dropout, training only: True = replace the prior by the null embedding."""
+        p = self.cfg.steering.dropout
+        if not self.training or p == 0.0:
+            return None
+        return torch.rand(batch, device=device) < p
+
+    def steer_latents(self, h: torch.Tensor, obs: Observation, prior: WamPrior) -> torch.Tensor:
+        """Latent Steering: H (B, L, d) -> H̄ (B, L, d); identity when the pathway is off."""
+        if self.latent_steering is None:
+            return h
+        b = h.shape[0]
+        ls, kv_mask = self.latent_steering, None
+        if self.cfg.steering.latent == "latent" and prior.latent is not None:
+            d = ls.dynamics_tokens(prior.latent.to(h.dtype))  # (B, Nz, d)
+        elif self.cfg.steering.latent == "decoded-image" and prior.image is not None:
+            # the decoded future image goes through the same VLA encoder as the live view
+            future = Observation(prior.image, obs.instruction, None)
+            tokens, kv_mask = self.backbone.encode(future)  # (B, L', d)
+            d = ls.dynamics_tokens(tokens)
+        else:
+            d = ls.null_tokens(b)  # no prior at all: the learned null, as a dropped prior
+        return ls(h, d, self._drop_mask(b, h.device), kv_mask)  # (B, L, d)
+
+    def prior_tokens(self, prior: WamPrior, batch: int) -> torch.Tensor | None:
+        """Action Steering: Ã (B, Tw, Aw) -> s (B, 1, d) (or K tokens for per-step / raw); None when off."""
+        if self.action_steering is None:
+            return None
+        return self.action_steering(prior.trajectory, prior.trajectory_mask, batch,
+                                    self._drop_mask(batch, self.head.queries.device))
+
+    def context(self, obs: Observation, prior: WamPrior):
+        """Everything that does not change across flow steps: H̄, its mask and the head's prefix [u ; s ; Q]."""
+        h, mask = self.backbone.encode(obs)  # (B, L, d)
+        h = self.steer_latents(h, obs, prior)  # (B, L, d)
+        s = self.prior_tokens(prior, obs.batch_size)  # (B, 1, d) or None
+        prefix = self.head.prefix(obs.state, s, obs.batch_size)  # (B, P, d)
+        return h, mask, prefix
+
+    def compute_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        if self.cfg.wam_only:
+            raise RuntimeError("compute_loss: the wam-only preset has no trainable policy (it executes Align_K(Ã))")
+        h, mask, prefix = self.context(batch.obs, batch.prior)
+        a_star = batch.actions  # (B, K, A) expert chunk, normalized
+        tau = self.flow.sample_tau(a_star.shape[0], a_star.device)  # (B,)
+        eps = torch.randn_like(a_star)
+        x_tau = self.flow.interpolate(a_star, eps, tau)  # (B, K, A)
+        a_hat = self.head(x_tau, tau, prefix, h, mask)  # (B, K, A) clean-action prediction
+        loss = self.flow.loss(a_hat, a_star, tau, batch.action_mask)
+        with torch.no_grad():
+            m = batch.action_mask.unsqueeze(-1).to(a_hat.dtype)
+            mse = ((a_hat - a_star).pow(2) * m).sum() / (m.sum() * a_hat.shape[-1]).clamp_min(1)
+        return loss, {"loss": loss.item(), "action_mse": mse.item(), "tau_mean": tau.mean().item()}
+
+    @torch.no_grad()
+    def sample_actions(self, obs: Observation, prior: WamPrior | None = None, noise: torch.Tensor | None = None,
+                       num_steps: int | None = None) -> torch.Tensor:
+        """Integrate the flow from noise (tau = 0) to a clean chunk (tau = 1): (B, K, A), normalized units."""
+        prior = prior or WamPrior()
+        cfg, b = self.cfg, obs.batch_size
+        if cfg.wam_only:
+            if prior.trajectory is None:
+                raise ValueError("sample_actions: the wam-only preset needs WamPrior.trajectory")
+            return align_k(prior.trajectory, cfg.action_horizon, cfg.action_dim, prior.trajectory_mask,
+                           cfg.steering.trajectory_rate)[0]
+        h, mask, prefix = self.context(obs, prior)
+        shape = (b, cfg.action_horizon, cfg.action_dim)
+        x0 = noise if noise is not None else torch.randn(shape, device=h.device, dtype=h.dtype)
+        if tuple(x0.shape) != shape:
+            raise ValueError(f"sample_actions: noise must have shape {shape}, found {tuple(x0.shape)}")
+        tau0 = 0.0
+        if cfg.steering.action == "flow-init" and prior.trajectory is not None:
+            tau0 = cfg.steering.flow_init_tau  # start part-way, from the WAM's trajectory blended with noise
+            aligned, _ = align_k(prior.trajectory, cfg.action_horizon, cfg.action_dim, prior.trajectory_mask,
+                                 cfg.steering.trajectory_rate)
+            x0 = self.flow.interpolate(aligned.to(x0.dtype), x0, torch.full((b,), tau0, device=x0.device))
+        steps = num_steps or cfg.flow.num_steps
+        return self.flow.euler(lambda x, tau: self.head(x, tau, prefix, h, mask), x0, steps, tau0)

@@ -1,0 +1,166 @@
+"""The policy wrapper: numpy observation dicts in, unnormalized action chunks out (openpi's `Policy` layer).
+
+It owns the normalization statistics and the frozen WAM, which runs online at every decision step
+(paper section 3.4), and times the two separately. Chunk-to-step execution is not here: see
+`worldpilot.serve.broker.ActionChunkBroker`.
+
+    obs_dict = {"agentview": (H, W, 3) uint8, "wrist": (H, W, 3) uint8, "state": (S,) float32, "instruction": str}
+    Policy.infer(obs_dict) -> {"actions": (K, A) float32, "timing": {"wam_ms", "vla_ms", "total_ms"}}
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import worldpilot
+from worldpilot.data.normalize import Normalizer
+from worldpilot.types import Observation, WamPrior
+
+ACTION_KEY = "action"
+STATE_KEY = "observation.state"
+
+
+class ObservationError(ValueError):
+    """A bad observation dict; `field` names the offending key."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class Policy:
+    def __init__(self, model, normalizer: Normalizer | None, wam=None, camera_names=("agentview", "wrist"),
+                 image_size: int = 64, wam_steps: int = 5, latent_step: int = 5, seed: int = 0,
+                 device: str = "cpu", checkpoint: str | None = None):
+        cfg = model.cfg
+        if normalizer is None or ACTION_KEY not in normalizer:
+            raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
+        if cfg.state_dim and STATE_KEY not in normalizer:
+            raise ValueError(f"Policy: the model takes a state of width {cfg.state_dim} but the checkpoint has no "
+                             f"statistics for {STATE_KEY!r}")
+        needs_wam = cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image
+        if needs_wam and wam is None:
+            raise ValueError(f"Policy: preset {cfg.preset!r} needs a WAM (pass wam=, or --wam DIR)")
+        self.model = model.eval().to(device)
+        self.normalizer, self.wam, self.device = normalizer, wam, device
+        if wam is not None:
+            self.model.attach_wam(wam.to(device))
+        self.camera_names, self.image_size = tuple(camera_names), int(image_size)
+        self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
+        self.checkpoint = checkpoint
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
+                        seed: int = 0) -> Policy:
+        from worldpilot.train.checkpoint import load_policy
+
+        directory = Path(directory)
+        if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
+            directory = directory / "checkpoint"
+        model, meta, normalizer = load_policy(directory)
+        extra = meta.get("extra", {})
+        wam = None
+        wam_dir = wam_dir or extra.get("wam_dir")
+        cfg = model.cfg
+        if wam_dir and (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
+            from worldpilot.wam import load_wam
+
+            wam = load_wam(wam_dir)
+        return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
+                   extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
+                   device, str(directory))
+
+    @property
+    def metadata(self) -> dict:
+        cfg = self.model.cfg
+        return {"action_horizon": cfg.action_horizon, "action_dim": cfg.action_dim,
+                "camera_names": list(self.camera_names), "image_size": [self.image_size, self.image_size],
+                "state_dim": cfg.state_dim, "preset": cfg.preset, "version": worldpilot.__version__}
+
+    def reset(self) -> None:
+        """Start of an episode: re-seed the sampler noise so a rollout is reproducible from its seed."""
+        self._gen = torch.Generator().manual_seed(self.seed)
+
+    # ---- input checking ---------------------------------------------------------------------------
+    def _check(self, obs: dict) -> None:
+        if not isinstance(obs, dict):
+            raise ObservationError("observation", f"expected a dict, found {type(obs).__name__}")
+        side = self.image_size
+        for cam in self.camera_names:
+            if cam not in obs:
+                raise ObservationError(cam, f"missing camera image (expected cameras {list(self.camera_names)})")
+            img = obs[cam]
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8:
+                raise ObservationError(cam, f"expected a uint8 array, found {getattr(img, 'dtype', type(img))}")
+            if img.shape != (side, side, 3):
+                raise ObservationError(cam, f"expected shape {(side, side, 3)}, found {img.shape}")
+        s = self.model.cfg.state_dim
+        if s:
+            st = obs.get("state")
+            if st is None:
+                raise ObservationError("state", f"missing (expected float32 of shape ({s},))")
+            st = np.asarray(st)
+            if st.shape != (s,) or not np.issubdtype(st.dtype, np.floating):
+                raise ObservationError("state", f"expected float of shape ({s},), found {st.dtype} {st.shape}")
+            if not np.isfinite(st).all():
+                raise ObservationError("state", "contains NaN or Inf")
+        text = obs.get("instruction", obs.get("prompt"))
+        if not isinstance(text, str):
+            raise ObservationError("instruction", f"expected a string, found {type(text).__name__}")
+
+    def to_observation(self, obs_list: list[dict]) -> Observation:
+        for o in obs_list:
+            self._check(o)
+        images = torch.from_numpy(np.stack([np.stack([o[c] for c in self.camera_names]) for o in obs_list]))
+        state = None
+        if self.model.cfg.state_dim:
+            raw = np.stack([np.asarray(o["state"], dtype=np.float32) for o in obs_list])
+            state = torch.from_numpy(self.normalizer.normalize(STATE_KEY, raw))
+        text = [o.get("instruction", o.get("prompt")) for o in obs_list]
+        return Observation(images, text, state).to(self.device)
+
+    # ---- the decision step ------------------------------------------------------------------------
+    def prior_for(self, obs: Observation) -> WamPrior:
+        """Run the frozen WAM online and bring its trajectory into the policy's normalized action units."""
+        if self.wam is None:
+            return WamPrior()
+        cfg = self.model.cfg
+        prior = self.model.wam_prior(obs, steps=self.wam_steps, latent_step=self.latent_step, generator=self._gen)
+        return normalize_prior(prior, self.normalizer, cfg.action_dim,
+                               decode=self.wam.decode if cfg.needs_image else None)
+
+    def infer_batch(self, obs_list: list[dict], noise: np.ndarray | None = None) -> list[dict]:
+        t0 = time.perf_counter()
+        obs = self.to_observation(obs_list)
+        prior = self.prior_for(obs)
+        t1 = time.perf_counter()
+        cfg = self.model.cfg
+        shape = (len(obs_list), cfg.action_horizon, cfg.action_dim)
+        if noise is None:
+            x0 = torch.randn(shape, generator=self._gen)
+        else:
+            x0 = torch.as_tensor(np.asarray(noise, dtype=np.float32)).reshape(shape)
+        actions = self.model.sample_actions(obs, prior, noise=x0.to(self.device))  # (B, K, A) normalized
+        actions = self.normalizer.unnormalize(ACTION_KEY, actions.float().cpu()).numpy()
+        t2 = time.perf_counter()
+        timing = {"wam_ms": 1e3 * (t1 - t0), "vla_ms": 1e3 * (t2 - t1), "total_ms": 1e3 * (t2 - t0),
+                  "batch_size": len(obs_list)}
+        return [{"actions": a.astype(np.float32), "timing": dict(timing)} for a in actions]
+
+    def infer(self, obs: dict, noise: np.ndarray | None = None) -> dict:
+        return self.infer_batch([obs], noise)[0]
+
+
+def normalize_prior(prior: WamPrior, normalizer: Normalizer, action_dim: int, decode=None) -> WamPrior:
+    """WAM units -> policy units: the trajectory is normalized with the policy's action statistics when its
+    width matches; a trajectory of another width (an external WAM) passes through for Align_K to handle."""
+    traj = prior.trajectory
+    if traj is not None and traj.shape[-1] == action_dim:
+        traj = normalizer.normalize(ACTION_KEY, traj)
+    image = decode(prior.latent) if decode is not None and prior.latent is not None else prior.image
+    return WamPrior(prior.latent, traj, prior.trajectory_mask, image)

@@ -1,0 +1,335 @@
+"""`worldpilot serve`: a checkpoint behind a websocket + msgpack server that openpi clients can talk to.
+
+On connect the server sends the policy's metadata; then each binary message is one observation (see
+`worldpilot.serve.protocol`) and each reply is `{"actions": (K, A) float32, "server_timing": {...}}` or
+`{"error": {"field", "code", "message"}}`. A bad request never closes the connection.
+
+Inference runs on one worker thread. Requests that arrive while it is busy wait in a queue and are run
+together through `policy.infer_batch` (up to `max_batch`), or one by one when the policy has no
+`infer_batch`. `GET /healthz` answers 200 on the same port. SIGTERM (or `.stop()`) stops accepting
+connections, answers what is in flight, then closes connections with 1001 (going away).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import hmac
+import http
+import inspect
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Self
+
+import numpy as np
+import websockets
+from websockets.asyncio.server import Request as HttpRequest
+from websockets.asyncio.server import ServerConnection, serve
+
+from worldpilot.serve import msgpack_numpy
+from worldpilot.serve.protocol import PROTOCOL_VERSION, ObsSpec, Request, RequestError, parse_request
+
+log = logging.getLogger("worldpilot.serve")
+DEFAULT_MAX_MESSAGE_BYTES = 16 << 20  # 16 MiB: 3 cameras at 224x224 are 0.45 MB
+
+
+@dataclass
+class _Pending:
+    req: Request
+    received: float  # perf_counter when the message arrived
+    future: asyncio.Future
+    queued: float = field(default_factory=time.perf_counter)
+
+
+def _accepts(fn, name: str) -> bool:
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+
+
+class _Batcher:
+    """Owns the policy: runs queued requests on one worker thread, as batches when the policy can."""
+
+    def __init__(self, policy, spec: ObsSpec, max_batch: int):
+        self.policy, self.spec, self.max_batch = policy, spec, max_batch
+        self.batched = callable(getattr(policy, "infer_batch", None))
+        self.takes_noise = _accepts(policy.infer, "noise") and (not self.batched or _accepts(policy.infer_batch, "noise"))
+        self.queue: asyncio.Queue[_Pending] = asyncio.Queue()
+        self.executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="worldpilot-infer")
+        self.stats = {"requests": 0, "batches": 0, "max_batch_seen": 0, "policy_errors": 0}
+
+    async def submit(self, req: Request, received: float) -> dict:
+        if req.noise is not None and not self.takes_noise:
+            raise RequestError("noise", "unsupported", "this policy does not take caller-supplied noise")
+        fut = asyncio.get_running_loop().create_future()
+        await self.queue.put(_Pending(req, received, fut))
+        return await fut
+
+    async def run(self):
+        loop = asyncio.get_running_loop()
+        while True:
+            items = [await self.queue.get()]
+            while len(items) < self.max_batch and not self.queue.empty():
+                items.append(self.queue.get_nowait())
+            started = time.perf_counter()
+            try:
+                outs = await loop.run_in_executor(self.executor, self._infer, [p.req for p in items])
+            except Exception as err:  # e.g. policy.reset() raised: fail this batch, keep serving
+                log.exception("batch of %d failed", len(items))
+                outs = [RequestError("policy", "policy_error", f"{type(err).__name__}: {err}")] * len(items)
+            self.stats["batches"] += 1
+            self.stats["requests"] += len(items)
+            self.stats["max_batch_seen"] = max(self.stats["max_batch_seen"], len(items))
+            for p, out in zip(items, outs):
+                if p.future.done():  # the handler went away
+                    continue
+                if isinstance(out, RequestError):
+                    p.future.set_exception(out)
+                else:
+                    out["server_timing"].update(queue_ms=1e3 * (started - p.queued), batch_size=len(items))
+                    p.future.set_result(out)
+
+    def _infer(self, reqs: list[Request]) -> list:
+        """Worker thread. One reply (or RequestError) per request. Requests that bring their own noise and those
+        that do not run as separate batches, so the latter draw from the policy's own seeded generator exactly
+        as in-process calls do. A batch that fails is rerun one by one, so a request that breaks the policy
+        fails alone."""
+        for r in reqs:
+            if r.reset:
+                self.policy.reset()
+        outs: list = [None] * len(reqs)
+        for group in ([i for i, r in enumerate(reqs) if r.noise is None],
+                      [i for i, r in enumerate(reqs) if r.noise is not None]):
+            if not group:
+                continue
+            noise = None if reqs[group[0]].noise is None else np.stack([reqs[i].noise for i in group])
+            if self.batched and len(group) > 1:
+                try:
+                    kw = {} if noise is None else {"noise": noise}
+                    for i, out in zip(group, self.policy.infer_batch([reqs[i].obs for i in group], **kw), strict=True):
+                        outs[i] = self._reply(out)
+                    continue
+                except Exception:  # isolate the culprit below
+                    log.warning("infer_batch of %d failed; rerunning one by one", len(group), exc_info=True)
+            for j, i in enumerate(group):
+                outs[i] = self._infer_one(reqs[i].obs, None if noise is None else noise[j])
+        return outs
+
+    def _infer_one(self, obs: dict, noise: np.ndarray | None):
+        try:
+            return self._reply(self.policy.infer(obs) if noise is None else self.policy.infer(obs, noise=noise))
+        except Exception as err:  # reported to the client; the server goes on
+            self.stats["policy_errors"] += 1
+            log.warning("policy.infer failed", exc_info=True)
+            return RequestError(str(getattr(err, "field", None) or "policy"), "policy_error",
+                                f"{type(err).__name__}: {err}")
+
+    def _reply(self, out: dict) -> dict:
+        actions = np.asarray(out["actions"], dtype=np.float32)
+        want = (self.spec.action_horizon, self.spec.action_dim)
+        if actions.shape != want:
+            raise ValueError(f"policy returned actions of shape {actions.shape}, metadata says {want}")
+        t = out.get("timing", {})
+        timing = {k: float(t[k]) for k in ("wam_ms", "vla_ms", "total_ms") if k in t}
+        timing["infer_ms"] = timing.pop("total_ms", float("nan"))
+        return {"actions": actions, "server_timing": timing}
+
+
+class PolicyServer:
+    """Serves `policy` (anything with `infer`, `metadata`, `reset`, optionally `infer_batch`) on host:port.
+
+    In a program: `PolicyServer(policy, port=8000).serve_forever()` (SIGTERM/SIGINT shut it down gracefully).
+    In tests: `srv = PolicyServer(policy, port=0).start()` serves from a background thread on a free port
+    (`srv.port`); `srv.stop()` shuts it down the same graceful way.
+    """
+
+    def __init__(self, policy, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None, *,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_batch: int = 8,
+                 drain_timeout_s: float = 30.0, extra_metadata: dict | None = None):
+        if max_message_bytes < 1 or max_batch < 1:
+            raise ValueError("max_message_bytes and max_batch must be >= 1")
+        self.policy, self.host, self.port, self.api_key = policy, host, port, api_key or None
+        self.max_message_bytes, self.max_batch = max_message_bytes, max_batch
+        self.drain_timeout_s = drain_timeout_s
+        self.spec = ObsSpec.from_metadata(policy.metadata)  # fails here, not at the first request
+        self._extra = dict(extra_metadata or {})
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop_event: asyncio.Event | None = None
+        self._idle: asyncio.Event | None = None  # set while no request is in flight
+        self._thread: threading.Thread | None = None
+        self._batcher: _Batcher | None = None
+        self._inflight = 0
+        self.stats = {"connections": 0, "errors": 0}
+
+    # ---- lifecycle -------------------------------------------------------------------------------------------
+    def serve_forever(self) -> None:
+        asyncio.run(self.serve(install_signal_handlers=True))
+
+    def start(self, timeout_s: float = 30.0) -> PolicyServer:
+        ready, failed = threading.Event(), []
+
+        def main():
+            try:
+                asyncio.run(self.serve(ready=ready.set))
+            except BaseException as err:  # noqa: BLE001 - handed to the starting thread
+                failed.append(err)
+                ready.set()
+
+        self._thread = threading.Thread(target=main, name="worldpilot-serve", daemon=True)
+        self._thread.start()
+        if not ready.wait(timeout_s):
+            raise TimeoutError(f"policy server did not start within {timeout_s} s")
+        if failed:
+            raise failed[0]
+        return self
+
+    def stop(self, timeout_s: float = 60.0) -> None:
+        if self._loop is not None and self._stop_event is not None:
+            self._loop.call_soon_threadsafe(self._stop_event.set)
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def __enter__(self) -> Self:
+        return self.start() if self._thread is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    async def serve(self, ready=None, install_signal_handlers: bool = False) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop_event = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
+        self._batcher = _Batcher(self.policy, self.spec, self.max_batch)
+        batcher = asyncio.create_task(self._batcher.run())
+        if install_signal_handlers:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._loop.add_signal_handler(sig, self._stop_event.set)
+        # Messages over the limit but under the hard cap get an error reply; past the cap the connection closes (1009).
+        hard_cap = max(2 * self.max_message_bytes, self.max_message_bytes + (1 << 20))
+        ws_server = await serve(self._handle, self.host, self.port, process_request=self._process_request,
+                                compression=None, max_size=hard_cap)
+        self.port = ws_server.sockets[0].getsockname()[1]
+        log.info("serving %s on ws://%s:%d (batching: %s)", self.policy.metadata.get("preset"), self.host,
+                 self.port, self.metadata["batching"])
+        if ready:
+            ready()
+        try:
+            await self._stop_event.wait()
+            log.info("shutting down: no new connections; answering in-flight requests")
+            ws_server.server.close()  # stop accepting; open connections stay
+            try:
+                await asyncio.wait_for(self._idle.wait(), self.drain_timeout_s)
+            except TimeoutError:
+                log.warning("drain timed out after %.0f s with %d requests in flight", self.drain_timeout_s,
+                            self._inflight)
+            ws_server.close(code=websockets.CloseCode.GOING_AWAY, reason="server shutting down")
+            await ws_server.wait_closed()
+        finally:
+            batcher.cancel()
+            self._batcher.executor.shutdown(wait=True)
+            log.info("server stopped")
+
+    # ---- protocol --------------------------------------------------------------------------------------------
+    @property
+    def metadata(self) -> dict:
+        meta = dict(self.policy.metadata)
+        meta.update(self._extra)
+        meta.update(server="worldpilot", protocol_version=PROTOCOL_VERSION, max_message_bytes=self.max_message_bytes,
+                    batching="infer_batch" if self.max_batch > 1 and callable(getattr(self.policy, "infer_batch", None))
+                    else "queue",
+                    max_batch=self.max_batch)
+        return meta
+
+    def _process_request(self, connection: ServerConnection, request: HttpRequest):
+        if request.path.split("?")[0] == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.api_key is not None:
+            given = _api_key(request.headers.get("Authorization", ""))
+            if not hmac.compare_digest(given.encode(), self.api_key.encode()):
+                log.warning("refused %s: missing or wrong API key", connection.remote_address)
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        return None
+
+    async def _handle(self, ws: ServerConnection) -> None:
+        self.stats["connections"] += 1
+        log.info("connection from %s", ws.remote_address)
+        try:
+            await ws.send(msgpack_numpy.packb(self.metadata))
+            while True:
+                message = await ws.recv()
+                received = time.perf_counter()
+                self._inflight += 1
+                self._idle.clear()
+                try:
+                    reply = await self._answer(message, received)
+                    await ws.send(msgpack_numpy.packb(reply))
+                finally:
+                    self._inflight -= 1
+                    if self._inflight == 0:
+                        self._idle.set()
+        except websockets.ConnectionClosed:
+            log.info("connection from %s closed", ws.remote_address)
+
+    async def _answer(self, message, received: float) -> dict:
+        try:
+            if isinstance(message, str):
+                raise RequestError("message", "not_binary", "expected a binary msgpack frame, got a text frame")
+            if len(message) > self.max_message_bytes:
+                raise RequestError("message", "too_large", f"message is {len(message)} bytes; the limit is "
+                                   f"{self.max_message_bytes} (--max-message-bytes)")
+            try:
+                decoded = msgpack_numpy.unpackb(message, strict=False)
+            except Exception as err:  # noqa: BLE001 - any decoder failure means "not msgpack"
+                raise RequestError("message", "not_msgpack",
+                                   f"not a msgpack message ({type(err).__name__}: {str(err) or 'malformed'})") from None
+            reply = await self._batcher.submit(parse_request(decoded, self.spec), received)
+        except RequestError as err:
+            self.stats["errors"] += 1
+            return err.reply()
+        reply["server_timing"]["total_ms"] = 1e3 * (time.perf_counter() - received)
+        return reply
+
+
+def _api_key(header: str) -> str:
+    """The key from `Authorization: Api-Key KEY` (openpi's client) or `Authorization: Bearer KEY`."""
+    scheme, _, value = header.strip().partition(" ")
+    return value.strip() if scheme.lower() in ("api-key", "bearer") else ""
+
+
+# ---- command line ---------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="training run directory (Policy.from_checkpoint)")
+    parser.add_argument("--wam", default=None, help="WAM directory, if the checkpoint does not name one")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (0.0.0.0 for all interfaces)")
+    parser.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port)")
+    parser.add_argument("--api-key", default=None,
+                        help="require 'Authorization: Api-Key KEY' in the handshake; or set $WORLDPILOT_API_KEY")
+    parser.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES,
+                        help="largest request answered; bigger ones get an error reply")
+    parser.add_argument("--max-batch", type=int, default=8, help="most queued requests run as one infer_batch")
+    parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, ...)")
+    parser.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads (None: torch's choice)")
+
+
+def run(args) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.torch_threads:
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
+    from worldpilot.policy import Policy
+
+    policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device)
+    api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
+    server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
+                          max_batch=args.max_batch, extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})
+    server.serve_forever()
+    return 0

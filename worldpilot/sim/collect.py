@@ -1,0 +1,220 @@
+"""`worldpilot collect`: run the scripted experts over the tabletop tasks and write a LeRobot v3.0 dataset.
+
+Episode slot k runs task k mod len(tasks) with a seed derived from (--seed, k, attempt), so a collection
+is the same whether it ran in one go or was interrupted and resumed. The recorded action is the expert's
+clean action; the executed one carries the --noise perturbation. Rollouts the expert fails are discarded
+and the slot retried with the next attempt seed (unless --keep-failures). Re-running the same command
+continues after the last finished episode; `--episodes` is the total wanted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from worldpilot.data.lerobot_format import CODECS, LeRobotWriter, write_json
+
+CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
+CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "keep_failures", "codec")
+ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]
+
+
+class CollectError(Exception):
+    """A problem with the command's inputs (reported without a traceback)."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="tabletop", choices=["tabletop"], help="benchmark suite")
+    p.add_argument("--episodes", type=int, default=50, help="total number of episodes wanted in --out")
+    p.add_argument("--out", required=True, type=Path, help="dataset directory (created, or resumed)")
+    p.add_argument("--randomize", default=None, choices=["visual"], help="per-episode visual randomization")
+    p.add_argument("--tasks", default=None, help="comma-separated task names (default: all tasks of the suite)")
+    p.add_argument("--image-size", type=int, default=64, help="camera resolution (square)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds")
+    p.add_argument("--noise", type=float, default=0.2, help="std of the noise on executed (not recorded) actions")
+    p.add_argument("--workers", type=int, default=1, help="rollout processes")
+    p.add_argument("--keep-failures", action="store_true", help="keep episodes the expert failed")
+    p.add_argument("--max-attempts", type=int, default=10, help="attempts per episode slot before giving up")
+    p.add_argument("--codec", default="libsvtav1", choices=sorted(CODECS), help="video encoder")
+    p.add_argument("--flush-every", type=int, default=10, help="episodes per crash-safe flush to disk")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def episode_seed(base: int, slot: int, attempt: int) -> int:
+    return int(np.random.SeedSequence([base, slot, attempt]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+_ENVS: dict = {}  # per process: (task, image_size, randomize) -> env, so the scene is built once
+
+
+def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float) -> dict:
+    """One expert episode: observations and clean actions per step, and whether it succeeded."""
+    from worldpilot.sim.tabletop import TabletopEnv, make_expert
+
+    key = (task, image_size, randomize)
+    if key not in _ENVS:
+        _ENVS[key] = TabletopEnv(task, image_size=image_size, randomize=randomize)
+    env = _ENVS[key]
+    obs, info = env.reset(seed=seed)
+    expert = make_expert(env, noise=noise, seed=seed)
+    expert.reset()
+    instruction = obs["instruction"]
+    frames: dict[str, list] = {"agentview": [], "wrist": [], "state": [], "action": []}
+    success = False
+    for _ in range(env.max_steps):
+        executed, clean = expert.act_pair(obs)
+        for k in ("agentview", "wrist", "state"):
+            frames[k].append(obs[k])
+        frames["action"].append(clean)
+        obs, _, terminated, truncated, info = env.step(executed)
+        if terminated or truncated:
+            break
+    success = bool(info["success"])
+    out = {k: np.stack(v) for k, v in frames.items()}
+    return {**out, "instruction": instruction, "success": success, "task": task, "seed": seed}
+
+
+def _features(image_size: int) -> dict:
+    from worldpilot.sim.tabletop import STATE_NAMES, TabletopEnv
+
+    cam = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+    return {
+        "observation.images.agentview": cam,
+        "observation.images.wrist": dict(cam),
+        "observation.state": {"dtype": "float32", "shape": (TabletopEnv.state_dim,), "names": list(STATE_NAMES)},
+        "action": {"dtype": "float32", "shape": (TabletopEnv.action_dim,), "names": ACTION_NAMES},
+    }
+
+
+def _config(args, tasks: list[str]) -> dict:
+    return {"suite": args.suite, "tasks": tasks, "randomize": args.randomize, "image_size": args.image_size,
+            "seed": args.seed, "noise": args.noise, "keep_failures": args.keep_failures, "codec": args.codec}
+
+
+def _open_writer(args, config: dict) -> LeRobotWriter:
+    """A new dataset, or the existing one at --out when it was collected with the same settings."""
+    out: Path = args.out
+    cfg_path = out / CONFIG_FILE
+    if (out / "meta" / "info.json").exists():
+        if cfg_path.exists():  # compare before touching anything on disk
+            old = json.loads(cfg_path.read_text())
+            diff = {k: (old.get(k), config[k]) for k in CONFIG_KEYS if old.get(k) != config[k]}
+            if diff:
+                lines = ", ".join(f"{k}: {a!r} on disk vs {b!r} asked" for k, (a, b) in diff.items())
+                raise CollectError(f"{out} was collected with other settings ({lines}); "
+                                   "use another --out, or the same settings to resume")
+        elif json.loads((out / "meta" / "info.json").read_text()).get("total_episodes"):
+            raise CollectError(f"{out} holds a dataset not written by `worldpilot collect`")
+        writer = LeRobotWriter.open(out, flush_every=args.flush_every)
+        write_json(cfg_path, config)
+        return writer
+    from worldpilot.sim.tabletop import TabletopEnv
+
+    writer = LeRobotWriter.create(out, fps=TabletopEnv.metadata["render_fps"], features=_features(args.image_size),
+                                  robot_type="worldpilot_tabletop", use_videos=True, codec=args.codec,
+                                  flush_every=args.flush_every)
+    write_json(cfg_path, config)
+    return writer
+
+
+class _Inline:
+    """The executor interface for --workers 1: runs the job at submit time, in this process."""
+
+    def submit(self, fn, *a) -> Future:
+        f = Future()
+        f.set_result(fn(*a))
+        return f
+
+    def shutdown(self, wait=True, cancel_futures=False) -> None:
+        pass
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from worldpilot.sim.tabletop import TASKS
+
+    tasks = list(TASKS) if not args.tasks else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown or not tasks:
+        print(f"worldpilot collect: unknown tasks {unknown}; choose from {sorted(TASKS)}", file=sys.stderr)
+        return 2
+    if args.episodes < 1 or args.workers < 1 or args.max_attempts < 1:
+        print("worldpilot collect: --episodes, --workers and --max-attempts must be >= 1", file=sys.stderr)
+        return 2
+    config = _config(args, tasks)
+    try:
+        writer = _open_writer(args, config)
+    except (CollectError, FileExistsError) as err:
+        print(f"worldpilot collect: {err}", file=sys.stderr)
+        return 2
+    start = writer.num_episodes
+    if start >= args.episodes:
+        writer.finalize()
+        print(f"{args.out}: already holds {start} episodes (>= --episodes {args.episodes}); nothing to do")
+        return 0
+
+    t0 = time.time()
+    discarded, attempts = 0, 0
+    pool = _Inline() if args.workers == 1 else ProcessPoolExecutor(args.workers, mp_context=_spawn())
+    pending: dict[int, tuple[int, Future]] = {}  # slot -> (attempt, future)
+    done: dict[int, dict] = {}
+    next_slot, write_slot = start, start
+    bar = tqdm(total=args.episodes, initial=start, desc="collect", unit="ep", disable=args.no_progress)
+
+    def submit(slot: int, attempt: int) -> None:
+        seed = episode_seed(args.seed, slot, attempt)
+        pending[slot] = (attempt, pool.submit(rollout, tasks[slot % len(tasks)], seed, args.image_size,
+                                              args.randomize, args.noise))
+
+    try:
+        with writer:
+            while write_slot < args.episodes:
+                while next_slot < args.episodes and len(pending) < 2 * args.workers:
+                    submit(next_slot, 0)
+                    next_slot += 1
+                slot = min(pending)  # results are taken in slot order: episode k is slot k
+                attempt, fut = pending.pop(slot)
+                ep = fut.result()
+                attempts += 1
+                if not ep["success"] and not args.keep_failures:
+                    discarded += 1
+                    if attempt + 1 >= args.max_attempts:
+                        raise CollectError(f"the {ep['task']} expert failed {args.max_attempts} times in a row "
+                                           f"(episode slot {slot}); the finished episodes are kept")
+                    submit(slot, attempt + 1)
+                    bar.set_postfix(discarded=discarded)
+                    continue
+                done[slot] = ep
+                while write_slot in done:
+                    ep = done.pop(write_slot)
+                    for t in range(len(ep["action"])):
+                        writer.add_frame({"observation.images.agentview": ep["agentview"][t],
+                                          "observation.images.wrist": ep["wrist"][t],
+                                          "observation.state": ep["state"][t], "action": ep["action"][t]})
+                    writer.save_episode(ep["instruction"])
+                    write_slot += 1
+                    bar.update(1)
+    except CollectError as err:
+        print(f"worldpilot collect: {err}", file=sys.stderr)
+        return 1
+    finally:
+        bar.close()
+        pool.shutdown(wait=False, cancel_futures=True)
+    dt = time.time() - t0
+    made = write_slot - start
+    print(f"{args.out}: wrote {made} episodes in {dt:.1f}s ({writer.num_frames} frames, {writer.num_episodes} "
+          f"episodes in total); discarded {discarded} failed rollouts of {attempts}")
+    return 0
+
+
+def _spawn():
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn")  # no fork after MuJoCo / EGL state exists

@@ -1,0 +1,88 @@
+"""Cameras and fast offscreen rendering for the tabletop.
+
+The agentview camera is a free camera orbiting a pivot above the table (lookat, distance, azimuth, elevation),
+which is how the camera axis perturbs it; the wrist camera is fixed to the hand in the MJCF. Rendering turns
+off shadows, reflections, skybox and friends after every `update_scene`: at 64 x 64 they cost more than the
+geometry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import mujoco
+import numpy as np
+
+from worldpilot.sim.tabletop import scene as S
+
+_OFF_FLAGS = (
+    mujoco.mjtRndFlag.mjRND_SHADOW,
+    mujoco.mjtRndFlag.mjRND_REFLECTION,
+    mujoco.mjtRndFlag.mjRND_SKYBOX,
+    mujoco.mjtRndFlag.mjRND_FOG,
+    mujoco.mjtRndFlag.mjRND_HAZE,
+    mujoco.mjtRndFlag.mjRND_ADDITIVE,
+)
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """Orbit camera: looks at `lookat` from `distance` m; azimuth/elevation in degrees (MuJoCo convention)."""
+
+    lookat: tuple[float, float, float]
+    distance: float
+    azimuth: float
+    elevation: float
+
+    def position(self) -> np.ndarray:
+        return np.asarray(self.lookat) - self.distance * _forward(self.azimuth, self.elevation)
+
+    def look_offset(self, d_azimuth: float, d_elevation: float) -> CameraPose:
+        """Turn the view direction by the given degrees while the camera stays where it is."""
+        pos = self.position()
+        az, el = self.azimuth + d_azimuth, self.elevation + d_elevation
+        lookat = pos + self.distance * _forward(az, el)
+        return CameraPose(tuple(float(v) for v in lookat), self.distance, az, el)
+
+    def orbit(self, d_azimuth: float = 0.0, d_elevation: float = 0.0, distance_scale: float = 1.0) -> CameraPose:
+        """Move the camera about the pivot (the lookat point)."""
+        el = float(np.clip(self.elevation + d_elevation, -89.0, -5.0))
+        return replace(self, azimuth=self.azimuth + d_azimuth, elevation=el, distance=self.distance * distance_scale)
+
+
+def _forward(azimuth: float, elevation: float) -> np.ndarray:
+    a, e = np.deg2rad(azimuth), np.deg2rad(elevation)
+    return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+
+# Behind the robot, looking over the gripper at the table: image left = robot left (+y).
+AGENTVIEW = CameraPose(lookat=(0.05, 0.0, 0.0), distance=0.70, azimuth=0.0, elevation=-55.0)
+
+
+class FastRenderer:
+    """A `mujoco.Renderer` with the expensive scene flags switched off; renders one camera at a time."""
+
+    def __init__(self, model: mujoco.MjModel, size: int):
+        self.model = model
+        self.renderer = mujoco.Renderer(model, size, size)
+        self.free_cam = mujoco.MjvCamera()
+        self.free_cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self.option = mujoco.MjvOption()
+        self.option.geomgroup[S.HIDDEN_GROUP] = 0
+
+    def set_pose(self, pose: CameraPose) -> None:
+        self.free_cam.lookat[:] = pose.lookat
+        self.free_cam.distance = pose.distance
+        self.free_cam.azimuth = pose.azimuth
+        self.free_cam.elevation = pose.elevation
+
+    def render(self, data: mujoco.MjData, camera: int | None = None) -> np.ndarray:
+        """Agentview (the free camera) when `camera` is None, else the model camera with that id."""
+        self.renderer.update_scene(data, camera=self.free_cam if camera is None else camera, scene_option=self.option)
+        flags = self.renderer.scene.flags
+        for f in _OFF_FLAGS:
+            flags[f] = 0
+        return self.renderer.render()
+
+    def close(self) -> None:
+        self.renderer.close()

@@ -1,0 +1,119 @@
+"""Policy checkpoints: safetensors weights + one JSON of config, step, normalization stats and hashes.
+
+Nothing is pickled. `load_policy(dir)` rebuilds the model from the directory alone. Files are written
+to a temporary name and moved into place, config.json last, so a crash never leaves a half checkpoint
+that loads.
+
+    RUN/checkpoint/config.json        {"format", "model", "step", "normalizer", "files": {name: sha256}, "extra"}
+    RUN/checkpoint/model.safetensors  theta (EMA weights when the trainer keeps an EMA)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from worldpilot.config import ModelConfig
+from worldpilot.data.normalize import Normalizer
+
+FORMAT = "worldpilot-policy/1"
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_json(path: str | Path, obj) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> str:
+    """Atomic safetensors write; returns the file's sha256."""
+    tmp = f"{path}.tmp"
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+    os.replace(tmp, path)
+    return sha256_file(path)
+
+
+def save_policy(directory: str | Path, model, step: int, normalizer: Normalizer | None,
+                extra: dict | None = None, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
+    """Write a loadable policy checkpoint. `state_dict` overrides the model's weights (e.g. the EMA)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    weights = state_dict if state_dict is not None else model.trainable_state_dict()
+    digest = save_tensors(directory / "model.safetensors", weights)
+    write_json(directory / "config.json", {
+        "format": FORMAT,
+        "model": model.cfg.to_dict(),
+        "step": int(step),
+        "normalizer": None if normalizer is None else normalizer.to_dict(),
+        "files": {"model.safetensors": digest},
+        "extra": extra or {},
+    })
+    return directory
+
+
+def read_policy_config(directory: str | Path) -> dict:
+    directory = Path(directory)
+    path = directory / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not found — is {directory} a World Pilot checkpoint directory "
+                              "(RUN/checkpoint, written by `worldpilot train`)?")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: not valid JSON ({e})") from e
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: field 'format' expected {FORMAT!r}, found {meta.get('format')!r}")
+    for field in ("model", "step", "normalizer", "files"):
+        if field not in meta:
+            raise CheckpointError(f"{path}: missing field {field!r}")
+    return meta
+
+
+def load_policy(directory: str | Path, map_location: str = "cpu", verify: bool = True):
+    """Rebuild (model, meta, normalizer) from a checkpoint directory alone."""
+    from worldpilot.model.world_pilot import WorldPilot
+
+    directory = Path(directory)
+    meta = read_policy_config(directory)
+    try:
+        cfg = ModelConfig.from_dict(meta["model"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{directory / 'config.json'}: field 'model' is not a valid ModelConfig ({e})") from e
+    model = WorldPilot(cfg)
+    wpath = directory / "model.safetensors"
+    if not wpath.is_file():
+        raise CheckpointError(f"{wpath}: not found")
+    if verify and sha256_file(wpath) != meta["files"].get("model.safetensors"):
+        raise CheckpointError(f"{wpath}: sha256 does not match config.json 'files' — the file is damaged or "
+                              "was replaced")
+    try:
+        state = load_file(wpath, device=map_location)
+    except Exception as e:  # safetensors raises its own error types
+        raise CheckpointError(f"{wpath}: cannot be read as safetensors ({e})") from e
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("wam.")]
+    if missing or unexpected:
+        raise CheckpointError(f"{wpath}: weights do not fit the config (missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]})")
+    normalizer = None if meta["normalizer"] is None else Normalizer.from_dict(meta["normalizer"])
+    return model.eval(), meta, normalizer

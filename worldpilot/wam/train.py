@@ -1,0 +1,335 @@
+"""`worldpilot train-wam`: train the tiny WAM in the two phases of Cosmos Policy, at CPU scale.
+
+Phase 1, "video pretraining" analogue, on the visually randomized corpus (`--pretrain-data`; the
+demonstrations themselves when absent — the in-distribution control WAM):
+  1a  the conv VAE (reconstruction + KL); then the latent shift/scale are measured and frozen in;
+  1b  the latent DiT, action-free: future-scene latent only.
+Phase 2, "action post-training", on the demonstrations: the DiT jointly denoises the future latent and
+the Tw-step action trajectory (with `--action-free`, the future latent only: the Cosmos-Predict analogue).
+
+Held-out demonstration episodes are never trained on; the final report compares the predicted future
+latent with the encoding of the true future frame (and with copying the current latent), and the
+trajectory with the expert's. Checkpoints: OUT/train_state (resumable with --resume) and, at the end,
+the WAM itself (OUT/model.safetensors + OUT/wam.json) and OUT/report.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from worldpilot.wam.config import WAM_SIZES, make_wam_config
+from worldpilot.wam.data import FrameTable, load_frames, split_episodes
+from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize, write_json
+
+PHASES = ("vae", "pretrain", "posttrain")
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    vae_steps: int = 500
+    pretrain_steps: int = 700
+    posttrain_steps: int = 700
+    vae_batch: int = 16  # frames (x V views)
+    batch: int = 32
+    vae_lr: float = 2e-3
+    lr: float = 5e-4
+    size: str = "tiny"
+    action_free: bool = False
+    future_offset: int = 10
+    traj_len: int = 16
+    holdout: float = 0.1
+    max_frames: int = 20000
+    eval_frames: int = 256
+    save_every: int = 250
+    seed: int = 0
+
+    def steps(self, phase: str) -> int:
+        return getattr(self, f"{phase}_steps")
+
+
+def lr_at(step: int, total: int, base: float) -> float:
+    """5% linear warmup, then cosine down to 10% of base."""
+    warm = max(1, total // 20)
+    if step < warm:
+        return base * (step + 1) / warm
+    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm))))
+
+
+def _generator(seed: int, phase: str, step: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed * 1_000_003 + PHASES.index(phase) * 100_003 + step)
+
+
+# ---- one step of each phase --------------------------------------------------------------------------------
+def vae_step(wam: TinyWAM, table: FrameTable, opts: TrainOptions, step: int) -> tuple[torch.Tensor, dict]:
+    g = _generator(opts.seed, "vae", step)
+    rows = torch.randint(len(table), (opts.vae_batch,), generator=g).numpy()
+    x = torch.from_numpy(table.images[rows]).flatten(0, 1).permute(0, 3, 1, 2).float() / 127.5 - 1  # (B V, 3, H, W)
+    return wam.vae.loss(x, wam.cfg.kl_weight, generator=g)
+
+
+def dit_step(wam: TinyWAM, table: FrameTable, latents: torch.Tensor, text: torch.Tensor, opts: TrainOptions,
+             phase: str, step: int, with_actions: bool) -> tuple[torch.Tensor, dict]:
+    g = _generator(opts.seed, phase, step)
+    rows = torch.randint(len(table), (opts.batch,), generator=g).numpy()
+    z_now, z_fut = latents[rows], latents[table.future[rows]]  # (B, Nz, Cz)
+    state = wam.normalize_state(torch.from_numpy(table.state[rows]))  # (B, S) | None
+    tau = wam.flow.sample_tau(len(rows), generator=g)  # (B,)
+    x_z = wam.flow.interpolate(z_fut, torch.randn(z_fut.shape, generator=g), tau)
+    x_a = a = mask = None
+    if with_actions:
+        chunk, m = table.chunks(rows, wam.cfg.traj_len)
+        a = wam.normalize_action(torch.from_numpy(chunk))  # (B, Tw, Aw)
+        mask = torch.from_numpy(m)  # (B, Tw)
+        x_a = wam.flow.interpolate(a, torch.randn(a.shape, generator=g), tau)
+    z_pred, a_pred = wam.dit(z_now, text[rows], state, x_z, tau, x_a)
+    loss_z = wam.flow.loss(z_pred, z_fut, tau)
+    logs = {"z": loss_z.item()}
+    if not with_actions:
+        return loss_z, logs
+    loss_a = wam.flow.loss(a_pred, a, tau, mask)
+    logs["a"] = loss_a.item()
+    return loss_z + wam.cfg.action_weight * loss_a, logs
+
+
+@torch.no_grad()
+def encode_table(wam: TinyWAM, table: FrameTable, batch: int = 256) -> torch.Tensor:
+    """Latent tokens of every frame, (N, Nz, Cz)."""
+    out = [wam.encode(torch.from_numpy(table.images[i:i + batch])) for i in range(0, len(table), batch)]
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def set_latent_scale(wam: TinyWAM, table: FrameTable, max_frames: int = 2048):
+    rows = np.linspace(0, len(table) - 1, min(len(table), max_frames)).round().astype(int)
+    x = torch.from_numpy(table.images[rows]).flatten(0, 1).permute(0, 3, 1, 2).float() / 127.5 - 1
+    mu = torch.cat([wam.vae.encode(x[i:i + 256])[0] for i in range(0, len(x), 256)])  # (N, C, h, w)
+    wam.latent_shift.copy_(mu.mean(dim=(0, 2, 3)))
+    wam.latent_scale.copy_((mu - wam.latent_shift.view(1, -1, 1, 1)).std())
+
+
+# ---- held-out report -------------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate(wam: TinyWAM, table: FrameTable, latents: torch.Tensor, opts: TrainOptions, with_actions: bool,
+             steps: int = 5) -> dict:
+    """Errors on held-out frames: VAE reconstruction, future latent (per latent step) and trajectory."""
+    rows = np.unique(np.linspace(0, len(table) - 1, min(len(table), opts.eval_frames)).round().astype(int))
+    imgs = torch.from_numpy(table.images[rows])
+    z_now, z_fut = latents[rows], latents[table.future[rows]]
+    recon = wam.decode(z_now).float() / 255
+    report = {"frames": len(rows), "vae_recon_mse": float((recon - imgs.float() / 255).pow(2).mean())}
+    report["vae_psnr_db"] = float(-10 * math.log10(max(report["vae_recon_mse"], 1e-12)))
+    text = tokenize([table.instruction[r] for r in rows], wam.cfg.text_vocab, wam.cfg.text_len)
+    state = wam.normalize_state(torch.from_numpy(table.state[rows]))
+    noise = wam.indexed_noise(table.index[rows].tolist(), opts.seed, with_actions)
+    copy = float((z_now - z_fut).pow(2).mean())
+    report["latent_mse_copy_current"] = copy
+    for k in (1, 3, steps):
+        z, traj = wam.sample(z_now, text, state, noise, steps, k)
+        report[f"latent_mse_step{k}"] = float((z - z_fut).pow(2).mean())
+    report["latent_mse_vs_copy"] = report[f"latent_mse_step{steps}"] / max(copy, 1e-12)
+    if traj is not None:
+        chunk, m = table.chunks(rows, wam.cfg.traj_len)
+        expert, mask = torch.from_numpy(chunk), torch.from_numpy(m).unsqueeze(-1).float()
+        pred = wam.unnormalize_action(traj)
+
+        def masked(err):
+            return float((err * mask).sum() / (mask.sum() * err.shape[-1]))
+
+        report["traj_mse"] = masked((pred - expert).pow(2))
+        report["traj_mae"] = masked((pred - expert).abs())
+        report["traj_mse_mean_action"] = masked((wam.action_mean - expert).pow(2))
+        k = min(10, wam.cfg.traj_len)  # the policy's horizon K
+        report[f"traj_mse_first{k}"] = float(((pred - expert).pow(2) * mask)[:, :k].sum()
+                                             / (mask[:, :k].sum() * expert.shape[-1]))
+    return report
+
+
+# ---- resumable training state ----------------------------------------------------------------------------
+def save_state(out: Path, wam: TinyWAM, opt: torch.optim.Optimizer | None, phase: str, step: int,
+               opts: TrainOptions, reports: dict, timings: dict):
+    d = out / "train_state"
+    d.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model.{k}": v for k, v in wam.state_dict().items()}
+    opt_meta = None
+    if opt is not None:
+        sd = opt.state_dict()
+        for pid, st in sd["state"].items():
+            for k, v in st.items():
+                tensors[f"opt.{pid}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+        opt_meta = sd["param_groups"]
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(d / "state.safetensors.tmp"))
+    (d / "state.safetensors.tmp").replace(d / "state.safetensors")
+    write_json(d / "state.json", {"phase": phase, "step": step, "config": wam.cfg.to_dict(), "options": asdict(opts),
+                                  "param_groups": opt_meta, "reports": reports, "timings": timings})
+
+
+def load_state(out: Path, wam: TinyWAM) -> dict:
+    d = out / "train_state"
+    meta = json.loads((d / "state.json").read_text())
+    if meta["config"] != wam.cfg.to_dict():
+        raise WamCheckpointError(f"{d}: the saved WAM config differs from the requested one; use a new --out")
+    tensors = load_file(str(d / "state.safetensors"))
+    wam.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    meta["opt_state"] = {}
+    for k, v in tensors.items():
+        if k.startswith("opt."):
+            _, pid, name = k.split(".", 2)
+            meta["opt_state"].setdefault(int(pid), {})[name] = v
+    return meta
+
+
+def make_optimizer(wam: TinyWAM, phase: str, opts: TrainOptions) -> torch.optim.Optimizer:
+    params = wam.vae.parameters() if phase == "vae" else wam.dit.parameters()
+    return torch.optim.AdamW(params, lr=opts.vae_lr if phase == "vae" else opts.lr, weight_decay=0.01 if phase != "vae"
+                             else 0.0, betas=(0.9, 0.99))
+
+
+# ---- the program -----------------------------------------------------------------------------------------
+def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainOptions(), resume: bool = False,
+              progress: bool = True) -> dict:
+    """Train a TinyWAM on `demos` (+ `pretrain` corpus) into `out`; returns the report. Datasets have the
+    LeRobotDataset interface."""
+    out = Path(out)
+    if (out / "train_state").exists() and not resume:
+        raise WamCheckpointError(f"{out}/train_state exists: pass --resume to continue it, or choose a new --out")
+    t_start = time.time()
+    train_eps, held_eps = split_episodes(demos, opts.holdout, opts.seed)
+    post = load_frames(demos, opts.future_offset, train_eps, opts.max_frames, "reading demonstrations", progress)
+    held = load_frames(demos, opts.future_offset, held_eps, None, "reading held-out episodes", progress) \
+        if held_eps else post
+    pre = post if pretrain is None else load_frames(pretrain, opts.future_offset, None, opts.max_frames,
+                                                     "reading pretraining corpus", progress)
+    cfg = make_wam_config(opts.size, num_views=post.images.shape[1], image_size=post.images.shape[2],
+                          state_dim=post.state.shape[1], action_dim=post.action.shape[1], traj_len=opts.traj_len,
+                          future_offset=opts.future_offset, action_free=opts.action_free)
+    wam = TinyWAM(cfg)
+    wam.set_stats(post.state.mean(0), post.state.std(0), post.action.mean(0), post.action.std(0))
+    phase, start, reports, timings, opt_state = "vae", 0, {}, {"read_s": time.time() - t_start}, None
+    if resume and (out / "train_state" / "state.json").exists():
+        meta = load_state(out, wam)
+        phase, start, reports, timings = meta["phase"], meta["step"], meta["reports"], meta["timings"]
+        opt_state = {"state": meta["opt_state"], "param_groups": meta["param_groups"]}
+        print(f"resuming at phase {phase}, step {start}")
+    texts = {id(t): tokenize(t.instruction, cfg.text_vocab, cfg.text_len) for t in (pre, post, held)}
+    latents: dict[int, torch.Tensor] = {}
+
+    for ph in PHASES[PHASES.index(phase):] if phase in PHASES else ():
+        t0 = time.time()
+        total = opts.steps(ph)
+        with_actions = ph == "posttrain" and not cfg.action_free
+        if ph != "vae" and not latents:  # the VAE is frozen from here on
+            latents = {id(t): encode_table(wam, t) for t in (pre, post, held)}
+        opt = make_optimizer(wam, ph, opts)
+        if opt_state is not None and ph == phase and opt_state["param_groups"] is not None:
+            opt.load_state_dict(opt_state)
+        wam.train()
+        bar = tqdm(range(start, total), desc=f"train-wam {ph}", disable=not progress, initial=start, total=total)
+        ema = None
+        for step in bar:
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, total, opts.vae_lr if ph == "vae" else opts.lr)
+            if ph == "vae":
+                loss, logs = vae_step(wam, pre, opts, step)
+            else:
+                table = pre if ph == "pretrain" else post
+                loss, logs = dit_step(wam, table, latents[id(table)], texts[id(table)], opts, ph, step, with_actions)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], 1.0)
+            opt.step()
+            ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+            bar.set_postfix(loss=f"{ema:.4f}", **{k: f"{v:.4f}" for k, v in logs.items()})
+            if (step + 1) % opts.save_every == 0 and step + 1 < total:
+                save_state(out, wam, opt, ph, step + 1, opts, reports, timings)
+        bar.close()
+        wam.eval()
+        timings[f"{ph}_s"] = timings.get(f"{ph}_s", 0.0) + time.time() - t0
+        if ph == "vae":
+            set_latent_scale(wam, pre)
+        else:
+            latents = latents or {id(t): encode_table(wam, t) for t in (pre, post, held)}
+            reports[ph] = evaluate(wam, held, latents[id(held)], opts, with_actions, cfg.num_steps)
+        nxt = PHASES.index(ph) + 1
+        save_state(out, wam, None, PHASES[nxt] if nxt < len(PHASES) else "done", 0, opts, reports, timings)
+        start, opt_state = 0, None
+
+    timings["total_s"] = time.time() - t_start
+    report = {"held_out": reports, "timings": timings, "options": asdict(opts),
+              "frames": {"pretrain": len(pre), "posttrain": len(post), "held_out": len(held)},
+              "episodes": {"train": train_eps, "held_out": held_eps},
+              "datasets": {"posttrain": getattr(demos, "fingerprint", None),
+                           "pretrain": getattr(pretrain, "fingerprint", None) if pretrain is not None else None},
+              "shapes": {"latent": [cfg.num_tokens, cfg.token_dim],
+                         "trajectory": None if cfg.action_free else [cfg.traj_len, cfg.action_dim]}}
+    step_total = sum(opts.steps(p) for p in PHASES)
+    report["wam_hash"] = save_wam(out, wam, step_total, extra={"report": report})
+    write_json(out / "report.json", report)
+    return report
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--data", required=True, help="demonstrations (LeRobot dataset) for action post-training")
+    parser.add_argument("--pretrain-data", default=None, help="visually randomized corpus for phase 1 (action-free);"
+                        " default: the demonstrations themselves (in-distribution control WAM)")
+    parser.add_argument("--out", required=True, help="output WAM directory")
+    d = TrainOptions()
+    parser.add_argument("--steps", type=int, default=None,
+                        help="total optimizer steps, split over vae/pretrain/posttrain like the defaults "
+                             f"({d.vae_steps}/{d.pretrain_steps}/{d.posttrain_steps}); the per-phase flags win")
+    for ph in PHASES:
+        parser.add_argument(f"--{ph}-steps", type=int, default=None, help=f"steps of phase {ph}")
+    parser.add_argument("--action-free", action="store_true", help="no trajectory: the Cosmos-Predict analogue")
+    parser.add_argument("--size", default=d.size, choices=sorted(WAM_SIZES))
+    parser.add_argument("--batch-size", type=int, default=d.batch)
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--traj-len", type=int, default=d.traj_len, help="Tw, the trajectory horizon")
+    parser.add_argument("--future-offset", type=int, default=d.future_offset, help="frames ahead of the future latent")
+    parser.add_argument("--holdout", type=float, default=d.holdout, help="fraction of demo episodes held out")
+    parser.add_argument("--max-frames", type=int, default=d.max_frames, help="cap per dataset (whole episodes)")
+    parser.add_argument("--save-every", type=int, default=d.save_every)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--resume", action="store_true", help="continue OUT/train_state")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def options_from_args(args) -> TrainOptions:
+    d = TrainOptions()
+    steps = {ph: d.steps(ph) for ph in PHASES}
+    if args.steps is not None:
+        total = sum(steps.values())
+        steps = {ph: max(1, round(args.steps * s / total)) for ph, s in steps.items()}
+    for ph in PHASES:
+        if getattr(args, f"{ph}_steps") is not None:
+            steps[ph] = getattr(args, f"{ph}_steps")
+    return TrainOptions(**{f"{ph}_steps": s for ph, s in steps.items()}, batch=args.batch_size, lr=args.lr,
+                        size=args.size, action_free=args.action_free, traj_len=args.traj_len,
+                        future_offset=args.future_offset, holdout=args.holdout, max_frames=args.max_frames,
+                        save_every=args.save_every, seed=args.seed)
+
+
+def run(args) -> int:
+    from worldpilot.data.dataset import LeRobotDataset
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    opts = options_from_args(args)
+    demos = LeRobotDataset(args.data)
+    pretrain = LeRobotDataset(args.pretrain_data) if args.pretrain_data else None
+    report = train_wam(demos, args.out, pretrain, opts, resume=args.resume, progress=not args.no_progress)
+    post = report["held_out"]["posttrain"]
+    print(f"WAM written to {args.out} (hash {report['wam_hash'][:12]}, {report['timings']['total_s']:.0f} s)")
+    print(f"held-out: future-latent mse {post['latent_mse_step5']:.4f} (copy-current {post['latent_mse_copy_current']:.4f})"
+          + (f", trajectory mse {post['traj_mse']:.4f} (mean action {post['traj_mse_mean_action']:.4f})"
+             if "traj_mse" in post else "") + f", VAE PSNR {post['vae_psnr_db']:.1f} dB")
+    return 0
