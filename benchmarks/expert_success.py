@@ -4,15 +4,13 @@
 """
 
 import argparse
-import os
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from worldpilot.sim.perturbations import Perturbation  # noqa: E402
-from worldpilot.sim.tabletop import TASKS, TabletopEnv, make_expert  # noqa: E402
+import worldpilot.sim  # noqa: F401  (headless GL defaults)
+from worldpilot.sim.perturbations import Perturbation
+from worldpilot.sim.tabletop import TASKS, TabletopEnv, make_expert
 
 
 def run_task(task: str, seeds: int, noise: float, perturbation, verbose: bool) -> tuple[int, list[int], list[int]]:
@@ -48,10 +46,10 @@ def main() -> None:
     args = ap.parse_args()
     pert = Perturbation(args.axis, args.level, seed=0) if args.axis else None
     t0 = time.time()
-    print(f"| task | seeds | successes | rate | mean steps (max) |\n| --- | --- | --- | --- | --- |")
+    print("| task | seeds | successes | rate | mean steps (max) |\n| --- | --- | --- | --- | --- |")
     total = 0
     for task in args.tasks:
-        ok, steps, failed = run_task(task, args.seeds, args.noise, pert, args.verbose)
+        ok, steps, _ = run_task(task, args.seeds, args.noise, pert, args.verbose)
         total += ok
         print(f"| {task} | {args.seeds} | {ok} | {ok / args.seeds:.0%} | {np.mean(steps):.1f} ({TASKS[task].max_steps}) |")
     n = args.seeds * len(args.tasks)

@@ -316,3 +316,20 @@ def test_reads_v21_layout(tmp_path):
     ds = LeRobotDataset(root)
     _check_matches(ds, episodes, exact_images=False)
     assert "action" in ds.stats  # no stats file: computed from the data
+
+
+def test_interrupted_commit_is_completed_on_exit(tmp_path, monkeypatch):
+    """Ctrl-C inside a commit: leaving the `with` block commits the flushed episodes after all."""
+    root, episodes = tmp_path / "ds", _episodes(4)
+    real_commit, calls = LeRobotWriter._commit, []
+
+    def interrupted_once(self):
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        real_commit(self)
+
+    monkeypatch.setattr(LeRobotWriter, "_commit", interrupted_once)
+    with pytest.raises(KeyboardInterrupt), LeRobotWriter.create(root, fps=10, features=FEATURES, flush_every=4) as w:
+        _write(w, episodes)
+    _check_matches(LeRobotDataset(root), episodes, exact_images=False)

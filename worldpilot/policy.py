@@ -68,7 +68,7 @@ class Policy:
         wam_dir = wam_dir or extra.get("wam_dir")
         cfg = model.cfg
         if wam_dir and (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
-            from worldpilot.wam import load_wam
+            from worldpilot.wam.tiny_wam import load_wam
 
             wam = load_wam(wam_dir)
         return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
@@ -113,20 +113,24 @@ class Policy:
         if not isinstance(text, str):
             raise ObservationError("instruction", f"expected a string, found {type(text).__name__}")
 
-    def to_observation(self, obs_list: list[dict]) -> Observation:
+    def to_observations(self, obs_list: list[dict]) -> tuple[Observation, Observation]:
+        """-> (the policy's observation, state normalized with its statistics; the WAM's, state in raw units:
+        the WAM normalizes with its own statistics)."""
         for o in obs_list:
             self._check(o)
         images = torch.from_numpy(np.stack([np.stack([o[c] for c in self.camera_names]) for o in obs_list]))
-        state = None
+        text = [o.get("instruction", o.get("prompt")) for o in obs_list]
+        raw = state = None
         if self.model.cfg.state_dim:
             raw = np.stack([np.asarray(o["state"], dtype=np.float32) for o in obs_list])
             state = torch.from_numpy(self.normalizer.normalize(STATE_KEY, raw))
-        text = [o.get("instruction", o.get("prompt")) for o in obs_list]
-        return Observation(images, text, state).to(self.device)
+            raw = torch.from_numpy(raw)
+        return Observation(images, text, state).to(self.device), Observation(images, text, raw).to(self.device)
 
     # ---- the decision step ------------------------------------------------------------------------
     def prior_for(self, obs: Observation) -> WamPrior:
-        """Run the frozen WAM online and bring its trajectory into the policy's normalized action units."""
+        """Run the frozen WAM online (obs: the raw-state observation) and bring its trajectory into the
+        policy's normalized action units."""
         if self.wam is None:
             return WamPrior()
         cfg = self.model.cfg
@@ -136,8 +140,8 @@ class Policy:
 
     def infer_batch(self, obs_list: list[dict], noise: np.ndarray | None = None) -> list[dict]:
         t0 = time.perf_counter()
-        obs = self.to_observation(obs_list)
-        prior = self.prior_for(obs)
+        obs, wam_obs = self.to_observations(obs_list)
+        prior = self.prior_for(wam_obs)
         t1 = time.perf_counter()
         cfg = self.model.cfg
         shape = (len(obs_list), cfg.action_horizon, cfg.action_dim)

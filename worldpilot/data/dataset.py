@@ -50,6 +50,9 @@ def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
         raise DatasetError(f"{path}: missing")
     try:
         with pq.ParquetFile(path) as f:  # not pq.read_table: that imports pyarrow.dataset (~1 s)
+            missing = [c for c in columns or [] if c not in f.schema_arrow.names]
+            if missing:
+                raise DatasetError(f"{path}: missing columns {missing}")
             return f.read(columns=columns)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{path}: unreadable parquet (truncated or corrupted?): {err}") from None
@@ -127,11 +130,9 @@ class Meta:
         for j, row in enumerate(rows):
             by_file.setdefault(self.data_file(row), []).append(j)
         out: list[pa.Table | None] = [None] * len(rows)
+        need = list(dict.fromkeys([*columns, "episode_index", "frame_index"]))
         for path, js in by_file.items():
-            table = _read_parquet(path)
-            missing = [c for c in [*columns, "episode_index", "frame_index"] if c not in table.column_names]
-            if missing:
-                raise DatasetError(f"{path}: missing columns {missing}")
+            table = _read_parquet(path, need)
             eps = table.column("episode_index").to_numpy()
             for j in js:
                 ep = rows[j]["episode_index"]

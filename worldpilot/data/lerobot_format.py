@@ -128,6 +128,7 @@ class LeRobotWriter:
         self._pending: list[dict] = []  # finished, not yet flushed
         self._frames: list[dict] = []  # the episode being recorded
         self._closed = False
+        self._committed = len(episodes)  # episodes info.json on disk counts
         feats = info["features"]
         self.camera_keys = [k for k, f in feats.items() if f["dtype"] in CAMERA_DTYPES]
         self.video_keys = [k for k in self.camera_keys if feats[k]["dtype"] == "video"]
@@ -286,15 +287,17 @@ class LeRobotWriter:
     def flush(self) -> None:
         """Write the finished, buffered episodes into new files and commit them."""
         if not self._pending:
+            if self._committed < len(self.episodes):  # an earlier commit was interrupted
+                self._commit()
             return
-        feats, rows = self.info["features"], [{} for _ in self._pending]
+        feats, video_cols = self.info["features"], [{} for _ in self._pending]
         for key in self.video_keys:  # videos first: nothing references them until the commit
             flat = self._last_file(key) + 1
             frames = np.concatenate([p["data"][key] for p in self._pending])  # (sum T, H, W, 3)
             encode_video(self._path(key, flat), frames, self.info["fps"], self.codec)
             ci, fi = _split(flat)
             before = 0  # frames of this file before the episode; times from counts, not running float sums
-            for row, p in zip(rows, self._pending):
+            for row, p in zip(video_cols, self._pending):
                 row.update({f"videos/{key}/chunk_index": ci, f"videos/{key}/file_index": fi,
                             f"videos/{key}/from_timestamp": before / self.info["fps"],
                             f"videos/{key}/to_timestamp": (before + p["length"]) / self.info["fps"]})
@@ -311,16 +314,17 @@ class LeRobotWriter:
                 columns[k] = _arrow_column(x, feats[k]["shape"])
         table = pa.table(columns)
         atomic_write(self._path("data", flat), lambda p: pq.write_table(table, p, compression="snappy"))
-        for row, p in zip(rows, self._pending):
-            ci, fi = _split(flat)
+        ci, fi = _split(flat)
+        new_rows = []
+        for video, p in zip(video_cols, self._pending):  # columns in LeRobot's order
             head = {"episode_index": p["episode_index"], "tasks": [p["task"]], "length": p["length"],
                     "data/chunk_index": ci, "data/file_index": fi, "dataset_from_index": p["from"],
                     "dataset_to_index": p["from"] + p["length"]}
             stats = {f"stats/{k}/{s}": np.asarray(v).tolist() for k, st in p["stats"].items() for s, v in st.items()}
-            self.episodes.append({**head, **row, **stats, "meta/episodes/chunk_index": 0,
-                                  "meta/episodes/file_index": 0})
-            self._numeric.append({k: v for k, v in p["data"].items() if k not in self.camera_keys})
-        self._pending = []
+            new_rows.append({**head, **video, **stats, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+        numeric = [{k: v for k, v in p["data"].items() if k not in self.camera_keys} for p in self._pending]
+        # one statement, so an interrupt leaves the episodes either pending or moved (then awaiting _commit)
+        self.episodes, self._numeric, self._pending = self.episodes + new_rows, self._numeric + numeric, []
         self._commit()
 
     def _dataset_stats(self) -> dict:
@@ -351,6 +355,7 @@ class LeRobotWriter:
         self.info.update(total_episodes=n, total_frames=sum(e["length"] for e in self.episodes),
                          total_tasks=len(self.tasks), splits={"train": f"0:{n}"} if n else {})
         write_json(meta / "info.json", self.info)
+        self._committed = n
 
     def _remove_unreferenced(self) -> None:
         """Delete data/video files no committed episode points at (an interrupted flush) and stray tmp files."""

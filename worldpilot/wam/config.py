@@ -22,7 +22,7 @@ class WamConfig:
     image_size: int = 64
     state_dim: int = 8  # S; 0 = no state token
     # conv VAE: one stride-2 stage per entry of vae_channels; 64 / 2^3 = 8
-    vae_channels: tuple[int, ...] = (32, 64, 64)
+    vae_channels: tuple[int, ...] = (16, 32, 64)
     latent_channels: int = 4
     kl_weight: float = 1e-3  # beta of the KL term (per latent element, vs per-pixel MSE)
     # latent DiT
@@ -39,6 +39,9 @@ class WamConfig:
     action_dim: int = 5  # Aw (= the dataset's action width)
     action_free: bool = False  # Cosmos-Predict analogue: future latent only, no trajectory
     action_weight: float = 1.0  # weight of the trajectory term in the joint flow loss
+    # "clean": unit weight on the clean prediction (every noise level counts alike; the latent is read off
+    # early steps); "velocity": FlowMatching.loss's w(tau) = 1/(1-tau)^2, the velocity-space MSE
+    loss_weighting: str = "clean"
     num_steps: int = 5  # default denoising steps
     flow: FlowConfig = field(default_factory=lambda: FlowConfig(num_steps=5))
 
@@ -53,6 +56,8 @@ class WamConfig:
                 raise ValueError(f"WamConfig.{name}: expected >= 1, found {getattr(self, name)}")
         if self.state_dim < 0:
             raise ValueError(f"WamConfig.state_dim: expected >= 0, found {self.state_dim}")
+        if self.loss_weighting not in ("clean", "velocity"):
+            raise ValueError(f"WamConfig.loss_weighting: expected 'clean' or 'velocity', found {self.loss_weighting!r}")
         if not self.vae_channels:
             raise ValueError("WamConfig.vae_channels: expected at least one stage")
         down = 2 ** len(self.vae_channels)
@@ -94,7 +99,7 @@ class WamConfig:
 
 # DiT_models-style size table: only the latent DiT and the VAE widths change
 WAM_SIZES: dict[str, dict] = {
-    "tiny": dict(vae_channels=(32, 64, 64), width=128, depth=4, heads=4),
+    "tiny": dict(vae_channels=(16, 32, 64), width=128, depth=4, heads=4),
     "small": dict(vae_channels=(64, 128, 128), width=256, depth=6, heads=8),
 }
 

@@ -42,7 +42,7 @@ class TrainOptions:
     vae_batch: int = 16  # frames (x V views)
     batch: int = 32
     vae_lr: float = 2e-3
-    lr: float = 5e-4
+    lr: float = 1e-3
     size: str = "tiny"
     action_free: bool = False
     future_offset: int = 10
@@ -77,6 +77,18 @@ def vae_step(wam: TinyWAM, table: FrameTable, opts: TrainOptions, step: int) -> 
     return wam.vae.loss(x, wam.cfg.kl_weight, generator=g)
 
 
+def flow_loss(wam: TinyWAM, pred: torch.Tensor, clean: torch.Tensor, tau: torch.Tensor,
+              mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The clean-prediction loss, weighted per WamConfig.loss_weighting (see there)."""
+    if wam.cfg.loss_weighting == "velocity":
+        return wam.flow.loss(pred, clean, tau, mask)
+    err = (pred - clean).pow(2)
+    if mask is None:
+        return err.mean()
+    m = mask.to(err.dtype).unsqueeze(-1)
+    return (err * m).sum() / (m.sum() * err.shape[-1]).clamp_min(1.0)
+
+
 def dit_step(wam: TinyWAM, table: FrameTable, latents: torch.Tensor, text: torch.Tensor, opts: TrainOptions,
              phase: str, step: int, with_actions: bool) -> tuple[torch.Tensor, dict]:
     g = _generator(opts.seed, phase, step)
@@ -92,11 +104,11 @@ def dit_step(wam: TinyWAM, table: FrameTable, latents: torch.Tensor, text: torch
         mask = torch.from_numpy(m)  # (B, Tw)
         x_a = wam.flow.interpolate(a, torch.randn(a.shape, generator=g), tau)
     z_pred, a_pred = wam.dit(z_now, text[rows], state, x_z, tau, x_a)
-    loss_z = wam.flow.loss(z_pred, z_fut, tau)
+    loss_z = flow_loss(wam, z_pred, z_fut, tau)
     logs = {"z": loss_z.item()}
     if not with_actions:
         return loss_z, logs
-    loss_a = wam.flow.loss(a_pred, a, tau, mask)
+    loss_a = flow_loss(wam, a_pred, a, tau, mask)
     logs["a"] = loss_a.item()
     return loss_z + wam.cfg.action_weight * loss_a, logs
 

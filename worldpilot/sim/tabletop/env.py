@@ -11,14 +11,17 @@ action = [dx, dy, dz, dyaw, grip] in [-1, 1]; dx..dz scale to POS_SCALE m, dyaw 
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import gymnasium as gym
 import mujoco
 import numpy as np
 
 from worldpilot.sim import perturbations as _pert
 from worldpilot.sim.tabletop import scene as S
+from worldpilot.sim.tabletop.layout import Episode, sample_episode
 from worldpilot.sim.tabletop.render import AGENTVIEW, CameraPose, FastRenderer
-from worldpilot.sim.tabletop.tasks import SUCCESS, TASKS, Episode, sample_episode
+from worldpilot.sim.tabletop.tasks import SUCCESS, TASKS
 
 POS_SCALE = 0.02  # m per step at |a| = 1
 YAW_SCALE = 0.15  # rad per step at |a| = 1
@@ -28,6 +31,7 @@ WORKSPACE_LO = np.array([-0.30, -0.40, 0.004])  # TCP bounds
 WORKSPACE_HI = np.array([0.30, 0.40, 0.35])
 TCP_START = np.array([-0.12, 0.0, 0.30])
 STATE_NAMES = ("tcp_x", "tcp_y", "tcp_z", "sin_yaw", "cos_yaw", "finger_l", "finger_r", "grip_cmd")
+ACTION_NAMES = ("dx", "dy", "dz", "dyaw", "grip")
 
 # Model arrays that perturbations / visual randomization modify; restored on every reset.
 _MUTABLE = ("light_dir", "light_pos", "light_diffuse", "light_ambient", "light_specular", "geom_matid", "geom_rgba",
@@ -37,20 +41,19 @@ _MUTABLE = ("light_dir", "light_pos", "light_diffuse", "light_ambient", "light_s
 class TabletopEnv(gym.Env):
     """Language-conditioned tabletop manipulation; see docs/sim.md for tasks, layouts and perturbations."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
     camera_names = ("agentview", "wrist")
     state_dim = len(STATE_NAMES)
-    action_dim = 5
+    action_dim = len(ACTION_NAMES)
 
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None):
         if task not in TASKS:
             raise KeyError(f"unknown task {task!r}; choose from {sorted(TASKS)}")
         if randomize not in (None, "visual"):
             raise ValueError(f"randomize must be None or 'visual', got {randomize!r}")
-        if perturbation is not None and not perturbation.active:
-            perturbation = None  # level 0 is no perturbation
         self.task, self.spec_ = task, TASKS[task]
-        self.image_size, self.perturbation, self.randomize = image_size, perturbation, randomize
+        self.image_size, self.randomize = image_size, randomize
+        self.set_perturbation(perturbation)
         self.max_steps = self.spec_.max_steps
         self.render_mode = "rgb_array"
         self.model, self.ids = S.build_model(buffer_size=image_size)
@@ -126,6 +129,12 @@ class TabletopEnv(gym.Env):
         success = bool(SUCCESS[self.task](self))
         truncated = self._t >= self.max_steps and not success
         return self._obs(), float(success), success, truncated, self._info(success)
+
+    def set_perturbation(self, perturbation) -> None:
+        """Use `perturbation` (a `Perturbation`, or None) from the next `reset` on; level 0 means none."""
+        if perturbation is not None and not perturbation.active:
+            perturbation = None
+        self.perturbation = perturbation
 
     def render(self) -> np.ndarray:
         return self._renderer.render(self.data)

@@ -15,12 +15,13 @@ import numpy as np
 
 from worldpilot.sim.tabletop import scene as S
 from worldpilot.sim.tabletop.env import POS_SCALE, YAW_LIMIT, YAW_SCALE, TabletopEnv
-from worldpilot.sim.tabletop.tasks import PUSH_TRAVEL
+from worldpilot.sim.tabletop.tasks import PUSH_TRAVEL, SUCCESS
 
 OPEN, CLOSE = -1.0, 1.0
 HOVER_Z = 0.13  # TCP height for moving around
-GRASP_Z = 0.012  # TCP (fingertip) height when closing on an object resting on a surface at z = 0
+GRASP_Z = 0.012  # TCP (fingertip) height when closing on an object resting on the table
 CARRY_OFFSET = S.OBJECT_HALF - GRASP_Z  # object centre above the TCP once grasped
+MAX_RETRIES = 3
 
 
 @dataclass
@@ -36,6 +37,8 @@ class Phase:
     max_steps: int = 50
     speed: float = 1.0  # fraction of the max step
     until: Callable[[], bool] | None = None  # replaces the position test when given
+    holding: str | None = None  # this object must stay in the hand, else the plan restarts
+    restart: bool = False  # a retry (lost grasp, failed placement) starts again at the last such phase
 
 
 def _wrap90(a: float) -> float:
@@ -52,12 +55,12 @@ class ScriptedExpert:
         self._episode = None
         self.last_executed: np.ndarray | None = None
         self.phases: list[Phase] = []
-        self._i = self._n = self._hold = 0
+        self._i = self._n = self._hold = self._retries = 0
 
     def reset(self) -> None:
         self._episode = self.env.episode
         self.phases = _PLANS[self.env.task](self.env)
-        self._i = self._n = self._hold = 0
+        self._i = self._n = self._hold = self._retries = 0
 
     @property
     def phase(self) -> str:
@@ -78,10 +81,27 @@ class ScriptedExpert:
         clean = self.act(obs)
         return self.last_executed, clean
 
+    def _restart(self) -> bool:
+        if self._retries >= MAX_RETRIES:
+            return False
+        self._retries += 1
+        self._i = max((j for j, q in enumerate(self.phases[: self._i + 1]) if q.restart), default=0)
+        self._n = self._hold = 0
+        return True
+
+    def _held(self, name: str) -> bool:
+        d = self.env.object_pos(name) - (self.env.tcp + np.array([0.0, 0.0, CARRY_OFFSET]))
+        return bool(np.hypot(d[0], d[1]) < 0.025 and abs(d[2]) < 0.03)
+
     def _clean_action(self) -> np.ndarray:
         env = self.env
-        while self._i < len(self.phases):
+        while self._i <= len(self.phases):
+            if self._i == len(self.phases):  # plan finished: try again if the task is not done
+                if SUCCESS[env.task](env) or not self._restart():
+                    break
             p = self.phases[self._i]
+            if p.holding is not None and not self._held(p.holding) and self._restart():
+                continue
             err = p.target() - env.tcp
             yaw_err = 0.0 if p.yaw is None else p.yaw() - env.yaw
             reached = p.until() if p.until is not None else (np.abs(err).max() < p.tol and abs(yaw_err) < 0.05)
@@ -116,19 +136,20 @@ def _grasp_yaw(env: TabletopEnv, name: str) -> Callable[[], float]:
 
 
 def _pick(env: TabletopEnv, name: str) -> list[Phase]:
-    obj = lambda: env.object_pos(name)  # noqa: E731
+    obj = lambda: env.object_pos(name)
+    grasp_at = lambda: np.array([*obj()[:2], max(GRASP_Z, obj()[2] - CARRY_OFFSET)])
     yaw = _grasp_yaw(env, name)
     return [
-        Phase("above", _xy_z(obj, HOVER_Z), OPEN, yaw, tol=0.01, max_steps=40),
-        Phase("descend", _xy_z(obj, GRASP_Z), OPEN, yaw, tol=0.005, max_steps=25),
-        Phase("grasp", _xy_z(obj, GRASP_Z), CLOSE, yaw, tol=1.0, wait=3),
-        Phase("lift", _xy_z(obj, HOVER_Z), CLOSE, None, tol=0.015, max_steps=25),
+        Phase("above", _xy_z(obj, HOVER_Z), OPEN, yaw, tol=0.01, max_steps=40, restart=True),
+        Phase("descend", grasp_at, OPEN, yaw, tol=0.005, max_steps=25),
+        Phase("grasp", grasp_at, CLOSE, yaw, tol=1.0, wait=3),
+        Phase("lift", _xy_z(obj, HOVER_Z), CLOSE, None, tol=0.015, max_steps=25, holding=name),
     ]
 
 
 def _place(env: TabletopEnv, name: str, goal: Callable[[], np.ndarray], release_z: float,
            yaw: Callable[[], float] | None = None) -> list[Phase]:
-    held = lambda: env.object_pos(name)  # noqa: E731
+    held = lambda: env.object_pos(name)
 
     def carry() -> np.ndarray:  # aim the held object, not the hand, at the goal
         return np.array([*(goal()[:2] - held()[:2] + env.tcp[:2]), HOVER_Z])
@@ -137,8 +158,8 @@ def _place(env: TabletopEnv, name: str, goal: Callable[[], np.ndarray], release_
         return np.array([*(goal()[:2] - held()[:2] + env.tcp[:2]), release_z])
 
     return [
-        Phase("carry", carry, CLOSE, yaw, tol=0.006, max_steps=40),
-        Phase("lower", lower, CLOSE, yaw, tol=0.004, max_steps=25, speed=0.7),
+        Phase("carry", carry, CLOSE, yaw, tol=0.006, max_steps=40, holding=name),
+        Phase("lower", lower, CLOSE, yaw, tol=0.004, max_steps=25, speed=0.7, holding=name),
         Phase("release", lower, OPEN, None, tol=1.0, wait=2),
         Phase("retreat", lambda: np.array([*env.tcp[:2], max(HOVER_Z, env.object_pos(name)[2] + 0.1)]), OPEN,
               None, tol=0.01, max_steps=20),
@@ -159,9 +180,9 @@ def _plan_container(env: TabletopEnv) -> list[Phase]:
 
 def _plan_stack(env: TabletopEnv) -> list[Phase]:
     ep = env.episode
-    base = lambda: env.object_pos(ep.goal)  # noqa: E731
+    base = lambda: env.object_pos(ep.goal)
     z = S.OBJECT_HALF * 2 + S.OBJECT_HALF - CARRY_OFFSET + 0.004
-    align = lambda: env.yaw + _wrap90(env.object_yaw(ep.goal) - env.object_yaw(ep.target))  # noqa: E731
+    align = lambda: env.yaw + _wrap90(env.object_yaw(ep.goal) - env.object_yaw(ep.target))
     if ep.target.endswith("cylinder"):
         align = None
     return _pick(env, ep.target) + _place(env, ep.target, base, z, align)
@@ -171,13 +192,13 @@ def _plan_push(env: TabletopEnv) -> list[Phase]:
     ep = env.episode
     d = 1.0 if ep.direction == "left" else -1.0
     y0 = float(env.object_pos(ep.target)[1])
-    obj = lambda: env.object_pos(ep.target)  # noqa: E731
+    obj = lambda: env.object_pos(ep.target)
     back = S.OBJECT_HALF + S.FINGER_HALF[0] + 0.03  # fingers side by side (yaw 90 deg) make a 4 cm pusher
-    yaw = lambda: YAW_LIMIT  # noqa: E731
-    start = lambda: np.array([obj()[0], obj()[1] - d * back, 0.0])  # noqa: E731
+    yaw = lambda: YAW_LIMIT
+    start = lambda: np.array([obj()[0], obj()[1] - d * back, 0.0])
     end_y = y0 + d * (PUSH_TRAVEL - S.OBJECT_HALF - S.FINGER_HALF[0])
     return [
-        Phase("above", _xy_z(start, 0.1), CLOSE, yaw, tol=0.01, max_steps=40),
+        Phase("above", _xy_z(start, 0.1), CLOSE, yaw, tol=0.01, max_steps=40, restart=True),
         Phase("descend", _xy_z(start, 0.014), CLOSE, yaw, tol=0.005, max_steps=25),
         Phase("push", lambda: np.array([obj()[0], end_y, 0.014]), CLOSE, yaw, tol=0.004, max_steps=30, speed=0.6),
         Phase("back", lambda: np.array([obj()[0], end_y - d * 0.03, 0.014]), CLOSE, yaw, tol=0.006, max_steps=10),
@@ -193,10 +214,10 @@ def _hook(env: TabletopEnv) -> Callable[[], np.ndarray]:
 def _open_phases(env: TabletopEnv, until_q: float) -> list[Phase]:
     hook = _hook(env)
     z = S.HANDLE_Z - 0.022
-    yaw = lambda: 0.0  # noqa: E731
-    pull = lambda: np.array([*(hook()[:2] - np.array([0.05, 0.0])), z])  # noqa: E731
+    yaw = lambda: 0.0
+    pull = lambda: np.array([*(hook()[:2] - np.array([0.05, 0.0])), z])
     return [
-        Phase("above_handle", _xy_z(hook, 0.11), CLOSE, yaw, tol=0.006, max_steps=40),
+        Phase("above_handle", _xy_z(hook, 0.11), CLOSE, yaw, tol=0.006, max_steps=40, restart=True),
         Phase("into_gap", _xy_z(hook, z), CLOSE, yaw, tol=0.005, max_steps=25),
         Phase("pull", pull, CLOSE, yaw, max_steps=40, speed=0.8, until=lambda: env.drawer_q >= until_q),
         Phase("off_handle", lambda: np.array([hook()[0], hook()[1], 0.12]), OPEN, None, tol=0.01, max_steps=20),
@@ -210,11 +231,11 @@ def _plan_open(env: TabletopEnv) -> list[Phase]:
 def _plan_close(env: TabletopEnv) -> list[Phase]:
     bar = env.handle_pos
     z = S.HANDLE_Z - 0.015
-    front = lambda: bar() - np.array([0.03, 0.0, 0.0])  # noqa: E731
-    push = lambda: np.array([bar()[0] + 0.01, bar()[1], z])  # noqa: E731
-    yaw = lambda: 0.0  # noqa: E731
+    front = lambda: bar() - np.array([0.03, 0.0, 0.0])
+    push = lambda: np.array([bar()[0] + 0.01, bar()[1], z])
+    yaw = lambda: 0.0
     return [
-        Phase("above_front", _xy_z(front, 0.11), CLOSE, yaw, tol=0.008, max_steps=40),
+        Phase("above_front", _xy_z(front, 0.11), CLOSE, yaw, tol=0.008, max_steps=40, restart=True),
         Phase("descend", _xy_z(front, z), CLOSE, yaw, tol=0.006, max_steps=25),
         Phase("push", push, CLOSE, yaw, max_steps=40, speed=0.8, until=lambda: env.drawer_q <= 0.003),
         Phase("back", lambda: np.array([bar()[0] - 0.04, bar()[1], z]), CLOSE, yaw, tol=0.008, max_steps=10),

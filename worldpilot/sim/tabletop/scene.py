@@ -91,21 +91,16 @@ def _rgba(c: tuple[float, float, float], a: float = 1.0) -> str:
 
 def _assets() -> str:
     # Alternative table / floor / wall looks for the background axis; switched with geom_matid, no re-upload.
-    tex = [
-        '<texture name="t_wood" type="2d" builtin="flat" rgb1=".55 .40 .26" width="32" height="32" mark="random"'
-        ' random="0.12" markrgb=".45 .32 .2"/>',
-        '<texture name="t_floor" type="2d" builtin="checker" rgb1=".32 .32 .34" rgb2=".26 .26 .28" width="64"'
-        ' height="64"/>',
-        '<texture name="t_room" type="2d" builtin="flat" rgb1=".72 .72 .68" width="32" height="32" mark="random"'
-        ' random="0.08" markrgb=".6 .6 .58"/>',
-        '<texture name="t_check" type="2d" builtin="checker" rgb1=".9 .9 .9" rgb2=".15 .15 .15" width="64"'
-        ' height="64"/>',
-        '<texture name="t_grad" type="2d" builtin="gradient" rgb1=".9 .5 .2" rgb2=".1 .2 .5" width="64" height="64"/>',
-        '<texture name="t_noise" type="2d" builtin="flat" rgb1=".5 .5 .5" width="64" height="64" mark="random"'
-        ' random="0.6" markrgb="1 1 1"/>',
-        '<texture name="t_stripe" type="2d" builtin="checker" rgb1=".2 .6 .3" rgb2=".8 .8 .3" width="8"'
-        ' height="256"/>',
-    ]
+    tex_attrs = {
+        "t_wood": 'builtin="flat" rgb1=".55 .40 .26" width="32" height="32" mark="random" random="0.12" markrgb=".45 .32 .2"',
+        "t_floor": 'builtin="checker" rgb1=".32 .32 .34" rgb2=".26 .26 .28" width="64" height="64"',
+        "t_room": 'builtin="flat" rgb1=".72 .72 .68" width="32" height="32" mark="random" random="0.08" markrgb=".6 .6 .58"',
+        "t_check": 'builtin="checker" rgb1=".9 .9 .9" rgb2=".15 .15 .15" width="64" height="64"',
+        "t_grad": 'builtin="gradient" rgb1=".9 .5 .2" rgb2=".1 .2 .5" width="64" height="64"',
+        "t_noise": 'builtin="flat" rgb1=".5 .5 .5" width="64" height="64" mark="random" random="0.6" markrgb="1 1 1"',
+        "t_stripe": 'builtin="checker" rgb1=".2 .6 .3" rgb2=".8 .8 .3" width="8" height="256"',
+    }
+    tex = [f'<texture name="{n}" type="2d" {a}/>' for n, a in tex_attrs.items()]
     mats = [
         '<material name="m_table" texture="t_wood" texrepeat="3 3"/>',
         '<material name="m_floor" texture="t_floor" texrepeat="8 8"/>',

@@ -1,0 +1,57 @@
+"""Render one scene under every perturbation axis (rows) and level 0..5 (columns) to docs/perturbation_grid.png.
+
+    python benchmarks/perturbation_grid.py [--task pick_place] [--seed 0] [--size 64] [--out docs/perturbation_grid.png]
+
+Agentview only; the language row prints the instruction under each frame instead of changing pixels.
+"""
+
+import argparse
+import os
+import textwrap
+
+from PIL import Image, ImageDraw, ImageFont
+
+import worldpilot.sim  # noqa: F401  (headless GL defaults)
+from worldpilot.sim.perturbations import AXES, LEVELS, Perturbation
+from worldpilot.sim.tabletop import TabletopEnv
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="pick_place")
+    ap.add_argument("--seed", type=int, default=0, help="episode seed (scene)")
+    ap.add_argument("--perturbation-seed", type=int, default=0)
+    ap.add_argument("--size", type=int, default=64, help="render size")
+    ap.add_argument("--scale", type=int, default=2, help="nearest-neighbour upscale in the figure")
+    ap.add_argument("--out", default="docs/perturbation_grid.png")
+    args = ap.parse_args()
+    cell = args.size * args.scale
+    label_w, text_h, pad = 78, 38, 4
+    cols = (0, *LEVELS)
+    fig = Image.new("RGB", (label_w + len(cols) * (cell + pad), 18 + len(AXES) * (cell + text_h + pad)), "white")
+    draw = ImageDraw.Draw(fig)
+    font = ImageFont.load_default()
+    for j, level in enumerate(cols):
+        draw.text((label_w + j * (cell + pad) + cell // 2 - 14, 3), f"level {level}", fill="black", font=font)
+    for i, axis in enumerate(AXES):
+        y = 18 + i * (cell + text_h + pad)
+        draw.text((4, y + cell // 2 - 6), axis, fill="black", font=font)
+        for j, level in enumerate(cols):
+            env = TabletopEnv(args.task, image_size=args.size,
+                              perturbation=Perturbation(axis, level, args.perturbation_seed) if level else None)
+            obs, _ = env.reset(seed=args.seed)
+            env.close()
+            x = label_w + j * (cell + pad)
+            frame = Image.fromarray(obs["agentview"]).resize((cell, cell), Image.NEAREST)
+            fig.paste(frame, (x, y))
+            if axis == "language" or (axis == AXES[0] and level == 0):
+                lines = textwrap.wrap(obs["instruction"], width=cell // 6)[:3]
+                draw.text((x, y + cell + 1), "\n".join(lines), fill="black", font=font, spacing=0)
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    fig = fig.quantize(colors=255, method=Image.Quantize.MEDIANCUT).convert("P")
+    fig.save(args.out, optimize=True)
+    print(f"wrote {args.out} ({os.path.getsize(args.out) / 1024:.0f} KB, {fig.size[0]}x{fig.size[1]})")
+
+
+if __name__ == "__main__":
+    main()

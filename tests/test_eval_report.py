@@ -1,0 +1,90 @@
+"""Evaluation report maths and tables: Wilson intervals, pooling into results.json, Table-1 Markdown, the plan."""
+
+import pytest
+
+from worldpilot.eval.report import comparison_table, format_cell, summarize, wilson
+from worldpilot.eval.rollout import AXES, plan_episodes
+
+TASKS = ("pick_place", "push", "open_drawer")
+
+
+@pytest.mark.parametrize("k, n, lo, hi", [
+    (8, 10, 0.4901625, 0.9433178),  # statsmodels proportion_confint(method="wilson")
+    (5, 10, 0.2365931, 0.7634069),
+    (0, 10, 0.0, 0.2775328),
+    (10, 10, 0.7224672, 1.0),
+    (50, 100, 0.4038315, 0.5961685),
+    (1, 3, 0.0614919, 0.7923404),
+])
+def test_wilson_known_values(k, n, lo, hi):
+    got = wilson(k, n)
+    assert got[0] == pytest.approx(lo, abs=1e-6) and got[1] == pytest.approx(hi, abs=1e-6)
+
+
+def test_wilson_edges():
+    assert wilson(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        wilson(4, 3)
+
+
+def _rec(group, level, task, success, i):
+    return {"key": f"{group}/{level}/0/{i}", "group": group, "level": level, "task": task, "success": success,
+            "timing": {"wam_ms": [1.0, 3.0], "vla_ms": [10.0, 20.0], "total_ms": [11.0, 23.0], "batch_size": [2, 2]}}
+
+
+def test_summarize_pools_perturbed_episodes_only():
+    recs = [_rec("id", 0, "push", True, i) for i in range(4)]  # id: 4/4 — must not enter Total
+    recs += [_rec("camera", 1, "push", True, 0), _rec("camera", 1, "pick_place", False, 1),
+             _rec("camera", 3, "push", False, 0), _rec("camera", 3, "push", False, 1)]
+    recs += [_rec("light", 1, "open_drawer", True, 0), _rec("light", 3, "open_drawer", True, 1)]
+    res = summarize(recs, groups=["id", "camera", "light"], levels=[1, 3], tasks=TASKS, preset="baseline")
+    assert res["episodes"] == 10
+    assert res["groups"]["id"] == {"success_rate": 1.0, "episodes": 4, "successes": 4,
+                                   "ci95": [pytest.approx(wilson(4, 4)[0], abs=1e-6), 1.0]}
+    cam = res["groups"]["camera"]
+    assert (cam["successes"], cam["episodes"], cam["success_rate"]) == (1, 4, 0.25)
+    assert cam["levels"]["1"]["successes"] == 1 and cam["levels"]["1"]["episodes"] == 2
+    assert cam["levels"]["3"]["success_rate"] == 0.0
+    assert res["total"]["episodes"] == 6 and res["total"]["success_rate"] == pytest.approx(3 / 6)
+    assert res["total"]["ci95"] == [pytest.approx(x, abs=1e-6) for x in wilson(3, 6)]
+    assert "levels" not in res["groups"]["id"]
+    assert res["tasks"]["push"]["id"]["episodes"] == 4 and res["tasks"]["push"]["perturbed"]["successes"] == 1
+    assert res["tasks"]["pick_place"]["perturbed"]["success_rate"] == 0.0
+    t = res["timing"]
+    assert t["wam_ms"]["median"] == 2.0 and t["vla_ms"]["median"] == 15.0
+    assert t["total_ms"]["median"] == 17.0 and t["total_ms"]["p95"] == 23.0  # ten 11s and ten 23s
+    assert t["decisions"] == 20 and t["mean_batch_size"] == 2.0
+
+
+def test_comparison_table_rows_and_cells():
+    a = summarize([_rec("id", 0, "push", True, 0), _rec("camera", 1, "push", False, 0)],
+                  groups=["id", "camera"], levels=[1], tasks=TASKS, preset="baseline")
+    b = summarize([_rec("id", 0, "push", True, 0), _rec("camera", 1, "push", True, 0)],
+                  groups=["id", "camera"], levels=[1], tasks=TASKS, preset="full")
+    md = comparison_table([a, b]).strip().splitlines()
+    assert md[0] == "| Model | ID | Camera | Robot | Language | Light | Background | Noise | Layout | Total |"
+    assert len(md) == 4
+    assert md[2].startswith("| baseline | 100.0 ±") and md[3].startswith("| full | 100.0 ±")
+    cells = [c.strip() for c in md[2].strip("|").split("|")]
+    assert cells[2].startswith("0.0 ±") and cells[3] == "—" and cells[-1].startswith("0.0 ±")
+    lo, hi = wilson(1, 1)
+    assert format_cell(b["groups"]["camera"]) == f"100.0 ±{100 * (hi - lo) / 2:.1f}"
+    assert format_cell(b["total"], "interval") == f"100.0 [{100 * lo:.1f}, 100.0]"
+    assert comparison_table([a], labels=["ABot-M0"]).splitlines()[2].startswith("| ABot-M0 |")
+
+
+def test_plan_is_deterministic_and_extendable():
+    small = plan_episodes(TASKS, ["id", *AXES], [1, 2, 3, 4, 5], episodes=1)
+    big = plan_episodes(TASKS, ["id", *AXES], [1, 2, 3, 4, 5], episodes=3)
+    assert len(small) == 5 + 7 * 5 and len(big) == 15 + 7 * 15
+    by_key = {s.key: s for s in big}
+    assert all(by_key[s.key].seed == s.seed and by_key[s.key].task == s.task for s in small)
+    assert len({s.seed for s in big}) == len(big)  # every episode its own scene
+    assert {s.task for s in small if s.group != "id"} == set(TASKS)
+    other = plan_episodes(TASKS, ["camera"], [3], episodes=1, seeds=[1])
+    assert other[0].seed != by_key["camera/3/0/0"].seed
+    assert plan_episodes(TASKS, ["camera"], [3], episodes=1)[0] == by_key["camera/3/0/0"]
+    marked = plan_episodes(TASKS, ["id", *AXES], [1, 2, 3, 4, 5], episodes=1, videos=3)
+    assert sum(s.video for s in marked) == 3 and marked[0].video and marked[-1].video
+    with pytest.raises(ValueError):
+        plan_episodes(TASKS, ["gravity"], [1], episodes=1)

@@ -1,0 +1,161 @@
+"""`worldpilot eval` end to end on a tiny real checkpoint: every group, resume, batched-vs-per-env parity, server."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from worldpilot.eval.report import summarize, wilson
+from worldpilot.eval.rollout import AXES, LEVELS, RolloutSettings, plan_episodes, run_episodes
+from worldpilot.eval.suite import evaluate
+
+TABLE_HEAD = "| Model | ID | Camera | Robot | Language | Light | Background | Noise | Layout | Total |"
+
+
+def make_checkpoint(directory: Path) -> Path:
+    """A loadable baseline-preset RUN (no WAM) for the tabletop env: A = 5, S = 8, two 64-pixel cameras."""
+    from worldpilot.config import make_config
+    from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.world_pilot import WorldPilot
+    from worldpilot.sim.tabletop import TabletopEnv
+    from worldpilot.train.checkpoint import save_policy
+
+    cfg = make_config("baseline", action_dim=TabletopEnv.action_dim, state_dim=TabletopEnv.state_dim,
+                      backbone={"width": 32, "depth": 1, "heads": 2, "image_size": 64, "patch": 8},
+                      head={"width": 32, "depth": 1, "heads": 2, "num_queries": 4})
+    torch.manual_seed(0)
+    model = WorldPilot(cfg)
+    with torch.no_grad():
+        for p in model.parameters():  # off the zero init, so actions depend on the observation
+            p.add_(0.2 * torch.randn_like(p))
+    stats = {"action": {"mean": np.zeros(cfg.action_dim), "std": np.ones(cfg.action_dim)},
+             "observation.state": {"mean": np.zeros(cfg.state_dim), "std": np.ones(cfg.state_dim)}}
+    save_policy(directory / "checkpoint", model, 0, Normalizer(stats),
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64})
+    return directory
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    return make_checkpoint(tmp_path_factory.mktemp("eval_run"))
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass
+    return out
+
+
+def test_cli_smoke_every_group_two_workers(run_dir, tmp_path):
+    from worldpilot.cli import main
+
+    out = tmp_path / "eval"
+    rc = main(["eval", "--checkpoint", str(run_dir), "--suite", "tabletop", "--out", str(out), "--episodes", "1",
+               "--max-steps", "3", "--workers", "2", "--envs-per-worker", "4", "--videos", "2", "--no-progress"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    recs = read_jsonl(out / "episodes.jsonl")
+    assert len(recs) == 5 + 7 * 5 and len({r["key"] for r in recs}) == len(recs)
+    assert all(r["steps"] <= 3 and r["max_steps"] == 3 for r in recs)
+    for key in ("suite", "preset", "seed", "checkpoint", "episodes", "groups", "total", "timing", "tasks"):
+        assert key in res, key
+    assert (res["suite"], res["preset"], res["seed"], res["episodes"]) == ("tabletop", "baseline", 0, 40)
+    assert list(res["groups"]) == ["id", *AXES]
+    for g, c in res["groups"].items():
+        mine = [r for r in recs if r["group"] == g]
+        assert c["episodes"] == len(mine) == 5 and c["successes"] == sum(r["success"] for r in mine)
+        assert c["success_rate"] == c["successes"] / c["episodes"]
+        assert c["ci95"] == [pytest.approx(x, abs=1e-6) for x in wilson(c["successes"], c["episodes"])]
+        if g != "id":
+            assert list(c["levels"]) == [str(lv) for lv in LEVELS]
+            for lv, cl in c["levels"].items():
+                assert set(cl) >= {"success_rate", "episodes", "successes"} and cl["episodes"] == 1
+                assert cl["successes"] == sum(r["success"] for r in mine if r["level"] == int(lv))
+    perturbed = [r for r in recs if r["group"] != "id"]
+    assert res["total"]["episodes"] == 35
+    assert res["total"]["success_rate"] == sum(r["success"] for r in perturbed) / 35
+    assert set(res["total"]) >= {"success_rate", "episodes", "ci95"}
+    for k in ("wam_ms", "vla_ms", "total_ms"):
+        assert res["timing"][k]["median"] > 0 and res["timing"][k]["p95"] >= res["timing"][k]["median"]
+    again = summarize(recs, groups=["id", *AXES], levels=LEVELS, tasks=list(res["tasks"]), preset="baseline")
+    assert again["groups"] == res["groups"] and again["total"] == res["total"]
+    table = (out / "table.md").read_text()
+    assert TABLE_HEAD in table and "| baseline |" in table
+    assert sorted(p.name for p in (out / "plots").glob("*.png")) == sorted(f"{a}.png" for a in AXES)
+    videos = sorted((out / "videos").glob("*.mp4"))
+    assert len(videos) == 2 and all(v.stat().st_size > 0 for v in videos)
+    assert all(v.stem.endswith(("_success", "_failure")) for v in videos)
+
+
+def test_resume_skips_finished_episodes(run_dir, tmp_path):
+    out = tmp_path / "eval"
+    kw = {"episodes": 1, "axes": ["camera"], "levels": [1, 2], "max_steps": 2, "workers": 1, "videos": 0,
+          "progress": False}
+    evaluate(str(run_dir), out, **kw)
+    jsonl = out / "episodes.jsonl"
+    lines = jsonl.read_text().splitlines()
+    assert len(lines) == 4  # id x 2 + camera x 2
+    jsonl.write_text("\n".join(lines[:2]) + "\n" + lines[2][:17])  # a crash: two done, a torn third line
+    res = evaluate(str(run_dir), out, **kw)
+    recs = read_jsonl(jsonl)
+    assert [json.dumps(r) for r in recs[:2]] == lines[:2]  # kept as they were, not rerun
+    assert sorted(r["key"] for r in recs) == sorted(json.loads(x)["key"] for x in lines)
+    assert res["episodes"] == 4
+    before = jsonl.read_text()
+    evaluate(str(run_dir), out, **kw)  # nothing left to run
+    assert jsonl.read_text() == before
+    kw2 = {**kw, "episodes": 2}  # extending the run adds only the new episodes
+    res = evaluate(str(run_dir), out, **kw2)
+    assert res["episodes"] == 8 and len(read_jsonl(jsonl)) == 8
+    with pytest.raises(ValueError, match="replan_every"):
+        evaluate(str(run_dir), out, **{**kw, "replan_every": 3})
+
+
+def test_batched_inference_matches_per_env(run_dir):
+    from worldpilot.policy import Policy
+    from worldpilot.sim.tabletop import TASKS
+
+    specs = plan_episodes(list(TASKS), ["id", "camera"], [2], episodes=2)  # 4 episodes
+    policy = Policy.from_checkpoint(run_dir)
+
+    def actions(envs):
+        settings = RolloutSettings(replan_every=4, envs=envs, max_steps=9, record_actions=True)
+        return {r["key"]: r for r in run_episodes(policy, specs, settings)}
+
+    one, batched = actions(1), actions(3)
+    assert set(one) == set(batched) == {s.key for s in specs}
+    assert max(b for r in batched.values() for b in r["timing"]["batch_size"]) == 3
+    for key in one:
+        a, b = np.asarray(one[key]["actions"]), np.asarray(batched[key]["actions"])
+        assert a.shape == (9, 5)
+        # batched matmuls round differently in the last float32 bits (~1e-6 of actions of size ~5); the physics
+        # then carries that into later chunks, so the first chunk is held tighter than the rest
+        np.testing.assert_allclose(a[:4], b[:4], rtol=1e-5, atol=2e-5)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+        assert one[key]["success"] == batched[key]["success"]
+    keys = sorted(one)
+    assert not np.allclose(one[keys[0]]["actions"], one[keys[1]]["actions"])  # the policy does react
+
+
+def test_server_path_matches_in_process(run_dir, tmp_path):
+    from worldpilot.policy import Policy
+    from worldpilot.serve.server import PolicyServer
+
+    kw = {"episodes": 1, "axes": [], "levels": [1, 2], "max_steps": 6, "replan_every": 3, "workers": 1,
+          "videos": 0, "progress": False, "record_actions": True}
+    local = evaluate(str(run_dir), tmp_path / "local", envs_per_worker=1, **kw)  # batch 1, as each request is
+    with PolicyServer(Policy.from_checkpoint(run_dir), port=0) as srv:  # two env slots, a client each
+        remote = evaluate(None, tmp_path / "remote", server=f"ws://127.0.0.1:{srv.port}", envs_per_worker=2, **kw)
+    assert remote["preset"] == local["preset"] == "baseline"
+    assert "roundtrip_ms" in remote["timing"] and remote["timing"]["vla_ms"]["median"] > 0
+    a = {r["key"]: r["actions"] for r in read_jsonl(tmp_path / "local" / "episodes.jsonl")}
+    b = {r["key"]: r["actions"] for r in read_jsonl(tmp_path / "remote" / "episodes.jsonl")}
+    assert set(a) == set(b) and len(a) == 2
+    for k, acts in a.items():
+        np.testing.assert_allclose(acts, b[k], atol=1e-5)

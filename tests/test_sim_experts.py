@@ -1,0 +1,37 @@
+"""Scripted experts solve every task, with and without executed-action noise."""
+
+import numpy as np
+import pytest
+
+from worldpilot.sim.tabletop import TASKS, TabletopEnv, make_expert
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_expert_solves_task(task):
+    env = TabletopEnv(task)
+    for seed, noise in ((0, 0.0), (1, 0.0), (2, 0.2)):
+        obs, _ = env.reset(seed=seed)
+        expert = make_expert(env, noise=noise, seed=seed)
+        noisy_steps = 0
+        for _ in range(env.max_steps):
+            executed, clean = expert.act_pair(obs)
+            assert clean.shape == (5,) and clean.dtype == np.float32 and np.abs(clean).max() <= 1
+            noisy_steps += int(not np.array_equal(executed, clean))
+            obs, _, terminated, truncated, info = env.step(executed)
+            if terminated or truncated:
+                break
+        assert info["success"], f"{task} seed {seed} noise {noise}: stuck in phase {expert.phase}"
+        assert (noisy_steps > 0) == (noise > 0)
+    env.close()
+
+
+def test_expert_replans_on_new_episode():
+    env = TabletopEnv("stack")
+    expert = make_expert(env)
+    obs, _ = env.reset(seed=0)
+    expert.act(obs)
+    first = expert.phases
+    obs, _ = env.reset(seed=1)
+    expert.act(obs)  # no explicit reset(): the expert notices the new episode
+    assert expert.phases is not first and expert.phase == "above"
+    env.close()

@@ -1,0 +1,76 @@
+"""Training: exact resume, DDP over gloo with 2 processes, logs and checkpoints."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from worldpilot.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "d"
+    assert main(["collect", "--suite", "tabletop", "--episodes", "3", "--out", str(out)]) == 0
+    return out
+
+
+def train(data, out, *extra):
+    args = ["train", "--data", str(data), "--preset", "baseline", "--out", str(out), "--batch-size", "4",
+            "--log-every", "1", "--warmup", "2", "--threads", "1", "--quiet", *extra]
+    assert main(args) == 0
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    train(data, tmp_path / "straight", "--steps", "4", "--save-every", "2")
+    train(data, tmp_path / "killed", "--steps", "2", "--save-every", "2")
+    with pytest.raises(SystemExit, match="--resume"):  # never overwrite a run by accident
+        train(data, tmp_path / "killed", "--steps", "4")
+    train(data, tmp_path / "killed", "--steps", "4", "--save-every", "2", "--resume")
+    a = load_file(tmp_path / "straight" / "state" / "model.safetensors")
+    b = load_file(tmp_path / "killed" / "state" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert (a[k] - b[k]).abs().max() < 1e-6, k
+    la = [json.loads(x) for x in (tmp_path / "straight" / "log.jsonl").read_text().splitlines()]
+    lb = [json.loads(x) for x in (tmp_path / "killed" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lb] == [1, 2, 3, 4]  # the loss curve continues
+    for ra, rb in zip(la, lb):
+        assert abs(ra["loss"] - rb["loss"]) < 1e-4 * max(1.0, abs(ra["loss"]))
+    meta = json.loads((tmp_path / "killed" / "checkpoint" / "config.json").read_text())
+    assert meta["step"] == 4 and "action" in meta["normalizer"]["stats"]
+    assert list((tmp_path / "killed" / "tb").iterdir())  # TensorBoard event files
+
+
+def test_resume_refuses_changed_settings(data, tmp_path):
+    train(data, tmp_path / "r", "--steps", "1")
+    with pytest.raises(Exception, match="'train'"):
+        train(data, tmp_path / "r", "--steps", "2", "--resume", "--lr", "0.1")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_processes_keep_ranks_identical(data, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
+           "-m", "worldpilot.cli", "train", "--data", str(data), "--preset", "baseline", "--out", str(tmp_path / "ddp"),
+           "--steps", "2", "--batch-size", "2", "--warmup", "1", "--threads", "1", "--quiet", "--verify-sync",
+           "--device", "cpu"]
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    sync = json.loads((tmp_path / "ddp" / "sync.json").read_text())
+    assert sync["world_size"] == 2 and sync["in_sync"] and sync["checksums"][0] == sync["checksums"][1]
+    init = load_file(tmp_path / "ddp" / "state" / "model.safetensors")
+    assert init  # the weights were saved after the DDP steps
+    assert (tmp_path / "ddp" / "state" / "rng-1.safetensors").is_file()

@@ -1,0 +1,218 @@
+"""What an evaluation writes: results.json (DESIGN.md section 6), the Table-1-shaped Markdown, plots, videos.
+
+Success rates are fractions in [0, 1] in JSON and percentages in the tables; every rate carries its 95% Wilson
+score interval. Total pools every perturbed episode (not "id"), as LIBERO-Plus does. Everything here is computed
+from the per-episode records of episodes.jsonl, so a report can be rebuilt from that file alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from worldpilot.eval.rollout import AXES, GROUPS
+
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
+TABLE_COLUMNS = (("id", "ID"), ("camera", "Camera"), ("robot", "Robot"), ("language", "Language"),
+                 ("light", "Light"), ("background", "Background"), ("noise", "Noise"), ("layout", "Layout"),
+                 ("total", "Total"))
+TIMING_KEYS = ("wam_ms", "vla_ms", "total_ms")
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion; (0, 1) when there are no trials."""
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson: successes ({successes}) must be within [0, n={n}]")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
+
+
+def cell(successes: int, n: int) -> dict:
+    lo, hi = wilson(successes, n)
+    return {"success_rate": successes / n if n else None, "episodes": n, "successes": successes,
+            "ci95": [round(lo, 6), round(hi, 6)]}
+
+
+def _count(records) -> tuple[int, int]:
+    return sum(bool(r["success"]) for r in records), len(records)
+
+
+def summarize(records: Sequence[dict], *, groups: Sequence[str], levels: Sequence[int], tasks: Sequence[str],
+              suite: str = "tabletop", preset: str | None = None, seed=0, checkpoint: str | None = None,
+              extra: dict | None = None) -> dict:
+    """results.json from the episode records of one evaluation."""
+    by_group = {g: [r for r in records if r["group"] == g] for g in groups}
+    out_groups = {}
+    for g in groups:
+        out_groups[g] = cell(*_count(by_group[g]))
+        if g != "id":
+            out_groups[g]["levels"] = {str(lv): cell(*_count([r for r in by_group[g] if r["level"] == lv]))
+                                       for lv in levels}
+    perturbed = [r for r in records if r["group"] != "id"]
+    total = cell(*_count(perturbed))
+    per_task = {}
+    for t in tasks:
+        mine = [r for r in records if r["task"] == t]
+        per_task[t] = {"id": cell(*_count([r for r in mine if r["group"] == "id"])),
+                       "perturbed": cell(*_count([r for r in mine if r["group"] != "id"]))}
+    return {"suite": suite, "preset": preset, "seed": seed, "checkpoint": checkpoint, "episodes": len(records),
+            "groups": out_groups, "total": total, "tasks": per_task, "timing": timing_summary(records),
+            **(extra or {})}
+
+
+def timing_summary(records: Sequence[dict]) -> dict:
+    """Median and p95 over every decision step of every episode (a batched call's latency counts once per env in
+    it: it is the latency each of those envs waited)."""
+    out = {}
+    keys = TIMING_KEYS + (("roundtrip_ms",) if any("roundtrip_ms" in r.get("timing", {}) for r in records) else ())
+    for k in keys:
+        v = np.asarray([x for r in records for x in r.get("timing", {}).get(k, [])], dtype=np.float64)
+        v = v[np.isfinite(v)]
+        out[k] = {"median": float(np.median(v)) if v.size else None,
+                  "p95": float(np.percentile(v, 95)) if v.size else None}
+    sizes = [x for r in records for x in r.get("timing", {}).get("batch_size", [])]
+    out["decisions"] = len(sizes) or sum(len(r.get("timing", {}).get("total_ms", [])) for r in records)
+    out["mean_batch_size"] = float(np.mean(sizes)) if sizes else None
+    return out
+
+
+# ---- tables ----------------------------------------------------------------------------------------------------
+
+
+def format_cell(c: dict | None, style: str = "pm") -> str:
+    """`83.3 ±7.1` (Wilson half-width, percent) or, with style="interval", `83.3 [75.1, 89.2]`."""
+    if not c or not c.get("episodes"):
+        return "—"
+    rate = 100 * c["success_rate"]
+    lo, hi = (100 * x for x in c.get("ci95") or wilson(c.get("successes", round(c["success_rate"] * c["episodes"])),
+                                                       c["episodes"]))
+    if style == "interval":
+        return f"{rate:.1f} [{lo:.1f}, {hi:.1f}]"
+    if style == "plain":
+        return f"{rate:.1f}"
+    return f"{rate:.1f} ±{(hi - lo) / 2:.1f}"
+
+
+def _label(res: dict) -> str:
+    return str(res.get("label") or res.get("preset") or Path(str(res.get("checkpoint") or "?")).name)
+
+
+def comparison_table(results: Sequence[dict], labels: Sequence[str] | None = None, style: str = "pm",
+                     first_column: str = "Model") -> str:
+    """Markdown shaped like the paper's Table 1: one row per results dict (labelled by its preset unless
+    `labels` are given), columns ID, the seven axes, Total; cells `rate ±half-width` in percent."""
+    if labels is not None and len(labels) != len(results):
+        raise ValueError(f"comparison_table: {len(labels)} labels for {len(results)} results")
+    head = [first_column] + [name for _, name in TABLE_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([" --- "] + [" ---: "] * len(TABLE_COLUMNS)) + "|"]
+    for i, res in enumerate(results):
+        row = [labels[i] if labels is not None else _label(res)]
+        for key, _ in TABLE_COLUMNS:
+            row.append(format_cell(res.get("total") if key == "total" else res.get("groups", {}).get(key), style))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def results_markdown(res: dict, style: str = "pm") -> str:
+    """table.md: the Table-1 row, then per-level and per-task success and the decision-step latency."""
+    parts = [f"# Evaluation: {_label(res)} on {res.get('suite')}\n",
+             (f"Checkpoint `{res.get('checkpoint')}`, {res.get('episodes')} episodes, seed {res.get('seed')}. "
+              "Success rate in percent ± half the 95% Wilson interval; Total pools every perturbed episode.\n"),
+             comparison_table([res], style=style)]
+    axes = [a for a in AXES if a in res.get("groups", {})]
+    if axes:
+        levels = list(res["groups"][axes[0]].get("levels", {}))
+        parts.append("\n## Success by level\n")
+        parts.append("| Axis | " + " | ".join(f"L{lv}" for lv in levels) + " |")
+        parts.append("| --- |" + " ---: |" * len(levels))
+        for a in axes:
+            lv = res["groups"][a]["levels"]
+            parts.append(f"| {a} | " + " | ".join(format_cell(lv[k], style) for k in levels) + " |")
+    if res.get("tasks"):
+        parts.append("\n## Success by task\n")
+        parts.append("| Task | ID | Perturbed |")
+        parts.append("| --- | ---: | ---: |")
+        for t, c in res["tasks"].items():
+            parts.append(f"| {t} | {format_cell(c['id'], style)} | {format_cell(c['perturbed'], style)} |")
+    tm = res.get("timing", {})
+    if tm:
+        parts.append("\n## Decision-step latency (ms)\n")
+        parts.append("| | median | p95 |")
+        parts.append("| --- | ---: | ---: |")
+        for k in [k for k in ("wam_ms", "vla_ms", "total_ms", "roundtrip_ms") if k in tm]:
+            med, p95 = tm[k]["median"], tm[k]["p95"]
+            parts.append(f"| {k[:-3].upper() if k != 'roundtrip_ms' else 'round trip'} | "
+                         f"{'—' if med is None else f'{med:.1f}'} | {'—' if p95 is None else f'{p95:.1f}'} |")
+        if tm.get("mean_batch_size"):
+            parts.append(f"\n{tm['decisions']} decision steps, mean batch {tm['mean_batch_size']:.2f} envs.")
+    return "\n".join(parts) + "\n"
+
+
+# ---- plots and videos ------------------------------------------------------------------------------------------
+
+
+def plot_axes(res: dict, out_dir: str | Path) -> list[Path]:
+    """One bar chart per evaluated axis: success vs level with Wilson error bars; ID as a dashed line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    idc = res["groups"].get("id")
+    for axis in [g for g in GROUPS[1:] if g in res["groups"]]:
+        lv = res["groups"][axis]["levels"]
+        keys = [k for k in lv if lv[k]["episodes"]]
+        rates = np.array([100 * lv[k]["success_rate"] for k in keys])
+        lo = np.array([100 * lv[k]["ci95"][0] for k in keys])
+        hi = np.array([100 * lv[k]["ci95"][1] for k in keys])
+        fig, ax = plt.subplots(figsize=(4.0, 3.0), dpi=100)
+        ax.bar(keys, rates, yerr=np.stack([rates - lo, hi - rates]), capsize=3, color="#4c72b0")
+        if idc and idc["episodes"]:
+            ax.axhline(100 * idc["success_rate"], ls="--", color="#555555", lw=1, label="ID")
+            ax.legend(loc="upper right", fontsize=8)
+        ax.set_ylim(0, 105)
+        ax.set_xlabel("level")
+        ax.set_ylabel("success (%)")
+        ax.set_title(f"{_label(res)}: {axis}", fontsize=10)
+        fig.tight_layout()
+        path = out_dir / f"{axis}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: int = 10, scale: int = 3) -> Path:
+    """H.264 mp4 (PyAV) of (H, W, 3) uint8 frames, upscaled `scale`x (nearest) so 64-pixel views are watchable."""
+    import av
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = [np.repeat(np.repeat(f, scale, axis=0), scale, axis=1) for f in frames]
+    h, w = frames[0].shape[:2]
+    tmp = path.with_name(path.stem + ".part.mp4")
+    with av.open(str(tmp), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height = w - w % 2, h - h % 2
+        stream.pix_fmt = "yuv420p"
+        for f in frames:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: h - h % 2, : w - w % 2]), format="rgb24")
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    tmp.replace(path)
+    return path

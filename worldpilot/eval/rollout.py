@@ -1,0 +1,362 @@
+"""Rollouts: tabletop episodes stepped in lockstep, with one batched policy call per decision step.
+
+The evaluation plan is a list of `EpisodeSpec`s, each fixed by (group, level, base seed, episode index): the task
+comes round-robin from the index, the scene seed is derived from the four numbers, so any episode can be rerun
+alone and gives the same scene. A worker owns `envs` env slots; every control step, the slots whose chunk is
+used up (step % n == 0) ask for a new chunk together, in one `policy.infer_batch`, and every live slot then takes
+its next action from its own `ActionChunkBroker`. A finished slot takes the next episode of the worker's share.
+
+The flow's starting noise is drawn per episode from the episode seed and passed in explicitly, so an episode's
+actions do not depend on which other episodes share its batch (the WAM's own sampling noise comes from the
+policy's generator; see docs/eval.md). With `--server` each slot has its own websocket client and asks alone.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from worldpilot.serve.broker import ActionChunkBroker
+from worldpilot.sim.perturbations import AXES, LEVELS, Perturbation
+
+GROUPS = ("id",) + AXES  # "id": the unperturbed suite
+_NOISE_STREAM = 0x5EED  # a second stream of the episode seed, for the flow noise
+
+
+# ---- the plan ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    group: str  # "id" or a perturbation axis
+    level: int  # 1..5; 0 for "id"
+    episode: int  # index within the (group, level) cell
+    task: str
+    seed: int  # scene + perturbation + noise seed of this episode
+    base_seed: int = 0
+    video: bool = False
+
+    @property
+    def key(self) -> str:
+        return episode_key(self.group, self.level, self.base_seed, self.episode)
+
+
+def episode_key(group: str, level: int, base_seed: int, episode: int) -> str:
+    return f"{group}/{level}/{base_seed}/{episode}"
+
+
+def episode_seed(base_seed: int, group: str, level: int, episode: int) -> int:
+    """A 31-bit seed that depends only on (base seed, group, level, episode)."""
+    ss = np.random.SeedSequence([int(base_seed), GROUPS.index(group), int(level), int(episode)])
+    return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def episode_task(tasks: Sequence[str], group: str, level: int, episode: int) -> str:
+    """Round-robin over the tasks, independent of how many episodes are asked for (so a run can be extended):
+    "id" walks the tasks with the episode index; level L of the g-th axis (g = 1..7) takes index
+    5 * episode + (L - 1) + g, so the levels of one episode index, and the axes, start on different tasks (a
+    one-episode smoke run still touches every task) while every level cycles all the tasks."""
+    j = episode if group == "id" else len(LEVELS) * episode + (level - 1) + GROUPS.index(group)
+    return tasks[j % len(tasks)]
+
+
+def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[int], episodes: int,
+                  seeds: Sequence[int] = (0,), videos: int = 0) -> list[EpisodeSpec]:
+    """Every episode of an evaluation. "id" gets `episodes * len(levels)` episodes, so it weighs as much as an axis.
+    `videos` episodes, spread evenly over the plan, are marked to be recorded."""
+    if episodes < 1:
+        raise ValueError(f"episodes: expected >= 1, found {episodes}")
+    unknown = [g for g in groups if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"groups: unknown {unknown}; choose from {list(GROUPS)}")
+    bad = [lv for lv in levels if lv not in LEVELS]
+    if bad:
+        raise ValueError(f"levels: expected values in {list(LEVELS)}, found {bad}")
+    cells = []
+    for s in seeds:
+        for g in groups:
+            if g == "id":
+                cells += [(g, 0, s, e) for e in range(episodes * len(levels))]
+            else:
+                cells += [(g, lv, s, e) for lv in levels for e in range(episodes)]
+    marked = set(np.linspace(0, len(cells) - 1, videos).round().astype(int).tolist()) if videos > 0 else set()
+    return [EpisodeSpec(g, lv, e, episode_task(tasks, g, lv, e), episode_seed(s, g, lv, e), s, i in marked)
+            for i, (g, lv, s, e) in enumerate(cells)]
+
+
+# ---- where the actions come from -------------------------------------------------------------------------------
+
+
+def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int):
+    from worldpilot.policy import Policy
+
+    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed)
+
+
+@dataclass(frozen=True)
+class PolicySource:
+    """A picklable recipe for the policy, so each spawned worker builds its own: a checkpoint directory, a
+    module-level `factory()` (anything with `infer_batch`/`infer`, `reset`, `metadata`), or a server URI."""
+
+    checkpoint: str | None = None
+    wam_dir: str | None = None
+    factory: Callable | None = None
+    server: str | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        if sum(x is not None for x in (self.checkpoint, self.factory, self.server)) != 1:
+            raise ValueError("PolicySource: give exactly one of checkpoint, factory, server")
+
+    def open(self):
+        """In-process: the policy. Server: a function making one client per env slot."""
+        if self.server is not None:
+            from worldpilot.serve.client import WebsocketClientPolicy
+
+            return lambda: WebsocketClientPolicy(self.server)
+        if self.factory is not None:
+            return self.factory()
+        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed)
+
+
+@dataclass(frozen=True)
+class RolloutSettings:
+    replan_every: int = 5  # n: execute the first n of the K actions, then replan
+    envs: int = 4  # env slots stepped in lockstep per worker
+    max_steps: int | None = None  # cap on every episode's length (None: the task's max_steps)
+    video_dir: str | None = None
+    record_actions: bool = False  # put the executed actions in each record (parity tests)
+
+    def __post_init__(self):
+        if self.replan_every < 1 or self.envs < 1:
+            raise ValueError(f"replan_every and envs must be >= 1, found {self.replan_every}, {self.envs}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps: expected >= 1, found {self.max_steps}")
+
+
+class _PendingChunk:
+    """What an env's broker asks: the chunk the batched call already computed for this env."""
+
+    def __init__(self, reset: Callable[[], None] | None = None):
+        self.chunk: dict | None = None
+        self._reset = reset
+
+    def infer(self, obs: dict) -> dict:
+        if self.chunk is None:
+            raise RuntimeError("broker asked for a chunk outside a decision step (replan_every > chunk length?)")
+        chunk, self.chunk = self.chunk, None
+        return chunk
+
+    def reset(self) -> None:
+        if self._reset is not None:
+            self._reset()
+
+
+# ---- envs ------------------------------------------------------------------------------------------------------
+
+
+def make_perturbation(spec: EpisodeSpec):
+    if spec.group == "id":
+        return None
+    return Perturbation(spec.group, spec.level, spec.seed)
+
+
+class EnvPool:
+    """Tabletop envs kept per task and reused: building one (MuJoCo model + renderer) costs ~0.1 s, a reset ~15 ms."""
+
+    def __init__(self, image_size: int):
+        self.image_size = image_size
+        self._free: dict[str, list] = {}
+
+    def get(self, task: str, perturbation):
+        from worldpilot.sim.tabletop import TabletopEnv
+
+        free = self._free.get(task)
+        if not free:
+            return TabletopEnv(task, image_size=self.image_size, perturbation=perturbation)
+        env = free.pop()
+        env.set_perturbation(perturbation)  # read at the next reset, which first restores the scene defaults
+        return env
+
+    def put(self, env) -> None:
+        self._free.setdefault(env.task, []).append(env)
+
+    def close(self) -> None:
+        for envs in self._free.values():
+            for env in envs:
+                env.close()
+        self._free.clear()
+
+
+@dataclass
+class _Slot:
+    spec: EpisodeSpec
+    env: object
+    broker: ActionChunkBroker
+    source: _PendingChunk
+    client: object | None  # the websocket client (server path)
+    obs: dict
+    rng: np.random.Generator
+    max_steps: int
+    t: int = 0
+    success: bool = False
+    started: float = field(default_factory=time.perf_counter)
+    timing: list = field(default_factory=list)  # one [wam_ms, vla_ms, total_ms, batch_size] per decision step
+    frames: list | None = None
+    actions: list | None = None
+
+
+def _image_size(meta: dict) -> int:
+    size = meta.get("image_size", 64)
+    return int(size[0] if isinstance(size, (list, tuple)) else size)
+
+
+def _timing_row(out: dict, batch: int, roundtrip_ms: float | None = None) -> list:
+    t = out.get("timing") or out.get("server_timing") or {}
+    total = t.get("infer_ms", t.get("total_ms", float("nan")))  # a server's total_ms also counts its queue
+    row = [float(t.get("wam_ms", float("nan"))), float(t.get("vla_ms", float("nan"))), float(total), batch]
+    return row + ([roundtrip_ms] if roundtrip_ms is not None else [])
+
+
+def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings = RolloutSettings(),
+                 make_client: Callable | None = None) -> Iterator[dict]:
+    """Run `specs` on `settings.envs` lockstep env slots; yield one record per episode as it finishes.
+
+    `policy` answers `infer_batch(list[obs], noise=(B, K, A))`; or pass `make_client` (a function returning a
+    fresh client with `infer(obs)`, `reset()`, `metadata`) to ask a server per env slot instead."""
+    n = settings.replan_every
+    if not specs:
+        return
+    clients = [make_client() for _ in range(min(settings.envs, len(specs)))] if make_client else []
+    meta = clients[0].metadata if clients else policy.metadata
+    horizon, width = int(meta["action_horizon"]), int(meta["action_dim"])
+    if n > horizon:
+        raise ValueError(f"replan_every ({n}) exceeds the policy's chunk of {horizon} actions")
+    pool = EnvPool(_image_size(meta))
+    pending = deque(specs)
+    slots: list[_Slot | None] = [None] * min(settings.envs, len(specs))
+
+    def start(i: int, spec: EpisodeSpec) -> _Slot:
+        env = pool.get(spec.task, make_perturbation(spec))
+        obs, _ = env.reset(seed=spec.seed)
+        client = clients[i] if clients else None
+        source = _PendingChunk(client.reset if client is not None else None)
+        broker = ActionChunkBroker(source, replan_every=n)
+        broker.reset()
+        cap = min(settings.max_steps, env.max_steps) if settings.max_steps else env.max_steps
+        slot = _Slot(spec, env, broker, source, client, obs, np.random.default_rng([spec.seed, _NOISE_STREAM]), cap)
+        slot.frames = [_frame(obs)] if spec.video and settings.video_dir else None
+        slot.actions = [] if settings.record_actions else None
+        return slot
+
+    try:
+        if policy is not None and not clients:  # the first call pays for lazy init; keep it out of the latencies
+            first = pool.get(specs[0].task, None)
+            policy.infer_batch([first.reset(seed=0)[0]], noise=np.zeros((1, horizon, width), np.float32))
+            policy.reset()
+            pool.put(first)
+        while pending or any(slots):
+            for i, s in enumerate(slots):
+                if s is None and pending:
+                    slots[i] = start(i, pending.popleft())
+            live = [s for s in slots if s is not None]
+            deciding = [s for s in live if s.t % n == 0]
+            if deciding:
+                noise = np.stack([s.rng.standard_normal((horizon, width), dtype=np.float32) for s in deciding])
+                if clients:  # one request per env; the noise travels with the request (docs/serve.md)
+                    for s, x in zip(deciding, noise, strict=True):
+                        t0 = time.perf_counter()
+                        s.source.chunk = s.client.infer({**s.obs, "noise": x})
+                        s.timing.append(_timing_row(s.source.chunk, 1, 1e3 * (time.perf_counter() - t0)))
+                else:
+                    outs = policy.infer_batch([s.obs for s in deciding], noise=noise)
+                    for s, out in zip(deciding, outs, strict=True):
+                        s.source.chunk = out
+                        s.timing.append(_timing_row(out, len(deciding)))
+            for i, s in enumerate(slots):
+                if s is None:
+                    continue
+                action = s.broker.act(s.obs)
+                s.obs, _, terminated, truncated, info = s.env.step(action)
+                s.t += 1
+                s.success = s.success or bool(info.get("success", terminated))
+                if s.frames is not None:
+                    s.frames.append(_frame(s.obs))
+                if s.actions is not None:
+                    s.actions.append(action.tolist())
+                if terminated or truncated or s.success or s.t >= s.max_steps:
+                    yield _finish(s, settings)
+                    pool.put(s.env)
+                    slots[i] = None
+    finally:
+        pool.close()
+        for c in clients:
+            getattr(c, "close", lambda: None)()
+
+
+def _frame(obs: dict) -> np.ndarray:
+    return np.concatenate([obs["agentview"], obs["wrist"]], axis=1)  # (H, 2W, 3): agentview | wrist
+
+
+def _finish(s: _Slot, settings: RolloutSettings) -> dict:
+    spec = s.spec
+    rec = {"key": spec.key, "group": spec.group, "level": spec.level, "episode": spec.episode,
+           "base_seed": spec.base_seed, "task": spec.task, "seed": spec.seed, "success": bool(s.success),
+           "steps": s.t, "max_steps": s.max_steps, "instruction": s.env.instruction,
+           "wall_s": round(time.perf_counter() - s.started, 3),
+           "timing": {name: [round(row[j], 3) for row in s.timing] for j, name in
+                      enumerate(("wam_ms", "vla_ms", "total_ms", "batch_size", "roundtrip_ms")[:len(s.timing[0])])}
+           if s.timing else {}}
+    if s.frames is not None:
+        from worldpilot.eval.report import write_video
+
+        name = f"{spec.group}_L{spec.level}_s{spec.base_seed}_ep{spec.episode:03d}_{spec.task}_" \
+               f"{'success' if s.success else 'failure'}.mp4"
+        path = Path(settings.video_dir) / name
+        write_video(path, s.frames)
+        rec["video"] = str(path)
+    if s.actions is not None:
+        rec["actions"] = s.actions
+    return rec
+
+
+# ---- worker processes -----------------------------------------------------------------------------------------
+
+
+def open_policy(source: PolicySource):
+    """(policy, make_client, metadata) for `run_episodes`."""
+    opened = source.open()
+    if source.server is not None:
+        probe = opened()
+        meta = dict(probe.metadata)
+        probe.close()
+        return None, opened, meta
+    if hasattr(opened, "infer_batch"):
+        opened.reset()
+        return opened, None, dict(opened.metadata)
+    raise TypeError(f"policy {type(opened).__name__} has no infer_batch; serve it and use --server instead")
+
+
+def worker_main(worker: int, source: PolicySource, specs: list[EpisodeSpec], settings: RolloutSettings, queue,
+                torch_threads: int = 1) -> None:
+    """Entry point of a spawned worker: build its own policy, run its share, stream records to `queue`."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    try:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+        policy, make_client, meta = open_policy(source)
+        queue.put(("hello", worker, meta))
+        for rec in run_episodes(policy, specs, settings, make_client):
+            queue.put(("episode", worker, rec))
+        queue.put(("done", worker, None))
+    except BaseException:  # noqa: BLE001 - reported to the parent, which raises
+        queue.put(("error", worker, traceback.format_exc()))

@@ -1,0 +1,273 @@
+"""`worldpilot eval`: a checkpoint on the tabletop suite, unperturbed ("id") and on the 7 LIBERO-Plus axes x 5 levels.
+
+    worldpilot eval --checkpoint RUN --suite tabletop --out EVAL [--episodes 10] [--axes camera,light] [--levels 1,3,5]
+
+Writes EVAL/episodes.jsonl (one line per finished episode; a re-run skips those), EVAL/results.json (DESIGN.md
+section 6), EVAL/table.md, EVAL/plots/<axis>.png and a few EVAL/videos/*.mp4. From Python:
+`evaluate(checkpoint_or_factory, out_dir, episodes=..., axes=..., levels=...) -> results dict`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import queue as queue_lib
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from worldpilot.eval import report
+from worldpilot.eval.rollout import (
+    AXES,
+    GROUPS,
+    LEVELS,
+    PolicySource,
+    RolloutSettings,
+    open_policy,
+    plan_episodes,
+    run_episodes,
+    worker_main,
+)
+
+SUITES = ("tabletop",)
+# settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
+_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps")
+
+
+def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = "tabletop",
+             episodes: int = 10, axes: Sequence[str] = AXES, levels: Sequence[int] = LEVELS, include_id: bool = True,
+             tasks: Sequence[str] | None = None, seeds: Sequence[int] = (0,), replan_every: int = 5,
+             workers: int = 2, envs_per_worker: int = 4, videos: int = 4, max_steps: int | None = None,
+             wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
+             progress: bool = True, record_actions: bool = False, label: str | None = None) -> dict:
+    """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
+
+    `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
+    `metadata` (module-level / functools.partial when workers > 1, since workers are spawned); None with `server`.
+    `episodes` per (axis, level) cell; "id" gets episodes x len(levels). `max_steps` caps every episode."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    if suite not in SUITES:
+        raise ValueError(f"suite: expected one of {SUITES}, found {suite!r}")
+    from worldpilot.sim.tabletop import TASKS
+
+    tasks = list(tasks or TASKS)
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"tasks: unknown {unknown}; choose from {sorted(TASKS)}")
+    source, checkpoint = _source(policy, wam_dir, server)
+    groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
+    if not groups:
+        raise ValueError("nothing to evaluate: no axes and include_id=False")
+    levels = sorted({int(lv) for lv in levels})
+    seeds = [int(s) for s in seeds]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = RolloutSettings(replan_every, envs_per_worker, max_steps,
+                               str(out / "videos") if videos else None, record_actions)
+    config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
+              "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps}
+    config = _check_resume(out / "eval_config.json", config)
+
+    plan = plan_episodes(tasks, groups, levels, episodes, seeds, videos)
+    done = _read_done(out / "episodes.jsonl", plan)
+    todo = [s for s in plan if s.key not in done]
+    t0 = time.perf_counter()
+    meta = config.get("policy")
+    if todo:
+        meta = _run(source, todo, settings, max(1, min(workers, len(todo))), torch_threads, out / "episodes.jsonl",
+                    done, len(plan), progress) or meta
+        config["policy"] = meta
+        report_json(out / "eval_config.json", config)
+    records = [done[s.key] for s in plan]
+    meta = meta or {}
+    results = report.summarize(
+        records, groups=groups, levels=levels, tasks=tasks, suite=suite, preset=meta.get("preset"),
+        seed=seeds[0] if len(seeds) == 1 else seeds, checkpoint=checkpoint,
+        extra={"label": label or meta.get("preset"), "replan_every": replan_every, "max_steps": max_steps,
+               "action_horizon": meta.get("action_horizon"), "levels": levels, "axes": groups[int(include_id):],
+               "episodes_per_cell": episodes, "workers": workers, "envs_per_worker": envs_per_worker,
+               "wall_s": round(time.perf_counter() - t0, 1), "videos": sorted(r["video"] for r in records
+                                                                              if r.get("video"))})
+    report_json(out / "results.json", results)
+    (out / "table.md").write_text(report.results_markdown(results))
+    report.plot_axes(results, out / "plots")
+    return results
+
+
+def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
+    if server is not None:
+        return PolicySource(server=server), str(policy) if policy is not None else server
+    if policy is None:
+        raise ValueError("evaluate: give a checkpoint directory, a policy factory, or server=")
+    if callable(policy):
+        return PolicySource(factory=policy), getattr(policy, "__name__", type(policy).__name__)
+    path = Path(policy)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint: {path} does not exist")
+    return PolicySource(checkpoint=str(path.resolve()), wam_dir=None if wam_dir is None else str(wam_dir)), \
+        str(path.resolve())
+
+
+def report_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _check_resume(path: Path, config: dict) -> dict:
+    if path.is_file():
+        old = json.loads(path.read_text())
+        diff = [k for k in _RESUME_KEYS if old.get(k) != config.get(k)]
+        if diff:
+            raise ValueError(f"{path.parent} holds an evaluation with other settings "
+                             f"({', '.join(f'{k}: {old.get(k)!r} vs {config.get(k)!r}' for k in diff)}); "
+                             "use another --out or delete it")
+        return {**old, **config}
+    report_json(path, config)
+    return config
+
+
+def _read_done(path: Path, plan) -> dict[str, dict]:
+    """Finished episodes of this plan (same key, task and seed); a torn last line from a crash is ignored."""
+    want = {s.key: s for s in plan}
+    done = {}
+    if not path.is_file():
+        return done
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        spec = want.get(rec.get("key"))
+        if spec is not None and rec.get("task") == spec.task and rec.get("seed") == spec.seed:
+            done[spec.key] = rec
+    return done
+
+
+def _run(source: PolicySource, todo, settings: RolloutSettings, workers: int, torch_threads: int, jsonl: Path,
+         done: dict, planned: int, progress: bool) -> dict | None:
+    """Run the unfinished episodes, appending each record to episodes.jsonl as it arrives. Returns the metadata."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=planned, initial=planned - len(todo), desc="eval", unit="ep", disable=not progress,
+               dynamic_ncols=True)
+    wins = [sum(bool(r["success"]) for r in done.values()), len(done)]
+    if jsonl.is_file() and jsonl.stat().st_size and not jsonl.read_bytes().endswith(b"\n"):
+        with open(jsonl, "a") as f:  # end a torn line, so the next record starts on its own
+            f.write("\n")
+    with open(jsonl, "a") as f:
+
+        def record(rec: dict) -> None:
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            done[rec["key"]] = rec
+            wins[0] += bool(rec["success"])
+            wins[1] += 1
+            bar.set_postfix_str(f"success {100 * wins[0] / wins[1]:.1f}%")
+            bar.update()
+
+        try:
+            if workers == 1:
+                import torch
+
+                torch.set_num_threads(torch_threads)
+                policy, make_client, meta = open_policy(source)
+                for rec in run_episodes(policy, todo, settings, make_client):
+                    record(rec)
+                return meta
+            return _run_workers(source, todo, settings, workers, torch_threads, record)
+        finally:
+            bar.close()
+
+
+def _run_workers(source, todo, settings, workers, torch_threads, record) -> dict | None:
+    """Spawned workers, each with its own policy and a fixed share (todo[i::W]), so a run is reproducible."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=worker_main, args=(i, source, todo[i::workers], settings, q, torch_threads),
+                         name=f"worldpilot-eval-{i}", daemon=True) for i in range(workers)]
+    meta, finished = None, set()
+    try:
+        for p in procs:
+            p.start()
+        while len(finished) < len(procs):
+            try:
+                kind, w, payload = q.get(timeout=5.0)
+            except queue_lib.Empty:
+                dead = [i for i, p in enumerate(procs) if i not in finished and not p.is_alive()]
+                if dead:
+                    raise RuntimeError(f"eval worker {dead[0]} died (exit code {procs[dead[0]].exitcode})") from None
+                continue
+            if kind == "hello":
+                meta = meta or payload
+            elif kind == "episode":
+                record(payload)
+            elif kind == "done":
+                finished.add(w)
+            else:
+                raise RuntimeError(f"eval worker {w} failed:\n{payload}")
+    finally:
+        for p in procs:
+            if p.pid is None:  # never started
+                continue
+            if p.is_alive() and len(finished) < len(procs):
+                p.terminate()
+            p.join(timeout=30)
+    return meta
+
+
+# ---- command line ---------------------------------------------------------------------------------------------
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def _names(text: str) -> list[str]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    if names == ["all"]:
+        return list(AXES)
+    bad = [n for n in names if n not in GROUPS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown axes {bad}; choose from {list(AXES)} (or 'all')")
+    return names
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default=None, help="training run directory (RUN or RUN/checkpoint)")
+    p.add_argument("--suite", default="tabletop", choices=list(SUITES), help="benchmark suite")
+    p.add_argument("--out", required=True, type=Path, help="evaluation directory (created, or resumed)")
+    p.add_argument("--wam", default=None, help="WAM directory, if the checkpoint does not name one")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per (axis, level); 'id' gets this x #levels")
+    p.add_argument("--axes", type=_names, default=list(AXES), help="comma-separated perturbation axes, or 'all'")
+    p.add_argument("--no-id", action="store_true", help="skip the unperturbed 'id' group")
+    p.add_argument("--levels", type=_ints, default=list(LEVELS), help="comma-separated levels (1..5)")
+    p.add_argument("--seeds", type=_ints, default=[0], help="comma-separated base seeds; each repeats the plan")
+    p.add_argument("--tasks", default=None, help="comma-separated task names; all tasks when omitted")
+    p.add_argument("--replan-every", type=int, default=5, help="execute the first n actions of a chunk, then replan")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: each task's own)")
+    p.add_argument("--workers", type=int, default=2, help="rollout processes (1 = in this process)")
+    p.add_argument("--envs-per-worker", type=int, default=4, help="envs a worker steps in lockstep (batch size)")
+    p.add_argument("--videos", type=int, default=4, help="episodes to record as mp4 (agentview | wrist)")
+    p.add_argument("--server", default=None, help="ws://HOST:PORT of a `worldpilot serve` policy server")
+    p.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    if args.checkpoint is None and args.server is None:
+        print("worldpilot eval: give --checkpoint RUN or --server ws://HOST:PORT", file=sys.stderr)
+        return 2
+    res = evaluate(args.checkpoint, args.out, suite=args.suite, episodes=args.episodes, axes=args.axes,
+                   levels=args.levels, include_id=not args.no_id,
+                   tasks=args.tasks.split(",") if args.tasks else None, seeds=args.seeds,
+                   replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
+                   videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
+                   torch_threads=args.torch_threads, progress=not args.no_progress)
+    print(report.comparison_table([res]))
+    print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
+    return 0

@@ -1,0 +1,55 @@
+"""Training batches: dataset samples joined with WAM priors, so the WAM never runs in the training loop.
+
+The prior comes from a `CachedPriors` source (the on-disk prior cache, the default) or an `OnlineWam`
+source (`--online-wam`, for comparison); both return the same WamPrior for the same sample. Batches are
+drawn per step from a generator seeded by (seed, step, rank), so a resumed run sees the batches the
+killed one would have, and each rank reads its own shard of the frames.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from worldpilot.data.normalize import Normalizer
+from worldpilot.policy import ACTION_KEY, STATE_KEY, normalize_prior
+from worldpilot.types import Batch, Observation, WamPrior
+
+
+def batch_indices(num_frames: int, batch_size: int, step: int, seed: int, rank: int = 0, world: int = 1) -> np.ndarray:
+    """The frame positions of one step's batch on one rank: rank r draws from frames r, r + world, ..."""
+    shard = np.arange(rank, num_frames, world)
+    if len(shard) == 0:
+        raise ValueError(f"rank {rank}: the dataset has {num_frames} frames, fewer than the {world} ranks")
+    rng = np.random.default_rng([seed, step, rank])
+    return shard[rng.integers(0, len(shard), size=batch_size)]
+
+
+def collate(samples: list[dict], normalizer: Normalizer, prior: WamPrior | None, action_dim: int,
+            state_dim: int) -> Batch:
+    """Dataset sample dicts (see LeRobotDataset.__getitem__) -> a normalized Batch."""
+    images = torch.from_numpy(np.stack([s["images"] for s in samples]))  # (B, V, H, W, 3) uint8
+    state = None
+    if state_dim:
+        state = torch.from_numpy(normalizer.normalize(STATE_KEY, np.stack([s["state"] for s in samples])))
+    actions = torch.from_numpy(normalizer.normalize(ACTION_KEY, np.stack([s["actions"] for s in samples])))
+    mask = torch.from_numpy(np.stack([s["action_mask"] for s in samples]).astype(bool))
+    obs = Observation(images, [s["instruction"] for s in samples], state)
+    prior = normalize_prior(prior, normalizer, action_dim) if prior is not None else WamPrior()
+    return Batch(obs, actions, mask, prior)
+
+
+class BatchLoader:
+    """Step -> Batch for one rank. `priors` is None for presets that use no WAM (baseline)."""
+
+    def __init__(self, dataset, normalizer: Normalizer, priors, batch_size: int, seed: int, action_dim: int,
+                 state_dim: int, rank: int = 0, world: int = 1):
+        self.ds, self.normalizer, self.priors = dataset, normalizer, priors
+        self.batch_size, self.seed, self.rank, self.world = batch_size, seed, rank, world
+        self.action_dim, self.state_dim = action_dim, state_dim
+
+    def __call__(self, step: int, micro: int = 0) -> Batch:
+        idx = batch_indices(len(self.ds), self.batch_size, step * 1000 + micro, self.seed, self.rank, self.world)
+        samples = [self.ds[int(i)] for i in idx]
+        prior = self.priors.priors(samples) if self.priors is not None else None
+        return collate(samples, self.normalizer, prior, self.action_dim, self.state_dim)

@@ -1,0 +1,298 @@
+"""Train a World Pilot policy (any preset) on a LeRobot dataset joined with its WAM prior cache.
+
+AdamW with linear warmup and cosine decay, gradient clipping, EMA, gradient accumulation; periodic
+checkpoints and an exact `--resume` (same step, optimizer, EMA and RNG state). Launch on several
+devices with `torchrun --nproc_per_node=N -m worldpilot.cli train ...` (DDP; gloo on CPU, nccl on CUDA).
+
+    RUN/checkpoint/   the policy to evaluate or serve (EMA weights, normalization, config)
+    RUN/state/        what --resume needs: raw weights, EMA, optimizer moments, RNG, step
+    RUN/log.jsonl     one JSON line per logged step;  RUN/tb/  TensorBoard event files
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+from tqdm import tqdm
+
+from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
+from worldpilot.data.normalize import Normalizer
+from worldpilot.policy import ACTION_KEY, STATE_KEY
+from worldpilot.train import distributed as D
+from worldpilot.train.checkpoint import save_policy, write_json
+from worldpilot.train.loader import BatchLoader
+from worldpilot.train.state import TrainState, load_train_state, save_rng, save_train_state
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 32  # per rank, per micro-step
+    grad_accum: int = 1
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: int = 100
+    min_lr_ratio: float = 0.1
+    clip: float = 1.0  # w(tau) reaches 400 near tau = 1: clipping keeps AdamW stable
+    ema_decay: float = 0.995
+    save_every: int = 500
+    log_every: int = 20
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "grad_accum", "save_every", "log_every"):
+            if getattr(self, name) < (0 if name == "steps" else 1):
+                raise ValueError(f"--{name.replace('_', '-')}: expected a positive integer, found {getattr(self, name)}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"--ema-decay: expected in [0, 1), found {self.ema_decay}")
+
+    def lr_at(self, step: int) -> float:
+        if step < self.warmup:
+            return self.lr * (step + 1) / self.warmup
+        progress = (step - self.warmup) / max(1, self.steps - self.warmup)
+        return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+class _Loss(nn.Module):
+    """DDP wraps a module's forward; the policy's interface is compute_loss."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch):
+        return self.model.compute_loss(batch)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="LeRobot v3 dataset directory (from `worldpilot collect`)")
+    p.add_argument("--priors", help="prior cache directory (from `worldpilot precompute`); not needed by baseline")
+    p.add_argument("--preset", default="full", choices=sorted(PRESETS), help="ablation preset (DESIGN.md section 3)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--size", default="tiny", choices=sorted(SIZES), help="model size")
+    p.add_argument("--wam", help="WAM checkpoint for --online-wam and for evaluation (default: the cache's)")
+    p.add_argument("--online-wam", action="store_true", help="run the WAM in the loop instead of the cache")
+    p.add_argument("--backbone", default="tiny", choices=["tiny", "hf"])
+    p.add_argument("--hf-path", help="local transformers VLM directory for --backbone hf (Qwen3-VL)")
+    p.add_argument("--freeze-backbone", action="store_true")
+    p.add_argument("--dropout", type=float, default=0.3, help="condition dropout per sample")
+    p.add_argument("--action-horizon", type=int, default=10, help="K")
+    for f in ("steps", "batch_size", "grad_accum", "warmup", "save_every", "log_every", "seed"):
+        p.add_argument(f"--{f.replace('_', '-')}", type=int, default=getattr(TrainConfig, f))
+    for f in ("lr", "weight_decay", "min_lr_ratio", "clip", "ema_decay"):
+        p.add_argument(f"--{f.replace('_', '-')}", type=float, default=getattr(TrainConfig, f))
+    p.add_argument("--resume", action="store_true", help="continue a killed or finished-early run in --out")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--verify-sync", action="store_true",
+                   help="DDP: at the end, check that every rank holds identical weights (writes RUN/sync.json)")
+
+
+def _camera_names(keys: list[str]) -> list[str]:
+    return [k.removeprefix("observation.images.") for k in keys]
+
+
+def build_priors(args, dataset, preset: str):
+    """The prior source for a preset: None (no WAM needed), the cache, or the WAM online."""
+    cfg = make_config(preset)
+    if not (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
+        return None, {}
+    from worldpilot.train.priors import open_prior_source
+
+    source, info = open_prior_source(dataset, priors=args.priors, wam=args.wam, online=args.online_wam,
+                                     need_image=cfg.needs_image)
+    if preset in ACTION_FREE_PRESETS and not info.get("action_free"):
+        print(f"warning: preset {preset!r} stands for an action-free WAM, but the priors come from a WAM trained "
+              "with actions (train one with `worldpilot train-wam --action-free`)")
+    return source, info
+
+
+def train(args) -> Path:
+    info = D.init_distributed(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from worldpilot.data.dataset import LeRobotDataset
+
+    tc = TrainConfig(**{f: getattr(args, f) for f in TrainConfig.__dataclass_fields__})
+    out = Path(args.out)
+    ds = LeRobotDataset(args.data, action_horizon=args.action_horizon)
+    priors, prior_info = build_priors(args, ds, args.preset)
+    latent_dim = int(prior_info.get("latent_dim", 16))
+    image_size = int(ds[0]["images"].shape[1])
+    cfg = make_config(args.preset, args.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
+                      action_horizon=args.action_horizon,
+                      backbone=dict(kind=args.backbone, hf_path=args.hf_path, freeze=args.freeze_backbone,
+                                    num_views=len(ds.camera_keys), image_size=image_size),
+                      steering=dict(latent_dim=latent_dim, dropout=args.dropout))
+    modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}
+    normalizer = Normalizer.from_dataset_stats(ds.stats, modes)
+    extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
+             "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
+             "latent_step": prior_info.get("latent_step", 5), "dataset": str(args.data),
+             "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
+    settings = {"preset": args.preset, "size": args.size, "data": str(args.data), "priors": args.priors,
+                "model": cfg.to_dict(), "train": asdict(tc), "world_size": info.world_size}
+
+    from worldpilot.model.world_pilot import WorldPilot
+
+    torch.manual_seed(tc.seed)  # identical initial weights on every rank
+    model = WorldPilot(cfg).to(info.device)
+    if cfg.wam_only:  # nothing to train: the checkpoint carries the statistics and the WAM to execute
+        if info.is_main:
+            save_policy(out / "checkpoint", model, 0, normalizer, extra)
+        D.cleanup(info)
+        return out
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    ema = {k: v.detach().clone().float() for k, v in model.trainable_state_dict().items()}
+    state = TrainState(step=0)
+    torch.manual_seed(tc.seed + 1 + info.rank)  # flow noise, tau and dropout differ across ranks
+
+    if (out / "state" / "state.json").exists():
+        if not args.resume:
+            raise SystemExit(f"{out}: a run already exists here; pass --resume to continue it, or choose another --out")
+        state = load_train_state(out / "state", model, opt, ema, settings, info)
+    elif info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "train_config.json", settings)
+
+    step_fn = _Loss(model)
+    if info.enabled:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        step_fn = DDP(step_fn, find_unused_parameters=True)  # a dropped condition leaves some weights unused
+    loader = BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
+                         info.rank, info.world_size)
+    log = _Logger(out, info.is_main, state.step)
+    bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {args.preset}", unit="step", mininterval=2.0,
+               disable=not info.is_main or args.quiet, dynamic_ncols=True)
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=info.device.startswith("cuda"))
+    model.train()
+    t_last, n_last = time.perf_counter(), 0
+    while state.step < tc.steps:
+        for g in opt.param_groups:
+            g["lr"] = tc.lr_at(state.step)
+        logs_acc = {}
+        for micro in range(tc.grad_accum):
+            batch = loader(state.step, micro).to(info.device)
+            sync = micro == tc.grad_accum - 1 or not info.enabled
+            ctx = step_fn.no_sync() if not sync else _null()
+            with ctx, autocast:
+                loss, logs = step_fn(batch)
+                (loss / tc.grad_accum).backward()
+            for k, v in logs.items():
+                logs_acc[k] = logs_acc.get(k, 0.0) + v / tc.grad_accum
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.clip).item()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        state.step += 1
+        _ema_update(ema, model, tc.ema_decay, state.step)
+        n_last += tc.batch_size * tc.grad_accum * info.world_size
+        if state.step % tc.log_every == 0 or state.step == tc.steps:
+            dt = time.perf_counter() - t_last
+            row = {"step": state.step, **{k: D.all_reduce_mean(v, info) for k, v in logs_acc.items()},
+                   "lr": opt.param_groups[0]["lr"], "grad_norm": grad_norm, "samples_per_s": n_last / max(dt, 1e-9)}
+            log.write(row)
+            bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{row['samples_per_s']:.0f}")
+            t_last, n_last = time.perf_counter(), 0
+        bar.update(1)
+        if state.step % tc.save_every == 0 or state.step == tc.steps:
+            save_rng(out / "state", info)
+            D.barrier(info)
+            if info.is_main:
+                save_train_state(out / "state", model, opt, ema, settings, state, info)
+                save_policy(out / "checkpoint", model, state.step, normalizer, extra, state_dict=_ema_state(ema, model))
+            D.barrier(info)
+    bar.close()
+    log.close()
+    if args.verify_sync:
+        _verify_sync(model, out, state.step, info)
+    D.cleanup(info)
+    return out
+
+
+def _verify_sync(model, out: Path, step: int, info) -> None:
+    """All ranks' weights must agree after an optimizer step; a DDP bug shows here, not in the loss."""
+    flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
+    mine = torch.stack([flat.sum(), (flat * torch.arange(1, flat.numel() + 1, dtype=torch.float64)).sum()])
+    mine = mine.to(info.device)
+    gathered = [torch.zeros_like(mine) for _ in range(info.world_size)]
+    if info.enabled:
+        torch.distributed.all_gather(gathered, mine)
+    else:
+        gathered = [mine]
+    sums = [g.cpu().tolist() for g in gathered]
+    in_sync = all(s == sums[0] for s in sums)
+    if info.is_main:
+        write_json(out / "sync.json", {"step": step, "world_size": info.world_size, "checksums": sums,
+                                       "in_sync": in_sync})
+    if not in_sync:
+        raise RuntimeError(f"DDP ranks diverged at step {step}: weight checksums {sums}")
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+@torch.no_grad()
+def _ema_update(ema: dict, model, decay: float, step: int) -> None:
+    d = min(decay, (1 + step) / (10 + step))  # short runs: the EMA warms up instead of lagging far behind
+    for k, v in model.trainable_state_dict().items():
+        if v.dtype.is_floating_point:
+            ema[k].mul_(d).add_(v.detach().float(), alpha=1 - d)
+        else:
+            ema[k].copy_(v)
+
+
+def _ema_state(ema: dict, model) -> dict:
+    ref = model.trainable_state_dict()
+    return {k: v.to(ref[k].dtype) for k, v in ema.items()}
+
+
+class _Logger:
+    """JSON lines + TensorBoard event files, rank 0 only; a resumed run appends after its last step."""
+
+    def __init__(self, out: Path, enabled: bool, start_step: int):
+        self.enabled = enabled
+        if not enabled:
+            return
+        from tensorboardX import SummaryWriter
+
+        path = out / "log.jsonl"
+        if path.exists():  # drop lines past the resumed step (logged after the last save of a killed run)
+            keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start_step]
+            path.write_text("".join(ln + "\n" for ln in keep))
+        self.f = open(path, "a")
+        self.tb = SummaryWriter(str(out / "tb"), purge_step=start_step + 1 if start_step else None)
+
+    def write(self, row: dict) -> None:
+        if not self.enabled:
+            return
+        self.f.write(json.dumps(row) + "\n")
+        self.f.flush()
+        for k, v in row.items():
+            if k != "step":
+                self.tb.add_scalar(f"train/{k}", v, row["step"])
+
+    def close(self) -> None:
+        if self.enabled:
+            self.f.close()
+            self.tb.close()
+
+
+def run(args) -> int:
+    out = train(args)
+    print(f"policy checkpoint: {out / 'checkpoint'}")
+    return 0
