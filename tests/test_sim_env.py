@@ -63,8 +63,8 @@ def test_action_moves_hand_and_gripper_sign(env):
 
 
 def test_same_seed_same_first_frame_and_rollout(env):
-    frames_a, actions_a, info_a = _rollout(env, seed=5, noise=0.2, max_steps=25)
-    frames_b, actions_b, info_b = _rollout(env, seed=5, noise=0.2, max_steps=25)
+    frames_a, actions_a, _ = _rollout(env, seed=5, noise=0.2, max_steps=25)
+    frames_b, actions_b, _ = _rollout(env, seed=5, noise=0.2, max_steps=25)
     for cam in ("agentview", "wrist"):
         np.testing.assert_array_equal(frames_a[0][cam], frames_b[0][cam])
         np.testing.assert_array_equal(frames_a[-1][cam], frames_b[-1][cam])
@@ -122,7 +122,7 @@ def test_wrong_object_on_the_goal_is_not_success(env):
     env.reset(seed=4)
     ep = env.episode
     wrong = next(n for n in ep.objects if n != ep.target and n.split("_")[0] == ep.target.split("_")[0])
-    expert = make_expert(env)
+    expert = make_expert(env, retries=0)
     env.episode = dataclasses.replace(ep, target=wrong)  # plan the expert for the look-alike ...
     expert.reset()
     env.episode = expert._episode = ep  # ... but judge the real instruction

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from worldpilot.sim.tabletop import TASKS, TabletopEnv, make_expert
+from worldpilot.sim.tabletop import scene as S
 
 
 @pytest.mark.parametrize("task", list(TASKS))
@@ -34,4 +35,22 @@ def test_expert_replans_on_new_episode():
     obs, _ = env.reset(seed=1)
     expert.act(obs)  # no explicit reset(): the expert notices the new episode
     assert expert.phases is not first and expert.phase == "above"
+    env.close()
+
+
+def test_expert_recovers_a_dropped_object():
+    env = TabletopEnv("pick_place")
+    obs, _ = env.reset(seed=3)
+    expert = make_expert(env)
+    target, dropped = env.episode.target, False
+    for _ in range(env.max_steps):
+        if expert.phase == "carry" and not dropped:  # knock it out of the hand onto the table
+            qa = env.ids.object_qpos[target]
+            env.data.qpos[qa : qa + 3] = (*env.initial_object_pos(target)[:2], S.OBJECT_HALF + 0.001)
+            env.data.qvel[env.ids.object_qvel[target] : env.ids.object_qvel[target] + 6] = 0
+            dropped = True
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert dropped and info["success"] and expert._retries >= 1
     env.close()

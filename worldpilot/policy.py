@@ -11,6 +11,7 @@ It owns the normalization statistics and the frozen WAM, which runs online at ev
 from __future__ import annotations
 
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -128,27 +129,38 @@ class Policy:
         return Observation(images, text, state).to(self.device), Observation(images, text, raw).to(self.device)
 
     # ---- the decision step ------------------------------------------------------------------------
-    def prior_for(self, obs: Observation) -> WamPrior:
+    def prior_for(self, obs: Observation, seeds: list[int] | None = None) -> WamPrior:
         """Run the frozen WAM online (obs: the raw-state observation) and bring its trajectory into the
-        policy's normalized action units."""
+        policy's normalized action units. `seeds` (one per sample) make each sample's WAM noise its own,
+        whatever else shares the batch; without them the noise comes from the policy's generator."""
         if self.wam is None:
             return WamPrior()
         cfg = self.model.cfg
-        prior = self.model.wam_prior(obs, steps=self.wam_steps, latent_step=self.latent_step, generator=self._gen)
+        kw = {"generator": self._gen}
+        if seeds is not None:
+            n = self.wam.noise_dim()
+            kw = {"noise": torch.stack([torch.randn(n, generator=torch.Generator().manual_seed(int(s)))
+                                        for s in seeds])}
+        prior = self.model.wam_prior(obs, steps=self.wam_steps, latent_step=self.latent_step, **kw)
         return normalize_prior(prior, self.normalizer, cfg.action_dim,
                                decode=self.wam.decode if cfg.needs_image else None)
 
     def infer_batch(self, obs_list: list[dict], noise: np.ndarray | None = None) -> list[dict]:
         t0 = time.perf_counter()
         obs, wam_obs = self.to_observations(obs_list)
-        prior = self.prior_for(wam_obs)
-        t1 = time.perf_counter()
         cfg = self.model.cfg
         shape = (len(obs_list), cfg.action_horizon, cfg.action_dim)
+        seeds = None
         if noise is None:
             x0 = torch.randn(shape, generator=self._gen)
         else:
-            x0 = torch.as_tensor(np.asarray(noise, dtype=np.float32)).reshape(shape)
+            noise = np.asarray(noise, dtype=np.float32).reshape(shape)
+            x0 = torch.from_numpy(noise.copy())
+            # caller-chosen noise fixes the WAM's noise too, per sample, so a sample's prior does not depend
+            # on what shares its batch (parallel evaluation, a batching server)
+            seeds = [zlib.crc32(x.tobytes()) for x in noise]
+        prior = self.prior_for(wam_obs, seeds)
+        t1 = time.perf_counter()
         actions = self.model.sample_actions(obs, prior, noise=x0.to(self.device))  # (B, K, A) normalized
         actions = self.normalizer.unnormalize(ACTION_KEY, actions.float().cpu()).numpy()
         t2 = time.perf_counter()

@@ -13,6 +13,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import pickle
 import queue as queue_lib
 import sys
 import time
@@ -186,6 +187,11 @@ def _run(source: PolicySource, todo, settings: RolloutSettings, workers: int, to
 
 def _run_workers(source, todo, settings, workers, torch_threads, record) -> dict | None:
     """Spawned workers, each with its own policy and a fixed share (todo[i::W]), so a run is reproducible."""
+    try:
+        pickle.dumps(source)
+    except Exception as err:
+        raise TypeError(f"the policy factory cannot be sent to spawned workers ({err}); pass a module-level function "
+                        "or functools.partial, or workers=1") from err
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     procs = [ctx.Process(target=worker_main, args=(i, source, todo[i::workers], settings, q, torch_threads),

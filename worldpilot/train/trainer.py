@@ -82,6 +82,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbone", default="tiny", choices=["tiny", "hf"])
     p.add_argument("--hf-path", help="local transformers VLM directory for --backbone hf (Qwen3-VL)")
     p.add_argument("--freeze-backbone", action="store_true")
+    p.add_argument("--patch", type=int, default=16, help="tiny backbone: image downsampling (64 px / 16 = 4x4 tokens)")
     p.add_argument("--dropout", type=float, default=0.3, help="condition dropout per sample")
     p.add_argument("--action-horizon", type=int, default=10, help="K")
     for f in ("steps", "batch_size", "grad_accum", "warmup", "save_every", "log_every", "seed"):
@@ -129,7 +130,7 @@ def train(args) -> Path:
     image_size = int(ds[0]["images"].shape[1])
     cfg = make_config(args.preset, args.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
                       action_horizon=args.action_horizon,
-                      backbone=dict(kind=args.backbone, hf_path=args.hf_path, freeze=args.freeze_backbone,
+                      backbone=dict(kind=args.backbone, hf_path=args.hf_path, freeze=args.freeze_backbone, patch=args.patch,
                                     num_views=len(ds.camera_keys), image_size=image_size),
                       steering=dict(latent_dim=latent_dim, dropout=args.dropout))
     modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}

@@ -32,6 +32,8 @@ WORKSPACE_HI = np.array([0.30, 0.40, 0.35])
 TCP_START = np.array([-0.12, 0.0, 0.30])
 STATE_NAMES = ("tcp_x", "tcp_y", "tcp_z", "sin_yaw", "cos_yaw", "finger_l", "finger_r", "grip_cmd")
 ACTION_NAMES = ("dx", "dy", "dz", "dyaw", "grip")
+STATE_LOW = np.array([-0.5, -0.5, -0.1, -1, -1, 0, 0, -1], np.float32)  # loose: the workspace plus a margin
+STATE_HIGH = np.array([0.5, 0.5, 0.5, 1, 1, 0.06, 0.06, 1], np.float32)
 
 # Model arrays that perturbations / visual randomization modify; restored on every reset.
 _MUTABLE = ("light_dir", "light_pos", "light_diffuse", "light_ambient", "light_specular", "geom_matid", "geom_rgba",
@@ -65,7 +67,7 @@ class TabletopEnv(gym.Env):
             {
                 "agentview": img,
                 "wrist": img,
-                "state": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
+                "state": gym.spaces.Box(STATE_LOW, STATE_HIGH, (self.state_dim,), np.float32),
                 "instruction": gym.spaces.Text(max_length=256, charset=_CHARSET),
             }
         )
@@ -231,7 +233,8 @@ class TabletopEnv(gym.Env):
     def _set_hand(self, tcp: np.ndarray, yaw: float) -> None:
         d = self.data
         pos = tcp + np.array([0.0, 0.0, S.TCP_OFFSET])
-        d.qpos[0:3], d.qpos[3:7] = pos, S.yaw_quat(yaw)
+        qa = self.ids.hand_qpos
+        d.qpos[qa : qa + 3], d.qpos[qa + 3 : qa + 7] = pos, S.yaw_quat(yaw)
         self._target, self._yaw_target, self._grip = tcp.copy(), yaw, -1.0
         self._apply_controls()
         mujoco.mj_forward(self.model, d)

@@ -49,8 +49,8 @@ def _wrap90(a: float) -> float:
 class ScriptedExpert:
     """`act(obs) -> clean action`; re-plans automatically when the env starts a new episode."""
 
-    def __init__(self, env: TabletopEnv, noise: float = 0.0, seed: int = 0):
-        self.env, self.noise = env, float(noise)
+    def __init__(self, env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: int = MAX_RETRIES):
+        self.env, self.noise, self.retries = env, float(noise), int(retries)
         self._rng = np.random.default_rng(seed)
         self._episode = None
         self.last_executed: np.ndarray | None = None
@@ -82,7 +82,7 @@ class ScriptedExpert:
         return self.last_executed, clean
 
     def _restart(self) -> bool:
-        if self._retries >= MAX_RETRIES:
+        if self._retries >= self.retries:
             return False
         self._retries += 1
         self._i = max((j for j, q in enumerate(self.phases[: self._i + 1]) if q.restart), default=0)
@@ -96,9 +96,9 @@ class ScriptedExpert:
     def _clean_action(self) -> np.ndarray:
         env = self.env
         while self._i <= len(self.phases):
-            if self._i == len(self.phases):  # plan finished: try again if the task is not done
-                if SUCCESS[env.task](env) or not self._restart():
-                    break
+            # plan finished: try again if the task is not done
+            if self._i == len(self.phases) and (SUCCESS[env.task](env) or not self._restart()):
+                break
             p = self.phases[self._i]
             if p.holding is not None and not self._held(p.holding) and self._restart():
                 continue
@@ -118,8 +118,9 @@ class ScriptedExpert:
         return np.array([0, 0, 0, 0, OPEN], np.float32)
 
 
-def make_expert(env: TabletopEnv, noise: float = 0.0, seed: int = 0) -> ScriptedExpert:
-    return ScriptedExpert(env, noise=noise, seed=seed)
+def make_expert(env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: int = MAX_RETRIES) -> ScriptedExpert:
+    """The scripted expert for `env.task`; `retries` caps how often a failed pick / push / pull starts over."""
+    return ScriptedExpert(env, noise=noise, seed=seed, retries=retries)
 
 
 # --- plans ---------------------------------------------------------------------------------------------------------

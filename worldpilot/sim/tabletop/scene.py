@@ -59,6 +59,7 @@ class SceneIds:
     """Integer ids into the compiled model, looked up once."""
 
     hand_body: int
+    hand_qpos: int  # qpos address of the hand's free joint
     mocap: int
     finger_qpos: tuple[int, int]
     finger_geoms: tuple[int, ...]
@@ -114,7 +115,6 @@ def _assets() -> str:
     return "<asset>" + "".join(tex + mats) + "</asset>"
 
 
-BACKGROUND_MATERIALS = ("m_table", "m_room", "m_floor", "m_check", "m_grad", "m_noise", "m_stripe", "m_plain")
 
 
 def _gripper() -> str:
@@ -306,6 +306,7 @@ def build_model(buffer_size: int = 64) -> tuple[mujoco.MjModel, SceneIds]:
     hand = oid(B, "hand")
     ids = SceneIds(
         hand_body=hand,
+        hand_qpos=int(model.jnt_qposadr[oid(J, "hand_free")]),
         mocap=int(model.body_mocapid[oid(B, "mocap")]),
         finger_qpos=tuple(int(model.jnt_qposadr[oid(J, f)]) for f in ("finger_l", "finger_r")),
         finger_geoms=(oid(G, "finger_l"), oid(G, "finger_r")),

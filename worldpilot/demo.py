@@ -1,0 +1,145 @@
+"""`worldpilot demo`: the whole chain on the embedded default, World Pilot against its baseline.
+
+collect demonstrations and the WAM's visually randomized corpus -> train the WAM -> precompute the
+prior cache -> train `baseline` and `full` (side by side, one core each) -> evaluate both on the
+unperturbed suite and the 7 perturbation axes -> print the side-by-side table.
+
+Every stage runs as its own process (so memory is returned between stages), shows its progress, is
+skipped when its output exists and was made with the same settings, and resumes after a crash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    demos: int  # expert demonstrations (the VLA's and the WAM's action post-training data)
+    corpus: int  # visually randomized action-free episodes (the WAM's "video pretraining")
+    wam_steps: int  # per WAM phase
+    policy_steps: int
+    batch_size: int
+    eval_episodes: int  # per group and level
+    eval_workers: int = 2
+    videos: int = 4
+    lr: float = 5e-4
+
+
+PRESETS = {
+    # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
+    "smoke": DemoPreset(demos=8, corpus=4, wam_steps=40, policy_steps=30, batch_size=8, eval_episodes=1,
+                        videos=1),
+    # <= 30 minutes on a 2-core CPU
+    "default": DemoPreset(demos=240, corpus=80, wam_steps=1500, policy_steps=3000, batch_size=32,
+                          eval_episodes=10),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="demo size")
+    p.add_argument("--out", default="runs/demo", help="output directory (re-use it to resume or skip stages)")
+    p.add_argument("--policies", default="baseline,full", help="presets to train and compare")
+    p.add_argument("--seed", type=int, default=0)
+
+
+class Stages:
+    """Run-once stages with settings markers: done + same settings -> skip; not done -> run (resuming)."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.dir = out / ".stages"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.timings: dict[str, float] = {}
+        tf = out / "timings.json"
+        if tf.exists():
+            self.timings = json.loads(tf.read_text())
+
+    def done(self, name: str, settings: dict) -> bool:
+        marker = self.dir / f"{name}.json"
+        if not marker.exists():
+            return False
+        old = json.loads(marker.read_text())["settings"]
+        if old != settings:
+            diff = {k: (old.get(k), settings.get(k)) for k in set(old) | set(settings) if old.get(k) != settings.get(k)}
+            raise SystemExit(f"demo: stage {name!r} in {self.out} was made with other settings {diff} "
+                             f"(old, new); use another --out or delete {marker} and its output")
+        return True
+
+    def mark(self, name: str, settings: dict, seconds: float) -> None:
+        (self.dir / f"{name}.json").write_text(json.dumps({"settings": settings, "seconds": seconds}))
+        self.timings[name] = round(seconds, 1)
+        (self.out / "timings.json").write_text(json.dumps(self.timings, indent=2))
+
+    def run(self, name: str, settings: dict, commands: list[list[str]]) -> None:
+        if self.done(name, settings):
+            print(f"[demo] {name}: done earlier ({self.timings.get(name, '?')} s), skipped", flush=True)
+            return
+        print(f"[demo] {name}: {' & '.join(' '.join(c) for c in commands)}", flush=True)
+        t0 = time.time()
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        procs = [subprocess.Popen([sys.executable, "-m", "worldpilot.cli", *c], env=env) for c in commands]
+        codes = [p.wait() for p in procs]
+        if any(codes):
+            raise SystemExit(f"demo: stage {name!r} failed (exit codes {codes}); fix the cause and re-run the same "
+                             "command: finished stages are skipped and this one resumes")
+        self.mark(name, settings, time.time() - t0)
+
+
+def run(args) -> int:
+    pr = PRESETS[args.preset]
+    out = Path(args.out)
+    st = Stages(out)
+    policies = [p for p in args.policies.split(",") if p]
+    demos, corpus, wam, priors = out / "data/demos", out / "data/corpus", out / "wam", out / "priors"
+    t_start = time.time()
+    base = {"preset": args.preset, "seed": args.seed, **asdict(pr)}
+
+    st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed},
+           [["collect", "--suite", "tabletop", "--episodes", str(pr.demos), "--out", str(demos),
+             "--seed", str(args.seed)]])
+    st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed},
+           [["collect", "--suite", "tabletop", "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
+             "visual", "--seed", str(args.seed + 1000)]])
+    resume_wam = ["--resume"] if (wam / "train_state").exists() else []
+    st.run("train-wam", {"steps": pr.wam_steps, "seed": args.seed},
+           [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
+             "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "2", *resume_wam]])
+    st.run("precompute", {"wam": str(wam)},
+           [["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]])
+
+    train_cmds = []
+    for name in policies:
+        run_dir = out / "runs" / name
+        resume = ["--resume"] if (run_dir / "state" / "state.json").exists() else []
+        train_cmds.append(["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam),
+                           "--preset", name, "--out", str(run_dir), "--steps", str(pr.policy_steps),
+                           "--batch-size", str(pr.batch_size), "--lr", str(pr.lr), "--seed", str(args.seed),
+                           "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)), *resume])
+    st.run("train-policies", {**base, "policies": policies}, train_cmds)
+
+    for name in policies:
+        st.run(f"eval-{name}", {**base, "policy": name},
+               [["eval", "--checkpoint", str(out / "runs" / name), "--suite", "tabletop", "--wam", str(wam),
+                 "--out", str(out / "eval" / name), "--episodes", str(pr.eval_episodes),
+                 "--workers", str(pr.eval_workers), "--videos", str(pr.videos)]])
+
+    from worldpilot.eval.report import comparison_table
+
+    results = [json.loads((out / "eval" / n / "results.json").read_text()) for n in policies]
+    table = comparison_table(results)
+    timing = "\n".join(f"| {k} | {v:.0f} s |" for k, v in st.timings.items())
+    summary = (f"# World Pilot demo ({args.preset})\n\n{table}\n\n| stage | time |\n| --- | ---: |\n{timing}\n"
+               f"| total (this invocation) | {time.time() - t_start:.0f} s |\n")
+    (out / "summary.md").write_text(summary)
+    print("\n" + summary)
+    print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "
+          f"{out}/runs/<preset>/checkpoint, {out}/wam, {out}/priors")
+    return 0
