@@ -201,3 +201,29 @@ def test_overfit_full_model_on_a_fixed_batch():
     assert initial > 0.5
     assert final < 0.05, (initial, final)
     assert elapsed < 60, elapsed
+
+
+def test_attached_wam_is_frozen_and_unchanged_by_training():
+    from worldpilot.wam.config import WamConfig
+    from worldpilot.wam.tiny_wam import TinyWAM
+
+    torch.manual_seed(0)
+    b = synthetic_batch(b=4)
+    wam = TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5))
+    m = WorldPilot(make_config("full", steering=dict(latent_dim=wam.cfg.token_dim)))
+    m.attach_wam(wam)
+    before = {k: v.clone() for k, v in wam.state_dict().items()}
+    m.train()
+    assert not wam.training  # train() on the policy leaves the WAM in eval mode
+    assert not any(p.requires_grad for p in wam.parameters())
+    raw = Observation(b.obs.images, b.obs.instruction, b.obs.state)
+    prior = m.wam_prior(raw, steps=2, latent_step=2)
+    assert not prior.latent.requires_grad and prior.trajectory.shape == (4, 16, 5)
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-2)  # the WAM's parameters are in m.parameters() too
+    loss, _ = m.compute_loss(type(b)(b.obs, b.actions, b.action_mask, prior))
+    loss.backward()
+    assert all(p.grad is None for p in wam.parameters())
+    opt.step()
+    for k, v in wam.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert not any(k.startswith("wam.") for k in m.trainable_state_dict())  # never saved with the policy

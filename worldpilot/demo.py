@@ -31,12 +31,13 @@ class DemoPreset:
     eval_workers: int = 2
     videos: int = 4
     lr: float = 5e-4
+    eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
 
 
 PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
-    "smoke": DemoPreset(demos=8, corpus=4, wam_steps=40, policy_steps=30, batch_size=8, eval_episodes=1,
-                        videos=1),
+    "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
+                        videos=1, eval_max_steps=15),
     # <= 30 minutes on a 2-core CPU
     "default": DemoPreset(demos=240, corpus=80, wam_steps=1500, policy_steps=3000, batch_size=32,
                           eval_episodes=10),
@@ -129,7 +130,8 @@ def run(args) -> int:
         st.run(f"eval-{name}", {**base, "policy": name},
                [["eval", "--checkpoint", str(out / "runs" / name), "--suite", "tabletop", "--wam", str(wam),
                  "--out", str(out / "eval" / name), "--episodes", str(pr.eval_episodes),
-                 "--workers", str(pr.eval_workers), "--videos", str(pr.videos)]])
+                 "--workers", str(pr.eval_workers), "--videos", str(pr.videos),
+                 *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]])
 
     from worldpilot.eval.report import comparison_table
 

@@ -132,7 +132,8 @@ def train(args) -> Path:
                       action_horizon=args.action_horizon,
                       backbone=dict(kind=args.backbone, hf_path=args.hf_path, freeze=args.freeze_backbone, patch=args.patch,
                                     num_views=len(ds.camera_keys), image_size=image_size),
-                      steering=dict(latent_dim=latent_dim, dropout=args.dropout))
+                      steering=dict(latent_dim=latent_dim, dropout=args.dropout,
+                                    trajectory_rate=prior_info.get("trajectory_rate")))
     modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}
     normalizer = Normalizer.from_dataset_stats(ds.stats, modes)
     extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,

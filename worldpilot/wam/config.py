@@ -99,8 +99,8 @@ class WamConfig:
 
 # DiT_models-style size table: only the latent DiT and the VAE widths change
 WAM_SIZES: dict[str, dict] = {
-    "tiny": dict(vae_channels=(16, 32, 64), width=128, depth=4, heads=4),
-    "small": dict(vae_channels=(64, 128, 128), width=256, depth=6, heads=8),
+    "tiny": {"vae_channels": (16, 32, 64), "width": 128, "depth": 4, "heads": 4},
+    "small": {"vae_channels": (64, 128, 128), "width": 256, "depth": 6, "heads": 8},
 }
 
 

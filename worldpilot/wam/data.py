@@ -43,7 +43,7 @@ def episode_ids(ds) -> list[int]:
 def split_episodes(ds, holdout: float, seed: int = 0) -> tuple[list[int], list[int]]:
     """(train, held-out) episode ids; at least one held out when holdout > 0 and there are 2+ episodes."""
     eps = episode_ids(ds)
-    n_out = int(round(holdout * len(eps)))
+    n_out = round(holdout * len(eps))
     if holdout > 0 and len(eps) > 1:
         n_out = min(max(1, n_out), len(eps) - 1)
     perm = np.random.default_rng(seed).permutation(len(eps))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import torch
 
 COLOURS = {"red": (220, 40, 40), "green": (40, 190, 60), "blue": (40, 80, 230), "yellow": (230, 210, 40)}
 GOALS = {"top left": (0.2, 0.2), "top right": (0.8, 0.2), "bottom left": (0.2, 0.8), "bottom right": (0.8, 0.8)}
@@ -102,3 +103,21 @@ class SyntheticDataset:
             "frame_index": int(self.frame_index[i]),
             "index": i,
         }
+
+
+def random_wam(dataset=None, seed: int = 0, **overrides):
+    """An untrained TinyWAM whose zero-initialized outputs are perturbed, so every denoising step moves the
+    sample (tests of step-taking, determinism and caching need that); statistics from `dataset` if given."""
+    from worldpilot.wam.config import make_wam_config
+    from worldpilot.wam.tiny_wam import TinyWAM
+
+    if dataset is not None:
+        overrides = {"state_dim": dataset.state_dim, "action_dim": dataset.action_dim, **overrides}
+    torch.manual_seed(seed)
+    wam = TinyWAM(make_wam_config("tiny", **overrides))
+    with torch.no_grad():
+        for p in wam.dit.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    if dataset is not None:
+        wam.set_stats(dataset.state.mean(0), dataset.state.std(0), dataset.action.mean(0), dataset.action.std(0))
+    return wam.eval()

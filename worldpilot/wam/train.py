@@ -188,7 +188,7 @@ def save_state(out: Path, wam: TinyWAM, opt: torch.optim.Optimizer | None, phase
 def load_state(out: Path, wam: TinyWAM) -> dict:
     d = out / "train_state"
     meta = json.loads((d / "state.json").read_text())
-    if meta["config"] != wam.cfg.to_dict():
+    if meta["config"] != json.loads(json.dumps(wam.cfg.to_dict())):
         raise WamCheckpointError(f"{d}: the saved WAM config differs from the requested one; use a new --out")
     tensors = load_file(str(d / "state.safetensors"))
     wam.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
@@ -224,7 +224,9 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
     cfg = make_wam_config(opts.size, num_views=post.images.shape[1], image_size=post.images.shape[2],
                           state_dim=post.state.shape[1], action_dim=post.action.shape[1], traj_len=opts.traj_len,
                           future_offset=opts.future_offset, action_free=opts.action_free)
-    wam = TinyWAM(cfg)
+    with torch.random.fork_rng():  # initial weights from the seed alone, the caller's RNG untouched
+        torch.manual_seed(opts.seed)
+        wam = TinyWAM(cfg)
     wam.set_stats(post.state.mean(0), post.state.std(0), post.action.mean(0), post.action.std(0))
     phase, start, reports, timings, opt_state = "vae", 0, {}, {"read_s": time.time() - t_start}, None
     if resume and (out / "train_state" / "state.json").exists():
@@ -245,7 +247,8 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
         if opt_state is not None and ph == phase and opt_state["param_groups"] is not None:
             opt.load_state_dict(opt_state)
         wam.train()
-        bar = tqdm(range(start, total), desc=f"train-wam {ph}", disable=not progress, initial=start, total=total)
+        bar = tqdm(range(start, total), desc=f"train-wam {ph}", disable=not progress, initial=start, total=total,
+                   mininterval=1.0)
         ema = None
         for step in bar:
             for group in opt.param_groups:

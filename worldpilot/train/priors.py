@@ -1,0 +1,55 @@
+"""Open the WAM prior source for training: the on-disk cache (default) or the frozen WAM online.
+
+Returns the source and what the policy needs to know about the priors: the latent width Cz, the WAM
+directory and settings to run online at evaluation, whether the WAM is action-free, and the
+trajectory's step rate relative to the policy (Align_K's time grid).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool, need_image: bool,
+                      seed: int = 0):
+    from worldpilot.wam.cache import PriorCache, PriorCacheError
+    from worldpilot.wam.source import CachedPriors, OnlineWam
+    from worldpilot.wam.tiny_wam import load_wam
+
+    if online:
+        wam_dir = wam
+        if wam_dir is None and priors:
+            from worldpilot.wam.cache import read_manifest
+
+            wam_dir = read_manifest(priors).get("wam_dir")
+        if wam_dir is None:
+            raise SystemExit("--online-wam needs --wam DIR (or --priors whose manifest names the WAM)")
+        model = load_wam(wam_dir)
+        cfg = model.cfg
+        return OnlineWam(model, cfg.num_steps, cfg.num_steps, seed, decode_images=need_image), {
+            "latent_dim": cfg.token_dim, "wam_dir": str(Path(wam_dir).resolve()), "steps": cfg.num_steps,
+            "latent_step": cfg.num_steps, "action_free": cfg.action_free, "trajectory_rate": 1.0}
+
+    if priors is None:
+        raise SystemExit("this preset needs WAM priors: pass --priors DIR (from `worldpilot precompute`) "
+                         "or --online-wam --wam DIR")
+    cache = PriorCache(priors, expect={"dataset_fingerprint": dataset.fingerprint})
+    m = cache.manifest
+    if need_image and "image" not in cache.fields:
+        raise PriorCacheError(f"{priors}/manifest.json: the decoded-image preset needs decoded future images; "
+                              "re-run `worldpilot precompute --decode-images`")
+    wam_dir = wam or m.get("wam_dir")
+    if wam and m.get("source") == "tiny-wam":
+        wam_hash = load_wam(wam).hash
+        if wam_hash != m.get("wam_hash"):
+            raise PriorCacheError(f"{priors}/manifest.json: field 'wam_hash' is {m.get('wam_hash')!r} but --wam {wam} "
+                                  f"has {wam_hash!r}; the cache was made by another WAM")
+    latent = cache.fields.get("latent")
+    info = {"latent_dim": int(latent["shape"][-1]) if latent else 16, "wam_dir": wam_dir,
+            "steps": m.get("steps", 5), "latent_step": m.get("latent_step", 5),
+            "action_free": bool(m.get("action_free", "trajectory" not in cache.fields)),
+            # the tiny WAM predicts at the control rate; external priors say so in their manifest (or are stretched)
+            "trajectory_rate": 1.0 if m.get("source") == "tiny-wam" else m.get("trajectory_rate")}
+    fields = tuple(f for f in ("latent", "trajectory", "trajectory_mask", "image") if f in cache.fields
+                   and (f != "image" or need_image))
+    return CachedPriors(cache, fields), info
