@@ -22,5 +22,5 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     t0 = time.time()
     assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0  # everything is skipped now
-    assert capsys.readouterr().out.count("skipped") == 8
+    assert capsys.readouterr().out.count("skipped") == 7  # collect x2, train-wam, precompute, train, eval x2
     assert time.time() - t0 < first / 3

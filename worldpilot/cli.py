@@ -31,7 +31,8 @@ def _not_built(name: str, err: Exception):
     return run
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """Only the selected command's module is imported (the others pull in torch, MuJoCo, transformers)."""
     parser = argparse.ArgumentParser(
         prog="worldpilot",
         description="World Pilot: train VLA policies steered by a frozen world-action model.",
@@ -41,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"worldpilot {__import__('worldpilot').__version__}")
     sub = parser.add_subparsers(dest="command", metavar="<command>")
     for name, (module, help_) in COMMANDS.items():
+        if name != selected:
+            sub.add_parser(name, help=help_)
+            continue
         try:
             mod = importlib.import_module(module)
             add, run = mod.add_arguments, mod.run
@@ -56,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    selected = next((a for a in argv if a in COMMANDS), None)
+    parser = build_parser(selected)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
