@@ -163,6 +163,9 @@ def test_train_wam_resumes_exactly_after_a_kill(tmp_path, monkeypatch):
     monkeypatch.setattr(T, "dit_step", real_step)
     with pytest.raises(WamCheckpointError, match="--resume"):
         T.train_wam(demos, tmp_path / "b", corpus, opts, progress=False)
+    with pytest.raises(WamCheckpointError, match="posttrain_steps was 3, now 5"):
+        T.train_wam(demos, tmp_path / "b", corpus, dataclasses.replace(opts, posttrain_steps=5), resume=True,
+                    progress=False)
     resumed = T.train_wam(demos, tmp_path / "b", corpus, opts, resume=True, progress=False)
     assert resumed["wam_hash"] == full["wam_hash"]  # bit-identical weights
     wam = load_wam(tmp_path / "b")

@@ -1,7 +1,7 @@
 """VLA backbones: `encode(obs) -> (H (B, L, d), mask (B, L) bool)`.
 
-`tiny` is sized for 2 CPU cores: a FiLM-conditioned CNN over each camera view (the instruction shapes
-the image features from the first stage, since a policy that joins the task code late ignores it),
+`tiny` is sized for 2 CPU cores: a FiLM-conditioned CoordConv CNN over each camera view (the instruction
+shapes the image features from the first stage, since a policy that joins the task code late ignores it),
 a hashed-word text encoder, and a fusion transformer with joint attention over image and text tokens.
 `hf` wraps a transformers VLM (Qwen3-VL first) loaded from a local directory: see hf_backbone.py.
 """
@@ -67,7 +67,7 @@ class TinyBackbone(nn.Module):
         self.text_layer = nn.TransformerEncoderLayer(d, cfg.heads, 2 * d, dropout=0.0, batch_first=True,
                                                      norm_first=True)
         stages = int(math.log2(cfg.patch))
-        chans = [3] + [min(d, 32 * 2**i) for i in range(stages - 1)] + [d]
+        chans = [5] + [min(d, 32 * 2**i) for i in range(stages - 1)] + [d]  # RGB + (x, y) coordinates
         self.stages = nn.ModuleList(FiLMConvBlock(chans[i], chans[i + 1], d) for i in range(stages))
         side = cfg.image_size // cfg.patch
         self.register_buffer("img_pos", sinusoidal(side * side, d), persistent=False)
@@ -96,6 +96,10 @@ class TinyBackbone(nn.Module):
         if v > self.cfg.num_views:
             raise ValueError(f"images: the backbone was built for {self.cfg.num_views} views, found {v}")
         x = images.flatten(0, 1).permute(0, 3, 1, 2).float() / 127.5 - 1.0  # (B*V, 3, H, W)
+        n, _, hh, ww = x.shape
+        ys = torch.linspace(-1, 1, hh, device=x.device).view(1, 1, hh, 1).expand(n, 1, hh, ww)
+        xs = torch.linspace(-1, 1, ww, device=x.device).view(1, 1, 1, ww).expand(n, 1, hh, ww)
+        x = torch.cat([x, xs, ys], dim=1)  # CoordConv: where an object is, made explicit  (B*V, 5, H, W)
         c = cond.repeat_interleave(v, dim=0)  # (B*V, d)
         for stage in self.stages:
             x = stage(x, c)

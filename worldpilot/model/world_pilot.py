@@ -17,7 +17,7 @@ import torch.nn as nn
 from worldpilot.config import ModelConfig
 from worldpilot.model.action_head import ActionHead
 from worldpilot.model.action_steering import ActionSteering, align_k
-from worldpilot.model.backbone import build_backbone
+from worldpilot.model.backbone import FiLMConvBlock, build_backbone
 from worldpilot.model.flow_matching import FlowMatching
 from worldpilot.model.latent_steering import LatentSteering
 from worldpilot.types import Batch, Observation, WamPrior
@@ -55,10 +55,16 @@ class WorldPilot(nn.Module):
                 nn.init.xavier_uniform_(m.weight)
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
-        # 2. learned tokens: small normal
+        # 2. FiLM starts as the identity (gamma = beta = 0): a random FiLM drowns the image in text-driven
+        #    biases, and the policy then learns to ignore the image (measured: H independent of the frames)
+        for m in self.modules():
+            if isinstance(m, FiLMConvBlock):
+                nn.init.zeros_(m.film.weight)
+                nn.init.zeros_(m.film.bias)
+        # 3. learned tokens: small normal
         for p in (self.head.queries,):
             nn.init.normal_(p, std=0.02)
-        # 3. adaLN-Zero: every block starts as the identity; the output layer predicts 0
+        # 4. adaLN-Zero: every block starts as the identity; the output layer predicts 0
         for block in self.head.blocks:
             nn.init.zeros_(block.ada[-1].weight)
             nn.init.zeros_(block.ada[-1].bias)
@@ -66,7 +72,7 @@ class WorldPilot(nn.Module):
         nn.init.zeros_(self.head.final_ada[-1].bias)
         nn.init.zeros_(self.head.out.weight)
         nn.init.zeros_(self.head.out.bias)
-        # 4. Latent Steering starts as the identity (H̄ = H) and learns how much of the prior to let in
+        # 5. Latent Steering starts as the identity (H̄ = H) and learns how much of the prior to let in
         if self.latent_steering is not None:
             nn.init.zeros_(self.latent_steering.cross_attn.out_proj.weight)
             nn.init.zeros_(self.latent_steering.cross_attn.out_proj.bias)

@@ -107,7 +107,7 @@ class CacheWriter:
         path = self.root / "manifest.json"
         if path.is_file():  # resuming: the cache must be the same cache
             old = {k: v for k, v in read_manifest(self.root).items() if k not in VOLATILE}
-            new = json.loads(json.dumps(self.header))  # normalized through JSON like the stored one
+            new = {k: v for k, v in json.loads(json.dumps(self.header)).items() if k not in VOLATILE}
             for key in sorted(set(old) | set(new)):
                 if old.get(key) != new.get(key):
                     raise PriorCacheError(f"{path}: cannot resume into this cache — field {key!r} is "

@@ -54,14 +54,16 @@ def split_episodes(ds, holdout: float, seed: int = 0) -> tuple[list[int], list[i
 def load_frames(ds, future_offset: int, episodes: list[int] | None = None, max_frames: int | None = None,
                 desc: str = "reading frames", progress: bool = True) -> FrameTable:
     """Read the frames of `episodes` (all by default; evenly thinned to `max_frames` whole episodes)."""
-    table = {int(e["episode_index"]): e for e in ds.episodes}
-    chosen = list(table) if episodes is None else list(episodes)
+    # positions (what ds[i] takes) of each episode; they equal global indices when the dataset holds every episode
+    span = {int(e["episode_index"]): (int(e.get("from", e["dataset_from_index"])),
+                                      int(e.get("to", e["dataset_to_index"]))) for e in ds.episodes}
+    chosen = list(span) if episodes is None else list(episodes)
     if max_frames is not None:
-        lengths = [table[e]["dataset_to_index"] - table[e]["dataset_from_index"] for e in chosen]
+        lengths = [span[e][1] - span[e][0] for e in chosen]
         if sum(lengths) > max_frames:
             keep = max(1, int(len(chosen) * max_frames / sum(lengths)))
             chosen = [chosen[int(i)] for i in np.linspace(0, len(chosen) - 1, keep).round().astype(int)]
-    positions = [i for e in chosen for i in range(table[e]["dataset_from_index"], table[e]["dataset_to_index"])]
+    positions = [i for e in chosen for i in range(*span[e])]
     images, state, action, instr, ep, fr, idx = [], [], [], [], [], [], []
     for i in tqdm(positions, desc=desc, disable=not progress, leave=False):
         s = ds[i]
@@ -73,7 +75,7 @@ def load_frames(ds, future_offset: int, episodes: list[int] | None = None, max_f
         fr.append(int(s["frame_index"]))
         idx.append(int(s["index"]))
     index = np.asarray(idx, np.int64)
-    row_of = {g: r for r, g in enumerate(idx)}
+    row_of = {p: r for r, p in enumerate(positions)}
     future = np.asarray([row_of[int(ds.future_frame_index(i, future_offset))] for i in positions], np.int64)
     episode = np.asarray(ep, np.int64)
     last = np.empty(len(positions), np.int64)

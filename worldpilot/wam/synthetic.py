@@ -49,8 +49,8 @@ class SyntheticDataset:
                 vel = act[:2] * 0.05
                 pos = np.clip(pos + vel, 0.08, 0.92)
             instr.append(f"push the {colour} disc to the {goal_name}")
-            self.episodes.append({"episode_index": e, "dataset_from_index": start, "dataset_to_index": len(eps),
-                                  "tasks": [instr[-1]]})
+            self.episodes.append({"episode_index": e, "from": start, "to": len(eps), "dataset_from_index": start,
+                                  "dataset_to_index": len(eps), "tasks": [instr[-1]]})
         self.images = np.stack(images)  # (N, V, H, W, 3) uint8
         self.state = np.stack(states)  # (N, S)
         self.action = np.stack(actions)  # (N, A), the action taken at each frame

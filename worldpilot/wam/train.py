@@ -145,7 +145,7 @@ def evaluate(wam: TinyWAM, table: FrameTable, latents: torch.Tensor, opts: Train
     noise = wam.indexed_noise(table.index[rows].tolist(), opts.seed, with_actions)
     copy = float((z_now - z_fut).pow(2).mean())
     report["latent_mse_copy_current"] = copy
-    for k in (1, 3, steps):
+    for k in sorted({1, min(3, steps), steps}):  # the last is `steps`, whose trajectory is kept
         z, traj = wam.sample(z_now, text, state, noise, steps, k)
         report[f"latent_mse_step{k}"] = float((z - z_fut).pow(2).mean())
     report["latent_mse_vs_copy"] = report[f"latent_mse_step{steps}"] / max(copy, 1e-12)
@@ -185,11 +185,19 @@ def save_state(out: Path, wam: TinyWAM, opt: torch.optim.Optimizer | None, phase
                                   "param_groups": opt_meta, "reports": reports, "timings": timings})
 
 
-def load_state(out: Path, wam: TinyWAM) -> dict:
+RESUMABLE_CHANGES = ("save_every", "eval_frames")  # options a resumed run may change
+
+
+def load_state(out: Path, wam: TinyWAM, opts: TrainOptions) -> dict:
     d = out / "train_state"
     meta = json.loads((d / "state.json").read_text())
     if meta["config"] != json.loads(json.dumps(wam.cfg.to_dict())):
         raise WamCheckpointError(f"{d}: the saved WAM config differs from the requested one; use a new --out")
+    now = json.loads(json.dumps(asdict(opts)))
+    changed = sorted(k for k in now if k not in RESUMABLE_CHANGES and meta["options"].get(k) != now[k])
+    if changed:
+        raise WamCheckpointError(f"{d}: cannot resume with other settings: "
+                                 + ", ".join(f"{k} was {meta['options'].get(k)!r}, now {now[k]!r}" for k in changed))
     tensors = load_file(str(d / "state.safetensors"))
     wam.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
     meta["opt_state"] = {}
@@ -214,7 +222,7 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
     out = Path(out)
     if (out / "train_state").exists() and not resume:
         raise WamCheckpointError(f"{out}/train_state exists: pass --resume to continue it, or choose a new --out")
-    t_start = time.time()
+    t_start, cpu_start = time.time(), time.process_time()
     train_eps, held_eps = split_episodes(demos, opts.holdout, opts.seed)
     post = load_frames(demos, opts.future_offset, train_eps, opts.max_frames, "reading demonstrations", progress)
     held = load_frames(demos, opts.future_offset, held_eps, None, "reading held-out episodes", progress) \
@@ -230,10 +238,17 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
     wam.set_stats(post.state.mean(0), post.state.std(0), post.action.mean(0), post.action.std(0))
     phase, start, reports, timings, opt_state = "vae", 0, {}, {"read_s": time.time() - t_start}, None
     if resume and (out / "train_state" / "state.json").exists():
-        meta = load_state(out, wam)
+        meta = load_state(out, wam, opts)
         phase, start, reports, timings = meta["phase"], meta["step"], meta["reports"], meta["timings"]
+        timings["read_s"] = timings.get("read_s", 0.0) + time.time() - t_start
         opt_state = {"state": meta["opt_state"], "param_groups": meta["param_groups"]}
         print(f"resuming at phase {phase}, step {start}")
+    base_wall, base_cpu = timings.get("total_s", 0.0), timings.get("cpu_s", 0.0)
+
+    def stamp():  # totals over every invocation up to the last checkpoint (a resumed run adds to the killed one's)
+        timings["total_s"] = base_wall + time.time() - t_start
+        timings["cpu_s"] = base_cpu + time.process_time() - cpu_start  # all threads' CPU time
+
     texts = {id(t): tokenize(t.instruction, cfg.text_vocab, cfg.text_len) for t in (pre, post, held)}
     latents: dict[int, torch.Tensor] = {}
 
@@ -265,6 +280,7 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
             ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
             bar.set_postfix(loss=f"{ema:.4f}", **{k: f"{v:.4f}" for k, v in logs.items()})
             if (step + 1) % opts.save_every == 0 and step + 1 < total:
+                stamp()
                 save_state(out, wam, opt, ph, step + 1, opts, reports, timings)
         bar.close()
         wam.eval()
@@ -275,13 +291,14 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
             latents = latents or {id(t): encode_table(wam, t) for t in (pre, post, held)}
             reports[ph] = evaluate(wam, held, latents[id(held)], opts, with_actions, cfg.num_steps)
         nxt = PHASES.index(ph) + 1
+        stamp()
         save_state(out, wam, None, PHASES[nxt] if nxt < len(PHASES) else "done", 0, opts, reports, timings)
         start, opt_state = 0, None
 
-    timings["total_s"] = time.time() - t_start
+    stamp()
     report = {"held_out": reports, "timings": timings, "options": asdict(opts),
               "frames": {"pretrain": len(pre), "posttrain": len(post), "held_out": len(held)},
-              "episodes": {"train": train_eps, "held_out": held_eps},
+              "episodes": {"train": train_eps, "held_out": held_eps},  # no held-out: the report is on train frames
               "datasets": {"posttrain": getattr(demos, "fingerprint", None),
                            "pretrain": getattr(pretrain, "fingerprint", None) if pretrain is not None else None},
               "shapes": {"latent": [cfg.num_tokens, cfg.token_dim],
@@ -302,7 +319,8 @@ def add_arguments(parser: argparse.ArgumentParser):
                         help="total optimizer steps, split over vae/pretrain/posttrain like the defaults "
                              f"({d.vae_steps}/{d.pretrain_steps}/{d.posttrain_steps}); the per-phase flags win")
     for ph in PHASES:
-        parser.add_argument(f"--{ph}-steps", type=int, default=None, help=f"steps of phase {ph}")
+        parser.add_argument(f"--{ph}-steps", type=int, default=None,
+                            help=f"steps of phase {ph} (unset: {d.steps(ph)}, or its share of --steps)")
     parser.add_argument("--action-free", action="store_true", help="no trajectory: the Cosmos-Predict analogue")
     parser.add_argument("--size", default=d.size, choices=sorted(WAM_SIZES))
     parser.add_argument("--batch-size", type=int, default=d.batch)
