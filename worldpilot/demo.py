@@ -24,7 +24,7 @@ from pathlib import Path
 class DemoPreset:
     demos: int  # expert demonstrations (the VLA's and the WAM's action post-training data)
     corpus: int  # visually randomized action-free episodes (the WAM's "video pretraining")
-    wam_steps: int  # per WAM phase
+    wam_steps: int  # total over the WAM's three phases (VAE, pretraining, action post-training)
     policy_steps: int
     batch_size: int
     eval_episodes: int  # per group and level
@@ -39,8 +39,8 @@ PRESETS = {
     "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
                         videos=1, eval_max_steps=15),
     # <= 30 minutes on a 2-core CPU
-    "default": DemoPreset(demos=240, corpus=80, wam_steps=1500, policy_steps=3000, batch_size=32,
-                          eval_episodes=10),
+    "default": DemoPreset(demos=240, corpus=80, wam_steps=1900, policy_steps=1800, batch_size=32,
+                          eval_episodes=5),
 }
 
 
@@ -112,7 +112,7 @@ def run(args) -> int:
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
     st.run("train-wam", {"steps": pr.wam_steps, "seed": args.seed},
            [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
-             "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "2", *resume_wam]])
+             "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam]])
     st.run("precompute", {"wam": str(wam)},
            [["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]])
 

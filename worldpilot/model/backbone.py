@@ -70,7 +70,9 @@ class TinyBackbone(nn.Module):
         chans = [5] + [min(d, 32 * 2**i) for i in range(stages - 1)] + [d]  # RGB + (x, y) coordinates
         self.stages = nn.ModuleList(FiLMConvBlock(chans[i], chans[i + 1], d) for i in range(stages))
         side = cfg.image_size // cfg.patch
-        self.register_buffer("img_pos", sinusoidal(side * side, d), persistent=False)
+        # learned and small: fixed unit-amplitude positions drowned the image content, and the policy ignored it
+        self.img_pos = nn.Parameter(torch.zeros(side * side, d))
+        self.img_proj = nn.Linear(d, d)
         self.view_emb = nn.Parameter(torch.zeros(cfg.num_views, d))
         self.text_type = nn.Parameter(torch.zeros(d))
         self.fusion = nn.TransformerEncoder(
@@ -78,6 +80,7 @@ class TinyBackbone(nn.Module):
             cfg.depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
         nn.init.normal_(self.view_emb, std=0.02)
+        nn.init.normal_(self.img_pos, std=0.02)
         nn.init.normal_(self.text_type, std=0.02)
 
     def encode_text(self, instruction: list[str], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -103,7 +106,7 @@ class TinyBackbone(nn.Module):
         c = cond.repeat_interleave(v, dim=0)  # (B*V, d)
         for stage in self.stages:
             x = stage(x, c)
-        x = x.flatten(2).transpose(1, 2)  # (B*V, N, d)
+        x = self.img_proj(x.flatten(2).transpose(1, 2))  # (B*V, N, d)
         if x.shape[1] != self.img_pos.shape[0]:
             raise ValueError(f"images: expected {self.cfg.image_size}x{self.cfg.image_size} frames "
                              f"(BackboneConfig.image_size), found {tuple(images.shape[2:4])}")
