@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from helpers import synthetic_batch
+
 from worldpilot.config import make_config
 from worldpilot.data.normalize import NormalizationError, Normalizer
 from worldpilot.model.world_pilot import WorldPilot

@@ -4,8 +4,8 @@ import time
 
 import pytest
 import torch
-
 from helpers import synthetic_batch
+
 from worldpilot.config import PRESETS, make_config
 from worldpilot.model.action_steering import align_k
 from worldpilot.model.world_pilot import WorldPilot
