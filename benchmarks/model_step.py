@@ -32,6 +32,7 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--patch", type=int, default=16, help="tiny backbone downsampling (`worldpilot train` default)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     presets = args.presets.split(",")
@@ -40,7 +41,7 @@ def main() -> None:
     models, opts = {}, {}
     for name in presets:
         torch.manual_seed(0)
-        models[name] = WorldPilot(make_config(name, args.size))
+        models[name] = WorldPilot(make_config(name, args.size, backbone=dict(patch=args.patch)))
         opts[name] = torch.optim.AdamW(models[name].parameters(), lr=1e-4)
     train_t = {n: [] for n in presets}
     infer_t = {n: [] for n in presets}
@@ -62,7 +63,7 @@ def main() -> None:
                 train_t[n].append(dt)
                 infer_t[n].append(di)
     base = presets[0]
-    print(f"# model_step: size={args.size}, batch {args.batch_size}, {args.threads} thread(s), "
+    print(f"# model_step: size={args.size}, patch {args.patch}, batch {args.batch_size}, {args.threads} thread(s), "
           f"{platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     print(f"| preset | params | train step @{args.batch_size} (ms) | x {base} | sample_actions @1 (ms) | x {base} |")

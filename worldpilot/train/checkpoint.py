@@ -10,7 +10,6 @@ that loads.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -20,6 +19,7 @@ from safetensors.torch import load_file, save_file
 
 from worldpilot.config import ModelConfig
 from worldpilot.data.normalize import Normalizer
+from worldpilot.fileio import sha256_file, write_json  # noqa: F401 (re-exported)
 
 FORMAT = "worldpilot-policy/1"
 
@@ -28,21 +28,8 @@ class CheckpointError(RuntimeError):
     pass
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
-def write_json(path: str | Path, obj) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> str:

@@ -16,7 +16,6 @@ shard checksums, and only then does `PriorCache` open it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -24,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from worldpilot.fileio import sha256_file  # noqa: F401 (re-exported)
+from worldpilot.fileio import write_json as _write_json
 from worldpilot.types import WamPrior
 
 FORMAT = "worldpilot-prior-cache"
@@ -40,21 +41,8 @@ class PriorCacheError(RuntimeError):
     """The prior cache is missing, incomplete, damaged, or does not match what was asked for."""
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
-def _write_json(path: Path, obj):
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _write_npy(path: Path, arr: np.ndarray):

@@ -16,7 +16,6 @@ stats, latent_scale, extra}. `load_wam(dir)` rebuilds the model from the directo
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -27,6 +26,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from worldpilot.fileio import sha256_file, write_json  # noqa: F401 (re-exported)
 from worldpilot.model.flow_matching import FlowMatching
 from worldpilot.types import Observation, ShapeError, WamPrior
 from worldpilot.wam.config import WamConfig
@@ -215,21 +215,8 @@ class TinyWAM(nn.Module):
 
 
 # ---- checkpoint ---------------------------------------------------------------------------------------------
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
-def write_json(path: str | Path, obj) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def save_wam(directory: str | Path, wam: TinyWAM, step: int = 0, extra: dict | None = None) -> str:
