@@ -74,3 +74,18 @@ def test_ddp_two_processes_keep_ranks_identical(data, tmp_path):
     init = load_file(tmp_path / "ddp" / "state" / "model.safetensors")
     assert init  # the weights were saved after the DDP steps
     assert (tmp_path / "ddp" / "state" / "rng-1.safetensors").is_file()
+
+
+def test_random_shift_translates_each_view():
+    import numpy as np
+
+    from worldpilot.train.loader import random_shift
+
+    img = np.random.default_rng(0).integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
+    out = random_shift(img, 2, np.random.default_rng(1))
+    assert out.shape == img.shape and out.dtype == np.uint8
+    for i in range(3):
+        for j in range(2):  # the interior of a shifted view is the original, moved by at most 2 px
+            assert any(np.array_equal(out[i, j, 2:-2, 2:-2], img[i, j, 2 + dy:14 + dy, 2 + dx:14 + dx])
+                       for dy in range(-2, 3) for dx in range(-2, 3))
+    assert np.array_equal(random_shift(img, 2, np.random.default_rng(1)), out)  # seeded: resumable

@@ -39,17 +39,34 @@ def collate(samples: list[dict], normalizer: Normalizer, prior: WamPrior | None,
     return Batch(obs, actions, mask, prior)
 
 
+def random_shift(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:
+    """DrQ-style augmentation: edge-pad each view by `pad` px and crop back at a random offset. (B, V, H, W, 3)."""
+    b, v, h, w, _ = images.shape
+    padded = np.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    out = np.empty_like(images)
+    offs = rng.integers(0, 2 * pad + 1, size=(b, v, 2))
+    for i in range(b):
+        for j in range(v):
+            y, x = offs[i, j]
+            out[i, j] = padded[i, j, y:y + h, x:x + w]
+    return out
+
+
 class BatchLoader:
     """Step -> Batch for one rank. `priors` is None for presets that use no WAM (baseline)."""
 
     def __init__(self, dataset, normalizer: Normalizer, priors, batch_size: int, seed: int, action_dim: int,
-                 state_dim: int, rank: int = 0, world: int = 1):
+                 state_dim: int, rank: int = 0, world: int = 1, shift: int = 0):
         self.ds, self.normalizer, self.priors = dataset, normalizer, priors
         self.batch_size, self.seed, self.rank, self.world = batch_size, seed, rank, world
-        self.action_dim, self.state_dim = action_dim, state_dim
+        self.action_dim, self.state_dim, self.shift = action_dim, state_dim, shift
 
     def __call__(self, step: int, micro: int = 0) -> Batch:
         idx = batch_indices(len(self.ds), self.batch_size, step * 1000 + micro, self.seed, self.rank, self.world)
         samples = [self.ds[int(i)] for i in idx]
-        prior = self.priors.priors(samples) if self.priors is not None else None
-        return collate(samples, self.normalizer, prior, self.action_dim, self.state_dim)
+        prior = self.priors.priors(samples) if self.priors is not None else None  # from the unshifted frames
+        batch = collate(samples, self.normalizer, prior, self.action_dim, self.state_dim)
+        if self.shift:
+            rng = np.random.default_rng([self.seed, step, micro, self.rank, 7])
+            batch.obs.images = torch.from_numpy(random_shift(batch.obs.images.numpy(), self.shift, rng))
+        return batch

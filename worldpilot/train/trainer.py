@@ -84,6 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--freeze-backbone", action="store_true")
     p.add_argument("--patch", type=int, default=16, help="tiny backbone: image downsampling (64 px / 16 = 4x4 tokens)")
     p.add_argument("--dropout", type=float, default=0.3, help="condition dropout per sample")
+    p.add_argument("--shift-aug", type=int, default=0, help="random-shift image augmentation, pixels (0 = off)")
     p.add_argument("--action-horizon", type=int, default=10, help="K")
     for f in ("steps", "batch_size", "grad_accum", "warmup", "save_every", "log_every", "seed"):
         p.add_argument(f"--{f.replace('_', '-')}", type=int, default=getattr(TrainConfig, f))
@@ -141,6 +142,7 @@ def train(args) -> Path:
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(args.data),
              "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
     settings = {"preset": args.preset, "size": args.size, "data": str(args.data), "priors": args.priors,
+                "shift_aug": args.shift_aug,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": info.world_size}
 
     from worldpilot.model.world_pilot import WorldPilot
@@ -172,7 +174,7 @@ def train(args) -> Path:
 
         step_fn = DDP(step_fn, find_unused_parameters=True)  # a dropped condition leaves some weights unused
     loader = BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
-                         info.rank, info.world_size)
+                         info.rank, info.world_size, shift=args.shift_aug)
     log = _Logger(out, info.is_main, state.step)
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {args.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or args.quiet, dynamic_ncols=True)
