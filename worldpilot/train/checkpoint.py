@@ -19,7 +19,7 @@ from safetensors.torch import load_file, save_file
 
 from worldpilot.config import ModelConfig
 from worldpilot.data.normalize import Normalizer
-from worldpilot.fileio import sha256_file, write_json  # noqa: F401 (re-exported)
+from worldpilot.fileio import sha256_file, write_json
 
 FORMAT = "worldpilot-policy/1"
 

@@ -11,7 +11,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-from worldpilot.train.checkpoint import CheckpointError, save_tensors, sha256_file, write_json
+from worldpilot.fileio import sha256_file, write_json
+from worldpilot.train.checkpoint import CheckpointError, save_tensors
 
 
 @dataclass

@@ -12,6 +12,7 @@ devices with `torchrun --nproc_per_node=N -m worldpilot.cli train ...` (DDP; glo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -24,9 +25,10 @@ from tqdm import tqdm
 
 from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
 from worldpilot.data.normalize import Normalizer
+from worldpilot.fileio import write_json
 from worldpilot.policy import ACTION_KEY, STATE_KEY
 from worldpilot.train import distributed as D
-from worldpilot.train.checkpoint import save_policy, write_json
+from worldpilot.train.checkpoint import save_policy
 from worldpilot.train.loader import BatchLoader
 from worldpilot.train.state import TrainState, load_train_state, save_rng, save_train_state
 
@@ -179,6 +181,7 @@ def train(args) -> Path:
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {args.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or args.quiet, dynamic_ncols=True)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=info.device.startswith("cuda"))
+    live = model.trainable_state_dict()  # after any resume: load_state_dict copies in place
     model.train()
     t_last, n_last = time.perf_counter(), 0
     while state.step < tc.steps:
@@ -188,7 +191,7 @@ def train(args) -> Path:
         for micro in range(tc.grad_accum):
             batch = loader(state.step, micro).to(info.device)
             sync = micro == tc.grad_accum - 1 or not info.enabled
-            ctx = step_fn.no_sync() if not sync else _null()
+            ctx = step_fn.no_sync() if not sync else contextlib.nullcontext()
             with ctx, autocast:
                 loss, logs = step_fn(batch)
                 (loss / tc.grad_accum).backward()
@@ -198,7 +201,7 @@ def train(args) -> Path:
         opt.step()
         opt.zero_grad(set_to_none=True)
         state.step += 1
-        _ema_update(ema, model, tc.ema_decay, state.step)
+        _ema_update(ema, live, tc.ema_decay, state.step)
         n_last += tc.batch_size * tc.grad_accum * info.world_size
         if state.step % tc.log_every == 0 or state.step == tc.steps:
             dt = time.perf_counter() - t_last
@@ -242,18 +245,11 @@ def _verify_sync(model, out: Path, step: int, info) -> None:
         raise RuntimeError(f"DDP ranks diverged at step {step}: weight checksums {sums}")
 
 
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
-
-
 @torch.no_grad()
-def _ema_update(ema: dict, model, decay: float, step: int) -> None:
+def _ema_update(ema: dict, live: dict, decay: float, step: int) -> None:
+    """live: the model's state dict, built once; its tensors share storage with the parameters."""
     d = min(decay, (1 + step) / (10 + step))  # short runs: the EMA warms up instead of lagging far behind
-    for k, v in model.trainable_state_dict().items():
+    for k, v in live.items():
         if v.dtype.is_floating_point:
             ema[k].mul_(d).add_(v.detach().float(), alpha=1 - d)
         else:

@@ -23,8 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from worldpilot.fileio import sha256_file  # noqa: F401 (re-exported)
-from worldpilot.fileio import write_json as _write_json
+from worldpilot.fileio import sha256_file, write_json
 from worldpilot.types import WamPrior
 
 FORMAT = "worldpilot-prior-cache"
@@ -101,7 +100,7 @@ class CacheWriter:
                     raise PriorCacheError(f"{path}: cannot resume into this cache — field {key!r} is "
                                           f"{old.get(key)!r} there but {new.get(key)!r} now; use a new --out")
         else:
-            _write_json(path, {**self.header, "complete": False, "shards": []})
+            write_json(path, {**self.header, "complete": False, "shards": []})
 
     @property
     def num_shards(self) -> int:
@@ -131,14 +130,14 @@ class CacheWriter:
             path = shard_path(self.root, name, shard)
             _write_npy(path, arr)
             checksums[path.name] = sha256_file(path)
-        _write_json(done_path(self.root, shard), {"shard": shard, "rows": n, "files": checksums})
+        write_json(done_path(self.root, shard), {"shard": shard, "rows": n, "files": checksums})
 
     def finalize(self) -> bool:
         """Mark the cache complete if every shard is done (any rank may call it; the result is the same)."""
         if not all(self.is_done(s) for s in range(self.num_shards)):
             return False
         shards = [json.loads(done_path(self.root, s).read_text()) for s in range(self.num_shards)]
-        _write_json(self.root / "manifest.json", {**self.header, "complete": True, "shards": shards})
+        write_json(self.root / "manifest.json", {**self.header, "complete": True, "shards": shards})
         for tmp in (self.root / "shards").glob("*.tmp*"):  # leftovers of killed writers; no shard is in flight now
             tmp.unlink(missing_ok=True)
         return True

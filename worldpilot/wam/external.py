@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from worldpilot.wam.cache import DTYPES, PRIOR_FIELDS, CacheWriter, PriorCacheError, sha256_file
+from worldpilot.fileio import sha256_file
+from worldpilot.wam.cache import DTYPES, PRIOR_FIELDS, CacheWriter, PriorCacheError
 
 
 def dataset_frames(dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

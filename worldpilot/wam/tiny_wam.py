@@ -26,7 +26,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from worldpilot.fileio import sha256_file, write_json  # noqa: F401 (re-exported)
+from worldpilot.fileio import sha256_file, write_json
 from worldpilot.model.flow_matching import FlowMatching
 from worldpilot.types import Observation, ShapeError, WamPrior
 from worldpilot.wam.config import WamConfig

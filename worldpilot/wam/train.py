@@ -27,9 +27,10 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from worldpilot.fileio import write_json
 from worldpilot.wam.config import WAM_SIZES, make_wam_config
 from worldpilot.wam.data import FrameTable, load_frames, split_episodes
-from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize, write_json
+from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize
 
 PHASES = ("vae", "pretrain", "posttrain")
 
