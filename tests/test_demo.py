@@ -17,10 +17,13 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
         assert res["total"]["episodes"] == sum(g["episodes"] for k, g in res["groups"].items() if k != "id")
         assert (out / "runs" / name / "checkpoint" / "config.json").is_file()
     summary = (out / "summary.md").read_text()
-    assert "| baseline |" in summary and "| full |" in summary and "train-wam" in summary
+    assert "| baseline |" in summary and "| full |" in summary and "encoder+wam" in summary
+    assert "full − baseline" in summary and "| wam-only |" in summary  # paired difference, per-task table
+    assert json.loads((out / "encoder" / "encoder.json").read_text())["metrics"]["held_out_scenes"] > 0
     assert (out / "priors").is_dir() and (out / "wam").is_dir()
     capsys.readouterr()
     t0 = time.time()
     assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0  # everything is skipped now
-    assert capsys.readouterr().out.count("skipped") == 7  # collect x2, train-wam, precompute, train, eval x2
+    # collect x2, grounding set, encoder+wam, precompute, train, wam-only, eval x3
+    assert capsys.readouterr().out.count("skipped") == 10
     assert time.time() - t0 < first / 3

@@ -13,6 +13,8 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("worldpilot.sim.collect", "run the scripted experts and write a LeRobot v3.0 dataset"),
+    "pretrain-encoder": ("worldpilot.train.pretrain_encoder",
+                         "pretrain the tiny backbone's image-language encoder on labelled scenes (grounding)"),
     "train-wam": ("worldpilot.wam.train", "train the tiny world-action model (VAE + latent DiT)"),
     "precompute": ("worldpilot.wam.precompute", "run the frozen WAM over a dataset into the prior cache"),
     "import-priors": ("worldpilot.wam.external", "import priors computed elsewhere into the prior cache"),

@@ -7,6 +7,8 @@ in `__post_init__` so a bad combination fails where it is written, not deep insi
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 from dataclasses import dataclass, field
 
 ACTION_MODES = ("off", "token", "per-step", "flow-init", "raw")
@@ -19,13 +21,18 @@ class BackboneConfig:
 
     kind: str = "tiny"  # "tiny" | "hf"
     width: int = 128  # d, the width of H
-    depth: int = 2  # fusion transformer layers (tiny)
+    depth: int = 1  # fusion transformer layers (tiny)
     heads: int = 4
     num_views: int = 2
     image_size: int = 64
     patch: int = 8  # tiny image encoder: a CNN stem down to (image_size / patch)^2 tokens per view
+    channels: tuple[int, ...] = (32, 48, 64)  # tiny: CNN widths, one stride-2 stage each (log2(patch) stages)
+    text_width: int = 64  # tiny: width of the instruction encoder (the FiLM condition)
+    pool_tokens: int = 4  # tiny: attention-pooled summary tokens per view (besides its 2 grounding tokens)
     text_vocab: int = 4096  # tiny: hashed word vocabulary
-    text_len: int = 24  # tiny: max instruction tokens
+    text_len: int = 16  # tiny: max instruction tokens
+    encoder_path: str | None = None  # tiny: a grounded encoder from `worldpilot pretrain-encoder` to start from
+    freeze_encoder: bool = False  # tiny: keep the (pretrained) encoder fixed; training then caches its outputs
     hf_path: str | None = None  # hf: local directory of a transformers VLM (Qwen3-VL first)
     freeze: bool = False  # freeze the backbone (it is trainable by default, part of theta)
     hf_dtype: str = "float32"  # hf: weight dtype ("float32" | "bfloat16")
@@ -43,6 +50,15 @@ class BackboneConfig:
             if self.image_size % self.patch:
                 raise ValueError(f"BackboneConfig.image_size ({self.image_size}) must be divisible by patch "
                                  f"({self.patch})")
+            if self.patch < 2 or self.patch & (self.patch - 1):
+                raise ValueError(f"BackboneConfig.patch: expected a power of two >= 2, found {self.patch}")
+            if len(self.channels) != int(math.log2(self.patch)):
+                raise ValueError(f"BackboneConfig.channels: expected {int(math.log2(self.patch))} widths for patch "
+                                 f"{self.patch} (one per stride-2 stage), found {self.channels}")
+            if any(c % 8 for c in self.channels) or self.text_width % 4:
+                raise ValueError(f"BackboneConfig.channels must be multiples of 8 (GroupNorm) and text_width of 4, "
+                                 f"found {self.channels} and {self.text_width}")
+            object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
 
 
 @dataclass(frozen=True)
@@ -78,6 +94,11 @@ class HeadConfig:
     heads: int = 4
     num_queries: int = 8  # learned future-query tokens Q (32 in ABot-M0; fewer for CPU)
     use_state: bool = True  # state token u
+    state_dropout: float = 0.0  # training only: replace u by a learned null per sample (GR00T's state dropout)
+
+    def __post_init__(self):
+        if not 0.0 <= self.state_dropout <= 1.0:
+            raise ValueError(f"HeadConfig.state_dropout: expected a probability in [0, 1], found {self.state_dropout}")
 
 
 @dataclass(frozen=True)
@@ -135,7 +156,8 @@ class ModelConfig:
         return self.steering.latent == "decoded-image"
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """JSON-shaped: tuples become lists, so a saved config compares equal to a fresh one."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @staticmethod
     def from_dict(d: dict) -> ModelConfig:
@@ -170,7 +192,7 @@ ACTION_FREE_PRESETS = ("latent-predict-only",)
 
 # model sizes (DiT_models style): backbone width/depth, head width/depth
 SIZES: dict[str, dict] = {
-    "tiny": dict(backbone=dict(width=128, depth=2, heads=4), head=dict(width=128, depth=3, heads=4)),
+    "tiny": dict(backbone=dict(width=128, depth=1, heads=4), head=dict(width=128, depth=3, heads=4)),
     "small": dict(backbone=dict(width=256, depth=4, heads=8), head=dict(width=256, depth=4, heads=8)),
 }
 

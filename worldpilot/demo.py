@@ -1,8 +1,10 @@
 """`worldpilot demo`: the whole chain on the embedded default, World Pilot against its baseline.
 
-collect demonstrations and the WAM's visually randomized corpus -> train the WAM -> precompute the
-prior cache -> train `baseline` and `full` (side by side, one core each) -> evaluate both on the
-unperturbed suite and the 7 perturbation axes -> print the side-by-side table.
+collect demonstrations and the WAM's visually randomized corpus -> render the grounding set -> pretrain
+the image-language encoder and train the WAM (side by side) -> precompute the prior cache -> train
+`baseline` and `full` from the same pretrained encoder (side by side, one core each) -> evaluate both on
+the unperturbed suite and the 7 perturbation axes, on the same episodes -> print the side-by-side table,
+the paired difference, per-task success and `wam-only` (the WAM's own trajectory executed).
 
 Every stage runs as its own process (so memory is returned between stages), shows its progress, is
 skipped when its output exists and was made with the same settings, and resumes after a crash.
@@ -29,18 +31,25 @@ class DemoPreset:
     batch_size: int
     eval_episodes: int  # per group and level
     eval_workers: int = 2
+    eval_envs: int = 8  # envs a worker steps in lockstep (the policy's batch)
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
+    scenes: int = 40000  # grounding set for pretraining the encoder
+    encoder_steps: int = 2500
+    wam_only_episodes: int = 14  # per level of the unperturbed group (x 5 levels)
 
 
 PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
     "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
-                        videos=1, eval_max_steps=15),
+                        videos=1, eval_max_steps=15, scenes=2000, encoder_steps=20, wam_only_episodes=1),
     # <= 30 minutes on a 2-core CPU
-    "default": DemoPreset(demos=240, corpus=80, wam_steps=1900, policy_steps=1800, batch_size=32,
-                          eval_episodes=5),
+    "default": DemoPreset(demos=490, corpus=80, wam_steps=1900, policy_steps=3000, batch_size=64,
+                          eval_episodes=20),
+    # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations and grounding scenes, ~4x the steps
+    "long": DemoPreset(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
+                       scenes=100000, encoder_steps=8000),
 }
 
 
@@ -100,6 +109,7 @@ def run(args) -> int:
     st = Stages(out)
     policies = [p for p in args.policies.split(",") if p]
     demos, corpus, wam, priors = out / "data/demos", out / "data/corpus", out / "wam", out / "priors"
+    enc = out / "encoder"
     t_start = time.time()
     base = {"preset": args.preset, "seed": args.seed, **asdict(pr)}
 
@@ -109,9 +119,15 @@ def run(args) -> int:
     st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed},
            [["collect", "--suite", "tabletop", "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
              "visual", "--seed", str(args.seed + 1000)]])
+    enc_cmd = ["pretrain-encoder", "--out", str(enc), "--scenes", str(pr.scenes), "--steps", str(pr.encoder_steps),
+               "--seed", str(args.seed), "--threads", "1"]
+    st.run("grounding-set", {"scenes": pr.scenes, "seed": args.seed},
+           [[*enc_cmd, "--steps", "0", "--workers", "2"]])  # --steps 0: render the set only, on both cores
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
-    st.run("train-wam", {"steps": pr.wam_steps, "seed": args.seed},
-           [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
+    st.run("encoder+wam", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps, "wam_steps": pr.wam_steps,
+                           "seed": args.seed},
+           [[*enc_cmd, "--workers", "1"],
+            ["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
              "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam]])
     st.run("precompute", {"wam": str(wam)},
            [["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]])
@@ -123,25 +139,54 @@ def run(args) -> int:
         train_cmds.append(["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam),
                            "--preset", name, "--out", str(run_dir), "--steps", str(pr.policy_steps),
                            "--batch-size", str(pr.batch_size), "--lr", str(pr.lr), "--seed", str(args.seed),
-                           "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)), *resume])
+                           "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)),
+                           "--encoder", str(enc), *resume])
     st.run("train-policies", {**base, "policies": policies}, train_cmds)
+    st.run("wam-only", {"wam": str(wam)},
+           [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
+             "--out", str(out / "runs" / "wam-only"), "--quiet"]])
 
     for name in policies:
         st.run(f"eval-{name}", {**base, "policy": name},
                [["eval", "--checkpoint", str(out / "runs" / name), "--suite", "tabletop", "--wam", str(wam),
                  "--out", str(out / "eval" / name), "--episodes", str(pr.eval_episodes),
-                 "--workers", str(pr.eval_workers), "--videos", str(pr.videos),
+                 "--workers", str(pr.eval_workers), "--envs-per-worker", str(pr.eval_envs), "--videos", str(pr.videos),
                  *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]])
 
-    from worldpilot.eval.report import comparison_table
+    st.run("eval-wam-only", {**base, "policy": "wam-only"},
+           [["eval", "--checkpoint", str(out / "runs" / "wam-only"), "--suite", "tabletop", "--wam", str(wam),
+             "--out", str(out / "eval" / "wam-only"), "--axes", "", "--episodes", str(pr.wam_only_episodes),
+             "--workers", str(pr.eval_workers), "--envs-per-worker", str(pr.eval_envs), "--videos", "0",
+             *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]])
 
-    results = [json.loads((out / "eval" / n / "results.json").read_text()) for n in policies]
-    table = comparison_table(results)
-    timing = "\n".join(f"| {k} | {v:.0f} s |" for k, v in st.timings.items())
-    summary = (f"# World Pilot demo ({args.preset})\n\n{table}\n\n| stage | time |\n| --- | ---: |\n{timing}\n"
-               f"| total (this invocation) | {time.time() - t_start:.0f} s |\n")
+    summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start)
     (out / "summary.md").write_text(summary)
     print("\n" + summary)
     print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "
           f"{out}/runs/<preset>/checkpoint, {out}/wam, {out}/priors")
     return 0
+
+
+def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float) -> str:
+    from worldpilot.eval import report
+
+    results = [json.loads((out / "eval" / n / "results.json").read_text()) for n in policies]
+    parts = [f"# World Pilot demo ({preset})\n", report.comparison_table(results)]
+    if len(policies) >= 2:
+        recs = [[json.loads(ln) for ln in (out / "eval" / n / "episodes.jsonl").read_text().splitlines() if ln.strip()]
+                for n in policies[:2]]
+        diff = report.paired_difference(recs[1], recs[0])
+        parts.append("Paired difference on the same episodes (points, 95 % bootstrap interval over episodes):\n\n"
+                     + report.paired_markdown(diff, policies[1], policies[0]) + "\n")
+    wo = out / "eval" / "wam-only" / "results.json"
+    extra = [json.loads(wo.read_text())] if wo.exists() else []
+    parts.append("Unperturbed success per task, % (episodes):\n\n"
+                 + report.task_table(results + extra, policies + ["wam-only"] * len(extra)))
+    enc = out / "encoder" / "encoder.json"
+    if enc.exists():
+        m = json.loads(enc.read_text())["metrics"]
+        parts.append(f"Pretrained encoder, held-out grounding accuracy: agentview target {m['agentview_target']}, "
+                     f"goal {m['agentview_goal']}, wrist target {m['wrist_target']}.\n")
+    timing = "\n".join(f"| {k} | {v:.0f} s |" for k, v in timings.items())
+    parts.append(f"| stage | time |\n| --- | ---: |\n{timing}\n| total (this invocation) | {seconds:.0f} s |\n")
+    return "\n".join(parts)

@@ -36,11 +36,14 @@ class Observation:
     images:      (B, V, H, W, 3) uint8, camera views in a fixed order (e.g. agentview, wrist)
     instruction: list of B strings
     state:       (B, S) float32, normalized proprioception, or None
+    encoded:     the frozen image-language encoder's outputs for these images and instructions, precomputed
+                 (the training feature cache; a `model.backbone.EncoderOutput`), or None to compute them
     """
 
     images: torch.Tensor
     instruction: list[str]
     state: torch.Tensor | None = None
+    encoded: object | None = None
 
     def __post_init__(self):
         _check("Observation.images", self.images, 5, "(B, V, H, W, 3)", torch.uint8, {4: 3})
@@ -60,7 +63,8 @@ class Observation:
 
     def to(self, device) -> Observation:
         st = None if self.state is None else self.state.to(device)
-        return Observation(self.images.to(device), list(self.instruction), st)
+        enc = None if self.encoded is None else self.encoded.to(device)
+        return Observation(self.images.to(device), list(self.instruction), st, enc)
 
 
 @dataclass

@@ -70,6 +70,50 @@ def summarize(records: Sequence[dict], *, groups: Sequence[str], levels: Sequenc
             **(extra or {})}
 
 
+def paired_difference(records_a: Sequence[dict], records_b: Sequence[dict], n_boot: int = 5000,
+                      seed: int = 0) -> dict:
+    """Success of A minus success of B on the episodes both evaluated (same key: group, level, episode, seed).
+
+    Both policies meet the same scenes, so the per-episode differences are paired; the 95 % interval is the
+    percentile bootstrap over episodes (resampled within each group, so every group keeps its weight). Returns
+    {group: {"diff", "ci95", "episodes"}} for every group, plus "total" (the perturbed episodes, as Total) and
+    "all". Fractions in [-1, 1].
+    """
+    b_by_key = {r["key"]: r for r in records_b}
+    pairs = [(r["group"], float(r["success"]) - float(b_by_key[r["key"]]["success"]))
+             for r in records_a if r["key"] in b_by_key]
+    if not pairs:
+        raise ValueError("paired_difference: the two evaluations share no episode (different plans or seeds?)")
+    rng = np.random.default_rng(seed)
+    groups = sorted({g for g, _ in pairs}, key=lambda g: [c for c, _ in TABLE_COLUMNS].index(g)
+                    if g in dict(TABLE_COLUMNS) else 99)
+    diffs = {g: np.array([d for gg, d in pairs if gg == g]) for g in groups}
+
+    def summary(parts: list[np.ndarray]) -> dict:
+        n = sum(len(p) for p in parts)
+        boot = sum(rng.choice(p, size=(n_boot, len(p))).sum(1) for p in parts) / n  # (n_boot,)
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        return {"diff": round(float(sum(p.sum() for p in parts) / n), 6), "ci95": [round(float(lo), 6),
+                round(float(hi), 6)], "episodes": int(n)}
+
+    out = {g: summary([diffs[g]]) for g in groups}
+    perturbed = [diffs[g] for g in groups if g != "id"]
+    if perturbed:
+        out["total"] = summary(perturbed)
+    out["all"] = summary(list(diffs.values()))
+    return out
+
+
+def paired_markdown(diff: dict, name_a: str, name_b: str) -> str:
+    """One row of `name_a − name_b` in points with the paired 95 % interval, in the table's column order."""
+    cols = [(k, t) for k, t in TABLE_COLUMNS if k in diff]
+    head = "| difference | " + " | ".join(t for _, t in cols) + " |"
+    sep = "| --- | " + " | ".join("---:" for _ in cols) + " |"
+    cells = [f"{100 * diff[k]['diff']:+.1f} [{100 * diff[k]['ci95'][0]:+.1f}, {100 * diff[k]['ci95'][1]:+.1f}]"
+             for k, _ in cols]
+    return "\n".join([head, sep, f"| {name_a} − {name_b} | " + " | ".join(cells) + " |"])
+
+
 def timing_summary(records: Sequence[dict]) -> dict:
     """Median and p95 over every decision step of every episode (a batched call's latency counts once per env in
     it: it is the latency each of those envs waited)."""
@@ -120,6 +164,19 @@ def comparison_table(results: Sequence[dict], labels: Sequence[str] | None = Non
         for key, _ in TABLE_COLUMNS:
             row.append(format_cell(res.get("total") if key == "total" else res.get("groups", {}).get(key), style))
         lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def task_table(results: Sequence[dict], labels: Sequence[str] | None = None, group: str = "id") -> str:
+    """Markdown: one row per results dict, one column per task, unperturbed ("id") success in % (n)."""
+    tasks = list(results[0].get("tasks", {}))
+    lines = ["| Model | " + " | ".join(tasks) + " |", "| --- | " + " | ".join("---:" for _ in tasks) + " |"]
+    for i, res in enumerate(results):
+        cells = []
+        for t in tasks:
+            c = res.get("tasks", {}).get(t, {}).get(group if group == "id" else "perturbed")
+            cells.append("–" if not c or not c["episodes"] else f"{100 * c['success_rate']:.0f} ({c['episodes']})")
+        lines.append(f"| {labels[i] if labels else _label(res)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

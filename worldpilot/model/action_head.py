@@ -65,6 +65,7 @@ class ActionHead(nn.Module):
         self.cfg, self.horizon = cfg, horizon
         self.use_state = cfg.use_state and state_dim > 0
         self.state_proj = nn.Linear(state_dim, d) if self.use_state else None
+        self.state_null = nn.Parameter(torch.zeros(1, d)) if self.use_state else None  # a dropped state token
         self.queries = nn.Parameter(torch.zeros(1, cfg.num_queries, d))
         self.action_in = nn.Linear(action_dim, d)
         self.register_buffer("action_pos", sinusoidal(horizon, d), persistent=False)
@@ -75,11 +76,19 @@ class ActionHead(nn.Module):
         self.final_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.out = nn.Linear(d, action_dim)
 
-    def prefix(self, state: torch.Tensor | None, prior_tokens: torch.Tensor | None, batch: int) -> torch.Tensor:
-        """[u ; s ; Q] (B, P, d): built once per decision step, reused at every Euler step."""
+    def prefix(self, state: torch.Tensor | None, prior_tokens: torch.Tensor | None, batch: int,
+               drop_state: torch.Tensor | None = None) -> torch.Tensor:
+        """[u ; s ; Q] (B, P, d): built once per decision step, reused at every Euler step.
+
+        drop_state (B,) bool, training only: those samples get the learned null instead of u, so the head cannot
+        lean on proprioception alone (it is one hop from the output; the image is many).
+        """
         parts = []
         if self.use_state:
-            parts.append(self.state_proj(state).unsqueeze(1))  # (B, 1, d) u
+            u = self.state_proj(state)  # (B, d)
+            if drop_state is not None:
+                u = torch.where(drop_state[:, None], self.state_null.to(u.dtype).expand_as(u), u)
+            parts.append(u.unsqueeze(1))  # (B, 1, d) u
         if prior_tokens is not None:
             parts.append(prior_tokens)  # (B, 1 or K, d) s
         parts.append(self.queries.expand(batch, -1, -1))  # (B, Nq, d) Q

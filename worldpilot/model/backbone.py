@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import re
 import zlib
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -42,85 +43,232 @@ def sinusoidal(n: int, dim: int, device=None) -> torch.Tensor:
     return out
 
 
-class FiLMConvBlock(nn.Module):
-    """3x3 stride-2 conv -> GroupNorm -> FiLM(instruction) -> SiLU."""
+FILM_RANGE = 0.9  # |(1 + gamma) - 1| < FILM_RANGE: FiLM can re-weight a channel but never switch the image off
 
-    def __init__(self, c_in: int, c_out: int, cond: int):
+
+class FiLMConvBlock(nn.Module):
+    """conv -> GroupNorm -> bounded FiLM(instruction) -> SiLU.
+
+    Scale 1 + FILM_RANGE * tanh(gamma) in (0.1, 1.9) and shift tanh(beta) in (-1, 1): with an unbounded 1 + gamma
+    training can drive the scale to 0, and with an unbounded shift it can push SiLU into its flat negative tail;
+    either makes the image features a function of the instruction alone.
+    """
+
+    def __init__(self, c_in: int, c_out: int, cond: int, kernel: int = 3, stride: int = 2):
         super().__init__()
-        self.conv = nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
+        self.conv = nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=(kernel - 1) // 2 if kernel % 2 else 1)
         self.norm = nn.GroupNorm(8, c_out)
         self.film = nn.Linear(cond, 2 * c_out)
 
+    def film_scale(self, c: torch.Tensor) -> torch.Tensor:
+        """(B, C) the multiplicative FiLM factor per channel (for probes)."""
+        return 1 + FILM_RANGE * torch.tanh(self.film(c)[:, : self.conv.out_channels])
+
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         gamma, beta = self.film(c)[:, :, None, None].chunk(2, dim=1)  # (B, C, 1, 1) each
-        return F.silu(self.norm(self.conv(x)) * (1 + gamma) + beta)
+        return F.silu(self.norm(self.conv(x)) * (1 + FILM_RANGE * torch.tanh(gamma)) + torch.tanh(beta))
 
 
-class TinyBackbone(nn.Module):
-    """FiLM CNN per view + hashed-word text encoder + fusion transformer over [image tokens ; text tokens]."""
+@dataclass
+class EncoderOutput:
+    """What the grounded image-language encoder returns (and what the training feature cache stores).
+
+    features: (B, V, C, G, G) instruction-conditioned image features on a G x G grid per view
+    ground:   (B, V, 2, G*G + 1) logits over the grid cells for (target, goal), last entry = "not in view"
+    geometry: (B, 8) target and goal offsets from the fingertips (dm) and the target's grasp yaw (sin 4θ, cos 4θ)
+    text:     (B, T, dt) instruction token states;  text_mask (B, T) bool
+    """
+
+    features: torch.Tensor
+    ground: torch.Tensor
+    geometry: torch.Tensor
+    text: torch.Tensor
+    text_mask: torch.Tensor
+
+    def to(self, device=None, dtype=None) -> EncoderOutput:
+        f = {k: getattr(self, k) for k in ("features", "ground", "geometry", "text")}
+        f = {k: v.to(device=device, dtype=dtype) if dtype is not None else v.to(device) for k, v in f.items()}
+        return EncoderOutput(**f, text_mask=self.text_mask.to(device))
+
+    @staticmethod
+    def cat(parts: list[EncoderOutput]) -> EncoderOutput:
+        return EncoderOutput(*(torch.cat([getattr(p, k) for p in parts]) for k in FIELDS_ENC))
+
+    def index(self, idx) -> EncoderOutput:
+        return EncoderOutput(*(getattr(self, k)[idx] for k in FIELDS_ENC))
+
+
+FIELDS_ENC = ("features", "ground", "geometry", "text", "text_mask")
+GEOMETRY_DIM = 8
+
+
+def ground_summary(features: torch.Tensor, ground: torch.Tensor, cell_xy: torch.Tensor) -> torch.Tensor:
+    """Where the encoder puts target and goal, per view: (B, V, 2, 3 + C) = [x, y, p(in view), features there].
+
+    features (B, V, C, G, G), ground logits (B, V, 2, N + 1), cell_xy (N, 2) cell centres in [-1, 1].
+    """
+    feats = features.float().flatten(3).transpose(2, 3)  # (B, V, N, C)
+    cells = torch.softmax(ground.float(), dim=-1)[..., :-1]  # (B, V, 2, N)
+    mass = cells.sum(-1, keepdim=True).clamp_min(1e-6)  # (B, V, 2, 1) = p(in view)
+    where = cells / mass
+    return torch.cat([where @ cell_xy, mass, where @ feats], dim=-1)
+
+
+class GroundedEncoder(nn.Module):
+    """Per-view FiLM CoordConv CNN + hashed-word text encoder, with a grounding head.
+
+    The grounding head scores every grid cell of every view as the named target and as the goal; it is what
+    `worldpilot pretrain-encoder` trains on a large set of labelled scenes (the embedded analogue of a
+    pretrained VLM). Its probabilities also feed the policy as two extra channels per image token.
+    """
 
     def __init__(self, cfg: BackboneConfig):
         super().__init__()
         self.cfg = cfg
-        d = self.width = cfg.width
-        self.word_emb = nn.Embedding(cfg.text_vocab, d, padding_idx=0)
-        self.text_layer = nn.TransformerEncoderLayer(d, cfg.heads, 2 * d, dropout=0.0, batch_first=True,
-                                                     norm_first=True)
+        dt = self.text_width = cfg.text_width
+        self.word_emb = nn.Embedding(cfg.text_vocab, dt, padding_idx=0)
+        self.text_pos = nn.Parameter(torch.zeros(cfg.text_len, dt))
+        self.text_layer = nn.TransformerEncoderLayer(dt, 4, 2 * dt, dropout=0.0, batch_first=True, norm_first=True)
+        c = [5, *cfg.channels]  # RGB + (x, y) coordinates (CoordConv: where an object is, made explicit)
         stages = int(math.log2(cfg.patch))
-        chans = [5] + [min(d, 32 * 2**i) for i in range(stages - 1)] + [d]  # RGB + (x, y) coordinates
-        self.stages = nn.ModuleList(FiLMConvBlock(chans[i], chans[i + 1], d) for i in range(stages))
-        side = cfg.image_size // cfg.patch
-        # learned and small: fixed unit-amplitude positions drowned the image content, and the policy ignored it
-        self.img_pos = nn.Parameter(torch.zeros(side * side, d))
-        self.img_proj = nn.Linear(d, d)
-        self.view_emb = nn.Parameter(torch.zeros(cfg.num_views, d))
-        self.text_type = nn.Parameter(torch.zeros(d))
-        self.fusion = nn.TransformerEncoder(
-            nn.TransformerEncoderLayer(d, cfg.heads, 4 * d, dropout=0.0, batch_first=True, norm_first=True),
-            cfg.depth, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(d)
-        nn.init.normal_(self.view_emb, std=0.02)
-        nn.init.normal_(self.img_pos, std=0.02)
-        nn.init.normal_(self.text_type, std=0.02)
+        if stages != len(cfg.channels):
+            raise ValueError(f"BackboneConfig.channels: expected {stages} stages for patch {cfg.patch}, found "
+                             f"{len(cfg.channels)}")
+
+        def cnn() -> nn.ModuleList:
+            blocks = [FiLMConvBlock(c[0], c[1], dt, kernel=4)]  # 4x4 stride 2: a cheap first stage
+            blocks += [FiLMConvBlock(c[i], c[i + 1], dt) for i in range(1, stages)]
+            blocks.append(FiLMConvBlock(c[-1], c[-1], dt, stride=1))  # mixes neighbouring cells at full grid
+            return nn.ModuleList(blocks)
+
+        self.cnns = nn.ModuleList(cnn() for _ in range(cfg.num_views))
+        self.ground_heads = nn.ModuleList(nn.Conv2d(c[-1], 2, 1) for _ in range(cfg.num_views))
+        self.not_in_view = nn.Linear(dt, 2 * cfg.num_views)
+        self.grid = g = cfg.image_size // cfg.patch
+        self.out_channels = c[-1]
+        lin = torch.linspace(-1, 1, g)
+        self.register_buffer("cell_xy", torch.stack([lin.repeat(g), lin.repeat_interleave(g)], -1), persistent=False)
+        # where exactly, relative to the hand: a small conv over each view's features and target/goal scores keeps
+        # the layout (a soft arg-max over 8 x 8 cells alone was 3.5 cm off), then an MLP over both views + text
+        self.geometry_convs = nn.ModuleList(nn.Conv2d(c[-1] + 2, 32, 3, padding=1) for _ in range(cfg.num_views))
+        self.geometry_head = nn.Sequential(nn.Linear(cfg.num_views * (32 * g * g + 2 * (3 + c[-1])) + dt, 256),
+                                           nn.SiLU(), nn.Linear(256, 256), nn.SiLU(), nn.Linear(256, GEOMETRY_DIM))
+        nn.init.normal_(self.text_pos, std=0.02)
 
     def encode_text(self, instruction: list[str], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         ids, mask = hash_tokens(instruction, self.cfg.text_vocab, self.cfg.text_len)
         ids, mask = ids.to(device), mask.to(device)
         mask[:, 0] |= ~mask.any(1)  # an empty instruction keeps one (padding) token so attention is defined
-        t = self.word_emb(ids) + sinusoidal(ids.shape[1], self.width, device)  # (B, T, d)
-        t = self.text_layer(t, src_key_padding_mask=~mask)  # (B, T, d)
+        t = self.text_layer(self.word_emb(ids) + self.text_pos, src_key_padding_mask=~mask)  # (B, T, dt)
         m = mask.unsqueeze(-1).float()
-        pooled = (t * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, d) the FiLM condition
+        pooled = (t * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, dt) the FiLM condition
         return t, mask, pooled
 
-    def encode_images(self, images: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """images (B, V, H, W, 3) uint8, cond (B, d) -> image tokens (B, V * N, d)."""
-        b, v = images.shape[:2]
+    def forward(self, images: torch.Tensor, instruction: list[str]) -> EncoderOutput:
+        """images (B, V, H, W, 3) uint8 -> EncoderOutput."""
+        b, v, hh, ww = images.shape[:4]
         if v > self.cfg.num_views:
             raise ValueError(f"images: the backbone was built for {self.cfg.num_views} views, found {v}")
-        x = images.flatten(0, 1).permute(0, 3, 1, 2).float() / 127.5 - 1.0  # (B*V, 3, H, W)
-        n, _, hh, ww = x.shape
-        ys = torch.linspace(-1, 1, hh, device=x.device).view(1, 1, hh, 1).expand(n, 1, hh, ww)
-        xs = torch.linspace(-1, 1, ww, device=x.device).view(1, 1, 1, ww).expand(n, 1, hh, ww)
-        x = torch.cat([x, xs, ys], dim=1)  # CoordConv: where an object is, made explicit  (B*V, 5, H, W)
-        c = cond.repeat_interleave(v, dim=0)  # (B*V, d)
-        for stage in self.stages:
-            x = stage(x, c)
-        x = self.img_proj(x.flatten(2).transpose(1, 2))  # (B*V, N, d)
-        if x.shape[1] != self.img_pos.shape[0]:
+        if (hh, ww) != (self.cfg.image_size, self.cfg.image_size):
             raise ValueError(f"images: expected {self.cfg.image_size}x{self.cfg.image_size} frames "
-                             f"(BackboneConfig.image_size), found {tuple(images.shape[2:4])}")
-        x = x + self.img_pos
-        x = x.view(b, v, -1, self.width) + self.view_emb[:v, None, :]  # (B, V, N, d)
-        return x.flatten(1, 2)  # (B, V*N, d)
+                             f"(BackboneConfig.image_size), found {hh}x{ww}")
+        text, mask, pooled = self.encode_text(instruction, images.device)
+        x = images.permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0  # (B, V, 3, H, W)
+        ys = torch.linspace(-1, 1, hh, device=x.device).view(1, 1, hh, 1).expand(b, 1, hh, ww)
+        xs = torch.linspace(-1, 1, ww, device=x.device).view(1, 1, 1, ww).expand(b, 1, hh, ww)
+        not_in_view = self.not_in_view(pooled).view(b, -1, 2, 1)  # (B, V, 2, 1)
+        feats, ground = [], []
+        for i in range(v):
+            h = torch.cat([x[:, i], xs, ys], dim=1)  # (B, 5, H, W)
+            for stage in self.cnns[i]:
+                h = stage(h, pooled)
+            feats.append(h)  # (B, C, G, G)
+            ground.append(torch.cat([self.ground_heads[i](h).flatten(2), not_in_view[:, i]], dim=-1))  # (B, 2, G*G+1)
+        feats, ground = torch.stack(feats, 1), torch.stack(ground, 1)  # (B, V, C, G, G), (B, V, 2, N + 1)
+        summary = ground_summary(feats, ground, self.cell_xy)  # (B, V, 2, 3 + C)
+        g = self.grid
+        maps = [F.silu(self.geometry_convs[i](torch.cat([feats[:, i], ground[:, i, :, :-1].view(b, 2, g, g)], 1)))
+                .flatten(1) for i in range(v)]  # V x (B, 32 * G * G)
+        parts = [torch.cat(maps, 1), summary.flatten(1)]
+        if v < self.cfg.num_views:  # fewer views than built for: the missing ones read as zeros
+            missing = self.cfg.num_views - v
+            parts += [summary.new_zeros(b, missing * 32 * g * g), summary.new_zeros(b, missing * summary[0, 0].numel())]
+        geometry = self.geometry_head(torch.cat([*parts, pooled], dim=-1))  # (B, 8)
+        return EncoderOutput(feats, ground, geometry, text, mask)
+
+    def film_scales(self, instruction: list[str]) -> list[torch.Tensor]:
+        """Per stage (view 0), the FiLM factors 1 + 0.9 tanh(gamma), (B, C): printed by the image probe."""
+        _, _, pooled = self.encode_text(instruction, self.word_emb.weight.device)
+        return [stage.film_scale(pooled) for stage in self.cnns[0]]
+
+
+class TinyBackbone(nn.Module):
+    """GroundedEncoder -> a few tokens per view -> fusion with the instruction tokens -> H.
+
+    One *geometry token* (the encoder's estimate of the target's and goal's offsets from the hand and the grasp
+    yaw); per view, two *grounding tokens* (where the encoder puts the target and the goal: the expected cell
+    coordinates, the in-view probability and the features averaged under that distribution) and `pool_tokens`
+    attention-pooled summaries of all cells. Few tokens keep a training step cheap on a CPU (H is ~30 tokens,
+    not 2 x 64 cells), while the grounding tokens hand the head the positions it must reach.
+    """
+
+    def __init__(self, cfg: BackboneConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = self.width = cfg.width
+        self.encoder = GroundedEncoder(cfg)
+        g, c = self.encoder.grid, self.encoder.out_channels
+        self.geometry_proj = nn.Linear(GEOMETRY_DIM, d)  # the encoder's estimate of the offsets to reach
+        self.ground_proj = nn.Linear(c + 3, d)  # [x, y, p(in view), features under the distribution]
+        self.ground_type = nn.Parameter(torch.zeros(cfg.num_views, 2, d))  # (view, target|goal)
+        self.cell_proj = nn.Linear(c + 2, d)  # cell features + (target, goal) probabilities
+        self.cell_pos = nn.Parameter(torch.zeros(cfg.num_views, g * g, d))
+        self.pool_queries = nn.Parameter(torch.zeros(cfg.num_views, cfg.pool_tokens, d))
+        self.text_proj = nn.Linear(cfg.text_width, d)
+        self.text_type = nn.Parameter(torch.zeros(d))
+        self.fusion = None  # depth 0: the head's cross-attention is the only fusion (cheapest)
+        if cfg.depth:
+            self.fusion = nn.TransformerEncoder(
+                nn.TransformerEncoderLayer(d, cfg.heads, 2 * d, dropout=0.0, batch_first=True, norm_first=True),
+                cfg.depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        for p in (self.ground_type, self.cell_pos, self.pool_queries, self.text_type):
+            nn.init.normal_(p, std=0.02)
+        if cfg.freeze_encoder:
+            self.encoder.requires_grad_(False)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.cfg.freeze_encoder:
+            self.encoder.eval()
+        return self
 
     def encode(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
-        text, text_mask, pooled = self.encode_text(obs.instruction, obs.images.device)  # (B, T, d)
-        img = self.encode_images(obs.images, pooled)  # (B, V*N, d)
-        h = torch.cat([img, text + self.text_type], dim=1)  # (B, L, d)
-        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.bool, device=img.device), text_mask], dim=1)
-        h = self.norm(self.fusion(h, src_key_padding_mask=~mask))  # (B, L, d)
-        return h, mask
+        e = obs.encoded
+        if e is None:
+            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_encoder):
+                e = self.encoder(obs.images, obs.instruction)
+        return self.tokens(e)
+
+    def tokens(self, e: EncoderOutput) -> tuple[torch.Tensor, torch.Tensor]:
+        """EncoderOutput -> H (B, L, d), mask (B, L)."""
+        b, v = e.features.shape[:2]
+        feats = e.features.float().flatten(3).transpose(2, 3)  # (B, V, N, C)
+        cells = torch.softmax(e.ground.float(), dim=-1)[..., :-1]  # (B, V, 2, N)
+        summary = ground_summary(e.features, e.ground, self.encoder.cell_xy)  # (B, V, 2, 3 + C)
+        ground = self.ground_proj(summary) + self.ground_type[:v]  # (B, V, 2, d)
+        cell_tok = self.cell_proj(torch.cat([feats, cells.transpose(2, 3)], dim=-1)) + self.cell_pos[:v]  # (B,V,N,d)
+        # attention pooling without key/value projections: P learned queries read the cells (cheap at 2 x 64 cells)
+        att = torch.softmax(torch.einsum("bvnd,vpd->bvpn", cell_tok, self.pool_queries[:v]) / self.width ** 0.5, -1)
+        pooled = att @ cell_tok  # (B, V, P, d)
+        geo = self.geometry_proj(e.geometry.float()).unsqueeze(1)  # (B, 1, d)
+        img = torch.cat([geo, torch.cat([ground, pooled], dim=2).flatten(1, 2)], dim=1)  # (B, 1 + V*(2+P), d)
+        text = self.text_proj(e.text.float()) + self.text_type  # (B, T, d)
+        h = torch.cat([img, text], dim=1)  # (B, L, d)
+        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.bool, device=img.device), e.text_mask], dim=1)
+        if self.fusion is not None:
+            h = self.fusion(h, src_key_padding_mask=~mask)  # (B, L, d)
+        return self.norm(h), mask
 
 
 def build_backbone(cfg: BackboneConfig) -> nn.Module:

@@ -62,8 +62,9 @@ class WorldPilot(nn.Module):
                 nn.init.zeros_(m.film.weight)
                 nn.init.zeros_(m.film.bias)
         # 3. learned tokens: small normal
-        for p in (self.head.queries,):
-            nn.init.normal_(p, std=0.02)
+        for p in (self.head.queries, self.head.state_null):
+            if p is not None:
+                nn.init.normal_(p, std=0.02)
         # 4. adaLN-Zero: every block starts as the identity; the output layer predicts 0
         for block in self.head.blocks:
             nn.init.zeros_(block.ada[-1].weight)
@@ -80,6 +81,13 @@ class WorldPilot(nn.Module):
             nn.init.normal_(self.latent_steering.null, std=0.02)
         if self.action_steering is not None:
             nn.init.normal_(self.action_steering.null, std=0.02)
+
+    def load_encoder(self, state_dict: dict[str, torch.Tensor]) -> WorldPilot:
+        """Start the tiny backbone from a grounded encoder (`worldpilot pretrain-encoder`)."""
+        if self.cfg.backbone.kind != "tiny":
+            raise ValueError("load_encoder: only the tiny backbone has a pretrainable grounded encoder")
+        self.backbone.encoder.load_state_dict(state_dict)
+        return self
 
     # ---- the frozen world-action model -------------------------------------------------------------
     def attach_wam(self, wam: nn.Module) -> WorldPilot:
@@ -142,7 +150,10 @@ class WorldPilot(nn.Module):
         h, mask = self.backbone.encode(obs)  # (B, L, d)
         h = self.steer_latents(h, obs, prior)  # (B, L, d)
         s = self.prior_tokens(prior, obs.batch_size)  # (B, 1, d) or None
-        prefix = self.head.prefix(obs.state, s, obs.batch_size)  # (B, P, d)
+        drop_state = None
+        if self.training and self.cfg.head.state_dropout > 0 and obs.state is not None:
+            drop_state = torch.rand(obs.batch_size, device=h.device) < self.cfg.head.state_dropout
+        prefix = self.head.prefix(obs.state, s, obs.batch_size, drop_state)  # (B, P, d)
         return h, mask, prefix
 
     def compute_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:

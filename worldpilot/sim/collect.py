@@ -21,7 +21,7 @@ import numpy as np
 from worldpilot.data.lerobot_format import CODECS, LeRobotWriter, write_json
 
 CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
-CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "keep_failures", "codec")
+CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "keep_failures", "codec", "storage")
 ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]
 
 
@@ -41,7 +41,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="rollout processes")
     p.add_argument("--keep-failures", action="store_true", help="keep episodes the expert failed")
     p.add_argument("--max-attempts", type=int, default=10, help="attempts per episode slot before giving up")
-    p.add_argument("--codec", default="libsvtav1", choices=sorted(CODECS), help="video encoder")
+    p.add_argument("--storage", default="image", choices=["image", "video"],
+                   help="camera frames as lossless PNG images (default: training sees exactly the pixels evaluation "
+                        "renders) or as LeRobot's lossy AV1/H.264 video (smaller files)")
+    p.add_argument("--codec", default="libsvtav1", choices=sorted(CODECS), help="video encoder (--storage video)")
     p.add_argument("--flush-every", type=int, default=10, help="episodes per crash-safe flush to disk")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -94,7 +97,8 @@ def _features(image_size: int) -> dict:
 
 def _config(args, tasks: list[str]) -> dict:
     return {"suite": args.suite, "tasks": tasks, "randomize": args.randomize, "image_size": args.image_size,
-            "seed": args.seed, "noise": args.noise, "keep_failures": args.keep_failures, "codec": args.codec}
+            "seed": args.seed, "noise": args.noise, "keep_failures": args.keep_failures, "codec": args.codec,
+            "storage": args.storage}
 
 
 def _open_writer(args, config: dict) -> LeRobotWriter:
@@ -117,7 +121,7 @@ def _open_writer(args, config: dict) -> LeRobotWriter:
     from worldpilot.sim.tabletop import TabletopEnv
 
     writer = LeRobotWriter.create(out, fps=TabletopEnv.metadata["render_fps"], features=_features(args.image_size),
-                                  robot_type="worldpilot_tabletop", use_videos=True, codec=args.codec,
+                                  robot_type="worldpilot_tabletop", use_videos=args.storage == "video", codec=args.codec,
                                   flush_every=args.flush_every)
     write_json(cfg_path, config)
     return writer

@@ -52,20 +52,51 @@ def random_shift(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.n
     return out
 
 
+@torch.no_grad()
+def encode_frames(encoder, dataset, batch_size: int = 256, progress: bool = True):
+    """The frozen encoder's outputs for every frame of `dataset` (float16 features): the feature cache.
+
+    Computed once per training run (~20 s for 22k frames on one core); a training step then costs the fusion
+    layer and the head only, several times fewer FLOPs than running the CNN.
+    """
+    from tqdm import tqdm
+
+    from worldpilot.model.backbone import EncoderOutput
+
+    was_training = encoder.training
+    encoder.eval()
+    parts = []
+    for j in tqdm(range(0, len(dataset), batch_size), desc="feature cache", unit="batch", disable=not progress,
+                  mininterval=2.0):
+        samples = [dataset[i] for i in range(j, min(len(dataset), j + batch_size))]
+        images = torch.from_numpy(np.stack([s["images"] for s in samples]))
+        out = encoder(images.to(next(encoder.parameters()).device), [s["instruction"] for s in samples])
+        parts.append(out.to("cpu", torch.float16))
+    encoder.train(was_training)
+    return EncoderOutput.cat(parts)
+
+
 class BatchLoader:
-    """Step -> Batch for one rank. `priors` is None for presets that use no WAM (baseline)."""
+    """Step -> Batch for one rank. `priors` is None for presets that use no WAM (baseline); `features` is the
+    frozen encoder's feature cache (`encode_frames`) or None."""
 
     def __init__(self, dataset, normalizer: Normalizer, priors, batch_size: int, seed: int, action_dim: int,
-                 state_dim: int, rank: int = 0, world: int = 1, shift: int = 0):
+                 state_dim: int, rank: int = 0, world: int = 1, shift: int = 0, features=None):
         self.ds, self.normalizer, self.priors = dataset, normalizer, priors
         self.batch_size, self.seed, self.rank, self.world = batch_size, seed, rank, world
         self.action_dim, self.state_dim, self.shift = action_dim, state_dim, shift
+        if features is not None and shift:
+            raise ValueError("--shift-aug changes the images, so it cannot use the frozen encoder's feature cache; "
+                             "use --tune-encoder or drop --shift-aug")
+        self.features = features
 
     def __call__(self, step: int, micro: int = 0) -> Batch:
         idx = batch_indices(len(self.ds), self.batch_size, step * 1000 + micro, self.seed, self.rank, self.world)
         samples = [self.ds[int(i)] for i in idx]
         prior = self.priors.priors(samples) if self.priors is not None else None  # from the unshifted frames
         batch = collate(samples, self.normalizer, prior, self.action_dim, self.state_dim)
+        if self.features is not None:
+            batch.obs.encoded = self.features.index(torch.from_numpy(idx))
         if self.shift:
             rng = np.random.default_rng([self.seed, step, micro, self.rank, 7])
             batch.obs.images = torch.from_numpy(random_shift(batch.obs.images.numpy(), self.shift, rng))

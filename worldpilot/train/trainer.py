@@ -84,7 +84,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbone", default="tiny", choices=["tiny", "hf"])
     p.add_argument("--hf-path", help="local transformers VLM directory for --backbone hf (Qwen3-VL)")
     p.add_argument("--freeze-backbone", action="store_true")
-    p.add_argument("--patch", type=int, default=16, help="tiny backbone: image downsampling (64 px / 16 = 4x4 tokens)")
+    p.add_argument("--patch", type=int, default=8, help="tiny backbone: image downsampling (64 px / 8 = 8x8 tokens)")
+    p.add_argument("--encoder", default=None,
+                   help="tiny backbone: start from this pretrained grounded encoder (`worldpilot pretrain-encoder`); "
+                        "it stays frozen and its outputs are cached once, unless --tune-encoder")
+    p.add_argument("--tune-encoder", action="store_true", help="train the --encoder with the policy (no feature cache)")
+    p.add_argument("--state-dropout", type=float, default=0.0, help="probability of replacing the state token by a "
+                   "learned null per training sample")
+    p.add_argument("--min-one-minus-tau", type=float, default=0.05,
+                   help="clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on nearly clean samples)")
     p.add_argument("--dropout", type=float, default=0.3, help="condition dropout per sample")
     p.add_argument("--shift-aug", type=int, default=0, help="random-shift image augmentation, pixels (0 = off)")
     p.add_argument("--action-horizon", type=int, default=10, help="K")
@@ -134,7 +142,11 @@ def train(args) -> Path:
     cfg = make_config(args.preset, args.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
                       action_horizon=args.action_horizon,
                       backbone=dict(kind=args.backbone, hf_path=args.hf_path, freeze=args.freeze_backbone, patch=args.patch,
-                                    num_views=len(ds.camera_keys), image_size=image_size),
+                                    num_views=len(ds.camera_keys), image_size=image_size,
+                                    **(dict(encoder_path=str(args.encoder), freeze_encoder=not args.tune_encoder)
+                                       if args.encoder else {})),
+                      head=dict(state_dropout=args.state_dropout),
+                      flow=dict(min_one_minus_tau=args.min_one_minus_tau),
                       steering=dict(latent_dim=latent_dim, dropout=args.dropout,
                                     trajectory_rate=prior_info.get("trajectory_rate")))
     modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}
@@ -144,13 +156,20 @@ def train(args) -> Path:
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(args.data),
              "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
     settings = {"preset": args.preset, "size": args.size, "data": str(args.data), "priors": args.priors,
-                "shift_aug": args.shift_aug,
+                "shift_aug": args.shift_aug, "encoder": args.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": info.world_size}
 
     from worldpilot.model.world_pilot import WorldPilot
 
     torch.manual_seed(tc.seed)  # identical initial weights on every rank
-    model = WorldPilot(cfg).to(info.device)
+    model = WorldPilot(cfg)
+    if args.encoder:
+        if args.backbone != "tiny":
+            raise SystemExit("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
+        from worldpilot.train.pretrain_encoder import load_encoder
+
+        model.load_encoder(load_encoder(args.encoder, cfg.backbone)[0])
+    model = model.to(info.device)
     if cfg.wam_only:  # nothing to train: the checkpoint carries the statistics and the WAM to execute
         if info.is_main:
             save_policy(out / "checkpoint", model, 0, normalizer, extra)
@@ -175,8 +194,13 @@ def train(args) -> Path:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         step_fn = DDP(step_fn, find_unused_parameters=True)  # a dropped condition leaves some weights unused
+    features = None
+    if cfg.backbone.kind == "tiny" and cfg.backbone.freeze_encoder:
+        from worldpilot.train.loader import encode_frames
+
+        features = encode_frames(model.backbone.encoder, ds, progress=info.is_main and not args.quiet)
     loader = BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
-                         info.rank, info.world_size, shift=args.shift_aug)
+                         info.rank, info.world_size, shift=args.shift_aug, features=features)
     log = _Logger(out, info.is_main, state.step)
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {args.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or args.quiet, dynamic_ncols=True)

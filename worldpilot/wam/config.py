@@ -31,8 +31,8 @@ class WamConfig:
     depth: int = 4
     heads: int = 4
     mlp_ratio: float = 4.0
-    text_vocab: int = 1024  # hashed bag-of-words vocabulary (id 0 = padding)
-    text_len: int = 16
+    text_vocab: int = 2048  # hashed bag-of-words-and-trigrams vocabulary (id 0 = padding)
+    text_len: int = 28  # words then trigrams: a 15-word instruction fills it
     # what it predicts
     future_offset: int = 10  # the future-scene latent is this many frames ahead
     traj_len: int = 16  # Tw (Cosmos Policy's LIBERO chunk)

@@ -3,7 +3,7 @@
 Reads in data-flow order (paper section 3.2, DESIGN.md section 1):
 
     images (B, V, 64, 64, 3) -> VAE mean -> scaled latent grids -> tokens Z_now (B, Nz, Cz)
-    instruction -> hashed bag of words;  state -> normalized with the WAM's own statistics
+    instruction -> hashed bag of words and trigrams;  state -> normalized with the WAM's own statistics
     noise (B, Nz*Cz + Tw*Aw) --Euler, `steps` steps, shared FlowMatching--> (Z_future, Ã)
     Z = the clean prediction after denoising step `latent_step`;  Ã unnormalized to raw action units
 
@@ -42,11 +42,16 @@ class WamCheckpointError(RuntimeError):
 
 
 def tokenize(instructions: list[str], vocab: int, length: int) -> torch.Tensor:
-    """Hashed bag of words: lower-cased alphanumeric words -> crc32 % (vocab - 1) + 1, 0-padded, (B, length)."""
+    """Hashed bag of words and word trigrams -> crc32 % (vocab - 1) + 1, 0-padded, (B, length).
+
+    Words alone make "stack the red block on the blue block" and its reverse the same bag; the trigrams
+    ("red block on" against "blue block on") tell them apart at the cost of a few more ids.
+    """
     ids = torch.zeros(len(instructions), length, dtype=torch.long)
     for b, text in enumerate(instructions):
-        words = re.findall(r"[a-z0-9]+", text.lower())[:length]
-        for j, w in enumerate(words):
+        words = re.findall(r"[a-z0-9]+", text.lower())
+        grams = words + [" ".join(words[i:i + 3]) for i in range(len(words) - 2)]
+        for j, w in enumerate(grams[:length]):
             ids[b, j] = zlib.crc32(w.encode()) % (vocab - 1) + 1
     return ids
 

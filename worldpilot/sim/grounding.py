@@ -1,0 +1,238 @@
+"""The grounding set: many labelled tabletop scenes for pretraining the policy's image-language encoder.
+
+A scene costs one reset and four renders (two views, RGB and segmentation), about 7 ms, against ~2 s for an
+expert episode: 60,000 scenes take ~4 min on two cores, where 490 demonstrations give 490 scenes. Each scene
+gets its instruction and, per view, how many pixels of each grid cell show the *target* (the named object,
+or the drawer handle) and the *goal* (plate, box, base block or drawer tray; none for push and the drawer
+tasks). Labels come from MuJoCo's segmentation render, so occlusion is exact. The hand is placed anywhere
+over the table (open or closed) in 80 % of scenes, so the encoder learns to find objects behind and under it.
+
+    DIR/grounding.json          {"format", "settings", "shards": [{"file", "scenes", "sha256"}]}
+    DIR/shard-XXX.npz           images (n, V, H, W, 3) uint8, heat (n, V, 2, G*G) float16,
+                                geometry (n, 8) float32 (see `geometry`), instruction (n,) str, task (n,) str,
+                                has_goal (n,) bool
+
+The cell heat says roughly where; `geometry` says precisely, relative to the hand: the target's and the goal's
+offsets from the fingertips (decimetres) and the grasp yaw of the target (sin 4θ, cos 4θ: a block looks the same
+every 90°; 0 for a cylinder, as the experts grasp it).
+
+Shards are written whole (temporary name, then rename), so a killed run resumes at the first missing shard.
+Scene seeds start at 10**9, far from the seeds `collect` and `eval` use.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from worldpilot.fileio import sha256_file, write_json
+from worldpilot.sim.tabletop.tasks import TASKS
+
+FORMAT = "worldpilot-grounding/2"
+SEED_BASE = 10**9
+GOAL_TASKS = ("pick_place", "place_in_container", "stack", "drawer_place")
+SHARD = 2000
+
+
+class GroundingError(RuntimeError):
+    pass
+
+
+def _geoms(env, names: list[str]) -> list[int]:
+    return [mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names]
+
+
+def target_geoms(env) -> list[int]:
+    ep = env.episode
+    if ep.target is not None:
+        return [env.ids.object_geom[ep.target]]
+    return _geoms(env, ["handle_vis"])
+
+
+def goal_geoms(env) -> list[int]:
+    ep, ids, m = env.episode, env.ids, env.model
+    if ep.task == "pick_place":
+        return [ids.plate_geom[ep.goal]]
+    if ep.task == "place_in_container":
+        return [g for g in range(m.ngeom) if m.geom_bodyid[g] == ids.container]
+    if ep.task == "stack":
+        return [ids.object_geom[ep.goal]]
+    if ep.task == "drawer_place":
+        return _geoms(env, ["tray_vis"])
+    return []
+
+
+def cell_counts(seg: np.ndarray, geoms: list[int], grid: int) -> np.ndarray:
+    """(H, W) geom-id image -> pixels of `geoms` per grid cell, (grid*grid,)."""
+    m = np.isin(seg, geoms).astype(np.float32)
+    s = m.shape[0] // grid
+    return m.reshape(grid, s, grid, s).sum((1, 3)).reshape(-1)
+
+
+def goal_point(env) -> np.ndarray | None:
+    """Where the goal is (world frame): the plate, box, base block or drawer tray centre; None without a goal."""
+    ep = env.episode
+    if ep.task == "pick_place":
+        return env.plate_pos(ep.goal)
+    if ep.task == "place_in_container":
+        return env.container_pos()
+    if ep.task == "stack":
+        return env.object_pos(ep.goal)
+    if ep.task == "drawer_place":
+        return env.drawer_pos()
+    return None
+
+
+def geometry(env) -> np.ndarray:
+    """(8,) [target - tcp (3), goal - tcp (3), sin 4θ, cos 4θ] in decimetres / unitless (goal zeros if none)."""
+    ep = env.episode
+    target = env.object_pos(ep.target) if ep.target is not None else env.handle_pos()
+    goal = goal_point(env)
+    yaw = env.object_yaw(ep.target) if ep.target is not None and ep.target.endswith("block") else 0.0
+    out = np.zeros(8, np.float32)
+    out[:3] = (target - env.tcp) * 10
+    if goal is not None:
+        out[3:6] = (goal - env.tcp) * 10
+    out[6:] = np.sin(4 * yaw), np.cos(4 * yaw)
+    return out
+
+
+def label_scene(env, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Render both views of the env's current state: images (2, H, W, 3), heat (2, 2, grid*grid)."""
+    r = env._renderer
+    tg, gg = target_geoms(env), goal_geoms(env)
+    images, heat = [], np.zeros((2, 2, grid * grid), np.float32)
+    for v, cam in enumerate((None, env.ids.wrist_cam)):
+        images.append(r.render(env.data, cam))
+        r.renderer.enable_segmentation_rendering()
+        try:
+            seg = r.render(env.data, cam)[..., 0]
+        finally:
+            r.renderer.disable_segmentation_rendering()
+        heat[v, 0] = cell_counts(seg, tg, grid)
+        if gg:
+            heat[v, 1] = cell_counts(seg, gg, grid)
+    return np.stack(images), heat
+
+
+def _scene(env, rng: np.random.Generator, seed: int) -> None:
+    from worldpilot.sim.tabletop.env import YAW_LIMIT
+
+    env.reset(seed=seed)
+    if rng.random() < 0.8:  # the hand anywhere over the table, open or closed
+        tcp = np.array([rng.uniform(-0.22, 0.2), rng.uniform(-0.36, 0.12), rng.uniform(0.02, 0.3)])
+        env._set_hand(tcp, float(rng.uniform(-YAW_LIMIT, YAW_LIMIT) * 0.8))
+        if rng.random() < 0.3:
+            env._grip = 1.0
+            env._apply_controls()
+            for _ in range(5):
+                mujoco.mj_step(env.model, env.data)
+
+
+def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],
+               shard_size: int = SHARD) -> dict:
+    """Scenes index * shard_size ... + n - 1 of the set (seeded by their number, so any shard can be redone)."""
+    from worldpilot.sim.tabletop import TabletopEnv
+
+    envs = {t: TabletopEnv(t, image_size=image_size) for t in tasks}
+    rng = np.random.default_rng([seed, index])
+    images = np.zeros((n, 2, image_size, image_size, 3), np.uint8)
+    heat = np.zeros((n, 2, 2, grid * grid), np.float16)
+    geom = np.zeros((n, 8), np.float32)
+    instr, task_of = [], []
+    try:
+        for i in range(n):
+            k = index * shard_size + i
+            task = tasks[k % len(tasks)]
+            env = envs[task]
+            _scene(env, rng, SEED_BASE + seed * 10**7 + k)
+            images[i], heat[i] = label_scene(env, grid)
+            geom[i] = geometry(env)
+            instr.append(env.instruction)
+            task_of.append(task)
+    finally:
+        for e in envs.values():
+            e.close()
+    return {"images": images, "heat": heat, "geometry": geom, "instruction": np.array(instr), "task": np.array(task_of),
+            "has_goal": np.array([t in GOAL_TASKS for t in task_of])}
+
+
+def _write_shard(directory: Path, index: int, arrays: dict) -> dict:
+    name = f"shard-{index:03d}.npz"
+    tmp = directory / f"{name}.tmp{os.getpid()}.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, directory / name)
+    return {"file": name, "scenes": int(len(arrays["task"])), "sha256": sha256_file(directory / name)}
+
+
+def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_size: int = 64, grid: int = 8,
+                       workers: int = 1, tasks: list[str] | None = None, progress: bool = True,
+                       shard_size: int = SHARD) -> dict:
+    """Create (or finish) the grounding set in `directory`; returns its manifest."""
+    from tqdm import tqdm
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tasks = list(tasks or TASKS)
+    settings = {"scenes": scenes, "seed": seed, "image_size": image_size, "grid": grid, "tasks": tasks,
+                "shard_size": shard_size}
+    mpath = directory / "grounding.json"
+    manifest = {"format": FORMAT, "settings": settings, "shards": []}
+    if mpath.exists():
+        old = json.loads(mpath.read_text())
+        if old.get("format") != FORMAT:
+            raise GroundingError(f"{mpath}: format {old.get('format')!r}, this version writes {FORMAT!r}; delete "
+                                 f"{directory} and re-run to make it anew")
+        if old.get("settings") != settings:
+            raise GroundingError(f"{mpath}: made with settings {old.get('settings')}, asked for {settings}; "
+                                 "use another directory or the same settings to resume")
+        manifest = old
+    n_shards = -(-scenes // shard_size)
+    done = {s["file"] for s in manifest["shards"]}
+    todo = [i for i in range(n_shards) if f"shard-{i:03d}.npz" not in done]
+    sizes = {i: min(shard_size, scenes - i * shard_size) for i in range(n_shards)}
+    bar = tqdm(total=scenes, initial=scenes - sum(sizes[i] for i in todo), unit="scene", desc="grounding set",
+               disable=not progress)
+    pool = ProcessPoolExecutor(workers) if workers > 1 else None
+    try:
+        job = (seed, image_size, grid, tasks, shard_size)
+        futures = [(i, pool.submit(make_shard, i, sizes[i], *job) if pool else None) for i in todo]
+        for i, fut in futures:
+            arrays = fut.result() if fut is not None else make_shard(i, sizes[i], *job)
+            manifest["shards"].append(_write_shard(directory, i, arrays))
+            manifest["shards"].sort(key=lambda s: s["file"])
+            write_json(mpath, manifest)
+            bar.update(sizes[i])
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    return manifest
+
+
+def load_grounding_set(directory: str | Path) -> dict[str, np.ndarray]:
+    """All shards of a finished grounding set, concatenated; every shard's hash is checked."""
+    directory = Path(directory)
+    mpath = directory / "grounding.json"
+    if not mpath.exists():
+        raise GroundingError(f"{mpath}: missing (make it with `worldpilot pretrain-encoder`)")
+    manifest = json.loads(mpath.read_text())
+    if manifest.get("format") != FORMAT:
+        raise GroundingError(f"{mpath}: format {manifest.get('format')!r}, expected {FORMAT!r}")
+    want = manifest["settings"]["scenes"]
+    if sum(s["scenes"] for s in manifest["shards"]) != want:
+        raise GroundingError(f"{mpath}: {sum(s['scenes'] for s in manifest['shards'])} of {want} scenes written; "
+                             "re-run the same command to finish it")
+    parts = []
+    for s in manifest["shards"]:
+        path = directory / s["file"]
+        if not path.exists() or sha256_file(path) != s["sha256"]:
+            raise GroundingError(f"{path}: missing or its sha256 differs from {mpath}; delete it and re-run")
+        with np.load(path) as z:
+            parts.append({k: z[k] for k in z.files})
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

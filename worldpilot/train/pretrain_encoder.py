@@ -1,0 +1,211 @@
+"""Pretrain the tiny backbone's image-language encoder on the grounding set (`worldpilot pretrain-encoder`).
+
+The paper's VLA starts from a pretrained VLM that already knows which pixels "the red block" names. The
+embedded analogue: the FiLM CNN + instruction encoder learns, from ~60,000 cheap labelled scenes (see
+`sim/grounding.py`), to score every grid cell of each view as the instruction's target and goal. Every
+preset (baseline, full, ...) then starts from the same encoder, so the comparison stays fair. Without this
+step, 490 demonstrations hold 490 scenes, too few to learn which of four look-alike objects the words name.
+
+    ENC/grounding/          the grounding set (made first; resumable shard by shard)
+    ENC/encoder.safetensors the encoder's weights;  ENC/encoder.json {format, backbone, step, metrics, files}
+    ENC/state/              what a killed run resumes from (weights, AdamW moments, step)
+
+Loss: cross-entropy between each (view, target|goal) softmax over the G*G cells + "not in view" and the
+label's pixel share per cell, plus the squared error of the geometry head (offsets of target and goal from the
+fingertips in dm, grasp yaw as sin/cos 4θ); goal terms are skipped for tasks without a goal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file
+
+from worldpilot.config import BackboneConfig
+from worldpilot.fileio import sha256_file, write_json
+from worldpilot.model.backbone import GroundedEncoder
+from worldpilot.train.checkpoint import CheckpointError, save_tensors
+from worldpilot.train.state import _optimizer_tensors
+
+FORMAT = "worldpilot-encoder/1"
+ENCODER_KEYS = ("image_size", "patch", "channels", "text_width", "text_vocab", "text_len", "num_views")
+
+
+def ground_loss(logits: torch.Tensor, heat: torch.Tensor, has_goal: torch.Tensor) -> torch.Tensor:
+    """logits (B, V, 2, N + 1), heat (B, V, 2, N) pixel counts, has_goal (B,) bool -> scalar."""
+    total = heat.sum(-1, keepdim=True)
+    target = torch.cat([heat / total.clamp_min(1.0), (total == 0).to(heat.dtype)], dim=-1)  # (B, V, 2, N + 1)
+    ce = -(target * F.log_softmax(logits.float(), dim=-1)).sum(-1)  # (B, V, 2)
+    w = torch.ones_like(ce)
+    w[:, :, 1] = has_goal[:, None].to(ce.dtype)
+    return (ce * w).sum() / w.sum()
+
+
+def geometry_loss(pred: torch.Tensor, label: torch.Tensor, has_goal: torch.Tensor) -> torch.Tensor:
+    """pred, label (B, 8) = [target offset (3), goal offset (3), sin 4θ, cos 4θ]; goal dims masked without goal."""
+    w = torch.ones_like(label)
+    w[:, 3:6] = has_goal[:, None].to(w.dtype)
+    return ((pred.float() - label) ** 2 * w).sum() / w.sum()
+
+
+def ground_hits(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
+    """(B, V, 2) bool: the arg-max cell shows the label (or "not in view" is right)."""
+    best = logits.argmax(-1)  # (B, V, 2)
+    padded = torch.cat([heat, torch.zeros_like(heat[..., :1])], dim=-1)
+    on_label = torch.gather(padded, -1, best[..., None])[..., 0] > 0
+    absent = heat.sum(-1) == 0
+    return torch.where(best < heat.shape[-1], on_label, absent)
+
+
+def encoder_config(cfg: BackboneConfig) -> dict:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items() if k in ENCODER_KEYS}
+
+
+def save_encoder(directory: Path, enc: GroundedEncoder, step: int, metrics: dict) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    digest = save_tensors(directory / "encoder.safetensors", enc.state_dict())
+    write_json(directory / "encoder.json", {"format": FORMAT, "backbone": encoder_config(enc.cfg), "step": step,
+                                            "metrics": metrics, "files": {"encoder.safetensors": digest}})
+
+
+def load_encoder(directory: str | Path, cfg: BackboneConfig | None = None) -> tuple[dict, dict]:
+    """(state_dict, encoder.json); checks the format, the hash and, given `cfg`, that the shapes agree."""
+    directory = Path(directory)
+    meta_path = directory / "encoder.json"
+    if not meta_path.exists():
+        raise CheckpointError(f"{meta_path}: missing (make it with `worldpilot pretrain-encoder --out {directory}`)")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    path = directory / "encoder.safetensors"
+    if not path.exists() or sha256_file(path) != meta["files"]["encoder.safetensors"]:
+        raise CheckpointError(f"{path}: missing or its sha256 differs from encoder.json; re-run pretrain-encoder")
+    if cfg is not None:
+        want = encoder_config(cfg)
+        diff = {k: (meta["backbone"].get(k), v) for k, v in want.items() if meta["backbone"].get(k) != v}
+        if diff:
+            raise CheckpointError(f"{meta_path}: the encoder was trained with other settings than the policy asks "
+                                  f"for: {diff} (encoder, policy)")
+    return load_file(path), meta
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="encoder directory (created, or resumed)")
+    p.add_argument("--scenes", type=int, default=60000, help="labelled scenes in the grounding set")
+    p.add_argument("--steps", type=int, default=2500, help="training steps (0: only make the grounding set)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--workers", type=int, default=2, help="processes that render the grounding set")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads for training (0: torch's default)")
+    p.add_argument("--save-every", type=int, default=500, help="steps between resumable saves")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
+    enc.eval()
+    hits, geo = [], []
+    with torch.no_grad():
+        for j in range(0, len(val["images"]), 250):
+            out = enc(torch.from_numpy(val["images"][j:j + 250]), list(val["instruction"][j:j + 250]))
+            hits.append(ground_hits(out.ground, torch.from_numpy(val["heat"][j:j + 250].astype(np.float32))))
+            geo.append(out.geometry)
+    enc.train()
+    h = torch.cat(hits).float()
+    goal = torch.from_numpy(val["has_goal"])
+    err = (torch.cat(geo) - torch.from_numpy(val["geometry"])) * 10  # cm for the offsets
+    target_cm = err[:, :3].norm(dim=1)
+    goal_cm = err[goal][:, 3:6].norm(dim=1)
+    per_task = {t: round(h[torch.from_numpy(tasks == t)][:, 0, 0].mean().item(), 3) for t in sorted(set(tasks))}
+    return {"agentview_target": round(h[:, 0, 0].mean().item(), 3),
+            "agentview_goal": round(h[goal][:, 0, 1].mean().item(), 3) if goal.any() else None,
+            "wrist_target": round(h[:, 1, 0].mean().item(), 3), "agentview_target_per_task": per_task,
+            "target_offset_cm_median": round(target_cm.median().item(), 2),
+            "target_offset_cm_p90": round(target_cm.quantile(0.9).item(), 2),
+            "goal_offset_cm_median": round(goal_cm.median().item(), 2) if goal.any() else None,
+            "held_out_scenes": len(tasks)}
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from worldpilot.sim.grounding import load_grounding_set, make_grounding_set
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.scenes < 200 or args.steps < 0:
+        raise SystemExit(f"pretrain-encoder: --scenes must be >= 200 (found {args.scenes}) and --steps >= 0 "
+                         f"(found {args.steps})")
+    cfg = BackboneConfig(image_size=args.image_size)
+    grid = cfg.image_size // cfg.patch
+    make_grounding_set(args.out / "grounding", args.scenes, args.seed, cfg.image_size, grid, args.workers,
+                       progress=not args.quiet)
+    if args.steps == 0:
+        print(f"pretrain-encoder: grounding set ready in {args.out / 'grounding'} (--steps 0: no training)")
+        return 0
+    data = load_grounding_set(args.out / "grounding")
+    n_val = min(1000, len(data["task"]) // 10)  # the last scenes are held out
+    train = {k: v[:-n_val] for k, v in data.items()}
+    val = {k: v[-n_val:] for k, v in data.items()}
+    images, heat = torch.from_numpy(train["images"]), torch.from_numpy(train["heat"].astype(np.float32))
+    geom = torch.from_numpy(train["geometry"])
+    has_goal, instr = torch.from_numpy(train["has_goal"]), list(train["instruction"])
+
+    torch.manual_seed(args.seed)
+    enc = GroundedEncoder(cfg)
+    opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
+    settings = {"scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+                "backbone": encoder_config(cfg)}
+    step, state_dir = 0, args.out / "state"
+    if (state_dir / "state.json").exists():
+        meta = json.loads((state_dir / "state.json").read_text())
+        if meta["settings"] != settings:
+            raise SystemExit(f"pretrain-encoder: {state_dir} was made with {meta['settings']}, asked {settings}; "
+                             "use another --out")
+        enc.load_state_dict(load_file(state_dir / "encoder.safetensors"))
+        flat, opt_state = load_file(state_dir / "optimizer.safetensors"), {}
+        for key, v in flat.items():
+            i, name = key.split(".", 1)
+            opt_state.setdefault(int(i), {})[name] = v
+        opt.load_state_dict({"state": opt_state, "param_groups": meta["param_groups"]})
+        step = int(meta["step"])
+    t0, warm = time.time(), 100
+    bar = tqdm(total=args.steps, initial=step, desc="pretrain-encoder", unit="step", disable=args.quiet)
+    while step < args.steps:
+        lr = args.lr * min(1.0, (step + 1) / warm) * 0.5 * (1 + math.cos(math.pi * step / args.steps))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        rng = np.random.default_rng([args.seed, step])
+        idx = torch.from_numpy(rng.integers(0, len(images), args.batch_size))
+        out = enc(images[idx], [instr[i] for i in idx])
+        loss = ground_loss(out.ground, heat[idx], has_goal[idx]) + geometry_loss(out.geometry, geom[idx],
+                                                                                  has_goal[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss.item():.3f}")
+        if step % args.save_every == 0 and step < args.steps:
+            tensors, groups = _optimizer_tensors(opt)
+            state_dir.mkdir(parents=True, exist_ok=True)
+            save_tensors(state_dir / "encoder.safetensors", enc.state_dict())
+            save_tensors(state_dir / "optimizer.safetensors", tensors)
+            write_json(state_dir / "state.json", {"step": step, "param_groups": groups, "settings": settings})
+    bar.close()
+    metrics = _evaluate(enc, val, val["task"])
+    metrics["train_seconds_this_run"] = round(time.time() - t0, 1)
+    save_encoder(args.out, enc, step, metrics)
+    print(f"pretrain-encoder: {args.out}/encoder.safetensors after {step} steps; held-out grounding accuracy "
+          f"(arg-max cell on the label): agentview target {metrics['agentview_target']:.3f}, goal "
+          f"{metrics['agentview_goal']}, wrist target {metrics['wrist_target']:.3f}; target offset error "
+          f"{metrics['target_offset_cm_median']} cm median ({metrics['target_offset_cm_p90']} cm p90)")
+    return 0
