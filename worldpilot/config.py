@@ -192,7 +192,8 @@ ACTION_FREE_PRESETS = ("latent-predict-only",)
 
 # model sizes (DiT_models style): backbone width/depth, head width/depth
 SIZES: dict[str, dict] = {
-    "tiny": dict(backbone=dict(width=128, depth=1, heads=4), head=dict(width=128, depth=3, heads=4)),
+    # tiny: sized for ~500 training samples/s on one CPU core with the frozen encoder's feature cache
+    "tiny": dict(backbone=dict(width=96, depth=0, heads=4), head=dict(width=96, depth=3, heads=4, num_queries=4)),
     "small": dict(backbone=dict(width=256, depth=4, heads=8), head=dict(width=256, depth=4, heads=8)),
 }
 

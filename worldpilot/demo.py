@@ -45,7 +45,7 @@ PRESETS = {
     "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
                         videos=1, eval_max_steps=15, scenes=2000, encoder_steps=20, wam_only_episodes=1),
     # <= 30 minutes on a 2-core CPU
-    "default": DemoPreset(demos=490, corpus=80, wam_steps=1900, policy_steps=3000, batch_size=64,
+    "default": DemoPreset(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
                           eval_episodes=20),
     # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations and grounding scenes, ~4x the steps
     "long": DemoPreset(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
