@@ -1,7 +1,9 @@
 """Model cost of World Pilot vs its baseline, measured in one run so the ratio survives a noisy machine.
 
 For each preset: parameter count, the training step time at batch 32 (forward + backward + AdamW) and
-the batch-1 `sample_actions` latency (4 Euler steps), median over repeats, interleaved across presets.
+the batch-1 `sample_actions` latency (4 Euler steps, the encoder run online), median over repeats,
+interleaved across presets. The train step is the trainer's default with `--encoder`: the encoder frozen and
+its outputs taken from the feature cache (`--no-cache`: the encoder trained inline, as without `--encoder`).
 
     python benchmarks/model_step.py [--presets baseline,full] [--repeats 10] [--threads 1]
 """
@@ -32,7 +34,8 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--patch", type=int, default=16, help="tiny backbone downsampling (`worldpilot train` default)")
+    p.add_argument("--patch", type=int, default=8, help="tiny backbone downsampling (`worldpilot train` default)")
+    p.add_argument("--no-cache", action="store_true", help="train the encoder inline instead of the frozen cache")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     presets = args.presets.split(",")
@@ -41,8 +44,13 @@ def main() -> None:
     models, opts = {}, {}
     for name in presets:
         torch.manual_seed(0)
-        models[name] = WorldPilot(make_config(name, args.size, backbone=dict(patch=args.patch)))
-        opts[name] = torch.optim.AdamW(models[name].parameters(), lr=1e-4)
+        models[name] = WorldPilot(make_config(name, args.size, backbone=dict(patch=args.patch,
+                                                                             freeze_encoder=not args.no_cache)))
+        opts[name] = torch.optim.AdamW([q for q in models[name].parameters() if q.requires_grad], lr=1e-4)
+    if not args.no_cache:  # the feature cache: the frozen encoder's outputs, float16, as `encode_frames` keeps them
+        with torch.no_grad():
+            enc = models[presets[0]].backbone.encoder
+            batch.obs.encoded = enc(batch.obs.images, batch.obs.instruction).to(dtype=torch.float16)
     train_t = {n: [] for n in presets}
     infer_t = {n: [] for n in presets}
     for r in range(args.repeats + 2):  # 2 warm-up rounds, interleaved so load spikes hit every preset alike
@@ -63,7 +71,8 @@ def main() -> None:
                 train_t[n].append(dt)
                 infer_t[n].append(di)
     base = presets[0]
-    print(f"# model_step: size={args.size}, patch {args.patch}, batch {args.batch_size}, {args.threads} thread(s), "
+    print(f"# model_step: size={args.size}, patch {args.patch}, {'inline encoder' if args.no_cache else 'feature cache'}, "
+          f"batch {args.batch_size}, {args.threads} thread(s), "
           f"{platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     print(f"| preset | params | train step @{args.batch_size} (ms) | x {base} | sample_actions @1 (ms) | x {base} |")

@@ -1,5 +1,6 @@
 """Evaluation report maths and tables: Wilson intervals, pooling into results.json, Table-1 Markdown, the plan."""
 
+import numpy as np
 import pytest
 
 from worldpilot.eval.report import comparison_table, format_cell, summarize, wilson
@@ -88,3 +89,28 @@ def test_plan_is_deterministic_and_extendable():
     assert sum(s.video for s in marked) == 3 and marked[0].video and marked[-1].video
     with pytest.raises(ValueError):
         plan_episodes(TASKS, ["gravity"], [1], episodes=1)
+
+
+def test_paired_difference_is_paired_and_pools_the_perturbed_groups():
+    from worldpilot.eval.report import paired_difference, paired_markdown, task_table
+
+    rng = np.random.default_rng(0)
+    keys = [("id", 0, e) for e in range(60)] + [("camera", lv, e) for lv in (1, 2) for e in range(60)]
+    scene = rng.random(len(keys)) < 0.5  # how hard each scene is: both policies meet the same scenes
+    a = [{"key": f"{g}/{lv}/{e}", "group": g, "success": bool(s)} for (g, lv, e), s in zip(keys, scene)]
+    b = [dict(r) for r in a]
+    for r in b[:90]:  # B fails 90 scenes A solves or not: every flipped success lowers B
+        r["success"] = False
+    diff = paired_difference(a, b, n_boot=2000)
+    want = (sum(r["success"] for r in a) - sum(r["success"] for r in b)) / len(a)
+    assert diff["all"]["diff"] == pytest.approx(want, abs=1e-6)
+    assert diff["total"]["episodes"] == 120 and diff["id"]["episodes"] == 60  # Total pools the perturbed only
+    lo, hi = diff["all"]["ci95"]
+    assert 0 < lo <= want <= hi  # B is never better on a scene: the paired interval excludes 0
+    same = paired_difference(a, a, n_boot=500)
+    assert same["all"]["diff"] == 0 and same["all"]["ci95"] == [0.0, 0.0]  # pairing removes scene noise
+    assert "| A − B |" in paired_markdown(diff, "A", "B")
+    with pytest.raises(ValueError, match="share no episode"):
+        paired_difference(a, [{**r, "key": r["key"] + "x"} for r in b])
+    res = {"preset": "p", "tasks": {"push": {"id": {"success_rate": 0.5, "episodes": 4}, "perturbed": {}}}}
+    assert "| p | 50 (4) |" in task_table([res])

@@ -135,9 +135,10 @@ def test_batched_inference_matches_per_env(run_dir):
         a, b = np.asarray(one[key]["actions"]), np.asarray(batched[key]["actions"])
         assert a.shape == (9, 5)
         # batched matmuls round differently in the last float32 bits (~1e-6 of actions of size ~5); the physics
-        # then carries that into later chunks, so the first chunk is held tighter than the rest
+        # then carries that into later chunks (the image encoder sees re-rendered frames of slightly different
+        # states: measured 1.1e-4 at the third chunk), so the first chunk is held tighter than the rest
         np.testing.assert_allclose(a[:4], b[:4], rtol=1e-5, atol=2e-5)
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=5e-4)
         assert one[key]["success"] == batched[key]["success"]
     keys = sorted(one)
     assert not np.allclose(one[keys[0]]["actions"], one[keys[1]]["actions"])  # the policy does react

@@ -335,11 +335,18 @@ def test_film_scale_is_bounded_even_with_huge_weights():
     assert s.min().item() < lo + 1e-3 and s.max().item() > hi - 1e-3
     assert (s > 0.05).all(), "a (near) zero scale would switch the image features off"
 
-    # the forward pass uses exactly this bounded scale
+    # the forward pass uses exactly this bounded scale, and a shift bounded to (-1, 1)
     x = torch.randn(64, 5, 16, 16)
-    beta = block.film(c)[:, 16:, None, None]
+    beta = torch.tanh(block.film(c)[:, 16:, None, None])
     want = torch.nn.functional.silu(block.norm(block.conv(x)) * s[:, :, None, None] + beta)
     torch.testing.assert_close(block(x, c), want)
+
+    # a huge negative shift cannot push SiLU into its flat tail: the output still follows the image
+    with torch.no_grad():
+        block.film.weight[16:] = 0
+        block.film.bias[16:] = -50.0  # the huge random gamma stays
+    x3 = torch.randn(64, 5, 16, 16)
+    assert (block(x, c) - block(x3, c)).abs().max() > 0.1
 
     # with the shift held at zero, a huge gamma still leaves every channel a function of the image
     with torch.no_grad():

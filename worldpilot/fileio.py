@@ -25,3 +25,18 @@ def write_json(path: str | Path, obj) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def read_format_json(path: str | Path, fmt: str, error: type[Exception], missing_hint: str = "") -> dict:
+    """A JSON manifest that must exist and carry {"format": fmt}; `error` names the file and what is wrong."""
+    path = Path(path)
+    if not path.exists():
+        raise error(f"{path}: missing{f' ({missing_hint})' if missing_hint else ''}")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise error(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise error(f"{path}: format {found!r}, expected {fmt!r}")
+    return meta

@@ -4,8 +4,9 @@ A scene costs one reset and four renders (two views, RGB and segmentation), abou
 expert episode: 60,000 scenes take ~4 min on two cores, where 490 demonstrations give 490 scenes. Each scene
 gets its instruction and, per view, how many pixels of each grid cell show the *target* (the named object,
 or the drawer handle) and the *goal* (plate, box, base block or drawer tray; none for push and the drawer
-tasks). Labels come from MuJoCo's segmentation render, so occlusion is exact. The hand is placed anywhere
-over the table (open or closed) in 80 % of scenes, so the encoder learns to find objects behind and under it.
+tasks). Labels come from MuJoCo's segmentation render, so occlusion is exact. The hand is moved (open or
+closed) in 90 % of scenes, mostly close above the target or the goal (see `_scene`), so the encoder learns to
+find objects behind and under it, and most precisely where grasps are decided.
 
     DIR/grounding.json          {"format", "settings", "shards": [{"file", "scenes", "sha256"}]}
     DIR/shard-XXX.npz           images (n, V, H, W, 3) uint8, heat (n, V, 2, G*G) float16,
@@ -30,10 +31,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from worldpilot.fileio import sha256_file, write_json
+from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.sim.tabletop.tasks import TASKS
 
-FORMAT = "worldpilot-grounding/2"
+FORMAT = "worldpilot-grounding/3"
 SEED_BASE = 10**9
 GOAL_TASKS = ("pick_place", "place_in_container", "stack", "drawer_place")
 SHARD = 2000
@@ -121,17 +122,30 @@ def label_scene(env, grid: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _scene(env, rng: np.random.Generator, seed: int) -> None:
-    from worldpilot.sim.tabletop.env import YAW_LIMIT
+    """Reset, then put the hand where manipulation happens: 45 % close above the target (where grasps and
+    pushes are decided, and where a few cm of error decide them), 15 % above the goal, 30 % anywhere over the
+    table, 10 % at the start pose; closed in 30 % of the moved cases."""
+    from worldpilot.sim.tabletop.env import WORKSPACE_HI, WORKSPACE_LO, YAW_LIMIT
 
     env.reset(seed=seed)
-    if rng.random() < 0.8:  # the hand anywhere over the table, open or closed
+    r = rng.random()
+    if r >= 0.9:
+        return
+    ep = env.episode
+    target = env.object_pos(ep.target) if ep.target is not None else env.handle_pos()
+    goal = goal_point(env)
+    if r < 0.45:
+        tcp = target + np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), rng.uniform(-0.01, 0.13)])
+    elif r < 0.6 and goal is not None:
+        tcp = goal + np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), rng.uniform(0.03, 0.18)])
+    else:
         tcp = np.array([rng.uniform(-0.22, 0.2), rng.uniform(-0.36, 0.12), rng.uniform(0.02, 0.3)])
-        env._set_hand(tcp, float(rng.uniform(-YAW_LIMIT, YAW_LIMIT) * 0.8))
-        if rng.random() < 0.3:
-            env._grip = 1.0
-            env._apply_controls()
-            for _ in range(5):
-                mujoco.mj_step(env.model, env.data)
+    env._set_hand(np.clip(tcp, WORKSPACE_LO, WORKSPACE_HI), float(rng.uniform(-YAW_LIMIT, YAW_LIMIT) * 0.8))
+    if rng.random() < 0.3:
+        env._grip = 1.0
+        env._apply_controls()
+        for _ in range(5):
+            mujoco.mj_step(env.model, env.data)
 
 
 def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],
@@ -219,11 +233,7 @@ def load_grounding_set(directory: str | Path) -> dict[str, np.ndarray]:
     """All shards of a finished grounding set, concatenated; every shard's hash is checked."""
     directory = Path(directory)
     mpath = directory / "grounding.json"
-    if not mpath.exists():
-        raise GroundingError(f"{mpath}: missing (make it with `worldpilot pretrain-encoder`)")
-    manifest = json.loads(mpath.read_text())
-    if manifest.get("format") != FORMAT:
-        raise GroundingError(f"{mpath}: format {manifest.get('format')!r}, expected {FORMAT!r}")
+    manifest = read_format_json(mpath, FORMAT, GroundingError, "make it with `worldpilot pretrain-encoder`")
     want = manifest["settings"]["scenes"]
     if sum(s["scenes"] for s in manifest["shards"]) != want:
         raise GroundingError(f"{mpath}: {sum(s['scenes'] for s in manifest['shards'])} of {want} scenes written; "

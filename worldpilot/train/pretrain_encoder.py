@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file
 
 from worldpilot.config import BackboneConfig
-from worldpilot.fileio import sha256_file, write_json
+from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.model.backbone import GroundedEncoder
 from worldpilot.train.checkpoint import CheckpointError, save_tensors
 from worldpilot.train.state import _optimizer_tensors
@@ -68,22 +68,25 @@ def encoder_config(cfg: BackboneConfig) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items() if k in ENCODER_KEYS}
 
 
-def save_encoder(directory: Path, enc: GroundedEncoder, step: int, metrics: dict) -> None:
+def save_encoder(directory: Path, enc: GroundedEncoder, step: int, metrics: dict, settings: dict | None = None) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     digest = save_tensors(directory / "encoder.safetensors", enc.state_dict())
     write_json(directory / "encoder.json", {"format": FORMAT, "backbone": encoder_config(enc.cfg), "step": step,
-                                            "metrics": metrics, "files": {"encoder.safetensors": digest}})
+                                            "metrics": metrics, "settings": settings,
+                                            "files": {"encoder.safetensors": digest}})
+
+
+def _settings(args, cfg: BackboneConfig) -> dict:
+    return {"scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+            "backbone": encoder_config(cfg)}
 
 
 def load_encoder(directory: str | Path, cfg: BackboneConfig | None = None) -> tuple[dict, dict]:
     """(state_dict, encoder.json); checks the format, the hash and, given `cfg`, that the shapes agree."""
     directory = Path(directory)
     meta_path = directory / "encoder.json"
-    if not meta_path.exists():
-        raise CheckpointError(f"{meta_path}: missing (make it with `worldpilot pretrain-encoder --out {directory}`)")
-    meta = json.loads(meta_path.read_text())
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    meta = read_format_json(meta_path, FORMAT, CheckpointError,
+                            f"make it with `worldpilot pretrain-encoder --out {directory}`")
     path = directory / "encoder.safetensors"
     if not path.exists() or sha256_file(path) != meta["files"]["encoder.safetensors"]:
         raise CheckpointError(f"{path}: missing or its sha256 differs from encoder.json; re-run pretrain-encoder")
@@ -151,6 +154,12 @@ def run(args) -> int:
     if args.steps == 0:
         print(f"pretrain-encoder: grounding set ready in {args.out / 'grounding'} (--steps 0: no training)")
         return 0
+    done = args.out / "encoder.json"
+    if done.exists():
+        meta = json.loads(done.read_text())
+        if meta.get("step") == args.steps and meta.get("settings") == _settings(args, cfg):
+            print(f"pretrain-encoder: {args.out} holds the encoder of these settings already (step {args.steps})")
+            return 0
     data = load_grounding_set(args.out / "grounding")
     n_val = min(1000, len(data["task"]) // 10)  # the last scenes are held out
     train = {k: v[:-n_val] for k, v in data.items()}
@@ -162,8 +171,7 @@ def run(args) -> int:
     torch.manual_seed(args.seed)
     enc = GroundedEncoder(cfg)
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
-    settings = {"scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
-                "backbone": encoder_config(cfg)}
+    settings = _settings(args, cfg)
     step, state_dir = 0, args.out / "state"
     if (state_dir / "state.json").exists():
         meta = json.loads((state_dir / "state.json").read_text())
@@ -203,7 +211,7 @@ def run(args) -> int:
     bar.close()
     metrics = _evaluate(enc, val, val["task"])
     metrics["train_seconds_this_run"] = round(time.time() - t0, 1)
-    save_encoder(args.out, enc, step, metrics)
+    save_encoder(args.out, enc, step, metrics, settings)
     print(f"pretrain-encoder: {args.out}/encoder.safetensors after {step} steps; held-out grounding accuracy "
           f"(arg-max cell on the label): agentview target {metrics['agentview_target']:.3f}, goal "
           f"{metrics['agentview_goal']}, wrist target {metrics['wrist_target']:.3f}; target offset error "
