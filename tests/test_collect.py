@@ -6,8 +6,6 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
 from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.sim import collect
 

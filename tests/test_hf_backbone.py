@@ -11,8 +11,6 @@ import time
 import pytest
 import torch
 
-pytest.importorskip("transformers")
-
 from worldpilot.config import BackboneConfig, make_config
 from worldpilot.model.hf_backbone import HFBackbone, QwenVLImagePrep
 from worldpilot.model.hf_tiny import SPECIAL_TOKENS, build_tiny_qwen3vl, build_tiny_qwen_vl

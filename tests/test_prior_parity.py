@@ -1,6 +1,6 @@
 """The online prior equals the cached one on a real rendered and stored frame.
 
-Chain under test: `worldpilot collect` (real simulator, default --storage) -> `precompute` with a tiny WAM
+Chain under test: `worldpilot collect` (real simulator, --storage image, the default) -> `precompute` with a tiny WAM
 -> the prior cache, read through the training loader's path (CachedPriors + collate); against a policy
 checkpoint written the way `worldpilot train` writes it (extra from the cache's manifest) and opened the way
 evaluation opens it (Policy.from_checkpoint), whose online WAM (Policy.prior_for) runs on the frames as
@@ -20,8 +20,6 @@ import argparse
 import numpy as np
 import pytest
 import torch
-
-pytest.importorskip("mujoco")
 
 from worldpilot.config import make_config
 from worldpilot.data.dataset import LeRobotDataset
@@ -45,7 +43,7 @@ def _args(out) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     collect.add_arguments(p)
     # --keep-failures: episode k is exactly rollout(episode_seed(0, k, 0)), so it can be re-rendered below
-    return p.parse_args(["--out", str(out), "--tasks", TASKS, "--episodes", "2", "--no-progress",
+    return p.parse_args(["--out", str(out), "--tasks", TASKS, "--episodes", "2", "--no-progress", "--storage", "image",
                          "--flush-every", "1", "--keep-failures"])
 
 
@@ -134,8 +132,7 @@ def test_rendered_frames_are_the_stored_ones(world):
     """Evaluation feeds the WAM the rendered frame, training read the stored one: lossless storage makes them
     the same pixels, so the online prior at evaluation is the cached prior (not only close to it)."""
     ds = world["ds"]
-    if ds.features["observation.images.agentview"]["dtype"] == "video":
-        pytest.skip("--storage video is lossy: stored frames differ from the rendered ones by design")
+    assert ds.features["observation.images.agentview"]["dtype"] == "image"  # lossless PNG frames
     ep = ds.episodes[1]
     ref = collect.rollout(TASKS.split(",")[1], collect.episode_seed(0, 1, 0), 64, None, 0.2)
     assert ep["length"] == len(ref["action"])

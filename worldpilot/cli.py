@@ -1,4 +1,4 @@
-"""The `worldpilot` command (DESIGN.md section 6).
+"""The `worldpilot` command (docs/design.md §5).
 
 Each subcommand lives in a module exposing `add_arguments(parser)` and `run(args) -> int`; this file
 only wires them. A subcommand whose module is not built yet says so and exits non-zero.

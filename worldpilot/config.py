@@ -1,6 +1,6 @@
 """Frozen configuration dataclasses, one per component, and the named presets of paper tables 2-5.
 
-Every ablation row is a preset of the same `ModelConfig` (DESIGN.md section 3); invariants are checked
+Every ablation row is a preset of the same `ModelConfig` (docs/design.md §3); invariants are checked
 in `__post_init__` so a bad combination fails where it is written, not deep inside a forward pass.
 """
 
@@ -103,7 +103,7 @@ class HeadConfig:
 
 @dataclass(frozen=True)
 class FlowConfig:
-    """Flow-matching conventions (DESIGN.md section 2)."""
+    """Flow-matching conventions (docs/design.md §2)."""
 
     num_steps: int = 4  # Euler steps at inference
     tau_alpha: float = 1.5  # Beta(alpha, beta) draws the flow time ...
@@ -173,7 +173,7 @@ class ModelConfig:
         return ModelConfig(**d)
 
 
-# preset name -> (latent source, action mode, wam_only); DESIGN.md section 3
+# preset name -> (latent source, action mode, wam_only); docs/design.md §3
 PRESETS: dict[str, tuple[str, str, bool]] = {
     "baseline": ("off", "off", False),
     "latent": ("latent", "off", False),

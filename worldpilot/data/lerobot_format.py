@@ -1,4 +1,4 @@
-"""Writing LeRobot v3.0 datasets (layout: ../shared/notes/lerobot-v3-format.md), crash-safe and resumable.
+"""Writing LeRobot v3.0 datasets (layout: docs/data.md), crash-safe and resumable.
 
 `LeRobotWriter` buffers finished episodes and flushes every `flush_every` of them into a NEW data
 parquet and NEW mp4 per camera (file-000, file-001, ...), then rewrites the metadata, each file

@@ -1,4 +1,4 @@
-"""What an evaluation writes: results.json (DESIGN.md section 6), the Table-1-shaped Markdown, plots, videos.
+"""What an evaluation writes: results.json (docs/design.md §5), the Table-1-shaped Markdown, plots, videos.
 
 Success rates are fractions in [0, 1] in JSON and percentages in the tables; every rate carries its 95% Wilson
 score interval. Total pools every perturbed episode (not "id"), as LIBERO-Plus does. Everything here is computed

@@ -2,8 +2,8 @@
 
     worldpilot eval --checkpoint RUN --suite tabletop --out EVAL [--episodes 10] [--axes camera,light] [--levels 1,3,5]
 
-Writes EVAL/episodes.jsonl (one line per finished episode; a re-run skips those), EVAL/results.json (DESIGN.md
-section 6), EVAL/table.md, EVAL/plots/<axis>.png and a few EVAL/videos/*.mp4. From Python:
+Writes EVAL/episodes.jsonl (one line per finished episode; a re-run skips those), EVAL/results.json
+(docs/design.md §5), EVAL/table.md, EVAL/plots/<axis>.png and a few EVAL/videos/*.mp4. From Python:
 `evaluate(checkpoint_or_factory, out_dir, episodes=..., axes=..., levels=...) -> results dict`.
 """
 

@@ -1,6 +1,6 @@
 """The one flow-matching module: interpolation, tau sampling, the clean-prediction loss and the Euler sampler.
 
-Conventions (DESIGN.md section 2): tau = 1 is clean, X_tau = tau * A + (1 - tau) * eps. The network
+Conventions (docs/design.md §2): tau = 1 is clean, X_tau = tau * A + (1 - tau) * eps. The network
 predicts the clean sample Â; its velocity is v = (Â - X_tau) / (1 - tau). The loss w(tau) * ||Â - A||^2
 with w = 1 / (1 - tau)^2 equals the velocity-space MSE ||v - (A - eps)||^2 exactly, since
 A - eps = (A - X_tau) / (1 - tau). (1 - tau) is clamped at `min_one_minus_tau` in both places.

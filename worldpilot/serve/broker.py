@@ -6,7 +6,7 @@
 
 The policy returns a (K, A) chunk; the broker executes its first `replan_every` actions (K by default, the
 whole chunk) and then asks again with the observation of that step. Keeping this out of the model is the
-openpi convention (STYLE.md 6). Numpy only, so the light client can use it.
+openpi convention (openpi's action-chunk broker). Numpy only, so the light client can use it.
 """
 
 from __future__ import annotations

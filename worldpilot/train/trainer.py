@@ -76,7 +76,7 @@ class _Loss(nn.Module):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="LeRobot v3 dataset directory (from `worldpilot collect`)")
     p.add_argument("--priors", help="prior cache directory (from `worldpilot precompute`); not needed by baseline")
-    p.add_argument("--preset", default="full", choices=sorted(PRESETS), help="ablation preset (DESIGN.md section 3)")
+    p.add_argument("--preset", default="full", choices=sorted(PRESETS), help="ablation preset (docs/design.md §3)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--size", default="tiny", choices=sorted(SIZES), help="model size")
     p.add_argument("--wam", help="WAM checkpoint for --online-wam and for evaluation (default: the cache's)")

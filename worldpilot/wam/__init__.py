@@ -1,4 +1,4 @@
-"""The world-action model W_phi: the embedded tiny WAM, its training, and the prior cache (DESIGN.md sections 1, 4).
+"""The world-action model W_phi: the embedded tiny WAM, its training, and the prior cache (docs/design.md §1, §4).
 
     TinyWAM / load_wam / save_wam     conv VAE + latent DiT; predict(obs) -> WamPrior, decode(latent) -> images
     WamConfig / make_wam_config       its configuration and size presets

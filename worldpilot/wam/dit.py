@@ -7,7 +7,7 @@ One bidirectional transformer over the token sequence
 where each future-latent token carries its noisy value and, concatenated channel-wise, the current
 latent of the same view and patch (the "concat" conditioning of video diffusion models; half the
 sequence of separate Z_now tokens, which matters on a CPU). adaLN-Zero modulation by the flow time tau and the pooled instruction (DiT). It returns clean
-predictions (DESIGN.md section 2): the future latent as Z_now + a predicted change (so an untrained
+predictions (docs/design.md §2): the future latent as Z_now + a predicted change (so an untrained
 model starts at the copy-current baseline), the trajectory in normalized action units. Without the
 action tokens (action-free WAM, or the action-free pretraining phase) the sequence simply ends at X_tau^Z.
 """

@@ -42,7 +42,7 @@ class OnlineWam:
             raise ValueError(f"OnlineWam: latent_step must be in 1..steps ({steps}), found {latent_step}")
         self.wam, self.steps, self.latent_step, self.seed, self.decode_images = wam, steps, latent_step, seed, \
             decode_images
-        wam.eval().requires_grad_(False)  # frozen (DESIGN.md section 2)
+        wam.eval().requires_grad_(False)  # frozen (docs/design.md §2)
 
     def priors(self, samples: list[dict]) -> WamPrior:
         obs = samples_to_observation(samples)

@@ -1,6 +1,6 @@
 """TinyWAM: the embedded world-action model W_phi — conv VAE + latent DiT, and its checkpoint format.
 
-Reads in data-flow order (paper section 3.2, DESIGN.md section 1):
+Reads in data-flow order (paper section 3.2, docs/design.md §1):
 
     images (B, V, 64, 64, 3) -> VAE mean -> scaled latent grids -> tokens Z_now (B, Nz, Cz)
     instruction -> hashed bag of words and trigrams;  state -> normalized with the WAM's own statistics
