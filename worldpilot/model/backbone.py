@@ -86,9 +86,9 @@ class EncoderOutput:
     text_mask: torch.Tensor
 
     def to(self, device=None, dtype=None) -> EncoderOutput:
-        f = {k: getattr(self, k) for k in ("features", "ground", "geometry", "text")}
-        f = {k: v.to(device=device, dtype=dtype) if dtype is not None else v.to(device) for k, v in f.items()}
-        return EncoderOutput(**f, text_mask=self.text_mask.to(device))
+        """Move to `device`; `dtype` (e.g. float16 for the cache) applies to the float fields, not the mask."""
+        return EncoderOutput(*(getattr(self, k).to(device=device, dtype=dtype if k != "text_mask" else None)
+                               for k in FIELDS_ENC))
 
     @staticmethod
     def cat(parts: list[EncoderOutput]) -> EncoderOutput:
@@ -102,13 +102,17 @@ FIELDS_ENC = ("features", "ground", "geometry", "text", "text_mask")
 GEOMETRY_DIM = 8
 
 
-def ground_summary(features: torch.Tensor, ground: torch.Tensor, cell_xy: torch.Tensor) -> torch.Tensor:
+def cell_views(features: torch.Tensor, ground: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """features (B, V, C, G, G), ground logits (B, V, 2, N + 1) -> per-cell features (B, V, N, C) and the target /
+    goal probability of every cell (B, V, 2, N) (the "not in view" share left out)."""
+    return features.float().flatten(3).transpose(2, 3), torch.softmax(ground.float(), dim=-1)[..., :-1]
+
+
+def ground_summary(feats: torch.Tensor, cells: torch.Tensor, cell_xy: torch.Tensor) -> torch.Tensor:
     """Where the encoder puts target and goal, per view: (B, V, 2, 3 + C) = [x, y, p(in view), features there].
 
-    features (B, V, C, G, G), ground logits (B, V, 2, N + 1), cell_xy (N, 2) cell centres in [-1, 1].
+    feats (B, V, N, C) and cells (B, V, 2, N) from `cell_views`, cell_xy (N, 2) cell centres in [-1, 1].
     """
-    feats = features.float().flatten(3).transpose(2, 3)  # (B, V, N, C)
-    cells = torch.softmax(ground.float(), dim=-1)[..., :-1]  # (B, V, 2, N)
     mass = cells.sum(-1, keepdim=True).clamp_min(1e-6)  # (B, V, 2, 1) = p(in view)
     where = cells / mass
     return torch.cat([where @ cell_xy, mass, where @ feats], dim=-1)
@@ -185,7 +189,7 @@ class GroundedEncoder(nn.Module):
             feats.append(h)  # (B, C, G, G)
             ground.append(torch.cat([self.ground_heads[i](h).flatten(2), not_in_view[:, i]], dim=-1))  # (B, 2, G*G+1)
         feats, ground = torch.stack(feats, 1), torch.stack(ground, 1)  # (B, V, C, G, G), (B, V, 2, N + 1)
-        summary = ground_summary(feats, ground, self.cell_xy)  # (B, V, 2, 3 + C)
+        summary = ground_summary(*cell_views(feats, ground), self.cell_xy)  # (B, V, 2, 3 + C)
         g = self.grid
         maps = [F.silu(self.geometry_convs[i](torch.cat([feats[:, i], ground[:, i, :, :-1].view(b, 2, g, g)], 1)))
                 .flatten(1) for i in range(v)]  # V x (B, 32 * G * G)
@@ -253,9 +257,8 @@ class TinyBackbone(nn.Module):
     def tokens(self, e: EncoderOutput) -> tuple[torch.Tensor, torch.Tensor]:
         """EncoderOutput -> H (B, L, d), mask (B, L)."""
         b, v = e.features.shape[:2]
-        feats = e.features.float().flatten(3).transpose(2, 3)  # (B, V, N, C)
-        cells = torch.softmax(e.ground.float(), dim=-1)[..., :-1]  # (B, V, 2, N)
-        summary = ground_summary(e.features, e.ground, self.encoder.cell_xy)  # (B, V, 2, 3 + C)
+        feats, cells = cell_views(e.features, e.ground)  # (B, V, N, C), (B, V, 2, N)
+        summary = ground_summary(feats, cells, self.encoder.cell_xy)  # (B, V, 2, 3 + C)
         ground = self.ground_proj(summary) + self.ground_type[:v]  # (B, V, 2, d)
         cell_tok = self.cell_proj(torch.cat([feats, cells.transpose(2, 3)], dim=-1)) + self.cell_pos[:v]  # (B,V,N,d)
         # attention pooling without key/value projections: P learned queries read the cells (cheap at 2 x 64 cells)

@@ -32,7 +32,7 @@ from worldpilot.config import BackboneConfig
 from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.model.backbone import GroundedEncoder
 from worldpilot.train.checkpoint import CheckpointError, save_tensors
-from worldpilot.train.state import _optimizer_tensors
+from worldpilot.train.state import _optimizer_tensors, optimizer_state
 
 FORMAT = "worldpilot-encoder/1"
 ENCODER_KEYS = ("image_size", "patch", "channels", "text_width", "text_vocab", "text_len", "num_views")
@@ -179,11 +179,7 @@ def run(args) -> int:
             raise SystemExit(f"pretrain-encoder: {state_dir} was made with {meta['settings']}, asked {settings}; "
                              "use another --out")
         enc.load_state_dict(load_file(state_dir / "encoder.safetensors"))
-        flat, opt_state = load_file(state_dir / "optimizer.safetensors"), {}
-        for key, v in flat.items():
-            i, name = key.split(".", 1)
-            opt_state.setdefault(int(i), {})[name] = v
-        opt.load_state_dict({"state": opt_state, "param_groups": meta["param_groups"]})
+        opt.load_state_dict(optimizer_state(load_file(state_dir / "optimizer.safetensors"), meta["param_groups"]))
         step = int(meta["step"])
     t0, warm = time.time(), 100
     bar = tqdm(total=args.steps, initial=step, desc="pretrain-encoder", unit="step", disable=args.quiet)

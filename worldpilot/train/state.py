@@ -27,6 +27,15 @@ def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict, list]:
     return tensors, sd["param_groups"]
 
 
+def optimizer_state(flat: dict[str, torch.Tensor], param_groups: list) -> dict:
+    """The inverse of `_optimizer_tensors`: {"<param>.<name>": tensor} + groups -> an optimizer state dict."""
+    state: dict[int, dict] = {}
+    for key, v in flat.items():
+        i, name = key.split(".", 1)
+        state.setdefault(int(i), {})[name] = v.cpu() if name == "step" else v
+    return {"state": state, "param_groups": param_groups}
+
+
 def save_rng(directory: Path, info) -> None:
     """Every rank keeps its own RNG stream (flow noise, tau, dropout differ across ranks)."""
     directory.mkdir(parents=True, exist_ok=True)
@@ -68,12 +77,8 @@ def load_train_state(directory: Path, model, opt, ema: dict, settings: dict, inf
     model.load_state_dict(load_file(directory / "model.safetensors", device=info.device), strict=False)
     for k, v in load_file(directory / "ema.safetensors").items():
         ema[k].copy_(v)
-    flat = load_file(directory / "optimizer.safetensors", device=info.device)
-    state: dict[int, dict] = {}
-    for key, v in flat.items():
-        i, name = key.split(".", 1)
-        state.setdefault(int(i), {})[name] = v.cpu() if name == "step" else v
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    opt.load_state_dict(optimizer_state(load_file(directory / "optimizer.safetensors", device=info.device),
+                                        meta["param_groups"]))
     path = directory / f"rng-{info.rank}.safetensors"
     if not path.is_file():
         raise CheckpointError(f"{path}: missing; the run was saved with fewer ranks than it resumes with")
