@@ -320,7 +320,7 @@ def test_stop_answers_in_flight_requests_then_closes(run_dir):
 def _refused(port) -> bool:
     try:
         socket.create_connection(("127.0.0.1", port), timeout=2).close()
-    except ConnectionRefusedError:
+    except (ConnectionRefusedError, ConnectionResetError):  # a listener closing mid-handshake resets instead
         return True
     return False
 
