@@ -7,6 +7,8 @@ with it.
     python benchmarks/recipe_probe.py ... --state-drop 0.3 --clamp 0.2     # the issue's other levers
     python benchmarks/recipe_probe.py ... --tune                           # train the encoder too (no cache)
     python benchmarks/recipe_probe.py ... --eval-only --save pol.pt --train-seeds
+    python benchmarks/recipe_probe.py ... --oracle        # privileged: the true geometry instead of the encoder's
+    python benchmarks/recipe_probe.py ... --noise-scale 0 # sample from the flow's mean start (no noise)
 
 Training: AdamW, 100 warm-up steps, cosine to 0.1 x lr, clip 1.0, EMA 0.995 (as `worldpilot train`); the
 encoder frozen and cached (`encode_frames`) unless --tune (then at 0.3 x lr). Evaluation: --eval-per-task
@@ -33,8 +35,49 @@ from worldpilot.train.pretrain_encoder import load_encoder
 from worldpilot.types import Observation
 
 
+def oracle_geometry(data: str, n_frames: int, ds) -> torch.Tensor:
+    """The true geometry (sim.grounding.geometry) of every frame of a `worldpilot collect` dataset, by replaying
+    its episodes from their seeds without rendering (checked: the replayed states equal the stored ones)."""
+    import json
+    from pathlib import Path
+
+    from worldpilot.sim.collect import episode_seed
+    from worldpilot.sim.grounding import geometry
+    from worldpilot.sim.tabletop import TabletopEnv, make_expert
+
+    meta = json.loads((Path(data) / "meta" / "worldpilot_collect.json").read_text())
+    tasks, labels, states, k = meta["tasks"], [], [], 0
+    envs = {t: TabletopEnv(t, image_size=meta["image_size"]) for t in tasks}
+    while len(labels) < n_frames:
+        env = envs[tasks[k % len(tasks)]]
+        seed = episode_seed(meta["seed"], k, 0)
+        obs, _ = env.reset(seed=seed)
+        expert = make_expert(env, noise=meta["noise"], seed=seed)
+        for _ in range(env.max_steps):
+            executed, _ = expert.act_pair(obs)
+            labels.append(geometry(env))
+            states.append(env._state())
+            if env._advance(executed):
+                break
+        k += 1
+    for i in range(0, n_frames, max(1, n_frames // 50)):
+        if not np.allclose(states[i], ds[i]["state"]):
+            raise SystemExit(f"--oracle: frame {i} does not replay (a discarded rollout shifts the seeds)")
+    return torch.from_numpy(np.stack(labels[:n_frames]))
+
+
+def with_oracle(e, envs: list, live: list[int]):
+    """The encoder's outputs with the geometry replaced by the sim's own (privileged)."""
+    from worldpilot.sim.grounding import geometry
+
+    e.geometry = torch.from_numpy(np.stack([geometry(envs[i]) for i in live]))
+    return e
+
+
 def train(m: WorldPilot, ds, norm: Normalizer, a) -> None:
     feats = None if a.tune else encode_frames(m.backbone.encoder, ds, progress=False)
+    if a.oracle:
+        feats.geometry = oracle_geometry(a.data, len(ds), ds).to(feats.geometry.dtype)
     loader = BatchLoader(ds, norm, None, a.bs, 0, ds.action_dim, ds.state_dim, features=feats)
     params = [p for p in m.parameters() if p.requires_grad]
     enc = {id(p) for p in m.backbone.encoder.parameters()}
@@ -81,7 +124,10 @@ def evaluate(m: WorldPilot, norm: Normalizer, a) -> dict[str, list[bool]]:
             im = torch.from_numpy(np.stack([np.stack([obs[i]["agentview"], obs[i]["wrist"]]) for i in live]))
             st = torch.from_numpy(norm.normalize("observation.state", np.stack([obs[i]["state"] for i in live])))
             o = Observation(im, [obs[i]["instruction"] for i in live], st)
-            ch = m.sample_actions(o, noise=torch.randn(len(live), 10, 5, generator=gen), num_steps=a.nsteps)
+            if a.oracle:
+                o.encoded = with_oracle(m.backbone.encoder(im, o.instruction), envs, live)
+            noise = torch.randn(len(live), 10, 5, generator=gen) * a.noise_scale
+            ch = m.sample_actions(o, noise=noise, num_steps=a.nsteps)
             ch = norm.unnormalize("action", ch.numpy())
             for j, i in enumerate(live):
                 chunk[i] = ch[j]
@@ -112,11 +158,17 @@ def main() -> None:
     ap.add_argument("--train-seeds", action="store_true", help="evaluate on the scenes of the demonstrations")
     ap.add_argument("--save", default="recipe_probe_policy.pt", help="where the trained weights go (torch.save)")
     ap.add_argument("--eval-only", action="store_true", help="load --save instead of training")
+    ap.add_argument("--oracle", action="store_true",
+                    help="privileged upper bound: the sim's true geometry replaces the encoder's, in training and "
+                         "evaluation (needs the dataset's worldpilot_collect.json, no discarded rollouts)")
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="scale of the flow's start noise at evaluation")
+    ap.add_argument("--cond-token", action="store_true", help="HeadConfig.cond_token (geometry token in adaLN)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     cfg = make_config("baseline", backbone=dict(freeze_encoder=not a.tune),
-                      head=dict(state_dropout=a.state_drop), flow=dict(min_one_minus_tau=a.clamp))
+                      head=dict(state_dropout=a.state_drop, cond_token=a.cond_token),
+                      flow=dict(min_one_minus_tau=a.clamp))
     m = WorldPilot(cfg).load_encoder(load_encoder(a.enc, cfg.backbone)[0])
     ds = LeRobotDataset(a.data, action_horizon=cfg.action_horizon)
     norm = Normalizer.from_dataset_stats(ds.stats, {"action": "mean_std", "observation.state": "mean_std"})

@@ -24,6 +24,6 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     t0 = time.time()
     assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0  # everything is skipped now
-    # collect x2, grounding set, encoder+wam, precompute, train, wam-only, eval x3
-    assert capsys.readouterr().out.count("skipped") == 10
+    # collect x2, grounding set, encoder+wam+priors, train, wam-only, eval x3
+    assert capsys.readouterr().out.count("skipped") == 9
     assert time.time() - t0 < first / 3

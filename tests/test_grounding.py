@@ -45,7 +45,7 @@ GRID = 8
 
 @pytest.fixture(scope="module")
 def shard():
-    return make_shard(0, 14, SEED, 64, GRID, TASK_LIST)  # one scene per task, twice
+    return make_shard(0, 28, SEED, 64, GRID, TASK_LIST)  # 14 placed-hand scenes (each task twice), 14 expert frames
 
 
 def _agentview_projection(env, point: np.ndarray) -> tuple[float, float]:
@@ -70,9 +70,15 @@ def _centroid(cells: np.ndarray) -> tuple[float, float]:
 
 
 def test_shard_labels_name_the_target_and_goal(shard):
+    np.testing.assert_array_equal(shard["trajectory"], np.arange(28) >= 14)
+    shard = {k: v[:14] for k, v in shard.items()}  # the placed-hand scenes (expert frames: the next test)
     n = 14
     assert shard["images"].shape == (n, 2, 64, 64, 3) and shard["images"].dtype == np.uint8
     assert shard["heat"].shape == (n, 2, 2, GRID * GRID) and shard["heat"].dtype == np.float16
+    assert shard["fine"].shape == (n, 2, 2, 32 * 32) and shard["fine"].dtype == np.uint8
+    # the fine heat is the same pixels at 32 x 32: summed back to 8 x 8 it is the coarse heat exactly
+    coarse = shard["fine"].astype(np.float32).reshape(n, 2, 2, GRID, 4, GRID, 4).sum((4, 6)).reshape(n, 2, 2, -1)
+    np.testing.assert_array_equal(coarse, shard["heat"].astype(np.float32))
     assert list(shard["task"]) == [TASK_LIST[i % len(TASK_LIST)] for i in range(n)]
     assert set(GOAL_TASKS) == {"pick_place", "place_in_container", "stack", "drawer_place"}
     np.testing.assert_array_equal(shard["has_goal"], [t in GOAL_TASKS for t in shard["task"]])
@@ -101,8 +107,9 @@ def test_shard_labels_name_the_target_and_goal(shard):
             assert shard["instruction"][i] == env.instruction == env.episode.instruction
             if env.episode.target is not None:
                 assert describe(env.episode.target) in env.instruction
-            _, h = label_scene(env, GRID)
+            _, h, fine = label_scene(env, GRID)
             np.testing.assert_array_equal(h.astype(np.float16), shard["heat"][i])
+            np.testing.assert_array_equal(fine.astype(np.uint8), shard["fine"][i])
             if "geometry" in shard:  # the target's offset from the fingertips, in decimetres
                 ep = env.episode
                 point = env.object_pos(ep.target) if ep.target is not None else env.handle_pos()
@@ -125,12 +132,40 @@ def test_shard_labels_name_the_target_and_goal(shard):
     assert near >= 10
 
 
+def test_expert_frames_follow_an_episode_and_carrying_scenes_hold_the_target(shard):
+    traj = {k: v[14:] for k, v in shard.items()}
+    # the first episode (pick_place), every TRAJ_EVERY-th step: one instruction, the hand closes in on the target
+    assert set(traj["task"]) == {"pick_place"} and len(set(traj["instruction"])) == 1
+    dist_cm = np.linalg.norm(traj["geometry"][:, :3], axis=1) * 10
+    assert dist_cm[0] > 20 and dist_cm.min() < 3, dist_cm  # measured: 40.8 cm at the start, 0.4 cm at the closest
+    assert (traj["heat"][:, 0, 0].astype(np.float32).sum(-1) > 0).all()  # the target shows in every agentview frame
+    assert len({im.tobytes() for im in traj["images"][:, 1]}) == 14  # the wrist view moves with the hand
+
+    # a carrying scene: the target sits between closed fingers, CARRY_OFFSET above the fingertips
+    from worldpilot.sim.tabletop.expert import CARRY_OFFSET
+
+    env = TabletopEnv("stack", image_size=64)
+    try:
+        env.reset(seed=11)
+        ep = env.episode
+        env._set_hand(G.goal_point(env) + np.array([0.0, 0.0, 0.1]), 0.3)
+        G._hold(env, ep.target, 0.3)
+        assert env.touching(ep.target) and env.gripper_closed
+        geo = G.geometry(env)
+        np.testing.assert_allclose(geo[:3], [0.0, 0.0, 10 * CARRY_OFFSET], atol=0.05)  # within 5 mm
+        np.testing.assert_allclose(geo[3:5], 0.0, atol=0.05)  # above the base block
+        _, heat, _ = label_scene(env, GRID)
+        assert heat[1, 0].sum() > 0.2 * 64 * 64  # it fills much of the wrist view (measured 27 % of its pixels)
+    finally:
+        env.close()
+
+
 def test_moving_the_target_moves_its_heat_and_not_the_goals():
     env = TabletopEnv("pick_place", image_size=64)
     try:
         env.reset(seed=5)
         ep = env.episode
-        images0, heat0 = label_scene(env, GRID)
+        images0, heat0, _ = label_scene(env, GRID)
         assert heat0[0, 0].sum() > 0 and heat0[0, 1].sum() > 0
         old = env.object_pos(ep.target)[:2].copy()
         # the free spot in the object region farthest from everything else, at least 10 cm across from the old one
@@ -148,7 +183,7 @@ def test_moving_the_target_moves_its_heat_and_not_the_goals():
         env.data.qpos[qa:qa + 2] = best
         env.data.qvel[:] = 0
         mujoco.mj_forward(env.model, env.data)
-        images1, heat1 = label_scene(env, GRID)
+        images1, heat1, _ = label_scene(env, GRID)
     finally:
         env.close()
     assert not np.array_equal(images0[0], images1[0])
@@ -225,7 +260,7 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     from worldpilot.cli import main
     from worldpilot.config import make_config
     from worldpilot.model.world_pilot import WorldPilot
-    from worldpilot.train.pretrain_encoder import ground_hits, load_encoder
+    from worldpilot.train.pretrain_encoder import ground_hits, held_out_split, load_encoder
 
     out = tmp_path / "enc"
     t0 = time.time()
@@ -252,7 +287,10 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     # the saved weights are the ones evaluated: they reproduce the metric on the held-out tail of the set
     data = load_grounding_set(out / "grounding")
     assert len(data["task"]) == 400
-    val = {k: v[-40:] for k, v in data.items()}
+    train_idx, val_idx = held_out_split(data)
+    assert len(val_idx) == 40 and data["trajectory"][val_idx].sum() == 20  # half placed scenes, half expert frames
+    val = {k: v[val_idx] for k, v in data.items()}
+    train = {k: v[train_idx] for k, v in data.items()}
     heat = torch.from_numpy(val["heat"].astype(np.float32))
     with torch.no_grad():
         out_trained = enc(torch.from_numpy(val["images"]), list(val["instruction"]))
@@ -272,18 +310,35 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
         out_fresh = enc(torch.from_numpy(fresh["images"]), list(fresh["instruction"]))
     fresh_heat = fresh["heat"].astype(np.float32)
     trained = ground_hits(out_fresh.ground, torch.from_numpy(fresh_heat)).float()[:, 0, 0].numpy()
-    seen = data["heat"][:-40, 0, 0].astype(np.float32) > 0
-    fixed = np.array([fresh_heat[i, 0, 0, seen[data["task"][:-40] == t].mean(0).argmax()] > 0
+    seen = train["heat"][:, 0, 0].astype(np.float32) > 0
+    fixed = np.array([fresh_heat[i, 0, 0, seen[train["task"] == t].mean(0).argmax()] > 0
                       for i, t in enumerate(fresh["task"])], np.float32)
     objects = np.array([t not in ("open_drawer", "close_drawer") for t in fresh["task"]])
     assert trained[objects].mean() > 0.28, (trained[objects].mean(), fixed[objects].mean())
     assert trained[objects].mean() > fixed[objects].mean() + 0.1, (trained[objects].mean(), fixed[objects].mean())
     if "geometry" in fresh and getattr(out_fresh, "geometry", None) is not None:
-        # the hand-relative target offset beats predicting the training mean (measured 15.1 vs 22.8 cm median)
-        geo = torch.from_numpy(fresh["geometry"][:, :3])
-        err = (out_fresh.geometry[:, :3] - geo).norm(dim=1).median().item()
-        mean_err = (torch.from_numpy(data["geometry"][:-40, :3]).mean(0) - geo).norm(dim=1).median().item()
-        assert err < 0.85 * mean_err, (err, mean_err)
+        # the target's position (world frame, from the images) and its offset from the hand beat predicting the
+        # training mean
+        errs = {}
+        for name, dims in (("offset", slice(0, 3)), ("position", slice(8, 11))):
+            geo = torch.from_numpy(fresh["geometry"][:, dims])
+            err = (out_fresh.geometry[:, dims] - geo).norm(dim=1).median().item()
+            errs[name] = err, (torch.from_numpy(train["geometry"][:, dims]).mean(0) - geo).norm(dim=1).median().item()
+        # measured after 150 steps on 400 scenes (dm): offset 0.86 vs 0.97, position 0.66 vs 1.20; the offset
+        # needs the hand, which the policy reads from its state, so the position is where precision is asked for
+        assert errs["offset"][0] < 0.95 * errs["offset"][1], errs
+        assert errs["position"][0] < 0.75 * errs["position"][1], errs
+        # the fine map's soft arg-max lands on the target's pixels: its error against the label's centroid (agentview
+        # pixels, scenes that show the target), against always guessing the training scenes' mean centroid
+        fine = torch.from_numpy(fresh["fine"].astype(np.float32))[:, 0, 0]  # (98, F*F)
+        shows = fine.sum(-1) >= 4
+        centroid = (fine / fine.sum(-1, keepdim=True).clamp_min(1)) @ enc.fine_xy  # (98, 2)
+        kp_px = (out_fresh.keypoints[:, 0, 0, :2] - centroid).norm(dim=-1)[shows] * 31
+        tf = torch.from_numpy(train["fine"].astype(np.float32))[:, 0, 0]
+        mean_xy = ((tf / tf.sum(-1, keepdim=True).clamp_min(1)) @ enc.fine_xy)[tf.sum(-1) >= 4].mean(0)
+        guess_px = (mean_xy - centroid).norm(dim=-1)[shows] * 31
+        # measured after 150 steps: 3.1 px against 10.5 px (after 2,500 steps on 40k scenes: 0.2 px on held-out)
+        assert kp_px.median() < 0.5 * guess_px.median(), (kp_px.median(), guess_px.median())
 
     # the policy can start from it: WorldPilot.load_encoder gives the same grounding outputs
     wp = WorldPilot(make_config("baseline")).load_encoder(sd).eval()

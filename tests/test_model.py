@@ -227,3 +227,30 @@ def test_attached_wam_is_frozen_and_unchanged_by_training():
     for k, v in wam.state_dict().items():
         assert torch.equal(v, before[k]), k
     assert not any(k.startswith("wam.") for k in m.trainable_state_dict())  # never saved with the policy
+
+
+def test_cond_token_feeds_the_first_token_of_h_into_adaln():
+    """With cond_token the first token of H̄ (the geometry token) conditions every block; without it, a head whose
+    cross-attention is switched off cannot see H at all."""
+    b = synthetic_batch()
+    x = torch.randn(8, 10, b.actions.shape[-1])
+    tau = torch.full((8,), 0.5)
+    outs = {}
+    for cond in (False, True):
+        m = make_head_live(model("baseline", head=dict(cond_token=cond))).eval()
+        for blk in m.head.blocks:
+            torch.nn.init.zeros_(blk.cross.out_proj.weight)  # no cross-attention: H reaches the head only via adaLN
+            torch.nn.init.zeros_(blk.cross.out_proj.bias)
+        assert (m.head.cond_proj is not None) == cond
+        with torch.no_grad():
+            h, mask, prefix = m.context(b.obs, WamPrior())
+            first = m.head(x, tau, prefix, h, mask)
+            h2 = h.clone()
+            h2[:, 0] += 1.0  # move only the geometry token
+            moved = m.head(x, tau, prefix, h2, mask)
+            h3 = h.clone()
+            h3[:, 1:] += 1.0  # every other token
+            others = m.head(x, tau, prefix, h3, mask)
+        outs[cond] = ((moved - first).abs().max().item(), (others - first).abs().max().item())
+    assert outs[False] == (0.0, 0.0), outs
+    assert outs[True][0] > 1e-3 and outs[True][1] == 0.0, outs

@@ -95,6 +95,11 @@ class HeadConfig:
     num_queries: int = 8  # learned future-query tokens Q (32 in ABot-M0; fewer for CPU)
     use_state: bool = True  # state token u
     state_dropout: float = 0.0  # training only: replace u by a learned null per sample (GR00T's state dropout)
+    # the first token of H̄ (tiny: the geometry token, after Latent Steering) joins tau in the adaLN condition of
+    # every block, a direct path for "where the target is relative to the hand" (as Diffusion Policy's global
+    # observation conditioning); off, the head reads the scene through cross-attention only. Measured on the tiny
+    # default (recipe probe, 70 fresh scenes): 38/70 with it, 41/70 without, so it stays off by default
+    cond_token: bool = False
 
     def __post_init__(self):
         if not 0.0 <= self.state_dropout <= 1.0:

@@ -1,7 +1,7 @@
 """`worldpilot demo`: the whole chain on the embedded default, World Pilot against its baseline.
 
 collect demonstrations and the WAM's visually randomized corpus -> render the grounding set -> pretrain
-the image-language encoder and train the WAM (side by side) -> precompute the prior cache -> train
+the image-language encoder, and side by side train the WAM and precompute its prior cache -> train
 `baseline` and `full` from the same pretrained encoder (side by side, one core each) -> evaluate both on
 the unperturbed suite and the 7 perturbation axes, on the same episodes -> print the side-by-side table,
 the paired difference, per-task success and `wam-only` (the WAM's own trajectory executed).
@@ -18,6 +18,7 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -88,15 +89,26 @@ class Stages:
         self.timings[name] = round(seconds, 1)
         (self.out / "timings.json").write_text(json.dumps(self.timings, indent=2))
 
-    def run(self, name: str, settings: dict, commands: list[list[str]]) -> None:
+    def run(self, name: str, settings: dict, commands: list) -> None:
+        """Run `commands` side by side, one process each; an entry that is a list of commands (a *lane*) runs
+        them one after another (e.g. train the WAM, then precompute its priors, while the encoder trains)."""
         if self.done(name, settings):
             print(f"[demo] {name}: done earlier ({self.timings.get(name, '?')} s), skipped", flush=True)
             return
-        print(f"[demo] {name}: {' & '.join(' '.join(c) for c in commands)}", flush=True)
+        lanes = [c if c and isinstance(c[0], list) else [c] for c in commands]
+        print(f"[demo] {name}: {' & '.join(' ; '.join(' '.join(c) for c in lane) for lane in lanes)}", flush=True)
         t0 = time.time()
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        procs = [subprocess.Popen([sys.executable, "-m", "worldpilot.cli", *c], env=env) for c in commands]
-        codes = [p.wait() for p in procs]
+
+        def lane_code(lane: list[list[str]]) -> int:
+            for c in lane:
+                code = subprocess.Popen([sys.executable, "-m", "worldpilot.cli", *c], env=env).wait()
+                if code:
+                    return code
+            return 0
+
+        with ThreadPoolExecutor(len(lanes)) as pool:
+            codes = list(pool.map(lane_code, lanes))
         if any(codes):
             raise SystemExit(f"demo: stage {name!r} failed (exit codes {codes}); fix the cause and re-run the same "
                              "command: finished stages are skipped and this one resumes")
@@ -124,13 +136,13 @@ def run(args) -> int:
     st.run("grounding-set", {"scenes": pr.scenes, "seed": args.seed},
            [[*enc_cmd, "--steps", "0", "--workers", "2"]])  # --steps 0: render the set only, on both cores
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
-    st.run("encoder+wam", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps, "wam_steps": pr.wam_steps,
-                           "seed": args.seed},
+    # the encoder is the long pole (one core); on the other core the WAM trains, then computes the prior cache
+    st.run("encoder+wam+priors", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps,
+                                  "wam_steps": pr.wam_steps, "seed": args.seed},
            [[*enc_cmd, "--workers", "1"],
-            ["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
-             "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam]])
-    st.run("precompute", {"wam": str(wam)},
-           [["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]])
+            [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
+              "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam],
+             ["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]]])
 
     train_cmds = []
     for name in policies:

@@ -1,7 +1,8 @@
 """The flow-matching DiT action head g_theta (paper section 3.4).
 
 Self-attention over [u ; s ; Q ; X_tau] (state token, prior token(s), learned future queries, the noisy
-chunk), cross-attention to H̄, adaLN-Zero conditioning on the flow time tau (DiT). It predicts the clean
+chunk), cross-attention to H̄, adaLN-Zero conditioning on the flow time tau (DiT) and, with `cond_token`, on
+the first token of H̄ as well. It predicts the clean
 chunk Â from the X_tau positions; the prior tokens condition it through self-attention without being denoised.
 """
 
@@ -71,6 +72,7 @@ class ActionHead(nn.Module):
         self.register_buffer("action_pos", sinusoidal(horizon, d), persistent=False)
         self.ctx_proj = nn.Linear(cond_width, d) if cond_width != d else nn.Identity()
         self.time = TimeEmbedding(d)
+        self.cond_proj = nn.Linear(cond_width, d) if cfg.cond_token else None
         self.blocks = nn.ModuleList(DiTBlock(d, cfg.heads) for _ in range(cfg.depth))
         self.final_norm = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.final_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
@@ -100,6 +102,8 @@ class ActionHead(nn.Module):
         x = self.action_in(x_tau) + self.action_pos  # (B, K, d)
         h = torch.cat([prefix, x], dim=1)  # (B, P + K, d)
         c = self.time(tau)  # (B, d)
+        if self.cond_proj is not None:
+            c = c + self.cond_proj(ctx[:, 0])  # the first token of H̄ (tiny: the geometry token)
         ctx = self.ctx_proj(ctx)  # (B, L, d)
         for block in self.blocks:
             h = block(h, c, ctx, ~ctx_mask)

@@ -75,8 +75,12 @@ class EncoderOutput:
 
     features: (B, V, C, G, G) instruction-conditioned image features on a G x G grid per view
     ground:   (B, V, 2, G*G + 1) logits over the grid cells for (target, goal), last entry = "not in view"
-    geometry: (B, 8) target and goal offsets from the fingertips (dm) and the target's grasp yaw (sin 4θ, cos 4θ)
+    geometry: (B, 14) target and goal offsets from the fingertips (dm), the target's grasp yaw (sin 4θ, cos 4θ), and
+              target and goal positions in the world frame (dm); see `sim.grounding.geometry`
     text:     (B, T, dt) instruction token states;  text_mask (B, T) bool
+    keypoints: (B, V, 2, 3) where the fine map puts (target, goal) per view: [x, y in [-1, 1], p(in view)]
+    fine:     (B, V, 2, F*F + 1) logits of the fine map (F = image_size / 2), or None; not cached (only the
+              pretraining loss reads it, the policy reads `keypoints`)
     """
 
     features: torch.Tensor
@@ -84,6 +88,8 @@ class EncoderOutput:
     geometry: torch.Tensor
     text: torch.Tensor
     text_mask: torch.Tensor
+    keypoints: torch.Tensor
+    fine: torch.Tensor | None = None
 
     def to(self, device=None, dtype=None) -> EncoderOutput:
         """Move to `device`; `dtype` (e.g. float16 for the cache) applies to the float fields, not the mask."""
@@ -98,14 +104,22 @@ class EncoderOutput:
         return EncoderOutput(*(getattr(self, k)[idx] for k in FIELDS_ENC))
 
 
-FIELDS_ENC = ("features", "ground", "geometry", "text", "text_mask")
-GEOMETRY_DIM = 8
+FIELDS_ENC = ("features", "ground", "geometry", "text", "text_mask", "keypoints")
+GEOMETRY_DIM = 14  # = sim.grounding.GEOMETRY_DIM
 
 
 def cell_views(features: torch.Tensor, ground: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """features (B, V, C, G, G), ground logits (B, V, 2, N + 1) -> per-cell features (B, V, N, C) and the target /
     goal probability of every cell (B, V, 2, N) (the "not in view" share left out)."""
     return features.float().flatten(3).transpose(2, 3), torch.softmax(ground.float(), dim=-1)[..., :-1]
+
+
+def keypoints(logits: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """logits (..., N + 1) over N cells + "not in view", xy (N, 2) cell centres -> (..., 3) = [x, y, p(in view)]:
+    the soft arg-max (the expected cell centre given "in view"), precise to a fraction of a cell."""
+    p = torch.softmax(logits.float(), dim=-1)[..., :-1]
+    mass = p.sum(-1, keepdim=True)
+    return torch.cat([(p / mass.clamp_min(1e-6)) @ xy, mass], dim=-1)
 
 
 def ground_summary(feats: torch.Tensor, cells: torch.Tensor, cell_xy: torch.Tensor) -> torch.Tensor:
@@ -152,11 +166,28 @@ class GroundedEncoder(nn.Module):
         self.out_channels = c[-1]
         lin = torch.linspace(-1, 1, g)
         self.register_buffer("cell_xy", torch.stack([lin.repeat(g), lin.repeat_interleave(g)], -1), persistent=False)
+        # the fine map: coarse-to-fine target / goal logits at the first stage's resolution (F = image_size / 2), from
+        # every stage's features brought up to F x F; its soft arg-max (`keypoints`) is where the object is to a
+        # fraction of a pixel, which an 8 x 8 grid cannot say (a cell is ~8 cm of table in the agent view)
+        self.fine_grid = f = cfg.image_size // 2
+        # a 1x1 projection of each level at its own resolution, then nearest up-sampling and a sum (the same as
+        # projecting the up-sampled concatenation, at a fraction of the cost), SiLU, 3x3 conv -> 2 logits
+        self.fine_proj = nn.ModuleList(nn.ModuleList(nn.Conv2d(ch, 16, 1, bias=j == 0) for j, ch in
+                                                     enumerate([*c[1:1 + stages], c[-1]]))
+                                       for _ in range(cfg.num_views))
+        self.fine_heads = nn.ModuleList(nn.Conv2d(16, 2, 3, padding=1) for _ in range(cfg.num_views))
+        lin = torch.linspace(-1, 1, f)
+        self.register_buffer("fine_xy", torch.stack([lin.repeat(f), lin.repeat_interleave(f)], -1), persistent=False)
         # where exactly, relative to the hand: a small conv over each view's features and target/goal scores keeps
         # the layout (a soft arg-max over 8 x 8 cells alone was 3.5 cm off), then an MLP over both views + text
         self.geometry_convs = nn.ModuleList(nn.Conv2d(c[-1] + 2, 32, 3, padding=1) for _ in range(cfg.num_views))
-        self.geometry_head = nn.Sequential(nn.Linear(cfg.num_views * (32 * g * g + 2 * (3 + c[-1])) + dt, 256),
+        self.geometry_head = nn.Sequential(nn.Linear(cfg.num_views * (32 * g * g + 2 * (6 + c[-1])) + dt, 256),
                                            nn.SiLU(), nn.Linear(256, 256), nn.SiLU(), nn.Linear(256, GEOMETRY_DIM))
+        # ... plus a short path from the keypoints alone: a position is a smooth function of where the object is in
+        # the fixed agent view (and, close up, in the wrist view), which the wide head above does not find in
+        # 2,500 steps among its 8k inputs (measured: the fine keypoints 0.2 px right, its positions still ~2 cm off)
+        self.keypoint_head = nn.Sequential(nn.Linear(cfg.num_views * 2 * 3 + dt, 256), nn.SiLU(), nn.Linear(256, 256),
+                                           nn.SiLU(), nn.Linear(256, GEOMETRY_DIM))
         nn.init.normal_(self.text_pos, std=0.02)
 
     def encode_text(self, instruction: list[str], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -181,15 +212,26 @@ class GroundedEncoder(nn.Module):
         ys = torch.linspace(-1, 1, hh, device=x.device).view(1, 1, hh, 1).expand(b, 1, hh, ww)
         xs = torch.linspace(-1, 1, ww, device=x.device).view(1, 1, 1, ww).expand(b, 1, hh, ww)
         not_in_view = self.not_in_view(pooled).view(b, -1, 2, 1)  # (B, V, 2, 1)
-        feats, ground = [], []
+        feats, ground, fine = [], [], []
+        f = self.fine_grid
         for i in range(v):
             h = torch.cat([x[:, i], xs, ys], dim=1)  # (B, 5, H, W)
+            levels = []
             for stage in self.cnns[i]:
                 h = stage(h, pooled)
+                levels.append(h)
             feats.append(h)  # (B, C, G, G)
-            ground.append(torch.cat([self.ground_heads[i](h).flatten(2), not_in_view[:, i]], dim=-1))  # (B, 2, G*G+1)
+            coarse = self.ground_heads[i](h)  # (B, 2, G, G)
+            ground.append(torch.cat([coarse.flatten(2), not_in_view[:, i]], dim=-1))  # (B, 2, G*G+1)
+            up = sum(F.interpolate(proj(t), size=(f, f), mode="nearest") if t.shape[-1] != f else proj(t)
+                     for proj, t in zip(self.fine_proj[i], levels))  # (B, 16, F, F)
+            logit = self.fine_heads[i](F.silu(up)) + F.interpolate(coarse, size=(f, f), mode="nearest")
+            # a coarse cell is (F / G)^2 fine cells: the same "not in view" odds need its log added
+            fine.append(torch.cat([logit.flatten(2), not_in_view[:, i] + 2 * math.log(f / self.grid)], dim=-1))  # (B, 2, F*F + 1)
         feats, ground = torch.stack(feats, 1), torch.stack(ground, 1)  # (B, V, C, G, G), (B, V, 2, N + 1)
-        summary = ground_summary(*cell_views(feats, ground), self.cell_xy)  # (B, V, 2, 3 + C)
+        fine = torch.stack(fine, 1)  # (B, V, 2, F*F + 1)
+        kp = keypoints(fine, self.fine_xy)  # (B, V, 2, 3)
+        summary = torch.cat([ground_summary(*cell_views(feats, ground), self.cell_xy), kp], -1)  # (B, V, 2, 6 + C)
         g = self.grid
         maps = [F.silu(self.geometry_convs[i](torch.cat([feats[:, i], ground[:, i, :, :-1].view(b, 2, g, g)], 1)))
                 .flatten(1) for i in range(v)]  # V x (B, 32 * G * G)
@@ -197,8 +239,10 @@ class GroundedEncoder(nn.Module):
         if v < self.cfg.num_views:  # fewer views than built for: the missing ones read as zeros
             missing = self.cfg.num_views - v
             parts += [summary.new_zeros(b, missing * 32 * g * g), summary.new_zeros(b, missing * summary[0, 0].numel())]
-        geometry = self.geometry_head(torch.cat([*parts, pooled], dim=-1))  # (B, 8)
-        return EncoderOutput(feats, ground, geometry, text, mask)
+        kp_all = kp if v == self.cfg.num_views else torch.cat([kp, kp.new_zeros(b, self.cfg.num_views - v, 2, 3)], 1)
+        geometry = (self.geometry_head(torch.cat([*parts, pooled], dim=-1))
+                    + self.keypoint_head(torch.cat([kp_all.flatten(1), pooled], dim=-1)))  # (B, 14)
+        return EncoderOutput(feats, ground, geometry, text, mask, kp, fine)
 
     def film_scales(self, instruction: list[str]) -> list[torch.Tensor]:
         """Per stage (view 0), the FiLM factors 1 + 0.9 tanh(gamma), (B, C): printed by the image probe."""
@@ -216,14 +260,17 @@ class TinyBackbone(nn.Module):
     not 2 x 64 cells), while the grounding tokens hand the head the positions it must reach.
     """
 
-    def __init__(self, cfg: BackboneConfig):
+    def __init__(self, cfg: BackboneConfig, state_dim: int = 0):
         super().__init__()
         self.cfg = cfg
         d = self.width = cfg.width
         self.encoder = GroundedEncoder(cfg)
         g, c = self.encoder.grid, self.encoder.out_channels
-        self.geometry_proj = nn.Linear(GEOMETRY_DIM, d)  # the encoder's estimate of the offsets to reach
-        self.ground_proj = nn.Linear(c + 3, d)  # [x, y, p(in view), features under the distribution]
+        # the geometry token: the encoder's positions and offsets, with the (normalized) proprio state beside them,
+        # so that "target - hand" is one linear map away (the state is an affine image of the hand's position)
+        self.state_dim = state_dim
+        self.geometry_proj = nn.Sequential(nn.Linear(GEOMETRY_DIM + state_dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.ground_proj = nn.Linear(c + 6, d)  # [x, y, p(in view), features under the distribution, fine x, y, p]
         self.ground_type = nn.Parameter(torch.zeros(cfg.num_views, 2, d))  # (view, target|goal)
         self.cell_proj = nn.Linear(c + 2, d)  # cell features + (target, goal) probabilities
         self.cell_pos = nn.Parameter(torch.zeros(cfg.num_views, g * g, d))
@@ -252,19 +299,24 @@ class TinyBackbone(nn.Module):
         if e is None:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_encoder):
                 e = self.encoder(obs.images, obs.instruction)
-        return self.tokens(e)
+        return self.tokens(e, obs.state)
 
-    def tokens(self, e: EncoderOutput) -> tuple[torch.Tensor, torch.Tensor]:
-        """EncoderOutput -> H (B, L, d), mask (B, L)."""
+    def tokens(self, e: EncoderOutput, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """EncoderOutput (+ the normalized state (B, S)) -> H (B, L, d), mask (B, L)."""
         b, v = e.features.shape[:2]
         feats, cells = cell_views(e.features, e.ground)  # (B, V, N, C), (B, V, 2, N)
         summary = ground_summary(feats, cells, self.encoder.cell_xy)  # (B, V, 2, 3 + C)
+        summary = torch.cat([summary, e.keypoints.float()], -1)  # (B, V, 2, 6 + C)
         ground = self.ground_proj(summary) + self.ground_type[:v]  # (B, V, 2, d)
         cell_tok = self.cell_proj(torch.cat([feats, cells.transpose(2, 3)], dim=-1)) + self.cell_pos[:v]  # (B,V,N,d)
         # attention pooling without key/value projections: P learned queries read the cells (cheap at 2 x 64 cells)
         att = torch.softmax(torch.einsum("bvnd,vpd->bvpn", cell_tok, self.pool_queries[:v]) / self.width ** 0.5, -1)
         pooled = att @ cell_tok  # (B, V, P, d)
-        geo = self.geometry_proj(e.geometry.float()).unsqueeze(1)  # (B, 1, d)
+        geo_in = e.geometry.float()
+        if self.state_dim:
+            st = state.float() if state is not None else geo_in.new_zeros(b, self.state_dim)
+            geo_in = torch.cat([geo_in, st], dim=-1)
+        geo = self.geometry_proj(geo_in).unsqueeze(1)  # (B, 1, d)
         img = torch.cat([geo, torch.cat([ground, pooled], dim=2).flatten(1, 2)], dim=1)  # (B, 1 + V*(2+P), d)
         text = self.text_proj(e.text.float()) + self.text_type  # (B, T, d)
         h = torch.cat([img, text], dim=1)  # (B, L, d)
@@ -274,9 +326,9 @@ class TinyBackbone(nn.Module):
         return self.norm(h), mask
 
 
-def build_backbone(cfg: BackboneConfig) -> nn.Module:
+def build_backbone(cfg: BackboneConfig, state_dim: int = 0) -> nn.Module:
     if cfg.kind == "tiny":
-        bb = TinyBackbone(cfg)
+        bb = TinyBackbone(cfg, state_dim)
     else:
         from worldpilot.model.hf_backbone import HFBackbone  # transformers is imported only when asked for
 

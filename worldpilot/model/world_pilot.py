@@ -32,7 +32,7 @@ class WorldPilot(nn.Module):
         if cfg.wam_only:  # Cosmos Policy analogue: executes Align_K(Ã); nothing to learn
             return
         st = cfg.steering
-        self.backbone = build_backbone(cfg.backbone)
+        self.backbone = build_backbone(cfg.backbone, cfg.state_dim)
         d = self.backbone.width
         self.latent_steering = None
         if st.latent != "off":

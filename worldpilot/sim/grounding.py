@@ -4,18 +4,24 @@ A scene costs one reset and four renders (two views, RGB and segmentation), abou
 expert episode: 60,000 scenes take ~4 min on two cores, where 490 demonstrations give 490 scenes. Each scene
 gets its instruction and, per view, how many pixels of each grid cell show the *target* (the named object,
 or the drawer handle) and the *goal* (plate, box, base block or drawer tray; none for push and the drawer
-tasks). Labels come from MuJoCo's segmentation render, so occlusion is exact. The hand is moved (open or
-closed) in 90 % of scenes, mostly close above the target or the goal (see `_scene`), so the encoder learns to
-find objects behind and under it, and most precisely where grasps are decided.
+tasks). Labels come from MuJoCo's segmentation render, so occlusion is exact. Half of each shard places the hand
+(open, closed, or carrying the target) mostly close above the target or the goal (see `_scene`), so the encoder
+learns to find objects behind and under it, and most precisely where grasps are decided; the other half are
+frames of noisy expert episodes, the states a policy actually meets (an object in the fingers, a drawer
+half open).
 
     DIR/grounding.json          {"format", "settings", "shards": [{"file", "scenes", "sha256"}]}
     DIR/shard-XXX.npz           images (n, V, H, W, 3) uint8, heat (n, V, 2, G*G) float16,
-                                geometry (n, 8) float32 (see `geometry`), instruction (n,) str, task (n,) str,
-                                has_goal (n,) bool
+                                fine (n, V, 2, F*F) uint8 (the same at F = H / 2: pixels per 2 x 2 block),
+                                geometry (n, 14) float32 (see `geometry`), state (n, 8) float32 (the env's
+                                proprio state), instruction (n,) str, task (n,) str, has_goal (n,) bool,
+                                trajectory (n,) bool (an expert-episode frame, not a placed hand)
 
-The cell heat says roughly where; `geometry` says precisely, relative to the hand: the target's and the goal's
-offsets from the fingertips (decimetres) and the grasp yaw of the target (sin 4θ, cos 4θ: a block looks the same
-every 90°; 0 for a cylinder, as the experts grasp it).
+The cell heat says roughly where, the fine heat where to a pixel (its centroid is the object's centre in the
+image, which the encoder's fine map learns to find); `geometry` says precisely: the target's and the goal's
+offsets from the fingertips and their positions in the world frame (decimetres), and the grasp yaw of the target
+(sin 4θ, cos 4θ: a block looks the same every 90°; 0 for a cylinder, as the experts grasp it). The positions come
+from the fixed agent view alone; the offsets need the hand, which the policy knows exactly from its state.
 
 Shards are written whole (temporary name, then rename), so a killed run resumes at the first missing shard.
 Scene seeds start at 10**9, far from the seeds `collect` and `eval` use.
@@ -23,6 +29,7 @@ Scene seeds start at 10**9, far from the seeds `collect` and `eval` use.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -34,7 +41,7 @@ import numpy as np
 from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.sim.tabletop.tasks import TASKS
 
-FORMAT = "worldpilot-grounding/3"
+FORMAT = "worldpilot-grounding/4"
 SEED_BASE = 10**9
 GOAL_TASKS = ("pick_place", "place_in_container", "stack", "drawer_place")
 SHARD = 2000
@@ -89,25 +96,33 @@ def goal_point(env) -> np.ndarray | None:
     return None
 
 
+GEOMETRY_DIM = 14
+
+
 def geometry(env) -> np.ndarray:
-    """(8,) [target - tcp (3), goal - tcp (3), sin 4θ, cos 4θ] in decimetres / unitless (goal zeros if none)."""
+    """(14,) [target - tcp (3), goal - tcp (3), sin 4θ, cos 4θ, target (3), goal (3)]: offsets from the fingertips
+    and positions in the world frame, in decimetres (goal zeros if none); the yaw terms are unitless."""
     ep = env.episode
     target = env.object_pos(ep.target) if ep.target is not None else env.handle_pos()
     goal = goal_point(env)
     yaw = env.object_yaw(ep.target) if ep.target is not None and ep.target.endswith("block") else 0.0
-    out = np.zeros(8, np.float32)
+    out = np.zeros(GEOMETRY_DIM, np.float32)
     out[:3] = (target - env.tcp) * 10
+    out[8:11] = target * 10
     if goal is not None:
         out[3:6] = (goal - env.tcp) * 10
-    out[6:] = np.sin(4 * yaw), np.cos(4 * yaw)
+        out[11:14] = goal * 10
+    out[6:8] = np.sin(4 * yaw), np.cos(4 * yaw)
     return out
 
 
-def label_scene(env, grid: int) -> tuple[np.ndarray, np.ndarray]:
-    """Render both views of the env's current state: images (2, H, W, 3), heat (2, 2, grid*grid)."""
+def label_scene(env, grid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render both views of the env's current state: images (2, H, W, 3), heat (2, 2, grid*grid) and the fine heat
+    (2, 2, F*F) at F = H / 2."""
     r = env._renderer
     tg, gg = target_geoms(env), goal_geoms(env)
-    images, heat = [], np.zeros((2, 2, grid * grid), np.float32)
+    f = env.image_size // 2
+    images, heat, fine = [], np.zeros((2, 2, grid * grid), np.float32), np.zeros((2, 2, f * f), np.float32)
     for v, cam in enumerate((None, env.ids.wrist_cam)):
         images.append(r.render(env.data, cam))
         r.renderer.enable_segmentation_rendering()
@@ -115,16 +130,17 @@ def label_scene(env, grid: int) -> tuple[np.ndarray, np.ndarray]:
             seg = r.render(env.data, cam)[..., 0]
         finally:
             r.renderer.disable_segmentation_rendering()
-        heat[v, 0] = cell_counts(seg, tg, grid)
+        heat[v, 0], fine[v, 0] = cell_counts(seg, tg, grid), cell_counts(seg, tg, f)
         if gg:
-            heat[v, 1] = cell_counts(seg, gg, grid)
-    return np.stack(images), heat
+            heat[v, 1], fine[v, 1] = cell_counts(seg, gg, grid), cell_counts(seg, gg, f)
+    return np.stack(images), heat, fine
 
 
 def _scene(env, rng: np.random.Generator, seed: int) -> None:
     """Reset, then put the hand where manipulation happens: 45 % close above the target (where grasps and
-    pushes are decided, and where a few cm of error decide them), 15 % above the goal, 30 % anywhere over the
-    table, 10 % at the start pose; closed in 30 % of the moved cases."""
+    pushes are decided, and where a few cm of error decide them), 20 % above the goal (for the goal tasks; 70 %
+    of those carrying the target in the closed fingers, as when a placement is decided), 25 % anywhere over the
+    table, 10 % at the start pose; otherwise closed in 30 % of the moved cases."""
     from worldpilot.sim.tabletop.env import WORKSPACE_HI, WORKSPACE_LO, YAW_LIMIT
 
     env.reset(seed=seed)
@@ -134,46 +150,110 @@ def _scene(env, rng: np.random.Generator, seed: int) -> None:
     ep = env.episode
     target = env.object_pos(ep.target) if ep.target is not None else env.handle_pos()
     goal = goal_point(env)
+    carry = False
     if r < 0.45:
         tcp = target + np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), rng.uniform(-0.01, 0.13)])
-    elif r < 0.6 and goal is not None:
+    elif r < 0.65 and goal is not None:
         tcp = goal + np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), rng.uniform(0.03, 0.18)])
+        carry = ep.target is not None and rng.random() < 0.7
     else:
         tcp = np.array([rng.uniform(-0.22, 0.2), rng.uniform(-0.36, 0.12), rng.uniform(0.02, 0.3)])
-    env._set_hand(np.clip(tcp, WORKSPACE_LO, WORKSPACE_HI), float(rng.uniform(-YAW_LIMIT, YAW_LIMIT) * 0.8))
-    if rng.random() < 0.3:
+    yaw = float(rng.uniform(-YAW_LIMIT, YAW_LIMIT) * 0.8)
+    tcp = np.clip(tcp, WORKSPACE_LO, WORKSPACE_HI)
+    if carry:
+        tcp[2] = max(tcp[2], goal[2] + 0.06)  # the held object clears the goal
+    env._set_hand(tcp, yaw)
+    if carry:
+        _hold(env, ep.target, yaw)
+    elif rng.random() < 0.3:
         env._grip = 1.0
         env._apply_controls()
         for _ in range(5):
             mujoco.mj_step(env.model, env.data)
 
 
+def _hold(env, name: str, yaw: float) -> None:
+    """Put object `name` between the open fingers (as the expert grasps it: centre CARRY_OFFSET above the
+    fingertips, square to the hand) and close them on it."""
+    from worldpilot.sim.tabletop import scene as S
+    from worldpilot.sim.tabletop.expert import CARRY_OFFSET
+
+    d = env.data
+    qa = env.ids.object_qpos[name]
+    d.qpos[qa:qa + 3] = env.tcp + np.array([0.0, 0.0, CARRY_OFFSET])
+    d.qpos[qa + 3:qa + 7] = S.yaw_quat(yaw)
+    d.qvel[:] = 0
+    env._grip = 1.0
+    env._apply_controls()
+    for _ in range(2 * S.N_SUBSTEPS):
+        mujoco.mj_step(env.model, env.data)
+
+
+TRAJ_SHARE = 0.5  # of each shard: frames of noisy expert episodes (the states the policy meets), not placed hands
+TRAJ_EVERY = 3  # every 3rd frame of an episode (neighbouring frames are near copies)
+TRAJ_NOISE = 0.3  # std of the executed-action noise (collect uses 0.2): a little wider than the demonstrations
+
+
+def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: int):
+    """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes, n in all, tasks in turn."""
+    from worldpilot.sim.tabletop import make_expert
+
+    done, e = 0, 0
+    while done < n:
+        task = tasks[e % len(tasks)]
+        env = envs[task]
+        ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
+        env.reset(seed=ep_seed)
+        expert = make_expert(env, noise=TRAJ_NOISE, seed=ep_seed)  # privileged: it needs no rendered observation
+        for t in range(TASKS[task].max_steps):
+            if t % TRAJ_EVERY == 0:
+                yield task, env
+                done += 1
+                if done == n:
+                    return
+            executed, _ = expert.act_pair()
+            if env._advance(executed):  # success ends the episode (as `env.step`'s terminated)
+                break
+        e += 1
+
+
 def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],
                shard_size: int = SHARD) -> dict:
-    """Scenes index * shard_size ... + n - 1 of the set (seeded by their number, so any shard can be redone)."""
+    """Scenes index * shard_size ... + n - 1 of the set (seeded by their number, so any shard can be redone):
+    the first (1 - TRAJ_SHARE) placed-hand scenes (`_scene`), then frames of noisy expert episodes."""
     from worldpilot.sim.tabletop import TabletopEnv
 
     envs = {t: TabletopEnv(t, image_size=image_size) for t in tasks}
     rng = np.random.default_rng([seed, index])
     images = np.zeros((n, 2, image_size, image_size, 3), np.uint8)
     heat = np.zeros((n, 2, 2, grid * grid), np.float16)
-    geom = np.zeros((n, 8), np.float32)
+    fine = np.zeros((n, 2, 2, (image_size // 2) ** 2), np.uint8)
+    geom = np.zeros((n, GEOMETRY_DIM), np.float32)
+    state = np.zeros((n, 8), np.float32)
     instr, task_of = [], []
-    try:
-        for i in range(n):
+    n_placed = n - int(round(n * TRAJ_SHARE))
+
+    def placed():
+        for i in range(n_placed):
             k = index * shard_size + i
             task = tasks[k % len(tasks)]
-            env = envs[task]
-            _scene(env, rng, SEED_BASE + seed * 10**7 + k)
-            images[i], heat[i] = label_scene(env, grid)
-            geom[i] = geometry(env)
+            _scene(envs[task], rng, SEED_BASE + seed * 10**7 + k)
+            yield task, envs[task]
+
+    try:
+        # lazily: each scene is labelled while its env is in that state
+        scenes = itertools.chain(placed(), _trajectory_scenes(envs, tasks, n - n_placed, seed, index))
+        for i, (task, env) in enumerate(scenes):
+            images[i], heat[i], fine[i] = label_scene(env, grid)
+            geom[i], state[i] = geometry(env), env._state()
             instr.append(env.instruction)
             task_of.append(task)
     finally:
         for e in envs.values():
             e.close()
-    return {"images": images, "heat": heat, "geometry": geom, "instruction": np.array(instr), "task": np.array(task_of),
-            "has_goal": np.array([t in GOAL_TASKS for t in task_of])}
+    return {"images": images, "heat": heat, "fine": fine, "geometry": geom, "state": state, "instruction": np.array(instr),
+            "task": np.array(task_of), "has_goal": np.array([t in GOAL_TASKS for t in task_of]),
+            "trajectory": np.arange(n) >= n_placed}
 
 
 def _write_shard(directory: Path, index: int, arrays: dict) -> dict:

@@ -11,7 +11,8 @@ step, 490 demonstrations hold 490 scenes, too few to learn which of four look-al
     ENC/state/              what a killed run resumes from (weights, AdamW moments, step)
 
 Loss: cross-entropy between each (view, target|goal) softmax over the G*G cells + "not in view" and the
-label's pixel share per cell, plus the squared error of the geometry head (offsets of target and goal from the
+label's pixel share per cell, the same on the fine F*F map (F = image_size / 2; its soft arg-max, the
+`keypoints`, then lands on the object's centroid), plus the squared error of the geometry head (offsets of target and goal from the
 fingertips in dm, grasp yaw as sin/cos 4θ); goal terms are skipped for tasks without a goal.
 """
 
@@ -34,7 +35,7 @@ from worldpilot.model.backbone import GroundedEncoder
 from worldpilot.train.checkpoint import CheckpointError, save_tensors
 from worldpilot.train.state import _optimizer_tensors, optimizer_state
 
-FORMAT = "worldpilot-encoder/1"
+FORMAT = "worldpilot-encoder/2"  # /2: the fine map and its keypoints
 ENCODER_KEYS = ("image_size", "patch", "channels", "text_width", "text_vocab", "text_len", "num_views")
 
 
@@ -49,9 +50,10 @@ def ground_loss(logits: torch.Tensor, heat: torch.Tensor, has_goal: torch.Tensor
 
 
 def geometry_loss(pred: torch.Tensor, label: torch.Tensor, has_goal: torch.Tensor) -> torch.Tensor:
-    """pred, label (B, 8) = [target offset (3), goal offset (3), sin 4θ, cos 4θ]; goal dims masked without goal."""
+    """pred, label (B, 14) = [target offset (3), goal offset (3), sin 4θ, cos 4θ, target (3), goal (3)]; the goal
+    dims are masked without a goal."""
     w = torch.ones_like(label)
-    w[:, 3:6] = has_goal[:, None].to(w.dtype)
+    w[:, 3:6] = w[:, 11:14] = has_goal[:, None].to(w.dtype)
     return ((pred.float() - label) ** 2 * w).sum() / w.sum()
 
 
@@ -78,6 +80,7 @@ def save_encoder(directory: Path, enc: GroundedEncoder, step: int, metrics: dict
 
 def _settings(args, cfg: BackboneConfig) -> dict:
     return {"scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+            "geometry_weight": args.geometry_weight,
             "backbone": encoder_config(cfg)}
 
 
@@ -99,6 +102,18 @@ def load_encoder(directory: str | Path, cfg: BackboneConfig | None = None) -> tu
     return load_file(path), meta
 
 
+def held_out_split(data: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(train, held-out) scene indices: the last scenes of the set are held out (min(1000, n / 10)), half of them
+    placed-hand scenes and half expert-episode frames (each shard holds the placed ones first)."""
+    n = len(data["task"])
+    n_val = min(1000, n // 10)
+    traj = data["trajectory"]
+    placed, frames = np.flatnonzero(~traj), np.flatnonzero(traj)
+    k = min(n_val // 2, len(placed))
+    val = np.sort(np.concatenate([placed[len(placed) - k:], frames[len(frames) - (n_val - k):]]))
+    return np.setdiff1d(np.arange(n), val), val
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="encoder directory (created, or resumed)")
     p.add_argument("--scenes", type=int, default=60000, help="labelled scenes in the grounding set")
@@ -106,6 +121,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--geometry-weight", type=float, default=1.0,
+                   help="weight of the geometry loss (squared dm) against the grounding cross-entropies")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=2, help="processes that render the grounding set")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads for training (0: torch's default)")
@@ -115,17 +132,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
     enc.eval()
-    hits, geo = [], []
+    hits, geo, kps = [], [], []
     with torch.no_grad():
         for j in range(0, len(val["images"]), 250):
             out = enc(torch.from_numpy(val["images"][j:j + 250]), list(val["instruction"][j:j + 250]))
             hits.append(ground_hits(out.ground, torch.from_numpy(val["heat"][j:j + 250].astype(np.float32))))
             geo.append(out.geometry)
+            kps.append(out.keypoints)
     enc.train()
+    # the fine map's soft arg-max against the label's centroid, in pixels of the full image, where the target shows
+    fine = torch.from_numpy(val["fine"].astype(np.float32))  # (n, V, 2, F*F)
+    mass = fine.sum(-1)
+    centroid = (fine / mass.clamp_min(1)[..., None]) @ enc.fine_xy  # (n, V, 2, 2) in [-1, 1]
+    kp_px = ((torch.cat(kps)[..., :2] - centroid).norm(dim=-1) * (enc.cfg.image_size - 2) / 2)[..., 0]  # (n, V)
+    shows = mass[..., 0] >= 4
     h = torch.cat(hits).float()
     goal = torch.from_numpy(val["has_goal"])
     err = (torch.cat(geo) - torch.from_numpy(val["geometry"])) * 10  # cm for the offsets
     target_cm = err[:, :3].norm(dim=1)
+    position_cm = err[:, 8:11].norm(dim=1)  # where the target is (world frame), from the images alone
+    near = torch.from_numpy(val["geometry"][:, :3]).norm(dim=1) < 1.0  # the hand within 10 cm of the target
     goal_cm = err[goal][:, 3:6].norm(dim=1)
     per_task = {t: round(h[torch.from_numpy(tasks == t)][:, 0, 0].mean().item(), 3) for t in sorted(set(tasks))}
     return {"agentview_target": round(h[:, 0, 0].mean().item(), 3),
@@ -133,6 +159,11 @@ def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
             "wrist_target": round(h[:, 1, 0].mean().item(), 3), "agentview_target_per_task": per_task,
             "target_offset_cm_median": round(target_cm.median().item(), 2),
             "target_offset_cm_p90": round(target_cm.quantile(0.9).item(), 2),
+            "target_position_cm_median": round(position_cm.median().item(), 2),
+            "target_position_cm_p90": round(position_cm.quantile(0.9).item(), 2),
+            "target_offset_cm_median_within_10cm": round(target_cm[near].median().item(), 2) if near.any() else None,
+            "target_keypoint_px_median": [round(kp_px[shows[:, i], i].median().item(), 2) if shows[:, i].any()
+                                          else None for i in range(kp_px.shape[1])],
             "goal_offset_cm_median": round(goal_cm.median().item(), 2) if goal.any() else None,
             "held_out_scenes": len(tasks)}
 
@@ -161,10 +192,11 @@ def run(args) -> int:
             print(f"pretrain-encoder: {args.out} holds the encoder of these settings already (step {args.steps})")
             return 0
     data = load_grounding_set(args.out / "grounding")
-    n_val = min(1000, len(data["task"]) // 10)  # the last scenes are held out
-    train = {k: v[:-n_val] for k, v in data.items()}
-    val = {k: v[-n_val:] for k, v in data.items()}
+    train_idx, val_idx = held_out_split(data)
+    train = {k: v[train_idx] for k, v in data.items()}
+    val = {k: v[val_idx] for k, v in data.items()}
     images, heat = torch.from_numpy(train["images"]), torch.from_numpy(train["heat"].astype(np.float32))
+    fine = torch.from_numpy(train["fine"])
     geom = torch.from_numpy(train["geometry"])
     has_goal, instr = torch.from_numpy(train["has_goal"]), list(train["instruction"])
 
@@ -190,8 +222,8 @@ def run(args) -> int:
         rng = np.random.default_rng([args.seed, step])
         idx = torch.from_numpy(rng.integers(0, len(images), args.batch_size))
         out = enc(images[idx], [instr[i] for i in idx])
-        loss = ground_loss(out.ground, heat[idx], has_goal[idx]) + geometry_loss(out.geometry, geom[idx],
-                                                                                  has_goal[idx])
+        loss = (ground_loss(out.ground, heat[idx], has_goal[idx]) + ground_loss(out.fine, fine[idx].float(), has_goal[idx])
+                + args.geometry_weight * geometry_loss(out.geometry, geom[idx], has_goal[idx]))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -211,5 +243,8 @@ def run(args) -> int:
     print(f"pretrain-encoder: {args.out}/encoder.safetensors after {step} steps; held-out grounding accuracy "
           f"(arg-max cell on the label): agentview target {metrics['agentview_target']:.3f}, goal "
           f"{metrics['agentview_goal']}, wrist target {metrics['wrist_target']:.3f}; target offset error "
-          f"{metrics['target_offset_cm_median']} cm median ({metrics['target_offset_cm_p90']} cm p90)")
+          f"{metrics['target_offset_cm_median']} cm median ({metrics['target_offset_cm_p90']} cm p90; "
+          f"{metrics['target_offset_cm_median_within_10cm']} cm with the hand within 10 cm); target position "
+          f"{metrics['target_position_cm_median']} cm median ({metrics['target_position_cm_p90']} cm p90); fine keypoint "
+          f"{metrics['target_keypoint_px_median']} px median (agentview, wrist)")
     return 0

@@ -118,6 +118,12 @@ class TabletopEnv(gym.Env):
         return self._obs(), self._info()
 
     def step(self, action):
+        success = self._advance(action)
+        truncated = self._t >= self.max_steps and not success
+        return self._obs(), float(success), success, truncated, self._info(success)
+
+    def _advance(self, action) -> bool:
+        """One control step without rendering (what `step` does before it renders); returns success."""
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_dim), -1.0, 1.0)
         tcp = self.tcp
         target = np.clip(self._target + a[:3] * POS_SCALE, WORKSPACE_LO, WORKSPACE_HI)
@@ -128,9 +134,7 @@ class TabletopEnv(gym.Env):
         for _ in range(S.N_SUBSTEPS):
             mujoco.mj_step(self.model, self.data)
         self._t += 1
-        success = bool(SUCCESS[self.task](self))
-        truncated = self._t >= self.max_steps and not success
-        return self._obs(), float(success), success, truncated, self._info(success)
+        return bool(SUCCESS[self.task](self))
 
     def set_perturbation(self, perturbation) -> None:
         """Use `perturbation` (a `Perturbation`, or None) from the next `reset` on; level 0 means none."""
