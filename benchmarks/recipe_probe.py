@@ -117,6 +117,7 @@ def evaluate(m: WorldPilot, norm: Normalizer, a) -> dict[str, list[bool]]:
     envs = [TabletopEnv(t, image_size=64) for t, _ in specs]
     obs = [e.reset(seed=s)[0] for e, (_, s) in zip(envs, specs)]
     done, succ, chunk = [False] * len(envs), [False] * len(envs), [None] * len(envs)
+    grasp_cm: list[float | None] = [None] * len(envs)  # tcp-to-target xy distance when the gripper first closes
     gen, step = torch.Generator().manual_seed(0), 0
     while not all(done):
         live = [i for i in range(len(envs)) if not done[i]]
@@ -132,10 +133,20 @@ def evaluate(m: WorldPilot, norm: Normalizer, a) -> dict[str, list[bool]]:
             for j, i in enumerate(live):
                 chunk[i] = ch[j]
         for i in live:
-            obs[i], _, term, trunc, _ = envs[i].step(chunk[i][step % a.replan])
+            action = chunk[i][step % a.replan]
+            target = envs[i].episode.target
+            picks = envs[i].task in ("pick_place", "place_in_container", "stack")  # push closes a fist far away
+            if action[4] > 0 and grasp_cm[i] is None and picks:
+                grasp_cm[i] = float(np.hypot(*(envs[i].tcp - envs[i].object_pos(target))[:2]) * 100)
+            obs[i], _, term, trunc, _ = envs[i].step(action)
             if term or trunc:
                 done[i], succ[i] = True, bool(term)
         step += 1
+    for name, ok in (("successes", True), ("failures", False)):
+        d = [g for g, s_ in zip(grasp_cm, succ) if g is not None and s_ == ok]
+        if d:
+            print(f"pick tasks, first gripper close, tcp to target (xy), {name}: median {np.median(d):.1f} cm "
+                  f"(p90 {np.quantile(d, 0.9):.1f}, {len(d)} episodes)")
     per: dict[str, list[bool]] = {}
     for (t, _), ok in zip(specs, succ):
         per.setdefault(t, []).append(ok)

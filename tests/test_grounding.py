@@ -210,7 +210,10 @@ def test_grounding_set_resumes_to_the_same_arrays_and_is_checked(tmp_path):
         assert G.sha256_file(d / s["file"]) == s["sha256"]
     fresh = load_grounding_set(d)
     assert fresh["images"].shape == (30, 2, 64, 64, 3) and len(fresh["task"]) == 30
-    assert list(fresh["task"]) == [TASK_LIST[k % len(TASK_LIST)] for k in range(30)]
+    # per shard of 10: 5 placed-hand scenes, the tasks in turn by scene number, then 5 expert frames
+    placed = [k for k in range(30) if k % 10 < 5]
+    assert list(fresh["task"][placed]) == [TASK_LIST[k % len(TASK_LIST)] for k in placed]
+    np.testing.assert_array_equal(fresh["trajectory"], [k % 10 >= 5 for k in range(30)])
 
     # a crash after two shards: the manifest lacks the last one, its file is gone, a temporary file is left
     m = json.loads((d / "grounding.json").read_text())

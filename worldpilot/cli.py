@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module, one-line help)
@@ -61,6 +62,12 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+# errors that describe a bad input (a flag, a dataset file, the prior cache, a checkpoint...): their message names
+# the field and the fix, so the command prints it on one line instead of a stack trace
+USER_ERRORS = ("DatasetError", "CheckpointError", "PriorCacheError", "WamCheckpointError", "GroundingError",
+               "CollectError", "NormalizationError", "ObservationError", "FileNotFoundError")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     selected = next((a for a in argv if a in COMMANDS), None)
@@ -74,6 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; finished work is kept and a re-run resumes", file=sys.stderr)
         return 130
+    except Exception as err:  # noqa: BLE001 -- only the input errors above are caught, the rest re-raised
+        if type(err).__name__ not in USER_ERRORS or os.environ.get("WORLDPILOT_TRACEBACK"):
+            raise
+        msg = err.args[0] if isinstance(err, KeyError) and err.args else err  # KeyError's str() adds quotes
+        print(f"worldpilot {args.command}: error: {msg}\n(WORLDPILOT_TRACEBACK=1 shows where it was raised)",
+              file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -171,7 +171,8 @@ class GroundedEncoder(nn.Module):
         # fraction of a pixel, which an 8 x 8 grid cannot say (a cell is ~8 cm of table in the agent view)
         self.fine_grid = f = cfg.image_size // 2
         # a 1x1 projection of each level at its own resolution, then nearest up-sampling and a sum (the same as
-        # projecting the up-sampled concatenation, at a fraction of the cost), SiLU, 3x3 conv -> 2 logits
+        # projecting the up-sampled concatenation, at a fraction of the cost), SiLU, 3x3 conv -> 2 logits. ~40 % more
+        # per encoder training step; a linear read-out (2 logits per level, no hidden layer) was less precise
         self.fine_proj = nn.ModuleList(nn.ModuleList(nn.Conv2d(ch, 16, 1, bias=j == 0) for j, ch in
                                                      enumerate([*c[1:1 + stages], c[-1]]))
                                        for _ in range(cfg.num_views))

@@ -1,7 +1,8 @@
 """The grounding set: many labelled tabletop scenes for pretraining the policy's image-language encoder.
 
-A scene costs one reset and four renders (two views, RGB and segmentation), about 7 ms, against ~2 s for an
-expert episode: 60,000 scenes take ~4 min on two cores, where 490 demonstrations give 490 scenes. Each scene
+A placed-hand scene costs one reset and four renders (two views, RGB and segmentation), about 7 ms; an expert
+frame three unrendered control steps and the same four renders: 40,000 scenes took 173 s on two cores (the
+demo, 2026-12-16), where 490 demonstrations give 490 scenes. Each scene
 gets its instruction and, per view, how many pixels of each grid cell show the *target* (the named object,
 or the drawer handle) and the *goal* (plate, box, base block or drawer tray; none for push and the drawer
 tasks). Labels come from MuJoCo's segmentation render, so occlusion is exact. Half of each shard places the hand
