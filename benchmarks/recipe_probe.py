@@ -43,22 +43,16 @@ def oracle_geometry(data: str, n_frames: int, ds) -> torch.Tensor:
 
     from worldpilot.sim.collect import episode_seed
     from worldpilot.sim.grounding import geometry
-    from worldpilot.sim.tabletop import TabletopEnv, make_expert
+    from worldpilot.sim.tabletop import TabletopEnv, expert_steps
 
     meta = json.loads((Path(data) / "meta" / "worldpilot_collect.json").read_text())
     tasks, labels, states, k = meta["tasks"], [], [], 0
     envs = {t: TabletopEnv(t, image_size=meta["image_size"]) for t in tasks}
     while len(labels) < n_frames:
         env = envs[tasks[k % len(tasks)]]
-        seed = episode_seed(meta["seed"], k, 0)
-        obs, _ = env.reset(seed=seed)
-        expert = make_expert(env, noise=meta["noise"], seed=seed)
-        for _ in range(env.max_steps):
-            executed, _ = expert.act_pair(obs)
+        for _ in expert_steps(env, episode_seed(meta["seed"], k, 0), meta["noise"]):
             labels.append(geometry(env))
             states.append(env._state())
-            if env._advance(executed):
-                break
         k += 1
     for i in range(0, n_frames, max(1, n_frames // 50)):
         if not np.allclose(states[i], ds[i]["state"]):

@@ -114,12 +114,16 @@ def cell_views(features: torch.Tensor, ground: torch.Tensor) -> tuple[torch.Tens
     return features.float().flatten(3).transpose(2, 3), torch.softmax(ground.float(), dim=-1)[..., :-1]
 
 
+def soft_argmax(weights: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """weights (..., N) >= 0 over N cells, xy (N, 2) cell centres -> (..., 3) = [x, y, total weight]: the weighted
+    mean cell centre (a probability's soft arg-max, a pixel count's centroid), precise to a fraction of a cell."""
+    mass = weights.sum(-1, keepdim=True)
+    return torch.cat([(weights / mass.clamp_min(1e-6)) @ xy, mass], dim=-1)
+
+
 def keypoints(logits: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """logits (..., N + 1) over N cells + "not in view", xy (N, 2) cell centres -> (..., 3) = [x, y, p(in view)]:
-    the soft arg-max (the expected cell centre given "in view"), precise to a fraction of a cell."""
-    p = torch.softmax(logits.float(), dim=-1)[..., :-1]
-    mass = p.sum(-1, keepdim=True)
-    return torch.cat([(p / mass.clamp_min(1e-6)) @ xy, mass], dim=-1)
+    """logits (..., N + 1) over N cells + "not in view" -> (..., 3) = [x, y, p(in view)]."""
+    return soft_argmax(torch.softmax(logits.float(), dim=-1)[..., :-1], xy)
 
 
 def ground_summary(feats: torch.Tensor, cells: torch.Tensor, cell_xy: torch.Tensor) -> torch.Tensor:
@@ -127,9 +131,8 @@ def ground_summary(feats: torch.Tensor, cells: torch.Tensor, cell_xy: torch.Tens
 
     feats (B, V, N, C) and cells (B, V, 2, N) from `cell_views`, cell_xy (N, 2) cell centres in [-1, 1].
     """
-    mass = cells.sum(-1, keepdim=True).clamp_min(1e-6)  # (B, V, 2, 1) = p(in view)
-    where = cells / mass
-    return torch.cat([where @ cell_xy, mass, where @ feats], dim=-1)
+    where = cells / cells.sum(-1, keepdim=True).clamp_min(1e-6)
+    return torch.cat([soft_argmax(cells, cell_xy), where @ feats], dim=-1)
 
 
 class GroundedEncoder(nn.Module):
@@ -237,12 +240,13 @@ class GroundedEncoder(nn.Module):
         maps = [F.silu(self.geometry_convs[i](torch.cat([feats[:, i], ground[:, i, :, :-1].view(b, 2, g, g)], 1)))
                 .flatten(1) for i in range(v)]  # V x (B, 32 * G * G)
         parts = [torch.cat(maps, 1), summary.flatten(1)]
+        kp_flat = kp.flatten(1)
         if v < self.cfg.num_views:  # fewer views than built for: the missing ones read as zeros
             missing = self.cfg.num_views - v
             parts += [summary.new_zeros(b, missing * 32 * g * g), summary.new_zeros(b, missing * summary[0, 0].numel())]
-        kp_all = kp if v == self.cfg.num_views else torch.cat([kp, kp.new_zeros(b, self.cfg.num_views - v, 2, 3)], 1)
+            kp_flat = torch.cat([kp_flat, kp.new_zeros(b, missing * 2 * 3)], 1)
         geometry = (self.geometry_head(torch.cat([*parts, pooled], dim=-1))
-                    + self.keypoint_head(torch.cat([kp_all.flatten(1), pooled], dim=-1)))  # (B, 14)
+                    + self.keypoint_head(torch.cat([kp_flat, pooled], dim=-1)))  # (B, 14)
         return EncoderOutput(feats, ground, geometry, text, mask, kp, fine)
 
     def film_scales(self, instruction: list[str]) -> list[torch.Tensor]:

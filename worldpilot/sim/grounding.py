@@ -197,24 +197,18 @@ TRAJ_NOISE = 0.3  # std of the executed-action noise (collect uses 0.2): a littl
 
 def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: int):
     """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes, n in all, tasks in turn."""
-    from worldpilot.sim.tabletop import make_expert
+    from worldpilot.sim.tabletop import expert_steps
 
     done, e = 0, 0
     while done < n:
         task = tasks[e % len(tasks)]
-        env = envs[task]
         ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
-        env.reset(seed=ep_seed)
-        expert = make_expert(env, noise=TRAJ_NOISE, seed=ep_seed)  # privileged: it needs no rendered observation
-        for t in range(TASKS[task].max_steps):
+        for t in expert_steps(envs[task], ep_seed, TRAJ_NOISE):
             if t % TRAJ_EVERY == 0:
-                yield task, env
+                yield task, envs[task]
                 done += 1
                 if done == n:
                     return
-            executed, _ = expert.act_pair()
-            if env._advance(executed):  # success ends the episode (as `env.step`'s terminated)
-                break
         e += 1
 
 

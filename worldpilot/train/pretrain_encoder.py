@@ -31,7 +31,7 @@ from safetensors.torch import load_file
 
 from worldpilot.config import BackboneConfig
 from worldpilot.fileio import read_format_json, sha256_file, write_json
-from worldpilot.model.backbone import GroundedEncoder
+from worldpilot.model.backbone import GroundedEncoder, soft_argmax
 from worldpilot.train.checkpoint import CheckpointError, save_tensors
 from worldpilot.train.state import _optimizer_tensors, optimizer_state
 
@@ -142,10 +142,9 @@ def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
     enc.train()
     # the fine map's soft arg-max against the label's centroid, in pixels of the full image, where the target shows
     fine = torch.from_numpy(val["fine"].astype(np.float32))  # (n, V, 2, F*F)
-    mass = fine.sum(-1)
-    centroid = (fine / mass.clamp_min(1)[..., None]) @ enc.fine_xy  # (n, V, 2, 2) in [-1, 1]
-    kp_px = ((torch.cat(kps)[..., :2] - centroid).norm(dim=-1) * (enc.cfg.image_size - 2) / 2)[..., 0]  # (n, V)
-    shows = mass[..., 0] >= 4
+    centroid = soft_argmax(fine, enc.fine_xy)  # (n, V, 2, 3): [x, y in [-1, 1], pixels]
+    kp_px = ((torch.cat(kps)[..., :2] - centroid[..., :2]).norm(dim=-1) * (enc.cfg.image_size - 2) / 2)[..., 0]
+    shows = centroid[..., 0, 2] >= 4  # (n, V) the target shows with at least 4 pixels
     h = torch.cat(hits).float()
     goal = torch.from_numpy(val["has_goal"])
     err = (torch.cat(geo) - torch.from_numpy(val["geometry"])) * 10  # cm for the offsets
@@ -193,12 +192,12 @@ def run(args) -> int:
             return 0
     data = load_grounding_set(args.out / "grounding")
     train_idx, val_idx = held_out_split(data)
-    train = {k: v[train_idx] for k, v in data.items()}
     val = {k: v[val_idx] for k, v in data.items()}
-    images, heat = torch.from_numpy(train["images"]), torch.from_numpy(train["heat"].astype(np.float32))
-    fine = torch.from_numpy(train["fine"])
-    geom = torch.from_numpy(train["geometry"])
-    has_goal, instr = torch.from_numpy(train["has_goal"]), list(train["instruction"])
+    # the whole set stays as loaded (no ~1 GB copy of the training images); batches draw from `train_idx`
+    images, heat = torch.from_numpy(data["images"]), torch.from_numpy(data["heat"].astype(np.float32))
+    fine, geom = torch.from_numpy(data["fine"]), torch.from_numpy(data["geometry"])
+    has_goal, instr = torch.from_numpy(data["has_goal"]), list(data["instruction"])
+    train_idx = torch.from_numpy(train_idx)
 
     torch.manual_seed(args.seed)
     enc = GroundedEncoder(cfg)
@@ -220,7 +219,7 @@ def run(args) -> int:
         for g in opt.param_groups:
             g["lr"] = lr
         rng = np.random.default_rng([args.seed, step])
-        idx = torch.from_numpy(rng.integers(0, len(images), args.batch_size))
+        idx = train_idx[torch.from_numpy(rng.integers(0, len(train_idx), args.batch_size))]
         out = enc(images[idx], [instr[i] for i in idx])
         loss = (ground_loss(out.ground, heat[idx], has_goal[idx]) + ground_loss(out.fine, fine[idx].float(), has_goal[idx])
                 + args.geometry_weight * geometry_loss(out.geometry, geom[idx], has_goal[idx]))

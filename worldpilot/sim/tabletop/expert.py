@@ -126,6 +126,19 @@ def make_expert(env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: in
 # --- plans ---------------------------------------------------------------------------------------------------------
 
 
+def expert_steps(env: TabletopEnv, seed: int, noise: float = 0.0):
+    """Reset `env` with `seed` and run its expert without rendering (the executed actions carry `noise`, seeded
+    as `collect` seeds them); yields the step index before each action, in the state the action is taken from,
+    and ends with the episode (success or the step limit)."""
+    env.reset(seed=seed)
+    expert = make_expert(env, noise=noise, seed=seed)  # privileged: it needs no rendered observation
+    for t in range(env.max_steps):
+        yield t
+        executed, _ = expert.act_pair()
+        if env._advance(executed):  # success ends the episode (as `env.step`'s terminated)
+            return
+
+
 def _xy_z(xy_fn: Callable[[], np.ndarray], z: float) -> Callable[[], np.ndarray]:
     return lambda: np.array([*xy_fn()[:2], z])
 
