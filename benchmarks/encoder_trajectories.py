@@ -42,16 +42,18 @@ def main() -> None:
         for e in range(a.episodes):
             obs, _ = env.reset(seed=2 * 10**6 + e)
             expert = make_expert(env)
-            frames, labels, phases = [], [], []
+            frames, labels, phases, states = [], [], [], []
             for _ in range(env.max_steps):
                 frames.append(np.stack([obs["agentview"], obs["wrist"]]))
+                states.append(obs["state"])
                 labels.append(geometry(env))
                 phases.append(expert.phase)
                 obs, _, term, trunc, _ = env.step(expert.act(obs))
                 if term or trunc:
                     break
             with torch.no_grad():
-                pred = enc(torch.from_numpy(np.stack(frames)), [env.instruction] * len(frames)).geometry.numpy()
+                proprio = torch.from_numpy(np.stack(states).astype(np.float32)) if enc.hand_dim else None
+                pred = enc(torch.from_numpy(np.stack(frames)), [env.instruction] * len(frames), proprio).geometry.numpy()
             err = (pred - np.stack(labels)) * 10  # cm
             for ph, row in zip(phases, err):
                 errs[(task, ph, "t")].append(float(np.hypot(*row[0:2])))

@@ -117,10 +117,11 @@ def evaluate(m: WorldPilot, norm: Normalizer, a) -> dict[str, list[bool]]:
         live = [i for i in range(len(envs)) if not done[i]]
         if step % a.replan == 0:
             im = torch.from_numpy(np.stack([np.stack([obs[i]["agentview"], obs[i]["wrist"]]) for i in live]))
-            st = torch.from_numpy(norm.normalize("observation.state", np.stack([obs[i]["state"] for i in live])))
-            o = Observation(im, [obs[i]["instruction"] for i in live], st)
+            raw = np.stack([obs[i]["state"] for i in live]).astype(np.float32)
+            st = torch.from_numpy(norm.normalize("observation.state", raw))
+            o = Observation(im, [obs[i]["instruction"] for i in live], st, proprio=torch.from_numpy(raw))
             if a.oracle:
-                o.encoded = with_oracle(m.backbone.encoder(im, o.instruction), envs, live)
+                o.encoded = with_oracle(m.backbone.encoder(im, o.instruction, o.proprio), envs, live)
             noise = torch.randn(len(live), 10, 5, generator=gen) * a.noise_scale
             ch = m.sample_actions(o, noise=noise, num_steps=a.nsteps)
             ch = norm.unnormalize("action", ch.numpy())
@@ -171,7 +172,9 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    cfg = make_config("baseline", backbone=dict(freeze_encoder=not a.tune),
+    sd, meta = load_encoder(a.enc)
+    cfg = make_config("baseline", backbone=dict(freeze_encoder=not a.tune,
+                                                hand_state_dim=meta["backbone"].get("hand_state_dim", 0)),
                       head=dict(state_dropout=a.state_drop, cond_token=a.cond_token),
                       flow=dict(min_one_minus_tau=a.clamp))
     m = WorldPilot(cfg).load_encoder(load_encoder(a.enc, cfg.backbone)[0])

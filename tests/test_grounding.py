@@ -281,7 +281,8 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     assert mt["agentview_target"] > 0.3, (mt, took)
     assert mt["agentview_goal"] > 0.3, mt
 
-    cfg = BackboneConfig()
+    assert meta["backbone"]["hand_state_dim"] == 8  # by default the geometry heads read the proprio state
+    cfg = BackboneConfig(hand_state_dim=8)
     sd, meta2 = load_encoder(out, cfg)
     assert meta2 == meta
     enc = GroundedEncoder(cfg)
@@ -295,10 +296,11 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     val = {k: v[val_idx] for k, v in data.items()}
     train = {k: v[train_idx] for k, v in data.items()}
     heat = torch.from_numpy(val["heat"].astype(np.float32))
+    val_state = torch.from_numpy(val["state"])
     with torch.no_grad():
-        out_trained = enc(torch.from_numpy(val["images"]), list(val["instruction"]))
+        out_trained = enc(torch.from_numpy(val["images"]), list(val["instruction"]), val_state)
         torch.manual_seed(0)
-        out_random = GroundedEncoder(cfg).eval()(torch.from_numpy(val["images"]), list(val["instruction"]))
+        out_random = GroundedEncoder(cfg).eval()(torch.from_numpy(val["images"]), list(val["instruction"]), val_state)
     hits = ground_hits(out_trained.ground, heat).float()
     assert hits[:, 0, 0].mean().item() == pytest.approx(mt["agentview_target"], abs=1e-3)
     assert hits[:, 1, 0].mean().item() == pytest.approx(mt["wrist_target"], abs=1e-3)
@@ -310,7 +312,7 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     # 0.579 vs 0.421; a random-init encoder 0.071)
     fresh = make_shard(0, 98, 1, 64, GRID, TASK_LIST)
     with torch.no_grad():
-        out_fresh = enc(torch.from_numpy(fresh["images"]), list(fresh["instruction"]))
+        out_fresh = enc(torch.from_numpy(fresh["images"]), list(fresh["instruction"]), torch.from_numpy(fresh["state"]))
     fresh_heat = fresh["heat"].astype(np.float32)
     trained = ground_hits(out_fresh.ground, torch.from_numpy(fresh_heat)).float()[:, 0, 0].numpy()
     seen = train["heat"][:, 0, 0].astype(np.float32) > 0
@@ -344,17 +346,28 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
         assert kp_px.median() < 0.5 * guess_px.median(), (kp_px.median(), guess_px.median())
 
     # the policy can start from it: WorldPilot.load_encoder gives the same grounding outputs
-    wp = WorldPilot(make_config("baseline")).load_encoder(sd).eval()
+    wp = WorldPilot(make_config("baseline", backbone=dict(hand_state_dim=8))).load_encoder(sd).eval()
     with torch.no_grad():
-        again = wp.backbone.encoder(torch.from_numpy(val["images"][:4]), list(val["instruction"][:4]))
+        again = wp.backbone.encoder(torch.from_numpy(val["images"][:4]), list(val["instruction"][:4]), val_state[:4])
     torch.testing.assert_close(again.ground, out_trained.ground[:4])
 
     # a policy asking for other encoder shapes is refused, naming the setting
     with pytest.raises(CheckpointError, match="channels"):
-        load_encoder(out, BackboneConfig(channels=(32, 48, 96)))
+        load_encoder(out, BackboneConfig(channels=(32, 48, 96), hand_state_dim=8))
     with pytest.raises(CheckpointError, match="text_width"):
-        load_encoder(out, BackboneConfig(text_width=32))
-    load_encoder(out, BackboneConfig(width=256, depth=2, freeze_encoder=True))  # not encoder settings: fine
+        load_encoder(out, BackboneConfig(text_width=32, hand_state_dim=8))
+    with pytest.raises(CheckpointError, match="hand_state_dim"):
+        load_encoder(out, BackboneConfig())
+    load_encoder(out, BackboneConfig(width=256, depth=2, freeze_encoder=True, hand_state_dim=8))  # not encoder settings
+    # it reads the hand: without the proprio state it refuses, naming the field; another hand pose moves the geometry
+    with pytest.raises(ValueError, match="proprio"):
+        enc(torch.from_numpy(val["images"][:2]), list(val["instruction"][:2]))
+    with torch.no_grad():
+        moved = val_state[:4].clone()
+        moved[:, 2] += 0.05  # the hand 5 cm higher
+        shifted = enc(torch.from_numpy(val["images"][:4]), list(val["instruction"][:4]), moved).geometry
+    assert (shifted - out_trained.geometry[:4]).abs().max() > 1e-3
+    torch.testing.assert_close(enc.hand_mean, torch.from_numpy(train["state"]).mean(0))  # saved statistics
 
     # a tampered weights file is refused
     bad = tmp_path / "bad"

@@ -66,12 +66,13 @@ def lane():
     actions = torch.zeros(16, K, A)
     actions[:, :, DY] = torch.from_numpy(offset)[:, None]
     state = torch.zeros(16, states.shape[1])  # identical rows normalize (mean_std, as the trainer does) to zeros
-    return dict(images=images, instruction=instr, state=state, actions=actions, offset=offset, n_train=8)
+    return dict(images=images, instruction=instr, state=state, actions=actions, offset=offset, n_train=8,
+                proprio=torch.from_numpy(states))
 
 
 def _obs(lane, idx=slice(None), images=None, encoded=None):
     imgs = lane["images"][idx] if images is None else images
-    return Observation(imgs, lane["instruction"][: len(imgs)], lane["state"][idx], encoded)
+    return Observation(imgs, lane["instruction"][: len(imgs)], lane["state"][idx], encoded, lane["proprio"][idx])
 
 
 def _mean_dy(model, obs, noise):
@@ -129,9 +130,11 @@ def test_a_trained_policy_moves_toward_what_only_its_images_show(lane):
     torch.testing.assert_close(blind.sample_actions(_obs(lane), noise=noise)[:, :, DY].mean(1), torch.from_numpy(dy))
 
 
-def test_frozen_encoder_cache_gives_the_inline_result(lane):
+@pytest.mark.parametrize("hand", [0, 8], ids=["images-only", "hand-state"])
+def test_frozen_encoder_cache_gives_the_inline_result(lane, hand):
     torch.manual_seed(0)
-    model = WorldPilot(make_config("baseline", action_dim=A, action_horizon=K, backbone=dict(freeze_encoder=True)))
+    model = WorldPilot(make_config("baseline", action_dim=A, action_horizon=K,
+                                   backbone=dict(freeze_encoder=True, hand_state_dim=hand)))
     with torch.no_grad():  # leave the zero (identity) init, so that outputs depend on the inputs at all
         for p in model.parameters():
             if (p == 0).all():
@@ -142,9 +145,11 @@ def test_frozen_encoder_cache_gives_the_inline_result(lane):
     assert model.training and not enc.training  # a frozen encoder stays in eval mode
 
     images, instr = lane["images"], lane["instruction"]
+    proprio = lane["proprio"] if hand else None  # the cache reads each sample's raw "state", the inline path obs.proprio
     with torch.no_grad():
-        cache32 = enc(images, instr)  # float32, the whole batch at once
-    samples = [{"images": images[i].numpy(), "instruction": instr[i]} for i in range(16)]
+        cache32 = enc(images, instr, proprio)  # float32, the whole batch at once
+    samples = [{"images": images[i].numpy(), "instruction": instr[i], "state": lane["proprio"][i].numpy()}
+               for i in range(16)]
     cache16 = encode_frames(enc, samples, batch_size=5, progress=False)  # float16, in batches of 5, 5, 5, 1
     assert isinstance(cache16, EncoderOutput) and not enc.training
     assert cache16.features.dtype == torch.float16 and cache16.text_mask.dtype == torch.bool

@@ -31,6 +31,8 @@ class BackboneConfig:
     pool_tokens: int = 4  # tiny: attention-pooled summary tokens per view (besides its 2 grounding tokens)
     text_vocab: int = 4096  # tiny: hashed word vocabulary
     text_len: int = 16  # tiny: max instruction tokens
+    hand_state_dim: int = 0  # tiny: the grounded encoder's geometry heads also read the raw proprio state (its width;
+    #                          0 = images and words only); set from the pretrained encoder, see docs/encoder.md
     encoder_path: str | None = None  # tiny: a grounded encoder from `worldpilot pretrain-encoder` to start from
     freeze_encoder: bool = False  # tiny: keep the (pretrained) encoder fixed; training then caches its outputs
     hf_path: str | None = None  # hf: local directory of a transformers VLM (Qwen3-VL first)

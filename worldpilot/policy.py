@@ -126,7 +126,8 @@ class Policy:
             raw = np.stack([np.asarray(o["state"], dtype=np.float32) for o in obs_list])
             state = torch.from_numpy(self.normalizer.normalize(STATE_KEY, raw))
             raw = torch.from_numpy(raw)
-        return Observation(images, text, state).to(self.device), Observation(images, text, raw).to(self.device)
+        return (Observation(images, text, state, proprio=raw).to(self.device),
+                Observation(images, text, raw).to(self.device))
 
     # ---- the decision step ------------------------------------------------------------------------
     def prior_for(self, obs: Observation, seeds: list[int] | None = None) -> WamPrior:

@@ -38,12 +38,15 @@ class Observation:
     state:       (B, S) float32, normalized proprioception, or None
     encoded:     the frozen image-language encoder's outputs for these images and instructions, precomputed
                  (the training feature cache; a `model.backbone.EncoderOutput`), or None to compute them
+    proprio:     (B, S) float32, the same proprioception in the robot's own units (not normalized), or None; the
+                 grounded encoder reads the hand's pose from it when it was pretrained to (hand_state_dim > 0)
     """
 
     images: torch.Tensor
     instruction: list[str]
     state: torch.Tensor | None = None
     encoded: object | None = None
+    proprio: torch.Tensor | None = None
 
     def __post_init__(self):
         _check("Observation.images", self.images, 5, "(B, V, H, W, 3)", torch.uint8, {4: 3})
@@ -56,6 +59,10 @@ class Observation:
             _check("Observation.state", self.state, 2, "(B, S)", dims={0: b})
             if not self.state.is_floating_point():
                 raise ShapeError(f"Observation.state: expected a float tensor, found {self.state.dtype}")
+        if self.proprio is not None:
+            _check("Observation.proprio", self.proprio, 2, "(B, S)", dims={0: b})
+            if not self.proprio.is_floating_point():
+                raise ShapeError(f"Observation.proprio: expected a float tensor, found {self.proprio.dtype}")
 
     @property
     def batch_size(self) -> int:
@@ -64,7 +71,8 @@ class Observation:
     def to(self, device) -> Observation:
         st = None if self.state is None else self.state.to(device)
         enc = None if self.encoded is None else self.encoded.to(device)
-        return Observation(self.images.to(device), list(self.instruction), st, enc)
+        pr = None if self.proprio is None else self.proprio.to(device)
+        return Observation(self.images.to(device), list(self.instruction), st, enc, pr)
 
 
 @dataclass

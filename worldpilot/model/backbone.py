@@ -185,12 +185,20 @@ class GroundedEncoder(nn.Module):
         # where exactly, relative to the hand: a small conv over each view's features and target/goal scores keeps
         # the layout (a soft arg-max over 8 x 8 cells alone was 3.5 cm off), then an MLP over both views + text
         self.geometry_convs = nn.ModuleList(nn.Conv2d(c[-1] + 2, 32, 3, padding=1) for _ in range(cfg.num_views))
-        self.geometry_head = nn.Sequential(nn.Linear(cfg.num_views * (32 * g * g + 2 * (6 + c[-1])) + dt, 256),
+        # with `hand_state_dim`, both heads also read the raw proprio state, standardized by statistics of the
+        # pretraining set (buffers, saved with the weights): the wrist camera rides on the hand, so where an object
+        # shows in the wrist view says where it is only together with the hand's pose (measured offline on the demo's
+        # encoder: keypoints + state put the target 0.75 cm off, 0.86 cm from the hand; keypoints alone 1.1 / 3.7 cm)
+        hs = self.hand_dim = cfg.hand_state_dim
+        if hs:
+            self.register_buffer("hand_mean", torch.zeros(hs))
+            self.register_buffer("hand_std", torch.ones(hs))
+        self.geometry_head = nn.Sequential(nn.Linear(cfg.num_views * (32 * g * g + 2 * (6 + c[-1])) + dt + hs, 256),
                                            nn.SiLU(), nn.Linear(256, 256), nn.SiLU(), nn.Linear(256, GEOMETRY_DIM))
         # ... plus a short path from the keypoints alone: a position is a smooth function of where the object is in
         # the fixed agent view (and, close up, in the wrist view), which the wide head above does not find in
         # 2,500 steps among its 8k inputs (measured: the fine keypoints 0.2 px right, its positions still ~2 cm off)
-        self.keypoint_head = nn.Sequential(nn.Linear(cfg.num_views * 2 * 3 + dt, 256), nn.SiLU(), nn.Linear(256, 256),
+        self.keypoint_head = nn.Sequential(nn.Linear(cfg.num_views * 2 * 3 + dt + hs, 256), nn.SiLU(), nn.Linear(256, 256),
                                            nn.SiLU(), nn.Linear(256, GEOMETRY_DIM))
         nn.init.normal_(self.text_pos, std=0.02)
 
@@ -203,9 +211,17 @@ class GroundedEncoder(nn.Module):
         pooled = (t * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, dt) the FiLM condition
         return t, mask, pooled
 
-    def forward(self, images: torch.Tensor, instruction: list[str]) -> EncoderOutput:
-        """images (B, V, H, W, 3) uint8 -> EncoderOutput."""
+    def forward(self, images: torch.Tensor, instruction: list[str], proprio: torch.Tensor | None = None
+                ) -> EncoderOutput:
+        """images (B, V, H, W, 3) uint8 (+ the raw proprio state (B, hand_state_dim) if built for it) -> EncoderOutput."""
         b, v, hh, ww = images.shape[:4]
+        hand = images.new_zeros(b, 0, dtype=torch.float32)
+        if self.hand_dim:
+            if proprio is None or proprio.ndim != 2 or proprio.shape != (b, self.hand_dim):
+                found = None if proprio is None else tuple(proprio.shape)
+                raise ValueError(f"proprio: the grounded encoder was pretrained to read the hand's pose and needs the "
+                                 f"raw proprio state of shape ({b}, {self.hand_dim}) (Observation.proprio), found {found}")
+            hand = (proprio.float() - self.hand_mean) / self.hand_std
         if v > self.cfg.num_views:
             raise ValueError(f"images: the backbone was built for {self.cfg.num_views} views, found {v}")
         if (hh, ww) != (self.cfg.image_size, self.cfg.image_size):
@@ -245,8 +261,8 @@ class GroundedEncoder(nn.Module):
             missing = self.cfg.num_views - v
             parts += [summary.new_zeros(b, missing * 32 * g * g), summary.new_zeros(b, missing * summary[0, 0].numel())]
             kp_flat = torch.cat([kp_flat, kp.new_zeros(b, missing * 2 * 3)], 1)
-        geometry = (self.geometry_head(torch.cat([*parts, pooled], dim=-1))
-                    + self.keypoint_head(torch.cat([kp_flat, pooled], dim=-1)))  # (B, 14)
+        geometry = (self.geometry_head(torch.cat([*parts, pooled, hand], dim=-1))
+                    + self.keypoint_head(torch.cat([kp_flat, pooled, hand], dim=-1)))  # (B, 14)
         return EncoderOutput(feats, ground, geometry, text, mask, kp, fine)
 
     def film_scales(self, instruction: list[str]) -> list[torch.Tensor]:
@@ -303,7 +319,7 @@ class TinyBackbone(nn.Module):
         e = obs.encoded
         if e is None:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_encoder):
-                e = self.encoder(obs.images, obs.instruction)
+                e = self.encoder(obs.images, obs.instruction, obs.proprio)
         return self.tokens(e, obs.state)
 
     def tokens(self, e: EncoderOutput, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -34,7 +34,8 @@ def collate(samples: list[dict], normalizer: Normalizer, prior: WamPrior | None,
         state = torch.from_numpy(normalizer.normalize(STATE_KEY, np.stack([s["state"] for s in samples])))
     actions = torch.from_numpy(normalizer.normalize(ACTION_KEY, np.stack([s["actions"] for s in samples])))
     mask = torch.from_numpy(np.stack([s["action_mask"] for s in samples]).astype(bool))
-    obs = Observation(images, [s["instruction"] for s in samples], state)
+    proprio = torch.from_numpy(np.stack([s["state"] for s in samples]).astype(np.float32)) if state_dim else None
+    obs = Observation(images, [s["instruction"] for s in samples], state, proprio=proprio)
     prior = normalize_prior(prior, normalizer, action_dim) if prior is not None else WamPrior()
     return Batch(obs, actions, mask, prior)
 
@@ -70,7 +71,10 @@ def encode_frames(encoder, dataset, batch_size: int = 256, progress: bool = True
                   mininterval=2.0):
         samples = [dataset[i] for i in range(j, min(len(dataset), j + batch_size))]
         images = torch.from_numpy(np.stack([s["images"] for s in samples]))
-        out = encoder(images.to(next(encoder.parameters()).device), [s["instruction"] for s in samples])
+        device = next(encoder.parameters()).device
+        proprio = (torch.from_numpy(np.stack([s["state"] for s in samples]).astype(np.float32)).to(device)
+                   if getattr(encoder, "hand_dim", 0) else None)
+        out = encoder(images.to(device), [s["instruction"] for s in samples], proprio)
         parts.append(out.to("cpu", torch.float16))
     encoder.train(was_training)
     return EncoderOutput.cat(parts)

@@ -13,7 +13,9 @@ step, 490 demonstrations hold 490 scenes, too few to learn which of four look-al
 Loss: cross-entropy between each (view, target|goal) softmax over the G*G cells + "not in view" and the
 label's pixel share per cell, the same on the fine F*F map (F = image_size / 2; its soft arg-max, the
 `keypoints`, then lands on the object's centroid), plus the squared error of the geometry head (offsets of target and goal from the
-fingertips in dm, grasp yaw as sin/cos 4θ); goal terms are skipped for tasks without a goal.
+fingertips in dm, grasp yaw as sin/cos 4θ); goal terms are skipped for tasks without a goal. By default the
+geometry heads also read the raw proprio state (`--no-hand-state` turns it off), so a policy that uses this
+encoder must pass `Observation.proprio` (the trainer, the feature cache and `Policy` do).
 """
 
 from __future__ import annotations
@@ -32,11 +34,13 @@ from safetensors.torch import load_file
 from worldpilot.config import BackboneConfig
 from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
+from worldpilot.sim.tabletop.env import TabletopEnv
 from worldpilot.train.checkpoint import CheckpointError, save_tensors
 from worldpilot.train.state import _optimizer_tensors, optimizer_state
 
-FORMAT = "worldpilot-encoder/2"  # /2: the fine map and its keypoints
-ENCODER_KEYS = ("image_size", "patch", "channels", "text_width", "text_vocab", "text_len", "num_views")
+FORMAT = "worldpilot-encoder/3"  # /2: the fine map and its keypoints; /3: the geometry heads read the hand state
+STATE_DIM = TabletopEnv.state_dim  # the grounding set's proprio state (the tabletop's)
+ENCODER_KEYS = ("image_size", "patch", "channels", "text_width", "text_vocab", "text_len", "num_views", "hand_state_dim")
 
 
 def ground_loss(logits: torch.Tensor, heat: torch.Tensor, has_goal: torch.Tensor) -> torch.Tensor:
@@ -80,7 +84,7 @@ def save_encoder(directory: Path, enc: GroundedEncoder, step: int, metrics: dict
 
 def _settings(args, cfg: BackboneConfig) -> dict:
     return {"scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
-            "geometry_weight": args.geometry_weight,
+            "geometry_weight": args.geometry_weight, "hand_state": args.hand_state,
             "backbone": encoder_config(cfg)}
 
 
@@ -124,6 +128,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometry-weight", type=float, default=1.0,
                    help="weight of the geometry loss (squared dm) against the grounding cross-entropies")
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--no-hand-state", dest="hand_state", action="store_false",
+                   help="geometry from images and words only (by default the geometry heads also read the raw "
+                        "proprio state, which puts positions seen in the wrist view in the world frame)")
     p.add_argument("--workers", type=int, default=2, help="processes that render the grounding set")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads for training (0: torch's default)")
     p.add_argument("--save-every", type=int, default=500, help="steps between resumable saves")
@@ -135,7 +142,8 @@ def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
     hits, geo, kps = [], [], []
     with torch.no_grad():
         for j in range(0, len(val["images"]), 250):
-            out = enc(torch.from_numpy(val["images"][j:j + 250]), list(val["instruction"][j:j + 250]))
+            out = enc(torch.from_numpy(val["images"][j:j + 250]), list(val["instruction"][j:j + 250]),
+                      torch.from_numpy(val["state"][j:j + 250]) if enc.hand_dim else None)
             hits.append(ground_hits(out.ground, torch.from_numpy(val["heat"][j:j + 250].astype(np.float32))))
             geo.append(out.geometry)
             kps.append(out.keypoints)
@@ -177,7 +185,7 @@ def run(args) -> int:
     if args.scenes < 200 or args.steps < 0:
         raise SystemExit(f"pretrain-encoder: --scenes must be >= 200 (found {args.scenes}) and --steps >= 0 "
                          f"(found {args.steps})")
-    cfg = BackboneConfig(image_size=args.image_size)
+    cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=STATE_DIM if args.hand_state else 0)
     grid = cfg.image_size // cfg.patch
     make_grounding_set(args.out / "grounding", args.scenes, args.seed, cfg.image_size, grid, args.workers,
                        progress=not args.quiet)
@@ -201,6 +209,14 @@ def run(args) -> int:
 
     torch.manual_seed(args.seed)
     enc = GroundedEncoder(cfg)
+    if enc.hand_dim:  # standardize the hand state with the training scenes' statistics (saved with the weights)
+        if data["state"].shape[1] != enc.hand_dim:
+            raise SystemExit(f"pretrain-encoder: {args.out / 'grounding'}: state has width {data['state'].shape[1]}, "
+                             f"expected {enc.hand_dim}; remake the grounding set")
+        st = torch.from_numpy(data["state"][train_idx.numpy()])
+        enc.hand_mean.copy_(st.mean(0))
+        enc.hand_std.copy_(st.std(0).clamp_min(1e-3))
+    proprio = torch.from_numpy(data["state"])
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
     settings = _settings(args, cfg)
     step, state_dir = 0, args.out / "state"
@@ -220,7 +236,7 @@ def run(args) -> int:
             g["lr"] = lr
         rng = np.random.default_rng([args.seed, step])
         idx = train_idx[torch.from_numpy(rng.integers(0, len(train_idx), args.batch_size))]
-        out = enc(images[idx], [instr[i] for i in idx])
+        out = enc(images[idx], [instr[i] for i in idx], proprio[idx] if enc.hand_dim else None)
         loss = (ground_loss(out.ground, heat[idx], has_goal[idx]) + ground_loss(out.fine, fine[idx].float(), has_goal[idx])
                 + args.geometry_weight * geometry_loss(out.geometry, geom[idx], has_goal[idx]))
         opt.zero_grad(set_to_none=True)

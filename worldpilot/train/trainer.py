@@ -25,10 +25,10 @@ from tqdm import tqdm
 
 from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
 from worldpilot.data.normalize import Normalizer
-from worldpilot.fileio import write_json
+from worldpilot.fileio import read_format_json, write_json
 from worldpilot.policy import ACTION_KEY, STATE_KEY
 from worldpilot.train import distributed as D
-from worldpilot.train.checkpoint import save_policy
+from worldpilot.train.checkpoint import CheckpointError, save_policy
 from worldpilot.train.loader import BatchLoader
 from worldpilot.train.state import TrainState, load_train_state, save_rng, save_train_state
 
@@ -139,10 +139,21 @@ def train(args) -> Path:
     priors, prior_info = build_priors(args, ds, args.preset)
     latent_dim = int(prior_info.get("latent_dim", 16))
     image_size = int(ds[0]["images"].shape[1])
+    hand = {}
+    if args.encoder:  # a pretrained encoder that reads the hand state fixes its width
+        from worldpilot.train.pretrain_encoder import FORMAT as ENC_FORMAT
+
+        enc_meta = read_format_json(Path(args.encoder) / "encoder.json", ENC_FORMAT, CheckpointError,
+                                    f"make it with `worldpilot pretrain-encoder --out {args.encoder}`")
+        hand_dim = int(enc_meta["backbone"].get("hand_state_dim", 0))
+        if hand_dim and hand_dim != ds.state_dim:
+            raise SystemExit(f"train: --encoder {args.encoder} reads a proprio state of width {hand_dim}, the dataset's "
+                             f"observation.state has width {ds.state_dim}; pretrain an encoder with --no-hand-state")
+        hand = {"hand_state_dim": hand_dim}
     cfg = make_config(args.preset, args.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
                       action_horizon=args.action_horizon,
                       backbone=dict(kind=args.backbone, hf_path=args.hf_path, freeze=args.freeze_backbone, patch=args.patch,
-                                    num_views=len(ds.camera_keys), image_size=image_size,
+                                    num_views=len(ds.camera_keys), image_size=image_size, **hand,
                                     **(dict(encoder_path=str(args.encoder), freeze_encoder=not args.tune_encoder)
                                        if args.encoder else {})),
                       head=dict(state_dropout=args.state_dropout),
