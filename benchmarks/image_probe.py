@@ -31,14 +31,15 @@ import numpy as np
 import torch
 
 from worldpilot.data.dataset import LeRobotDataset
-from worldpilot.policy import ACTION_KEY, Policy
+from worldpilot.data.normalize import ACTION_KEY
+from worldpilot.policy import Policy
 
 
 def load(checkpoint: str, wam: str | None) -> tuple[Policy, str | None]:
     """The policy, with its WAM when the preset uses one (--wam, else the checkpoint's); exits with a one-line
     error when it cannot be loaded. Returns (policy, the WAM directory in use or None)."""
+    from worldpilot.checkpoint import CheckpointError, read_policy_config
     from worldpilot.config import ModelConfig
-    from worldpilot.train.checkpoint import CheckpointError, read_policy_config
     from worldpilot.wam.tiny_wam import WamCheckpointError
 
     d = Path(checkpoint)

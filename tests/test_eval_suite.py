@@ -16,11 +16,11 @@ TABLE_HEAD = "| Model | ID | Camera | Robot | Language | Light | Background | No
 
 def make_checkpoint(directory: Path) -> Path:
     """A loadable baseline-preset RUN (no WAM) for the tabletop env: A = 5, S = 8, two 64-pixel cameras."""
+    from worldpilot.checkpoint import save_policy
     from worldpilot.config import make_config
     from worldpilot.data.normalize import Normalizer
     from worldpilot.model.world_pilot import WorldPilot
     from worldpilot.sim.tabletop import TabletopEnv
-    from worldpilot.train.checkpoint import save_policy
 
     cfg = make_config("baseline", action_dim=TabletopEnv.action_dim, state_dim=TabletopEnv.state_dim,
                       backbone={"width": 32, "depth": 1, "heads": 2, "image_size": 64, "patch": 8},

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from worldpilot.checkpoint import CheckpointError
 from worldpilot.config import BackboneConfig
 from worldpilot.model.backbone import FILM_RANGE, FiLMConvBlock, GroundedEncoder
 from worldpilot.sim import grounding as G
@@ -32,7 +33,6 @@ from worldpilot.sim.grounding import (
 from worldpilot.sim.tabletop import TabletopEnv
 from worldpilot.sim.tabletop.layout import REGION_X, REGION_Y, describe
 from worldpilot.sim.tabletop.tasks import TASKS
-from worldpilot.train.checkpoint import CheckpointError
 
 TASK_LIST = list(TASKS)
 SEED = 3

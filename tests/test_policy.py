@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from worldpilot.checkpoint import save_policy
 from worldpilot.config import make_config
 from worldpilot.data.normalize import Normalizer
 from worldpilot.model.world_pilot import WorldPilot
 from worldpilot.policy import ObservationError, Policy
-from worldpilot.train.checkpoint import save_policy
 from worldpilot.wam.config import WamConfig
 from worldpilot.wam.tiny_wam import TinyWAM, save_wam
 
@@ -70,7 +70,7 @@ def test_bad_observations_name_the_field(policy_dirs):
 
 
 def test_a_preset_that_needs_a_wam_refuses_to_run_without_one(policy_dirs):
-    from worldpilot.train.checkpoint import load_policy
+    from worldpilot.checkpoint import load_policy
 
     model, _, norm = load_policy(policy_dirs / "run" / "checkpoint")
     with pytest.raises(ValueError, match="needs a WAM"):

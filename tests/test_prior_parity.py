@@ -21,13 +21,13 @@ import numpy as np
 import pytest
 import torch
 
+from worldpilot.checkpoint import save_policy
 from worldpilot.config import make_config
 from worldpilot.data.dataset import LeRobotDataset
-from worldpilot.data.normalize import Normalizer
+from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.model.world_pilot import WorldPilot
-from worldpilot.policy import ACTION_KEY, STATE_KEY, Policy
+from worldpilot.policy import Policy
 from worldpilot.sim import collect
-from worldpilot.train.checkpoint import save_policy
 from worldpilot.train.loader import collate
 from worldpilot.train.priors import open_prior_source
 from worldpilot.wam.precompute import precompute

@@ -2,7 +2,7 @@
 
 It owns the normalization statistics and the frozen WAM, which runs online at every decision step
 (paper section 3.4), and times the two separately. Chunk-to-step execution is not here: see
-`worldpilot.serve.broker.ActionChunkBroker`.
+`worldpilot.broker.ActionChunkBroker`.
 
     obs_dict = {"agentview": (H, W, 3) uint8, "wrist": (H, W, 3) uint8, "state": (S,) float32, "instruction": str}
     Policy.infer(obs_dict) -> {"actions": (K, A) float32, "timing": {"wam_ms", "vla_ms", "total_ms"}}
@@ -18,11 +18,9 @@ import numpy as np
 import torch
 
 import worldpilot
-from worldpilot.data.normalize import Normalizer
+from worldpilot.checkpoint import load_policy
+from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.types import Observation, WamPrior
-
-ACTION_KEY = "action"
-STATE_KEY = "observation.state"
 
 
 class ObservationError(ValueError):
@@ -58,8 +56,6 @@ class Policy:
     @classmethod
     def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
                         seed: int = 0) -> Policy:
-        from worldpilot.train.checkpoint import load_policy
-
         directory = Path(directory)
         if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
             directory = directory / "checkpoint"
@@ -172,12 +168,3 @@ class Policy:
     def infer(self, obs: dict, noise: np.ndarray | None = None) -> dict:
         return self.infer_batch([obs], noise)[0]
 
-
-def normalize_prior(prior: WamPrior, normalizer: Normalizer, action_dim: int, decode=None) -> WamPrior:
-    """WAM units -> policy units: the trajectory is normalized with the policy's action statistics when its
-    width matches; a trajectory of another width (an external WAM) passes through for Align_K to handle."""
-    traj = prior.trajectory
-    if traj is not None and traj.shape[-1] == action_dim:
-        traj = normalizer.normalize(ACTION_KEY, traj)
-    image = decode(prior.latent) if decode is not None and prior.latent is not None else prior.image
-    return WamPrior(prior.latent, traj, prior.trajectory_mask, image)

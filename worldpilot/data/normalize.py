@@ -3,6 +3,9 @@
 Two modes, per feature: `mean_std` (x - mean) / std and `quantile` mapping [q01, q99] to [-1, 1]
 (openpi's choice for actions with outliers). Statistics come from the dataset's meta/stats.json and
 are saved inside the policy checkpoint; asking for a feature that has no statistics raises.
+
+Training (the batch loader) and inference (`Policy`) both bring data into the policy's units here, so neither
+imports the other: the feature names the statistics are kept under, and `normalize_prior` for the WAM's prior.
 """
 
 from __future__ import annotations
@@ -12,6 +15,10 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
+from worldpilot.types import WamPrior
+
+ACTION_KEY = "action"
+STATE_KEY = "observation.state"
 MODES = ("mean_std", "quantile")
 _EPS = 1e-6
 
@@ -89,3 +96,13 @@ class Normalizer:
             raise NormalizationError(f"dataset statistics have no {missing} (have {sorted(stats)}); "
                                      "is meta/stats.json complete?")
         return Normalizer({k: stats[k] for k in keys}, dict(keys))
+
+
+def normalize_prior(prior: WamPrior, normalizer: Normalizer, action_dim: int, decode=None) -> WamPrior:
+    """WAM units -> policy units: the trajectory is normalized with the policy's action statistics when its
+    width matches; a trajectory of another width (an external WAM) passes through for Align_K to handle."""
+    traj = prior.trajectory
+    if traj is not None and traj.shape[-1] == action_dim:
+        traj = normalizer.normalize(ACTION_KEY, traj)
+    image = decode(prior.latent) if decode is not None and prior.latent is not None else prior.image
+    return WamPrior(prior.latent, traj, prior.trajectory_mask, image)

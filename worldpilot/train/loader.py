@@ -11,8 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from worldpilot.data.normalize import Normalizer
-from worldpilot.policy import ACTION_KEY, STATE_KEY, normalize_prior
+from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.types import Batch, Observation, WamPrior
 
 

@@ -31,11 +31,11 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
+from worldpilot.checkpoint import CheckpointError, save_tensors
 from worldpilot.config import BackboneConfig
 from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
 from worldpilot.sim.tabletop.env import TabletopEnv
-from worldpilot.train.checkpoint import CheckpointError, save_tensors
 from worldpilot.train.state import _optimizer_tensors, optimizer_state
 
 FORMAT = "worldpilot-encoder/3"  # /2: the fine map and its keypoints; /3: the geometry heads read the hand state

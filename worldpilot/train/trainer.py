@@ -23,12 +23,11 @@ import torch
 import torch.nn as nn
 from tqdm import tqdm
 
+from worldpilot.checkpoint import CheckpointError, save_policy
 from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
-from worldpilot.data.normalize import Normalizer
+from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.fileio import read_format_json, write_json
-from worldpilot.policy import ACTION_KEY, STATE_KEY
 from worldpilot.train import distributed as D
-from worldpilot.train.checkpoint import CheckpointError, save_policy
 from worldpilot.train.loader import BatchLoader
 from worldpilot.train.state import TrainState, load_train_state, save_rng, save_train_state
 

@@ -1,6 +1,7 @@
 """Policy checkpoints: safetensors weights + one JSON of config, step, normalization stats and hashes.
 
-Nothing is pickled. `load_policy(dir)` rebuilds the model from the directory alone. Files are written
+Nothing is pickled. `load_policy(dir)` rebuilds the model from the directory alone. The trainer writes these
+and `Policy` (the server, evaluation) reads them, so the format lives outside both packages. Files are written
 to a temporary name and moved into place, config.json last, so a crash never leaves a half checkpoint
 that loads.
 
