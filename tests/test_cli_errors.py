@@ -21,7 +21,7 @@ def test_bad_paths_print_one_error_line(tmp_path, capsys, monkeypatch, argv, nam
 
 
 def test_the_traceback_is_one_variable_away(tmp_path, monkeypatch):
-    from worldpilot.data.lerobot_format import DatasetError
+    from worldpilot.data.dataset import DatasetError
 
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")
     with pytest.raises(DatasetError, match="info.json"):

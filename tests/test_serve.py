@@ -20,8 +20,8 @@ import torch
 import websockets
 from websockets.sync.client import connect
 
+from worldpilot.broker import ActionChunkBroker
 from worldpilot.serve import msgpack_numpy
-from worldpilot.serve.broker import ActionChunkBroker
 from worldpilot.serve.client import ServerError, WebsocketClientPolicy
 from worldpilot.serve.protocol import seed_noise
 from worldpilot.serve.server import PolicyServer
@@ -33,10 +33,10 @@ MAX_BYTES = 256 << 10
 
 def make_tiny_checkpoint(directory: Path) -> Path:
     """A loadable baseline-preset run directory (no WAM needed), small enough to load in ~50 ms."""
+    from worldpilot.checkpoint import save_policy
     from worldpilot.config import make_config
     from worldpilot.data.normalize import Normalizer
     from worldpilot.model.world_pilot import WorldPilot
-    from worldpilot.train.checkpoint import save_policy
 
     cfg = make_config("baseline", backbone={"width": 32, "depth": 1, "heads": 2, "image_size": SIDE, "patch": 8},
                       head={"width": 32, "depth": 1, "heads": 2, "num_queries": 4})

@@ -9,15 +9,15 @@ import msgpack
 import numpy as np
 import pytest
 
+from worldpilot.broker import ActionChunkBroker
 from worldpilot.serve import msgpack_numpy
-from worldpilot.serve.broker import ActionChunkBroker
 from worldpilot.serve.protocol import ObsSpec, RequestError, parse_request, seed_noise
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_light_client_imports_without_torch_or_mujoco():
-    code = ("import sys; import worldpilot.serve.client, worldpilot.serve.broker, worldpilot.serve.protocol; "
+    code = ("import sys; import worldpilot.serve.client, worldpilot.broker, worldpilot.serve.protocol; "
             "heavy = sorted(m for m in ('torch', 'mujoco', 'worldpilot.policy') if m in sys.modules); "
             "print(heavy); sys.exit(1 if heavy else 0)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
@@ -119,3 +119,23 @@ def test_broker_hands_out_one_action_per_step_and_replans_every_n():
         ActionChunkBroker(CountingPolicy(horizon=3), replan_every=4).act({})
     with pytest.raises(ValueError):
         ActionChunkBroker(policy, replan_every=0)
+
+
+def test_broker_driven_by_hand_keeps_the_same_schedule():
+    """Evaluation computes the chunks itself (one batched call for many envs) and hands them over; the broker
+    alone counts the steps, so its needs_chunk falls on the steps where `act` would have asked the policy."""
+    policy, broker = CountingPolicy(), ActionChunkBroker(replan_every=4)
+    got = []
+    for _ in range(9):
+        if broker.needs_chunk:
+            broker.set_chunk(policy.infer({}))
+        got.append(broker.step()["actions"][0])
+    assert got == [0, 1, 2, 3, 100, 101, 102, 103, 200] and policy.calls == 3 and broker.num_inferences == 3
+    broker.reset()  # no policy to reset
+    assert broker.needs_chunk
+    with pytest.raises(RuntimeError, match="set_chunk"):
+        broker.step()
+    with pytest.raises(RuntimeError, match="no policy"):
+        broker.act({})
+    with pytest.raises(ValueError, match="exceeds"):
+        broker.set_chunk(CountingPolicy(horizon=3).infer({}))

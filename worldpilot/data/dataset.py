@@ -21,10 +21,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from worldpilot.data.lerobot_format import CAMERA_DTYPES, CHUNKS_SIZE, DatasetError
 from worldpilot.data.stats import aggregate_stats, compute_stats, stats_from_json, stats_to_json
 
 __all__ = ["DatasetError", "LeRobotDataset", "compute_stats", "decode_video", "read_meta"]
+
+CHUNKS_SIZE = 1000  # files per chunk directory (LeRobot's default; info.json's "chunks_size" overrides it)
+CAMERA_DTYPES = ("video", "image")
+
+
+class DatasetError(Exception):
+    """A dataset file is missing, truncated or inconsistent; the message names the file."""
 
 
 def _read_json(path: Path):

@@ -6,6 +6,9 @@ through tmp + os.replace with `meta/info.json` last. info.json is the commit poi
 `total_episodes` says which episodes are finished, readers ignore anything beyond it, and
 `LeRobotWriter.open` deletes the leftovers of an interrupted flush. `finalize` merges the files
 losslessly (parquet concat, mp4 packet remux) back into file-000 within LeRobot's size limits.
+
+The writer builds on the reader (`worldpilot.data.dataset`), never the other way: the reader owns parsing, its
+error type and the layout constants both need.
 """
 
 from __future__ import annotations
@@ -21,10 +24,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from worldpilot.data.dataset import CAMERA_DTYPES, CHUNKS_SIZE, DatasetError, read_meta
 from worldpilot.data.stats import STAT_KEYS, aggregate_stats, compute_stats, sample_indices, stats_to_json
 
 CODEBASE_VERSION = "v3.0"
-CHUNKS_SIZE = 1000
 DATA_FILES_SIZE_IN_MB = 100
 VIDEO_FILES_SIZE_IN_MB = 200
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -37,15 +40,10 @@ DEFAULT_FEATURES = {
     "index": {"dtype": "int64", "shape": [1], "names": None},
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
-CAMERA_DTYPES = ("video", "image")
 # encoder -> (info.json "video.codec", options). AV1 as LeRobot writes it; x264 as the fallback.
 CODECS = {"libsvtav1": "av1", "libx264": "h264"}
 CODEC_OPTIONS = {"libsvtav1": {"g": "2", "crf": "30"}, "libx264": {"g": "2", "crf": "23", "preset": "veryfast"}}
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise
-
-
-class DatasetError(Exception):
-    """A dataset file is missing, truncated or inconsistent; the message names the file."""
 
 
 def atomic_write(path: Path, write) -> None:
@@ -187,8 +185,6 @@ class LeRobotWriter:
     @classmethod
     def open(cls, root, flush_every: int = 10) -> LeRobotWriter:
         """Continue a v3.0 dataset after its last finished episode, removing leftovers of an interrupted flush."""
-        from worldpilot.data.dataset import read_meta  # the reader owns parsing and its error messages
-
         root = Path(root)
         meta = read_meta(root)
         info = meta.info

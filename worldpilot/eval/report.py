@@ -1,8 +1,9 @@
-"""What an evaluation writes: results.json (docs/design.md §5), the Table-1-shaped Markdown, plots, videos.
+"""What an evaluation writes: results.json (docs/design.md §5), the Table-1-shaped Markdown, plots.
 
 Success rates are fractions in [0, 1] in JSON and percentages in the tables; every rate carries its 95% Wilson
 score interval. Total pools every perturbed episode (not "id"), as LIBERO-Plus does. Everything here is computed
-from the per-episode records of episodes.jsonl, so a report can be rebuilt from that file alone.
+from the per-episode records of episodes.jsonl, so a report can be rebuilt from that file alone. The episode videos
+are written during the rollouts (`worldpilot.eval.video`).
 """
 
 from __future__ import annotations
@@ -215,7 +216,7 @@ def results_markdown(res: dict, style: str = "pm") -> str:
     return "\n".join(parts) + "\n"
 
 
-# ---- plots and videos ------------------------------------------------------------------------------------------
+# ---- plots --------------------------------------------------------------------------------------------------
 
 
 def plot_axes(res: dict, out_dir: str | Path) -> list[Path]:
@@ -250,26 +251,3 @@ def plot_axes(res: dict, out_dir: str | Path) -> list[Path]:
         plt.close(fig)
         written.append(path)
     return written
-
-
-def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: int = 10, scale: int = 3) -> Path:
-    """H.264 mp4 (PyAV) of (H, W, 3) uint8 frames, upscaled `scale`x (nearest) so 64-pixel views are watchable."""
-    import av
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames = [np.repeat(np.repeat(f, scale, axis=0), scale, axis=1) for f in frames]
-    h, w = frames[0].shape[:2]
-    tmp = path.with_name(path.stem + ".part.mp4")
-    with av.open(str(tmp), mode="w") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.width, stream.height = w - w % 2, h - h % 2
-        stream.pix_fmt = "yuv420p"
-        for f in frames:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: h - h % 2, : w - w % 2]), format="rgb24")
-            for packet in stream.encode(frame):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    tmp.replace(path)
-    return path

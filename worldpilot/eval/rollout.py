@@ -3,8 +3,9 @@
 The evaluation plan is a list of `EpisodeSpec`s, each fixed by (group, level, base seed, episode index): the task
 comes round-robin from the index, the scene seed is derived from the four numbers, so any episode can be rerun
 alone and gives the same scene. A worker owns `envs` env slots; every control step, the slots whose chunk is
-used up (step % n == 0) ask for a new chunk together, in one `policy.infer_batch`, and every live slot then takes
-its next action from its own `ActionChunkBroker`. A finished slot takes the next episode of the worker's share.
+used up (its `ActionChunkBroker` says `needs_chunk`: every n steps) ask for a new chunk together, in one
+`policy.infer_batch`, each broker is handed its env's chunk, and every live slot then takes its next action from its
+own broker. A finished slot takes the next episode of the worker's share.
 
 The flow's starting noise is drawn per episode from the episode seed and passed in explicitly, so an episode's
 actions do not depend on which other episodes share its batch (the WAM's own sampling noise comes from the
@@ -23,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from worldpilot.serve.broker import ActionChunkBroker
+from worldpilot.broker import ActionChunkBroker
+from worldpilot.eval.video import write_video
 from worldpilot.sim.perturbations import AXES, LEVELS, Perturbation
 
 GROUPS = ("id",) + AXES  # "id": the unperturbed suite
@@ -141,24 +143,6 @@ class RolloutSettings:
             raise ValueError(f"max_steps: expected >= 1, found {self.max_steps}")
 
 
-class _PendingChunk:
-    """What an env's broker asks: the chunk the batched call already computed for this env."""
-
-    def __init__(self, reset: Callable[[], None] | None = None):
-        self.chunk: dict | None = None
-        self._reset = reset
-
-    def infer(self, obs: dict) -> dict:
-        if self.chunk is None:
-            raise RuntimeError("broker asked for a chunk outside a decision step (replan_every > chunk length?)")
-        chunk, self.chunk = self.chunk, None
-        return chunk
-
-    def reset(self) -> None:
-        if self._reset is not None:
-            self._reset()
-
-
 # ---- envs ------------------------------------------------------------------------------------------------------
 
 
@@ -199,8 +183,7 @@ class EnvPool:
 class _Slot:
     spec: EpisodeSpec
     env: object
-    broker: ActionChunkBroker
-    source: _PendingChunk
+    broker: ActionChunkBroker  # fed by the batched call; counts the steps to the next replan
     client: object | None  # the websocket client (server path)
     obs: dict
     rng: np.random.Generator
@@ -247,11 +230,11 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
         env = pool.get(spec.task, make_perturbation(spec))
         obs, _ = env.reset(seed=spec.seed)
         client = clients[i] if clients else None
-        source = _PendingChunk(client.reset if client is not None else None)
-        broker = ActionChunkBroker(source, replan_every=n)
-        broker.reset()
+        broker = ActionChunkBroker(replan_every=n)
+        if client is not None:
+            client.reset()
         cap = min(settings.max_steps, env.max_steps) if settings.max_steps else env.max_steps
-        slot = _Slot(spec, env, broker, source, client, obs, np.random.default_rng([spec.seed, _NOISE_STREAM]), cap)
+        slot = _Slot(spec, env, broker, client, obs, np.random.default_rng([spec.seed, _NOISE_STREAM]), cap)
         slot.frames = [_frame(obs)] if spec.video and settings.video_dir else None
         slot.actions = [] if settings.record_actions else None
         return slot
@@ -267,23 +250,24 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
                 if s is None and pending:
                     slots[i] = start(i, pending.popleft())
             live = [s for s in slots if s is not None]
-            deciding = [s for s in live if s.t % n == 0]
+            deciding = [s for s in live if s.broker.needs_chunk]
             if deciding:
                 noise = np.stack([s.rng.standard_normal((horizon, width), dtype=np.float32) for s in deciding])
                 if clients:  # one request per env; the noise travels with the request (docs/serve.md)
                     for s, x in zip(deciding, noise, strict=True):
                         t0 = time.perf_counter()
-                        s.source.chunk = s.client.infer({**s.obs, "noise": x})
-                        s.timing.append(_timing_row(s.source.chunk, 1, 1e3 * (time.perf_counter() - t0)))
+                        out = s.client.infer({**s.obs, "noise": x})
+                        s.broker.set_chunk(out)
+                        s.timing.append(_timing_row(out, 1, 1e3 * (time.perf_counter() - t0)))
                 else:
                     outs = policy.infer_batch([s.obs for s in deciding], noise=noise)
                     for s, out in zip(deciding, outs, strict=True):
-                        s.source.chunk = out
+                        s.broker.set_chunk(out)
                         s.timing.append(_timing_row(out, len(deciding)))
             for i, s in enumerate(slots):
                 if s is None:
                     continue
-                action = s.broker.act(s.obs)
+                action = np.asarray(s.broker.step()["actions"], dtype=np.float32)
                 s.obs, _, terminated, truncated, info = s.env.step(action)
                 s.t += 1
                 s.success = s.success or bool(info.get("success", terminated))
@@ -315,8 +299,6 @@ def _finish(s: _Slot, settings: RolloutSettings) -> dict:
                       enumerate(("wam_ms", "vla_ms", "total_ms", "batch_size", "roundtrip_ms")[:len(s.timing[0])])}
            if s.timing else {}}
     if s.frames is not None:
-        from worldpilot.eval.report import write_video
-
         name = f"{spec.group}_L{spec.level}_s{spec.base_seed}_ep{spec.episode:03d}_{spec.task}_" \
                f"{'success' if s.success else 'failure'}.mp4"
         path = Path(settings.video_dir) / name

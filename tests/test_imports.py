@@ -1,0 +1,161 @@
+"""The package's import rules (docs/design.md §7), read from the source with `ast`, so nothing is imported.
+
+Every `import` counts, the ones inside functions too: a lazy import hides a dependency from the import time,
+not from the design. A package `__init__` is a module of its own (`worldpilot.eval`); `from pkg import name`
+points at the submodule `pkg.name` when there is one, else at the package.
+
+The rules: only `train/` imports `worldpilot.train`; what `serve/` loads reaches neither `train/` nor `sim/`;
+`eval/` uses `serve/` only as a client of a server; no two files import each other, directly or round a circle.
+"""
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SERVE_CLIENT = ("worldpilot.serve.client",)  # what eval/ may import from serve/
+
+
+def module_files(root: Path, package: str = "worldpilot") -> dict[str, Path]:
+    """Dotted module name -> file, for every .py under root/package."""
+    out = {}
+    for path in sorted((root / package).rglob("*.py")):
+        parts = path.relative_to(root).with_suffix("").parts
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+def import_graph(root: Path, package: str = "worldpilot") -> dict[str, set[str]]:
+    """Module -> the package's modules it imports (anywhere in the file)."""
+    files = module_files(root, package)
+    graph = {}
+    for name, path in files.items():
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative: from the module's package, one level up per extra dot
+                    here = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+                    here = here[:len(here) - node.level + 1]
+                    base = ".".join(here + ([base] if base else []))
+                targets |= {f"{base}.{a.name}" if f"{base}.{a.name}" in files else base for a in node.names}
+        graph[name] = {t for t in targets if t in files and t != name}
+    return graph
+
+
+def reachable(graph: dict[str, set[str]], start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        for t in graph.get(todo.pop(), ()):
+            if t not in seen:
+                seen.add(t)
+                todo.append(t)
+    return seen
+
+
+def in_package(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def rule_violations(graph: dict[str, set[str]]) -> list[str]:
+    out = []
+    for mod, targets in sorted(graph.items()):
+        if not in_package(mod, "worldpilot.train"):
+            out += [f"{mod} imports {t} (only worldpilot.train imports the trainer's package)"
+                    for t in sorted(targets) if in_package(t, "worldpilot.train")]
+        if in_package(mod, "worldpilot.serve"):
+            out += [f"{mod} reaches {t} (the server loads neither training nor the simulator)"
+                    for t in sorted(reachable(graph, mod))
+                    if in_package(t, "worldpilot.train") or in_package(t, "worldpilot.sim")]
+        if in_package(mod, "worldpilot.eval"):
+            out += [f"{mod} imports {t} (evaluation uses serve/ only as a client: {list(SERVE_CLIENT)})"
+                    for t in sorted(targets) if in_package(t, "worldpilot.serve") and t not in SERVE_CLIENT]
+    return out
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index, low, stack, on_stack, found = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(found)
+
+
+# ---- the repository ----------------------------------------------------------------------------------------------
+
+
+def test_the_graph_is_read():
+    graph = import_graph(REPO)
+    assert "worldpilot.eval.rollout" in graph["worldpilot.eval.suite"]  # a top-level import
+    assert "worldpilot.policy" in graph["worldpilot.serve.server"]  # an import inside a function
+    assert "worldpilot.serve.msgpack_numpy" in graph["worldpilot.serve.client"]  # from a package import a module
+
+
+def test_import_rules_hold():
+    assert rule_violations(import_graph(REPO)) == []
+
+
+def test_no_import_circles():
+    assert cycles(import_graph(REPO)) == []
+
+
+# ---- the checks can fail ------------------------------------------------------------------------------------------
+
+
+def _tree(root: Path, files: dict[str, str]) -> Path:
+    for rel, text in files.items():
+        path = root / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    return root
+
+
+def test_checks_report_broken_rules_and_circles(tmp_path):
+    root = _tree(tmp_path, {
+        "worldpilot/__init__.py": "",
+        "worldpilot/policy.py": "def f():\n    from worldpilot.train.checkpoint import load\n",
+        "worldpilot/train/__init__.py": "",
+        "worldpilot/train/checkpoint.py": "from worldpilot.policy import f\n",
+        "worldpilot/serve/__init__.py": "",
+        "worldpilot/serve/server.py": "import worldpilot.policy\n",
+        "worldpilot/serve/client.py": "",
+        "worldpilot/serve/broker.py": "from . import client\n",
+        "worldpilot/sim/__init__.py": "",
+        "worldpilot/eval/__init__.py": "",
+        "worldpilot/eval/rollout.py": "from worldpilot.serve import broker, client\nfrom .report import x\n",
+        "worldpilot/eval/report.py": "from worldpilot.eval.rollout import y\nfrom worldpilot import sim\n",
+    })
+    graph = import_graph(root)
+    assert graph["worldpilot.serve.broker"] == {"worldpilot.serve.client"}  # relative import resolved
+    assert graph["worldpilot.eval.report"] == {"worldpilot.eval.rollout", "worldpilot.sim"}
+    found = rule_violations(graph)
+    assert any(v.startswith("worldpilot.policy imports worldpilot.train.checkpoint") for v in found)
+    assert any(v.startswith("worldpilot.serve.server reaches worldpilot.train.checkpoint") for v in found)
+    assert any(v.startswith("worldpilot.eval.rollout imports worldpilot.serve.broker") for v in found)
+    assert not any(v.startswith("worldpilot.eval.rollout imports worldpilot.serve.client") for v in found)  # allowed
+    assert cycles(graph) == [["worldpilot.eval.report", "worldpilot.eval.rollout"],
+                             ["worldpilot.policy", "worldpilot.train.checkpoint"]]
