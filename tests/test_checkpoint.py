@@ -54,7 +54,7 @@ def test_damaged_checkpoints_raise_clear_errors(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="normalizer"):
         load_policy(tmp_path)
-    with pytest.raises(CheckpointError, match="not found"):
+    with pytest.raises(CheckpointError, match="config.json: missing"):
         load_policy(tmp_path / "nowhere")
 
 

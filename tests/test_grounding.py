@@ -220,7 +220,7 @@ def test_grounding_set_resumes_to_the_same_arrays_and_is_checked(tmp_path):
     m["shards"] = m["shards"][:2]
     (d / "grounding.json").write_text(json.dumps(m))
     (d / "shard-002.npz").unlink()
-    (d / "shard-002.npz.tmp999.npz").write_bytes(b"half a shard")
+    (d / "shard-002.tmp999.npz").write_bytes(b"half a shard")
     with pytest.raises(GroundingError, match="20 of 30 scenes"):
         load_grounding_set(d)
     kept = {f: ((d / f).stat().st_mtime_ns, G.sha256_file(d / f)) for f in ("shard-000.npz", "shard-001.npz")}

@@ -11,8 +11,6 @@ that loads.
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import torch
@@ -20,7 +18,7 @@ from safetensors.torch import load_file, save_file
 
 from worldpilot.config import ModelConfig
 from worldpilot.data.normalize import Normalizer
-from worldpilot.fileio import sha256_file, write_json
+from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 
 FORMAT = "worldpilot-policy/1"
 
@@ -35,9 +33,8 @@ class CheckpointError(RuntimeError):
 
 def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> str:
     """Atomic safetensors write; returns the file's sha256."""
-    tmp = f"{path}.tmp"
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
-    os.replace(tmp, path)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
     return sha256_file(path)
 
 
@@ -61,20 +58,9 @@ def save_policy(directory: str | Path, model, step: int, normalizer: Normalizer 
 
 def read_policy_config(directory: str | Path) -> dict:
     directory = Path(directory)
-    path = directory / "config.json"
-    if not path.is_file():
-        raise CheckpointError(f"{path}: not found — is {directory} a World Pilot checkpoint directory "
-                              "(RUN/checkpoint, written by `worldpilot train`)?")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path}: not valid JSON ({e})") from e
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: field 'format' expected {FORMAT!r}, found {meta.get('format')!r}")
-    for field in ("model", "step", "normalizer", "files"):
-        if field not in meta:
-            raise CheckpointError(f"{path}: missing field {field!r}")
-    return meta
+    return read_format_json(directory / "config.json", FORMAT, CheckpointError,
+                            f"is {directory} a World Pilot checkpoint directory? `worldpilot train` writes RUN/checkpoint",
+                            required=("model", "step", "normalizer", "files"))
 
 
 def load_policy(directory: str | Path, map_location: str = "cpu", verify: bool = True):

@@ -14,7 +14,6 @@ error type and the layout constants both need.
 from __future__ import annotations
 
 import io
-import json
 import os
 from pathlib import Path
 from typing import Self
@@ -26,6 +25,7 @@ import pyarrow.parquet as pq
 
 from worldpilot.data.dataset import CAMERA_DTYPES, CHUNKS_SIZE, DatasetError, read_meta
 from worldpilot.data.stats import STAT_KEYS, aggregate_stats, compute_stats, sample_indices, stats_to_json
+from worldpilot.fileio import atomic_write, write_json
 
 CODEBASE_VERSION = "v3.0"
 DATA_FILES_SIZE_IN_MB = 100
@@ -40,24 +40,11 @@ DEFAULT_FEATURES = {
     "index": {"dtype": "int64", "shape": [1], "names": None},
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
+JSON_INDENT = 4  # meta/*.json indented as LeRobot writes them
 # encoder -> (info.json "video.codec", options). AV1 as LeRobot writes it; x264 as the fallback.
 CODECS = {"libsvtav1": "av1", "libx264": "h264"}
 CODEC_OPTIONS = {"libsvtav1": {"g": "2", "crf": "30"}, "libx264": {"g": "2", "crf": "23", "preset": "veryfast"}}
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise
-
-
-def atomic_write(path: Path, write) -> None:
-    """Run `write(tmp_path)` then move the result over `path`, so readers see the old or the new file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def write_json(path: Path, obj) -> None:
-    atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=4) + "\n"))
 
 
 def encode_video(path: Path, frames: np.ndarray, fps: int, codec: str) -> None:
@@ -179,7 +166,7 @@ class LeRobotWriter:
             "features": {**feats, **DEFAULT_FEATURES},
         }
         root.mkdir(parents=True, exist_ok=True)
-        write_json(root / "meta" / "info.json", info)
+        write_json(root / "meta" / "info.json", info, indent=JSON_INDENT)
         return cls(root, info, {}, [], [], codec, flush_every)
 
     @classmethod
@@ -346,11 +333,11 @@ class LeRobotWriter:
             table = pa.Table.from_pylist(self.episodes)
             atomic_write(self.root / EPISODES_PATH.format(chunk_index=0, file_index=0),
                          lambda p: pq.write_table(table, p, compression="snappy"))
-            write_json(meta / "stats.json", self._dataset_stats())
+            write_json(meta / "stats.json", self._dataset_stats(), indent=JSON_INDENT)
         n = len(self.episodes)
         self.info.update(total_episodes=n, total_frames=sum(e["length"] for e in self.episodes),
                          total_tasks=len(self.tasks), splits={"train": f"0:{n}"} if n else {})
-        write_json(meta / "info.json", self.info)
+        write_json(meta / "info.json", self.info, indent=JSON_INDENT)
         self._committed = n
 
     def _remove_unreferenced(self) -> None:
@@ -360,7 +347,7 @@ class LeRobotWriter:
             keep.add(self._path("data", e["data/chunk_index"] * CHUNKS_SIZE + e["data/file_index"]))
             for key in self.video_keys:
                 keep.add(self._path(key, e[f"videos/{key}/chunk_index"] * CHUNKS_SIZE + e[f"videos/{key}/file_index"]))
-        for pattern in ("data/chunk-*/file-*.parquet", "videos/*/chunk-*/file-*.mp4", "**/*.tmp"):
+        for pattern in ("data/chunk-*/file-*.parquet", "videos/*/chunk-*/file-*.mp4", "**/*.tmp*"):
             for p in self.root.glob(pattern):
                 if p not in keep:
                     p.unlink()

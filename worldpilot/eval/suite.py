@@ -32,6 +32,7 @@ from worldpilot.eval.rollout import (
     run_episodes,
     worker_main,
 )
+from worldpilot.fileio import write_json
 
 SUITES = ("tabletop",)
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
@@ -82,7 +83,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
         meta = _run(source, todo, settings, max(1, min(workers, len(todo))), torch_threads, out / "episodes.jsonl",
                     done, len(plan), progress) or meta
         config["policy"] = meta
-        report_json(out / "eval_config.json", config)
+        write_json(out / "eval_config.json", config)
     records = [done[s.key] for s in plan]
     meta = meta or {}
     results = report.summarize(
@@ -93,7 +94,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
                "episodes_per_cell": episodes, "workers": workers, "envs_per_worker": envs_per_worker,
                "wall_s": round(time.perf_counter() - t0, 1), "videos": sorted(r["video"] for r in records
                                                                               if r.get("video"))})
-    report_json(out / "results.json", results)
+    write_json(out / "results.json", results)
     (out / "table.md").write_text(report.results_markdown(results))
     report.plot_axes(results, out / "plots")
     return results
@@ -113,12 +114,6 @@ def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
         str(path.resolve())
 
 
-def report_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
-
-
 def _check_resume(path: Path, config: dict) -> dict:
     if path.is_file():
         old = json.loads(path.read_text())
@@ -128,7 +123,7 @@ def _check_resume(path: Path, config: dict) -> dict:
                              f"({', '.join(f'{k}: {old.get(k)!r} vs {config.get(k)!r}' for k in diff)}); "
                              "use another --out or delete it")
         return {**old, **config}
-    report_json(path, config)
+    write_json(path, config)
     return config
 
 

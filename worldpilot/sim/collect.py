@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from worldpilot.data.lerobot_format import CODECS, LeRobotWriter, write_json
+from worldpilot.data.lerobot_format import CODECS, JSON_INDENT, LeRobotWriter
+from worldpilot.fileio import write_json
 
 CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
 CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "keep_failures", "codec", "storage")
@@ -116,14 +117,14 @@ def _open_writer(args, config: dict) -> LeRobotWriter:
         elif json.loads((out / "meta" / "info.json").read_text()).get("total_episodes"):
             raise CollectError(f"{out} holds a dataset not written by `worldpilot collect`")
         writer = LeRobotWriter.open(out, flush_every=args.flush_every)
-        write_json(cfg_path, config)
+        write_json(cfg_path, config, indent=JSON_INDENT)
         return writer
     from worldpilot.sim.tabletop import TabletopEnv
 
     writer = LeRobotWriter.create(out, fps=TabletopEnv.metadata["render_fps"], features=_features(args.image_size),
                                   robot_type="worldpilot_tabletop", use_videos=args.storage == "video", codec=args.codec,
                                   flush_every=args.flush_every)
-    write_json(cfg_path, config)
+    write_json(cfg_path, config, indent=JSON_INDENT)
     return writer
 
 

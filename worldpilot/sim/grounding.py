@@ -32,14 +32,13 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from worldpilot.fileio import read_format_json, sha256_file, write_json
+from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 from worldpilot.sim.tabletop.tasks import TASKS
 
 FORMAT = "worldpilot-grounding/4"
@@ -253,9 +252,7 @@ def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks:
 
 def _write_shard(directory: Path, index: int, arrays: dict) -> dict:
     name = f"shard-{index:03d}.npz"
-    tmp = directory / f"{name}.tmp{os.getpid()}.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, directory / name)
+    atomic_write(directory / name, lambda tmp: np.savez(tmp, **arrays))
     return {"file": name, "scenes": int(len(arrays["task"])), "sha256": sha256_file(directory / name)}
 
 

@@ -17,13 +17,12 @@ shard checksums, and only then does `PriorCache` open it.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from worldpilot.fileio import sha256_file, write_json
+from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 from worldpilot.types import WamPrior
 
 FORMAT = "worldpilot-prior-cache"
@@ -45,12 +44,7 @@ class PriorCacheError(RuntimeError):
 
 
 def _write_npy(path: Path, arr: np.ndarray):
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.save(f, arr, allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: np.save(tmp, arr, allow_pickle=False))
 
 
 def shard_path(root: Path, field: str, shard: int) -> Path:
@@ -62,18 +56,9 @@ def done_path(root: Path, shard: int) -> Path:
 
 
 def read_manifest(root: str | Path) -> dict:
-    path = Path(root) / "manifest.json"
-    if not path.is_file():
-        raise PriorCacheError(f"{path}: not found — is {root} a prior cache (written by `worldpilot precompute` "
-                              "or `worldpilot import-priors`)?")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise PriorCacheError(f"{path}: not valid JSON ({e})") from e
-    if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
-        raise PriorCacheError(f"{path}: format {manifest.get('format')!r} v{manifest.get('version')}, expected "
-                              f"{FORMAT!r} v{VERSION}")
-    return manifest
+    return read_format_json(Path(root) / "manifest.json", FORMAT, PriorCacheError,
+                            f"is {root} a prior cache? `worldpilot precompute` or `worldpilot import-priors` writes one",
+                            version=VERSION)
 
 
 class CacheWriter:

@@ -16,8 +16,6 @@ stats, latent_scale, extra}. `load_wam(dir)` rebuilds the model from the directo
 
 from __future__ import annotations
 
-import json
-import os
 import re
 import zlib
 from pathlib import Path
@@ -26,7 +24,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from worldpilot.fileio import sha256_file, write_json
+from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 from worldpilot.model.flow_matching import FlowMatching
 from worldpilot.types import Observation, ShapeError, WamPrior
 from worldpilot.wam.config import WamConfig
@@ -228,10 +226,8 @@ def save_wam(directory: str | Path, wam: TinyWAM, step: int = 0, extra: dict | N
     """Write model.safetensors then wam.json (last, so a crash never leaves a loadable half); returns the hash."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    tmp = directory / "model.safetensors.tmp"
-    save_file({k: v.detach().contiguous().cpu() for k, v in wam.state_dict().items()}, str(tmp),
-              metadata={"format": FORMAT})
-    os.replace(tmp, directory / "model.safetensors")
+    tensors = {k: v.detach().contiguous().cpu() for k, v in wam.state_dict().items()}
+    atomic_write(directory / "model.safetensors", lambda tmp: save_file(tensors, str(tmp), metadata={"format": FORMAT}))
     digest = sha256_file(directory / "model.safetensors")
     write_json(directory / "wam.json", {
         "format": FORMAT,
@@ -250,14 +246,8 @@ def save_wam(directory: str | Path, wam: TinyWAM, step: int = 0, extra: dict | N
 
 
 def read_wam_json(directory: str | Path) -> dict:
-    path = Path(directory) / "wam.json"
-    if not path.is_file():
-        raise WamCheckpointError(f"{path}: not found — is {directory} a WAM directory (written by `worldpilot "
-                                 "train-wam`)?")
-    meta = json.loads(path.read_text())
-    if meta.get("format") != FORMAT:
-        raise WamCheckpointError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
-    return meta
+    return read_format_json(Path(directory) / "wam.json", FORMAT, WamCheckpointError,
+                            f"is {directory} a WAM directory? `worldpilot train-wam` writes one")
 
 
 def load_wam(directory: str | Path, device: str | torch.device = "cpu", frozen: bool = True) -> TinyWAM:

@@ -27,7 +27,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from worldpilot.fileio import write_json
+from worldpilot.fileio import atomic_write, write_json
 from worldpilot.wam.config import WAM_SIZES, make_wam_config
 from worldpilot.wam.data import FrameTable, load_frames, split_episodes
 from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize
@@ -180,8 +180,8 @@ def save_state(out: Path, wam: TinyWAM, opt: torch.optim.Optimizer | None, phase
             for k, v in st.items():
                 tensors[f"opt.{pid}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
         opt_meta = sd["param_groups"]
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(d / "state.safetensors.tmp"))
-    (d / "state.safetensors.tmp").replace(d / "state.safetensors")
+    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    atomic_write(d / "state.safetensors", lambda tmp: save_file(tensors, str(tmp)))
     write_json(d / "state.json", {"phase": phase, "step": step, "config": wam.cfg.to_dict(), "options": asdict(opts),
                                   "param_groups": opt_meta, "reports": reports, "timings": timings})
 
