@@ -89,3 +89,17 @@ def test_random_shift_translates_each_view():
             assert any(np.array_equal(out[i, j, 2:-2, 2:-2], img[i, j, 2 + dy:14 + dy, 2 + dx:14 + dx])
                        for dy in range(-2, 3) for dx in range(-2, 3))
     assert np.array_equal(random_shift(img, 2, np.random.default_rng(1)), out)  # seeded: resumable
+
+
+def test_one_learning_rate_schedule_for_the_policy_and_the_wam():
+    from worldpilot.schedule import warmup_cosine_lr
+    from worldpilot.train.trainer import TrainConfig
+    from worldpilot.wam.train import lr_at
+
+    tc = TrainConfig(steps=100, lr=1e-3, warmup=10, min_lr_ratio=0.1)
+    assert [tc.lr_at(s) for s in (0, 9)] == pytest.approx([1e-4, 1e-3])  # linear warmup to the peak
+    assert tc.lr_at(55) == pytest.approx(0.55e-3)  # half-way down the cosine
+    assert tc.lr_at(100) == tc.lr_at(500) == pytest.approx(1e-4)  # the floor, also past the end
+    assert [tc.lr_at(s) for s in range(100)] == [warmup_cosine_lr(s, 100, 1e-3, 10, 0.1) for s in range(100)]
+    # the WAM warms up over 5% of its steps
+    assert [lr_at(s, 200, 1e-3) for s in range(200)] == [warmup_cosine_lr(s, 200, 1e-3, 10) for s in range(200)]

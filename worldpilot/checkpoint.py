@@ -27,10 +27,6 @@ class CheckpointError(RuntimeError):
     pass
 
 
-
-
-
-
 def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> str:
     """Atomic safetensors write; returns the file's sha256."""
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}

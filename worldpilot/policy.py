@@ -167,4 +167,3 @@ class Policy:
 
     def infer(self, obs: dict, noise: np.ndarray | None = None) -> dict:
         return self.infer_batch([obs], noise)[0]
-

@@ -8,17 +8,11 @@ chunk Â from the X_tau positions; the prior tokens condition it through self-at
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn as nn
 
 from worldpilot.config import HeadConfig
-from worldpilot.model.backbone import sinusoidal
-
-
-def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+from worldpilot.model.layers import modulate, sinusoidal, timestep_embedding
 
 
 class TimeEmbedding(nn.Module):
@@ -30,10 +24,7 @@ class TimeEmbedding(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(freq_dim, width), nn.SiLU(), nn.Linear(width, width))
 
     def forward(self, tau: torch.Tensor) -> torch.Tensor:
-        half = self.freq_dim // 2
-        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device) / half)
-        args = (tau.float() * 1000.0)[:, None] * freqs[None]
-        return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))
+        return self.mlp(timestep_embedding(tau, self.freq_dim))
 
 
 class DiTBlock(nn.Module):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from worldpilot.model.backbone import sinusoidal
+from worldpilot.model.layers import sinusoidal
 
 
 def align_k(traj: torch.Tensor, k: int, a: int, traj_mask: torch.Tensor | None = None,

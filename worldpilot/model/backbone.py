@@ -33,16 +33,6 @@ def hash_tokens(texts: list[str], vocab: int, max_len: int) -> tuple[torch.Tenso
     return ids, ids != 0
 
 
-def sinusoidal(n: int, dim: int, device=None) -> torch.Tensor:
-    """Fixed 1-D sinusoidal positions (n, dim)."""
-    pos = torch.arange(n, device=device, dtype=torch.float32)[:, None]
-    freq = torch.exp(-math.log(10000.0) * torch.arange(0, dim, 2, device=device, dtype=torch.float32) / dim)
-    out = torch.zeros(n, dim, device=device)
-    out[:, 0::2] = torch.sin(pos * freq)
-    out[:, 1::2] = torch.cos(pos * freq[: dim // 2])
-    return out
-
-
 FILM_RANGE = 0.9  # |(1 + gamma) - 1| < FILM_RANGE: FiLM can re-weight a channel but never switch the image off
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from worldpilot.model.backbone import sinusoidal
+from worldpilot.model.layers import sinusoidal
 
 
 class LatentSteering(nn.Module):

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from worldpilot.checkpoint import CheckpointError, save_policy
 from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.fileio import read_format_json, write_json
+from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.train import distributed as D
 from worldpilot.train.loader import BatchLoader
 from worldpilot.train.state import TrainState, load_train_state, save_rng, save_train_state
@@ -55,10 +55,7 @@ class TrainConfig:
             raise ValueError(f"--ema-decay: expected in [0, 1), found {self.ema_decay}")
 
     def lr_at(self, step: int) -> float:
-        if step < self.warmup:
-            return self.lr * (step + 1) / self.warmup
-        progress = (step - self.warmup) / max(1, self.steps - self.warmup)
-        return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+        return warmup_cosine_lr(step, self.steps, self.lr, self.warmup, self.min_lr_ratio)
 
 
 class _Loss(nn.Module):

@@ -39,10 +39,6 @@ class PriorCacheError(RuntimeError):
     """The prior cache is missing, incomplete, damaged, or does not match what was asked for."""
 
 
-
-
-
-
 def _write_npy(path: Path, arr: np.ndarray):
     atomic_write(path, lambda tmp: np.save(tmp, arr, allow_pickle=False))
 

@@ -220,8 +220,6 @@ class TinyWAM(nn.Module):
 # ---- checkpoint ---------------------------------------------------------------------------------------------
 
 
-
-
 def save_wam(directory: str | Path, wam: TinyWAM, step: int = 0, extra: dict | None = None) -> str:
     """Write model.safetensors then wam.json (last, so a crash never leaves a loadable half); returns the hash."""
     directory = Path(directory)

@@ -28,6 +28,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from worldpilot.fileio import atomic_write, write_json
+from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.wam.config import WAM_SIZES, make_wam_config
 from worldpilot.wam.data import FrameTable, load_frames, split_episodes
 from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize
@@ -60,10 +61,7 @@ class TrainOptions:
 
 def lr_at(step: int, total: int, base: float) -> float:
     """5% linear warmup, then cosine down to 10% of base."""
-    warm = max(1, total // 20)
-    if step < warm:
-        return base * (step + 1) / warm
-    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm))))
+    return warmup_cosine_lr(step, total, base, max(1, total // 20), 0.1)
 
 
 def _generator(seed: int, phase: str, step: int) -> torch.Generator:

@@ -115,8 +115,6 @@ def _assets() -> str:
     return "<asset>" + "".join(tex + mats) + "</asset>"
 
 
-
-
 def _gripper() -> str:
     px, py, pz = PALM_HALF
     fx, fy, fz = FINGER_HALF
