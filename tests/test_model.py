@@ -203,7 +203,13 @@ def test_overfit_full_model_on_a_fixed_batch():
     assert elapsed < 60, elapsed
 
 
-def test_attached_wam_is_frozen_and_unchanged_by_training():
+def test_the_wam_stays_outside_the_policy_network_frozen():
+    """Policy holds the WAM and computes the prior; the model takes the prior only, so its parameters, its state
+    dict and train() never touch W_phi."""
+    import numpy as np
+
+    from worldpilot.data.normalize import Normalizer
+    from worldpilot.policy import Policy
     from worldpilot.wam.config import WamConfig
     from worldpilot.wam.tiny_wam import TinyWAM
 
@@ -211,22 +217,25 @@ def test_attached_wam_is_frozen_and_unchanged_by_training():
     b = synthetic_batch(b=4)
     wam = TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5))
     m = WorldPilot(make_config("full", steering=dict(latent_dim=wam.cfg.token_dim)))
-    m.attach_wam(wam)
+    stats = {"action": {"mean": np.zeros(5), "std": np.ones(5)},
+             "observation.state": {"mean": np.zeros(8), "std": np.ones(8)}}
+    policy = Policy(m, Normalizer(stats), wam, wam_steps=2, latent_step=2)
     before = {k: v.clone() for k, v in wam.state_dict().items()}
+    assert policy.wam is wam and not hasattr(m, "wam")
+    assert not any(k.startswith("wam.") for k in m.state_dict())  # never saved with the policy
+    assert not any(p is q for p in m.parameters() for q in wam.parameters())
     m.train()
-    assert not wam.training  # train() on the policy leaves the WAM in eval mode
-    assert not any(p.requires_grad for p in wam.parameters())
+    assert not wam.training and not any(p.requires_grad for p in wam.parameters())
     raw = Observation(b.obs.images, b.obs.instruction, b.obs.state)
-    prior = m.wam_prior(raw, steps=2, latent_step=2)
+    prior = policy.prior_for(raw)
     assert not prior.latent.requires_grad and prior.trajectory.shape == (4, 16, 5)
-    opt = torch.optim.AdamW(m.parameters(), lr=1e-2)  # the WAM's parameters are in m.parameters() too
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-2)
     loss, _ = m.compute_loss(type(b)(b.obs, b.actions, b.action_mask, prior))
     loss.backward()
     assert all(p.grad is None for p in wam.parameters())
     opt.step()
     for k, v in wam.state_dict().items():
         assert torch.equal(v, before[k]), k
-    assert not any(k.startswith("wam.") for k in m.trainable_state_dict())  # never saved with the policy
 
 
 def test_cond_token_feeds_the_first_token_of_h_into_adaln():

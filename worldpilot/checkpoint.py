@@ -39,7 +39,7 @@ def save_policy(directory: str | Path, model, step: int, normalizer: Normalizer 
     """Write a loadable policy checkpoint. `state_dict` overrides the model's weights (e.g. the EMA)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    weights = state_dict if state_dict is not None else model.trainable_state_dict()
+    weights = state_dict if state_dict is not None else model.state_dict()
     digest = save_tensors(directory / "model.safetensors", weights)
     write_json(directory / "config.json", {
         "format": FORMAT,
@@ -81,7 +81,6 @@ def load_policy(directory: str | Path, map_location: str = "cpu", verify: bool =
     except Exception as e:  # safetensors raises its own error types
         raise CheckpointError(f"{wpath}: cannot be read as safetensors ({e})") from e
     missing, unexpected = model.load_state_dict(state, strict=False)
-    missing = [k for k in missing if not k.startswith("wam.")]
     if missing or unexpected:
         raise CheckpointError(f"{wpath}: weights do not fit the config (missing {missing[:5]}, "
                               f"unexpected {unexpected[:5]})")

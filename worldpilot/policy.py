@@ -45,9 +45,9 @@ class Policy:
         if needs_wam and wam is None:
             raise ValueError(f"Policy: preset {cfg.preset!r} needs a WAM (pass wam=, or --wam DIR)")
         self.model = model.eval().to(device)
-        self.normalizer, self.wam, self.device = normalizer, wam, device
-        if wam is not None:
-            self.model.attach_wam(wam.to(device))
+        # the WAM is W_phi, not part of the policy network: frozen here, its prior handed to the model
+        self.wam = None if wam is None else wam.to(device).eval().requires_grad_(False)
+        self.normalizer, self.device = normalizer, device
         self.camera_names, self.image_size = tuple(camera_names), int(image_size)
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
@@ -138,7 +138,8 @@ class Policy:
             n = self.wam.noise_dim()
             kw = {"noise": torch.stack([torch.randn(n, generator=torch.Generator().manual_seed(int(s)))
                                         for s in seeds])}
-        prior = self.model.wam_prior(obs, steps=self.wam_steps, latent_step=self.latent_step, **kw)
+        with torch.no_grad():
+            prior = self.wam.predict(obs, steps=self.wam_steps, latent_step=self.latent_step, **kw)
         return normalize_prior(prior, self.normalizer, cfg.action_dim,
                                decode=self.wam.decode if cfg.needs_image else None)
 

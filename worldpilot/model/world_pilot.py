@@ -5,8 +5,9 @@
     s = f_act(Align_K(Ã))                          # Action Steering          (B, 1, d)
     Â = g_theta(X_tau, tau, [u ; s ; Q] | H̄)        # flow-matching DiT head   (B, K, A)
 
-Every ablation preset (config.PRESETS) is a switch in this one class. The WAM is not part of theta: when
-attached it is frozen (requires_grad False, eval mode, called under no_grad) and excluded from checkpoints.
+Every ablation preset (config.PRESETS) is a switch in this one class. The WAM is not part of it: the model takes
+a WamPrior, from the prior cache in training and from the frozen WAM that `Policy` holds at inference, so its
+parameters and state dict are theta alone.
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ class WorldPilot(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.flow = FlowMatching(cfg.flow)
-        self.wam = None
         if cfg.wam_only:  # Cosmos Policy analogue: executes Align_K(Ã); nothing to learn
             return
         st = cfg.steering
@@ -88,30 +88,6 @@ class WorldPilot(nn.Module):
             raise ValueError("load_encoder: only the tiny backbone has a pretrainable grounded encoder")
         self.backbone.encoder.load_state_dict(state_dict)
         return self
-
-    # ---- the frozen world-action model -------------------------------------------------------------
-    def attach_wam(self, wam: nn.Module) -> WorldPilot:
-        """Attach W_phi for online priors. It is frozen and stays in eval mode whatever train() is called."""
-        wam.requires_grad_(False)
-        wam.eval()
-        self.wam = wam
-        return self
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if self.wam is not None:
-            self.wam.eval()
-        return self
-
-    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
-        """theta only: the attached WAM is saved with its own checkpoint, never with the policy."""
-        return {k: v for k, v in self.state_dict().items() if not k.startswith("wam.")}
-
-    @torch.no_grad()
-    def wam_prior(self, obs: Observation, **kwargs) -> WamPrior:
-        if self.wam is None:
-            raise RuntimeError("wam_prior: no WAM attached (call attach_wam, or pass a cached WamPrior)")
-        return self.wam.predict(obs, **kwargs)
 
     # ---- the forward pass, in data-flow order -----------------------------------------------------
     def _drop_mask(self, batch: int, device) -> torch.Tensor | None:

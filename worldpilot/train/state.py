@@ -50,7 +50,7 @@ def save_train_state(directory: Path, model, opt, ema: dict, settings: dict, sta
     directory.mkdir(parents=True, exist_ok=True)
     tensors, groups = _optimizer_tensors(opt)
     files = {
-        "model.safetensors": save_tensors(directory / "model.safetensors", model.trainable_state_dict()),
+        "model.safetensors": save_tensors(directory / "model.safetensors", model.state_dict()),
         "ema.safetensors": save_tensors(directory / "ema.safetensors", ema),
         "optimizer.safetensors": save_tensors(directory / "optimizer.safetensors", tensors),
     }

@@ -184,7 +184,7 @@ def train(args) -> Path:
         return out
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
-    ema = {k: v.detach().clone().float() for k, v in model.trainable_state_dict().items()}
+    ema = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
     state = TrainState(step=0)
     torch.manual_seed(tc.seed + 1 + info.rank)  # flow noise, tau and dropout differ across ranks
 
@@ -212,7 +212,7 @@ def train(args) -> Path:
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {args.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or args.quiet, dynamic_ncols=True)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=info.device.startswith("cuda"))
-    live = model.trainable_state_dict()  # after any resume: load_state_dict copies in place
+    live = model.state_dict()  # after any resume: load_state_dict copies in place
     model.train()
     t_last, n_last = time.perf_counter(), 0
     while state.step < tc.steps:
@@ -288,7 +288,7 @@ def _ema_update(ema: dict, live: dict, decay: float, step: int) -> None:
 
 
 def _ema_state(ema: dict, model) -> dict:
-    ref = model.trainable_state_dict()
+    ref = model.state_dict()
     return {k: v.to(ref[k].dtype) for k, v in ema.items()}
 
 
