@@ -1,8 +1,8 @@
 """Every document the code, the docs and the tests cite is in the repository, and every cited section exists.
 
-A reference is `docs/NAME.EXT` (the file must exist) or `docs/design.md §N` / `design §N` / `design.md section N`
-(docs/design.md must have a `## N.` heading). Documents that were never part of the repository (an upper-case design or style page
-at the root) must not be cited at all.
+A reference is `docs/NAME.EXT` (the file must exist) or `docs/design.md §N` / `design §N` /
+`design.md section N` (docs/design.md must have a `## N.` heading). Documents that were never part of the
+repository (an upper-case design or style page at the root) must not be cited at all.
 """
 
 import re
@@ -53,7 +53,8 @@ def test_cited_documents_and_sections_exist():
 
 def test_the_check_finds_broken_references(tmp_path):
     bad = tmp_path / "bad.py"
-    bad.write_text('"""See docs/nowhere.md and docs/design.md §2, §99; design §42; design.md section 43."""\n# as ' + "STYLE" + ".md says\n")
+    bad.write_text('"""See docs/nowhere.md and docs/design.md §2, §99; design §42; design.md section 43."""\n'
+                   '# as ' + "STYLE" + ".md says\n")
     missing_docs, missing_sections, root_docs = references([bad])
     assert [r.split(": ", 1)[1] for r in missing_docs] == ["docs/nowhere.md"]
     assert [r.split(": ", 1)[1] for r in missing_sections] == ["§99", "§42", "§43"]

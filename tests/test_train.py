@@ -103,3 +103,17 @@ def test_one_learning_rate_schedule_for_the_policy_and_the_wam():
     assert [tc.lr_at(s) for s in range(100)] == [warmup_cosine_lr(s, 100, 1e-3, 10, 0.1) for s in range(100)]
     # the WAM warms up over 5% of its steps
     assert [lr_at(s, 200, 1e-3) for s in range(200)] == [warmup_cosine_lr(s, 200, 1e-3, 10) for s in range(200)]
+
+
+def test_the_command_line_builds_a_train_run_with_the_library_defaults():
+    """`worldpilot train` parses into a TrainRun; `train(TrainRun(...))` from Python gets the same defaults."""
+    import argparse
+
+    from worldpilot.train.trainer import TrainConfig, TrainRun, add_arguments, run_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert run_from_args(parser.parse_args(["--data", "D", "--out", "O"])) == TrainRun(data="D", out="O")
+    job = run_from_args(parser.parse_args(["--data", "D", "--out", "O", "--preset", "baseline", "--steps", "7",
+                                           "--online-wam", "--lr", "0.001"]))
+    assert (job.preset, job.online_wam, job.optim) == ("baseline", True, TrainConfig(steps=7, lr=0.001))

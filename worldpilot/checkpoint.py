@@ -54,8 +54,8 @@ def save_policy(directory: str | Path, model, step: int, normalizer: Normalizer 
 
 def read_policy_config(directory: str | Path) -> dict:
     directory = Path(directory)
-    return read_format_json(directory / "config.json", FORMAT, CheckpointError,
-                            f"is {directory} a World Pilot checkpoint directory? `worldpilot train` writes RUN/checkpoint",
+    hint = f"is {directory} a World Pilot checkpoint directory? `worldpilot train` writes RUN/checkpoint"
+    return read_format_json(directory / "config.json", FORMAT, CheckpointError, hint,
                             required=("model", "step", "normalizer", "files"))
 
 

@@ -58,6 +58,45 @@ class TrainConfig:
         return warmup_cosine_lr(step, self.steps, self.lr, self.warmup, self.min_lr_ratio)
 
 
+@dataclass(frozen=True)
+class TrainRun:
+    """One `worldpilot train` run: what to train on, the model's options and the optimization (`optim`).
+
+    Built from the command line by `run_from_args`; from Python, `train(TrainRun(data=..., out=..., preset=...))`.
+    """
+
+    data: str
+    out: str
+    preset: str = "full"
+    priors: str | None = None  # prior cache directory; not needed by presets without a WAM
+    size: str = "tiny"
+    wam: str | None = None  # WAM checkpoint for online_wam and for evaluation (default: the cache's)
+    online_wam: bool = False
+    backbone: str = "tiny"
+    hf_path: str | None = None
+    freeze_backbone: bool = False
+    patch: int = 8
+    encoder: str | None = None  # a pretrained grounded encoder for the tiny backbone
+    tune_encoder: bool = False
+    state_dropout: float = 0.0
+    min_one_minus_tau: float = 0.05
+    dropout: float = 0.3
+    shift_aug: int = 0
+    action_horizon: int = 10
+    optim: TrainConfig = TrainConfig()
+    resume: bool = False
+    device: str = "auto"
+    threads: int = 0  # torch CPU threads (0: torch's default)
+    quiet: bool = False
+    verify_sync: bool = False
+
+
+def run_from_args(args: argparse.Namespace) -> TrainRun:
+    """The parsed command line (`add_arguments`) as a TrainRun."""
+    optim = TrainConfig(**{f: getattr(args, f) for f in TrainConfig.__dataclass_fields__})
+    return TrainRun(**{f: getattr(args, f) for f in TrainRun.__dataclass_fields__ if f != "optim"}, optim=optim)
+
+
 class _Loss(nn.Module):
     """DDP wraps a module's forward; the policy's interface is compute_loss."""
 
@@ -72,33 +111,36 @@ class _Loss(nn.Module):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="LeRobot v3 dataset directory (from `worldpilot collect`)")
     p.add_argument("--priors", help="prior cache directory (from `worldpilot precompute`); not needed by baseline")
-    p.add_argument("--preset", default="full", choices=sorted(PRESETS), help="ablation preset (docs/design.md §3)")
+    p.add_argument("--preset", default=TrainRun.preset, choices=sorted(PRESETS),
+                   help="ablation preset (docs/design.md §3)")
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--size", default="tiny", choices=sorted(SIZES), help="model size")
+    p.add_argument("--size", default=TrainRun.size, choices=sorted(SIZES), help="model size")
     p.add_argument("--wam", help="WAM checkpoint for --online-wam and for evaluation (default: the cache's)")
     p.add_argument("--online-wam", action="store_true", help="run the WAM in the loop instead of the cache")
-    p.add_argument("--backbone", default="tiny", choices=["tiny", "hf"])
+    p.add_argument("--backbone", default=TrainRun.backbone, choices=["tiny", "hf"])
     p.add_argument("--hf-path", help="local transformers VLM directory for --backbone hf (Qwen3-VL)")
     p.add_argument("--freeze-backbone", action="store_true")
-    p.add_argument("--patch", type=int, default=8, help="tiny backbone: image downsampling (64 px / 8 = 8x8 tokens)")
+    p.add_argument("--patch", type=int, default=TrainRun.patch,
+                   help="tiny backbone: image downsampling (64 px / 8 = 8x8 tokens)")
     p.add_argument("--encoder", default=None,
                    help="tiny backbone: start from this pretrained grounded encoder (`worldpilot pretrain-encoder`); "
                         "it stays frozen and its outputs are cached once, unless --tune-encoder")
     p.add_argument("--tune-encoder", action="store_true", help="train the --encoder with the policy (no feature cache)")
-    p.add_argument("--state-dropout", type=float, default=0.0, help="probability of replacing the state token by a "
-                   "learned null per training sample")
-    p.add_argument("--min-one-minus-tau", type=float, default=0.05,
+    p.add_argument("--state-dropout", type=float, default=TrainRun.state_dropout,
+                   help="probability of replacing the state token by a learned null per training sample")
+    p.add_argument("--min-one-minus-tau", type=float, default=TrainRun.min_one_minus_tau,
                    help="clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on nearly clean samples)")
-    p.add_argument("--dropout", type=float, default=0.3, help="condition dropout per sample")
-    p.add_argument("--shift-aug", type=int, default=0, help="random-shift image augmentation, pixels (0 = off)")
-    p.add_argument("--action-horizon", type=int, default=10, help="K")
+    p.add_argument("--dropout", type=float, default=TrainRun.dropout, help="condition dropout per sample")
+    p.add_argument("--shift-aug", type=int, default=TrainRun.shift_aug,
+                   help="random-shift image augmentation, pixels (0 = off)")
+    p.add_argument("--action-horizon", type=int, default=TrainRun.action_horizon, help="K")
     for f in ("steps", "batch_size", "grad_accum", "warmup", "save_every", "log_every", "seed"):
         p.add_argument(f"--{f.replace('_', '-')}", type=int, default=getattr(TrainConfig, f))
     for f in ("lr", "weight_decay", "min_lr_ratio", "clip", "ema_decay"):
         p.add_argument(f"--{f.replace('_', '-')}", type=float, default=getattr(TrainConfig, f))
     p.add_argument("--resume", action="store_true", help="continue a killed or finished-early run in --out")
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--device", default=TrainRun.device, help="auto | cpu | cuda")
+    p.add_argument("--threads", type=int, default=TrainRun.threads, help="torch CPU threads (0: torch's default)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--verify-sync", action="store_true",
                    help="DDP: at the end, check that every rank holds identical weights (writes RUN/sync.json)")
@@ -108,74 +150,73 @@ def _camera_names(keys: list[str]) -> list[str]:
     return [k.removeprefix("observation.images.") for k in keys]
 
 
-def build_priors(args, dataset, preset: str):
+def build_priors(dataset, preset: str, priors: str | None = None, wam: str | None = None, online: bool = False):
     """The prior source for a preset: None (no WAM needed), the cache, or the WAM online."""
     cfg = make_config(preset)
     if not (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
         return None, {}
     from worldpilot.train.priors import open_prior_source
 
-    source, info = open_prior_source(dataset, priors=args.priors, wam=args.wam, online=args.online_wam,
-                                     need_image=cfg.needs_image)
+    source, info = open_prior_source(dataset, priors=priors, wam=wam, online=online, need_image=cfg.needs_image)
     if preset in ACTION_FREE_PRESETS and not info.get("action_free"):
         print(f"warning: preset {preset!r} stands for an action-free WAM, but the priors come from a WAM trained "
               "with actions (train one with `worldpilot train-wam --action-free`)")
     return source, info
 
 
-def train(args) -> Path:
-    info = D.init_distributed(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+def train(job: TrainRun) -> Path:
+    info = D.init_distributed(job.device)
+    if job.threads:
+        torch.set_num_threads(job.threads)
     from worldpilot.data.dataset import LeRobotDataset
 
-    tc = TrainConfig(**{f: getattr(args, f) for f in TrainConfig.__dataclass_fields__})
-    out = Path(args.out)
-    ds = LeRobotDataset(args.data, action_horizon=args.action_horizon)
-    priors, prior_info = build_priors(args, ds, args.preset)
+    tc = job.optim
+    out = Path(job.out)
+    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon)
+    priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam)
     latent_dim = int(prior_info.get("latent_dim", 16))
     image_size = int(ds[0]["images"].shape[1])
     hand = {}
-    if args.encoder:  # a pretrained encoder that reads the hand state fixes its width
+    if job.encoder:  # a pretrained encoder that reads the hand state fixes its width
         from worldpilot.train.pretrain_encoder import FORMAT as ENC_FORMAT
 
-        enc_meta = read_format_json(Path(args.encoder) / "encoder.json", ENC_FORMAT, CheckpointError,
-                                    f"make it with `worldpilot pretrain-encoder --out {args.encoder}`")
+        enc_meta = read_format_json(Path(job.encoder) / "encoder.json", ENC_FORMAT, CheckpointError,
+                                    f"make it with `worldpilot pretrain-encoder --out {job.encoder}`")
         hand_dim = int(enc_meta["backbone"].get("hand_state_dim", 0))
         if hand_dim and hand_dim != ds.state_dim:
-            raise SystemExit(f"train: --encoder {args.encoder} reads a proprio state of width {hand_dim}, the dataset's "
+            raise SystemExit(f"train: --encoder {job.encoder} reads a proprio state of width {hand_dim}, the dataset's "
                              f"observation.state has width {ds.state_dim}; pretrain an encoder with --no-hand-state")
         hand = {"hand_state_dim": hand_dim}
-    cfg = make_config(args.preset, args.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
-                      action_horizon=args.action_horizon,
-                      backbone=dict(kind=args.backbone, hf_path=args.hf_path, freeze=args.freeze_backbone, patch=args.patch,
+    cfg = make_config(job.preset, job.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
+                      action_horizon=job.action_horizon,
+                      backbone=dict(kind=job.backbone, hf_path=job.hf_path, freeze=job.freeze_backbone, patch=job.patch,
                                     num_views=len(ds.camera_keys), image_size=image_size, **hand,
-                                    **(dict(encoder_path=str(args.encoder), freeze_encoder=not args.tune_encoder)
-                                       if args.encoder else {})),
-                      head=dict(state_dropout=args.state_dropout),
-                      flow=dict(min_one_minus_tau=args.min_one_minus_tau),
-                      steering=dict(latent_dim=latent_dim, dropout=args.dropout,
+                                    **(dict(encoder_path=str(job.encoder), freeze_encoder=not job.tune_encoder)
+                                       if job.encoder else {})),
+                      head=dict(state_dropout=job.state_dropout),
+                      flow=dict(min_one_minus_tau=job.min_one_minus_tau),
+                      steering=dict(latent_dim=latent_dim, dropout=job.dropout,
                                     trajectory_rate=prior_info.get("trajectory_rate")))
     modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}
     normalizer = Normalizer.from_dataset_stats(ds.stats, modes)
     extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
              "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
-             "latent_step": prior_info.get("latent_step", 5), "dataset": str(args.data),
+             "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
              "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
-    settings = {"preset": args.preset, "size": args.size, "data": str(args.data), "priors": args.priors,
-                "shift_aug": args.shift_aug, "encoder": args.encoder,
+    settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
+                "shift_aug": job.shift_aug, "encoder": job.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": info.world_size}
 
     from worldpilot.model.world_pilot import WorldPilot
 
     torch.manual_seed(tc.seed)  # identical initial weights on every rank
     model = WorldPilot(cfg)
-    if args.encoder:
-        if args.backbone != "tiny":
+    if job.encoder:
+        if job.backbone != "tiny":
             raise SystemExit("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
         from worldpilot.train.pretrain_encoder import load_encoder
 
-        model.load_encoder(load_encoder(args.encoder, cfg.backbone)[0])
+        model.load_encoder(load_encoder(job.encoder, cfg.backbone)[0])
     model = model.to(info.device)
     if cfg.wam_only:  # nothing to train: the checkpoint carries the statistics and the WAM to execute
         if info.is_main:
@@ -189,7 +230,7 @@ def train(args) -> Path:
     torch.manual_seed(tc.seed + 1 + info.rank)  # flow noise, tau and dropout differ across ranks
 
     if (out / "state" / "state.json").exists():
-        if not args.resume:
+        if not job.resume:
             raise SystemExit(f"{out}: a run already exists here; pass --resume to continue it, or choose another --out")
         state = load_train_state(out / "state", model, opt, ema, settings, info)
     elif info.is_main:
@@ -205,12 +246,12 @@ def train(args) -> Path:
     if cfg.backbone.kind == "tiny" and cfg.backbone.freeze_encoder:
         from worldpilot.train.loader import encode_frames
 
-        features = encode_frames(model.backbone.encoder, ds, progress=info.is_main and not args.quiet)
+        features = encode_frames(model.backbone.encoder, ds, progress=info.is_main and not job.quiet)
     loader = BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
-                         info.rank, info.world_size, shift=args.shift_aug, features=features)
+                         info.rank, info.world_size, shift=job.shift_aug, features=features)
     log = _Logger(out, info.is_main, state.step)
-    bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {args.preset}", unit="step", mininterval=2.0,
-               disable=not info.is_main or args.quiet, dynamic_ncols=True)
+    bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {job.preset}", unit="step", mininterval=2.0,
+               disable=not info.is_main or job.quiet, dynamic_ncols=True)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=info.device.startswith("cuda"))
     live = model.state_dict()  # after any resume: load_state_dict copies in place
     model.train()
@@ -251,7 +292,7 @@ def train(args) -> Path:
             D.barrier(info)
     bar.close()
     log.close()
-    if args.verify_sync:
+    if job.verify_sync:
         _verify_sync(model, out, state.step, info)
     D.cleanup(info)
     return out
@@ -324,6 +365,6 @@ class _Logger:
 
 
 def run(args) -> int:
-    out = train(args)
+    out = train(run_from_args(args))
     print(f"policy checkpoint: {out / 'checkpoint'}")
     return 0

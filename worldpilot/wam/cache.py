@@ -52,9 +52,8 @@ def done_path(root: Path, shard: int) -> Path:
 
 
 def read_manifest(root: str | Path) -> dict:
-    return read_format_json(Path(root) / "manifest.json", FORMAT, PriorCacheError,
-                            f"is {root} a prior cache? `worldpilot precompute` or `worldpilot import-priors` writes one",
-                            version=VERSION)
+    hint = f"is {root} a prior cache? `worldpilot precompute` or `worldpilot import-priors` writes one"
+    return read_format_json(Path(root) / "manifest.json", FORMAT, PriorCacheError, hint, version=VERSION)
 
 
 class CacheWriter:
