@@ -174,29 +174,8 @@ def train(job: TrainRun) -> Path:
     out = Path(job.out)
     ds = LeRobotDataset(job.data, action_horizon=job.action_horizon)
     priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam)
-    latent_dim = int(prior_info.get("latent_dim", 16))
     image_size = int(ds[0]["images"].shape[1])
-    hand = {}
-    if job.encoder:  # a pretrained encoder that reads the hand state fixes its width
-        from worldpilot.train.pretrain_encoder import FORMAT as ENC_FORMAT
-
-        enc_meta = read_format_json(Path(job.encoder) / "encoder.json", ENC_FORMAT, CheckpointError,
-                                    f"make it with `worldpilot pretrain-encoder --out {job.encoder}`")
-        hand_dim = int(enc_meta["backbone"].get("hand_state_dim", 0))
-        if hand_dim and hand_dim != ds.state_dim:
-            raise SystemExit(f"train: --encoder {job.encoder} reads a proprio state of width {hand_dim}, the dataset's "
-                             f"observation.state has width {ds.state_dim}; pretrain an encoder with --no-hand-state")
-        hand = {"hand_state_dim": hand_dim}
-    cfg = make_config(job.preset, job.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
-                      action_horizon=job.action_horizon,
-                      backbone=dict(kind=job.backbone, hf_path=job.hf_path, freeze=job.freeze_backbone, patch=job.patch,
-                                    num_views=len(ds.camera_keys), image_size=image_size, **hand,
-                                    **(dict(encoder_path=str(job.encoder), freeze_encoder=not job.tune_encoder)
-                                       if job.encoder else {})),
-                      head=dict(state_dropout=job.state_dropout),
-                      flow=dict(min_one_minus_tau=job.min_one_minus_tau),
-                      steering=dict(latent_dim=latent_dim, dropout=job.dropout,
-                                    trajectory_rate=prior_info.get("trajectory_rate")))
+    cfg = _model_config(job, ds, prior_info, image_size)
     modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}
     normalizer = Normalizer.from_dataset_stats(ds.stats, modes)
     extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
@@ -207,17 +186,7 @@ def train(job: TrainRun) -> Path:
                 "shift_aug": job.shift_aug, "encoder": job.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": info.world_size}
 
-    from worldpilot.model.world_pilot import WorldPilot
-
-    torch.manual_seed(tc.seed)  # identical initial weights on every rank
-    model = WorldPilot(cfg)
-    if job.encoder:
-        if job.backbone != "tiny":
-            raise SystemExit("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
-        from worldpilot.train.pretrain_encoder import load_encoder
-
-        model.load_encoder(load_encoder(job.encoder, cfg.backbone)[0])
-    model = model.to(info.device)
+    model = _build_model(job, cfg, tc.seed).to(info.device)
     if cfg.wam_only:  # nothing to train: the checkpoint carries the statistics and the WAM to execute
         if info.is_main:
             save_policy(out / "checkpoint", model, 0, normalizer, extra)
@@ -259,19 +228,7 @@ def train(job: TrainRun) -> Path:
     while state.step < tc.steps:
         for g in opt.param_groups:
             g["lr"] = tc.lr_at(state.step)
-        logs_acc = {}
-        for micro in range(tc.grad_accum):
-            batch = loader(state.step, micro).to(info.device)
-            sync = micro == tc.grad_accum - 1 or not info.enabled
-            ctx = step_fn.no_sync() if not sync else contextlib.nullcontext()
-            with ctx, autocast:
-                loss, logs = step_fn(batch)
-                (loss / tc.grad_accum).backward()
-            for k, v in logs.items():
-                logs_acc[k] = logs_acc.get(k, 0.0) + v / tc.grad_accum
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.clip).item()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
+        logs_acc, grad_norm = _optimizer_step(step_fn, loader, opt, params, state.step, tc, info, autocast)
         state.step += 1
         _ema_update(ema, live, tc.ema_decay, state.step)
         n_last += tc.batch_size * tc.grad_accum * info.world_size
@@ -296,6 +253,65 @@ def train(job: TrainRun) -> Path:
         _verify_sync(model, out, state.step, info)
     D.cleanup(info)
     return out
+
+
+def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int):
+    """The policy's ModelConfig: the preset and options of `job`, the widths of the dataset and the priors."""
+    hand = {}
+    if job.encoder:  # a pretrained encoder that reads the hand state fixes its width
+        from worldpilot.train.pretrain_encoder import FORMAT as ENC_FORMAT
+
+        enc_meta = read_format_json(Path(job.encoder) / "encoder.json", ENC_FORMAT, CheckpointError,
+                                    f"make it with `worldpilot pretrain-encoder --out {job.encoder}`")
+        hand_dim = int(enc_meta["backbone"].get("hand_state_dim", 0))
+        if hand_dim and hand_dim != ds.state_dim:
+            raise SystemExit(f"train: --encoder {job.encoder} reads a proprio state of width {hand_dim}, the dataset's "
+                             f"observation.state has width {ds.state_dim}; pretrain an encoder with --no-hand-state")
+        hand = {"hand_state_dim": hand_dim}
+    return make_config(job.preset, job.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
+                       action_horizon=job.action_horizon,
+                       backbone=dict(kind=job.backbone, hf_path=job.hf_path, freeze=job.freeze_backbone,
+                                     patch=job.patch, num_views=len(ds.camera_keys), image_size=image_size, **hand,
+                                     **(dict(encoder_path=str(job.encoder), freeze_encoder=not job.tune_encoder)
+                                        if job.encoder else {})),
+                       head=dict(state_dropout=job.state_dropout),
+                       flow=dict(min_one_minus_tau=job.min_one_minus_tau),
+                       steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=job.dropout,
+                                     trajectory_rate=prior_info.get("trajectory_rate")))
+
+
+def _build_model(job: TrainRun, cfg, seed: int):
+    """The initial policy: the same weights on every rank (seeded here), the tiny backbone from `job.encoder`."""
+    from worldpilot.model.world_pilot import WorldPilot
+
+    torch.manual_seed(seed)  # identical initial weights on every rank
+    model = WorldPilot(cfg)
+    if job.encoder:
+        if job.backbone != "tiny":
+            raise SystemExit("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
+        from worldpilot.train.pretrain_encoder import load_encoder
+
+        model.load_encoder(load_encoder(job.encoder, cfg.backbone)[0])
+    return model
+
+
+def _optimizer_step(step_fn, loader, opt, params, step: int, tc: TrainConfig, info, autocast) -> tuple[dict, float]:
+    """One optimizer step over `tc.grad_accum` micro-batches (DDP syncs gradients on the last one only);
+    -> (the step's mean logs, the gradient norm before clipping)."""
+    logs_acc = {}
+    for micro in range(tc.grad_accum):
+        batch = loader(step, micro).to(info.device)
+        sync = micro == tc.grad_accum - 1 or not info.enabled
+        ctx = step_fn.no_sync() if not sync else contextlib.nullcontext()
+        with ctx, autocast:
+            loss, logs = step_fn(batch)
+            (loss / tc.grad_accum).backward()
+        for k, v in logs.items():
+            logs_acc[k] = logs_acc.get(k, 0.0) + v / tc.grad_accum
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.clip).item()
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    return logs_acc, grad_norm
 
 
 def _verify_sync(model, out: Path, step: int, info) -> None:
