@@ -214,6 +214,22 @@ def make_optimizer(wam: TinyWAM, phase: str, opts: TrainOptions) -> torch.optim.
 
 
 # ---- the program -----------------------------------------------------------------------------------------
+def _phase_step(wam: TinyWAM, opt, ph: str, step: int, total: int, table, latents, text, opts: TrainOptions,
+                with_actions: bool):
+    """One optimizer step of phase `ph` on `table` (the VAE on frames, the DiT on their latents) -> (loss, logs)."""
+    for group in opt.param_groups:
+        group["lr"] = lr_at(step, total, opts.vae_lr if ph == "vae" else opts.lr)
+    if ph == "vae":
+        loss, logs = vae_step(wam, table, opts, step)
+    else:
+        loss, logs = dit_step(wam, table, latents, text, opts, ph, step, with_actions)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], 1.0)
+    opt.step()
+    return loss, logs
+
+
 def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainOptions(), resume: bool = False,
               progress: bool = True) -> dict:
     """Train a TinyWAM on `demos` (+ `pretrain` corpus) into `out`; returns the report. Datasets have the
@@ -264,18 +280,10 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
         bar = tqdm(range(start, total), desc=f"train-wam {ph}", disable=not progress, initial=start, total=total,
                    mininterval=1.0)
         ema = None
+        table = pre if ph in ("vae", "pretrain") else post
         for step in bar:
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step, total, opts.vae_lr if ph == "vae" else opts.lr)
-            if ph == "vae":
-                loss, logs = vae_step(wam, pre, opts, step)
-            else:
-                table = pre if ph == "pretrain" else post
-                loss, logs = dit_step(wam, table, latents[id(table)], texts[id(table)], opts, ph, step, with_actions)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], 1.0)
-            opt.step()
+            loss, logs = _phase_step(wam, opt, ph, step, total, table, latents.get(id(table)), texts[id(table)], opts,
+                                     with_actions)
             ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
             bar.set_postfix(loss=f"{ema:.4f}", **{k: f"{v:.4f}" for k, v in logs.items()})
             if (step + 1) % opts.save_every == 0 and step + 1 < total:
