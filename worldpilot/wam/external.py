@@ -63,16 +63,9 @@ def _frame_shape(name: str, shape: tuple[int, ...]) -> tuple[int, ...]:
     return shape
 
 
-def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1024, meta_overrides: dict | None = None,
-                  progress: bool = True) -> dict:
-    """Write the priors in `src` as a prior cache at `out`; returns the manifest header."""
-    src = Path(src)
-    files, meta = _source_files(src)
-    meta = {**meta, **(meta_overrides or {})}
-    g_index, g_episode, g_frame = dataset_frames(dataset)
-    start_of = {int(e["episode_index"]): int(e["dataset_from_index"]) for e in dataset.episodes}
-
-    # pass 1: which file and row hold each frame, and the fields with their per-frame shapes
+def _locate_frames(files: list[Path], g_index: np.ndarray, start_of: dict[int, int]):
+    """Pass 1 of an import: which file and row hold each dataset frame (-1: none), and the fields with their
+    per-frame shapes (the same in every file) -> (where_file, where_row, fields)."""
     where_file = np.full(len(g_index), -1, np.int64)
     where_row = np.zeros(len(g_index), np.int64)
     pos_of = {int(g): p for p, g in enumerate(g_index)}
@@ -102,6 +95,20 @@ def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1
             if where_file[p] >= 0:
                 raise PriorCacheError(f"{path}: frame index {g} appears twice (also in {files[where_file[p]].name})")
             where_file[p], where_row[p] = f_id, row
+    return where_file, where_row, fields
+
+
+def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1024, meta_overrides: dict | None = None,
+                  progress: bool = True) -> dict:
+    """Write the priors in `src` as a prior cache at `out`; returns the manifest header."""
+    src = Path(src)
+    files, meta = _source_files(src)
+    meta = {**meta, **(meta_overrides or {})}
+    g_index, g_episode, g_frame = dataset_frames(dataset)
+    start_of = {int(e["episode_index"]): int(e["dataset_from_index"]) for e in dataset.episodes}
+
+    # pass 1: which file and row hold each frame, and the fields with their per-frame shapes
+    where_file, where_row, fields = _locate_frames(files, g_index, start_of)
     missing = np.flatnonzero(where_file < 0)
     if len(missing):
         raise PriorCacheError(f"{src}: {len(missing)} of {len(g_index)} dataset frames have no prior "
