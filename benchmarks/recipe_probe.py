@@ -70,8 +70,12 @@ def with_oracle(e, envs: list, live: list[int]):
 
 def train(m: WorldPilot, ds, norm: Normalizer, a) -> None:
     feats = None if a.tune else encode_frames(m.backbone.encoder, ds, progress=False)
-    if a.oracle:
-        feats.geometry = oracle_geometry(a.data, len(ds), ds).to(feats.geometry.dtype)
+    if a.oracle or a.oracle_train:
+        true = oracle_geometry(a.data, len(ds), ds).to(feats.geometry.dtype)
+        if a.oracle_mix < 1:  # a share of the frames keeps the encoder's own geometry
+            keep = torch.rand(len(ds), generator=torch.Generator().manual_seed(1)) >= a.oracle_mix
+            true[keep] = feats.geometry[keep]
+        feats.geometry = true
     loader = BatchLoader(ds, norm, None, a.bs, 0, ds.action_dim, ds.state_dim, features=feats)
     params = [p for p in m.parameters() if p.requires_grad]
     enc = {id(p) for p in m.backbone.encoder.parameters()}
@@ -167,6 +171,10 @@ def main() -> None:
     ap.add_argument("--oracle", action="store_true",
                     help="privileged upper bound: the sim's true geometry replaces the encoder's, in training and "
                          "evaluation (needs the dataset's worldpilot_collect.json, no discarded rollouts)")
+    ap.add_argument("--oracle-train", action="store_true",
+                    help="the sim's true geometry in training only; evaluation reads the encoder's (as deployed)")
+    ap.add_argument("--oracle-mix", type=float, default=1.0,
+                    help="with --oracle / --oracle-train: the share of training frames given the true geometry")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="scale of the flow's start noise at evaluation")
     ap.add_argument("--cond-token", action="store_true", help="HeadConfig.cond_token (geometry token in adaLN)")
     a = ap.parse_args()
