@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from worldpilot.checkpoint import CheckpointError
 from worldpilot.config import BackboneConfig
@@ -434,3 +435,40 @@ def test_film_scale_is_bounded_even_with_huge_weights():
             st.film.weight.normal_(0, 1e4)
     for scale in enc.film_scales(["put the red block on the blue plate", "open the drawer"]):
         assert scale.min().item() >= lo - 1e-6 and scale.max().item() <= hi + 1e-6
+
+
+def test_pretrain_encoder_resumes_a_killed_run_exactly(tmp_path, monkeypatch):
+    """Killed after its step-3 save, a rerun continues from the saved weights and AdamW moments to the weights an
+    uninterrupted run reaches (the batches are seeded by step, the learning rate is a function of the step)."""
+    from worldpilot.cli import main
+    from worldpilot.train import pretrain_encoder as pe
+
+    args = ["--scenes", "400", "--steps", "6", "--save-every", "3", "--batch-size", "8", "--workers", "1",
+            "--threads", "1", "--quiet"]
+    assert main(["pretrain-encoder", "--out", str(tmp_path / "straight"), *args]) == 0
+    torch.set_num_threads(1)
+    shutil.copytree(tmp_path / "straight" / "grounding", tmp_path / "killed" / "grounding")  # the same scenes
+
+    calls, real = {"n": 0}, pe.ground_loss
+
+    def dies_in_step_5(*a, **k):
+        calls["n"] += 1
+        if calls["n"] > 8:  # two calls per step: steps 1-4 run, step 5 dies
+            raise RuntimeError("killed")
+        return real(*a, **k)
+
+    monkeypatch.setattr(pe, "ground_loss", dies_in_step_5)
+    with pytest.raises(RuntimeError, match="killed"):
+        main(["pretrain-encoder", "--out", str(tmp_path / "killed"), *args])
+    assert json.loads((tmp_path / "killed" / "state" / "state.json").read_text())["step"] == 3
+    assert not (tmp_path / "killed" / "encoder.json").exists()
+    monkeypatch.setattr(pe, "ground_loss", real)
+    assert main(["pretrain-encoder", "--out", str(tmp_path / "killed"), *args]) == 0
+    torch.set_num_threads(1)
+    a = load_file(tmp_path / "straight" / "encoder.safetensors")
+    b = load_file(tmp_path / "killed" / "encoder.safetensors")
+    assert a.keys() == b.keys() and "hand_mean" in a
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
+    at3 = load_file(tmp_path / "straight" / "state" / "encoder.safetensors")  # the straight run's step-3 save
+    assert sum(not torch.equal(a[k], at3[k]) for k in a) > 10  # steps 4-6 trained (the comparison can fail)

@@ -207,27 +207,12 @@ def run(args) -> int:
     has_goal, instr = torch.from_numpy(data["has_goal"]), list(data["instruction"])
     train_idx = torch.from_numpy(train_idx)
 
-    torch.manual_seed(args.seed)
-    enc = GroundedEncoder(cfg)
-    if enc.hand_dim:  # standardize the hand state with the training scenes' statistics (saved with the weights)
-        if data["state"].shape[1] != enc.hand_dim:
-            raise SystemExit(f"pretrain-encoder: {args.out / 'grounding'}: state has width {data['state'].shape[1]}, "
-                             f"expected {enc.hand_dim}; remake the grounding set")
-        st = torch.from_numpy(data["state"][train_idx.numpy()])
-        enc.hand_mean.copy_(st.mean(0))
-        enc.hand_std.copy_(st.std(0).clamp_min(1e-3))
+    enc = _new_encoder(cfg, data, train_idx, args.seed, args.out / "grounding")
     proprio = torch.from_numpy(data["state"])
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
     settings = _settings(args, cfg)
-    step, state_dir = 0, args.out / "state"
-    if (state_dir / "state.json").exists():
-        meta = json.loads((state_dir / "state.json").read_text())
-        if meta["settings"] != settings:
-            raise SystemExit(f"pretrain-encoder: {state_dir} was made with {meta['settings']}, asked {settings}; "
-                             "use another --out")
-        enc.load_state_dict(load_file(state_dir / "encoder.safetensors"))
-        opt.load_state_dict(optimizer_state(load_file(state_dir / "optimizer.safetensors"), meta["param_groups"]))
-        step = int(meta["step"])
+    state_dir = args.out / "state"
+    step = _resume(enc, opt, state_dir, settings)
     t0, warm = time.time(), 100
     bar = tqdm(total=args.steps, initial=step, desc="pretrain-encoder", unit="step", disable=args.quiet)
     while step < args.steps:
@@ -246,20 +231,55 @@ def run(args) -> int:
         bar.update(1)
         bar.set_postfix(loss=f"{loss.item():.3f}")
         if step % args.save_every == 0 and step < args.steps:
-            tensors, groups = _optimizer_tensors(opt)
-            state_dir.mkdir(parents=True, exist_ok=True)
-            save_tensors(state_dir / "encoder.safetensors", enc.state_dict())
-            save_tensors(state_dir / "optimizer.safetensors", tensors)
-            write_json(state_dir / "state.json", {"step": step, "param_groups": groups, "settings": settings})
+            _save_state(enc, opt, state_dir, step, settings)
     bar.close()
     metrics = _evaluate(enc, val, val["task"])
     metrics["train_seconds_this_run"] = round(time.time() - t0, 1)
     save_encoder(args.out, enc, step, metrics, settings)
-    print(f"pretrain-encoder: {args.out}/encoder.safetensors after {step} steps; held-out grounding accuracy "
+    _report(args.out, step, metrics)
+    return 0
+
+
+def _new_encoder(cfg: BackboneConfig, data: dict, train_idx: torch.Tensor, seed: int, where: Path) -> GroundedEncoder:
+    """The seeded initial encoder; with the hand state, its standardization from the training scenes' states."""
+    torch.manual_seed(seed)
+    enc = GroundedEncoder(cfg)
+    if enc.hand_dim:  # the statistics are buffers, saved with the weights
+        if data["state"].shape[1] != enc.hand_dim:
+            raise SystemExit(f"pretrain-encoder: {where}: state has width {data['state'].shape[1]}, expected "
+                             f"{enc.hand_dim}; remake the grounding set")
+        st = torch.from_numpy(data["state"][train_idx.numpy()])
+        enc.hand_mean.copy_(st.mean(0))
+        enc.hand_std.copy_(st.std(0).clamp_min(1e-3))
+    return enc
+
+
+def _resume(enc: GroundedEncoder, opt: torch.optim.Optimizer, state_dir: Path, settings: dict) -> int:
+    """Load a killed run's weights and AdamW moments from `state_dir` if there are any; -> the step to go on from."""
+    if not (state_dir / "state.json").exists():
+        return 0
+    meta = json.loads((state_dir / "state.json").read_text())
+    if meta["settings"] != settings:
+        raise SystemExit(f"pretrain-encoder: {state_dir} was made with {meta['settings']}, asked {settings}; "
+                         "use another --out")
+    enc.load_state_dict(load_file(state_dir / "encoder.safetensors"))
+    opt.load_state_dict(optimizer_state(load_file(state_dir / "optimizer.safetensors"), meta["param_groups"]))
+    return int(meta["step"])
+
+
+def _save_state(enc: GroundedEncoder, opt: torch.optim.Optimizer, state_dir: Path, step: int, settings: dict) -> None:
+    tensors, groups = _optimizer_tensors(opt)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    save_tensors(state_dir / "encoder.safetensors", enc.state_dict())
+    save_tensors(state_dir / "optimizer.safetensors", tensors)
+    write_json(state_dir / "state.json", {"step": step, "param_groups": groups, "settings": settings})
+
+
+def _report(out: Path, step: int, metrics: dict) -> None:
+    print(f"pretrain-encoder: {out}/encoder.safetensors after {step} steps; held-out grounding accuracy "
           f"(arg-max cell on the label): agentview target {metrics['agentview_target']:.3f}, goal "
           f"{metrics['agentview_goal']}, wrist target {metrics['wrist_target']:.3f}; target offset error "
           f"{metrics['target_offset_cm_median']} cm median ({metrics['target_offset_cm_p90']} cm p90; "
           f"{metrics['target_offset_cm_median_within_10cm']} cm with the hand within 10 cm); target position "
           f"{metrics['target_position_cm_median']} cm median ({metrics['target_position_cm_p90']} cm p90); fine keypoint "
           f"{metrics['target_keypoint_px_median']} px median (agentview, wrist)")
-    return 0
