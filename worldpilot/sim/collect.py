@@ -141,17 +141,17 @@ class _Inline:
 
 
 def run(args) -> int:
+    """`worldpilot collect`. The submit / take-in-slot-order / retry / write loop stays in one piece (~70 lines):
+    its invariants (episode k is slot k, episodes are written in slot order, a retry reuses its slot with the
+    next attempt's seed) are checked by reading them together."""
     from tqdm import tqdm
 
     from worldpilot.sim.tabletop import TASKS
 
     tasks = list(TASKS) if not args.tasks else [t.strip() for t in args.tasks.split(",") if t.strip()]
-    unknown = [t for t in tasks if t not in TASKS]
-    if unknown or not tasks:
-        print(f"worldpilot collect: unknown tasks {unknown}; choose from {sorted(TASKS)}", file=sys.stderr)
-        return 2
-    if args.episodes < 1 or args.workers < 1 or args.max_attempts < 1:
-        print("worldpilot collect: --episodes, --workers and --max-attempts must be >= 1", file=sys.stderr)
+    bad = _bad_args(args, tasks, TASKS)
+    if bad:
+        print(f"worldpilot collect: {bad}", file=sys.stderr)
         return 2
     config = _config(args, tasks)
     try:
@@ -198,12 +198,7 @@ def run(args) -> int:
                     continue
                 done[slot] = ep
                 while write_slot in done:
-                    ep = done.pop(write_slot)
-                    for t in range(len(ep["action"])):
-                        writer.add_frame({"observation.images.agentview": ep["agentview"][t],
-                                          "observation.images.wrist": ep["wrist"][t],
-                                          "observation.state": ep["state"][t], "action": ep["action"][t]})
-                    writer.save_episode(ep["instruction"])
+                    _write_episode(writer, done.pop(write_slot))
                     write_slot += 1
                     bar.update(1)
     except CollectError as err:
@@ -217,6 +212,24 @@ def run(args) -> int:
     print(f"{args.out}: wrote {made} episodes in {dt:.1f}s ({writer.num_frames} frames, {writer.num_episodes} "
           f"episodes in total); discarded {discarded} failed rollouts of {attempts}")
     return 0
+
+
+def _bad_args(args, tasks: list[str], known) -> str | None:
+    """What is wrong with the command line, or None."""
+    unknown = [t for t in tasks if t not in known]
+    if unknown or not tasks:
+        return f"unknown tasks {unknown}; choose from {sorted(known)}"
+    if args.episodes < 1 or args.workers < 1 or args.max_attempts < 1:
+        return "--episodes, --workers and --max-attempts must be >= 1"
+    return None
+
+
+def _write_episode(writer, ep: dict) -> None:
+    """One finished rollout (see `rollout`) -> frames and an episode of the LeRobot dataset."""
+    for t in range(len(ep["action"])):
+        writer.add_frame({"observation.images.agentview": ep["agentview"][t], "observation.images.wrist": ep["wrist"][t],
+                          "observation.state": ep["state"][t], "action": ep["action"][t]})
+    writer.save_episode(ep["instruction"])
 
 
 def _spawn():
