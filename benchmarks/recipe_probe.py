@@ -31,7 +31,7 @@ from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.data.normalize import Normalizer
 from worldpilot.model.world_pilot import WorldPilot
 from worldpilot.train.loader import BatchLoader, encode_frames
-from worldpilot.train.pretrain_encoder import load_encoder
+from worldpilot.train.pretrain_encoder import check_encoder_config, load_encoder
 from worldpilot.types import Observation
 
 
@@ -185,7 +185,8 @@ def main() -> None:
                                                 hand_state_dim=meta["backbone"].get("hand_state_dim", 0)),
                       head=dict(state_dropout=a.state_drop, cond_token=a.cond_token),
                       flow=dict(min_one_minus_tau=a.clamp))
-    m = WorldPilot(cfg).load_encoder(load_encoder(a.enc, cfg.backbone)[0])
+    check_encoder_config(meta, cfg.backbone, a.enc)
+    m = WorldPilot(cfg).load_encoder(sd)
     ds = LeRobotDataset(a.data, action_horizon=cfg.action_horizon)
     norm = Normalizer.from_dataset_stats(ds.stats, {"action": "mean_std", "observation.state": "mean_std"})
     if a.eval_only:

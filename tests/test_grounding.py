@@ -322,6 +322,8 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     objects = np.array([t not in ("open_drawer", "close_drawer") for t in fresh["task"]])
     assert trained[objects].mean() > 0.28, (trained[objects].mean(), fixed[objects].mean())
     assert trained[objects].mean() > fixed[objects].mean() + 0.1, (trained[objects].mean(), fixed[objects].mean())
+    # the model's GEOMETRY_DIM (model/ cannot import sim/) must be the width of the grounding set's labels
+    assert out_fresh.geometry.shape[1] == fresh["geometry"].shape[1] == G.GEOMETRY_DIM
     if "geometry" in fresh and getattr(out_fresh, "geometry", None) is not None:
         # the target's position (world frame, from the images) and its offset from the hand beat predicting the
         # training mean

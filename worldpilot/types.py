@@ -55,14 +55,12 @@ class Observation:
             raise ShapeError("Observation.instruction: expected a list of B strings, found a single str")
         if len(self.instruction) != b or not all(isinstance(s, str) for s in self.instruction):
             raise ShapeError(f"Observation.instruction: expected a list of {b} strings, found {self.instruction!r:.80}")
-        if self.state is not None:
-            _check("Observation.state", self.state, 2, "(B, S)", dims={0: b})
-            if not self.state.is_floating_point():
-                raise ShapeError(f"Observation.state: expected a float tensor, found {self.state.dtype}")
-        if self.proprio is not None:
-            _check("Observation.proprio", self.proprio, 2, "(B, S)", dims={0: b})
-            if not self.proprio.is_floating_point():
-                raise ShapeError(f"Observation.proprio: expected a float tensor, found {self.proprio.dtype}")
+        for name in ("state", "proprio"):  # the normalized state and the same state in the robot's units
+            t = getattr(self, name)
+            if t is not None:
+                _check(f"Observation.{name}", t, 2, "(B, S)", dims={0: b})
+                if not t.is_floating_point():
+                    raise ShapeError(f"Observation.{name}: expected a float tensor, found {t.dtype}")
 
     @property
     def batch_size(self) -> int:

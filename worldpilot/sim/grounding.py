@@ -223,7 +223,7 @@ def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks:
     heat = np.zeros((n, 2, 2, grid * grid), np.float16)
     fine = np.zeros((n, 2, 2, (image_size // 2) ** 2), np.uint8)
     geom = np.zeros((n, GEOMETRY_DIM), np.float32)
-    state = np.zeros((n, 8), np.float32)
+    state = np.zeros((n, TabletopEnv.state_dim), np.float32)
     instr, task_of = [], []
     n_placed = n - int(round(n * TRAJ_SHARE))
 

@@ -28,12 +28,12 @@ def collate(samples: list[dict], normalizer: Normalizer, prior: WamPrior | None,
             state_dim: int) -> Batch:
     """Dataset sample dicts (see LeRobotDataset.__getitem__) -> a normalized Batch."""
     images = torch.from_numpy(np.stack([s["images"] for s in samples]))  # (B, V, H, W, 3) uint8
-    state = None
+    state = proprio = None
     if state_dim:
-        state = torch.from_numpy(normalizer.normalize(STATE_KEY, np.stack([s["state"] for s in samples])))
+        raw = np.stack([s["state"] for s in samples]).astype(np.float32)
+        state, proprio = torch.from_numpy(normalizer.normalize(STATE_KEY, raw)), torch.from_numpy(raw)
     actions = torch.from_numpy(normalizer.normalize(ACTION_KEY, np.stack([s["actions"] for s in samples])))
     mask = torch.from_numpy(np.stack([s["action_mask"] for s in samples]).astype(bool))
-    proprio = torch.from_numpy(np.stack([s["state"] for s in samples]).astype(np.float32)) if state_dim else None
     obs = Observation(images, [s["instruction"] for s in samples], state, proprio=proprio)
     prior = normalize_prior(prior, normalizer, action_dim) if prior is not None else WamPrior()
     return Batch(obs, actions, mask, prior)
@@ -65,12 +65,11 @@ def encode_frames(encoder, dataset, batch_size: int = 256, progress: bool = True
 
     was_training = encoder.training
     encoder.eval()
-    parts = []
+    device, parts = next(encoder.parameters()).device, []
     for j in tqdm(range(0, len(dataset), batch_size), desc="feature cache", unit="batch", disable=not progress,
                   mininterval=2.0):
         samples = [dataset[i] for i in range(j, min(len(dataset), j + batch_size))]
         images = torch.from_numpy(np.stack([s["images"] for s in samples]))
-        device = next(encoder.parameters()).device
         proprio = (torch.from_numpy(np.stack([s["state"] for s in samples]).astype(np.float32)).to(device)
                    if getattr(encoder, "hand_dim", 0) else None)
         out = encoder(images.to(device), [s["instruction"] for s in samples], proprio)

@@ -35,11 +35,9 @@ from worldpilot.checkpoint import CheckpointError, save_tensors
 from worldpilot.config import BackboneConfig
 from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
-from worldpilot.sim.tabletop.env import TabletopEnv
 from worldpilot.train.state import _optimizer_tensors, optimizer_state
 
 FORMAT = "worldpilot-encoder/3"  # /2: the fine map and its keypoints; /3: the geometry heads read the hand state
-STATE_DIM = TabletopEnv.state_dim  # the grounding set's proprio state (the tabletop's)
 ENCODER_KEYS = ("image_size", "patch", "channels", "text_width", "text_vocab", "text_len", "num_views", "hand_state_dim")
 
 
@@ -98,12 +96,17 @@ def load_encoder(directory: str | Path, cfg: BackboneConfig | None = None) -> tu
     if not path.exists() or sha256_file(path) != meta["files"]["encoder.safetensors"]:
         raise CheckpointError(f"{path}: missing or its sha256 differs from encoder.json; re-run pretrain-encoder")
     if cfg is not None:
-        want = encoder_config(cfg)
-        diff = {k: (meta["backbone"].get(k), v) for k, v in want.items() if meta["backbone"].get(k) != v}
-        if diff:
-            raise CheckpointError(f"{meta_path}: the encoder was trained with other settings than the policy asks "
-                                  f"for: {diff} (encoder, policy)")
+        check_encoder_config(meta, cfg, meta_path)
     return load_file(path), meta
+
+
+def check_encoder_config(meta: dict, cfg: BackboneConfig, where: str | Path = "encoder.json") -> None:
+    """The policy's backbone settings must be the ones the encoder (its `encoder.json`, `meta`) was trained with."""
+    want = encoder_config(cfg)
+    diff = {k: (meta["backbone"].get(k), v) for k, v in want.items() if meta["backbone"].get(k) != v}
+    if diff:
+        raise CheckpointError(f"{where}: the encoder was trained with other settings than the policy asks "
+                              f"for: {diff} (encoder, policy)")
 
 
 def held_out_split(data: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -179,13 +182,14 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from worldpilot.sim.grounding import load_grounding_set, make_grounding_set
+    from worldpilot.sim.tabletop import TabletopEnv  # the grounding set stores the tabletop's proprio state
 
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.scenes < 200 or args.steps < 0:
         raise SystemExit(f"pretrain-encoder: --scenes must be >= 200 (found {args.scenes}) and --steps >= 0 "
                          f"(found {args.steps})")
-    cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=STATE_DIM if args.hand_state else 0)
+    cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=TabletopEnv.state_dim if args.hand_state else 0)
     grid = cfg.image_size // cfg.patch
     make_grounding_set(args.out / "grounding", args.scenes, args.seed, cfg.image_size, grid, args.workers,
                        progress=not args.quiet)

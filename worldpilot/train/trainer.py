@@ -22,10 +22,10 @@ import torch
 import torch.nn as nn
 from tqdm import tqdm
 
-from worldpilot.checkpoint import CheckpointError, save_policy
+from worldpilot.checkpoint import save_policy
 from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
-from worldpilot.fileio import read_format_json, write_json
+from worldpilot.fileio import write_json
 from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.train import distributed as D
 from worldpilot.train.loader import BatchLoader
@@ -175,7 +175,12 @@ def train(job: TrainRun) -> Path:
     ds = LeRobotDataset(job.data, action_horizon=job.action_horizon)
     priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam)
     image_size = int(ds[0]["images"].shape[1])
-    cfg = _model_config(job, ds, prior_info, image_size)
+    encoder = None  # (weights, encoder.json) of a pretrained grounded encoder, read and hash-checked once
+    if job.encoder:
+        from worldpilot.train.pretrain_encoder import load_encoder
+
+        encoder = load_encoder(job.encoder)
+    cfg = _model_config(job, ds, prior_info, image_size, None if encoder is None else encoder[1])
     modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}
     normalizer = Normalizer.from_dataset_stats(ds.stats, modes)
     extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
@@ -186,7 +191,7 @@ def train(job: TrainRun) -> Path:
                 "shift_aug": job.shift_aug, "encoder": job.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": info.world_size}
 
-    model = _build_model(job, cfg, tc.seed).to(info.device)
+    model = _build_model(job, cfg, tc.seed, encoder).to(info.device)
     if cfg.wam_only:  # nothing to train: the checkpoint carries the statistics and the WAM to execute
         if info.is_main:
             save_policy(out / "checkpoint", model, 0, normalizer, extra)
@@ -255,14 +260,11 @@ def train(job: TrainRun) -> Path:
     return out
 
 
-def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int):
-    """The policy's ModelConfig: the preset and options of `job`, the widths of the dataset and the priors."""
+def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta: dict | None):
+    """The policy's ModelConfig: the preset and options of `job`, the widths of the dataset and the priors (and,
+    with a pretrained encoder, `enc_meta` = its encoder.json, the width of the hand state it reads)."""
     hand = {}
-    if job.encoder:  # a pretrained encoder that reads the hand state fixes its width
-        from worldpilot.train.pretrain_encoder import FORMAT as ENC_FORMAT
-
-        enc_meta = read_format_json(Path(job.encoder) / "encoder.json", ENC_FORMAT, CheckpointError,
-                                    f"make it with `worldpilot pretrain-encoder --out {job.encoder}`")
+    if enc_meta is not None:  # a pretrained encoder that reads the hand state fixes its width
         hand_dim = int(enc_meta["backbone"].get("hand_state_dim", 0))
         if hand_dim and hand_dim != ds.state_dim:
             raise SystemExit(f"train: --encoder {job.encoder} reads a proprio state of width {hand_dim}, the dataset's "
@@ -280,18 +282,20 @@ def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int):
                                      trajectory_rate=prior_info.get("trajectory_rate")))
 
 
-def _build_model(job: TrainRun, cfg, seed: int):
-    """The initial policy: the same weights on every rank (seeded here), the tiny backbone from `job.encoder`."""
+def _build_model(job: TrainRun, cfg, seed: int, encoder: tuple[dict, dict] | None):
+    """The initial policy: the same weights on every rank (seeded here), the tiny backbone's encoder from
+    `encoder` = (weights, encoder.json) of `job.encoder`."""
     from worldpilot.model.world_pilot import WorldPilot
 
     torch.manual_seed(seed)  # identical initial weights on every rank
     model = WorldPilot(cfg)
-    if job.encoder:
+    if encoder is not None:
         if job.backbone != "tiny":
             raise SystemExit("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
-        from worldpilot.train.pretrain_encoder import load_encoder
+        from worldpilot.train.pretrain_encoder import check_encoder_config
 
-        model.load_encoder(load_encoder(job.encoder, cfg.backbone)[0])
+        check_encoder_config(encoder[1], cfg.backbone, Path(job.encoder) / "encoder.json")
+        model.load_encoder(encoder[0])
     return model
 
 
