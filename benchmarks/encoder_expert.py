@@ -15,12 +15,11 @@ import argparse
 import numpy as np
 import torch
 
-from worldpilot.config import BackboneConfig
 from worldpilot.model.backbone import GroundedEncoder
 from worldpilot.sim.grounding import geometry
 from worldpilot.sim.tabletop import TabletopEnv
 from worldpilot.sim.tabletop.expert import make_expert
-from worldpilot.train.pretrain_encoder import load_encoder
+from worldpilot.train.pretrain_encoder import load_grounded_encoder
 
 PATCHED = ("object_pos", "plate_pos", "container_pos", "object_yaw")
 
@@ -73,11 +72,7 @@ def main() -> None:
                     help="the encoder's offsets from the fingertips, its world positions, or the true geometry")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    sd, meta = load_encoder(a.enc)
-    cfg = BackboneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["backbone"].items()})
-    enc = GroundedEncoder(cfg)
-    enc.load_state_dict(sd)
-    enc.eval()
+    enc = load_grounded_encoder(a.enc)
     total = 0
     tasks = [t for t in a.tasks.split(",") if t]
     for task in tasks:

@@ -17,12 +17,10 @@ import collections
 import numpy as np
 import torch
 
-from worldpilot.config import BackboneConfig
-from worldpilot.model.backbone import GroundedEncoder
 from worldpilot.sim.grounding import GOAL_TASKS, geometry
 from worldpilot.sim.tabletop import TabletopEnv, make_expert
 from worldpilot.sim.tabletop.tasks import TASKS
-from worldpilot.train.pretrain_encoder import load_encoder
+from worldpilot.train.pretrain_encoder import load_grounded_encoder
 
 
 def main() -> None:
@@ -31,14 +29,10 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=2, help="expert episodes per task")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    sd, meta = load_encoder(a.enc)
-    cfg = BackboneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["backbone"].items()})
-    enc = GroundedEncoder(cfg)
-    enc.load_state_dict(sd)
-    enc.eval()
+    enc = load_grounded_encoder(a.enc)
     errs: dict[tuple[str, str, str], list[float]] = collections.defaultdict(list)
     for task in TASKS:
-        env = TabletopEnv(task, image_size=cfg.image_size)
+        env = TabletopEnv(task, image_size=enc.cfg.image_size)
         for e in range(a.episodes):
             obs, _ = env.reset(seed=2 * 10**6 + e)
             expert = make_expert(env)

@@ -100,6 +100,15 @@ def load_encoder(directory: str | Path, cfg: BackboneConfig | None = None) -> tu
     return load_file(path), meta
 
 
+def load_grounded_encoder(directory: str | Path) -> GroundedEncoder:
+    """The pretrained encoder of `directory`, built with the settings it was trained with, in eval mode."""
+    sd, meta = load_encoder(directory)
+    cfg = BackboneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["backbone"].items()})
+    enc = GroundedEncoder(cfg)
+    enc.load_state_dict(sd)
+    return enc.eval()
+
+
 def check_encoder_config(meta: dict, cfg: BackboneConfig, where: str | Path = "encoder.json") -> None:
     """The policy's backbone settings must be the ones the encoder (its `encoder.json`, `meta`) was trained with."""
     want = encoder_config(cfg)
