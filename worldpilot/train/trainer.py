@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -165,6 +166,7 @@ def build_priors(dataset, preset: str, priors: str | None = None, wam: str | Non
 
 
 def train(job: TrainRun) -> Path:
+    """Train `job` into `job.out`; -> the run directory (RUN/checkpoint is the policy to evaluate or serve)."""
     info = D.init_distributed(job.device)
     if job.threads:
         torch.set_num_threads(job.threads)
@@ -175,21 +177,11 @@ def train(job: TrainRun) -> Path:
     ds = LeRobotDataset(job.data, action_horizon=job.action_horizon)
     priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam)
     image_size = int(ds[0]["images"].shape[1])
-    encoder = None  # (weights, encoder.json) of a pretrained grounded encoder, read and hash-checked once
-    if job.encoder:
-        from worldpilot.train.pretrain_encoder import load_encoder
-
-        encoder = load_encoder(job.encoder)
+    encoder = _pretrained_encoder(job)
     cfg = _model_config(job, ds, prior_info, image_size, None if encoder is None else encoder[1])
     modes = {ACTION_KEY: "mean_std", **({STATE_KEY: "mean_std"} if ds.state_dim else {})}
     normalizer = Normalizer.from_dataset_stats(ds.stats, modes)
-    extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
-             "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
-             "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
-             "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
-    settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
-                "shift_aug": job.shift_aug, "encoder": job.encoder,
-                "model": cfg.to_dict(), "train": asdict(tc), "world_size": info.world_size}
+    extra, settings = _run_records(job, ds, cfg, prior_info, image_size, info.world_size)
 
     model = _build_model(job, cfg, tc.seed, encoder).to(info.device)
     if cfg.wam_only:  # nothing to train: the checkpoint carries the statistics and the WAM to execute
@@ -200,29 +192,80 @@ def train(job: TrainRun) -> Path:
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
     ema = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
-    state = TrainState(step=0)
     torch.manual_seed(tc.seed + 1 + info.rank)  # flow noise, tau and dropout differ across ranks
+    state = _start_or_resume(job, model, opt, ema, settings, info)
+    step_fn = _step_module(model, info)
+    loader = _batch_loader(job, cfg, model, ds, normalizer, priors, info)
+    save = functools.partial(_save, out, model, opt, ema, settings, normalizer, extra, info)
+    _fit(job, model, step_fn, loader, opt, params, ema, state, save, info)
+    if job.verify_sync:
+        _verify_sync(model, out, state.step, info)
+    D.cleanup(info)
+    return out
 
+
+def _pretrained_encoder(job: TrainRun) -> tuple[dict, dict] | None:
+    """(weights, encoder.json) of `job.encoder`, read and hash-checked once; None without one."""
+    if not job.encoder:
+        return None
+    from worldpilot.train.pretrain_encoder import load_encoder
+
+    return load_encoder(job.encoder)
+
+
+def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, world_size: int) -> tuple[dict, dict]:
+    """(what the policy checkpoint records beside the weights, the settings a --resume must match)."""
+    tc = job.optim
+    extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
+             "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
+             "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
+             "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
+    settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
+                "shift_aug": job.shift_aug, "encoder": job.encoder,
+                "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
+    return extra, settings
+
+
+def _start_or_resume(job: TrainRun, model, opt, ema: dict, settings: dict, info) -> TrainState:
+    """The state to train from: RUN/state loaded into `model`, `opt` and `ema` with --resume, else step 0 (and
+    RUN/train_config.json written)."""
+    out = Path(job.out)
     if (out / "state" / "state.json").exists():
         if not job.resume:
             raise SystemExit(f"{out}: a run already exists here; pass --resume to continue it, or choose another --out")
-        state = load_train_state(out / "state", model, opt, ema, settings, info)
-    elif info.is_main:
+        return load_train_state(out / "state", model, opt, ema, settings, info)
+    if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "train_config.json", settings)
+    return TrainState(step=0)
 
+
+def _step_module(model, info) -> nn.Module:
+    """The module whose forward is the loss: DDP-wrapped when distributed."""
     step_fn = _Loss(model)
     if info.enabled:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         step_fn = DDP(step_fn, find_unused_parameters=True)  # a dropped condition leaves some weights unused
+    return step_fn
+
+
+def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> BatchLoader:
+    """This rank's batches; a frozen tiny encoder's features are computed once here instead of every step."""
     features = None
     if cfg.backbone.kind == "tiny" and cfg.backbone.freeze_encoder:
         from worldpilot.train.loader import encode_frames
 
         features = encode_frames(model.backbone.encoder, ds, progress=info.is_main and not job.quiet)
-    loader = BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
-                         info.rank, info.world_size, shift=job.shift_aug, features=features)
+    tc = job.optim
+    return BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
+                       info.rank, info.world_size, shift=job.shift_aug, features=features)
+
+
+def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: TrainState, save, info) -> None:
+    """The step loop, from `state.step` to `job.optim.steps`: a log row every `log_every` steps and `save(state)`
+    every `save_every` steps and at the last."""
+    tc, out = job.optim, Path(job.out)
     log = _Logger(out, info.is_main, state.step)
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {job.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or job.quiet, dynamic_ncols=True)
@@ -246,18 +289,19 @@ def train(job: TrainRun) -> Path:
             t_last, n_last = time.perf_counter(), 0
         bar.update(1)
         if state.step % tc.save_every == 0 or state.step == tc.steps:
-            save_rng(out / "state", info)
-            D.barrier(info)
-            if info.is_main:
-                save_train_state(out / "state", model, opt, ema, settings, state, info)
-                save_policy(out / "checkpoint", model, state.step, normalizer, extra, state_dict=_ema_state(ema, model))
-            D.barrier(info)
+            save(state)
     bar.close()
     log.close()
-    if job.verify_sync:
-        _verify_sync(model, out, state.step, info)
-    D.cleanup(info)
-    return out
+
+
+def _save(out: Path, model, opt, ema: dict, settings: dict, normalizer, extra: dict, info, state: TrainState) -> None:
+    """RUN/state (what --resume needs, every rank's RNG) and RUN/checkpoint (the EMA weights) at `state.step`."""
+    save_rng(out / "state", info)
+    D.barrier(info)
+    if info.is_main:
+        save_train_state(out / "state", model, opt, ema, settings, state, info)
+        save_policy(out / "checkpoint", model, state.step, normalizer, extra, state_dict=_ema_state(ema, model))
+    D.barrier(info)
 
 
 def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta: dict | None):
