@@ -238,59 +238,30 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
     if (out / "train_state").exists() and not resume:
         raise WamCheckpointError(f"{out}/train_state exists: pass --resume to continue it, or choose a new --out")
     t_start, cpu_start = time.time(), time.process_time()
-    train_eps, held_eps = split_episodes(demos, opts.holdout, opts.seed)
-    post = load_frames(demos, opts.future_offset, train_eps, opts.max_frames, "reading demonstrations", progress)
-    held = load_frames(demos, opts.future_offset, held_eps, None, "reading held-out episodes", progress) \
-        if held_eps else post
-    pre = post if pretrain is None else load_frames(pretrain, opts.future_offset, None, opts.max_frames,
-                                                     "reading pretraining corpus", progress)
-    cfg = make_wam_config(opts.size, num_views=post.images.shape[1], image_size=post.images.shape[2],
-                          state_dim=post.state.shape[1], action_dim=post.action.shape[1], traj_len=opts.traj_len,
-                          future_offset=opts.future_offset, action_free=opts.action_free)
-    with torch.random.fork_rng():  # initial weights from the seed alone, the caller's RNG untouched
-        torch.manual_seed(opts.seed)
-        wam = TinyWAM(cfg)
-    wam.set_stats(post.state.mean(0), post.state.std(0), post.action.mean(0), post.action.std(0))
-    phase, start, reports, timings, opt_state = "vae", 0, {}, {"read_s": time.time() - t_start}, None
-    if resume and (out / "train_state" / "state.json").exists():
-        meta = load_state(out, wam, opts)
-        phase, start, reports, timings = meta["phase"], meta["step"], meta["reports"], meta["timings"]
-        timings["read_s"] = timings.get("read_s", 0.0) + time.time() - t_start
-        opt_state = {"state": meta["opt_state"], "param_groups": meta["param_groups"]}
-        print(f"resuming at phase {phase}, step {start}")
+    train_eps, held_eps, pre, post, held = _read_tables(demos, pretrain, opts, progress)
+    wam = _new_wam(opts, post)
+    cfg = wam.cfg
+    phase, start, reports, timings, opt_state = _starting_point(out, wam, opts, resume, t_start)
     base_wall, base_cpu = timings.get("total_s", 0.0), timings.get("cpu_s", 0.0)
 
     def stamp():  # totals over every invocation up to the last checkpoint (a resumed run adds to the killed one's)
         timings["total_s"] = base_wall + time.time() - t_start
         timings["cpu_s"] = base_cpu + time.process_time() - cpu_start  # all threads' CPU time
 
+    def checkpoint(opt, ph: str, step: int) -> None:
+        stamp()
+        save_state(out, wam, opt, ph, step, opts, reports, timings)
+
     texts = {id(t): tokenize(t.instruction, cfg.text_vocab, cfg.text_len) for t in (pre, post, held)}
     latents: dict[int, torch.Tensor] = {}
-
     for ph in PHASES[PHASES.index(phase):] if phase in PHASES else ():
         t0 = time.time()
-        total = opts.steps(ph)
         with_actions = ph == "posttrain" and not cfg.action_free
         if ph != "vae" and not latents:  # the VAE is frozen from here on
             latents = {id(t): encode_table(wam, t) for t in (pre, post, held)}
-        opt = make_optimizer(wam, ph, opts)
-        if opt_state is not None and ph == phase and opt_state["param_groups"] is not None:
-            opt.load_state_dict(opt_state)
-        wam.train()
-        bar = tqdm(range(start, total), desc=f"train-wam {ph}", disable=not progress, initial=start, total=total,
-                   mininterval=1.0)
-        ema = None
         table = pre if ph in ("vae", "pretrain") else post
-        for step in bar:
-            loss, logs = _phase_step(wam, opt, ph, step, total, table, latents.get(id(table)), texts[id(table)], opts,
-                                     with_actions)
-            ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-            bar.set_postfix(loss=f"{ema:.4f}", **{k: f"{v:.4f}" for k, v in logs.items()})
-            if (step + 1) % opts.save_every == 0 and step + 1 < total:
-                stamp()
-                save_state(out, wam, opt, ph, step + 1, opts, reports, timings)
-        bar.close()
-        wam.eval()
+        _train_phase(wam, ph, start, opt_state, table, latents.get(id(table)), texts[id(table)], opts, with_actions,
+                     progress, checkpoint)
         timings[f"{ph}_s"] = timings.get(f"{ph}_s", 0.0) + time.time() - t0
         if ph == "vae":
             set_latent_scale(wam, pre)
@@ -298,22 +269,85 @@ def train_wam(demos, out: str | Path, pretrain=None, opts: TrainOptions = TrainO
             latents = latents or {id(t): encode_table(wam, t) for t in (pre, post, held)}
             reports[ph] = evaluate(wam, held, latents[id(held)], opts, with_actions, cfg.num_steps)
         nxt = PHASES.index(ph) + 1
-        stamp()
-        save_state(out, wam, None, PHASES[nxt] if nxt < len(PHASES) else "done", 0, opts, reports, timings)
+        checkpoint(None, PHASES[nxt] if nxt < len(PHASES) else "done", 0)
         start, opt_state = 0, None
 
     stamp()
-    report = {"held_out": reports, "timings": timings, "options": asdict(opts),
-              "frames": {"pretrain": len(pre), "posttrain": len(post), "held_out": len(held)},
-              "episodes": {"train": train_eps, "held_out": held_eps},  # no held-out: the report is on train frames
-              "datasets": {"posttrain": getattr(demos, "fingerprint", None),
-                           "pretrain": getattr(pretrain, "fingerprint", None) if pretrain is not None else None},
-              "shapes": {"latent": [cfg.num_tokens, cfg.token_dim],
-                         "trajectory": None if cfg.action_free else [cfg.traj_len, cfg.action_dim]}}
-    step_total = sum(opts.steps(p) for p in PHASES)
-    report["wam_hash"] = save_wam(out, wam, step_total, extra={"report": report})
+    report = _final_report(cfg, opts, reports, timings, demos, pretrain, (pre, post, held), (train_eps, held_eps))
+    report["wam_hash"] = save_wam(out, wam, sum(opts.steps(p) for p in PHASES), extra={"report": report})
     write_json(out / "report.json", report)
     return report
+
+
+def _read_tables(demos, pretrain, opts: TrainOptions, progress: bool):
+    """-> (train episodes, held-out episodes, pretraining frames, post-training frames, held-out frames); without
+    held-out episodes the held-out table is the post-training one, without a corpus the pretraining one too."""
+    train_eps, held_eps = split_episodes(demos, opts.holdout, opts.seed)
+    post = load_frames(demos, opts.future_offset, train_eps, opts.max_frames, "reading demonstrations", progress)
+    held = load_frames(demos, opts.future_offset, held_eps, None, "reading held-out episodes", progress) \
+        if held_eps else post
+    pre = post if pretrain is None else load_frames(pretrain, opts.future_offset, None, opts.max_frames,
+                                                     "reading pretraining corpus", progress)
+    return train_eps, held_eps, pre, post, held
+
+
+def _starting_point(out: Path, wam: TinyWAM, opts: TrainOptions, resume: bool, t_start: float):
+    """-> (phase, step, reports, timings, optimizer state) to go on from: OUT/train_state's with `resume` (its
+    weights loaded into `wam`), else the start of the VAE phase; `read_s` counts the reading up to here."""
+    if not (resume and (out / "train_state" / "state.json").exists()):
+        return "vae", 0, {}, {"read_s": time.time() - t_start}, None
+    meta = load_state(out, wam, opts)
+    phase, start, reports, timings = meta["phase"], meta["step"], meta["reports"], meta["timings"]
+    timings["read_s"] = timings.get("read_s", 0.0) + time.time() - t_start
+    print(f"resuming at phase {phase}, step {start}")
+    return phase, start, reports, timings, {"state": meta["opt_state"], "param_groups": meta["param_groups"]}
+
+
+def _new_wam(opts: TrainOptions, post: FrameTable) -> TinyWAM:
+    """The initial WAM for the frames of `post`, with their state and action statistics."""
+    cfg = make_wam_config(opts.size, num_views=post.images.shape[1], image_size=post.images.shape[2],
+                          state_dim=post.state.shape[1], action_dim=post.action.shape[1], traj_len=opts.traj_len,
+                          future_offset=opts.future_offset, action_free=opts.action_free)
+    with torch.random.fork_rng():  # initial weights from the seed alone, the caller's RNG untouched
+        torch.manual_seed(opts.seed)
+        wam = TinyWAM(cfg)
+    wam.set_stats(post.state.mean(0), post.state.std(0), post.action.mean(0), post.action.std(0))
+    return wam
+
+
+def _train_phase(wam: TinyWAM, ph: str, start: int, opt_state: dict | None, table: FrameTable, latents, text,
+                 opts: TrainOptions, with_actions: bool, progress: bool, checkpoint) -> None:
+    """Steps `start`.. of phase `ph` on `table`, the optimizer resumed from `opt_state` if given;
+    `checkpoint(opt, ph, step)` every `save_every` steps before the last."""
+    total = opts.steps(ph)
+    opt = make_optimizer(wam, ph, opts)
+    if opt_state is not None and opt_state["param_groups"] is not None:
+        opt.load_state_dict(opt_state)
+    wam.train()
+    bar = tqdm(range(start, total), desc=f"train-wam {ph}", disable=not progress, initial=start, total=total,
+               mininterval=1.0)
+    ema = None
+    for step in bar:
+        loss, logs = _phase_step(wam, opt, ph, step, total, table, latents, text, opts, with_actions)
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        bar.set_postfix(loss=f"{ema:.4f}", **{k: f"{v:.4f}" for k, v in logs.items()})
+        if (step + 1) % opts.save_every == 0 and step + 1 < total:
+            checkpoint(opt, ph, step + 1)
+    bar.close()
+    wam.eval()
+
+
+def _final_report(cfg, opts: TrainOptions, reports: dict, timings: dict, demos, pretrain, tables, episodes) -> dict:
+    """report.json: the held-out reports, timings, options, and what was trained on (`tables` = (pre, post, held)
+    frames, `episodes` = (train, held-out) episode indices)."""
+    (pre, post, held), (train_eps, held_eps) = tables, episodes
+    return {"held_out": reports, "timings": timings, "options": asdict(opts),
+            "frames": {"pretrain": len(pre), "posttrain": len(post), "held_out": len(held)},
+            "episodes": {"train": train_eps, "held_out": held_eps},  # no held-out: the report is on train frames
+            "datasets": {"posttrain": getattr(demos, "fingerprint", None),
+                         "pretrain": getattr(pretrain, "fingerprint", None) if pretrain is not None else None},
+            "shapes": {"latent": [cfg.num_tokens, cfg.token_dim],
+                       "trajectory": None if cfg.action_free else [cfg.traj_len, cfg.action_dim]}}
 
 
 def add_arguments(parser: argparse.ArgumentParser):
