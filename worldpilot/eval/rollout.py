@@ -225,57 +225,18 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     pool = EnvPool(_image_size(meta))
     pending = deque(specs)
     slots: list[_Slot | None] = [None] * min(settings.envs, len(specs))
-
-    def start(i: int, spec: EpisodeSpec) -> _Slot:
-        env = pool.get(spec.task, make_perturbation(spec))
-        obs, _ = env.reset(seed=spec.seed)
-        client = clients[i] if clients else None
-        broker = ActionChunkBroker(replan_every=n)
-        if client is not None:
-            client.reset()
-        cap = min(settings.max_steps, env.max_steps) if settings.max_steps else env.max_steps
-        slot = _Slot(spec, env, broker, client, obs, np.random.default_rng([spec.seed, _NOISE_STREAM]), cap)
-        slot.frames = [_frame(obs)] if spec.video and settings.video_dir else None
-        slot.actions = [] if settings.record_actions else None
-        return slot
-
     try:
         if policy is not None and not clients:  # the first call pays for lazy init; keep it out of the latencies
-            first = pool.get(specs[0].task, None)
-            policy.infer_batch([first.reset(seed=0)[0]], noise=np.zeros((1, horizon, width), np.float32))
-            policy.reset()
-            pool.put(first)
+            _warm_up(policy, pool, specs[0].task, horizon, width)
         while pending or any(slots):
             for i, s in enumerate(slots):
                 if s is None and pending:
-                    slots[i] = start(i, pending.popleft())
-            live = [s for s in slots if s is not None]
-            deciding = [s for s in live if s.broker.needs_chunk]
+                    slots[i] = _start_slot(pool, pending.popleft(), clients[i] if clients else None, settings)
+            deciding = [s for s in slots if s is not None and s.broker.needs_chunk]
             if deciding:
-                noise = np.stack([s.rng.standard_normal((horizon, width), dtype=np.float32) for s in deciding])
-                if clients:  # one request per env; the noise travels with the request (docs/serve.md)
-                    for s, x in zip(deciding, noise, strict=True):
-                        t0 = time.perf_counter()
-                        out = s.client.infer({**s.obs, "noise": x})
-                        s.broker.set_chunk(out)
-                        s.timing.append(_timing_row(out, 1, 1e3 * (time.perf_counter() - t0)))
-                else:
-                    outs = policy.infer_batch([s.obs for s in deciding], noise=noise)
-                    for s, out in zip(deciding, outs, strict=True):
-                        s.broker.set_chunk(out)
-                        s.timing.append(_timing_row(out, len(deciding)))
+                _hand_out_chunks(deciding, None if clients else policy, horizon, width)
             for i, s in enumerate(slots):
-                if s is None:
-                    continue
-                action = np.asarray(s.broker.step()["actions"], dtype=np.float32)
-                s.obs, _, terminated, truncated, info = s.env.step(action)
-                s.t += 1
-                s.success = s.success or bool(info.get("success", terminated))
-                if s.frames is not None:
-                    s.frames.append(_frame(s.obs))
-                if s.actions is not None:
-                    s.actions.append(action.tolist())
-                if terminated or truncated or s.success or s.t >= s.max_steps:
+                if s is not None and _step_slot(s):
                     yield _finish(s, settings)
                     pool.put(s.env)
                     slots[i] = None
@@ -283,6 +244,58 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
         pool.close()
         for c in clients:
             getattr(c, "close", lambda: None)()
+
+
+def _warm_up(policy, pool: EnvPool, task: str, horizon: int, width: int) -> None:
+    """One call on a reset scene of `task`, so that no episode's first latency holds the policy's lazy init."""
+    first = pool.get(task, None)
+    policy.infer_batch([first.reset(seed=0)[0]], noise=np.zeros((1, horizon, width), np.float32))
+    policy.reset()
+    pool.put(first)
+
+
+def _start_slot(pool: EnvPool, spec: EpisodeSpec, client, settings: RolloutSettings) -> _Slot:
+    """Episode `spec` on an env from `pool`, reset to its seed, with a fresh broker (and its slot's `client`)."""
+    env = pool.get(spec.task, make_perturbation(spec))
+    obs, _ = env.reset(seed=spec.seed)
+    broker = ActionChunkBroker(replan_every=settings.replan_every)
+    if client is not None:
+        client.reset()
+    cap = min(settings.max_steps, env.max_steps) if settings.max_steps else env.max_steps
+    slot = _Slot(spec, env, broker, client, obs, np.random.default_rng([spec.seed, _NOISE_STREAM]), cap)
+    slot.frames = [_frame(obs)] if spec.video and settings.video_dir else None
+    slot.actions = [] if settings.record_actions else None
+    return slot
+
+
+def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int) -> None:
+    """A new chunk into the broker of each slot in `deciding`, from one batched `policy` call, or (policy None)
+    from each slot's own client; every slot's flow noise is drawn from its own episode's generator."""
+    noise = np.stack([s.rng.standard_normal((horizon, width), dtype=np.float32) for s in deciding])
+    if policy is None:  # one request per env; the noise travels with the request (docs/serve.md)
+        for s, x in zip(deciding, noise, strict=True):
+            t0 = time.perf_counter()
+            out = s.client.infer({**s.obs, "noise": x})
+            s.broker.set_chunk(out)
+            s.timing.append(_timing_row(out, 1, 1e3 * (time.perf_counter() - t0)))
+        return
+    outs = policy.infer_batch([s.obs for s in deciding], noise=noise)
+    for s, out in zip(deciding, outs, strict=True):
+        s.broker.set_chunk(out)
+        s.timing.append(_timing_row(out, len(deciding)))
+
+
+def _step_slot(s: _Slot) -> bool:
+    """The slot's env takes its broker's next action; -> whether the episode is over."""
+    action = np.asarray(s.broker.step()["actions"], dtype=np.float32)
+    s.obs, _, terminated, truncated, info = s.env.step(action)
+    s.t += 1
+    s.success = s.success or bool(info.get("success", terminated))
+    if s.frames is not None:
+        s.frames.append(_frame(s.obs))
+    if s.actions is not None:
+        s.actions.append(action.tolist())
+    return bool(terminated or truncated or s.success or s.t >= s.max_steps)
 
 
 def _frame(obs: dict) -> np.ndarray:
