@@ -242,15 +242,7 @@ class LeRobotDataset:
         if self.action_key is None:
             raise DatasetError(f"{self.root / 'meta/info.json'}: no 'action' feature among {list(self.features)}")
 
-        rows = self.meta.episode_rows
-        if episodes is not None:
-            known = {r["episode_index"] for r in rows}
-            unknown = sorted(set(episodes) - known)
-            if unknown:
-                raise ValueError(f"episodes {unknown} are not in {self.root} (it has {len(rows)} episodes)")
-            wanted = set(episodes)
-            rows = [r for r in rows if r["episode_index"] in wanted]
-        self._rows = rows
+        rows = self._rows = self._select_episodes(episodes)
 
         vec_keys = [k for k in (self.state_key, self.action_key) if k] + ["task_index", "index", "timestamp"]
         img_cols = [k for k in self.camera_keys if self.features[k]["dtype"] == "image"]
@@ -266,6 +258,37 @@ class LeRobotDataset:
         self.num_frames, self.state_dim, self.action_dim = n, self._state.shape[1], self._actions.shape[1]
         self._task_names = {i: t for t, i in self.meta.tasks.items()}
 
+        self._index_episodes(rows)
+
+        self._images = {k: self._load_camera(k, tables) for k in self.camera_keys}  # key -> (N, H, W, 3) uint8
+        shapes = {k: v.shape[1:] for k, v in self._images.items()}
+        if len(set(shapes.values())) > 1:
+            raise ValueError(f"cameras differ in shape {shapes}; pass camera_keys= to pick same-shaped ones")
+        self.image_shape = next(iter(shapes.values()), (0, 0, 3))
+        stats = self.meta.stats()
+        if stats is None:  # a foreign dataset without stats: compute the vectors' from the data
+            stats = {k: compute_stats(cols[k]) for k in (self.state_key, self.action_key) if k}
+            stats = stats_from_json(stats_to_json(stats))
+        self.stats: dict[str, dict[str, np.ndarray]] = stats
+        self.fingerprint = self._fingerprint()
+
+    # ------------------------------------------------------------------ loading
+    def _select_episodes(self, episodes: list[int] | None) -> list[dict]:
+        """The metadata rows of `episodes` (all finished episodes if None), in episode order."""
+        rows = self.meta.episode_rows
+        if episodes is None:
+            return rows
+        known = {r["episode_index"] for r in rows}
+        unknown = sorted(set(episodes) - known)
+        if unknown:
+            raise ValueError(f"episodes {unknown} are not in {self.root} (it has {len(rows)} episodes)")
+        wanted = set(episodes)
+        return [r for r in rows if r["episode_index"] in wanted]
+
+    def _index_episodes(self, rows: list[dict]) -> None:
+        """`self.episodes` (one dict per selected episode: positions, tasks, global index range) and, per frame
+        position, its episode, its frame index within it and the position of that episode's last frame."""
+        n = self.num_frames
         self.episodes, self._episode_index, self._frame_index = [], np.empty(n, np.int64), np.empty(n, np.int64)
         self._ep_end = np.empty(n, np.int64)  # position of the last frame of each frame's episode
         start = 0
@@ -281,19 +304,6 @@ class LeRobotDataset:
             self._ep_end[start:start + length] = start + length - 1
             start += length
 
-        self._images = {k: self._load_camera(k, tables) for k in self.camera_keys}  # key -> (N, H, W, 3) uint8
-        shapes = {k: v.shape[1:] for k, v in self._images.items()}
-        if len(set(shapes.values())) > 1:
-            raise ValueError(f"cameras differ in shape {shapes}; pass camera_keys= to pick same-shaped ones")
-        self.image_shape = next(iter(shapes.values()), (0, 0, 3))
-        stats = self.meta.stats()
-        if stats is None:  # a foreign dataset without stats: compute the vectors' from the data
-            stats = {k: compute_stats(cols[k]) for k in (self.state_key, self.action_key) if k}
-            stats = stats_from_json(stats_to_json(stats))
-        self.stats: dict[str, dict[str, np.ndarray]] = stats
-        self.fingerprint = self._fingerprint()
-
-    # ------------------------------------------------------------------ loading
     @staticmethod
     def _camera_key(key: str, all_cams: list[str]) -> str:
         for cand in (key, f"observation.images.{key}"):
