@@ -98,6 +98,30 @@ def _locate_frames(files: list[Path], g_index: np.ndarray, start_of: dict[int, i
     return where_file, where_row, fields
 
 
+def _cache_header(meta: dict, files: list[Path], fields: dict[str, tuple[int, ...]], fingerprint: str,
+                  num_frames: int, shard_size: int) -> dict:
+    """The prior cache's manifest header for an import: meta.json's entries (or their defaults), the fields
+    found in `files`, and the files' names and combined sha256."""
+    digest = hashlib.sha256("".join(sha256_file(p) for p in files).encode()).hexdigest()
+    return {
+        "source": meta.get("source", "external"),
+        "wam_hash": meta.get("wam_hash", f"external:{digest}"),
+        "steps": meta.get("steps"),
+        "latent_step": meta.get("latent_step"),
+        "seed": meta.get("seed"),
+        "action_free": bool(meta.get("action_free", "trajectory" not in fields)),
+        "decode_images": "image" in fields,
+        "dataset_fingerprint": fingerprint,
+        "num_frames": num_frames,
+        "shard_size": int(shard_size),
+        "fields": {k: {"shape": list(v)} for k, v in fields.items()},
+        "trajectory_units": meta.get("trajectory_units", "raw"),
+        "latent_space": meta.get("latent_space", "external"),
+        "description": meta.get("description", ""),
+        "imported_from": {"files": [p.name for p in files], "sha256": digest},
+    }
+
+
 def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1024, meta_overrides: dict | None = None,
                   progress: bool = True) -> dict:
     """Write the priors in `src` as a prior cache at `out`; returns the manifest header."""
@@ -114,25 +138,7 @@ def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1
         raise PriorCacheError(f"{src}: {len(missing)} of {len(g_index)} dataset frames have no prior "
                               f"(first: index {int(g_index[missing[0]])}); every frame must be covered")
 
-    digest = hashlib.sha256("".join(sha256_file(p) for p in files).encode()).hexdigest()
-    header = {
-        "source": meta.get("source", "external"),
-        "wam_hash": meta.get("wam_hash", f"external:{digest}"),
-        "steps": meta.get("steps"),
-        "latent_step": meta.get("latent_step"),
-        "seed": meta.get("seed"),
-        "action_free": bool(meta.get("action_free", "trajectory" not in fields)),
-        "decode_images": "image" in fields,
-        "dataset_fingerprint": dataset.fingerprint,
-        "num_frames": len(g_index),
-        "shard_size": int(shard_size),
-        "fields": {k: {"shape": list(v)} for k, v in fields.items()},
-        "trajectory_units": meta.get("trajectory_units", "raw"),
-        "latent_space": meta.get("latent_space", "external"),
-        "description": meta.get("description", ""),
-        "imported_from": {"files": [p.name for p in files], "sha256": digest},
-    }
-    writer = CacheWriter(out, header)
+    writer = CacheWriter(out, _cache_header(meta, files, fields, dataset.fingerprint, len(g_index), shard_size))
 
     # pass 2: shard by shard, each gathered from the few files that hold its frames (two kept open)
     loaded: dict[int, dict[str, np.ndarray]] = {}
