@@ -188,8 +188,6 @@ def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
     from worldpilot.sim.grounding import load_grounding_set, make_grounding_set
     from worldpilot.sim.tabletop import TabletopEnv  # the grounding set stores the tabletop's proprio state
 
@@ -205,28 +203,48 @@ def run(args) -> int:
     if args.steps == 0:
         print(f"pretrain-encoder: grounding set ready in {args.out / 'grounding'} (--steps 0: no training)")
         return 0
-    done = args.out / "encoder.json"
-    if done.exists():
-        meta = json.loads(done.read_text())
-        if meta.get("step") == args.steps and meta.get("settings") == _settings(args, cfg):
-            print(f"pretrain-encoder: {args.out} holds the encoder of these settings already (step {args.steps})")
-            return 0
+    if _trained_already(args, cfg):
+        print(f"pretrain-encoder: {args.out} holds the encoder of these settings already (step {args.steps})")
+        return 0
     data = load_grounding_set(args.out / "grounding")
     train_idx, val_idx = held_out_split(data)
     val = {k: v[val_idx] for k, v in data.items()}
-    # the whole set stays as loaded (no ~1 GB copy of the training images); batches draw from `train_idx`
-    images, heat = torch.from_numpy(data["images"]), torch.from_numpy(data["heat"].astype(np.float32))
-    fine, geom = torch.from_numpy(data["fine"]), torch.from_numpy(data["geometry"])
-    has_goal, instr = torch.from_numpy(data["has_goal"]), list(data["instruction"])
     train_idx = torch.from_numpy(train_idx)
-
     enc = _new_encoder(cfg, data, train_idx, args.seed, args.out / "grounding")
-    proprio = torch.from_numpy(data["state"])
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
     settings = _settings(args, cfg)
     state_dir = args.out / "state"
     step = _resume(enc, opt, state_dir, settings)
-    t0, warm = time.time(), 100
+    t0 = time.time()
+    step = _train_steps(enc, opt, data, train_idx, step, args, state_dir, settings)
+    metrics = _evaluate(enc, val, val["task"])
+    metrics["train_seconds_this_run"] = round(time.time() - t0, 1)
+    save_encoder(args.out, enc, step, metrics, settings)
+    _report(args.out, step, metrics)
+    return 0
+
+
+def _trained_already(args, cfg: BackboneConfig) -> bool:
+    """Whether `--out` holds the finished encoder of these settings and this many steps."""
+    done = args.out / "encoder.json"
+    if not done.exists():
+        return False
+    meta = json.loads(done.read_text())
+    return meta.get("step") == args.steps and meta.get("settings") == _settings(args, cfg)
+
+
+def _train_steps(enc: GroundedEncoder, opt: torch.optim.Optimizer, data: dict, train_idx: torch.Tensor, step: int,
+                 args, state_dir: Path, settings: dict) -> int:
+    """The step loop, from `step` to `args.steps`, on batches drawn from `train_idx` (seeded by the step), with a
+    resumable save to `state_dir` every `save_every` steps before the last; -> the final step."""
+    from tqdm import tqdm
+
+    # the whole set stays as loaded (no ~1 GB copy of the training images); batches draw from `train_idx`
+    images, heat = torch.from_numpy(data["images"]), torch.from_numpy(data["heat"].astype(np.float32))
+    fine, geom = torch.from_numpy(data["fine"]), torch.from_numpy(data["geometry"])
+    has_goal, instr = torch.from_numpy(data["has_goal"]), list(data["instruction"])
+    proprio = torch.from_numpy(data["state"])
+    warm = 100
     bar = tqdm(total=args.steps, initial=step, desc="pretrain-encoder", unit="step", disable=args.quiet)
     while step < args.steps:
         lr = args.lr * min(1.0, (step + 1) / warm) * 0.5 * (1 + math.cos(math.pi * step / args.steps))
@@ -246,11 +264,7 @@ def run(args) -> int:
         if step % args.save_every == 0 and step < args.steps:
             _save_state(enc, opt, state_dir, step, settings)
     bar.close()
-    metrics = _evaluate(enc, val, val["task"])
-    metrics["train_seconds_this_run"] = round(time.time() - t0, 1)
-    save_encoder(args.out, enc, step, metrics, settings)
-    _report(args.out, step, metrics)
-    return 0
+    return step
 
 
 def _new_encoder(cfg: BackboneConfig, data: dict, train_idx: torch.Tensor, seed: int, where: Path) -> GroundedEncoder:
