@@ -141,7 +141,7 @@ class _Inline:
 
 
 def run(args) -> int:
-    """`worldpilot collect`. The submit / take-in-slot-order / retry / write loop stays in one piece (~70 lines):
+    """`worldpilot collect`. The submit / take-in-slot-order / retry / write loop stays whole (~70 lines):
     its invariants (episode k is slot k, episodes are written in slot order, a retry reuses its slot with the
     next attempt's seed) are checked by reading them together."""
     from tqdm import tqdm
