@@ -277,8 +277,9 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     meta = json.loads((out / "encoder.json").read_text())
     mt = meta["metrics"]
     assert meta["step"] == 150 and mt["held_out_scenes"] == 40
-    # chance for the arg-max cell is ~1/64; measured 0.625 (agentview target; 0.600 before the geometry head was
-    # added), 0.739 (goal), 0.425 (wrist); an untrained encoder scores 0.075 on the same 40 held-out scenes
+    # chance for the arg-max cell is ~1/64; measured 0.775 (agentview target), 0.800 (goal), 0.725 (wrist) with the
+    # shared warmup-cosine schedule (0.850, 0.800, 0.725 with the encoder's former one); an untrained encoder
+    # scores 0.075 on the same 40 held-out scenes
     assert mt["agentview_target"] > 0.3, (mt, took)
     assert mt["agentview_goal"] > 0.3, mt
 

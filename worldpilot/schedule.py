@@ -1,4 +1,5 @@
-"""The learning-rate schedule shared by policy training and WAM training: linear warmup, then cosine decay."""
+"""The learning-rate schedule shared by policy training, WAM training and encoder pretraining: linear warmup, then
+cosine decay."""
 
 from __future__ import annotations
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -35,9 +34,11 @@ from worldpilot.checkpoint import CheckpointError, save_tensors
 from worldpilot.config import BackboneConfig
 from worldpilot.fileio import read_format_json, sha256_file, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
+from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.train.state import _optimizer_tensors, optimizer_state
 
 FORMAT = "worldpilot-encoder/3"  # /2: the fine map and its keypoints; /3: the geometry heads read the hand state
+WARMUP_STEPS = 100  # the learning rate rises linearly over these, then falls along a half cosine to 0
 ENCODER_KEYS = ("image_size", "patch", "channels", "text_width", "text_vocab", "text_len", "num_views", "hand_state_dim")
 
 
@@ -244,12 +245,10 @@ def _train_steps(enc: GroundedEncoder, opt: torch.optim.Optimizer, data: dict, t
     fine, geom = torch.from_numpy(data["fine"]), torch.from_numpy(data["geometry"])
     has_goal, instr = torch.from_numpy(data["has_goal"]), list(data["instruction"])
     proprio = torch.from_numpy(data["state"])
-    warm = 100
     bar = tqdm(total=args.steps, initial=step, desc="pretrain-encoder", unit="step", disable=args.quiet)
     while step < args.steps:
-        lr = args.lr * min(1.0, (step + 1) / warm) * 0.5 * (1 + math.cos(math.pi * step / args.steps))
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = warmup_cosine_lr(step, args.steps, args.lr, WARMUP_STEPS, 0.0)
         rng = np.random.default_rng([args.seed, step])
         idx = train_idx[torch.from_numpy(rng.integers(0, len(train_idx), args.batch_size))]
         out = enc(images[idx], [instr[i] for i in idx], proprio[idx] if enc.hand_dim else None)
