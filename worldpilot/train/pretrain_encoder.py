@@ -84,7 +84,10 @@ def save_encoder(directory: Path, enc: GroundedEncoder, step: int, metrics: dict
 def _settings(args, cfg: BackboneConfig) -> dict:
     return {"scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
             "geometry_weight": args.geometry_weight, "hand_state": args.hand_state,
-            "backbone": encoder_config(cfg)}
+            "backbone": encoder_config(cfg),
+            # recorded so that an encoder made under the old multiplicative warm-up x cosine is neither taken
+            # as finished nor resumed under this one
+            "schedule": f"warmup_cosine_lr(warmup={WARMUP_STEPS}, min_ratio=0.0)"}
 
 
 def load_encoder(directory: str | Path, cfg: BackboneConfig | None = None) -> tuple[dict, dict]:
