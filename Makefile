@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 DEMO_PRESET ?= default
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install gl lint clean
+.PHONY: demo test install gl lint clean pretrained-encoder
 
 install: $(STAMP) $(GL_STAMP)
 
@@ -42,6 +42,14 @@ gl: $(GL_STAMP)
 
 test: install
 	$(PY) -m pytest tests
+
+# The encoder `make demo` starts from (worldpilot/pretrained/tabletop_encoder; docs/encoder.md): render 100,000
+# grounding scenes, pretrain 6,000 steps on both cores, keep the weights and encoder.json. Resumable.
+ENCODER_BUILD ?= runs/pretrained-encoder
+pretrained-encoder: install
+	$(VENV)/bin/worldpilot pretrain-encoder --out $(ENCODER_BUILD) --scenes 100000 --steps 6000 --seed 0 --threads 2
+	mkdir -p worldpilot/pretrained/tabletop_encoder
+	cp $(ENCODER_BUILD)/encoder.json $(ENCODER_BUILD)/encoder.safetensors worldpilot/pretrained/tabletop_encoder/
 
 demo: install
 	$(VENV)/bin/worldpilot demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)

@@ -24,6 +24,6 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     t0 = time.time()
     assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0  # everything is skipped now
-    # collect x2, grounding set, encoder+wam+priors, train, wam-only, eval x3
-    assert capsys.readouterr().out.count("skipped") == 9
+    # collect x2, grounding set, encoder+wam+priors, train (+ baseline's eval), wam-only, eval full and wam-only
+    assert capsys.readouterr().out.count("skipped") == 8
     assert time.time() - t0 < first / 3

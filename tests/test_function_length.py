@@ -12,10 +12,7 @@ REPO = Path(__file__).resolve().parents[1]
 MAX_LINES = 60
 REASON = "stays whole"  # the phrase a long function's docstring carries, followed by why
 
-ALLOWED = {
-    # demo.run is being reworked in another change (the demo's stages); remove this entry when that lands
-    "worldpilot/demo.py:run",
-}
+ALLOWED: set[str] = set()  # "path:qualname" of a long function exempted for a while, with a comment saying why
 
 
 def long_functions(source: str, max_lines: int = MAX_LINES) -> list[tuple[str, int, int]]:

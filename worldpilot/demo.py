@@ -1,10 +1,16 @@
 """`worldpilot demo`: the whole chain on the embedded default, World Pilot against its baseline.
 
-collect demonstrations and the WAM's visually randomized corpus -> render the grounding set -> pretrain
-the image-language encoder, and side by side train the WAM and precompute its prior cache -> train
-`baseline` and `full` from the same pretrained encoder (side by side, one core each) -> evaluate both on
-the unperturbed suite and the 7 perturbation axes, on the same episodes -> print the side-by-side table,
-the paired difference, per-task success and `wam-only` (the WAM's own trajectory executed).
+collect demonstrations and the WAM's visually randomized corpus -> train the WAM and precompute its prior
+cache -> train `baseline` and `full` from the same pretrained image-language encoder -> evaluate both on the
+unperturbed suite and the 7 perturbation axes, on the same episodes -> print the side-by-side table, the
+paired difference, per-task success and `wam-only` (the WAM's own trajectory executed).
+
+The encoder is the analogue of the paper's pretrained VLM: by default the demo starts from the one shipped in
+`worldpilot/pretrained/tabletop_encoder` (built by `make pretrained-encoder`, docs/encoder.md), as a VLA
+starts from downloaded VLM weights; `--encoder train` renders the grounding set and pretrains it inside the
+demo instead (the smoke preset does, on a tiny set). Two lanes share the two cores: the WAM, its prior cache
+and the policies that need priors on one; the prior-free policies (`baseline`), trained and then evaluated on
+one worker, on the other.
 
 Every stage runs as its own process (so memory is returned between stages), shows its progress, is
 skipped when its output exists and was made with the same settings, and resumes after a crash.
@@ -22,6 +28,9 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+# the shipped encoder (encoder.json + encoder.safetensors), made by `make pretrained-encoder`
+PRETRAINED_ENCODER = Path(__file__).resolve().parent / "pretrained" / "tabletop_encoder"
+
 
 @dataclass(frozen=True)
 class DemoPreset:
@@ -36,21 +45,24 @@ class DemoPreset:
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
-    scenes: int = 40000  # grounding set for pretraining the encoder
-    encoder_steps: int = 2500
+    scenes: int = 40000  # grounding set for pretraining the encoder (--encoder train only)
+    encoder_steps: int = 2500  # (--encoder train only)
     wam_only_episodes: int = 14  # per level of the unperturbed group (x 5 levels)
+    encoder: str = "pretrained"  # "pretrained": start from PRETRAINED_ENCODER; "train": pretrain it in the demo
 
 
 PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
     "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
-                        videos=1, eval_max_steps=15, scenes=2000, encoder_steps=20, wam_only_episodes=1),
-    # <= 30 minutes on a 2-core CPU
+                        videos=1, eval_max_steps=15, scenes=2000, encoder_steps=20, wam_only_episodes=1,
+                        encoder="train"),
+    # <= 30 minutes on a 2-core CPU (from the shipped encoder)
     "default": DemoPreset(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
                           eval_episodes=20),
-    # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations and grounding scenes, ~4x the steps
+    # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations, ~3x the steps (with --encoder train also
+    # the shipped encoder's grounding set and steps)
     "long": DemoPreset(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
-                       scenes=100000, encoder_steps=8000),
+                       scenes=100000, encoder_steps=6000),
 }
 
 
@@ -59,6 +71,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/demo", help="output directory (re-use it to resume or skip stages)")
     p.add_argument("--policies", default="baseline,full", help="presets to train and compare")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--encoder", choices=("pretrained", "train"), default=None,
+                   help="start from the shipped pretrained encoder, or render the grounding set and pretrain one "
+                        "inside the demo (adds ~15 min on 2 cores); default: the preset's (smoke: train)")
 
 
 class Stages:
@@ -115,15 +130,54 @@ class Stages:
         self.mark(name, settings, time.time() - t0)
 
 
+def _needs_prior(preset: str) -> bool:
+    from worldpilot.config import make_config
+
+    cfg = make_config(preset)
+    return cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image
+
+
+def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_lane: list) -> Path:
+    """The pretrained encoder's directory. `train` renders the grounding set (both cores), then pretrains the
+    encoder on one core while `wam_lane` (the WAM, its prior cache) runs on the other; `pretrained` is the
+    shipped one, checked here so that a missing file fails before anything is trained."""
+    if mode == "pretrained":
+        from worldpilot.checkpoint import CheckpointError
+        from worldpilot.train.pretrain_encoder import load_encoder
+
+        try:
+            load_encoder(PRETRAINED_ENCODER)
+        except CheckpointError as e:
+            raise SystemExit(f"demo: the shipped encoder cannot be read ({e}); rebuild it with `make pretrained-encoder` "
+                             "or run the demo with --encoder train") from None
+        return PRETRAINED_ENCODER
+    enc = out / "encoder"
+    enc_cmd = ["pretrain-encoder", "--out", str(enc), "--scenes", str(pr.scenes), "--steps", str(pr.encoder_steps),
+               "--seed", str(seed), "--threads", "1"]
+    st.run("grounding-set", {"scenes": pr.scenes, "seed": seed},
+           [[*enc_cmd, "--steps", "0", "--workers", "2"]])  # --steps 0: render the set only, on both cores
+    st.run("encoder+wam+priors", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps,
+                                  "wam_steps": pr.wam_steps, "seed": seed},
+           [[*enc_cmd, "--workers", "1"], wam_lane])
+    return enc
+
+
+def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: int, extra: list) -> list[str]:
+    return ["eval", "--checkpoint", str(out / "runs" / name), "--suite", "tabletop",
+            *(["--wam", str(wam)] if wam else []), "--out", str(out / "eval" / name), "--workers", str(workers),
+            "--envs-per-worker", str(pr.eval_envs), *extra,
+            *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]
+
+
 def run(args) -> int:
     pr = PRESETS[args.preset]
     out = Path(args.out)
     st = Stages(out)
     policies = [p for p in args.policies.split(",") if p]
     demos, corpus, wam, priors = out / "data/demos", out / "data/corpus", out / "wam", out / "priors"
-    enc = out / "encoder"
     t_start = time.time()
-    base = {"preset": args.preset, "seed": args.seed, **asdict(pr)}
+    mode = args.encoder or pr.encoder
+    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode}
 
     st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed},
            [["collect", "--suite", "tabletop", "--episodes", str(pr.demos), "--out", str(demos),
@@ -131,47 +185,40 @@ def run(args) -> int:
     st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed},
            [["collect", "--suite", "tabletop", "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
              "visual", "--seed", str(args.seed + 1000)]])
-    enc_cmd = ["pretrain-encoder", "--out", str(enc), "--scenes", str(pr.scenes), "--steps", str(pr.encoder_steps),
-               "--seed", str(args.seed), "--threads", "1"]
-    st.run("grounding-set", {"scenes": pr.scenes, "seed": args.seed},
-           [[*enc_cmd, "--steps", "0", "--workers", "2"]])  # --steps 0: render the set only, on both cores
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
-    # the encoder is the long pole (one core); on the other core the WAM trains, then computes the prior cache
-    st.run("encoder+wam+priors", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps,
-                                  "wam_steps": pr.wam_steps, "seed": args.seed},
-           [[*enc_cmd, "--workers", "1"],
-            [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
-              "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam],
-             ["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]]])
+    wam_lane = [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
+                 "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam],
+                ["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]]
+    enc = _encoder(st, pr, mode, out, args.seed, wam_lane)
+    if mode == "train":
+        wam_lane = []  # done beside the encoder
 
-    train_cmds = []
-    for name in policies:
+    def train_cmd(name: str) -> list[str]:
         run_dir = out / "runs" / name
         resume = ["--resume"] if (run_dir / "state" / "state.json").exists() else []
-        train_cmds.append(["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam),
-                           "--preset", name, "--out", str(run_dir), "--steps", str(pr.policy_steps),
-                           "--batch-size", str(pr.batch_size), "--lr", str(pr.lr), "--seed", str(args.seed),
-                           "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)),
-                           "--encoder", str(enc), *resume])
-    st.run("train-policies", {**base, "policies": policies}, train_cmds)
+        steering = ["--priors", str(priors), "--wam", str(wam)] if _needs_prior(name) else []
+        return ["train", "--data", str(demos), *steering, "--preset", name, "--out", str(run_dir),
+                "--steps", str(pr.policy_steps), "--batch-size", str(pr.batch_size), "--lr", str(pr.lr),
+                "--seed", str(args.seed), "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)),
+                "--encoder", str(enc), *resume]
+
+    steered = [n for n in policies if _needs_prior(n)]
+    free = [n for n in policies if not _needs_prior(n)]
+    evals = ["--episodes", str(pr.eval_episodes), "--videos", str(pr.videos)]
+    # one core: the WAM, its priors, the steered policies; the other: the prior-free ones, trained and evaluated
+    lanes = [wam_lane + [train_cmd(n) for n in steered],
+             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals) for n in free]]
+    st.run("wam+train+eval-prior-free", {**base, "policies": policies}, [ln for ln in lanes if ln])
     st.run("wam-only", {"wam": str(wam)},
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
              "--out", str(out / "runs" / "wam-only"), "--quiet"]])
-
-    for name in policies:
-        st.run(f"eval-{name}", {**base, "policy": name},
-               [["eval", "--checkpoint", str(out / "runs" / name), "--suite", "tabletop", "--wam", str(wam),
-                 "--out", str(out / "eval" / name), "--episodes", str(pr.eval_episodes),
-                 "--workers", str(pr.eval_workers), "--envs-per-worker", str(pr.eval_envs), "--videos", str(pr.videos),
-                 *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]])
-
+    for name in steered:
+        st.run(f"eval-{name}", {**base, "policy": name}, [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals)])
     st.run("eval-wam-only", {**base, "policy": "wam-only"},
-           [["eval", "--checkpoint", str(out / "runs" / "wam-only"), "--suite", "tabletop", "--wam", str(wam),
-             "--out", str(out / "eval" / "wam-only"), "--axes", "", "--episodes", str(pr.wam_only_episodes),
-             "--workers", str(pr.eval_workers), "--envs-per-worker", str(pr.eval_envs), "--videos", "0",
-             *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]])
+           [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
+                      ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0"])])
 
-    summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start)
+    summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start, enc)
     (out / "summary.md").write_text(summary)
     print("\n" + summary)
     print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "
@@ -179,7 +226,7 @@ def run(args) -> int:
     return 0
 
 
-def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float) -> str:
+def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float, enc_dir: Path) -> str:
     from worldpilot.eval import report
 
     results = [json.loads((out / "eval" / n / "results.json").read_text()) for n in policies]
@@ -194,11 +241,13 @@ def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds
     extra = [json.loads(wo.read_text())] if wo.exists() else []
     parts.append("Unperturbed success per task, % (episodes):\n\n"
                  + report.task_table(results + extra, policies + ["wam-only"] * len(extra)))
-    enc = out / "encoder" / "encoder.json"
+    enc = enc_dir / "encoder.json"
     if enc.exists():
         m = json.loads(enc.read_text())["metrics"]
-        parts.append(f"Pretrained encoder, held-out grounding accuracy: agentview target {m['agentview_target']}, "
-                     f"goal {m['agentview_goal']}, wrist target {m['wrist_target']}.\n")
+        where = "shipped" if enc_dir == PRETRAINED_ENCODER else "trained in this demo"
+        parts.append(f"Pretrained encoder ({where}), held-out grounding accuracy: agentview target "
+                     f"{m['agentview_target']}, goal {m['agentview_goal']}, wrist target {m['wrist_target']}; "
+                     f"target offset {m.get('target_offset_cm_median', '?')} cm (median).\n")
     timing = "\n".join(f"| {k} | {v:.0f} s |" for k, v in timings.items())
     parts.append(f"| stage | time |\n| --- | ---: |\n{timing}\n| total (this invocation) | {seconds:.0f} s |\n")
     return "\n".join(parts)

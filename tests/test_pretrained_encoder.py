@@ -1,0 +1,49 @@
+"""The encoder shipped in worldpilot/pretrained/tabletop_encoder (the one `make demo` starts from).
+
+It is a frozen artefact of the sim it was trained on: if the tabletop's colours, cameras, objects or layouts
+change, it must be rebuilt (`make pretrained-encoder`). These tests fail when it no longer fits: the policy's
+backbone settings must match it, and on freshly rendered grounding scenes (seeds it never saw) it must still
+find the named object and place it.
+"""
+
+import json
+
+import pytest
+import torch
+
+from worldpilot.checkpoint import CheckpointError
+from worldpilot.config import make_config
+from worldpilot.demo import PRESETS, PRETRAINED_ENCODER
+from worldpilot.sim.grounding import make_shard
+from worldpilot.sim.tabletop.tasks import TASKS
+from worldpilot.train.pretrain_encoder import _evaluate, check_encoder_config, load_encoder, load_grounded_encoder
+
+
+def test_shipped_encoder_loads_and_matches_the_policy_backbone():
+    sd, meta = load_encoder(PRETRAINED_ENCODER)
+    assert meta["step"] >= 1000  # a trained encoder, not a stub
+    cfg = make_config("baseline", backbone=dict(hand_state_dim=meta["backbone"]["hand_state_dim"]))
+    check_encoder_config(meta, cfg.backbone, PRETRAINED_ENCODER)  # raises when the settings drifted apart
+    assert any(k.startswith("keypoint_head") for k in sd)
+    assert all(PRESETS[p].encoder == "pretrained" for p in ("default", "long"))
+
+
+def test_shipped_encoder_still_sees_the_current_sim():
+    torch.set_num_threads(1)
+    enc = load_grounded_encoder(PRETRAINED_ENCODER)
+    shipped = json.loads((PRETRAINED_ENCODER / "encoder.json").read_text())["metrics"]
+    # 84 scenes no training shard holds (index far past any set's end, another seed)
+    shard = make_shard(index=10**5, n=84, seed=7, image_size=enc.cfg.image_size, grid=enc.grid, tasks=list(TASKS))
+    m = _evaluate(enc, shard, shard["task"])
+    assert m["agentview_target"] >= 0.9, m
+    assert m["target_offset_cm_median"] <= max(2.5, 2 * shipped["target_offset_cm_median"]), m
+
+
+def test_corrupt_shipped_encoder_is_refused(tmp_path):
+    for name in ("encoder.json", "encoder.safetensors"):
+        (tmp_path / name).write_bytes((PRETRAINED_ENCODER / name).read_bytes())
+    data = bytearray((tmp_path / "encoder.safetensors").read_bytes())
+    data[-1] ^= 0xFF
+    (tmp_path / "encoder.safetensors").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_encoder(tmp_path)
