@@ -4,8 +4,8 @@ estimates instead of the sim's true positions and yaw (recomputed from the rende
 An upper bound on what a policy that reads only the encoder's geometry could do with the experts' plans; `--mode
 true` feeds the same harness the true geometry (the check that the harness itself is sound).
 
-    python benchmarks/encoder_expert.py --enc runs/demo/encoder --episodes 10
-    python benchmarks/encoder_expert.py --enc runs/demo/encoder --mode position   # world positions, not offsets
+    python benchmarks/encoder_expert.py --enc worldpilot/pretrained/tabletop_encoder --episodes 10
+    python benchmarks/encoder_expert.py --enc worldpilot/pretrained/tabletop_encoder --mode position   # world positions, not offsets
 """
 
 from __future__ import annotations

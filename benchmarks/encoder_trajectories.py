@@ -6,7 +6,7 @@ This runs noise-free expert episodes on fresh seeds (2 * 10**6 + k, never used b
 grounding set), feeds every frame to the encoder and prints the median xy error (cm) of the target's and the
 goal's offset from the fingertips (t, g) and of their world positions (T, G).
 
-    python benchmarks/encoder_trajectories.py --enc runs/demo/encoder --episodes 2
+    python benchmarks/encoder_trajectories.py --enc worldpilot/pretrained/tabletop_encoder --episodes 2
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ fresh tabletop scenes, all envs in lockstep. A quick A/B tool for the embedded r
 `worldpilot train` + `worldpilot eval` chain (no perturbations, no reports); the README's recipe table was made
 with it.
 
-    python benchmarks/recipe_probe.py --data runs/demo/data/demos --enc runs/demo/encoder --steps 4000
+    python benchmarks/recipe_probe.py --data runs/demo/data/demos --enc worldpilot/pretrained/tabletop_encoder --steps 4000
     python benchmarks/recipe_probe.py ... --state-drop 0.3 --clamp 0.2     # the other levers
     python benchmarks/recipe_probe.py ... --tune                           # train the encoder too (no cache)
     python benchmarks/recipe_probe.py ... --eval-only --save pol.pt --train-seeds

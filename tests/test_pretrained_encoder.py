@@ -47,3 +47,15 @@ def test_corrupt_shipped_encoder_is_refused(tmp_path):
     (tmp_path / "encoder.safetensors").write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="sha256"):
         load_encoder(tmp_path)
+
+
+def test_demo_names_the_rebuild_when_the_shipped_encoder_is_damaged(tmp_path, monkeypatch):
+    import worldpilot.demo as demo
+
+    (tmp_path / "encoder.json").write_bytes((PRETRAINED_ENCODER / "encoder.json").read_bytes())
+    (tmp_path / "encoder.safetensors").write_bytes(b"not the weights")
+    monkeypatch.setattr(demo, "PRETRAINED_ENCODER", tmp_path)
+    with pytest.raises(SystemExit, match="make pretrained-encoder"):
+        demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, [])
+    (tmp_path / "encoder.safetensors").write_bytes((PRETRAINED_ENCODER / "encoder.safetensors").read_bytes())
+    assert demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, []) == tmp_path

@@ -142,14 +142,18 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
     encoder on one core while `wam_lane` (the WAM, its prior cache) runs on the other; `pretrained` is the
     shipped one, checked here so that a missing file fails before anything is trained."""
     if mode == "pretrained":
-        from worldpilot.checkpoint import CheckpointError
-        from worldpilot.train.pretrain_encoder import load_encoder
+        from worldpilot.fileio import sha256_file
 
-        try:
-            load_encoder(PRETRAINED_ENCODER)
-        except CheckpointError as e:
-            raise SystemExit(f"demo: the shipped encoder cannot be read ({e}); rebuild it with `make pretrained-encoder` "
-                             "or run the demo with --encoder train") from None
+        weights = PRETRAINED_ENCODER / "encoder.safetensors"
+        try:  # the trainer checks the format and settings; here only that both files are there and agree
+            recorded = json.loads((PRETRAINED_ENCODER / "encoder.json").read_text())["files"][weights.name]
+            found = sha256_file(weights)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            recorded, found = "encoder.json or its files entry", f"unreadable ({e})"
+        if found != recorded:
+            raise SystemExit(f"demo: the shipped encoder in {PRETRAINED_ENCODER} is missing or damaged (sha256 "
+                             f"expected {recorded}, found {found}); rebuild it with `make pretrained-encoder` or run "
+                             "the demo with --encoder train")
         return PRETRAINED_ENCODER
     enc = out / "encoder"
     enc_cmd = ["pretrain-encoder", "--out", str(enc), "--scenes", str(pr.scenes), "--steps", str(pr.encoder_steps),
