@@ -44,12 +44,12 @@ test: install
 	$(PY) -m pytest tests
 
 # The encoder `make demo` starts from (worldpilot/pretrained/tabletop_encoder; docs/encoder.md): render 100,000
-# grounding scenes, pretrain 6,000 steps on both cores, keep the weights and encoder.json. Resumable.
+# grounding scenes, pretrain 6,000 steps on both cores, ship the weights as float16. Resumable.
 ENCODER_BUILD ?= runs/pretrained-encoder
 pretrained-encoder: install
 	$(VENV)/bin/worldpilot pretrain-encoder --out $(ENCODER_BUILD) --scenes 100000 --steps 6000 --seed 0 --threads 2
-	mkdir -p worldpilot/pretrained/tabletop_encoder
-	cp $(ENCODER_BUILD)/encoder.json $(ENCODER_BUILD)/encoder.safetensors worldpilot/pretrained/tabletop_encoder/
+	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
+	  export_encoder('$(ENCODER_BUILD)', 'worldpilot/pretrained/tabletop_encoder')"
 
 demo: install
 	$(VENV)/bin/worldpilot demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)

@@ -22,6 +22,8 @@ from worldpilot.train.pretrain_encoder import _evaluate, check_encoder_config, l
 def test_shipped_encoder_loads_and_matches_the_policy_backbone():
     sd, meta = load_encoder(PRETRAINED_ENCODER)
     assert meta["step"] >= 1000  # a trained encoder, not a stub
+    weights = PRETRAINED_ENCODER / "encoder.safetensors"
+    assert meta["stored_dtype"] == "float16" and weights.stat().st_size < 5 * 2**20  # stays under git's 5 MB line
     cfg = make_config("baseline", backbone=dict(hand_state_dim=meta["backbone"]["hand_state_dim"]))
     check_encoder_config(meta, cfg.backbone, PRETRAINED_ENCODER)  # raises when the settings drifted apart
     assert any(k.startswith("keypoint_head") for k in sd)

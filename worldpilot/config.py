@@ -162,6 +162,11 @@ class ModelConfig:
     def needs_image(self) -> bool:
         return self.steering.latent == "decoded-image"
 
+    @property
+    def needs_prior(self) -> bool:
+        """Whether training needs the WAM's priors at all (`baseline` does not)."""
+        return self.needs_latent or self.needs_trajectory or self.needs_image
+
     def to_dict(self) -> dict:
         """JSON-shaped: tuples become lists, so a saved config compares equal to a fresh one."""
         return json.loads(json.dumps(dataclasses.asdict(self)))

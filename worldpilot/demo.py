@@ -73,7 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--encoder", choices=("pretrained", "train"), default=None,
                    help="start from the shipped pretrained encoder, or render the grounding set and pretrain one "
-                        "inside the demo (adds ~15 min on 2 cores); default: the preset's (smoke: train)")
+                        "inside the demo (about 20 more minutes on 2 cores); default: the preset's (smoke: train)")
 
 
 class Stages:
@@ -133,8 +133,7 @@ class Stages:
 def _needs_prior(preset: str) -> bool:
     from worldpilot.config import make_config
 
-    cfg = make_config(preset)
-    return cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image
+    return make_config(preset).needs_prior
 
 
 def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_lane: list) -> Path:
@@ -142,18 +141,18 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
     encoder on one core while `wam_lane` (the WAM, its prior cache) runs on the other; `pretrained` is the
     shipped one, checked here so that a missing file fails before anything is trained."""
     if mode == "pretrained":
-        from worldpilot.fileio import sha256_file
+        from worldpilot.fileio import matches_sha256
 
-        weights = PRETRAINED_ENCODER / "encoder.safetensors"
-        try:  # the trainer checks the format and settings; here only that both files are there and agree
-            recorded = json.loads((PRETRAINED_ENCODER / "encoder.json").read_text())["files"][weights.name]
-            found = sha256_file(weights)
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            recorded, found = "encoder.json or its files entry", f"unreadable ({e})"
-        if found != recorded:
-            raise SystemExit(f"demo: the shipped encoder in {PRETRAINED_ENCODER} is missing or damaged (sha256 "
-                             f"expected {recorded}, found {found}); rebuild it with `make pretrained-encoder` or run "
-                             "the demo with --encoder train")
+        # the trainer checks the format and settings (train/ may not be imported here); here only the files
+        try:
+            ok = matches_sha256(PRETRAINED_ENCODER / "encoder.safetensors", json.loads(
+                (PRETRAINED_ENCODER / "encoder.json").read_text())["files"]["encoder.safetensors"])
+        except (OSError, ValueError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            raise SystemExit(f"demo: the shipped encoder in {PRETRAINED_ENCODER} is missing or damaged (encoder.json "
+                             "unreadable, or encoder.safetensors' sha256 differs from it); rebuild it with "
+                             "`make pretrained-encoder` or run the demo with --encoder train")
         return PRETRAINED_ENCODER
     enc = out / "encoder"
     enc_cmd = ["pretrain-encoder", "--out", str(enc), "--scenes", str(pr.scenes), "--steps", str(pr.encoder_steps),

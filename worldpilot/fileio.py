@@ -18,6 +18,11 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def matches_sha256(path: str | Path, digest: str) -> bool:
+    """Whether `path` exists and its sha256 is `digest` (the check a manifest's `files` entry asks for)."""
+    return Path(path).is_file() and sha256_file(path) == digest
+
+
 def atomic_write(path: str | Path, write: Callable[[Path], object]) -> Path:
     """Run `write(tmp)` on a per-process temporary name beside `path`, fsync it, then move it into place: readers
     see the old file or the new one, never half of one, and concurrent writers never share a temporary file.

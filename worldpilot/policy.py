@@ -41,7 +41,7 @@ class Policy:
         if cfg.state_dim and STATE_KEY not in normalizer:
             raise ValueError(f"Policy: the model takes a state of width {cfg.state_dim} but the checkpoint has no "
                              f"statistics for {STATE_KEY!r}")
-        needs_wam = cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image
+        needs_wam = cfg.needs_prior
         if needs_wam and wam is None:
             raise ValueError(f"Policy: preset {cfg.preset!r} needs a WAM (pass wam=, or --wam DIR)")
         self.model = model.eval().to(device)
@@ -64,7 +64,7 @@ class Policy:
         wam = None
         wam_dir = wam_dir or extra.get("wam_dir")
         cfg = model.cfg
-        if wam_dir and (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
+        if wam_dir and cfg.needs_prior:
             from worldpilot.wam.tiny_wam import load_wam
 
             wam = load_wam(wam_dir)

@@ -38,7 +38,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
+from worldpilot.fileio import atomic_write, matches_sha256, read_format_json, sha256_file, write_json
 from worldpilot.sim.tabletop.tasks import TASKS
 
 FORMAT = "worldpilot-grounding/4"
@@ -313,7 +313,7 @@ def load_grounding_set(directory: str | Path) -> dict[str, np.ndarray]:
     parts = []
     for s in manifest["shards"]:
         path = directory / s["file"]
-        if not path.exists() or sha256_file(path) != s["sha256"]:
+        if not matches_sha256(path, s["sha256"]):
             raise GroundingError(f"{path}: missing or its sha256 differs from {mpath}; delete it and re-run")
         with np.load(path) as z:
             parts.append({k: z[k] for k in z.files})

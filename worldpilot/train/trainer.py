@@ -154,7 +154,7 @@ def _camera_names(keys: list[str]) -> list[str]:
 def build_priors(dataset, preset: str, priors: str | None = None, wam: str | None = None, online: bool = False):
     """The prior source for a preset: None (no WAM needed), the cache, or the WAM online."""
     cfg = make_config(preset)
-    if not (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
+    if not cfg.needs_prior:
         return None, {}
     from worldpilot.train.priors import open_prior_source
 
