@@ -59,10 +59,15 @@ def save_train_state(directory: Path, model, opt, ema: dict, settings: dict, sta
                                           "settings": settings})
 
 
-def load_train_state(directory: Path, model, opt, ema: dict, settings: dict, info) -> TrainState:
+def check_resume(directory: Path, settings: dict) -> dict:
+    """state.json of `directory`, after checking that its settings match `settings` and its files their sha256."""
     meta = json.loads((directory / "state.json").read_text())
     saved = meta["settings"]
-    for key in ("preset", "size", "model", "train", "world_size"):
+    a, b = saved.get("strategy", "ddp"), settings.get("strategy", "ddp")
+    if a != b:
+        raise CheckpointError(f"{directory}: cannot resume: setting 'strategy' was {a!r}, now {b!r} (a state "
+                              f"saved by --strategy {a} resumes with --strategy {a}; start a new --out to switch)")
+    for key in ("preset", "size", "model", "train", "world_size", "fsdp"):
         if key in ("train",):
             a = {k: v for k, v in saved["train"].items() if k not in ("steps", "save_every", "log_every")}
             b = {k: v for k, v in settings["train"].items() if k not in ("steps", "save_every", "log_every")}
@@ -74,11 +79,10 @@ def load_train_state(directory: Path, model, opt, ema: dict, settings: dict, inf
     for name, digest in meta["files"].items():
         if sha256_file(directory / name) != digest:
             raise CheckpointError(f"{directory / name}: sha256 does not match state.json; the state is damaged")
-    model.load_state_dict(load_file(directory / "model.safetensors", device=info.device), strict=False)
-    for k, v in load_file(directory / "ema.safetensors").items():
-        ema[k].copy_(v)
-    opt.load_state_dict(optimizer_state(load_file(directory / "optimizer.safetensors", device=info.device),
-                                        meta["param_groups"]))
+    return meta
+
+
+def load_rng(directory: Path, info) -> None:
     path = directory / f"rng-{info.rank}.safetensors"
     if not path.is_file():
         raise CheckpointError(f"{path}: missing; the run was saved with fewer ranks than it resumes with")
@@ -86,4 +90,14 @@ def load_train_state(directory: Path, model, opt, ema: dict, settings: dict, inf
     torch.set_rng_state(rng["cpu"])
     if "cuda" in rng and info.device.startswith("cuda"):
         torch.cuda.set_rng_state(rng["cuda"])
+
+
+def load_train_state(directory: Path, model, opt, ema: dict, settings: dict, info) -> TrainState:
+    meta = check_resume(directory, settings)
+    model.load_state_dict(load_file(directory / "model.safetensors", device=info.device), strict=False)
+    for k, v in load_file(directory / "ema.safetensors").items():
+        ema[k].copy_(v)
+    opt.load_state_dict(optimizer_state(load_file(directory / "optimizer.safetensors", device=info.device),
+                                        meta["param_groups"]))
+    load_rng(directory, info)
     return TrainState(step=int(meta["step"]))

@@ -90,6 +90,9 @@ class TrainRun:
     threads: int = 0  # torch CPU threads (0: torch's default)
     quiet: bool = False
     verify_sync: bool = False
+    strategy: str = "ddp"  # ddp | fsdp (worldpilot/train/fsdp.py)
+    fsdp_param_dtype: str = "float32"  # fsdp: the dtype parameters are gathered in for compute
+    activation_checkpointing: bool = False  # fsdp: recompute every sharded block in backward
 
 
 def run_from_args(args: argparse.Namespace) -> TrainRun:
@@ -145,6 +148,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--verify-sync", action="store_true",
                    help="DDP: at the end, check that every rank holds identical weights (writes RUN/sync.json)")
+    p.add_argument("--strategy", default=TrainRun.strategy, choices=["ddp", "fsdp"],
+                   help="ddp: every rank a full replica; fsdp: FSDP2, parameters, gradients and AdamW moments "
+                        "sharded across ranks (docs/scale.md)")
+    p.add_argument("--fsdp-param-dtype", default=TrainRun.fsdp_param_dtype, choices=["float32", "bfloat16"],
+                   help="fsdp: dtype of the gathered parameters for compute (master weights and gradient "
+                        "reduction stay float32)")
+    p.add_argument("--activation-checkpointing", action="store_true",
+                   help="fsdp: recompute each VLM decoder layer / vision block and head block in backward")
 
 
 def _camera_names(keys: list[str]) -> list[str]:
@@ -167,7 +178,21 @@ def build_priors(dataset, preset: str, priors: str | None = None, wam: str | Non
 
 def train(job: TrainRun) -> Path:
     """Train `job` into `job.out`; -> the run directory (RUN/checkpoint is the policy to evaluate or serve)."""
+    from worldpilot.train import fsdp
+
+    fsdp.check_strategy(job.strategy, job.fsdp_param_dtype, job.activation_checkpointing, job.verify_sync)
     info = D.init_distributed(job.device)
+    if job.strategy == "ddp":
+        return _train(job, info)
+    own_group = fsdp.init_group(info)
+    try:
+        return _train(job, info)
+    finally:
+        if own_group and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _train(job: TrainRun, info) -> Path:
     if job.threads:
         torch.set_num_threads(job.threads)
     from worldpilot.data.dataset import LeRobotDataset
@@ -189,14 +214,20 @@ def train(job: TrainRun) -> Path:
             save_policy(out / "checkpoint", model, 0, normalizer, extra)
         D.cleanup(info)
         return out
+    sharded = job.strategy == "fsdp"
+    if sharded:  # the loader first: a frozen encoder's feature cache runs the encoder outside the root forward
+        loader = _batch_loader(job, cfg, model, ds, normalizer, priors, info)
+        step_fn = _shard(job, model, info)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
     ema = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
     torch.manual_seed(tc.seed + 1 + info.rank)  # flow noise, tau and dropout differ across ranks
     state = _start_or_resume(job, model, opt, ema, settings, info)
-    step_fn = _step_module(model, info)
-    loader = _batch_loader(job, cfg, model, ds, normalizer, priors, info)
-    save = functools.partial(_save, out, model, opt, ema, settings, normalizer, extra, info)
+    if not sharded:
+        step_fn = _step_module(model, info)
+        loader = _batch_loader(job, cfg, model, ds, normalizer, priors, info)
+    save = functools.partial(_save_sharded if sharded else _save, out, model, opt, ema, settings, normalizer,
+                             extra, info)
     _fit(job, model, step_fn, loader, opt, params, ema, state, save, info)
     if job.verify_sync:
         _verify_sync(model, out, state.step, info)
@@ -214,7 +245,8 @@ def _pretrained_encoder(job: TrainRun) -> tuple[dict, dict] | None:
 
 
 def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, world_size: int) -> tuple[dict, dict]:
-    """(what the policy checkpoint records beside the weights, the settings a --resume must match)."""
+    """(what the policy checkpoint records beside the weights, the settings a --resume must match; an fsdp run's
+    also name the strategy and its options)."""
     tc = job.optim
     extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
              "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
@@ -223,6 +255,10 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
                 "shift_aug": job.shift_aug, "encoder": job.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
+    if job.strategy != "ddp":
+        settings["strategy"] = job.strategy
+        settings["fsdp"] = {"param_dtype": job.fsdp_param_dtype,
+                            "activation_checkpointing": job.activation_checkpointing}
     return extra, settings
 
 
@@ -233,6 +269,8 @@ def _start_or_resume(job: TrainRun, model, opt, ema: dict, settings: dict, info)
     if (out / "state" / "state.json").exists():
         if not job.resume:
             raise SystemExit(f"{out}: a run already exists here; pass --resume to continue it, or choose another --out")
+        if job.strategy == "fsdp":
+            return _load_sharded(out / "state", model, opt, ema, settings, info)
         return load_train_state(out / "state", model, opt, ema, settings, info)
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -248,6 +286,31 @@ def _step_module(model, info) -> nn.Module:
 
         step_fn = DDP(step_fn, find_unused_parameters=True)  # a dropped condition leaves some weights unused
     return step_fn
+
+
+class _FsdpLoss(_Loss):
+    """The FSDP root: `no_sync` as DDP's, for gradient accumulation."""
+
+    def no_sync(self):
+        from worldpilot.train.fsdp import no_sync
+
+        return no_sync(self)
+
+
+def _shard(job: TrainRun, model, info) -> nn.Module:
+    from worldpilot.train.fsdp import FsdpOptions, shard
+
+    return shard(_FsdpLoss(model), model, FsdpOptions(job.fsdp_param_dtype, job.activation_checkpointing), info)
+
+
+def _load_sharded(directory: Path, model, opt, ema: dict, settings: dict, info) -> TrainState:
+    from worldpilot.train.fsdp import load_sharded_state
+    from worldpilot.train.state import check_resume, load_rng
+
+    check_resume(directory, settings)
+    step = load_sharded_state(directory, model, opt, ema, info)
+    load_rng(directory, info)
+    return TrainState(step=step)
 
 
 def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> BatchLoader:
@@ -269,7 +332,7 @@ def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: T
     log = _Logger(out, info.is_main, state.step)
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {job.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or job.quiet, dynamic_ncols=True)
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=info.device.startswith("cuda"))
+    autocast = _autocast(job, info)
     live = model.state_dict()  # after any resume: load_state_dict copies in place
     model.train()
     t_last, n_last = time.perf_counter(), 0
@@ -292,6 +355,30 @@ def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: T
             save(state)
     bar.close()
     log.close()
+
+
+def _autocast(job: TrainRun, info):
+    if job.strategy == "fsdp":
+        from worldpilot.train.fsdp import FsdpOptions, autocast
+
+        return autocast(info, FsdpOptions(job.fsdp_param_dtype, job.activation_checkpointing))
+    return torch.autocast("cuda", dtype=torch.bfloat16, enabled=info.device.startswith("cuda"))
+
+
+def _save_sharded(out: Path, model, opt, ema: dict, settings: dict, normalizer, extra: dict, info,
+                  state: TrainState) -> None:
+    """FSDP: RUN/state as sharded DCP (every rank writes its shards) and RUN/checkpoint gathered into the format
+    of a DDP run's (the EMA weights, full tensors, rank 0)."""
+    from worldpilot.train.fsdp import full_state, save_sharded_state
+
+    save_rng(out / "state", info)
+    save_sharded_state(out / "state", model, opt, ema, settings, state.step, info)
+    weights = full_state(ema)
+    if info.is_main:
+        dtypes = {k: v.dtype for k, v in model.state_dict().items()}
+        save_policy(out / "checkpoint", model, state.step, normalizer, extra,
+                    state_dict={k: v.to(dtypes[k]) for k, v in weights.items()})
+    torch.distributed.barrier()
 
 
 def _save(out: Path, model, opt, ema: dict, settings: dict, normalizer, extra: dict, info, state: TrainState) -> None:
@@ -356,10 +443,15 @@ def _optimizer_step(step_fn, loader, opt, params, step: int, tc: TrainConfig, in
             (loss / tc.grad_accum).backward()
         for k, v in logs.items():
             logs_acc[k] = logs_acc.get(k, 0.0) + v / tc.grad_accum
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.clip).item()
+    grad_norm = _clip_grad_norm(params, tc.clip)
     opt.step()
     opt.zero_grad(set_to_none=True)
     return logs_acc, grad_norm
+
+
+def _clip_grad_norm(params, clip: float) -> float:
+    norm = torch.nn.utils.clip_grad_norm_(params, clip)
+    return (norm.full_tensor() if hasattr(norm, "full_tensor") else norm).item()  # FSDP: a DTensor over the shards
 
 
 def _verify_sync(model, out: Path, step: int, info) -> None:
