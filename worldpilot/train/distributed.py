@@ -59,3 +59,22 @@ def all_reduce_mean(value: float, info: DistInfo) -> float:
     t = torch.tensor([value], dtype=torch.float64, device=info.device)
     dist.all_reduce(t)
     return (t / info.world_size).item()
+
+
+def _check() -> None:
+    """`torchrun --nproc_per_node=N -m worldpilot.train.distributed`: one all-reduce over the group (nccl on CUDA)."""
+    info = init_distributed("auto")
+    if not dist.is_initialized():  # a world of one still gets a group here, to exercise the backend
+        backend = "nccl" if info.device.startswith("cuda") else "gloo"
+        dist.init_process_group(backend, store=dist.HashStore(), rank=0, world_size=1)
+    t = torch.full((4,), float(info.rank + 1), device=info.device)
+    dist.all_reduce(t)
+    expected = info.world_size * (info.world_size + 1) / 2
+    if not torch.all(t == expected):
+        raise SystemExit(f"all_reduce: expected {expected}, found {t.tolist()}")
+    print(f"rank {info.rank}/{info.world_size}: {dist.get_backend()} all_reduce on {info.device} ok ({t[0].item()})")
+    dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    _check()

@@ -3,8 +3,9 @@
     units   the VLM's decoder layers and vision blocks (`--backbone hf`: the classes its `_no_split_modules`
             names, e.g. Qwen3VLTextDecoderLayer, Qwen3VLVisionBlock) and the action head's DiT blocks, each
             `fully_shard`ed, then the root (the loss module: everything else)
-    mixed   MixedPrecisionPolicy(param_dtype = --fsdp-param-dtype, reduce_dtype = float32); the sharded
-            master weights and the optimizer stay float32. bfloat16 compute runs under autocast.
+    mixed   MixedPrecisionPolicy(param_dtype = --fsdp-param-dtype, reduce_dtype = float32) for the units, float32
+            gathers for the root; the sharded master weights, the optimizer and the EMA stay float32. bfloat16
+            compute runs under autocast.
     state   RUN/state/dcp-<step>/ (torch.distributed.checkpoint: model, AdamW moments and EMA, each rank its
             shards) + rng-<rank>.safetensors + state.json (the step, the settings, every file's sha256)
     export  RUN/checkpoint: the EMA gathered into full tensors, written by rank 0 with `save_policy`, the same
@@ -99,7 +100,10 @@ def shard(step_module: nn.Module, model, opts: FsdpOptions, info) -> nn.Module:
             checkpoint(unit)  # composable: the state dict keys stay as they are
     for unit in reversed(units):  # inner units first
         fully_shard(unit, mesh=mesh, mp_policy=mp)
-    fully_shard(step_module, mesh=mesh, mp_policy=mp)
+    # the root (embeddings, norms, steering, the head's input and output layers: a small share of the weights)
+    # computes from float32 gathers: its modules meet inputs of both dtypes, which autocast handles, but not
+    # a bfloat16 LayerNorm weight with a float32 input
+    fully_shard(step_module, mesh=mesh, mp_policy=MixedPrecisionPolicy(reduce_dtype=torch.float32))
     return step_module
 
 
