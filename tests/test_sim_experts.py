@@ -54,3 +54,32 @@ def test_expert_recovers_a_dropped_object():
             break
     assert dropped and info["success"] and expert._retries >= 1
     env.close()
+
+
+def test_kicks_put_descents_off_line_and_the_expert_still_corrects():
+    """DART-style kicks: the clean expert descends within 1 cm of the target; with kicks a good share of descent
+    steps are 1-4 cm off, and the expert still succeeds (its recorded action is the correction)."""
+    from worldpilot.sim.tabletop.tasks import SUCCESS
+
+    env = TabletopEnv("pick_place", image_size=16)
+    off = {0.0: [], 0.3: []}
+    wins = {0.0: 0, 0.3: 0}
+    try:
+        for kick in off:
+            for s in range(6):
+                env.reset(seed=s)
+                expert = make_expert(env, noise=0.2, seed=s, kick=kick)
+                for _ in range(env.max_steps):
+                    e, clean = expert.act_pair()
+                    if expert.phase == "descend":
+                        off[kick].append(float(np.hypot(*(env.object_pos(env.episode.target) - env.tcp)[:2])))
+                    if env._advance(e):
+                        break
+                wins[kick] += bool(SUCCESS["pick_place"](env))
+    finally:
+        env.close()
+    share = {k: float(np.mean(np.array(v) > 0.01)) for k, v in off.items()}
+    assert share[0.0] < 0.1, share
+    assert share[0.3] > 0.15, share
+    assert wins == {0.0: 6, 0.3: 6}, wins
+

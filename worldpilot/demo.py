@@ -41,7 +41,12 @@ class DemoPreset:
     batch_size: int
     eval_episodes: int  # per group and level
     eval_workers: int = 2
-    eval_envs: int = 8  # envs a worker steps in lockstep (the policy's batch)
+    eval_envs: int = 16  # envs a worker steps in lockstep (the policy's batch)
+    # DART-style shoves near each approach's end in the demonstrations (`collect --kick`), and closed-loop
+    # execution (replan every 2 actions): together 107/140 fresh scenes against 87/140 without either (recipe
+    # probe, README); either alone moved little
+    kick: float = 0.5
+    replan_every: int = 2
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
@@ -168,7 +173,7 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
 def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: int, extra: list) -> list[str]:
     return ["eval", "--checkpoint", str(out / "runs" / name), "--suite", "tabletop",
             *(["--wam", str(wam)] if wam else []), "--out", str(out / "eval" / name), "--workers", str(workers),
-            "--envs-per-worker", str(pr.eval_envs), *extra,
+            "--envs-per-worker", str(pr.eval_envs), "--replan-every", str(pr.replan_every), *extra,
             *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]
 
 
@@ -182,9 +187,9 @@ def run(args) -> int:
     mode = args.encoder or pr.encoder
     base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode}
 
-    st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed},
+    st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, "kick": pr.kick},
            [["collect", "--suite", "tabletop", "--episodes", str(pr.demos), "--out", str(demos),
-             "--seed", str(args.seed)]])
+             "--seed", str(args.seed), "--kick", str(pr.kick)]])
     st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed},
            [["collect", "--suite", "tabletop", "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
              "visual", "--seed", str(args.seed + 1000)]])

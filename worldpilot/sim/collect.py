@@ -22,7 +22,8 @@ from worldpilot.data.lerobot_format import CODECS, JSON_INDENT, LeRobotWriter
 from worldpilot.fileio import write_json
 
 CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
-CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "keep_failures", "codec", "storage")
+CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "kick", "keep_failures", "codec", "storage")
+CONFIG_DEFAULTS = {"kick": 0.0}  # settings added later: what a dataset recorded before them was collected with
 ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]
 
 
@@ -39,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, default=64, help="camera resolution (square)")
     p.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds")
     p.add_argument("--noise", type=float, default=0.2, help="std of the noise on executed (not recorded) actions")
+    p.add_argument("--kick", type=float, default=0.0,
+                   help="per-step chance of a DART-style lateral shove of the executed action near an approach's end "
+                        "(the recorded action is the expert's correction; 0 = none)")
     p.add_argument("--workers", type=int, default=1, help="rollout processes")
     p.add_argument("--keep-failures", action="store_true", help="keep episodes the expert failed")
     p.add_argument("--max-attempts", type=int, default=10, help="attempts per episode slot before giving up")
@@ -57,7 +61,7 @@ def episode_seed(base: int, slot: int, attempt: int) -> int:
 _ENVS: dict = {}  # per process: (task, image_size, randomize) -> env, so the scene is built once
 
 
-def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float) -> dict:
+def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = 0.0) -> dict:
     """One expert episode: observations and clean actions per step, and whether it succeeded."""
     from worldpilot.sim.tabletop import TabletopEnv, make_expert
 
@@ -66,7 +70,7 @@ def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise:
         _ENVS[key] = TabletopEnv(task, image_size=image_size, randomize=randomize)
     env = _ENVS[key]
     obs, info = env.reset(seed=seed)
-    expert = make_expert(env, noise=noise, seed=seed)
+    expert = make_expert(env, noise=noise, seed=seed, kick=kick)
     expert.reset()
     instruction = obs["instruction"]
     frames: dict[str, list] = {"agentview": [], "wrist": [], "state": [], "action": []}
@@ -98,7 +102,7 @@ def _features(image_size: int) -> dict:
 
 def _config(args, tasks: list[str]) -> dict:
     return {"suite": args.suite, "tasks": tasks, "randomize": args.randomize, "image_size": args.image_size,
-            "seed": args.seed, "noise": args.noise, "keep_failures": args.keep_failures, "codec": args.codec,
+            "seed": args.seed, "noise": args.noise, "kick": args.kick, "keep_failures": args.keep_failures, "codec": args.codec,
             "storage": args.storage}
 
 
@@ -109,7 +113,8 @@ def _open_writer(args, config: dict) -> LeRobotWriter:
     if (out / "meta" / "info.json").exists():
         if cfg_path.exists():  # compare before touching anything on disk
             old = json.loads(cfg_path.read_text())
-            diff = {k: (old.get(k), config[k]) for k in CONFIG_KEYS if old.get(k) != config[k]}
+            diff = {k: (old.get(k, CONFIG_DEFAULTS.get(k)), config[k]) for k in CONFIG_KEYS
+                    if old.get(k, CONFIG_DEFAULTS.get(k)) != config[k]}
             if diff:
                 lines = ", ".join(f"{k}: {a!r} on disk vs {b!r} asked" for k, (a, b) in diff.items())
                 raise CollectError(f"{out} was collected with other settings ({lines}); "
@@ -176,7 +181,7 @@ def run(args) -> int:
     def submit(slot: int, attempt: int) -> None:
         seed = episode_seed(args.seed, slot, attempt)
         pending[slot] = (attempt, pool.submit(rollout, tasks[slot % len(tasks)], seed, args.image_size,
-                                              args.randomize, args.noise))
+                                              args.randomize, args.noise, args.kick))
 
     try:
         with writer:
@@ -221,6 +226,8 @@ def _bad_args(args, tasks: list[str], known) -> str | None:
         return f"unknown tasks {unknown}; choose from {sorted(known)}"
     if args.episodes < 1 or args.workers < 1 or args.max_attempts < 1:
         return "--episodes, --workers and --max-attempts must be >= 1"
+    if not 0.0 <= args.kick <= 1.0:
+        return f"--kick: expected a per-step probability in [0, 1], found {args.kick}"
     return None
 
 

@@ -4,6 +4,12 @@ Each phase names a TCP goal (recomputed every step from live object / drawer pos
 recovers when pushed off course), a yaw goal, the gripper command and when it is done. `noise` perturbs the
 executed action on a random half of the steps (Gaussian, std `noise`) while `act` keeps returning the clean
 action for recording; the perturbed one is `last_executed` (or use `act_pair`).
+
+`kick` is DART-style: near an approach's end (the hand within KICK_RADIUS of where the phase takes it, in the
+phases that line the hand up over an object or a goal) each step starts, with probability `kick`, a short lateral
+shove of the executed action (1-2 steps at 1-2 cm a step, a random direction). The recorded clean action is the
+correction from wherever the shove left the hand, so the demonstrations show what to do 1-4 cm off the line
+during a descent, states the clean expert never visits and a learned policy lands in.
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ HOVER_Z = 0.13  # TCP height for moving around
 GRASP_Z = 0.012  # TCP (fingertip) height when closing on an object resting on the table
 CARRY_OFFSET = S.OBJECT_HALF - GRASP_Z  # object centre above the TCP once grasped
 MAX_RETRIES = 3
+KICK_PHASES = ("above", "descend", "carry", "lower")  # where the hand lines up over an object or a goal
+KICK_RADIUS = 0.06  # m: kicks start only this close (xy) to the phase's target
+MAX_KICKS = 6  # per episode
 
 
 @dataclass
@@ -49,18 +58,22 @@ def _wrap90(a: float) -> float:
 class ScriptedExpert:
     """`act(obs) -> clean action`; re-plans automatically when the env starts a new episode."""
 
-    def __init__(self, env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: int = MAX_RETRIES):
-        self.env, self.noise, self.retries = env, float(noise), int(retries)
+    def __init__(self, env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: int = MAX_RETRIES,
+                 kick: float = 0.0):
+        self.env, self.noise, self.retries, self.kick = env, float(noise), int(retries), float(kick)
         self._rng = np.random.default_rng(seed)
         self._episode = None
         self.last_executed: np.ndarray | None = None
         self.phases: list[Phase] = []
         self._i = self._n = self._hold = self._retries = 0
+        self._kick_left = self._kicks = 0
+        self._kick_xy = np.zeros(2, np.float32)
 
     def reset(self) -> None:
         self._episode = self.env.episode
         self.phases = _PLANS[self.env.task](self.env)
         self._i = self._n = self._hold = self._retries = 0
+        self._kick_left = self._kicks = 0
 
     @property
     def phase(self) -> str:
@@ -73,8 +86,26 @@ class ScriptedExpert:
         executed = clean
         if self.noise > 0 and self._rng.random() < 0.5:
             executed = np.clip(clean + self._rng.normal(0.0, self.noise, clean.shape), -1, 1).astype(np.float32)
+        if self.kick > 0:
+            executed = self._kicked(executed)
         self.last_executed = executed
         return clean
+
+    def _kicked(self, executed: np.ndarray) -> np.ndarray:
+        """`executed` with its xy replaced by the current shove, if one runs or starts now."""
+        if self._kick_left == 0 and self._kicks < MAX_KICKS and self._i < len(self.phases):
+            p = self.phases[self._i]
+            near = np.hypot(*(p.target() - self.env.tcp)[:2]) < KICK_RADIUS
+            if p.name in KICK_PHASES and near and self._rng.random() < self.kick:
+                angle = self._rng.uniform(0, 2 * np.pi)
+                self._kick_xy = (self._rng.uniform(0.5, 1.0) * np.array([np.cos(angle), np.sin(angle)])).astype(np.float32)
+                self._kick_left, self._kicks = int(self._rng.integers(1, 3)), self._kicks + 1
+        if self._kick_left == 0:
+            return executed
+        self._kick_left -= 1
+        out = executed.copy()
+        out[:2] = self._kick_xy
+        return out
 
     def act_pair(self, obs: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(executed, clean): step the env with the first, record the second."""
@@ -118,9 +149,11 @@ class ScriptedExpert:
         return np.array([0, 0, 0, 0, OPEN], np.float32)
 
 
-def make_expert(env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: int = MAX_RETRIES) -> ScriptedExpert:
-    """The scripted expert for `env.task`; `retries` caps how often a failed pick / push / pull starts over."""
-    return ScriptedExpert(env, noise=noise, seed=seed, retries=retries)
+def make_expert(env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: int = MAX_RETRIES,
+                kick: float = 0.0) -> ScriptedExpert:
+    """The scripted expert for `env.task`; `retries` caps how often a failed pick / push / pull starts over;
+    `kick` the per-step chance of a DART-style lateral shove near an approach's end (see the module's docstring)."""
+    return ScriptedExpert(env, noise=noise, seed=seed, retries=retries, kick=kick)
 
 
 # --- plans ---------------------------------------------------------------------------------------------------------
