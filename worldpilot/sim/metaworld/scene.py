@@ -1,0 +1,76 @@
+"""Scene edits on a Metaworld model for the LIBERO-Plus axes: lights, table / room materials, object layout range.
+
+Metaworld's scenes share one base (xyz_base.xml): three directional lights, a wooden table (material
+`table_wood`), a floor (`basic_floor`) and metal retaining walls (`wall_metal`). The edits work on those names,
+so they apply to all 50 tasks; the env restores the model arrays they touch on every reset.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from worldpilot.sim.tabletop.render import CameraPose
+
+# A corner view (from the robot's right, over the table) at a free camera, so the camera axis can orbit it.
+AGENTVIEW = CameraPose(lookat=(0.0, 0.72, 0.05), distance=1.0, azimuth=140.0, elevation=-35.0)
+WRIST_CAMERA = "gripperPOV"  # Metaworld's camera fixed to the gripper
+
+TABLE_MATERIAL, FLOOR_MATERIAL, WALL_MATERIAL = "table_wood", "basic_floor", "wall_metal"
+# materials swapped onto the table (background level 3+) / the room (level 4+); all exist in every task
+TABLE_ALTERNATIVES = (FLOOR_MATERIAL, WALL_MATERIAL)
+ROOM_ALTERNATIVES = (TABLE_MATERIAL, WALL_MATERIAL)
+MUTABLE = ("light_dir", "light_pos", "light_diffuse", "light_ambient", "light_specular", "geom_matid", "geom_rgba",
+           "mat_rgba")
+
+
+def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    return v * np.cos(angle) + np.cross(axis, v) * np.sin(angle) + axis * np.dot(axis, v) * (1 - np.cos(angle))
+
+
+def material_id(model: mujoco.MjModel, name: str) -> int:
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
+    if i < 0:
+        raise KeyError(f"material: {name!r} not in this Metaworld model")
+    return i
+
+
+def geoms_with_material(model: mujoco.MjModel, name: str) -> np.ndarray:
+    return np.flatnonzero(model.geom_matid == material_id(model, name))
+
+
+def set_light(model: mujoco.MjModel, intensity: float, tint: np.ndarray, tint_strength: float, axis: np.ndarray,
+              angle: float) -> None:
+    """Scale / tint every light and turn their directions by `angle` rad about `axis` (kept pointing down)."""
+    color = (1 - tint_strength) + tint_strength * np.asarray(tint)
+    for k in range(model.nlight):
+        model.light_diffuse[k] = np.clip(model.light_diffuse[k] * intensity * color, 0, 1)
+        model.light_ambient[k] = np.clip(model.light_ambient[k] * np.sqrt(intensity) * color, 0, 1)
+        model.light_specular[k] = np.clip(model.light_specular[k] * intensity, 0, 1)
+        d = _rotate(model.light_dir[k].copy(), np.asarray(axis, float), angle)
+        d[2] = min(d[2], -0.2)
+        model.light_dir[k] = d / np.linalg.norm(d)
+
+
+def set_background(model: mujoco.MjModel, table_mat: str | None, table_tint, room_mat: str | None,
+                   room_tint) -> None:
+    """Swap the table's / the room's (floor + walls) material (None keeps it) and tint it."""
+    table = geoms_with_material(model, TABLE_MATERIAL)
+    room = np.concatenate([geoms_with_material(model, FLOOR_MATERIAL), geoms_with_material(model, WALL_MATERIAL)])
+    for geoms, mat, tint in ((table, table_mat, table_tint), (room, room_mat, room_tint)):
+        if mat is not None:
+            model.geom_matid[geoms] = material_id(model, mat)
+        if tint is not None:
+            for m in set(model.geom_matid[geoms].tolist()):
+                model.mat_rgba[m, :3] = np.clip(model.mat_rgba[m, :3] * np.asarray(tint), 0, 1)
+
+
+def widen_reset_space(low: np.ndarray, high: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The task's object / goal sampling box scaled by `scale` about its centre (z kept: objects rest on the table)."""
+    mid, half = (low + high) / 2, (high - low) / 2
+    new_low, new_high = mid - half * scale, mid + half * scale
+    z = np.zeros(len(low), bool)
+    z[2::3] = True  # the box holds xyz triples (object, then goal)
+    new_low[z], new_high[z] = low[z], high[z]
+    return new_low, new_high
