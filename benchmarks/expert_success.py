@@ -1,6 +1,12 @@
-"""Scripted-expert success per task: prints a Markdown table (seeds, successes, rate, mean steps).
+"""Scripted-expert success per task: prints a Markdown table (seeds, successes, rate, mean steps, sim speed).
 
     python benchmarks/expert_success.py --seeds 50 [--noise 0.2] [--tasks pick_place stack] [--axis layout --level 3]
+    python benchmarks/expert_success.py --suite metaworld --seeds 50 --noise 0.2 [--tasks reach-v3 push-v3] [--no-render]
+
+`--suite metaworld` runs Metaworld's own scripted policies on MT10 (or --tasks, any of the 50). `--no-render` steps
+physics only (the experts read the simulator state, not pixels) and times the two camera renders separately.
+Speed columns: ms per control step (physics, plus both 64 x 64 renders unless --no-render) and ms for the two
+renders of one observation.
 """
 
 import argparse
@@ -10,51 +16,82 @@ import numpy as np
 
 import worldpilot.sim  # noqa: F401  (headless GL defaults)
 from worldpilot.sim.perturbations import Perturbation
-from worldpilot.sim.tabletop import TASKS, TabletopEnv, make_expert
+from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 
-def run_task(task: str, seeds: int, noise: float, perturbation, verbose: bool) -> tuple[int, list[int], list[int]]:
-    env = TabletopEnv(task, perturbation=perturbation)
-    expert = make_expert(env, noise=noise, seed=0)
-    successes, steps, failed = 0, [], []
+def run_task(suite, task: str, seeds: int, noise: float, perturbation, verbose: bool,
+             render: bool = True) -> tuple[int, list[int], list[int], float, float]:
+    """-> successes, steps per episode, failed seeds, ms per control step, ms per observation render."""
+    env = suite.make_env(task, perturbation=perturbation)
+    expert = suite.make_expert(env, noise=noise, seed=0)
+    successes, steps, failed, step_s, n_steps = 0, [], [], 0.0, 0
     for seed in range(seeds):
         obs, info = env.reset(seed=seed)
         expert.reset()
-        done = False
+        done, t = False, 0
+        t0 = time.perf_counter()
         while not done:
             expert.act(obs)
-            obs, _, terminated, truncated, info = env.step(expert.last_executed)
-            done = terminated or truncated
+            if render:
+                obs, _, done, truncated, info = env.step(expert.last_executed)
+                done = done or truncated
+            else:
+                ok = env._advance(expert.last_executed)
+                t += 1
+                info = {"success": ok, "steps": t}
+                done = ok or t >= env.max_steps
+        step_s += time.perf_counter() - t0
+        n_steps += info["steps"]
         successes += int(info["success"])
         steps.append(info["steps"])
         if not info["success"]:
             failed.append(seed)
             if verbose:
                 print(f"  {task} seed {seed} failed in phase {expert.phase}: {obs['instruction']}")
+    t0 = time.perf_counter()
+    for _ in range(20):
+        env._obs()
+    render_ms = (time.perf_counter() - t0) / 20 * 1e3
     env.close()
-    return successes, steps, failed
+    return successes, steps, failed, step_s / max(n_steps, 1) * 1e3, render_ms
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES))
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--noise", type=float, default=0.0)
-    ap.add_argument("--tasks", nargs="*", default=list(TASKS))
+    ap.add_argument("--tasks", nargs="*", default=None, help="default: the suite's default tasks (MT10 for metaworld)")
     ap.add_argument("--axis", default=None)
     ap.add_argument("--level", type=int, default=0)
+    ap.add_argument("--no-render", action="store_true", help="physics only while stepping (see above)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
+    suite = get_suite(args.suite)
+    tasks = suite.check_tasks(args.tasks or suite.default_tasks)
     pert = Perturbation(args.axis, args.level, seed=0) if args.axis else None
     t0 = time.time()
-    print("| task | seeds | successes | rate | mean steps (max) |\n| --- | --- | --- | --- | --- |")
+    print("| task | seeds | successes | rate | mean steps (max) | ms / step | ms / render |\n"
+          "| --- | --- | --- | --- | --- | --- | --- |")
     total = 0
-    for task in args.tasks:
-        ok, steps, _ = run_task(task, args.seeds, args.noise, pert, args.verbose)
+    for task in tasks:
+        ok, steps, failed, step_ms, render_ms = run_task(suite, task, args.seeds, args.noise, pert, args.verbose,
+                                                         render=not args.no_render)
         total += ok
-        print(f"| {task} | {args.seeds} | {ok} | {ok / args.seeds:.0%} | {np.mean(steps):.1f} ({TASKS[task].max_steps}) |")
-    n = args.seeds * len(args.tasks)
-    print(f"\nall: {total}/{n} = {total / n:.1%}  (noise={args.noise}, axis={args.axis}, level={args.level}, "
-          f"{time.time() - t0:.0f} s)")
+        max_steps = suite.make_env(task).max_steps if args.suite != "tabletop" else _tabletop_max(task)
+        print(f"| {task} | {args.seeds} | {ok} | {ok / args.seeds:.0%} | {np.mean(steps):.1f} ({max_steps}) | "
+              f"{step_ms:.2f} | {render_ms:.2f} |", flush=True)
+        if failed and args.verbose:
+            print(f"  failed seeds: {failed}")
+    n = args.seeds * len(tasks)
+    print(f"\nall: {total}/{n} = {total / n:.1%}  (suite={args.suite}, noise={args.noise}, axis={args.axis}, "
+          f"level={args.level}, render={not args.no_render}, {time.time() - t0:.0f} s)")
+
+
+def _tabletop_max(task: str) -> int:
+    from worldpilot.sim.tabletop import TASKS
+
+    return TASKS[task].max_steps
 
 
 if __name__ == "__main__":

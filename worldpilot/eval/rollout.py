@@ -1,4 +1,4 @@
-"""Rollouts: tabletop episodes stepped in lockstep, with one batched policy call per decision step.
+"""Rollouts: episodes of a suite (tabletop or metaworld) stepped in lockstep, with one batched policy call per decision step.
 
 The evaluation plan is a list of `EpisodeSpec`s, each fixed by (group, level, base seed, episode index): the task
 comes round-robin from the index, the scene seed is derived from the four numbers, so any episode can be rerun
@@ -135,6 +135,7 @@ class RolloutSettings:
     max_steps: int | None = None  # cap on every episode's length (None: the task's max_steps)
     video_dir: str | None = None
     record_actions: bool = False  # put the executed actions in each record (parity tests)
+    suite: str = "tabletop"  # which benchmark's envs (worldpilot.sim.suites)
 
     def __post_init__(self):
         if self.replan_every < 1 or self.envs < 1:
@@ -153,18 +154,19 @@ def make_perturbation(spec: EpisodeSpec):
 
 
 class EnvPool:
-    """Tabletop envs kept per task and reused: building one (MuJoCo model + renderer) costs ~0.1 s, a reset ~15 ms."""
+    """Envs kept per task and reused: building one (MuJoCo model + renderer) costs ~0.1 s, a reset ~15 ms."""
 
-    def __init__(self, image_size: int):
+    def __init__(self, image_size: int, suite: str = "tabletop"):
+        from worldpilot.sim.suites import get_suite
+
         self.image_size = image_size
+        self.suite = get_suite(suite)
         self._free: dict[str, list] = {}
 
     def get(self, task: str, perturbation):
-        from worldpilot.sim.tabletop import TabletopEnv
-
         free = self._free.get(task)
         if not free:
-            return TabletopEnv(task, image_size=self.image_size, perturbation=perturbation)
+            return self.suite.make_env(task, image_size=self.image_size, perturbation=perturbation)
         env = free.pop()
         env.set_perturbation(perturbation)  # read at the next reset, which first restores the scene defaults
         return env
@@ -222,7 +224,10 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     horizon, width = int(meta["action_horizon"]), int(meta["action_dim"])
     if n > horizon:
         raise ValueError(f"replan_every ({n}) exceeds the policy's chunk of {horizon} actions")
-    pool = EnvPool(_image_size(meta))
+    pool = EnvPool(_image_size(meta), settings.suite)
+    if width != len(pool.suite.action_names):
+        raise ValueError(f"action_dim: the {settings.suite} suite takes {len(pool.suite.action_names)}-D actions "
+                         f"{pool.suite.action_names}, found a policy with {width}")
     pending = deque(specs)
     slots: list[_Slot | None] = [None] * min(settings.envs, len(specs))
     try:

@@ -1,6 +1,8 @@
-"""`worldpilot eval`: a checkpoint on the tabletop suite, unperturbed ("id") and on the 7 LIBERO-Plus axes x 5 levels.
+"""`worldpilot eval`: a checkpoint on a suite, unperturbed ("id") and on the 7 LIBERO-Plus axes x 5 levels.
 
     worldpilot eval --checkpoint RUN --suite tabletop --out EVAL [--episodes 10] [--axes camera,light] [--levels 1,3,5]
+
+`--suite metaworld` runs Metaworld v3 tasks (MT10 by default; docs/metaworld.md) on the same axes.
 
 Writes EVAL/episodes.jsonl (one line per finished episode; a re-run skips those), EVAL/results.json
 (docs/design.md §5), EVAL/table.md, EVAL/plots/<axis>.png and a few EVAL/videos/*.mp4. From Python:
@@ -34,7 +36,7 @@ from worldpilot.eval.rollout import (
 )
 from worldpilot.fileio import write_json
 
-SUITES = ("tabletop",)
+SUITES = ("tabletop", "metaworld")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
 _RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps")
 
@@ -54,12 +56,9 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
         raise ValueError(f"suite: expected one of {SUITES}, found {suite!r}")
-    from worldpilot.sim.tabletop import TASKS
+    from worldpilot.sim.suites import get_suite
 
-    tasks = list(tasks or TASKS)
-    unknown = [t for t in tasks if t not in TASKS]
-    if unknown:
-        raise ValueError(f"tasks: unknown {unknown}; choose from {sorted(TASKS)}")
+    tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
     source, checkpoint = _source(policy, wam_dir, server)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
@@ -69,7 +68,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = RolloutSettings(replan_every, envs_per_worker, max_steps,
-                               str(out / "videos") if videos else None, record_actions)
+                               str(out / "videos") if videos else None, record_actions, suite)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
               "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps}
     config = _check_resume(out / "eval_config.json", config)

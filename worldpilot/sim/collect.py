@@ -1,4 +1,7 @@
-"""`worldpilot collect`: run the scripted experts over the tabletop tasks and write a LeRobot v3.0 dataset.
+"""`worldpilot collect`: run the scripted experts over a suite's tasks and write a LeRobot v3.0 dataset.
+
+`--suite tabletop` (default: its 7 tasks) or `--suite metaworld` (default: MT10; `--tasks` takes any of the 50
+Metaworld v3 tasks, with Metaworld's own scripted policies as experts; see docs/metaworld.md).
 
 Episode slot k runs task k mod len(tasks) with a seed derived from (--seed, k, attempt), so a collection
 is the same whether it ran in one go or was interrupted and resumed. The recorded action is the expert's
@@ -20,10 +23,11 @@ import numpy as np
 
 from worldpilot.data.lerobot_format import CODECS, JSON_INDENT, LeRobotWriter
 from worldpilot.fileio import write_json
+from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
 CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "keep_failures", "codec", "storage")
-ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]
+ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]  # the tabletop's; each suite names its own
 
 
 class CollectError(Exception):
@@ -31,7 +35,7 @@ class CollectError(Exception):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="tabletop", choices=["tabletop"], help="benchmark suite")
+    p.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES), help="benchmark suite")
     p.add_argument("--episodes", type=int, default=50, help="total number of episodes wanted in --out")
     p.add_argument("--out", required=True, type=Path, help="dataset directory (created, or resumed)")
     p.add_argument("--randomize", default=None, choices=["visual"], help="per-episode visual randomization")
@@ -54,19 +58,19 @@ def episode_seed(base: int, slot: int, attempt: int) -> int:
     return int(np.random.SeedSequence([base, slot, attempt]).generate_state(1)[0] & 0x7FFFFFFF)
 
 
-_ENVS: dict = {}  # per process: (task, image_size, randomize) -> env, so the scene is built once
+_ENVS: dict = {}  # per process: (suite, task, image_size, randomize) -> env, so the scene is built once
 
 
-def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float) -> dict:
+def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float,
+            suite: str = "tabletop") -> dict:
     """One expert episode: observations and clean actions per step, and whether it succeeded."""
-    from worldpilot.sim.tabletop import TabletopEnv, make_expert
-
-    key = (task, image_size, randomize)
+    s = get_suite(suite)
+    key = (suite, task, image_size, randomize)
     if key not in _ENVS:
-        _ENVS[key] = TabletopEnv(task, image_size=image_size, randomize=randomize)
+        _ENVS[key] = s.make_env(task, image_size=image_size, randomize=randomize)
     env = _ENVS[key]
     obs, info = env.reset(seed=seed)
-    expert = make_expert(env, noise=noise, seed=seed)
+    expert = s.make_expert(env, noise=noise, seed=seed)
     expert.reset()
     instruction = obs["instruction"]
     frames: dict[str, list] = {"agentview": [], "wrist": [], "state": [], "action": []}
@@ -84,15 +88,14 @@ def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise:
     return {**out, "instruction": instruction, "success": success, "task": task, "seed": seed}
 
 
-def _features(image_size: int) -> dict:
-    from worldpilot.sim.tabletop import STATE_NAMES, TabletopEnv
-
+def _features(image_size: int, suite: str = "tabletop") -> dict:
+    s = get_suite(suite)
     cam = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
     return {
         "observation.images.agentview": cam,
         "observation.images.wrist": dict(cam),
-        "observation.state": {"dtype": "float32", "shape": (TabletopEnv.state_dim,), "names": list(STATE_NAMES)},
-        "action": {"dtype": "float32", "shape": (TabletopEnv.action_dim,), "names": ACTION_NAMES},
+        "observation.state": {"dtype": "float32", "shape": (len(s.state_names),), "names": list(s.state_names)},
+        "action": {"dtype": "float32", "shape": (len(s.action_names),), "names": list(s.action_names)},
     }
 
 
@@ -119,10 +122,9 @@ def _open_writer(args, config: dict) -> LeRobotWriter:
         writer = LeRobotWriter.open(out, flush_every=args.flush_every)
         write_json(cfg_path, config, indent=JSON_INDENT)
         return writer
-    from worldpilot.sim.tabletop import TabletopEnv
-
-    writer = LeRobotWriter.create(out, fps=TabletopEnv.metadata["render_fps"], features=_features(args.image_size),
-                                  robot_type="worldpilot_tabletop", use_videos=args.storage == "video", codec=args.codec,
+    s = get_suite(args.suite)
+    writer = LeRobotWriter.create(out, fps=s.fps, features=_features(args.image_size, args.suite),
+                                  robot_type=s.robot_type, use_videos=args.storage == "video", codec=args.codec,
                                   flush_every=args.flush_every)
     write_json(cfg_path, config, indent=JSON_INDENT)
     return writer
@@ -146,10 +148,9 @@ def run(args) -> int:
     next attempt's seed) are checked by reading them together."""
     from tqdm import tqdm
 
-    from worldpilot.sim.tabletop import TASKS
-
-    tasks = list(TASKS) if not args.tasks else [t.strip() for t in args.tasks.split(",") if t.strip()]
-    bad = _bad_args(args, tasks, TASKS)
+    suite = get_suite(args.suite)
+    tasks = list(suite.default_tasks) if not args.tasks else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    bad = _bad_args(args, tasks, suite)
     if bad:
         print(f"worldpilot collect: {bad}", file=sys.stderr)
         return 2
@@ -176,7 +177,7 @@ def run(args) -> int:
     def submit(slot: int, attempt: int) -> None:
         seed = episode_seed(args.seed, slot, attempt)
         pending[slot] = (attempt, pool.submit(rollout, tasks[slot % len(tasks)], seed, args.image_size,
-                                              args.randomize, args.noise))
+                                              args.randomize, args.noise, args.suite))
 
     try:
         with writer:
@@ -214,11 +215,13 @@ def run(args) -> int:
     return 0
 
 
-def _bad_args(args, tasks: list[str], known) -> str | None:
+def _bad_args(args, tasks: list[str], suite) -> str | None:
     """What is wrong with the command line, or None."""
-    unknown = [t for t in tasks if t not in known]
+    unknown = [t for t in tasks if t not in suite.all_tasks]
     if unknown or not tasks:
-        return f"unknown tasks {unknown}; choose from {sorted(known)}"
+        return f"--tasks: unknown {suite.name} tasks {unknown}; choose from {sorted(suite.all_tasks)}"
+    if suite.name == "metaworld" and args.randomize is not None:
+        return f"--randomize: the metaworld suite has no visual randomization; expected none, found {args.randomize!r}"
     if args.episodes < 1 or args.workers < 1 or args.max_attempts < 1:
         return "--episodes, --workers and --max-attempts must be >= 1"
     return None

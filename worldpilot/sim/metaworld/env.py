@@ -65,6 +65,7 @@ class MetaworldEnv(gym.Env):
         self.model, self.data = self.mw.model, self.mw.data
         self.model.vis.quality.offsamples = 0
         self._defaults = {k: getattr(self.model, k).copy() for k in MS.MUTABLE}
+        self._headlight = MS.headlight(self.model)
         self._hand_init = np.array(self.mw.hand_init_pos, float)
         self._reset_space = (self.mw._random_reset_space.low.copy(), self.mw._random_reset_space.high.copy())
         self._renderer = FastRenderer(self.model, image_size)
@@ -92,6 +93,7 @@ class MetaworldEnv(gym.Env):
         m, p = self.model, self.perturbation
         for k, v in self._defaults.items():
             getattr(m, k)[:] = v
+        MS.restore_headlight(m, self._headlight)
         self._place_robot_and_layout(p)
         self.mw.np_random = np.random.default_rng([ep_seed, 3])  # the task's object / goal sampling
         self.raw_obs, _ = self.mw.reset()
@@ -201,7 +203,6 @@ def _pick(tabletop_name: str | None, choices: tuple[str, ...]) -> str | None:
     if tabletop_name is None:
         return None
     return choices[BACKGROUND_ALTERNATIVES.index(tabletop_name) % len(choices)]
-
 
 
 def _show_only_goal_sites(model: mujoco.MjModel, mw) -> None:

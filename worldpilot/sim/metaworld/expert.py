@@ -7,6 +7,8 @@ tabletop expert does, while the clean action is the one recorded (`act_pair` -> 
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from worldpilot.sim.metaworld.tasks import check_task
@@ -25,6 +27,9 @@ def policy_for(task: str):
         raise KeyError(f"task: no scripted Metaworld policy found for {task!r} (looked for {name})")
     return cls()
 
+
+# Metaworld's policies clip their own gains to [-1, 1] and warn about it on every new episode; the clip is intended
+warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
 
 _ODD_NAMES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
 
@@ -49,7 +54,7 @@ class MetaworldExpert:
 
     def act(self, obs: dict | None = None) -> np.ndarray:
         """The clean action for the env's current state; the noisy executed one is `last_executed`."""
-        clean = np.clip(self.policy.get_action(self.env.raw_obs), -1.0, 1.0).astype(np.float32)
+        clean = np.clip(self.policy.get_action(self.env.raw_obs.copy()), -1.0, 1.0).astype(np.float32)
         executed = clean
         if self.noise > 0 and self._rng.random() < 0.5:
             executed = np.clip(clean + self._rng.normal(0.0, self.noise, clean.shape), -1, 1).astype(np.float32)

@@ -42,8 +42,12 @@ def geoms_with_material(model: mujoco.MjModel, name: str) -> np.ndarray:
 
 def set_light(model: mujoco.MjModel, intensity: float, tint: np.ndarray, tint_strength: float, axis: np.ndarray,
               angle: float) -> None:
-    """Scale / tint every light and turn their directions by `angle` rad about `axis` (kept pointing down)."""
+    """Scale / tint every light and the headlight (Metaworld's scenes get most of their light from it) and turn
+    the lights' directions by `angle` rad about `axis` (kept pointing down)."""
     color = (1 - tint_strength) + tint_strength * np.asarray(tint)
+    head = model.vis.headlight
+    head.diffuse[:] = np.clip(np.asarray(head.diffuse) * intensity * color, 0, 1)
+    head.ambient[:] = np.clip(np.asarray(head.ambient) * np.sqrt(intensity) * color, 0, 1)
     for k in range(model.nlight):
         model.light_diffuse[k] = np.clip(model.light_diffuse[k] * intensity * color, 0, 1)
         model.light_ambient[k] = np.clip(model.light_ambient[k] * np.sqrt(intensity) * color, 0, 1)
@@ -74,3 +78,11 @@ def widen_reset_space(low: np.ndarray, high: np.ndarray, scale: float) -> tuple[
     z[2::3] = True  # the box holds xyz triples (object, then goal)
     new_low[z], new_high[z] = low[z], high[z]
     return new_low, new_high
+
+
+def headlight(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    return np.array(model.vis.headlight.diffuse), np.array(model.vis.headlight.ambient)
+
+
+def restore_headlight(model: mujoco.MjModel, saved: tuple[np.ndarray, np.ndarray]) -> None:
+    model.vis.headlight.diffuse[:], model.vis.headlight.ambient[:] = saved
