@@ -3,7 +3,8 @@
     python benchmarks/expert_success.py --seeds 50 [--noise 0.2] [--tasks pick_place stack] [--axis layout --level 3]
     python benchmarks/expert_success.py --suite metaworld --seeds 50 --noise 0.2 [--tasks reach-v3 push-v3] [--no-render]
 
-`--suite metaworld` runs Metaworld's own scripted policies on MT10 (or --tasks, any of the 50). `--no-render` steps
+`--suite metaworld` runs Metaworld's own scripted policies on MT10 (or --tasks, any of the 50); door-open and
+peg-insert-side with the project's two fixes unless --unpatched (worldpilot/sim/metaworld/expert.py). `--no-render` steps
 physics only (the experts read the simulator state, not pixels) and times the two camera renders separately.
 Speed columns: ms per control step (physics, plus both 64 x 64 renders unless --no-render) and ms for the two
 renders of one observation.
@@ -20,10 +21,10 @@ from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 
 def run_task(suite, task: str, seeds: int, noise: float, perturbation, verbose: bool,
-             render: bool = True) -> tuple[int, list[int], list[int], float, float]:
-    """-> successes, steps per episode, failed seeds, ms per control step, ms per observation render."""
+             render: bool = True, unpatched: bool = False) -> tuple[int, list[int], list[int], float, float, int]:
+    """-> successes, steps per episode, failed seeds, ms per control step, ms per observation render, max steps."""
     env = suite.make_env(task, perturbation=perturbation)
-    expert = suite.make_expert(env, noise=noise, seed=0)
+    expert = suite.make_expert(env, noise=noise, seed=0, **({"patched": False} if unpatched else {}))
     successes, steps, failed, step_s, n_steps = 0, [], [], 0.0, 0
     for seed in range(seeds):
         obs, info = env.reset(seed=seed)
@@ -53,7 +54,7 @@ def run_task(suite, task: str, seeds: int, noise: float, perturbation, verbose: 
         env._obs()
     render_ms = (time.perf_counter() - t0) / 20 * 1e3
     env.close()
-    return successes, steps, failed, step_s / max(n_steps, 1) * 1e3, render_ms
+    return successes, steps, failed, step_s / max(n_steps, 1) * 1e3, render_ms, env.max_steps
 
 
 def main() -> None:
@@ -65,6 +66,7 @@ def main() -> None:
     ap.add_argument("--axis", default=None)
     ap.add_argument("--level", type=int, default=0)
     ap.add_argument("--no-render", action="store_true", help="physics only while stepping (see above)")
+    ap.add_argument("--unpatched", action="store_true", help="metaworld: Metaworld's policies without the two fixes")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
     suite = get_suite(args.suite)
@@ -75,10 +77,9 @@ def main() -> None:
           "| --- | --- | --- | --- | --- | --- | --- |")
     total = 0
     for task in tasks:
-        ok, steps, failed, step_ms, render_ms = run_task(suite, task, args.seeds, args.noise, pert, args.verbose,
-                                                         render=not args.no_render)
+        ok, steps, failed, step_ms, render_ms, max_steps = run_task(suite, task, args.seeds, args.noise, pert, args.verbose,
+                                                         render=not args.no_render, unpatched=args.unpatched)
         total += ok
-        max_steps = suite.make_env(task).max_steps if args.suite != "tabletop" else _tabletop_max(task)
         print(f"| {task} | {args.seeds} | {ok} | {ok / args.seeds:.0%} | {np.mean(steps):.1f} ({max_steps}) | "
               f"{step_ms:.2f} | {render_ms:.2f} |", flush=True)
         if failed and args.verbose:
@@ -86,12 +87,6 @@ def main() -> None:
     n = args.seeds * len(tasks)
     print(f"\nall: {total}/{n} = {total / n:.1%}  (suite={args.suite}, noise={args.noise}, axis={args.axis}, "
           f"level={args.level}, render={not args.no_render}, {time.time() - t0:.0f} s)")
-
-
-def _tabletop_max(task: str) -> int:
-    from worldpilot.sim.tabletop import TASKS
-
-    return TASKS[task].max_steps
 
 
 if __name__ == "__main__":

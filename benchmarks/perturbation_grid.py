@@ -1,6 +1,7 @@
 """Render one scene under every perturbation axis (rows) and level 0..5 (columns) to docs/perturbation_grid.png.
 
     python benchmarks/perturbation_grid.py [--task pick_place] [--seed 0] [--size 64] [--out docs/perturbation_grid.png]
+    python benchmarks/perturbation_grid.py --suite metaworld --task pick-place-v3 --out docs/metaworld_perturbation_grid.png
 
 Agentview only; the language row prints the instruction under each frame instead of changing pixels.
 """
@@ -13,18 +14,22 @@ from PIL import Image, ImageDraw, ImageFont
 
 import worldpilot.sim  # noqa: F401  (headless GL defaults)
 from worldpilot.sim.perturbations import AXES, LEVELS, Perturbation
-from worldpilot.sim.tabletop import TabletopEnv
+from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", default="pick_place")
+    ap.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES))
+    ap.add_argument("--task", default=None, help="default: pick_place (tabletop), pick-place-v3 (metaworld)")
     ap.add_argument("--seed", type=int, default=0, help="episode seed (scene)")
     ap.add_argument("--perturbation-seed", type=int, default=0)
     ap.add_argument("--size", type=int, default=64, help="render size")
     ap.add_argument("--scale", type=int, default=2, help="nearest-neighbour upscale in the figure")
     ap.add_argument("--out", default="docs/perturbation_grid.png")
     args = ap.parse_args()
+    suite = get_suite(args.suite)
+    task = args.task or {"tabletop": "pick_place", "metaworld": "pick-place-v3"}[args.suite]
+    suite.check_tasks([task])
     cell = args.size * args.scale
     label_w, text_h, pad = 78, 38, 4
     cols = (0, *LEVELS)
@@ -37,8 +42,8 @@ def main() -> None:
         y = 18 + i * (cell + text_h + pad)
         draw.text((4, y + cell // 2 - 6), axis, fill="black", font=font)
         for j, level in enumerate(cols):
-            env = TabletopEnv(args.task, image_size=args.size,
-                              perturbation=Perturbation(axis, level, args.perturbation_seed) if level else None)
+            env = suite.make_env(task, image_size=args.size,
+                                 perturbation=Perturbation(axis, level, args.perturbation_seed) if level else None)
             obs, _ = env.reset(seed=args.seed)
             env.close()
             x = label_w + j * (cell + pad)

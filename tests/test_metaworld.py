@@ -75,6 +75,17 @@ def test_expert_succeeds_with_noise(task):
     assert all(ok for ok, _ in results), results
 
 
+def test_door_open_fix_solves_a_scene_metaworlds_policy_stalls_on():
+    e = MetaworldEnv("door-open-v3", image_size=16)
+    e.reset(seed=2)
+    stock = make_expert(e, patched=False)
+    assert type(stock.policy).__name__ == "SawyerDoorOpenV3Policy"
+    stalled = not any(e._advance(stock.act()) for _ in range(300))
+    fixed = [_run_expert(e, seed, noise=0.2)[0] for seed in (2, 6)]
+    e.close()
+    assert stalled and fixed == [True, True]
+
+
 def test_unknown_task_lists_valid_ones():
     with pytest.raises(KeyError, match="pick-place-v3"):
         MetaworldEnv("pick-place")

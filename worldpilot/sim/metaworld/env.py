@@ -101,7 +101,7 @@ class MetaworldEnv(gym.Env):
         self.instruction = instruction(self.task)
         if p is not None:
             self._apply_scene(p)
-            pose = p.camera_pose(pose)
+            pose = _camera_pose(p, pose)
             if p.axis == "language":
                 self.instruction = paraphrase(self.task, p.level, p._rng(ALL_TASKS.index(self.task)))
         self.camera_pose = pose
@@ -211,3 +211,13 @@ def _show_only_goal_sites(model: mujoco.MjModel, mw) -> None:
     for i in range(model.nsite):
         if model.site(i).name not in goals:
             model.site_rgba[i, 3] = 0.0
+
+
+def _camera_pose(p, pose: CameraPose) -> CameraPose:
+    """The camera axis on the corner view. Its azimuth offset always turns away from the robot (an orbit the
+    other way runs the camera into the arm's base within 20 degrees); the rest is as on the tabletop."""
+    if p.axis != "camera":
+        return pose
+    prm = p.params
+    pose = pose.orbit(abs(prm["d_azimuth"]), prm["d_elevation"], prm["distance_scale"])
+    return pose.look_offset(prm["look_azimuth"], prm["look_elevation"])
