@@ -90,8 +90,8 @@ def test_unknown_task_lists_valid_ones():
     with pytest.raises(KeyError, match="pick-place-v3"):
         MetaworldEnv("pick-place")
     assert len(ALL_TASKS) == 50 and set(MT10) <= set(ALL_TASKS)
-    with pytest.raises(ValueError, match="randomize"):
-        MetaworldEnv("reach-v3", randomize="visual")
+    with pytest.raises(ValueError, match="randomize: expected None or 'visual', found 'all'"):
+        MetaworldEnv("reach-v3", randomize="all")
     with pytest.raises(ValueError, match="unknown metaworld tasks"):
         get_suite("metaworld").check_tasks(["reach-v3", "stack"])
 
@@ -226,3 +226,11 @@ def test_eval_refuses_a_policy_of_the_other_suite(tmp_path):
     with pytest.raises(ValueError, match="action_dim: the tabletop suite takes 5-D"):
         evaluate(_zero_policy, tmp_path / "ev", suite="tabletop", tasks=["push"], episodes=1, axes=[], levels=[1],
                  workers=1, videos=0, max_steps=2, progress=False, replan_every=2)
+
+
+def test_visual_randomization_draws_per_seed_and_keeps_state(clean):
+    e = MetaworldEnv("pick-place-v3", randomize="visual")
+    a, b, a2 = e.reset(seed=0)[0], e.reset(seed=1)[0], e.reset(seed=0)[0]
+    e.close()
+    assert np.array_equal(a["agentview"], a2["agentview"]) and _diff(a["agentview"], b["agentview"]) > 2.0
+    assert _diff(a["agentview"], clean["agentview"]) > 2.0 and np.array_equal(a["state"], clean["state"])

@@ -30,6 +30,9 @@ from pathlib import Path
 
 # the shipped encoder (encoder.json + encoder.safetensors), made by `make pretrained-encoder`
 PRETRAINED_ENCODER = Path(__file__).resolve().parent / "pretrained" / "tabletop_encoder"
+# --suite metaworld: episodes run at 80 Hz for up to 500 steps; evaluation stops them here (the scripted experts
+# need 53-153 steps on average, docs/metaworld.md)
+METAWORLD_EVAL_MAX_STEPS = 250
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/demo", help="output directory (re-use it to resume or skip stages)")
     p.add_argument("--policies", default="baseline,full", help="presets to train and compare")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld"),
+                   help="benchmark; metaworld (MT10) trains the tiny encoder from scratch (the shipped one and the "
+                        "grounding set are the tabletop's)")
     p.add_argument("--encoder", choices=("pretrained", "train"), default=None,
                    help="start from the shipped pretrained encoder, or render the grounding set and pretrain one "
                         "inside the demo (about 20 more minutes on 2 cores); default: the preset's (smoke: train)")
@@ -165,11 +171,22 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
     return enc
 
 
-def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: int, extra: list) -> list[str]:
-    return ["eval", "--checkpoint", str(out / "runs" / name), "--suite", "tabletop",
+def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: int, extra: list,
+              suite: str = "tabletop") -> list[str]:
+    cap = pr.eval_max_steps or (METAWORLD_EVAL_MAX_STEPS if suite == "metaworld" else None)
+    return ["eval", "--checkpoint", str(out / "runs" / name), "--suite", suite,
             *(["--wam", str(wam)] if wam else []), "--out", str(out / "eval" / name), "--workers", str(workers),
-            "--envs-per-worker", str(pr.eval_envs), *extra,
-            *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])]
+            "--envs-per-worker", str(pr.eval_envs), *extra, *(["--max-steps", str(cap)] if cap else [])]
+
+
+def _collect(st: Stages, pr: DemoPreset, args, demos: Path, corpus: Path, tag: dict) -> None:
+    """The demonstrations and the WAM's visually randomized corpus (`tag`: the suite, when not the tabletop)."""
+    st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, **tag},
+           [["collect", "--suite", args.suite, "--episodes", str(pr.demos), "--out", str(demos),
+             "--seed", str(args.seed)]])
+    st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed, **tag},
+           [["collect", "--suite", args.suite, "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
+             "visual", "--seed", str(args.seed + 1000)]])
 
 
 def run(args) -> int:
@@ -179,20 +196,18 @@ def run(args) -> int:
     policies = [p for p in args.policies.split(",") if p]
     demos, corpus, wam, priors = out / "data/demos", out / "data/corpus", out / "wam", out / "priors"
     t_start = time.time()
-    mode = args.encoder or pr.encoder
-    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode}
-
-    st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed},
-           [["collect", "--suite", "tabletop", "--episodes", str(pr.demos), "--out", str(demos),
-             "--seed", str(args.seed)]])
-    st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed},
-           [["collect", "--suite", "tabletop", "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
-             "visual", "--seed", str(args.seed + 1000)]])
+    if args.suite != "tabletop" and args.encoder:
+        raise SystemExit(f"demo: --encoder {args.encoder}: the shipped encoder and the grounding set are the "
+                         f"tabletop's; with --suite {args.suite} leave --encoder out (the encoder trains from scratch)")
+    mode = (args.encoder or pr.encoder) if args.suite == "tabletop" else "none"
+    tag = {} if args.suite == "tabletop" else {"suite": args.suite}
+    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, **tag}
+    _collect(st, pr, args, demos, corpus, tag)
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
     wam_lane = [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
                  "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam],
                 ["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]]
-    enc = _encoder(st, pr, mode, out, args.seed, wam_lane)
+    enc = _encoder(st, pr, mode, out, args.seed, wam_lane) if mode != "none" else None
     if mode == "train":
         wam_lane = []  # done beside the encoder
 
@@ -203,23 +218,24 @@ def run(args) -> int:
         return ["train", "--data", str(demos), *steering, "--preset", name, "--out", str(run_dir),
                 "--steps", str(pr.policy_steps), "--batch-size", str(pr.batch_size), "--lr", str(pr.lr),
                 "--seed", str(args.seed), "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)),
-                "--encoder", str(enc), *resume]
+                *(["--encoder", str(enc)] if enc else []), *resume]
 
     steered = [n for n in policies if _needs_prior(n)]
     free = [n for n in policies if not _needs_prior(n)]
     evals = ["--episodes", str(pr.eval_episodes), "--videos", str(pr.videos)]
     # one core: the WAM, its priors, the steered policies; the other: the prior-free ones, trained and evaluated
     lanes = [wam_lane + [train_cmd(n) for n in steered],
-             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals) for n in free]]
+             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals, args.suite) for n in free]]
     st.run("wam+train+eval-prior-free", {**base, "policies": policies}, [ln for ln in lanes if ln])
     st.run("wam-only", {"wam": str(wam)},
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
              "--out", str(out / "runs" / "wam-only"), "--quiet"]])
     for name in steered:
-        st.run(f"eval-{name}", {**base, "policy": name}, [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals)])
+        st.run(f"eval-{name}", {**base, "policy": name},
+               [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite)])
     st.run("eval-wam-only", {**base, "policy": "wam-only"},
            [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
-                      ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0"])])
+                      ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0"], args.suite)])
 
     summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start, enc)
     (out / "summary.md").write_text(summary)
@@ -229,7 +245,7 @@ def run(args) -> int:
     return 0
 
 
-def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float, enc_dir: Path) -> str:
+def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float, enc_dir: Path | None) -> str:
     from worldpilot.eval import report
 
     results = [json.loads((out / "eval" / n / "results.json").read_text()) for n in policies]
@@ -244,8 +260,8 @@ def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds
     extra = [json.loads(wo.read_text())] if wo.exists() else []
     parts.append("Unperturbed success per task, % (episodes):\n\n"
                  + report.task_table(results + extra, policies + ["wam-only"] * len(extra)))
-    enc = enc_dir / "encoder.json"
-    if enc.exists():
+    enc = enc_dir / "encoder.json" if enc_dir is not None else None
+    if enc is not None and enc.exists():
         m = json.loads(enc.read_text())["metrics"]
         where = "shipped" if enc_dir == PRETRAINED_ENCODER else "trained in this demo"
         parts.append(f"Pretrained encoder ({where}), held-out grounding accuracy: agentview target "

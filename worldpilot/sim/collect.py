@@ -220,8 +220,6 @@ def _bad_args(args, tasks: list[str], suite) -> str | None:
     unknown = [t for t in tasks if t not in suite.all_tasks]
     if unknown or not tasks:
         return f"--tasks: unknown {suite.name} tasks {unknown}; choose from {sorted(suite.all_tasks)}"
-    if suite.name == "metaworld" and args.randomize is not None:
-        return f"--randomize: the metaworld suite has no visual randomization; expected none, found {args.randomize!r}"
     if args.episodes < 1 or args.workers < 1 or args.max_attempts < 1:
         return "--episodes, --workers and --max-attempts must be >= 1"
     return None

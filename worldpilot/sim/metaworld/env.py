@@ -55,9 +55,8 @@ class MetaworldEnv(gym.Env):
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None,
                  max_steps: int = MAX_STEPS):
         check_task(task)
-        if randomize is not None:
-            raise ValueError(f"randomize: the metaworld suite has no visual randomization; expected None, "
-                             f"found {randomize!r}")
+        if randomize not in (None, "visual"):
+            raise ValueError(f"randomize: expected None or 'visual', found {randomize!r}")
         self.task, self.image_size, self.randomize, self.max_steps = task, image_size, randomize, int(max_steps)
         self.set_perturbation(perturbation)
         self.render_mode = "rgb_array"
@@ -98,6 +97,8 @@ class MetaworldEnv(gym.Env):
         self.mw.np_random = np.random.default_rng([ep_seed, 3])  # the task's object / goal sampling
         self.raw_obs, _ = self.mw.reset()
         pose = MS.AGENTVIEW
+        if self.randomize == "visual":
+            pose = MS.randomize_visual(m, np.random.default_rng([ep_seed, 7]), pose)
         self.instruction = instruction(self.task)
         if p is not None:
             self._apply_scene(p)
