@@ -119,10 +119,11 @@ def test_collect_writes_a_lerobot_dataset_the_reader_takes(tmp_path):
     assert s["instruction"] == TRAIN_INSTRUCTIONS["reach-v3"][0]
     assert ds[len(ds) - 1]["instruction"] == TRAIN_INSTRUCTIONS["drawer-close-v3"][0]
     # slot 0 re-run on its seed gives the same frames and the expert's clean actions (what was recorded)
-    ep = collect.rollout("reach-v3", collect.episode_seed(0, 0, 0), 32, None, 0.2, "metaworld")
+    ep = collect.rollout("reach-v3", collect.episode_seed(0, 0, 0), 32, None, 0.2, suite="metaworld")
     assert ep["success"] and np.allclose(ep["action"][:4], s["actions"], atol=1e-6)
     assert np.array_equal(ep["agentview"][0], s["images"][0])
     assert collect.run(_args(tmp_path / "bad", tasks="reach-v3,stack")) == 2
+    assert collect.run(_args(tmp_path / "kick", kick=0.5)) == 2  # kicks are the tabletop expert's
 
 
 # ---- perturbation axes ----------------------------------------------------------------------------------------

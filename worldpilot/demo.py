@@ -44,7 +44,12 @@ class DemoPreset:
     batch_size: int
     eval_episodes: int  # per group and level
     eval_workers: int = 2
-    eval_envs: int = 8  # envs a worker steps in lockstep (the policy's batch)
+    eval_envs: int = 16  # envs a worker steps in lockstep (the policy's batch)
+    # DART-style shoves near each approach's end in the demonstrations (`collect --kick`), and closed-loop
+    # execution (replan every 2 actions): together 107/140 fresh scenes against 87/140 without either (recipe
+    # probe, README); either alone moved little
+    kick: float = 0.5
+    replan_every: int = 2
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
@@ -176,14 +181,16 @@ def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: i
     cap = pr.eval_max_steps or (METAWORLD_EVAL_MAX_STEPS if suite == "metaworld" else None)
     return ["eval", "--checkpoint", str(out / "runs" / name), "--suite", suite,
             *(["--wam", str(wam)] if wam else []), "--out", str(out / "eval" / name), "--workers", str(workers),
-            "--envs-per-worker", str(pr.eval_envs), *extra, *(["--max-steps", str(cap)] if cap else [])]
+            "--envs-per-worker", str(pr.eval_envs), "--replan-every", str(pr.replan_every), *extra,
+            *(["--max-steps", str(cap)] if cap else [])]
 
 
 def _collect(st: Stages, pr: DemoPreset, args, demos: Path, corpus: Path, tag: dict) -> None:
     """The demonstrations and the WAM's visually randomized corpus (`tag`: the suite, when not the tabletop)."""
-    st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, **tag},
+    kick = pr.kick if args.suite == "tabletop" else 0.0  # the kicks are the tabletop expert's
+    st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, "kick": kick, **tag},
            [["collect", "--suite", args.suite, "--episodes", str(pr.demos), "--out", str(demos),
-             "--seed", str(args.seed)]])
+             "--seed", str(args.seed), "--kick", str(kick)]])
     st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed, **tag},
            [["collect", "--suite", args.suite, "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
              "visual", "--seed", str(args.seed + 1000)]])
