@@ -1,4 +1,7 @@
-"""`worldpilot collect`: run the scripted experts over the tabletop tasks and write a LeRobot v3.0 dataset.
+"""`worldpilot collect`: run the scripted experts over a suite's tasks and write a LeRobot v3.0 dataset.
+
+`--suite tabletop` (default: its 7 tasks) or `--suite metaworld` (default: MT10; `--tasks` takes any of the 50
+Metaworld v3 tasks, with Metaworld's own scripted policies as experts; see docs/metaworld.md).
 
 Episode slot k runs task k mod len(tasks) with a seed derived from (--seed, k, attempt), so a collection
 is the same whether it ran in one go or was interrupted and resumed. The recorded action is the expert's
@@ -20,11 +23,12 @@ import numpy as np
 
 from worldpilot.data.lerobot_format import CODECS, JSON_INDENT, LeRobotWriter
 from worldpilot.fileio import write_json
+from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
 CONFIG_KEYS = ("suite", "tasks", "randomize", "image_size", "seed", "noise", "kick", "keep_failures", "codec", "storage")
 CONFIG_DEFAULTS = {"kick": 0.0}  # settings added later: what a dataset recorded before them was collected with
-ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]
+ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]  # the tabletop's; each suite names its own
 
 
 class CollectError(Exception):
@@ -32,7 +36,7 @@ class CollectError(Exception):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="tabletop", choices=["tabletop"], help="benchmark suite")
+    p.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES), help="benchmark suite")
     p.add_argument("--episodes", type=int, default=50, help="total number of episodes wanted in --out")
     p.add_argument("--out", required=True, type=Path, help="dataset directory (created, or resumed)")
     p.add_argument("--randomize", default=None, choices=["visual"], help="per-episode visual randomization")
@@ -58,19 +62,19 @@ def episode_seed(base: int, slot: int, attempt: int) -> int:
     return int(np.random.SeedSequence([base, slot, attempt]).generate_state(1)[0] & 0x7FFFFFFF)
 
 
-_ENVS: dict = {}  # per process: (task, image_size, randomize) -> env, so the scene is built once
+_ENVS: dict = {}  # per process: (suite, task, image_size, randomize) -> env, so the scene is built once
 
 
-def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = 0.0) -> dict:
+def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = 0.0,
+            suite: str = "tabletop") -> dict:
     """One expert episode: observations and clean actions per step, and whether it succeeded."""
-    from worldpilot.sim.tabletop import TabletopEnv, make_expert
-
-    key = (task, image_size, randomize)
+    s = get_suite(suite)
+    key = (suite, task, image_size, randomize)
     if key not in _ENVS:
-        _ENVS[key] = TabletopEnv(task, image_size=image_size, randomize=randomize)
+        _ENVS[key] = s.make_env(task, image_size=image_size, randomize=randomize)
     env = _ENVS[key]
     obs, info = env.reset(seed=seed)
-    expert = make_expert(env, noise=noise, seed=seed, kick=kick)
+    expert = s.make_expert(env, noise=noise, seed=seed, **({"kick": kick} if kick else {}))  # kicks: tabletop only
     expert.reset()
     instruction = obs["instruction"]
     frames: dict[str, list] = {"agentview": [], "wrist": [], "state": [], "action": []}
@@ -88,15 +92,14 @@ def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise:
     return {**out, "instruction": instruction, "success": success, "task": task, "seed": seed}
 
 
-def _features(image_size: int) -> dict:
-    from worldpilot.sim.tabletop import STATE_NAMES, TabletopEnv
-
+def _features(image_size: int, suite: str = "tabletop") -> dict:
+    s = get_suite(suite)
     cam = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
     return {
         "observation.images.agentview": cam,
         "observation.images.wrist": dict(cam),
-        "observation.state": {"dtype": "float32", "shape": (TabletopEnv.state_dim,), "names": list(STATE_NAMES)},
-        "action": {"dtype": "float32", "shape": (TabletopEnv.action_dim,), "names": ACTION_NAMES},
+        "observation.state": {"dtype": "float32", "shape": (len(s.state_names),), "names": list(s.state_names)},
+        "action": {"dtype": "float32", "shape": (len(s.action_names),), "names": list(s.action_names)},
     }
 
 
@@ -124,10 +127,9 @@ def _open_writer(args, config: dict) -> LeRobotWriter:
         writer = LeRobotWriter.open(out, flush_every=args.flush_every)
         write_json(cfg_path, config, indent=JSON_INDENT)
         return writer
-    from worldpilot.sim.tabletop import TabletopEnv
-
-    writer = LeRobotWriter.create(out, fps=TabletopEnv.metadata["render_fps"], features=_features(args.image_size),
-                                  robot_type="worldpilot_tabletop", use_videos=args.storage == "video", codec=args.codec,
+    s = get_suite(args.suite)
+    writer = LeRobotWriter.create(out, fps=s.fps, features=_features(args.image_size, args.suite),
+                                  robot_type=s.robot_type, use_videos=args.storage == "video", codec=args.codec,
                                   flush_every=args.flush_every)
     write_json(cfg_path, config, indent=JSON_INDENT)
     return writer
@@ -151,10 +153,9 @@ def run(args) -> int:
     next attempt's seed) are checked by reading them together."""
     from tqdm import tqdm
 
-    from worldpilot.sim.tabletop import TASKS
-
-    tasks = list(TASKS) if not args.tasks else [t.strip() for t in args.tasks.split(",") if t.strip()]
-    bad = _bad_args(args, tasks, TASKS)
+    suite = get_suite(args.suite)
+    tasks = list(suite.default_tasks) if not args.tasks else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    bad = _bad_args(args, tasks, suite)
     if bad:
         print(f"worldpilot collect: {bad}", file=sys.stderr)
         return 2
@@ -181,7 +182,7 @@ def run(args) -> int:
     def submit(slot: int, attempt: int) -> None:
         seed = episode_seed(args.seed, slot, attempt)
         pending[slot] = (attempt, pool.submit(rollout, tasks[slot % len(tasks)], seed, args.image_size,
-                                              args.randomize, args.noise, args.kick))
+                                              args.randomize, args.noise, args.kick, args.suite))
 
     try:
         with writer:
@@ -219,15 +220,17 @@ def run(args) -> int:
     return 0
 
 
-def _bad_args(args, tasks: list[str], known) -> str | None:
+def _bad_args(args, tasks: list[str], suite) -> str | None:
     """What is wrong with the command line, or None."""
-    unknown = [t for t in tasks if t not in known]
+    unknown = [t for t in tasks if t not in suite.all_tasks]
     if unknown or not tasks:
-        return f"unknown tasks {unknown}; choose from {sorted(known)}"
+        return f"--tasks: unknown {suite.name} tasks {unknown}; choose from {sorted(suite.all_tasks)}"
     if args.episodes < 1 or args.workers < 1 or args.max_attempts < 1:
         return "--episodes, --workers and --max-attempts must be >= 1"
     if not 0.0 <= args.kick <= 1.0:
         return f"--kick: expected a per-step probability in [0, 1], found {args.kick}"
+    if args.kick and suite.name != "tabletop":
+        return f"--kick: only the tabletop's experts take kicks; expected 0 with --suite {suite.name}, found {args.kick}"
     return None
 
 
