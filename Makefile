@@ -23,6 +23,10 @@ $(STAMP): pyproject.toml
 	@# pulls a CUDA build through a looser spec
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
+	@# pip leaves files another mujoco version added (e.g. 4.x's plugins after the move to 3.3.0); they stop the import
+	@$(PY) -c "import mujoco" 2>/dev/null || { echo "mujoco does not import (another version's files left in $(VENV)): reinstalling it"; \
+	  $(PY) -m pip uninstall -y -q mujoco; rm -rf "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/mujoco"; \
+	  $(PY) -m pip install -q -e '.[dev]'; $(PY) -c "import mujoco"; }
 	@touch $@
 
 # MuJoCo renders on the CPU through EGL (or OSMesa); install Debian's GL libraries when missing.
