@@ -8,6 +8,8 @@ geometry.
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from dataclasses import dataclass, replace
 
 import mujoco
@@ -59,12 +61,28 @@ def _forward(azimuth: float, elevation: float) -> np.ndarray:
 AGENTVIEW = CameraPose(lookat=(0.05, 0.0, 0.0), distance=0.70, azimuth=0.0, elevation=-55.0)
 
 
+_LIVE: weakref.WeakSet = weakref.WeakSet()  # renderers not closed yet
+_HOOKED: list[bool] = []
+
+
+def _close_live() -> None:
+    """Close what is still open before the GL display goes: a renderer that the garbage collector frees at
+    interpreter exit finds the EGL display terminated and prints a traceback per renderer (mujoco 3.3). Registered
+    after the first `mujoco.Renderer` exists, i.e. after mujoco's own exit hook, so that it runs before it."""
+    for r in list(_LIVE):
+        r.close()
+
+
 class FastRenderer:
     """A `mujoco.Renderer` with the expensive scene flags switched off; renders one camera at a time."""
 
     def __init__(self, model: mujoco.MjModel, size: int):
         self.model = model
         self.renderer = mujoco.Renderer(model, size, size)
+        _LIVE.add(self)
+        if not _HOOKED:
+            atexit.register(_close_live)
+            _HOOKED.append(True)
         self.free_cam = mujoco.MjvCamera()
         self.free_cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.option = mujoco.MjvOption()
@@ -85,4 +103,7 @@ class FastRenderer:
         return self.renderer.render()
 
     def close(self) -> None:
-        self.renderer.close()
+        """Free the GL context (idempotent)."""
+        if self in _LIVE:
+            _LIVE.discard(self)
+            self.renderer.close()
