@@ -20,7 +20,7 @@ import numpy as np
 
 from worldpilot.sim.metaworld import scene as MS
 from worldpilot.sim.metaworld.tasks import ALL_TASKS, check_task, instruction, paraphrase
-from worldpilot.sim.tabletop.render import CameraPose, FastRenderer
+from worldpilot.sim.tabletop.render import CameraPose, FastRenderer, RenderedEnv
 
 STATE_NAMES = ("hand_x", "hand_y", "hand_z", "gripper_open")
 ACTION_NAMES = ("dx", "dy", "dz", "grip")
@@ -44,7 +44,7 @@ def _make_task_env(task: str):
     return env
 
 
-class MetaworldEnv(gym.Env):
+class MetaworldEnv(RenderedEnv, gym.Env):
     """One Metaworld task; see docs/metaworld.md for cameras, perturbation axes and expert success."""
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 80}
@@ -112,11 +112,6 @@ class MetaworldEnv(gym.Env):
         self._t = 0
         return self._obs(), self._info()
 
-    def step(self, action):
-        success = self._advance(action)
-        truncated = self._t >= self.max_steps and not success
-        return self._obs(), float(success), success, truncated, self._info(success)
-
     def _advance(self, action) -> bool:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (self.action_dim,):
@@ -125,19 +120,8 @@ class MetaworldEnv(gym.Env):
         self._t += 1
         return bool(info["success"])
 
-    def set_perturbation(self, perturbation) -> None:
-        """Use `perturbation` (a `Perturbation`, or None) from the next `reset` on; level 0 means none."""
-        if perturbation is not None and not perturbation.active:
-            perturbation = None
-        self.perturbation = perturbation
-
-    def render(self) -> np.ndarray:
-        return self._renderer.render(self.data)
-
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        super().close()
         self.mw.close()
 
     # --- accessors (experts, tests) -----------------------------------------------------------------------------

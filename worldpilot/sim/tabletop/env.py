@@ -20,7 +20,7 @@ import numpy as np
 from worldpilot.sim import perturbations as _pert
 from worldpilot.sim.tabletop import scene as S
 from worldpilot.sim.tabletop.layout import Episode, sample_episode
-from worldpilot.sim.tabletop.render import AGENTVIEW, CameraPose, FastRenderer
+from worldpilot.sim.tabletop.render import AGENTVIEW, CameraPose, FastRenderer, RenderedEnv
 from worldpilot.sim.tabletop.tasks import SUCCESS, TASKS
 
 POS_SCALE = 0.02  # m per step at |a| = 1
@@ -40,7 +40,7 @@ _MUTABLE = ("light_dir", "light_pos", "light_diffuse", "light_ambient", "light_s
             "mat_rgba", "body_pos", "geom_contype", "geom_conaffinity", "geom_group", "body_gravcomp")
 
 
-class TabletopEnv(gym.Env):
+class TabletopEnv(RenderedEnv, gym.Env):
     """Language-conditioned tabletop manipulation; see docs/sim.md for tasks, layouts and perturbations."""
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -117,11 +117,6 @@ class TabletopEnv(gym.Env):
         self._init_pos = {n: self.object_pos(n).copy() for n in self.episode.objects}
         return self._obs(), self._info()
 
-    def step(self, action):
-        success = self._advance(action)
-        truncated = self._t >= self.max_steps and not success
-        return self._obs(), float(success), success, truncated, self._info(success)
-
     def _advance(self, action) -> bool:
         """One control step without rendering (what `step` does before it renders); returns success."""
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_dim), -1.0, 1.0)
@@ -135,20 +130,6 @@ class TabletopEnv(gym.Env):
             mujoco.mj_step(self.model, self.data)
         self._t += 1
         return bool(SUCCESS[self.task](self))
-
-    def set_perturbation(self, perturbation) -> None:
-        """Use `perturbation` (a `Perturbation`, or None) from the next `reset` on; level 0 means none."""
-        if perturbation is not None and not perturbation.active:
-            perturbation = None
-        self.perturbation = perturbation
-
-    def render(self) -> np.ndarray:
-        return self._renderer.render(self.data)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     # --- privileged accessors (experts, success predicates, tests) ---------------------------------------------
 

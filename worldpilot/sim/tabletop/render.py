@@ -107,3 +107,32 @@ class FastRenderer:
         if self in _LIVE:
             _LIVE.discard(self)
             self.renderer.close()
+
+
+class RenderedEnv:
+    """What the suites' gym envs share: a `FastRenderer` in `_renderer`, the sim state in `data`, the perturbation
+    the next `reset` applies, and `step` over the env's `_advance`, `_obs`, `_info`, `_t` and `max_steps`. Put it
+    before `gym.Env` among the bases."""
+
+    _renderer: FastRenderer | None
+    perturbation = None
+
+    def step(self, action):
+        """gym's step: `_advance` (one control step, -> success), then the observation; success terminates."""
+        success = self._advance(action)
+        truncated = self._t >= self.max_steps and not success
+        return self._obs(), float(success), success, truncated, self._info(success)
+
+    def set_perturbation(self, perturbation) -> None:
+        """Use `perturbation` (a `Perturbation`, or None) from the next `reset` on; level 0 means none."""
+        if perturbation is not None and not perturbation.active:
+            perturbation = None
+        self.perturbation = perturbation
+
+    def render(self) -> np.ndarray:
+        return self._renderer.render(self.data)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
