@@ -20,6 +20,19 @@ from worldpilot.sim.tabletop import TabletopEnv
 from worldpilot.sim.tabletop.env import POS_SCALE
 
 
+def encoder_offset(pol: Policy, obs: dict, instruction: str) -> np.ndarray:
+    """The encoder's estimate of the target's xy offset from the fingertips, in metres."""
+    with torch.no_grad():
+        images = torch.from_numpy(np.stack([obs["agentview"], obs["wrist"]])[None])
+        proprio = torch.from_numpy(obs["state"][None].astype(np.float32))
+        return pol.model.backbone.encoder(images, [instruction], proprio).geometry[0, :2].numpy() / 10
+
+
+def gain(x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Per row, x projected on ref in units of |ref| (1: as ref, 0: nothing along it)."""
+    return (x * ref).sum(1) / np.maximum((ref * ref).sum(1), 1e-9)
+
+
 def rows_of_episode(pol: Policy, seed: int, steps: int) -> list[tuple]:
     env = TabletopEnv("pick_place", image_size=64)
     try:
@@ -28,10 +41,7 @@ def rows_of_episode(pol: Policy, seed: int, steps: int) -> list[tuple]:
         for _ in range(steps):
             action = pol.infer_batch([obs], noise=rng.standard_normal((1, 10, 5)).astype(np.float32))[0]["actions"][0]
             offset = (env.object_pos(target) - env.tcp)[:2]
-            with torch.no_grad():
-                images = torch.from_numpy(np.stack([obs["agentview"], obs["wrist"]])[None])
-                proprio = torch.from_numpy(obs["state"][None].astype(np.float32))
-                est = pol.model.backbone.encoder(images, [env.instruction], proprio).geometry[0, :2].numpy() / 10
+            est = encoder_offset(pol, obs, env.instruction)
             rows.append((*action[:2], *np.clip(offset / POS_SCALE, -1, 1), *offset, *est))
             if action[4] > 0:
                 break
@@ -51,9 +61,6 @@ def main() -> None:
     r = np.array([row for k in range(a.episodes) for row in rows_of_episode(pol, 10**6 + k, 40)])
     act, ideal, true, est = r[:, 0:2], r[:, 2:4], r[:, 4:6], r[:, 6:8]
     dist = np.linalg.norm(true, axis=1) * 100
-
-    def gain(x, ref):
-        return (x * ref).sum(1) / np.maximum((ref * ref).sum(1), 1e-9)
 
     for lo, hi in ((0, 2), (2, 5), (5, 10), (10, 60)):
         m = (dist >= lo) & (dist < hi)

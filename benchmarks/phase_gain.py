@@ -17,6 +17,7 @@ from collections import defaultdict
 
 import numpy as np
 import torch
+from action_gain import encoder_offset, gain  # a sibling script: benchmarks/ is on sys.path when run as one
 
 from worldpilot.policy import Policy
 from worldpilot.sim.collect import episode_seed
@@ -30,15 +31,11 @@ def episode_rows(pol: Policy, task: str, seed: int, noise: float, kick: float, m
     try:
         obs, _ = env.reset(seed=seed)
         expert, rng, rows = make_expert(env, noise=noise, seed=seed, kick=kick), np.random.default_rng(seed), []
-        enc = pol.model.backbone.encoder
         for _ in range(env.max_steps):
             executed, clean = expert.act_pair(obs)
             start = np.zeros((1, 10, 5), np.float32) if mean else rng.standard_normal((1, 10, 5)).astype(np.float32)
             action = pol.infer_batch([obs], noise=start)[0]["actions"][0]
-            with torch.no_grad():
-                images = torch.from_numpy(np.stack([obs["agentview"], obs["wrist"]])[None])
-                proprio = torch.from_numpy(obs["state"][None].astype(np.float32))
-                est = enc(images, [env.instruction], proprio).geometry[0, :2].numpy() / 10
+            est = encoder_offset(pol, obs, env.instruction)
             true = (env.object_pos(env.episode.target) - env.tcp)[:2]
             rows.append((expert.phase, action[:5], clean[:5], est, true))
             obs, _, terminated, truncated, _ = env.step(executed)
@@ -58,10 +55,8 @@ def report(rows: list[tuple]) -> None:
         big = np.abs(ref[:, :2]).max(1) > 0.3
         line = f"{phase:12s} {len(rs):4d} steps, {big.sum():3d} with an xy correction > 0.3"
         if big.any():
-            a, e = act[big, :2], ref[big, :2]
-            gain = (a * e).sum(1) / np.maximum((e * e).sum(1), 1e-9)
-            egain = (est[big] * true[big]).sum(1) / np.maximum((true[big] ** 2).sum(1), 1e-9)
-            line += (f": action gain {np.median(gain):5.2f}; encoder offset gain {np.median(egain):5.2f}, error "
+            line += (f": action gain {np.median(gain(act[big, :2], ref[big, :2])):5.2f}; encoder offset gain "
+                     f"{np.median(gain(est[big], true[big])):5.2f}, error "
                      f"{np.median(np.linalg.norm(est[big] - true[big], axis=1)) * 100:.2f} cm, hand "
                      f"{np.median(np.linalg.norm(true[big], axis=1)) * 100:.1f} cm from the target")
         print(line)

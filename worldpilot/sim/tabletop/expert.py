@@ -68,6 +68,7 @@ class ScriptedExpert:
         self._i = self._n = self._hold = self._retries = 0
         self._kick_left = self._kicks = 0
         self._kick_xy = np.zeros(2, np.float32)
+        self._err = np.zeros(3)  # the current phase's target - tcp, from the last `_clean_action`
 
     def reset(self) -> None:
         self._episode = self.env.episode
@@ -95,7 +96,7 @@ class ScriptedExpert:
         """`executed` with its xy replaced by the current shove, if one runs or starts now."""
         if self._kick_left == 0 and self._kicks < MAX_KICKS and self._i < len(self.phases):
             p = self.phases[self._i]
-            near = np.hypot(*(p.target() - self.env.tcp)[:2]) < KICK_RADIUS
+            near = np.hypot(*self._err[:2]) < KICK_RADIUS  # the phase's target, as `_clean_action` just saw it
             if p.name in KICK_PHASES and near and self._rng.random() < self.kick:
                 angle = self._rng.uniform(0, 2 * np.pi)
                 self._kick_xy = (self._rng.uniform(0.5, 1.0) * np.array([np.cos(angle), np.sin(angle)])).astype(np.float32)
@@ -133,7 +134,7 @@ class ScriptedExpert:
             p = self.phases[self._i]
             if p.holding is not None and not self._held(p.holding) and self._restart():
                 continue
-            err = p.target() - env.tcp
+            err = self._err = p.target() - env.tcp
             yaw_err = 0.0 if p.yaw is None else p.yaw() - env.yaw
             reached = p.until() if p.until is not None else (np.abs(err).max() < p.tol and abs(yaw_err) < 0.05)
             self._n += 1
