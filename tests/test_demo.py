@@ -21,9 +21,19 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert "full − baseline" in summary and "| wam-only |" in summary  # paired difference, per-task table
     assert json.loads((out / "encoder" / "encoder.json").read_text())["metrics"]["held_out_scenes"] > 0
     assert (out / "priors").is_dir() and (out / "wam").is_dir()
+    # the learning curve: 2 snapshots per policy (steps 15, 30), each evaluated unperturbed, plotted
+    curve = json.loads((out / "curve.json").read_text())
+    assert sorted(curve) == ["baseline", "full"]
+    for name, pts in curve.items():
+        assert [p["step"] for p in pts] == [15, 30]
+        assert pts[0]["train_seconds"] < pts[1]["train_seconds"] and all(p["episodes"] > 0 for p in pts)
+        cfg = json.loads((out / "runs" / name / "checkpoint" / "config.json").read_text())
+        assert cfg["model"]["head"]["lead_weight"] == 4.0 and cfg["model"]["head"]["lead_steps"] == 2
+    assert (out / "curve.png").stat().st_size > 0 and "training min" in summary
     capsys.readouterr()
     t0 = time.time()
     assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0  # everything is skipped now
-    # collect x2, grounding set, encoder+wam+priors, train (+ baseline's eval), wam-only, eval full and wam-only
-    assert capsys.readouterr().out.count("skipped") == 8
+    # collect x2, grounding set, encoder+wam+priors, train (+ baseline's eval), wam-only, eval full and wam-only,
+    # the learning curve
+    assert capsys.readouterr().out.count("skipped") == 9
     assert time.time() - t0 < first / 3

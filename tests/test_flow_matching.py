@@ -60,3 +60,16 @@ def test_tau_follows_beta_1p5_1():
     assert abs(tau.mean().item() - 0.4) < 0.005  # mean of Beta(1.5, 1) = 1.5 / 2.5
     tau = FlowMatching(FlowConfig(beta_on="tau")).sample_tau(200_000, generator=g)
     assert abs(tau.mean().item() - 0.6) < 0.005
+
+
+def test_step_weight_scales_each_position_of_the_chunk():
+    fm = FlowMatching()
+    a_star, a_hat, tau = torch.zeros(2, 4, 3), torch.zeros(2, 4, 3), torch.full((2,), 0.5)
+    a_hat[:, 0] = 1.0  # error only on the first step
+    plain = fm.loss(a_hat, a_star, tau).item()
+    w = torch.tensor([3.0, 1.0, 1.0, 1.0])
+    assert abs(fm.loss(a_hat, a_star, tau, step_weight=w).item() - 3 * plain) < 1e-6
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    assert abs(fm.loss(a_hat, a_star, tau, mask, step_weight=w).item() - 3 * plain) < 1e-6
+    a_hat[:, 0], a_hat[:, 2] = 0.0, 1.0  # an error on a later step keeps its weight 1
+    assert abs(fm.loss(a_hat, a_star, tau, step_weight=w).item() - plain) < 1e-6

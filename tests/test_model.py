@@ -263,3 +263,22 @@ def test_cond_token_feeds_the_first_token_of_h_into_adaln():
         outs[cond] = ((moved - first).abs().max().item(), (others - first).abs().max().item())
     assert outs[False] == (0.0, 0.0), outs
     assert outs[True][0] > 1e-3 and outs[True][1] == 0.0, outs
+
+
+def test_lead_weight_weighs_the_executed_actions_of_the_chunk():
+    b = synthetic_batch()
+    losses = {}
+    for lw in (1.0, 4.0):
+        m = make_head_live(model("baseline", head=dict(lead_weight=lw, lead_steps=2)))
+        w = m._lead_weights(b.actions)
+        if lw == 1.0:
+            assert w is None  # the paper's uniform loss
+        else:
+            assert torch.allclose(w.mean(), torch.tensor(1.0)) and w[0] == w[1] == 4 * w[2]
+        torch.manual_seed(1)
+        losses[lw] = m.compute_loss(b)[0].item()
+    assert losses[1.0] != losses[4.0]  # same weights and draws, another weighting of the same errors
+    with pytest.raises(ValueError, match="lead_weight"):
+        make_config("baseline", head=dict(lead_weight=0.0))
+    with pytest.raises(ValueError, match="lead_steps"):
+        make_config("baseline", head=dict(lead_steps=0))

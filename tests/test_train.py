@@ -49,6 +49,29 @@ def test_resume_continues_exactly(data, tmp_path):
     assert list((tmp_path / "killed" / "tb").iterdir())  # TensorBoard event files
 
 
+def test_snapshots_keep_the_policy_and_its_training_seconds_across_a_resume(data, tmp_path):
+    from worldpilot.checkpoint import load_policy
+
+    run = tmp_path / "r"
+    train(data, run, "--steps", "2", "--snapshot-every", "2")
+    train(data, run, "--steps", "4", "--snapshot-every", "2", "--resume")
+    snaps = sorted(p.name for p in (run / "snapshots").iterdir())
+    assert snaps == ["step_000002", "step_000004"]  # no half-written .tmp left beside them
+    meta = [json.loads((run / "snapshots" / s / "snapshot.json").read_text()) for s in snaps]
+    assert [m["step"] for m in meta] == [2, 4]
+    assert 0 < meta[0]["train_seconds"] < meta[1]["train_seconds"]  # counted across the resume
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert all(a["train_s"] < b["train_s"] for a, b in zip(rows, rows[1:]))
+    last = load_file(run / "snapshots" / "step_000004" / "model.safetensors")
+    final = load_file(run / "checkpoint" / "model.safetensors")
+    first = load_file(run / "snapshots" / "step_000002" / "model.safetensors")
+    assert all((last[k] == final[k]).all() for k in final)
+    assert any((first[k] != final[k]).any() for k in final if final[k].is_floating_point())
+    model, m, _ = load_policy(run / "snapshots" / "step_000002")  # a snapshot is a checkpoint eval can load
+    assert m["step"] == 2
+
+
 def test_resume_refuses_changed_settings(data, tmp_path):
     train(data, tmp_path / "r", "--steps", "1")
     with pytest.raises(Exception, match="'train'"):

@@ -102,10 +102,19 @@ class HeadConfig:
     # observation conditioning); off, the head reads the scene through cross-attention only. Measured on the tiny
     # default (recipe probe, 70 fresh scenes): 38/70 with it, 41/70 without, so it stays off by default
     cond_token: bool = False
+    # training only: the chunk loss weighs its first `lead_steps` actions (those executed before the next replan)
+    # `lead_weight` times the others, rescaled to a mean weight of 1 over the chunk; 1.0 is the paper's uniform
+    # loss. The embedded demo uses 4 over 2 steps: 121/140 fresh scenes against 107/140 uniform (README)
+    lead_weight: float = 1.0
+    lead_steps: int = 2
 
     def __post_init__(self):
         if not 0.0 <= self.state_dropout <= 1.0:
             raise ValueError(f"HeadConfig.state_dropout: expected a probability in [0, 1], found {self.state_dropout}")
+        if not self.lead_weight > 0:
+            raise ValueError(f"HeadConfig.lead_weight: expected a positive weight, found {self.lead_weight}")
+        if self.lead_steps < 1:
+            raise ValueError(f"HeadConfig.lead_steps: expected >= 1, found {self.lead_steps}")
 
 
 @dataclass(frozen=True)

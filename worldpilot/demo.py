@@ -50,6 +50,9 @@ class DemoPreset:
     # probe, README); either alone moved little
     kick: float = 0.5
     replan_every: int = 2
+    # the chunk loss weighs the replan_every actions that get executed this many times the others (`train
+    # --lead-weight`): 121/140 fresh scenes against 107/140 with the uniform loss (recipe probe, README)
+    lead_weight: float = 4.0
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
@@ -57,20 +60,24 @@ class DemoPreset:
     encoder_steps: int = 2500  # (--encoder train only)
     wam_only_episodes: int = 14  # per level of the unperturbed group (x 5 levels)
     encoder: str = "pretrained"  # "pretrained": start from PRETRAINED_ENCODER; "train": pretrain it in the demo
+    # learning curve: snapshots of each policy at this many evenly spaced steps (`train --snapshot-every`), each
+    # evaluated unperturbed on curve_episodes per level (x 5 levels); 0 = none
+    curve_points: int = 0
+    curve_episodes: int = 14
 
 
 PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
     "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
                         videos=1, eval_max_steps=15, scenes=2000, encoder_steps=20, wam_only_episodes=1,
-                        encoder="train"),
+                        encoder="train", curve_points=2, curve_episodes=1),
     # <= 30 minutes on a 2-core CPU (from the shipped encoder)
     "default": DemoPreset(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
                           eval_episodes=20),
     # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations, ~3x the steps (with --encoder train also
     # the shipped encoder's grounding set and steps)
     "long": DemoPreset(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
-                       scenes=100000, encoder_steps=6000),
+                       scenes=100000, encoder_steps=6000, curve_points=6),
 }
 
 
@@ -225,6 +232,8 @@ def run(args) -> int:
         return ["train", "--data", str(demos), *steering, "--preset", name, "--out", str(run_dir),
                 "--steps", str(pr.policy_steps), "--batch-size", str(pr.batch_size), "--lr", str(pr.lr),
                 "--seed", str(args.seed), "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)),
+                "--lead-weight", str(pr.lead_weight), "--lead-steps", str(pr.replan_every),
+                *(["--snapshot-every", str(max(1, pr.policy_steps // pr.curve_points))] if pr.curve_points else []),
                 *(["--encoder", str(enc)] if enc else []), *resume]
 
     steered = [n for n in policies if _needs_prior(n)]
@@ -244,12 +253,38 @@ def run(args) -> int:
            [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
                       ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0"], args.suite)])
 
+    if pr.curve_points:
+        _curve(st, out, pr, policies, wam, base, args.suite)
     summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start, enc)
     (out / "summary.md").write_text(summary)
     print("\n" + summary)
     print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "
           f"{out}/runs/<preset>/checkpoint, {out}/wam, {out}/priors")
     return 0
+
+
+def _curve(st: Stages, out: Path, pr: DemoPreset, policies: list[str], wam: Path, base: dict, suite: str) -> None:
+    """The learning curve: every policy's snapshots evaluated unperturbed (one lane, one worker, per policy), then
+    out/curve.json and out/curve.png (success against training minutes)."""
+    lanes = []
+    for name in policies:
+        snaps = sorted((out / "runs" / name / "snapshots").glob("step_[0-9]*[0-9]"))
+        lanes.append([["eval", "--checkpoint", str(s), "--suite", suite,
+                       *(["--wam", str(wam)] if _needs_prior(name) else []),
+                       "--out", str(out / "eval" / "curve" / name / s.name), "--workers", "1",
+                       "--envs-per-worker", str(pr.eval_envs), "--replan-every", str(pr.replan_every), "--axes", "",
+                       "--episodes", str(pr.curve_episodes), "--videos", "0",
+                       *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])] for s in snaps])
+    st.run("curve", {**base, "policies": policies}, [ln for ln in lanes if ln])
+    from worldpilot.eval import report
+
+    points = {name: [{**json.loads((s / "snapshot.json").read_text()),
+                      **report.id_success(json.loads((out / "eval" / "curve" / name / s.name / "results.json")
+                                                     .read_text()))}
+                     for s in sorted((out / "runs" / name / "snapshots").glob("step_[0-9]*[0-9]"))]
+              for name in policies}
+    (out / "curve.json").write_text(json.dumps(points, indent=2))
+    report.plot_curve(points, out / "curve.png")
 
 
 def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float, enc_dir: Path | None) -> str:
@@ -274,6 +309,10 @@ def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds
         parts.append(f"Pretrained encoder ({where}), held-out grounding accuracy: agentview target "
                      f"{m['agentview_target']}, goal {m['agentview_goal']}, wrist target {m['wrist_target']}; "
                      f"target offset {m.get('target_offset_cm_median', '?')} cm (median).\n")
+    curve = out / "curve.json"
+    if curve.exists():
+        parts.append("Learning curve, unperturbed success against training minutes (curve.png):\n\n"
+                     + report.curve_markdown(json.loads(curve.read_text())))
     timing = "\n".join(f"| {k} | {v:.0f} s |" for k, v in timings.items())
     parts.append(f"| stage | time |\n| --- | ---: |\n{timing}\n| total (this invocation) | {seconds:.0f} s |\n")
     return "\n".join(parts)

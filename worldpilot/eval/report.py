@@ -181,6 +181,23 @@ def task_table(results: Sequence[dict], labels: Sequence[str] | None = None, gro
     return "\n".join(lines) + "\n"
 
 
+def id_success(res: dict) -> dict:
+    """The unperturbed cell of a results dict, flattened for a learning-curve point."""
+    c = res["groups"]["id"]
+    return {"success_rate": c["success_rate"], "episodes": c["episodes"], "ci95": c["ci95"]}
+
+
+def curve_markdown(points: dict[str, list[dict]]) -> str:
+    """Markdown: one row per snapshot (policy, step, training minutes, unperturbed success ± half the interval).
+    `points`: {policy: [{"step", "train_seconds", "success_rate", "episodes", "ci95"}, ...]} (demo's curve.json)."""
+    lines = ["| Model | step | training min | unperturbed success | episodes |", "| --- | ---: | ---: | ---: | ---: |"]
+    for name, pts in points.items():
+        for p in pts:
+            lines.append(f"| {name} | {p['step']} | {p['train_seconds'] / 60:.1f} | {format_cell(p)} | "
+                         f"{p['episodes']} |")
+    return "\n".join(lines) + "\n"
+
+
 def results_markdown(res: dict, style: str = "pm") -> str:
     """table.md: the Table-1 row, then per-level and per-task success and the decision-step latency."""
     parts = [f"# Evaluation: {_label(res)} on {res.get('suite')}\n",
@@ -251,3 +268,27 @@ def plot_axes(res: dict, out_dir: str | Path) -> list[Path]:
         plt.close(fig)
         written.append(path)
     return written
+
+
+def plot_curve(points: dict[str, list[dict]], path: str | Path) -> Path:
+    """Unperturbed success (with 95 % Wilson intervals) against training minutes, one line per policy."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.0, 3.2), dpi=100)
+    for name, pts in points.items():
+        x = np.array([p["train_seconds"] / 60 for p in pts])
+        y = np.array([100 * p["success_rate"] for p in pts])
+        lo, hi = np.array([100 * p["ci95"][0] for p in pts]), np.array([100 * p["ci95"][1] for p in pts])
+        ax.errorbar(x, y, yerr=np.stack([y - lo, hi - y]), marker="o", capsize=3, label=name)
+    ax.set_ylim(0, 105)
+    ax.set_xlabel("training minutes (one core)")
+    ax.set_ylabel("unperturbed success (%)")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

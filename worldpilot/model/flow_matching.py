@@ -46,9 +46,12 @@ class FlowMatching:
         return (clean_pred - x_tau) / self.one_minus_tau(tau, x_tau.ndim)
 
     def loss(self, clean_pred: torch.Tensor, clean: torch.Tensor, tau: torch.Tensor,
-             mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Mean of w(tau) * (Â - A)^2 over the valid entries. clean (B, T, C); mask (B, T) bool or None."""
+             mask: torch.Tensor | None = None, step_weight: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean of w(tau) * (Â - A)^2 over the valid entries. clean (B, T, C); mask (B, T) bool or None;
+        step_weight (T,) an extra weight per sequence position (None: uniform)."""
         err = (clean_pred - clean).pow(2) * self.weight(tau).view(-1, *([1] * (clean.ndim - 1)))
+        if step_weight is not None:
+            err = err * step_weight.to(err.dtype).view(1, -1, *([1] * (clean.ndim - 2)))
         if mask is None:
             return err.mean()
         m = mask.to(err.dtype).view(*mask.shape, *([1] * (err.ndim - mask.ndim)))

@@ -141,11 +141,20 @@ class WorldPilot(nn.Module):
         eps = torch.randn_like(a_star)
         x_tau = self.flow.interpolate(a_star, eps, tau)  # (B, K, A)
         a_hat = self.head(x_tau, tau, prefix, h, mask)  # (B, K, A) clean-action prediction
-        loss = self.flow.loss(a_hat, a_star, tau, batch.action_mask)
+        loss = self.flow.loss(a_hat, a_star, tau, batch.action_mask, self._lead_weights(a_star))
         with torch.no_grad():
             m = batch.action_mask.unsqueeze(-1).to(a_hat.dtype)
             mse = ((a_hat - a_star).pow(2) * m).sum() / (m.sum() * a_hat.shape[-1]).clamp_min(1)
         return loss, {"loss": loss.item(), "action_mse": mse.item(), "tau_mean": tau.mean().item()}
+
+    def _lead_weights(self, a_star: torch.Tensor) -> torch.Tensor | None:
+        """HeadConfig.lead_weight on the chunk's first lead_steps positions, mean 1 over the chunk; None if 1."""
+        hc, k = self.cfg.head, a_star.shape[1]
+        if hc.lead_weight == 1.0 or hc.lead_steps >= k:
+            return None
+        w = torch.ones(k, device=a_star.device)
+        w[: hc.lead_steps] = hc.lead_weight
+        return w / w.mean()
 
     @torch.no_grad()
     def sample_actions(self, obs: Observation, prior: WamPrior | None = None, noise: torch.Tensor | None = None,

@@ -69,13 +69,13 @@ def check_resume(directory: Path, settings: dict) -> dict:
                               f"saved by --strategy {a} resumes with --strategy {a}; start a new --out to switch)")
     for key in ("preset", "size", "model", "train", "world_size", "fsdp"):
         if key in ("train",):
-            a = {k: v for k, v in saved["train"].items() if k not in ("steps", "save_every", "log_every")}
-            b = {k: v for k, v in settings["train"].items() if k not in ("steps", "save_every", "log_every")}
+            a = {k: v for k, v in saved["train"].items() if k not in ("steps", "save_every", "log_every", "snapshot_every")}
+            b = {k: v for k, v in settings["train"].items() if k not in ("steps", "save_every", "log_every", "snapshot_every")}
         else:
             a, b = saved.get(key), settings.get(key)
         if a != b:
             raise CheckpointError(f"{directory}: cannot resume: setting {key!r} was {a!r}, now {b!r} "
-                                  "(only --steps, --save-every and --log-every may change on --resume)")
+                                  "(only --steps, --save-every, --log-every and --snapshot-every may change on --resume)")
     for name, digest in meta["files"].items():
         if sha256_file(directory / name) != digest:
             raise CheckpointError(f"{directory / name}: sha256 does not match state.json; the state is damaged")

@@ -15,6 +15,7 @@ import argparse
 import contextlib
 import functools
 import json
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -47,10 +48,11 @@ class TrainConfig:
     save_every: int = 500
     log_every: int = 20
     seed: int = 0
+    snapshot_every: int = 0  # keep RUN/snapshots/step_N (the EMA policy, training seconds) every N steps; 0 = off
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "grad_accum", "save_every", "log_every"):
-            if getattr(self, name) < (0 if name == "steps" else 1):
+        for name in ("steps", "batch_size", "grad_accum", "save_every", "log_every", "snapshot_every"):
+            if getattr(self, name) < (0 if name in ("steps", "snapshot_every") else 1):
                 raise ValueError(f"--{name.replace('_', '-')}: expected a positive integer, found {getattr(self, name)}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"--ema-decay: expected in [0, 1), found {self.ema_decay}")
@@ -80,6 +82,8 @@ class TrainRun:
     encoder: str | None = None  # a pretrained grounded encoder for the tiny backbone
     tune_encoder: bool = False
     state_dropout: float = 0.0
+    lead_weight: float = 1.0  # HeadConfig.lead_weight: the chunk loss's weight on its first lead_steps actions
+    lead_steps: int = 2
     min_one_minus_tau: float = 0.05
     dropout: float = 0.3
     shift_aug: int = 0
@@ -132,6 +136,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tune-encoder", action="store_true", help="train the --encoder with the policy (no feature cache)")
     p.add_argument("--state-dropout", type=float, default=TrainRun.state_dropout,
                    help="probability of replacing the state token by a learned null per training sample")
+    p.add_argument("--lead-weight", type=float, default=TrainRun.lead_weight,
+                   help="weight of the chunk's first --lead-steps actions in the loss against the others (those "
+                        "executed before the next replan; 1 = the paper's uniform loss; the demo uses 4)")
+    p.add_argument("--lead-steps", type=int, default=TrainRun.lead_steps,
+                   help="how many leading actions --lead-weight covers (set it to eval's --replan-every)")
     p.add_argument("--min-one-minus-tau", type=float, default=TrainRun.min_one_minus_tau,
                    help="clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on nearly clean samples)")
     p.add_argument("--dropout", type=float, default=TrainRun.dropout, help="condition dropout per sample")
@@ -140,6 +149,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--action-horizon", type=int, default=TrainRun.action_horizon, help="K")
     for f in ("steps", "batch_size", "grad_accum", "warmup", "save_every", "log_every", "seed"):
         p.add_argument(f"--{f.replace('_', '-')}", type=int, default=getattr(TrainConfig, f))
+    p.add_argument("--snapshot-every", type=int, default=TrainConfig.snapshot_every,
+                   help="also keep the EMA policy every N steps in RUN/snapshots/step_N (with its training seconds, "
+                        "for a learning curve: `worldpilot eval --checkpoint RUN/snapshots/step_N`); 0 = off")
     for f in ("lr", "weight_decay", "min_lr_ratio", "clip", "ema_decay"):
         p.add_argument(f"--{f.replace('_', '-')}", type=float, default=getattr(TrainConfig, f))
     p.add_argument("--resume", action="store_true", help="continue a killed or finished-early run in --out")
@@ -330,6 +342,7 @@ def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: T
     every `save_every` steps and at the last."""
     tc, out = job.optim, Path(job.out)
     log = _Logger(out, info.is_main, state.step)
+    t_run = time.perf_counter() - log.train_s  # training seconds so far count across --resume
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {job.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or job.quiet, dynamic_ncols=True)
     autocast = _autocast(job, info)
@@ -346,17 +359,33 @@ def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: T
         if state.step % tc.log_every == 0 or state.step == tc.steps:
             dt = time.perf_counter() - t_last
             row = {"step": state.step, **{k: D.all_reduce_mean(v, info) for k, v in logs_acc.items()},
-                   "lr": opt.param_groups[0]["lr"], "grad_norm": grad_norm, "samples_per_s": n_last / max(dt, 1e-9)}
+                   "lr": opt.param_groups[0]["lr"], "grad_norm": grad_norm, "samples_per_s": n_last / max(dt, 1e-9),
+                   "train_s": time.perf_counter() - t_run}
             if info.device.startswith("cuda"):  # this rank's peak, for benchmarks/gpu_check.sh
                 row["peak_mem_gb"] = torch.cuda.max_memory_allocated() / 1e9
             log.write(row)
             bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{row['samples_per_s']:.0f}")
             t_last, n_last = time.perf_counter(), 0
         bar.update(1)
-        if state.step % tc.save_every == 0 or state.step == tc.steps:
+        snap = tc.snapshot_every and (state.step % tc.snapshot_every == 0 or state.step == tc.steps)
+        if state.step % tc.save_every == 0 or state.step == tc.steps or snap:
             save(state)
+        if snap and info.is_main:
+            _snapshot(out, state.step, time.perf_counter() - t_run)
     bar.close()
     log.close()
+
+
+def _snapshot(out: Path, step: int, train_s: float) -> None:
+    """RUN/checkpoint (just saved) copied to RUN/snapshots/step_N, with the training seconds it took
+    (snapshot.json); written beside and renamed into place, so a crash leaves no half snapshot."""
+    final = out / "snapshots" / f"step_{step:06d}"
+    tmp = final.with_name(final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(out / "checkpoint", tmp)
+    write_json(tmp / "snapshot.json", {"step": step, "train_seconds": round(train_s, 1)})
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.rename(final)
 
 
 def _autocast(job: TrainRun, info):
@@ -409,7 +438,8 @@ def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta
                                      patch=job.patch, num_views=len(ds.camera_keys), image_size=image_size, **hand,
                                      **(dict(encoder_path=str(job.encoder), freeze_encoder=not job.tune_encoder)
                                         if job.encoder else {})),
-                       head=dict(state_dropout=job.state_dropout),
+                       head=dict(state_dropout=job.state_dropout, lead_weight=job.lead_weight,
+                                 lead_steps=job.lead_steps),
                        flow=dict(min_one_minus_tau=job.min_one_minus_tau),
                        steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=job.dropout,
                                      trajectory_rate=prior_info.get("trajectory_rate")))
@@ -495,7 +525,7 @@ class _Logger:
     """JSON lines + TensorBoard event files, rank 0 only; a resumed run appends after its last step."""
 
     def __init__(self, out: Path, enabled: bool, start_step: int):
-        self.enabled = enabled
+        self.enabled, self.train_s = enabled, 0.0  # train_s: the training seconds of the last kept row
         if not enabled:
             return
         from tensorboardX import SummaryWriter
@@ -504,6 +534,8 @@ class _Logger:
         if path.exists():  # drop lines past the resumed step (logged after the last save of a killed run)
             keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start_step]
             path.write_text("".join(ln + "\n" for ln in keep))
+            if keep:
+                self.train_s = float(json.loads(keep[-1]).get("train_s", 0.0))
         self.f = open(path, "a")
         self.tb = SummaryWriter(str(out / "tb"), purge_step=start_step + 1 if start_step else None)
 
