@@ -9,6 +9,7 @@ with it.
     python benchmarks/recipe_probe.py ... --eval-only --save pol.pt --train-seeds
     python benchmarks/recipe_probe.py ... --oracle        # privileged: the true geometry instead of the encoder's
     python benchmarks/recipe_probe.py ... --noise-scale 0 # sample from the flow's mean start (no noise)
+    python benchmarks/recipe_probe.py ... --replan 2 --lead-weight 8  # weigh the 2 executed actions 8x in the loss
 
 Training: AdamW, 100 warm-up steps, cosine to 0.1 x lr, clip 1.0, EMA 0.995 (as `worldpilot train`); the
 encoder frozen and cached (`encode_frames`) unless --tune (then at 0.3 x lr). Evaluation: --eval-per-task
@@ -177,13 +178,16 @@ def main() -> None:
                     help="with --oracle / --oracle-train: the share of training frames given the true geometry")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="scale of the flow's start noise at evaluation")
     ap.add_argument("--cond-token", action="store_true", help="HeadConfig.cond_token (geometry token in adaLN)")
+    ap.add_argument("--lead-weight", type=float, default=1.0,
+                    help="HeadConfig.lead_weight: the chunk loss's weight on its first --replan actions (train's)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     sd, meta = load_encoder(a.enc)
     cfg = make_config("baseline", backbone=dict(freeze_encoder=not a.tune,
                                                 hand_state_dim=meta["backbone"].get("hand_state_dim", 0)),
-                      head=dict(state_dropout=a.state_drop, cond_token=a.cond_token),
+                      head=dict(state_dropout=a.state_drop, cond_token=a.cond_token, lead_weight=a.lead_weight,
+                                lead_steps=a.replan),
                       flow=dict(min_one_minus_tau=a.clamp))
     check_encoder_config(meta, cfg.backbone, a.enc)
     m = WorldPilot(cfg).load_encoder(sd)

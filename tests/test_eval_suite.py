@@ -160,3 +160,40 @@ def test_server_path_matches_in_process(run_dir, tmp_path):
     assert set(a) == set(b) and len(a) == 2
     for k, acts in a.items():
         np.testing.assert_allclose(acts, b[k], atol=1e-5)
+
+
+def test_three_shards_merged_equal_one_unsharded_run(run_dir, tmp_path):
+    from worldpilot.cli import main
+    from worldpilot.eval.suite import merge
+
+    kw = dict(episodes=1, axes=["camera", "light"], levels=[1, 2], max_steps=6, workers=1, envs_per_worker=2,
+              videos=0, progress=False, record_actions=True)
+    whole = evaluate(run_dir, tmp_path / "whole", **kw)
+    for i in range(3):
+        evaluate(run_dir, tmp_path / f"s{i}", shard=(i, 3), **kw)
+    parts = [read_jsonl(tmp_path / f"s{i}" / "episodes.jsonl") for i in range(3)]
+    assert sorted(len(p) for p in parts) == [2, 2, 2]  # 6 planned episodes, a deterministic third each
+    with pytest.raises(ValueError, match="once each"):
+        merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "bad")
+    assert main(["eval", "--merge", *(str(tmp_path / f"s{i}") for i in range(3)), "--out", str(tmp_path / "m")]) == 0
+    merged = json.loads((tmp_path / "m" / "results.json").read_text())
+    volatile = ("timing", "wall_s", "workers", "envs_per_worker", "shard", "merged_from", "videos", "label")
+    assert {k: v for k, v in merged.items() if k not in volatile} == \
+        {k: v for k, v in whole.items() if k not in volatile}
+    same = ("key", "task", "seed", "success", "steps", "actions")
+    a = [{k: r.get(k) for k in same} for r in read_jsonl(tmp_path / "whole" / "episodes.jsonl")]
+    b = [{k: r.get(k) for k in same} for r in read_jsonl(tmp_path / "m" / "episodes.jsonl")]
+    from worldpilot.sim.tabletop.tasks import TASKS
+
+    assert [r["key"] for r in b] == [e.key for e in plan_episodes(list(TASKS), ["id", "camera", "light"], [1, 2], 1)]
+    assert sorted(a, key=lambda r: r["key"]) == sorted(b, key=lambda r: r["key"])  # the very same actions
+    assert all(r["actions"] for r in b)
+    # the command line: a shard of another evaluation (other max steps) is refused by the merge, naming the field
+    assert main(["eval", "--checkpoint", str(run_dir), "--out", str(tmp_path / "other"), "--shard", "2/3",
+                 "--episodes", "1", "--axes", "camera,light", "--levels", "1,2", "--max-steps", "5",
+                 "--workers", "1", "--videos", "0", "--no-progress"]) == 0
+    assert len(read_jsonl(tmp_path / "other" / "episodes.jsonl")) == 2
+    with pytest.raises(ValueError, match="'max_steps'"):
+        merge([tmp_path / "s0", tmp_path / "s1", tmp_path / "other"], tmp_path / "bad")
+    with pytest.raises(SystemExit):
+        main(["eval", "--checkpoint", str(run_dir), "--out", str(tmp_path / "x"), "--shard", "3/3"])

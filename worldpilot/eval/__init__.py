@@ -1,6 +1,6 @@
 """Evaluation on the tabletop suite and its LIBERO-Plus-style perturbation axes (see docs/eval.md)."""
 
 from worldpilot.eval.report import comparison_table, wilson
-from worldpilot.eval.suite import evaluate
+from worldpilot.eval.suite import evaluate, merge
 
-__all__ = ["comparison_table", "evaluate", "wilson"]
+__all__ = ["comparison_table", "evaluate", "merge", "wilson"]

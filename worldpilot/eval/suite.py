@@ -38,7 +38,7 @@ from worldpilot.fileio import write_json
 
 SUITES = ("tabletop", "metaworld")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
-_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps")
+_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard")
 
 
 def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = "tabletop",
@@ -46,12 +46,14 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
              tasks: Sequence[str] | None = None, seeds: Sequence[int] = (0,), replan_every: int = 5,
              workers: int = 2, envs_per_worker: int = 4, videos: int = 4, max_steps: int | None = None,
              wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
-             progress: bool = True, record_actions: bool = False, label: str | None = None) -> dict:
+             progress: bool = True, record_actions: bool = False, label: str | None = None,
+             shard: tuple[int, int] | None = None) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
     `metadata` (module-level / functools.partial when workers > 1, since workers are spawned); None with `server`.
-    `episodes` per (axis, level) cell; "id" gets episodes x len(levels). `max_steps` caps every episode."""
+    `episodes` per (axis, level) cell; "id" gets episodes x len(levels). `max_steps` caps every episode.
+    `shard` = (i, n): only the plan's episodes k with k % n == i (`merge` joins the n shards' directories)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
@@ -69,11 +71,16 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     out.mkdir(parents=True, exist_ok=True)
     settings = RolloutSettings(replan_every, envs_per_worker, max_steps,
                                str(out / "videos") if videos else None, record_actions, suite)
+    shard = _check_shard(shard)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
-              "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps}
+              "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,
+              "shard": None if shard is None else list(shard),
+              "plan": {"groups": groups, "levels": levels, "episodes": episodes, "seeds": seeds, "videos": videos}}
     config = _check_resume(out / "eval_config.json", config)
 
     plan = plan_episodes(tasks, groups, levels, episodes, seeds, videos)
+    if shard is not None:
+        plan = plan[shard[0]::shard[1]]
     done = _read_done(out / "episodes.jsonl", plan)
     todo = [s for s in plan if s.key not in done]
     t0 = time.perf_counter()
@@ -84,19 +91,76 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
         config["policy"] = meta
         write_json(out / "eval_config.json", config)
     records = [done[s.key] for s in plan]
-    meta = meta or {}
+    layout = {"label": label or (meta or {}).get("preset"), "workers": workers, "envs_per_worker": envs_per_worker,
+              "wall_s": round(time.perf_counter() - t0, 1), "shard": config["shard"]}
+    return _write_report(out, records, config, meta or {}, layout)
+
+
+def _write_report(out: Path, records: list[dict], config: dict, meta: dict, layout: dict) -> dict:
+    """results.json, table.md and the plots of `records` (in plan order) under `config` (eval_config.json's)."""
+    plan, seeds = config["plan"], config["plan"]["seeds"]
     results = report.summarize(
-        records, groups=groups, levels=levels, tasks=tasks, suite=suite, preset=meta.get("preset"),
-        seed=seeds[0] if len(seeds) == 1 else seeds, checkpoint=checkpoint,
-        extra={"label": label or meta.get("preset"), "replan_every": replan_every, "max_steps": max_steps,
-               "action_horizon": meta.get("action_horizon"), "levels": levels, "axes": groups[int(include_id):],
-               "episodes_per_cell": episodes, "workers": workers, "envs_per_worker": envs_per_worker,
-               "wall_s": round(time.perf_counter() - t0, 1), "videos": sorted(r["video"] for r in records
-                                                                              if r.get("video"))})
+        records, groups=plan["groups"], levels=plan["levels"], tasks=config["tasks"], suite=config["suite"],
+        preset=meta.get("preset"), seed=seeds[0] if len(seeds) == 1 else seeds, checkpoint=config["checkpoint"],
+        extra={"replan_every": config["replan_every"], "max_steps": config["max_steps"],
+               "action_horizon": meta.get("action_horizon"), "levels": plan["levels"],
+               "axes": [g for g in plan["groups"] if g != "id"], "episodes_per_cell": plan["episodes"], **layout,
+               "videos": sorted(r["video"] for r in records if r.get("video"))})
     write_json(out / "results.json", results)
     (out / "table.md").write_text(report.results_markdown(results))
     report.plot_axes(results, out / "plots")
     return results
+
+
+def _check_shard(shard) -> tuple[int, int] | None:
+    if shard is None:
+        return None
+    i, n = (int(x) for x in shard)
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard: expected i/n with 0 <= i < n, found {i}/{n}")
+    return i, n
+
+
+def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
+    """Join the n shard directories of one evaluation (`evaluate(..., shard=(i, n))` for every i) into `out_dir`:
+    episodes.jsonl in plan order, and the results.json, table.md and plots one unsharded run writes."""
+    dirs = [Path(d) for d in dirs]
+    cfgs = []
+    for d in dirs:
+        path = d / "eval_config.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"merge: {path} not found; is {d} a `worldpilot eval --shard` directory?")
+        cfgs.append(json.loads(path.read_text()))
+    ref = cfgs[0]
+    for d, c in zip(dirs[1:], cfgs[1:]):
+        for k in [k for k in _RESUME_KEYS if k != "shard"] + ["plan"]:
+            if c.get(k) != ref.get(k):
+                raise ValueError(f"merge: {d} and {dirs[0]} are not shards of one evaluation: field {k!r} is "
+                                 f"{c.get(k)!r} there and {ref.get(k)!r} here")
+    got = sorted(tuple(c.get("shard") or (0, 1)) for c in cfgs)
+    n = got[0][1]
+    if got != [(i, n) for i in range(n)]:
+        raise ValueError(f"merge: expected the shards 0/{n} .. {n - 1}/{n} once each, found "
+                         f"{', '.join(f'{i}/{m}' for i, m in got)}")
+    p = ref["plan"]
+    plan = plan_episodes(ref["tasks"], p["groups"], p["levels"], p["episodes"], p["seeds"], p["videos"])
+    done: dict[str, dict] = {}
+    for d in dirs:
+        done.update(_read_done(d / "episodes.jsonl", plan))
+    missing = [s.key for s in plan if s.key not in done]
+    if missing:
+        raise ValueError(f"merge: {len(missing)} of {len(plan)} planned episodes have no record (first: "
+                         f"{missing[0]}); finish those shards by re-running their eval commands (they resume)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    records = [done[s.key] for s in plan]
+    (out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    config = {**ref, "shard": None, "merged_from": [str(d) for d in dirs]}
+    write_json(out / "eval_config.json", config)
+    shard_results = [json.loads((d / "results.json").read_text()) for d in dirs if (d / "results.json").is_file()]
+    layout = {"label": (ref.get("policy") or {}).get("preset"), "shard": None, "merged_from": config["merged_from"],
+              "wall_s": round(sum(r.get("wall_s", 0.0) for r in shard_results), 1)}
+    return _write_report(out, records, config, ref.get("policy") or {}, layout)
 
 
 def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
@@ -256,9 +320,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--server", default=None, help="ws://HOST:PORT of a `worldpilot serve` policy server")
     p.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--shard", type=_shard, default=None,
+                   help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
+                        "rank); join the n --out directories with --merge")
+    p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
+                   help="join the shard directories of one evaluation into --out (the tables of one unsharded run)")
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/4), found {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"expected i/n with 0 <= i < n, found {text!r}")
+    return i, n
 
 
 def run(args) -> int:
+    if args.merge:
+        res = merge(args.merge, args.out)
+        print(report.comparison_table([res]))
+        print(f"merged {len(args.merge)} shards into {args.out / 'results.json'}, {args.out / 'table.md'}")
+        return 0
     if args.checkpoint is None and args.server is None:
         print("worldpilot eval: give --checkpoint RUN or --server ws://HOST:PORT", file=sys.stderr)
         return 2
@@ -267,7 +351,7 @@ def run(args) -> int:
                    tasks=args.tasks.split(",") if args.tasks else None, seeds=args.seeds,
                    replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
-                   torch_threads=args.torch_threads, progress=not args.no_progress)
+                   torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard)
     print(report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0
