@@ -28,7 +28,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
         assert [p["step"] for p in pts] == [15, 30]
         assert pts[0]["train_seconds"] < pts[1]["train_seconds"] and all(p["episodes"] > 0 for p in pts)
         cfg = json.loads((out / "runs" / name / "checkpoint" / "config.json").read_text())
-        assert cfg["model"]["head"]["lead_weight"] == 4.0 and cfg["model"]["head"]["lead_steps"] == 2
+        assert cfg["model"]["head"]["lead_weight"] == 8.0 and cfg["model"]["head"]["lead_steps"] == 2
     assert (out / "curve.png").stat().st_size > 0 and "training min" in summary
     capsys.readouterr()
     t0 = time.time()

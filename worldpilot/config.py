@@ -104,7 +104,7 @@ class HeadConfig:
     cond_token: bool = False
     # training only: the chunk loss weighs its first `lead_steps` actions (those executed before the next replan)
     # `lead_weight` times the others, rescaled to a mean weight of 1 over the chunk; 1.0 is the paper's uniform
-    # loss. The embedded demo uses 4 over 2 steps: 121/140 fresh scenes against 107/140 uniform (README)
+    # loss. The embedded demo uses 8 over 2 steps: 129/140 fresh scenes against 107/140 uniform (README)
     lead_weight: float = 1.0
     lead_steps: int = 2
 

@@ -51,8 +51,8 @@ class DemoPreset:
     kick: float = 0.5
     replan_every: int = 2
     # the chunk loss weighs the replan_every actions that get executed this many times the others (`train
-    # --lead-weight`): 121/140 fresh scenes against 107/140 with the uniform loss (recipe probe, README)
-    lead_weight: float = 4.0
+    # --lead-weight`): 129/140 fresh scenes against 107/140 with the uniform loss (4: 121, 16: 120; recipe probe)
+    lead_weight: float = 8.0
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)

@@ -138,7 +138,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="probability of replacing the state token by a learned null per training sample")
     p.add_argument("--lead-weight", type=float, default=TrainRun.lead_weight,
                    help="weight of the chunk's first --lead-steps actions in the loss against the others (those "
-                        "executed before the next replan; 1 = the paper's uniform loss; the demo uses 4)")
+                        "executed before the next replan; 1 = the paper's uniform loss; the demo uses 8)")
     p.add_argument("--lead-steps", type=int, default=TrainRun.lead_steps,
                    help="how many leading actions --lead-weight covers (set it to eval's --replan-every)")
     p.add_argument("--min-one-minus-tau", type=float, default=TrainRun.min_one_minus_tau,
