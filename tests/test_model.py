@@ -282,3 +282,20 @@ def test_lead_weight_weighs_the_executed_actions_of_the_chunk():
         make_config("baseline", head=dict(lead_weight=0.0))
     with pytest.raises(ValueError, match="lead_steps"):
         make_config("baseline", head=dict(lead_steps=0))
+
+
+def test_a_time_reversed_trajectory_changes_every_trajectory_preset():
+    """The order of Ã matters to every preset that reads it (raw-prior's K tokens once carried no step position,
+    so the head's attention saw them as a set and a reversed trajectory gave the same actions)."""
+    b = synthetic_batch()
+    rev = WamPrior(b.prior.latent, b.prior.trajectory.flip(1), image=b.prior.image)
+    readers = [p for p in PRESETS if make_config(p).steering.action != "off" or make_config(p).wam_only]
+    assert {"action", "full", "per-step", "flow-init", "raw-prior", "wam-only"} <= set(readers)
+    for preset in readers:
+        m = model(preset).eval()
+        if preset != "wam-only":
+            make_head_live(m)
+        noise = torch.randn(8, 10, 5, generator=torch.Generator().manual_seed(0))
+        a1, a2 = m.sample_actions(b.obs, b.prior, noise=noise), m.sample_actions(b.obs, rev, noise=noise)
+        change = (a1 - a2).abs().mean() / a1.abs().mean()
+        assert change > 1e-3, (preset, change.item())

@@ -2,8 +2,8 @@
 
 Align_K resamples any WAM trajectory (Tw, Aw) to the policy's (K, A): linear interpolation in time,
 zero-pad or crop in the action dimension, with a validity mask. The variants of table 5 live here too:
-`per-step` (one encoded token per resampled step) and `raw` (Align_K(Ã) zero-padded to width d, no
-encoder). `flow-init` needs no encoder: the sampler starts from Align_K(Ã) (see world_pilot.py).
+`per-step` (one encoded token per resampled step) and `raw` (Align_K(Ã) and its mask as they are, the
+rest of width d a sinusoidal step position, no encoder). `flow-init` needs no encoder: the sampler starts from Align_K(Ã) (see world_pilot.py).
 """
 
 from __future__ import annotations
@@ -80,8 +80,10 @@ class ActionSteering(nn.Module):
             s = self.f_act(x.flatten(1)).unsqueeze(1)  # (B, 1, d) the single prior token
         elif self.mode == "per-step":
             s = self.f_act(x) + sinusoidal(self.k, self.width, x.device)  # (B, K, d)
-        else:  # raw: the values themselves, zero-padded to the model width
-            s = torch.cat([x, x.new_zeros(batch, self.k, self.width - x.shape[-1])], dim=-1)  # (B, K, d)
+        else:  # raw: the values themselves, no encoder; the width left over carries the step's position (without
+            # it the head's attention sees the K tokens as a set: a time-reversed Ã gave the same actions)
+            pos = sinusoidal(self.k, self.width - x.shape[-1], x.device).to(x.dtype)
+            s = torch.cat([x, pos.unsqueeze(0).expand(batch, -1, -1)], dim=-1)  # (B, K, d)
         if drop is not None:
             s = torch.where(drop[:, None, None], null, s)
         return s
