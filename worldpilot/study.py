@@ -1,0 +1,208 @@
+"""`worldpilot study`: the paper's tables as a grid of (preset, seed) cells, each trained and evaluated in its own
+process, two at a time, resumable per cell.
+
+    worldpilot study --grid paper --out runs/study          # the tables 2-5 cells x 3 seeds (docs/study.md)
+    worldpilot study --grid smoke --out runs/study-smoke    # 2 presets x 1 seed, tiny (the test suite runs it)
+
+Shared first (stages of `worldpilot demo`, skipped when done): the demonstrations, the WAM's randomized corpus,
+and only the WAMs and prior caches the grid's cells need (the main WAM; the action-free one; the action-free one
+pretrained on the corpus alone; the WAM trained on the demonstrations alone; latents from denoising step 1 / 3;
+demonstrations collected under the corpus's visual randomization for the randomized baseline). Then every cell
+trains its policy (`train`, its seed) and evaluates it on the same scenes and seeds as every other cell (`eval`);
+a cell whose eval/results.json exists is skipped, a killed one resumes. At the end DIR/study.md holds the tables
+(mean over seeds, pooled 95 % Wilson interval over seeds and episodes, paired differences against `baseline`
+of the same seed) and DIR/study.json every cell's summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from worldpilot.demo import PRETRAINED_ENCODER, Stages
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One trained-and-evaluated policy: `preset` on the prior cache `prior` (None: no WAM) and the dataset `data`."""
+
+    name: str  # its row in the tables, e.g. "full", "full@step1"
+    preset: str
+    prior: str | None = "main"
+    data: str = "demos"  # "demos" | "demos-randomized"
+
+
+@dataclass(frozen=True)
+class Sizes:
+    demos: int
+    corpus: int
+    wam_steps: int
+    policy_steps: int
+    batch_size: int
+    eval_episodes: int  # per (axis, level); the unperturbed group gets 5x
+    eval_envs: int = 16
+    lead_weight: float = 8.0
+    kick: float = 0.5
+    replan_every: int = 2
+    lr: float = 5e-4
+    eval_max_steps: int | None = None
+
+
+# prior caches: name -> (WAM, latent step, decode images)
+PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("main", 3, False),
+          "action-free": ("action-free", 5, False), "action-free-pretrain": ("action-free-pretrain", 5, False),
+          "demos-only": ("demos-only", 5, False)}
+# WAMs: name -> train-wam options beyond data, steps and seed ("CORPUS": the randomized corpus)
+WAMS = {"main": ["--pretrain-data", "CORPUS"], "action-free": ["--pretrain-data", "CORPUS", "--action-free"],
+        "action-free-pretrain": ["--pretrain-data", "CORPUS", "--action-free", "--posttrain-steps", "0"],
+        "demos-only": []}
+
+PAPER_CELLS = (
+    Cell("baseline", "baseline", None), Cell("latent", "latent"), Cell("action", "action"), Cell("full", "full"),
+    Cell("latent-predict-only", "latent-predict-only", "action-free"),
+    Cell("latent-predict-only@pretrain-only", "latent-predict-only", "action-free-pretrain"),
+    Cell("decoded-image", "decoded-image"), Cell("per-step", "per-step"), Cell("flow-init", "flow-init"),
+    Cell("raw-prior", "raw-prior"), Cell("wam-only", "wam-only"),
+    Cell("full@step1", "full", "step1"), Cell("full@step3", "full", "step3"),
+    Cell("full@demos-only-wam", "full", "demos-only"),
+    Cell("baseline@randomized", "baseline", None, "demos-randomized"),
+)
+GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Sizes]] = {
+    "smoke": ((Cell("baseline", "baseline", None), Cell("full", "full")), (0,),
+              Sizes(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
+                    eval_max_steps=12)),
+    "paper": (PAPER_CELLS, (0, 1, 2),
+              Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=2000, batch_size=64, eval_episodes=5)),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--grid", default="paper", choices=sorted(GRIDS), help="which cells (docs/study.md)")
+    p.add_argument("--out", default="runs/study", help="study directory (re-use it to resume)")
+    p.add_argument("--seeds", default=None, help="comma-separated policy seeds (default: the grid's)")
+    p.add_argument("--cells", default=None, help="comma-separated cell names to run (default: all of the grid)")
+    p.add_argument("--jobs", type=int, default=2, help="cells trained and evaluated at the same time (one core each)")
+
+
+def _cli(args: list[str]) -> list[str]:
+    return [sys.executable, "-m", "worldpilot.cli", *args]
+
+
+def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes) -> None:
+    """The data, WAMs and prior caches the cells need, two processes at a time."""
+    demos, corpus = out / "data/demos", out / "data/corpus"
+    coll = ["collect", "--episodes", str(sz.demos), "--seed", "0", "--kick", str(sz.kick)]
+    st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick},
+           [[*coll, "--out", str(demos)],
+            ["collect", "--episodes", str(sz.corpus), "--out", str(corpus), "--randomize", "visual", "--seed", "1000"]])
+    if any(c.data == "demos-randomized" for c in cells):
+        st.run("data-randomized", {"demos": sz.demos, "kick": sz.kick},
+               [[*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"]])
+    priors = sorted({c.prior for c in cells if c.prior})
+    wams = sorted({PRIORS[p][0] for p in priors})
+    images = any(c.preset == "decoded-image" for c in cells)
+    lanes: list[list[list[str]]] = [[], []]
+    for i, w in enumerate(wams):
+        extra = [str(corpus) if x == "CORPUS" else x for x in WAMS[w]]
+        wam_dir = out / "wam" / w
+        resume = ["--resume"] if (wam_dir / "train_state").exists() else []
+        lanes[i % 2].append(["train-wam", "--data", str(demos), "--out", str(wam_dir), "--steps", str(sz.wam_steps),
+                             "--seed", "0", "--threads", "1", "--no-progress", *extra, *resume])
+        for p in [p for p in priors if PRIORS[p][0] == w]:
+            step, decode = PRIORS[p][1], PRIORS[p][2] or (images and p == "main")
+            lanes[i % 2].append(["precompute", "--wam", str(wam_dir), "--data", str(demos), "--out",
+                                 str(out / "priors" / p), "--latent-step", str(step), "--threads", "1",
+                                 "--no-progress", *(["--decode-images"] if decode else [])])
+    st.run("wams+priors", {"wam_steps": sz.wam_steps, "wams": wams, "priors": priors, "images": images},
+           [ln for ln in lanes if ln])
+
+
+def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes) -> list[list[str]]:
+    d = out / "cells" / f"{c.name}_s{seed}"
+    data = out / "data" / c.data
+    wam = out / "wam" / PRIORS[c.prior][0] if c.prior else None
+    prior = ["--priors", str(out / "priors" / c.prior), "--wam", str(wam)] if c.prior else []
+    resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() else []
+    train = ["train", "--data", str(data), *prior, "--preset", c.preset, "--out", str(d / "run"),
+             "--steps", str(sz.policy_steps), "--batch-size", str(sz.batch_size), "--lr", str(sz.lr),
+             "--seed", str(seed), "--threads", "1", "--quiet", "--lead-weight", str(sz.lead_weight),
+             "--lead-steps", str(sz.replan_every), "--encoder", str(PRETRAINED_ENCODER), *resume]
+    trained = _trained_steps(d / "run")
+    if c.preset == "wam-only":
+        train = ["train", "--data", str(data), *prior, "--preset", "wam-only", "--out", str(d / "run"), "--quiet"]
+        trained = sz.policy_steps if trained is not None else None
+    ev = ["eval", "--checkpoint", str(d / "run"), *(["--wam", str(wam)] if wam else []), "--out", str(d / "eval"),
+          "--workers", "1", "--envs-per-worker", str(sz.eval_envs), "--replan-every", str(sz.replan_every),
+          "--episodes", str(sz.eval_episodes), "--videos", "0", "--no-progress",
+          *(["--max-steps", str(sz.eval_max_steps)] if sz.eval_max_steps else [])]
+    return [ev] if trained is not None and trained >= sz.policy_steps else [train, ev]
+
+
+def _trained_steps(run: Path) -> int | None:
+    """The step of RUN/checkpoint, None when there is none (or it cannot be read)."""
+    try:
+        return int(json.loads((run / "checkpoint" / "config.json").read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Sizes, jobs: int) -> None:
+    """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log."""
+    from tqdm import tqdm
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    bar = tqdm(total=len(todo), desc="study cells", unit="cell", dynamic_ncols=True)
+
+    def one(item: tuple[Cell, int]) -> tuple[str, int]:
+        c, seed = item
+        d = out / "cells" / f"{c.name}_s{seed}"
+        d.mkdir(parents=True, exist_ok=True)
+        with open(d / "cell.log", "a") as log:
+            for cmd in _cell_commands(out, c, seed, sz):
+                code = subprocess.Popen(_cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
+                if code:
+                    return f"{c.name}_s{seed}", code
+        bar.update()
+        return f"{c.name}_s{seed}", 0
+
+    with ThreadPoolExecutor(max(1, jobs)) as pool:
+        failed = [(n, code) for n, code in pool.map(one, todo) if code]
+    bar.close()
+    if failed:
+        raise SystemExit(f"study: {len(failed)} cell(s) failed: " + ", ".join(f"{n} (exit {c}, see "
+                         f"{out / 'cells' / n / 'cell.log'})" for n, c in failed) + "; re-run the same command to "
+                         "retry them (finished cells are skipped)")
+
+
+def run(args) -> int:
+    cells, seeds, sz = GRIDS[args.grid]
+    if args.seeds:
+        seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
+    if args.cells:
+        want = [n for n in args.cells.split(",") if n]
+        bad = [n for n in want if n not in {c.name for c in cells}]
+        if bad:
+            raise SystemExit(f"study: --cells {bad} not in grid {args.grid!r} ({[c.name for c in cells]})")
+        cells = tuple(c for c in cells if c.name in want)
+    out = Path(args.out)
+    st = Stages(out)
+    t0 = time.time()
+    _shared(st, out, list(cells), sz)
+    grid = [(c, s) for s in seeds for c in cells]
+    todo = [(c, s) for c, s in grid if not (out / "cells" / f"{c.name}_s{s}" / "eval" / "results.json").exists()]
+    print(f"[study] {len(grid) - len(todo)} of {len(grid)} cells done earlier; running {len(todo)}, "
+          f"{args.jobs} at a time", flush=True)
+    _run_cells(out, todo, sz, args.jobs)
+    from worldpilot.study_report import write_report
+
+    write_report(out, list(cells), list(seeds), {"grid": args.grid, "sizes": asdict(sz),
+                                                 "seconds": round(time.time() - t0, 1)})
+    print(f"[study] wrote {out / 'study.md'} and {out / 'study.json'}")
+    return 0

@@ -1,0 +1,105 @@
+"""The report of `worldpilot study`: the paper's tables 1-5 (and the data-breadth control) from the cells' evaluations.
+
+Every cell of one seed meets the same scenes (the same eval plan), so a preset's episodes pair with `baseline`'s
+of the same seed; across seeds the pairs are pooled (keys prefixed by the seed). Rates pool every episode of every
+seed, with the 95 % Wilson interval over them; "per seed" lists each seed's own rate, so the spread between
+trained policies can be read beside the interval.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from worldpilot.eval import report
+
+# the paper's LIBERO-Plus Total per row (None: not reported as a number there)
+PAPER = {"baseline": 80.5, "latent": 83.7, "action": 83.1, "full": 84.7, "full@step1": 84.6, "full@step3": 84.5,
+         "decoded-image": 83.5, "flow-init": 84.1, "per-step": 83.6, "raw-prior": 83.0}
+TABLES = (
+    ("Table 1: against executing the WAM itself", ("baseline", "full", "wam-only")),
+    ("Table 2: the two pathways", ("baseline", "latent", "action", "full")),
+    ("Table 3: an action-free world model (Cosmos-Predict analogue)",
+     ("baseline", "latent-predict-only", "latent-predict-only@pretrain-only", "full")),
+    ("Table 4: which WAM representation (latent after denoising step 1 / 3 / 5, or the decoded image)",
+     ("full@step1", "full@step3", "full", "decoded-image")),
+    ("Table 5: how the trajectory enters (single token, flow init, per-step tokens, raw)",
+     ("full", "flow-init", "per-step", "raw-prior")),
+    ("Data breadth: the WAM's broader data or steering?",
+     ("baseline", "baseline@randomized", "full", "full@demos-only-wam")),
+)
+
+
+def _records(out: Path, name: str, seed: int) -> list[dict] | None:
+    path = out / "cells" / f"{name}_s{seed}" / "eval" / "episodes.jsonl"
+    if not path.is_file():
+        return None
+    recs = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    return [{**r, "key": f"s{seed}/{r['key']}"} for r in recs]
+
+
+def _rate(recs: list[dict]) -> dict:
+    return report.cell(sum(bool(r["success"]) for r in recs), len(recs))
+
+
+def _pooled(recs: list[dict], perturbed: bool) -> dict:
+    return _rate([r for r in recs if (r["group"] != "id") == perturbed])
+
+
+def cell_summary(out: Path, name: str, seeds: list[int]) -> dict | None:
+    """{"id", "total": pooled cells, "per_seed": {seed: {"id", "total"}}, "groups": pooled per group}."""
+    per = {s: _records(out, name, s) for s in seeds}
+    have = {s: r for s, r in per.items() if r}
+    if not have:
+        return None
+    allr = [r for rs in have.values() for r in rs]
+    groups = sorted({r["group"] for r in allr})
+    return {"id": _pooled(allr, False), "total": _pooled(allr, True), "seeds": sorted(have),
+            "per_seed": {str(s): {"id": _pooled(r, False)["success_rate"], "total": _pooled(r, True)["success_rate"]}
+                         for s, r in have.items()},
+            "groups": {g: _rate([r for r in allr if r["group"] == g]) for g in groups}}
+
+
+def _pct(c: dict | None) -> str:
+    return "—" if not c or not c.get("episodes") or c.get("success_rate") is None else report.format_cell(c)
+
+
+def _table(out: Path, rows: tuple[str, ...], summaries: dict, seeds: list[int]) -> str:
+    base = [r for s in seeds for r in (_records(out, "baseline", s) or [])]
+    lines = ["| row | ID | Total | per seed (ID / Total) | Total − baseline, paired | paper (LIBERO-Plus Total) |",
+             "| --- | ---: | ---: | --- | ---: | ---: |"]
+    for name in rows:
+        sm = summaries.get(name)
+        if sm is None:
+            continue
+        diff = "—"
+        recs = [r for s in seeds for r in (_records(out, name, s) or [])]
+        if name != "baseline" and base and recs:
+            d = report.paired_difference(recs, base).get("total")
+            if d:
+                diff = f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+        per = ", ".join(f"{100 * v['id']:.0f} / {100 * v['total']:.0f}" if v["total"] is not None
+                        else f"{100 * v['id']:.0f} / —" for v in sm["per_seed"].values())
+        paper = PAPER.get(name)
+        lines.append(f"| {name} | {_pct(sm['id'])} | {_pct(sm['total'])} | {per} | {diff} | "
+                     f"{'—' if paper is None else f'{paper:.1f}'} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
+    """DIR/study.json (every cell's summary) and DIR/study.md (the tables)."""
+    summaries = {c.name: cell_summary(out, c.name, seeds) for c in cells}
+    summaries = {k: v for k, v in summaries.items() if v is not None}
+    data = {**meta, "seeds": seeds, "cells": summaries}
+    (out / "study.json").write_text(json.dumps(data, indent=2))
+    parts = [f"# World Pilot study (grid `{meta.get('grid')}`, seeds {seeds})\n",
+             "Success in % ± half the 95 % Wilson interval over every episode of every seed; the paired difference "
+             "pairs each episode with `baseline`'s on the same scene and seed (95 % bootstrap interval).\n"]
+    for title, rows in TABLES:
+        if any(r in summaries for r in rows if r != "baseline"):
+            parts.append(f"## {title}\n\n" + _table(out, rows, summaries, seeds))
+    extra = [c.name for c in cells if c.name in summaries and not any(c.name in rows for _, rows in TABLES)]
+    if extra:
+        parts.append("## Other cells\n\n" + _table(out, tuple(extra), summaries, seeds))
+    (out / "study.md").write_text("\n".join(parts))
+    return data
