@@ -17,6 +17,7 @@ of the same seed) and DIR/study.json every cell's summary.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -109,19 +110,32 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes) -> None:
     wams = sorted({PRIORS[p][0] for p in priors})
     images = any(c.preset == "decoded-image" for c in cells)
     lanes: list[list[list[str]]] = [[], []]
-    for i, w in enumerate(wams):
+    for i, w in enumerate(wams):  # a finished WAM (report.json) or prior cache (manifest complete) is skipped
         extra = [str(corpus) if x == "CORPUS" else x for x in WAMS[w]]
         wam_dir = out / "wam" / w
-        resume = ["--resume"] if (wam_dir / "train_state").exists() else []
-        lanes[i % 2].append(["train-wam", "--data", str(demos), "--out", str(wam_dir), "--steps", str(sz.wam_steps),
-                             "--seed", "0", "--threads", "1", "--no-progress", *extra, *resume])
-        for p in [p for p in priors if PRIORS[p][0] == w]:
+        if not (wam_dir / "report.json").exists():
+            resume = ["--resume"] if (wam_dir / "train_state").exists() else []
+            lanes[i % 2].append(["train-wam", "--data", str(demos), "--out", str(wam_dir), "--steps",
+                                 str(sz.wam_steps), "--seed", "0", "--threads", "1", "--no-progress", *extra, *resume])
+        for p in [p for p in priors if PRIORS[p][0] == w and not _complete(out / "priors" / p)]:
             step, decode = PRIORS[p][1], PRIORS[p][2] or (images and p == "main")
             lanes[i % 2].append(["precompute", "--wam", str(wam_dir), "--data", str(demos), "--out",
                                  str(out / "priors" / p), "--latent-step", str(step), "--threads", "1",
                                  "--no-progress", *(["--decode-images"] if decode else [])])
-    st.run("wams+priors", {"wam_steps": sz.wam_steps, "wams": wams, "priors": priors, "images": images},
-           [ln for ln in lanes if ln])
+    lanes = [ln for ln in lanes if ln]
+    if not lanes:
+        print(f"[study] WAMs {wams} and prior caches {priors}: done earlier, skipped", flush=True)
+        return
+    todo = [c for ln in lanes for c in ln]  # its own marker: another set of cells needs another set of runs
+    tag = hashlib.sha1(json.dumps(todo).encode()).hexdigest()[:8]
+    st.run(f"wams+priors-{tag}", {"wam_steps": sz.wam_steps, "run": todo}, lanes)
+
+
+def _complete(cache: Path) -> bool:
+    try:
+        return bool(json.loads((cache / "manifest.json").read_text()).get("complete"))
+    except (OSError, ValueError):
+        return False
 
 
 def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes) -> list[list[str]]:
