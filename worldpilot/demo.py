@@ -97,8 +97,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class Stages:
     """Run-once stages with settings markers: done + same settings -> skip; not done -> run (resuming)."""
 
-    def __init__(self, out: Path):
-        self.out = out
+    def __init__(self, out: Path, tag: str = "demo"):
+        self.out, self.tag = out, tag  # tag: the prefix of the lines it prints
         self.dir = out / ".stages"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.timings: dict[str, float] = {}
@@ -126,10 +126,11 @@ class Stages:
         """Run `commands` side by side, one process each; an entry that is a list of commands (a *lane*) runs
         them one after another (e.g. train the WAM, then precompute its priors, while the encoder trains)."""
         if self.done(name, settings):
-            print(f"[demo] {name}: done earlier ({self.timings.get(name, '?')} s), skipped", flush=True)
+            print(f"[{self.tag}] {name}: done earlier ({self.timings.get(name, '?')} s), skipped", flush=True)
             return
         lanes = [c if c and isinstance(c[0], list) else [c] for c in commands]
-        print(f"[demo] {name}: {' & '.join(' ; '.join(' '.join(c) for c in lane) for lane in lanes)}", flush=True)
+        print(f"[{self.tag}] {name}: {' & '.join(' ; '.join(' '.join(c) for c in lane) for lane in lanes)}",
+              flush=True)
         t0 = time.time()
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
 

@@ -206,7 +206,7 @@ def run(args) -> int:
             raise SystemExit(f"study: --cells {bad} not in grid {args.grid!r} ({[c.name for c in cells]})")
         cells = tuple(c for c in cells if c.name in want)
     out = Path(args.out)
-    st = Stages(out)
+    st = Stages(out, tag="study")
     t0 = time.time()
     _shared(st, out, list(cells), sz)
     grid = [(c, s) for s in seeds for c in cells]
