@@ -267,22 +267,22 @@ def run(args) -> int:
 def _curve(st: Stages, out: Path, pr: DemoPreset, policies: list[str], wam: Path, base: dict, suite: str) -> None:
     """The learning curve: every policy's snapshots evaluated unperturbed (one lane, one worker, per policy), then
     out/curve.json and out/curve.png (success against training minutes)."""
+    snaps = {name: sorted((out / "runs" / name / "snapshots").glob("step_[0-9]*[0-9]")) for name in policies}
     lanes = []
     for name in policies:
-        snaps = sorted((out / "runs" / name / "snapshots").glob("step_[0-9]*[0-9]"))
         lanes.append([["eval", "--checkpoint", str(s), "--suite", suite,
                        *(["--wam", str(wam)] if _needs_prior(name) else []),
                        "--out", str(out / "eval" / "curve" / name / s.name), "--workers", "1",
                        "--envs-per-worker", str(pr.eval_envs), "--replan-every", str(pr.replan_every), "--axes", "",
                        "--episodes", str(pr.curve_episodes), "--videos", "0",
-                       *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])] for s in snaps])
+                       *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])] for s in snaps[name]])
     st.run("curve", {**base, "policies": policies}, [ln for ln in lanes if ln])
     from worldpilot.eval import report
 
     points = {name: [{**json.loads((s / "snapshot.json").read_text()),
                       **report.id_success(json.loads((out / "eval" / "curve" / name / s.name / "results.json")
                                                      .read_text()))}
-                     for s in sorted((out / "runs" / name / "snapshots").glob("step_[0-9]*[0-9]"))]
+                     for s in snaps[name]]
               for name in policies}
     (out / "curve.json").write_text(json.dumps(points, indent=2))
     report.plot_curve(points, out / "curve.png")

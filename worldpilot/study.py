@@ -144,14 +144,14 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes) -> list[list[str]]:
     wam = out / "wam" / PRIORS[c.prior][0] if c.prior else None
     prior = ["--priors", str(out / "priors" / c.prior), "--wam", str(wam)] if c.prior else []
     resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() else []
-    train = ["train", "--data", str(data), *prior, "--preset", c.preset, "--out", str(d / "run"),
-             "--steps", str(sz.policy_steps), "--batch-size", str(sz.batch_size), "--lr", str(sz.lr),
-             "--seed", str(seed), "--threads", "1", "--quiet", "--lead-weight", str(sz.lead_weight),
-             "--lead-steps", str(sz.replan_every), "--encoder", str(PRETRAINED_ENCODER), *resume]
+    train = ["train", "--data", str(data), *prior, "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
     trained = _trained_steps(d / "run")
-    if c.preset == "wam-only":
-        train = ["train", "--data", str(data), *prior, "--preset", "wam-only", "--out", str(d / "run"), "--quiet"]
+    if c.preset == "wam-only":  # nothing to optimize: its checkpoint (step 0) is the whole training
         trained = sz.policy_steps if trained is not None else None
+    else:
+        train += ["--steps", str(sz.policy_steps), "--batch-size", str(sz.batch_size), "--lr", str(sz.lr),
+                  "--seed", str(seed), "--threads", "1", "--lead-weight", str(sz.lead_weight),
+                  "--lead-steps", str(sz.replan_every), "--encoder", str(PRETRAINED_ENCODER), *resume]
     ev = ["eval", "--checkpoint", str(d / "run"), *(["--wam", str(wam)] if wam else []), "--out", str(d / "eval"),
           "--workers", "1", "--envs-per-worker", str(sz.eval_envs), "--replan-every", str(sz.replan_every),
           "--episodes", str(sz.eval_episodes), "--videos", "0", "--no-progress",

@@ -46,9 +46,9 @@ def _pooled(recs: list[dict], perturbed: bool) -> dict:
     return _rate([r for r in recs if (r["group"] != "id") == perturbed])
 
 
-def cell_summary(out: Path, name: str, seeds: list[int]) -> dict | None:
-    """{"id", "total": pooled cells, "per_seed": {seed: {"id", "total"}}, "groups": pooled per group}."""
-    per = {s: _records(out, name, s) for s in seeds}
+def cell_summary(per: dict[int, list[dict] | None]) -> dict | None:
+    """{"id", "total": pooled cells, "per_seed": {seed: {"id", "total"}}, "groups": pooled per group} of one cell's
+    records per seed (None for a seed not evaluated)."""
     have = {s: r for s, r in per.items() if r}
     if not have:
         return None
@@ -64,32 +64,32 @@ def _pct(c: dict | None) -> str:
     return "—" if not c or not c.get("episodes") or c.get("success_rate") is None else report.format_cell(c)
 
 
-def _table(out: Path, rows: tuple[str, ...], summaries: dict, seeds: list[int]) -> str:
-    base = [r for s in seeds for r in (_records(out, "baseline", s) or [])]
+def _paired_total(recs: list[dict], base: list[dict]) -> str:
+    """Total of `recs` minus `base` on the same episodes, points with the paired 95 % interval; — without pairs."""
+    d = report.paired_difference(recs, base).get("total") if recs and base else None
+    return "—" if not d else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+
+
+def _table(rows: tuple[str, ...], summaries: dict, diffs: dict[str, str]) -> str:
     lines = ["| row | ID | Total | per seed (ID / Total) | Total − baseline, paired | paper (LIBERO-Plus Total) |",
              "| --- | ---: | ---: | --- | ---: | ---: |"]
-    for name in rows:
-        sm = summaries.get(name)
-        if sm is None:
-            continue
-        diff = "—"
-        recs = [r for s in seeds for r in (_records(out, name, s) or [])]
-        if name != "baseline" and base and recs:
-            d = report.paired_difference(recs, base).get("total")
-            if d:
-                diff = f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+    for name in [r for r in rows if r in summaries]:
+        sm = summaries[name]
         per = ", ".join(f"{100 * v['id']:.0f} / {100 * v['total']:.0f}" if v["total"] is not None
                         else f"{100 * v['id']:.0f} / —" for v in sm["per_seed"].values())
         paper = PAPER.get(name)
-        lines.append(f"| {name} | {_pct(sm['id'])} | {_pct(sm['total'])} | {per} | {diff} | "
+        lines.append(f"| {name} | {_pct(sm['id'])} | {_pct(sm['total'])} | {per} | {diffs[name]} | "
                      f"{'—' if paper is None else f'{paper:.1f}'} |")
     return "\n".join(lines) + "\n"
 
 
 def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     """DIR/study.json (every cell's summary) and DIR/study.md (the tables)."""
-    summaries = {c.name: cell_summary(out, c.name, seeds) for c in cells}
-    summaries = {k: v for k, v in summaries.items() if v is not None}
+    records = {c.name: {s: _records(out, c.name, s) for s in seeds} for c in cells}  # each file read once
+    summaries = {n: sm for n, per in records.items() if (sm := cell_summary(per)) is not None}
+    pooled = {n: [r for rs in per.values() for r in rs or []] for n, per in records.items()}
+    base = pooled.get("baseline", [])
+    diffs = {n: "—" if n == "baseline" else _paired_total(pooled[n], base) for n in summaries}
     data = {**meta, "seeds": seeds, "cells": summaries}
     (out / "study.json").write_text(json.dumps(data, indent=2))
     parts = [f"# World Pilot study (grid `{meta.get('grid')}`, seeds {seeds})\n",
@@ -97,9 +97,9 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
              "pairs each episode with `baseline`'s on the same scene and seed (95 % bootstrap interval).\n"]
     for title, rows in TABLES:
         if any(r in summaries for r in rows if r != "baseline"):
-            parts.append(f"## {title}\n\n" + _table(out, rows, summaries, seeds))
+            parts.append(f"## {title}\n\n" + _table(rows, summaries, diffs))
     extra = [c.name for c in cells if c.name in summaries and not any(c.name in rows for _, rows in TABLES)]
     if extra:
-        parts.append("## Other cells\n\n" + _table(out, tuple(extra), summaries, seeds))
+        parts.append("## Other cells\n\n" + _table(tuple(extra), summaries, diffs))
     (out / "study.md").write_text("\n".join(parts))
     return data

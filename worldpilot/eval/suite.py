@@ -133,10 +133,9 @@ def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
         cfgs.append(json.loads(path.read_text()))
     ref = cfgs[0]
     for d, c in zip(dirs[1:], cfgs[1:]):
-        for k in [k for k in _RESUME_KEYS if k != "shard"] + ["plan"]:
-            if c.get(k) != ref.get(k):
-                raise ValueError(f"merge: {d} and {dirs[0]} are not shards of one evaluation: field {k!r} is "
-                                 f"{c.get(k)!r} there and {ref.get(k)!r} here")
+        for k in _differing(c, ref, [k for k in _RESUME_KEYS if k != "shard"] + ["plan"])[:1]:
+            raise ValueError(f"merge: {d} and {dirs[0]} are not shards of one evaluation: field {k!r} is "
+                             f"{c.get(k)!r} there and {ref.get(k)!r} here")
     got = sorted(tuple(c.get("shard") or (0, 1)) for c in cfgs)
     n = got[0][1]
     if got != [(i, n) for i in range(n)]:
@@ -180,7 +179,7 @@ def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
 def _check_resume(path: Path, config: dict) -> dict:
     if path.is_file():
         old = json.loads(path.read_text())
-        diff = [k for k in _RESUME_KEYS if old.get(k) != config.get(k)]
+        diff = _differing(old, config, _RESUME_KEYS)
         if diff:
             raise ValueError(f"{path.parent} holds an evaluation with other settings "
                              f"({', '.join(f'{k}: {old.get(k)!r} vs {config.get(k)!r}' for k in diff)}); "
@@ -188,6 +187,11 @@ def _check_resume(path: Path, config: dict) -> dict:
         return {**old, **config}
     write_json(path, config)
     return config
+
+
+def _differing(a: dict, b: dict, keys) -> list[str]:
+    """The settings among `keys` on which two eval_config.json dicts differ."""
+    return [k for k in keys if a.get(k) != b.get(k)]
 
 
 def _read_done(path: Path, plan) -> dict[str, dict]:
