@@ -299,3 +299,17 @@ def test_a_time_reversed_trajectory_changes_every_trajectory_preset():
         a1, a2 = m.sample_actions(b.obs, b.prior, noise=noise), m.sample_actions(b.obs, rev, noise=noise)
         change = (a1 - a2).abs().mean() / a1.abs().mean()
         assert change > 1e-3, (preset, change.item())
+
+
+def test_decoded_image_steering_works_with_an_encoder_that_reads_the_hand():
+    """The decoded future image goes through the live view's encoder; one pretrained to read the hand's pose needs
+    a proprio state there too (it once got None and every decoded-image training step failed)."""
+    b = synthetic_batch()
+    b.obs.proprio = b.obs.state.clone()
+    m = model("decoded-image", backbone=dict(hand_state_dim=8)).eval()
+    randomize_steering_output(m)
+    h, _ = m.backbone.encode(b.obs)
+    other = WamPrior(b.prior.latent, b.prior.trajectory, image=b.prior.image.flip(0))
+    out1, out2 = m.steer_latents(h, b.obs, b.prior), m.steer_latents(h, b.obs, other)
+    assert (out1 - out2).abs().mean() > 1e-4  # the future image steers H
+    assert torch.isfinite(m.train().compute_loss(b)[0])

@@ -140,3 +140,24 @@ def test_the_command_line_builds_a_train_run_with_the_library_defaults():
     job = run_from_args(parser.parse_args(["--data", "D", "--out", "O", "--preset", "baseline", "--steps", "7",
                                            "--online-wam", "--lr", "0.001"]))
     assert (job.preset, job.online_wam, job.optim) == ("baseline", True, TrainConfig(steps=7, lr=0.001))
+
+
+def test_a_shared_feature_cache_is_reused_and_trains_the_same_policy(data, tmp_path):
+    """`--feature-cache DIR` keeps the frozen encoder's outputs for the next run on the same encoder and data (a
+    study's cells share one): that run reads the file instead of encoding, and trains the same weights."""
+    from worldpilot.demo import PRETRAINED_ENCODER
+
+    enc = ("--encoder", str(PRETRAINED_ENCODER), "--steps", "2", "--save-every", "2")
+    train(data, tmp_path / "plain", *enc)
+    train(data, tmp_path / "first", *enc, "--feature-cache", str(tmp_path / "feat"))
+    (cached,) = (tmp_path / "feat").glob("features-*.pt")
+    stamp = cached.stat().st_mtime_ns
+    train(data, tmp_path / "second", *enc, "--feature-cache", str(tmp_path / "feat"))
+    assert cached.stat().st_mtime_ns == stamp and len(list((tmp_path / "feat").iterdir())) == 1  # read, not rewritten
+    want = load_file(tmp_path / "plain" / "state" / "model.safetensors")
+    for run in ("first", "second"):
+        got = load_file(tmp_path / run / "state" / "model.safetensors")
+        assert all((want[k] - got[k]).abs().max() < 1e-6 for k in want), run
+    cached.write_bytes(cached.read_bytes()[:1000])  # a torn file is named, with the fix
+    with pytest.raises(ValueError, match=r"--feature-cache .*unreadable.*delete the file"):
+        train(data, tmp_path / "third", *enc, "--feature-cache", str(tmp_path / "feat"))

@@ -1,7 +1,7 @@
 """`worldpilot study`: the paper's tables as a grid of (preset, seed) cells, each trained and evaluated in its own
 process, two at a time, resumable per cell.
 
-    worldpilot study --grid paper --out runs/study          # the tables 2-5 cells x 3 seeds (docs/study.md)
+    worldpilot study --grid paper --out runs/study          # the tables 2-5 cells x 2 seeds (docs/study.md)
     worldpilot study --grid smoke --out runs/study-smoke    # 2 presets x 1 seed, tiny (the test suite runs it)
 
 Shared first (stages of `worldpilot demo`, skipped when done): the demonstrations, the WAM's randomized corpus,
@@ -75,12 +75,14 @@ PAPER_CELLS = (
     Cell("full@demos-only-wam", "full", "demos-only"),
     Cell("baseline@randomized", "baseline", None, "demos-randomized"),
 )
+# a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
+CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
 GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Sizes]] = {
     "smoke": ((Cell("baseline", "baseline", None), Cell("full", "full")), (0,),
               Sizes(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
                     eval_max_steps=12)),
-    "paper": (PAPER_CELLS, (0, 1, 2),
-              Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=2000, batch_size=64, eval_episodes=5)),
+    "paper": (PAPER_CELLS, (0, 1),
+              Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1000, batch_size=64, eval_episodes=5)),
 }
 
 
@@ -96,39 +98,55 @@ def _cli(args: list[str]) -> list[str]:
     return [sys.executable, "-m", "worldpilot.cli", *args]
 
 
-def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes) -> None:
-    """The data, WAMs and prior caches the cells need, two processes at a time."""
+def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: list[Cell]) -> None:
+    """The data, then the WAMs, then their prior caches that `cells` need, two processes at a time. The
+    randomized demonstrations are collected with the rest of the data when any cell of the grid reads them."""
     demos, corpus = out / "data/demos", out / "data/corpus"
     coll = ["collect", "--episodes", str(sz.demos), "--seed", "0", "--kick", str(sz.kick)]
-    st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick},
-           [[*coll, "--out", str(demos)],
-            ["collect", "--episodes", str(sz.corpus), "--out", str(corpus), "--randomize", "visual", "--seed", "1000"]])
-    if any(c.data == "demos-randomized" for c in cells):
-        st.run("data-randomized", {"demos": sz.demos, "kick": sz.kick},
-               [[*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"]])
+    randomized = any(c.data == "demos-randomized" for c in grid_cells)
+    second = [["collect", "--episodes", str(sz.corpus), "--out", str(corpus), "--randomize", "visual", "--seed", "1000"]]
+    if randomized:
+        second.append([*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"])
+    st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick, "randomized": randomized},
+           [[[*coll, "--out", str(demos)]], second])
     priors = sorted({c.prior for c in cells if c.prior})
     wams = sorted({PRIORS[p][0] for p in priors})
     images = any(c.preset == "decoded-image" for c in cells)
-    lanes: list[list[list[str]]] = [[], []]
-    for i, w in enumerate(wams):  # a finished WAM (report.json) or prior cache (manifest complete) is skipped
-        extra = [str(corpus) if x == "CORPUS" else x for x in WAMS[w]]
+    train = []  # a finished WAM (report.json) or prior cache (manifest complete) is skipped
+    for w in wams:
         wam_dir = out / "wam" / w
         if not (wam_dir / "report.json").exists():
             resume = ["--resume"] if (wam_dir / "train_state").exists() else []
-            lanes[i % 2].append(["train-wam", "--data", str(demos), "--out", str(wam_dir), "--steps",
-                                 str(sz.wam_steps), "--seed", "0", "--threads", "1", "--no-progress", *extra, *resume])
-        for p in [p for p in priors if PRIORS[p][0] == w and not _complete(out / "priors" / p)]:
-            step, decode = PRIORS[p][1], PRIORS[p][2] or (images and p == "main")
-            lanes[i % 2].append(["precompute", "--wam", str(wam_dir), "--data", str(demos), "--out",
-                                 str(out / "priors" / p), "--latent-step", str(step), "--threads", "1",
-                                 "--no-progress", *(["--decode-images"] if decode else [])])
-    lanes = [ln for ln in lanes if ln]
-    if not lanes:
+            train.append((1.0, ["train-wam", "--data", str(demos), "--out", str(wam_dir), "--steps", str(sz.wam_steps),
+                                "--seed", "0", "--threads", "1", "--no-progress",
+                                *[str(corpus) if x == "CORPUS" else x for x in WAMS[w]], *resume]))
+    caches = []
+    for p in [p for p in priors if not _complete(out / "priors" / p)]:
+        w, step, decode = PRIORS[p]
+        decode = decode or (images and p == "main")
+        caches.append((step / 5 + decode, ["precompute", "--wam", str(out / "wam" / w), "--data", str(demos), "--out",
+                                           str(out / "priors" / p), "--latent-step", str(step), "--threads", "1",
+                                           "--no-progress", *(["--decode-images"] if decode else [])]))
+    if not train and not caches:
         print(f"[study] WAMs {wams} and prior caches {priors}: done earlier, skipped", flush=True)
-        return
-    todo = [c for ln in lanes for c in ln]  # its own marker: another set of cells needs another set of runs
+    for name, jobs in (("wams", train), ("priors", caches)):
+        if jobs:
+            _balanced(st, name, sz, jobs)
+
+
+def _balanced(st: Stages, name: str, sz: Sizes, jobs: list[tuple[float, list[str]]]) -> None:
+    """`jobs` (relative cost, command) in two lanes of about equal cost (longest first), as one stage whose marker
+    names its commands (another set of cells needs another set of runs)."""
+    lanes: list[list[list[str]]] = [[], []]
+    load = [0.0, 0.0]
+    for cost, cmd in sorted(jobs, key=lambda j: -j[0]):
+        i = load.index(min(load))
+        lanes[i].append(cmd)
+        load[i] += cost
+    lanes = [ln for ln in lanes if ln]
+    todo = [c for ln in lanes for c in ln]
     tag = hashlib.sha1(json.dumps(todo).encode()).hexdigest()[:8]
-    st.run(f"wams+priors-{tag}", {"wam_steps": sz.wam_steps, "run": todo}, lanes)
+    st.run(f"{name}-{tag}", {"wam_steps": sz.wam_steps, "run": todo}, lanes)
 
 
 def _complete(cache: Path) -> bool:
@@ -151,7 +169,8 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes) -> list[list[str]]:
     else:
         train += ["--steps", str(sz.policy_steps), "--batch-size", str(sz.batch_size), "--lr", str(sz.lr),
                   "--seed", str(seed), "--threads", "1", "--lead-weight", str(sz.lead_weight),
-                  "--lead-steps", str(sz.replan_every), "--encoder", str(PRETRAINED_ENCODER), *resume]
+                  "--lead-steps", str(sz.replan_every), "--encoder", str(PRETRAINED_ENCODER),
+                  "--feature-cache", str(out / "features"), *resume]  # the cells on one dataset encode it once
     ev = ["eval", "--checkpoint", str(d / "run"), *(["--wam", str(wam)] if wam else []), "--out", str(d / "eval"),
           "--workers", "1", "--envs-per-worker", str(sz.eval_envs), "--replan-every", str(sz.replan_every),
           "--episodes", str(sz.eval_episodes), "--videos", "0", "--no-progress",
@@ -208,9 +227,10 @@ def run(args) -> int:
     out = Path(args.out)
     st = Stages(out, tag="study")
     t0 = time.time()
-    _shared(st, out, list(cells), sz)
+    _shared(st, out, list(cells), sz, list(GRIDS[args.grid][0]))
     grid = [(c, s) for s in seeds for c in cells]
     todo = [(c, s) for c, s in grid if not (out / "cells" / f"{c.name}_s{s}" / "eval" / "results.json").exists()]
+    todo.sort(key=lambda cs: -CELL_COST.get(cs[0].preset, 1.0))  # the longest first: the two lanes end together
     print(f"[study] {len(grid) - len(todo)} of {len(grid)} cells done earlier; running {len(todo)}, "
           f"{args.jobs} at a time", flush=True)
     _run_cells(out, todo, sz, args.jobs)

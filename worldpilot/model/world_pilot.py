@@ -106,8 +106,9 @@ class WorldPilot(nn.Module):
         if self.cfg.steering.latent == "latent" and prior.latent is not None:
             d = ls.dynamics_tokens(prior.latent.to(h.dtype))  # (B, Nz, d)
         elif self.cfg.steering.latent == "decoded-image" and prior.image is not None:
-            # the decoded future image goes through the same VLA encoder as the live view
-            future = Observation(prior.image, obs.instruction, None)
+            # the decoded future image goes through the same VLA encoder as the live view; an encoder that reads
+            # the hand's pose gets the current one (the future image's own pose is not observed)
+            future = Observation(prior.image, obs.instruction, None, proprio=obs.proprio)
             tokens, kv_mask = self.backbone.encode(future)  # (B, L', d)
             d = ls.dynamics_tokens(tokens)
         else:

@@ -8,6 +8,10 @@ killed one would have, and each rank reads its own shard of the frames.
 
 from __future__ import annotations
 
+import hashlib
+import os
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -76,6 +80,41 @@ def encode_frames(encoder, dataset, batch_size: int = 256, progress: bool = True
         parts.append(out.to("cpu", torch.float16))
     encoder.train(was_training)
     return EncoderOutput.cat(parts)
+
+
+def feature_key(encoder, dataset) -> str:
+    """What a feature cache depends on: the encoder's weights and the dataset's frames (its fingerprint)."""
+    h = hashlib.sha256(f"{dataset.fingerprint}:{len(dataset)}".encode())
+    for name, t in sorted(encoder.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def shared_encode_frames(encoder, dataset, cache_dir, progress: bool = True):
+    """`encode_frames`, kept in `cache_dir/features-<key>.pt` for the next run on the same encoder and dataset
+    (`train --feature-cache DIR`: a study's cells share one). Written whole or not at all (temp file + rename), so
+    two runs computing it at once leave one good file."""
+    from worldpilot.model.backbone import FIELDS_ENC, EncoderOutput
+
+    path = Path(cache_dir) / f"features-{feature_key(encoder, dataset)}.pt"
+    if path.exists():
+        try:
+            blob = torch.load(path, weights_only=True)
+            out = EncoderOutput(*(blob[k] for k in FIELDS_ENC))
+        except Exception as e:  # noqa: BLE001 - any unreadable file gets the same advice
+            raise ValueError(f"--feature-cache {path}: unreadable ({type(e).__name__}: {e}); delete the file to "
+                             "recompute it") from e
+        if len(out.features) != len(dataset):
+            raise ValueError(f"--feature-cache {path}: holds {len(out.features)} frames, the dataset has "
+                             f"{len(dataset)}; delete the file to recompute it")
+        return out
+    out = encode_frames(encoder, dataset, progress=progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    torch.save({k: getattr(out, k) for k in FIELDS_ENC}, tmp)
+    os.replace(tmp, path)
+    return out
 
 
 class BatchLoader:

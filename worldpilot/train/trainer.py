@@ -81,6 +81,7 @@ class TrainRun:
     patch: int = 8
     encoder: str | None = None  # a pretrained grounded encoder for the tiny backbone
     tune_encoder: bool = False
+    feature_cache: str | None = None  # directory keeping the frozen encoder's feature cache across runs
     state_dropout: float = 0.0
     lead_weight: float = 1.0  # HeadConfig.lead_weight: the chunk loss's weight on its first lead_steps actions
     lead_steps: int = 2
@@ -134,6 +135,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tiny backbone: start from this pretrained grounded encoder (`worldpilot pretrain-encoder`); "
                         "it stays frozen and its outputs are cached once, unless --tune-encoder")
     p.add_argument("--tune-encoder", action="store_true", help="train the --encoder with the policy (no feature cache)")
+    p.add_argument("--feature-cache", default=None, metavar="DIR",
+                   help="keep the frozen encoder's feature cache in DIR (keyed by encoder weights and dataset) and "
+                        "reuse it in later runs on the same encoder and data (`worldpilot study` shares one)")
     p.add_argument("--state-dropout", type=float, default=TrainRun.state_dropout,
                    help="probability of replacing the state token by a learned null per training sample")
     p.add_argument("--lead-weight", type=float, default=TrainRun.lead_weight,
@@ -329,9 +333,11 @@ def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> Ba
     """This rank's batches; a frozen tiny encoder's features are computed once here instead of every step."""
     features = None
     if cfg.backbone.kind == "tiny" and cfg.backbone.freeze_encoder:
-        from worldpilot.train.loader import encode_frames
+        from worldpilot.train.loader import encode_frames, shared_encode_frames
 
-        features = encode_frames(model.backbone.encoder, ds, progress=info.is_main and not job.quiet)
+        progress = info.is_main and not job.quiet
+        features = (shared_encode_frames(model.backbone.encoder, ds, job.feature_cache, progress) if job.feature_cache
+                    else encode_frames(model.backbone.encoder, ds, progress=progress))
     tc = job.optim
     return BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
                        info.rank, info.world_size, shift=job.shift_aug, features=features)
