@@ -82,7 +82,7 @@ GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Sizes]] = {
               Sizes(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
                     eval_max_steps=12)),
     "paper": (PAPER_CELLS, (0, 1),
-              Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1000, batch_size=64, eval_episodes=5)),
+              Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)),
 }
 
 
