@@ -20,7 +20,28 @@ def test_study_smoke_grid_end_to_end_then_resume(tmp_path, capsys):
     md = (out / "study.md").read_text()
     assert "## Table 2: the two pathways" in md and "| full |" in md and "84.7" in md  # the paper's number beside
     assert "Total − baseline, paired" in md
+    assert "## The paper's orderings, tested" in md and "| full > baseline |" in md
+    assert [(o["a"], o["b"]) for o in data["orderings"]] == [("full", "baseline")]
+    assert data["orderings"][0]["verdict"] in ("reproduces", "refuted", "within noise")
+    assert data["history"][0]["cells_run"] == 2 and data["history"][0]["seconds"] > 0
     capsys.readouterr()
-    assert main(["study", "--grid", "smoke", "--out", str(out)]) == 0  # every stage and cell is skipped now
+    res = tmp_path / "results"  # every stage and cell is skipped now; the export is written
+    assert main(["study", "--grid", "smoke", "--out", str(out), "--results", str(res)]) == 0
     printed = capsys.readouterr().out
     assert printed.count("skipped") == 2 and "2 of 2 cells done earlier; running 0" in printed
+    history = json.loads((out / "history.json").read_text())
+    assert [h["cells_run"] for h in history] == [2, 0]
+
+    # the export holds no checkpoint, states the commands, and rebuilds the same report from its slim episodes
+    run = json.loads((res / "run.json").read_text())
+    assert run["command"].startswith("worldpilot study --grid smoke") and run["machine"]["cpus"] >= 1
+    assert run["git"] and run["sizes"]["policy_steps"] == 20 and "data" in run["shared_stages_s"]
+    cell = json.loads((res / "cells" / "full_s0" / "cell.json").read_text())
+    assert [c[1] for c in cell["commands"]] == ["train", "eval"] and "--resume" not in cell["commands"][0]
+    assert cell["train_s"] > 0 and cell["eval_s"] > 0
+    assert not list(res.rglob("*.safetensors"))
+    episode = json.loads((res / "cells" / "full_s0" / "episodes.jsonl").read_text().splitlines()[0])
+    assert "timing" not in episode and {"key", "group", "success"} <= set(episode)
+    (res / "study.md").unlink()
+    assert main(["study", "--grid", "smoke", "--out", str(res), "--report-only"]) == 0
+    assert (res / "study.md").read_text() == md  # the same tables and paired intervals from the slim files

@@ -92,6 +92,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", default=None, help="comma-separated policy seeds (default: the grid's)")
     p.add_argument("--cells", default=None, help="comma-separated cell names to run (default: all of the grid)")
     p.add_argument("--jobs", type=int, default=2, help="cells trained and evaluated at the same time (one core each)")
+    p.add_argument("--results", default=None, metavar="DIR",
+                   help="also export the report, every cell's summary and episodes (slim), its commands and timings, "
+                        "the git revision, machine and date to DIR (small enough to commit, e.g. results/study)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: rewrite the report (study.md, study.json, figures) of --out from the cells it "
+                        "holds, a study directory or an exported --results one")
 
 
 def _cli(args: list[str]) -> list[str]:
@@ -156,14 +162,16 @@ def _complete(cache: Path) -> bool:
         return False
 
 
-def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes) -> list[list[str]]:
+def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = False) -> list[list[str]]:
+    """The commands still to run for a cell (resuming what a killed study left); `record`: the commands of a fresh
+    cell, as the report states them."""
     d = out / "cells" / f"{c.name}_s{seed}"
     data = out / "data" / c.data
     wam = out / "wam" / PRIORS[c.prior][0] if c.prior else None
     prior = ["--priors", str(out / "priors" / c.prior), "--wam", str(wam)] if c.prior else []
-    resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() else []
+    resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() and not record else []
     train = ["train", "--data", str(data), *prior, "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
-    trained = _trained_steps(d / "run")
+    trained = None if record else _trained_steps(d / "run")
     if c.preset == "wam-only":  # nothing to optimize: its checkpoint (step 0) is the whole training
         trained = sz.policy_steps if trained is not None else None
     else:
@@ -214,17 +222,29 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Sizes, jobs: int) ->
                          "retry them (finished cells are skipped)")
 
 
-def run(args) -> int:
+def _selection(args) -> tuple[tuple[Cell, ...], tuple[int, ...], Sizes]:
     cells, seeds, sz = GRIDS[args.grid]
     if args.seeds:
-        seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
+        try:
+            seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
+        except ValueError:
+            raise SystemExit(f"study: --seeds expects comma-separated integers, found {args.seeds!r}") from None
     if args.cells:
         want = [n for n in args.cells.split(",") if n]
         bad = [n for n in want if n not in {c.name for c in cells}]
         if bad:
             raise SystemExit(f"study: --cells {bad} not in grid {args.grid!r} ({[c.name for c in cells]})")
         cells = tuple(c for c in cells if c.name in want)
+    return cells, seeds, sz
+
+
+def run(args) -> int:
+    from worldpilot.study_export import export, history, report_only
+
+    cells, seeds, sz = _selection(args)
     out = Path(args.out)
+    if args.report_only:
+        return report_only(out, args.grid, list(cells), list(seeds), sz)
     st = Stages(out, tag="study")
     t0 = time.time()
     _shared(st, out, list(cells), sz, list(GRIDS[args.grid][0]))
@@ -236,7 +256,12 @@ def run(args) -> int:
     _run_cells(out, todo, sz, args.jobs)
     from worldpilot.study_report import write_report
 
-    write_report(out, list(cells), list(seeds), {"grid": args.grid, "sizes": asdict(sz),
-                                                 "seconds": round(time.time() - t0, 1)})
+    runs = history(out, t0, len(todo), len(grid))
+    meta = {"grid": args.grid, "sizes": asdict(sz), "seconds": runs[-1]["seconds"], "history": runs}
+    write_report(out, list(cells), list(seeds), meta)
     print(f"[study] wrote {out / 'study.md'} and {out / 'study.json'}")
+    if args.results:
+        dest = export(out, Path(args.results), list(cells), list(seeds), meta,
+                      {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True) for c, s in grid})
+        print(f"[study] exported the report, cell summaries and commands to {dest}")
     return 0

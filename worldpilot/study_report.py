@@ -15,7 +15,9 @@ from worldpilot.eval import report
 
 # the paper's LIBERO-Plus Total per row (None: not reported as a number there)
 PAPER = {"baseline": 80.5, "latent": 83.7, "action": 83.1, "full": 84.7, "full@step1": 84.6, "full@step3": 84.5,
-         "decoded-image": 83.5, "flow-init": 84.1, "per-step": 83.6, "raw-prior": 83.0}
+         "decoded-image": 83.5, "flow-init": 84.1, "per-step": 83.6, "raw-prior": 83.0,
+         "latent-predict-only@pretrain-only": 82.6,  # table 3: Cosmos-Predict, pretrained only, Latent Steering
+         "wam-only": 79.7}  # table 1: Cosmos Policy, the WAM's own actions
 TABLES = (
     ("Table 1: against executing the WAM itself", ("baseline", "full", "wam-only")),
     ("Table 2: the two pathways", ("baseline", "latent", "action", "full")),
@@ -30,9 +32,26 @@ TABLES = (
 )
 
 
+# the paper's orderings, each as (row a, row b): the paper finds a above b (its LIBERO-Plus Totals in PAPER, or
+# "above" in words where a row has no number there)
+ORDERINGS = (
+    ("full", "baseline"), ("latent", "baseline"), ("action", "baseline"), ("full", "latent"), ("latent", "action"),
+    ("latent-predict-only", "baseline"), ("latent-predict-only@pretrain-only", "baseline"),
+    ("latent", "latent-predict-only@pretrain-only"),
+    ("full", "decoded-image"), ("full@step1", "decoded-image"), ("full@step3", "decoded-image"),
+    ("full", "flow-init"), ("flow-init", "per-step"), ("per-step", "raw-prior"), ("full", "wam-only"),
+)
+# the data-breadth control: no ordering in the paper, a question it leaves open
+CONTROLS = (("full", "full@demos-only-wam"), ("baseline@randomized", "baseline"), ("full", "baseline@randomized"))
+SLIM_KEYS = ("key", "group", "level", "episode", "task", "success", "steps")  # what results/study keeps per episode
+
+
 def _records(out: Path, name: str, seed: int) -> list[dict] | None:
-    path = out / "cells" / f"{name}_s{seed}" / "eval" / "episodes.jsonl"
-    if not path.is_file():
+    """A cell's episodes: DIR/cells/<cell>_s<seed>/eval/episodes.jsonl of a study directory, or the slim
+    .../episodes.jsonl of an exported one (`--results`)."""
+    d = out / "cells" / f"{name}_s{seed}"
+    path = next((p for p in (d / "eval" / "episodes.jsonl", d / "episodes.jsonl") if p.is_file()), None)
+    if path is None:
         return None
     recs = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
     return [{**r, "key": f"s{seed}/{r['key']}"} for r in recs]
@@ -66,8 +85,40 @@ def _pct(c: dict | None) -> str:
 
 def _paired_total(recs: list[dict], base: list[dict]) -> str:
     """Total of `recs` minus `base` on the same episodes, points with the paired 95 % interval; — without pairs."""
-    d = report.paired_difference(recs, base).get("total") if recs and base else None
+    d = _diff(recs, base)
     return "—" if not d else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+
+
+def _diff(recs: list[dict], base: list[dict]) -> dict | None:
+    return report.paired_difference(recs, base).get("total") if recs and base else None
+
+
+def verdict(d: dict | None) -> str:
+    """A paired difference a − b (its 95 % interval) read against the paper's claim a > b."""
+    if not d:
+        return "not run"
+    lo, hi = d["ci95"]
+    return "reproduces" if lo > 0 else "refuted" if hi < 0 else "within noise"
+
+
+def _orderings(pooled: dict[str, list[dict]]) -> tuple[str, list[dict]]:
+    """The paper's orderings (and the data-breadth controls) as paired differences between the two rows."""
+    rows, lines = [], ["| claim | ours: a − b, Total (paired 95 % interval) | paper: a − b | verdict |",
+                       "| --- | ---: | ---: | --- |"]
+    for pairs, kind in ((ORDERINGS, "paper"), (CONTROLS, "control")):
+        for a, b in pairs:
+            if not pooled.get(a) or not pooled.get(b):
+                continue
+            d = _diff(pooled[a], pooled[b])
+            paper = PAPER[a] - PAPER[b] if a in PAPER and b in PAPER else None
+            v = verdict(d) if kind == "paper" else ("a above b" if d and d["ci95"][0] > 0 else "a below b"
+                                                      if d and d["ci95"][1] < 0 else "level within noise")
+            rows.append({"a": a, "b": b, "kind": kind, "diff": d, "paper_diff": paper, "verdict": v})
+            ours = "—" if not d else (f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, "
+                                      f"{100 * d['ci95'][1]:+.1f}]")
+            claim = f"{a} > {b}" if kind == "paper" else f"{a} vs {b} (control)"
+            lines.append(f"| {claim} | {ours} | {'—' if paper is None else f'{paper:+.1f}'} | {v} |")
+    return "\n".join(lines) + "\n", rows
 
 
 def _table(rows: tuple[str, ...], summaries: dict, diffs: dict[str, str]) -> str:
@@ -91,7 +142,6 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     base = pooled.get("baseline", [])
     diffs = {n: "—" if n == "baseline" else _paired_total(pooled[n], base) for n in summaries}
     data = {**meta, "seeds": seeds, "cells": summaries}
-    (out / "study.json").write_text(json.dumps(data, indent=2))
     parts = [f"# World Pilot study (grid `{meta.get('grid')}`, seeds {seeds})\n",
              "Success in % ± half the 95 % Wilson interval over every episode of every seed; the paired difference "
              "pairs each episode with `baseline`'s on the same scene and seed (95 % bootstrap interval).\n"]
@@ -101,5 +151,15 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     extra = [c.name for c in cells if c.name in summaries and not any(c.name in rows for _, rows in TABLES)]
     if extra:
         parts.append("## Other cells\n\n" + _table(tuple(extra), summaries, diffs))
+    text, data["orderings"] = _orderings(pooled)
+    parts.append("## The paper's orderings, tested\n\nEach claim \"a > b\" as the paired difference of Total "
+                 "(each of a's episodes against b's on the same scene and seed): *reproduces* when its 95 % interval "
+                 "lies above 0, *refuted* when below, else *within noise*.\n\n" + text)
+    from worldpilot.study_plots import plot_axes, plot_latent_step
+
+    figs = [f for f in (plot_axes(summaries, out / "axes.png"), plot_latent_step(summaries, out / "latent_step.png", PAPER))
+            if f is not None]
+    parts += [f"![{f.stem}]({f.name})\n" for f in figs]
+    (out / "study.json").write_text(json.dumps(data, indent=2))
     (out / "study.md").write_text("\n".join(parts))
     return data

@@ -1,0 +1,130 @@
+"""What a study leaves to commit (`worldpilot study --results DIR`), its run history, and `--report-only`.
+
+DIR gets the report (study.md, study.json, the figures), run.json (the command, git revision, machine, date, sizes,
+every invocation's wall time and the shared stages' seconds) and per cell cells/<cell>_s<seed>/: the evaluation's
+results.json, table.md and eval_config.json, its episodes without the per-step timings (episodes.jsonl: key, group,
+level, task, success, steps) and cell.json (the exact commands, training and evaluation seconds). No checkpoint:
+the directory stays a few MB, and `worldpilot study --report-only --out DIR` rebuilds the report from it alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+from worldpilot.fileio import write_json
+from worldpilot.study_report import SLIM_KEYS, write_report
+
+EVAL_FILES = ("results.json", "table.md", "eval_config.json")
+
+
+def _iso(t: float) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
+
+
+def git_revision() -> str:
+    """HEAD of the checkout this package runs from (with "-dirty" for uncommitted changes), or "unknown"."""
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return rev + ("-dirty" if dirty else "")
+
+
+def machine() -> dict:
+    """The CPU model and count, memory, OS and the versions the numbers depend on."""
+    import torch
+
+    def first(path: str, key: str) -> str | None:
+        try:
+            return next((ln.split(":", 1)[1].strip() for ln in Path(path).read_text().splitlines()
+                         if ln.startswith(key)), None)
+        except OSError:
+            return None
+
+    mem = first("/proc/meminfo", "MemTotal")
+    return {"cpu": first("/proc/cpuinfo", "model name") or platform.processor(), "cpus": os.cpu_count(),
+            "memory": mem, "os": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
+
+
+def history(out: Path, t0: float, ran: int, total: int) -> list[dict]:
+    """DIR/history.json with this invocation appended (start, end, wall seconds, cells run, git revision)."""
+    path = out / "history.json"
+    runs = json.loads(path.read_text()) if path.is_file() else []
+    if not runs and (out / "study.json").is_file():  # a study run before the history was kept: its own record
+        old = json.loads((out / "study.json").read_text())
+        if "seconds" in old:
+            runs.append({"seconds": old["seconds"], "note": "a run before history.json was kept (its study.json)"})
+    now = time.time()
+    runs.append({"started": _iso(t0), "ended": _iso(now), "seconds": round(now - t0, 1), "cells_run": ran,
+                 "cells": total, "git": git_revision()})
+    write_json(path, runs)
+    return runs
+
+
+def _slim(src: Path, dst: Path) -> None:
+    lines = [json.dumps({k: r[k] for k in SLIM_KEYS if k in r})
+             for r in (json.loads(ln) for ln in src.read_text().splitlines() if ln.strip())]
+    tmp = dst.with_name(dst.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, dst)
+
+
+def _train_seconds(run: Path) -> float | None:
+    try:
+        rows = (run / "log.jsonl").read_text().splitlines()
+        return round(float(json.loads(rows[-1])["train_s"]), 1)
+    except (OSError, IndexError, KeyError, ValueError):
+        return None
+
+
+def export(out: Path, dest: Path, cells: list, seeds: list[int], meta: dict, commands: dict) -> Path:
+    """Copy what the report needs from study directory `out` to `dest` and write the report there from it."""
+    for c in cells:
+        for s in seeds:
+            name = f"{c.name}_s{s}"
+            src, d = out / "cells" / name, dest / "cells" / name
+            if not (src / "eval" / "results.json").is_file():
+                continue
+            d.mkdir(parents=True, exist_ok=True)
+            for f in EVAL_FILES:
+                shutil.copyfile(src / "eval" / f, d / f)
+            _slim(src / "eval" / "episodes.jsonl", d / "episodes.jsonl")
+            res = json.loads((src / "eval" / "results.json").read_text())
+            write_json(d / "cell.json", {"commands": [["worldpilot", *cmd] for cmd in commands[name]],
+                                         "train_s": _train_seconds(src / "run"), "eval_s": res.get("wall_s")})
+    stages = json.loads((out / "timings.json").read_text()) if (out / "timings.json").is_file() else {}
+    cmd = f"worldpilot study --grid {meta['grid']} --out {out} --results {dest}"
+    run = {"command": cmd, "git": git_revision(), "machine": machine(), "exported": _iso(time.time()), **meta,
+           "seeds": seeds, "shared_stages_s": stages}
+    dest.mkdir(parents=True, exist_ok=True)
+    write_json(dest / "run.json", run)
+    write_report(dest, cells, seeds, meta)
+    return dest
+
+
+def report_only(out: Path, grid: str, cells: list, seeds: list[int], sizes) -> int:
+    """Rewrite the report of `out` (a study or an exported directory) from its cells; run nothing."""
+    from dataclasses import asdict
+
+    if not (out / "cells").is_dir():
+        raise SystemExit(f"study --report-only: {out / 'cells'} not found; --out must be a study directory or one "
+                         "exported with --results")
+    meta = {"grid": grid, "sizes": asdict(sizes)}
+    for name in ("run.json", "history.json"):
+        if (out / name).is_file():
+            rec = json.loads((out / name).read_text())
+            meta = {**meta, **rec} if isinstance(rec, dict) else {**meta, "history": rec}
+    keep = {k: meta[k] for k in ("grid", "sizes", "seconds", "history") if k in meta}
+    write_report(out, cells, seeds, keep)
+    print(f"[study] rewrote {out / 'study.md'} and {out / 'study.json'} from {out / 'cells'}")
+    return 0
