@@ -1,11 +1,13 @@
 """The policy wrapper: numpy observation dicts in, unnormalized action chunks out (openpi's `Policy` layer).
 
 It owns the normalization statistics and the frozen WAM, which runs online at every decision step
-(paper section 3.4), and times the two separately. Chunk-to-step execution is not here: see
-`worldpilot.broker.ActionChunkBroker`.
+(paper section 3.4), and times the two separately. With `prior_every=m` (or a `prior_trigger`) it reuses each
+stream's last prior for up to m decisions instead (`worldpilot.prior_reuse`; `streams=` names each sample's
+robot, env or episode). Chunk-to-step execution is not here: see `worldpilot.broker.ActionChunkBroker`.
 
     obs_dict = {"agentview": (H, W, 3) uint8, "wrist": (H, W, 3) uint8, "state": (S,) float32, "instruction": str}
-    Policy.infer(obs_dict) -> {"actions": (K, A) float32, "timing": {"wam_ms", "vla_ms", "total_ms"}}
+    Policy.infer(obs_dict) -> {"actions": (K, A) float32, "timing": {"wam_ms", "vla_ms", "total_ms"},
+                               "prior": {"queried": whether the WAM ran for it, "age": decisions since its prior}}
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import torch
 import worldpilot
 from worldpilot.checkpoint import load_policy
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
+from worldpilot.prior_reuse import PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
 
 
@@ -34,7 +37,8 @@ class ObservationError(ValueError):
 class Policy:
     def __init__(self, model, normalizer: Normalizer | None, wam=None, camera_names=("agentview", "wrist"),
                  image_size: int = 64, wam_steps: int = 5, latent_step: int = 5, seed: int = 0,
-                 device: str = "cpu", checkpoint: str | None = None):
+                 device: str = "cpu", checkpoint: str | None = None, prior_every: int = 1,
+                 prior_trigger: float | None = None):
         cfg = model.cfg
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
@@ -51,11 +55,12 @@ class Policy:
         self.camera_names, self.image_size = tuple(camera_names), int(image_size)
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
+        self.reuse = PriorReuse(prior_every, prior_trigger)
         self.reset()
 
     @classmethod
     def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
-                        seed: int = 0) -> Policy:
+                        seed: int = 0, prior_every: int = 1, prior_trigger: float | None = None) -> Policy:
         directory = Path(directory)
         if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
             directory = directory / "checkpoint"
@@ -70,18 +75,25 @@ class Policy:
             wam = load_wam(wam_dir)
         return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
                    extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
-                   device, str(directory))
+                   device, str(directory), prior_every, prior_trigger)
 
     @property
     def metadata(self) -> dict:
         cfg = self.model.cfg
         return {"action_horizon": cfg.action_horizon, "action_dim": cfg.action_dim,
                 "camera_names": list(self.camera_names), "image_size": [self.image_size, self.image_size],
-                "state_dim": cfg.state_dim, "preset": cfg.preset, "version": worldpilot.__version__}
+                "state_dim": cfg.state_dim, "preset": cfg.preset, "version": worldpilot.__version__,
+                **({"prior_reuse": self.reuse.settings} if self.reuse.active and self.wam is not None else {})}
 
     def reset(self) -> None:
-        """Start of an episode: re-seed the sampler noise so a rollout is reproducible from its seed."""
+        """Start of an episode: re-seed the sampler noise so a rollout is reproducible from its seed, and forget
+        every stream's held prior."""
         self._gen = torch.Generator().manual_seed(self.seed)
+        self.reuse.reset()
+
+    def forget_stream(self, stream: str) -> None:
+        """A stream ended (a server connection closed): drop its held prior."""
+        self.reuse.reset(stream)
 
     # ---- input checking ---------------------------------------------------------------------------
     def _check(self, obs: dict) -> None:
@@ -143,7 +155,34 @@ class Policy:
         return normalize_prior(prior, self.normalizer, cfg.action_dim,
                                decode=self.wam.decode if cfg.needs_image else None)
 
-    def infer_batch(self, obs_list: list[dict], noise: np.ndarray | None = None) -> list[dict]:
+    def _prior(self, wam_obs: Observation, state, seeds, streams) -> tuple[WamPrior, list[bool], list[int]]:
+        """The batch's prior, which samples queried the WAM for it, and each one's age in decisions."""
+        b = len(wam_obs.instruction)
+        if self.wam is None:
+            return WamPrior(), [False] * b, [0] * b
+        if not self.reuse.active:
+            return self.prior_for(wam_obs, seeds), [True] * b, [0] * b
+        if streams is None:
+            if b != 1:
+                raise ValueError(f"streams: reusing WAM priors (prior_every={self.reuse.every}) needs one stream id "
+                                 f"per observation (its robot, env slot or episode); found none for a batch of {b}")
+            streams = ["default"]
+        if len(streams) != b:
+            raise ValueError(f"streams: expected one id per observation ({b}), found {len(streams)}")
+        need = self.reuse.need(list(streams), state)
+        idx = [i for i, n in enumerate(need) if n]
+        if idx:
+            sub = select_observation(wam_obs, idx) if len(idx) < b else wam_obs
+            fresh = self.prior_for(sub, None if seeds is None else [seeds[i] for i in idx])
+            for j, i in enumerate(idx):
+                self.reuse.store(streams[i], select_prior(fresh, [j]), None if state is None else state[i])
+        prior, ages = self.reuse.take(list(streams))
+        return prior, need, ages
+
+    def infer_batch(self, obs_list: list[dict], noise: np.ndarray | None = None,
+                    streams: list[str] | None = None) -> list[dict]:
+        """One chunk per observation. `streams` (one id per observation: its robot, env slot or episode) lets a
+        reusing policy (prior_every > 1) keep each stream's prior apart; a new id starts with a fresh prior."""
         t0 = time.perf_counter()
         obs, wam_obs = self.to_observations(obs_list)
         cfg = self.model.cfg
@@ -157,14 +196,16 @@ class Policy:
             # caller-chosen noise fixes the WAM's noise too, per sample, so a sample's prior does not depend
             # on what shares its batch (parallel evaluation, a batching server)
             seeds = [zlib.crc32(x.tobytes()) for x in noise]
-        prior = self.prior_for(wam_obs, seeds)
+        prior, queried, ages = self._prior(wam_obs, obs.state, seeds, streams)
         t1 = time.perf_counter()
         actions = self.model.sample_actions(obs, prior, noise=x0.to(self.device))  # (B, K, A) normalized
         actions = self.normalizer.unnormalize(ACTION_KEY, actions.float().cpu()).numpy()
         t2 = time.perf_counter()
         timing = {"wam_ms": 1e3 * (t1 - t0), "vla_ms": 1e3 * (t2 - t1), "total_ms": 1e3 * (t2 - t0),
                   "batch_size": len(obs_list)}
-        return [{"actions": a.astype(np.float32), "timing": dict(timing)} for a in actions]
+        return [{"actions": a.astype(np.float32), "timing": dict(timing), "prior": {"queried": q, "age": age}}
+                for a, q, age in zip(actions, queried, ages, strict=True)]
 
-    def infer(self, obs: dict, noise: np.ndarray | None = None) -> dict:
-        return self.infer_batch([obs], noise)[0]
+    def infer(self, obs: dict, noise: np.ndarray | None = None, stream: str | None = None) -> dict:
+        return self.infer_batch([obs], noise, None if stream is None else [stream])[0]
+

@@ -124,10 +124,15 @@ def timing_summary(records: Sequence[dict]) -> dict:
         v = np.asarray([x for r in records for x in r.get("timing", {}).get(k, [])], dtype=np.float64)
         v = v[np.isfinite(v)]
         out[k] = {"median": float(np.median(v)) if v.size else None,
-                  "p95": float(np.percentile(v, 95)) if v.size else None}
+                  "p95": float(np.percentile(v, 95)) if v.size else None,
+                  "mean": float(np.mean(v)) if v.size else None}  # the mean: the amortized cost of reused priors
     sizes = [x for r in records for x in r.get("timing", {}).get("batch_size", [])]
     out["decisions"] = len(sizes) or sum(len(r.get("timing", {}).get("total_ms", [])) for r in records)
     out["mean_batch_size"] = float(np.mean(sizes)) if sizes else None
+    calls = [r["wam_calls"] for r in records if "wam_calls" in r]
+    if calls:  # decisions for which the WAM ran, per episode (fewer than decisions when priors are reused)
+        out["wam_calls_per_episode"] = float(np.mean(calls))
+        out["decisions_per_episode"] = float(np.mean([r.get("decisions", 0) for r in records if "wam_calls" in r]))
     return out
 
 

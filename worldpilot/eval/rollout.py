@@ -14,6 +14,7 @@ policy's generator; see docs/eval.md). With `--server` each slot has its own web
 
 from __future__ import annotations
 
+import inspect
 import os
 import time
 import traceback
@@ -96,10 +97,12 @@ def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[
 # ---- where the actions come from -------------------------------------------------------------------------------
 
 
-def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int):
+def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int, prior_every: int = 1,
+                            prior_trigger: float | None = None):
     from worldpilot.policy import Policy
 
-    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed)
+    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, prior_every=prior_every,
+                                  prior_trigger=prior_trigger)
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,8 @@ class PolicySource:
     factory: Callable | None = None
     server: str | None = None
     seed: int = 0
+    prior_every: int = 1  # a checkpoint's Policy reuses each episode's WAM prior for up to this many decisions
+    prior_trigger: float | None = None  # ... and re-queries when the state moved more than this (normalized L2)
 
     def __post_init__(self):
         if sum(x is not None for x in (self.checkpoint, self.factory, self.server)) != 1:
@@ -125,7 +130,7 @@ class PolicySource:
             return lambda: WebsocketClientPolicy(self.server)
         if self.factory is not None:
             return self.factory()
-        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed)
+        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed, self.prior_every, self.prior_trigger)
 
 
 @dataclass(frozen=True)
@@ -194,6 +199,7 @@ class _Slot:
     success: bool = False
     started: float = field(default_factory=time.perf_counter)
     timing: list = field(default_factory=list)  # one [wam_ms, vla_ms, total_ms, batch_size] per decision step
+    wam_calls: int = 0  # decisions for which the WAM ran (all of them, unless the policy reuses priors)
     frames: list | None = None
     actions: list | None = None
 
@@ -283,11 +289,21 @@ def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int) ->
             out = s.client.infer({**s.obs, "noise": x})
             s.broker.set_chunk(out)
             s.timing.append(_timing_row(out, 1, 1e3 * (time.perf_counter() - t0)))
+            s.wam_calls += bool((out.get("prior") or {}).get("queried", False))
         return
-    outs = policy.infer_batch([s.obs for s in deciding], noise=noise)
+    kw = {"streams": [s.spec.key for s in deciding]} if _takes_streams(policy) else {}  # an episode: one stream
+    outs = policy.infer_batch([s.obs for s in deciding], noise=noise, **kw)
     for s, out in zip(deciding, outs, strict=True):
         s.broker.set_chunk(out)
         s.timing.append(_timing_row(out, len(deciding)))
+        s.wam_calls += bool((out.get("prior") or {}).get("queried", bool(out.get("timing", {}).get("wam_ms"))))
+
+
+def _takes_streams(policy) -> bool:
+    try:
+        return "streams" in inspect.signature(policy.infer_batch).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _step_slot(s: _Slot) -> bool:
@@ -312,7 +328,7 @@ def _finish(s: _Slot, settings: RolloutSettings) -> dict:
     rec = {"key": spec.key, "group": spec.group, "level": spec.level, "episode": spec.episode,
            "base_seed": spec.base_seed, "task": spec.task, "seed": spec.seed, "success": bool(s.success),
            "steps": s.t, "max_steps": s.max_steps, "instruction": s.env.instruction,
-           "wall_s": round(time.perf_counter() - s.started, 3),
+           "wall_s": round(time.perf_counter() - s.started, 3), "decisions": len(s.timing), "wam_calls": s.wam_calls,
            "timing": {name: [round(row[j], 3) for row in s.timing] for j, name in
                       enumerate(("wam_ms", "vla_ms", "total_ms", "batch_size", "roundtrip_ms")[:len(s.timing[0])])}
            if s.timing else {}}

@@ -12,6 +12,7 @@ Writes EVAL/episodes.jsonl (one line per finished episode; a re-run skips those)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -38,7 +39,7 @@ from worldpilot.fileio import write_json
 
 SUITES = ("tabletop", "metaworld")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
-_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard")
+_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard", "prior_reuse")
 
 
 def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = "tabletop",
@@ -47,13 +48,14 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
              workers: int = 2, envs_per_worker: int = 4, videos: int = 4, max_steps: int | None = None,
              wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
              progress: bool = True, record_actions: bool = False, label: str | None = None,
-             shard: tuple[int, int] | None = None) -> dict:
+             shard: tuple[int, int] | None = None, prior_every: int = 1, prior_trigger: float | None = None) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
     `metadata` (module-level / functools.partial when workers > 1, since workers are spawned); None with `server`.
     `episodes` per (axis, level) cell; "id" gets episodes x len(levels). `max_steps` caps every episode.
-    `shard` = (i, n): only the plan's episodes k with k % n == i (`merge` joins the n shards' directories)."""
+    `shard` = (i, n): only the plan's episodes k with k % n == i (`merge` joins the n shards' directories).
+    `prior_every` / `prior_trigger`: a checkpoint's policy reuses each episode's WAM prior (`Policy`)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
@@ -62,6 +64,9 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
 
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
     source, checkpoint = _source(policy, wam_dir, server)
+    reuse = _prior_reuse(source, prior_every, prior_trigger)
+    if reuse is not None:
+        source = dataclasses.replace(source, prior_every=prior_every, prior_trigger=prior_trigger)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
         raise ValueError("nothing to evaluate: no axes and include_id=False")
@@ -74,7 +79,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     shard = _check_shard(shard)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
               "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,
-              "shard": None if shard is None else list(shard),
+              "shard": None if shard is None else list(shard), "prior_reuse": reuse,
               "plan": {"groups": groups, "levels": levels, "episodes": episodes, "seeds": seeds, "videos": videos}}
     config = _check_resume(out / "eval_config.json", config)
 
@@ -174,6 +179,17 @@ def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
         raise FileNotFoundError(f"checkpoint: {path} does not exist")
     return PolicySource(checkpoint=str(path.resolve()), wam_dir=None if wam_dir is None else str(wam_dir)), \
         str(path.resolve())
+
+
+def _prior_reuse(source: PolicySource, every: int, trigger: float | None) -> dict | None:
+    """The eval_config record of adaptive WAM querying (None: a fresh prior at every decision); checked here."""
+    from worldpilot.prior_reuse import PriorReuse
+
+    reuse = PriorReuse(every, trigger).settings
+    if reuse is not None and source.checkpoint is None:
+        raise ValueError("--prior-every / --prior-trigger: only for a --checkpoint policy (a server's own "
+                         "`worldpilot serve --prior-every` decides; a factory builds its own Policy)")
+    return reuse
 
 
 def _check_resume(path: Path, config: dict) -> dict:
@@ -324,6 +340,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--server", default=None, help="ws://HOST:PORT of a `worldpilot serve` policy server")
     p.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--prior-every", type=int, default=1,
+                   help="reuse each episode's WAM prior for up to N decisions (1: a fresh prior at every decision, "
+                        "as the paper; docs/adaptive_priors.md)")
+    p.add_argument("--prior-trigger", type=float, default=None,
+                   help="with reuse: also re-query the WAM when the robot state moved more than this (L2 in "
+                        "normalized units) since the held prior")
     p.add_argument("--shard", type=_shard, default=None,
                    help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
                         "rank); join the n --out directories with --merge")
@@ -355,7 +377,8 @@ def run(args) -> int:
                    tasks=args.tasks.split(",") if args.tasks else None, seeds=args.seeds,
                    replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
-                   torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard)
+                   torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
+                   prior_every=args.prior_every, prior_trigger=args.prior_trigger)
     print(report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0

@@ -44,6 +44,7 @@ class _Pending:
     received: float  # perf_counter when the message arrived
     future: asyncio.Future
     queued: float = field(default_factory=time.perf_counter)
+    stream: str = "0"  # the connection it came on: a reusing policy keeps one WAM prior per connection
 
 
 def _accepts(fn, name: str) -> bool:
@@ -61,15 +62,17 @@ class _Batcher:
         self.policy, self.spec, self.max_batch = policy, spec, max_batch
         self.batched = callable(getattr(policy, "infer_batch", None))
         self.takes_noise = _accepts(policy.infer, "noise") and (not self.batched or _accepts(policy.infer_batch, "noise"))
+        self.takes_streams = _accepts(policy.infer, "stream") and (not self.batched or
+                                                                   _accepts(policy.infer_batch, "streams"))
         self.queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self.executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="worldpilot-infer")
         self.stats = {"requests": 0, "batches": 0, "max_batch_seen": 0, "policy_errors": 0}
 
-    async def submit(self, req: Request, received: float) -> dict:
+    async def submit(self, req: Request, received: float, stream: str = "0") -> dict:
         if req.noise is not None and not self.takes_noise:
             raise RequestError("noise", "unsupported", "this policy does not take caller-supplied noise")
         fut = asyncio.get_running_loop().create_future()
-        await self.queue.put(_Pending(req, received, fut))
+        await self.queue.put(_Pending(req, received, fut, stream=stream))
         return await fut
 
     async def run(self):
@@ -80,7 +83,8 @@ class _Batcher:
                 items.append(self.queue.get_nowait())
             started = time.perf_counter()
             try:
-                outs = await loop.run_in_executor(self.executor, self._infer, [p.req for p in items])
+                outs = await loop.run_in_executor(self.executor, self._infer, [p.req for p in items],
+                                                  [p.stream for p in items])
             except Exception as err:  # e.g. policy.reset() raised: fail this batch, keep serving
                 log.exception("batch of %d failed", len(items))
                 outs = [RequestError("policy", "policy_error", f"{type(err).__name__}: {err}")] * len(items)
@@ -96,11 +100,12 @@ class _Batcher:
                     out["server_timing"].update(queue_ms=1e3 * (started - p.queued), batch_size=len(items))
                     p.future.set_result(out)
 
-    def _infer(self, reqs: list[Request]) -> list:
+    def _infer(self, reqs: list[Request], streams: list[str] | None = None) -> list:
         """Worker thread. One reply (or RequestError) per request. Requests that bring their own noise and those
         that do not run as separate batches, so the latter draw from the policy's own seeded generator exactly
         as in-process calls do. A batch that fails is rerun one by one, so a request that breaks the policy
-        fails alone."""
+        fails alone. `streams`: each request's connection, handed to a policy that reuses priors per stream."""
+        streams = streams or ["0"] * len(reqs)
         for r in reqs:
             if r.reset:
                 self.policy.reset()
@@ -113,18 +118,22 @@ class _Batcher:
             if self.batched and len(group) > 1:
                 try:
                     kw = {} if noise is None else {"noise": noise}
+                    if self.takes_streams:
+                        kw["streams"] = [streams[i] for i in group]
                     for i, out in zip(group, self.policy.infer_batch([reqs[i].obs for i in group], **kw), strict=True):
                         outs[i] = self._reply(out)
                     continue
                 except Exception:  # isolate the culprit below
                     log.warning("infer_batch of %d failed; rerunning one by one", len(group), exc_info=True)
             for j, i in enumerate(group):
-                outs[i] = self._infer_one(reqs[i].obs, None if noise is None else noise[j])
+                outs[i] = self._infer_one(reqs[i].obs, None if noise is None else noise[j], streams[i])
         return outs
 
-    def _infer_one(self, obs: dict, noise: np.ndarray | None):
+    def _infer_one(self, obs: dict, noise: np.ndarray | None, stream: str = "0"):
+        kw = {"stream": stream} if self.takes_streams else {}
         try:
-            return self._reply(self.policy.infer(obs) if noise is None else self.policy.infer(obs, noise=noise))
+            return self._reply(self.policy.infer(obs, **kw) if noise is None else
+                               self.policy.infer(obs, noise=noise, **kw))
         except Exception as err:  # reported to the client; the server goes on
             self.stats["policy_errors"] += 1
             log.warning("policy.infer failed", exc_info=True)
@@ -139,7 +148,10 @@ class _Batcher:
         t = out.get("timing", {})
         timing = {k: float(t[k]) for k in ("wam_ms", "vla_ms", "total_ms") if k in t}
         timing["infer_ms"] = timing.pop("total_ms", float("nan"))
-        return {"actions": actions, "server_timing": timing}
+        reply = {"actions": actions, "server_timing": timing}
+        if isinstance(out.get("prior"), dict):  # whether the WAM ran for this reply, and its prior's age
+            reply["prior"] = {"queried": bool(out["prior"].get("queried")), "age": int(out["prior"].get("age", 0))}
+        return reply
 
 
 class PolicyServer:
@@ -260,6 +272,7 @@ class PolicyServer:
 
     async def _handle(self, ws: ServerConnection) -> None:
         self.stats["connections"] += 1
+        stream = str(self.stats["connections"])  # this connection's id: its own held WAM prior
         log.info("connection from %s", ws.remote_address)
         try:
             await ws.send(msgpack_numpy.packb(self.metadata))
@@ -269,7 +282,7 @@ class PolicyServer:
                 self._inflight += 1
                 self._idle.clear()
                 try:
-                    reply = await self._answer(message, received)
+                    reply = await self._answer(message, received, stream)
                     await ws.send(msgpack_numpy.packb(reply))
                 finally:
                     self._inflight -= 1
@@ -277,8 +290,12 @@ class PolicyServer:
                         self._idle.set()
         except websockets.ConnectionClosed:
             log.info("connection from %s closed", ws.remote_address)
+        finally:
+            forget = getattr(self.policy, "forget_stream", None)
+            if callable(forget):  # its held WAM prior goes with it (run on the policy's own thread)
+                await asyncio.get_running_loop().run_in_executor(self._batcher.executor, forget, stream)
 
-    async def _answer(self, message, received: float) -> dict:
+    async def _answer(self, message, received: float, stream: str = "0") -> dict:
         try:
             if isinstance(message, str):
                 raise RequestError("message", "not_binary", "expected a binary msgpack frame, got a text frame")
@@ -290,7 +307,7 @@ class PolicyServer:
             except Exception as err:  # noqa: BLE001 - any decoder failure means "not msgpack"
                 raise RequestError("message", "not_msgpack",
                                    f"not a msgpack message ({type(err).__name__}: {str(err) or 'malformed'})") from None
-            reply = await self._batcher.submit(parse_request(decoded, self.spec), received)
+            reply = await self._batcher.submit(parse_request(decoded, self.spec), received, stream)
         except RequestError as err:
             self.stats["errors"] += 1
             return err.reply()
@@ -317,6 +334,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-batch", type=int, default=8, help="most queued requests run as one infer_batch")
     parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, ...)")
     parser.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads (None: torch's choice)")
+    parser.add_argument("--prior-every", type=int, default=1,
+                        help="reuse each connection's WAM prior for up to N decisions (1: run the WAM at every "
+                             "request, as the paper; docs/adaptive_priors.md)")
+    parser.add_argument("--prior-trigger", type=float, default=None,
+                        help="with --prior-every: also re-query the WAM when the robot state moved more than this "
+                             "(L2, normalized units) since its prior")
 
 
 def run(args) -> int:
@@ -327,7 +350,8 @@ def run(args) -> int:
         torch.set_num_threads(args.torch_threads)
     from worldpilot.policy import Policy
 
-    policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device)
+    policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device,
+                                    prior_every=args.prior_every, prior_trigger=args.prior_trigger)
     api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
                           max_batch=args.max_batch, extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})

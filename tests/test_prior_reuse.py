@@ -1,0 +1,132 @@
+"""Adaptive WAM querying: a held prior is the prior the WAM gave, streams stay apart, the WAM runs when due."""
+
+import numpy as np
+import pytest
+import torch
+
+from worldpilot.checkpoint import save_policy
+from worldpilot.config import make_config
+from worldpilot.data.normalize import Normalizer
+from worldpilot.model.world_pilot import WorldPilot
+from worldpilot.policy import Policy
+from worldpilot.prior_reuse import PriorReuse
+from worldpilot.wam.config import WamConfig
+from worldpilot.wam.tiny_wam import TinyWAM, save_wam
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reuse")
+    torch.manual_seed(0)
+    wam = TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5))
+    save_wam(root / "wam", wam)
+    model = WorldPilot(make_config("full", steering=dict(latent_dim=wam.cfg.token_dim, trajectory_rate=1.0)))
+    for p in model.parameters():  # off the zero init, so the WAM's prior reaches the actions
+        p.data.add_(0.02 * torch.randn_like(p))
+    stats = {"action": {"mean": np.full(5, 0.1), "std": np.full(5, 0.5)},
+             "observation.state": {"mean": np.zeros(8), "std": np.ones(8)}}
+    save_policy(root / "run" / "checkpoint", model, 7, Normalizer(stats),
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": str(root / "wam"),
+                       "wam_steps": 2, "latent_step": 2})
+    return root / "run"
+
+
+def obs(seed=0, state_shift=0.0):
+    rng = np.random.default_rng(seed)
+    return {"agentview": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+            "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+            "state": (rng.normal(size=8) + state_shift).astype(np.float32), "instruction": "open the drawer"}
+
+
+def test_a_reused_prior_gives_the_chunk_of_passing_that_prior_explicitly(run_dir):
+    policy = Policy.from_checkpoint(run_dir, prior_every=3)
+    noise = np.random.default_rng(1).normal(size=(2, 1, 10, 5)).astype(np.float32)
+    first = policy.infer(obs(0), noise=noise[0], stream="robot")
+    held = policy.reuse._held["robot"].prior  # what the WAM said at the first decision
+    later = policy.infer(obs(5), noise=noise[1], stream="robot")  # another scene: the held prior is reused
+    assert first["prior"] == {"queried": True, "age": 0} and later["prior"] == {"queried": False, "age": 1}
+    o, _ = policy.to_observations([obs(5)])
+    with torch.no_grad():
+        explicit = policy.model.sample_actions(o, held, noise=torch.from_numpy(noise[1]))
+    want = policy.normalizer.unnormalize("action", explicit.float()).numpy()[0]
+    np.testing.assert_allclose(later["actions"], want, atol=1e-5)
+    _, w = policy.to_observations([obs(5)])
+    fresh = policy.prior_for(w)  # what the WAM would have said now: not the held prior
+    assert (fresh.latent - held.latent).abs().mean() > 1e-3   # (the untrained WAM's trajectory head is zero-init)
+
+
+def test_streams_hold_their_own_priors_and_requery_when_due(run_dir):
+    policy = Policy.from_checkpoint(run_dir, prior_every=2)
+    noise = np.zeros((2, 10, 5), np.float32)
+    pattern = []
+    for step in range(4):
+        outs = policy.infer_batch([obs(step), obs(10 + step)], noise=noise, streams=["a", "b"])
+        pattern.append([o["prior"]["queried"] for o in outs])
+    assert pattern == [[True, True], [False, False], [True, True], [False, False]]
+    # a new stream (a new episode) starts fresh while the other one keeps its prior
+    outs = policy.infer_batch([obs(20), obs(21)], noise=noise, streams=["a", "c"])
+    assert [o["prior"]["queried"] for o in outs] == [True, True]
+    outs = policy.infer_batch([obs(22), obs(23)], noise=noise, streams=["a", "c"])
+    assert [o["prior"]["queried"] for o in outs] == [False, False]
+    # stream "b"'s prior, held from decision 2, is not changed by the others'
+    alone = Policy.from_checkpoint(run_dir, prior_every=2)
+    alone.infer(obs(12), noise=noise[1], stream="b")
+    torch.testing.assert_close(policy.reuse._held["b"].prior.latent, alone.reuse._held["b"].prior.latent, atol=1e-5,
+                               rtol=1e-5)
+    with pytest.raises(ValueError, match="streams: .*one stream id per observation"):
+        policy.infer_batch([obs(0), obs(1)], noise=noise)
+    with pytest.raises(ValueError, match="streams: each sample .*own stream id"):
+        policy.infer_batch([obs(0), obs(1)], noise=noise, streams=["a", "a"])
+
+
+def test_a_moved_state_triggers_a_fresh_prior(run_dir):
+    policy = Policy.from_checkpoint(run_dir, prior_every=100, prior_trigger=1.0)
+    noise = np.zeros((10, 5), np.float32)
+    assert policy.infer(obs(0), noise=noise, stream="r")["prior"]["queried"]
+    assert not policy.infer(obs(0), noise=noise, stream="r")["prior"]["queried"]  # same state: reuse
+    assert policy.infer(obs(0, state_shift=2.0), noise=noise, stream="r")["prior"]["queried"]  # moved 2*sqrt(8)
+    assert policy.metadata["prior_reuse"] == {"every": 100, "trigger": 1.0}
+    assert "prior_reuse" not in Policy.from_checkpoint(run_dir).metadata  # the paper's setting says nothing new
+
+
+def test_bad_reuse_settings_name_the_flag():
+    with pytest.raises(ValueError, match="prior_every: expected an integer >= 1"):
+        PriorReuse(0)
+    with pytest.raises(ValueError, match="prior_trigger"):
+        PriorReuse(2, -1.0)
+
+
+def test_eval_counts_wam_calls_and_records_the_reuse(run_dir, tmp_path):
+    from worldpilot.eval.suite import evaluate
+
+    kw = dict(episodes=1, axes=[], levels=[1], tasks=["open_drawer", "push"], replan_every=1, workers=1,
+              envs_per_worker=2, videos=0, max_steps=6, progress=False)
+    res = evaluate(run_dir, tmp_path / "reuse", prior_every=3, **kw)
+    assert res["timing"]["decisions_per_episode"] == 6 and res["timing"]["wam_calls_per_episode"] == 2
+    every = evaluate(run_dir, tmp_path / "every", **kw)
+    assert every["timing"]["wam_calls_per_episode"] == 6
+    with pytest.raises(ValueError, match="other settings.*prior_reuse"):  # a resumed eval keeps its reuse setting
+        evaluate(run_dir, tmp_path / "reuse", prior_every=2, **kw)
+
+
+def test_the_server_holds_one_prior_per_connection(run_dir):
+    import time
+
+    from worldpilot.serve.client import WebsocketClientPolicy
+    from worldpilot.serve.server import PolicyServer
+
+    policy = Policy.from_checkpoint(run_dir, prior_every=2)
+    with PolicyServer(policy, port=0) as srv:
+        a, b = (WebsocketClientPolicy(f"ws://127.0.0.1:{srv.port}") for _ in range(2))
+        seen = {"a": [], "b": []}
+        for step in range(3):
+            for name, c in (("a", a), ("b", b)):
+                seen[name].append(c.infer(obs(step))["prior"]["queried"])
+        assert seen == {"a": [True, False, True], "b": [True, False, True]}
+        assert a.metadata["prior_reuse"] == {"every": 2, "trigger": None}
+        a.close()
+        deadline = time.time() + 10
+        while len(policy.reuse._held) > 1 and time.time() < deadline:  # a closed connection's prior is dropped
+            time.sleep(0.05)
+        assert len(policy.reuse._held) == 1
+        b.close()
