@@ -208,4 +208,3 @@ class Policy:
 
     def infer(self, obs: dict, noise: np.ndarray | None = None, stream: str | None = None) -> dict:
         return self.infer_batch([obs], noise, None if stream is None else [stream])[0]
-
