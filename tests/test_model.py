@@ -313,3 +313,23 @@ def test_decoded_image_steering_works_with_an_encoder_that_reads_the_hand():
     out1, out2 = m.steer_latents(h, b.obs, b.prior), m.steer_latents(h, b.obs, other)
     assert (out1 - out2).abs().mean() > 1e-4  # the future image steers H
     assert torch.isfinite(m.train().compute_loss(b)[0])
+
+
+def test_a_policy_trained_on_stale_priors_reads_the_age():
+    """max_prior_age > 0: the prior's age (WamPrior.age, decisions since the WAM ran) reaches the actions; a prior
+    without an age reads as fresh (age 0); at init the embedding is zero, so a fresh prior is read as the paper's."""
+    from dataclasses import replace
+
+    b = synthetic_batch()
+    m = make_head_live(model("full", steering=dict(max_prior_age=4))).eval()
+    randomize_steering_output(m)
+    noise = torch.randn(8, 10, 5, generator=torch.Generator().manual_seed(0))
+    aged = replace(b.prior, age=torch.full((8,), 2, dtype=torch.long))
+    torch.testing.assert_close(m.sample_actions(b.obs, aged, noise=noise), m.sample_actions(b.obs, b.prior, noise=noise))
+    for emb in (m.age_dyn, m.age_act):
+        torch.nn.init.normal_(emb.weight, std=0.5)
+    fresh = replace(b.prior, age=torch.zeros(8, dtype=torch.long))
+    a0, a2 = m.sample_actions(b.obs, fresh, noise=noise), m.sample_actions(b.obs, aged, noise=noise)
+    torch.testing.assert_close(m.sample_actions(b.obs, b.prior, noise=noise), a0)
+    assert (a0 - a2).abs().mean() > 1e-3 * a0.abs().mean()
+    assert model("full").age_dyn is None  # the paper's policy has no age input

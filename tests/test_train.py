@@ -161,3 +161,40 @@ def test_a_shared_feature_cache_is_reused_and_trains_the_same_policy(data, tmp_p
     cached.write_bytes(cached.read_bytes()[:1000])  # a torn file is named, with the fix
     with pytest.raises(ValueError, match=r"--feature-cache .*unreadable.*delete the file"):
         train(data, tmp_path / "third", *enc, "--feature-cache", str(tmp_path / "feat"))
+
+
+def test_the_staleness_sampler_stays_in_its_episode(data):
+    """Stale-prior training takes each sample's prior from k decisions earlier in the same episode, never from the
+    one before it: every source frame shares its sample's episode, lies k * stride frames back, k < max_age."""
+    import numpy as np
+
+    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.train.loader import stale_sources
+
+    ds = LeRobotDataset(data)
+    idx = np.arange(len(ds))
+    starts = ds.episode_start(idx)
+    src, ages = stale_sources(np.tile(idx, 20), np.tile(starts, 20), 4, 2, np.random.default_rng(0))
+    episode = np.array([ds[int(i)]["episode_index"] for i in idx])
+    assert (episode[src] == np.tile(episode, 20)).all() and (src >= np.tile(starts, 20)).all()
+    assert ((np.tile(idx, 20) - src) == 2 * ages).all() and ages.min() == 0 and ages.max() == 3
+    first = np.tile(idx == starts, 20)
+    assert (ages[first] == 0).all()  # an episode's first frame has no earlier prior
+
+
+def test_stale_prior_training_gives_the_model_the_age(data, tmp_path):
+    import torch
+
+    from worldpilot.wam.config import WamConfig
+    from worldpilot.wam.tiny_wam import TinyWAM, save_wam
+
+    torch.manual_seed(0)
+    save_wam(tmp_path / "wam", TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
+    args = ["train", "--data", str(data), "--preset", "full", "--online-wam", "--wam", str(tmp_path / "wam"),
+            "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--quiet",
+            "--stale-prior", "3"]
+    assert main(args) == 0
+    cfg = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
+    assert cfg["model"]["steering"]["max_prior_age"] == 3
+    weights = load_file(tmp_path / "run" / "checkpoint" / "model.safetensors")
+    assert weights["age_dyn.weight"].shape[0] == 3 and weights["age_act.weight"].shape[0] == 3

@@ -75,6 +75,8 @@ class SteeringConfig:
     flow_init_tau: float = 0.5  # flow-init: the sampler starts at this tau from tau*Align_K(Ã) + (1-tau)*eps
     trajectory_rate: float | None = None  # Align_K time grid: None stretches Tw over K (paper); r = WAM steps
     #                                       per policy step (1.0: same control rate, crop/pad in time)
+    max_prior_age: int = 0  # > 0: the prior's age in decisions (0 .. max - 1, WamPrior.age) is embedded and added
+    #                         to its tokens, for a policy that reuses priors (train --stale-prior); 0: the paper
 
     def __post_init__(self):
         if self.latent not in LATENT_SOURCES:
@@ -85,6 +87,8 @@ class SteeringConfig:
             raise ValueError(f"SteeringConfig.flow_init_tau: expected in [0, 1), found {self.flow_init_tau}")
         if not 0.0 <= self.dropout <= 1.0:
             raise ValueError(f"SteeringConfig.dropout: expected a probability in [0, 1], found {self.dropout}")
+        if not isinstance(self.max_prior_age, int) or self.max_prior_age < 0:
+            raise ValueError(f"SteeringConfig.max_prior_age: expected an integer >= 0, found {self.max_prior_age!r}")
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ start of each stream. `every=1` without a trigger is the paper: a fresh prior at
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -43,6 +43,10 @@ def select_observation(obs: Observation, idx: list[int]) -> Observation:
     """The rows `idx` of a batched observation (without its precomputed encoder outputs)."""
     pick = (lambda t: None if t is None else t[idx])  # noqa: E731
     return Observation(obs.images[idx], [obs.instruction[i] for i in idx], pick(obs.state), None, pick(obs.proprio))
+
+
+def _device(prior: WamPrior):
+    return next((getattr(prior, f).device for f in PRIOR_FIELDS if getattr(prior, f) is not None), "cpu")
 
 
 @dataclass
@@ -101,4 +105,5 @@ class PriorReuse:
         ages = [h.age for h in held]
         for h in held:
             h.age += 1
-        return stack_priors([h.prior for h in held]), ages
+        prior = stack_priors([h.prior for h in held])
+        return replace(prior, age=torch.tensor(ages, dtype=torch.long, device=_device(prior))), ages

@@ -291,6 +291,7 @@ class LeRobotDataset:
         n = self.num_frames
         self.episodes, self._episode_index, self._frame_index = [], np.empty(n, np.int64), np.empty(n, np.int64)
         self._ep_end = np.empty(n, np.int64)  # position of the last frame of each frame's episode
+        self._ep_start = np.empty(n, np.int64)  # ... and of its first frame
         start = 0
         for r in rows:
             length = int(r["length"])
@@ -302,6 +303,7 @@ class LeRobotDataset:
             self._episode_index[start:start + length] = r["episode_index"]
             self._frame_index[start:start + length] = np.arange(length)
             self._ep_end[start:start + length] = start + length - 1
+            self._ep_start[start:start + length] = start
             start += length
 
     @staticmethod
@@ -362,6 +364,11 @@ class LeRobotDataset:
         if not self.camera_keys:
             return np.zeros((0, *self.image_shape), np.uint8)
         return np.stack([self._images[k][i] for k in self.camera_keys])
+
+    def episode_start(self, i):
+        """Position of the first frame of frame position i's episode (int, or array for arrays)."""
+        out = self._ep_start[i]
+        return int(out) if np.ndim(out) == 0 else out
 
     def future_frame_index(self, i, offset):
         """Position `offset` frames after i within i's episode, clamped to its last frame (int, or array for arrays)."""

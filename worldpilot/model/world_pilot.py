@@ -43,6 +43,13 @@ class WorldPilot(nn.Module):
             self.action_steering = ActionSteering(st.action, cfg.action_horizon, cfg.action_dim, cfg.head.width,
                                                   st.trajectory_rate)
         self.head = ActionHead(cfg.head, cfg.action_dim, cfg.action_horizon, cfg.state_dim, d)
+        # a reused prior's age (decisions since the WAM ran), added to the prior's tokens; zero-init: a fresh
+        # prior is read as the paper reads it
+        self.age_dyn = self.age_act = None
+        if st.max_prior_age and self.latent_steering is not None:
+            self.age_dyn = nn.Embedding(st.max_prior_age, d)
+        if st.max_prior_age and self.action_steering is not None:
+            self.age_act = nn.Embedding(st.max_prior_age, cfg.head.width)
         self.initialize_weights()
 
     def initialize_weights(self):
@@ -81,6 +88,9 @@ class WorldPilot(nn.Module):
             nn.init.normal_(self.latent_steering.null, std=0.02)
         if self.action_steering is not None:
             nn.init.normal_(self.action_steering.null, std=0.02)
+        for emb in (self.age_dyn, self.age_act):
+            if emb is not None:
+                nn.init.zeros_(emb.weight)
 
     def load_encoder(self, state_dict: dict[str, torch.Tensor]) -> WorldPilot:
         """Start the tiny backbone from a grounded encoder (`worldpilot pretrain-encoder`)."""
@@ -113,14 +123,24 @@ class WorldPilot(nn.Module):
             d = ls.dynamics_tokens(tokens)
         else:
             d = ls.null_tokens(b)  # no prior at all: the learned null, as a dropped prior
+        if self.age_dyn is not None and (prior.latent is not None or prior.image is not None):
+            d = d + self._age(self.age_dyn, prior, b, h.device)[:, None]
         return ls(h, d, self._drop_mask(b, h.device), kv_mask)  # (B, L, d)
+
+    def _age(self, emb: nn.Embedding, prior: WamPrior, batch: int, device) -> torch.Tensor:
+        """(B, width) embedding of each prior's age in decisions (None: fresh), clamped to the trained range."""
+        age = torch.zeros(batch, dtype=torch.long, device=device) if prior.age is None else prior.age.to(device)
+        return emb(age.long().clamp(0, emb.num_embeddings - 1))
 
     def prior_tokens(self, prior: WamPrior, batch: int) -> torch.Tensor | None:
         """Action Steering: Ã (B, Tw, Aw) -> s (B, 1, d) (or K tokens for per-step / raw); None when off."""
         if self.action_steering is None:
             return None
-        return self.action_steering(prior.trajectory, prior.trajectory_mask, batch,
-                                    self._drop_mask(batch, self.head.queries.device))
+        s = self.action_steering(prior.trajectory, prior.trajectory_mask, batch,
+                                 self._drop_mask(batch, self.head.queries.device))
+        if self.age_act is not None and prior.trajectory is not None:
+            s = s + self._age(self.age_act, prior, batch, s.device)[:, None]
+        return s
 
     def context(self, obs: Observation, prior: WamPrior):
         """Everything that does not change across flow steps: H̄, its mask and the head's prefix [u ; s ; Q]."""

@@ -12,6 +12,8 @@ import hashlib
 import os
 from pathlib import Path
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -117,12 +119,22 @@ def shared_encode_frames(encoder, dataset, cache_dir, progress: bool = True):
     return out
 
 
+def stale_sources(idx: np.ndarray, starts: np.ndarray, max_age: int, stride: int, rng: np.random.Generator):
+    """For stale-prior training: per sample at frame position idx[j], an earlier frame of the same episode whose
+    prior it gets, k * stride frames back with k uniform in 0 .. max_age - 1 but never before the episode's first
+    frame starts[j]. -> (source positions, ages k in decisions of `stride` frames)."""
+    k = rng.integers(0, max_age, size=len(idx))
+    k = np.minimum(k, (np.asarray(idx) - np.asarray(starts)) // stride)
+    return np.asarray(idx) - k * stride, k
+
+
 class BatchLoader:
     """Step -> Batch for one rank. `priors` is None for presets that use no WAM (baseline); `features` is the
     frozen encoder's feature cache (`encode_frames`) or None."""
 
     def __init__(self, dataset, normalizer: Normalizer, priors, batch_size: int, seed: int, action_dim: int,
-                 state_dim: int, rank: int = 0, world: int = 1, shift: int = 0, features=None):
+                 state_dim: int, rank: int = 0, world: int = 1, shift: int = 0, features=None,
+                 stale: tuple[int, int] | None = None):
         self.ds, self.normalizer, self.priors = dataset, normalizer, priors
         self.batch_size, self.seed, self.rank, self.world = batch_size, seed, rank, world
         self.action_dim, self.state_dim, self.shift = action_dim, state_dim, shift
@@ -130,12 +142,21 @@ class BatchLoader:
             raise ValueError("--shift-aug changes the images, so it cannot use the frozen encoder's feature cache; "
                              "use --tune-encoder or drop --shift-aug")
         self.features = features
+        self.stale = stale  # (max_age, stride): priors from up to max_age - 1 decisions of stride frames back
 
     def __call__(self, step: int, micro: int = 0) -> Batch:
         idx = batch_indices(len(self.ds), self.batch_size, step * 1000 + micro, self.seed, self.rank, self.world)
         samples = [self.ds[int(i)] for i in idx]
-        prior = self.priors.priors(samples) if self.priors is not None else None  # from the unshifted frames
+        ages = None
+        if self.priors is not None and self.stale:
+            rng = np.random.default_rng([self.seed, step, micro, self.rank, 11])
+            src, ages = stale_sources(idx, self.ds.episode_start(idx), *self.stale, rng)
+            prior = self.priors.priors([s if j == i else self.ds[int(j)] for s, i, j in zip(samples, idx, src)])
+        else:
+            prior = self.priors.priors(samples) if self.priors is not None else None  # from the unshifted frames
         batch = collate(samples, self.normalizer, prior, self.action_dim, self.state_dim)
+        if ages is not None:
+            batch.prior = replace(batch.prior, age=torch.from_numpy(ages.astype(np.int64)))
         if self.features is not None:
             batch.obs.encoded = self.features.index(torch.from_numpy(idx))
         if self.shift:

@@ -85,6 +85,8 @@ class TrainRun:
     state_dropout: float = 0.0
     lead_weight: float = 1.0  # HeadConfig.lead_weight: the chunk loss's weight on its first lead_steps actions
     lead_steps: int = 2
+    stale_prior: int = 0  # > 0: train on priors up to this many decisions old (for eval/serve --prior-every)
+    stale_stride: int = 0  # frames per decision for --stale-prior (0: --lead-steps, i.e. eval's --replan-every)
     min_one_minus_tau: float = 0.05
     dropout: float = 0.3
     shift_aug: int = 0
@@ -145,6 +147,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "executed before the next replan; 1 = the paper's uniform loss; the demo uses 8)")
     p.add_argument("--lead-steps", type=int, default=TrainRun.lead_steps,
                    help="how many leading actions --lead-weight covers (set it to eval's --replan-every)")
+    p.add_argument("--stale-prior", type=int, default=TrainRun.stale_prior, metavar="M",
+                   help="train the policy to read reused priors: each sample's prior comes from k decisions earlier "
+                        "in its episode (k uniform in 0..M-1), its age k given to the model; pair with eval/serve "
+                        "--prior-every M (0 = off, the paper)")
+    p.add_argument("--stale-stride", type=int, default=TrainRun.stale_stride,
+                   help="frames per decision for --stale-prior (0: --lead-steps, set to eval's --replan-every)")
     p.add_argument("--min-one-minus-tau", type=float, default=TrainRun.min_one_minus_tau,
                    help="clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on nearly clean samples)")
     p.add_argument("--dropout", type=float, default=TrainRun.dropout, help="condition dropout per sample")
@@ -271,6 +279,8 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
                 "shift_aug": job.shift_aug, "encoder": job.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
+    if job.stale_prior:  # only then, so that runs from before the option resume as they were
+        settings["stale"] = [job.stale_prior, job.stale_stride or job.lead_steps]
     if job.strategy != "ddp":
         settings["strategy"] = job.strategy
         settings["fsdp"] = {"param_dtype": job.fsdp_param_dtype,
@@ -339,8 +349,9 @@ def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> Ba
         features = (shared_encode_frames(model.backbone.encoder, ds, job.feature_cache, progress) if job.feature_cache
                     else encode_frames(model.backbone.encoder, ds, progress=progress))
     tc = job.optim
+    stale = (job.stale_prior, job.stale_stride or job.lead_steps) if job.stale_prior else None
     return BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
-                       info.rank, info.world_size, shift=job.shift_aug, features=features)
+                       info.rank, info.world_size, shift=job.shift_aug, features=features, stale=stale)
 
 
 def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: TrainState, save, info) -> None:
@@ -448,7 +459,8 @@ def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta
                                  lead_steps=job.lead_steps),
                        flow=dict(min_one_minus_tau=job.min_one_minus_tau),
                        steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=job.dropout,
-                                     trajectory_rate=prior_info.get("trajectory_rate")))
+                                     trajectory_rate=prior_info.get("trajectory_rate"),
+                                     max_prior_age=job.stale_prior))
 
 
 def _build_model(job: TrainRun, cfg, seed: int, encoder: tuple[dict, dict] | None):
