@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import os
-from pathlib import Path
-
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch

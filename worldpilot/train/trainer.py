@@ -119,6 +119,29 @@ class _Loss(nn.Module):
         return self.model.compute_loss(batch)
 
 
+def _add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """The model and loss options of `train`."""
+    p.add_argument("--state-dropout", type=float, default=TrainRun.state_dropout,
+                   help="probability of replacing the state token by a learned null per training sample")
+    p.add_argument("--lead-weight", type=float, default=TrainRun.lead_weight,
+                   help="weight of the chunk's first --lead-steps actions in the loss against the others (those "
+                        "executed before the next replan; 1 = the paper's uniform loss; the demo uses 8)")
+    p.add_argument("--lead-steps", type=int, default=TrainRun.lead_steps,
+                   help="how many leading actions --lead-weight covers (set it to eval's --replan-every)")
+    p.add_argument("--stale-prior", type=int, default=TrainRun.stale_prior, metavar="M",
+                   help="train the policy to read reused priors: each sample's prior comes from k decisions earlier "
+                        "in its episode (k uniform in 0..M-1), its age k given to the model; pair with eval/serve "
+                        "--prior-every M (0 = off, the paper)")
+    p.add_argument("--stale-stride", type=int, default=TrainRun.stale_stride,
+                   help="frames per decision for --stale-prior (0: --lead-steps, set to eval's --replan-every)")
+    p.add_argument("--min-one-minus-tau", type=float, default=TrainRun.min_one_minus_tau,
+                   help="clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on nearly clean samples)")
+    p.add_argument("--dropout", type=float, default=TrainRun.dropout, help="condition dropout per sample")
+    p.add_argument("--shift-aug", type=int, default=TrainRun.shift_aug,
+                   help="random-shift image augmentation, pixels (0 = off)")
+    p.add_argument("--action-horizon", type=int, default=TrainRun.action_horizon, help="K")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="LeRobot v3 dataset directory (from `worldpilot collect`)")
     p.add_argument("--priors", help="prior cache directory (from `worldpilot precompute`); not needed by baseline")
@@ -140,25 +163,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--feature-cache", default=None, metavar="DIR",
                    help="keep the frozen encoder's feature cache in DIR (keyed by encoder weights and dataset) and "
                         "reuse it in later runs on the same encoder and data (`worldpilot study` shares one)")
-    p.add_argument("--state-dropout", type=float, default=TrainRun.state_dropout,
-                   help="probability of replacing the state token by a learned null per training sample")
-    p.add_argument("--lead-weight", type=float, default=TrainRun.lead_weight,
-                   help="weight of the chunk's first --lead-steps actions in the loss against the others (those "
-                        "executed before the next replan; 1 = the paper's uniform loss; the demo uses 8)")
-    p.add_argument("--lead-steps", type=int, default=TrainRun.lead_steps,
-                   help="how many leading actions --lead-weight covers (set it to eval's --replan-every)")
-    p.add_argument("--stale-prior", type=int, default=TrainRun.stale_prior, metavar="M",
-                   help="train the policy to read reused priors: each sample's prior comes from k decisions earlier "
-                        "in its episode (k uniform in 0..M-1), its age k given to the model; pair with eval/serve "
-                        "--prior-every M (0 = off, the paper)")
-    p.add_argument("--stale-stride", type=int, default=TrainRun.stale_stride,
-                   help="frames per decision for --stale-prior (0: --lead-steps, set to eval's --replan-every)")
-    p.add_argument("--min-one-minus-tau", type=float, default=TrainRun.min_one_minus_tau,
-                   help="clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on nearly clean samples)")
-    p.add_argument("--dropout", type=float, default=TrainRun.dropout, help="condition dropout per sample")
-    p.add_argument("--shift-aug", type=int, default=TrainRun.shift_aug,
-                   help="random-shift image augmentation, pixels (0 = off)")
-    p.add_argument("--action-horizon", type=int, default=TrainRun.action_horizon, help="K")
+    _add_model_arguments(p)
     for f in ("steps", "batch_size", "grad_accum", "warmup", "save_every", "log_every", "seed"):
         p.add_argument(f"--{f.replace('_', '-')}", type=int, default=getattr(TrainConfig, f))
     p.add_argument("--snapshot-every", type=int, default=TrainConfig.snapshot_every,
