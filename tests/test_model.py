@@ -333,3 +333,27 @@ def test_a_policy_trained_on_stale_priors_reads_the_age():
     torch.testing.assert_close(m.sample_actions(b.obs, b.prior, noise=noise), a0)
     assert (a0 - a2).abs().mean() > 1e-3 * a0.abs().mean()
     assert model("full").age_dyn is None  # the paper's policy has no age input
+
+
+def test_the_uncertainty_gate_scales_the_steering():
+    """uncertainty_gate: a closed gate (g = 0) leaves H unsteered and puts the null in place of s; a prior without
+    an uncertainty passes ungated; a fresh gate is open (g = sigmoid(4)) and does not read the uncertainty yet."""
+    from dataclasses import replace
+
+    b = synthetic_batch()
+    m = make_head_live(model("full", steering=dict(uncertainty_gate=True))).eval()
+    randomize_steering_output(m)
+    unsure = replace(b.prior, uncertainty=torch.rand(8, 2) + 0.1)
+    h, _ = m.backbone.encode(b.obs)
+    g = m.gates(unsure)
+    assert g.shape == (8, 2) and torch.allclose(g, torch.full_like(g, torch.sigmoid(torch.tensor(4.0)).item()))
+    assert m.gates(b.prior) is None  # no uncertainty: nothing to gate by
+    torch.nn.init.constant_(m.gate[-1].bias, -30.0)  # closed
+    torch.testing.assert_close(m.steer_latents(h, b.obs, unsure), h)
+    null = m.action_steering.null.expand(8, 1, -1)
+    torch.testing.assert_close(m.prior_tokens(unsure, 8), null)
+    assert (m.steer_latents(h, b.obs, b.prior) - h).abs().mean() > 1e-4  # ungated without an uncertainty
+    torch.nn.init.normal_(m.gate[-1].weight, std=1.0)
+    torch.nn.init.zeros_(m.gate[-1].bias)
+    other = replace(b.prior, uncertainty=torch.rand(8, 2) * 5)
+    assert (m.gates(unsure) - m.gates(other)).abs().max() > 1e-3  # a trained gate reads the uncertainty

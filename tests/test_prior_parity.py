@@ -144,3 +144,37 @@ def test_rendered_frames_are_the_stored_ones(world):
     cached = cached_prior(world, idx)
     torch.testing.assert_close(online.latent, cached.latent, **TOL)
     torch.testing.assert_close(online.trajectory, cached.trajectory, **TOL)
+
+
+def test_the_uncertainty_gate_input_is_the_same_cached_and_online(world, tmp_path):
+    """An uncertainty-gated policy reads the WAM's spread over noise draws: the cache (`precompute
+    --uncertainty-draws`, read as training reads it) and the online Policy compute it identically per frame."""
+    ds = world["ds"]
+    wam_dir = world["source"].cache.manifest["wam_dir"]
+    res = precompute(load_wam(wam_dir), ds, tmp_path / "priors", steps=STEPS, latent_step=LATENT_STEP, seed=SEED,
+                     batch_size=16, shard_size=32, progress=False, wam_dir=wam_dir, uncertainty_draws=3)
+    assert res["complete"]
+    source, info = open_prior_source(ds, priors=str(tmp_path / "priors"), wam=None, online=False, need_image=False,
+                                     need_uncertainty=True)
+    assert info["uncertainty_draws"] == 3
+    cfg = make_config("full", action_dim=ds.action_dim, state_dim=ds.state_dim,
+                      steering=dict(latent_dim=info["latent_dim"], trajectory_rate=info["trajectory_rate"],
+                                    uncertainty_gate=True))
+    save_policy(tmp_path / "run" / "checkpoint", WorldPilot(cfg), 0, world["normalizer"],
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": info["wam_dir"],
+                       "wam_steps": info["steps"], "latent_step": info["latent_step"], "uncertainty_draws": 3})
+    policy = Policy.from_checkpoint(tmp_path / "run")
+    pick = [40, 0, 17, len(ds) - 1]
+    samples = [ds[i] for i in pick]
+    cached = collate(samples, world["normalizer"], source.priors(samples), cfg.action_dim, cfg.state_dim).prior
+    _, wam_obs = policy.to_observations([_obs(s["images"], s) for s in samples])
+    online = policy.prior_for(wam_obs, [noise_seed(SEED, s["index"]) for s in samples])
+    assert cached.uncertainty.shape == (4, 2) and (cached.uncertainty > 0).all()
+    torch.testing.assert_close(online.uncertainty, cached.uncertainty, **TOL)
+    torch.testing.assert_close(online.latent, cached.latent, **TOL)  # the prior itself as without the gate
+    _, one = policy.to_observations([_obs(samples[1]["images"], samples[1])])
+    alone = policy.prior_for(one, [noise_seed(SEED, samples[1]["index"])])
+    torch.testing.assert_close(alone.uncertainty, cached.uncertainty[1:2], **TOL)  # whatever shares the batch
+    with pytest.raises(Exception, match="uncertainty-draws"):  # a cache without it is refused, naming the fix
+        open_prior_source(ds, priors=str(world["source"].cache.root), wam=None, online=False, need_image=False,
+                          need_uncertainty=True)

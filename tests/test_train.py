@@ -198,3 +198,33 @@ def test_stale_prior_training_gives_the_model_the_age(data, tmp_path):
     assert cfg["model"]["steering"]["max_prior_age"] == 3
     weights = load_file(tmp_path / "run" / "checkpoint" / "model.safetensors")
     assert weights["age_dyn.weight"].shape[0] == 3 and weights["age_act.weight"].shape[0] == 3
+
+
+def test_uncertainty_gated_training_and_its_policy(data, tmp_path):
+    """--uncertainty-gate trains the gate on the WAM's spread (online here: 4 draws) and the checkpoint tells
+    the Policy to compute the spread the same way; a preset without a prior is refused, naming the flag."""
+    import numpy as np
+    import torch
+
+    from worldpilot.policy import Policy
+    from worldpilot.wam.config import WamConfig
+    from worldpilot.wam.tiny_wam import TinyWAM, save_wam
+
+    torch.manual_seed(0)
+    save_wam(tmp_path / "wam", TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
+    args = ["train", "--data", str(data), "--preset", "full", "--online-wam", "--wam", str(tmp_path / "wam"),
+            "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--quiet",
+            "--uncertainty-gate"]
+    assert main(args) == 0
+    cfg = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
+    assert cfg["model"]["steering"]["uncertainty_gate"] and cfg["extra"]["uncertainty_draws"] == 4
+    policy = Policy.from_checkpoint(tmp_path / "run")
+    rng = np.random.default_rng(0)
+    obs = {"agentview": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+           "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+           "state": rng.normal(size=8).astype(np.float32), "instruction": "open the drawer"}
+    _, wam_obs = policy.to_observations([obs])
+    assert policy.prior_for(wam_obs).uncertainty.shape == (1, 2)
+    assert policy.infer(obs)["actions"].shape == (10, 5)
+    with pytest.raises(SystemExit, match="--uncertainty-gate"):
+        train(data, tmp_path / "base", "--steps", "1", "--uncertainty-gate")

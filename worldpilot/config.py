@@ -75,6 +75,8 @@ class SteeringConfig:
     flow_init_tau: float = 0.5  # flow-init: the sampler starts at this tau from tau*Align_K(Ã) + (1-tau)*eps
     trajectory_rate: float | None = None  # Align_K time grid: None stretches Tw over K (paper); r = WAM steps
     #                                       per policy step (1.0: same control rate, crop/pad in time)
+    uncertainty_gate: bool = False  # a learned gate, fed the WAM's uncertainty (WamPrior.uncertainty), scales
+    #                                 Latent Steering's residual and blends s toward its null; False: the paper
     max_prior_age: int = 0  # > 0: the prior's age in decisions (0 .. max - 1, WamPrior.age) is embedded and added
     #                         to its tokens, for a policy that reuses priors (train --stale-prior); 0: the paper
 

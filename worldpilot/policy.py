@@ -38,7 +38,7 @@ class Policy:
     def __init__(self, model, normalizer: Normalizer | None, wam=None, camera_names=("agentview", "wrist"),
                  image_size: int = 64, wam_steps: int = 5, latent_step: int = 5, seed: int = 0,
                  device: str = "cpu", checkpoint: str | None = None, prior_every: int = 1,
-                 prior_trigger: float | None = None):
+                 prior_trigger: float | None = None, uncertainty_draws: int = 0):
         cfg = model.cfg
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
@@ -56,6 +56,10 @@ class Policy:
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
         self.reuse = PriorReuse(prior_every, prior_trigger)
+        # an uncertainty-gated policy gets the WAM's spread over as many draws as it was trained with
+        self.uncertainty_draws = int(uncertainty_draws) if cfg.steering.uncertainty_gate else 0
+        if cfg.steering.uncertainty_gate and self.wam is not None and self.uncertainty_draws < 1:
+            raise ValueError("Policy: the checkpoint is uncertainty-gated but names no uncertainty_draws (>= 1)")
         self.reset()
 
     @classmethod
@@ -75,7 +79,7 @@ class Policy:
             wam = load_wam(wam_dir)
         return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
                    extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
-                   device, str(directory), prior_every, prior_trigger)
+                   device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0))
 
     @property
     def metadata(self) -> dict:
@@ -145,13 +149,20 @@ class Policy:
         if self.wam is None:
             return WamPrior()
         cfg = self.model.cfg
-        kw = {"generator": self._gen}
+        n = self.wam.noise_dim()
         if seeds is not None:
-            n = self.wam.noise_dim()
-            kw = {"noise": torch.stack([torch.randn(n, generator=torch.Generator().manual_seed(int(s)))
-                                        for s in seeds])}
+            noise = torch.stack([torch.randn(n, generator=torch.Generator().manual_seed(int(s))) for s in seeds])
+        else:  # the draw TinyWAM.predict makes from a generator, made here so the uncertainty can use the rows
+            noise = torch.randn(len(obs.instruction), n, generator=self._gen)
         with torch.no_grad():
-            prior = self.wam.predict(obs, steps=self.wam_steps, latent_step=self.latent_step, **kw)
+            prior = self.wam.predict(obs, steps=self.wam_steps, latent_step=self.latent_step, noise=noise)
+        if self.uncertainty_draws:
+            from dataclasses import replace
+
+            from worldpilot.wam.uncertainty import spread
+
+            prior = replace(prior, uncertainty=spread(self.wam, obs, prior, noise, self.uncertainty_draws,
+                                                      self.wam_steps, self.latent_step))
         return normalize_prior(prior, self.normalizer, cfg.action_dim,
                                decode=self.wam.decode if cfg.needs_image else None)
 

@@ -83,6 +83,8 @@ class WamPrior:
                      `Policy` normalize it with the policy's action statistics when Aw == A.
     trajectory_mask: (B, Tw) bool, True where the trajectory step is valid, or None (= all valid)
     image:           (B, Vf, H, W, 3) uint8 decoded future image(s), only for the `decoded-image` preset
+    uncertainty:     (B, 2) float32, how unsure the WAM is: the spread (std) of its latent and of its trajectory over
+                     a few noise draws (`wam.uncertainty`), or None; read only by an uncertainty-gated policy
     age:             (B,) int64, decisions since the WAM computed this prior (0: fresh), or None (= 0); read only
                      by a policy trained with stale priors (`train --stale-prior`, SteeringConfig.max_prior_age)
     """
@@ -92,6 +94,7 @@ class WamPrior:
     trajectory_mask: torch.Tensor | None = None
     image: torch.Tensor | None = None
     age: torch.Tensor | None = None
+    uncertainty: torch.Tensor | None = None
 
     def __post_init__(self):
         b = None
@@ -109,6 +112,9 @@ class WamPrior:
         if self.image is not None:
             _check("WamPrior.image", self.image, 5, "(B, Vf, H, W, 3)", torch.uint8,
                    {4: 3} if b is None else {0: b, 4: 3})
+        if self.uncertainty is not None:
+            _check("WamPrior.uncertainty", self.uncertainty, 2, "(B, 2)", torch.float32,
+                   {1: 2} if b is None else {0: b, 1: 2})
         if self.age is not None:
             _check("WamPrior.age", self.age, 1, "(B,)", torch.int64, {} if b is None else {0: b})
 

@@ -11,6 +11,7 @@ imports the other: the feature names the statistics are kept under, and `normali
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -105,4 +106,4 @@ def normalize_prior(prior: WamPrior, normalizer: Normalizer, action_dim: int, de
     if traj is not None and traj.shape[-1] == action_dim:
         traj = normalizer.normalize(ACTION_KEY, traj)
     image = decode(prior.latent) if decode is not None and prior.latent is not None else prior.image
-    return WamPrior(prior.latent, traj, prior.trajectory_mask, image)
+    return replace(prior, trajectory=traj, image=image)  # the rest (uncertainty, age) as it came

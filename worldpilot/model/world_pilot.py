@@ -45,6 +45,9 @@ class WorldPilot(nn.Module):
         self.head = ActionHead(cfg.head, cfg.action_dim, cfg.action_horizon, cfg.state_dim, d)
         # a reused prior's age (decisions since the WAM ran), added to the prior's tokens; zero-init: a fresh
         # prior is read as the paper reads it
+        self.gate = None  # uncertainty -> (g_latent, g_action) in (0, 1)
+        if st.uncertainty_gate:
+            self.gate = nn.Sequential(nn.Linear(2, 32), nn.SiLU(), nn.Linear(32, 2))
         self.age_dyn = self.age_act = None
         if st.max_prior_age and self.latent_steering is not None:
             self.age_dyn = nn.Embedding(st.max_prior_age, d)
@@ -91,6 +94,9 @@ class WorldPilot(nn.Module):
         for emb in (self.age_dyn, self.age_act):
             if emb is not None:
                 nn.init.zeros_(emb.weight)
+        if self.gate is not None:  # starts open (sigmoid(4) = 0.98) and independent of the uncertainty
+            nn.init.zeros_(self.gate[-1].weight)
+            nn.init.constant_(self.gate[-1].bias, 4.0)
 
     def load_encoder(self, state_dict: dict[str, torch.Tensor]) -> WorldPilot:
         """Start the tiny backbone from a grounded encoder (`worldpilot pretrain-encoder`)."""
@@ -125,7 +131,16 @@ class WorldPilot(nn.Module):
             d = ls.null_tokens(b)  # no prior at all: the learned null, as a dropped prior
         if self.age_dyn is not None and (prior.latent is not None or prior.image is not None):
             d = d + self._age(self.age_dyn, prior, b, h.device)[:, None]
-        return ls(h, d, self._drop_mask(b, h.device), kv_mask)  # (B, L, d)
+        out = ls(h, d, self._drop_mask(b, h.device), kv_mask)  # (B, L, d)
+        g = self.gates(prior)
+        return out if g is None else h + g[:, :1, None] * (out - h)
+
+    def gates(self, prior: WamPrior) -> torch.Tensor | None:
+        """(B, 2) = (g_latent, g_action) in (0, 1) from the WAM's uncertainty; None without a gate or an uncertainty
+        (a prior without one passes ungated)."""
+        if self.gate is None or prior.uncertainty is None:
+            return None
+        return torch.sigmoid(self.gate(torch.log(prior.uncertainty.float() + 1e-3)))
 
     def _age(self, emb: nn.Embedding, prior: WamPrior, batch: int, device) -> torch.Tensor:
         """(B, width) embedding of each prior's age in decisions (None: fresh), clamped to the trained range."""
@@ -140,6 +155,9 @@ class WorldPilot(nn.Module):
                                  self._drop_mask(batch, self.head.queries.device))
         if self.age_act is not None and prior.trajectory is not None:
             s = s + self._age(self.age_act, prior, batch, s.device)[:, None]
+        g = self.gates(prior)
+        if g is not None:  # an unsure WAM's trajectory counts less: s blends toward the learned null
+            s = g[:, 1:, None] * s + (1 - g[:, 1:, None]) * self.action_steering.null
         return s
 
     def context(self, obs: Observation, prior: WamPrior):

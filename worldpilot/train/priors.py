@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+UNCERTAINTY_DRAWS = 4  # the online WAM's draws for an uncertainty-gated policy trained without a cache
+
 
 def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool, need_image: bool,
-                      seed: int = 0):
+                      seed: int = 0, need_uncertainty: bool = False):
     from worldpilot.wam.cache import PriorCache, PriorCacheError
     from worldpilot.wam.source import CachedPriors, OnlineWam
     from worldpilot.wam.tiny_wam import load_wam
@@ -26,9 +28,12 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
             raise SystemExit("--online-wam needs --wam DIR (or --priors whose manifest names the WAM)")
         model = load_wam(wam_dir)
         cfg = model.cfg
-        return OnlineWam(model, cfg.num_steps, cfg.num_steps, seed, decode_images=need_image), {
+        draws = UNCERTAINTY_DRAWS if need_uncertainty else 0
+        return OnlineWam(model, cfg.num_steps, cfg.num_steps, seed, decode_images=need_image,
+                         uncertainty_draws=draws), {
             "latent_dim": cfg.token_dim, "wam_dir": str(Path(wam_dir).resolve()), "steps": cfg.num_steps,
-            "latent_step": cfg.num_steps, "action_free": cfg.action_free, "trajectory_rate": 1.0}
+            "latent_step": cfg.num_steps, "action_free": cfg.action_free, "trajectory_rate": 1.0,
+            "uncertainty_draws": draws}
 
     if priors is None:
         raise SystemExit("this preset needs WAM priors: pass --priors DIR (from `worldpilot precompute`) "
@@ -38,6 +43,9 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
     if need_image and "image" not in cache.fields:
         raise PriorCacheError(f"{priors}/manifest.json: the decoded-image preset needs decoded future images; "
                               "re-run `worldpilot precompute --decode-images`")
+    if need_uncertainty and "uncertainty" not in cache.fields:
+        raise PriorCacheError(f"{priors}/manifest.json: --uncertainty-gate needs the WAM's uncertainty in the cache "
+                              "(field 'uncertainty'); precompute it with `worldpilot precompute --uncertainty-draws 4`")
     wam_dir = wam or m.get("wam_dir")
     if wam and m.get("source") == "tiny-wam":
         wam_hash = load_wam(wam).hash
@@ -49,7 +57,8 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
             "steps": m.get("steps", 5), "latent_step": m.get("latent_step", 5),
             "action_free": bool(m.get("action_free", "trajectory" not in cache.fields)),
             # the tiny WAM predicts at the control rate; external priors say so in their manifest (or are stretched)
-            "trajectory_rate": 1.0 if m.get("source") == "tiny-wam" else m.get("trajectory_rate")}
-    fields = tuple(f for f in ("latent", "trajectory", "trajectory_mask", "image") if f in cache.fields
-                   and (f != "image" or need_image))
+            "trajectory_rate": 1.0 if m.get("source") == "tiny-wam" else m.get("trajectory_rate"),
+            "uncertainty_draws": int(m.get("uncertainty_draws", 0)) if need_uncertainty else 0}
+    fields = tuple(f for f in ("latent", "trajectory", "trajectory_mask", "image", "uncertainty") if f in cache.fields
+                   and (f != "image" or need_image) and (f != "uncertainty" or need_uncertainty))
     return CachedPriors(cache, fields), info

@@ -85,6 +85,7 @@ class TrainRun:
     state_dropout: float = 0.0
     lead_weight: float = 1.0  # HeadConfig.lead_weight: the chunk loss's weight on its first lead_steps actions
     lead_steps: int = 2
+    uncertainty_gate: bool = False  # gate the steering by the WAM's uncertainty (SteeringConfig.uncertainty_gate)
     stale_prior: int = 0  # > 0: train on priors up to this many decisions old (for eval/serve --prior-every)
     stale_stride: int = 0  # frames per decision for --stale-prior (0: --lead-steps, i.e. eval's --replan-every)
     min_one_minus_tau: float = 0.05
@@ -128,6 +129,9 @@ def _add_model_arguments(p: argparse.ArgumentParser) -> None:
                         "executed before the next replan; 1 = the paper's uniform loss; the demo uses 8)")
     p.add_argument("--lead-steps", type=int, default=TrainRun.lead_steps,
                    help="how many leading actions --lead-weight covers (set it to eval's --replan-every)")
+    p.add_argument("--uncertainty-gate", action="store_true",
+                   help="learn a gate that scales the steering down when the WAM is unsure (its spread over noise "
+                        "draws, from a cache made with `precompute --uncertainty-draws N`; docs/adaptive_priors.md)")
     p.add_argument("--stale-prior", type=int, default=TrainRun.stale_prior, metavar="M",
                    help="train the policy to read reused priors: each sample's prior comes from k decisions earlier "
                         "in its episode (k uniform in 0..M-1), its age k given to the model; pair with eval/serve "
@@ -191,14 +195,19 @@ def _camera_names(keys: list[str]) -> list[str]:
     return [k.removeprefix("observation.images.") for k in keys]
 
 
-def build_priors(dataset, preset: str, priors: str | None = None, wam: str | None = None, online: bool = False):
-    """The prior source for a preset: None (no WAM needed), the cache, or the WAM online."""
+def build_priors(dataset, preset: str, priors: str | None = None, wam: str | None = None, online: bool = False,
+                 uncertainty: bool = False):
+    """The prior source for a preset: None (no WAM needed), the cache, or the WAM online (`uncertainty`: with the
+    WAM's uncertainty, for an uncertainty-gated policy)."""
     cfg = make_config(preset)
     if not cfg.needs_prior:
+        if uncertainty:
+            raise SystemExit(f"--uncertainty-gate: preset {preset!r} reads no WAM prior, so there is nothing to gate")
         return None, {}
     from worldpilot.train.priors import open_prior_source
 
-    source, info = open_prior_source(dataset, priors=priors, wam=wam, online=online, need_image=cfg.needs_image)
+    source, info = open_prior_source(dataset, priors=priors, wam=wam, online=online, need_image=cfg.needs_image,
+                                     need_uncertainty=uncertainty)
     if preset in ACTION_FREE_PRESETS and not info.get("action_free"):
         print(f"warning: preset {preset!r} stands for an action-free WAM, but the priors come from a WAM trained "
               "with actions (train one with `worldpilot train-wam --action-free`)")
@@ -229,7 +238,7 @@ def _train(job: TrainRun, info) -> Path:
     tc = job.optim
     out = Path(job.out)
     ds = LeRobotDataset(job.data, action_horizon=job.action_horizon)
-    priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam)
+    priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam, job.uncertainty_gate)
     image_size = int(ds[0]["images"].shape[1])
     encoder = _pretrained_encoder(job)
     cfg = _model_config(job, ds, prior_info, image_size, None if encoder is None else encoder[1])
@@ -280,6 +289,7 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
              "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
+             "uncertainty_draws": prior_info.get("uncertainty_draws", 0),
              "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
                 "shift_aug": job.shift_aug, "encoder": job.encoder,
@@ -465,7 +475,7 @@ def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta
                        flow=dict(min_one_minus_tau=job.min_one_minus_tau),
                        steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=job.dropout,
                                      trajectory_rate=prior_info.get("trajectory_rate"),
-                                     max_prior_age=job.stale_prior))
+                                     max_prior_age=job.stale_prior, uncertainty_gate=job.uncertainty_gate))
 
 
 def _build_model(job: TrainRun, cfg, seed: int, encoder: tuple[dict, dict] | None):

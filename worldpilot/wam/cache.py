@@ -28,9 +28,9 @@ from worldpilot.types import WamPrior
 FORMAT = "worldpilot-prior-cache"
 VERSION = 1
 INDEX_FIELDS = ("index", "episode_index", "frame_index")
-PRIOR_FIELDS = ("latent", "trajectory", "trajectory_mask", "image")
+PRIOR_FIELDS = ("latent", "trajectory", "trajectory_mask", "image", "uncertainty")
 DTYPES = {"index": "int64", "episode_index": "int64", "frame_index": "int64", "latent": "float32",
-          "trajectory": "float32", "trajectory_mask": "bool", "image": "uint8"}
+          "trajectory": "float32", "trajectory_mask": "bool", "image": "uint8", "uncertainty": "float32"}
 # manifest keys that do not take part in the resume check (everything else must match to resume)
 VOLATILE = ("complete", "shards", "wam_dir")
 

@@ -22,7 +22,7 @@ from worldpilot.wam.tiny_wam import TinyWAM, load_wam
 
 
 def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int, decode_images: bool,
-                 shard_size: int, wam_dir: str | None = None) -> dict:
+                 shard_size: int, wam_dir: str | None = None, uncertainty_draws: int = 0) -> dict:
     """The manifest of a tiny-WAM cache (less shards/complete)."""
     cfg = wam.cfg
     if wam.hash is None:
@@ -32,7 +32,10 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
         fields["trajectory"] = {"shape": [cfg.traj_len, cfg.action_dim]}
     if decode_images:
         fields["image"] = {"shape": [cfg.num_views, cfg.image_size, cfg.image_size, 3]}
-    return {
+    if uncertainty_draws:
+        fields["uncertainty"] = {"shape": [2]}
+    extra = {"uncertainty_draws": int(uncertainty_draws)} if uncertainty_draws else {}  # older caches: absent
+    return {**extra,
         "source": "tiny-wam",
         "wam_hash": wam.hash,
         "wam_dir": None if wam_dir is None else str(Path(wam_dir).resolve()),  # informational
@@ -58,7 +61,7 @@ def dist_rank() -> tuple[int, int]:
 def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = 5, latent_step: int = 5, seed: int = 0,
                decode_images: bool = False, batch_size: int = 64, shard_size: int = 1024, rank: int | None = None,
                world_size: int | None = None, max_shards: int | None = None, progress: bool = True,
-               wam_dir: str | Path | None = None) -> dict:
+               wam_dir: str | Path | None = None, uncertainty_draws: int = 0) -> dict:
     """Fill `out` with priors for every frame of `dataset`; returns {"written", "skipped", "complete"}."""
     env_rank, env_world = dist_rank()
     rank = env_rank if rank is None else rank
@@ -66,8 +69,8 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = 5, latent_st
     if not 0 <= rank < world:
         raise ValueError(f"precompute: rank {rank} is not in 0..{world - 1}")
     writer = CacheWriter(out, cache_header(wam, dataset, steps, latent_step, seed, decode_images, shard_size,
-                                                  wam_dir))
-    source = OnlineWam(wam, steps, latent_step, seed, decode_images)
+                                                  wam_dir, uncertainty_draws))
+    source = OnlineWam(wam, steps, latent_step, seed, decode_images, uncertainty_draws)
     mine = [s for s in range(writer.num_shards) if s % world == rank]
     pending = [s for s in mine if not writer.is_done(s)]
     todo = pending if max_shards is None else pending[:max_shards]
@@ -81,7 +84,7 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = 5, latent_st
             prior = source.priors(samples)
             arrays = {"index": [s["index"] for s in samples], "episode_index": [s["episode_index"] for s in samples],
                       "frame_index": [s["frame_index"] for s in samples], "latent": prior.latent,
-                      "trajectory": prior.trajectory, "image": prior.image}
+                      "trajectory": prior.trajectory, "image": prior.image, "uncertainty": prior.uncertainty}
             for name in writer.header["fields"]:
                 v = arrays[name]
                 parts.setdefault(name, []).append(v.cpu().numpy() if torch.is_tensor(v) else np.asarray(v))
@@ -99,6 +102,9 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--latent-step", type=int, default=5, help="take the latent after this step (1, 3 or 5)")
     parser.add_argument("--seed", type=int, default=0, help="noise seed (per frame: seed and frame index)")
     parser.add_argument("--decode-images", action="store_true", help="also store decoded future images")
+    parser.add_argument("--uncertainty-draws", type=int, default=0,
+                        help="also store the WAM's uncertainty: the spread over this many more noise draws per frame "
+                             "(for an uncertainty-gated policy, `train --uncertainty-gate`; costs draws x the WAM)")
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--shard-size", type=int, default=1024, help="frames per shard")
     parser.add_argument("--max-shards", type=int, default=None, help="stop after this many shards (resume later)")
@@ -116,7 +122,7 @@ def run(args) -> int:
     dataset = LeRobotDataset(args.data)
     res = precompute(wam, dataset, args.out, args.steps, args.latent_step, args.seed, args.decode_images,
                      args.batch_size, args.shard_size, max_shards=args.max_shards, progress=not args.no_progress,
-                     wam_dir=args.wam)
+                     wam_dir=args.wam, uncertainty_draws=args.uncertainty_draws)
     state = "complete" if res["complete"] else "not complete yet (other ranks or a re-run will finish it)"
     print(f"prior cache {args.out}: {res['written']} shards written, {res['skipped']} already done; {state}")
     return 0

@@ -7,6 +7,8 @@ generator seeded by (seed, sample["index"]), so a frame's prior does not depend 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -37,14 +39,22 @@ class CachedPriors:
 class OnlineWam:
     """Priors computed by the frozen WAM on the fly, deterministically per sample index."""
 
-    def __init__(self, wam: TinyWAM, steps: int = 5, latent_step: int = 5, seed: int = 0, decode_images: bool = False):
+    def __init__(self, wam: TinyWAM, steps: int = 5, latent_step: int = 5, seed: int = 0, decode_images: bool = False,
+                 uncertainty_draws: int = 0):
         if not 1 <= latent_step <= steps:
             raise ValueError(f"OnlineWam: latent_step must be in 1..steps ({steps}), found {latent_step}")
         self.wam, self.steps, self.latent_step, self.seed, self.decode_images = wam, steps, latent_step, seed, \
             decode_images
         wam.eval().requires_grad_(False)  # frozen (docs/design.md §2)
+        self.uncertainty_draws = uncertainty_draws  # > 0: also the WAM's spread over that many more draws
 
     def priors(self, samples: list[dict]) -> WamPrior:
         obs = samples_to_observation(samples)
         noise = self.wam.indexed_noise([int(s["index"]) for s in samples], self.seed)
-        return self.wam.predict(obs, self.steps, self.latent_step, noise=noise, decode=self.decode_images)
+        prior = self.wam.predict(obs, self.steps, self.latent_step, noise=noise, decode=self.decode_images)
+        if self.uncertainty_draws:
+            from worldpilot.wam.uncertainty import spread
+
+            prior = replace(prior, uncertainty=spread(self.wam, obs, prior, noise, self.uncertainty_draws, self.steps,
+                                                      self.latent_step))
+        return prior
