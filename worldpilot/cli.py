@@ -66,7 +66,7 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
 # errors that describe a bad input (a flag, a dataset file, the prior cache, a checkpoint...): their message names
 # the field and the fix, so the command prints it on one line instead of a stack trace
 USER_ERRORS = ("DatasetError", "CheckpointError", "PriorCacheError", "WamCheckpointError", "GroundingError",
-               "CollectError", "NormalizationError", "ObservationError", "FileNotFoundError")
+               "CollectError", "NormalizationError", "ObservationError", "FileNotFoundError", "KeyMapError")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from worldpilot.data.keymap import parse_key_map, resolve
 from worldpilot.data.stats import aggregate_stats, compute_stats, stats_from_json, stats_to_json
 
 __all__ = ["DatasetError", "LeRobotDataset", "compute_stats", "decode_video", "read_meta"]
@@ -228,7 +229,10 @@ class LeRobotDataset:
     """
 
     def __init__(self, root, action_horizon: int = 10, camera_keys: list[str] | None = None,
-                 episodes: list[int] | None = None, state_key: str | None = None, action_key: str | None = None):
+                 episodes: list[int] | None = None, state_key: str | None = None, action_key: str | None = None,
+                 key_map: str | dict | None = None):
+        """`key_map` ('libero', 'KEY=ROLE,...', `worldpilot.data.keymap`) picks the cameras (and names them), the
+        state and the action of a foreign dataset; it overrides camera_keys, state_key and action_key."""
         self.root = Path(root)
         self.meta = read_meta(self.root)
         self.info, self.fps = self.meta.info, int(self.meta.info["fps"])
@@ -236,7 +240,13 @@ class LeRobotDataset:
         if not self.meta.episode_rows:
             raise DatasetError(f"{self.root / 'meta/info.json'}: the dataset has no finished episodes")
         all_cams = [k for k, f in self.features.items() if f["dtype"] in CAMERA_DTYPES]
+        self.key_map = parse_key_map(key_map)
+        names = None
+        if self.key_map is not None:
+            camera_keys, names, state_key, action_key = resolve(self.key_map, self.features, CAMERA_DTYPES)
         self.camera_keys = all_cams if camera_keys is None else [self._camera_key(k, all_cams) for k in camera_keys]
+        # the policy's name for each camera: the key map's, else the key without LeRobot's prefix
+        self.camera_names = names or [k.removeprefix("observation.images.") for k in self.camera_keys]
         self.state_key = state_key or next((k for k in ("observation.state", "state") if k in self.features), None)
         self.action_key = action_key or next((k for k in ("action", "actions") if k in self.features), None)
         if self.action_key is None:
@@ -269,6 +279,9 @@ class LeRobotDataset:
         if stats is None:  # a foreign dataset without stats: compute the vectors' from the data
             stats = {k: compute_stats(cols[k]) for k in (self.state_key, self.action_key) if k}
             stats = stats_from_json(stats_to_json(stats))
+        for canon, key in (("action", self.action_key), ("observation.state", self.state_key)):
+            if key and key != canon and key in stats:  # the normalizer's names for a foreign dataset's vectors
+                stats = {**stats, canon: stats[key]}
         self.stats: dict[str, dict[str, np.ndarray]] = stats
         self.fingerprint = self._fingerprint()
 
@@ -351,8 +364,10 @@ class LeRobotDataset:
         return out
 
     def _fingerprint(self) -> str:
-        blob = json.dumps([self.info, self.meta.episode_rows, sorted(self.meta.tasks.items(), key=lambda t: t[1])],
-                          sort_keys=True, default=str)
+        parts = [self.info, self.meta.episode_rows, sorted(self.meta.tasks.items(), key=lambda t: t[1])]
+        if self.key_map is not None:  # another reading of the same files is another dataset to a prior cache
+            parts.append(self.key_map)
+        blob = json.dumps(parts, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     # ------------------------------------------------------------------ access

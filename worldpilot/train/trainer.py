@@ -70,6 +70,7 @@ class TrainRun:
 
     data: str
     out: str
+    key_map: str | None = None  # 'libero' or KEY=ROLE,...: a foreign dataset's cameras, state and action
     preset: str = "full"
     priors: str | None = None  # prior cache directory; not needed by presets without a WAM
     size: str = "tiny"
@@ -148,6 +149,10 @@ def _add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="LeRobot v3 dataset directory (from `worldpilot collect`)")
+    p.add_argument("--key-map", default=None,
+                   help="which features are the cameras (and their names), the state and the action: 'libero' "
+                        "(LeRobot's LIBERO datasets) or KEY=ROLE,... e.g. image=agentview,wrist_image=wrist,"
+                        "state=state,actions=action (docs/data.md)")
     p.add_argument("--priors", help="prior cache directory (from `worldpilot precompute`); not needed by baseline")
     p.add_argument("--preset", default=TrainRun.preset, choices=sorted(PRESETS),
                    help="ablation preset (docs/design.md §3)")
@@ -189,10 +194,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "reduction stay float32)")
     p.add_argument("--activation-checkpointing", action="store_true",
                    help="fsdp: recompute each VLM decoder layer / vision block and head block in backward")
-
-
-def _camera_names(keys: list[str]) -> list[str]:
-    return [k.removeprefix("observation.images.") for k in keys]
 
 
 def build_priors(dataset, preset: str, priors: str | None = None, wam: str | None = None, online: bool = False,
@@ -237,7 +238,7 @@ def _train(job: TrainRun, info) -> Path:
 
     tc = job.optim
     out = Path(job.out)
-    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon)
+    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon, key_map=job.key_map)
     priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam, job.uncertainty_gate)
     image_size = int(ds[0]["images"].shape[1])
     encoder = _pretrained_encoder(job)
@@ -286,7 +287,7 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     """(what the policy checkpoint records beside the weights, the settings a --resume must match; an fsdp run's
     also name the strategy and its options)."""
     tc = job.optim
-    extra = {"camera_names": _camera_names(ds.camera_keys), "image_size": image_size,
+    extra = {"camera_names": ds.camera_names, "image_size": image_size,
              "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
              "uncertainty_draws": prior_info.get("uncertainty_draws", 0),
@@ -294,6 +295,8 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
                 "shift_aug": job.shift_aug, "encoder": job.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
+    if job.key_map:
+        settings["key_map"] = job.key_map
     if job.stale_prior:  # only then, so that runs from before the option resume as they were
         settings["stale"] = [job.stale_prior, job.stale_stride or job.lead_steps]
     if job.strategy != "ddp":

@@ -97,6 +97,9 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = 5, latent_st
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--wam", required=True, help="WAM directory (from `worldpilot train-wam`)")
     parser.add_argument("--data", required=True, help="dataset (LeRobot) whose frames get priors")
+    parser.add_argument("--key-map", default=None,
+                        help="which features are the cameras (named), state and action: 'libero' or KEY=ROLE,... "
+                        "(docs/data.md, for a foreign dataset such as LeRobot's LIBERO)")
     parser.add_argument("--out", required=True, help="prior cache directory (created; an existing one is resumed)")
     parser.add_argument("--steps", type=int, default=5, help="WAM denoising steps")
     parser.add_argument("--latent-step", type=int, default=5, help="take the latent after this step (1, 3 or 5)")
@@ -119,7 +122,7 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     wam = load_wam(args.wam, device=args.device)
-    dataset = LeRobotDataset(args.data)
+    dataset = LeRobotDataset(args.data, key_map=args.key_map)
     res = precompute(wam, dataset, args.out, args.steps, args.latent_step, args.seed, args.decode_images,
                      args.batch_size, args.shard_size, max_shards=args.max_shards, progress=not args.no_progress,
                      wam_dir=args.wam, uncertainty_draws=args.uncertainty_draws)

@@ -352,6 +352,9 @@ def _final_report(cfg, opts: TrainOptions, reports: dict, timings: dict, demos, 
 
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--data", required=True, help="demonstrations (LeRobot dataset) for action post-training")
+    parser.add_argument("--key-map", default=None,
+                        help="which features are the cameras (named), state and action: 'libero' or KEY=ROLE,... "
+                        "(docs/data.md, for a foreign dataset such as LeRobot's LIBERO)")
     parser.add_argument("--pretrain-data", default=None, help="visually randomized corpus for phase 1 (action-free);"
                         " default: the demonstrations themselves (in-distribution control WAM)")
     parser.add_argument("--out", required=True, help="output WAM directory")
@@ -398,8 +401,8 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     opts = options_from_args(args)
-    demos = LeRobotDataset(args.data)
-    pretrain = LeRobotDataset(args.pretrain_data) if args.pretrain_data else None
+    demos = LeRobotDataset(args.data, key_map=args.key_map)
+    pretrain = LeRobotDataset(args.pretrain_data, key_map=args.key_map) if args.pretrain_data else None
     report = train_wam(demos, args.out, pretrain, opts, resume=args.resume, progress=not args.no_progress)
     post = report["held_out"]["posttrain"]
     print(f"WAM written to {args.out} (hash {report['wam_hash'][:12]}, {report['timings']['total_s']:.0f} s)")
