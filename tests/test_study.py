@@ -31,6 +31,8 @@ def test_study_smoke_grid_end_to_end_then_resume(tmp_path, capsys):
     assert printed.count("skipped") == 2 and "2 of 2 cells done earlier; running 0" in printed
     history = json.loads((out / "history.json").read_text())
     assert [h["cells_run"] for h in history] == [2, 0]
+    again = json.loads((out / "study.json").read_text())  # the study's time: the invocation that ran the cells
+    assert again["seconds"] == history[0]["seconds"] and again["cells"] == data["cells"]
 
     # the export holds no checkpoint, states the commands, and rebuilds the same report from its slim episodes
     run = json.loads((res / "run.json").read_text())

@@ -257,7 +257,9 @@ def run(args) -> int:
     from worldpilot.study_report import write_report
 
     runs = history(out, t0, len(todo), len(grid))
-    meta = {"grid": args.grid, "sizes": asdict(sz), "seconds": runs[-1]["seconds"], "history": runs}
+    # the wall time of the invocations that ran anything (a killed study and its resumption add up)
+    spent = round(sum(h["seconds"] for h in runs if h.get("cells_run", 1)), 1)
+    meta = {"grid": args.grid, "sizes": asdict(sz), "seconds": spent, "history": runs}
     write_report(out, list(cells), list(seeds), meta)
     print(f"[study] wrote {out / 'study.md'} and {out / 'study.json'}")
     if args.results:
