@@ -130,3 +130,18 @@ def test_the_server_holds_one_prior_per_connection(run_dir):
             time.sleep(0.05)
         assert len(policy.reuse._held) == 1
         b.close()
+
+
+def test_a_held_prior_keeps_every_field():
+    """select / stack keep each field in place (the WAM's uncertainty too: a reusing gated policy stays gated)."""
+    from worldpilot.prior_reuse import PRIOR_FIELDS, select_prior, stack_priors
+    from worldpilot.types import WamPrior
+
+    g = torch.Generator().manual_seed(0)
+    p = WamPrior(latent=torch.randn(3, 4, 2, generator=g), trajectory=torch.randn(3, 6, 5, generator=g),
+                 trajectory_mask=torch.rand(3, 6, generator=g) > 0.5,
+                 image=torch.randint(0, 255, (3, 1, 8, 8, 3), dtype=torch.uint8, generator=g),
+                 uncertainty=torch.rand(3, 2, generator=g))
+    back = stack_priors([select_prior(p, [2]), select_prior(p, [0])])
+    for f in PRIOR_FIELDS:
+        torch.testing.assert_close(getattr(back, f), getattr(p, f)[[2, 0]])

@@ -20,23 +20,23 @@ import torch
 
 from worldpilot.types import Observation, WamPrior
 
-PRIOR_FIELDS = ("latent", "trajectory", "trajectory_mask", "image")
+PRIOR_FIELDS = ("latent", "trajectory", "trajectory_mask", "image", "uncertainty")  # what a held prior keeps
 
 
 def select_prior(prior: WamPrior, idx: list[int]) -> WamPrior:
     """The rows `idx` of a batched prior."""
-    return WamPrior(*(None if getattr(prior, f) is None else getattr(prior, f)[idx] for f in PRIOR_FIELDS))
+    return WamPrior(**{f: None if getattr(prior, f) is None else getattr(prior, f)[idx] for f in PRIOR_FIELDS})
 
 
 def stack_priors(priors: list[WamPrior]) -> WamPrior:
     """Batched priors (each of batch 1 or more) joined along the batch."""
-    fields = []
+    fields = {}
     for f in PRIOR_FIELDS:
         parts = [getattr(p, f) for p in priors]
         if any(x is None for x in parts) and not all(x is None for x in parts):
             raise ValueError(f"stack_priors: WamPrior.{f} is given for some samples and not for others")
-        fields.append(None if parts[0] is None else torch.cat(parts))
-    return WamPrior(*fields)
+        fields[f] = None if parts[0] is None else torch.cat(parts)
+    return WamPrior(**fields)
 
 
 def select_observation(obs: Observation, idx: list[int]) -> Observation:
