@@ -145,3 +145,25 @@ def test_a_held_prior_keeps_every_field():
     back = stack_priors([select_prior(p, [2]), select_prior(p, [0])])
     for f in PRIOR_FIELDS:
         torch.testing.assert_close(getattr(back, f), getattr(p, f)[[2, 0]])
+
+
+def test_the_wam_beside_the_policy_serves_the_freshest_finished_prior(run_dir):
+    """prior_async: a stream's first decision waits for its prior; later ones take the freshest finished prior at
+    once (its age counted from the observation it was computed on) while the WAM works on the current one."""
+    policy = Policy.from_checkpoint(run_dir, prior_async=True)
+    noise = np.random.default_rng(2).normal(size=(3, 10, 5)).astype(np.float32)
+    first = policy.infer(obs(0), noise=noise[0], stream="r")
+    assert first["prior"] == {"queried": True, "age": 0}
+    second = policy.infer(obs(1), noise=noise[1], stream="r")  # does not wait: decision 0's prior, one decision old
+    assert second["prior"] == {"queried": False, "age": 1}
+    policy.async_priors.wait()
+    held, decision = policy.async_priors._held["r"]
+    assert decision == 1  # the prior now held was computed on decision 1's observation
+    _, w = policy.to_observations([obs(1)])
+    import zlib
+
+    want = policy.prior_for(w, [zlib.crc32(noise[1].tobytes())])  # the WAM on that observation with its noise
+    torch.testing.assert_close(held.latent, want.latent, atol=1e-5, rtol=1e-5)
+    assert policy.metadata["prior_async"] is True
+    with pytest.raises(ValueError, match="prior_async"):
+        Policy.from_checkpoint(run_dir, prior_async=True, prior_every=2)

@@ -22,7 +22,7 @@ import torch
 import worldpilot
 from worldpilot.checkpoint import load_policy
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
-from worldpilot.prior_reuse import PriorReuse, select_observation, select_prior
+from worldpilot.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
 
 
@@ -38,7 +38,7 @@ class Policy:
     def __init__(self, model, normalizer: Normalizer | None, wam=None, camera_names=("agentview", "wrist"),
                  image_size: int = 64, wam_steps: int = 5, latent_step: int = 5, seed: int = 0,
                  device: str = "cpu", checkpoint: str | None = None, prior_every: int = 1,
-                 prior_trigger: float | None = None, uncertainty_draws: int = 0):
+                 prior_trigger: float | None = None, uncertainty_draws: int = 0, prior_async: bool = False):
         cfg = model.cfg
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
@@ -56,6 +56,10 @@ class Policy:
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
         self.reuse = PriorReuse(prior_every, prior_trigger)
+        if prior_async and self.reuse.active:
+            raise ValueError("prior_async: the WAM beside the policy takes no prior_every / prior_trigger (it "
+                             "refreshes each stream's prior as fast as it can)")
+        self.async_priors = AsyncPriors(self.prior_for) if prior_async and self.wam is not None else None
         # an uncertainty-gated policy gets the WAM's spread over as many draws as it was trained with
         self.uncertainty_draws = int(uncertainty_draws) if cfg.steering.uncertainty_gate else 0
         if cfg.steering.uncertainty_gate and self.wam is not None and self.uncertainty_draws < 1:
@@ -64,7 +68,8 @@ class Policy:
 
     @classmethod
     def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
-                        seed: int = 0, prior_every: int = 1, prior_trigger: float | None = None) -> Policy:
+                        seed: int = 0, prior_every: int = 1, prior_trigger: float | None = None,
+                        prior_async: bool = False) -> Policy:
         directory = Path(directory)
         if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
             directory = directory / "checkpoint"
@@ -79,7 +84,7 @@ class Policy:
             wam = load_wam(wam_dir)
         return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
                    extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
-                   device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0))
+                   device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0), prior_async)
 
     @property
     def metadata(self) -> dict:
@@ -87,17 +92,22 @@ class Policy:
         return {"action_horizon": cfg.action_horizon, "action_dim": cfg.action_dim,
                 "camera_names": list(self.camera_names), "image_size": [self.image_size, self.image_size],
                 "state_dim": cfg.state_dim, "preset": cfg.preset, "version": worldpilot.__version__,
-                **({"prior_reuse": self.reuse.settings} if self.reuse.active and self.wam is not None else {})}
+                **({"prior_reuse": self.reuse.settings} if self.reuse.active and self.wam is not None else {}),
+                **({"prior_async": True} if self.async_priors is not None else {})}
 
     def reset(self) -> None:
         """Start of an episode: re-seed the sampler noise so a rollout is reproducible from its seed, and forget
         every stream's held prior."""
         self._gen = torch.Generator().manual_seed(self.seed)
         self.reuse.reset()
+        if getattr(self, "async_priors", None) is not None:
+            self.async_priors.reset()
 
     def forget_stream(self, stream: str) -> None:
         """A stream ended (a server connection closed): drop its held prior."""
         self.reuse.reset(stream)
+        if self.async_priors is not None:
+            self.async_priors.reset(stream)
 
     # ---- input checking ---------------------------------------------------------------------------
     def _check(self, obs: dict) -> None:
@@ -171,6 +181,8 @@ class Policy:
         b = len(wam_obs.instruction)
         if self.wam is None:
             return WamPrior(), [False] * b, [0] * b
+        if self.async_priors is not None:  # seeds: infer_batch always derives them here (no shared generator)
+            return self.async_priors.prior(list(streams or ["default"] * b), wam_obs, seeds)
         if not self.reuse.active:
             return self.prior_for(wam_obs, seeds), [True] * b, [0] * b
         if streams is None:
@@ -207,6 +219,8 @@ class Policy:
             # caller-chosen noise fixes the WAM's noise too, per sample, so a sample's prior does not depend
             # on what shares its batch (parallel evaluation, a batching server)
             seeds = [zlib.crc32(x.tobytes()) for x in noise]
+        if seeds is None and self.async_priors is not None:  # the WAM's thread must not share the generator
+            seeds = [zlib.crc32(x.numpy().tobytes()) for x in x0]
         prior, queried, ages = self._prior(wam_obs, obs.state, seeds, streams)
         t1 = time.perf_counter()
         actions = self.model.sample_actions(obs, prior, noise=x0.to(self.device))  # (B, K, A) normalized

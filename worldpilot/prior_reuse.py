@@ -107,3 +107,77 @@ class PriorReuse:
             h.age += 1
         prior = stack_priors([h.prior for h in held])
         return replace(prior, age=torch.tensor(ages, dtype=torch.long, device=_device(prior))), ages
+
+
+class AsyncPriors:
+    """The WAM beside the policy, on one background thread: each decision of a stream takes the freshest prior that
+    has finished for it and, unless the WAM is already busy with that stream, starts it on the current observation.
+    A stream's first decision waits for its prior. A prior's age counts the stream's decisions since the observation
+    it was computed from. Latency per decision is then the VLA's alone once a stream has started; the price is a
+    prior one or more decisions old, and results that depend on timing (not for reproducible evaluation).
+
+    `compute(obs, seeds)` -> the batched prior of `obs` (the WAM's observation) with per-sample noise seeds.
+    """
+
+    def __init__(self, compute):
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.compute = compute
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="worldpilot-wam")
+        self._lock = threading.RLock()  # a job that is already done runs its callback in the submitting thread
+        self._held: dict[str, tuple[WamPrior, int]] = {}  # stream -> (prior, decision of its observation)
+        self._busy: dict[str, object] = {}  # stream -> the Future computing its next prior
+        self._count: dict[str, int] = {}  # stream -> decisions so far
+        self._epoch = 0  # bumped by reset(): results of jobs started before it are dropped
+
+    def reset(self, stream: str | None = None) -> None:
+        with self._lock:
+            if stream is None:
+                self._held.clear()
+                self._count.clear()
+                self._epoch += 1
+            else:
+                self._held.pop(str(stream), None)
+                self._count.pop(str(stream), None)
+
+    def _finish(self, stream: str, epoch: int, decision: int, future) -> None:
+        with self._lock:
+            self._busy.pop(stream, None)
+            if epoch == self._epoch and stream in self._count and future.exception() is None:
+                self._held[stream] = (future.result(), decision)
+
+    def prior(self, streams: list[str], obs: Observation, seeds: list[int]) -> tuple[WamPrior, list[bool], list[int]]:
+        """The batch's priors, which samples waited for the WAM, and each prior's age in decisions."""
+        streams = [str(s) for s in streams]
+        if len(set(streams)) != len(streams):
+            raise ValueError(f"streams: each sample of a batch needs its own stream id, found {streams}")
+        with self._lock:
+            now = {s: self._count.get(s, 0) for s in streams}
+            first = [i for i, s in enumerate(streams) if s not in self._held]
+        if first:  # nothing to reuse yet: wait for these, as one batch
+            fresh = self.compute(select_observation(obs, first), [seeds[i] for i in first])
+            with self._lock:
+                for j, i in enumerate(first):
+                    self._held[streams[i]] = (select_prior(fresh, [j]), now[streams[i]])
+                    self._count.setdefault(streams[i], 0)
+        with self._lock:
+            held = [self._held[s] for s in streams]
+            for i, s in enumerate(streams):
+                self._count[s] = now[s] + 1
+                if i not in first and s not in self._busy:
+                    fut = self._pool.submit(self.compute, select_observation(obs, [i]), [seeds[i]])
+                    self._busy[s] = fut
+                    fut.add_done_callback(lambda f, s=s, e=self._epoch, d=now[s]: self._finish(s, e, d, f))
+        prior = stack_priors([p for p, _ in held])
+        ages = [now[s] - d for s, (_, d) in zip(streams, held, strict=True)]
+        return replace(prior, age=torch.tensor(ages, dtype=torch.long, device=_device(prior))), \
+            [i in first for i in range(len(streams))], ages
+
+    def wait(self) -> None:
+        """Until the WAM has finished every prior it is computing (tests, shutdown)."""
+        import concurrent.futures
+
+        with self._lock:
+            running = list(self._busy.values())
+        concurrent.futures.wait(running)

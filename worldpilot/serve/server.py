@@ -337,6 +337,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-every", type=int, default=1,
                         help="reuse each connection's WAM prior for up to N decisions (1: run the WAM at every "
                              "request, as the paper; docs/adaptive_priors.md)")
+    parser.add_argument("--prior-async", action="store_true",
+                        help="run the WAM beside the policy: each request uses its connection's freshest finished "
+                             "prior and starts the next (a connection's first request waits); latency is the VLA's")
     parser.add_argument("--prior-trigger", type=float, default=None,
                         help="with --prior-every: also re-query the WAM when the robot state moved more than this "
                              "(L2, normalized units) since its prior")
@@ -351,7 +354,8 @@ def run(args) -> int:
     from worldpilot.policy import Policy
 
     policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device,
-                                    prior_every=args.prior_every, prior_trigger=args.prior_trigger)
+                                    prior_every=args.prior_every, prior_trigger=args.prior_trigger,
+                                    prior_async=args.prior_async)
     api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
                           max_batch=args.max_batch, extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})
