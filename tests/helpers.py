@@ -1,5 +1,6 @@
-"""Synthetic observations, priors and batches shared by the model tests."""
+"""Synthetic observations, priors and batches shared by the model tests, and a tiny `full` policy run."""
 
+import numpy as np
 import torch
 
 from worldpilot.types import Batch, Observation, WamPrior
@@ -18,3 +19,27 @@ def synthetic_batch(b=8, k=10, a=5, s=8, nz=32, cz=16, tw=16, aw=5, seed=0, imag
     start, slope = torch.randn(b, 1, a, generator=g), torch.randn(b, 1, a, generator=g)
     actions = start + slope * torch.linspace(-1, 1, k).view(1, k, 1)
     return Batch(obs, actions, prior=prior)
+
+
+def write_full_run(root):
+    """A tiny random `full` policy run at root/run with its tiny WAM at root/wam (weights off the zero init, so
+    the WAM's prior reaches the actions); -> root."""
+    from worldpilot.checkpoint import save_policy
+    from worldpilot.config import make_config
+    from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.world_pilot import WorldPilot
+    from worldpilot.wam.config import WamConfig
+    from worldpilot.wam.tiny_wam import TinyWAM, save_wam
+
+    torch.manual_seed(0)
+    wam = TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5))
+    save_wam(root / "wam", wam)
+    model = WorldPilot(make_config("full", steering=dict(latent_dim=wam.cfg.token_dim, trajectory_rate=1.0)))
+    for p in model.parameters():
+        p.data.add_(0.02 * torch.randn_like(p))
+    stats = {"action": {"mean": np.full(5, 0.1), "std": np.full(5, 0.5)},
+             "observation.state": {"mean": np.zeros(8), "std": np.ones(8)}}
+    save_policy(root / "run" / "checkpoint", model, 7, Normalizer(stats),
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": str(root / "wam"),
+                       "wam_steps": 2, "latent_step": 2})
+    return root

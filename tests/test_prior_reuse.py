@@ -3,32 +3,15 @@
 import numpy as np
 import pytest
 import torch
+from helpers import write_full_run
 
-from worldpilot.checkpoint import save_policy
-from worldpilot.config import make_config
-from worldpilot.data.normalize import Normalizer
-from worldpilot.model.world_pilot import WorldPilot
 from worldpilot.policy import Policy
 from worldpilot.prior_reuse import PriorReuse
-from worldpilot.wam.config import WamConfig
-from worldpilot.wam.tiny_wam import TinyWAM, save_wam
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("reuse")
-    torch.manual_seed(0)
-    wam = TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5))
-    save_wam(root / "wam", wam)
-    model = WorldPilot(make_config("full", steering=dict(latent_dim=wam.cfg.token_dim, trajectory_rate=1.0)))
-    for p in model.parameters():  # off the zero init, so the WAM's prior reaches the actions
-        p.data.add_(0.02 * torch.randn_like(p))
-    stats = {"action": {"mean": np.full(5, 0.1), "std": np.full(5, 0.5)},
-             "observation.state": {"mean": np.zeros(8), "std": np.ones(8)}}
-    save_policy(root / "run" / "checkpoint", model, 7, Normalizer(stats),
-                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": str(root / "wam"),
-                       "wam_steps": 2, "latent_step": 2})
-    return root / "run"
+    return write_full_run(tmp_path_factory.mktemp("reuse")) / "run"
 
 
 def obs(seed=0, state_shift=0.0):
