@@ -24,6 +24,7 @@ from worldpilot.checkpoint import load_policy
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
+from worldpilot.wam.uncertainty import with_uncertainty
 
 
 class ObservationError(ValueError):
@@ -166,13 +167,8 @@ class Policy:
             noise = torch.randn(len(obs.instruction), n, generator=self._gen)
         with torch.no_grad():
             prior = self.wam.predict(obs, steps=self.wam_steps, latent_step=self.latent_step, noise=noise)
-        if self.uncertainty_draws:
-            from dataclasses import replace
-
-            from worldpilot.wam.uncertainty import spread
-
-            prior = replace(prior, uncertainty=spread(self.wam, obs, prior, noise, self.uncertainty_draws,
-                                                      self.wam_steps, self.latent_step))
+        prior = with_uncertainty(self.wam, obs, prior, noise, self.uncertainty_draws, self.wam_steps,
+                                 self.latent_step)
         return normalize_prior(prior, self.normalizer, cfg.action_dim,
                                decode=self.wam.decode if cfg.needs_image else None)
 

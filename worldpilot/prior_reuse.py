@@ -45,8 +45,16 @@ def select_observation(obs: Observation, idx: list[int]) -> Observation:
     return Observation(obs.images[idx], [obs.instruction[i] for i in idx], pick(obs.state), None, pick(obs.proprio))
 
 
-def _device(prior: WamPrior):
-    return next((getattr(prior, f).device for f in PRIOR_FIELDS if getattr(prior, f) is not None), "cpu")
+def _with_ages(priors: list[WamPrior], ages: list[int]) -> WamPrior:
+    """Held priors (batch 1 each) as one batch, each with its age in decisions (WamPrior.age)."""
+    prior = stack_priors(priors)
+    device = next((getattr(prior, f).device for f in PRIOR_FIELDS if getattr(prior, f) is not None), "cpu")
+    return replace(prior, age=torch.tensor(ages, dtype=torch.long, device=device))
+
+
+def _check_streams(streams: list[str]) -> None:
+    if len(set(streams)) != len(streams):
+        raise ValueError(f"streams: each sample of a batch needs its own stream id, found {list(streams)}")
 
 
 @dataclass
@@ -84,8 +92,7 @@ class PriorReuse:
 
     def need(self, streams: list[str], states: torch.Tensor | None) -> list[bool]:
         """Per sample: True when its stream must query the WAM at this decision."""
-        if len(set(streams)) != len(streams):
-            raise ValueError(f"streams: each sample of a batch needs its own stream id, found {list(streams)}")
+        _check_streams(streams)
         out = []
         for i, s in enumerate(streams):
             h = self._held.get(str(s))
@@ -105,8 +112,7 @@ class PriorReuse:
         ages = [h.age for h in held]
         for h in held:
             h.age += 1
-        prior = stack_priors([h.prior for h in held])
-        return replace(prior, age=torch.tensor(ages, dtype=torch.long, device=_device(prior))), ages
+        return _with_ages([h.prior for h in held], ages), ages
 
 
 class AsyncPriors:
@@ -150,8 +156,7 @@ class AsyncPriors:
     def prior(self, streams: list[str], obs: Observation, seeds: list[int]) -> tuple[WamPrior, list[bool], list[int]]:
         """The batch's priors, which samples waited for the WAM, and each prior's age in decisions."""
         streams = [str(s) for s in streams]
-        if len(set(streams)) != len(streams):
-            raise ValueError(f"streams: each sample of a batch needs its own stream id, found {streams}")
+        _check_streams(streams)
         with self._lock:
             now = {s: self._count.get(s, 0) for s in streams}
             first = [i for i, s in enumerate(streams) if s not in self._held]
@@ -169,10 +174,8 @@ class AsyncPriors:
                     fut = self._pool.submit(self.compute, select_observation(obs, [i]), [seeds[i]])
                     self._busy[s] = fut
                     fut.add_done_callback(lambda f, s=s, e=self._epoch, d=now[s]: self._finish(s, e, d, f))
-        prior = stack_priors([p for p, _ in held])
         ages = [now[s] - d for s, (_, d) in zip(streams, held, strict=True)]
-        return replace(prior, age=torch.tensor(ages, dtype=torch.long, device=_device(prior))), \
-            [i in first for i in range(len(streams))], ages
+        return _with_ages([p for p, _ in held], ages), [i in first for i in range(len(streams))], ages
 
     def wait(self) -> None:
         """Until the WAM has finished every prior it is computing (tests, shutdown)."""

@@ -83,14 +83,23 @@ def _pct(c: dict | None) -> str:
     return "—" if not c or not c.get("episodes") or c.get("success_rate") is None else report.format_cell(c)
 
 
-def _paired_total(recs: list[dict], base: list[dict]) -> str:
-    """Total of `recs` minus `base` on the same episodes, points with the paired 95 % interval; — without pairs."""
-    d = _diff(recs, base)
+def _fmt(d: dict | None) -> str:
+    """A paired difference of Total in points with its 95 % interval; — without pairs."""
     return "—" if not d else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
 
 
-def _diff(recs: list[dict], base: list[dict]) -> dict | None:
-    return report.paired_difference(recs, base).get("total") if recs and base else None
+def _differences(pooled: dict[str, list[dict]]):
+    """diff(a, b): Total of row a minus row b on the same episodes (None without pairs), each pair bootstrapped
+    once however many tables ask for it."""
+    memo: dict[tuple[str, str], dict | None] = {}
+
+    def diff(a: str, b: str) -> dict | None:
+        if (a, b) not in memo:
+            ra, rb = pooled.get(a), pooled.get(b)
+            memo[(a, b)] = report.paired_difference(ra, rb).get("total") if ra and rb else None
+        return memo[(a, b)]
+
+    return diff
 
 
 def verdict(d: dict | None) -> str:
@@ -101,7 +110,7 @@ def verdict(d: dict | None) -> str:
     return "reproduces" if lo > 0 else "refuted" if hi < 0 else "within noise"
 
 
-def _orderings(pooled: dict[str, list[dict]]) -> tuple[str, list[dict]]:
+def _orderings(pooled: dict[str, list[dict]], diff) -> tuple[str, list[dict]]:
     """The paper's orderings (and the data-breadth controls) as paired differences between the two rows."""
     rows, lines = [], ["| claim | ours: a − b, Total (paired 95 % interval) | paper: a − b | verdict |",
                        "| --- | ---: | ---: | --- |"]
@@ -109,13 +118,12 @@ def _orderings(pooled: dict[str, list[dict]]) -> tuple[str, list[dict]]:
         for a, b in pairs:
             if not pooled.get(a) or not pooled.get(b):
                 continue
-            d = _diff(pooled[a], pooled[b])
+            d = diff(a, b)
             paper = PAPER[a] - PAPER[b] if a in PAPER and b in PAPER else None
             v = verdict(d) if kind == "paper" else ("a above b" if d and d["ci95"][0] > 0 else "a below b"
                                                       if d and d["ci95"][1] < 0 else "level within noise")
             rows.append({"a": a, "b": b, "kind": kind, "diff": d, "paper_diff": paper, "verdict": v})
-            ours = "—" if not d else (f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, "
-                                      f"{100 * d['ci95'][1]:+.1f}]")
+            ours = _fmt(d)
             claim = f"{a} > {b}" if kind == "paper" else f"{a} vs {b} (control)"
             lines.append(f"| {claim} | {ours} | {'—' if paper is None else f'{paper:+.1f}'} | {v} |")
     return "\n".join(lines) + "\n", rows
@@ -139,8 +147,8 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     records = {c.name: {s: _records(out, c.name, s) for s in seeds} for c in cells}  # each file read once
     summaries = {n: sm for n, per in records.items() if (sm := cell_summary(per)) is not None}
     pooled = {n: [r for rs in per.values() for r in rs or []] for n, per in records.items()}
-    base = pooled.get("baseline", [])
-    diffs = {n: "—" if n == "baseline" else _paired_total(pooled[n], base) for n in summaries}
+    diff = _differences(pooled)
+    diffs = {n: "—" if n == "baseline" else _fmt(diff(n, "baseline")) for n in summaries}
     data = {**meta, "seeds": seeds, "cells": summaries}
     parts = [f"# World Pilot study (grid `{meta.get('grid')}`, seeds {seeds})\n",
              "Success in % ± half the 95 % Wilson interval over every episode of every seed; the paired difference "
@@ -151,7 +159,7 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     extra = [c.name for c in cells if c.name in summaries and not any(c.name in rows for _, rows in TABLES)]
     if extra:
         parts.append("## Other cells\n\n" + _table(tuple(extra), summaries, diffs))
-    text, data["orderings"] = _orderings(pooled)
+    text, data["orderings"] = _orderings(pooled, diff)
     parts.append("## The paper's orderings, tested\n\nEach claim \"a > b\" as the paired difference of Total "
                  "(each of a's episodes against b's on the same scene and seed): *reproduces* when its 95 % interval "
                  "lies above 0, *refuted* when below, else *within noise*.\n\n" + text)

@@ -19,6 +19,9 @@ KEY_MAPS = {
     "libero": {"image": "agentview", "wrist_image": "wrist", "state": "state", "actions|action": "action"},
 }
 PREFIXES = ("", "observation.images.", "observation.")
+KEY_MAP_HELP = ("which features are the cameras (and their names), the state and the action: 'libero' (LeRobot's "
+                "LIBERO datasets) or KEY=ROLE,... e.g. image=agentview,wrist_image=wrist,state=state,actions=action "
+                "(docs/data.md); give train-wam, precompute and train the same map")
 
 
 class KeyMapError(ValueError):

@@ -236,6 +236,7 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
                          f"{pool.suite.action_names}, found a policy with {width}")
     pending = deque(specs)
     slots: list[_Slot | None] = [None] * min(settings.envs, len(specs))
+    streams = policy is not None and _takes_streams(policy)  # asked once, not at every decision
     try:
         if policy is not None and not clients:  # the first call pays for lazy init; keep it out of the latencies
             _warm_up(policy, pool, specs[0].task, horizon, width)
@@ -245,7 +246,7 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
                     slots[i] = _start_slot(pool, pending.popleft(), clients[i] if clients else None, settings)
             deciding = [s for s in slots if s is not None and s.broker.needs_chunk]
             if deciding:
-                _hand_out_chunks(deciding, None if clients else policy, horizon, width)
+                _hand_out_chunks(deciding, None if clients else policy, horizon, width, streams)
             for i, s in enumerate(slots):
                 if s is not None and _step_slot(s):
                     yield _finish(s, settings)
@@ -279,9 +280,10 @@ def _start_slot(pool: EnvPool, spec: EpisodeSpec, client, settings: RolloutSetti
     return slot
 
 
-def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int) -> None:
+def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int, streams: bool = False) -> None:
     """A new chunk into the broker of each slot in `deciding`, from one batched `policy` call, or (policy None)
-    from each slot's own client; every slot's flow noise is drawn from its own episode's generator."""
+    from each slot's own client; every slot's flow noise is drawn from its own episode's generator. `streams`:
+    the policy takes one stream id per observation (each episode's key)."""
     noise = np.stack([s.rng.standard_normal((horizon, width), dtype=np.float32) for s in deciding])
     if policy is None:  # one request per env; the noise travels with the request (docs/serve.md)
         for s, x in zip(deciding, noise, strict=True):
@@ -289,14 +291,23 @@ def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int) ->
             out = s.client.infer({**s.obs, "noise": x})
             s.broker.set_chunk(out)
             s.timing.append(_timing_row(out, 1, 1e3 * (time.perf_counter() - t0)))
-            s.wam_calls += bool((out.get("prior") or {}).get("queried", False))
+            s.wam_calls += _wam_ran(out)
         return
-    kw = {"streams": [s.spec.key for s in deciding]} if _takes_streams(policy) else {}  # an episode: one stream
+    kw = {"streams": [s.spec.key for s in deciding]} if streams else {}  # an episode: one stream
     outs = policy.infer_batch([s.obs for s in deciding], noise=noise, **kw)
     for s, out in zip(deciding, outs, strict=True):
         s.broker.set_chunk(out)
         s.timing.append(_timing_row(out, len(deciding)))
-        s.wam_calls += bool((out.get("prior") or {}).get("queried", bool(out.get("timing", {}).get("wam_ms"))))
+        s.wam_calls += _wam_ran(out)
+
+
+def _wam_ran(out: dict) -> bool:
+    """Whether the WAM ran for this chunk: the reply's own word ("prior": {"queried"}), else (a policy that does
+    not say) whether it timed a WAM call."""
+    prior = out.get("prior")
+    if isinstance(prior, dict) and "queried" in prior:
+        return bool(prior["queried"])
+    return bool(out.get("timing", {}).get("wam_ms"))
 
 
 def _takes_streams(policy) -> bool:

@@ -14,7 +14,7 @@ UNCERTAINTY_DRAWS = 4  # the online WAM's draws for an uncertainty-gated policy 
 
 def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool, need_image: bool,
                       seed: int = 0, need_uncertainty: bool = False):
-    from worldpilot.wam.cache import PriorCache, PriorCacheError
+    from worldpilot.wam.cache import PRIOR_FIELDS, PriorCache, PriorCacheError
     from worldpilot.wam.source import CachedPriors, OnlineWam
     from worldpilot.wam.tiny_wam import load_wam
 
@@ -59,6 +59,6 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
             # the tiny WAM predicts at the control rate; external priors say so in their manifest (or are stretched)
             "trajectory_rate": 1.0 if m.get("source") == "tiny-wam" else m.get("trajectory_rate"),
             "uncertainty_draws": int(m.get("uncertainty_draws", 0)) if need_uncertainty else 0}
-    fields = tuple(f for f in ("latent", "trajectory", "trajectory_mask", "image", "uncertainty") if f in cache.fields
+    fields = tuple(f for f in PRIOR_FIELDS if f in cache.fields
                    and (f != "image" or need_image) and (f != "uncertainty" or need_uncertainty))
     return CachedPriors(cache, fields), info

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from worldpilot.checkpoint import save_policy
 from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
+from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.fileio import write_json
 from worldpilot.schedule import warmup_cosine_lr
@@ -103,6 +104,11 @@ class TrainRun:
     fsdp_param_dtype: str = "float32"  # fsdp: the dtype parameters are gathered in for compute
     activation_checkpointing: bool = False  # fsdp: recompute every sharded block in backward
 
+    @property
+    def stale(self) -> tuple[int, int] | None:
+        """(max age, frames per decision) of --stale-prior, or None when it is off."""
+        return (self.stale_prior, self.stale_stride or self.lead_steps) if self.stale_prior else None
+
 
 def run_from_args(args: argparse.Namespace) -> TrainRun:
     """The parsed command line (`add_arguments`) as a TrainRun."""
@@ -149,10 +155,7 @@ def _add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="LeRobot v3 dataset directory (from `worldpilot collect`)")
-    p.add_argument("--key-map", default=None,
-                   help="which features are the cameras (and their names), the state and the action: 'libero' "
-                        "(LeRobot's LIBERO datasets) or KEY=ROLE,... e.g. image=agentview,wrist_image=wrist,"
-                        "state=state,actions=action (docs/data.md)")
+    p.add_argument("--key-map", default=None, help=KEY_MAP_HELP)
     p.add_argument("--priors", help="prior cache directory (from `worldpilot precompute`); not needed by baseline")
     p.add_argument("--preset", default=TrainRun.preset, choices=sorted(PRESETS),
                    help="ablation preset (docs/design.md §3)")
@@ -298,7 +301,7 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     if job.key_map:
         settings["key_map"] = job.key_map
     if job.stale_prior:  # only then, so that runs from before the option resume as they were
-        settings["stale"] = [job.stale_prior, job.stale_stride or job.lead_steps]
+        settings["stale"] = list(job.stale)
     if job.strategy != "ddp":
         settings["strategy"] = job.strategy
         settings["fsdp"] = {"param_dtype": job.fsdp_param_dtype,
@@ -367,9 +370,8 @@ def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> Ba
         features = (shared_encode_frames(model.backbone.encoder, ds, job.feature_cache, progress) if job.feature_cache
                     else encode_frames(model.backbone.encoder, ds, progress=progress))
     tc = job.optim
-    stale = (job.stale_prior, job.stale_stride or job.lead_steps) if job.stale_prior else None
     return BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
-                       info.rank, info.world_size, shift=job.shift_aug, features=features, stale=stale)
+                       info.rank, info.world_size, shift=job.shift_aug, features=features, stale=job.stale)
 
 
 def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: TrainState, save, info) -> None:

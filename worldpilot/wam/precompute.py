@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.wam.cache import CacheWriter
 from worldpilot.wam.source import OnlineWam
 from worldpilot.wam.tiny_wam import TinyWAM, load_wam
@@ -98,8 +99,7 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--wam", required=True, help="WAM directory (from `worldpilot train-wam`)")
     parser.add_argument("--data", required=True, help="dataset (LeRobot) whose frames get priors")
     parser.add_argument("--key-map", default=None,
-                        help="which features are the cameras (named), state and action: 'libero' or KEY=ROLE,... "
-                        "(docs/data.md, for a foreign dataset such as LeRobot's LIBERO)")
+                        help=KEY_MAP_HELP)
     parser.add_argument("--out", required=True, help="prior cache directory (created; an existing one is resumed)")
     parser.add_argument("--steps", type=int, default=5, help="WAM denoising steps")
     parser.add_argument("--latent-step", type=int, default=5, help="take the latent after this step (1, 3 or 5)")

@@ -7,14 +7,13 @@ generator seeded by (seed, sample["index"]), so a frame's prior does not depend 
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import torch
 
 from worldpilot.types import Observation, WamPrior
 from worldpilot.wam.cache import PriorCache
 from worldpilot.wam.tiny_wam import TinyWAM
+from worldpilot.wam.uncertainty import with_uncertainty
 
 
 def samples_to_observation(samples: list[dict]) -> Observation:
@@ -52,9 +51,4 @@ class OnlineWam:
         obs = samples_to_observation(samples)
         noise = self.wam.indexed_noise([int(s["index"]) for s in samples], self.seed)
         prior = self.wam.predict(obs, self.steps, self.latent_step, noise=noise, decode=self.decode_images)
-        if self.uncertainty_draws:
-            from worldpilot.wam.uncertainty import spread
-
-            prior = replace(prior, uncertainty=spread(self.wam, obs, prior, noise, self.uncertainty_draws, self.steps,
-                                                      self.latent_step))
-        return prior
+        return with_uncertainty(self.wam, obs, prior, noise, self.uncertainty_draws, self.steps, self.latent_step)

@@ -27,6 +27,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.fileio import atomic_write, write_json
 from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.wam.config import WAM_SIZES, make_wam_config
@@ -353,8 +354,7 @@ def _final_report(cfg, opts: TrainOptions, reports: dict, timings: dict, demos, 
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--data", required=True, help="demonstrations (LeRobot dataset) for action post-training")
     parser.add_argument("--key-map", default=None,
-                        help="which features are the cameras (named), state and action: 'libero' or KEY=ROLE,... "
-                        "(docs/data.md, for a foreign dataset such as LeRobot's LIBERO)")
+                        help=KEY_MAP_HELP)
     parser.add_argument("--pretrain-data", default=None, help="visually randomized corpus for phase 1 (action-free);"
                         " default: the demonstrations themselves (in-distribution control WAM)")
     parser.add_argument("--out", required=True, help="output WAM directory")

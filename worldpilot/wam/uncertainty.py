@@ -14,6 +14,7 @@ batch.
 from __future__ import annotations
 
 import zlib
+from dataclasses import replace
 
 import torch
 
@@ -34,6 +35,14 @@ def extra_noise(base: torch.Tensor, draws: int) -> torch.Tensor:
 def _repeat(obs: Observation, k: int) -> Observation:
     return Observation(obs.images.repeat_interleave(k, 0), [t for t in obs.instruction for _ in range(k)],
                        None if obs.state is None else obs.state.repeat_interleave(k, 0))
+
+
+def with_uncertainty(wam, obs: Observation, prior: WamPrior, noise: torch.Tensor, draws: int, steps: int,
+                     latent_step: int) -> WamPrior:
+    """`prior` with its `spread` as WamPrior.uncertainty; unchanged when `draws` is 0 (no uncertainty asked)."""
+    if not draws:
+        return prior
+    return replace(prior, uncertainty=spread(wam, obs, prior, noise, draws, steps, latent_step))
 
 
 def spread(wam, obs: Observation, prior: WamPrior, noise: torch.Tensor, draws: int, steps: int,
