@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 DEMO_PRESET ?= default
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install gl lint clean pretrained-encoder
+.PHONY: demo test install gl lint clean pretrained-encoder pretrained-encoder-metaworld
 
 install: $(STAMP) $(GL_STAMP)
 
@@ -54,6 +54,15 @@ pretrained-encoder: install
 	$(VENV)/bin/worldpilot pretrain-encoder --out $(ENCODER_BUILD) --scenes 100000 --steps 6000 --seed 0 --threads 2
 	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
 	  export_encoder('$(ENCODER_BUILD)', 'worldpilot/pretrained/tabletop_encoder')"
+
+# Metaworld's encoder (worldpilot/pretrained/metaworld_encoder; docs/metaworld.md): 30,000 MT10 grounding scenes,
+# 3,000 steps on both cores. Resumable.
+ENCODER_BUILD_MW ?= runs/pretrained-encoder-metaworld
+pretrained-encoder-metaworld: install
+	$(VENV)/bin/worldpilot pretrain-encoder --suite metaworld --out $(ENCODER_BUILD_MW) --scenes 30000 --steps 3000 \
+	  --seed 0 --threads 2 --workers 2
+	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
+	  export_encoder('$(ENCODER_BUILD_MW)', 'worldpilot/pretrained/metaworld_encoder')"
 
 demo: install
 	$(VENV)/bin/worldpilot demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)

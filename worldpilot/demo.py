@@ -25,11 +25,14 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 # the shipped encoder (encoder.json + encoder.safetensors), made by `make pretrained-encoder`
 PRETRAINED_ENCODER = Path(__file__).resolve().parent / "pretrained" / "tabletop_encoder"
+# per suite (Metaworld's: `make pretrained-encoder-metaworld`, docs/metaworld.md)
+PRETRAINED_ENCODERS = {"tabletop": PRETRAINED_ENCODER,
+                       "metaworld": Path(__file__).resolve().parent / "pretrained" / "metaworld_encoder"}
 # --suite metaworld: episodes run at 80 Hz for up to 500 steps; evaluation stops them here (the scripted experts
 # need 53-153 steps on average, docs/metaworld.md)
 METAWORLD_EVAL_MAX_STEPS = 250
@@ -81,17 +84,29 @@ PRESETS = {
 }
 
 
+# --suite metaworld: the same recipe with fewer evaluation episodes (an MT10 episode renders up to 250 steps at
+# ~9 ms a step, the tabletop's fewer and cheaper ones): 10 per (axis, level), i.e. one per task, and 50 unperturbed
+METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 10),
+                                   wam_only_episodes=min(pr.wam_only_episodes, 10))
+                     for name, pr in PRESETS.items()}
+
+
+def preset_for(suite: str, name: str) -> DemoPreset:
+    return (METAWORLD_PRESETS if suite == "metaworld" else PRESETS)[name]
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="demo size")
     p.add_argument("--out", default="runs/demo", help="output directory (re-use it to resume or skip stages)")
     p.add_argument("--policies", default="baseline,full", help="presets to train and compare")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld"),
-                   help="benchmark; metaworld (MT10) trains the tiny encoder from scratch (the shipped one and the "
-                        "grounding set are the tabletop's)")
+                   help="benchmark: the embedded tabletop, or Metaworld's MT10 (its own shipped encoder and sizes, "
+                        "docs/metaworld.md)")
     p.add_argument("--encoder", choices=("pretrained", "train"), default=None,
-                   help="start from the shipped pretrained encoder, or render the grounding set and pretrain one "
-                        "inside the demo (about 20 more minutes on 2 cores); default: the preset's (smoke: train)")
+                   help="start from the suite's shipped pretrained encoder, or render the suite's grounding set and "
+                        "pretrain one inside the demo (about 20 more minutes on 2 cores); default: the preset's "
+                        "(smoke: train)")
 
 
 class Stages:
@@ -155,27 +170,30 @@ def _needs_prior(preset: str) -> bool:
     return make_config(preset).needs_prior
 
 
-def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_lane: list) -> Path:
+def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_lane: list,
+             suite: str = "tabletop") -> Path:
     """The pretrained encoder's directory. `train` renders the grounding set (both cores), then pretrains the
     encoder on one core while `wam_lane` (the WAM, its prior cache) runs on the other; `pretrained` is the
     shipped one, checked here so that a missing file fails before anything is trained."""
     if mode == "pretrained":
         from worldpilot.fileio import matches_sha256
 
+        shipped = PRETRAINED_ENCODERS[suite]
         # the trainer checks the format and settings (train/ may not be imported here); here only the files
         try:
-            ok = matches_sha256(PRETRAINED_ENCODER / "encoder.safetensors", json.loads(
-                (PRETRAINED_ENCODER / "encoder.json").read_text())["files"]["encoder.safetensors"])
+            ok = matches_sha256(shipped / "encoder.safetensors", json.loads(
+                (shipped / "encoder.json").read_text())["files"]["encoder.safetensors"])
         except (OSError, ValueError, KeyError, TypeError):
             ok = False
         if not ok:
-            raise SystemExit(f"demo: the shipped encoder in {PRETRAINED_ENCODER} is missing or damaged (encoder.json "
-                             "unreadable, or encoder.safetensors' sha256 differs from it); rebuild it with "
-                             "`make pretrained-encoder` or run the demo with --encoder train")
-        return PRETRAINED_ENCODER
+            make = "pretrained-encoder" + ("" if suite == "tabletop" else f"-{suite}")
+            raise SystemExit(f"demo: the shipped encoder in {shipped} is missing or damaged (encoder.json "
+                             f"unreadable, or encoder.safetensors' sha256 differs from it); rebuild it with "
+                             f"`make {make}` or run the demo with --encoder train")
+        return shipped
     enc = out / "encoder"
-    enc_cmd = ["pretrain-encoder", "--out", str(enc), "--scenes", str(pr.scenes), "--steps", str(pr.encoder_steps),
-               "--seed", str(seed), "--threads", "1"]
+    enc_cmd = ["pretrain-encoder", "--suite", suite, "--out", str(enc), "--scenes", str(pr.scenes),
+               "--steps", str(pr.encoder_steps), "--seed", str(seed), "--threads", "1"]
     st.run("grounding-set", {"scenes": pr.scenes, "seed": seed},
            [[*enc_cmd, "--steps", "0", "--workers", "2"]])  # --steps 0: render the set only, on both cores
     st.run("encoder+wam+priors", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps,
@@ -196,25 +214,24 @@ def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: i
 def _collect(st: Stages, pr: DemoPreset, args, demos: Path, corpus: Path, tag: dict) -> None:
     """The demonstrations and the WAM's visually randomized corpus (`tag`: the suite, when not the tabletop)."""
     kick = pr.kick if args.suite == "tabletop" else 0.0  # the kicks are the tabletop expert's
+    # Metaworld's episodes render every step (~1 s each): on both cores
+    workers = ["--workers", "2"] if args.suite == "metaworld" else []
     st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, "kick": kick, **tag},
            [["collect", "--suite", args.suite, "--episodes", str(pr.demos), "--out", str(demos),
-             "--seed", str(args.seed), "--kick", str(kick)]])
+             "--seed", str(args.seed), "--kick", str(kick), *workers]])
     st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed, **tag},
            [["collect", "--suite", args.suite, "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
-             "visual", "--seed", str(args.seed + 1000)]])
+             "visual", "--seed", str(args.seed + 1000), *workers]])
 
 
 def run(args) -> int:
-    pr = PRESETS[args.preset]
+    pr = preset_for(args.suite, args.preset)
     out = Path(args.out)
     st = Stages(out)
     policies = [p for p in args.policies.split(",") if p]
     demos, corpus, wam, priors = out / "data/demos", out / "data/corpus", out / "wam", out / "priors"
     t_start = time.time()
-    if args.suite != "tabletop" and args.encoder:
-        raise SystemExit(f"demo: --encoder {args.encoder}: the shipped encoder and the grounding set are the "
-                         f"tabletop's; with --suite {args.suite} leave --encoder out (the encoder trains from scratch)")
-    mode = (args.encoder or pr.encoder) if args.suite == "tabletop" else "none"
+    mode = args.encoder or pr.encoder
     tag = {} if args.suite == "tabletop" else {"suite": args.suite}
     base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, **tag}
     _collect(st, pr, args, demos, corpus, tag)
@@ -222,7 +239,7 @@ def run(args) -> int:
     wam_lane = [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
                  "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam],
                 ["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]]
-    enc = _encoder(st, pr, mode, out, args.seed, wam_lane) if mode != "none" else None
+    enc = _encoder(st, pr, mode, out, args.seed, wam_lane, args.suite)
     if mode == "train":
         wam_lane = []  # done beside the encoder
 
@@ -306,7 +323,7 @@ def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds
     enc = enc_dir / "encoder.json" if enc_dir is not None else None
     if enc is not None and enc.exists():
         m = json.loads(enc.read_text())["metrics"]
-        where = "shipped" if enc_dir == PRETRAINED_ENCODER else "trained in this demo"
+        where = "shipped" if enc_dir in PRETRAINED_ENCODERS.values() else "trained in this demo"
         parts.append(f"Pretrained encoder ({where}), held-out grounding accuracy: agentview target "
                      f"{m['agentview_target']}, goal {m['agentview_goal']}, wrist target {m['wrist_target']}; "
                      f"target offset {m.get('target_offset_cm_median', '?')} cm (median).\n")

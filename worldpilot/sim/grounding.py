@@ -39,7 +39,6 @@ import mujoco
 import numpy as np
 
 from worldpilot.fileio import atomic_write, matches_sha256, read_format_json, sha256_file, write_json
-from worldpilot.sim.tabletop.tasks import TASKS
 
 FORMAT = "worldpilot-grounding/4"
 SEED_BASE = 10**9
@@ -256,17 +255,31 @@ def _write_shard(directory: Path, index: int, arrays: dict) -> dict:
     return {"file": name, "scenes": int(len(arrays["task"])), "sha256": sha256_file(directory / name)}
 
 
+def suite_shard(suite: str, index: int, n: int, *job) -> dict:
+    """`make_shard` of the suite's grounding module (the tabletop's here, Metaworld's in sim/metaworld/grounding.py)."""
+    if suite == "metaworld":
+        from worldpilot.sim.metaworld.grounding import make_shard as shard
+    elif suite == "tabletop":
+        shard = make_shard
+    else:
+        raise GroundingError(f"suite: expected 'tabletop' or 'metaworld', found {suite!r}")
+    return shard(index, n, *job)
+
+
 def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_size: int = 64, grid: int = 8,
                        workers: int = 1, tasks: list[str] | None = None, progress: bool = True,
-                       shard_size: int = SHARD) -> dict:
-    """Create (or finish) the grounding set in `directory`; returns its manifest."""
+                       shard_size: int = SHARD, suite: str = "tabletop") -> dict:
+    """Create (or finish) the grounding set of `suite` in `directory` (default tasks: the suite's); -> its
+    manifest."""
     from tqdm import tqdm
+
+    from worldpilot.sim.suites import get_suite
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    tasks = list(tasks or TASKS)
+    tasks = list(tasks or get_suite(suite).default_tasks)
     settings = {"scenes": scenes, "seed": seed, "image_size": image_size, "grid": grid, "tasks": tasks,
-                "shard_size": shard_size}
+                "shard_size": shard_size, **({"suite": suite} if suite != "tabletop" else {})}
     mpath = directory / "grounding.json"
     manifest = {"format": FORMAT, "settings": settings, "shards": []}
     if mpath.exists():
@@ -287,9 +300,9 @@ def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_
     pool = ProcessPoolExecutor(workers) if workers > 1 else None
     try:
         job = (seed, image_size, grid, tasks, shard_size)
-        futures = [(i, pool.submit(make_shard, i, sizes[i], *job) if pool else None) for i in todo]
+        futures = [(i, pool.submit(suite_shard, suite, i, sizes[i], *job) if pool else None) for i in todo]
         for i, fut in futures:
-            arrays = fut.result() if fut is not None else make_shard(i, sizes[i], *job)
+            arrays = fut.result() if fut is not None else suite_shard(suite, i, sizes[i], *job)
             manifest["shards"].append(_write_shard(directory, i, arrays))
             manifest["shards"].sort(key=lambda s: s["file"])
             write_json(mpath, manifest)

@@ -96,7 +96,8 @@ def export_encoder(src: str | Path, dst: str | Path) -> Path:
 
 
 def _settings(args, cfg: BackboneConfig) -> dict:
-    return {"scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+    return {**({"suite": args.suite} if args.suite != "tabletop" else {}),
+            "scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
             "geometry_weight": args.geometry_weight, "hand_state": args.hand_state,
             "backbone": encoder_config(cfg),
             # recorded so that an encoder made under the old multiplicative warm-up x cosine is neither taken
@@ -150,6 +151,8 @@ def held_out_split(data: dict) -> tuple[np.ndarray, np.ndarray]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="encoder directory (created, or resumed)")
+    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld"),
+                   help="whose scenes: the tabletop's 7 tasks, or Metaworld's MT10 (docs/metaworld.md)")
     p.add_argument("--scenes", type=int, default=60000, help="labelled scenes in the grounding set")
     p.add_argument("--steps", type=int, default=2500, help="training steps (0: only make the grounding set)")
     p.add_argument("--batch-size", type=int, default=64)
@@ -207,17 +210,18 @@ def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
 
 def run(args) -> int:
     from worldpilot.sim.grounding import load_grounding_set, make_grounding_set
-    from worldpilot.sim.tabletop import TabletopEnv  # the grounding set stores the tabletop's proprio state
+    from worldpilot.sim.suites import get_suite
 
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.scenes < 200 or args.steps < 0:
         raise SystemExit(f"pretrain-encoder: --scenes must be >= 200 (found {args.scenes}) and --steps >= 0 "
                          f"(found {args.steps})")
-    cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=TabletopEnv.state_dim if args.hand_state else 0)
+    suite = get_suite(args.suite)  # the grounding set stores the suite's proprio state
+    cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=len(suite.state_names) if args.hand_state else 0)
     grid = cfg.image_size // cfg.patch
     make_grounding_set(args.out / "grounding", args.scenes, args.seed, cfg.image_size, grid, args.workers,
-                       progress=not args.quiet)
+                       progress=not args.quiet, suite=args.suite)
     if args.steps == 0:
         print(f"pretrain-encoder: grounding set ready in {args.out / 'grounding'} (--steps 0: no training)")
         return 0
