@@ -47,3 +47,52 @@ def test_study_smoke_grid_end_to_end_then_resume(tmp_path, capsys):
     (res / "study.md").unlink()
     assert main(["study", "--grid", "smoke", "--out", str(res), "--report-only"]) == 0
     assert (res / "study.md").read_text() == md  # the same tables and paired intervals from the slim files
+
+
+def test_the_paper_grid_trains_baseline_at_breadth_on_the_clean_and_the_randomized_demos(tmp_path):
+    """The data-breadth control keeps the clean demonstrations every row has and adds the randomized ones
+    (`train --extra-data`), with no WAM; `latent@demos-only-wam` steers `latent` by the demonstrations-only WAM."""
+    import argparse
+
+    from worldpilot.study import GRIDS, _cell_commands
+    from worldpilot.train.trainer import add_arguments, run_from_args
+
+    cells, _, sizes = GRIDS["paper"]
+    by_name = {c.name: c for c in cells}
+    assert "baseline@randomized" not in by_name
+    train, ev = _cell_commands(tmp_path, by_name["baseline@breadth"], 0, sizes, record=True)
+    assert train[0] == "train" and ev[0] == "eval"
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    job = run_from_args(parser.parse_args(train[1:]))
+    assert job.data == str(tmp_path / "data" / "demos")
+    assert job.extra_data == (str(tmp_path / "data" / "demos-randomized"),)
+    assert (job.preset, job.priors, job.wam) == ("baseline", None, None)
+    assert job.feature_cache == str(tmp_path / "features")
+    plain = run_from_args(parser.parse_args(_cell_commands(tmp_path, by_name["baseline"], 0, sizes, True)[0][1:]))
+    assert plain.extra_data == () and plain.data == job.data
+    latent = run_from_args(parser.parse_args(
+        _cell_commands(tmp_path, by_name["latent@demos-only-wam"], 0, sizes, True)[0][1:]))
+    assert latent.preset == "latent" and latent.priors == str(tmp_path / "priors" / "demos-only")
+    assert latent.extra_data == ()
+
+
+def test_report_only_keeps_a_retired_cell_and_reads_the_breadth_controls(tmp_path, capsys):
+    """An exported study holding a cell the grid no longer has (the former `baseline@randomized`) still reports:
+    the old row under "Other cells"; the data-breadth controls that ran are read out with what each asks."""
+    rows = {"baseline": [1, 0, 1, 0], "baseline@breadth": [1, 1, 1, 0], "baseline@randomized": [0, 0, 1, 0]}
+    for name, wins in rows.items():
+        d = tmp_path / "cells" / f"{name}_s0"
+        d.mkdir(parents=True)
+        recs = [{"key": f"{g}/{i}", "group": g, "level": int(g != "id"), "episode": i, "task": "push",
+                 "success": bool(w), "steps": 20} for g in ("id", "camera") for i, w in enumerate(wins)]
+        (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert main(["study", "--grid", "paper", "--out", str(tmp_path), "--seeds", "0", "--report-only"]) == 0
+    assert "cells not in the grid" in capsys.readouterr().out
+    md = (tmp_path / "study.md").read_text()
+    other = md.split("## Other cells", 1)[1].split("##", 1)[0]
+    assert "| baseline@randomized |" in other
+    assert "| baseline@breadth |" in md.split("## Data breadth", 1)[1].split("##", 1)[0]
+    assert "- `baseline@breadth` vs `baseline`: do the randomized frames alone" in md
+    data = json.loads((tmp_path / "study.json").read_text())
+    assert ("baseline@breadth", "baseline", "control") in {(o["a"], o["b"], o["kind"]) for o in data["orderings"]}

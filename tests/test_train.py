@@ -140,6 +140,9 @@ def test_the_command_line_builds_a_train_run_with_the_library_defaults():
     job = run_from_args(parser.parse_args(["--data", "D", "--out", "O", "--preset", "baseline", "--steps", "7",
                                            "--online-wam", "--lr", "0.001"]))
     assert (job.preset, job.online_wam, job.optim) == ("baseline", True, TrainConfig(steps=7, lr=0.001))
+    assert job.extra_data == ()
+    job = run_from_args(parser.parse_args(["--data", "D", "--extra-data", "B", "--extra-data", "C", "--out", "O"]))
+    assert (job.data, job.extra_data) == ("D", ("B", "C"))
 
 
 def test_a_shared_feature_cache_is_reused_and_trains_the_same_policy(data, tmp_path):
@@ -228,3 +231,98 @@ def test_uncertainty_gated_training_and_its_policy(data, tmp_path):
     assert policy.infer(obs)["actions"].shape == (10, 5)
     with pytest.raises(SystemExit, match="--uncertainty-gate"):
         train(data, tmp_path / "base", "--steps", "1", "--uncertainty-gate")
+
+
+@pytest.fixture(scope="module")
+def data_b(tmp_path_factory):
+    """A second dataset with the same features: the demonstrations again under visual randomization."""
+    out = tmp_path_factory.mktemp("data_b") / "b"
+    assert main(["collect", "--suite", "tabletop", "--episodes", "2", "--seed", "7", "--randomize", "visual",
+                 "--out", str(out)]) == 0
+    return out
+
+
+def test_two_datasets_are_one_union_of_frames_and_no_chunk_crosses_between_them(data, data_b):
+    """`--extra-data`'s ConcatDataset: every position reads its own dataset's frame (A's, then B's), an action chunk
+    ends with its episode at the boundary, batches draw from both, and the statistics are those of the union."""
+    import numpy as np
+
+    from worldpilot.data.concat import ConcatDataset
+    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.train.loader import batch_indices
+
+    a, b = LeRobotDataset(data), LeRobotDataset(data_b)
+    ds = ConcatDataset([a, b], [str(data), str(data_b)])
+    n = len(a)
+    assert len(ds) == n + len(b)
+    for i in range(len(ds)):
+        src, k = (a, i) if i < n else (b, i - n)
+        got, want = ds[i], src[k]
+        assert (got["actions"] == want["actions"]).all() and (got["action_mask"] == want["action_mask"]).all(), i
+        assert (got["images"] == want["images"]).all() and got["dataset"] == int(i >= n), i
+        start, end = ds.episode_start(i), ds.future_frame_index(i, ds.action_horizon)
+        assert (start < n) == (i < n) and (end < n) == (i < n), i  # never into the other dataset
+    last = ds[n - 1]  # A's last frame: its chunk repeats A's last action, masked, and never reads B's first
+    assert last["action_mask"].tolist() == [True] + [False] * (ds.action_horizon - 1)
+    assert (last["actions"] == a[n - 1]["actions"][0]).all() and not (last["actions"] == b[0]["actions"][0]).all()
+    assert ds.episode_start(n) == n and ds.episode_start(n - 1) < n
+    drawn = np.concatenate([batch_indices(len(ds), 32, step, seed=0) for step in range(20)])
+    assert (drawn < n).any() and (drawn >= n).any() and drawn.max() < len(ds)
+    actions = np.stack([ds[i]["actions"][0] for i in range(len(ds))])
+    assert np.allclose(ds.stats["action"]["mean"], actions.mean(0), atol=1e-4)
+    assert np.allclose(ds.stats["action"]["std"], actions.std(0), atol=1e-4)
+    assert int(ds.stats["action"]["count"][0]) == len(ds)
+
+
+def test_training_on_extra_data_uses_its_frames_and_its_own_feature_cache(data, data_b, tmp_path, capsys):
+    """`train --data A --extra-data B` trains another policy than A alone, records B, keys its feature cache by
+    both datasets (A's cache is not reused for A + B), and a --resume must name the same extra datasets."""
+    from worldpilot.demo import PRETRAINED_ENCODER
+
+    enc = ("--encoder", str(PRETRAINED_ENCODER), "--steps", "2", "--feature-cache", str(tmp_path / "feat"))
+    train(data, tmp_path / "a", *enc)
+    (only_a,) = (tmp_path / "feat").glob("features-*.pt")
+    train(data, tmp_path / "ab", *enc, "--extra-data", str(data_b))
+    files = sorted((tmp_path / "feat").glob("features-*.pt"))
+    assert len(files) == 2 and only_a in files
+    import torch
+
+    from worldpilot.data.dataset import LeRobotDataset
+
+    (both,) = [f for f in files if f != only_a]
+    frames = len(LeRobotDataset(data)) + len(LeRobotDataset(data_b))
+    assert len(torch.load(both, weights_only=True)["features"]) == frames
+    wa = load_file(tmp_path / "a" / "state" / "model.safetensors")
+    wab = load_file(tmp_path / "ab" / "state" / "model.safetensors")
+    assert any((wa[k] - wab[k]).abs().max() > 1e-6 for k in wa if wa[k].is_floating_point())
+    cfg = json.loads((tmp_path / "ab" / "checkpoint" / "config.json").read_text())
+    assert cfg["extra"]["extra_datasets"] == [str(data_b)] and cfg["extra"]["dataset"] == str(data)
+    assert "extra_datasets" not in json.loads((tmp_path / "a" / "checkpoint" / "config.json").read_text())["extra"]
+    capsys.readouterr()
+    resume = ["train", "--data", str(data), "--preset", "baseline", "--out", str(tmp_path / "ab"), "--encoder",
+              str(PRETRAINED_ENCODER), "--steps", "3", "--batch-size", "4", "--warmup", "2", "--quiet", "--resume"]  # no B
+    assert main(resume) == 2
+    assert f"cannot resume: setting 'extra_data' was ['{data_b}'], now None" in capsys.readouterr().err
+
+
+def test_a_mismatched_extra_dataset_is_refused_naming_the_field(data, tmp_path, capsys):
+    small = tmp_path / "small"
+    assert main(["collect", "--suite", "tabletop", "--episodes", "1", "--image-size", "32", "--out", str(small)]) == 0
+    capsys.readouterr()
+    args = ["train", "--data", str(data), "--extra-data", str(small), "--preset", "baseline", "--out",
+            str(tmp_path / "run"), "--steps", "1", "--quiet"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"--extra-data {small}: image shape expected (64, 64, 3) (as in --data {data}), found (32, 32, 3)" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_extra_data_is_refused_with_priors_and_twice_the_same_dataset(data, data_b, tmp_path):
+    with pytest.raises(SystemExit, match=r"--extra-data: WAM priors are cached per dataset.*found --preset baseline "
+                                         r"--priors"):
+        train(data, tmp_path / "p", "--extra-data", str(data_b), "--priors", str(tmp_path / "priors"))
+    with pytest.raises(SystemExit, match=r"found --preset full$"):
+        train(data, tmp_path / "f", "--extra-data", str(data_b), "--preset", "full")
+    with pytest.raises(SystemExit, match=r"the same directory as --data"):
+        train(data, tmp_path / "twice", "--extra-data", str(data))
+    assert not any((tmp_path / d).exists() for d in ("p", "f", "twice"))

@@ -7,7 +7,7 @@ process, two at a time, resumable per cell.
 Shared first (stages of `worldpilot demo`, skipped when done): the demonstrations, the WAM's randomized corpus,
 and only the WAMs and prior caches the grid's cells need (the main WAM; the action-free one; the action-free one
 pretrained on the corpus alone; the WAM trained on the demonstrations alone; latents from denoising step 1 / 3;
-demonstrations collected under the corpus's visual randomization for the randomized baseline). Then every cell
+demonstrations collected under the corpus's visual randomization, added to the clean ones for `baseline@breadth`). Then every cell
 trains its policy (`train`, its seed) and evaluates it on the same scenes and seeds as every other cell (`eval`);
 a cell whose eval/results.json exists is skipped, a killed one resumes. At the end DIR/study.md holds the tables
 (mean over seeds, pooled 95 % Wilson interval over seeds and episodes, paired differences against `baseline`
@@ -32,12 +32,18 @@ from worldpilot.demo import PRETRAINED_ENCODER, Stages
 
 @dataclass(frozen=True)
 class Cell:
-    """One trained-and-evaluated policy: `preset` on the prior cache `prior` (None: no WAM) and the dataset `data`."""
+    """One trained-and-evaluated policy: `preset` on the prior cache `prior` (None: no WAM), trained on the dataset
+    `data` plus the frames of the datasets `extra` (`train --extra-data`; a preset without a WAM only)."""
 
     name: str  # its row in the tables, e.g. "full", "full@step1"
     preset: str
     prior: str | None = "main"
-    data: str = "demos"  # "demos" | "demos-randomized"
+    data: str = "demos"  # a dataset under DIR/data
+    extra: tuple[str, ...] = ()  # e.g. ("demos-randomized",)
+
+    @property
+    def datasets(self) -> tuple[str, ...]:
+        return (self.data, *self.extra)
 
 
 @dataclass(frozen=True)
@@ -72,8 +78,8 @@ PAPER_CELLS = (
     Cell("decoded-image", "decoded-image"), Cell("per-step", "per-step"), Cell("flow-init", "flow-init"),
     Cell("raw-prior", "raw-prior"), Cell("wam-only", "wam-only"),
     Cell("full@step1", "full", "step1"), Cell("full@step3", "full", "step3"),
-    Cell("full@demos-only-wam", "full", "demos-only"),
-    Cell("baseline@randomized", "baseline", None, "demos-randomized"),
+    Cell("full@demos-only-wam", "full", "demos-only"), Cell("latent@demos-only-wam", "latent", "demos-only"),
+    Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",)),
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
@@ -109,7 +115,7 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
     randomized demonstrations are collected with the rest of the data when any cell of the grid reads them."""
     demos, corpus = out / "data/demos", out / "data/corpus"
     coll = ["collect", "--episodes", str(sz.demos), "--seed", "0", "--kick", str(sz.kick)]
-    randomized = any(c.data == "demos-randomized" for c in grid_cells)
+    randomized = any("demos-randomized" in c.datasets for c in grid_cells)
     second = [["collect", "--episodes", str(sz.corpus), "--out", str(corpus), "--randomize", "visual", "--seed", "1000"]]
     if randomized:
         second.append([*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"])
@@ -166,11 +172,13 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = Fals
     """The commands still to run for a cell (resuming what a killed study left); `record`: the commands of a fresh
     cell, as the report states them."""
     d = out / "cells" / f"{c.name}_s{seed}"
-    data = out / "data" / c.data
+    data = ["--data", str(out / "data" / c.data)]
+    for x in c.extra:  # frames added to the clean ones (baseline@breadth)
+        data += ["--extra-data", str(out / "data" / x)]
     wam = out / "wam" / PRIORS[c.prior][0] if c.prior else None
     prior = ["--priors", str(out / "priors" / c.prior), "--wam", str(wam)] if c.prior else []
     resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() and not record else []
-    train = ["train", "--data", str(data), *prior, "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
+    train = ["train", *data, *prior, "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
     trained = None if record else _trained_steps(d / "run")
     if c.preset == "wam-only":  # nothing to optimize: its checkpoint (step 0) is the whole training
         trained = sz.policy_steps if trained is not None else None
@@ -238,13 +246,25 @@ def _selection(args) -> tuple[tuple[Cell, ...], tuple[int, ...], Sizes]:
     return cells, seeds, sz
 
 
+def _stray_cells(out: Path, cells: tuple[Cell, ...]) -> tuple[Cell, ...]:
+    """The cells a study directory holds that its grid no longer has (a renamed or retired row, e.g. the former
+    `baseline@randomized`): --report-only keeps them, under "Other cells", instead of dropping their results."""
+    known = {c.name for c in cells}
+    names = sorted({p.name.rsplit("_s", 1)[0] for p in (out / "cells").glob("*_s*") if p.is_dir()} - known)
+    if names:
+        print(f"[study] {out / 'cells'} holds cells not in the grid, reported under \"Other cells\": "
+              f"{', '.join(names)}", flush=True)
+    return tuple(Cell(n, "unknown", None) for n in names)
+
+
 def run(args) -> int:
     from worldpilot.study_export import export, history, report_only
 
     cells, seeds, sz = _selection(args)
     out = Path(args.out)
     if args.report_only:
-        return report_only(out, args.grid, list(cells), list(seeds), sz)
+        strays = () if args.cells else _stray_cells(out, cells)
+        return report_only(out, args.grid, [*cells, *strays], list(seeds), sz)
     st = Stages(out, tag="study")
     t0 = time.time()
     _shared(st, out, list(cells), sz, list(GRIDS[args.grid][0]))

@@ -28,7 +28,7 @@ TABLES = (
     ("Table 5: how the trajectory enters (single token, flow init, per-step tokens, raw)",
      ("full", "flow-init", "per-step", "raw-prior")),
     ("Data breadth: the WAM's broader data or steering?",
-     ("baseline", "baseline@randomized", "full", "full@demos-only-wam")),
+     ("baseline", "baseline@breadth", "latent", "latent@demos-only-wam", "full", "full@demos-only-wam")),
 )
 
 
@@ -41,8 +41,23 @@ ORDERINGS = (
     ("full", "decoded-image"), ("full@step1", "decoded-image"), ("full@step3", "decoded-image"),
     ("full", "flow-init"), ("flow-init", "per-step"), ("per-step", "raw-prior"), ("full", "wam-only"),
 )
-# the data-breadth control: no ordering in the paper, a question it leaves open
-CONTROLS = (("full", "full@demos-only-wam"), ("baseline@randomized", "baseline"), ("full", "baseline@randomized"))
+# the data-breadth controls: no ordering in the paper, a question it leaves open. A steered row against the same
+# row steered by the WAM trained on the demonstrations alone (no randomized corpus) asks whether the gain needs
+# the WAM's broader data; `baseline@breadth` (the clean demonstrations plus the same randomized frames, no WAM)
+# against `baseline` asks whether those frames alone help a policy without a WAM; and the steered rows against it
+# whether steering adds anything beyond seeing the same visual breadth.
+CONTROLS = (("full", "full@demos-only-wam"), ("latent", "latent@demos-only-wam"), ("baseline@breadth", "baseline"),
+            ("full", "baseline@breadth"), ("latent", "baseline@breadth"))
+# what each control asks, printed under the report's table of orderings
+CONTROL_QUESTIONS = {
+    ("full", "full@demos-only-wam"): "does `full`'s steering need the WAM's broader data (a WAM that saw only the "
+                                     "demonstrations steers the control row)?",
+    ("latent", "latent@demos-only-wam"): "does `latent`'s steering need the WAM's broader data?",
+    ("baseline@breadth", "baseline"): "do the randomized frames alone, added to the clean demonstrations, help a "
+                                      "policy without a WAM?",
+    ("full", "baseline@breadth"): "does `full` beat a policy without a WAM that saw the same visual breadth?",
+    ("latent", "baseline@breadth"): "does `latent` beat a policy without a WAM that saw the same visual breadth?",
+}
 SLIM_KEYS = ("key", "group", "level", "episode", "task", "success", "steps")  # what results/study keeps per episode
 
 
@@ -129,6 +144,19 @@ def _orderings(pooled: dict[str, list[dict]], diff) -> tuple[str, list[dict]]:
     return "\n".join(lines) + "\n", rows
 
 
+def _control_notes(rows: list[dict]) -> str:
+    """What each data-breadth control in `rows` (the orderings' records) asks, and what this grid says."""
+    lines = [f"- `{r['a']}` vs `{r['b']}`: {CONTROL_QUESTIONS[(r['a'], r['b'])]} {_fmt(r['diff'])}: {r['verdict']}."
+             for r in rows if r["kind"] == "control"]
+    if not lines:
+        return ""
+    return ("### The data-breadth controls, read\n\nA steered row against the same row steered by the WAM trained on "
+            "the demonstrations alone separates \"the WAM saw broader data\" from the steering itself: a gap above 0 "
+            "credits the randomized corpus, a level one says the steering helps as much without it. `baseline@breadth` (the clean demonstrations plus "
+            "the randomized ones, no WAM) against `baseline` tells whether the randomized frames alone help the "
+            "policy. Each a − b of Total with its paired 95 % interval:\n\n" + "\n".join(lines) + "\n")
+
+
 def _table(rows: tuple[str, ...], summaries: dict, diffs: dict[str, str]) -> str:
     lines = ["| row | ID | Total | per seed (ID / Total) | Total − baseline, paired | paper (LIBERO-Plus Total) |",
              "| --- | ---: | ---: | --- | ---: | ---: |"]
@@ -163,6 +191,8 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     parts.append("## The paper's orderings, tested\n\nEach claim \"a > b\" as the paired difference of Total "
                  "(each of a's episodes against b's on the same scene and seed): *reproduces* when its 95 % interval "
                  "lies above 0, *refuted* when below, else *within noise*.\n\n" + text)
+    if notes := _control_notes(data["orderings"]):
+        parts.append(notes)
     from worldpilot.study_plots import plot_axes, plot_latent_step
 
     figs = [f for f in (plot_axes(summaries, out / "axes.png"), plot_latent_step(summaries, out / "latent_step.png", PAPER))

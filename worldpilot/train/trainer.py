@@ -71,6 +71,7 @@ class TrainRun:
 
     data: str
     out: str
+    extra_data: tuple[str, ...] = ()  # more datasets whose frames join --data's (a preset without a WAM only)
     key_map: str | None = None  # 'libero' or KEY=ROLE,...: a foreign dataset's cameras, state and action
     preset: str = "full"
     priors: str | None = None  # prior cache directory; not needed by presets without a WAM
@@ -103,6 +104,9 @@ class TrainRun:
     strategy: str = "ddp"  # ddp | fsdp (worldpilot/train/fsdp.py)
     fsdp_param_dtype: str = "float32"  # fsdp: the dtype parameters are gathered in for compute
     activation_checkpointing: bool = False  # fsdp: recompute every sharded block in backward
+
+    def __post_init__(self):
+        object.__setattr__(self, "extra_data", tuple(str(d) for d in self.extra_data or ()))
 
     @property
     def stale(self) -> tuple[int, int] | None:
@@ -155,6 +159,11 @@ def _add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="LeRobot v3 dataset directory (from `worldpilot collect`)")
+    p.add_argument("--extra-data", action="append", default=None, metavar="DATA",
+                   help="another dataset whose frames are added to --data's (repeat for more): batches are drawn "
+                        "from the union, normalized with the frame-weighted merge of their statistics; the datasets "
+                        "must agree on cameras, image shape, state and action widths and fps. Only for presets "
+                        "without a WAM (baseline): prior caches are per dataset, so --priors and --online-wam are refused")
     p.add_argument("--key-map", default=None, help=KEY_MAP_HELP)
     p.add_argument("--priors", help="prior cache directory (from `worldpilot precompute`); not needed by baseline")
     p.add_argument("--preset", default=TrainRun.preset, choices=sorted(PRESETS),
@@ -237,11 +246,9 @@ def train(job: TrainRun) -> Path:
 def _train(job: TrainRun, info) -> Path:
     if job.threads:
         torch.set_num_threads(job.threads)
-    from worldpilot.data.dataset import LeRobotDataset
-
     tc = job.optim
     out = Path(job.out)
-    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon, key_map=job.key_map)
+    ds = training_dataset(job)
     priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam, job.uncertainty_gate)
     image_size = int(ds[0]["images"].shape[1])
     encoder = _pretrained_encoder(job)
@@ -277,6 +284,37 @@ def _train(job: TrainRun, info) -> Path:
     return out
 
 
+def training_dataset(job: TrainRun):
+    """The frames to train on: the LeRobotDataset of --data, or with --extra-data the ConcatDataset of --data and
+    every extra dataset (worldpilot/data/concat.py), after refusing what extra datasets cannot go with."""
+    from worldpilot.data.dataset import LeRobotDataset
+
+    if job.extra_data:
+        _check_extra_data(job)
+    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon, key_map=job.key_map)
+    if not job.extra_data:
+        return ds
+    from worldpilot.data.concat import ConcatDataset
+
+    extras = [LeRobotDataset(d, action_horizon=job.action_horizon, key_map=job.key_map) for d in job.extra_data]
+    return ConcatDataset([ds, *extras], [str(job.data), *job.extra_data])
+
+
+def _check_extra_data(job: TrainRun) -> None:
+    """--extra-data: no WAM prior (its caches are per dataset) and no dataset twice."""
+    wam = [f for f, on in (("--priors", job.priors), ("--online-wam", job.online_wam)) if on]
+    if make_config(job.preset).needs_prior or wam:
+        found = " ".join([f"--preset {job.preset}", *wam])
+        raise SystemExit("train --extra-data: WAM priors are cached per dataset, so extra datasets need a preset "
+                         f"without a WAM (e.g. --preset baseline) and no --priors or --online-wam; found {found}")
+    seen = {Path(job.data).resolve(): "--data"}
+    for d in job.extra_data:
+        if Path(d).resolve() in seen:
+            raise SystemExit(f"train --extra-data {d}: expected a dataset not given before, found the same "
+                             f"directory as {seen[Path(d).resolve()]} (its frames would count twice)")
+        seen[Path(d).resolve()] = f"--extra-data {d}"
+
+
 def _pretrained_encoder(job: TrainRun) -> tuple[dict, dict] | None:
     """(weights, encoder.json) of `job.encoder`, read and hash-checked once; None without one."""
     if not job.encoder:
@@ -295,11 +333,15 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
              "uncertainty_draws": prior_info.get("uncertainty_draws", 0),
              "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
+    if job.extra_data:  # only then, so that a one-dataset run records and resumes as before
+        extra["extra_datasets"] = list(job.extra_data)
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
                 "shift_aug": job.shift_aug, "encoder": job.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
     if job.key_map:
         settings["key_map"] = job.key_map
+    if job.extra_data:
+        settings["extra_data"] = list(job.extra_data)
     if job.stale_prior:  # only then, so that runs from before the option resume as they were
         settings["stale"] = list(job.stale)
     if job.strategy != "ddp":
