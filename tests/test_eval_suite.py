@@ -197,3 +197,18 @@ def test_three_shards_merged_equal_one_unsharded_run(run_dir, tmp_path):
         merge([tmp_path / "s0", tmp_path / "s1", tmp_path / "other"], tmp_path / "bad")
     with pytest.raises(SystemExit):
         main(["eval", "--checkpoint", str(run_dir), "--out", str(tmp_path / "x"), "--shard", "3/3"])
+
+
+def test_env_pool_keeps_at_most_max_free_idle_envs_and_closes_the_rest():
+    """Without a cap an eval worker kept (tasks x slots) idle envs; on Metaworld that reached 10 GB."""
+    from worldpilot.eval.rollout import EnvPool
+
+    pool = EnvPool(32, "tabletop", max_free=2)
+    envs = [pool.get(t, None) for t in ("push", "push", "push", "stack")]
+    for e in envs:
+        pool.put(e)
+    assert pool.idle == 2
+    closed = [e for e in envs if e._renderer is None]
+    assert len(closed) == 2 and all(e.task == "push" for e in closed)  # the task with the most idle envs gives way
+    assert pool.get("stack", None) is envs[3]  # a kept env is reused
+    pool.close()

@@ -235,3 +235,41 @@ def test_visual_randomization_draws_per_seed_and_keeps_state(clean):
     e.close()
     assert np.array_equal(a["agentview"], a2["agentview"]) and _diff(a["agentview"], b["agentview"]) > 2.0
     assert _diff(a["agentview"], clean["agentview"]) > 2.0 and np.array_equal(a["state"], clean["state"])
+
+
+@pytest.mark.parametrize("task", ["pick-place-v3", "door-open-v3", "window-open-v3"])
+def test_wrist_view_skips_the_arm_links_with_the_same_pixels(task):
+    """The gripper camera never sees the Sawyer's links (scene.ARM_BODIES), so it renders without them: the image
+    must be the one the full scene gives, along an expert episode; the agentview still draws the arm."""
+    import mujoco
+
+    from worldpilot.sim.metaworld import scene as MS
+    from worldpilot.sim.tabletop.render import _OFF_FLAGS
+
+    env = MetaworldEnv(task)
+    r = env._renderer
+    everything = mujoco.MjvOption()
+    everything.geomgroup[:] = r.option.geomgroup
+    assert everything.geomgroup[MS.ARM_GROUP] == 1 and r.camera_options[env.wrist_cam].geomgroup[MS.ARM_GROUP] == 0
+
+    def full_render(cam):
+        r.renderer.update_scene(env.data, camera=cam, scene_option=everything)
+        for f in _OFF_FLAGS:
+            r.renderer.scene.flags[f] = 0
+        return r.renderer.render().copy()
+
+    env.reset(seed=4)
+    expert = make_expert(env, noise=0.2, seed=4)
+    expert.reset()
+    for t in range(120):
+        if t % 30 == 0:
+            np.testing.assert_array_equal(r.render(env.data, env.wrist_cam), full_render(env.wrist_cam))
+        executed, _ = expert.act_pair()
+        if env._advance(executed):
+            break
+    no_arm = mujoco.MjvOption()
+    no_arm.geomgroup[:] = everything.geomgroup
+    no_arm.geomgroup[MS.ARM_GROUP] = 0
+    r.renderer.update_scene(env.data, camera=r.free_cam, scene_option=no_arm)
+    assert (r.renderer.render() != r.render(env.data)).any(-1).sum() > 50  # the arm shows in the agentview
+    env.close()

@@ -56,8 +56,29 @@ def test_demo_names_the_rebuild_when_the_shipped_encoder_is_damaged(tmp_path, mo
 
     (tmp_path / "encoder.json").write_bytes((PRETRAINED_ENCODER / "encoder.json").read_bytes())
     (tmp_path / "encoder.safetensors").write_bytes(b"not the weights")
-    monkeypatch.setattr(demo, "PRETRAINED_ENCODER", tmp_path)
-    with pytest.raises(SystemExit, match="make pretrained-encoder"):
+    monkeypatch.setitem(demo.PRETRAINED_ENCODERS, "tabletop", tmp_path)
+    monkeypatch.setitem(demo.PRETRAINED_ENCODERS, "metaworld", tmp_path)
+    with pytest.raises(SystemExit, match="make pretrained-encoder` or"):
         demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, [])
+    with pytest.raises(SystemExit, match="make pretrained-encoder-metaworld"):
+        demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, [], "metaworld")
     (tmp_path / "encoder.safetensors").write_bytes((PRETRAINED_ENCODER / "encoder.safetensors").read_bytes())
     assert demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, []) == tmp_path
+
+
+def test_shipped_metaworld_encoder_reads_metaworlds_state_and_still_sees_its_sim():
+    """worldpilot/pretrained/metaworld_encoder (`make pretrained-encoder-metaworld`), on 40 MT10 scenes it never saw."""
+    from worldpilot.demo import PRETRAINED_ENCODERS
+    from worldpilot.sim.metaworld import MT10, MetaworldEnv
+    from worldpilot.sim.metaworld.grounding import make_shard as metaworld_shard
+
+    torch.set_num_threads(1)
+    where = PRETRAINED_ENCODERS["metaworld"]
+    _, meta = load_encoder(where)
+    assert meta["backbone"]["hand_state_dim"] == MetaworldEnv.state_dim and meta["settings"]["suite"] == "metaworld"
+    assert meta["stored_dtype"] == "float16" and (where / "encoder.safetensors").stat().st_size < 5 * 2**20
+    enc = load_grounded_encoder(where)
+    shard = metaworld_shard(index=10**5, n=40, seed=7, image_size=enc.cfg.image_size, grid=enc.grid, tasks=list(MT10))
+    m = _evaluate(enc, shard, shard["task"])
+    assert m["agentview_target"] >= 0.9, m
+    assert m["target_position_cm_median"] <= max(2.0, 2 * meta["metrics"]["target_position_cm_median"]), m

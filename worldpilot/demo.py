@@ -84,11 +84,13 @@ PRESETS = {
 }
 
 
-# --suite metaworld: the same recipe with fewer evaluation episodes (an MT10 episode renders up to 250 steps at
-# ~9 ms a step, the tabletop's fewer and cheaper ones): 10 per (axis, level), i.e. one per task, and 50 unperturbed
-METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 10),
-                                   wam_only_episodes=min(pr.wam_only_episodes, 10))
+# --suite metaworld: the same recipe, sized for its costlier episodes (up to 250 steps of ~7 ms of rendering and
+# physics; a first default run with 3,500 policy steps and 10 episodes per (axis, level) took 37 min,
+# docs/metaworld.md): 8 episodes per (axis, level) and 40 unperturbed, and 2,500 policy steps in the default
+METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 8),
+                                   wam_only_episodes=min(pr.wam_only_episodes, 8))
                      for name, pr in PRESETS.items()}
+METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], policy_steps=2500)
 
 
 def preset_for(suite: str, name: str) -> DemoPreset:

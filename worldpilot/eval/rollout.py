@@ -159,13 +159,16 @@ def make_perturbation(spec: EpisodeSpec):
 
 
 class EnvPool:
-    """Envs kept per task and reused: building one (MuJoCo model + renderer) costs ~0.1 s, a reset ~15 ms."""
+    """Envs kept per task and reused: building one (MuJoCo model + renderer) costs ~0.1 s, a reset ~15 ms. At most
+    `max_free` idle envs are kept (the oldest of the task with the most idle ones is closed first): without a cap
+    the pool grows to (tasks x slots) envs, ~50 MB each on Metaworld (an eval worker reached 10 GB)."""
 
-    def __init__(self, image_size: int, suite: str = "tabletop"):
+    def __init__(self, image_size: int, suite: str = "tabletop", max_free: int = 16):
         from worldpilot.sim.suites import get_suite
 
         self.image_size = image_size
         self.suite = get_suite(suite)
+        self.max_free = int(max_free)
         self._free: dict[str, list] = {}
 
     def get(self, task: str, perturbation):
@@ -178,6 +181,13 @@ class EnvPool:
 
     def put(self, env) -> None:
         self._free.setdefault(env.task, []).append(env)
+        while sum(len(v) for v in self._free.values()) > self.max_free:
+            envs = max(self._free.values(), key=len)
+            envs.pop(0).close()
+
+    @property
+    def idle(self) -> int:
+        return sum(len(v) for v in self._free.values())
 
     def close(self) -> None:
         for envs in self._free.values():
@@ -230,7 +240,7 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     horizon, width = int(meta["action_horizon"]), int(meta["action_dim"])
     if n > horizon:
         raise ValueError(f"replan_every ({n}) exceeds the policy's chunk of {horizon} actions")
-    pool = EnvPool(_image_size(meta), settings.suite)
+    pool = EnvPool(_image_size(meta), settings.suite, max_free=min(settings.envs, len(specs)))
     if width != len(pool.suite.action_names):
         raise ValueError(f"action_dim: the {settings.suite} suite takes {len(pool.suite.action_names)}-D actions "
                          f"{pool.suite.action_names}, found a policy with {width}")

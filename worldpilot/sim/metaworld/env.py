@@ -70,6 +70,9 @@ class MetaworldEnv(RenderedEnv, gym.Env):
         self._renderer = FastRenderer(self.model, image_size)
         _show_only_goal_sites(self.model, self.mw)
         self.wrist_cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, MS.WRIST_CAMERA)
+        MS.group_arm_links(self.model)  # the arm behind the gripper camera: skipped there (same pixels, ~3x faster)
+        self._renderer.option.geomgroup[MS.ARM_GROUP] = 1
+        self._renderer.skip_group(self.wrist_cam, MS.ARM_GROUP)
         img = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict({
             "agentview": img, "wrist": img,

@@ -26,6 +26,24 @@ MUTABLE = ("light_dir", "light_pos", "light_diffuse", "light_ambient", "light_sp
            "mat_rgba")
 
 
+# The Sawyer's links from the pedestal to the wrist flange: ~62k of the scene's ~67k mesh faces, never in view of
+# the gripper camera (a segmentation scan of expert episodes over MT10 found none of their pixels there), so the
+# wrist view skips them; the agentview draws them. ARM_GROUP is a geom group MuJoCo's default option hides.
+ARM_BODIES = ("pedestal", "pedestal_feet", "torso", "controller_box", "right_arm_base_link", "right_l0", "head",
+              "screen", "right_l1", "right_l1_2", "right_l2", "right_l3", "right_l4", "right_l5", "right_l6",
+              "right_hand")
+ARM_GROUP = 5
+
+
+def group_arm_links(model: mujoco.MjModel) -> np.ndarray:
+    """Move the visual geoms of ARM_BODIES into ARM_GROUP (geom groups only select what is drawn; contacts go by
+    contype / conaffinity); -> their geom ids."""
+    bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ARM_BODIES]
+    geoms = np.flatnonzero(np.isin(model.geom_bodyid, [b for b in bodies if b >= 0]) & (model.geom_group == 1))
+    model.geom_group[geoms] = ARM_GROUP
+    return geoms
+
+
 def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     axis = axis / np.linalg.norm(axis)
     return v * np.cos(angle) + np.cross(axis, v) * np.sin(angle) + axis * np.dot(axis, v) * (1 - np.cos(angle))

@@ -78,6 +78,11 @@ class FastRenderer:
 
     def __init__(self, model: mujoco.MjModel, size: int):
         self.model = model
+        # GL buffers sized for what is drawn: the model's offscreen buffer (Metaworld's asks 640 x 480) and its
+        # shadow map (4096^2 by default; shadows are off here) otherwise cost ~150 MB per renderer in llvmpipe.
+        # Same pixels (tests/test_metaworld.py, tests/test_sim_env.py)
+        model.vis.global_.offwidth = model.vis.global_.offheight = size
+        model.vis.quality.shadowsize = 0
         self.renderer = mujoco.Renderer(model, size, size)
         _LIVE.add(self)
         if not _HOOKED:
@@ -87,6 +92,14 @@ class FastRenderer:
         self.free_cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.option = mujoco.MjvOption()
         self.option.geomgroup[S.HIDDEN_GROUP] = 0
+        self.camera_options: dict[int, mujoco.MjvOption] = {}  # model camera id -> its own option (`skip_group`)
+
+    def skip_group(self, camera: int, group: int) -> None:
+        """Draw `camera` without the geoms of `group` (which every other view draws): geometry the camera never
+        sees (e.g. the arm behind a gripper camera) still costs its triangles in a software renderer."""
+        opt = self.camera_options.setdefault(camera, mujoco.MjvOption())
+        opt.geomgroup[:] = self.option.geomgroup
+        opt.geomgroup[group] = 0
 
     def set_pose(self, pose: CameraPose) -> None:
         self.free_cam.lookat[:] = pose.lookat
@@ -96,7 +109,8 @@ class FastRenderer:
 
     def render(self, data: mujoco.MjData, camera: int | None = None) -> np.ndarray:
         """Agentview (the free camera) when `camera` is None, else the model camera with that id."""
-        self.renderer.update_scene(data, camera=self.free_cam if camera is None else camera, scene_option=self.option)
+        option = self.option if camera is None else self.camera_options.get(camera, self.option)
+        self.renderer.update_scene(data, camera=self.free_cam if camera is None else camera, scene_option=option)
         flags = self.renderer.scene.flags
         for f in _OFF_FLAGS:
             flags[f] = 0
