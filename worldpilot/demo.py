@@ -85,12 +85,13 @@ PRESETS = {
 
 
 # --suite metaworld: the same recipe, sized for its costlier episodes (up to 250 steps of ~7 ms of rendering and
-# physics; a first default run with 3,500 policy steps and 10 episodes per (axis, level) took 37 min,
-# docs/metaworld.md): 8 episodes per (axis, level) and 40 unperturbed, and 2,500 policy steps in the default
-METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 8),
-                                   wam_only_episodes=min(pr.wam_only_episodes, 8))
+# physics, ~81 frames a demonstration to precompute): the default at 350 demonstrations (35 per MT10 task), 2,500
+# policy steps and 6 episodes per (axis, level) (30 unperturbed) fits 30 minutes; with 490, 3,500 and 10 it took
+# 37 (docs/metaworld.md). The other presets only evaluate fewer episodes
+METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 6),
+                                   wam_only_episodes=min(pr.wam_only_episodes, 6))
                      for name, pr in PRESETS.items()}
-METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], policy_steps=2500)
+METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], demos=350, policy_steps=2500)
 
 
 def preset_for(suite: str, name: str) -> DemoPreset:
