@@ -17,7 +17,7 @@ import hashlib
 
 import numpy as np
 
-from worldpilot.data.dataset import DatasetError
+from worldpilot.data.dataset import DatasetError, EpisodeBounds
 from worldpilot.data.stats import aggregate_stats
 
 
@@ -55,7 +55,7 @@ def merge_stats(stats: list[dict], frames: list[int]) -> dict:
     return out
 
 
-class ConcatDataset:
+class ConcatDataset(EpisodeBounds):
     """`datasets` (LeRobotDataset, the same action horizon) as one dataset of their frames end to end; `names`:
     how the command line named each (for errors). See the module docstring."""
 
@@ -97,13 +97,3 @@ class ConcatDataset:
     def frame_images(self, i: int) -> np.ndarray:
         j, k = self.locate(i)
         return self.datasets[j].frame_images(k)
-
-    def episode_start(self, i):
-        """Position of the first frame of frame position i's episode (int, or array for arrays)."""
-        out = self._ep_start[i]
-        return int(out) if np.ndim(out) == 0 else out
-
-    def future_frame_index(self, i, offset):
-        """Position `offset` frames after i within i's episode, clamped to its last frame (int, or array for arrays)."""
-        out = np.minimum(np.asarray(i) + np.asarray(offset), self._ep_end[i])
-        return int(out) if out.ndim == 0 else out

@@ -221,7 +221,25 @@ def read_meta(root) -> Meta:
     return Meta(root, info, tasks, rows)
 
 
-class LeRobotDataset:
+class EpisodeBounds:
+    """Episode lookups over `_ep_start` / `_ep_end` (per frame position: its episode's first and last frame), for
+    a dataset and for several laid end to end (data/concat.py)."""
+
+    _ep_start: np.ndarray
+    _ep_end: np.ndarray
+
+    def episode_start(self, i):
+        """Position of the first frame of frame position i's episode (int, or array for arrays)."""
+        out = self._ep_start[i]
+        return int(out) if np.ndim(out) == 0 else out
+
+    def future_frame_index(self, i, offset):
+        """Position `offset` frames after i within i's episode, clamped to its last frame (int, or array for arrays)."""
+        out = np.minimum(np.asarray(i) + np.asarray(offset), self._ep_end[i])
+        return int(out) if out.ndim == 0 else out
+
+
+class LeRobotDataset(EpisodeBounds):
     """Frames of a LeRobot dataset as training samples (see the module docstring).
 
     `ds[i]`, `ds.frame_images(i)` and `ds.future_frame_index(i, k)` take positions 0..len-1 over the
@@ -379,16 +397,6 @@ class LeRobotDataset:
         if not self.camera_keys:
             return np.zeros((0, *self.image_shape), np.uint8)
         return np.stack([self._images[k][i] for k in self.camera_keys])
-
-    def episode_start(self, i):
-        """Position of the first frame of frame position i's episode (int, or array for arrays)."""
-        out = self._ep_start[i]
-        return int(out) if np.ndim(out) == 0 else out
-
-    def future_frame_index(self, i, offset):
-        """Position `offset` frames after i within i's episode, clamped to its last frame (int, or array for arrays)."""
-        out = np.minimum(np.asarray(i) + np.asarray(offset), self._ep_end[i])
-        return int(out) if out.ndim == 0 else out
 
     def __getitem__(self, i: int) -> dict:
         if not -self.num_frames <= i < self.num_frames:

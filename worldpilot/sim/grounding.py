@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import itertools
 import json
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
@@ -217,12 +219,35 @@ def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks:
     from worldpilot.sim.tabletop import TabletopEnv
 
     envs = {t: TabletopEnv(t, image_size=image_size) for t in tasks}
+    kinds = ShardKinds(_scene, _trajectory_scenes, label_scene, geometry, lambda task: task in GOAL_TASKS)
+    return build_shard(envs, kinds, index, n, seed, grid, tasks, shard_size)
+
+
+@dataclass(frozen=True)
+class ShardKinds:
+    """What a suite's grounding set does per scene: `scene(env, rng, seed)` lays out a placed-hand scene;
+    `trajectory(envs, tasks, n, seed, index)` yields (task, env) along expert episodes; `label(env, grid)` ->
+    images, heat, fine; `geometry(env)` -> (14,); `has_goal(task)` -> bool."""
+
+    scene: Callable
+    trajectory: Callable
+    label: Callable
+    geometry: Callable
+    has_goal: Callable
+
+
+def build_shard(envs: dict, kinds: ShardKinds, index: int, n: int, seed: int, grid: int, tasks: list[str],
+                shard_size: int = SHARD) -> dict:
+    """One shard from `envs` (task -> env, closed here): (1 - TRAJ_SHARE) placed-hand scenes, then expert frames;
+    each scene is labelled while its env is in that state (the scenes are generated lazily)."""
+    env0 = next(iter(envs.values()))
+    size = env0.image_size
     rng = np.random.default_rng([seed, index])
-    images = np.zeros((n, 2, image_size, image_size, 3), np.uint8)
+    images = np.zeros((n, 2, size, size, 3), np.uint8)
     heat = np.zeros((n, 2, 2, grid * grid), np.float16)
-    fine = np.zeros((n, 2, 2, (image_size // 2) ** 2), np.uint8)
+    fine = np.zeros((n, 2, 2, (size // 2) ** 2), np.uint8)
     geom = np.zeros((n, GEOMETRY_DIM), np.float32)
-    state = np.zeros((n, TabletopEnv.state_dim), np.float32)
+    state = np.zeros((n, env0.state_dim), np.float32)
     instr, task_of = [], []
     n_placed = n - int(round(n * TRAJ_SHARE))
 
@@ -230,22 +255,21 @@ def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks:
         for i in range(n_placed):
             k = index * shard_size + i
             task = tasks[k % len(tasks)]
-            _scene(envs[task], rng, SEED_BASE + seed * 10**7 + k)
+            kinds.scene(envs[task], rng, SEED_BASE + seed * 10**7 + k)
             yield task, envs[task]
 
     try:
-        # lazily: each scene is labelled while its env is in that state
-        scenes = itertools.chain(placed(), _trajectory_scenes(envs, tasks, n - n_placed, seed, index))
+        scenes = itertools.chain(placed(), kinds.trajectory(envs, tasks, n - n_placed, seed, index))
         for i, (task, env) in enumerate(scenes):
-            images[i], heat[i], fine[i] = label_scene(env, grid)
-            geom[i], state[i] = geometry(env), env._state()
+            images[i], heat[i], fine[i] = kinds.label(env, grid)
+            geom[i], state[i] = kinds.geometry(env), env._state()
             instr.append(env.instruction)
             task_of.append(task)
     finally:
         for e in envs.values():
             e.close()
     return {"images": images, "heat": heat, "fine": fine, "geometry": geom, "state": state, "instruction": np.array(instr),
-            "task": np.array(task_of), "has_goal": np.array([t in GOAL_TASKS for t in task_of]),
+            "task": np.array(task_of), "has_goal": np.array([bool(kinds.has_goal(t)) for t in task_of]),
             "trajectory": np.arange(n) >= n_placed}
 
 

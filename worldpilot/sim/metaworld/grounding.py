@@ -17,11 +17,9 @@ and the physics).
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 
-from worldpilot.sim.grounding import GEOMETRY_DIM, SEED_BASE, SHARD, TRAJ_EVERY, TRAJ_NOISE, TRAJ_SHARE
+from worldpilot.sim.grounding import GEOMETRY_DIM, SEED_BASE, SHARD, TRAJ_EVERY, TRAJ_NOISE, ShardKinds, build_shard
 
 LABEL_RADIUS_PX = 2.5  # at 64 px; scaled with the image size
 
@@ -147,32 +145,5 @@ def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks:
     from worldpilot.sim.metaworld.env import MetaworldEnv
 
     envs = {t: MetaworldEnv(t, image_size=image_size) for t in tasks}
-    rng = np.random.default_rng([seed, index])
-    images = np.zeros((n, 2, image_size, image_size, 3), np.uint8)
-    heat = np.zeros((n, 2, 2, grid * grid), np.float16)
-    fine = np.zeros((n, 2, 2, (image_size // 2) ** 2), np.uint8)
-    geom = np.zeros((n, GEOMETRY_DIM), np.float32)
-    state = np.zeros((n, MetaworldEnv.state_dim), np.float32)
-    instr, task_of = [], []
-    n_placed = n - int(round(n * TRAJ_SHARE))
-
-    def placed():
-        for i in range(n_placed):
-            k = index * shard_size + i
-            task = tasks[k % len(tasks)]
-            _scene(envs[task], rng, SEED_BASE + seed * 10**7 + k)
-            yield task, envs[task]
-
-    try:
-        scenes = itertools.chain(placed(), _trajectory_scenes(envs, tasks, n - n_placed, seed, index))
-        for i, (task, env) in enumerate(scenes):
-            images[i], heat[i], fine[i] = label_scene(env, grid)
-            geom[i], state[i] = geometry(env), env._state()
-            instr.append(env.instruction)
-            task_of.append(task)
-    finally:
-        for e in envs.values():
-            e.close()
-    return {"images": images, "heat": heat, "fine": fine, "geometry": geom, "state": state,
-            "instruction": np.array(instr), "task": np.array(task_of), "has_goal": np.ones(n, bool),
-            "trajectory": np.arange(n) >= n_placed}
+    kinds = ShardKinds(_scene, _trajectory_scenes, label_scene, geometry, lambda task: True)  # every task has a goal
+    return build_shard(envs, kinds, index, n, seed, grid, tasks, shard_size)
