@@ -30,22 +30,27 @@ Scene seeds start at 10**9, far from the seeds `collect` and `eval` use.
 
 from __future__ import annotations
 
-import itertools
 import json
-from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from worldpilot.fileio import atomic_write, matches_sha256, read_format_json, sha256_file, write_json
+from worldpilot.sim.shards import (  # noqa: F401 (the shard constants, re-exported)
+    GEOMETRY_DIM,
+    SEED_BASE,
+    SHARD,
+    TRAJ_EVERY,
+    TRAJ_NOISE,
+    TRAJ_SHARE,
+    ShardKinds,
+    build_shard,
+)
 
 FORMAT = "worldpilot-grounding/4"
-SEED_BASE = 10**9
 GOAL_TASKS = ("pick_place", "place_in_container", "stack", "drawer_place")
-SHARD = 2000
 
 
 class GroundingError(RuntimeError):
@@ -95,9 +100,6 @@ def goal_point(env) -> np.ndarray | None:
     if ep.task == "drawer_place":
         return env.drawer_pos()
     return None
-
-
-GEOMETRY_DIM = 14
 
 
 def geometry(env) -> np.ndarray:
@@ -190,11 +192,6 @@ def _hold(env, name: str, yaw: float) -> None:
         mujoco.mj_step(env.model, env.data)
 
 
-TRAJ_SHARE = 0.5  # of each shard: frames of noisy expert episodes (the states the policy meets), not placed hands
-TRAJ_EVERY = 3  # every 3rd frame of an episode (neighbouring frames are near copies)
-TRAJ_NOISE = 0.3  # std of the executed-action noise (collect uses 0.2): a little wider than the demonstrations
-
-
 def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: int):
     """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes, n in all, tasks in turn."""
     from worldpilot.sim.tabletop import expert_steps
@@ -221,56 +218,6 @@ def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks:
     envs = {t: TabletopEnv(t, image_size=image_size) for t in tasks}
     kinds = ShardKinds(_scene, _trajectory_scenes, label_scene, geometry, lambda task: task in GOAL_TASKS)
     return build_shard(envs, kinds, index, n, seed, grid, tasks, shard_size)
-
-
-@dataclass(frozen=True)
-class ShardKinds:
-    """What a suite's grounding set does per scene: `scene(env, rng, seed)` lays out a placed-hand scene;
-    `trajectory(envs, tasks, n, seed, index)` yields (task, env) along expert episodes; `label(env, grid)` ->
-    images, heat, fine; `geometry(env)` -> (14,); `has_goal(task)` -> bool."""
-
-    scene: Callable
-    trajectory: Callable
-    label: Callable
-    geometry: Callable
-    has_goal: Callable
-
-
-def build_shard(envs: dict, kinds: ShardKinds, index: int, n: int, seed: int, grid: int, tasks: list[str],
-                shard_size: int = SHARD) -> dict:
-    """One shard from `envs` (task -> env, closed here): (1 - TRAJ_SHARE) placed-hand scenes, then expert frames;
-    each scene is labelled while its env is in that state (the scenes are generated lazily)."""
-    env0 = next(iter(envs.values()))
-    size = env0.image_size
-    rng = np.random.default_rng([seed, index])
-    images = np.zeros((n, 2, size, size, 3), np.uint8)
-    heat = np.zeros((n, 2, 2, grid * grid), np.float16)
-    fine = np.zeros((n, 2, 2, (size // 2) ** 2), np.uint8)
-    geom = np.zeros((n, GEOMETRY_DIM), np.float32)
-    state = np.zeros((n, env0.state_dim), np.float32)
-    instr, task_of = [], []
-    n_placed = n - int(round(n * TRAJ_SHARE))
-
-    def placed():
-        for i in range(n_placed):
-            k = index * shard_size + i
-            task = tasks[k % len(tasks)]
-            kinds.scene(envs[task], rng, SEED_BASE + seed * 10**7 + k)
-            yield task, envs[task]
-
-    try:
-        scenes = itertools.chain(placed(), kinds.trajectory(envs, tasks, n - n_placed, seed, index))
-        for i, (task, env) in enumerate(scenes):
-            images[i], heat[i], fine[i] = kinds.label(env, grid)
-            geom[i], state[i] = kinds.geometry(env), env._state()
-            instr.append(env.instruction)
-            task_of.append(task)
-    finally:
-        for e in envs.values():
-            e.close()
-    return {"images": images, "heat": heat, "fine": fine, "geometry": geom, "state": state, "instruction": np.array(instr),
-            "task": np.array(task_of), "has_goal": np.array([bool(kinds.has_goal(t)) for t in task_of]),
-            "trajectory": np.arange(n) >= n_placed}
 
 
 def _write_shard(directory: Path, index: int, arrays: dict) -> dict:

@@ -1,5 +1,5 @@
 """The grounding set on Metaworld: labelled MT10 scenes for pretraining the policy's encoder (`pretrain-encoder
---suite metaworld`), in the tabletop's shard format (worldpilot/sim/grounding.py).
+--suite metaworld`), in the tabletop's shard format (worldpilot/sim/grounding.py, worldpilot/sim/shards.py).
 
 The *target* is the task's object as Metaworld's scripted policies read it (the 39-D state's slot 4:7: the puck,
 the door or drawer handle, the button, the window handle, the peg); the *goal* is the task's goal position
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from worldpilot.sim.grounding import GEOMETRY_DIM, SEED_BASE, SHARD, TRAJ_EVERY, TRAJ_NOISE, ShardKinds, build_shard
+from worldpilot.sim.shards import GEOMETRY_DIM, SEED_BASE, SHARD, TRAJ_EVERY, TRAJ_NOISE, ShardKinds, build_shard
 
 LABEL_RADIUS_PX = 2.5  # at 64 px; scaled with the image size
 
