@@ -181,7 +181,7 @@ class EnvPool:
 
     def put(self, env) -> None:
         self._free.setdefault(env.task, []).append(env)
-        while sum(len(v) for v in self._free.values()) > self.max_free:
+        while self.idle > self.max_free:
             envs = max(self._free.values(), key=len)
             envs.pop(0).close()
 
