@@ -1,8 +1,11 @@
-"""What the online WAM costs, and what reusing its prior saves and loses: `baseline`, `full` with a fresh prior at
-every decision (the paper), and `full` reusing each episode's prior for m decisions (`eval --prior-every m`).
+"""What the online WAM costs, and what cheaper priors save and lose: `baseline`, `full` with a fresh prior at
+every decision (the paper), and `full` reusing each episode's prior for m decisions (`eval --prior-every m`),
+re-querying on a change of the VLA's features (`--prior-feature-trigger`), running fewer WAM steps
+(`--wam-stop-step`), or with the WAM beside the policy (async).
 
     python benchmarks/prior_budget.py --baseline runs/demo/runs/baseline --full runs/demo/runs/full \
-        --every 2,4 [--stale runs/stale/run] --out runs/prior_budget [--episodes 5] [--workers 2]
+        --every 2,4 [--stop 1] [--step1 RUN] [--feature-trigger 0.1] [--async] [--stale runs/stale/run] \
+        --out runs/prior_budget [--episodes 5] [--workers 2]
 
 Printed in one run, per policy setting:
   - success: ID and Total on the suite (the 7 axes, 5 levels, --episodes per (axis, level)), the same scenes and
@@ -14,6 +17,10 @@ Printed in one run, per policy setting:
     what one robot waits), and the batch-1 mean against `baseline`'s: with the same replanning, decisions per env
     step are the same for every setting, so this ratio is the amortized cost per env step.
 --stale: a `full` run trained with `train --stale-prior M` (it is told its prior's age), evaluated at each m too.
+--step1: a `full` run trained on the WAM's latent after denoising step 1 (the study's full@step1 cell): with WAM
+stop 1 its latent is the one it was trained on and the WAM runs one step instead of five.
+--async: batch-1 rows only; their WAM calls column counts the decisions that waited for the WAM (a stream's first),
+not the priors the background thread computed.
 --only LABELS: run just those settings (';'-separated labels, as the table prints them); the others are read from
 --out when finished there, so two processes can share the work and a last call prints the whole table.
 Every evaluation is an `eval` directory under --out, resumed when re-run (finished settings are not re-run).
@@ -27,10 +34,17 @@ import platform
 import time
 from pathlib import Path
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from worldpilot.eval import report
 from worldpilot.eval.suite import evaluate
+from worldpilot.prior_reuse import PriorPlan
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x]
 
 
 def _records(d: Path) -> list[dict]:
@@ -50,12 +64,33 @@ def _latency(recs: list[dict]) -> dict:
     return {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95)), "mean": float(v.mean())}
 
 
-def _settings(args) -> list[tuple[str, str, int]]:
-    """(label, checkpoint, prior_every) of every setting, baseline and every-decision full first."""
-    rows = [("baseline", args.baseline, 1), ("full", args.full, 1)]
-    rows += [(f"full, prior every {m}", args.full, m) for m in args.every]
+@dataclass(frozen=True)
+class Setting:
+    label: str
+    checkpoint: str
+    plan: PriorPlan
+    batch1_only: bool = False  # async: what it gets depends on timing, so only the one-robot run is measured
+
+
+def _settings(args) -> list[Setting]:
+    """Every setting, baseline and every-decision full first."""
+    rows = [Setting("baseline", args.baseline, PriorPlan()), Setting("full", args.full, PriorPlan())]
+    rows += [Setting(f"full, prior every {m}", args.full, PriorPlan(every=m)) for m in args.every]
+    rows += [Setting(f"full, WAM stop {k}", args.full, PriorPlan(stop_step=k)) for k in args.stop]
+    if args.step1:
+        rows.append(Setting("full@step1, WAM stop 1", args.step1, PriorPlan(stop_step=1)))
+        rows += [Setting(f"full@step1, WAM stop 1, prior every {m}", args.step1, PriorPlan(every=m, stop_step=1))
+                 for m in args.every]
+    for t in args.feature_trigger:
+        rows.append(Setting(f"full, prior every {args.trigger_every} or features moved {t:g}", args.full,
+                            PriorPlan(every=args.trigger_every, feature_trigger=t)))
     if args.stale:
-        rows += [(f"full stale-trained, prior every {m}", args.stale, m) for m in args.every]
+        rows += [Setting(f"full stale-trained, prior every {m}", args.stale, PriorPlan(every=m)) for m in args.every]
+    if args.asynchronous:
+        rows.append(Setting("full, WAM beside the policy (async)", args.full, PriorPlan(asynchronous=True), True))
+        if args.step1:
+            rows.append(Setting("full@step1, WAM stop 1, async", args.step1,
+                                PriorPlan(stop_step=1, asynchronous=True), True))
     return rows
 
 
@@ -63,23 +98,28 @@ def _tag(label: str) -> str:
     return label.replace(", ", "_").replace(" ", "-")
 
 
-def _done(args, label: str) -> bool:
-    return all((args.out / d / "results.json").is_file() for d in (_tag(label), f"{_tag(label)}_batch1"))
+def _done(args, s: Setting) -> bool:
+    dirs = [f"{_tag(s.label)}_batch1"] + ([] if s.batch1_only else [_tag(s.label)])
+    return all((args.out / d / "results.json").is_file() for d in dirs)
 
 
-def _run(args, label: str, checkpoint: str, every: int) -> dict:
-    tag = _tag(label)
-    common = dict(replan_every=args.replan_every, videos=0, progress=False, prior_every=every, torch_threads=1,
-                  wam_dir=None if label == "baseline" else args.wam)
+def _run(args, s: Setting) -> dict:
+    tag = _tag(s.label)
+    common = dict(replan_every=args.replan_every, videos=0, progress=False, prior=s.plan, torch_threads=1,
+                  wam_dir=None if s.label == "baseline" else args.wam)
     t0 = time.time()
-    res = evaluate(checkpoint, args.out / tag, episodes=args.episodes, workers=args.workers,
-                   envs_per_worker=args.envs, **common)
-    evaluate(checkpoint, args.out / f"{tag}_batch1", episodes=args.latency_episodes, axes=[], workers=1,
-             envs_per_worker=1, **common)
-    print(f"[prior_budget] {label}: {time.time() - t0:.0f} s", flush=True)
-    recs = _records(args.out / tag)
-    return {"label": label, "every": every, "results": res, "records": recs, "calls": _calls(recs, label != "baseline"),
-            "batched": _latency(recs), "batch1": _latency(_records(args.out / f"{tag}_batch1"))}
+    res = recs = None
+    if not s.batch1_only:
+        res = evaluate(s.checkpoint, args.out / tag, episodes=args.episodes, workers=args.workers,
+                       envs_per_worker=args.envs, **common)
+        recs = _records(args.out / tag)
+    one = evaluate(s.checkpoint, args.out / f"{tag}_batch1", episodes=args.latency_episodes, axes=[], workers=1,
+                   envs_per_worker=1, **common)
+    print(f"[prior_budget] {s.label}: {time.time() - t0:.0f} s", flush=True)
+    recs1 = _records(args.out / f"{tag}_batch1")
+    return {"label": s.label, "results": res, "records": recs, "batch1_results": one,
+            "calls": _calls(recs or recs1, s.label != "baseline"), "batched": None if recs is None else _latency(recs),
+            "batch1": _latency(recs1)}
 
 
 def _diff(a: list[dict], b: list[dict]) -> str:
@@ -87,20 +127,27 @@ def _diff(a: list[dict], b: list[dict]) -> str:
     return f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
 
 
+def _cells(r: dict, base: dict, full: dict) -> list[str]:
+    res = r["results"]
+    if res is None:  # a batch-1-only row
+        return ["—"] * 4
+    return [report.format_cell(res["groups"]["id"]), report.format_cell(res["total"]),
+            "—" if r is full else _diff(r["records"], full["records"]),
+            "—" if r is base else _diff(r["records"], base["records"])]
+
+
 def table(rows: list[dict], envs: int) -> str:
     base, full = rows[0], rows[1]
     lines = ["| setting | ID | Total | Total − full, paired | Total − baseline, paired | WAM calls / episode | "
              f"decisions / episode | batched ({envs}) p50 / p95 ms | batch 1 p50 / p95 ms | batch-1 mean ms | "
-             "vs baseline |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "vs baseline | batch-1 ID |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
-        res = r["results"]
+        batched = "—" if r["batched"] is None else f"{r['batched']['p50']:.1f} / {r['batched']['p95']:.1f}"
+        one = r["batch1_results"]["groups"]["id"]
         lines.append(
-            f"| {r['label']} | {report.format_cell(res['groups']['id'])} | {report.format_cell(res['total'])} | "
-            f"{'—' if r is full else _diff(r['records'], full['records'])} | "
-            f"{'—' if r is base else _diff(r['records'], base['records'])} | "
-            f"{r['calls'][0]:.1f} | {r['calls'][1]:.1f} | "
-            f"{r['batched']['p50']:.1f} / {r['batched']['p95']:.1f} | {r['batch1']['p50']:.1f} / "
-            f"{r['batch1']['p95']:.1f} | {r['batch1']['mean']:.1f} | {r['batch1']['mean'] / base['batch1']['mean']:.2f}x |")
+            f"| {r['label']} | {' | '.join(_cells(r, base, full))} | {r['calls'][0]:.1f} | {r['calls'][1]:.1f} | "
+            f"{batched} | {r['batch1']['p50']:.1f} / {r['batch1']['p95']:.1f} | {r['batch1']['mean']:.1f} | "
+            f"{r['batch1']['mean'] / base['batch1']['mean']:.2f}x | {report.format_cell(one)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -110,8 +157,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--full", required=True, help="a full RUN directory (trained on fresh priors)")
     p.add_argument("--stale", default=None, help="optional: a full RUN trained with `train --stale-prior M`")
     p.add_argument("--wam", default=None, help="the WAM for the full runs (default: the one each checkpoint names)")
-    p.add_argument("--every", type=lambda s: [int(x) for x in s.split(",") if x], default=[2, 4],
+    p.add_argument("--every", type=_ints, default=[2, 4],
                    help="comma-separated reuse intervals m (decisions) to measure besides 1")
+    p.add_argument("--stop", type=_ints, default=[],
+                   help="comma-separated WAM stop steps k: `full` with only the WAM's first k denoising steps")
+    p.add_argument("--step1", default=None,
+                   help="optional: a full RUN trained on latents after WAM step 1 (the study's full@step1 cell); "
+                        "measured with WAM stop 1, at every decision and at each --every")
+    p.add_argument("--feature-trigger", type=lambda s: [float(x) for x in s.split(",") if x], default=[],
+                   help="comma-separated thresholds T: `full` re-querying when the VLA's pooled features moved by "
+                        "more than T of their norm, or every --trigger-every decisions")
+    p.add_argument("--trigger-every", type=int, default=8, help="the longest reuse with --feature-trigger")
+    p.add_argument("--async", dest="asynchronous", action="store_true",
+                   help="also the WAM beside the policy (batch-1 run only: its priors depend on timing)")
     p.add_argument("--out", type=Path, default=Path("runs/prior_budget"))
     p.add_argument("--episodes", type=int, default=5, help="episodes per (axis, level); ID gets 5x")
     p.add_argument("--latency-episodes", type=int, default=2, help="batch-1 run: unperturbed episodes x 5 levels")
@@ -126,9 +184,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--every: intervals >= 2 (1 is always measured), found {args.every}")
     only = None if args.only is None else [x.strip() for x in args.only.split(";") if x.strip()]
     settings = _settings(args)
-    if only is not None and not set(only) <= {s[0] for s in settings}:
-        p.error(f"--only: {sorted(set(only) - {s[0] for s in settings})} not among {[s[0] for s in settings]}")
-    rows = [_run(args, *s) for s in settings if only is None or s[0] in only or _done(args, s[0])]
+    if only is not None and not set(only) <= {s.label for s in settings}:
+        p.error(f"--only: {sorted(set(only) - {s.label for s in settings})} not among {[s.label for s in settings]}")
+    rows = [_run(args, s) for s in settings if only is None or s.label in only or _done(args, s)]
     if [r["label"] for r in rows[:2]] != ["baseline", "full"]:
         print(f"[prior_budget] ran {[r['label'] for r in rows]}; the table needs baseline and full (run them too)")
         return 0

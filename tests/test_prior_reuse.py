@@ -6,7 +6,7 @@ import torch
 from helpers import write_full_run
 
 from worldpilot.policy import Policy
-from worldpilot.prior_reuse import PriorReuse
+from worldpilot.prior_reuse import PriorPlan, PriorReuse
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +77,14 @@ def test_bad_reuse_settings_name_the_flag():
         PriorReuse(0)
     with pytest.raises(ValueError, match="prior_trigger"):
         PriorReuse(2, -1.0)
+    with pytest.raises(ValueError, match="prior_feature_trigger"):
+        PriorPlan(2, feature_trigger=0.0)
+    with pytest.raises(ValueError, match="wam_stop_step"):
+        PriorPlan(stop_step=0)
+    with pytest.raises(ValueError, match="prior_async"):
+        PriorPlan(every=2, asynchronous=True)
+    assert PriorPlan().record is None and PriorPlan(every=4).record == {"every": 4, "trigger": None}
+    assert PriorPlan(stop_step=1).record == {"every": 1, "trigger": None, "stop_step": 1}
 
 
 def test_eval_counts_wam_calls_and_records_the_reuse(run_dir, tmp_path):
@@ -84,12 +92,12 @@ def test_eval_counts_wam_calls_and_records_the_reuse(run_dir, tmp_path):
 
     kw = dict(episodes=1, axes=[], levels=[1], tasks=["open_drawer", "push"], replan_every=1, workers=1,
               envs_per_worker=2, videos=0, max_steps=6, progress=False)
-    res = evaluate(run_dir, tmp_path / "reuse", prior_every=3, **kw)
+    res = evaluate(run_dir, tmp_path / "reuse", prior=PriorPlan(every=3), **kw)
     assert res["timing"]["decisions_per_episode"] == 6 and res["timing"]["wam_calls_per_episode"] == 2
     every = evaluate(run_dir, tmp_path / "every", **kw)
     assert every["timing"]["wam_calls_per_episode"] == 6
     with pytest.raises(ValueError, match="other settings.*prior_reuse"):  # a resumed eval keeps its reuse setting
-        evaluate(run_dir, tmp_path / "reuse", prior_every=2, **kw)
+        evaluate(run_dir, tmp_path / "reuse", prior=PriorPlan(every=2), **kw)
 
 
 def test_the_server_holds_one_prior_per_connection(run_dir):
@@ -150,3 +158,66 @@ def test_the_wam_beside_the_policy_serves_the_freshest_finished_prior(run_dir):
     assert policy.metadata["prior_async"] is True
     with pytest.raises(ValueError, match="prior_async"):
         Policy.from_checkpoint(run_dir, prior_async=True, prior_every=2)
+
+
+def test_a_changed_image_triggers_a_fresh_prior_through_the_vla_features(run_dir):
+    """The feature trigger watches the backbone's own pooled H: the same observation reuses the prior, another
+    camera image (same state, same instruction) re-queries it."""
+    policy = Policy.from_checkpoint(run_dir, prior_every=100, prior_feature_trigger=0.05)
+    noise = np.zeros((10, 5), np.float32)
+    same, other = obs(0), obs(0)
+    other["agentview"] = obs(7)["agentview"]
+    assert policy.infer(same, noise=noise, stream="r")["prior"]["queried"]
+    assert not policy.infer(same, noise=noise, stream="r")["prior"]["queried"]
+    assert policy.infer(other, noise=noise, stream="r")["prior"]["queried"]
+    assert policy.metadata["prior_reuse"] == {"every": 100, "trigger": None, "feature_trigger": 0.05}
+    # the chunk is the one the policy gives without the trigger for the same prior: the features are only reused
+    held = policy.reuse._held["r"].prior
+    o, _ = policy.to_observations([other])
+    with torch.no_grad():
+        want = policy.model.sample_actions(o, held, noise=torch.from_numpy(noise[None]))
+    again = policy.infer(other, noise=noise, stream="r")
+    assert not again["prior"]["queried"]
+    np.testing.assert_allclose(again["actions"], policy.normalizer.unnormalize("action", want.float()).numpy()[0],
+                               atol=1e-5)
+
+
+def test_the_wam_stop_step_runs_fewer_denoising_steps_and_returns_that_steps_prediction(run_dir):
+    """wam_stop_step=k: the WAM's DiT runs k times, not n (the checkpoint's schedule); the latent and trajectory are
+    the clean predictions after step k of the n-step schedule (what on_step sees there); k = n is the whole one."""
+    full = Policy.from_checkpoint(run_dir)
+    n = full.wam_steps
+    assert n >= 2 and full.latent_step == n
+    cut = Policy.from_checkpoint(run_dir, wam_stop_step=1)
+    calls = []
+    hook = cut.wam.dit.register_forward_hook(lambda *a: calls.append(1))
+    _, w = cut.to_observations([obs(3)])
+    got = cut.prior_for(w, [11])
+    hook.remove()
+    assert len(calls) == 1
+    wam = full.wam
+    noise = torch.randn(wam.noise_dim(), generator=torch.Generator().manual_seed(11))[None]
+    seen = {}
+    from worldpilot.wam.tiny_wam import tokenize
+
+    z_now = wam.encode(w.images)
+    text = tokenize(w.instruction, wam.cfg.text_vocab, wam.cfg.text_len)
+    state = wam.normalize_state(w.state)
+
+    def clean(x, tau):
+        x_z, x_a = wam._split(x)
+        return wam._pack(*wam.dit(z_now, text, state, x_z, tau, x_a))
+
+    wam.flow.euler(clean, noise, n, on_step=lambda i, c: seen.setdefault(i, c))
+    z2, a2 = wam._split(seen[1])
+    torch.testing.assert_close(got.latent, z2, atol=1e-5, rtol=1e-5)
+    from worldpilot.data.normalize import normalize_prior
+
+    want = normalize_prior(type(got)(latent=z2, trajectory=wam.unnormalize_action(a2)), cut.normalizer,
+                           cut.model.cfg.action_dim)
+    torch.testing.assert_close(got.trajectory, want.trajectory, atol=1e-5, rtol=1e-5)
+    whole = Policy.from_checkpoint(run_dir, wam_stop_step=n).prior_for(w, [11])
+    torch.testing.assert_close(whole.latent, full.prior_for(w, [11]).latent)
+    assert cut.metadata["wam_stop_step"] == 1
+    with pytest.raises(ValueError, match=f"wam_stop_step: .*1..{n}"):
+        Policy.from_checkpoint(run_dir, wam_stop_step=n + 1)

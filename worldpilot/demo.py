@@ -92,6 +92,9 @@ METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 6),
                                    wam_only_episodes=min(pr.wam_only_episodes, 6))
                      for name, pr in PRESETS.items()}
 METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], demos=350, policy_steps=2500)
+# Metaworld's smoke run checks the chain on its suite; the learning curve is the same code as the tabletop's (tested
+# there), and a grounding scene costs ~4x a tabletop one, so it renders fewer and skips the curve
+METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, curve_points=0)
 
 
 def preset_for(suite: str, name: str) -> DemoPreset:

@@ -3,7 +3,8 @@
 It owns the normalization statistics and the frozen WAM, which runs online at every decision step
 (paper section 3.4), and times the two separately. With `prior_every=m` (or a `prior_trigger`) it reuses each
 stream's last prior for up to m decisions instead (`worldpilot.prior_reuse`; `streams=` names each sample's
-robot, env or episode). Chunk-to-step execution is not here: see `worldpilot.broker.ActionChunkBroker`.
+robot, env or episode), re-querying early on a change of the robot state (`prior_trigger`) or of the VLA's own
+features (`prior_feature_trigger`); `wam_stop_step=k` runs only the WAM's first k denoising steps. Chunk-to-step execution is not here: see `worldpilot.broker.ActionChunkBroker`.
 
     obs_dict = {"agentview": (H, W, 3) uint8, "wrist": (H, W, 3) uint8, "state": (S,) float32, "instruction": str}
     Policy.infer(obs_dict) -> {"actions": (K, A) float32, "timing": {"wam_ms", "vla_ms", "total_ms"},
@@ -22,9 +23,17 @@ import torch
 import worldpilot
 from worldpilot.checkpoint import load_policy
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
-from worldpilot.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
+from worldpilot.prior_reuse import AsyncPriors, PriorPlan, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
 from worldpilot.wam.uncertainty import with_uncertainty
+
+
+def pooled_features(h: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """The VLA's features of a decision for the feature trigger: H (B, L, d) averaged over its valid tokens."""
+    if mask is None:
+        return h.float().mean(1)
+    m = mask.to(h.device, torch.float32).unsqueeze(-1)
+    return (h.float() * m).sum(1) / m.sum(1).clamp_min(1.0)
 
 
 class ObservationError(ValueError):
@@ -39,7 +48,8 @@ class Policy:
     def __init__(self, model, normalizer: Normalizer | None, wam=None, camera_names=("agentview", "wrist"),
                  image_size: int = 64, wam_steps: int = 5, latent_step: int = 5, seed: int = 0,
                  device: str = "cpu", checkpoint: str | None = None, prior_every: int = 1,
-                 prior_trigger: float | None = None, uncertainty_draws: int = 0, prior_async: bool = False):
+                 prior_trigger: float | None = None, uncertainty_draws: int = 0, prior_async: bool = False,
+                 prior_feature_trigger: float | None = None, wam_stop_step: int | None = None):
         cfg = model.cfg
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
@@ -56,10 +66,12 @@ class Policy:
         self.camera_names, self.image_size = tuple(camera_names), int(image_size)
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
-        self.reuse = PriorReuse(prior_every, prior_trigger)
-        if prior_async and self.reuse.active:
-            raise ValueError("prior_async: the WAM beside the policy takes no prior_every / prior_trigger (it "
-                             "refreshes each stream's prior as fast as it can)")
+        self.plan = PriorPlan(prior_every, prior_trigger, prior_feature_trigger, wam_stop_step, prior_async)
+        if wam_stop_step is not None and wam_stop_step > wam_steps:
+            raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
+                             f"found {wam_stop_step}")
+        self.wam_stop_step = wam_stop_step
+        self.reuse = PriorReuse(prior_every, prior_trigger, prior_feature_trigger)
         self.async_priors = AsyncPriors(self.prior_for) if prior_async and self.wam is not None else None
         # an uncertainty-gated policy gets the WAM's spread over as many draws as it was trained with
         self.uncertainty_draws = int(uncertainty_draws) if cfg.steering.uncertainty_gate else 0
@@ -70,7 +82,8 @@ class Policy:
     @classmethod
     def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
                         seed: int = 0, prior_every: int = 1, prior_trigger: float | None = None,
-                        prior_async: bool = False) -> Policy:
+                        prior_async: bool = False, prior_feature_trigger: float | None = None,
+                        wam_stop_step: int | None = None) -> Policy:
         directory = Path(directory)
         if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
             directory = directory / "checkpoint"
@@ -85,7 +98,8 @@ class Policy:
             wam = load_wam(wam_dir)
         return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
                    extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
-                   device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0), prior_async)
+                   device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0), prior_async,
+                   prior_feature_trigger, wam_stop_step)
 
     @property
     def metadata(self) -> dict:
@@ -94,7 +108,9 @@ class Policy:
                 "camera_names": list(self.camera_names), "image_size": [self.image_size, self.image_size],
                 "state_dim": cfg.state_dim, "preset": cfg.preset, "version": worldpilot.__version__,
                 **({"prior_reuse": self.reuse.settings} if self.reuse.active and self.wam is not None else {}),
-                **({"prior_async": True} if self.async_priors is not None else {})}
+                **({"prior_async": True} if self.async_priors is not None else {}),
+                **({"wam_stop_step": self.wam_stop_step} if self.wam_stop_step is not None and self.wam is not None
+                   else {})}
 
     def reset(self) -> None:
         """Start of an episode: re-seed the sampler noise so a rollout is reproducible from its seed, and forget
@@ -166,14 +182,17 @@ class Policy:
         else:  # the draw TinyWAM.predict makes from a generator, made here so the uncertainty can use the rows
             noise = torch.randn(len(obs.instruction), n, generator=self._gen)
         with torch.no_grad():
-            prior = self.wam.predict(obs, steps=self.wam_steps, latent_step=self.latent_step, noise=noise)
+            prior = self.wam.predict(obs, steps=self.wam_steps, latent_step=self.latent_step, noise=noise,
+                                     stop_step=self.wam_stop_step)
         prior = with_uncertainty(self.wam, obs, prior, noise, self.uncertainty_draws, self.wam_steps,
-                                 self.latent_step)
+                                 self.latent_step, self.wam_stop_step)
         return normalize_prior(prior, self.normalizer, cfg.action_dim,
                                decode=self.wam.decode if cfg.needs_image else None)
 
-    def _prior(self, wam_obs: Observation, state, seeds, streams) -> tuple[WamPrior, list[bool], list[int]]:
-        """The batch's prior, which samples queried the WAM for it, and each one's age in decisions."""
+    def _prior(self, wam_obs: Observation, state, seeds, streams,
+               features: torch.Tensor | None = None) -> tuple[WamPrior, list[bool], list[int]]:
+        """The batch's prior, which samples queried the WAM for it, and each one's age in decisions (`features`:
+        the VLA's pooled features (B, d), for the feature trigger)."""
         b = len(wam_obs.instruction)
         if self.wam is None:
             return WamPrior(), [False] * b, [0] * b
@@ -188,13 +207,14 @@ class Policy:
             streams = ["default"]
         if len(streams) != b:
             raise ValueError(f"streams: expected one id per observation ({b}), found {len(streams)}")
-        need = self.reuse.need(list(streams), state)
+        need = self.reuse.need(list(streams), state, features)
         idx = [i for i, n in enumerate(need) if n]
         if idx:
             sub = select_observation(wam_obs, idx) if len(idx) < b else wam_obs
             fresh = self.prior_for(sub, None if seeds is None else [seeds[i] for i in idx])
             for j, i in enumerate(idx):
-                self.reuse.store(streams[i], select_prior(fresh, [j]), None if state is None else state[i])
+                self.reuse.store(streams[i], select_prior(fresh, [j]), None if state is None else state[i],
+                                 None if features is None else features[i])
         prior, ages = self.reuse.take(list(streams))
         return prior, need, ages
 
@@ -217,12 +237,18 @@ class Policy:
             seeds = [zlib.crc32(x.tobytes()) for x in noise]
         if seeds is None and self.async_priors is not None:  # the WAM's thread must not share the generator
             seeds = [zlib.crc32(x.numpy().tobytes()) for x in x0]
-        prior, queried, ages = self._prior(wam_obs, obs.state, seeds, streams)
+        encoded = features = None
+        if self.reuse.feature_trigger is not None and self.wam is not None and not cfg.wam_only:
+            with torch.no_grad():  # the VLA's features decide whether the WAM runs; the head then reuses them
+                encoded = self.model.backbone.encode(obs)
+            features = pooled_features(*encoded)
+        t_enc = time.perf_counter()
+        prior, queried, ages = self._prior(wam_obs, obs.state, seeds, streams, features)
         t1 = time.perf_counter()
-        actions = self.model.sample_actions(obs, prior, noise=x0.to(self.device))  # (B, K, A) normalized
+        actions = self.model.sample_actions(obs, prior, noise=x0.to(self.device), encoded=encoded)  # (B, K, A)
         actions = self.normalizer.unnormalize(ACTION_KEY, actions.float().cpu()).numpy()
         t2 = time.perf_counter()
-        timing = {"wam_ms": 1e3 * (t1 - t0), "vla_ms": 1e3 * (t2 - t1), "total_ms": 1e3 * (t2 - t0),
+        timing = {"wam_ms": 1e3 * (t1 - t_enc), "vla_ms": 1e3 * (t2 - t1 + t_enc - t0), "total_ms": 1e3 * (t2 - t0),
                   "batch_size": len(obs_list)}
         return [{"actions": a.astype(np.float32), "timing": dict(timing), "prior": {"queried": q, "age": age}}
                 for a, q, age in zip(actions, queried, ages, strict=True)]

@@ -4,7 +4,10 @@ The paper runs the frozen WAM at every decision step (section 3.4), which costs 
 this machine. `PriorReuse` keeps, per *stream* (one robot, env slot or episode), the last prior the WAM gave and
 how many decisions ago; a stream gets a fresh prior when its prior is `every` decisions old, or (with `trigger`)
 when the robot's normalized state has moved by more than `trigger` (L2) since that prior was computed, and at the
-start of each stream. `every=1` without a trigger is the paper: a fresh prior at every decision.
+start of each stream. With `feature_trigger` it re-queries when the VLA's own features (the backbone's H, mean-pooled) have moved by more
+than that fraction of their norm. `every=1` without a trigger is the paper: a fresh prior at every decision.
+`PriorPlan` gathers these settings with the WAM's stop step and the asynchronous mode, as `eval` and `serve` pass
+them to `Policy`.
 
     reuse = PriorReuse(every=4)
     need = reuse.need(["env0", "env1"], states)   # which samples must query the WAM now
@@ -57,31 +60,93 @@ def _check_streams(streams: list[str]) -> None:
         raise ValueError(f"streams: each sample of a batch needs its own stream id, found {list(streams)}")
 
 
+@dataclass(frozen=True)
+class PriorPlan:
+    """How an online policy gets its WAM priors (docs/adaptive_priors.md). The default is the paper's: the WAM's
+    whole denoising schedule at every decision.
+
+    every            reuse a stream's prior for up to this many decisions (1: a fresh prior at every decision)
+    trigger          ... and re-query when the normalized robot state moved more than this (L2)
+    feature_trigger  ... and re-query when the VLA's pooled features moved more than this fraction of their norm
+    stop_step        run only the WAM's first k denoising steps; latent and trajectory are its clean predictions
+                     after step k (the latent after min(k, the checkpoint's latent step)); None: all of them
+    asynchronous     the WAM on a background thread, each decision taking the freshest finished prior (`serve`)
+    """
+
+    every: int = 1
+    trigger: float | None = None
+    feature_trigger: float | None = None
+    stop_step: int | None = None
+    asynchronous: bool = False
+
+    def __post_init__(self):
+        PriorReuse(self.every, self.trigger, self.feature_trigger)  # checks the three
+        if self.stop_step is not None and (not isinstance(self.stop_step, int) or self.stop_step < 1):
+            raise ValueError(f"wam_stop_step: expected an integer >= 1 (the WAM's last denoising step) or None, "
+                             f"found {self.stop_step!r}")
+        if self.asynchronous and self.reuses:
+            raise ValueError("prior_async: the WAM beside the policy takes no prior_every / prior_trigger / "
+                             "prior_feature_trigger (it refreshes each stream's prior as fast as it can)")
+
+    @property
+    def reuses(self) -> bool:
+        return self.every > 1 or self.trigger is not None or self.feature_trigger is not None
+
+    @property
+    def record(self) -> dict | None:
+        """What an evaluation's eval_config.json records (None: the paper's setting)."""
+        if not (self.reuses or self.stop_step is not None or self.asynchronous):
+            return None
+        rec = {"every": self.every, "trigger": self.trigger}  # the two keys records before the others had
+        rec.update({k: v for k, v in (("feature_trigger", self.feature_trigger), ("stop_step", self.stop_step),
+                                      ("asynchronous", self.asynchronous or None)) if v is not None})
+        return rec
+
+    def policy_kwargs(self) -> dict:
+        """The `Policy` / `Policy.from_checkpoint` keyword arguments of this plan."""
+        return {"prior_every": self.every, "prior_trigger": self.trigger, "prior_feature_trigger": self.feature_trigger,
+                "wam_stop_step": self.stop_step, "prior_async": self.asynchronous}
+
+
 @dataclass
 class _Held:
     prior: WamPrior  # batch 1
     state: torch.Tensor | None  # the normalized state it was computed at
+    feature: torch.Tensor | None = None  # the VLA's pooled features (d,) at that decision
     age: int = 0  # decisions since it was computed
 
 
+def _moved(now: torch.Tensor | None, then: torch.Tensor | None, limit: float | None, relative: bool) -> bool:
+    if limit is None or now is None or then is None:
+        return False
+    change = float((now.float().cpu() - then).norm())
+    return change > limit * (float(then.norm()) if relative else 1.0)
+
+
 class PriorReuse:
-    def __init__(self, every: int = 1, trigger: float | None = None):
+    def __init__(self, every: int = 1, trigger: float | None = None, feature_trigger: float | None = None):
         if not isinstance(every, int) or every < 1:
             raise ValueError(f"prior_every: expected an integer >= 1 (1 = a fresh WAM prior at every decision), "
                              f"found {every!r}")
         if trigger is not None and not trigger > 0:
             raise ValueError(f"prior_trigger: expected a state change > 0 (normalized units) or None, found {trigger!r}")
-        self.every, self.trigger = every, trigger
+        if feature_trigger is not None and not feature_trigger > 0:
+            raise ValueError(f"prior_feature_trigger: expected a relative change of the VLA's features > 0 (e.g. "
+                             f"0.1) or None, found {feature_trigger!r}")
+        self.every, self.trigger, self.feature_trigger = every, trigger, feature_trigger
         self._held: dict[str, _Held] = {}
 
     @property
     def active(self) -> bool:
         """Whether priors are ever reused (else every decision queries the WAM, as in the paper)."""
-        return self.every > 1 or self.trigger is not None
+        return self.every > 1 or self.trigger is not None or self.feature_trigger is not None
 
     @property
     def settings(self) -> dict | None:
-        return {"every": self.every, "trigger": self.trigger} if self.active else None
+        if not self.active:
+            return None
+        return {"every": self.every, "trigger": self.trigger,
+                **({"feature_trigger": self.feature_trigger} if self.feature_trigger is not None else {})}
 
     def reset(self, stream: str | None = None) -> None:
         """Forget one stream's prior (its next decision queries the WAM), or every stream's."""
@@ -90,20 +155,27 @@ class PriorReuse:
         else:
             self._held.pop(str(stream), None)
 
-    def need(self, streams: list[str], states: torch.Tensor | None) -> list[bool]:
-        """Per sample: True when its stream must query the WAM at this decision."""
+    def need(self, streams: list[str], states: torch.Tensor | None,
+             features: torch.Tensor | None = None) -> list[bool]:
+        """Per sample: True when its stream must query the WAM at this decision. `features` (B, d): the VLA's
+        pooled features of this decision (for `feature_trigger`)."""
         _check_streams(streams)
         out = []
         for i, s in enumerate(streams):
             h = self._held.get(str(s))
-            moved = (self.trigger is not None and states is not None and h is not None and h.state is not None
-                     and float((states[i].float().cpu() - h.state).norm()) > self.trigger)
-            out.append(h is None or h.age >= self.every or moved)
+            if h is None or h.age >= self.every:
+                out.append(True)
+                continue
+            out.append(_moved(None if states is None else states[i], h.state, self.trigger, False)
+                       or _moved(None if features is None else features[i], h.feature, self.feature_trigger, True))
         return out
 
-    def store(self, stream: str, prior: WamPrior, state: torch.Tensor | None) -> None:
-        """A fresh prior (batch 1) for `stream`, computed at normalized `state` (S,) or None."""
-        self._held[str(stream)] = _Held(prior, None if state is None else state.float().cpu().clone())
+    def store(self, stream: str, prior: WamPrior, state: torch.Tensor | None,
+              feature: torch.Tensor | None = None) -> None:
+        """A fresh prior (batch 1) for `stream`, computed at normalized `state` (S,) or None (and with the VLA's
+        pooled `feature` (d,) of that decision, or None)."""
+        keep = (lambda t: None if t is None else t.detach().float().cpu().clone())  # noqa: E731
+        self._held[str(stream)] = _Held(prior, keep(state), keep(feature))
 
     def take(self, streams: list[str]) -> tuple[WamPrior, list[int]]:
         """The held priors of `streams` as one batch and their ages (decisions since computed); each then ages by

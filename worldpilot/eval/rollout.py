@@ -97,12 +97,11 @@ def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[
 # ---- where the actions come from -------------------------------------------------------------------------------
 
 
-def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int, prior_every: int = 1,
-                            prior_trigger: float | None = None):
+def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int, prior=None):
     from worldpilot.policy import Policy
 
-    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, prior_every=prior_every,
-                                  prior_trigger=prior_trigger)
+    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, **({} if prior is None else
+                                                                              prior.policy_kwargs()))
 
 
 @dataclass(frozen=True)
@@ -115,8 +114,7 @@ class PolicySource:
     factory: Callable | None = None
     server: str | None = None
     seed: int = 0
-    prior_every: int = 1  # a checkpoint's Policy reuses each episode's WAM prior for up to this many decisions
-    prior_trigger: float | None = None  # ... and re-queries when the state moved more than this (normalized L2)
+    prior: object = None  # a PriorPlan: how a checkpoint's Policy gets its WAM priors (None: every decision)
 
     def __post_init__(self):
         if sum(x is not None for x in (self.checkpoint, self.factory, self.server)) != 1:
@@ -130,7 +128,7 @@ class PolicySource:
             return lambda: WebsocketClientPolicy(self.server)
         if self.factory is not None:
             return self.factory()
-        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed, self.prior_every, self.prior_trigger)
+        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed, self.prior)
 
 
 @dataclass(frozen=True)

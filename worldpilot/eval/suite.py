@@ -36,6 +36,7 @@ from worldpilot.eval.rollout import (
     worker_main,
 )
 from worldpilot.fileio import write_json
+from worldpilot.prior_reuse import PriorPlan
 
 SUITES = ("tabletop", "metaworld")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
@@ -48,14 +49,17 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
              workers: int = 2, envs_per_worker: int = 4, videos: int = 4, max_steps: int | None = None,
              wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
              progress: bool = True, record_actions: bool = False, label: str | None = None,
-             shard: tuple[int, int] | None = None, prior_every: int = 1, prior_trigger: float | None = None) -> dict:
+             shard: tuple[int, int] | None = None, prior=None) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
     `metadata` (module-level / functools.partial when workers > 1, since workers are spawned); None with `server`.
     `episodes` per (axis, level) cell; "id" gets episodes x len(levels). `max_steps` caps every episode.
     `shard` = (i, n): only the plan's episodes k with k % n == i (`merge` joins the n shards' directories).
-    `prior_every` / `prior_trigger`: a checkpoint's policy reuses each episode's WAM prior (`Policy`)."""
+    `prior`: a `worldpilot.prior_reuse.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior, its
+    triggers, the WAM's stop step; None: the paper's fresh prior at every decision). An asynchronous plan is taken
+    here (benchmarks/prior_budget.py measures it) but not offered by the CLI: what its policy gets depends on
+    timing, so such an evaluation does not repeat exactly."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
@@ -64,9 +68,9 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
 
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
     source, checkpoint = _source(policy, wam_dir, server)
-    reuse = _prior_reuse(source, prior_every, prior_trigger)
+    reuse = _prior_reuse(source, prior)
     if reuse is not None:
-        source = dataclasses.replace(source, prior_every=prior_every, prior_trigger=prior_trigger)
+        source = dataclasses.replace(source, prior=prior)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
         raise ValueError("nothing to evaluate: no axes and include_id=False")
@@ -181,14 +185,14 @@ def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
         str(path.resolve())
 
 
-def _prior_reuse(source: PolicySource, every: int, trigger: float | None) -> dict | None:
-    """The eval_config record of adaptive WAM querying (None: a fresh prior at every decision); checked here."""
-    from worldpilot.prior_reuse import PriorReuse
-
-    reuse = PriorReuse(every, trigger).settings
+def _prior_reuse(source: PolicySource, prior) -> dict | None:
+    """The eval_config record of how the policy gets its WAM priors (None: a fresh prior at every decision, the
+    whole schedule); checked here."""
+    reuse = None if prior is None else prior.record
     if reuse is not None and source.checkpoint is None:
-        raise ValueError("--prior-every / --prior-trigger: only for a --checkpoint policy (a server's own "
-                         "`worldpilot serve --prior-every` decides; a factory builds its own Policy)")
+        raise ValueError("--prior-every / --prior-trigger / --prior-feature-trigger / --wam-stop-step: only for a "
+                         "--checkpoint policy (a server's own `worldpilot serve --prior-every` decides; a factory "
+                         "builds its own Policy)")
     return reuse
 
 
@@ -346,6 +350,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prior-trigger", type=float, default=None,
                    help="with reuse: also re-query the WAM when the robot state moved more than this (L2 in "
                         "normalized units) since the held prior")
+    p.add_argument("--prior-feature-trigger", type=float, default=None,
+                   help="with reuse: also re-query the WAM when the VLA's own (mean-pooled) features moved more than "
+                        "this fraction of their norm since the held prior (e.g. 0.1)")
+    p.add_argument("--wam-stop-step", type=int, default=None,
+                   help="run only the WAM's first k denoising steps: the prior is its clean prediction after step k "
+                        "(cheaper; docs/adaptive_priors.md). Default: the whole schedule")
     p.add_argument("--shard", type=_shard, default=None,
                    help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
                         "rank); join the n --out directories with --merge")
@@ -378,7 +388,8 @@ def run(args) -> int:
                    replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
                    torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
-                   prior_every=args.prior_every, prior_trigger=args.prior_trigger)
+                   prior=PriorPlan(args.prior_every, args.prior_trigger, args.prior_feature_trigger,
+                                   args.wam_stop_step))
     print(report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0

@@ -59,14 +59,18 @@ class FlowMatching:
 
     def euler(self, predict_clean: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x0: torch.Tensor,
               num_steps: int | None = None, tau0: float = 0.0,
-              on_step: Callable[[int, torch.Tensor], None] | None = None) -> torch.Tensor:
+              on_step: Callable[[int, torch.Tensor], None] | None = None,
+              stop_after: int | None = None) -> torch.Tensor:
         """Integrate dX/dtau = v from tau0 (noise) to 1 (clean) in `num_steps` equal Euler steps.
 
         predict_clean(x, tau (B,)) -> Â. The last step lands exactly on Â, so a model that predicts
         the target returns it. on_step(i, clean_pred) lets a caller read intermediate predictions
-        (the WAM takes its latent after step 1, 3 or 5).
+        (the WAM takes its latent after step 1, 3 or 5). `stop_after` = k < num_steps: return the clean
+        prediction of step k instead, without running the later steps (k = num_steps is the full integration).
         """
         n = num_steps or self.cfg.num_steps
+        if stop_after is not None and not 1 <= stop_after <= n:
+            raise ValueError(f"euler: stop_after must be in 1..{n} (the number of steps), found {stop_after}")
         x = x0
         taus = torch.linspace(tau0, 1.0, n + 1, device=x0.device, dtype=x0.dtype)
         for i in range(n):
@@ -74,6 +78,8 @@ class FlowMatching:
             clean_pred = predict_clean(x, tau)
             if on_step is not None:
                 on_step(i + 1, clean_pred)
+            if stop_after is not None and i + 1 == stop_after < n:
+                return clean_pred
             x = x + (taus[i + 1] - taus[i]) * self.velocity(clean_pred, x, tau)
         return x
 

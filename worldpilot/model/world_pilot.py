@@ -160,9 +160,10 @@ class WorldPilot(nn.Module):
             s = g[:, 1:, None] * s + (1 - g[:, 1:, None]) * self.action_steering.null
         return s
 
-    def context(self, obs: Observation, prior: WamPrior):
-        """Everything that does not change across flow steps: H̄, its mask and the head's prefix [u ; s ; Q]."""
-        h, mask = self.backbone.encode(obs)  # (B, L, d)
+    def context(self, obs: Observation, prior: WamPrior, encoded: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """Everything that does not change across flow steps: H̄, its mask and the head's prefix [u ; s ; Q].
+        `encoded`: the backbone's (H, mask) of `obs` when the caller has them already (`Policy`'s feature trigger)."""
+        h, mask = self.backbone.encode(obs) if encoded is None else encoded  # (B, L, d)
         h = self.steer_latents(h, obs, prior)  # (B, L, d)
         s = self.prior_tokens(prior, obs.batch_size)  # (B, 1, d) or None
         drop_state = None
@@ -197,8 +198,10 @@ class WorldPilot(nn.Module):
 
     @torch.no_grad()
     def sample_actions(self, obs: Observation, prior: WamPrior | None = None, noise: torch.Tensor | None = None,
-                       num_steps: int | None = None) -> torch.Tensor:
-        """Integrate the flow from noise (tau = 0) to a clean chunk (tau = 1): (B, K, A), normalized units."""
+                       num_steps: int | None = None,
+                       encoded: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """Integrate the flow from noise (tau = 0) to a clean chunk (tau = 1): (B, K, A), normalized units.
+        `encoded`: the backbone's (H, mask) of `obs`, if already computed (`context`)."""
         prior = prior or WamPrior()
         cfg, b = self.cfg, obs.batch_size
         if cfg.wam_only:
@@ -206,7 +209,7 @@ class WorldPilot(nn.Module):
                 raise ValueError("sample_actions: the wam-only preset needs WamPrior.trajectory")
             return align_k(prior.trajectory, cfg.action_horizon, cfg.action_dim, prior.trajectory_mask,
                            cfg.steering.trajectory_rate)[0]
-        h, mask, prefix = self.context(obs, prior)
+        h, mask, prefix = self.context(obs, prior, encoded)
         shape = (b, cfg.action_horizon, cfg.action_dim)
         x0 = noise if noise is not None else torch.randn(shape, device=h.device, dtype=h.dtype)
         if tuple(x0.shape) != shape:

@@ -343,6 +343,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-trigger", type=float, default=None,
                         help="with --prior-every: also re-query the WAM when the robot state moved more than this "
                              "(L2, normalized units) since its prior")
+    parser.add_argument("--prior-feature-trigger", type=float, default=None,
+                        help="with --prior-every: also re-query the WAM when the VLA's own pooled features moved "
+                             "more than this fraction of their norm since its prior (e.g. 0.1)")
+    parser.add_argument("--wam-stop-step", type=int, default=None,
+                        help="run only the WAM's first k denoising steps (its clean prediction after step k is the "
+                             "prior; cheaper). Default: the whole schedule")
 
 
 def run(args) -> int:
@@ -355,7 +361,8 @@ def run(args) -> int:
 
     policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device,
                                     prior_every=args.prior_every, prior_trigger=args.prior_trigger,
-                                    prior_async=args.prior_async)
+                                    prior_async=args.prior_async, prior_feature_trigger=args.prior_feature_trigger,
+                                    wam_stop_step=args.wam_stop_step)
     api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
                           max_batch=args.max_batch, extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})

@@ -175,11 +175,18 @@ class TinyWAM(nn.Module):
 
     @torch.no_grad()
     def sample(self, z_now: torch.Tensor, text: torch.Tensor, state: torch.Tensor | None, noise: torch.Tensor,
-               steps: int, latent_step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+               steps: int, latent_step: int, stop_step: int | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Euler-integrate the joint flow from `noise` (B, noise_dim(with_actions)); the trajectory is
-        denoised iff the noise has its columns. Returns (Z after step `latent_step`, normalized Ã | None)."""
+        denoised iff the noise has its columns. Returns (Z after step `latent_step`, normalized Ã | None).
+        `stop_step` = k < steps: only k of the `steps` steps run; Ã is the clean prediction after step k and Z the
+        one after step min(latent_step, k) (k = steps, or None: the whole schedule)."""
         if not 1 <= latent_step <= steps:
             raise ValueError(f"TinyWAM: latent_step must be in 1..steps ({steps}), found {latent_step}")
+        if stop_step is not None and not 1 <= stop_step <= steps:
+            raise ValueError(f"TinyWAM: stop_step (the WAM's last denoising step) must be in 1..steps ({steps}), "
+                             f"found {stop_step}")
+        stop = steps if stop_step is None else stop_step
+        latent_step = min(latent_step, stop)
         taken = {}
 
         def predict_clean(x, tau):
@@ -190,17 +197,18 @@ class TinyWAM(nn.Module):
             if i == latent_step:
                 taken["z"] = self._split(clean)[0]
 
-        x = self.flow.euler(predict_clean, noise, steps, on_step=on_step)
+        x = self.flow.euler(predict_clean, noise, steps, on_step=on_step, stop_after=stop)
         z_final, a_final = self._split(x)  # (B, Nz, Cz), (B, Tw, Aw) | None
-        return (z_final if latent_step == steps else taken["z"]), a_final
+        return (z_final if latent_step == stop else taken["z"]), a_final
 
     @torch.no_grad()
     def predict(self, obs: Observation, steps: int = 5, latent_step: int = 5, generator: torch.Generator | None = None,
-                noise: torch.Tensor | None = None, decode: bool = False) -> WamPrior:
+                noise: torch.Tensor | None = None, decode: bool = False, stop_step: int | None = None) -> WamPrior:
         """The WAM prior for a batch of observations (obs.state in raw dataset units, or None).
 
         Z is the clean latent prediction after denoising step `latent_step` (1..steps; = steps: the final
         sample). `noise` (B, noise_dim()) overrides `generator` (precompute passes per-frame noise).
+        `stop_step` = k: the WAM runs only its first k denoising steps (cheaper online priors, `sample`).
         """
         self._check_images(obs.images)
         dev, b, n = self.state_mean.device, obs.batch_size, self.noise_dim()
@@ -211,7 +219,7 @@ class TinyWAM(nn.Module):
             noise = torch.randn(b, n, generator=generator)
         elif tuple(noise.shape) != (b, n):
             raise ShapeError(f"TinyWAM.predict: noise expected ({b}, {n}), found {tuple(noise.shape)}")
-        latent, traj = self.sample(z_now, text, state, noise.to(dev, torch.float32), steps, latent_step)
+        latent, traj = self.sample(z_now, text, state, noise.to(dev, torch.float32), steps, latent_step, stop_step)
         return WamPrior(latent=latent.contiguous(),
                         trajectory=None if traj is None else self.unnormalize_action(traj).contiguous(),
                         image=self.decode(latent) if decode else None)

@@ -38,22 +38,22 @@ def _repeat(obs: Observation, k: int) -> Observation:
 
 
 def with_uncertainty(wam, obs: Observation, prior: WamPrior, noise: torch.Tensor, draws: int, steps: int,
-                     latent_step: int) -> WamPrior:
+                     latent_step: int, stop_step: int | None = None) -> WamPrior:
     """`prior` with its `spread` as WamPrior.uncertainty; unchanged when `draws` is 0 (no uncertainty asked)."""
     if not draws:
         return prior
-    return replace(prior, uncertainty=spread(wam, obs, prior, noise, draws, steps, latent_step))
+    return replace(prior, uncertainty=spread(wam, obs, prior, noise, draws, steps, latent_step, stop_step))
 
 
 def spread(wam, obs: Observation, prior: WamPrior, noise: torch.Tensor, draws: int, steps: int,
-           latent_step: int) -> torch.Tensor:
+           latent_step: int, stop_step: int | None = None) -> torch.Tensor:
     """(B, 2) [latent std, trajectory std] over `prior` (the WAM's prediction from `noise` (B, n)) and `draws`
     more predictions from `extra_noise(noise, draws)`; obs.state in the WAM's raw units, as for `predict`."""
     if draws < 1:
         raise ValueError(f"uncertainty draws: expected >= 1, found {draws}")
     b = obs.batch_size
     with torch.no_grad():
-        more = wam.predict(_repeat(obs, draws), steps, latent_step, noise=extra_noise(noise, draws))
+        more = wam.predict(_repeat(obs, draws), steps, latent_step, noise=extra_noise(noise, draws), stop_step=stop_step)
     lat = torch.cat([prior.latent[:, None], more.latent.view(b, draws, *more.latent.shape[1:])], 1)
     out = [lat.float().std(1).flatten(1).mean(1)]
     if prior.trajectory is not None and more.trajectory is not None:
