@@ -1,0 +1,181 @@
+"""Scene edits on a LIBERO (robosuite) model for the LIBERO-Plus axes, on the compiled MuJoCo model and data.
+
+Every LIBERO arena has walls (geoms `wall_*`, material `walls_mat`) and a floor (`floor`, `floorplane`);
+the table scenes add `table_visual` (`table_texture`), on which the objects stand; LIBERO-Object's objects stand
+on the floor. The env restores the model arrays the edits touch (`MUTABLE`) on every reset.
+"""
+
+from __future__ import annotations
+
+import colorsys
+
+import mujoco
+import numpy as np
+
+from worldpilot.sim.tabletop.render import CameraPose
+
+AGENT_CAMERA, WRIST_CAMERA = "agentview", "robot0_eye_in_hand"
+MUTABLE = ("light_dir", "light_pos", "light_diffuse", "light_ambient", "light_specular", "geom_matid", "geom_rgba",
+           "mat_rgba")
+# arena materials the background axis swaps onto the surface / the room (every LIBERO scene has them)
+ARENA_MATERIALS = ("floorplane", "table_texture", "walls_mat", "table_mat", "table_legs")
+COLLISION_GROUP = 0  # robosuite's collision geoms; its renderer hides them (and so does ours)
+ARM_GROUP = 5  # the Panda's links up to the wrist, never seen by the wrist camera (skipped there)
+ARM_BODIES = tuple(f"robot0_link{i}" for i in range(7)) + ("mount0_base",)
+
+
+def _geom_name(model: mujoco.MjModel, g: int) -> str:
+    return model.geom(g).name or ""
+
+
+def surface_geoms(model: mujoco.MjModel) -> np.ndarray:
+    """The geoms the objects stand on: the table top where there is one, else the floor."""
+    table = [g for g in range(model.ngeom) if _geom_name(model, g) == "table_visual"]
+    return np.array(table or [g for g in range(model.ngeom) if _geom_name(model, g) == "floor"], int)
+
+
+def room_geoms(model: mujoco.MjModel) -> np.ndarray:
+    """The walls, and the floor where a table is the surface."""
+    surface = set(surface_geoms(model).tolist())
+    return np.array([g for g in range(model.ngeom) if g not in surface and model.geom_group[g] != COLLISION_GROUP
+                     and (_geom_name(model, g).startswith("wall_") or _geom_name(model, g) == "floor")], int)
+
+
+def material_id(model: mujoco.MjModel, name: str) -> int:
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
+    if i < 0:
+        raise KeyError(f"material: {name!r} not in this LIBERO model")
+    return i
+
+
+def set_background(model: mujoco.MjModel, surface_mat: str | None, surface_tint, room_mat: str | None,
+                   room_tint) -> None:
+    """Swap the surface's / the room's material (None keeps it) and tint it (material rgba multiplies the texture).
+    A swapped-in material gets its own copy of the tint, so surface and room never share one."""
+    for geoms, mat, tint in ((surface_geoms(model), surface_mat, surface_tint), (room_geoms(model), room_mat, room_tint)):
+        if len(geoms) == 0:
+            continue
+        if mat is not None:
+            model.geom_matid[geoms] = material_id(model, mat)
+        if tint is not None:
+            for m in set(model.geom_matid[geoms].tolist()):
+                model.mat_rgba[m, :3] = np.clip(model.mat_rgba[m, :3] * np.asarray(tint), 0, 1)
+
+
+def agentview_pose(model: mujoco.MjModel, data: mujoco.MjData, pivot_near: np.ndarray) -> CameraPose:
+    """LIBERO's agentview camera as a free orbit camera (same fovy, no roll): the pivot is the point on its view ray
+    closest to `pivot_near` (the objects' centroid), so the camera axis orbits about the middle of the scene."""
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, AGENT_CAMERA)
+    pos = np.array(data.cam_xpos[cam])
+    fwd = -np.array(data.cam_xmat[cam]).reshape(3, 3)[:, 2]  # a camera looks along its -z
+    dist = float(np.dot(np.asarray(pivot_near) - pos, fwd))
+    azimuth = float(np.degrees(np.arctan2(fwd[1], fwd[0])))
+    elevation = float(np.degrees(np.arcsin(np.clip(fwd[2], -1, 1))))
+    return CameraPose(tuple(float(v) for v in pos + dist * fwd), dist, azimuth, elevation)
+
+
+def group_arm_links(model: mujoco.MjModel) -> np.ndarray:
+    """Move the visual geoms of ARM_BODIES into ARM_GROUP (drawing only; contacts go by contype / conaffinity)."""
+    bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ARM_BODIES]
+    geoms = np.flatnonzero(np.isin(model.geom_bodyid, [b for b in bodies if b >= 0]) & (model.geom_group == 1))
+    model.geom_group[geoms] = ARM_GROUP
+    return geoms
+
+
+def free_joints(model: mujoco.MjModel, names) -> list[tuple[str, int]]:
+    """(object name, qpos address) of the free joint of each movable object in `names` that has one."""
+    out = []
+    for n in names:
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{n}_joint0")
+        if j >= 0 and model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+            out.append((n, int(model.jnt_qposadr[j])))
+    return out
+
+
+def robot_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> int:
+    """Contacts between a robot / gripper geom and anything that is not the robot (after mj_forward)."""
+    n = int(data.ncon)
+    if n == 0:
+        return 0
+    names = np.array([model.body(b).name.startswith(("robot0_", "gripper0_", "mount0_")) for b in range(model.nbody)])
+    robot = names[model.geom_bodyid]
+    return int(np.sum(robot[data.contact.geom1[:n]] != robot[data.contact.geom2[:n]]))
+
+
+def offset_joints(model: mujoco.MjModel, data: mujoco.MjData, qpos_idx: np.ndarray, rng: np.random.Generator,
+                  band: tuple[float, float], tries: int = 30) -> np.ndarray:
+    """Move the arm's joints by a random joint-space direction with norm in `band` (rad), inside the joint limits;
+    redrawn while the arm would touch the scene. -> the offset applied."""
+    start = np.array(data.qpos[qpos_idx])
+    jnt = [int(np.flatnonzero(model.jnt_qposadr == a)[0]) for a in qpos_idx]
+    low, high = model.jnt_range[jnt, 0], model.jnt_range[jnt, 1]
+    best, best_hits = np.zeros(len(start)), None
+    for _ in range(tries):
+        d = rng.normal(size=len(start))
+        offset = d / np.linalg.norm(d) * rng.uniform(*band)
+        data.qpos[qpos_idx] = np.clip(start + offset, low + 1e-3, high - 1e-3)
+        data.qvel[:] = 0.0
+        mujoco.mj_forward(model, data)
+        hits = robot_contacts(model, data)
+        if best_hits is None or hits < best_hits:
+            best, best_hits = data.qpos[qpos_idx] - start, hits
+        if hits == 0:
+            break
+    data.qpos[qpos_idx] = start + best
+    return best
+
+
+def displace_objects(data: mujoco.MjData, objects: list[tuple[str, int]], radius: dict[str, float],
+                     rng: np.random.Generator, max_shift: float, tries: int = 100) -> np.ndarray:
+    """Move every movable object in the table plane by up to `max_shift` m (at least half of it), so that no two
+    objects come closer than their radii allow (or than they already were). -> the (n, 2) shifts applied."""
+    if not objects:
+        return np.zeros((0, 2))
+    adr = np.array([a for _, a in objects])
+    xy0 = np.stack([data.qpos[a:a + 2] for a in adr])
+    r = np.array([radius[n] for n, _ in objects])
+    need = np.minimum(np.linalg.norm(xy0[:, None] - xy0[None], axis=-1), r[:, None] + r[None] + 0.01)
+    np.fill_diagonal(need, 0.0)
+    shift = np.zeros_like(xy0)
+    for _ in range(tries):
+        d = rng.normal(size=xy0.shape)
+        cand = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.5, 1.0, (len(adr), 1)) * max_shift
+        xy = xy0 + cand
+        if np.all(np.linalg.norm(xy[:, None] - xy[None], axis=-1) >= need - 1e-9):
+            shift = cand
+            break
+    for a, s in zip(adr, shift):
+        data.qpos[a:a + 2] += s
+    data.qvel[:] = 0.0
+    return shift
+
+
+def pick_material(tabletop_name: str | None) -> str | None:
+    """The background axis draws a tabletop material name (or None); map it onto one of ARENA_MATERIALS."""
+    from worldpilot.sim.perturbations import BACKGROUND_ALTERNATIVES
+
+    if tabletop_name is None:
+        return None
+    return ARENA_MATERIALS[BACKGROUND_ALTERNATIVES.index(tabletop_name) % len(ARENA_MATERIALS)]
+
+
+def randomize_visual(model: mujoco.MjModel, rng: np.random.Generator, pose: CameraPose) -> CameraPose:
+    """randomize="visual" (a pretraining corpus): camera, lights and surface / room over the tabletop's
+    VISUAL_RANGES; edits `model`, returns the camera pose."""
+    from worldpilot.sim.metaworld.scene import set_light
+    from worldpilot.sim.perturbations import VISUAL_RANGES as r
+
+    jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
+    pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + jitter), pose.distance, pose.azimuth,
+                      pose.elevation)
+    pose = pose.orbit(rng.uniform(*r["d_azimuth"]), rng.uniform(*r["d_elevation"]), rng.uniform(*r["distance_scale"]))
+    pose = pose.look_offset(rng.uniform(*r["look_offset"]), rng.uniform(*r["look_offset"]))
+    hue = np.array(colorsys.hsv_to_rgb(float(rng.random()), 1.0, 1.0))
+    set_light(model, float(np.exp(rng.uniform(*r["log_intensity"]))), hue, float(rng.uniform(*r["light_tint"])),
+              np.array([*rng.normal(size=2), 0.0]), float(np.deg2rad(rng.uniform(*r["light_angle_deg"]))))
+    mats = [ARENA_MATERIALS[int(rng.integers(len(ARENA_MATERIALS)))] if rng.random() < r["p_material_swap"] else None
+            for _ in range(2)]
+    tints = [(1 - s) + s * np.array(colorsys.hsv_to_rgb(float(rng.random()), 1.0, 1.0))
+             for s in rng.uniform(*r["background_tint"], 2)]
+    set_background(model, mats[0], tints[0], mats[1], tints[1])
+    return pose
