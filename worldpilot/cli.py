@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "precompute": ("worldpilot.wam.precompute", "run the frozen WAM over a dataset into the prior cache"),
     "import-priors": ("worldpilot.wam.external", "import priors computed elsewhere into the prior cache"),
     "train": ("worldpilot.train.trainer", "train a World Pilot policy (any preset) on a dataset + prior cache"),
-    "eval": ("worldpilot.eval.suite", "evaluate a checkpoint on a suite (tabletop, metaworld) and its 7 perturbation axes"),
+    "eval": ("worldpilot.eval.suite", "evaluate a checkpoint on a suite (tabletop, metaworld, libero) and its 7 perturbation axes"),
     "demo": ("worldpilot.demo", "the whole chain on the embedded default: collect, WAM, priors, train, eval"),
     "study": ("worldpilot.study", "the paper's tables as a grid of (preset, seed) cells, trained and evaluated, resumable"),
     "serve": ("worldpilot.serve.server", "serve a checkpoint over websocket + msgpack (openpi-compatible)"),

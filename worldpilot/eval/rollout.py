@@ -354,7 +354,7 @@ def _finish(s: _Slot, settings: RolloutSettings) -> dict:
                       enumerate(("wam_ms", "vla_ms", "total_ms", "batch_size", "roundtrip_ms")[:len(s.timing[0])])}
            if s.timing else {}}
     if s.frames is not None:
-        name = f"{spec.group}_L{spec.level}_s{spec.base_seed}_ep{spec.episode:03d}_{spec.task}_" \
+        name = f"{spec.group}_L{spec.level}_s{spec.base_seed}_ep{spec.episode:03d}_{spec.task.replace('/', '-')}_" \
                f"{'success' if s.success else 'failure'}.mp4"
         path = Path(settings.video_dir) / name
         write_video(path, s.frames)

@@ -2,7 +2,8 @@
 
     worldpilot eval --checkpoint RUN --suite tabletop --out EVAL [--episodes 10] [--axes camera,light] [--levels 1,3,5]
 
-`--suite metaworld` runs Metaworld v3 tasks (MT10 by default; docs/metaworld.md) on the same axes.
+`--suite metaworld` runs Metaworld v3 tasks (MT10 by default; docs/metaworld.md) on the same axes, `--suite libero`
+LIBERO's tasks (LIBERO-Object by default; the optional `libero` extra, docs/libero.md).
 
 Writes EVAL/episodes.jsonl (one line per finished episode; a re-run skips those), EVAL/results.json
 (docs/design.md §5), EVAL/table.md, EVAL/plots/<axis>.png and a few EVAL/videos/*.mp4. From Python:
@@ -37,7 +38,7 @@ from worldpilot.eval.rollout import (
 )
 from worldpilot.fileio import write_json
 
-SUITES = ("tabletop", "metaworld")
+SUITES = ("tabletop", "metaworld", "libero")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
 _RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard", "prior_reuse")
 

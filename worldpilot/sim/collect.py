@@ -1,7 +1,8 @@
 """`worldpilot collect`: run the scripted experts over a suite's tasks and write a LeRobot v3.0 dataset.
 
 `--suite tabletop` (default: its 7 tasks) or `--suite metaworld` (default: MT10; `--tasks` takes any of the 50
-Metaworld v3 tasks, with Metaworld's own scripted policies as experts; see docs/metaworld.md).
+Metaworld v3 tasks, with Metaworld's own scripted policies as experts; see docs/metaworld.md) or `--suite libero`
+(LIBERO-Object's 10 tasks, with a scripted pick-and-place expert; the optional `libero` extra, docs/libero.md).
 
 Episode slot k runs task k mod len(tasks) with a seed derived from (--seed, k, attempt), so a collection
 is the same whether it ran in one go or was interrupted and resumed. The recorded action is the expert's

@@ -2,7 +2,7 @@
 
 `get_suite(name)` -> a `Suite`: its task names (the default set and every valid one), env and expert
 factories, state / action names, control rate and LeRobot robot_type. Each suite's modules are imported on
-first use (Metaworld pulls in its own package).
+first use (Metaworld and LIBERO pull in their own packages; LIBERO's simulator only when an env is built).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-SUITE_NAMES = ("tabletop", "metaworld")
+SUITE_NAMES = ("tabletop", "metaworld", "libero")
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,14 @@ def _metaworld() -> Suite:
                  MetaworldEnv.metadata["render_fps"], "metaworld_sawyer")
 
 
-_BUILDERS = {"tabletop": _tabletop, "metaworld": _metaworld}
+def _libero() -> Suite:
+    from worldpilot.sim.libero import ACTION_NAMES, ALL_TASKS, DEFAULT_TASKS, STATE_NAMES, LiberoEnv, make_expert
+
+    return Suite("libero", DEFAULT_TASKS, ALL_TASKS, LiberoEnv, make_expert, STATE_NAMES, ACTION_NAMES,
+                 LiberoEnv.metadata["render_fps"], "panda")
+
+
+_BUILDERS = {"tabletop": _tabletop, "metaworld": _metaworld, "libero": _libero}
 _CACHE: dict[str, Suite] = {}
 
 

@@ -199,8 +199,6 @@ class LiberoEnv(RenderedEnv, gym.Env):
         else:
             LS.displace_objects(self.data, self.objects, self._radius, rng, LAYOUT_STEP_M * p.level)
         mujoco.mj_forward(self.model, self.data)
-        self.lib.env.robots[0].controller.update(force=True)
-        self.lib.env.robots[0].controller.reset_goal()
 
     def _apply_scene(self, p, pose: CameraPose) -> CameraPose:
         prm = p.params

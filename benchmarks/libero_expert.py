@@ -1,0 +1,69 @@
+"""The LIBERO-Object scripted expert's success per task (docs/libero.md), on physics only (no rendering).
+
+    MUJOCO_GL=egl nice -n 10 .venv/bin/python benchmarks/libero_expert.py --episodes 10 [--noise 0.0] [--tasks ...]
+
+Episode e of a task starts from the benchmark's initial state e (of 50) with seed e; the expert runs until LIBERO's
+goal check passes or the suite's 280 steps are used up. Prints one line per task and the mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+
+def run_task(task: str, episodes: int, noise: float, verbose: bool = False) -> dict:
+    from worldpilot.sim.libero import LiberoEnv
+    from worldpilot.sim.libero.expert import make_expert
+
+    env = LiberoEnv(task, image_size=8)
+    wins, steps, phases = 0, [], []
+    for e in range(episodes):
+        env.reset(seed=e, options={"init_state": e % len(env.init_states)})
+        expert = make_expert(env, noise=noise, seed=e)
+        ok = False
+        for t in range(env.max_steps):
+            executed, _ = expert.act_pair()
+            if env._advance(executed):
+                ok = True
+                break
+        wins += ok
+        steps.append(t + 1)
+        phases.append(expert.phase)
+        if verbose:
+            print(f"  {task} ep {e}: {'ok' if ok else 'FAIL'} steps {t + 1} phase {expert.phase}", flush=True)
+    env.close()
+    return {"task": task, "success": wins / episodes, "episodes": episodes, "mean_steps": float(np.mean(steps)),
+            "end_phases": phases}
+
+
+def main() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from worldpilot.sim.libero.tasks import DEFAULT_TASKS
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--noise", type=float, default=0.0)
+    p.add_argument("--tasks", default=None, help="comma-separated; LIBERO-Object's 10 when omitted")
+    p.add_argument("--verbose", action="store_true")
+    p.add_argument("--json", default=None, help="write the results here")
+    args = p.parse_args()
+    tasks = args.tasks.split(",") if args.tasks else list(DEFAULT_TASKS)
+    t0, rows = time.time(), []
+    for task in tasks:
+        r = run_task(task, args.episodes, args.noise, args.verbose)
+        rows.append(r)
+        print(f"{task.split('/', 1)[1]:<60} {100 * r['success']:5.1f} %  mean steps {r['mean_steps']:.0f}", flush=True)
+    print(f"mean {100 * np.mean([r['success'] for r in rows]):.1f} % over {len(rows)} tasks x {args.episodes} episodes "
+          f"(noise {args.noise}); {time.time() - t0:.0f} s")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,226 @@
+"""The LIBERO suite: real LIBERO scenes on robosuite, rendered by the project's renderer; skipped where the optional
+`libero` extra is not installed. One env (built once, ~5 s) serves the tests."""
+
+import argparse
+
+import mujoco
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero", reason="the optional `libero` extra is not installed")
+
+from worldpilot.data.dataset import LeRobotDataset  # noqa: E402
+from worldpilot.sim import collect  # noqa: E402
+from worldpilot.sim.libero import DEFAULT_TASKS, LiberoEnv, make_expert  # noqa: E402
+from worldpilot.sim.libero import scene as LS  # noqa: E402
+from worldpilot.sim.libero.tasks import ALL_TASKS, MAX_STEPS, instruction, paraphrase  # noqa: E402
+from worldpilot.sim.perturbations import Perturbation  # noqa: E402
+from worldpilot.sim.suites import get_suite  # noqa: E402
+
+TASK = DEFAULT_TASKS[0]  # pick up the alphabet soup and place it in the basket
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = LiberoEnv(TASK, image_size=SIZE)
+    collect._ENVS[("libero", TASK, SIZE, None)] = e  # the collect test rolls out on this env too
+    yield e
+    collect._ENVS.pop(("libero", TASK, SIZE, None), None)
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def clean(env):
+    env.set_perturbation(None)
+    return env.reset(seed=0)[0]
+
+
+def _perturbed(env, axis, level, seed=0):
+    env.set_perturbation(Perturbation(axis, level, seed=0))
+    obs, _ = env.reset(seed=seed)
+    env.set_perturbation(None)
+    return obs
+
+
+def _diff(a, b) -> float:
+    return float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean())
+
+
+def test_reset_and_step_shapes(env, clean):
+    assert set(clean) == {"agentview", "wrist", "state", "instruction"}
+    for k in ("agentview", "wrist"):
+        assert clean[k].shape == (SIZE, SIZE, 3) and clean[k].dtype == np.uint8 and clean[k].std() > 5
+    assert clean["state"].shape == (8,) and clean["state"].dtype == np.float32
+    assert clean["instruction"] == "pick up the alphabet soup and place it in the basket"
+    assert env.action_space.shape == (7,) and env.max_steps == MAX_STEPS["libero_object"] == 280
+    # the state is LIBERO's: eef position, axis-angle (the gripper points down: |angle| near pi), finger qpos
+    assert abs(np.linalg.norm(clean["state"][3:6]) - np.pi) < 0.2 and clean["state"][6] > 0 > clean["state"][7]
+    obs, reward, terminated, truncated, info = env.step(np.zeros(7, np.float32))
+    assert obs["state"].shape == (8,) and reward == 0.0 and not terminated and not truncated
+    assert info["success"] is False and info["task"] == TASK and info["steps"] == 1
+    with pytest.raises(ValueError, match="action: expected 7 values"):
+        env.step(np.zeros(4))
+
+
+def test_seed_picks_the_initial_state_and_reproduces_it(env, clean):
+    again, info = env.reset(seed=0)
+    assert info["init_state"] == 0 and np.array_equal(again["state"], clean["state"])
+    assert np.array_equal(again["agentview"], clean["agentview"]) and np.array_equal(again["wrist"], clean["wrist"])
+    other, info = env.reset(seed=1)
+    assert info["init_state"] == 1 and _diff(other["agentview"], clean["agentview"]) > 0.5
+    assert env.reset(seed=53)[1]["init_state"] == 3  # seed mod the benchmark's 50 states
+    assert env.reset(seed=7, options={"init_state": 2})[1]["init_state"] == 2
+    with pytest.raises(ValueError, match="init_state"):
+        env.reset(options={"init_state": 50})
+
+
+def test_truncated_at_max_steps(env):
+    env.reset(seed=0)
+    env.max_steps = 2
+    try:
+        assert not env.step(np.zeros(7))[3] and env.step(np.zeros(7))[3]
+    finally:
+        env.max_steps = MAX_STEPS["libero_object"]
+
+
+def test_agentview_is_libero_camera_in_the_datasets_orientation(env, clean):
+    """The free orbit camera starts where LIBERO's agentview camera is; frames are mirrored left-right from
+    mujoco.Renderer's (robosuite's upside-down frames turned by 180 degrees, as in openpi's LIBERO data)."""
+    env.reset(seed=0)
+    cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, "agentview")
+    own = env._renderer.render(env.data, cam)
+    assert _diff(own[:, ::-1], clean["agentview"]) < 0.05 and _diff(own, clean["agentview"]) > 5
+
+
+def test_unknown_task_lists_valid_ones():
+    suite = get_suite("libero")
+    assert suite.default_tasks == DEFAULT_TASKS and len(suite.all_tasks) == 40 and suite.fps == 20
+    assert suite.state_names[0] == "eef_x" and len(suite.action_names) == 7
+    with pytest.raises(ValueError, match="unknown libero tasks"):
+        suite.check_tasks(["pick_up_the_milk_and_place_it_in_the_basket"])  # the suite prefix is part of the name
+    with pytest.raises(KeyError, match="expected a LIBERO task"):
+        LiberoEnv("libero_object/stack_the_cubes")
+
+
+# ---- perturbation axes ----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("axis", ["camera", "light", "background"])
+def test_visual_axes_change_agentview_not_state(env, clean, axis):
+    obs = _perturbed(env, axis, 3)
+    assert _diff(obs["agentview"], clean["agentview"]) > 2.0, axis
+    assert np.array_equal(obs["state"], clean["state"]) and obs["instruction"] == clean["instruction"]
+    if axis == "camera":
+        assert np.array_equal(obs["wrist"], clean["wrist"])
+    env.reset(seed=0)
+    assert np.array_equal(env._obs()["agentview"], clean["agentview"])  # the next reset restores the scene
+
+
+def test_noise_corrupts_agentview_only(env, clean):
+    obs = _perturbed(env, "noise", 3)
+    assert _diff(obs["agentview"], clean["agentview"]) > 1.0
+    assert np.array_equal(obs["wrist"], clean["wrist"]) and np.array_equal(obs["state"], clean["state"])
+
+
+def test_language_rewords_the_instruction_only(env, clean):
+    obs = _perturbed(env, "language", 3)
+    assert obs["instruction"] != clean["instruction"] and np.array_equal(obs["agentview"], clean["agentview"])
+    assert np.array_equal(obs["state"], clean["state"])
+    rng = np.random.default_rng(0)
+    assert all(paraphrase(t, lv, rng) != instruction(t) for t in ALL_TASKS for lv in (1, 2, 3, 4, 5))
+
+
+def test_robot_axis_moves_the_start_joints_more_with_level(env, clean):
+    env.reset(seed=0)
+    start = env.joint_pos
+    shift = []
+    for lv in (1, 3, 5):
+        _perturbed(env, "robot", lv)
+        shift.append(float(np.linalg.norm(env.joint_pos - start)))
+    assert 0.02 < shift[0] < shift[1] < shift[2] < 0.6, shift
+    assert LS.robot_contacts(env.model, env.data) == 0
+
+
+def test_layout_axis_moves_the_objects_not_the_robot(env, clean):
+    env.reset(seed=0)
+    names = [n for n, _ in env.objects]
+    before, joints = np.stack([env.object_pos(n) for n in names]), env.joint_pos
+    obs = _perturbed(env, "layout", 3)
+    moved = np.linalg.norm((np.stack([env.object_pos(n) for n in names]) - before)[:, :2], axis=1)
+    assert np.all(moved > 0.01) and np.all(moved < 0.08), moved
+    assert np.abs(env.joint_pos - joints).max() < 0.02 and _diff(obs["agentview"], clean["agentview"]) > 1.0
+
+
+def test_wrist_view_skips_the_arm_links_with_the_same_pixels(env):
+    env.reset(seed=0)
+    full = mujoco.MjvOption()
+    full.geomgroup[:] = env._renderer.option.geomgroup
+    for _ in range(2):
+        r = env._renderer
+        r.renderer.update_scene(env.data, camera=env.wrist_cam, scene_option=full)
+        for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
+            r.renderer.scene.flags[f] = 0
+        assert np.array_equal(r.renderer.render(), r.render(env.data, env.wrist_cam))
+        for _ in range(12):
+            env._advance(np.array([0.6, -0.5, -0.4, 0.0, 0.0, 0.3, 0.0]))
+
+
+# ---- expert, collect, eval --------------------------------------------------------------------------------------
+
+
+def test_expert_puts_the_soup_in_the_basket(env):
+    env.reset(seed=0)
+    expert = make_expert(env, noise=0.1, seed=0)
+    for _ in range(env.max_steps):
+        executed, clean = expert.act_pair()
+        assert np.all(np.abs(executed) <= 1.0) and clean[6] in (-1.0, 1.0)
+        if env._advance(executed):
+            break
+    assert env.success() and expert.phase in ("lower", "release")
+
+
+def _args(out, **kw):
+    p = argparse.ArgumentParser()
+    collect.add_arguments(p)
+    argv = ["--suite", "libero", "--out", str(out), "--tasks", TASK, "--episodes", "1", "--no-progress",
+            "--image-size", str(SIZE), "--noise", "0.05"]
+    for k, v in kw.items():
+        argv += [f"--{k.replace('_', '-')}", str(v)]
+    return p.parse_args(argv)
+
+
+def test_collect_writes_a_lerobot_dataset_the_reader_takes(env, tmp_path):
+    out = tmp_path / "libero"
+    assert collect.run(_args(out)) == 0
+    ds = LeRobotDataset(out, action_horizon=4)
+    assert ds.meta.info["fps"] == 20 and ds.meta.info["robot_type"] == "panda"
+    assert ds.meta.info["total_episodes"] == 1
+    assert ds.meta.info["features"]["action"]["names"] == list(get_suite("libero").action_names)
+    s = ds[0]
+    assert s["images"].shape == (2, SIZE, SIZE, 3) and tuple(s["state"].shape) == (8,)
+    assert tuple(s["actions"].shape) == (4, 7) and s["instruction"] == instruction(TASK)
+    assert collect.run(_args(tmp_path / "bad", tasks="libero_goal/turn_on_the_stove,stack")) == 2
+
+
+class _ZeroPolicy:
+    metadata = {"action_horizon": 4, "action_dim": 7, "image_size": SIZE}
+
+    def infer_batch(self, obs, noise=None):
+        assert all(o["state"].shape == (8,) and o["agentview"].shape == (SIZE, SIZE, 3) for o in obs)
+        return [{"actions": np.zeros((4, 7), np.float32)} for _ in obs]
+
+    def reset(self):
+        pass
+
+
+def _zero_policy():
+    return _ZeroPolicy()
+
+
+def test_eval_runs_the_libero_suite(tmp_path):
+    from worldpilot.eval.suite import evaluate
+
+    res = evaluate(_zero_policy, tmp_path / "ev", suite="libero", tasks=[TASK], episodes=1, axes=["camera"],
+                   levels=[1], workers=1, envs_per_worker=1, videos=1, max_steps=3, progress=False, replan_every=2)
+    assert res["suite"] == "libero" and res["episodes"] == 2 and len(res["videos"]) == 1
