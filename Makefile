@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 DEMO_PRESET ?= default
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install gl lint clean pretrained-encoder pretrained-encoder-metaworld
+.PHONY: demo test install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld
 
 install: $(STAMP) $(GL_STAMP)
 
@@ -43,6 +43,11 @@ $(GL_STAMP): $(STAMP)
 	fi
 
 gl: $(GL_STAMP)
+
+# the optional LIBERO suite (`--suite libero`, docs/libero.md): LIBERO's scenes on robosuite 1.4, with the pinned
+# mujoco and torch kept (the `libero` extra in pyproject.toml)
+install-libero: install
+	$(PY) -m pip install -q -e '.[dev,libero]'
 
 test: install
 	$(PY) -m pytest tests
