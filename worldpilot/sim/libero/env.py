@@ -91,6 +91,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self._radius = {n: float(getattr(self.lib.env.objects_dict[n], "horizontal_radius", 0.03) or 0.03)
                         for n, _ in self.objects}
         self.robot_qpos = np.asarray(self.lib.env.robots[0]._ref_joint_pos_indexes, int)
+        self.raw_obs: dict = self.lib.set_init_state(self.init_states[0])  # the camera pivot, the surface: from state 0
         self._setup_renderer()
         img = gym.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict({
@@ -99,7 +100,6 @@ class LiberoEnv(RenderedEnv, gym.Env):
             "instruction": gym.spaces.Text(max_length=256, charset=_CHARSET)})
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
         self.instruction = instruction(task)
-        self.raw_obs: dict = {}
         self.episode_seed: int | None = None
         self.init_index = 0
         self._t = 0
@@ -115,6 +115,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self._renderer.skip_group(self.wrist_cam, LS.ARM_GROUP)
         centroid = np.mean([self.data.qpos[a:a + 3] for _, a in self.objects], axis=0) if self.objects else np.zeros(3)
         self.base_pose: CameraPose = LS.agentview_pose(m, self.data, centroid)
+        surface = LS.surface_geoms(m, self.data, self.objects)
+        self.background_geoms = (surface, LS.room_geoms(m, surface))
         self.camera_pose = self.base_pose
 
     # --- gymnasium API ------------------------------------------------------------------------------------------
@@ -140,7 +142,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
             self.raw_obs, _, _, _ = self.lib.step(SETTLE_ACTION)
         pose = self.base_pose
         if self.randomize == "visual":
-            pose = LS.randomize_visual(m, np.random.default_rng([ep_seed, 7]), pose)
+            pose = LS.randomize_visual(m, self.background_geoms, np.random.default_rng([ep_seed, 7]), pose)
         self.instruction = instruction(self.task)
         if p is not None:
             pose = self._apply_scene(p, pose)
@@ -205,7 +207,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         if p.axis == "light":
             MS.set_light(self.model, prm["intensity"], prm["tint"], prm["tint_strength"], prm["axis"], prm["angle"])
         elif p.axis == "background":
-            LS.set_background(self.model, LS.pick_material(prm["table_mat"]), prm["table_tint"],
+            LS.set_background(self.model, self.background_geoms, LS.pick_material(prm["table_mat"]), prm["table_tint"],
                               LS.pick_material(prm["room_mat"]), prm["room_tint"])
         elif p.axis == "language":
             self.instruction = paraphrase(self.task, p.level, p._rng(ALL_TASKS.index(self.task)))

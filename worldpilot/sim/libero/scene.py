@@ -1,8 +1,8 @@
 """Scene edits on a LIBERO (robosuite) model for the LIBERO-Plus axes, on the compiled MuJoCo model and data.
 
 Every LIBERO arena has walls (geoms `wall_*`, material `walls_mat`) and a floor (`floor`, `floorplane`);
-the table scenes add `table_visual` (`table_texture`), on which the objects stand; LIBERO-Object's objects stand
-on the floor. The env restores the model arrays the edits touch (`MUTABLE`) on every reset.
+most scenes add a table (`table_visual`, `table_texture`), the study scenes a desk, the kitchen scenes a backdrop;
+LIBERO-Object's objects stand on the floor. The env restores the model arrays the edits touch (`MUTABLE`) on every reset.
 """
 
 from __future__ import annotations
@@ -28,17 +28,28 @@ def _geom_name(model: mujoco.MjModel, g: int) -> str:
     return model.geom(g).name or ""
 
 
-def surface_geoms(model: mujoco.MjModel) -> np.ndarray:
-    """The geoms the objects stand on: the table top where there is one, else the floor."""
-    table = [g for g in range(model.ngeom) if _geom_name(model, g) == "table_visual"]
-    return np.array(table or [g for g in range(model.ngeom) if _geom_name(model, g) == "floor"], int)
+def surface_geoms(model: mujoco.MjModel, data: mujoco.MjData, objects: list[tuple[str, int]]) -> np.ndarray:
+    """The scene geoms the movable objects stand on (a table top, a desk, LIBERO-Object's floor): what a ray cast
+    straight down from each object hits first among the visible geoms, other objects and fixtures not counted;
+    the floor when no ray hits anything else."""
+    hits, geom_id = set(), np.zeros(1, np.int32)
+    visible = np.array([0, 1, 0, 0, 0, 0], np.uint8)
+    movable = {model.body_rootid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{n}_main")] for n, _ in objects}
+    for name, adr in objects:
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")
+        if mujoco.mj_ray(model, data, data.qpos[adr:adr + 3].copy(), np.array([0.0, 0.0, -1.0]), visible, 1, body,
+                         geom_id) >= 0 and model.body_rootid[model.geom_bodyid[geom_id[0]]] not in movable:
+            root = model.body(model.body_rootid[model.geom_bodyid[geom_id[0]]]).name
+            if root == "world" or not root.endswith("_main"):  # the arena's, not a fixture's (`<fixture>_main`)
+                hits.add(int(geom_id[0]))
+    return np.array(sorted(hits) or [g for g in range(model.ngeom) if _geom_name(model, g) == "floor"], int)
 
 
-def room_geoms(model: mujoco.MjModel) -> np.ndarray:
-    """The walls, and the floor where a table is the surface."""
-    surface = set(surface_geoms(model).tolist())
-    return np.array([g for g in range(model.ngeom) if g not in surface and model.geom_group[g] != COLLISION_GROUP
-                     and (_geom_name(model, g).startswith("wall_") or _geom_name(model, g) == "floor")], int)
+def room_geoms(model: mujoco.MjModel, surface: np.ndarray) -> np.ndarray:
+    """The arena's other visible geoms (walls, floor, a kitchen's or study's backdrop): the world body's."""
+    keep = set(surface.tolist())
+    return np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] == 0 and g not in keep
+                     and model.geom_group[g] != COLLISION_GROUP], int)
 
 
 def material_id(model: mujoco.MjModel, name: str) -> int:
@@ -48,11 +59,11 @@ def material_id(model: mujoco.MjModel, name: str) -> int:
     return i
 
 
-def set_background(model: mujoco.MjModel, surface_mat: str | None, surface_tint, room_mat: str | None,
-                   room_tint) -> None:
-    """Swap the surface's / the room's material (None keeps it) and tint it (material rgba multiplies the texture).
-    A swapped-in material gets its own copy of the tint, so surface and room never share one."""
-    for geoms, mat, tint in ((surface_geoms(model), surface_mat, surface_tint), (room_geoms(model), room_mat, room_tint)):
+def set_background(model: mujoco.MjModel, geoms: tuple[np.ndarray, np.ndarray], surface_mat: str | None,
+                   surface_tint, room_mat: str | None, room_tint) -> None:
+    """Swap the material of the surface's / the room's geoms (`geoms`: their ids; None keeps it) and tint it
+    (material rgba multiplies the texture)."""
+    for geoms, mat, tint in ((geoms[0], surface_mat, surface_tint), (geoms[1], room_mat, room_tint)):
         if len(geoms) == 0:
             continue
         if mat is not None:
@@ -159,7 +170,8 @@ def pick_material(tabletop_name: str | None) -> str | None:
     return ARENA_MATERIALS[BACKGROUND_ALTERNATIVES.index(tabletop_name) % len(ARENA_MATERIALS)]
 
 
-def randomize_visual(model: mujoco.MjModel, rng: np.random.Generator, pose: CameraPose) -> CameraPose:
+def randomize_visual(model: mujoco.MjModel, geoms: tuple[np.ndarray, np.ndarray], rng: np.random.Generator,
+                     pose: CameraPose) -> CameraPose:
     """randomize="visual" (a pretraining corpus): camera, lights and surface / room over the tabletop's
     VISUAL_RANGES; edits `model`, returns the camera pose."""
     from worldpilot.sim.metaworld.scene import set_light
@@ -177,5 +189,5 @@ def randomize_visual(model: mujoco.MjModel, rng: np.random.Generator, pose: Came
             for _ in range(2)]
     tints = [(1 - s) + s * np.array(colorsys.hsv_to_rgb(float(rng.random()), 1.0, 1.0))
              for s in rng.uniform(*r["background_tint"], 2)]
-    set_background(model, mats[0], tints[0], mats[1], tints[1])
+    set_background(model, geoms, mats[0], tints[0], mats[1], tints[1])
     return pose
