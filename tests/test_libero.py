@@ -203,24 +203,42 @@ def test_collect_writes_a_lerobot_dataset_the_reader_takes(env, tmp_path):
     assert collect.run(_args(tmp_path / "bad", tasks="libero_goal/turn_on_the_stove,stack")) == 2
 
 
-class _ZeroPolicy:
-    metadata = {"action_horizon": 4, "action_dim": 7, "image_size": SIZE}
+def _tiny_checkpoint(directory):
+    """A tiny random `baseline` World Pilot checkpoint for LIBERO's 8-D state and 7-D action (untrained)."""
+    import torch
 
-    def infer_batch(self, obs, noise=None):
-        assert all(o["state"].shape == (8,) and o["agentview"].shape == (SIZE, SIZE, 3) for o in obs)
-        return [{"actions": np.zeros((4, 7), np.float32)} for _ in obs]
+    from worldpilot.checkpoint import save_policy
+    from worldpilot.config import make_config
+    from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.world_pilot import WorldPilot
 
-    def reset(self):
-        pass
+    cfg = make_config("baseline", action_dim=LiberoEnv.action_dim, state_dim=LiberoEnv.state_dim,
+                      backbone={"width": 32, "depth": 1, "heads": 2, "image_size": SIZE, "patch": 8},
+                      head={"width": 32, "depth": 1, "heads": 2, "num_queries": 4})
+    torch.manual_seed(0)
+    model = WorldPilot(cfg)
+    with torch.no_grad():
+        for p in model.parameters():  # off the zero init, so actions depend on the observation
+            p.add_(0.2 * torch.randn_like(p))
+    stats = {"action": {"mean": np.zeros(cfg.action_dim), "std": np.full(cfg.action_dim, 0.3)},
+             "observation.state": {"mean": np.zeros(cfg.state_dim), "std": np.ones(cfg.state_dim)}}
+    save_policy(directory / "checkpoint", model, 0, Normalizer(stats),
+                extra={"camera_names": ["agentview", "wrist"], "image_size": SIZE})
+    return directory
 
 
-def _zero_policy():
-    return _ZeroPolicy()
+def test_eval_cli_runs_a_checkpoint_on_the_libero_suite(tmp_path):
+    import json
 
+    from worldpilot.cli import main
 
-def test_eval_runs_the_libero_suite(tmp_path):
-    from worldpilot.eval.suite import evaluate
-
-    res = evaluate(_zero_policy, tmp_path / "ev", suite="libero", tasks=[TASK], episodes=1, axes=["camera"],
-                   levels=[1], workers=1, envs_per_worker=1, videos=1, max_steps=3, progress=False, replan_every=2)
+    run, out = _tiny_checkpoint(tmp_path / "run"), tmp_path / "eval"
+    rc = main(["eval", "--checkpoint", str(run), "--suite", "libero", "--out", str(out), "--tasks", TASK,
+               "--episodes", "1", "--axes", "camera", "--levels", "1", "--max-steps", "4", "--workers", "1",
+               "--envs-per-worker", "1", "--videos", "1", "--no-progress"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
     assert res["suite"] == "libero" and res["episodes"] == 2 and len(res["videos"]) == 1
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert {r["group"] for r in records} == {"id", "camera"} and all(r["steps"] == 4 for r in records)
+    assert all(r["instruction"] == instruction(TASK) for r in records)
