@@ -32,9 +32,8 @@ import argparse
 import json
 import platform
 import time
-from pathlib import Path
-
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
