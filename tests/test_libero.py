@@ -190,9 +190,16 @@ def _args(out, **kw):
     return p.parse_args(argv)
 
 
-def test_collect_writes_a_lerobot_dataset_the_reader_takes(env, tmp_path):
-    out = tmp_path / "libero"
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """One expert episode of TASK, written by `collect --suite libero`."""
+    out = tmp_path_factory.mktemp("libero-demos") / "libero"
     assert collect.run(_args(out)) == 0
+    return out
+
+
+def test_collect_writes_a_lerobot_dataset_the_reader_takes(demos, tmp_path):
+    out = demos
     ds = LeRobotDataset(out, action_horizon=4)
     assert ds.meta.info["fps"] == 20 and ds.meta.info["robot_type"] == "panda"
     assert ds.meta.info["total_episodes"] == 1
@@ -203,36 +210,17 @@ def test_collect_writes_a_lerobot_dataset_the_reader_takes(env, tmp_path):
     assert collect.run(_args(tmp_path / "bad", tasks="libero_goal/turn_on_the_stove,stack")) == 2
 
 
-def _tiny_checkpoint(directory):
-    """A tiny random `baseline` World Pilot checkpoint for LIBERO's 8-D state and 7-D action (untrained)."""
-    import torch
-
-    from worldpilot.checkpoint import save_policy
-    from worldpilot.config import make_config
-    from worldpilot.data.normalize import Normalizer
-    from worldpilot.model.world_pilot import WorldPilot
-
-    cfg = make_config("baseline", action_dim=LiberoEnv.action_dim, state_dim=LiberoEnv.state_dim,
-                      backbone={"width": 32, "depth": 1, "heads": 2, "image_size": SIZE, "patch": 8},
-                      head={"width": 32, "depth": 1, "heads": 2, "num_queries": 4})
-    torch.manual_seed(0)
-    model = WorldPilot(cfg)
-    with torch.no_grad():
-        for p in model.parameters():  # off the zero init, so actions depend on the observation
-            p.add_(0.2 * torch.randn_like(p))
-    stats = {"action": {"mean": np.zeros(cfg.action_dim), "std": np.full(cfg.action_dim, 0.3)},
-             "observation.state": {"mean": np.zeros(cfg.state_dim), "std": np.ones(cfg.state_dim)}}
-    save_policy(directory / "checkpoint", model, 0, Normalizer(stats),
-                extra={"camera_names": ["agentview", "wrist"], "image_size": SIZE})
-    return directory
-
-
-def test_eval_cli_runs_a_checkpoint_on_the_libero_suite(tmp_path):
+def test_eval_cli_runs_a_checkpoint_trained_on_collected_libero_demos(demos, tmp_path):
+    """collect -> train (a few steps, on the expert's LIBERO episode) -> `worldpilot eval --suite libero`."""
     import json
 
     from worldpilot.cli import main
 
-    run, out = _tiny_checkpoint(tmp_path / "run"), tmp_path / "eval"
+    run, out = tmp_path / "run", tmp_path / "eval"
+    assert main(["train", "--data", str(demos), "--preset", "baseline", "--out", str(run), "--batch-size", "4",
+                 "--steps", "3", "--threads", "1", "--quiet"]) == 0
+    cfg = json.loads((run / "checkpoint" / "config.json").read_text())
+    assert cfg["step"] == 3 and cfg["model"]["action_dim"] == 7 and cfg["model"]["state_dim"] == 8
     rc = main(["eval", "--checkpoint", str(run), "--suite", "libero", "--out", str(out), "--tasks", TASK,
                "--episodes", "1", "--axes", "camera", "--levels", "1", "--max-steps", "4", "--workers", "1",
                "--envs-per-worker", "1", "--videos", "1", "--no-progress"])

@@ -6,7 +6,8 @@ import torch
 from helpers import write_full_run
 
 from worldpilot.policy import Policy
-from worldpilot.prior_reuse import PriorPlan, PriorReuse
+from worldpilot.prior_plan import PriorPlan
+from worldpilot.prior_reuse import PriorReuse
 
 
 @pytest.fixture(scope="module")

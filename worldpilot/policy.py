@@ -23,7 +23,8 @@ import torch
 import worldpilot
 from worldpilot.checkpoint import load_policy
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
-from worldpilot.prior_reuse import AsyncPriors, PriorPlan, PriorReuse, select_observation, select_prior
+from worldpilot.prior_plan import PriorPlan
+from worldpilot.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
 from worldpilot.wam.uncertainty import with_uncertainty
 

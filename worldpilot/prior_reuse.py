@@ -6,8 +6,8 @@ how many decisions ago; a stream gets a fresh prior when its prior is `every` de
 when the robot's normalized state has moved by more than `trigger` (L2) since that prior was computed, and at the
 start of each stream. With `feature_trigger` it re-queries when the VLA's own features (the backbone's H, mean-pooled) have moved by more
 than that fraction of their norm. `every=1` without a trigger is the paper: a fresh prior at every decision.
-`PriorPlan` gathers these settings with the WAM's stop step and the asynchronous mode, as `eval` and `serve` pass
-them to `Policy`.
+`worldpilot.prior_plan.PriorPlan` gathers these settings with the WAM's stop step and the asynchronous mode, as
+`eval` and `serve` pass them to `Policy`.
 
     reuse = PriorReuse(every=4)
     need = reuse.need(["env0", "env1"], states)   # which samples must query the WAM now
@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from worldpilot.prior_plan import check_reuse
 from worldpilot.types import Observation, WamPrior
 
 PRIOR_FIELDS = ("latent", "trajectory", "trajectory_mask", "image", "uncertainty")  # what a held prior keeps
@@ -60,54 +61,6 @@ def _check_streams(streams: list[str]) -> None:
         raise ValueError(f"streams: each sample of a batch needs its own stream id, found {list(streams)}")
 
 
-@dataclass(frozen=True)
-class PriorPlan:
-    """How an online policy gets its WAM priors (docs/adaptive_priors.md). The default is the paper's: the WAM's
-    whole denoising schedule at every decision.
-
-    every            reuse a stream's prior for up to this many decisions (1: a fresh prior at every decision)
-    trigger          ... and re-query when the normalized robot state moved more than this (L2)
-    feature_trigger  ... and re-query when the VLA's pooled features moved more than this fraction of their norm
-    stop_step        run only the WAM's first k denoising steps; latent and trajectory are its clean predictions
-                     after step k (the latent after min(k, the checkpoint's latent step)); None: all of them
-    asynchronous     the WAM on a background thread, each decision taking the freshest finished prior (`serve`)
-    """
-
-    every: int = 1
-    trigger: float | None = None
-    feature_trigger: float | None = None
-    stop_step: int | None = None
-    asynchronous: bool = False
-
-    def __post_init__(self):
-        PriorReuse(self.every, self.trigger, self.feature_trigger)  # checks the three
-        if self.stop_step is not None and (not isinstance(self.stop_step, int) or self.stop_step < 1):
-            raise ValueError(f"wam_stop_step: expected an integer >= 1 (the WAM's last denoising step) or None, "
-                             f"found {self.stop_step!r}")
-        if self.asynchronous and self.reuses:
-            raise ValueError("prior_async: the WAM beside the policy takes no prior_every / prior_trigger / "
-                             "prior_feature_trigger (it refreshes each stream's prior as fast as it can)")
-
-    @property
-    def reuses(self) -> bool:
-        return self.every > 1 or self.trigger is not None or self.feature_trigger is not None
-
-    @property
-    def record(self) -> dict | None:
-        """What an evaluation's eval_config.json records (None: the paper's setting)."""
-        if not (self.reuses or self.stop_step is not None or self.asynchronous):
-            return None
-        rec = {"every": self.every, "trigger": self.trigger}  # the two keys records before the others had
-        rec.update({k: v for k, v in (("feature_trigger", self.feature_trigger), ("stop_step", self.stop_step),
-                                      ("asynchronous", self.asynchronous or None)) if v is not None})
-        return rec
-
-    def policy_kwargs(self) -> dict:
-        """The `Policy` / `Policy.from_checkpoint` keyword arguments of this plan."""
-        return {"prior_every": self.every, "prior_trigger": self.trigger, "prior_feature_trigger": self.feature_trigger,
-                "wam_stop_step": self.stop_step, "prior_async": self.asynchronous}
-
-
 @dataclass
 class _Held:
     prior: WamPrior  # batch 1
@@ -125,14 +78,7 @@ def _moved(now: torch.Tensor | None, then: torch.Tensor | None, limit: float | N
 
 class PriorReuse:
     def __init__(self, every: int = 1, trigger: float | None = None, feature_trigger: float | None = None):
-        if not isinstance(every, int) or every < 1:
-            raise ValueError(f"prior_every: expected an integer >= 1 (1 = a fresh WAM prior at every decision), "
-                             f"found {every!r}")
-        if trigger is not None and not trigger > 0:
-            raise ValueError(f"prior_trigger: expected a state change > 0 (normalized units) or None, found {trigger!r}")
-        if feature_trigger is not None and not feature_trigger > 0:
-            raise ValueError(f"prior_feature_trigger: expected a relative change of the VLA's features > 0 (e.g. "
-                             f"0.1) or None, found {feature_trigger!r}")
+        check_reuse(every, trigger, feature_trigger)
         self.every, self.trigger, self.feature_trigger = every, trigger, feature_trigger
         self._held: dict[str, _Held] = {}
 

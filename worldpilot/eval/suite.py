@@ -37,7 +37,7 @@ from worldpilot.eval.rollout import (
     worker_main,
 )
 from worldpilot.fileio import write_json
-from worldpilot.prior_reuse import PriorPlan
+from worldpilot.prior_plan import add_prior_arguments, plan_from_args
 
 SUITES = ("tabletop", "metaworld", "libero")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
@@ -345,18 +345,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--server", default=None, help="ws://HOST:PORT of a `worldpilot serve` policy server")
     p.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--prior-every", type=int, default=1,
-                   help="reuse each episode's WAM prior for up to N decisions (1: a fresh prior at every decision, "
-                        "as the paper; docs/adaptive_priors.md)")
-    p.add_argument("--prior-trigger", type=float, default=None,
-                   help="with reuse: also re-query the WAM when the robot state moved more than this (L2 in "
-                        "normalized units) since the held prior")
-    p.add_argument("--prior-feature-trigger", type=float, default=None,
-                   help="with reuse: also re-query the WAM when the VLA's own (mean-pooled) features moved more than "
-                        "this fraction of their norm since the held prior (e.g. 0.1)")
-    p.add_argument("--wam-stop-step", type=int, default=None,
-                   help="run only the WAM's first k denoising steps: the prior is its clean prediction after step k "
-                        "(cheaper; docs/adaptive_priors.md). Default: the whole schedule")
+    add_prior_arguments(p, "episode")
     p.add_argument("--shard", type=_shard, default=None,
                    help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
                         "rank); join the n --out directories with --merge")
@@ -389,8 +378,7 @@ def run(args) -> int:
                    replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
                    torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
-                   prior=PriorPlan(args.prior_every, args.prior_trigger, args.prior_feature_trigger,
-                                   args.wam_stop_step))
+                   prior=plan_from_args(args))
     print(report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0

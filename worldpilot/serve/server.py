@@ -31,6 +31,7 @@ import websockets
 from websockets.asyncio.server import Request as HttpRequest
 from websockets.asyncio.server import ServerConnection, serve
 
+from worldpilot.prior_plan import add_prior_arguments, plan_from_args
 from worldpilot.serve import msgpack_numpy
 from worldpilot.serve.protocol import PROTOCOL_VERSION, ObsSpec, Request, RequestError, parse_request
 
@@ -334,21 +335,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-batch", type=int, default=8, help="most queued requests run as one infer_batch")
     parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, ...)")
     parser.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads (None: torch's choice)")
-    parser.add_argument("--prior-every", type=int, default=1,
-                        help="reuse each connection's WAM prior for up to N decisions (1: run the WAM at every "
-                             "request, as the paper; docs/adaptive_priors.md)")
+    add_prior_arguments(parser, "connection")
     parser.add_argument("--prior-async", action="store_true",
                         help="run the WAM beside the policy: each request uses its connection's freshest finished "
                              "prior and starts the next (a connection's first request waits); latency is the VLA's")
-    parser.add_argument("--prior-trigger", type=float, default=None,
-                        help="with --prior-every: also re-query the WAM when the robot state moved more than this "
-                             "(L2, normalized units) since its prior")
-    parser.add_argument("--prior-feature-trigger", type=float, default=None,
-                        help="with --prior-every: also re-query the WAM when the VLA's own pooled features moved "
-                             "more than this fraction of their norm since its prior (e.g. 0.1)")
-    parser.add_argument("--wam-stop-step", type=int, default=None,
-                        help="run only the WAM's first k denoising steps (its clean prediction after step k is the "
-                             "prior; cheaper). Default: the whole schedule")
 
 
 def run(args) -> int:
@@ -360,9 +350,7 @@ def run(args) -> int:
     from worldpilot.policy import Policy
 
     policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device,
-                                    prior_every=args.prior_every, prior_trigger=args.prior_trigger,
-                                    prior_async=args.prior_async, prior_feature_trigger=args.prior_feature_trigger,
-                                    wam_stop_step=args.wam_stop_step)
+                                    **plan_from_args(args, args.prior_async).policy_kwargs())
     api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
                           max_batch=args.max_batch, extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})

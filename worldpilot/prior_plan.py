@@ -1,0 +1,91 @@
+"""How an online policy gets its WAM priors, as settings: `PriorPlan`, its command-line flags and their checks.
+
+Torch-free, so the command-line parsers of `eval` and `serve` can take the flags without importing torch; the
+machinery that acts on a plan is `worldpilot.prior_reuse` (reuse, triggers, async) and `worldpilot.policy`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+def check_reuse(every, trigger, feature_trigger) -> None:
+    """A ValueError naming the flag when a reuse setting is out of range."""
+    if not isinstance(every, int) or every < 1:
+        raise ValueError(f"prior_every: expected an integer >= 1 (1 = a fresh WAM prior at every decision), "
+                         f"found {every!r}")
+    if trigger is not None and not trigger > 0:
+        raise ValueError(f"prior_trigger: expected a state change > 0 (normalized units) or None, found {trigger!r}")
+    if feature_trigger is not None and not feature_trigger > 0:
+        raise ValueError(f"prior_feature_trigger: expected a relative change of the VLA's features > 0 (e.g. "
+                         f"0.1) or None, found {feature_trigger!r}")
+
+
+@dataclass(frozen=True)
+class PriorPlan:
+    """How an online policy gets its WAM priors (docs/adaptive_priors.md). The default is the paper's: the WAM's
+    whole denoising schedule at every decision.
+
+    every            reuse a stream's prior for up to this many decisions (1: a fresh prior at every decision)
+    trigger          ... and re-query when the normalized robot state moved more than this (L2)
+    feature_trigger  ... and re-query when the VLA's pooled features moved more than this fraction of their norm
+    stop_step        run only the WAM's first k denoising steps; latent and trajectory are its clean predictions
+                     after step k (the latent after min(k, the checkpoint's latent step)); None: all of them
+    asynchronous     the WAM on a background thread, each decision taking the freshest finished prior (`serve`)
+    """
+
+    every: int = 1
+    trigger: float | None = None
+    feature_trigger: float | None = None
+    stop_step: int | None = None
+    asynchronous: bool = False
+
+    def __post_init__(self):
+        check_reuse(self.every, self.trigger, self.feature_trigger)
+        if self.stop_step is not None and (not isinstance(self.stop_step, int) or self.stop_step < 1):
+            raise ValueError(f"wam_stop_step: expected an integer >= 1 (the WAM's last denoising step) or None, "
+                             f"found {self.stop_step!r}")
+        if self.asynchronous and self.reuses:
+            raise ValueError("prior_async: the WAM beside the policy takes no prior_every / prior_trigger / "
+                             "prior_feature_trigger (it refreshes each stream's prior as fast as it can)")
+
+    @property
+    def reuses(self) -> bool:
+        return self.every > 1 or self.trigger is not None or self.feature_trigger is not None
+
+    @property
+    def record(self) -> dict | None:
+        """What an evaluation's eval_config.json records (None: the paper's setting)."""
+        if not (self.reuses or self.stop_step is not None or self.asynchronous):
+            return None
+        rec = {"every": self.every, "trigger": self.trigger}  # the two keys records before the others had
+        rec.update({k: v for k, v in (("feature_trigger", self.feature_trigger), ("stop_step", self.stop_step),
+                                      ("asynchronous", self.asynchronous or None)) if v is not None})
+        return rec
+
+    def policy_kwargs(self) -> dict:
+        """The `Policy` / `Policy.from_checkpoint` keyword arguments of this plan."""
+        return {"prior_every": self.every, "prior_trigger": self.trigger, "prior_feature_trigger": self.feature_trigger,
+                "wam_stop_step": self.stop_step, "prior_async": self.asynchronous}
+
+
+def add_prior_arguments(p, stream: str) -> None:
+    """The flags of a `PriorPlan` (all but async) on an argparse parser; `stream`: what holds one prior ("episode",
+    "connection"). `plan_from_args` reads them back."""
+    p.add_argument("--prior-every", type=int, default=1,
+                   help=f"reuse each {stream}'s WAM prior for up to N decisions (1: a fresh prior at every decision, "
+                        "as the paper; docs/adaptive_priors.md)")
+    p.add_argument("--prior-trigger", type=float, default=None,
+                   help="with reuse: also re-query the WAM when the robot state moved more than this (L2 in "
+                        "normalized units) since the held prior")
+    p.add_argument("--prior-feature-trigger", type=float, default=None,
+                   help="with reuse: also re-query the WAM when the VLA's own (mean-pooled) features moved more than "
+                        "this fraction of their norm since the held prior (e.g. 0.1)")
+    p.add_argument("--wam-stop-step", type=int, default=None,
+                   help="run only the WAM's first k denoising steps: the prior is its clean prediction after step k "
+                        "(cheaper; docs/adaptive_priors.md). Default: the whole schedule")
+
+
+def plan_from_args(args, asynchronous: bool = False) -> PriorPlan:
+    return PriorPlan(args.prior_every, args.prior_trigger, args.prior_feature_trigger, args.wam_stop_step,
+                     asynchronous)
