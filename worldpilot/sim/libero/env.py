@@ -80,8 +80,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None,
                  max_steps: int | None = None):
         check_task(task)
-        if randomize not in (None, "visual"):
-            raise ValueError(f"randomize: expected None or 'visual', found {randomize!r}")
+        self.check_randomize(randomize)
         self.task, self.image_size, self.randomize = task, int(image_size), randomize
         self.max_steps = int(max_steps) if max_steps is not None else _task_max_steps(task)
         self.set_perturbation(perturbation)

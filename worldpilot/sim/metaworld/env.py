@@ -55,8 +55,7 @@ class MetaworldEnv(RenderedEnv, gym.Env):
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None,
                  max_steps: int = MAX_STEPS):
         check_task(task)
-        if randomize not in (None, "visual"):
-            raise ValueError(f"randomize: expected None or 'visual', found {randomize!r}")
+        self.check_randomize(randomize)
         self.task, self.image_size, self.randomize, self.max_steps = task, image_size, randomize, int(max_steps)
         self.set_perturbation(perturbation)
         self.render_mode = "rgb_array"

@@ -51,8 +51,7 @@ class TabletopEnv(RenderedEnv, gym.Env):
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None):
         if task not in TASKS:
             raise KeyError(f"unknown task {task!r}; choose from {sorted(TASKS)}")
-        if randomize not in (None, "visual"):
-            raise ValueError(f"randomize must be None or 'visual', got {randomize!r}")
+        self.check_randomize(randomize)
         self.task, self.spec_ = task, TASKS[task]
         self.image_size, self.randomize = image_size, randomize
         self.set_perturbation(perturbation)

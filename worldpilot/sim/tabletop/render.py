@@ -131,6 +131,13 @@ class RenderedEnv:
     _renderer: FastRenderer | None
     perturbation = None
 
+    @staticmethod
+    def check_randomize(randomize: str | None) -> str | None:
+        """`randomize` (None or "visual": the broad visual randomization of the WAM's corpus), else a ValueError."""
+        if randomize not in (None, "visual"):
+            raise ValueError(f"randomize: expected None or 'visual', found {randomize!r}")
+        return randomize
+
     def step(self, action):
         """gym's step: `_advance` (one control step, -> success), then the observation; success terminates."""
         success = self._advance(action)
