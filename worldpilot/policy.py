@@ -4,7 +4,9 @@ It owns the normalization statistics and the frozen WAM, which runs online at ev
 (paper section 3.4), and times the two separately. With `prior_every=m` (or a `prior_trigger`) it reuses each
 stream's last prior for up to m decisions instead (`worldpilot.prior_reuse`; `streams=` names each sample's
 robot, env or episode), re-querying early on a change of the robot state (`prior_trigger`) or of the VLA's own
-features (`prior_feature_trigger`); `wam_stop_step=k` runs only the WAM's first k denoising steps. Chunk-to-step execution is not here: see `worldpilot.broker.ActionChunkBroker`.
+features (`prior_feature_trigger`); `wam_stop_step=k` runs only the WAM's first k denoising steps (the settings
+together: `self.plan`, a `worldpilot.prior_plan.PriorPlan`). Chunk-to-step execution is not here: see
+`worldpilot.broker.ActionChunkBroker`.
 
     obs_dict = {"agentview": (H, W, 3) uint8, "wrist": (H, W, 3) uint8, "state": (S,) float32, "instruction": str}
     Policy.infer(obs_dict) -> {"actions": (K, A) float32, "timing": {"wam_ms", "vla_ms", "total_ms"},
@@ -71,9 +73,9 @@ class Policy:
         if wam_stop_step is not None and wam_stop_step > wam_steps:
             raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
                              f"found {wam_stop_step}")
-        self.wam_stop_step = wam_stop_step
-        self.reuse = PriorReuse(prior_every, prior_trigger, prior_feature_trigger)
-        self.async_priors = AsyncPriors(self.prior_for) if prior_async and self.wam is not None else None
+        self.wam_stop_step = self.plan.stop_step
+        self.reuse = PriorReuse(self.plan.every, self.plan.trigger, self.plan.feature_trigger)
+        self.async_priors = AsyncPriors(self.prior_for) if self.plan.asynchronous and self.wam is not None else None
         # an uncertainty-gated policy gets the WAM's spread over as many draws as it was trained with
         self.uncertainty_draws = int(uncertainty_draws) if cfg.steering.uncertainty_gate else 0
         if cfg.steering.uncertainty_gate and self.wam is not None and self.uncertainty_draws < 1:

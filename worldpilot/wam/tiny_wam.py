@@ -182,10 +182,7 @@ class TinyWAM(nn.Module):
         one after step min(latent_step, k) (k = steps, or None: the whole schedule)."""
         if not 1 <= latent_step <= steps:
             raise ValueError(f"TinyWAM: latent_step must be in 1..steps ({steps}), found {latent_step}")
-        if stop_step is not None and not 1 <= stop_step <= steps:
-            raise ValueError(f"TinyWAM: stop_step (the WAM's last denoising step) must be in 1..steps ({steps}), "
-                             f"found {stop_step}")
-        stop = steps if stop_step is None else stop_step
+        stop = steps if stop_step is None else stop_step  # the range is checked by FlowMatching.euler
         latent_step = min(latent_step, stop)
         taken = {}
 

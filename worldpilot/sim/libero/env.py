@@ -24,7 +24,8 @@ import mujoco
 import numpy as np
 
 from worldpilot.sim.libero import scene as LS
-from worldpilot.sim.libero.tasks import ALL_TASKS, check_task, instruction, max_steps, paraphrase, split
+from worldpilot.sim.libero.tasks import ALL_TASKS, check_task, instruction, paraphrase, split
+from worldpilot.sim.libero.tasks import max_steps as task_max_steps
 from worldpilot.sim.metaworld import scene as MS
 from worldpilot.sim.tabletop.render import CameraPose, FastRenderer, RenderedEnv
 
@@ -82,7 +83,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         check_task(task)
         self.check_randomize(randomize)
         self.task, self.image_size, self.randomize = task, int(image_size), randomize
-        self.max_steps = int(max_steps) if max_steps is not None else _task_max_steps(task)
+        self.max_steps = int(max_steps) if max_steps is not None else task_max_steps(task)
         self.set_perturbation(perturbation)
         self.render_mode = "rgb_array"
         self.lib, self.init_states = _make_control_env(task)
@@ -232,7 +233,3 @@ class LiberoEnv(RenderedEnv, gym.Env):
 
     def _info(self, success: bool = False) -> dict:
         return {"success": success, "task": self.task, "steps": self._t, "init_state": self.init_index}
-
-
-def _task_max_steps(task: str) -> int:
-    return max_steps(task)
