@@ -230,3 +230,69 @@ def test_eval_cli_runs_a_checkpoint_trained_on_collected_libero_demos(demos, tmp
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert {r["group"] for r in records} == {"id", "camera"} and all(r["steps"] == 4 for r in records)
     assert all(r["instruction"] == instruction(TASK) for r in records)
+
+
+# ---- the render's simplified meshes, the grounding set ------------------------------------------------------------
+
+
+def test_simplified_meshes_draw_the_same_scene_and_leave_the_physics_alone(env):
+    """The default env draws its meshes simplified (`mesh_cell`); against the full meshes: far fewer faces, the
+    colliding meshes untouched, nearly the same pixels, and the same physics step for step."""
+    full = LiberoEnv(TASK, image_size=SIZE, mesh_cell=0.0)
+    try:
+        assert full.mesh_faces[0] == full.mesh_faces[1] == env.mesh_faces[0]
+        assert env.mesh_faces[1] < 0.4 * env.mesh_faces[0], env.mesh_faces
+        m = env.model
+        colliding = {int(m.geom_dataid[g]) for g in range(m.ngeom)
+                     if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (m.geom_contype[g] or m.geom_conaffinity[g])}
+        assert colliding and all(m.mesh_facenum[i] == full.model.mesh_facenum[i] for i in colliding)
+        a, b = env.reset(seed=3)[0], full.reset(seed=3)[0]
+        for view in ("agentview", "wrist"):
+            assert 0.0 < _diff(a[view], b[view]) < 5.0, view
+        act = np.array([0.5, -0.3, -0.4, 0.0, 0.0, 0.2, 1.0])
+        for _ in range(5):
+            env._advance(act)
+            full._advance(act)
+        assert np.allclose(env.data.qpos, full.data.qpos, atol=1e-9)
+    finally:
+        full.close()
+
+
+def test_grounding_labels_the_named_object_and_the_basket_where_they_show(env):
+    """The labels' disks sit on the target's and the basket's pixels in the mirrored agentview (MuJoCo's
+    segmentation render says which pixels show which body)."""
+    from worldpilot.sim.libero import grounding as LG
+
+    env.reset(seed=0)
+    images, heat, fine = LG.label_scene(env, grid=SIZE // 8)
+    obs = env._obs()
+    assert np.array_equal(images[0], obs["agentview"]) and np.array_equal(images[1], obs["wrist"])
+    r = env._renderer.renderer
+    r.enable_segmentation_rendering()
+    try:
+        r.update_scene(env.data, camera=env._renderer.free_cam, scene_option=env._renderer.option)
+        seg = r.render()[:, ::-1, 0]  # geom ids, mirrored as the images are
+    finally:
+        r.disable_segmentation_rendering()
+    f = SIZE // 2
+    for k, name in enumerate(env.lib.env.obj_of_interest[:2]):
+        body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")
+        shows = np.isin(seg, np.flatnonzero(env.model.geom_bodyid == body))
+        assert shows.sum() > 3 and heat[0, k].sum() > 0, name
+        rows, cols = np.nonzero(fine[0, k].reshape(f, f))
+        centre = np.array([rows.mean(), cols.mean()]) * 2 + 1  # 2 x 2 blocks -> pixels
+        seen = np.argwhere(shows).mean(0)
+        assert np.linalg.norm(centre - seen) < 4.0, (name, centre, seen)
+    g = LG.geometry(env)
+    target, goal = LG.points(env)
+    assert np.allclose(g[8:11], target * 10) and np.allclose(g[:3], (target - env.eef_pos) * 10)
+
+
+def test_grounding_shard_is_expert_frames_of_the_tasks(env):
+    from worldpilot.sim.libero import grounding as LG
+
+    shard = LG.make_shard(0, 12, 0, SIZE, SIZE // 8, [TASK], shard_size=12)
+    assert shard["images"].shape == (12, 2, SIZE, SIZE, 3) and shard["trajectory"].all()
+    assert set(shard["task"]) == {TASK} and shard["has_goal"].all()
+    assert (shard["heat"][:, 0].astype(np.float32).sum(-1) > 0).all()  # both points in every agentview
+    assert len({float(s[2]) for s in shard["state"]}) > 6  # the arm moves along the episode

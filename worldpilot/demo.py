@@ -97,8 +97,22 @@ METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], demos=350, 
 METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, curve_points=0)
 
 
+# --suite libero (LIBERO-Object's 10 tasks; the `libero` extra): an expert episode is ~145 control steps of ~50 ms
+# (25 physics substeps and two renders), so a demonstration costs ~8 s and a failed evaluation episode (280 steps)
+# ~15 s. No encoder ships for LIBERO: the demo renders a grounding set of expert frames and pretrains one. The
+# default (20 demonstrations a task, 3 episodes per (axis, level): 120 per policy) is sized to <= 2 h on 2 cores
+# (docs/libero.md has the measured wall time); `long` doubles the data and the steps
+LIBERO_PRESETS = {
+    "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0),
+    "default": DemoPreset(demos=200, corpus=40, wam_steps=1500, policy_steps=3000, batch_size=64, eval_episodes=3,
+                          wam_only_episodes=2, videos=2, scenes=5000, encoder_steps=2000, encoder="train"),
+    "long": DemoPreset(demos=400, corpus=80, wam_steps=3000, policy_steps=6000, batch_size=64, eval_episodes=6,
+                       wam_only_episodes=4, videos=2, scenes=10000, encoder_steps=4000, encoder="train"),
+}
+
+
 def preset_for(suite: str, name: str) -> DemoPreset:
-    return (METAWORLD_PRESETS if suite == "metaworld" else PRESETS)[name]
+    return {"metaworld": METAWORLD_PRESETS, "libero": LIBERO_PRESETS}.get(suite, PRESETS)[name]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -106,13 +120,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/demo", help="output directory (re-use it to resume or skip stages)")
     p.add_argument("--policies", default="baseline,full", help="presets to train and compare")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld"),
-                   help="benchmark: the embedded tabletop, or Metaworld's MT10 (its own shipped encoder and sizes, "
-                        "docs/metaworld.md)")
+    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld", "libero"),
+                   help="benchmark: the embedded tabletop, Metaworld's MT10 (its own shipped encoder and sizes, "
+                        "docs/metaworld.md) or LIBERO-Object (the `libero` extra; its encoder pretrained in the demo, "
+                        "docs/libero.md)")
     p.add_argument("--encoder", choices=("pretrained", "train"), default=None,
                    help="start from the suite's shipped pretrained encoder, or render the suite's grounding set and "
                         "pretrain one inside the demo (about 20 more minutes on 2 cores); default: the preset's "
-                        "(smoke: train)")
+                        "(smoke, and every LIBERO preset: train)")
 
 
 class Stages:
@@ -184,6 +199,9 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
     if mode == "pretrained":
         from worldpilot.fileio import matches_sha256
 
+        if suite not in PRETRAINED_ENCODERS:
+            raise SystemExit(f"demo: --encoder pretrained: no encoder ships for suite {suite!r} (only for "
+                             f"{sorted(PRETRAINED_ENCODERS)}); run it with --encoder train")
         shipped = PRETRAINED_ENCODERS[suite]
         # the trainer checks the format and settings (train/ may not be imported here); here only the files
         try:
@@ -220,8 +238,8 @@ def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: i
 def _collect(st: Stages, pr: DemoPreset, args, demos: Path, corpus: Path, tag: dict) -> None:
     """The demonstrations and the WAM's visually randomized corpus (`tag`: the suite, when not the tabletop)."""
     kick = pr.kick if args.suite == "tabletop" else 0.0  # the kicks are the tabletop expert's
-    # Metaworld's episodes render every step (~1 s each): on both cores
-    workers = ["--workers", "2"] if args.suite == "metaworld" else []
+    # Metaworld's and LIBERO's episodes render every step (~1 s and ~8 s each): on both cores
+    workers = ["--workers", "2"] if args.suite in ("metaworld", "libero") else []
     st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, "kick": kick, **tag},
            [["collect", "--suite", args.suite, "--episodes", str(pr.demos), "--out", str(demos),
              "--seed", str(args.seed), "--kick", str(kick), *workers]])

@@ -227,13 +227,16 @@ def _write_shard(directory: Path, index: int, arrays: dict) -> dict:
 
 
 def suite_shard(suite: str, index: int, n: int, *job) -> dict:
-    """`make_shard` of the suite's grounding module (the tabletop's here, Metaworld's in sim/metaworld/grounding.py)."""
+    """`make_shard` of the suite's grounding module (the tabletop's here, Metaworld's and LIBERO's in
+    sim/<suite>/grounding.py)."""
     if suite == "metaworld":
         from worldpilot.sim.metaworld.grounding import make_shard as shard
+    elif suite == "libero":
+        from worldpilot.sim.libero.grounding import make_shard as shard
     elif suite == "tabletop":
         shard = make_shard
     else:
-        raise GroundingError(f"suite: expected 'tabletop' or 'metaworld', found {suite!r}")
+        raise GroundingError(f"suite: expected 'tabletop', 'metaworld' or 'libero', found {suite!r}")
     return shard(index, n, *job)
 
 

@@ -22,18 +22,20 @@ TRAJ_NOISE = 0.3  # std of the executed-action noise (collect uses 0.2): a littl
 class ShardKinds:
     """What a suite's grounding set does per scene: `scene(env, rng, seed)` lays out a placed-hand scene;
     `trajectory(envs, tasks, n, seed, index)` yields (task, env) along expert episodes; `label(env, grid)` ->
-    images, heat, fine; `geometry(env)` -> (14,); `has_goal(task)` -> bool."""
+    images, heat, fine; `geometry(env)` -> (14,); `has_goal(task)` -> bool; `traj_share`: the share of expert
+    frames (LIBERO's set is all expert frames)."""
 
     scene: Callable
     trajectory: Callable
     label: Callable
     geometry: Callable
     has_goal: Callable
+    traj_share: float = TRAJ_SHARE
 
 
 def build_shard(envs: dict, kinds: ShardKinds, index: int, n: int, seed: int, grid: int, tasks: list[str],
                 shard_size: int = SHARD) -> dict:
-    """One shard from `envs` (task -> env, closed here): (1 - TRAJ_SHARE) placed-hand scenes, then expert frames;
+    """One shard from `envs` (task -> env, closed here): (1 - traj_share) placed-hand scenes, then expert frames;
     each scene is labelled while its env is in that state (the scenes are generated lazily)."""
     env0 = next(iter(envs.values()))
     size = env0.image_size
@@ -44,7 +46,7 @@ def build_shard(envs: dict, kinds: ShardKinds, index: int, n: int, seed: int, gr
     geom = np.zeros((n, GEOMETRY_DIM), np.float32)
     state = np.zeros((n, env0.state_dim), np.float32)
     instr, task_of = [], []
-    n_placed = n - int(round(n * TRAJ_SHARE))
+    n_placed = n - int(round(n * kinds.traj_share))
 
     def placed():
         for i in range(n_placed):

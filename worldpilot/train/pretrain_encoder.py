@@ -151,8 +151,9 @@ def held_out_split(data: dict) -> tuple[np.ndarray, np.ndarray]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="encoder directory (created, or resumed)")
-    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld"),
-                   help="whose scenes: the tabletop's 7 tasks, or Metaworld's MT10 (docs/metaworld.md)")
+    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld", "libero"),
+                   help="whose scenes: the tabletop's 7 tasks, Metaworld's MT10 (docs/metaworld.md) or LIBERO-Object's "
+                        "10 (docs/libero.md)")
     p.add_argument("--scenes", type=int, default=60000, help="labelled scenes in the grounding set")
     p.add_argument("--steps", type=int, default=2500, help="training steps (0: only make the grounding set)")
     p.add_argument("--batch-size", type=int, default=64)

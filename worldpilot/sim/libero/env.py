@@ -36,6 +36,9 @@ SETTLE_STEPS = 10
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])  # hold still, gripper open
 ROBOT_BAND_RAD = (0.1, 0.08)  # robot axis: joint-space offset norm in [0.1 + 0.08 (L-1), 0.1 + 0.08 L] rad
 LAYOUT_STEP_M = 0.02  # layout axis: each movable object moves by up to 2 cm per level
+# drawn-only meshes simplified on a 5 mm grid (`scene.decimate_meshes`): ~383k faces -> ~100k, the two cameras
+# ~106 -> ~25 ms a step, at 64 px a mean pixel change of ~2 of 255 (docs/libero.md); 0 draws the full meshes
+MESH_CELL_M = 0.005
 _CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.'-!?;:"
 
 
@@ -79,7 +82,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
     action_dim = len(ACTION_NAMES)
 
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None,
-                 max_steps: int | None = None):
+                 max_steps: int | None = None, mesh_cell: float = MESH_CELL_M):
         check_task(task)
         self.check_randomize(randomize)
         self.task, self.image_size, self.randomize = task, int(image_size), randomize
@@ -89,6 +92,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.lib, self.init_states = _make_control_env(task)
         self.model, self.data = self.lib.sim.model._model, self.lib.sim.data._data
         self.model.vis.quality.offsamples = 0
+        self.mesh_faces = LS.decimate_meshes(self.model, float(mesh_cell))  # before the renderer uploads them
         self._defaults = {k: getattr(self.model, k).copy() for k in LS.MUTABLE}
         self._headlight = MS.headlight(self.model)
         self.objects = LS.free_joints(self.model, list(self.lib.env.objects_dict))

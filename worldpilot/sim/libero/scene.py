@@ -85,6 +85,35 @@ def agentview_pose(model: mujoco.MjModel, data: mujoco.MjData, pivot_near: np.nd
     return CameraPose(tuple(float(v) for v in pos + dist * fwd), dist, azimuth, elevation)
 
 
+def decimate_meshes(model: mujoco.MjModel, cell: float, min_faces: int = 200) -> tuple[int, int]:
+    """Simplify the drawn-only meshes in place by vertex clustering, before a renderer uploads them: the vertices of
+    each `cell`-metre grid cell merge into one of them, and the faces that collapse or repeat are dropped (the kept
+    faces keep their normals and texture coordinates). Meshes of colliding geoms and those under `min_faces` faces
+    are left as they are, so contacts do not change. Returns the mesh faces (before, after)."""
+    mesh = mujoco.mjtGeom.mjGEOM_MESH
+    colliding = {int(model.geom_dataid[g]) for g in range(model.ngeom)
+                 if model.geom_type[g] == mesh and (model.geom_contype[g] or model.geom_conaffinity[g])}
+    before = int(model.mesh_facenum.sum())
+    for i in range(model.nmesh):
+        nf, fa = int(model.mesh_facenum[i]), int(model.mesh_faceadr[i])
+        if i in colliding or nf < min_faces or cell <= 0:
+            continue
+        va, nv = int(model.mesh_vertadr[i]), int(model.mesh_vertnum[i])
+        cells = np.floor(model.mesh_vert[va:va + nv] / cell).astype(np.int64)
+        _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+        faces = first[inverse.reshape(-1)][model.mesh_face[fa:fa + nf]]
+        keep = np.flatnonzero((faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
+                              & (faces[:, 0] != faces[:, 2]))
+        _, unique = np.unique(np.sort(faces[keep], axis=1), axis=0, return_index=True)
+        keep = np.sort(keep[unique])
+        k = len(keep)
+        model.mesh_face[fa:fa + k] = faces[keep]
+        model.mesh_facenormal[fa:fa + k] = model.mesh_facenormal[fa + keep]
+        model.mesh_facetexcoord[fa:fa + k] = model.mesh_facetexcoord[fa + keep]
+        model.mesh_facenum[i] = k
+    return before, int(model.mesh_facenum.sum())
+
+
 def group_arm_links(model: mujoco.MjModel) -> np.ndarray:
     """Move the visual geoms of ARM_BODIES into ARM_GROUP (drawing only; contacts go by contype / conaffinity)."""
     bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ARM_BODIES]
