@@ -97,17 +97,21 @@ METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], demos=350, 
 METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, curve_points=0)
 
 
-# --suite libero (LIBERO-Object's 10 tasks; the `libero` extra): an expert episode is ~145 control steps of ~50 ms
-# (25 physics substeps and two renders), so a demonstration costs ~8 s and a failed evaluation episode (280 steps)
-# ~15 s. No encoder ships for LIBERO: the demo renders a grounding set of expert frames and pretrains one. The
-# default (20 demonstrations a task, 3 episodes per (axis, level): 120 per policy) is sized to <= 2 h on 2 cores
-# (docs/libero.md has the measured wall time); `long` doubles the data and the steps
+# --suite libero (LIBERO-Object's 10 tasks; the `libero` extra): a control step costs ~50 ms alone and ~115 ms with
+# both cores busy (25 physics substeps in Python, two renders), so a demonstration (~145 steps) costs ~17 s of a
+# core and a failed evaluation episode (220 steps) ~25 s; an env holds ~0.9 GB, so an eval worker steps 3 in
+# lockstep. No encoder ships for LIBERO: the demo renders a grounding set of expert frames and pretrains one. The
+# default (10 demonstrations a task, 2 episodes per (axis, level): 80 per policy, episodes capped at 220 steps where
+# LIBERO-Object's limit is 280) is sized to <= 2 h on 2 cores (docs/libero.md has the measured wall time); `long`
+# doubles the data, the steps and the episodes
+LIBERO_EVAL_MAX_STEPS = 220  # the expert needs ~145 (docs/libero.md)
 LIBERO_PRESETS = {
-    "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0),
-    "default": DemoPreset(demos=200, corpus=40, wam_steps=1500, policy_steps=3000, batch_size=64, eval_episodes=3,
-                          wam_only_episodes=2, videos=2, scenes=5000, encoder_steps=2000, encoder="train"),
-    "long": DemoPreset(demos=400, corpus=80, wam_steps=3000, policy_steps=6000, batch_size=64, eval_episodes=6,
-                       wam_only_episodes=4, videos=2, scenes=10000, encoder_steps=4000, encoder="train"),
+    "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3),
+    "default": DemoPreset(demos=100, corpus=20, wam_steps=1500, policy_steps=2000, batch_size=64, eval_episodes=2,
+                          eval_envs=3, wam_only_episodes=2, videos=2, scenes=2400, encoder_steps=1500,
+                          encoder="train"),
+    "long": DemoPreset(demos=200, corpus=40, wam_steps=3000, policy_steps=4000, batch_size=64, eval_episodes=4,
+                       eval_envs=3, wam_only_episodes=4, videos=2, scenes=4800, encoder_steps=3000, encoder="train"),
 }
 
 
@@ -228,7 +232,7 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
 
 def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: int, extra: list,
               suite: str = "tabletop") -> list[str]:
-    cap = pr.eval_max_steps or (METAWORLD_EVAL_MAX_STEPS if suite == "metaworld" else None)
+    cap = pr.eval_max_steps or {"metaworld": METAWORLD_EVAL_MAX_STEPS, "libero": LIBERO_EVAL_MAX_STEPS}.get(suite)
     return ["eval", "--checkpoint", str(out / "runs" / name), "--suite", suite,
             *(["--wam", str(wam)] if wam else []), "--out", str(out / "eval" / name), "--workers", str(workers),
             "--envs-per-worker", str(pr.eval_envs), "--replan-every", str(pr.replan_every), *extra,

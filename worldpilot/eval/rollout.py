@@ -156,6 +156,9 @@ def make_perturbation(spec: EpisodeSpec):
     return Perturbation(spec.group, spec.level, spec.seed)
 
 
+HEAVY_IDLE_ENVS = 2  # idle envs an eval worker keeps for a suite with `heavy_envs` (LIBERO: ~0.9 GB, ~6 s each)
+
+
 class EnvPool:
     """Envs kept per task and reused: building one (MuJoCo model + renderer) costs ~0.1 s, a reset ~15 ms. At most
     `max_free` idle envs are kept (the oldest of the task with the most idle ones is closed first): without a cap
@@ -239,6 +242,9 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     if n > horizon:
         raise ValueError(f"replan_every ({n}) exceeds the policy's chunk of {horizon} actions")
     pool = EnvPool(_image_size(meta), settings.suite, max_free=min(settings.envs, len(specs)))
+    if pool.suite.heavy_envs:  # envs cost seconds and ~1 GB each: a task's episodes in a row, few kept idle
+        specs = sorted(specs, key=lambda sp: sp.task)
+        pool.max_free = min(pool.max_free, HEAVY_IDLE_ENVS)
     if width != len(pool.suite.action_names):
         raise ValueError(f"action_dim: the {settings.suite} suite takes {len(pool.suite.action_names)}-D actions "
                          f"{pool.suite.action_names}, found a policy with {width}")

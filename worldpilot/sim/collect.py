@@ -139,13 +139,29 @@ def _open_writer(args, config: dict) -> LeRobotWriter:
 class _Inline:
     """The executor interface for --workers 1: runs the job at submit time, in this process."""
 
-    def submit(self, fn, *a) -> Future:
+    def submit(self, key: int, fn, *a) -> Future:
         f = Future()
         f.set_result(fn(*a))
         return f
 
     def shutdown(self, wait=True, cancel_futures=False) -> None:
         pass
+
+
+class _KeyedPools:
+    """One single-process pool per worker; a job goes to worker `key % workers`. Keyed by the task, each worker
+    builds and keeps the envs of its share of the tasks only (a LIBERO env holds ~0.9 GB: with one shared pool
+    every worker ended up holding all ten)."""
+
+    def __init__(self, workers: int):
+        self.pools = [ProcessPoolExecutor(1, mp_context=_spawn()) for _ in range(workers)]
+
+    def submit(self, key: int, fn, *a) -> Future:
+        return self.pools[key % len(self.pools)].submit(fn, *a)
+
+    def shutdown(self, wait=True, cancel_futures=False) -> None:
+        for p in self.pools:
+            p.shutdown(wait=wait, cancel_futures=cancel_futures)
 
 
 def run(args) -> int:
@@ -174,7 +190,7 @@ def run(args) -> int:
 
     t0 = time.time()
     discarded, attempts = 0, 0
-    pool = _Inline() if args.workers == 1 else ProcessPoolExecutor(args.workers, mp_context=_spawn())
+    pool = _Inline() if args.workers == 1 else _KeyedPools(args.workers)
     pending: dict[int, tuple[int, Future]] = {}  # slot -> (attempt, future)
     done: dict[int, dict] = {}
     next_slot, write_slot = start, start
@@ -182,7 +198,8 @@ def run(args) -> int:
 
     def submit(slot: int, attempt: int) -> None:
         seed = episode_seed(args.seed, slot, attempt)
-        pending[slot] = (attempt, pool.submit(rollout, tasks[slot % len(tasks)], seed, args.image_size,
+        key = slot % len(tasks) if len(tasks) >= args.workers else slot  # by task, when there are enough tasks
+        pending[slot] = (attempt, pool.submit(key, rollout, tasks[slot % len(tasks)], seed, args.image_size,
                                               args.randomize, args.noise, args.kick, args.suite))
 
     try:

@@ -24,6 +24,9 @@ class Suite:
     action_names: tuple[str, ...]
     fps: int
     robot_type: str
+    # an env costs seconds to build and ~1 GB (LIBERO: robosuite's model, 140 MB of textures, a large data arena):
+    # eval runs a worker's episodes grouped by task and keeps few idle envs
+    heavy_envs: bool = False
 
     def check_tasks(self, tasks) -> list[str]:
         """`tasks` as a list, or a ValueError naming the unknown ones and the valid ones."""
@@ -52,7 +55,7 @@ def _libero() -> Suite:
     from worldpilot.sim.libero import ACTION_NAMES, ALL_TASKS, DEFAULT_TASKS, STATE_NAMES, LiberoEnv, make_expert
 
     return Suite("libero", DEFAULT_TASKS, ALL_TASKS, LiberoEnv, make_expert, STATE_NAMES, ACTION_NAMES,
-                 LiberoEnv.metadata["render_fps"], "panda")
+                 LiberoEnv.metadata["render_fps"], "panda", heavy_envs=True)
 
 
 _BUILDERS = {"tabletop": _tabletop, "metaworld": _metaworld, "libero": _libero}

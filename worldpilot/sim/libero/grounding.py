@@ -9,8 +9,9 @@ whether or not the hand covers it.
 Every scene is a frame of a noisy expert episode (every 3rd step, action noise 0.3): LIBERO's arm has no mocap to
 place the hand with, and moving it by its controller costs the same physics as an episode does, so the episodes'
 frames are the cheaper way to the states a policy meets (an object in the fingers, over the basket). Each episode
-starts from one of the task's 50 initial states (the benchmark's), so the objects' layout varies. About 60 ms a
-scene on this machine (three control steps of 25 substeps and two renders).
+starts from one of the task's 50 initial states (the benchmark's), so the objects' layout varies. About 0.2 s of a
+core a scene with both cores busy (three control steps of 25 substeps and two renders); a shard builds one env at
+a time (each holds ~0.9 GB), the tasks one after another.
 """
 
 from __future__ import annotations
@@ -63,14 +64,35 @@ def _no_placed_scene(env, rng: np.random.Generator, seed: int) -> None:
     raise AssertionError("the LIBERO grounding set has no placed-hand scenes (traj_share 1)")
 
 
-def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: int):
+class _OneEnvAtATime:
+    """task -> LiberoEnv, holding one env at a time (each holds ~0.9 GB): asking for another task closes the held
+    one. `values()` is the held env (what `build_shard` reads the image size from and closes at the end)."""
+
+    def __init__(self, tasks: list[str], image_size: int):
+        self.image_size, self.task, self.env = image_size, None, None
+        self[tasks[0]]
+
+    def __getitem__(self, task: str):
+        from worldpilot.sim.libero.env import LiberoEnv
+
+        if task != self.task:
+            if self.env is not None:
+                self.env.close()
+            self.task, self.env = task, LiberoEnv(task, image_size=self.image_size)
+        return self.env
+
+    def values(self) -> list:
+        return [self.env] if self.env is not None else []
+
+
+def _trajectory_scenes(envs, tasks: list[str], n: int, seed: int, index: int):
     """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes (physics only between the frames),
-    tasks in turn."""
+    the tasks one after another (n / len(tasks) frames each), so one env at a time is built."""
     from worldpilot.sim.libero.expert import make_expert
 
     done, e = 0, 0
     while done < n:
-        task = tasks[e % len(tasks)]
+        task = tasks[min(done * len(tasks) // n, len(tasks) - 1)]
         env = envs[task]
         ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
         env.reset(seed=ep_seed)
@@ -90,9 +112,7 @@ def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: i
 def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],
                shard_size: int = SHARD) -> dict:
     """Scenes index * shard_size ... + n - 1, all expert-episode frames (seeded by the shard's number)."""
-    from worldpilot.sim.libero.env import LiberoEnv
-
-    envs = {t: LiberoEnv(t, image_size=image_size) for t in tasks}
+    envs = _OneEnvAtATime(tasks, image_size)
     kinds = ShardKinds(_no_placed_scene, _trajectory_scenes, label_scene, geometry, lambda task: True,
                        traj_share=1.0)
     return build_shard(envs, kinds, index, n, seed, grid, tasks, shard_size)
