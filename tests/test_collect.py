@@ -90,3 +90,24 @@ def test_other_settings_in_existing_dir_is_an_error(collected, capsys):
 def test_enough_episodes_is_a_no_op(collected, capsys):
     assert collect.run(_args(collected, episodes=3)) == 0
     assert "already holds 3 episodes" in capsys.readouterr().out
+
+
+def test_two_workers_keyed_by_task_write_the_episodes_one_worker_does(tmp_path):
+    """`--workers 2` sends each task to one worker (so a worker only builds its tasks' envs) and still writes
+    episode k from slot k: the same tasks and actions as the one-process run."""
+    import os
+
+    assert collect.run(_args(tmp_path / "one", episodes=3)) == 0
+    assert collect.run(_args(tmp_path / "two", episodes=3, workers=2)) == 0
+    one, two = LeRobotDataset(tmp_path / "one"), LeRobotDataset(tmp_path / "two")
+    assert [e["task"] for e in two.episodes] == [e["task"] for e in one.episodes]
+    for a, b in zip(one.episodes, two.episodes):
+        assert a["length"] == b["length"]
+        np.testing.assert_array_equal(np.stack([one[i]["actions"][0] for i in range(a["from"], a["to"])]),
+                                      np.stack([two[i]["actions"][0] for i in range(b["from"], b["to"])]))
+    pools = collect._KeyedPools(2)
+    try:
+        pids = [pools.submit(k, os.getpid).result() for k in range(4)]
+        assert pids[0] == pids[2] != pids[1] == pids[3] and os.getpid() not in pids
+    finally:
+        pools.shutdown()

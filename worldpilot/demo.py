@@ -101,17 +101,18 @@ METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, cur
 # both cores busy (25 physics substeps in Python, two renders), so a demonstration (~145 steps) costs ~17 s of a
 # core and a failed evaluation episode (220 steps) ~25 s; an env holds ~0.9 GB, so an eval worker steps 3 in
 # lockstep. No encoder ships for LIBERO: the demo renders a grounding set of expert frames and pretrains one. The
-# default (10 demonstrations a task, 2 episodes per (axis, level): 80 per policy, episodes capped at 220 steps where
-# LIBERO-Object's limit is 280) is sized to <= 2 h on 2 cores (docs/libero.md has the measured wall time); `long`
-# doubles the data, the steps and the episodes
+# default (10 demonstrations a task, 1,200 policy steps, 1 episode per (axis, level): 40 per policy, episodes capped
+# at 220 steps where LIBERO-Object's limit is 280) is sized to <= 2 h on 2 cores (docs/libero.md has the measured
+# wall time, and the intervals so few episodes give); `long` (about 5 h) doubles the data, ~3x the policy steps, 4x
+# the episodes
 LIBERO_EVAL_MAX_STEPS = 220  # the expert needs ~145 (docs/libero.md)
 LIBERO_PRESETS = {
     "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3),
-    "default": DemoPreset(demos=100, corpus=20, wam_steps=1500, policy_steps=2000, batch_size=64, eval_episodes=2,
-                          eval_envs=3, wam_only_episodes=2, videos=2, scenes=2400, encoder_steps=1500,
+    "default": DemoPreset(demos=100, corpus=20, wam_steps=1500, policy_steps=1200, batch_size=64, eval_episodes=1,
+                          eval_envs=3, wam_only_episodes=1, videos=2, scenes=2400, encoder_steps=1500,
                           encoder="train"),
     "long": DemoPreset(demos=200, corpus=40, wam_steps=3000, policy_steps=4000, batch_size=64, eval_episodes=4,
-                       eval_envs=3, wam_only_episodes=4, videos=2, scenes=4800, encoder_steps=3000, encoder="train"),
+                       eval_envs=3, wam_only_episodes=4, videos=2, scenes=4000, encoder_steps=3000, encoder="train"),
 }
 
 
@@ -203,9 +204,6 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
     if mode == "pretrained":
         from worldpilot.fileio import matches_sha256
 
-        if suite not in PRETRAINED_ENCODERS:
-            raise SystemExit(f"demo: --encoder pretrained: no encoder ships for suite {suite!r} (only for "
-                             f"{sorted(PRETRAINED_ENCODERS)}); run it with --encoder train")
         shipped = PRETRAINED_ENCODERS[suite]
         # the trainer checks the format and settings (train/ may not be imported here); here only the files
         try:
@@ -260,6 +258,9 @@ def run(args) -> int:
     demos, corpus, wam, priors = out / "data/demos", out / "data/corpus", out / "wam", out / "priors"
     t_start = time.time()
     mode = args.encoder or pr.encoder
+    if mode == "pretrained" and args.suite not in PRETRAINED_ENCODERS:  # before anything runs
+        raise SystemExit(f"demo: --encoder pretrained: no encoder ships for suite {args.suite!r} (only for "
+                         f"{sorted(PRETRAINED_ENCODERS)}); run it with --encoder train")
     tag = {} if args.suite == "tabletop" else {"suite": args.suite}
     base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, **tag}
     _collect(st, pr, args, demos, corpus, tag)

@@ -68,3 +68,28 @@ def build_shard(envs: dict, kinds: ShardKinds, index: int, n: int, seed: int, gr
     return {"images": images, "heat": heat, "fine": fine, "geometry": geom, "state": state, "instruction": np.array(instr),
             "task": np.array(task_of), "has_goal": np.array([bool(kinds.has_goal(t)) for t in task_of]),
             "trajectory": np.arange(n) >= n_placed}
+
+
+def expert_frames(envs, n: int, seed: int, index: int, make_expert: Callable, task_of: Callable,
+                  finished: Callable = lambda env: False):
+    """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes (physics only between the frames), n
+    in all: episode e of the shard runs task `task_of(frames_so_far, e)` from seed SEED_BASE + 5e8 + ...; an
+    episode ends when the env says so or `finished(env)`."""
+    done, e = 0, 0
+    while done < n:
+        task = task_of(done, e)
+        env = envs[task]
+        ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
+        env.reset(seed=ep_seed)
+        expert = make_expert(env, noise=TRAJ_NOISE, seed=ep_seed)
+        expert.reset()
+        for t in range(env.max_steps):
+            if t % TRAJ_EVERY == 0:
+                yield task, env
+                done += 1
+                if done == n:
+                    return
+            executed, _ = expert.act_pair()
+            if env._advance(executed) or finished(env):
+                break
+        e += 1

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from worldpilot.sim.metaworld.grounding import LABEL_RADIUS_PX, _counts, disk, mono_camera, project
-from worldpilot.sim.shards import GEOMETRY_DIM, SEED_BASE, SHARD, TRAJ_EVERY, TRAJ_NOISE, ShardKinds, build_shard
+from worldpilot.sim.shards import GEOMETRY_DIM, SHARD, ShardKinds, build_shard, expert_frames
 
 
 def points(env) -> tuple[np.ndarray, np.ndarray]:
@@ -86,27 +86,12 @@ class _OneEnvAtATime:
 
 
 def _trajectory_scenes(envs, tasks: list[str], n: int, seed: int, index: int):
-    """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes (physics only between the frames),
-    the tasks one after another (n / len(tasks) frames each), so one env at a time is built."""
+    """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes, ended at success too, the tasks one
+    after another (n / len(tasks) frames each), so one env at a time is built."""
     from worldpilot.sim.libero.expert import make_expert
 
-    done, e = 0, 0
-    while done < n:
-        task = tasks[min(done * len(tasks) // n, len(tasks) - 1)]
-        env = envs[task]
-        ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
-        env.reset(seed=ep_seed)
-        expert = make_expert(env, noise=TRAJ_NOISE, seed=ep_seed)
-        for t in range(env.max_steps):
-            if t % TRAJ_EVERY == 0:
-                yield task, env
-                done += 1
-                if done == n:
-                    return
-            executed, _ = expert.act_pair()
-            if env._advance(executed) or env.success():
-                break
-        e += 1
+    return expert_frames(envs, n, seed, index, make_expert,
+                         lambda done, e: tasks[min(done * len(tasks) // n, len(tasks) - 1)], lambda env: env.success())
 
 
 def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],

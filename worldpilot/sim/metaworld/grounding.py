@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from worldpilot.sim.shards import GEOMETRY_DIM, SEED_BASE, SHARD, TRAJ_EVERY, TRAJ_NOISE, ShardKinds, build_shard
+from worldpilot.sim.shards import GEOMETRY_DIM, SHARD, ShardKinds, build_shard, expert_frames
 
 LABEL_RADIUS_PX = 2.5  # at 64 px; scaled with the image size
 
@@ -116,27 +116,10 @@ def _scene(env, rng: np.random.Generator, seed: int) -> None:
 
 
 def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: int):
-    """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes (physics only between the frames)."""
+    """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes, the tasks in turn."""
     from worldpilot.sim.metaworld.expert import make_expert
 
-    done, e = 0, 0
-    while done < n:
-        task = tasks[e % len(tasks)]
-        env = envs[task]
-        ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
-        env.reset(seed=ep_seed)
-        expert = make_expert(env, noise=TRAJ_NOISE, seed=ep_seed)
-        expert.reset()
-        for t in range(env.max_steps):
-            if t % TRAJ_EVERY == 0:
-                yield task, env
-                done += 1
-                if done == n:
-                    return
-            executed, _ = expert.act_pair()
-            if env._advance(executed):
-                break
-        e += 1
+    return expert_frames(envs, n, seed, index, make_expert, lambda done, e: tasks[e % len(tasks)])
 
 
 def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],
