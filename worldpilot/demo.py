@@ -286,9 +286,7 @@ def run(args) -> int:
     steered = [n for n in policies if _needs_prior(n)]
     free = [n for n in policies if not _needs_prior(n)]
     evals = ["--episodes", str(pr.eval_episodes), "--videos", str(pr.videos)]
-    # one core: the WAM, its priors, the steered policies; the other: the prior-free ones, trained and evaluated
-    lanes = [wam_lane + [train_cmd(n) for n in steered],
-             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals, args.suite) for n in free]]
+    lanes = _lanes(out, pr, args.suite, wam, wam_lane, train_cmd, steered, free, evals)
     st.run("wam+train+eval-prior-free", {**base, "policies": policies}, [ln for ln in lanes if ln])
     st.run("wam-only", {"wam": str(wam)},
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
@@ -308,6 +306,18 @@ def run(args) -> int:
     print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "
           f"{out}/runs/<preset>/checkpoint, {out}/wam, {out}/priors")
     return 0
+
+
+def _lanes(out: Path, pr: DemoPreset, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],
+           free: list[str], evals: list[str]) -> list[list[list[str]]]:
+    """One core: the WAM, its priors, the steered policies; the other: the prior-free ones, trained and evaluated.
+    Where evaluation outweighs training (LIBERO's heavy envs), the steered ones are evaluated in their lane too,
+    one worker, beside the prior-free ones' evaluation; their eval stages then find every episode done."""
+    from worldpilot.sim.suites import get_suite
+
+    steered_evals = [_eval_cmd(out, n, pr, wam, 1, evals, suite) for n in steered] if get_suite(suite).heavy_envs else []
+    return [wam_lane + [train_cmd(n) for n in steered] + steered_evals,
+            [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals, suite) for n in free]]
 
 
 def _curve(st: Stages, out: Path, pr: DemoPreset, policies: list[str], wam: Path, base: dict, suite: str) -> None:
