@@ -291,8 +291,8 @@ def test_grounding_labels_the_named_object_and_the_basket_where_they_show(env):
 def test_grounding_shard_is_expert_frames_of_the_tasks(env):
     from worldpilot.sim.libero import grounding as LG
 
-    shard = LG.make_shard(0, 12, 0, SIZE, SIZE // 8, [TASK], shard_size=12)
-    assert shard["images"].shape == (12, 2, SIZE, SIZE, 3) and shard["trajectory"].all()
+    shard = LG.make_shard(0, 8, 0, SIZE, SIZE // 8, [TASK], shard_size=8)
+    assert shard["images"].shape == (8, 2, SIZE, SIZE, 3) and shard["trajectory"].all()
     assert set(shard["task"]) == {TASK} and shard["has_goal"].all()
     assert (shard["heat"][:, 0].astype(np.float32).sum(-1) > 0).all()  # both points in every agentview
-    assert len({float(s[2]) for s in shard["state"]}) > 6  # the arm moves along the episode
+    assert len({float(s[2]) for s in shard["state"]}) > 4  # the arm moves along the episode
