@@ -241,10 +241,13 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     horizon, width = int(meta["action_horizon"]), int(meta["action_dim"])
     if n > horizon:
         raise ValueError(f"replan_every ({n}) exceeds the policy's chunk of {horizon} actions")
-    pool = EnvPool(_image_size(meta), settings.suite, max_free=min(settings.envs, len(specs)))
-    if pool.suite.heavy_envs:  # envs cost seconds and ~1 GB each: a task's episodes in a row, few kept idle
+    from worldpilot.sim.suites import get_suite
+
+    heavy = get_suite(settings.suite).heavy_envs  # envs cost seconds and ~1 GB: a task's episodes in a row, few idle
+    if heavy:
         specs = sorted(specs, key=lambda sp: sp.task)
-        pool.max_free = min(pool.max_free, HEAVY_IDLE_ENVS)
+    pool = EnvPool(_image_size(meta), settings.suite,
+                   max_free=min(settings.envs, len(specs), *([HEAVY_IDLE_ENVS] if heavy else [])))
     if width != len(pool.suite.action_names):
         raise ValueError(f"action_dim: the {settings.suite} suite takes {len(pool.suite.action_names)}-D actions "
                          f"{pool.suite.action_names}, found a policy with {width}")

@@ -40,10 +40,11 @@ def label_scene(env, grid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     size, r = env.image_size, env._renderer
     f, radius = size // 2, LABEL_RADIUS_PX * size / 64
     images, heat, fine = [], np.zeros((2, 2, grid * grid), np.float32), np.zeros((2, 2, f * f), np.float32)
+    targets = points(env)  # once per scene, not per view
     for v, cam in enumerate((None, env.wrist_cam)):
         images.append(np.ascontiguousarray(r.render(env.data, cam)[:, ::-1]))
         gl_cam = mono_camera(r.renderer)
-        for k, p in enumerate(points(env)):
+        for k, p in enumerate(targets):
             uv = project(gl_cam, p, size)
             m = disk(None if uv is None else (size - uv[0], uv[1]), size, radius)
             heat[v, k], fine[v, k] = _counts(m, grid), _counts(m, f)

@@ -94,9 +94,11 @@ def decimate_meshes(model: mujoco.MjModel, cell: float, min_faces: int = 200) ->
     colliding = {int(model.geom_dataid[g]) for g in range(model.ngeom)
                  if model.geom_type[g] == mesh and (model.geom_contype[g] or model.geom_conaffinity[g])}
     before = int(model.mesh_facenum.sum())
+    if cell <= 0:
+        return before, before
     for i in range(model.nmesh):
         nf, fa = int(model.mesh_facenum[i]), int(model.mesh_faceadr[i])
-        if i in colliding or nf < min_faces or cell <= 0:
+        if i in colliding or nf < min_faces:
             continue
         va, nv = int(model.mesh_vertadr[i]), int(model.mesh_vertnum[i])
         cells = np.floor(model.mesh_vert[va:va + nv] / cell).astype(np.int64)
