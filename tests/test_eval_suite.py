@@ -180,14 +180,19 @@ def test_three_shards_merged_equal_one_unsharded_run(run_dir, tmp_path):
     volatile = ("timing", "wall_s", "workers", "envs_per_worker", "shard", "merged_from", "videos", "label")
     assert {k: v for k, v in merged.items() if k not in volatile} == \
         {k: v for k, v in whole.items() if k not in volatile}
-    same = ("key", "task", "seed", "success", "steps", "actions")
-    a = [{k: r.get(k) for k in same} for r in read_jsonl(tmp_path / "whole" / "episodes.jsonl")]
-    b = [{k: r.get(k) for k in same} for r in read_jsonl(tmp_path / "m" / "episodes.jsonl")]
+    same = ("key", "task", "seed", "success", "steps")
+    whole_rows = sorted(read_jsonl(tmp_path / "whole" / "episodes.jsonl"), key=lambda r: r["key"])
+    merged_rows = read_jsonl(tmp_path / "m" / "episodes.jsonl")
+    a = [{k: r.get(k) for k in same} for r in whole_rows]
+    b = [{k: r.get(k) for k in same} for r in merged_rows]
     from worldpilot.sim.tabletop.tasks import TASKS
 
     assert [r["key"] for r in b] == [e.key for e in plan_episodes(list(TASKS), ["id", "camera", "light"], [1, 2], 1)]
-    assert sorted(a, key=lambda r: r["key"]) == sorted(b, key=lambda r: r["key"])  # the very same actions
-    assert all(r["actions"] for r in b)
+    assert a == sorted(b, key=lambda r: r["key"])
+    # the same actions: a shard batches its envs with other episodes than the whole run does, and a batched
+    # matmul may round differently with another batch (seen on CI's CPU: 1e-6 apart), so exact up to float noise
+    for w, m in zip(whole_rows, sorted(merged_rows, key=lambda r: r["key"])):
+        assert m["actions"] and np.allclose(w["actions"], m["actions"], rtol=0, atol=1e-4), w["key"]
     # the command line: a shard of another evaluation (other max steps) is refused by the merge, naming the field
     assert main(["eval", "--checkpoint", str(run_dir), "--out", str(tmp_path / "other"), "--shard", "2/3",
                  "--episodes", "1", "--axes", "camera,light", "--levels", "1,2", "--max-steps", "5",

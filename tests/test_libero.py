@@ -142,14 +142,60 @@ def test_robot_axis_moves_the_start_joints_more_with_level(env, clean):
     assert LS.robot_contacts(env.model, env.data) == 0
 
 
-def test_layout_axis_moves_the_objects_not_the_robot(env, clean):
+def _segmentation(env) -> np.ndarray:
+    """MuJoCo's segmentation render of the agentview: a geom id per pixel, mirrored as the images are."""
+    r = env._renderer.renderer
+    r.enable_segmentation_rendering()
+    try:
+        r.update_scene(env.data, camera=env._renderer.free_cam, scene_option=env._renderer.option)
+        return r.render()[:, ::-1, 0]
+    finally:
+        r.disable_segmentation_rendering()
+
+
+def _shows(env, seg, name) -> int:
+    body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")
+    return int(np.isin(seg, np.flatnonzero(env.model.geom_bodyid == body)).sum())
+
+
+def test_layout_axis_adds_objects_and_moves_them_not_the_robot(env, clean):
     env.reset(seed=0)
     names = [n for n, _ in env.objects]
     before, joints = np.stack([env.object_pos(n) for n in names]), env.joint_pos
-    obs = _perturbed(env, "layout", 3)
+    obs = _perturbed(env, "layout", 3)  # the scene rebuilt with two added objects
+    added = env.added_names
+    assert len(added) == 2 and [n for n, _ in env.objects if n not in added] == names
     moved = np.linalg.norm((np.stack([env.object_pos(n) for n in names]) - before)[:, :2], axis=1)
-    assert np.all(moved > 0.01) and np.all(moved < 0.08), moved
+    assert np.all(moved > 0.01) and np.all(moved < 0.08), moved  # from the same initial state, displaced
     assert np.abs(env.joint_pos - joints).max() < 0.02 and _diff(obs["agentview"], clean["agentview"]) > 1.0
+    seg = _segmentation(env)
+    for a in added:  # on the floor among the others, in view, apart from every other object
+        assert abs(env.object_pos(a)[2] - before[:, 2].min()) < 0.1 and _shows(env, seg, a) > 3, a
+        for n, _ in env.objects:
+            gap = np.linalg.norm(env.object_pos(a)[:2] - env.object_pos(n)[:2]) - env._radius[a] - env._radius[n]
+            assert n == a or gap > 0.0, (a, n, gap)
+    assert not env.success()
+    env.reset(seed=0)  # no perturbation: the task's own scene again, exactly
+    assert env.added == () and np.array_equal(env._obs()["agentview"], clean["agentview"])
+
+
+def test_layout_bddl_adds_objects_on_the_scene_fixture():
+    from libero.libero import get_libero_path
+
+    from worldpilot.sim.libero import distractors as LD
+    from worldpilot.sim.libero.env import _bddl_path
+
+    assert get_libero_path("bddl_files") in _bddl_path(TASK)
+    for task, fixture in ((TASK, "floor"), (next(t for t in ALL_TASKS if t.startswith("libero_spatial")), "main_table")):
+        text = open(_bddl_path(task)).read()
+        cats = LD.added_categories(task, 5, LD.scene_categories(text))
+        assert len(cats) == 3 and not set(cats) & LD.scene_categories(text)
+        assert [LD.added_categories(task, lv, LD.scene_categories(text)) for lv in (1, 3)] == [cats[:1], cats[:2]]
+        out = LD.add_objects(text, cats)
+        assert LD.scene_categories(out) == LD.scene_categories(text) | set(cats)
+        assert LD.support_fixture(text) == fixture and all(f"(On {c}_1 {fixture}_wp_distractor_" in out for c in cats)
+    with pytest.raises(ValueError, match="level: expected 1..5"):
+        LD.added_categories(TASK, 6)
 
 
 def test_wrist_view_skips_the_arm_links_with_the_same_pixels(env):
@@ -267,13 +313,7 @@ def test_grounding_labels_the_named_object_and_the_basket_where_they_show(env):
     images, heat, fine = LG.label_scene(env, grid=SIZE // 8)
     obs = env._obs()
     assert np.array_equal(images[0], obs["agentview"]) and np.array_equal(images[1], obs["wrist"])
-    r = env._renderer.renderer
-    r.enable_segmentation_rendering()
-    try:
-        r.update_scene(env.data, camera=env._renderer.free_cam, scene_option=env._renderer.option)
-        seg = r.render()[:, ::-1, 0]  # geom ids, mirrored as the images are
-    finally:
-        r.disable_segmentation_rendering()
+    seg = _segmentation(env)
     f = SIZE // 2
     for k, name in enumerate(env.lib.env.obj_of_interest[:2]):
         body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")

@@ -176,7 +176,9 @@ class EnvPool:
         free = self._free.get(task)
         if not free:
             return self.suite.make_env(task, image_size=self.image_size, perturbation=perturbation)
-        env = free.pop()
+        # one whose scene fits the perturbation, if any (LIBERO's layout axis rebuilds the scene with added objects)
+        env = next((e for e in reversed(free) if not getattr(e, "rebuilds_for", lambda p: False)(perturbation)), free[-1])
+        free.remove(env)
         env.set_perturbation(perturbation)  # read at the next reset, which first restores the scene defaults
         return env
 
@@ -244,8 +246,8 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     from worldpilot.sim.suites import get_suite
 
     heavy = get_suite(settings.suite).heavy_envs  # envs cost seconds and ~1 GB: a task's episodes in a row, few idle
-    if heavy:
-        specs = sorted(specs, key=lambda sp: sp.task)
+    if heavy:  # and its layout episodes last, by level (LIBERO rebuilds the scene with added objects per level)
+        specs = sorted(specs, key=lambda sp: (sp.task, sp.group == "layout", sp.level if sp.group == "layout" else 0))
     pool = EnvPool(_image_size(meta), settings.suite,
                    max_free=min(settings.envs, len(specs), *([HEAVY_IDLE_ENVS] if heavy else [])))
     if width != len(pool.suite.action_names):

@@ -23,6 +23,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from worldpilot.sim.libero import distractors as LD
 from worldpilot.sim.libero import scene as LS
 from worldpilot.sim.libero.tasks import ALL_TASKS, check_task, instruction, paraphrase, split
 from worldpilot.sim.libero.tasks import max_steps as task_max_steps
@@ -51,9 +52,16 @@ def _quat2axisangle(quat: np.ndarray) -> np.ndarray:
     return np.asarray(quat[:3]) * 2.0 * np.arccos(w) / den
 
 
-def _make_control_env(task: str):
-    """LIBERO's ControlEnv for `task` without robosuite's renderer or camera observables (we render), and the
-    benchmark's initial states."""
+def _bddl_path(task: str) -> str:
+    from libero.libero import get_libero_path
+
+    suite, _ = split(task)
+    return os.path.join(get_libero_path("bddl_files"), suite, f"{task.split('/', 1)[1]}.bddl")
+
+
+def _make_control_env(task: str, added: tuple[str, ...] = ()):
+    """LIBERO's ControlEnv for `task` (with the layout axis's `added` object categories in its scene) without
+    robosuite's renderer or camera observables (we render), and the benchmark's initial states."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         from libero.libero import get_libero_path
@@ -65,9 +73,13 @@ def _make_control_env(task: str):
 
     suite, _ = split(task)
     name = task.split("/", 1)[1]
-    bddl = os.path.join(get_libero_path("bddl_files"), suite, f"{name}.bddl")
     init = load_initial_states(os.path.join(get_libero_path("init_states"), suite, f"{name}.pruned_init"))
-    env = ControlEnv(bddl_file_name=bddl, has_offscreen_renderer=False, use_camera_obs=False, hard_reset=False)
+    bddl = LD.write_bddl(_bddl_path(task), added) if added else _bddl_path(task)
+    try:
+        env = ControlEnv(bddl_file_name=bddl, has_offscreen_renderer=False, use_camera_obs=False, hard_reset=False)
+    finally:
+        if added:
+            os.unlink(bddl)
     env.seed(0)
     env.reset()
     return env, np.asarray(init)
@@ -89,18 +101,10 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.max_steps = int(max_steps) if max_steps is not None else task_max_steps(task)
         self.set_perturbation(perturbation)
         self.render_mode = "rgb_array"
-        self.lib, self.init_states = _make_control_env(task)
-        self.model, self.data = self.lib.sim.model._model, self.lib.sim.data._data
-        self.model.vis.quality.offsamples = 0
-        self.mesh_faces = LS.decimate_meshes(self.model, float(mesh_cell))  # before the renderer uploads them
-        self._defaults = {k: getattr(self.model, k).copy() for k in LS.MUTABLE}
-        self._headlight = MS.headlight(self.model)
-        self.objects = LS.free_joints(self.model, list(self.lib.env.objects_dict))
-        self._radius = {n: float(getattr(self.lib.env.objects_dict[n], "horizontal_radius", 0.03) or 0.03)
-                        for n, _ in self.objects}
-        self.robot_qpos = np.asarray(self.lib.env.robots[0]._ref_joint_pos_indexes, int)
-        self.raw_obs: dict = self.lib.set_init_state(self.init_states[0])  # the camera pivot, the surface: from state 0
-        self._setup_renderer()
+        self.mesh_cell, self.lib, self._renderer = float(mesh_cell), None, None
+        with open(_bddl_path(task)) as f:
+            self.present = LD.scene_categories(f.read())  # the layout axis adds other objects than these
+        self._build(self._wanted(self.perturbation))
         img = gym.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict({
             "agentview": img, "wrist": img,
@@ -113,6 +117,43 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self._t = 0
         self._noise_rng = np.random.default_rng(0)
 
+    def _build(self, added: tuple[str, ...]) -> None:
+        """(Re)build the simulator: the task's scene, with the layout axis's `added` object categories in it."""
+        if self.lib is not None:
+            self._renderer.close()
+            self.lib.close()
+        self.lib, self.init_states = _make_control_env(self.task, added)
+        self.added, self.added_names = added, [LD.instance_name(c) for c in added]
+        self.model, self.data = self.lib.sim.model._model, self.lib.sim.data._data
+        self.model.vis.quality.offsamples = 0
+        self.mesh_faces = LS.decimate_meshes(self.model, self.mesh_cell)  # before the renderer uploads them
+        self._defaults = {k: getattr(self.model, k).copy() for k in LS.MUTABLE}
+        self._headlight = MS.headlight(self.model)
+        self.objects = LS.free_joints(self.model, list(self.lib.env.objects_dict))
+        self._radius = {n: float(getattr(self.lib.env.objects_dict[n], "horizontal_radius", 0.03) or 0.03)
+                        for n, _ in self.objects}
+        self.robot_qpos = np.asarray(self.lib.env.robots[0]._ref_joint_pos_indexes, int)
+        self._keep = LD.state_map(self.model, self.added_names) if added else None
+        self.raw_obs: dict = self._set_init(self.init_states[0])  # the camera pivot, the surface: from state 0
+        self._setup_renderer()
+
+    def _wanted(self, p) -> tuple[str, ...]:
+        """The object categories the scene needs for perturbation `p`: the layout axis's added ones, else none."""
+        return LD.added_categories(self.task, p.level, self.present) if p is not None and p.axis == "layout" else ()
+
+    def rebuilds_for(self, perturbation) -> bool:
+        """Whether a reset under `perturbation` rebuilds the scene (the eval's env pool prefers envs that do not)."""
+        if perturbation is not None and not perturbation.active:
+            perturbation = None
+        return self._wanted(perturbation) != self.added
+
+    def _set_init(self, flat: np.ndarray) -> dict:
+        """Put the scene into a saved initial state of the task's scene (the added objects, if any, where they are)."""
+        if self._keep is None:
+            return self.lib.set_init_state(flat)
+        current = self.lib.env.sim.get_state().flatten()
+        return self.lib.set_init_state(LD.full_state(np.asarray(flat), current, self.model, self._keep))
+
     def _setup_renderer(self) -> None:
         m = self.model
         self._renderer = FastRenderer(m, self.image_size)
@@ -121,9 +162,10 @@ class LiberoEnv(RenderedEnv, gym.Env):
         LS.group_arm_links(m)  # the arm behind the wrist camera: skipped there
         self._renderer.option.geomgroup[LS.ARM_GROUP] = 1
         self._renderer.skip_group(self.wrist_cam, LS.ARM_GROUP)
-        centroid = np.mean([self.data.qpos[a:a + 3] for _, a in self.objects], axis=0) if self.objects else np.zeros(3)
+        own = [(n, a) for n, a in self.objects if n not in self.added_names]  # the pivot and surface: the task's
+        centroid = np.mean([self.data.qpos[a:a + 3] for _, a in own], axis=0) if own else np.zeros(3)
         self.base_pose: CameraPose = LS.agentview_pose(m, self.data, centroid)
-        surface = LS.surface_geoms(m, self.data, self.objects)
+        surface = LS.surface_geoms(m, self.data, own)
         self.background_geoms = (surface, LS.room_geoms(m, surface))
         self.camera_pose = self.base_pose
 
@@ -137,6 +179,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
         if not 0 <= int(k) < len(self.init_states):
             raise ValueError(f"options['init_state']: expected 0..{len(self.init_states) - 1}, found {k}")
         self.init_index = int(k)
+        if self._wanted(p) != self.added:  # the layout axis adds objects: another scene (~6 s to build)
+            self._build(self._wanted(p))
         m = self.model
         for name, v in self._defaults.items():
             getattr(m, name)[:] = v
@@ -144,7 +188,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.lib.reset()
         gripper = self.lib.env.robots[0].gripper
         gripper.current_action = np.zeros(gripper.dof)  # robosuite keeps the last episode's (the settling differs)
-        self.raw_obs = self.lib.set_init_state(self.init_states[self.init_index])
+        self.raw_obs = self._set_init(self.init_states[self.init_index])
         self._edit_start(p, ep_seed)
         for _ in range(SETTLE_STEPS):
             self.raw_obs, _, _, _ = self.lib.step(SETTLE_ACTION)
@@ -198,8 +242,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
     # --- internals -----------------------------------------------------------------------------------------------
 
     def _edit_start(self, p, ep_seed: int) -> None:
-        """The robot axis (a joint-space offset of the arm's start) and the layout axis (objects moved), on the
-        initial state; both redrawn while the edit leaves the robot touching the scene / objects overlapping."""
+        """The robot axis (a joint-space offset of the arm's start) and the layout axis (the added objects placed,
+        then all objects moved), on the initial state; redrawn while the robot touches the scene / objects overlap."""
         if p is None or p.axis not in ("robot", "layout"):
             return
         rng = np.random.default_rng([p.seed, p.level, ep_seed, 13])
@@ -207,6 +251,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
             lo = ROBOT_BAND_RAD[0] + ROBOT_BAND_RAD[1] * (p.level - 1)
             LS.offset_joints(self.model, self.data, self.robot_qpos, rng, (lo, lo + ROBOT_BAND_RAD[1]))
         else:
+            if self.added_names:
+                LS.place_objects(self.data, self.objects, self._radius, self.added_names, rng)
             LS.displace_objects(self.data, self.objects, self._radius, rng, LAYOUT_STEP_M * p.level)
         mujoco.mj_forward(self.model, self.data)
 

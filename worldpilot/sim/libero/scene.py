@@ -192,6 +192,38 @@ def displace_objects(data: mujoco.MjData, objects: list[tuple[str, int]], radius
     return shift
 
 
+def place_objects(data: mujoco.MjData, objects: list[tuple[str, int]], radius: dict[str, float], new: list[str],
+                  rng: np.random.Generator, margin: float = 0.05, tries: int = 200) -> np.ndarray:
+    """Put each object named in `new` (the layout axis's added ones) at a random free spot among the others: in
+    the box the other objects span, grown by `margin` m, no closer to any object than their radii and 1 cm allow
+    (else the spot with the most room found). Its height and orientation stay. -> the (len(new), 2) spots."""
+    adr = dict(objects)
+    placed = [n for n, _ in objects if n not in new]
+    if not placed:
+        raise ValueError("layout: expected objects of the task's own to place the added ones among, found none")
+    xy = {n: np.array(data.qpos[adr[n]:adr[n] + 2]) for n in placed}
+    pts = np.stack(list(xy.values()))
+    low, high = pts.min(0) - margin, pts.max(0) + margin
+    spots = []
+    for name in new:
+        others = np.stack([xy[n] for n in placed])
+        need = np.array([radius[n] for n in placed]) + radius[name] + 0.01
+        best, best_room = None, -np.inf
+        for _ in range(tries):
+            cand = rng.uniform(low, high)
+            room = float(np.min(np.linalg.norm(others - cand, axis=1) - need))
+            if room > best_room:
+                best, best_room = cand, room
+            if room >= 0:
+                break
+        data.qpos[adr[name]:adr[name] + 2] = best
+        xy[name] = best
+        placed.append(name)
+        spots.append(best)
+    data.qvel[:] = 0.0
+    return np.stack(spots)
+
+
 def pick_material(tabletop_name: str | None) -> str | None:
     """The background axis draws a tabletop material name (or None); map it onto one of ARENA_MATERIALS."""
     from worldpilot.sim.perturbations import BACKGROUND_ALTERNATIVES
