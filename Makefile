@@ -54,8 +54,10 @@ $(LIBERO_STAMP): pyproject.toml $(STAMP)
 	@touch $@
 
 # the tests cover the LIBERO suite too, so they install its extra (about 40 s, 1.2 GB)
+# two pytest workers, a test file each at a time (module fixtures such as the LIBERO env are built once): most tests
+# hold one core, so a serial run left the other one idle; `pytest tests` alone runs them one by one
 test: install-libero
-	$(PY) -m pytest tests
+	$(PY) -m pytest -n 2 --dist loadfile tests
 
 # The encoder `make demo` starts from (worldpilot/pretrained/tabletop_encoder; docs/encoder.md): render 100,000
 # grounding scenes, pretrain 6,000 steps on both cores, ship the weights as float16. Resumable.

@@ -72,7 +72,7 @@ class DemoPreset:
 PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
     "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
-                        videos=1, eval_max_steps=15, scenes=2000, encoder_steps=20, wam_only_episodes=1,
+                        videos=1, eval_max_steps=15, scenes=600, encoder_steps=20, wam_only_episodes=1,
                         encoder="train", curve_points=2, curve_episodes=1),
     # <= 30 minutes on a 2-core CPU (from the shipped encoder)
     "default": DemoPreset(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,

@@ -462,7 +462,7 @@ def _snapshot(out: Path, step: int, train_s: float) -> None:
     tmp = final.with_name(final.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(out / "checkpoint", tmp)
-    write_json(tmp / "snapshot.json", {"step": step, "train_seconds": round(train_s, 1)})
+    write_json(tmp / "snapshot.json", {"step": step, "train_seconds": round(train_s, 3)})
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
 
