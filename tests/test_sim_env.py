@@ -159,8 +159,28 @@ def test_visual_randomization_is_seeded():
     plain.close()
 
 
+def test_appearance_randomization_keeps_the_camera_and_the_visual_draws():
+    """randomize="appearance": the light and background "visual" draws for the same seed, the camera not moved."""
+    from worldpilot.sim.metaworld import MetaworldEnv
+
+    envs = {m: TabletopEnv("push", randomize=m) for m in (None, "visual", "appearance")}
+    try:
+        for seed in (10, 11):
+            obs = {m: e.reset(seed=seed)[0] for m, e in envs.items()}
+            assert envs["appearance"].camera_pose == envs[None].camera_pose != envs["visual"].camera_pose
+            for k in ("light_diffuse", "light_dir", "geom_matid", "mat_rgba"):
+                assert np.array_equal(getattr(envs["appearance"].model, k), getattr(envs["visual"].model, k)), k
+            assert np.abs(obs["appearance"]["agentview"].astype(int) - obs[None]["agentview"].astype(int)).mean() > 3
+            assert np.array_equal(obs["appearance"]["state"], obs[None]["state"])  # the same scene and hand
+    finally:
+        for e in envs.values():
+            e.close()
+    with pytest.raises(ValueError, match=r"one of \['visual'\] for MetaworldEnv, found 'appearance'"):
+        MetaworldEnv("reach-v3", randomize="appearance")
+
+
 def test_bad_arguments():
     with pytest.raises(KeyError):
         TabletopEnv("fly")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="randomize: expected None or one of"):
         TabletopEnv("push", randomize="everything")

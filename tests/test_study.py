@@ -75,6 +75,28 @@ def test_the_paper_grid_trains_baseline_at_breadth_on_the_clean_and_the_randomiz
         _cell_commands(tmp_path, by_name["latent@demos-only-wam"], 0, sizes, True)[0][1:]))
     assert latent.preset == "latent" and latent.priors == str(tmp_path / "priors" / "demos-only")
     assert latent.extra_data == ()
+    appearance = run_from_args(parser.parse_args(
+        _cell_commands(tmp_path, by_name["baseline@appearance"], 0, sizes, True)[0][1:]))
+    assert appearance.extra_data == (str(tmp_path / "data" / "demos-appearance"),) and appearance.priors is None
+
+
+def test_the_appearance_demonstrations_are_their_own_shared_stage(tmp_path, monkeypatch):
+    """A grid with `baseline@appearance` collects the demonstrations again under randomize=appearance, in a stage
+    of its own (a study directory made before it keeps its `data` stage); a grid without it does not."""
+    from worldpilot import study
+
+    ran = []
+    monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
+    cells, _, sizes = study.GRIDS["paper"]
+    plain = [c for c in cells if c.name == "baseline"]
+    study._shared(study.Stages(tmp_path), tmp_path, plain, sizes, plain)
+    assert [n for n, _ in ran] == ["data"]
+    ran.clear()
+    study._shared(study.Stages(tmp_path), tmp_path, plain, sizes, list(cells))
+    assert [n for n, _ in ran][:2] == ["data", "data-appearance"]
+    (cmd,) = ran[1][1]
+    assert cmd[0] == "collect" and cmd[cmd.index("--randomize") + 1] == "appearance"
+    assert cmd[cmd.index("--out") + 1] == str(tmp_path / "data" / "demos-appearance")
 
 
 def test_report_only_keeps_a_retired_cell_and_reads_the_breadth_controls(tmp_path, capsys):

@@ -7,8 +7,8 @@ process, two at a time, resumable per cell.
 Shared first (stages of `worldpilot demo`, skipped when done): the demonstrations, the WAM's randomized corpus,
 and only the WAMs and prior caches the grid's cells need (the main WAM; the action-free one; the action-free one
 pretrained on the corpus alone; the WAM trained on the demonstrations alone; latents from denoising step 1 / 3;
-demonstrations collected under the corpus's visual randomization, added to the clean ones for `baseline@breadth`). Then every cell
-trains its policy (`train`, its seed) and evaluates it on the same scenes and seeds as every other cell (`eval`);
+demonstrations collected under the corpus's visual randomization, added to the clean ones for `baseline@breadth`;
+the same with the camera kept, for `baseline@appearance`). Then every cell trains its policy (`train`, its seed) and evaluates it on the same scenes and seeds as every other cell (`eval`);
 a cell whose eval/results.json exists is skipped, a killed one resumes. At the end DIR/study.md holds the tables
 (mean over seeds, pooled 95 % Wilson interval over seeds and episodes, paired differences against `baseline`
 of the same seed) and DIR/study.json every cell's summary.
@@ -80,6 +80,7 @@ PAPER_CELLS = (
     Cell("full@step1", "full", "step1"), Cell("full@step3", "full", "step3"),
     Cell("full@demos-only-wam", "full", "demos-only"), Cell("latent@demos-only-wam", "latent", "demos-only"),
     Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",)),
+    Cell("baseline@appearance", "baseline", None, extra=("demos-appearance",)),
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
@@ -121,6 +122,9 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
         second.append([*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"])
     st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick, "randomized": randomized},
            [[[*coll, "--out", str(demos)]], second])
+    if any("demos-appearance" in c.datasets for c in grid_cells):  # its own stage: older study dirs stay valid
+        st.run("data-appearance", {"demos": sz.demos, "kick": sz.kick},
+               [[*coll, "--out", str(out / "data/demos-appearance"), "--randomize", "appearance"]])
     priors = sorted({c.prior for c in cells if c.prior})
     wams = sorted({PRIORS[p][0] for p in priors})
     images = any(c.preset == "decoded-image" for c in cells)
@@ -173,7 +177,7 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = Fals
     cell, as the report states them."""
     d = out / "cells" / f"{c.name}_s{seed}"
     data = ["--data", str(out / "data" / c.data)]
-    for x in c.extra:  # frames added to the clean ones (baseline@breadth)
+    for x in c.extra:  # frames added to the clean ones (baseline@breadth, baseline@appearance)
         data += ["--extra-data", str(out / "data" / x)]
     wam = out / "wam" / PRIORS[c.prior][0] if c.prior else None
     prior = ["--priors", str(out / "priors" / c.prior), "--wam", str(wam)] if c.prior else []

@@ -28,7 +28,8 @@ TABLES = (
     ("Table 5: how the trajectory enters (single token, flow init, per-step tokens, raw)",
      ("full", "flow-init", "per-step", "raw-prior")),
     ("Data breadth: the WAM's broader data or steering?",
-     ("baseline", "baseline@breadth", "latent", "latent@demos-only-wam", "full", "full@demos-only-wam")),
+     ("baseline", "baseline@breadth", "baseline@appearance", "latent", "latent@demos-only-wam", "full",
+      "full@demos-only-wam")),
 )
 
 
@@ -45,9 +46,12 @@ ORDERINGS = (
 # row steered by the WAM trained on the demonstrations alone (no randomized corpus) asks whether the gain needs
 # the WAM's broader data; `baseline@breadth` (the clean demonstrations plus the same randomized frames, no WAM)
 # against `baseline` asks whether those frames alone help a policy without a WAM; and the steered rows against it
-# whether steering adds anything beyond seeing the same visual breadth.
+# whether steering adds anything beyond seeing the same visual breadth. `baseline@appearance` adds the
+# demonstrations under the same light and background draws with the camera kept: breadth that leaves the frozen
+# encoder's geometry read-out valid (a moved camera does not; docs/study.md).
 CONTROLS = (("full", "full@demos-only-wam"), ("latent", "latent@demos-only-wam"), ("baseline@breadth", "baseline"),
-            ("full", "baseline@breadth"), ("latent", "baseline@breadth"))
+            ("full", "baseline@breadth"), ("latent", "baseline@breadth"), ("baseline@appearance", "baseline"),
+            ("full", "baseline@appearance"), ("latent", "baseline@appearance"))
 # what each control asks, printed under the report's table of orderings
 CONTROL_QUESTIONS = {
     ("full", "full@demos-only-wam"): "does `full`'s steering need the WAM's broader data (a WAM that saw only the "
@@ -57,6 +61,12 @@ CONTROL_QUESTIONS = {
                                       "policy without a WAM?",
     ("full", "baseline@breadth"): "does `full` beat a policy without a WAM that saw the same visual breadth?",
     ("latent", "baseline@breadth"): "does `latent` beat a policy without a WAM that saw the same visual breadth?",
+    ("baseline@appearance", "baseline"): "do the demonstrations under randomized light and background (the camera "
+                                         "kept), added to the clean ones, help a policy without a WAM?",
+    ("full", "baseline@appearance"): "does `full` beat a policy without a WAM that saw the corpus's light and "
+                                     "background breadth?",
+    ("latent", "baseline@appearance"): "does `latent` beat a policy without a WAM that saw the corpus's light and "
+                                       "background breadth?",
 }
 SLIM_KEYS = ("key", "group", "level", "episode", "task", "success", "steps")  # what results/study keeps per episode
 

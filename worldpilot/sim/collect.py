@@ -40,7 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES), help="benchmark suite")
     p.add_argument("--episodes", type=int, default=50, help="total number of episodes wanted in --out")
     p.add_argument("--out", required=True, type=Path, help="dataset directory (created, or resumed)")
-    p.add_argument("--randomize", default=None, choices=["visual"], help="per-episode visual randomization")
+    p.add_argument("--randomize", default=None, choices=["visual", "appearance"],
+                   help="per-episode visual randomization: camera, light and background (visual), or light and "
+                        "background with the camera kept (appearance; the tabletop only)")
     p.add_argument("--tasks", default=None, help="comma-separated task names; all tasks of the suite when omitted")
     p.add_argument("--image-size", type=int, default=64, help="camera resolution (square)")
     p.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds")

@@ -192,9 +192,11 @@ VISUAL_RANGES = {
 
 
 def randomize_visual(model: mujoco.MjModel, ids: S.SceneIds, rng: np.random.Generator,
-                     pose: CameraPose) -> CameraPose:
-    """Draw camera, light and background for one episode; edits `model` in place, returns the camera pose."""
+                     pose: CameraPose, move_camera: bool = True) -> CameraPose:
+    """Draw camera, light and background for one episode; edits `model` in place, returns the camera pose (`pose`
+    itself with move_camera=False: the light and background draws stay those of the same seed's moved camera)."""
     r = VISUAL_RANGES
+    given = pose
     jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
     pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + jitter), pose.distance, pose.azimuth,
                       pose.elevation)
@@ -207,4 +209,4 @@ def randomize_visual(model: mujoco.MjModel, ids: S.SceneIds, rng: np.random.Gene
     pick = [mats[int(rng.integers(1, len(mats)))] if rng.random() < r["p_material_swap"] else None for _ in range(2)]
     set_background(model, ids, pick[0], _tint(rng, rng.uniform(*r["background_tint"])), pick[1],
                    _tint(rng, rng.uniform(*r["background_tint"])))
-    return pose
+    return pose if move_camera else given

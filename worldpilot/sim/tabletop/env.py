@@ -47,6 +47,7 @@ class TabletopEnv(RenderedEnv, gym.Env):
     camera_names = ("agentview", "wrist")
     state_dim = len(STATE_NAMES)
     action_dim = len(ACTION_NAMES)
+    randomize_modes = ("visual", "appearance")
 
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None):
         if task not in TASKS:
@@ -92,8 +93,9 @@ class TabletopEnv(RenderedEnv, gym.Env):
             getattr(m, k)[:] = v
         mujoco.mj_resetData(m, d)
         pose = AGENTVIEW
-        if self.randomize == "visual":
-            pose = _pert.randomize_visual(m, self.ids, np.random.default_rng([ep_seed, 7]), pose)
+        if self.randomize is not None:  # "appearance": the same draws as "visual", the camera kept
+            pose = _pert.randomize_visual(m, self.ids, np.random.default_rng([ep_seed, 7]), pose,
+                                          move_camera=self.randomize == "visual")
         p = self.perturbation
         extra, displaced = p.layout() if p is not None else (0, False)
         self.episode = sample_episode(self.task, rng, extra_distractors=extra, displaced=displaced)

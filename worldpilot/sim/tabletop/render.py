@@ -130,12 +130,15 @@ class RenderedEnv:
 
     _renderer: FastRenderer | None
     perturbation = None
+    # "visual": the broad visual randomization of the WAM's corpus (camera, light, background); the tabletop also
+    # has "appearance": the same light and background draws with the camera left where it is
+    randomize_modes: tuple[str, ...] = ("visual",)
 
-    @staticmethod
-    def check_randomize(randomize: str | None) -> str | None:
-        """`randomize` (None or "visual": the broad visual randomization of the WAM's corpus), else a ValueError."""
-        if randomize not in (None, "visual"):
-            raise ValueError(f"randomize: expected None or 'visual', found {randomize!r}")
+    def check_randomize(self, randomize: str | None) -> str | None:
+        """`randomize` (None or one of `randomize_modes`), else a ValueError naming them."""
+        if randomize is not None and randomize not in self.randomize_modes:
+            raise ValueError(f"randomize: expected None or one of {list(self.randomize_modes)} for "
+                             f"{type(self).__name__}, found {randomize!r}")
         return randomize
 
     def step(self, action):
