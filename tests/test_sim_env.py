@@ -179,6 +179,14 @@ def test_appearance_randomization_keeps_the_camera_and_the_visual_draws():
         MetaworldEnv("reach-v3", randomize="appearance")
 
 
+def test_collect_refuses_appearance_off_the_tabletop(tmp_path, capsys):
+    from worldpilot.cli import main
+
+    assert main(["collect", "--suite", "metaworld", "--randomize", "appearance", "--episodes", "1",
+                 "--out", str(tmp_path / "d")]) == 2
+    assert "--randomize: appearance is the tabletop's" in capsys.readouterr().err and not (tmp_path / "d").exists()
+
+
 def test_bad_arguments():
     with pytest.raises(KeyError):
         TabletopEnv("fly")

@@ -251,6 +251,8 @@ def _bad_args(args, tasks: list[str], suite) -> str | None:
         return f"--kick: expected a per-step probability in [0, 1], found {args.kick}"
     if args.kick and suite.name != "tabletop":
         return f"--kick: only the tabletop's experts take kicks; expected 0 with --suite {suite.name}, found {args.kick}"
+    if args.randomize == "appearance" and suite.name != "tabletop":
+        return f"--randomize: appearance is the tabletop's; expected visual or none with --suite {suite.name}"
     return None
 
 
