@@ -179,6 +179,25 @@ def test_layout_axis_adds_objects_and_moves_them_not_the_robot(env, clean):
     assert env.added == () and np.array_equal(env._obs()["agentview"], clean["agentview"])
 
 
+def test_layout_objects_stand_on_a_table_scene_and_stay_there():
+    """On a table scene (libero_spatial) the added objects stand on the table top where a ray down meets it first,
+    at their own resting height, and do not fall or sink over 10 steps."""
+    task = next(t for t in ALL_TASKS if t.startswith("libero_spatial"))
+    e = LiberoEnv(task, image_size=32, perturbation=Perturbation("layout", 5, seed=0))
+    try:
+        e.reset(seed=0)
+        assert len(e.added_names) == 3
+        table = min(float(e.object_pos(n)[2]) for n, _ in e.objects if n not in e.added_names)
+        start = np.array([e.object_pos(n) for n in e.added_names])
+        for _ in range(10):
+            e.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        end = np.array([e.object_pos(n) for n in e.added_names])
+        assert np.all(np.abs(start[:, 2] - table) < 0.1), (start[:, 2], table)  # on the table, not the floor
+        assert np.abs(end - start).max() < 0.01, end - start
+    finally:
+        e.close()
+
+
 def test_layout_bddl_adds_objects_on_the_scene_fixture():
     from libero.libero import get_libero_path
 

@@ -252,7 +252,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
             LS.offset_joints(self.model, self.data, self.robot_qpos, rng, (lo, lo + ROBOT_BAND_RAD[1]))
         else:
             if self.added_names:
-                LS.place_objects(self.data, self.objects, self._radius, self.added_names, rng)
+                LS.place_objects(self.model, self.data, self.objects, self._radius, self.added_names,
+                                 self.background_geoms[0], rng)
             LS.displace_objects(self.data, self.objects, self._radius, rng, LAYOUT_STEP_M * p.level)
         mujoco.mj_forward(self.model, self.data)
 

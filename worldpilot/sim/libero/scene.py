@@ -192,15 +192,46 @@ def displace_objects(data: mujoco.MjData, objects: list[tuple[str, int]], radius
     return shift
 
 
-def place_objects(data: mujoco.MjData, objects: list[tuple[str, int]], radius: dict[str, float], new: list[str],
-                  rng: np.random.Generator, margin: float = 0.05, tries: int = 200) -> np.ndarray:
-    """Put each object named in `new` (the layout axis's added ones) at a random free spot among the others: in
-    the box the other objects span, grown by `margin` m, no closer to any object than their radii and 1 cm allow
-    (else the spot with the most room found). Its height and orientation stay. -> the (len(new), 2) spots."""
+def _bottom_offset(model: mujoco.MjModel, data: mujoco.MjData, root: int, z: float) -> float:
+    """How far below its body origin height `z` a movable object's geoms reach (their bounding boxes; after
+    mj_forward)."""
+    geoms = np.flatnonzero(model.body_rootid[model.geom_bodyid] == root)
+    low = np.inf
+    for g in geoms:
+        rz = np.asarray(data.geom_xmat[g]).reshape(3, 3)[2]
+        centre, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+        low = min(low, float(data.geom_xpos[g][2] + rz @ centre - np.abs(rz) @ half))
+    return z - low if np.isfinite(low) else 0.0
+
+
+def support_height(model: mujoco.MjModel, data: mujoco.MjData, xy: np.ndarray, surface: np.ndarray) -> float | None:
+    """The height of the scene's support surface (`surface`: its geom ids) straight below `xy`, or None where a ray
+    cast down from above hits something else first (an object, a fixture) or nothing."""
+    geom_id = np.zeros(1, np.int32)
+    visible = np.array([0, 1, 0, 0, 0, 0], np.uint8)
+    top = 3.0
+    dist = mujoco.mj_ray(model, data, np.array([xy[0], xy[1], top]), np.array([0.0, 0.0, -1.0]), visible, 1, -1,
+                         geom_id)
+    if dist < 0 or int(geom_id[0]) not in set(surface.tolist()):
+        return None
+    return top - float(dist)
+
+
+def place_objects(model: mujoco.MjModel, data: mujoco.MjData, objects: list[tuple[str, int]],
+                  radius: dict[str, float], new: list[str], surface: np.ndarray, rng: np.random.Generator,
+                  margin: float = 0.05, tries: int = 200) -> np.ndarray:
+    """Stand each object named in `new` (the layout axis's added ones) at a random free spot of the support surface
+    among the others: in the box the other objects span, grown by `margin` m, where a ray down meets the surface
+    first, no closer to any object than their radii and 1 cm allow (else the spot with the most room found). Its
+    orientation stays. -> the (len(new), 2) spots."""
     adr = dict(objects)
     placed = [n for n, _ in objects if n not in new]
     if not placed:
         raise ValueError("layout: expected objects of the task's own to place the added ones among, found none")
+    mujoco.mj_forward(model, data)
+    lift = {n: _bottom_offset(model, data, model.body_rootid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY,
+                                                                                  f"{n}_main")], data.qpos[adr[n] + 2])
+            for n in new}
     xy = {n: np.array(data.qpos[adr[n]:adr[n] + 2]) for n in placed}
     pts = np.stack(list(xy.values()))
     low, high = pts.min(0) - margin, pts.max(0) + margin
@@ -208,20 +239,23 @@ def place_objects(data: mujoco.MjData, objects: list[tuple[str, int]], radius: d
     for name in new:
         others = np.stack([xy[n] for n in placed])
         need = np.array([radius[n] for n in placed]) + radius[name] + 0.01
-        best, best_room = None, -np.inf
+        best, best_room, best_z = None, -np.inf, None
         for _ in range(tries):
             cand = rng.uniform(low, high)
+            height = support_height(model, data, cand, surface)
             room = float(np.min(np.linalg.norm(others - cand, axis=1) - need))
-            if room > best_room:
-                best, best_room = cand, room
-            if room >= 0:
+            if height is not None and room > best_room:
+                best, best_room, best_z = cand, room, height
+            if height is not None and room >= 0:
                 break
-        data.qpos[adr[name]:adr[name] + 2] = best
+        if best is None:  # no spot of the surface in the box: it stays where the scene put it
+            continue
+        data.qpos[adr[name]:adr[name] + 3] = [best[0], best[1], best_z + lift[name] + 0.002]
         xy[name] = best
         placed.append(name)
         spots.append(best)
     data.qvel[:] = 0.0
-    return np.stack(spots)
+    return np.stack(spots) if spots else np.zeros((0, 2))
 
 
 def pick_material(tabletop_name: str | None) -> str | None:
