@@ -90,7 +90,7 @@ def test_unknown_task_lists_valid_ones():
     with pytest.raises(KeyError, match="pick-place-v3"):
         MetaworldEnv("pick-place")
     assert len(ALL_TASKS) == 50 and set(MT10) <= set(ALL_TASKS)
-    with pytest.raises(ValueError, match="randomize: expected None or 'visual', found 'all'"):
+    with pytest.raises(ValueError, match=r"randomize: expected None or one of \['visual'\] for MetaworldEnv, found 'all'"):
         MetaworldEnv("reach-v3", randomize="all")
     with pytest.raises(ValueError, match="unknown metaworld tasks"):
         get_suite("metaworld").check_tasks(["reach-v3", "stack"])
