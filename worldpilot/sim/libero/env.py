@@ -9,8 +9,9 @@ position (3, m), its orientation as an axis-angle vector (3, rad), the two finge
 
 `reset(seed)` puts the scene into one of the benchmark's fixed initial states (50 per task): the
 `options={"init_state": k}` one, else number `seed % 50`; then the robot and layout axes edit it (the layout axis
-first rebuilds the scene with added objects, `distractors.py`, the initial state mapped onto it) and the objects settle for `SETTLE_STEPS` no-op steps (openpi's evaluation waits the same 10 steps), which the episode
-does not count. Success is LIBERO's own goal check (the task's BDDL predicates). Rendering goes through the
+first rebuilds the scene with added objects, `distractors.py`, the initial state mapped onto it) and the objects
+settle for `SETTLE_STEPS` no-op steps (openpi's evaluation waits the same 10 steps), which the episode does not
+count. Success is LIBERO's own goal check (the task's BDDL predicates). Rendering goes through the
 project's `FastRenderer` on the robosuite simulator's MuJoCo model (robosuite's own renderer is not created).
 """
 
