@@ -144,9 +144,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
 
     def rebuilds_for(self, perturbation) -> bool:
         """Whether a reset under `perturbation` rebuilds the scene (the eval's env pool prefers envs that do not)."""
-        if perturbation is not None and not perturbation.active:
-            perturbation = None
-        return self._wanted(perturbation) != self.added
+        return self._wanted(perturbation if perturbation is None or perturbation.active else None) != self.added
 
     def _set_init(self, flat: np.ndarray) -> dict:
         """Put the scene into a saved initial state of the task's scene (the added objects, if any, where they are)."""
@@ -180,7 +178,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         if not 0 <= int(k) < len(self.init_states):
             raise ValueError(f"options['init_state']: expected 0..{len(self.init_states) - 1}, found {k}")
         self.init_index = int(k)
-        if self._wanted(p) != self.added:  # the layout axis adds objects: another scene (~6 s to build)
+        if self.rebuilds_for(p):  # the layout axis adds objects: another scene (~6 s to build)
             self._build(self._wanted(p))
         m = self.model
         for name, v in self._defaults.items():

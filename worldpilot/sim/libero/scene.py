@@ -242,11 +242,12 @@ def place_objects(model: mujoco.MjModel, data: mujoco.MjData, objects: list[tupl
         best, best_room, best_z = None, -np.inf, None
         for _ in range(tries):
             cand = rng.uniform(low, high)
-            height = support_height(model, data, cand, surface)
             room = float(np.min(np.linalg.norm(others - cand, axis=1) - need))
-            if height is not None and room > best_room:
-                best, best_room, best_z = cand, room, height
-            if height is not None and room >= 0:
+            height = support_height(model, data, cand, surface) if room > best_room else None  # a ray only if better
+            if height is None:
+                continue
+            best, best_room, best_z = cand, room, height
+            if room >= 0:
                 break
         if best is None:  # no spot of the surface in the box: it stays where the scene put it
             continue
