@@ -475,3 +475,21 @@ def test_pretrain_encoder_resumes_a_killed_run_exactly(tmp_path, monkeypatch):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
     at3 = load_file(tmp_path / "straight" / "state" / "encoder.safetensors")  # the straight run's step-3 save
     assert sum(not torch.equal(a[k], at3[k]) for k in a) > 10  # steps 4-6 trained (the comparison can fail)
+
+
+def test_an_appearance_randomized_shard_changes_the_pixels_and_not_the_labels(shard):
+    """`pretrain-encoder --randomize appearance` (the study's breadth controls): each scene is the clean set's scene
+    under its own light and background draw, so every label and state is the clean one's and only the images
+    differ; the other suites refuse it."""
+    from worldpilot.sim.grounding import suite_shard
+
+    rand = make_shard(0, 28, SEED, 64, GRID, TASK_LIST, randomize="appearance")
+    assert rand.keys() == shard.keys()
+    for k in rand:
+        if k != "images":
+            np.testing.assert_array_equal(rand[k], shard[k], err_msg=k)
+    brightness = rand["images"].reshape(28, -1).mean(1) - shard["images"].reshape(28, -1).mean(1)
+    assert (np.abs(brightness) > 2).mean() > 0.5, brightness  # most scenes lit or backed otherwise
+    assert np.unique(np.round(brightness)).size > 10  # a draw per scene, not one shift for all
+    with pytest.raises(GroundingError, match="tabletop only.*'metaworld'"):
+        suite_shard("metaworld", 0, 4, SEED, 64, GRID, ["reach-v3"], randomize="appearance")

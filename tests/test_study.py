@@ -49,17 +49,20 @@ def test_study_smoke_grid_end_to_end_then_resume(tmp_path, capsys):
     assert (res / "study.md").read_text() == md  # the same tables and paired intervals from the slim files
 
 
-def test_the_paper_grid_trains_baseline_at_breadth_on_the_clean_and_the_randomized_demos(tmp_path):
+def test_the_breadth_grid_trains_baseline_at_breadth_on_the_clean_and_the_randomized_demos(tmp_path):
     """The data-breadth control keeps the clean demonstrations every row has and adds the randomized ones
-    (`train --extra-data`), with no WAM; `latent@demos-only-wam` steers `latent` by the demonstrations-only WAM."""
+    (`train --extra-data`), with no WAM; `latent@demos-only-wam` steers `latent` by the demonstrations-only WAM; an
+    `...-encoder` cell trains on the encoder the study pretrained instead of the shipped one."""
     import argparse
 
+    from worldpilot.demo import PRETRAINED_ENCODER
     from worldpilot.study import GRIDS, _cell_commands
     from worldpilot.train.trainer import add_arguments, run_from_args
 
-    cells, _, sizes = GRIDS["paper"]
+    paper = {c.name: c for c in GRIDS["paper"][0]}
+    cells, _, sizes = GRIDS["breadth"]
     by_name = {c.name: c for c in cells}
-    assert "baseline@randomized" not in by_name
+    assert "baseline@randomized" not in by_name and "baseline@breadth" not in paper
     train, ev = _cell_commands(tmp_path, by_name["baseline@breadth"], 0, sizes, record=True)
     assert train[0] == "train" and ev[0] == "eval"
     parser = argparse.ArgumentParser()
@@ -70,14 +73,20 @@ def test_the_paper_grid_trains_baseline_at_breadth_on_the_clean_and_the_randomiz
     assert (job.preset, job.priors, job.wam) == ("baseline", None, None)
     assert job.feature_cache == str(tmp_path / "features")
     plain = run_from_args(parser.parse_args(_cell_commands(tmp_path, by_name["baseline"], 0, sizes, True)[0][1:]))
-    assert plain.extra_data == () and plain.data == job.data
+    assert plain.extra_data == () and plain.data == job.data and plain.encoder == str(PRETRAINED_ENCODER)
     latent = run_from_args(parser.parse_args(
-        _cell_commands(tmp_path, by_name["latent@demos-only-wam"], 0, sizes, True)[0][1:]))
+        _cell_commands(tmp_path, paper["latent@demos-only-wam"], 0, sizes, True)[0][1:]))
     assert latent.preset == "latent" and latent.priors == str(tmp_path / "priors" / "demos-only")
     assert latent.extra_data == ()
     appearance = run_from_args(parser.parse_args(
         _cell_commands(tmp_path, by_name["baseline@appearance"], 0, sizes, True)[0][1:]))
     assert appearance.extra_data == (str(tmp_path / "data" / "demos-appearance"),) and appearance.priors is None
+    assert appearance.encoder == str(PRETRAINED_ENCODER)
+    for name, extra in (("baseline@appearance-encoder", ()),
+                        ("baseline@appearance+encoder", (str(tmp_path / "data" / "demos-appearance"),))):
+        enc = run_from_args(parser.parse_args(_cell_commands(tmp_path, by_name[name], 0, sizes, True)[0][1:]))
+        assert enc.encoder == str(tmp_path / "encoders" / "appearance") and enc.extra_data == extra, name
+        assert enc.priors is None and enc.data == job.data
 
 
 def test_the_appearance_demonstrations_are_their_own_shared_stage(tmp_path, monkeypatch):
@@ -87,16 +96,23 @@ def test_the_appearance_demonstrations_are_their_own_shared_stage(tmp_path, monk
 
     ran = []
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
-    cells, _, sizes = study.GRIDS["paper"]
+    cells, _, sizes = study.GRIDS["breadth"]
     plain = [c for c in cells if c.name == "baseline"]
     study._shared(study.Stages(tmp_path), tmp_path, plain, sizes, plain)
     assert [n for n, _ in ran] == ["data"]
     ran.clear()
     study._shared(study.Stages(tmp_path), tmp_path, plain, sizes, list(cells))
-    assert [n for n, _ in ran][:2] == ["data", "data-appearance"]
+    assert [n for n, _ in ran] == ["data", "data-appearance"]  # no encoder: no cell run here needs one
     (cmd,) = ran[1][1]
     assert cmd[0] == "collect" and cmd[cmd.index("--randomize") + 1] == "appearance"
     assert cmd[cmd.index("--out") + 1] == str(tmp_path / "data" / "demos-appearance")
+    ran.clear()
+    study._shared(study.Stages(tmp_path), tmp_path, list(cells), sizes, list(cells))
+    assert [n for n, _ in ran] == ["data", "data-appearance", "encoder-appearance"]
+    (cmd,) = ran[2][1]
+    assert cmd[:3] == ["pretrain-encoder", "--out", str(tmp_path / "encoders" / "appearance")]
+    assert cmd[cmd.index("--randomize") + 1] == "appearance"
+    assert cmd[cmd.index("--scenes") + 1] == str(sizes.encoder_scenes)
 
 
 def test_report_only_keeps_a_retired_cell_and_reads_the_breadth_controls(tmp_path, capsys):

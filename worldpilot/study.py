@@ -1,14 +1,17 @@
 """`worldpilot study`: the paper's tables as a grid of (preset, seed) cells, each trained and evaluated in its own
 process, two at a time, resumable per cell.
 
-    worldpilot study --grid paper --out runs/study          # the tables 2-5 cells x 2 seeds (docs/study.md)
+    worldpilot study --grid paper --out runs/study          # the tables 1-5 cells x 2 seeds (docs/study.md)
+    worldpilot study --grid breadth --out runs/study-breadth  # the data-breadth controls without a WAM
     worldpilot study --grid smoke --out runs/study-smoke    # 2 presets x 1 seed, tiny (the test suite runs it)
 
 Shared first (stages of `worldpilot demo`, skipped when done): the demonstrations, the WAM's randomized corpus,
-and only the WAMs and prior caches the grid's cells need (the main WAM; the action-free one; the action-free one
-pretrained on the corpus alone; the WAM trained on the demonstrations alone; latents from denoising step 1 / 3;
-demonstrations collected under the corpus's visual randomization, added to the clean ones for `baseline@breadth`;
-the same with the camera kept, for `baseline@appearance`). Then every cell trains its policy (`train`, its seed) and evaluates it on the same scenes and seeds as every other cell (`eval`);
+and only the WAMs, prior caches, datasets and encoders the grid's cells need (the main WAM; the action-free one;
+the action-free one pretrained on the corpus alone; the WAM trained on the demonstrations alone; latents from
+denoising step 1 / 3; demonstrations collected under the corpus's visual randomization, added to the clean ones
+for `baseline@breadth`; the same with the camera kept, for `baseline@appearance`; an encoder pretrained on
+grounding scenes under that randomization, for the `...-encoder` cells). Then every cell trains its policy
+(`train`, its seed) and evaluates it on the same scenes and seeds as every other cell (`eval`);
 a cell whose eval/results.json exists is skipped, a killed one resumes. At the end DIR/study.md holds the tables
 (mean over seeds, pooled 95 % Wilson interval over seeds and episodes, paired differences against `baseline`
 of the same seed) and DIR/study.json every cell's summary.
@@ -40,6 +43,7 @@ class Cell:
     prior: str | None = "main"
     data: str = "demos"  # a dataset under DIR/data
     extra: tuple[str, ...] = ()  # e.g. ("demos-randomized",)
+    encoder: str | None = None  # an encoder pretrained by the study (ENCODERS, DIR/encoders/<name>); None: the shipped
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -60,6 +64,8 @@ class Sizes:
     replan_every: int = 2
     lr: float = 5e-4
     eval_max_steps: int | None = None
+    encoder_scenes: int = 40000  # an encoder the study pretrains (a cell's `encoder`): its grounding set and steps
+    encoder_steps: int = 2500
 
 
 # prior caches: name -> (WAM, latent step, decode images)
@@ -70,6 +76,8 @@ PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("ma
 WAMS = {"main": ["--pretrain-data", "CORPUS"], "action-free": ["--pretrain-data", "CORPUS", "--action-free"],
         "action-free-pretrain": ["--pretrain-data", "CORPUS", "--action-free", "--posttrain-steps", "0"],
         "demos-only": []}
+# encoders the study pretrains: name -> pretrain-encoder options beyond sizes and seed (the shipped one is the default)
+ENCODERS = {"appearance": ["--randomize", "appearance"]}
 
 PAPER_CELLS = (
     Cell("baseline", "baseline", None), Cell("latent", "latent"), Cell("action", "action"), Cell("full", "full"),
@@ -79,8 +87,14 @@ PAPER_CELLS = (
     Cell("raw-prior", "raw-prior"), Cell("wam-only", "wam-only"),
     Cell("full@step1", "full", "step1"), Cell("full@step3", "full", "step3"),
     Cell("full@demos-only-wam", "full", "demos-only"), Cell("latent@demos-only-wam", "latent", "demos-only"),
+)
+# the data-breadth controls without a WAM: does the WAM corpus's visual breadth, given to the policy, help it?
+BREADTH_CELLS = (
+    Cell("baseline", "baseline", None),
     Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",)),
     Cell("baseline@appearance", "baseline", None, extra=("demos-appearance",)),
+    Cell("baseline@appearance-encoder", "baseline", None, encoder="appearance"),
+    Cell("baseline@appearance+encoder", "baseline", None, extra=("demos-appearance",), encoder="appearance"),
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
@@ -90,6 +104,8 @@ GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Sizes]] = {
                     eval_max_steps=12)),
     "paper": (PAPER_CELLS, (0, 1),
               Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)),
+    "breadth": (BREADTH_CELLS, (0, 1),
+                Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)),
 }
 
 
@@ -125,6 +141,11 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
     if any("demos-appearance" in c.datasets for c in grid_cells):  # its own stage: older study dirs stay valid
         st.run("data-appearance", {"demos": sz.demos, "kick": sz.kick},
                [[*coll, "--out", str(out / "data/demos-appearance"), "--randomize", "appearance"]])
+    for name in sorted({c.encoder for c in cells if c.encoder}):  # both cores: it runs alone
+        st.run(f"encoder-{name}", {"scenes": sz.encoder_scenes, "steps": sz.encoder_steps, "seed": 0},
+               [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.encoder_scenes),
+                 "--steps", str(sz.encoder_steps), "--seed", "0", "--workers", "2", "--threads", "2", "--quiet",
+                 *ENCODERS[name]]])
     priors = sorted({c.prior for c in cells if c.prior})
     wams = sorted({PRIORS[p][0] for p in priors})
     images = any(c.preset == "decoded-image" for c in cells)
@@ -189,7 +210,8 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = Fals
     else:
         train += ["--steps", str(sz.policy_steps), "--batch-size", str(sz.batch_size), "--lr", str(sz.lr),
                   "--seed", str(seed), "--threads", "1", "--lead-weight", str(sz.lead_weight),
-                  "--lead-steps", str(sz.replan_every), "--encoder", str(PRETRAINED_ENCODER),
+                  "--lead-steps", str(sz.replan_every),
+                  "--encoder", str(out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODER),
                   "--feature-cache", str(out / "features"), *resume]  # the cells on one dataset encode it once
     ev = ["eval", "--checkpoint", str(d / "run"), *(["--wam", str(wam)] if wam else []), "--out", str(d / "eval"),
           "--workers", "1", "--envs-per-worker", str(sz.eval_envs), "--replan-every", str(sz.replan_every),

@@ -28,8 +28,8 @@ TABLES = (
     ("Table 5: how the trajectory enters (single token, flow init, per-step tokens, raw)",
      ("full", "flow-init", "per-step", "raw-prior")),
     ("Data breadth: the WAM's broader data or steering?",
-     ("baseline", "baseline@breadth", "baseline@appearance", "latent", "latent@demos-only-wam", "full",
-      "full@demos-only-wam")),
+     ("baseline", "baseline@breadth", "baseline@appearance", "baseline@appearance-encoder",
+      "baseline@appearance+encoder", "latent", "latent@demos-only-wam", "full", "full@demos-only-wam")),
 )
 
 
@@ -48,10 +48,13 @@ ORDERINGS = (
 # against `baseline` asks whether those frames alone help a policy without a WAM; and the steered rows against it
 # whether steering adds anything beyond seeing the same visual breadth. `baseline@appearance` adds the
 # demonstrations under the same light and background draws with the camera kept: breadth that leaves the frozen
-# encoder's geometry read-out valid (a moved camera does not; docs/study.md).
+# encoder's geometry read-out valid, it was thought (it does not: docs/study.md). The `...-encoder` rows train on an
+# encoder pretrained under that randomization instead of the shipped one, which never saw it.
 CONTROLS = (("full", "full@demos-only-wam"), ("latent", "latent@demos-only-wam"), ("baseline@breadth", "baseline"),
             ("full", "baseline@breadth"), ("latent", "baseline@breadth"), ("baseline@appearance", "baseline"),
-            ("full", "baseline@appearance"), ("latent", "baseline@appearance"))
+            ("full", "baseline@appearance"), ("latent", "baseline@appearance"),
+            ("baseline@appearance-encoder", "baseline"), ("baseline@appearance+encoder", "baseline@appearance-encoder"),
+            ("baseline@appearance+encoder", "baseline"))
 # what each control asks, printed under the report's table of orderings
 CONTROL_QUESTIONS = {
     ("full", "full@demos-only-wam"): "does `full`'s steering need the WAM's broader data (a WAM that saw only the "
@@ -67,6 +70,12 @@ CONTROL_QUESTIONS = {
                                      "background breadth?",
     ("latent", "baseline@appearance"): "does `latent` beat a policy without a WAM that saw the corpus's light and "
                                        "background breadth?",
+    ("baseline@appearance-encoder", "baseline"): "does the encoder pretrained under randomized light and background, "
+                                                 "on the clean demonstrations alone, do as well as the shipped one?",
+    ("baseline@appearance+encoder", "baseline@appearance-encoder"): "with an encoder that reads randomized frames, "
+                                                                    "do the randomized demonstrations help?",
+    ("baseline@appearance+encoder", "baseline"): "do the randomized demonstrations and that encoder together beat "
+                                                 "the shipped recipe?",
 }
 SLIM_KEYS = ("key", "group", "level", "episode", "task", "success", "steps")  # what results/study keeps per episode
 

@@ -210,12 +210,13 @@ def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: i
 
 
 def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],
-               shard_size: int = SHARD) -> dict:
+               shard_size: int = SHARD, randomize: str | None = None) -> dict:
     """Scenes index * shard_size ... + n - 1 of the set (seeded by their number, so any shard can be redone):
-    the first (1 - TRAJ_SHARE) placed-hand scenes (`_scene`), then frames of noisy expert episodes."""
+    the first (1 - TRAJ_SHARE) placed-hand scenes (`_scene`), then frames of noisy expert episodes. `randomize`
+    ("appearance" or "visual", TabletopEnv's): every scene under its own seeded visual randomization."""
     from worldpilot.sim.tabletop import TabletopEnv
 
-    envs = {t: TabletopEnv(t, image_size=image_size) for t in tasks}
+    envs = {t: TabletopEnv(t, image_size=image_size, randomize=randomize) for t in tasks}
     kinds = ShardKinds(_scene, _trajectory_scenes, label_scene, geometry, lambda task: task in GOAL_TASKS)
     return build_shard(envs, kinds, index, n, seed, grid, tasks, shard_size)
 
@@ -226,9 +227,14 @@ def _write_shard(directory: Path, index: int, arrays: dict) -> dict:
     return {"file": name, "scenes": int(len(arrays["task"])), "sha256": sha256_file(directory / name)}
 
 
-def suite_shard(suite: str, index: int, n: int, *job) -> dict:
+def suite_shard(suite: str, index: int, n: int, *job, randomize: str | None = None) -> dict:
     """`make_shard` of the suite's grounding module (the tabletop's here, Metaworld's and LIBERO's in
-    sim/<suite>/grounding.py)."""
+    sim/<suite>/grounding.py); `randomize` is the tabletop's only."""
+    if randomize is not None:
+        if suite != "tabletop":
+            raise GroundingError(f"randomize: the grounding set is randomized on the tabletop only, found suite "
+                                 f"{suite!r} with randomize={randomize!r}")
+        return make_shard(index, n, *job, randomize=randomize)
     if suite == "metaworld":
         from worldpilot.sim.metaworld.grounding import make_shard as shard
     elif suite == "libero":
@@ -242,9 +248,9 @@ def suite_shard(suite: str, index: int, n: int, *job) -> dict:
 
 def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_size: int = 64, grid: int = 8,
                        workers: int = 1, tasks: list[str] | None = None, progress: bool = True,
-                       shard_size: int = SHARD, suite: str = "tabletop") -> dict:
-    """Create (or finish) the grounding set of `suite` in `directory` (default tasks: the suite's); -> its
-    manifest."""
+                       shard_size: int = SHARD, suite: str = "tabletop", randomize: str | None = None) -> dict:
+    """Create (or finish) the grounding set of `suite` in `directory` (default tasks: the suite's), its scenes under
+    the tabletop's `randomize` mode if given; -> its manifest."""
     from tqdm import tqdm
 
     from worldpilot.sim.suites import get_suite
@@ -253,7 +259,8 @@ def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_
     directory.mkdir(parents=True, exist_ok=True)
     tasks = list(tasks or get_suite(suite).default_tasks)
     settings = {"scenes": scenes, "seed": seed, "image_size": image_size, "grid": grid, "tasks": tasks,
-                "shard_size": shard_size, **({"suite": suite} if suite != "tabletop" else {})}
+                "shard_size": shard_size, **({"suite": suite} if suite != "tabletop" else {}),
+                **({"randomize": randomize} if randomize else {})}  # absent when off: older sets stay valid
     mpath = directory / "grounding.json"
     manifest = {"format": FORMAT, "settings": settings, "shards": []}
     if mpath.exists():
@@ -274,9 +281,10 @@ def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_
     pool = ProcessPoolExecutor(workers) if workers > 1 else None
     try:
         job = (seed, image_size, grid, tasks, shard_size)
-        futures = [(i, pool.submit(suite_shard, suite, i, sizes[i], *job) if pool else None) for i in todo]
+        kw = {"randomize": randomize}
+        futures = [(i, pool.submit(suite_shard, suite, i, sizes[i], *job, **kw) if pool else None) for i in todo]
         for i, fut in futures:
-            arrays = fut.result() if fut is not None else suite_shard(suite, i, sizes[i], *job)
+            arrays = fut.result() if fut is not None else suite_shard(suite, i, sizes[i], *job, **kw)
             manifest["shards"].append(_write_shard(directory, i, arrays))
             manifest["shards"].sort(key=lambda s: s["file"])
             write_json(mpath, manifest)

@@ -97,6 +97,7 @@ def export_encoder(src: str | Path, dst: str | Path) -> Path:
 
 def _settings(args, cfg: BackboneConfig) -> dict:
     return {**({"suite": args.suite} if args.suite != "tabletop" else {}),
+            **({"randomize": args.randomize} if args.randomize else {}),
             "scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
             "geometry_weight": args.geometry_weight, "hand_state": args.hand_state,
             "backbone": encoder_config(cfg),
@@ -155,6 +156,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="whose scenes: the tabletop's 7 tasks, Metaworld's MT10 (docs/metaworld.md) or LIBERO-Object's "
                         "10 (docs/libero.md)")
     p.add_argument("--scenes", type=int, default=60000, help="labelled scenes in the grounding set")
+    p.add_argument("--randomize", default=None, choices=("appearance", "visual"),
+                   help="tabletop only: render every grounding scene under collect's visual randomization "
+                        "(appearance: light and background; visual: those and the camera), for an encoder that reads "
+                        "randomized frames (the study's breadth controls, docs/study.md)")
     p.add_argument("--steps", type=int, default=2500, help="training steps (0: only make the grounding set)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=2e-3)
@@ -221,8 +226,11 @@ def run(args) -> int:
     suite = get_suite(args.suite)  # the grounding set stores the suite's proprio state
     cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=len(suite.state_names) if args.hand_state else 0)
     grid = cfg.image_size // cfg.patch
+    if args.randomize and args.suite != "tabletop":
+        raise SystemExit(f"pretrain-encoder --randomize: the tabletop's modes; expected no --randomize with --suite "
+                         f"{args.suite}, found --randomize {args.randomize}")
     make_grounding_set(args.out / "grounding", args.scenes, args.seed, cfg.image_size, grid, args.workers,
-                       progress=not args.quiet, suite=args.suite)
+                       progress=not args.quiet, suite=args.suite, randomize=args.randomize)
     if args.steps == 0:
         print(f"pretrain-encoder: grounding set ready in {args.out / 'grounding'} (--steps 0: no training)")
         return 0
