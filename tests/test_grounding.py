@@ -388,6 +388,9 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
         load_encoder(tmp_path / "no-encoder", cfg)
     with pytest.raises(SystemExit, match="--scenes"):
         main(["pretrain-encoder", "--out", str(tmp_path / "tiny"), "--scenes", "100", "--quiet"])
+    with pytest.raises(SystemExit, match="expected no --randomize with --suite metaworld, found --randomize appearance"):
+        main(["pretrain-encoder", "--out", str(tmp_path / "mw"), "--suite", "metaworld", "--randomize", "appearance"])
+    assert not (tmp_path / "mw").exists()  # refused before anything is written
 
 
 # ---------------------------------------------------------------------------------------------------------------
