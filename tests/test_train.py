@@ -291,7 +291,10 @@ def test_training_on_extra_data_uses_its_frames_and_its_own_feature_cache(data, 
 
     (both,) = [f for f in files if f != only_a]
     frames = len(LeRobotDataset(data)) + len(LeRobotDataset(data_b))
-    assert len(torch.load(both, weights_only=True)["features"]) == frames
+    feats_ab = torch.load(both, weights_only=True)["features"]
+    assert len(feats_ab) == frames
+    feats_a = torch.load(only_a, weights_only=True)["features"]  # A's frames keep their features (and positions)
+    assert torch.allclose(feats_ab[:len(feats_a)].float(), feats_a.float(), atol=1e-2)
     wa = load_file(tmp_path / "a" / "state" / "model.safetensors")
     wab = load_file(tmp_path / "ab" / "state" / "model.safetensors")
     assert any((wa[k] - wab[k]).abs().max() > 1e-6 for k in wa if wa[k].is_floating_point())
