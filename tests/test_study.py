@@ -134,3 +134,30 @@ def test_report_only_keeps_a_retired_cell_and_reads_the_breadth_controls(tmp_pat
     assert "- `baseline@breadth` vs `baseline`: do the randomized frames alone" in md
     data = json.loads((tmp_path / "study.json").read_text())
     assert ("baseline@breadth", "baseline", "control") in {(o["a"], o["b"], o["kind"]) for o in data["orderings"]}
+
+
+def test_a_study_directory_resumes_whichever_grid_made_its_data(tmp_path, monkeypatch):
+    """A `data` stage made with the randomized demonstrations (the `paper` grid before the breadth cells left it)
+    is done for the `paper` grid now; one made without them gets them in a stage of their own when the `breadth`
+    grid asks; a fresh directory collects them beside the corpus."""
+    from worldpilot import study
+
+    ran = []
+    real_done = study.Stages.done
+    monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append(name)
+                        if not real_done(self, name, settings) else None)
+    paper, _, sizes = study.GRIDS["paper"]
+    breadth = list(study.GRIDS["breadth"][0])
+    plain = [c for c in breadth if c.name == "baseline"]
+    settings = {"demos": sizes.demos, "corpus": sizes.corpus, "kick": sizes.kick}
+    old = study.Stages(tmp_path / "old")
+    old.mark("data", {**settings, "randomized": True}, 1.0)
+    study._shared(old, tmp_path / "old", plain, sizes, list(paper))  # no error: the stage is done
+    assert ran == []
+    made_by_paper = study.Stages(tmp_path / "new")
+    made_by_paper.mark("data", {**settings, "randomized": False}, 1.0)
+    study._shared(made_by_paper, tmp_path / "new", plain, sizes, breadth)
+    assert ran == ["data-randomized", "data-appearance"]
+    ran.clear()
+    study._shared(study.Stages(tmp_path / "fresh"), tmp_path / "fresh", plain, sizes, breadth)
+    assert ran == ["data", "data-appearance"]

@@ -127,20 +127,35 @@ def _cli(args: list[str]) -> list[str]:
     return [sys.executable, "-m", "worldpilot.cli", *args]
 
 
-def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: list[Cell]) -> None:
-    """The data, then the WAMs, then their prior caches that `cells` need, two processes at a time. The
-    randomized demonstrations are collected with the rest of the data when any cell of the grid reads them."""
-    demos, corpus = out / "data/demos", out / "data/corpus"
+def _data(st: Stages, out: Path, sz: Sizes, grid_cells: list[Cell]) -> None:
+    """The demonstrations and the corpus, and the datasets any cell of the grid adds to them. The randomized
+    demonstrations are collected beside the corpus in a fresh study directory; in one whose `data` stage was made
+    without them, in a stage of their own. A `data` stage made with them stays valid for a grid that does not read
+    them (the `paper` grid since the breadth cells left it), so a study directory resumes whatever grid made it."""
     coll = ["collect", "--episodes", str(sz.demos), "--seed", "0", "--kick", str(sz.kick)]
-    randomized = any("demos-randomized" in c.datasets for c in grid_cells)
-    second = [["collect", "--episodes", str(sz.corpus), "--out", str(corpus), "--randomize", "visual", "--seed", "1000"]]
+    wanted = any("demos-randomized" in c.datasets for c in grid_cells)
+    marker = st.dir / "data.json"
+    made = json.loads(marker.read_text())["settings"].get("randomized") if marker.exists() else None
+    randomized = wanted if made is None else bool(made)
+    rand_cmd = [*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"]
+    second = [["collect", "--episodes", str(sz.corpus), "--out", str(out / "data/corpus"), "--randomize", "visual",
+               "--seed", "1000"]]
     if randomized:
-        second.append([*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"])
+        second.append(rand_cmd)
     st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick, "randomized": randomized},
-           [[[*coll, "--out", str(demos)]], second])
+           [[[*coll, "--out", str(out / "data/demos")]], second])
+    if wanted and not randomized:
+        st.run("data-randomized", {"demos": sz.demos, "kick": sz.kick}, [rand_cmd])
     if any("demos-appearance" in c.datasets for c in grid_cells):  # its own stage: older study dirs stay valid
         st.run("data-appearance", {"demos": sz.demos, "kick": sz.kick},
                [[*coll, "--out", str(out / "data/demos-appearance"), "--randomize", "appearance"]])
+
+
+def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: list[Cell]) -> None:
+    """The data (`_data`), the encoders, then the WAMs, then their prior caches that `cells` need, two processes at
+    a time."""
+    demos, corpus = out / "data/demos", out / "data/corpus"
+    _data(st, out, sz, grid_cells)
     for name in sorted({c.encoder for c in cells if c.encoder}):  # both cores: it runs alone
         st.run(f"encoder-{name}", {"scenes": sz.encoder_scenes, "steps": sz.encoder_steps, "seed": 0},
                [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.encoder_scenes),
