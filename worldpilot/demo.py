@@ -147,15 +147,19 @@ class Stages:
         if tf.exists():
             self.timings = json.loads(tf.read_text())
 
-    def done(self, name: str, settings: dict) -> bool:
+    def made_with(self, name: str) -> dict | None:
+        """The settings stage `name` was finished with, None when it was not."""
         marker = self.dir / f"{name}.json"
-        if not marker.exists():
+        return json.loads(marker.read_text())["settings"] if marker.exists() else None
+
+    def done(self, name: str, settings: dict) -> bool:
+        old = self.made_with(name)
+        if old is None:
             return False
-        old = json.loads(marker.read_text())["settings"]
         if old != settings:
             diff = {k: (old.get(k), settings.get(k)) for k in set(old) | set(settings) if old.get(k) != settings.get(k)}
             raise SystemExit(f"demo: stage {name!r} in {self.out} was made with other settings {diff} "
-                             f"(old, new); use another --out or delete {marker} and its output")
+                             f"(old, new); use another --out or delete {self.dir / f'{name}.json'} and its output")
         return True
 
     def mark(self, name: str, settings: dict, seconds: float) -> None:

@@ -98,14 +98,13 @@ BREADTH_CELLS = (
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
+PAPER_SIZES = Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
 GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Sizes]] = {
     "smoke": ((Cell("baseline", "baseline", None), Cell("full", "full")), (0,),
               Sizes(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
                     eval_max_steps=12)),
-    "paper": (PAPER_CELLS, (0, 1),
-              Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)),
-    "breadth": (BREADTH_CELLS, (0, 1),
-                Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)),
+    "paper": (PAPER_CELLS, (0, 1), PAPER_SIZES),
+    "breadth": (BREADTH_CELLS, (0, 1), PAPER_SIZES),  # the same sizes: its `baseline` cells are the paper grid's
 }
 
 
@@ -134,9 +133,8 @@ def _data(st: Stages, out: Path, sz: Sizes, grid_cells: list[Cell]) -> None:
     them (the `paper` grid since the breadth cells left it), so a study directory resumes whatever grid made it."""
     coll = ["collect", "--episodes", str(sz.demos), "--seed", "0", "--kick", str(sz.kick)]
     wanted = any("demos-randomized" in c.datasets for c in grid_cells)
-    marker = st.dir / "data.json"
-    made = json.loads(marker.read_text())["settings"].get("randomized") if marker.exists() else None
-    randomized = wanted if made is None else bool(made)
+    made = st.made_with("data")
+    randomized = wanted if made is None else bool(made.get("randomized"))
     rand_cmd = [*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"]
     second = [["collect", "--episodes", str(sz.corpus), "--out", str(out / "data/corpus"), "--randomize", "visual",
                "--seed", "1000"]]

@@ -230,11 +230,9 @@ def _write_shard(directory: Path, index: int, arrays: dict) -> dict:
 def suite_shard(suite: str, index: int, n: int, *job, randomize: str | None = None) -> dict:
     """`make_shard` of the suite's grounding module (the tabletop's here, Metaworld's and LIBERO's in
     sim/<suite>/grounding.py); `randomize` is the tabletop's only."""
-    if randomize is not None:
-        if suite != "tabletop":
-            raise GroundingError(f"randomize: the grounding set is randomized on the tabletop only, found suite "
-                                 f"{suite!r} with randomize={randomize!r}")
-        return make_shard(index, n, *job, randomize=randomize)
+    if randomize is not None and suite != "tabletop":
+        raise GroundingError(f"randomize: the grounding set is randomized on the tabletop only, found suite "
+                             f"{suite!r} with randomize={randomize!r}")
     if suite == "metaworld":
         from worldpilot.sim.metaworld.grounding import make_shard as shard
     elif suite == "libero":
@@ -243,7 +241,7 @@ def suite_shard(suite: str, index: int, n: int, *job, randomize: str | None = No
         shard = make_shard
     else:
         raise GroundingError(f"suite: expected 'tabletop', 'metaworld' or 'libero', found {suite!r}")
-    return shard(index, n, *job)
+    return shard(index, n, *job, **({"randomize": randomize} if randomize is not None else {}))
 
 
 def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_size: int = 64, grid: int = 8,
