@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 DEMO_PRESET ?= default
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld
+.PHONY: demo test install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld pretrained-wam
 
 install: $(STAMP) $(GL_STAMP)
 
@@ -75,6 +75,22 @@ pretrained-encoder-metaworld: install
 	  --seed 0 --threads 2 --workers 2
 	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
 	  export_encoder('$(ENCODER_BUILD_MW)', 'worldpilot/pretrained/metaworld_encoder')"
+
+# The WAM `make demo` steers by (worldpilot/pretrained/tabletop_wam + its encoder tabletop_wam_encoder; docs/wam.md):
+# the shipped encoder fine-tuned on 50,000 grounding scenes under the corpus's camera / light / background
+# randomization, then a feature-space WAM post-trained on 490 kicked demonstrations of its own (seed 100: none of
+# the demo's scenes), shipped as float16. Resumable.
+WAM_BUILD ?= runs/pretrained-wam
+pretrained-wam: install
+	$(VENV)/bin/worldpilot pretrain-encoder --out $(WAM_BUILD)/encoder --randomize visual --init worldpilot/pretrained/tabletop_encoder \
+	  --scenes 50000 --steps 2000 --lr 5e-4 --seed 3 --threads 2
+	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
+	  export_encoder('$(WAM_BUILD)/encoder', 'worldpilot/pretrained/tabletop_wam_encoder')"
+	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 490 --out $(WAM_BUILD)/demos --seed 100 --kick 0.5
+	$(VENV)/bin/worldpilot train-wam --kind feature --data $(WAM_BUILD)/demos --out $(WAM_BUILD)/wam \
+	  --encoder worldpilot/pretrained/tabletop_wam_encoder --action-steps 3500 --seed 0 --threads 2
+	$(PY) -c "from worldpilot.wam.feature_wam import export_wam; \
+	  export_wam('$(WAM_BUILD)/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabletop_wam_encoder')"
 
 demo: install
 	$(VENV)/bin/worldpilot demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)

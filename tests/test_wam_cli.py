@@ -23,7 +23,7 @@ def test_train_wam_precompute_and_import(data, tmp_path, capsys):
 
     ds = LeRobotDataset(data)
     wam_dir, priors = tmp_path / "wam", tmp_path / "priors"
-    assert main(["train-wam", "--data", str(data), "--out", str(wam_dir), "--steps", "6", "--threads", "1",
+    assert main(["train-wam", "--kind", "vae", "--data", str(data), "--out", str(wam_dir), "--steps", "6", "--threads", "1",
                  "--no-progress"]) == 0
     assert "held-out: future-latent mse" in capsys.readouterr().out
     report = json.loads((wam_dir / "report.json").read_text())

@@ -72,6 +72,9 @@ class SteeringConfig:
     latent_dim: int = 16  # Cz of the WAM latent
     heads: int = 4  # Latent Steering cross-attention heads
     dropout: float = 0.3  # condition dropout per sample, training only; dropped -> learned null embedding
+    # "independent": each pathway draws its own mask (both priors present in (1 - p)^2 = 49 % of samples at 0.3);
+    # "joint": one draw per sample drops both together, so 1 - p = 70 % of samples train the test regime (both)
+    dropout_mode: str = "independent"
     flow_init_tau: float = 0.5  # flow-init: the sampler starts at this tau from tau*Align_K(Ã) + (1-tau)*eps
     trajectory_rate: float | None = None  # Align_K time grid: None stretches Tw over K (paper); r = WAM steps
     #                                       per policy step (1.0: same control rate, crop/pad in time)
@@ -87,6 +90,9 @@ class SteeringConfig:
             raise ValueError(f"SteeringConfig.action: expected one of {ACTION_MODES}, found {self.action!r}")
         if not 0.0 <= self.flow_init_tau < 1.0:
             raise ValueError(f"SteeringConfig.flow_init_tau: expected in [0, 1), found {self.flow_init_tau}")
+        if self.dropout_mode not in ("independent", "joint"):
+            raise ValueError(f"SteeringConfig.dropout_mode: expected 'independent' or 'joint', found "
+                             f"{self.dropout_mode!r}")
         if not 0.0 <= self.dropout <= 1.0:
             raise ValueError(f"SteeringConfig.dropout: expected a probability in [0, 1], found {self.dropout}")
         if not isinstance(self.max_prior_age, int) or self.max_prior_age < 0:

@@ -30,6 +30,9 @@ from pathlib import Path
 
 # the shipped encoder (encoder.json + encoder.safetensors), made by `make pretrained-encoder`
 PRETRAINED_ENCODER = Path(__file__).resolve().parent / "pretrained" / "tabletop_encoder"
+# the shipped feature WAM (wam.json + model.safetensors; its encoder in tabletop_wam_encoder), `make pretrained-wam`:
+# post-trained on demonstrations of its own (seed 100), so every demo frame is one it never saw (docs/wam.md)
+PRETRAINED_WAMS = {"tabletop": Path(__file__).resolve().parent / "pretrained" / "tabletop_wam"}
 # per suite (Metaworld's: `make pretrained-encoder-metaworld`, docs/metaworld.md)
 PRETRAINED_ENCODERS = {"tabletop": PRETRAINED_ENCODER,
                        "metaworld": Path(__file__).resolve().parent / "pretrained" / "metaworld_encoder"}
@@ -63,6 +66,9 @@ class DemoPreset:
     encoder_steps: int = 2500  # (--encoder train only)
     wam_only_episodes: int = 14  # per level of the unperturbed group (x 5 levels)
     encoder: str = "pretrained"  # "pretrained": start from PRETRAINED_ENCODER; "train": pretrain it in the demo
+    # "shipped": steer by the suite's shipped feature WAM (PRETRAINED_WAMS); "train": train the VAE WAM in the demo
+    # on its demonstrations and randomized corpus (the suites without a shipped WAM)
+    wam: str = "shipped"
     # learning curve: snapshots of each policy at this many evenly spaced steps (`train --snapshot-every`), each
     # evaluated unperturbed on curve_episodes per level (x 5 levels); 0 = none
     curve_points: int = 0
@@ -89,7 +95,7 @@ PRESETS = {
 # policy steps and 6 episodes per (axis, level) (30 unperturbed) fits 30 minutes; with 490, 3,500 and 10 it took
 # 37 (docs/metaworld.md). The other presets only evaluate fewer episodes
 METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 6),
-                                   wam_only_episodes=min(pr.wam_only_episodes, 6))
+                                   wam_only_episodes=min(pr.wam_only_episodes, 6), wam="train")
                      for name, pr in PRESETS.items()}
 METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], demos=350, policy_steps=2500)
 # Metaworld's smoke run checks the chain on its suite; the learning curve is the same code as the tabletop's (tested
@@ -107,12 +113,14 @@ METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, cur
 # the episodes
 LIBERO_EVAL_MAX_STEPS = 220  # the expert needs ~145 (docs/libero.md)
 LIBERO_PRESETS = {
-    "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3),
+    "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3,
+                     wam="train"),
     "default": DemoPreset(demos=100, corpus=20, wam_steps=1500, policy_steps=1200, batch_size=64, eval_episodes=1,
                           eval_envs=3, wam_only_episodes=1, videos=2, scenes=2400, encoder_steps=1500,
-                          encoder="train"),
+                          encoder="train", wam="train"),
     "long": DemoPreset(demos=200, corpus=40, wam_steps=3000, policy_steps=4000, batch_size=64, eval_episodes=4,
-                       eval_envs=3, wam_only_episodes=4, videos=2, scenes=4000, encoder_steps=3000, encoder="train"),
+                       eval_envs=3, wam_only_episodes=4, videos=2, scenes=4000, encoder_steps=3000, encoder="train",
+                       wam="train"),
 }
 
 
@@ -133,6 +141,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start from the suite's shipped pretrained encoder, or render the suite's grounding set and "
                         "pretrain one inside the demo (about 20 more minutes on 2 cores); default: the preset's "
                         "(smoke, and every LIBERO preset: train)")
+    p.add_argument("--wam", choices=("shipped", "train"), default=None,
+                   help="steer by the suite's shipped feature WAM (the tabletop's, `make pretrained-wam`), or train "
+                        "the VAE WAM inside the demo on its demonstrations and randomized corpus; default: shipped "
+                        "where one ships (the tabletop), else train")
 
 
 class Stages:
@@ -232,6 +244,25 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
     return enc
 
 
+def _shipped_wam(suite: str) -> Path:
+    """The suite's shipped feature WAM, checked here so that a missing file fails before anything runs."""
+    from worldpilot.fileio import matches_sha256
+
+    shipped = PRETRAINED_WAMS.get(suite)
+    if shipped is None:
+        raise SystemExit(f"demo: --wam shipped: no WAM ships for suite {suite!r} (only for {sorted(PRETRAINED_WAMS)}); "
+                         "run it with --wam train")
+    try:
+        ok = matches_sha256(shipped / "model.safetensors", json.loads((shipped / "wam.json").read_text())["hash"])
+    except (OSError, ValueError, KeyError, TypeError):
+        ok = False
+    if not ok:
+        raise SystemExit(f"demo: the shipped WAM in {shipped} is missing or damaged (wam.json unreadable, or "
+                         "model.safetensors' sha256 differs from it); rebuild it with `make pretrained-wam` or run the "
+                         "demo with --wam train")
+    return shipped
+
+
 def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: int, extra: list,
               suite: str = "tabletop") -> list[str]:
     cap = pr.eval_max_steps or {"metaworld": METAWORLD_EVAL_MAX_STEPS, "libero": LIBERO_EVAL_MAX_STEPS}.get(suite)
@@ -241,14 +272,17 @@ def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: i
             *(["--max-steps", str(cap)] if cap else [])]
 
 
-def _collect(st: Stages, pr: DemoPreset, args, demos: Path, corpus: Path, tag: dict) -> None:
-    """The demonstrations and the WAM's visually randomized corpus (`tag`: the suite, when not the tabletop)."""
+def _collect(st: Stages, pr: DemoPreset, args, demos: Path, corpus: Path, tag: dict, wam_mode: str) -> None:
+    """The demonstrations and (for a WAM trained here) its visually randomized corpus (`tag`: the suite, when not the
+    tabletop)."""
     kick = pr.kick if args.suite == "tabletop" else 0.0  # the kicks are the tabletop expert's
     # Metaworld's and LIBERO's episodes render every step (~1 s and ~8 s each): on both cores
     workers = ["--workers", "2"] if args.suite in ("metaworld", "libero") else []
     st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, "kick": kick, **tag},
            [["collect", "--suite", args.suite, "--episodes", str(pr.demos), "--out", str(demos),
              "--seed", str(args.seed), "--kick", str(kick), *workers]])
+    if wam_mode == "shipped":  # the shipped WAM was pretrained elsewhere: no corpus to collect
+        return
     st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed, **tag},
            [["collect", "--suite", args.suite, "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
              "visual", "--seed", str(args.seed + 1000), *workers]])
@@ -266,12 +300,16 @@ def run(args) -> int:
         raise SystemExit(f"demo: --encoder pretrained: no encoder ships for suite {args.suite!r} (only for "
                          f"{sorted(PRETRAINED_ENCODERS)}); run it with --encoder train")
     tag = {} if args.suite == "tabletop" else {"suite": args.suite}
-    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, **tag}
-    _collect(st, pr, args, demos, corpus, tag)
+    wam_mode = args.wam or pr.wam
+    if wam_mode == "shipped":
+        wam = _shipped_wam(args.suite)
+    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, "wam": wam_mode, **tag}
+    _collect(st, pr, args, demos, corpus, tag, wam_mode)
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
-    wam_lane = [["train-wam", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
-                 "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam],
-                ["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)]]
+    wam_lane = [] if wam_mode == "shipped" else [
+        ["train-wam", "--kind", "vae", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
+         "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam]]
+    wam_lane.append(["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)])
     enc = _encoder(st, pr, mode, out, args.seed, wam_lane, args.suite)
     if mode == "train":
         wam_lane = []  # done beside the encoder

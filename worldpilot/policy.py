@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +53,8 @@ class Policy:
                  image_size: int = 64, wam_steps: int = 5, latent_step: int = 5, seed: int = 0,
                  device: str = "cpu", checkpoint: str | None = None, prior_every: int = 1,
                  prior_trigger: float | None = None, uncertainty_draws: int = 0, prior_async: bool = False,
-                 prior_feature_trigger: float | None = None, wam_stop_step: int | None = None):
+                 prior_feature_trigger: float | None = None, wam_stop_step: int | None = None,
+                 prior_drop: tuple[str, ...] = ()):
         cfg = model.cfg
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
@@ -69,7 +71,8 @@ class Policy:
         self.camera_names, self.image_size = tuple(camera_names), int(image_size)
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
-        self.plan = PriorPlan(prior_every, prior_trigger, prior_feature_trigger, wam_stop_step, prior_async)
+        self.plan = PriorPlan(prior_every, prior_trigger, prior_feature_trigger, wam_stop_step, prior_async, prior_drop)
+        self.prior_drop = self.plan.drop
         if wam_stop_step is not None and wam_stop_step > wam_steps:
             raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
                              f"found {wam_stop_step}")
@@ -86,7 +89,7 @@ class Policy:
     def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
                         seed: int = 0, prior_every: int = 1, prior_trigger: float | None = None,
                         prior_async: bool = False, prior_feature_trigger: float | None = None,
-                        wam_stop_step: int | None = None) -> Policy:
+                        wam_stop_step: int | None = None, prior_drop: tuple[str, ...] = ()) -> Policy:
         directory = Path(directory)
         if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
             directory = directory / "checkpoint"
@@ -102,7 +105,7 @@ class Policy:
         return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
                    extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
                    device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0), prior_async,
-                   prior_feature_trigger, wam_stop_step)
+                   prior_feature_trigger, wam_stop_step, prior_drop)
 
     @property
     def metadata(self) -> dict:
@@ -189,8 +192,12 @@ class Policy:
                                      stop_step=self.wam_stop_step)
         prior = with_uncertainty(self.wam, obs, prior, noise, self.uncertainty_draws, self.wam_steps,
                                  self.latent_step, self.wam_stop_step)
-        return normalize_prior(prior, self.normalizer, cfg.action_dim,
-                               decode=self.wam.decode if cfg.needs_image else None)
+        prior = normalize_prior(prior, self.normalizer, cfg.action_dim,
+                                decode=self.wam.decode if cfg.needs_image else None)
+        if self.prior_drop:  # `--drop-prior`: the learned null replaces the removed prior (a dropped condition)
+            gone = {"latent": {"latent": None, "image": None}, "trajectory": {"trajectory": None, "trajectory_mask": None}}
+            prior = replace(prior, **{k: v for d in self.prior_drop for k, v in gone[d].items()})
+        return prior
 
     def _prior(self, wam_obs: Observation, state, seeds, streams,
                features: torch.Tensor | None = None) -> tuple[WamPrior, list[bool], list[int]]:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+DROPPABLE = ("latent", "trajectory")  # what `--drop-prior` can remove from the WAM's prior at test time
+
 
 def check_reuse(every, trigger, feature_trigger) -> None:
     """A ValueError naming the flag when a reuse setting is out of range."""
@@ -39,8 +41,13 @@ class PriorPlan:
     feature_trigger: float | None = None
     stop_step: int | None = None
     asynchronous: bool = False
+    drop: tuple[str, ...] = ()  # priors removed at test time ("latent", "trajectory"): the learned null takes their place
 
     def __post_init__(self):
+        object.__setattr__(self, "drop", tuple(self.drop or ()))
+        bad = [d for d in self.drop if d not in DROPPABLE]
+        if bad:
+            raise ValueError(f"drop_prior: expected names from {list(DROPPABLE)}, found {bad}")
         check_reuse(self.every, self.trigger, self.feature_trigger)
         if self.stop_step is not None and (not isinstance(self.stop_step, int) or self.stop_step < 1):
             raise ValueError(f"wam_stop_step: expected an integer >= 1 (the WAM's last denoising step) or None, "
@@ -56,17 +63,19 @@ class PriorPlan:
     @property
     def record(self) -> dict | None:
         """What an evaluation's eval_config.json records (None: the paper's setting)."""
-        if not (self.reuses or self.stop_step is not None or self.asynchronous):
+        if not (self.reuses or self.stop_step is not None or self.asynchronous or self.drop):
             return None
         rec = {"every": self.every, "trigger": self.trigger}  # the two keys records before the others had
         rec.update({k: v for k, v in (("feature_trigger", self.feature_trigger), ("stop_step", self.stop_step),
-                                      ("asynchronous", self.asynchronous or None)) if v is not None})
+                                      ("asynchronous", self.asynchronous or None),
+                                      ("drop", list(self.drop) or None)) if v is not None})
         return rec
 
     def policy_kwargs(self) -> dict:
         """The `Policy` / `Policy.from_checkpoint` keyword arguments of this plan."""
         return {"prior_every": self.every, "prior_trigger": self.trigger, "prior_feature_trigger": self.feature_trigger,
-                "wam_stop_step": self.stop_step, "prior_async": self.asynchronous}
+                "wam_stop_step": self.stop_step, "prior_async": self.asynchronous,
+                **({"prior_drop": self.drop} if self.drop else {})}
 
 
 def add_prior_arguments(p, stream: str) -> None:
@@ -84,8 +93,12 @@ def add_prior_arguments(p, stream: str) -> None:
     p.add_argument("--wam-stop-step", type=int, default=None,
                    help="run only the WAM's first k denoising steps: the prior is its clean prediction after step k "
                         "(cheaper; docs/adaptive_priors.md). Default: the whole schedule")
+    p.add_argument("--drop-prior", default="", metavar="latent|trajectory",
+                   help="remove these priors (comma-separated) at test time: the policy's learned null takes their "
+                        "place, as for a dropped condition in training; shows what a steered policy uses (docs/wam.md)")
 
 
 def plan_from_args(args, asynchronous: bool = False) -> PriorPlan:
+    drop = tuple(d for d in getattr(args, "drop_prior", "").split(",") if d)
     return PriorPlan(args.prior_every, args.prior_trigger, args.prior_feature_trigger, args.wam_stop_step,
-                     asynchronous)
+                     asynchronous, drop)

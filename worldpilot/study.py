@@ -73,9 +73,11 @@ PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("ma
           "action-free": ("action-free", 5, False), "action-free-pretrain": ("action-free-pretrain", 5, False),
           "demos-only": ("demos-only", 5, False)}
 # WAMs: name -> train-wam options beyond data, steps and seed ("CORPUS": the randomized corpus)
-WAMS = {"main": ["--pretrain-data", "CORPUS"], "action-free": ["--pretrain-data", "CORPUS", "--action-free"],
-        "action-free-pretrain": ["--pretrain-data", "CORPUS", "--action-free", "--posttrain-steps", "0"],
-        "demos-only": []}
+# (the first edition's VAE WAMs; the feature WAM that `make demo` ships is the second edition's, issue 29)
+WAMS = {"main": ["--kind", "vae", "--pretrain-data", "CORPUS"],
+        "action-free": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free"],
+        "action-free-pretrain": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free", "--posttrain-steps", "0"],
+        "demos-only": ["--kind", "vae"]}
 # encoders the study pretrains: name -> pretrain-encoder options beyond sizes and seed (the shipped one is the default)
 ENCODERS = {"appearance": ["--randomize", "appearance"]}
 

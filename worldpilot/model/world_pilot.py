@@ -113,8 +113,19 @@ class WorldPilot(nn.Module):
             return None
         return torch.rand(batch, device=device) < p
 
-    def steer_latents(self, h: torch.Tensor, obs: Observation, prior: WamPrior) -> torch.Tensor:
-        """Latent Steering: H (B, L, d) -> H̄ (B, L, d); identity when the pathway is off."""
+    def _drop_masks(self, batch: int, device) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(latent mask, action mask): drawn apart, or with dropout_mode "joint" one draw for both."""
+        lat = act = None  # drawn only for the pathways that exist, in data-flow order (latent first)
+        if self.latent_steering is not None:
+            lat = self._drop_mask(batch, device)
+        if self.action_steering is not None:
+            act = lat if self.cfg.steering.dropout_mode == "joint" and lat is not None else self._drop_mask(batch, device)
+        return lat, act
+
+    def steer_latents(self, h: torch.Tensor, obs: Observation, prior: WamPrior,
+                      drop: torch.Tensor | None | str = "draw") -> torch.Tensor:
+        """Latent Steering: H (B, L, d) -> H̄ (B, L, d); identity when the pathway is off. `drop`: the dropout mask
+        (B,) bool, None for none, "draw" to draw one here."""
         if self.latent_steering is None:
             return h
         b = h.shape[0]
@@ -131,7 +142,7 @@ class WorldPilot(nn.Module):
             d = ls.null_tokens(b)  # no prior at all: the learned null, as a dropped prior
         if self.age_dyn is not None and (prior.latent is not None or prior.image is not None):
             d = d + self._age(self.age_dyn, prior, b, h.device)[:, None]
-        out = ls(h, d, self._drop_mask(b, h.device), kv_mask)  # (B, L, d)
+        out = ls(h, d, self._drop_mask(b, h.device) if isinstance(drop, str) else drop, kv_mask)  # (B, L, d)
         g = self.gates(prior)
         return out if g is None else h + g[:, :1, None] * (out - h)
 
@@ -147,12 +158,13 @@ class WorldPilot(nn.Module):
         age = torch.zeros(batch, dtype=torch.long, device=device) if prior.age is None else prior.age.to(device)
         return emb(age.long().clamp(0, emb.num_embeddings - 1))
 
-    def prior_tokens(self, prior: WamPrior, batch: int) -> torch.Tensor | None:
+    def prior_tokens(self, prior: WamPrior, batch: int, drop: torch.Tensor | None | str = "draw") -> torch.Tensor | None:
         """Action Steering: Ã (B, Tw, Aw) -> s (B, 1, d) (or K tokens for per-step / raw); None when off."""
         if self.action_steering is None:
             return None
-        s = self.action_steering(prior.trajectory, prior.trajectory_mask, batch,
-                                 self._drop_mask(batch, self.head.queries.device))
+        if isinstance(drop, str):
+            drop = self._drop_mask(batch, self.head.queries.device)
+        s = self.action_steering(prior.trajectory, prior.trajectory_mask, batch, drop)
         if self.age_act is not None and prior.trajectory is not None:
             s = s + self._age(self.age_act, prior, batch, s.device)[:, None]
         g = self.gates(prior)
@@ -164,8 +176,9 @@ class WorldPilot(nn.Module):
         """Everything that does not change across flow steps: H̄, its mask and the head's prefix [u ; s ; Q].
         `encoded`: the backbone's (H, mask) of `obs` when the caller has them already (`Policy`'s feature trigger)."""
         h, mask = self.backbone.encode(obs) if encoded is None else encoded  # (B, L, d)
-        h = self.steer_latents(h, obs, prior)  # (B, L, d)
-        s = self.prior_tokens(prior, obs.batch_size)  # (B, 1, d) or None
+        drop_lat, drop_act = self._drop_masks(obs.batch_size, h.device)
+        h = self.steer_latents(h, obs, prior, drop_lat)  # (B, L, d)
+        s = self.prior_tokens(prior, obs.batch_size, drop_act)  # (B, 1, d) or None
         drop_state = None
         if self.training and self.cfg.head.state_dropout > 0 and obs.state is not None:
             drop_state = torch.rand(obs.batch_size, device=h.device) < self.cfg.head.state_dropout

@@ -100,10 +100,20 @@ def _settings(args, cfg: BackboneConfig) -> dict:
             **({"randomize": args.randomize} if args.randomize else {}),
             "scenes": args.scenes, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
             "geometry_weight": args.geometry_weight, "hand_state": args.hand_state,
+            **({"init": _init_hash(args.init)} if getattr(args, "init", None) else {}),
             "backbone": encoder_config(cfg),
             # recorded so that an encoder made under the old multiplicative warm-up x cosine is neither taken
             # as finished nor resumed under this one
             "schedule": f"warmup_cosine_lr(warmup={WARMUP_STEPS}, min_ratio=0.0)"}
+
+
+def _init_hash(directory: Path) -> str:
+    """What --init records in the settings: the starting encoder's weight hash (a resume must start alike)."""
+    try:
+        return json.loads((Path(directory) / "encoder.json").read_text())["files"]["encoder.safetensors"]
+    except (OSError, ValueError, KeyError) as e:
+        raise SystemExit(f"pretrain-encoder --init {directory}: expected an encoder directory with encoder.json "
+                         f"(from `worldpilot pretrain-encoder`), found none readable ({e})") from e
 
 
 def load_encoder(directory: str | Path, cfg: BackboneConfig | None = None) -> tuple[dict, dict]:
@@ -161,6 +171,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(appearance: light and background; visual: those and the camera), for an encoder that reads "
                         "randomized frames (the study's breadth controls, docs/study.md)")
     p.add_argument("--steps", type=int, default=2500, help="training steps (0: only make the grounding set)")
+    p.add_argument("--init", type=Path, default=None, metavar="ENC",
+                   help="start from this encoder's weights (e.g. the shipped one, fine-tuned under --randomize) "
+                        "instead of a seeded random encoder; its hand-state statistics are kept")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
@@ -242,6 +255,10 @@ def run(args) -> int:
     val = {k: v[val_idx] for k, v in data.items()}
     train_idx = torch.from_numpy(train_idx)
     enc = _new_encoder(cfg, data, train_idx, args.seed, args.out / "grounding")
+    if args.init:  # fine-tune: the weights (and the hand-state standardization) of an encoder made before
+        weights, meta = load_encoder(args.init)
+        check_encoder_config(meta, cfg, Path(args.init) / "encoder.json")
+        enc.load_state_dict({k: v.float() for k, v in weights.items()})
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
     settings = _settings(args, cfg)
     state_dir = args.out / "state"

@@ -93,6 +93,7 @@ class TrainRun:
     stale_stride: int = 0  # frames per decision for --stale-prior (0: --lead-steps, i.e. eval's --replan-every)
     min_one_minus_tau: float = 0.05
     dropout: float = 0.3
+    dropout_mode: str = "independent"  # SteeringConfig.dropout_mode: "joint" drops both priors with one draw
     shift_aug: int = 0
     action_horizon: int = 10
     optim: TrainConfig = TrainConfig()
@@ -152,6 +153,9 @@ def _add_model_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-one-minus-tau", type=float, default=TrainRun.min_one_minus_tau,
                    help="clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on nearly clean samples)")
     p.add_argument("--dropout", type=float, default=TrainRun.dropout, help="condition dropout per sample")
+    p.add_argument("--dropout-mode", default=TrainRun.dropout_mode, choices=("independent", "joint"),
+                   help="independent: each prior dropped on its own draw (both present in 49 %% of samples at 0.3); "
+                        "joint: one draw drops both (both present in 70 %%, as at test time); docs/design.md")
     p.add_argument("--shift-aug", type=int, default=TrainRun.shift_aug,
                    help="random-shift image augmentation, pixels (0 = off)")
     p.add_argument("--action-horizon", type=int, default=TrainRun.action_horizon, help="K")
@@ -521,6 +525,7 @@ def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta
                                  lead_steps=job.lead_steps),
                        flow=dict(min_one_minus_tau=job.min_one_minus_tau),
                        steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=job.dropout,
+                                     dropout_mode=job.dropout_mode,
                                      trajectory_rate=prior_info.get("trajectory_rate"),
                                      max_prior_age=job.stale_prior, uncertainty_gate=job.uncertainty_gate))
 

@@ -36,6 +36,8 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
     if uncertainty_draws:
         fields["uncertainty"] = {"shape": [2]}
     extra = {"uncertainty_draws": int(uncertainty_draws)} if uncertainty_draws else {}  # older caches: absent
+    if getattr(wam, "kind", "vae") != "vae":  # older caches (VAE WAMs) have no wam_kind
+        extra["wam_kind"] = wam.kind
     return {**extra,
         "source": "tiny-wam",
         "wam_hash": wam.hash,
@@ -50,7 +52,9 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
         "shard_size": int(shard_size),
         "fields": fields,
         "trajectory_units": "raw",
-        "latent_space": "tiny-wam VAE mean, shifted and scaled to unit variance, 2x2 patches as tokens",
+        "latent_space": ("predicted encoder world tokens (4x4-pooled features per view + geometry), standardized"
+                         if getattr(wam, "kind", "vae") == "feature"
+                         else "tiny-wam VAE mean, shifted and scaled to unit variance, 2x2 patches as tokens"),
         "noise": "per frame: torch.Generator seeded with (seed * 1000003 + index) % (2^63 - 1)",
     }
 

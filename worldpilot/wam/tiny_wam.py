@@ -253,8 +253,9 @@ def read_wam_json(directory: str | Path) -> dict:
                             f"is {directory} a WAM directory? `worldpilot train-wam` writes one")
 
 
-def load_wam(directory: str | Path, device: str | torch.device = "cpu", frozen: bool = True) -> TinyWAM:
-    """Rebuild a TinyWAM from its directory; verifies the weights' sha256. frozen: eval() + requires_grad False."""
+def load_wam(directory: str | Path, device: str | torch.device = "cpu", frozen: bool = True):
+    """Rebuild a WAM from its directory (a TinyWAM, or a FeatureWAM when wam.json's 'kind' is 'feature'); verifies
+    the weights' sha256. frozen: eval() + requires_grad False."""
     directory = Path(directory)
     meta = read_wam_json(directory)
     weights = directory / "model.safetensors"
@@ -264,13 +265,25 @@ def load_wam(directory: str | Path, device: str | torch.device = "cpu", frozen: 
     if digest != meta["hash"]:
         raise WamCheckpointError(f"{weights}: sha256 {digest[:12]}… does not match wam.json's {meta['hash'][:12]}… "
                                  "(file damaged or replaced)")
-    wam = TinyWAM(WamConfig.from_dict(meta["config"]))
     state = load_file(str(weights))
+    kind = meta.get("kind", "vae")
+    if kind == "feature":  # the feature-space WAM (feature_wam.py): the default kind
+        from worldpilot.wam.feature_wam import build_feature_wam
+
+        wam = build_feature_wam(meta, state, directory)
+        return _finish(wam, digest, device, frozen)
+    if kind != "vae":
+        raise WamCheckpointError(f"{directory / 'wam.json'}: field 'kind' is {kind!r}; expected 'vae' or 'feature'")
+    wam = TinyWAM(WamConfig.from_dict(meta["config"]))
     expected = set(wam.state_dict())
     missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
     if missing or unexpected:
         raise WamCheckpointError(f"{weights}: missing tensors {missing[:5]}, unexpected {unexpected[:5]}")
     wam.load_state_dict(state)
+    return _finish(wam, digest, device, frozen)
+
+
+def _finish(wam, digest: str, device, frozen: bool):
     wam.hash = digest
     wam.to(device)
     if frozen:

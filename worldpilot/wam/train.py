@@ -352,6 +352,10 @@ def _final_report(cfg, opts: TrainOptions, reports: dict, timings: dict, demos, 
 
 
 def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--kind", default="feature", choices=("feature", "vae"),
+                        help="feature (default): predicts in a frozen pretrained encoder's feature space, its trajectory "
+                             "from an action model trained with the policy's recipe (docs/wam.md); vae: the conv VAE + "
+                             "latent DiT (needed by the decoded-image preset)")
     parser.add_argument("--data", required=True, help="demonstrations (LeRobot dataset) for action post-training")
     parser.add_argument("--key-map", default=None,
                         help=KEY_MAP_HELP)
@@ -367,9 +371,10 @@ def add_arguments(parser: argparse.ArgumentParser):
                             help=f"steps of phase {ph} (unset: {d.steps(ph)}, or its share of --steps)")
     parser.add_argument("--action-free", action="store_true", help="no trajectory: the Cosmos-Predict analogue")
     parser.add_argument("--size", default=d.size, choices=sorted(WAM_SIZES))
-    parser.add_argument("--batch-size", type=int, default=d.batch)
-    parser.add_argument("--lr", type=float, default=d.lr)
-    parser.add_argument("--traj-len", type=int, default=d.traj_len, help="Tw, the trajectory horizon")
+    parser.add_argument("--batch-size", type=int, default=None, help=f"(default: vae {d.batch}, feature 64)")
+    parser.add_argument("--lr", type=float, default=None, help=f"(default: vae {d.lr}, feature 5e-4)")
+    parser.add_argument("--traj-len", type=int, default=None,
+                        help=f"Tw, the trajectory horizon (default: vae {d.traj_len}; feature 10, the policy's K)")
     parser.add_argument("--future-offset", type=int, default=d.future_offset, help="frames ahead of the future latent")
     parser.add_argument("--holdout", type=float, default=d.holdout, help="fraction of demo episodes held out")
     parser.add_argument("--max-frames", type=int, default=d.max_frames, help="cap per dataset (whole episodes)")
@@ -378,6 +383,22 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--resume", action="store_true", help="continue OUT/train_state")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--no-progress", action="store_true")
+    f = parser.add_argument_group("--kind feature")
+    f.add_argument("--encoder", default=None, help="the frozen pretrained encoder (default: the shipped WAM encoder, "
+                                                   "worldpilot/pretrained/tabletop_wam_encoder)")
+    f.add_argument("--action-steps", type=int, default=3500, help="training steps of the action model")
+    f.add_argument("--lead-weight", type=float, default=8.0, help="the action model's weight on its executed actions")
+    f.add_argument("--lead-steps", type=int, default=2, help="... its first this many actions (eval's --replan-every)")
+    f.add_argument("--world-steps", type=int, default=1500, help="training steps of the world predictor")
+    f.add_argument("--world-lr", type=float, default=1e-3)
+    f.add_argument("--world-batch", type=int, default=128)
+    f.add_argument("--traj-sampling", default="mean", choices=("mean", "euler"),
+                   help="mean: the clean prediction at tau = 0 from zero noise (one call); euler: the whole flow from "
+                        "zero noise; both deterministic")
+    f.add_argument("--eval-data", default=None, help="another dataset whose frames the WAM never saw: its trajectory "
+                                                     "error there is the held-out figure of report.json")
+    f.add_argument("--store-dtype", default="float32", choices=("float32", "float16"),
+                   help="weights on disk (float16 for a shipped WAM)")
 
 
 def options_from_args(args) -> TrainOptions:
@@ -398,6 +419,17 @@ def options_from_args(args) -> TrainOptions:
 def run(args) -> int:
     from worldpilot.data.dataset import LeRobotDataset
 
+    if args.kind == "feature":
+        from worldpilot.wam.feature_train import run_feature
+
+        if args.pretrain_data or args.action_free:
+            raise SystemExit("train-wam --kind feature: its pretraining is the encoder's (pretrain-encoder --randomize "
+                             "visual), and it has no action-free variant; found --pretrain-data or --action-free, "
+                             "which are for --kind vae")
+        args.batch_size, args.lr, args.traj_len = args.batch_size or 64, args.lr or 5e-4, args.traj_len or 10
+        return run_feature(args)
+    d = TrainOptions()
+    args.batch_size, args.lr, args.traj_len = args.batch_size or d.batch, args.lr or d.lr, args.traj_len or d.traj_len
     if args.threads:
         torch.set_num_threads(args.threads)
     opts = options_from_args(args)

@@ -1,0 +1,177 @@
+"""`worldpilot train-wam --kind feature`: post-train the feature-space WAM on demonstrations (feature_wam.py).
+
+Two parts, both on one frozen pretrained encoder (`--encoder`; by default the shipped WAM encoder, pretrained
+under the corpus's camera / light / background randomization):
+
+1. the action model: a World Pilot `baseline` policy trained by `worldpilot train` with the policy's recipe
+   (the kicked demonstrations, `--lead-weight` on the executed actions, EMA), in WAM/action (resumable: a killed
+   run continues where it stopped);
+2. the world predictor: the encoder's world tokens `--future-offset` frames ahead from the current ones, the
+   instruction and the state, MSE in the standardized token space, on the frozen encoder's feature cache
+   (seconds a hundred steps; deterministic from the seed, so it is simply redone after a crash).
+
+Then WAM/model.safetensors + wam.json (kind "feature") and WAM/report.json: the world predictor's held-out error
+against copying the present, and the trajectory's error on the training frames (in-sample) and, with
+`--eval-data`, on another dataset's frames (held out), each against the mean action chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from worldpilot.fileio import write_json
+from worldpilot.schedule import warmup_cosine_lr
+from worldpilot.wam.feature_wam import FeatureWAM, FeatureWamConfig, pooled_text, save_feature_wam, world_tokens
+
+PRETRAINED_WAM_ENCODER = Path(__file__).resolve().parents[1] / "pretrained" / "tabletop_wam_encoder"
+
+
+def train_action_model(args, out: Path) -> Path:
+    """Part 1: `worldpilot train --preset baseline` into out/action; -> its checkpoint directory."""
+    from worldpilot.train.trainer import TrainConfig, TrainRun, train
+
+    run = out / "action"
+    optim = TrainConfig(steps=args.action_steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                        save_every=max(50, args.action_steps // 10))
+    job = TrainRun(data=args.data, out=str(run), key_map=args.key_map, preset="baseline", encoder=str(args.encoder),
+                   feature_cache=str(out / "features"), lead_weight=args.lead_weight, lead_steps=args.lead_steps,
+                   action_horizon=args.traj_len, optim=optim, resume=(run / "state" / "state.json").exists(),
+                   device="cpu", threads=args.threads, quiet=args.no_progress)
+    train(job)
+    return run / "checkpoint"
+
+
+def episode_split(ds, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame positions of the training and the held-out episodes (a seeded `holdout` share of the episodes)."""
+    n_ep = len(ds.episodes)
+    rng = np.random.default_rng([seed, 17])
+    held = set(rng.permutation(n_ep)[:max(1, round(holdout * n_ep))].tolist()) if n_ep > 1 and holdout > 0 else set()
+    train, val = [], []
+    for j, ep in enumerate(ds.episodes):
+        (val if j in held else train).append(np.arange(ep["from"], ep["to"]))
+    return np.concatenate(train), (np.concatenate(val) if val else np.zeros(0, np.int64))
+
+
+def mean_chunk(ds, horizon: int) -> np.ndarray:
+    """(K, A) the mean expert chunk over every frame (raw units; the last action repeated past an episode's end)."""
+    pos = np.arange(len(ds))
+    acts = ds._actions
+    return np.stack([acts[np.minimum(pos + k, ds._ep_end[pos])].mean(0) for k in range(horizon)]).astype(np.float32)
+
+
+def train_world(wam: FeatureWAM, ds, feats, args, progress: bool) -> dict:
+    """Part 2, in place on `wam.world` (+ its token statistics); -> the held-out report."""
+    cfg = wam.cfg
+    tokens = world_tokens(feats, cfg.pool)  # (N, Nz, Cz) raw
+    train_pos, val_pos = episode_split(ds, args.holdout, args.seed)
+    t = tokens[torch.from_numpy(train_pos)]
+    wam.z_mean.copy_(t.mean(0))
+    wam.z_std.copy_(torch.where(t.std(0) < 1e-3, torch.ones_like(t.std(0)), t.std(0)))
+    z = wam.standardize(tokens)
+    future = torch.from_numpy(ds.future_frame_index(np.arange(len(ds)), cfg.future_offset))
+    text = pooled_text(feats)  # (N, dt)
+    state = (wam.normalize_state(torch.from_numpy(np.asarray(ds._state, np.float32))) if cfg.state_dim else None)
+    opt = torch.optim.AdamW(wam.world.parameters(), lr=args.world_lr, weight_decay=1e-4)
+    torch.manual_seed(args.seed)
+    wam.world.train()
+    bar = tqdm(range(args.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = warmup_cosine_lr(step, args.world_steps, args.world_lr, 50, 0.05)
+        rng = np.random.default_rng([args.seed, step, 23])
+        idx = torch.from_numpy(train_pos[rng.integers(0, len(train_pos), args.world_batch)])
+        pred = wam.world(z[idx], text[idx], None if state is None else state[idx])
+        loss = (pred - z[future[idx]]).pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+    wam.world.eval()
+    out = {"train_frames": int(len(train_pos)), "held_out_frames": int(len(val_pos))}
+    if len(val_pos):
+        idx = torch.from_numpy(val_pos)
+        with torch.no_grad():
+            pred = wam.world(z[idx], text[idx], None if state is None else state[idx])
+        target = z[future[idx]]
+        out["latent_mse"] = round(float((pred - target).pow(2).mean()), 4)
+        out["latent_mse_copy_current"] = round(float((z[idx] - target).pow(2).mean()), 4)
+        out["geometry_token_mse"] = round(float((pred[:, -1] - target[:, -1]).pow(2).mean()), 4)
+        out["geometry_token_mse_copy_current"] = round(float((z[idx][:, -1] - target[:, -1]).pow(2).mean()), 4)
+    return out
+
+
+@torch.no_grad()
+def trajectory_errors(wam, ds, max_frames: int = 512, seed: int = 0, batch: int = 64) -> dict:
+    """The WAM's trajectory against the dataset's recorded chunk, on up to `max_frames` seeded frames (raw units,
+    steps past an episode's end masked): MSE over the chunk, over its first 2 actions, and the mean-chunk
+    baseline's MSE on the same frames."""
+    from worldpilot.wam.source import samples_to_observation
+
+    rng = np.random.default_rng([seed, 5])
+    pos = np.sort(rng.choice(len(ds), size=min(max_frames, len(ds)), replace=False))
+    k = wam.cfg.traj_len
+    base = torch.from_numpy(mean_chunk(ds, k))
+    sq, sq2, sq_base, n, n2 = 0.0, 0.0, 0.0, 0.0, 0.0
+    for j in range(0, len(pos), batch):
+        samples = [ds[int(i)] for i in pos[j:j + batch]]
+        traj = wam.predict(samples_to_observation(samples)).trajectory.float()  # (B, Tw, Aw)
+        target = torch.from_numpy(np.stack([s["actions"] for s in samples])).float()
+        mask = torch.from_numpy(np.stack([s["action_mask"] for s in samples])).float()
+        kk = min(k, target.shape[1])
+        m = mask[:, :kk, None]
+        sq += float(((traj[:, :kk] - target[:, :kk]) ** 2 * m).sum())
+        sq_base += float(((base[None, :kk] - target[:, :kk]) ** 2 * m).sum())
+        n += float(m.sum()) * target.shape[-1]
+        sq2 += float(((traj[:, :2] - target[:, :2]) ** 2 * m[:, :2]).sum())
+        n2 += float(m[:, :2].sum()) * target.shape[-1]
+    return {"frames": int(len(pos)), "traj_mse": round(sq / max(n, 1), 5), "traj_mse_first2": round(sq2 / max(n2, 1), 5),
+            "traj_mse_mean_chunk": round(sq_base / max(n, 1), 5)}
+
+
+def run_feature(args) -> int:
+    from worldpilot.checkpoint import load_policy
+    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.train.loader import shared_encode_frames
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    args.encoder = Path(args.encoder or PRETRAINED_WAM_ENCODER)
+    if not (args.encoder / "encoder.json").is_file():
+        raise SystemExit(f"train-wam --encoder {args.encoder}: expected a pretrained encoder directory with "
+                         "encoder.json (`worldpilot pretrain-encoder`, or `make pretrained-wam-encoder`)")
+    t0 = time.time()
+    ckpt = train_action_model(args, out)
+    policy, meta, normalizer = load_policy(ckpt)
+    ds = LeRobotDataset(args.data, action_horizon=args.traj_len, key_map=args.key_map)
+    cfg = FeatureWamConfig(num_views=len(ds.camera_keys), image_size=int(ds[0]["images"].shape[1]),
+                           state_dim=ds.state_dim, action_dim=ds.action_dim, traj_len=args.traj_len,
+                           future_offset=args.future_offset, grid=policy.backbone.encoder.grid,
+                           feature_channels=policy.backbone.encoder.out_channels, traj_sampling=args.traj_sampling)
+    wam = FeatureWAM(cfg, policy.cfg, normalizer)
+    wam.policy.load_state_dict(policy.state_dict())
+    wam.mean_chunk.copy_(torch.from_numpy(mean_chunk(ds, cfg.traj_len)))
+    t1 = time.time()
+    feats = shared_encode_frames(wam.policy.backbone.encoder, ds, out / "features", progress=not args.no_progress)
+    world = train_world(wam, ds, feats, args, progress=not args.no_progress)
+    wam.eval().requires_grad_(False)
+    report = {"kind": "feature", "world_held_out": world,
+              "trajectory_in_sample": trajectory_errors(wam, ds, seed=args.seed),
+              "action_model": {"checkpoint": str(ckpt), "step": meta["step"]},
+              "timings": {"action_model_s": round(t1 - t0, 1), "world_s": round(time.time() - t1, 1)}}
+    if args.eval_data:
+        held = LeRobotDataset(args.eval_data, action_horizon=args.traj_len, key_map=args.key_map)
+        report["trajectory_held_out"] = {"data": str(args.eval_data), **trajectory_errors(wam, held, seed=args.seed)}
+    dtype = torch.float16 if args.store_dtype == "float16" else torch.float32
+    digest = save_feature_wam(out, wam, meta["step"], {"report": report, "encoder": str(args.encoder)}, dtype)
+    report["wam_hash"] = digest
+    write_json(out / "report.json", report)
+    print(f"feature WAM written to {out} (hash {digest[:12]}); {json.dumps(report, indent=None)}")
+    return 0
