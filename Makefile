@@ -87,8 +87,11 @@ pretrained-wam: install
 	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
 	  export_encoder('$(WAM_BUILD)/encoder', 'worldpilot/pretrained/tabletop_wam_encoder')"
 	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 490 --out $(WAM_BUILD)/demos --seed 100 --kick 0.5
+	@# the demo's own demonstrations (seed 0), which the WAM never sees: its held-out trajectory error in report.json
+	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 490 --out $(WAM_BUILD)/heldout --seed 0 --kick 0.5
 	$(VENV)/bin/worldpilot train-wam --kind feature --data $(WAM_BUILD)/demos --out $(WAM_BUILD)/wam \
-	  --encoder worldpilot/pretrained/tabletop_wam_encoder --action-steps 3500 --seed 0 --threads 2
+	  --encoder worldpilot/pretrained/tabletop_wam_encoder --action-steps 3500 --seed 0 --threads 1 \
+	  --eval-data $(WAM_BUILD)/heldout
 	$(PY) -c "from worldpilot.wam.feature_wam import export_wam; \
 	  export_wam('$(WAM_BUILD)/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabletop_wam_encoder')"
 

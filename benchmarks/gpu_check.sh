@@ -49,7 +49,7 @@ step "CUDA is visible to torch" $PY -c "import torch; assert torch.cuda.is_avail
 step "nccl all-reduce, one process via torchrun" $TORCHRUN -m worldpilot.train.distributed
 step "demonstrations (CPU, MuJoCo)" $WP collect --suite tabletop --episodes 24 --out "$W/data"
 step "tiny random Qwen3-VL directory (offline)" $PY -m worldpilot.model.hf_tiny "$W/tiny_qwen3vl"
-step "tiny WAM (CPU; the prior source only)" $WP train-wam --data "$W/data" --out "$W/wam" --steps 60 --no-progress
+step "tiny WAM (CPU; the prior source only)" $WP train-wam --kind vae --data "$W/data" --out "$W/wam" --steps 60 --no-progress
 step "prior cache on the GPU" $WP precompute --wam "$W/wam" --data "$W/data" --out "$W/priors" --device cuda --no-progress
 step "full, tiny backbone, 200 steps, DDP path, bf16 autocast" \
   $WP train "${TRAIN_COMMON[@]}" --steps 200 --out "$W/full_tiny"

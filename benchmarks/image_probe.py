@@ -13,7 +13,9 @@ Presets with a WAM prior (e.g. `full`) run the frozen WAM online as evaluation d
 --wam defaults to the WAM the checkpoint names in its metadata. They get two image-swap rows:
   policy + WAM   the WAM prior is recomputed from the swapped images: what the whole system does;
   policy only    each sample keeps its own prior, only the VLA's images are swapped: does the VLA itself look.
-The instruction swap goes to both (the WAM reads the instruction too).
+The instruction swap goes to both (the WAM reads the instruction too). Three more rows read what the policy takes
+from its prior: the prior swap (the VLA's own images, instruction and state, the prior computed from the other
+sample's frame), and each prior dropped in turn (the learned null in its place, as `eval --drop-prior`).
 
 Noise: one seeded (--seed) standard-normal flow-noise tensor (B, K, A) shared by every run; each sample's
 WAM noise is seeded from its own row of it (as `Policy.infer_batch` does), so a sample's noise is the same
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import sys
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -95,12 +98,15 @@ def main() -> None:
     seeds = [zlib.crc32(x.tobytes()) for x in noise]  # each sample's WAM noise, as Policy.infer_batch seeds it
     perm = np.roll(np.arange(len(obs)), 1)
 
-    def predict(batch, prior_batch=None):
-        """(B, K, A) raw chunks: the VLA sees `batch`, the WAM sees `prior_batch` (default: the same)."""
+    def predict(batch, prior_batch=None, drop=()):
+        """(B, K, A) raw chunks: the VLA sees `batch`, the WAM sees `prior_batch` (default: the same); `drop`: the
+        priors removed (the learned null in their place, as `eval --drop-prior`)."""
         vla_obs, wam_obs = policy.to_observations(batch)
         if prior_batch is not None:
             wam_obs = policy.to_observations(prior_batch)[1]
         prior = policy.prior_for(wam_obs, seeds)  # WamPrior() when the preset uses no WAM
+        gone = {"latent": {"latent": None, "image": None}, "trajectory": {"trajectory": None, "trajectory_mask": None}}
+        prior = replace(prior, **{k: v for name in drop for k, v in gone[name].items()})
         actions = policy.model.sample_actions(vla_obs, prior, noise=torch.from_numpy(noise).to(policy.device))
         return policy.normalizer.unnormalize(ACTION_KEY, actions.float().cpu()).numpy()
 
@@ -116,7 +122,11 @@ def main() -> None:
     else:
         rows += [("swap images, policy + WAM (prior recomputed)", d(base, predict(img))),
                  ("swap images, policy only (own prior kept)", d(base, predict(img, prior_batch=obs))),
-                 ("swap instructions, policy + WAM", d(base, predict(swap("instruction"))))]
+                 ("swap instructions, policy + WAM", d(base, predict(swap("instruction")))),
+                 # the prior-swap probe: the VLA's own inputs, the prior of the other sample's frame
+                 ("swap prior only (the other frame's prior)", d(base, predict(obs, prior_batch=[obs[j] for j in perm]))),
+                 ("drop the latent prior (null in its place)", d(base, predict(obs, drop=("latent",)))),
+                 ("drop the trajectory prior (null in its place)", d(base, predict(obs, drop=("trajectory",))))]
     print(f"# image_probe: {args.checkpoint} (preset {policy.model.cfg.preset}, WAM {wam_dir or 'none'}) on "
           f"{len(obs)} samples of {args.data}, frame {args.frame}, noise seed {args.seed}")
     print(f"{'':46s} mean |Δ xyz|, first 5 actions")

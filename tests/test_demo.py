@@ -20,7 +20,10 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert "| baseline |" in summary and "| full |" in summary and "encoder+wam" in summary
     assert "full − baseline" in summary and "| wam-only |" in summary  # paired difference, per-task table
     assert json.loads((out / "encoder" / "encoder.json").read_text())["metrics"]["held_out_scenes"] > 0
-    assert (out / "priors").is_dir() and (out / "wam").is_dir()
+    # the shipped feature WAM steers (no WAM trained, no corpus collected in the demo); its priors cached here
+    assert (out / "priors").is_dir() and not (out / "wam").exists() and not (out / "data" / "corpus").exists()
+    manifest = json.loads((out / "priors" / "manifest.json").read_text())
+    assert manifest["wam_kind"] == "feature" and manifest["wam_dir"].endswith("pretrained/tabletop_wam")
     # the learning curve: 2 snapshots per policy (steps 15, 30), each evaluated unperturbed, plotted
     curve = json.loads((out / "curve.json").read_text())
     assert sorted(curve) == ["baseline", "full"]
@@ -33,7 +36,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     t0 = time.time()
     assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0  # everything is skipped now
-    # collect x2, grounding set, encoder+wam+priors, train (+ baseline's eval), wam-only, eval full and wam-only,
-    # the learning curve
-    assert capsys.readouterr().out.count("skipped") == 9
+    # collect (the demonstrations), grounding set, encoder+wam+priors, train (+ baseline's eval), wam-only, eval full
+    # and wam-only, the learning curve
+    assert capsys.readouterr().out.count("skipped") == 8
     assert time.time() - t0 < first / 3

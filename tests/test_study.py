@@ -161,3 +161,34 @@ def test_a_study_directory_resumes_whichever_grid_made_its_data(tmp_path, monkey
     ran.clear()
     study._shared(study.Stages(tmp_path / "fresh"), tmp_path / "fresh", plain, sizes, breadth)
     assert ran == ["data", "data-appearance"]
+
+
+def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path, monkeypatch):
+    """`steering`: `full` on the shipped feature WAM's cache, `full@null-wam` on the cache of the null control the
+    study makes from it (`wam-control --kind null`; no WAM is trained), `full@joint-dropout` with one dropout draw."""
+    import argparse
+
+    from worldpilot import study
+    from worldpilot.demo import PRETRAINED_WAMS
+    from worldpilot.train.trainer import add_arguments, run_from_args
+
+    cells, _, sizes = study.GRIDS["steering"]
+    by_name = {c.name: c for c in cells}
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    job = lambda name: run_from_args(parser.parse_args(  # noqa: E731
+        study._cell_commands(tmp_path, by_name[name], 0, sizes, True)[0][1:]))
+    full, null, joint = job("full"), job("full@null-wam"), job("full@joint-dropout")
+    assert full.wam == str(PRETRAINED_WAMS["tabletop"]) and full.priors == str(tmp_path / "priors" / "feature")
+    assert null.wam == str(tmp_path / "wam" / "null-feature") and null.preset == "full"
+    assert (joint.dropout_mode, full.dropout_mode) == ("joint", "independent") and joint.priors == full.priors
+    assert full.optim.steps == 3500 and sizes.eval_episodes == 20  # the demo's sizes
+    ran = []
+    monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
+    study._shared(study.Stages(tmp_path), tmp_path, list(cells), sizes, list(cells))
+    made = [c for name, lanes in ran if name.startswith("wams") for lane in lanes for c in lane]
+    assert made == [["wam-control", "--kind", "null", "--wam", str(PRETRAINED_WAMS["tabletop"]), "--out",
+                     str(tmp_path / "wam" / "null-feature")]]  # nothing trained: the shipped WAM and its control
+    caches = [c for name, lanes in ran if name.startswith("priors") for lane in lanes for c in lane]
+    assert sorted(c[c.index("--wam") + 1] for c in caches) == sorted(
+        [str(PRETRAINED_WAMS["tabletop"]), str(tmp_path / "wam" / "null-feature")])

@@ -342,7 +342,7 @@ def run(args) -> int:
 
     if pr.curve_points:
         _curve(st, out, pr, policies, wam, base, args.suite)
-    summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start, enc)
+    summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start, enc, wam)
     (out / "summary.md").write_text(summary)
     print("\n" + summary)
     print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "
@@ -386,7 +386,24 @@ def _curve(st: Stages, out: Path, pr: DemoPreset, policies: list[str], wam: Path
     report.plot_curve(points, out / "curve.png")
 
 
-def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float, enc_dir: Path | None) -> str:
+def _wam_line(wam: Path) -> str:
+    """What the summary says of the WAM that steered: its kind, where it came from and its held-out figures."""
+    try:
+        meta = json.loads((wam / "wam.json").read_text())
+    except (OSError, ValueError):
+        return ""
+    if meta.get("kind") != "feature":
+        return f"WAM: the VAE WAM trained in this demo ({wam}, hash {str(meta.get('hash'))[:12]}).\n"
+    rep = meta.get("extra", {}).get("report", {})
+    world, held = rep.get("world_held_out", {}), rep.get("trajectory_held_out", {})
+    where = "shipped" if wam in PRETRAINED_WAMS.values() else "trained elsewhere"
+    return (f"WAM: the feature WAM ({where}: {wam}, hash {str(meta.get('hash'))[:12]}); held out, trajectory MSE "
+            f"{held.get('traj_mse', '?')} (mean chunk {held.get('traj_mse_mean_chunk', '?')}), future world tokens MSE "
+            f"{world.get('latent_mse', '?')} (copying the present {world.get('latent_mse_copy_current', '?')}).\n")
+
+
+def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds: float, enc_dir: Path | None,
+             wam: Path | None = None) -> str:
     from worldpilot.eval import report
 
     results = [json.loads((out / "eval" / n / "results.json").read_text()) for n in policies]
@@ -408,6 +425,8 @@ def _summary(out: Path, policies: list[str], preset: str, timings: dict, seconds
         parts.append(f"Pretrained encoder ({where}), held-out grounding accuracy: agentview target "
                      f"{m['agentview_target']}, goal {m['agentview_goal']}, wrist target {m['wrist_target']}; "
                      f"target offset {m.get('target_offset_cm_median', '?')} cm (median).\n")
+    if wam is not None:
+        parts.append(_wam_line(wam))
     curve = out / "curve.json"
     if curve.exists():
         parts.append("Learning curve, unperturbed success against training minutes (curve.png):\n\n"

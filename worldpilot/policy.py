@@ -54,7 +54,7 @@ class Policy:
                  device: str = "cpu", checkpoint: str | None = None, prior_every: int = 1,
                  prior_trigger: float | None = None, uncertainty_draws: int = 0, prior_async: bool = False,
                  prior_feature_trigger: float | None = None, wam_stop_step: int | None = None,
-                 prior_drop: tuple[str, ...] = ()):
+                 prior_drop: tuple[str, ...] = (), prior_oracle: bool = False):
         cfg = model.cfg
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
@@ -71,7 +71,8 @@ class Policy:
         self.camera_names, self.image_size = tuple(camera_names), int(image_size)
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
-        self.plan = PriorPlan(prior_every, prior_trigger, prior_feature_trigger, wam_stop_step, prior_async, prior_drop)
+        self.plan = PriorPlan(prior_every, prior_trigger, prior_feature_trigger, wam_stop_step, prior_async, prior_drop,
+                              prior_oracle)
         self.prior_drop = self.plan.drop
         if wam_stop_step is not None and wam_stop_step > wam_steps:
             raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
@@ -89,7 +90,8 @@ class Policy:
     def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
                         seed: int = 0, prior_every: int = 1, prior_trigger: float | None = None,
                         prior_async: bool = False, prior_feature_trigger: float | None = None,
-                        wam_stop_step: int | None = None, prior_drop: tuple[str, ...] = ()) -> Policy:
+                        wam_stop_step: int | None = None, prior_drop: tuple[str, ...] = (),
+                        prior_oracle: bool = False) -> Policy:
         directory = Path(directory)
         if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
             directory = directory / "checkpoint"
@@ -105,7 +107,7 @@ class Policy:
         return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
                    extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
                    device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0), prior_async,
-                   prior_feature_trigger, wam_stop_step, prior_drop)
+                   prior_feature_trigger, wam_stop_step, prior_drop, prior_oracle)
 
     @property
     def metadata(self) -> dict:
@@ -254,6 +256,8 @@ class Policy:
             features = pooled_features(*encoded)
         t_enc = time.perf_counter()
         prior, queried, ages = self._prior(wam_obs, obs.state, seeds, streams, features)
+        if self.plan.oracle:
+            prior = self._oracle_prior(prior, obs_list)
         t1 = time.perf_counter()
         actions = self.model.sample_actions(obs, prior, noise=x0.to(self.device), encoded=encoded)  # (B, K, A)
         actions = self.normalizer.unnormalize(ACTION_KEY, actions.float().cpu()).numpy()
@@ -262,6 +266,15 @@ class Policy:
                   "batch_size": len(obs_list)}
         return [{"actions": a.astype(np.float32), "timing": dict(timing), "prior": {"queried": q, "age": age}}
                 for a, q, age in zip(actions, queried, ages, strict=True)]
+
+    def _oracle_prior(self, prior: WamPrior, obs_list: list[dict]) -> WamPrior:
+        """`--oracle-prior`: Ã is each observation's "oracle_trajectory" (the expert's next actions, raw units)."""
+        rows = [o.get("oracle_trajectory") for o in obs_list]
+        if any(r is None for r in rows):
+            raise ObservationError("oracle_trajectory", "missing: an oracle-prior policy needs the expert's next "
+                                   "actions (T, A) in every observation (eval --oracle-prior adds them)")
+        traj = self.normalizer.normalize(ACTION_KEY, np.stack([np.asarray(r, np.float32) for r in rows]))
+        return replace(prior, trajectory=torch.from_numpy(traj).to(self.device), trajectory_mask=None)
 
     def infer(self, obs: dict, noise: np.ndarray | None = None, stream: str | None = None) -> dict:
         return self.infer_batch([obs], noise, None if stream is None else [stream])[0]

@@ -42,6 +42,7 @@ class PriorPlan:
     stop_step: int | None = None
     asynchronous: bool = False
     drop: tuple[str, ...] = ()  # priors removed at test time ("latent", "trajectory"): the learned null takes their place
+    oracle: bool = False  # Ã is the scripted expert's own next actions (observation key "oracle_trajectory")
 
     def __post_init__(self):
         object.__setattr__(self, "drop", tuple(self.drop or ()))
@@ -63,19 +64,20 @@ class PriorPlan:
     @property
     def record(self) -> dict | None:
         """What an evaluation's eval_config.json records (None: the paper's setting)."""
-        if not (self.reuses or self.stop_step is not None or self.asynchronous or self.drop):
+        if not (self.reuses or self.stop_step is not None or self.asynchronous or self.drop or self.oracle):
             return None
         rec = {"every": self.every, "trigger": self.trigger}  # the two keys records before the others had
         rec.update({k: v for k, v in (("feature_trigger", self.feature_trigger), ("stop_step", self.stop_step),
                                       ("asynchronous", self.asynchronous or None),
-                                      ("drop", list(self.drop) or None)) if v is not None})
+                                      ("drop", list(self.drop) or None), ("oracle", self.oracle or None))
+                    if v is not None})
         return rec
 
     def policy_kwargs(self) -> dict:
         """The `Policy` / `Policy.from_checkpoint` keyword arguments of this plan."""
         return {"prior_every": self.every, "prior_trigger": self.trigger, "prior_feature_trigger": self.feature_trigger,
                 "wam_stop_step": self.stop_step, "prior_async": self.asynchronous,
-                **({"prior_drop": self.drop} if self.drop else {})}
+                **({"prior_drop": self.drop} if self.drop else {}), **({"prior_oracle": True} if self.oracle else {})}
 
 
 def add_prior_arguments(p, stream: str) -> None:
@@ -96,9 +98,12 @@ def add_prior_arguments(p, stream: str) -> None:
     p.add_argument("--drop-prior", default="", metavar="latent|trajectory",
                    help="remove these priors (comma-separated) at test time: the policy's learned null takes their "
                         "place, as for a dropped condition in training; shows what a steered policy uses (docs/wam.md)")
+    p.add_argument("--oracle-prior", action="store_true",
+                   help="the trajectory prior is the scripted expert's own next actions, run forward on a copy of the "
+                        "simulator's state (the full@oracle-prior ceiling; tabletop; the WAM still gives Z)")
 
 
 def plan_from_args(args, asynchronous: bool = False) -> PriorPlan:
     drop = tuple(d for d in getattr(args, "drop_prior", "").split(",") if d)
     return PriorPlan(args.prior_every, args.prior_trigger, args.prior_feature_trigger, args.wam_stop_step,
-                     asynchronous, drop)
+                     asynchronous, drop, bool(getattr(args, "oracle_prior", False)))

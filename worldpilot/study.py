@@ -30,7 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from worldpilot.demo import PRETRAINED_ENCODER, Stages
+from worldpilot.demo import PRETRAINED_ENCODER, PRETRAINED_WAMS, Stages
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,7 @@ class Cell:
     data: str = "demos"  # a dataset under DIR/data
     extra: tuple[str, ...] = ()  # e.g. ("demos-randomized",)
     encoder: str | None = None  # an encoder pretrained by the study (ENCODERS, DIR/encoders/<name>); None: the shipped
+    train_args: tuple[str, ...] = ()  # more `train` flags, e.g. ("--dropout-mode", "joint")
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -71,13 +72,17 @@ class Sizes:
 # prior caches: name -> (WAM, latent step, decode images)
 PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("main", 3, False),
           "action-free": ("action-free", 5, False), "action-free-pretrain": ("action-free-pretrain", 5, False),
-          "demos-only": ("demos-only", 5, False)}
+          "demos-only": ("demos-only", 5, False),
+          # the shipped feature WAM (`make demo`'s) and its null-information control (`wam-control --kind null`)
+          "feature": ("feature", 1, False), "null-feature": ("null-feature", 1, False)}
 # WAMs: name -> train-wam options beyond data, steps and seed ("CORPUS": the randomized corpus)
 # (the first edition's VAE WAMs; the feature WAM that `make demo` ships is the second edition's, issue 29)
 WAMS = {"main": ["--kind", "vae", "--pretrain-data", "CORPUS"],
         "action-free": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free"],
         "action-free-pretrain": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free", "--posttrain-steps", "0"],
         "demos-only": ["--kind", "vae"]}
+# WAMs that are not trained here: the shipped one, and controls made from it (name -> the command's flags)
+MADE_WAMS = {"feature": None, "null-feature": ["wam-control", "--kind", "null", "--wam", "SHIPPED"]}
 # encoders the study pretrains: name -> pretrain-encoder options beyond sizes and seed (the shipped one is the default)
 ENCODERS = {"appearance": ["--randomize", "appearance"]}
 
@@ -98,6 +103,16 @@ BREADTH_CELLS = (
     Cell("baseline@appearance-encoder", "baseline", None, encoder="appearance"),
     Cell("baseline@appearance+encoder", "baseline", None, extra=("demos-appearance",), encoder="appearance"),
 )
+# the shipped feature WAM's steering against its controls, at the demo's sizes (issue 28): the gain counts only above
+# `full@null-wam` (every extra parameter, no information); `full@joint-dropout` trains the test regime (both priors
+# present in 70 % of samples, against 49 %)
+FEATURE = "feature"
+STEERING_CELLS = (
+    Cell("baseline", "baseline", None), Cell("latent", "latent", FEATURE), Cell("action", "action", FEATURE),
+    Cell("full", "full", FEATURE), Cell("full@null-wam", "full", "null-feature"),
+    Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint")),
+    Cell("wam-only", "wam-only", FEATURE),
+)
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
 PAPER_SIZES = Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
@@ -107,7 +122,14 @@ GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Sizes]] = {
                     eval_max_steps=12)),
     "paper": (PAPER_CELLS, (0, 1), PAPER_SIZES),
     "breadth": (BREADTH_CELLS, (0, 1), PAPER_SIZES),  # the same sizes: its `baseline` cells are the paper grid's
+    "steering": (STEERING_CELLS, (0, 1),
+                 Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=20)),
 }
+
+
+def wam_dir(out: Path, name: str) -> Path:
+    """Where a WAM of the study lives: the shipped one in the package, the others under DIR/wam."""
+    return PRETRAINED_WAMS["tabletop"] if name == FEATURE else out / "wam" / name
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -166,17 +188,22 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
     images = any(c.preset == "decoded-image" for c in cells)
     train = []  # a finished WAM (report.json) or prior cache (manifest complete) is skipped
     for w in wams:
-        wam_dir = out / "wam" / w
-        if not (wam_dir / "report.json").exists():
-            resume = ["--resume"] if (wam_dir / "train_state").exists() else []
-            train.append((1.0, ["train-wam", "--data", str(demos), "--out", str(wam_dir), "--steps", str(sz.wam_steps),
+        wdir = wam_dir(out, w)
+        if w in MADE_WAMS:
+            if MADE_WAMS[w] and not (wdir / "wam.json").exists():
+                shipped = str(PRETRAINED_WAMS["tabletop"])
+                train.append((0.1, [*[shipped if x == "SHIPPED" else x for x in MADE_WAMS[w]], "--out", str(wdir)]))
+            continue
+        if not (wdir / "report.json").exists():
+            resume = ["--resume"] if (wdir / "train_state").exists() else []
+            train.append((1.0, ["train-wam", "--data", str(demos), "--out", str(wdir), "--steps", str(sz.wam_steps),
                                 "--seed", "0", "--threads", "1", "--no-progress",
                                 *[str(corpus) if x == "CORPUS" else x for x in WAMS[w]], *resume]))
     caches = []
     for p in [p for p in priors if not _complete(out / "priors" / p)]:
         w, step, decode = PRIORS[p]
         decode = decode or (images and p == "main")
-        caches.append((step / 5 + decode, ["precompute", "--wam", str(out / "wam" / w), "--data", str(demos), "--out",
+        caches.append((step / 5 + decode, ["precompute", "--wam", str(wam_dir(out, w)), "--data", str(demos), "--out",
                                            str(out / "priors" / p), "--latent-step", str(step), "--threads", "1",
                                            "--no-progress", *(["--decode-images"] if decode else [])]))
     if not train and not caches:
@@ -215,7 +242,7 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = Fals
     data = ["--data", str(out / "data" / c.data)]
     for x in c.extra:  # frames added to the clean ones (baseline@breadth, baseline@appearance)
         data += ["--extra-data", str(out / "data" / x)]
-    wam = out / "wam" / PRIORS[c.prior][0] if c.prior else None
+    wam = wam_dir(out, PRIORS[c.prior][0]) if c.prior else None
     prior = ["--priors", str(out / "priors" / c.prior), "--wam", str(wam)] if c.prior else []
     resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() and not record else []
     train = ["train", *data, *prior, "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
@@ -227,7 +254,7 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = Fals
                   "--seed", str(seed), "--threads", "1", "--lead-weight", str(sz.lead_weight),
                   "--lead-steps", str(sz.replan_every),
                   "--encoder", str(out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODER),
-                  "--feature-cache", str(out / "features"), *resume]  # the cells on one dataset encode it once
+                  "--feature-cache", str(out / "features"), *c.train_args, *resume]  # one dataset: encoded once
     ev = ["eval", "--checkpoint", str(d / "run"), *(["--wam", str(wam)] if wam else []), "--out", str(d / "eval"),
           "--workers", "1", "--envs-per-worker", str(sz.eval_envs), "--replan-every", str(sz.replan_every),
           "--episodes", str(sz.eval_episodes), "--videos", "0", "--no-progress",

@@ -139,8 +139,14 @@ class RolloutSettings:
     video_dir: str | None = None
     record_actions: bool = False  # put the executed actions in each record (parity tests)
     suite: str = "tabletop"  # which benchmark's envs (worldpilot.sim.suites)
+    # > 0: every observation carries "oracle_trajectory", the scripted expert's own next this-many actions from the
+    # simulator's state (`eval --oracle-prior`, the full@oracle-prior ceiling; the tabletop only)
+    oracle_horizon: int = 0
 
     def __post_init__(self):
+        if self.oracle_horizon and self.suite != "tabletop":
+            raise ValueError(f"oracle_horizon: the expert lookahead runs on the tabletop only, found suite "
+                             f"{self.suite!r}")
         if self.replan_every < 1 or self.envs < 1:
             raise ValueError(f"replan_every and envs must be >= 1, found {self.replan_every}, {self.envs}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -215,6 +221,7 @@ class _Slot:
     wam_calls: int = 0  # decisions for which the WAM ran (all of them, unless the policy reuses priors)
     frames: list | None = None
     actions: list | None = None
+    expert: object | None = None  # the scripted expert whose lookahead is the oracle prior (oracle_horizon > 0)
 
 
 def _image_size(meta: dict) -> int:
@@ -258,13 +265,15 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     streams = policy is not None and _takes_streams(policy)  # asked once, not at every decision
     try:
         if policy is not None and not clients:  # the first call pays for lazy init; keep it out of the latencies
-            _warm_up(policy, pool, specs[0].task, horizon, width)
+            _warm_up(policy, pool, specs[0].task, horizon, width, settings.oracle_horizon)
         while pending or any(slots):
             for i, s in enumerate(slots):
                 if s is None and pending:
                     slots[i] = _start_slot(pool, pending.popleft(), clients[i] if clients else None, settings)
             deciding = [s for s in slots if s is not None and s.broker.needs_chunk]
             if deciding:
+                if settings.oracle_horizon:
+                    _add_oracle(deciding, settings.oracle_horizon)
                 _hand_out_chunks(deciding, None if clients else policy, horizon, width, streams)
             for i, s in enumerate(slots):
                 if s is not None and _step_slot(s):
@@ -277,10 +286,21 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
             getattr(c, "close", lambda: None)()
 
 
-def _warm_up(policy, pool: EnvPool, task: str, horizon: int, width: int) -> None:
+def _add_oracle(deciding: list[_Slot], k: int) -> None:
+    """Each deciding slot's observation gets the expert's next k actions from its env's current state."""
+    from worldpilot.sim.tabletop.oracle import expert_lookahead
+
+    for s in deciding:
+        s.obs = {**s.obs, "oracle_trajectory": expert_lookahead(s.env, s.expert, k)}
+
+
+def _warm_up(policy, pool: EnvPool, task: str, horizon: int, width: int, oracle: int = 0) -> None:
     """One call on a reset scene of `task`, so that no episode's first latency holds the policy's lazy init."""
     first = pool.get(task, None)
-    policy.infer_batch([first.reset(seed=0)[0]], noise=np.zeros((1, horizon, width), np.float32))
+    obs = first.reset(seed=0)[0]
+    if oracle:
+        obs = {**obs, "oracle_trajectory": np.zeros((oracle, width), np.float32)}
+    policy.infer_batch([obs], noise=np.zeros((1, horizon, width), np.float32))
     policy.reset()
     pool.put(first)
 
@@ -295,6 +315,10 @@ def _start_slot(pool: EnvPool, spec: EpisodeSpec, client, settings: RolloutSetti
     cap = min(settings.max_steps, env.max_steps) if settings.max_steps else env.max_steps
     slot = _Slot(spec, env, broker, client, obs, np.random.default_rng([spec.seed, _NOISE_STREAM]), cap)
     slot.frames = [_frame(obs)] if spec.video and settings.video_dir else None
+    if settings.oracle_horizon:
+        from worldpilot.sim.tabletop.expert import make_expert
+
+        slot.expert = make_expert(env)  # clean: no noise, no kicks
     slot.actions = [] if settings.record_actions else None
     return slot
 
@@ -339,6 +363,8 @@ def _takes_streams(policy) -> bool:
 def _step_slot(s: _Slot) -> bool:
     """The slot's env takes its broker's next action; -> whether the episode is over."""
     action = np.asarray(s.broker.step()["actions"], dtype=np.float32)
+    if s.expert is not None:  # the oracle's expert follows the episode: its plan advances with the real state
+        s.expert.act()
     s.obs, _, terminated, truncated, info = s.env.step(action)
     s.t += 1
     s.success = s.success or bool(info.get("success", terminated))

@@ -80,7 +80,8 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = RolloutSettings(replan_every, envs_per_worker, max_steps,
-                               str(out / "videos") if videos else None, record_actions, suite)
+                               str(out / "videos") if videos else None, record_actions, suite,
+                               ORACLE_HORIZON if prior is not None and prior.oracle else 0)
     shard = _check_shard(shard)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
               "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,
@@ -184,6 +185,9 @@ def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
         raise FileNotFoundError(f"checkpoint: {path} does not exist")
     return PolicySource(checkpoint=str(path.resolve()), wam_dir=None if wam_dir is None else str(wam_dir)), \
         str(path.resolve())
+
+
+ORACLE_HORIZON = 10  # steps of the expert lookahead `--oracle-prior` gives the policy (the policy's K)
 
 
 def _prior_reuse(source: PolicySource, prior) -> dict | None:

@@ -5,7 +5,14 @@
                   the scene. A policy trained and evaluated on it exactly like `full` is the `full@null-wam` control:
                   it has every extra parameter and the WAM's image path, and none of what the WAM predicts.
 
-The result is an ordinary WAM directory (`load_wam` reads it, `precompute` caches it, `eval --wam` runs it).
+    --kind oracle the training half of the `full@oracle-prior` ceiling: a copy of a prior cache whose trajectory is
+                  each frame's recorded future actions (the demonstration's own next K actions, the expert's clean
+                  ones), its latent the WAM's. Evaluate the policy trained on it with `eval --oracle-prior`, which
+                  hands it the expert's next actions from the simulator's state. If steering by the oracle does not
+                  beat `baseline`, the steering itself is the bottleneck, not the WAM.
+
+The null control is an ordinary WAM directory (`load_wam` reads it, `precompute` caches it, `eval --wam` runs it);
+the oracle one an ordinary prior cache (`train --priors`).
 """
 
 from __future__ import annotations
@@ -34,13 +41,57 @@ def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
                                                                      "from_hash": wam.hash}, dtype, ref)
 
 
+def make_oracle_cache(priors: str | Path, data: str | Path, out: str | Path, horizon: int = 10) -> dict:
+    """A copy of the prior cache `priors` (of dataset `data`) with trajectory = each frame's recorded next `horizon`
+    actions (raw units) and trajectory_mask = which of them lie inside the episode; -> its manifest."""
+    import numpy as np
+
+    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.wam.cache import CacheWriter, PriorCache
+
+    ds = LeRobotDataset(data, action_horizon=horizon)
+    src = PriorCache(priors, expect={"dataset_fingerprint": ds.fingerprint})
+    m = src.manifest
+    keep = {k: v for k, v in m["fields"].items() if k in ("latent", "index", "episode_index", "frame_index")}
+    header = {k: v for k, v in m.items() if k not in ("shards", "complete", "fields")}
+    header.update(source="oracle", oracle_of=m.get("source"), trajectory_rate=1.0, trajectory_units="raw",
+                  fields={**keep, "trajectory": {"shape": [horizon, ds.action_dim]},
+                          "trajectory_mask": {"shape": [horizon]}})
+    writer = CacheWriter(out, header)
+    for shard in range(writer.num_shards):
+        if writer.is_done(shard):
+            continue
+        rows = list(writer.rows(shard))
+        samples = [ds[i] for i in rows]
+        arrays = src.get_numpy([s["index"] for s in samples], tuple(f for f in ("latent",) if f in keep))
+        writer.write_shard(shard, {
+            "index": np.array([s["index"] for s in samples]), "episode_index": np.array([s["episode_index"] for s in samples]),
+            "frame_index": np.array([s["frame_index"] for s in samples]),
+            **({"latent": np.asarray(arrays["latent"])} if "latent" in keep else {}),
+            "trajectory": np.stack([s["actions"] for s in samples]).astype(np.float32),
+            "trajectory_mask": np.stack([s["action_mask"] for s in samples]).astype(bool)})
+    writer.finalize()
+    return PriorCache(out).manifest
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--kind", default="null", choices=("null",), help="which control (see above)")
-    p.add_argument("--wam", required=True, help="the feature WAM the control stands beside")
-    p.add_argument("--out", required=True, help="the control's WAM directory")
+    p.add_argument("--kind", default="null", choices=("null", "oracle"), help="which control (see above)")
+    p.add_argument("--wam", default=None, help="null: the feature WAM the control stands beside")
+    p.add_argument("--priors", default=None, help="oracle: the prior cache whose latents it keeps")
+    p.add_argument("--data", default=None, help="oracle: the dataset of that cache (its recorded actions)")
+    p.add_argument("--out", required=True, help="the control's WAM directory (null) or prior cache (oracle)")
 
 
 def run(args) -> int:
+    if args.kind == "oracle":
+        if not (args.priors and args.data):
+            raise SystemExit("wam-control --kind oracle: expected --priors CACHE and --data DATASET, found "
+                             f"--priors {args.priors!r} --data {args.data!r}")
+        m = make_oracle_cache(args.priors, args.data, args.out)
+        print(f"oracle prior cache written to {args.out} ({m['num_frames']} frames)")
+        return 0
+    if not args.wam:
+        raise SystemExit("wam-control --kind null: expected --wam WAM (a feature WAM directory), found none")
     digest = make_null_wam(args.wam, args.out)
     print(f"null-information WAM written to {args.out} (hash {digest[:12]})")
     return 0
