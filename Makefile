@@ -92,7 +92,7 @@ pretrained-wam: install
 	$(VENV)/bin/worldpilot train-wam --kind feature --data $(WAM_BUILD)/demos --out $(WAM_BUILD)/wam \
 	  --encoder worldpilot/pretrained/tabletop_wam_encoder --action-steps 3500 --seed 0 --threads 1 \
 	  --eval-data $(WAM_BUILD)/heldout
-	$(PY) -c "from worldpilot.wam.feature_wam import export_wam; \
+	$(PY) -c "from worldpilot.train.feature_wam import export_wam; \
 	  export_wam('$(WAM_BUILD)/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabletop_wam_encoder')"
 
 demo: install

@@ -30,21 +30,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--enc", action="append", required=True, help="an encoder directory (repeat for several)")
     ap.add_argument("--scenes", type=int, default=700, help="fresh scenes, each rendered clean and randomized")
+    ap.add_argument("--randomize", default="appearance", choices=("appearance", "visual"),
+                    help="appearance: light and background; visual: also the camera (the WAM encoder's pretraining)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     tasks = list(TASKS)
     sets = {mode: make_shard(0, a.scenes, SEED, 64, 8, tasks, shard_size=a.scenes, randomize=mode)
-            for mode in (None, "appearance")}
-    for k in sets[None]:
-        if k != "images":
-            np.testing.assert_array_equal(sets[None][k], sets["appearance"][k], err_msg=k)  # the same scenes
-    print(f"{a.scenes} fresh grounding scenes (seed {SEED}), clean | randomized appearance")
+            for mode in (None, a.randomize)}
+    # the same scenes: every label (appearance), or those a moved camera leaves alone (visual: the pixel labels move)
+    same = [k for k in sets[None] if k != "images"] if a.randomize == "appearance" else \
+        [k for k in ("geometry", "state", "instruction", "task", "has_goal") if k in sets[None]]
+    for k in same:
+        np.testing.assert_array_equal(sets[None][k], sets[a.randomize][k], err_msg=k)
+    print(f"{a.scenes} fresh grounding scenes (seed {SEED}), clean | randomized {a.randomize}")
     print("| encoder | " + " | ".join(SHOWN) + " |")
     print("| --- |" + " ---: |" * len(SHOWN))
     for path in a.enc:
         enc = load_grounded_encoder(path)
         got = {mode: _evaluate(enc, val, val["task"]) for mode, val in sets.items()}
-        cells = [f"{_fmt(got[None][k])} \\| {_fmt(got['appearance'][k])}" for k in SHOWN]
+        cells = [f"{_fmt(got[None][k])} \\| {_fmt(got[a.randomize][k])}" for k in SHOWN]
         print(f"| {path} | " + " | ".join(cells) + " |", flush=True)
 
 

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from worldpilot.cli import main
+from worldpilot.train.feature_wam import export_wam
 from worldpilot.wam import OnlineWam, PriorCache, load_wam
-from worldpilot.wam.feature_wam import FeatureWAM, export_wam
+from worldpilot.wam.feature_wam import FeatureWAM
 from worldpilot.wam.source import samples_to_observation
 
 ENCODER = "worldpilot/pretrained/tabletop_encoder"

@@ -190,5 +190,11 @@ def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_pa
     assert made == [["wam-control", "--kind", "null", "--wam", str(PRETRAINED_WAMS["tabletop"]), "--out",
                      str(tmp_path / "wam" / "null-feature")]]  # nothing trained: the shipped WAM and its control
     caches = [c for name, lanes in ran if name.startswith("priors") for lane in lanes for c in lane]
-    assert sorted(c[c.index("--wam") + 1] for c in caches) == sorted(
+    assert sorted(c[c.index("--wam") + 1] for c in caches if c[0] == "precompute") == sorted(
         [str(PRETRAINED_WAMS["tabletop"]), str(tmp_path / "wam" / "null-feature")])
+    # the oracle's training cache is the feature cache with the recorded future actions; its eval gets the expert's
+    ((oracle,),) = [cmds for name, cmds in ran if name == "priors-oracle"]
+    assert oracle[:3] == ["wam-control", "--kind", "oracle"]
+    assert oracle[oracle.index("--priors") + 1] == str(tmp_path / "priors" / "feature")
+    train, ev = study._cell_commands(tmp_path, by_name["full@oracle-prior"], 0, sizes, True)
+    assert train[train.index("--priors") + 1] == str(tmp_path / "priors" / "oracle") and "--oracle-prior" in ev

@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("worldpilot.sim.collect", "run the scripted experts and write a LeRobot v3.0 dataset"),
     "pretrain-encoder": ("worldpilot.train.pretrain_encoder",
                          "pretrain the tiny backbone's image-language encoder on labelled scenes (grounding)"),
-    "train-wam": ("worldpilot.wam.train", "train the embedded world-action model (feature-space, or VAE + latent DiT)"),
+    "train-wam": ("worldpilot.train.wam_command", "train the embedded world-action model (feature-space, or VAE + latent DiT)"),
     "wam-control": ("worldpilot.wam.controls", "a WAM that carries no information (the full@null-wam control)"),
     "precompute": ("worldpilot.wam.precompute", "run the frozen WAM over a dataset into the prior cache"),
     "import-priors": ("worldpilot.wam.external", "import priors computed elsewhere into the prior cache"),

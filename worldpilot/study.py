@@ -45,6 +45,7 @@ class Cell:
     extra: tuple[str, ...] = ()  # e.g. ("demos-randomized",)
     encoder: str | None = None  # an encoder pretrained by the study (ENCODERS, DIR/encoders/<name>); None: the shipped
     train_args: tuple[str, ...] = ()  # more `train` flags, e.g. ("--dropout-mode", "joint")
+    eval_args: tuple[str, ...] = ()  # more `eval` flags, e.g. ("--oracle-prior",)
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -74,7 +75,11 @@ PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("ma
           "action-free": ("action-free", 5, False), "action-free-pretrain": ("action-free-pretrain", 5, False),
           "demos-only": ("demos-only", 5, False),
           # the shipped feature WAM (`make demo`'s) and its null-information control (`wam-control --kind null`)
-          "feature": ("feature", 1, False), "null-feature": ("null-feature", 1, False)}
+          "feature": ("feature", 1, False), "null-feature": ("null-feature", 1, False),
+          "oracle": ("feature", 1, False)}  # derived from the feature cache (DERIVED_PRIORS), not precomputed
+# caches made from another one: name -> the cache it copies (`wam-control --kind oracle`: the recorded future actions
+# as the trajectory, the latents kept)
+DERIVED_PRIORS = {"oracle": "feature"}
 # WAMs: name -> train-wam options beyond data, steps and seed ("CORPUS": the randomized corpus)
 # (the first edition's VAE WAMs; the feature WAM that `make demo` ships is the second edition's, issue 29)
 WAMS = {"main": ["--kind", "vae", "--pretrain-data", "CORPUS"],
@@ -111,6 +116,7 @@ STEERING_CELLS = (
     Cell("baseline", "baseline", None), Cell("latent", "latent", FEATURE), Cell("action", "action", FEATURE),
     Cell("full", "full", FEATURE), Cell("full@null-wam", "full", "null-feature"),
     Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint")),
+    Cell("full@oracle-prior", "full", "oracle", eval_args=("--oracle-prior",)),
     Cell("wam-only", "wam-only", FEATURE),
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
@@ -183,7 +189,8 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
                [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.encoder_scenes),
                  "--steps", str(sz.encoder_steps), "--seed", "0", "--workers", "2", "--threads", "2", "--quiet",
                  *ENCODERS[name]]])
-    priors = sorted({c.prior for c in cells if c.prior})
+    priors = sorted({c.prior for c in cells if c.prior} | {DERIVED_PRIORS[c.prior] for c in cells
+                                                           if c.prior in DERIVED_PRIORS})
     wams = sorted({PRIORS[p][0] for p in priors})
     images = any(c.preset == "decoded-image" for c in cells)
     train = []  # a finished WAM (report.json) or prior cache (manifest complete) is skipped
@@ -200,7 +207,7 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
                                 "--seed", "0", "--threads", "1", "--no-progress",
                                 *[str(corpus) if x == "CORPUS" else x for x in WAMS[w]], *resume]))
     caches = []
-    for p in [p for p in priors if not _complete(out / "priors" / p)]:
+    for p in [p for p in priors if not _complete(out / "priors" / p) and p not in DERIVED_PRIORS]:
         w, step, decode = PRIORS[p]
         decode = decode or (images and p == "main")
         caches.append((step / 5 + decode, ["precompute", "--wam", str(wam_dir(out, w)), "--data", str(demos), "--out",
@@ -211,6 +218,10 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
     for name, jobs in (("wams", train), ("priors", caches)):
         if jobs:
             _balanced(st, name, sz, jobs)
+    for p in [p for p in priors if p in DERIVED_PRIORS and not _complete(out / "priors" / p)]:
+        st.run(f"priors-{p}", {"from": DERIVED_PRIORS[p]},
+               [["wam-control", "--kind", p, "--priors", str(out / "priors" / DERIVED_PRIORS[p]), "--data", str(demos),
+                 "--out", str(out / "priors" / p)]])
 
 
 def _balanced(st: Stages, name: str, sz: Sizes, jobs: list[tuple[float, list[str]]]) -> None:
@@ -257,7 +268,7 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = Fals
                   "--feature-cache", str(out / "features"), *c.train_args, *resume]  # one dataset: encoded once
     ev = ["eval", "--checkpoint", str(d / "run"), *(["--wam", str(wam)] if wam else []), "--out", str(d / "eval"),
           "--workers", "1", "--envs-per-worker", str(sz.eval_envs), "--replan-every", str(sz.replan_every),
-          "--episodes", str(sz.eval_episodes), "--videos", "0", "--no-progress",
+          "--episodes", str(sz.eval_episodes), "--videos", "0", "--no-progress", *c.eval_args,
           *(["--max-steps", str(sz.eval_max_steps)] if sz.eval_max_steps else [])]
     return [ev] if trained is not None and trained >= sz.policy_steps else [train, ev]
 

@@ -79,9 +79,8 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     seeds = [int(s) for s in seeds]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    settings = RolloutSettings(replan_every, envs_per_worker, max_steps,
-                               str(out / "videos") if videos else None, record_actions, suite,
-                               ORACLE_HORIZON if prior is not None and prior.oracle else 0)
+    settings = RolloutSettings(replan_every, envs_per_worker, max_steps, str(out / "videos") if videos else None,
+                               record_actions, suite, ORACLE_HORIZON if getattr(prior, "oracle", False) else 0)
     shard = _check_shard(shard)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
               "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,

@@ -36,6 +36,7 @@ from worldpilot.config import ModelConfig
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.fileio import atomic_write, sha256_file, write_json
 from worldpilot.types import Observation, ShapeError, WamPrior
+from worldpilot.wam.common import FORMAT, WamCheckpointError, noise_seed
 
 KIND = "feature"
 GEOMETRY_DIM = 14  # = model.backbone.GEOMETRY_DIM
@@ -210,8 +211,6 @@ class FeatureWAM(nn.Module):
         return self.cfg.traj_len * self.cfg.action_dim
 
     def indexed_noise(self, indices, seed: int, with_actions: bool | None = None) -> torch.Tensor:
-        from worldpilot.wam.tiny_wam import noise_seed
-
         n = self.noise_dim()
         rows = [torch.randn(n, generator=torch.Generator().manual_seed(noise_seed(seed, i))) for i in indices]
         return torch.stack(rows).to(self.z_mean.device)
@@ -247,6 +246,18 @@ PRETRAINED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
 ENCODER_PREFIX = "policy.backbone.encoder."
 
 
+def read_encoder(directory: Path) -> tuple[dict, dict]:
+    """(weights, encoder.json) of a pretrained encoder directory, its sha256 checked (the format `pretrain-encoder`
+    writes; read here so that loading a WAM does not import the trainer's package)."""
+    import json
+
+    meta = json.loads((directory / "encoder.json").read_text())
+    path = directory / "encoder.safetensors"
+    if sha256_file(path) != meta["files"]["encoder.safetensors"]:
+        raise ValueError(f"{path}: sha256 differs from encoder.json (damaged or replaced)")
+    return load_file(str(path)), meta
+
+
 def save_feature_wam(directory: str | Path, wam: FeatureWAM, step: int = 0, extra: dict | None = None,
                      dtype: torch.dtype = torch.float32, encoder_ref: str | None = None) -> str:
     """model.safetensors (float tensors in `dtype`; float16 for the shipped WAM) then wam.json; -> the hash.
@@ -254,16 +265,12 @@ def save_feature_wam(directory: str | Path, wam: FeatureWAM, step: int = 0, extr
     `encoder_ref`: the name of a shipped encoder directory under worldpilot/pretrained holding exactly this WAM's
     encoder weights; they are then left out of model.safetensors and read from there (hash-checked) on load, so the
     shipped WAM does not carry a second copy of them."""
-    from worldpilot.wam.tiny_wam import FORMAT
-
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = wam.state_dict()
     ref = None
     if encoder_ref is not None:
-        from worldpilot.train.pretrain_encoder import load_encoder
-
-        weights, meta = load_encoder(PRETRAINED_DIR / encoder_ref)
+        weights, meta = read_encoder(PRETRAINED_DIR / encoder_ref)
         for k, v in weights.items():
             # (the policy trainer's EMA of a frozen tensor moves it by float rounding only)
             if not torch.allclose(v.float(), state[ENCODER_PREFIX + k].float(), rtol=1e-5, atol=1e-6):
@@ -293,8 +300,6 @@ def save_feature_wam(directory: str | Path, wam: FeatureWAM, step: int = 0, extr
 
 def build_feature_wam(meta: dict, state: dict, where: Path) -> FeatureWAM:
     """The FeatureWAM of a wam.json (`meta`) and its tensors; raises WamCheckpointError naming the bad field."""
-    from worldpilot.wam.tiny_wam import WamCheckpointError
-
     try:
         cfg = FeatureWamConfig.from_dict(meta["config"])
         policy_cfg = ModelConfig.from_dict(meta["policy"])
@@ -305,11 +310,9 @@ def build_feature_wam(meta: dict, state: dict, where: Path) -> FeatureWAM:
     wam = FeatureWAM(cfg, policy_cfg, normalizer)
     ref = meta.get("encoder_ref")
     if ref is not None:  # a shipped WAM reads its encoder from the shipped encoder directory it names
-        from worldpilot.train.pretrain_encoder import load_encoder
-
         enc_dir = PRETRAINED_DIR / str(ref.get("dir"))
         try:
-            weights, enc_meta = load_encoder(enc_dir)
+            weights, enc_meta = read_encoder(enc_dir)
         except Exception as e:  # noqa: BLE001 - any unreadable encoder gets the same advice
             raise WamCheckpointError(f"{where / 'wam.json'}: field 'encoder_ref' names {enc_dir}, which does not "
                                      f"load ({e}); reinstall the package or rebuild it with `make pretrained-wam`") from e
@@ -325,19 +328,3 @@ def build_feature_wam(meta: dict, state: dict, where: Path) -> FeatureWAM:
                                  f"{unexpected[:5]}")
     wam.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     return wam
-
-
-def load_state(directory: Path) -> dict:
-    return load_file(str(directory / "model.safetensors"))
-
-
-def export_wam(src: str | Path, dst: str | Path, encoder_ref: str | None = None) -> str:
-    """The feature WAM of `src` written to `dst` in float16 (the shipped form), its encoder read from the shipped
-    encoder directory `encoder_ref` instead of stored twice; -> the hash."""
-    import json
-
-    from worldpilot.wam.tiny_wam import load_wam
-
-    wam = load_wam(src)
-    meta = json.loads((Path(src) / "wam.json").read_text())
-    return save_feature_wam(dst, wam, meta.get("step", 0), meta.get("extra", {}), torch.float16, encoder_ref)

@@ -27,16 +27,12 @@ from torch import nn
 from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 from worldpilot.model.flow_matching import FlowMatching
 from worldpilot.types import Observation, ShapeError, WamPrior
+from worldpilot.wam.common import FORMAT, WamCheckpointError, noise_seed  # noqa: F401 - re-exported
 from worldpilot.wam.config import WamConfig
 from worldpilot.wam.dit import LatentDiT
 from worldpilot.wam.vae import ConvVAE
 
-FORMAT = "worldpilot-wam/1"
 _STD_FLOOR = 1e-3  # a constant action/state dimension is passed through (std -> 1)
-
-
-class WamCheckpointError(RuntimeError):
-    pass
 
 
 def tokenize(instructions: list[str], vocab: int, length: int) -> torch.Tensor:
@@ -52,11 +48,6 @@ def tokenize(instructions: list[str], vocab: int, length: int) -> torch.Tensor:
         for j, w in enumerate(grams[:length]):
             ids[b, j] = zlib.crc32(w.encode()) % (vocab - 1) + 1
     return ids
-
-
-def noise_seed(seed: int, index: int) -> int:
-    """The per-frame noise seed shared by precompute and online inference (so both give the same prior)."""
-    return (int(seed) * 1_000_003 + int(index)) % (2**63 - 1)
 
 
 class TinyWAM(nn.Module):

@@ -419,15 +419,9 @@ def options_from_args(args) -> TrainOptions:
 def run(args) -> int:
     from worldpilot.data.dataset import LeRobotDataset
 
-    if args.kind == "feature":
-        from worldpilot.wam.feature_train import run_feature
-
-        if args.pretrain_data or args.action_free:
-            raise SystemExit("train-wam --kind feature: its pretraining is the encoder's (pretrain-encoder --randomize "
-                             "visual), and it has no action-free variant; found --pretrain-data or --action-free, "
-                             "which are for --kind vae")
-        args.batch_size, args.lr, args.traj_len = args.batch_size or 64, args.lr or 5e-4, args.traj_len or 10
-        return run_feature(args)
+    if getattr(args, "kind", "vae") != "vae":
+        raise SystemExit(f"worldpilot.wam.train trains the VAE WAM; --kind {args.kind} is `worldpilot train-wam`'s "
+                         "(worldpilot.train.wam_command)")
     d = TrainOptions()
     args.batch_size, args.lr, args.traj_len = args.batch_size or d.batch, args.lr or d.lr, args.traj_len or d.traj_len
     if args.threads:

@@ -175,3 +175,16 @@ def run_feature(args) -> int:
     write_json(out / "report.json", report)
     print(f"feature WAM written to {out} (hash {digest[:12]}); {json.dumps(report, indent=None)}")
     return 0
+
+
+def export_wam(src: str | Path, dst: str | Path, encoder_ref: str | None = None) -> str:
+    """The feature WAM of `src` written to `dst` in float16 (the shipped form), its encoder read from the shipped
+    encoder directory `encoder_ref` instead of stored twice; -> the hash."""
+    import json
+
+    from worldpilot.wam.feature_wam import save_feature_wam
+    from worldpilot.wam.tiny_wam import load_wam
+
+    wam = load_wam(src)
+    meta = json.loads((Path(src) / "wam.json").read_text())
+    return save_feature_wam(dst, wam, meta.get("step", 0), meta.get("extra", {}), torch.float16, encoder_ref)

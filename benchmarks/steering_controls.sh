@@ -1,0 +1,45 @@
+#!/bin/bash
+# The steering controls of issue 28 on a finished `make demo` directory (its demonstrations, prior cache and eval
+# plan), two lanes on the two cores: full@null-wam then wam-only on the camera / light / background axes, and
+# full@oracle-prior (then full@joint-dropout with JOINT=1). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
+# lead weight 8, seed 0, the shipped encoder) and evaluated on the first EPISODES (default 10) of the demo's 20
+# episodes per (axis, level), so every episode pairs with the demo's `baseline` and `full` ones
+# (benchmarks/paired.py prints the differences). The same rows as the `steering` study grid (docs/study.md).
+#   [JOINT=1] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
+set -euo pipefail
+DEMO=${1:-runs/demo}; OUT=${2:-runs/controls}; EP=${3:-10}
+WP=".venv/bin/worldpilot"; WAM=worldpilot/pretrained/tabletop_wam; D=$DEMO/data/demos
+export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+mkdir -p "$OUT"
+train() {  # NAME PRIORS WAM [more train flags]
+  local name=$1 priors=$2 wam=$3; shift 3
+  [ -f "$OUT/$name/checkpoint/config.json" ] && [ "$(python3 -c "import json;print(json.load(open('$OUT/$name/checkpoint/config.json'))['step'])")" = 3500 ] && return
+  $WP train --data "$D" --priors "$priors" --wam "$wam" --preset full --out "$OUT/$name" --steps 3500 --batch-size 64 \
+    --lr 5e-4 --seed 0 --threads 1 --save-every 350 --lead-weight 8 --lead-steps 2 \
+    --encoder worldpilot/pretrained/tabletop_encoder --quiet $( [ -f "$OUT/$name/state/state.json" ] && echo --resume ) "$@"
+}
+evaluate() {  # NAME CHECKPOINT WAM [more eval flags]
+  local name=$1 ckpt=$2 wam=$3; shift 3
+  $WP eval --checkpoint "$ckpt" --wam "$wam" --out "$OUT/eval/$name" --workers 1 --envs-per-worker 16 \
+    --replan-every 2 --episodes "$EP" --videos 0 --no-progress "$@"
+}
+lane1() {
+  [ -f "$OUT/null-wam/wam.json" ] || $WP wam-control --kind null --wam $WAM --out "$OUT/null-wam"
+  $WP precompute --wam "$OUT/null-wam" --data "$D" --out "$OUT/priors-null" --no-progress
+  train full@null-wam "$OUT/priors-null" "$OUT/null-wam"
+  evaluate full@null-wam "$OUT/full@null-wam" "$OUT/null-wam"
+  evaluate wam-only-axes "$DEMO/runs/wam-only" $WAM --no-id --axes camera,light,background
+}
+lane2() {
+  $WP wam-control --kind oracle --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-oracle"
+  train full@oracle-prior "$OUT/priors-oracle" $WAM
+  evaluate full@oracle-prior "$OUT/full@oracle-prior" $WAM --oracle-prior
+  if [ "${JOINT:-0}" = 1 ]; then
+    train full@joint-dropout "$DEMO/priors" $WAM --dropout-mode joint
+    evaluate full@joint-dropout "$OUT/full@joint-dropout" $WAM
+  fi
+}
+(lane1 > "$OUT/lane1.log" 2>&1; echo "lane1 exit $?" >> "$OUT/lane1.log") &
+(lane2 > "$OUT/lane2.log" 2>&1; echo "lane2 exit $?" >> "$OUT/lane2.log") &
+wait
+tail -n 3 "$OUT/lane1.log" "$OUT/lane2.log"

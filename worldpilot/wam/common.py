@@ -1,0 +1,14 @@
+"""What both embedded WAM kinds share: the checkpoint format name, its error, and the per-frame noise seed."""
+
+from __future__ import annotations
+
+FORMAT = "worldpilot-wam/1"  # wam.json's "format", whatever the kind
+
+
+class WamCheckpointError(RuntimeError):
+    pass
+
+
+def noise_seed(seed: int, index: int) -> int:
+    """The per-frame noise seed shared by precompute and online inference (so both give the same prior)."""
+    return (int(seed) * 1_000_003 + int(index)) % (2**63 - 1)
