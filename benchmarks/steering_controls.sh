@@ -1,11 +1,12 @@
 #!/bin/bash
 # The steering controls of issue 28 on a finished `make demo` directory (its demonstrations, prior cache and eval
-# plan), two lanes on the two cores: full@null-wam then wam-only on the camera / light / background axes, and
-# full@oracle-prior (then full@joint-dropout with JOINT=1). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
+# plan), two lanes on the two cores: full@null-wam; and full@oracle-prior then wam-only on the camera / light /
+# background axes (with DROP=1 also the demo's `full` with each prior dropped at test time, `eval --drop-prior`;
+# with JOINT=1 also full@joint-dropout). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
 # lead weight 8, seed 0, the shipped encoder) and evaluated on the first EPISODES (default 10) of the demo's 20
 # episodes per (axis, level), so every episode pairs with the demo's `baseline` and `full` ones
 # (benchmarks/paired.py prints the differences). The same rows as the `steering` study grid (docs/study.md).
-#   [JOINT=1] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
+#   [JOINT=1] [DROP=1] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
 set -euo pipefail
 DEMO=${1:-runs/demo}; OUT=${2:-runs/controls}; EP=${3:-10}
 WP=".venv/bin/worldpilot"; WAM=worldpilot/pretrained/tabletop_wam; D=$DEMO/data/demos
@@ -28,12 +29,18 @@ lane1() {
   $WP precompute --wam "$OUT/null-wam" --data "$D" --out "$OUT/priors-null" --no-progress
   train full@null-wam "$OUT/priors-null" "$OUT/null-wam"
   evaluate full@null-wam "$OUT/full@null-wam" "$OUT/null-wam"
-  evaluate wam-only-axes "$DEMO/runs/wam-only" $WAM --no-id --axes camera,light,background
 }
 lane2() {
   $WP wam-control --kind oracle --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-oracle"
   train full@oracle-prior "$OUT/priors-oracle" $WAM
   evaluate full@oracle-prior "$OUT/full@oracle-prior" $WAM --oracle-prior
+  evaluate wam-only-axes "$DEMO/runs/wam-only" $WAM --no-id --axes camera,light,background
+  # with DROP=1: what the demo's `full` reads, each prior removed at test time (the learned null in its place)
+  if [ "${DROP:-0}" = 1 ]; then
+    for d in latent trajectory; do
+      evaluate "full-drop-$d" "$DEMO/runs/full" $WAM --drop-prior $d
+    done
+  fi
   if [ "${JOINT:-0}" = 1 ]; then
     train full@joint-dropout "$DEMO/priors" $WAM --dropout-mode joint
     evaluate full@joint-dropout "$OUT/full@joint-dropout" $WAM
