@@ -6,7 +6,7 @@
 # lead weight 8, seed 0, the shipped encoder) and evaluated on the first EPISODES (default 10) of the demo's 20
 # episodes per (axis, level), so every episode pairs with the demo's `baseline` and `full` ones
 # (benchmarks/paired.py prints the differences). The same rows as the `steering` study grid (docs/study.md).
-#   [JOINT=1] [DROP=1] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
+#   [LANES=1|2] [JOINT=1] [DROP=1] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
 set -euo pipefail
 DEMO=${1:-runs/demo}; OUT=${2:-runs/controls}; EP=${3:-10}
 WP=".venv/bin/worldpilot"; WAM=worldpilot/pretrained/tabletop_wam; D=$DEMO/data/demos
@@ -46,7 +46,8 @@ lane2() {
     evaluate full@joint-dropout "$OUT/full@joint-dropout" $WAM
   fi
 }
-(lane1 > "$OUT/lane1.log" 2>&1; echo "lane1 exit $?" >> "$OUT/lane1.log") &
-(lane2 > "$OUT/lane2.log" 2>&1; echo "lane2 exit $?" >> "$OUT/lane2.log") &
+for lane in ${LANES:-1 2}; do  # LANES=1 or LANES=2: one lane only
+  (lane$lane > "$OUT/lane$lane.log" 2>&1; echo "lane$lane exit $?" >> "$OUT/lane$lane.log") &
+done
 wait
-tail -n 3 "$OUT/lane1.log" "$OUT/lane2.log"
+for lane in ${LANES:-1 2}; do tail -n 3 "$OUT/lane$lane.log"; done
