@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import sys
 import zlib
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -104,9 +103,7 @@ def main() -> None:
         vla_obs, wam_obs = policy.to_observations(batch)
         if prior_batch is not None:
             wam_obs = policy.to_observations(prior_batch)[1]
-        prior = policy.prior_for(wam_obs, seeds)  # WamPrior() when the preset uses no WAM
-        gone = {"latent": {"latent": None, "image": None}, "trajectory": {"trajectory": None, "trajectory_mask": None}}
-        prior = replace(prior, **{k: v for name in drop for k, v in gone[name].items()})
+        prior = policy.prior_for(wam_obs, seeds).without(drop)  # WamPrior() when the preset uses no WAM
         actions = policy.model.sample_actions(vla_obs, prior, noise=torch.from_numpy(noise).to(policy.device))
         return policy.normalizer.unnormalize(ACTION_KEY, actions.float().cpu()).numpy()
 

@@ -73,7 +73,6 @@ class Policy:
         self.checkpoint = checkpoint
         self.plan = PriorPlan(prior_every, prior_trigger, prior_feature_trigger, wam_stop_step, prior_async, prior_drop,
                               prior_oracle)
-        self.prior_drop = self.plan.drop
         if wam_stop_step is not None and wam_stop_step > wam_steps:
             raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
                              f"found {wam_stop_step}")
@@ -196,10 +195,7 @@ class Policy:
                                  self.latent_step, self.wam_stop_step)
         prior = normalize_prior(prior, self.normalizer, cfg.action_dim,
                                 decode=self.wam.decode if cfg.needs_image else None)
-        if self.prior_drop:  # `--drop-prior`: the learned null replaces the removed prior (a dropped condition)
-            gone = {"latent": {"latent": None, "image": None}, "trajectory": {"trajectory": None, "trajectory_mask": None}}
-            prior = replace(prior, **{k: v for d in self.prior_drop for k, v in gone[d].items()})
-        return prior
+        return prior.without(self.plan.drop)  # `--drop-prior`: the learned null in their place
 
     def _prior(self, wam_obs: Observation, state, seeds, streams,
                features: torch.Tensor | None = None) -> tuple[WamPrior, list[bool], list[int]]:

@@ -118,6 +118,14 @@ class WamPrior:
         if self.age is not None:
             _check("WamPrior.age", self.age, 1, "(B,)", torch.int64, {} if b is None else {0: b})
 
+    # what `without` clears for each removable prior (`eval --drop-prior`): its own fields, none of them kept
+    DROPPED_FIELDS = {"latent": ("latent", "image"), "trajectory": ("trajectory", "trajectory_mask")}
+
+    def without(self, names) -> WamPrior:
+        """This prior with the named ones ("latent", "trajectory") removed: the policy's learned null takes their
+        place, as for a condition dropped in training."""
+        return replace(self, **{f: None for n in names for f in WamPrior.DROPPED_FIELDS[n]}) if names else self
+
     @property
     def batch_size(self) -> int | None:
         for f in (self.latent, self.trajectory, self.image):

@@ -123,9 +123,9 @@ class WorldPilot(nn.Module):
         return lat, act
 
     def steer_latents(self, h: torch.Tensor, obs: Observation, prior: WamPrior,
-                      drop: torch.Tensor | None | str = "draw") -> torch.Tensor:
+                      drop: torch.Tensor | None = None) -> torch.Tensor:
         """Latent Steering: H (B, L, d) -> H̄ (B, L, d); identity when the pathway is off. `drop`: the dropout mask
-        (B,) bool, None for none, "draw" to draw one here."""
+        (B,) bool from `_drop_masks`; None draws one here (none at test time, so nothing is drawn twice)."""
         if self.latent_steering is None:
             return h
         b = h.shape[0]
@@ -142,7 +142,7 @@ class WorldPilot(nn.Module):
             d = ls.null_tokens(b)  # no prior at all: the learned null, as a dropped prior
         if self.age_dyn is not None and (prior.latent is not None or prior.image is not None):
             d = d + self._age(self.age_dyn, prior, b, h.device)[:, None]
-        out = ls(h, d, self._drop_mask(b, h.device) if isinstance(drop, str) else drop, kv_mask)  # (B, L, d)
+        out = ls(h, d, self._drop_mask(b, h.device) if drop is None else drop, kv_mask)  # (B, L, d)
         g = self.gates(prior)
         return out if g is None else h + g[:, :1, None] * (out - h)
 
@@ -158,11 +158,12 @@ class WorldPilot(nn.Module):
         age = torch.zeros(batch, dtype=torch.long, device=device) if prior.age is None else prior.age.to(device)
         return emb(age.long().clamp(0, emb.num_embeddings - 1))
 
-    def prior_tokens(self, prior: WamPrior, batch: int, drop: torch.Tensor | None | str = "draw") -> torch.Tensor | None:
-        """Action Steering: Ã (B, Tw, Aw) -> s (B, 1, d) (or K tokens for per-step / raw); None when off."""
+    def prior_tokens(self, prior: WamPrior, batch: int, drop: torch.Tensor | None = None) -> torch.Tensor | None:
+        """Action Steering: Ã (B, Tw, Aw) -> s (B, 1, d) (or K tokens for per-step / raw); None when off. `drop`: the
+        dropout mask from `_drop_masks`; None draws one here."""
         if self.action_steering is None:
             return None
-        if isinstance(drop, str):
+        if drop is None:
             drop = self._drop_mask(batch, self.head.queries.device)
         s = self.action_steering(prior.trajectory, prior.trajectory_mask, batch, drop)
         if self.age_act is not None and prior.trajectory is not None:

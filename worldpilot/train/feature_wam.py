@@ -71,8 +71,9 @@ def train_world(wam: FeatureWAM, ds, feats, args, progress: bool) -> dict:
     tokens = world_tokens(feats, cfg.pool)  # (N, Nz, Cz) raw
     train_pos, val_pos = episode_split(ds, args.holdout, args.seed)
     t = tokens[torch.from_numpy(train_pos)]
+    std = t.std(0)
     wam.z_mean.copy_(t.mean(0))
-    wam.z_std.copy_(torch.where(t.std(0) < 1e-3, torch.ones_like(t.std(0)), t.std(0)))
+    wam.z_std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))  # a constant channel (the padding) passes
     z = wam.standardize(tokens)
     future = torch.from_numpy(ds.future_frame_index(np.arange(len(ds)), cfg.future_offset))
     text = pooled_text(feats)  # (N, dt)

@@ -90,11 +90,9 @@ class WamConfig:
 
     @staticmethod
     def from_dict(d: dict) -> WamConfig:
-        known = {f.name for f in dataclasses.fields(WamConfig)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"WamConfig: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-        return WamConfig(**d)
+        from worldpilot.wam.common import config_from_dict
+
+        return config_from_dict(WamConfig, d)
 
 
 # DiT_models-style size table: only the latent DiT and the VAE widths change

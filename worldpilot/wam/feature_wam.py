@@ -36,7 +36,7 @@ from worldpilot.config import ModelConfig
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.fileio import atomic_write, sha256_file, write_json
 from worldpilot.types import Observation, ShapeError, WamPrior
-from worldpilot.wam.common import FORMAT, WamCheckpointError, noise_seed
+from worldpilot.wam.common import FORMAT, WamCheckpointError, config_from_dict, noise_seed
 
 KIND = "feature"
 GEOMETRY_DIM = 14  # = model.backbone.GEOMETRY_DIM
@@ -91,11 +91,7 @@ class FeatureWamConfig:
 
     @staticmethod
     def from_dict(d: dict) -> FeatureWamConfig:
-        known = {f.name for f in dataclasses.fields(FeatureWamConfig)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"FeatureWamConfig: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-        return FeatureWamConfig(**d)
+        return config_from_dict(FeatureWamConfig, d)
 
 
 def world_tokens(e, pool: int) -> torch.Tensor:
