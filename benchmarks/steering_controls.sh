@@ -1,12 +1,13 @@
 #!/bin/bash
 # The steering controls of issue 28 on a finished `make demo` directory (its demonstrations, prior cache and eval
-# plan), two lanes on the two cores: full@null-wam; and full@oracle-prior then wam-only on the camera / light /
-# background axes (with DROP=1 also the demo's `full` with each prior dropped at test time, `eval --drop-prior`;
-# with JOINT=1 also full@joint-dropout). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
+# plan), in lanes: 1 full@null-wam; 2 full@oracle-prior then wam-only on the camera / light / background axes (with
+# DROP=1 also the demo's `full` with each prior dropped at test time, `eval --drop-prior`); 3 full@view-swap (`train
+# --view-swap ${VIEW_SWAP:-0.25}`); 4 full@joint-dropout; 5 full@shuffled-prior (trained on `wam-control --kind
+# shuffled`'s cache, evaluated with the real WAM online). LANES picks them (default "1 2"; each lane is one process). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
 # lead weight 8, seed 0, the shipped encoder) and evaluated on the first EPISODES (default 10) of the demo's 20
 # episodes per (axis, level), so every episode pairs with the demo's `baseline` and `full` ones
 # (benchmarks/paired.py prints the differences). The same rows as the `steering` study grid (docs/study.md).
-#   [LANES=1|2] [JOINT=1] [DROP=1] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
+#   [LANES="1 2 3 4 5"] [DROP=1] [VIEW_SWAP=P] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
 set -euo pipefail
 DEMO=${1:-runs/demo}; OUT=${2:-runs/controls}; EP=${3:-10}
 WP=".venv/bin/worldpilot"; WAM=worldpilot/pretrained/tabletop_wam; D=$DEMO/data/demos
@@ -41,12 +42,22 @@ lane2() {
       evaluate "full-drop-$d" "$DEMO/runs/full" $WAM --drop-prior $d
     done
   fi
-  if [ "${JOINT:-0}" = 1 ]; then
-    train full@joint-dropout "$DEMO/priors" $WAM --dropout-mode joint
-    evaluate full@joint-dropout "$OUT/full@joint-dropout" $WAM
-  fi
 }
-for lane in ${LANES:-1 2}; do  # LANES=1 or LANES=2: one lane only
+lane3() {
+  train full@view-swap "$DEMO/priors" $WAM --view-swap "${VIEW_SWAP:-0.25}"
+  evaluate full@view-swap "$OUT/full@view-swap" $WAM
+}
+lane4() {
+  train full@joint-dropout "$DEMO/priors" $WAM --dropout-mode joint
+  evaluate full@joint-dropout "$OUT/full@joint-dropout" $WAM
+}
+lane5() {
+  [ -f "$OUT/priors-shuffled/manifest.json" ] && grep -q '"complete": true' "$OUT/priors-shuffled/manifest.json" ||
+    $WP wam-control --kind shuffled --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-shuffled"
+  train full@shuffled-prior "$OUT/priors-shuffled" $WAM
+  evaluate full@shuffled-prior "$OUT/full@shuffled-prior" $WAM
+}
+for lane in ${LANES:-1 2}; do
   (lane$lane > "$OUT/lane$lane.log" 2>&1; echo "lane$lane exit $?" >> "$OUT/lane$lane.log") &
 done
 wait

@@ -65,3 +65,47 @@ def test_oracle_cache_and_eval_oracle_prior(tmp_path):
     assert res["groups"]["id"]["successes"] == res["groups"]["id"]["episodes"] == 2
     cfg = json.loads((tmp_path / "ev" / "eval_config.json").read_text())
     assert cfg["prior_reuse"]["oracle"] is True
+
+
+def test_shuffled_cache_gives_each_frame_another_episodes_prior_of_the_same_task(tmp_path):
+    """`wam-control --kind shuffled` (the `full@shuffled-prior` control): every frame carries the cached prior of the
+    same frame index (clamped) of another episode of its task; nothing else of the cache changes."""
+    from helpers import write_full_run
+
+    from worldpilot.cli import main
+    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.wam import PriorCache
+    from worldpilot.wam.controls import word_overlap
+
+    data = tmp_path / "demos"
+    assert main(["collect", "--episodes", "6", "--tasks", "push,open_drawer", "--out", str(data), "--seed", "3",
+                 "--no-progress"]) == 0
+    root = write_full_run(tmp_path / "r")
+    assert main(["precompute", "--wam", str(root / "wam"), "--data", str(data), "--out", str(tmp_path / "p"),
+                 "--steps", "2", "--latent-step", "2", "--no-progress"]) == 0
+    assert main(["wam-control", "--kind", "shuffled", "--priors", str(tmp_path / "p"), "--data", str(data),
+                 "--out", str(tmp_path / "s")]) == 0
+    ds = LeRobotDataset(data)
+    src, out = PriorCache(tmp_path / "p"), PriorCache(tmp_path / "s", expect={"source": "shuffled"})
+    assert out.manifest["dataset_fingerprint"] == ds.fingerprint
+    index = np.arange(len(ds))
+    a, b = src.get_numpy(index), out.get_numpy(index)
+    ep_of = {ep["episode_index"]: ep for ep in ds.episodes}
+    moved = 0
+    for i in index:
+        s = ds[int(i)]
+        ep = ep_of[s["episode_index"]]
+        hits = [j for j in index if np.array_equal(a["latent"][j], b["latent"][i])]
+        assert np.array_equal(a["trajectory"][hits[0]], b["trajectory"][i]) if hits else True
+        assert hits, i  # a prior the WAM cached for some frame ...
+        others = [ds[int(j)] for j in hits if ds[int(j)]["episode_index"] != s["episode_index"]]
+        assert others, i  # ... of another episode ...
+        same = [e["task"] for e in ds.episodes if e["task"] == ep["task"] and e is not ep]
+        best = max(word_overlap(ep["task"], e["task"]) for e in ds.episodes if e is not ep)
+        ok = [j for j in others if (ep_of[j["episode_index"]]["task"] == ep["task"] if same else
+                                    word_overlap(ep["task"], ep_of[j["episode_index"]]["task"]) == best)
+              and j["frame_index"] == min(s["frame_index"], ep_of[j["episode_index"]]["length"] - 1)]
+        assert ok, i  # ... of the same task (or the nearest one), at the same frame index or that episode's last
+        moved += not np.array_equal(a["latent"][i], b["latent"][i])
+    assert moved > len(ds) // 2
+    assert len({e["task"] for e in ds.episodes}) < len(ds.episodes)  # the same-instruction branch was exercised

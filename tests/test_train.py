@@ -329,3 +329,37 @@ def test_extra_data_is_refused_with_priors_and_twice_the_same_dataset(data, data
     with pytest.raises(SystemExit, match=r"the same directory as --data"):
         train(data, tmp_path / "twice", "--extra-data", str(data))
     assert not any((tmp_path / d).exists() for d in ("p", "f", "twice"))
+
+
+def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_rest(data):
+    """`train --view-swap P`: a swapped sample sees another sample's encoding (and images); its instruction tokens,
+    state, actions and priors stay its own; the draw is seeded by the step, so a resumed run sees the same."""
+    import numpy as np
+    import torch
+
+    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.backbone import EncoderOutput
+    from worldpilot.train.loader import VIEW_FIELDS, BatchLoader
+
+    ds = LeRobotDataset(data, action_horizon=10)
+    n, g = len(ds), torch.Generator().manual_seed(0)
+    feats = EncoderOutput(torch.randn(n, 2, 4, 3, 3, generator=g), torch.randn(n, 2, 2, 10, generator=g),
+                          torch.randn(n, 14, generator=g), torch.randn(n, 5, 8, generator=g),
+                          torch.ones(n, 5, dtype=torch.bool), torch.randn(n, 2, 2, 3, generator=g))
+    norm = Normalizer.from_dataset_stats(ds.stats, {"action": "mean_std", "observation.state": "mean_std"})
+    plain = BatchLoader(ds, norm, None, 64, 0, 5, 8, features=feats)
+    swapped = BatchLoader(ds, norm, None, 64, 0, 5, 8, features=feats, view_swap=0.5)
+    a, b = plain(3), swapped(3)
+    assert torch.equal(a.actions, b.actions) and torch.equal(a.obs.state, b.obs.state)
+    assert torch.equal(a.obs.encoded.text, b.obs.encoded.text) and a.obs.instruction == b.obs.instruction
+    own = torch.stack([(a.obs.encoded.features[i] == b.obs.encoded.features[i]).all() for i in range(64)])
+    assert 16 <= int((~own).sum()) <= 48  # about half the samples see another view
+    for i in np.flatnonzero(~own.numpy()):  # ... one of the batch's others, every visual field from the same one
+        (j,) = [j for j in range(64) if j != i and torch.equal(b.obs.encoded.features[i], a.obs.encoded.features[j])][:1]
+        for k in VIEW_FIELDS:
+            assert torch.equal(getattr(b.obs.encoded, k)[i], getattr(a.obs.encoded, k)[j]), k
+        assert torch.equal(b.obs.images[i], a.obs.images[j])
+    assert torch.equal(swapped(3).obs.encoded.features, b.obs.encoded.features)  # seeded by the step
+    with pytest.raises(ValueError, match=r"--view-swap: expected a share in \[0, 1\), got 1.5"):
+        train(data, "unused", "--steps", "1", "--view-swap", "1.5")

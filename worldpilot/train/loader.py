@@ -57,6 +57,20 @@ def random_shift(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.n
     return out
 
 
+def view_swap_sources(batch_size: int, rate: float, rng: np.random.Generator) -> np.ndarray:
+    """For `train --view-swap`: per sample, the batch position whose view it is given, another sample's with
+    probability `rate` (a random other position), else its own."""
+    src = np.arange(batch_size)
+    if batch_size < 2 or rate <= 0:
+        return src
+    swap = rng.random(batch_size) < rate
+    other = (src + rng.integers(1, batch_size, size=batch_size)) % batch_size  # never the sample itself
+    return np.where(swap, other, src)
+
+
+VIEW_FIELDS = ("features", "ground", "geometry", "keypoints")  # what the encoder read from the images
+
+
 @torch.no_grad()
 def encode_frames(encoder, dataset, batch_size: int = 256, progress: bool = True):
     """The frozen encoder's outputs for every frame of `dataset` (float16 features): the feature cache.
@@ -133,7 +147,7 @@ class BatchLoader:
 
     def __init__(self, dataset, normalizer: Normalizer, priors, batch_size: int, seed: int, action_dim: int,
                  state_dim: int, rank: int = 0, world: int = 1, shift: int = 0, features=None,
-                 stale: tuple[int, int] | None = None):
+                 stale: tuple[int, int] | None = None, view_swap: float = 0.0):
         self.ds, self.normalizer, self.priors = dataset, normalizer, priors
         self.batch_size, self.seed, self.rank, self.world = batch_size, seed, rank, world
         self.action_dim, self.state_dim, self.shift = action_dim, state_dim, shift
@@ -142,6 +156,7 @@ class BatchLoader:
                              "use --tune-encoder or drop --shift-aug")
         self.features = features
         self.stale = stale  # (max_age, stride): priors from up to max_age - 1 decisions of stride frames back
+        self.view_swap = view_swap  # share of samples whose images (their encoding) are another sample's
 
     def __call__(self, step: int, micro: int = 0) -> Batch:
         idx = batch_indices(len(self.ds), self.batch_size, step * 1000 + micro, self.seed, self.rank, self.world)
@@ -161,4 +176,12 @@ class BatchLoader:
         if self.shift:
             rng = np.random.default_rng([self.seed, step, micro, self.rank, 7])
             batch.obs.images = torch.from_numpy(random_shift(batch.obs.images.numpy(), self.shift, rng))
+        if self.view_swap:
+            # the sample keeps its instruction, state, actions and priors; only what it sees is another scene's
+            src = torch.from_numpy(view_swap_sources(len(idx), self.view_swap,
+                                                     np.random.default_rng([self.seed, step, micro, self.rank, 13])))
+            batch.obs.images = batch.obs.images[src]
+            if batch.obs.encoded is not None:
+                enc = batch.obs.encoded
+                batch.obs.encoded = replace(enc, **{k: getattr(enc, k)[src] for k in VIEW_FIELDS})
         return batch

@@ -95,6 +95,7 @@ class TrainRun:
     dropout: float = 0.3
     dropout_mode: str = "independent"  # SteeringConfig.dropout_mode: "joint" drops both priors with one draw
     shift_aug: int = 0
+    view_swap: float = 0.0  # share of samples shown another sample's view (the priors kept): BatchLoader.view_swap
     action_horizon: int = 10
     optim: TrainConfig = TrainConfig()
     resume: bool = False
@@ -108,6 +109,8 @@ class TrainRun:
 
     def __post_init__(self):
         object.__setattr__(self, "extra_data", tuple(str(d) for d in self.extra_data or ()))
+        if not 0.0 <= self.view_swap < 1.0:
+            raise ValueError(f"--view-swap: expected a share in [0, 1), got {self.view_swap}")
 
     @property
     def stale(self) -> tuple[int, int] | None:
@@ -158,6 +161,10 @@ def _add_model_arguments(p: argparse.ArgumentParser) -> None:
                         "joint: one draw drops both (both present in 70 %%, as at test time); docs/design.md")
     p.add_argument("--shift-aug", type=int, default=TrainRun.shift_aug,
                    help="random-shift image augmentation, pixels (0 = off)")
+    p.add_argument("--view-swap", type=float, default=TrainRun.view_swap, metavar="P",
+                   help="share of training samples whose images (their encoding) are another sample's, the "
+                        "instruction, state, actions and WAM priors kept: teaches a steered policy to fall back "
+                        "on the priors when its own view disagrees with them (0 = off; docs/design.md)")
     p.add_argument("--action-horizon", type=int, default=TrainRun.action_horizon, help="K")
 
 
@@ -348,6 +355,8 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
         settings["extra_data"] = list(job.extra_data)
     if job.stale_prior:  # only then, so that runs from before the option resume as they were
         settings["stale"] = list(job.stale)
+    if job.view_swap:  # the same
+        settings["view_swap"] = job.view_swap
     if job.strategy != "ddp":
         settings["strategy"] = job.strategy
         settings["fsdp"] = {"param_dtype": job.fsdp_param_dtype,
@@ -417,7 +426,8 @@ def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> Ba
                     else encode_frames(model.backbone.encoder, ds, progress=progress))
     tc = job.optim
     return BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
-                       info.rank, info.world_size, shift=job.shift_aug, features=features, stale=job.stale)
+                       info.rank, info.world_size, shift=job.shift_aug, features=features, stale=job.stale,
+                       view_swap=job.view_swap)
 
 
 def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: TrainState, save, info) -> None:

@@ -11,6 +11,13 @@
                   hands it the expert's next actions from the simulator's state. If steering by the oracle does not
                   beat `baseline`, the steering itself is the bottleneck, not the WAM.
 
+    --kind shuffled  the training half of `full@shuffled-prior`: a copy of a prior cache in which every frame's prior
+                  (latent and trajectory) is the one cached for the same frame index of another episode of the same
+                  task (the last frame when that episode is shorter): the same instruction, or for an instruction
+                  no other episode has, the one sharing the most words with it. The priors keep their statistics and their
+                  task, and lose what they say about this scene. A policy trained on it and evaluated with the real
+                  WAM online tells steering by information from steering by a plausible-looking signal.
+
 The null control is an ordinary WAM directory (`load_wam` reads it, `precompute` caches it, `eval --wam` runs it);
 the oracle one an ordinary prior cache (`train --priors`).
 """
@@ -19,6 +26,8 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+import numpy as np
 
 
 def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
@@ -44,8 +53,6 @@ def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
 def make_oracle_cache(priors: str | Path, data: str | Path, out: str | Path, horizon: int = 10) -> dict:
     """A copy of the prior cache `priors` (of dataset `data`) with trajectory = each frame's recorded next `horizon`
     actions (raw units) and trajectory_mask = which of them lie inside the episode; -> its manifest."""
-    import numpy as np
-
     from worldpilot.data.dataset import LeRobotDataset
     from worldpilot.wam.cache import CacheWriter, PriorCache
 
@@ -74,21 +81,84 @@ def make_oracle_cache(priors: str | Path, data: str | Path, out: str | Path, hor
     return PriorCache(out).manifest
 
 
+def word_overlap(a: str, b: str) -> float:
+    """Jaccard overlap of two instructions' word sets."""
+    x, y = set(a.lower().split()), set(b.lower().split())
+    return len(x & y) / max(1, len(x | y))
+
+
+def shuffled_sources(ds, seed: int = 0) -> np.ndarray:
+    """Per frame position of `ds`, the position whose prior it gets under `--kind shuffled`: the same frame index
+    (clamped to the other episode's last frame) of another episode of the same task. Episodes with the same
+    instruction are paired by a seeded derangement; an episode whose instruction no other episode has takes the
+    episode whose instruction shares the most words with its own (the same task family: "slide the red cylinder
+    to the left" for "slide the yellow block to the left"), ties drawn by the seed."""
+    rng = np.random.default_rng([seed, 23])
+    by_task: dict[str, list[int]] = {}
+    for e, ep in enumerate(ds.episodes):
+        by_task.setdefault(ep["task"], []).append(e)
+    partner = np.arange(len(ds.episodes))
+    for task, eps in by_task.items():
+        if len(eps) > 1:  # a random cyclic shift of a shuffled order: nobody keeps their own episode
+            order = rng.permutation(eps)
+            partner[order] = np.roll(order, -int(rng.integers(1, len(eps))))
+        elif len(ds.episodes) > 1:
+            score = np.array([word_overlap(task, ep["task"]) if e != eps[0] else -1.0
+                              for e, ep in enumerate(ds.episodes)])
+            partner[eps[0]] = rng.choice(np.flatnonzero(score == score.max()))
+    src = np.empty(len(ds), np.int64)
+    for e, ep in enumerate(ds.episodes):
+        other = ds.episodes[partner[e]]
+        src[ep["from"]:ep["to"]] = other["from"] + np.minimum(np.arange(ep["length"]), other["length"] - 1)
+    return src
+
+
+def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, seed: int = 0) -> dict:
+    """A copy of the prior cache `priors` (of dataset `data`) in which each frame carries the prior of
+    `shuffled_sources`' frame; -> its manifest."""
+    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.wam.cache import INDEX_FIELDS, CacheWriter, PriorCache
+
+    ds = LeRobotDataset(data)
+    src = PriorCache(priors, expect={"dataset_fingerprint": ds.fingerprint})
+    m = src.manifest
+    header = {k: v for k, v in m.items() if k not in ("shards", "complete")}
+    header.update(source="shuffled", shuffled_of=m.get("source"), shuffle_seed=seed)
+    prior_fields = tuple(f for f in m["fields"] if f not in INDEX_FIELDS)
+    sources, global_index = shuffled_sources(ds, seed), np.array([ds[i]["index"] for i in range(len(ds))])
+    writer = CacheWriter(out, header)
+    for shard in range(writer.num_shards):
+        if writer.is_done(shard):
+            continue
+        rows = np.asarray(writer.rows(shard))
+        arrays = src.get_numpy(global_index[sources[rows]], prior_fields)
+        writer.write_shard(shard, {"index": global_index[rows],
+                                   "episode_index": np.array([ds[int(i)]["episode_index"] for i in rows]),
+                                   "frame_index": np.array([ds[int(i)]["frame_index"] for i in rows]),
+                                   **{f: np.asarray(arrays[f]) for f in prior_fields}})
+    writer.finalize()
+    return PriorCache(out).manifest
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--kind", default="null", choices=("null", "oracle"), help="which control (see above)")
+    p.add_argument("--kind", default="null", choices=("null", "oracle", "shuffled"),
+                   help="which control (see above)")
     p.add_argument("--wam", default=None, help="null: the feature WAM the control stands beside")
-    p.add_argument("--priors", default=None, help="oracle: the prior cache whose latents it keeps")
-    p.add_argument("--data", default=None, help="oracle: the dataset of that cache (its recorded actions)")
-    p.add_argument("--out", required=True, help="the control's WAM directory (null) or prior cache (oracle)")
+    p.add_argument("--priors", default=None, help="oracle, shuffled: the prior cache it is made from")
+    p.add_argument("--data", default=None, help="oracle, shuffled: the dataset of that cache (its recorded actions, "
+                                                "its episodes and tasks)")
+    p.add_argument("--seed", type=int, default=0, help="shuffled: the seed of the episode pairing")
+    p.add_argument("--out", required=True, help="the control's WAM directory (null) or prior cache (oracle, shuffled)")
 
 
 def run(args) -> int:
-    if args.kind == "oracle":
+    if args.kind in ("oracle", "shuffled"):
         if not (args.priors and args.data):
-            raise SystemExit("wam-control --kind oracle: expected --priors CACHE and --data DATASET, found "
+            raise SystemExit(f"wam-control --kind {args.kind}: expected --priors CACHE and --data DATASET, found "
                              f"--priors {args.priors!r} --data {args.data!r}")
-        m = make_oracle_cache(args.priors, args.data, args.out)
-        print(f"oracle prior cache written to {args.out} ({m['num_frames']} frames)")
+        m = (make_oracle_cache(args.priors, args.data, args.out) if args.kind == "oracle"
+             else make_shuffled_cache(args.priors, args.data, args.out, args.seed))
+        print(f"{args.kind} prior cache written to {args.out} ({m['num_frames']} frames)")
         return 0
     if not args.wam:
         raise SystemExit("wam-control --kind null: expected --wam WAM (a feature WAM directory), found none")
