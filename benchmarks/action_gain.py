@@ -15,7 +15,7 @@ import argparse
 import numpy as np
 import torch
 
-from worldpilot.policy import Policy
+from worldpilot.runtime.policy import Policy
 from worldpilot.sim.tabletop import TabletopEnv
 from worldpilot.sim.tabletop.env import POS_SCALE
 

@@ -16,7 +16,7 @@ import os
 import numpy as np
 import torch
 
-from worldpilot.policy import Policy
+from worldpilot.runtime.policy import Policy
 from worldpilot.sim.perturbations import Perturbation
 from worldpilot.sim.tabletop import TASKS, TabletopEnv
 

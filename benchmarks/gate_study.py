@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from worldpilot.eval import report
-from worldpilot.study import GRIDS, Cell, _cell_commands
+from worldpilot.experiments.study import GRIDS, Cell, _cell_commands
 
 HARD = ["--axes", "camera,noise,layout", "--levels", "4,5", "--no-id"]
 

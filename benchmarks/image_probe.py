@@ -34,7 +34,7 @@ import torch
 
 from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.data.normalize import ACTION_KEY
-from worldpilot.policy import Policy
+from worldpilot.runtime.policy import Policy
 
 
 def load(checkpoint: str, wam: str | None) -> tuple[Policy, str | None]:

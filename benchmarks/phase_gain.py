@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from action_gain import encoder_offset, gain  # a sibling script: benchmarks/ is on sys.path when run as one
 
-from worldpilot.policy import Policy
+from worldpilot.runtime.policy import Policy
 from worldpilot.sim.collect import episode_seed
 from worldpilot.sim.tabletop import TabletopEnv, make_expert
 from worldpilot.sim.tabletop.tasks import TASKS

@@ -39,7 +39,7 @@ import numpy as np
 
 from worldpilot.eval import report
 from worldpilot.eval.suite import evaluate
-from worldpilot.prior_plan import PriorPlan
+from worldpilot.runtime.prior_plan import PriorPlan
 
 
 def _ints(text: str) -> list[int]:

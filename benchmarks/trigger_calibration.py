@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from worldpilot.eval.suite import evaluate
-from worldpilot.prior_plan import PriorPlan
+from worldpilot.runtime.prior_plan import PriorPlan
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,3 +26,38 @@ def test_the_traceback_is_one_variable_away(tmp_path, monkeypatch):
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")
     with pytest.raises(DatasetError, match="info.json"):
         main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--preset", "baseline"])
+
+
+def test_the_library_raises_user_errors_and_never_exits():
+    """Every boundary's error class is a `UserError` (the CLI catches the family by type, not by name), and no
+    module outside cli.py raises SystemExit: a library call that meets bad input raises, it never ends the process."""
+    import ast
+    from pathlib import Path
+
+    from worldpilot.checkpoint import CheckpointError
+    from worldpilot.data.dataset import DatasetError
+    from worldpilot.data.keymap import KeyMapError
+    from worldpilot.data.normalize import NormalizationError
+    from worldpilot.errors import UserError
+    from worldpilot.runtime.policy import ObservationError
+    from worldpilot.sim.collect import CollectError
+    from worldpilot.sim.grounding import GroundingError
+    from worldpilot.wam.cache import PriorCacheError
+    from worldpilot.wam.common import WamCheckpointError
+
+    family = (CheckpointError, DatasetError, KeyMapError, NormalizationError, ObservationError, CollectError,
+              GroundingError, PriorCacheError, WamCheckpointError)
+    assert all(issubclass(e, UserError) for e in family)
+    assert issubclass(KeyMapError, ValueError) and issubclass(CheckpointError, RuntimeError)  # the old bases kept
+    root = Path(__file__).resolve().parents[1] / "worldpilot"
+    exits = [f"{p.relative_to(root)}:{n.lineno}" for p in sorted(root.rglob("*.py")) if p.name != "cli.py"
+             for n in ast.walk(ast.parse(p.read_text())) if isinstance(n, ast.Raise) and n.exc is not None
+             and "SystemExit" in ast.unparse(n.exc)]
+    assert exits == []
+
+
+def test_a_library_user_error_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("WORLDPILOT_TRACEBACK", raising=False)
+    rc = main(["study", "--grid", "smoke", "--out", str(tmp_path / "s"), "--seeds", "one"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "worldpilot study: error: study: --seeds expects comma-separated integers, found 'one'" in err

@@ -4,6 +4,7 @@ parallel test run can put them beside the tabletop's demo)."""
 import json
 
 from worldpilot.cli import main
+from worldpilot.errors import UserError
 
 
 def test_demo_smoke_on_metaworld_from_its_shipped_encoder_reports_mt10(tmp_path, capsys):
@@ -27,18 +28,19 @@ def test_demo_smoke_on_metaworld_from_its_shipped_encoder_reports_mt10(tmp_path,
     assert "Pretrained encoder (shipped)" in summary
 
 
-def test_libero_presets_fit_its_envs_and_refuse_a_shipped_encoder(tmp_path, capsys):
+def test_libero_presets_fit_its_envs_and_refuse_a_shipped_encoder(tmp_path, capsys, monkeypatch):
     """`demo --suite libero`: its own sizes (an env holds ~0.9 GB, so few in lockstep; its encoder trained in the
     demo), and `--encoder pretrained` names the missing encoder before anything runs."""
     import pytest
 
-    from worldpilot.demo import LIBERO_EVAL_MAX_STEPS, preset_for
+    from worldpilot.experiments.demo import LIBERO_EVAL_MAX_STEPS, preset_for
 
     for name in ("smoke", "default", "long"):
         pr = preset_for("libero", name)
         assert pr.encoder == "train" and pr.eval_envs <= 4 and pr.curve_points == 0
     assert preset_for("libero", "default").demos < preset_for("libero", "long").demos
     assert LIBERO_EVAL_MAX_STEPS <= 280  # LIBERO-Object's own limit
-    with pytest.raises(SystemExit, match="no encoder ships for suite 'libero'"):
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match="no encoder ships for suite 'libero'"):
         main(["demo", "--suite", "libero", "--preset", "smoke", "--encoder", "pretrained",
               "--out", str(tmp_path / "d")])

@@ -118,7 +118,7 @@ def test_resume_skips_finished_episodes(run_dir, tmp_path):
 
 
 def test_batched_inference_matches_per_env(run_dir):
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
     from worldpilot.sim.tabletop import TASKS
 
     specs = plan_episodes(list(TASKS), ["id", "camera"], [2], episodes=2)  # 4 episodes
@@ -145,7 +145,7 @@ def test_batched_inference_matches_per_env(run_dir):
 
 
 def test_server_path_matches_in_process(run_dir, tmp_path):
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
     from worldpilot.serve.server import PolicyServer
 
     kw = {"episodes": 1, "axes": [], "levels": [1, 2], "max_steps": 6, "replan_every": 3, "workers": 1,

@@ -133,7 +133,8 @@ def test_joint_dropout_drops_both_priors_together():
 def test_drop_prior_puts_the_null_in_place(tmp_path):
     from helpers import write_full_run
 
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
+    from worldpilot.runtime.prior_plan import PriorPlan
     from worldpilot.types import WamPrior
 
     root = write_full_run(tmp_path)
@@ -143,7 +144,7 @@ def test_drop_prior_puts_the_null_in_place(tmp_path):
            "instruction": "open the drawer"}
     noise = rng.standard_normal((10, 5)).astype(np.float32)
     keep = Policy.from_checkpoint(root / "run")
-    drop = Policy.from_checkpoint(root / "run", prior_drop=("trajectory",))
+    drop = Policy.from_checkpoint(root / "run", plan=PriorPlan(drop=("trajectory",)))
     assert not np.allclose(keep.infer(obs, noise=noise)["actions"], drop.infer(obs, noise=noise)["actions"])
     # the dropped policy acts exactly as the model given the same prior with no trajectory
     p_obs, wam_obs = drop.to_observations([obs])
@@ -153,4 +154,4 @@ def test_drop_prior_puts_the_null_in_place(tmp_path):
     want = keep.normalizer.unnormalize("action", want.numpy())[0]
     np.testing.assert_allclose(drop.infer(obs, noise=noise)["actions"], want, atol=1e-5)
     with pytest.raises(ValueError, match="drop_prior"):
-        Policy.from_checkpoint(root / "run", prior_drop=("image",))
+        Policy.from_checkpoint(root / "run", plan=PriorPlan(drop=("image",)))

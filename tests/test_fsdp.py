@@ -16,6 +16,7 @@ import torch
 from safetensors.torch import load_file
 
 from worldpilot.cli import main
+from worldpilot.errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1",
@@ -99,7 +100,7 @@ def test_fsdp_resume_continues_exactly_and_the_export_acts(data, tiny_dir, launc
     ea = load_file(launched / "straight" / "checkpoint" / "model.safetensors")
     eb = load_file(launched / "killed" / "checkpoint" / "model.safetensors")
     assert ea.keys() == eb.keys() and all(torch.equal(ea[k], eb[k]) for k in ea)
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
 
     policy = Policy.from_checkpoint(launched / "killed")  # the format of a DDP run's checkpoint
     assert policy.model.cfg.backbone.kind == "hf" and json.loads(
@@ -129,7 +130,7 @@ def refused(capsys, data, out, *extra) -> str:
     return capsys.readouterr().err
 
 
-def test_fsdp_as_a_world_of_one_and_what_it_refuses(data, tmp_path, capsys):
+def test_fsdp_as_a_world_of_one_and_what_it_refuses(data, tmp_path, capsys, monkeypatch):
     in_process(data, tmp_path / "ddp")
     in_process(data, tmp_path / "fsdp", "--strategy", "fsdp")  # no torchrun: a one-process group
     assert not torch.distributed.is_initialized()  # and it is gone again
@@ -148,9 +149,10 @@ def test_fsdp_as_a_world_of_one_and_what_it_refuses(data, tmp_path, capsys):
     assert "__0_0.distcp: sha256 does not match state.json" in refused(
         capsys, data, tmp_path / "fsdp", "--strategy", "fsdp", "--resume", "--steps", "3")
     assert not torch.distributed.is_initialized()
-    with pytest.raises(SystemExit, match="--fsdp-param-dtype / --activation-checkpointing: expected with"):
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match="--fsdp-param-dtype / --activation-checkpointing: expected with"):
         in_process(data, tmp_path / "x", "--fsdp-param-dtype", "bfloat16")
-    with pytest.raises(SystemExit, match="--verify-sync: compares DDP replicas, found --strategy fsdp"):
+    with pytest.raises(UserError, match="--verify-sync: compares DDP replicas, found --strategy fsdp"):
         in_process(data, tmp_path / "x", "--strategy", "fsdp", "--verify-sync")
 
 

@@ -20,6 +20,7 @@ from safetensors.torch import load_file
 
 from worldpilot.checkpoint import CheckpointError
 from worldpilot.config import BackboneConfig
+from worldpilot.errors import UserError
 from worldpilot.model.backbone import FILM_RANGE, FiLMConvBlock, GroundedEncoder
 from worldpilot.sim import grounding as G
 from worldpilot.sim.grounding import (
@@ -260,7 +261,7 @@ def test_grounding_set_resumes_to_the_same_arrays_and_is_checked(tmp_path):
 # 3. pretraining learns to ground
 # ---------------------------------------------------------------------------------------------------------------
 
-def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, capsys):
+def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, capsys, monkeypatch):
     from worldpilot.cli import main
     from worldpilot.config import make_config
     from worldpilot.model.world_pilot import WorldPilot
@@ -386,9 +387,10 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
         load_encoder(bad, cfg)
     with pytest.raises(CheckpointError, match="missing"):
         load_encoder(tmp_path / "no-encoder", cfg)
-    with pytest.raises(SystemExit, match="--scenes"):
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match="--scenes"):
         main(["pretrain-encoder", "--out", str(tmp_path / "tiny"), "--scenes", "100", "--quiet"])
-    with pytest.raises(SystemExit, match="expected no --randomize with --suite metaworld, found --randomize appearance"):
+    with pytest.raises(UserError, match="expected no --randomize with --suite metaworld, found --randomize appearance"):
         main(["pretrain-encoder", "--out", str(tmp_path / "mw"), "--suite", "metaworld", "--randomize", "appearance"])
     assert not (tmp_path / "mw").exists()  # refused before anything is written
 

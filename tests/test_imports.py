@@ -5,7 +5,10 @@ not from the design. A package `__init__` is a module of its own (`worldpilot.ev
 points at the submodule `pkg.name` when there is one, else at the package.
 
 The rules: only `train/` imports `worldpilot.train`; what `serve/` loads reaches neither `train/` nor `sim/`;
-`eval/` uses `serve/` only as a client of a server; no two files import each other, directly or round a circle.
+`eval/` uses `serve/` only as a client of a server; the runtime (`runtime/`: policy, broker, prior plan) reaches
+none of `train/`, `sim/`, `eval/`, `serve/` and `experiments/`; nothing outside `experiments/` imports it (the
+demo and the study are built on the library, never the other way round); no two files import each other,
+directly or round a circle.
 """
 
 import ast
@@ -13,6 +16,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SERVE_CLIENT = ("worldpilot.serve.client",)  # what eval/ may import from serve/
+RUNTIME_NEVER = ("train", "sim", "eval", "serve", "experiments")  # what runtime/ never reaches
 
 
 def module_files(root: Path, package: str = "worldpilot") -> dict[str, Path]:
@@ -68,6 +72,13 @@ def rule_violations(graph: dict[str, set[str]]) -> list[str]:
             out += [f"{mod} reaches {t} (the server loads neither training nor the simulator)"
                     for t in sorted(reachable(graph, mod))
                     if in_package(t, "worldpilot.train") or in_package(t, "worldpilot.sim")]
+        if in_package(mod, "worldpilot.runtime"):
+            out += [f"{mod} reaches {t} (the runtime is loaded by eval and serve alike: it reaches no "
+                    f"{t.split('.')[1]}/)" for t in sorted(reachable(graph, mod))
+                    if any(in_package(t, f"worldpilot.{p}") for p in RUNTIME_NEVER)]
+        if not in_package(mod, "worldpilot.experiments"):
+            out += [f"{mod} imports {t} (the library never imports the experiments built on it)"
+                    for t in sorted(targets) if in_package(t, "worldpilot.experiments")]
         if in_package(mod, "worldpilot.eval"):
             out += [f"{mod} imports {t} (evaluation uses serve/ only as a client: {list(SERVE_CLIENT)})"
                     for t in sorted(targets) if in_package(t, "worldpilot.serve") and t not in SERVE_CLIENT]
@@ -111,7 +122,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_the_graph_is_read():
     graph = import_graph(REPO)
     assert "worldpilot.eval.rollout" in graph["worldpilot.eval.suite"]  # a top-level import
-    assert "worldpilot.policy" in graph["worldpilot.serve.server"]  # an import inside a function
+    assert "worldpilot.runtime.policy" in graph["worldpilot.serve.server"]  # an import inside a function
     assert "worldpilot.serve.msgpack_numpy" in graph["worldpilot.serve.client"]  # from a package import a module
 
 
@@ -137,25 +148,33 @@ def _tree(root: Path, files: dict[str, str]) -> Path:
 def test_checks_report_broken_rules_and_circles(tmp_path):
     root = _tree(tmp_path, {
         "worldpilot/__init__.py": "",
-        "worldpilot/policy.py": "def f():\n    from worldpilot.train.checkpoint import load\n",
+        "worldpilot/runtime/policy.py": "def f():\n    from worldpilot.train.checkpoint import load\n",
         "worldpilot/train/__init__.py": "",
-        "worldpilot/train/checkpoint.py": "from worldpilot.policy import f\n",
+        "worldpilot/train/checkpoint.py": "from worldpilot.runtime.policy import f\n",
         "worldpilot/serve/__init__.py": "",
-        "worldpilot/serve/server.py": "import worldpilot.policy\n",
+        "worldpilot/serve/server.py": "import worldpilot.runtime.policy\n",
         "worldpilot/serve/client.py": "",
         "worldpilot/serve/broker.py": "from . import client\n",
         "worldpilot/sim/__init__.py": "",
         "worldpilot/eval/__init__.py": "",
         "worldpilot/eval/rollout.py": "from worldpilot.serve import broker, client\nfrom .report import x\n",
         "worldpilot/eval/report.py": "from worldpilot.eval.rollout import y\nfrom worldpilot import sim\n",
+        "worldpilot/runtime/broker.py": "from worldpilot.eval import report\n",
+        "worldpilot/experiments/__init__.py": "",
+        "worldpilot/experiments/demo.py": "from worldpilot.runtime import broker\n",
+        "worldpilot/data/reader.py": "from worldpilot.experiments.demo import x\n",
     })
     graph = import_graph(root)
     assert graph["worldpilot.serve.broker"] == {"worldpilot.serve.client"}  # relative import resolved
     assert graph["worldpilot.eval.report"] == {"worldpilot.eval.rollout", "worldpilot.sim"}
     found = rule_violations(graph)
-    assert any(v.startswith("worldpilot.policy imports worldpilot.train.checkpoint") for v in found)
+    assert any(v.startswith("worldpilot.runtime.policy imports worldpilot.train.checkpoint") for v in found)
     assert any(v.startswith("worldpilot.serve.server reaches worldpilot.train.checkpoint") for v in found)
     assert any(v.startswith("worldpilot.eval.rollout imports worldpilot.serve.broker") for v in found)
     assert not any(v.startswith("worldpilot.eval.rollout imports worldpilot.serve.client") for v in found)  # allowed
+    assert any(v.startswith("worldpilot.runtime.broker reaches worldpilot.eval.report") for v in found)
+    assert any(v.startswith("worldpilot.runtime.broker reaches worldpilot.sim") for v in found)  # through eval
+    assert any(v.startswith("worldpilot.data.reader imports worldpilot.experiments.demo") for v in found)
+    assert not any(v.startswith("worldpilot.experiments.demo imports") for v in found)  # allowed
     assert cycles(graph) == [["worldpilot.eval.report", "worldpilot.eval.rollout"],
-                             ["worldpilot.policy", "worldpilot.train.checkpoint"]]
+                             ["worldpilot.runtime.policy", "worldpilot.train.checkpoint"]]

@@ -109,7 +109,7 @@ def test_the_libero_key_map_reads_both_layouts(libero):
 
 
 def test_train_on_it_and_serve_its_camera_names(libero, tmp_path):
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
 
     args = ["train", "--data", str(libero), "--key-map", "libero", "--preset", "baseline", "--out", str(tmp_path / "r"),
             "--batch-size", "4", "--steps", "2", "--threads", "1", "--quiet"]

@@ -202,7 +202,10 @@ def _zero_policy():
 class _ZeroPolicy:
     metadata = {"action_horizon": 4, "action_dim": 4, "image_size": 32}
 
-    def infer_batch(self, obs, noise=None):
+    def infer(self, obs, noise=None, stream=None):
+        return self.infer_batch([obs])[0]
+
+    def infer_batch(self, obs, noise=None, streams=None):
         assert all(o["state"].shape == (4,) for o in obs)
         return [{"actions": np.zeros((4, 4), np.float32)} for _ in obs]
 

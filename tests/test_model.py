@@ -206,7 +206,7 @@ def test_the_wam_stays_outside_the_policy_network_frozen():
     import numpy as np
 
     from worldpilot.data.normalize import Normalizer
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
     from worldpilot.wam.config import WamConfig
     from worldpilot.wam.tiny_wam import TinyWAM
 

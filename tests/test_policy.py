@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from helpers import write_full_run
 
-from worldpilot.policy import ObservationError, Policy
+from worldpilot.runtime.policy import ObservationError, Policy
 
 
 @pytest.fixture(scope="module")

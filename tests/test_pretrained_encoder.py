@@ -13,7 +13,8 @@ import torch
 
 from worldpilot.checkpoint import CheckpointError
 from worldpilot.config import make_config
-from worldpilot.demo import PRESETS, PRETRAINED_ENCODER
+from worldpilot.errors import UserError
+from worldpilot.experiments.demo import PRESETS, PRETRAINED_ENCODER
 from worldpilot.sim.grounding import make_shard
 from worldpilot.sim.tabletop.tasks import TASKS
 from worldpilot.train.pretrain_encoder import _evaluate, check_encoder_config, load_encoder, load_grounded_encoder
@@ -52,15 +53,16 @@ def test_corrupt_shipped_encoder_is_refused(tmp_path):
 
 
 def test_demo_names_the_rebuild_when_the_shipped_encoder_is_damaged(tmp_path, monkeypatch):
-    import worldpilot.demo as demo
+    import worldpilot.experiments.demo as demo
 
     (tmp_path / "encoder.json").write_bytes((PRETRAINED_ENCODER / "encoder.json").read_bytes())
     (tmp_path / "encoder.safetensors").write_bytes(b"not the weights")
     monkeypatch.setitem(demo.PRETRAINED_ENCODERS, "tabletop", tmp_path)
     monkeypatch.setitem(demo.PRETRAINED_ENCODERS, "metaworld", tmp_path)
-    with pytest.raises(SystemExit, match="make pretrained-encoder` or"):
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match="make pretrained-encoder` or"):
         demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, [])
-    with pytest.raises(SystemExit, match="make pretrained-encoder-metaworld"):
+    with pytest.raises(UserError, match="make pretrained-encoder-metaworld"):
         demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, [], "metaworld")
     (tmp_path / "encoder.safetensors").write_bytes((PRETRAINED_ENCODER / "encoder.safetensors").read_bytes())
     assert demo._encoder(None, PRESETS["default"], "pretrained", tmp_path / "out", 0, []) == tmp_path
@@ -68,7 +70,7 @@ def test_demo_names_the_rebuild_when_the_shipped_encoder_is_damaged(tmp_path, mo
 
 def test_shipped_metaworld_encoder_reads_metaworlds_state_and_still_sees_its_sim():
     """worldpilot/pretrained/metaworld_encoder (`make pretrained-encoder-metaworld`), on 40 MT10 scenes it never saw."""
-    from worldpilot.demo import PRETRAINED_ENCODERS
+    from worldpilot.experiments.demo import PRETRAINED_ENCODERS
     from worldpilot.sim.metaworld import MT10, MetaworldEnv
     from worldpilot.sim.metaworld.grounding import make_shard as metaworld_shard
 

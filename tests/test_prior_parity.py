@@ -26,7 +26,7 @@ from worldpilot.config import make_config
 from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.model.world_pilot import WorldPilot
-from worldpilot.policy import Policy
+from worldpilot.runtime.policy import Policy
 from worldpilot.sim import collect
 from worldpilot.train.loader import collate
 from worldpilot.train.priors import open_prior_source

@@ -5,9 +5,9 @@ import pytest
 import torch
 from helpers import write_full_run
 
-from worldpilot.policy import Policy
-from worldpilot.prior_plan import PriorPlan
-from worldpilot.prior_reuse import PriorReuse
+from worldpilot.runtime.policy import Policy
+from worldpilot.runtime.prior_plan import PriorPlan
+from worldpilot.runtime.prior_reuse import PriorReuse
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def obs(seed=0, state_shift=0.0):
 
 
 def test_a_reused_prior_gives_the_chunk_of_passing_that_prior_explicitly(run_dir):
-    policy = Policy.from_checkpoint(run_dir, prior_every=3)
+    policy = Policy.from_checkpoint(run_dir, plan=PriorPlan(every=3))
     noise = np.random.default_rng(1).normal(size=(2, 1, 10, 5)).astype(np.float32)
     first = policy.infer(obs(0), noise=noise[0], stream="robot")
     held = policy.reuse._held["robot"].prior  # what the WAM said at the first decision
@@ -40,7 +40,7 @@ def test_a_reused_prior_gives_the_chunk_of_passing_that_prior_explicitly(run_dir
 
 
 def test_streams_hold_their_own_priors_and_requery_when_due(run_dir):
-    policy = Policy.from_checkpoint(run_dir, prior_every=2)
+    policy = Policy.from_checkpoint(run_dir, plan=PriorPlan(every=2))
     noise = np.zeros((2, 10, 5), np.float32)
     pattern = []
     for step in range(4):
@@ -53,7 +53,7 @@ def test_streams_hold_their_own_priors_and_requery_when_due(run_dir):
     outs = policy.infer_batch([obs(22), obs(23)], noise=noise, streams=["a", "c"])
     assert [o["prior"]["queried"] for o in outs] == [False, False]
     # stream "b"'s prior, held from decision 2, is not changed by the others'
-    alone = Policy.from_checkpoint(run_dir, prior_every=2)
+    alone = Policy.from_checkpoint(run_dir, plan=PriorPlan(every=2))
     alone.infer(obs(12), noise=noise[1], stream="b")
     torch.testing.assert_close(policy.reuse._held["b"].prior.latent, alone.reuse._held["b"].prior.latent, atol=1e-5,
                                rtol=1e-5)
@@ -64,7 +64,7 @@ def test_streams_hold_their_own_priors_and_requery_when_due(run_dir):
 
 
 def test_a_moved_state_triggers_a_fresh_prior(run_dir):
-    policy = Policy.from_checkpoint(run_dir, prior_every=100, prior_trigger=1.0)
+    policy = Policy.from_checkpoint(run_dir, plan=PriorPlan(every=100, trigger=1.0))
     noise = np.zeros((10, 5), np.float32)
     assert policy.infer(obs(0), noise=noise, stream="r")["prior"]["queried"]
     assert not policy.infer(obs(0), noise=noise, stream="r")["prior"]["queried"]  # same state: reuse
@@ -107,7 +107,7 @@ def test_the_server_holds_one_prior_per_connection(run_dir):
     from worldpilot.serve.client import WebsocketClientPolicy
     from worldpilot.serve.server import PolicyServer
 
-    policy = Policy.from_checkpoint(run_dir, prior_every=2)
+    policy = Policy.from_checkpoint(run_dir, plan=PriorPlan(every=2))
     with PolicyServer(policy, port=0) as srv:
         a, b = (WebsocketClientPolicy(f"ws://127.0.0.1:{srv.port}") for _ in range(2))
         seen = {"a": [], "b": []}
@@ -126,7 +126,7 @@ def test_the_server_holds_one_prior_per_connection(run_dir):
 
 def test_a_held_prior_keeps_every_field():
     """select / stack keep each field in place (the WAM's uncertainty too: a reusing gated policy stays gated)."""
-    from worldpilot.prior_reuse import PRIOR_FIELDS, select_prior, stack_priors
+    from worldpilot.runtime.prior_reuse import PRIOR_FIELDS, select_prior, stack_priors
     from worldpilot.types import WamPrior
 
     g = torch.Generator().manual_seed(0)
@@ -142,7 +142,7 @@ def test_a_held_prior_keeps_every_field():
 def test_the_wam_beside_the_policy_serves_the_freshest_finished_prior(run_dir):
     """prior_async: a stream's first decision waits for its prior; later ones take the freshest finished prior at
     once (its age counted from the observation it was computed on) while the WAM works on the current one."""
-    policy = Policy.from_checkpoint(run_dir, prior_async=True)
+    policy = Policy.from_checkpoint(run_dir, plan=PriorPlan(asynchronous=True))
     noise = np.random.default_rng(2).normal(size=(3, 10, 5)).astype(np.float32)
     first = policy.infer(obs(0), noise=noise[0], stream="r")
     assert first["prior"] == {"queried": True, "age": 0}
@@ -158,13 +158,13 @@ def test_the_wam_beside_the_policy_serves_the_freshest_finished_prior(run_dir):
     torch.testing.assert_close(held.latent, want.latent, atol=1e-5, rtol=1e-5)
     assert policy.metadata["prior_async"] is True
     with pytest.raises(ValueError, match="prior_async"):
-        Policy.from_checkpoint(run_dir, prior_async=True, prior_every=2)
+        Policy.from_checkpoint(run_dir, plan=PriorPlan(asynchronous=True, every=2))
 
 
 def test_a_changed_image_triggers_a_fresh_prior_through_the_vla_features(run_dir):
     """The feature trigger watches the backbone's own pooled H: the same observation reuses the prior, another
     camera image (same state, same instruction) re-queries it."""
-    policy = Policy.from_checkpoint(run_dir, prior_every=100, prior_feature_trigger=0.05)
+    policy = Policy.from_checkpoint(run_dir, plan=PriorPlan(every=100, feature_trigger=0.05))
     noise = np.zeros((10, 5), np.float32)
     same, other = obs(0), obs(0)
     other["agentview"] = obs(7)["agentview"]
@@ -189,7 +189,7 @@ def test_the_wam_stop_step_runs_fewer_denoising_steps_and_returns_that_steps_pre
     full = Policy.from_checkpoint(run_dir)
     n = full.wam_steps
     assert n >= 2 and full.latent_step == n
-    cut = Policy.from_checkpoint(run_dir, wam_stop_step=1)
+    cut = Policy.from_checkpoint(run_dir, plan=PriorPlan(stop_step=1))
     calls = []
     hook = cut.wam.dit.register_forward_hook(lambda *a: calls.append(1))
     _, w = cut.to_observations([obs(3)])
@@ -217,8 +217,8 @@ def test_the_wam_stop_step_runs_fewer_denoising_steps_and_returns_that_steps_pre
     want = normalize_prior(type(got)(latent=z2, trajectory=wam.unnormalize_action(a2)), cut.normalizer,
                            cut.model.cfg.action_dim)
     torch.testing.assert_close(got.trajectory, want.trajectory, atol=1e-5, rtol=1e-5)
-    whole = Policy.from_checkpoint(run_dir, wam_stop_step=n).prior_for(w, [11])
+    whole = Policy.from_checkpoint(run_dir, plan=PriorPlan(stop_step=n)).prior_for(w, [11])
     torch.testing.assert_close(whole.latent, full.prior_for(w, [11]).latent)
     assert cut.metadata["wam_stop_step"] == 1
     with pytest.raises(ValueError, match=f"wam_stop_step: .*1..{n}"):
-        Policy.from_checkpoint(run_dir, wam_stop_step=n + 1)
+        Policy.from_checkpoint(run_dir, plan=PriorPlan(stop_step=n + 1))

@@ -20,7 +20,7 @@ import torch
 import websockets
 from websockets.sync.client import connect
 
-from worldpilot.broker import ActionChunkBroker
+from worldpilot.runtime.broker import ActionChunkBroker
 from worldpilot.serve import msgpack_numpy
 from worldpilot.serve.client import ServerError, WebsocketClientPolicy
 from worldpilot.serve.protocol import seed_noise
@@ -64,7 +64,7 @@ def run_dir(tmp_path_factory):
 
 
 def load_policy(run_dir):
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
 
     return Policy.from_checkpoint(run_dir)
 
@@ -95,14 +95,14 @@ class Gated:
         self.policy, self.metadata = policy, policy.metadata
         self.gate, self.entered, self.batch_sizes = threading.Event(), threading.Event(), []
 
-    def infer(self, obs, noise=None):
-        return self.infer_batch([obs], None if noise is None else noise[None])[0]
+    def infer(self, obs, noise=None, stream=None):
+        return self.infer_batch([obs], None if noise is None else noise[None], None if stream is None else [stream])[0]
 
-    def infer_batch(self, obs_list, noise=None):
+    def infer_batch(self, obs_list, noise=None, streams=None):
         self.batch_sizes.append(len(obs_list))
         self.entered.set()
         assert self.gate.wait(20)
-        return self.policy.infer_batch(obs_list, noise)
+        return self.policy.infer_batch(obs_list, noise, streams)
 
     def reset(self):
         self.policy.reset()
@@ -265,10 +265,10 @@ def test_client_vanishing_mid_request_leaves_others_served(run_dir):
 class Exploding(Gated):
     """Raises inside the policy for one instruction."""
 
-    def infer_batch(self, obs_list, noise=None):
+    def infer_batch(self, obs_list, noise=None, streams=None):
         if any(o["instruction"] == "explode" for o in obs_list):
             raise RuntimeError("boom")
-        return self.policy.infer_batch(obs_list, noise)
+        return self.policy.infer_batch(obs_list, noise, streams)
 
 
 def test_a_request_that_breaks_the_policy_fails_alone(run_dir):

@@ -9,7 +9,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from worldpilot.broker import ActionChunkBroker
+from worldpilot.runtime.broker import ActionChunkBroker
 from worldpilot.serve import msgpack_numpy
 from worldpilot.serve.protocol import ObsSpec, RequestError, parse_request, seed_noise
 
@@ -17,8 +17,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_light_client_imports_without_torch_or_mujoco():
-    code = ("import sys; import worldpilot.serve.client, worldpilot.broker, worldpilot.serve.protocol; "
-            "heavy = sorted(m for m in ('torch', 'mujoco', 'worldpilot.policy') if m in sys.modules); "
+    code = ("import sys; import worldpilot.serve.client, worldpilot.runtime.broker, worldpilot.serve.protocol; "
+            "heavy = sorted(m for m in ('torch', 'mujoco', 'worldpilot.runtime.policy') if m in sys.modules); "
             "print(heavy); sys.exit(1 if heavy else 0)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -139,3 +139,27 @@ def test_broker_driven_by_hand_keeps_the_same_schedule():
         broker.act({})
     with pytest.raises(ValueError, match="exceeds"):
         broker.set_chunk(CountingPolicy(horizon=3).infer({}))
+
+
+def test_serve_and_eval_take_a_batch_policy_and_name_what_a_policy_lacks():
+    """`BatchPolicy` (runtime/interface.py) is asked for by its members, not by signatures: `Policy` is one; a
+    policy with only `infer` and `reset` is refused by the server and by evaluation, naming what it lacks."""
+    from worldpilot.eval.rollout import open_policy
+    from worldpilot.runtime.interface import MEMBERS, BatchPolicy
+    from worldpilot.runtime.policy import Policy
+    from worldpilot.serve.server import PolicyServer
+
+    assert all(hasattr(Policy, m) for m in MEMBERS) and not isinstance(CountingPolicy(), BatchPolicy)
+    with pytest.raises(TypeError, match="PolicyServer: CountingPolicy is not a BatchPolicy: it lacks metadata, "
+                                        "infer_batch"):
+        PolicyServer(CountingPolicy(), port=0)
+
+    class Source:
+        server = None
+
+        @staticmethod
+        def open():
+            return CountingPolicy()
+
+    with pytest.raises(TypeError, match="eval: CountingPolicy is not a BatchPolicy: it lacks metadata, infer_batch"):
+        open_policy(Source())

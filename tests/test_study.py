@@ -55,8 +55,8 @@ def test_the_breadth_grid_trains_baseline_at_breadth_on_the_clean_and_the_random
     `...-encoder` cell trains on the encoder the study pretrained instead of the shipped one."""
     import argparse
 
-    from worldpilot.demo import PRETRAINED_ENCODER
-    from worldpilot.study import GRIDS, _cell_commands
+    from worldpilot.experiments.demo import PRETRAINED_ENCODER
+    from worldpilot.experiments.study import GRIDS, _cell_commands
     from worldpilot.train.trainer import add_arguments, run_from_args
 
     paper = {c.name: c for c in GRIDS["paper"][0]}
@@ -92,7 +92,7 @@ def test_the_breadth_grid_trains_baseline_at_breadth_on_the_clean_and_the_random
 def test_the_appearance_demonstrations_are_their_own_shared_stage(tmp_path, monkeypatch):
     """A grid with `baseline@appearance` collects the demonstrations again under randomize=appearance, in a stage
     of its own (a study directory made before it keeps its `data` stage); a grid without it does not."""
-    from worldpilot import study
+    from worldpilot.experiments import study
 
     ran = []
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
@@ -112,7 +112,7 @@ def test_the_appearance_demonstrations_are_their_own_shared_stage(tmp_path, monk
     (cmd,) = ran[2][1]
     assert cmd[:3] == ["pretrain-encoder", "--out", str(tmp_path / "encoders" / "appearance")]
     assert cmd[cmd.index("--randomize") + 1] == "appearance"
-    assert cmd[cmd.index("--scenes") + 1] == str(sizes.encoder_scenes)
+    assert cmd[cmd.index("--scenes") + 1] == str(sizes.scenes)
 
 
 def test_report_only_keeps_a_retired_cell_and_reads_the_breadth_controls(tmp_path, capsys):
@@ -140,7 +140,7 @@ def test_a_study_directory_resumes_whichever_grid_made_its_data(tmp_path, monkey
     """A `data` stage made with the randomized demonstrations (the `paper` grid before the breadth cells left it)
     is done for the `paper` grid now; one made without them gets them in a stage of their own when the `breadth`
     grid asks; a fresh directory collects them beside the corpus."""
-    from worldpilot import study
+    from worldpilot.experiments import study
 
     ran = []
     real_done = study.Stages.done
@@ -168,8 +168,8 @@ def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_pa
     study makes from it (`wam-control --kind null`; no WAM is trained), `full@joint-dropout` with one dropout draw."""
     import argparse
 
-    from worldpilot import study
-    from worldpilot.demo import PRETRAINED_WAMS
+    from worldpilot.experiments import study
+    from worldpilot.experiments.demo import PRETRAINED_WAMS
     from worldpilot.train.trainer import add_arguments, run_from_args
 
     cells, _, sizes = study.GRIDS["steering"]

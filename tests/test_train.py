@@ -11,6 +11,7 @@ import pytest
 from safetensors.torch import load_file
 
 from worldpilot.cli import main
+from worldpilot.errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,10 +29,11 @@ def train(data, out, *extra):
     assert main(args) == 0
 
 
-def test_resume_continues_exactly(data, tmp_path):
+def test_resume_continues_exactly(data, tmp_path, monkeypatch):
     train(data, tmp_path / "straight", "--steps", "4", "--save-every", "2")
     train(data, tmp_path / "killed", "--steps", "2", "--save-every", "2")
-    with pytest.raises(SystemExit, match="--resume"):  # never overwrite a run by accident
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match="--resume"):  # never overwrite a run by accident
         train(data, tmp_path / "killed", "--steps", "4")
     train(data, tmp_path / "killed", "--steps", "4", "--save-every", "2", "--resume")
     a = load_file(tmp_path / "straight" / "state" / "model.safetensors")
@@ -148,7 +150,7 @@ def test_the_command_line_builds_a_train_run_with_the_library_defaults():
 def test_a_shared_feature_cache_is_reused_and_trains_the_same_policy(data, tmp_path):
     """`--feature-cache DIR` keeps the frozen encoder's outputs for the next run on the same encoder and data (a
     study's cells share one): that run reads the file instead of encoding, and trains the same weights."""
-    from worldpilot.demo import PRETRAINED_ENCODER
+    from worldpilot.experiments.demo import PRETRAINED_ENCODER
 
     enc = ("--encoder", str(PRETRAINED_ENCODER), "--steps", "2", "--save-every", "2")
     train(data, tmp_path / "plain", *enc)
@@ -203,13 +205,13 @@ def test_stale_prior_training_gives_the_model_the_age(data, tmp_path):
     assert weights["age_dyn.weight"].shape[0] == 3 and weights["age_act.weight"].shape[0] == 3
 
 
-def test_uncertainty_gated_training_and_its_policy(data, tmp_path):
+def test_uncertainty_gated_training_and_its_policy(data, tmp_path, monkeypatch):
     """--uncertainty-gate trains the gate on the WAM's spread (online here: 4 draws) and the checkpoint tells
     the Policy to compute the spread the same way; a preset without a prior is refused, naming the flag."""
     import numpy as np
     import torch
 
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
     from worldpilot.wam.config import WamConfig
     from worldpilot.wam.tiny_wam import TinyWAM, save_wam
 
@@ -229,7 +231,8 @@ def test_uncertainty_gated_training_and_its_policy(data, tmp_path):
     _, wam_obs = policy.to_observations([obs])
     assert policy.prior_for(wam_obs).uncertainty.shape == (1, 2)
     assert policy.infer(obs)["actions"].shape == (10, 5)
-    with pytest.raises(SystemExit, match="--uncertainty-gate"):
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match="--uncertainty-gate"):
         train(data, tmp_path / "base", "--steps", "1", "--uncertainty-gate")
 
 
@@ -277,7 +280,7 @@ def test_two_datasets_are_one_union_of_frames_and_no_chunk_crosses_between_them(
 def test_training_on_extra_data_uses_its_frames_and_its_own_feature_cache(data, data_b, tmp_path, capsys):
     """`train --data A --extra-data B` trains another policy than A alone, records B, keys its feature cache by
     both datasets (A's cache is not reused for A + B), and a --resume must name the same extra datasets."""
-    from worldpilot.demo import PRETRAINED_ENCODER
+    from worldpilot.experiments.demo import PRETRAINED_ENCODER
 
     enc = ("--encoder", str(PRETRAINED_ENCODER), "--steps", "2", "--feature-cache", str(tmp_path / "feat"))
     train(data, tmp_path / "a", *enc)
@@ -320,18 +323,19 @@ def test_a_mismatched_extra_dataset_is_refused_naming_the_field(data, tmp_path, 
     assert not (tmp_path / "run").exists()
 
 
-def test_extra_data_is_refused_with_priors_and_twice_the_same_dataset(data, data_b, tmp_path):
-    with pytest.raises(SystemExit, match=r"--extra-data: WAM priors are cached per dataset.*found --preset baseline "
+def test_extra_data_is_refused_with_priors_and_twice_the_same_dataset(data, data_b, tmp_path, monkeypatch):
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match=r"--extra-data: WAM priors are cached per dataset.*found --preset baseline "
                                          r"--priors"):
         train(data, tmp_path / "p", "--extra-data", str(data_b), "--priors", str(tmp_path / "priors"))
-    with pytest.raises(SystemExit, match=r"found --preset full$"):
+    with pytest.raises(UserError, match=r"found --preset full$"):
         train(data, tmp_path / "f", "--extra-data", str(data_b), "--preset", "full")
-    with pytest.raises(SystemExit, match=r"the same directory as --data"):
+    with pytest.raises(UserError, match=r"the same directory as --data"):
         train(data, tmp_path / "twice", "--extra-data", str(data))
     assert not any((tmp_path / d).exists() for d in ("p", "f", "twice"))
 
 
-def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_rest(data):
+def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_rest(data, monkeypatch):
     """`train --view-swap P`: a swapped sample sees another sample's encoding (and images); its instruction tokens,
     state, actions and priors stay its own; the draw is seeded by the step, so a resumed run sees the same."""
     import numpy as np
@@ -361,5 +365,6 @@ def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_r
             assert torch.equal(getattr(b.obs.encoded, k)[i], getattr(a.obs.encoded, k)[j]), k
         assert torch.equal(b.obs.images[i], a.obs.images[j])
     assert torch.equal(swapped(3).obs.encoded.features, b.obs.encoded.features)  # seeded by the step
-    with pytest.raises(ValueError, match=r"--view-swap: expected a share in \[0, 1\), got 1.5"):
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match=r"--view-swap: expected a share in \[0, 1\), found 1.5"):
         train(data, "unused", "--steps", "1", "--view-swap", "1.5")

@@ -18,12 +18,13 @@ from safetensors.torch import load_file, save_file
 
 from worldpilot.config import ModelConfig
 from worldpilot.data.normalize import Normalizer
+from worldpilot.errors import UserError
 from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 
 FORMAT = "worldpilot-policy/1"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     pass
 
 

@@ -11,6 +11,8 @@ import importlib
 import os
 import sys
 
+from worldpilot.errors import UserError
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("worldpilot.sim.collect", "run the scripted experts and write a LeRobot v3.0 dataset"),
@@ -22,8 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import-priors": ("worldpilot.wam.external", "import priors computed elsewhere into the prior cache"),
     "train": ("worldpilot.train.trainer", "train a World Pilot policy (any preset) on a dataset + prior cache"),
     "eval": ("worldpilot.eval.suite", "evaluate a checkpoint on a suite (tabletop, metaworld, libero) and its 7 perturbation axes"),
-    "demo": ("worldpilot.demo", "the whole chain on the embedded default: collect, WAM, priors, train, eval"),
-    "study": ("worldpilot.study", "the paper's tables as a grid of (preset, seed) cells, trained and evaluated, resumable"),
+    "demo": ("worldpilot.experiments.demo", "the whole chain on the embedded default: collect, WAM, priors, train, eval"),
+    "study": ("worldpilot.experiments.study", "the paper's tables as a grid of (preset, seed) cells, trained and evaluated, resumable"),
     "serve": ("worldpilot.serve.server", "serve a checkpoint over websocket + msgpack (openpi-compatible)"),
 }
 
@@ -65,9 +67,8 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
 
 
 # errors that describe a bad input (a flag, a dataset file, the prior cache, a checkpoint...): their message names
-# the field and the fix, so the command prints it on one line instead of a stack trace
-USER_ERRORS = ("DatasetError", "CheckpointError", "PriorCacheError", "WamCheckpointError", "GroundingError",
-               "CollectError", "NormalizationError", "ObservationError", "FileNotFoundError", "KeyMapError")
+# the field and the fix, so the command prints it on one line instead of a stack trace (worldpilot/errors.py)
+USER_ERRORS = (UserError, FileNotFoundError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; finished work is kept and a re-run resumes", file=sys.stderr)
         return 130
-    except Exception as err:  # noqa: BLE001 -- only the input errors above are caught, the rest re-raised
-        if type(err).__name__ not in USER_ERRORS or os.environ.get("WORLDPILOT_TRACEBACK"):
+    except USER_ERRORS as err:
+        if os.environ.get("WORLDPILOT_TRACEBACK"):
             raise
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err  # KeyError's str() adds quotes
         print(f"worldpilot {args.command}: error: {msg}\n(WORLDPILOT_TRACEBACK=1 shows where it was raised)",

@@ -23,6 +23,7 @@ import pyarrow.parquet as pq
 
 from worldpilot.data.keymap import parse_key_map, resolve
 from worldpilot.data.stats import aggregate_stats, compute_stats, stats_from_json, stats_to_json
+from worldpilot.errors import UserError
 
 __all__ = ["DatasetError", "LeRobotDataset", "compute_stats", "decode_video", "read_meta"]
 
@@ -30,7 +31,7 @@ CHUNKS_SIZE = 1000  # files per chunk directory (LeRobot's default; info.json's 
 CAMERA_DTYPES = ("video", "image")
 
 
-class DatasetError(Exception):
+class DatasetError(UserError):
     """A dataset file is missing, truncated or inconsistent; the message names the file."""
 
 

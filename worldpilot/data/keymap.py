@@ -15,6 +15,8 @@ cameras become `agentview` and `wrist`, the names this project's envs use.
 
 from __future__ import annotations
 
+from worldpilot.errors import UserError
+
 KEY_MAPS = {
     "libero": {"image": "agentview", "wrist_image": "wrist", "state": "state", "actions|action": "action"},
 }
@@ -24,7 +26,7 @@ KEY_MAP_HELP = ("which features are the cameras (and their names), the state and
                 "(docs/data.md); give train-wam, precompute and train the same map")
 
 
-class KeyMapError(ValueError):
+class KeyMapError(UserError, ValueError):
     """A key map names a feature the dataset does not have, or gives a feature a role it cannot play."""
 
 

@@ -16,6 +16,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from worldpilot.errors import UserError
 from worldpilot.types import WamPrior
 
 ACTION_KEY = "action"
@@ -24,7 +25,7 @@ MODES = ("mean_std", "quantile")
 _EPS = 1e-6
 
 
-class NormalizationError(KeyError):
+class NormalizationError(UserError, KeyError):
     def __str__(self):  # KeyError quotes its message; this one reads as a sentence
         return str(self.args[0])
 

@@ -14,7 +14,6 @@ policy's generator; see docs/eval.md). With `--server` each slot has its own web
 
 from __future__ import annotations
 
-import inspect
 import os
 import time
 import traceback
@@ -25,8 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from worldpilot.broker import ActionChunkBroker
 from worldpilot.eval.video import write_video
+from worldpilot.runtime.broker import ActionChunkBroker
+from worldpilot.runtime.interface import require_batch_policy
 from worldpilot.sim.perturbations import AXES, LEVELS, Perturbation
 
 GROUPS = ("id",) + AXES  # "id": the unperturbed suite
@@ -98,16 +98,15 @@ def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[
 
 
 def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int, prior=None):
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
 
-    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, **({} if prior is None else
-                                                                              prior.policy_kwargs()))
+    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, **({} if prior is None else {"plan": prior}))
 
 
 @dataclass(frozen=True)
 class PolicySource:
     """A picklable recipe for the policy, so each spawned worker builds its own: a checkpoint directory, a
-    module-level `factory()` (anything with `infer_batch`/`infer`, `reset`, `metadata`), or a server URI."""
+    module-level `factory()` (a `BatchPolicy`, worldpilot/runtime/interface.py), or a server URI."""
 
     checkpoint: str | None = None
     wam_dir: str | None = None
@@ -262,7 +261,6 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
                          f"{pool.suite.action_names}, found a policy with {width}")
     pending = deque(specs)
     slots: list[_Slot | None] = [None] * min(settings.envs, len(specs))
-    streams = policy is not None and _takes_streams(policy)  # asked once, not at every decision
     try:
         if policy is not None and not clients:  # the first call pays for lazy init; keep it out of the latencies
             _warm_up(policy, pool, specs[0].task, horizon, width, settings.oracle_horizon)
@@ -274,7 +272,7 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
             if deciding:
                 if settings.oracle_horizon:
                     _add_oracle(deciding, settings.oracle_horizon)
-                _hand_out_chunks(deciding, None if clients else policy, horizon, width, streams)
+                _hand_out_chunks(deciding, None if clients else policy, horizon, width)
             for i, s in enumerate(slots):
                 if s is not None and _step_slot(s):
                     yield _finish(s, settings)
@@ -323,10 +321,10 @@ def _start_slot(pool: EnvPool, spec: EpisodeSpec, client, settings: RolloutSetti
     return slot
 
 
-def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int, streams: bool = False) -> None:
+def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int) -> None:
     """A new chunk into the broker of each slot in `deciding`, from one batched `policy` call, or (policy None)
-    from each slot's own client; every slot's flow noise is drawn from its own episode's generator. `streams`:
-    the policy takes one stream id per observation (each episode's key)."""
+    from each slot's own client; every slot's flow noise is drawn from its own episode's generator, and its stream
+    id is its episode's key."""
     noise = np.stack([s.rng.standard_normal((horizon, width), dtype=np.float32) for s in deciding])
     if policy is None:  # one request per env; the noise travels with the request (docs/serve.md)
         for s, x in zip(deciding, noise, strict=True):
@@ -336,8 +334,8 @@ def _hand_out_chunks(deciding: list[_Slot], policy, horizon: int, width: int, st
             s.timing.append(_timing_row(out, 1, 1e3 * (time.perf_counter() - t0)))
             s.wam_calls += _wam_ran(out)
         return
-    kw = {"streams": [s.spec.key for s in deciding]} if streams else {}  # an episode: one stream
-    outs = policy.infer_batch([s.obs for s in deciding], noise=noise, **kw)
+    outs = policy.infer_batch([s.obs for s in deciding], noise=noise,
+                              streams=[s.spec.key for s in deciding])  # an episode: one stream
     for s, out in zip(deciding, outs, strict=True):
         s.broker.set_chunk(out)
         s.timing.append(_timing_row(out, len(deciding)))
@@ -351,13 +349,6 @@ def _wam_ran(out: dict) -> bool:
     if isinstance(prior, dict) and "queried" in prior:
         return bool(prior["queried"])
     return bool(out.get("timing", {}).get("wam_ms"))
-
-
-def _takes_streams(policy) -> bool:
-    try:
-        return "streams" in inspect.signature(policy.infer_batch).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _step_slot(s: _Slot) -> bool:
@@ -410,10 +401,9 @@ def open_policy(source: PolicySource):
         meta = dict(probe.metadata)
         probe.close()
         return None, opened, meta
-    if hasattr(opened, "infer_batch"):
-        opened.reset()
-        return opened, None, dict(opened.metadata)
-    raise TypeError(f"policy {type(opened).__name__} has no infer_batch; serve it and use --server instead")
+    require_batch_policy(opened, "eval")
+    opened.reset()
+    return opened, None, dict(opened.metadata)
 
 
 def worker_main(worker: int, source: PolicySource, specs: list[EpisodeSpec], settings: RolloutSettings, queue,

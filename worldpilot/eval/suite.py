@@ -37,7 +37,7 @@ from worldpilot.eval.rollout import (
     worker_main,
 )
 from worldpilot.fileio import write_json
-from worldpilot.prior_plan import add_prior_arguments, plan_from_args
+from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
 
 SUITES = ("tabletop", "metaworld", "libero")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
@@ -57,7 +57,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     `metadata` (module-level / functools.partial when workers > 1, since workers are spawned); None with `server`.
     `episodes` per (axis, level) cell; "id" gets episodes x len(levels). `max_steps` caps every episode.
     `shard` = (i, n): only the plan's episodes k with k % n == i (`merge` joins the n shards' directories).
-    `prior`: a `worldpilot.prior_reuse.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior, its
+    `prior`: a `worldpilot.runtime.prior_reuse.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior, its
     triggers, the WAM's stop step; None: the paper's fresh prior at every decision). An asynchronous plan is taken
     here (benchmarks/prior_budget.py measures it) but not offered by the CLI: what its policy gets depends on
     timing, so such an evaluation does not repeat exactly."""

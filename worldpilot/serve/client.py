@@ -8,7 +8,7 @@
 
 An error reply raises `ServerError` (its `.field` names the bad field) and leaves the connection usable.
 A dropped connection is reopened with exponential backoff and the request sent once more. One client per
-thread; for one action per control step wrap it in `worldpilot.broker.ActionChunkBroker`.
+thread; for one action per control step wrap it in `worldpilot.runtime.broker.ActionChunkBroker`.
 """
 
 from __future__ import annotations

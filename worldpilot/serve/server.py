@@ -5,8 +5,8 @@ On connect the server sends the policy's metadata; then each binary message is o
 `{"error": {"field", "code", "message"}}`. A bad request never closes the connection.
 
 Inference runs on one worker thread. Requests that arrive while it is busy wait in a queue and are run
-together through `policy.infer_batch` (up to `max_batch`), or one by one when the policy has no
-`infer_batch`. `GET /healthz` answers 200 on the same port. SIGTERM (or `.stop()`) stops accepting
+together through `policy.infer_batch` (up to `max_batch`; the policy is a `BatchPolicy`,
+worldpilot/runtime/interface.py). `GET /healthz` answers 200 on the same port. SIGTERM (or `.stop()`) stops accepting
 connections, answers what is in flight, then closes connections with 1001 (going away).
 """
 
@@ -17,7 +17,6 @@ import asyncio
 import concurrent.futures
 import hmac
 import http
-import inspect
 import logging
 import os
 import signal
@@ -31,7 +30,8 @@ import websockets
 from websockets.asyncio.server import Request as HttpRequest
 from websockets.asyncio.server import ServerConnection, serve
 
-from worldpilot.prior_plan import add_prior_arguments, plan_from_args
+from worldpilot.runtime.interface import require_batch_policy
+from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
 from worldpilot.serve import msgpack_numpy
 from worldpilot.serve.protocol import PROTOCOL_VERSION, ObsSpec, Request, RequestError, parse_request
 
@@ -48,30 +48,16 @@ class _Pending:
     stream: str = "0"  # the connection it came on: a reusing policy keeps one WAM prior per connection
 
 
-def _accepts(fn, name: str) -> bool:
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-    return name in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-
-
 class _Batcher:
     """Owns the policy: runs queued requests on one worker thread, as batches when the policy can."""
 
     def __init__(self, policy, spec: ObsSpec, max_batch: int):
         self.policy, self.spec, self.max_batch = policy, spec, max_batch
-        self.batched = callable(getattr(policy, "infer_batch", None))
-        self.takes_noise = _accepts(policy.infer, "noise") and (not self.batched or _accepts(policy.infer_batch, "noise"))
-        self.takes_streams = _accepts(policy.infer, "stream") and (not self.batched or
-                                                                   _accepts(policy.infer_batch, "streams"))
         self.queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self.executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="worldpilot-infer")
         self.stats = {"requests": 0, "batches": 0, "max_batch_seen": 0, "policy_errors": 0}
 
     async def submit(self, req: Request, received: float, stream: str = "0") -> dict:
-        if req.noise is not None and not self.takes_noise:
-            raise RequestError("noise", "unsupported", "this policy does not take caller-supplied noise")
         fut = asyncio.get_running_loop().create_future()
         await self.queue.put(_Pending(req, received, fut, stream=stream))
         return await fut
@@ -116,12 +102,11 @@ class _Batcher:
             if not group:
                 continue
             noise = None if reqs[group[0]].noise is None else np.stack([reqs[i].noise for i in group])
-            if self.batched and len(group) > 1:
+            if len(group) > 1:
                 try:
-                    kw = {} if noise is None else {"noise": noise}
-                    if self.takes_streams:
-                        kw["streams"] = [streams[i] for i in group]
-                    for i, out in zip(group, self.policy.infer_batch([reqs[i].obs for i in group], **kw), strict=True):
+                    outs_group = self.policy.infer_batch([reqs[i].obs for i in group], noise=noise,
+                                                         streams=[streams[i] for i in group])
+                    for i, out in zip(group, outs_group, strict=True):
                         outs[i] = self._reply(out)
                     continue
                 except Exception:  # isolate the culprit below
@@ -131,10 +116,8 @@ class _Batcher:
         return outs
 
     def _infer_one(self, obs: dict, noise: np.ndarray | None, stream: str = "0"):
-        kw = {"stream": stream} if self.takes_streams else {}
         try:
-            return self._reply(self.policy.infer(obs, **kw) if noise is None else
-                               self.policy.infer(obs, noise=noise, **kw))
+            return self._reply(self.policy.infer(obs, noise=noise, stream=stream))
         except Exception as err:  # reported to the client; the server goes on
             self.stats["policy_errors"] += 1
             log.warning("policy.infer failed", exc_info=True)
@@ -156,7 +139,7 @@ class _Batcher:
 
 
 class PolicyServer:
-    """Serves `policy` (anything with `infer`, `metadata`, `reset`, optionally `infer_batch`) on host:port.
+    """Serves `policy` (a `BatchPolicy`: `metadata`, `infer`, `infer_batch`, `reset`) on host:port.
 
     In a program: `PolicyServer(policy, port=8000).serve_forever()` (SIGTERM/SIGINT shut it down gracefully).
     In tests: `srv = PolicyServer(policy, port=0).start()` serves from a background thread on a free port
@@ -168,7 +151,8 @@ class PolicyServer:
                  drain_timeout_s: float = 30.0, extra_metadata: dict | None = None):
         if max_message_bytes < 1 or max_batch < 1:
             raise ValueError("max_message_bytes and max_batch must be >= 1")
-        self.policy, self.host, self.port, self.api_key = policy, host, port, api_key or None
+        self.policy = require_batch_policy(policy, "PolicyServer")
+        self.host, self.port, self.api_key = host, port, api_key or None
         self.max_message_bytes, self.max_batch = max_message_bytes, max_batch
         self.drain_timeout_s = drain_timeout_s
         self.spec = ObsSpec.from_metadata(policy.metadata)  # fails here, not at the first request
@@ -347,10 +331,10 @@ def run(args) -> int:
         import torch
 
         torch.set_num_threads(args.torch_threads)
-    from worldpilot.policy import Policy
+    from worldpilot.runtime.policy import Policy
 
     policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device,
-                                    **plan_from_args(args, args.prior_async).policy_kwargs())
+                                    plan=plan_from_args(args, args.prior_async))
     api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
                           max_batch=args.max_batch, extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from worldpilot.data.lerobot_format import CODECS, JSON_INDENT, LeRobotWriter
+from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
@@ -32,7 +33,7 @@ CONFIG_DEFAULTS = {"kick": 0.0}  # settings added later: what a dataset recorded
 ACTION_NAMES = ["dx", "dy", "dz", "dyaw", "grip"]  # the tabletop's; each suite names its own
 
 
-class CollectError(Exception):
+class CollectError(UserError):
     """A problem with the command's inputs (reported without a traceback)."""
 
 

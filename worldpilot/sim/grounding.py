@@ -37,6 +37,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from worldpilot.errors import UserError
 from worldpilot.fileio import atomic_write, matches_sha256, read_format_json, sha256_file, write_json
 from worldpilot.sim.shards import (  # noqa: F401 (the shard constants, re-exported)
     GEOMETRY_DIM,
@@ -53,7 +54,7 @@ FORMAT = "worldpilot-grounding/4"
 GOAL_TASKS = ("pick_place", "place_in_container", "stack", "drawer_place")
 
 
-class GroundingError(RuntimeError):
+class GroundingError(UserError, RuntimeError):
     pass
 
 

@@ -71,7 +71,7 @@ def _check() -> None:
     dist.all_reduce(t)
     expected = info.world_size * (info.world_size + 1) / 2
     if not torch.all(t == expected):
-        raise SystemExit(f"all_reduce: expected {expected}, found {t.tolist()}")
+        raise RuntimeError(f"all_reduce: expected {expected}, found {t.tolist()}")
     print(f"rank {info.rank}/{info.world_size}: {dist.get_backend()} all_reduce on {info.device} ok ({t[0].item()})")
     dist.destroy_process_group()
 

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.wam.feature_wam import FeatureWAM, FeatureWamConfig, pooled_text, save_feature_wam, world_tokens
@@ -146,7 +147,7 @@ def run_feature(args) -> int:
     out = Path(args.out)
     args.encoder = Path(args.encoder or PRETRAINED_WAM_ENCODER)
     if not (args.encoder / "encoder.json").is_file():
-        raise SystemExit(f"train-wam --encoder {args.encoder}: expected a pretrained encoder directory with "
+        raise UserError(f"train-wam --encoder {args.encoder}: expected a pretrained encoder directory with "
                          "encoder.json (`worldpilot pretrain-encoder`, or `make pretrained-wam-encoder`)")
     t0 = time.time()
     ckpt = train_action_model(args, out)

@@ -29,6 +29,7 @@ import torch.distributed as dist
 from torch import nn
 
 from worldpilot.checkpoint import CheckpointError
+from worldpilot.errors import UserError
 from worldpilot.fileio import sha256_file, write_json
 
 STRATEGIES = ("ddp", "fsdp")
@@ -49,16 +50,16 @@ class FsdpOptions:
 
 
 def check_strategy(strategy: str, fsdp_param_dtype: str, activation_checkpointing: bool, verify_sync: bool) -> None:
-    """The --strategy flags of a TrainRun, checked before anything is built (SystemExit, as the trainer's others)."""
+    """The --strategy flags of a TrainRun, checked before anything is built (UserError, as the trainer's others)."""
     if strategy not in STRATEGIES:
-        raise SystemExit(f"train: --strategy: expected one of {STRATEGIES}, found {strategy!r}")
+        raise UserError(f"train: --strategy: expected one of {STRATEGIES}, found {strategy!r}")
     if fsdp_param_dtype not in PARAM_DTYPES:
-        raise SystemExit(f"train: --fsdp-param-dtype: expected one of {PARAM_DTYPES}, found {fsdp_param_dtype!r}")
+        raise UserError(f"train: --fsdp-param-dtype: expected one of {PARAM_DTYPES}, found {fsdp_param_dtype!r}")
     if strategy == "ddp" and (fsdp_param_dtype != "float32" or activation_checkpointing):
-        raise SystemExit("train: --fsdp-param-dtype / --activation-checkpointing: expected with --strategy fsdp, "
+        raise UserError("train: --fsdp-param-dtype / --activation-checkpointing: expected with --strategy fsdp, "
                          "found --strategy ddp (DDP keeps float32 weights and runs bfloat16 autocast on CUDA)")
     if strategy == "fsdp" and verify_sync:
-        raise SystemExit("train: --verify-sync: compares DDP replicas, found --strategy fsdp (each rank holds "
+        raise UserError("train: --verify-sync: compares DDP replicas, found --strategy fsdp (each rank holds "
                          "different shards)")
 
 

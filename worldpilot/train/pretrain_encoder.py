@@ -32,6 +32,7 @@ from safetensors.torch import load_file
 
 from worldpilot.checkpoint import CheckpointError, save_tensors
 from worldpilot.config import BackboneConfig
+from worldpilot.errors import UserError
 from worldpilot.fileio import matches_sha256, read_format_json, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
 from worldpilot.schedule import warmup_cosine_lr
@@ -112,7 +113,7 @@ def _init_hash(directory: Path) -> str:
     try:
         return json.loads((Path(directory) / "encoder.json").read_text())["files"]["encoder.safetensors"]
     except (OSError, ValueError, KeyError) as e:
-        raise SystemExit(f"pretrain-encoder --init {directory}: expected an encoder directory with encoder.json "
+        raise UserError(f"pretrain-encoder --init {directory}: expected an encoder directory with encoder.json "
                          f"(from `worldpilot pretrain-encoder`), found none readable ({e})") from e
 
 
@@ -234,13 +235,13 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.scenes < 200 or args.steps < 0:
-        raise SystemExit(f"pretrain-encoder: --scenes must be >= 200 (found {args.scenes}) and --steps >= 0 "
+        raise UserError(f"pretrain-encoder: --scenes must be >= 200 (found {args.scenes}) and --steps >= 0 "
                          f"(found {args.steps})")
     suite = get_suite(args.suite)  # the grounding set stores the suite's proprio state
     cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=len(suite.state_names) if args.hand_state else 0)
     grid = cfg.image_size // cfg.patch
     if args.randomize and args.suite != "tabletop":
-        raise SystemExit(f"pretrain-encoder --randomize: the tabletop's modes; expected no --randomize with --suite "
+        raise UserError(f"pretrain-encoder --randomize: the tabletop's modes; expected no --randomize with --suite "
                          f"{args.suite}, found --randomize {args.randomize}")
     make_grounding_set(args.out / "grounding", args.scenes, args.seed, cfg.image_size, grid, args.workers,
                        progress=not args.quiet, suite=args.suite, randomize=args.randomize)
@@ -319,7 +320,7 @@ def _new_encoder(cfg: BackboneConfig, data: dict, train_idx: torch.Tensor, seed:
     enc = GroundedEncoder(cfg)
     if enc.hand_dim:  # the statistics are buffers, saved with the weights
         if data["state"].shape[1] != enc.hand_dim:
-            raise SystemExit(f"pretrain-encoder: {where}: state has width {data['state'].shape[1]}, expected "
+            raise UserError(f"pretrain-encoder: {where}: state has width {data['state'].shape[1]}, expected "
                              f"{enc.hand_dim}; remake the grounding set")
         st = torch.from_numpy(data["state"][train_idx.numpy()])
         enc.hand_mean.copy_(st.mean(0))
@@ -333,7 +334,7 @@ def _resume(enc: GroundedEncoder, opt: torch.optim.Optimizer, state_dir: Path, s
         return 0
     meta = json.loads((state_dir / "state.json").read_text())
     if meta["settings"] != settings:
-        raise SystemExit(f"pretrain-encoder: {state_dir} was made with {meta['settings']}, asked {settings}; "
+        raise UserError(f"pretrain-encoder: {state_dir} was made with {meta['settings']}, asked {settings}; "
                          "use another --out")
     enc.load_state_dict(load_file(state_dir / "encoder.safetensors"))
     opt.load_state_dict(optimizer_state(load_file(state_dir / "optimizer.safetensors"), meta["param_groups"]))

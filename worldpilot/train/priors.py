@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from worldpilot.errors import UserError
+
 UNCERTAINTY_DRAWS = 4  # the online WAM's draws for an uncertainty-gated policy trained without a cache
 
 
@@ -25,7 +27,7 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
 
             wam_dir = read_manifest(priors).get("wam_dir")
         if wam_dir is None:
-            raise SystemExit("--online-wam needs --wam DIR (or --priors whose manifest names the WAM)")
+            raise UserError("--online-wam needs --wam DIR (or --priors whose manifest names the WAM)")
         model = load_wam(wam_dir)
         cfg = model.cfg
         draws = UNCERTAINTY_DRAWS if need_uncertainty else 0
@@ -36,7 +38,7 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
             "uncertainty_draws": draws}
 
     if priors is None:
-        raise SystemExit("this preset needs WAM priors: pass --priors DIR (from `worldpilot precompute`) "
+        raise UserError("this preset needs WAM priors: pass --priors DIR (from `worldpilot precompute`) "
                          "or --online-wam --wam DIR")
     cache = PriorCache(priors, expect={"dataset_fingerprint": dataset.fingerprint})
     m = cache.manifest

@@ -28,6 +28,7 @@ from worldpilot.checkpoint import save_policy
 from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
+from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.train import distributed as D
@@ -110,7 +111,7 @@ class TrainRun:
     def __post_init__(self):
         object.__setattr__(self, "extra_data", tuple(str(d) for d in self.extra_data or ()))
         if not 0.0 <= self.view_swap < 1.0:
-            raise ValueError(f"--view-swap: expected a share in [0, 1), got {self.view_swap}")
+            raise UserError(f"--view-swap: expected a share in [0, 1), found {self.view_swap}")
 
     @property
     def stale(self) -> tuple[int, int] | None:
@@ -226,7 +227,7 @@ def build_priors(dataset, preset: str, priors: str | None = None, wam: str | Non
     cfg = make_config(preset)
     if not cfg.needs_prior:
         if uncertainty:
-            raise SystemExit(f"--uncertainty-gate: preset {preset!r} reads no WAM prior, so there is nothing to gate")
+            raise UserError(f"--uncertainty-gate: preset {preset!r} reads no WAM prior, so there is nothing to gate")
         return None, {}
     from worldpilot.train.priors import open_prior_source
 
@@ -316,12 +317,12 @@ def _check_extra_data(job: TrainRun) -> None:
     wam = [f for f, on in (("--priors", job.priors), ("--online-wam", job.online_wam)) if on]
     if make_config(job.preset).needs_prior or wam:
         found = " ".join([f"--preset {job.preset}", *wam])
-        raise SystemExit("train --extra-data: WAM priors are cached per dataset, so extra datasets need a preset "
+        raise UserError("train --extra-data: WAM priors are cached per dataset, so extra datasets need a preset "
                          f"without a WAM (e.g. --preset baseline) and no --priors or --online-wam; found {found}")
     seen = {Path(job.data).resolve(): "--data"}
     for d in job.extra_data:
         if Path(d).resolve() in seen:
-            raise SystemExit(f"train --extra-data {d}: expected a dataset not given before, found the same "
+            raise UserError(f"train --extra-data {d}: expected a dataset not given before, found the same "
                              f"directory as {seen[Path(d).resolve()]} (its frames would count twice)")
         seen[Path(d).resolve()] = f"--extra-data {d}"
 
@@ -370,7 +371,7 @@ def _start_or_resume(job: TrainRun, model, opt, ema: dict, settings: dict, info)
     out = Path(job.out)
     if (out / "state" / "state.json").exists():
         if not job.resume:
-            raise SystemExit(f"{out}: a run already exists here; pass --resume to continue it, or choose another --out")
+            raise UserError(f"{out}: a run already exists here; pass --resume to continue it, or choose another --out")
         if job.strategy == "fsdp":
             return _load_sharded(out / "state", model, opt, ema, settings, info)
         return load_train_state(out / "state", model, opt, ema, settings, info)
@@ -522,7 +523,7 @@ def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta
     if enc_meta is not None:  # a pretrained encoder that reads the hand state fixes its width
         hand_dim = int(enc_meta["backbone"].get("hand_state_dim", 0))
         if hand_dim and hand_dim != ds.state_dim:
-            raise SystemExit(f"train: --encoder {job.encoder} reads a proprio state of width {hand_dim}, the dataset's "
+            raise UserError(f"train: --encoder {job.encoder} reads a proprio state of width {hand_dim}, the dataset's "
                              f"observation.state has width {ds.state_dim}; pretrain an encoder with --no-hand-state")
         hand = {"hand_state_dim": hand_dim}
     return make_config(job.preset, job.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
@@ -549,7 +550,7 @@ def _build_model(job: TrainRun, cfg, seed: int, encoder: tuple[dict, dict] | Non
     model = WorldPilot(cfg)
     if encoder is not None:
         if job.backbone != "tiny":
-            raise SystemExit("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
+            raise UserError("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
         from worldpilot.train.pretrain_encoder import check_encoder_config
 
         check_encoder_config(encoder[1], cfg.backbone, Path(job.encoder) / "encoder.json")

@@ -8,6 +8,7 @@ This module only dispatches: the flags are wam/train.py's, which the trainer's p
 
 from __future__ import annotations
 
+from worldpilot.errors import UserError
 from worldpilot.wam.train import add_arguments  # noqa: F401 - the command's flags (cli.py reads them from here)
 
 
@@ -16,7 +17,7 @@ def run(args) -> int:
         from worldpilot.train.feature_wam import run_feature
 
         if args.pretrain_data or args.action_free:
-            raise SystemExit("train-wam --kind feature: its pretraining is the encoder's (pretrain-encoder --randomize "
+            raise UserError("train-wam --kind feature: its pretraining is the encoder's (pretrain-encoder --randomize "
                              "visual), and it has no action-free variant; found --pretrain-data or --action-free, "
                              "which are for --kind vae")
         args.batch_size, args.lr, args.traj_len = args.batch_size or 64, args.lr or 5e-4, args.traj_len or 10

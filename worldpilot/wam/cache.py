@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from worldpilot.errors import UserError
 from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 from worldpilot.types import WamPrior
 
@@ -35,7 +36,7 @@ DTYPES = {"index": "int64", "episode_index": "int64", "frame_index": "int64", "l
 VOLATILE = ("complete", "shards", "wam_dir")
 
 
-class PriorCacheError(RuntimeError):
+class PriorCacheError(UserError, RuntimeError):
     """The prior cache is missing, incomplete, damaged, or does not match what was asked for."""
 
 

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from worldpilot.errors import UserError
+
 FORMAT = "worldpilot-wam/1"  # wam.json's "format", whatever the kind
 
 
-class WamCheckpointError(RuntimeError):
+class WamCheckpointError(UserError, RuntimeError):
     pass
 
 

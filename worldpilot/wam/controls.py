@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from worldpilot.errors import UserError
+
 
 def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
     """Write the null-information control of the feature WAM in `wam_dir` to `out`; -> its hash."""
@@ -154,14 +156,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     if args.kind in ("oracle", "shuffled"):
         if not (args.priors and args.data):
-            raise SystemExit(f"wam-control --kind {args.kind}: expected --priors CACHE and --data DATASET, found "
+            raise UserError(f"wam-control --kind {args.kind}: expected --priors CACHE and --data DATASET, found "
                              f"--priors {args.priors!r} --data {args.data!r}")
         m = (make_oracle_cache(args.priors, args.data, args.out) if args.kind == "oracle"
              else make_shuffled_cache(args.priors, args.data, args.out, args.seed))
         print(f"{args.kind} prior cache written to {args.out} ({m['num_frames']} frames)")
         return 0
     if not args.wam:
-        raise SystemExit("wam-control --kind null: expected --wam WAM (a feature WAM directory), found none")
+        raise UserError("wam-control --kind null: expected --wam WAM (a feature WAM directory), found none")
     digest = make_null_wam(args.wam, args.out)
     print(f"null-information WAM written to {args.out} (hash {digest[:12]})")
     return 0

@@ -28,6 +28,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from worldpilot.data.keymap import KEY_MAP_HELP
+from worldpilot.errors import UserError
 from worldpilot.fileio import atomic_write, write_json
 from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.wam.config import WAM_SIZES, make_wam_config
@@ -420,7 +421,7 @@ def run(args) -> int:
     from worldpilot.data.dataset import LeRobotDataset
 
     if getattr(args, "kind", "vae") != "vae":
-        raise SystemExit(f"worldpilot.wam.train trains the VAE WAM; --kind {args.kind} is `worldpilot train-wam`'s "
+        raise UserError(f"worldpilot.wam.train trains the VAE WAM; --kind {args.kind} is `worldpilot train-wam`'s "
                          "(worldpilot.train.wam_command)")
     d = TrainOptions()
     args.batch_size, args.lr, args.traj_len = args.batch_size or d.batch, args.lr or d.lr, args.traj_len or d.traj_len

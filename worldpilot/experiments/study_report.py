@@ -212,7 +212,7 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
                  "lies above 0, *refuted* when below, else *within noise*.\n\n" + text)
     if notes := _control_notes(data["orderings"]):
         parts.append(notes)
-    from worldpilot.study_plots import plot_axes, plot_latent_step
+    from worldpilot.experiments.study_plots import plot_axes, plot_latent_step
 
     figs = [f for f in (plot_axes(summaries, out / "axes.png"), plot_latent_step(summaries, out / "latent_step.png", PAPER))
             if f is not None]

@@ -17,8 +17,9 @@ import subprocess
 import time
 from pathlib import Path
 
+from worldpilot.errors import UserError
+from worldpilot.experiments.study_report import SLIM_KEYS, write_report
 from worldpilot.fileio import write_json
-from worldpilot.study_report import SLIM_KEYS, write_report
 
 EVAL_FILES = ("results.json", "table.md", "eval_config.json")
 
@@ -29,7 +30,7 @@ def _iso(t: float) -> str:
 
 def git_revision() -> str:
     """HEAD of the checkout this package runs from (with "-dirty" for uncommitted changes), or "unknown"."""
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     try:
         rev = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
                              timeout=10, check=True).stdout.strip()
@@ -117,7 +118,7 @@ def report_only(out: Path, grid: str, cells: list, seeds: list[int], sizes) -> i
     from dataclasses import asdict
 
     if not (out / "cells").is_dir():
-        raise SystemExit(f"study --report-only: {out / 'cells'} not found; --out must be a study directory or one "
+        raise UserError(f"study --report-only: {out / 'cells'} not found; --out must be a study directory or one "
                          "exported with --results")
     meta = {"grid": grid, "sizes": asdict(sizes)}
     for name in ("run.json", "history.json"):

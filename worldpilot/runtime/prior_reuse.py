@@ -6,7 +6,7 @@ how many decisions ago; a stream gets a fresh prior when its prior is `every` de
 when the robot's normalized state has moved by more than `trigger` (L2) since that prior was computed, and at the
 start of each stream. With `feature_trigger` it re-queries when the VLA's own features (the backbone's H, mean-pooled) have moved by more
 than that fraction of their norm. `every=1` without a trigger is the paper: a fresh prior at every decision.
-`worldpilot.prior_plan.PriorPlan` gathers these settings with the WAM's stop step and the asynchronous mode, as
+`worldpilot.runtime.prior_plan.PriorPlan` gathers these settings with the WAM's stop step and the asynchronous mode, as
 `eval` and `serve` pass them to `Policy`.
 
     reuse = PriorReuse(every=4)
@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from worldpilot.prior_plan import check_reuse
+from worldpilot.runtime.prior_plan import check_reuse
 from worldpilot.types import Observation, WamPrior
 
 PRIOR_FIELDS = ("latent", "trajectory", "trajectory_mask", "image", "uncertainty")  # what a held prior keeps

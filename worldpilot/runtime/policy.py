@@ -1,12 +1,11 @@
 """The policy wrapper: numpy observation dicts in, unnormalized action chunks out (openpi's `Policy` layer).
 
 It owns the normalization statistics and the frozen WAM, which runs online at every decision step
-(paper section 3.4), and times the two separately. With `prior_every=m` (or a `prior_trigger`) it reuses each
-stream's last prior for up to m decisions instead (`worldpilot.prior_reuse`; `streams=` names each sample's
-robot, env or episode), re-querying early on a change of the robot state (`prior_trigger`) or of the VLA's own
-features (`prior_feature_trigger`); `wam_stop_step=k` runs only the WAM's first k denoising steps (the settings
-together: `self.plan`, a `worldpilot.prior_plan.PriorPlan`). Chunk-to-step execution is not here: see
-`worldpilot.broker.ActionChunkBroker`.
+(paper section 3.4), and times the two separately. Its `plan` (a `worldpilot.runtime.prior_plan.PriorPlan`) can
+change that: `PriorPlan(every=m)` (or a `trigger`) reuses each stream's last prior for up to m decisions
+(`worldpilot.runtime.prior_reuse`; `streams=` names each sample's robot, env or episode), re-querying early on a
+change of the robot state (`trigger`) or of the VLA's own features (`feature_trigger`); `stop_step=k` runs only the
+WAM's first k denoising steps. Chunk-to-step execution is not here: see `worldpilot.runtime.broker.ActionChunkBroker`.
 
     obs_dict = {"agentview": (H, W, 3) uint8, "wrist": (H, W, 3) uint8, "state": (S,) float32, "instruction": str}
     Policy.infer(obs_dict) -> {"actions": (K, A) float32, "timing": {"wam_ms", "vla_ms", "total_ms"},
@@ -26,8 +25,9 @@ import torch
 import worldpilot
 from worldpilot.checkpoint import load_policy
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
-from worldpilot.prior_plan import PriorPlan
-from worldpilot.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
+from worldpilot.errors import UserError
+from worldpilot.runtime.prior_plan import PriorPlan
+from worldpilot.runtime.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
 from worldpilot.wam.uncertainty import with_uncertainty
 
@@ -40,7 +40,7 @@ def pooled_features(h: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     return (h.float() * m).sum(1) / m.sum(1).clamp_min(1.0)
 
 
-class ObservationError(ValueError):
+class ObservationError(UserError, ValueError):
     """A bad observation dict; `field` names the offending key."""
 
     def __init__(self, field: str, message: str):
@@ -49,12 +49,12 @@ class ObservationError(ValueError):
 
 
 class Policy:
-    def __init__(self, model, normalizer: Normalizer | None, wam=None, camera_names=("agentview", "wrist"),
-                 image_size: int = 64, wam_steps: int = 5, latent_step: int = 5, seed: int = 0,
-                 device: str = "cpu", checkpoint: str | None = None, prior_every: int = 1,
-                 prior_trigger: float | None = None, uncertainty_draws: int = 0, prior_async: bool = False,
-                 prior_feature_trigger: float | None = None, wam_stop_step: int | None = None,
-                 prior_drop: tuple[str, ...] = (), prior_oracle: bool = False):
+    """A checkpoint loaded for inference: a `BatchPolicy` (runtime/interface.py) that runs the frozen WAM online
+    (when its preset reads priors) as `plan` says, and the model on its prior."""
+
+    def __init__(self, model, normalizer: Normalizer | None, wam=None, *, plan: PriorPlan = PriorPlan(),
+                 camera_names=("agentview", "wrist"), image_size: int = 64, wam_steps: int = 5, latent_step: int = 5,
+                 seed: int = 0, device: str = "cpu", checkpoint: str | None = None, uncertainty_draws: int = 0):
         cfg = model.cfg
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
@@ -71,11 +71,10 @@ class Policy:
         self.camera_names, self.image_size = tuple(camera_names), int(image_size)
         self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
         self.checkpoint = checkpoint
-        self.plan = PriorPlan(prior_every, prior_trigger, prior_feature_trigger, wam_stop_step, prior_async, prior_drop,
-                              prior_oracle)
-        if wam_stop_step is not None and wam_stop_step > wam_steps:
+        self.plan = plan
+        if plan.stop_step is not None and plan.stop_step > wam_steps:
             raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
-                             f"found {wam_stop_step}")
+                             f"found {plan.stop_step}")
         self.wam_stop_step = self.plan.stop_step
         self.reuse = PriorReuse(self.plan.every, self.plan.trigger, self.plan.feature_trigger)
         self.async_priors = AsyncPriors(self.prior_for) if self.plan.asynchronous and self.wam is not None else None
@@ -86,11 +85,10 @@ class Policy:
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, device: str = "cpu",
-                        seed: int = 0, prior_every: int = 1, prior_trigger: float | None = None,
-                        prior_async: bool = False, prior_feature_trigger: float | None = None,
-                        wam_stop_step: int | None = None, prior_drop: tuple[str, ...] = (),
-                        prior_oracle: bool = False) -> Policy:
+    def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, *,
+                        plan: PriorPlan = PriorPlan(), device: str = "cpu", seed: int = 0) -> Policy:
+        """The policy of a RUN (or RUN/checkpoint) directory; its WAM from `wam_dir`, else the one it was trained
+        with (the checkpoint records it)."""
         directory = Path(directory)
         if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
             directory = directory / "checkpoint"
@@ -98,15 +96,14 @@ class Policy:
         extra = meta.get("extra", {})
         wam = None
         wam_dir = wam_dir or extra.get("wam_dir")
-        cfg = model.cfg
-        if wam_dir and cfg.needs_prior:
+        if wam_dir and model.cfg.needs_prior:
             from worldpilot.wam.tiny_wam import load_wam
 
             wam = load_wam(wam_dir)
-        return cls(model, normalizer, wam, extra.get("camera_names", ("agentview", "wrist")),
-                   extra.get("image_size", 64), extra.get("wam_steps", 5), extra.get("latent_step", 5), seed,
-                   device, str(directory), prior_every, prior_trigger, extra.get("uncertainty_draws", 0), prior_async,
-                   prior_feature_trigger, wam_stop_step, prior_drop, prior_oracle)
+        return cls(model, normalizer, wam, plan=plan, camera_names=extra.get("camera_names", ("agentview", "wrist")),
+                   image_size=extra.get("image_size", 64), wam_steps=extra.get("wam_steps", 5),
+                   latent_step=extra.get("latent_step", 5), seed=seed, device=device, checkpoint=str(directory),
+                   uncertainty_draws=extra.get("uncertainty_draws", 0))
 
     @property
     def metadata(self) -> dict:

@@ -1,7 +1,7 @@
 """How an online policy gets its WAM priors, as settings: `PriorPlan`, its command-line flags and their checks.
 
 Torch-free, so the command-line parsers of `eval` and `serve` can take the flags without importing torch; the
-machinery that acts on a plan is `worldpilot.prior_reuse` (reuse, triggers, async) and `worldpilot.policy`.
+machinery that acts on a plan is `worldpilot.runtime.prior_reuse` (reuse, triggers, async) and `worldpilot.runtime.policy`.
 """
 
 from __future__ import annotations
@@ -72,12 +72,6 @@ class PriorPlan:
                                       ("drop", list(self.drop) or None), ("oracle", self.oracle or None))
                     if v is not None})
         return rec
-
-    def policy_kwargs(self) -> dict:
-        """The `Policy` / `Policy.from_checkpoint` keyword arguments of this plan."""
-        return {"prior_every": self.every, "prior_trigger": self.trigger, "prior_feature_trigger": self.feature_trigger,
-                "wam_stop_step": self.stop_step, "prior_async": self.asynchronous,
-                **({"prior_drop": self.drop} if self.drop else {}), **({"prior_oracle": True} if self.oracle else {})}
 
 
 def add_prior_arguments(p, stream: str) -> None:

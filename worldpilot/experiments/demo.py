@@ -20,72 +20,39 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
-# the shipped encoder (encoder.json + encoder.safetensors), made by `make pretrained-encoder`
-PRETRAINED_ENCODER = Path(__file__).resolve().parent / "pretrained" / "tabletop_encoder"
-# the shipped feature WAM (wam.json + model.safetensors; its encoder in tabletop_wam_encoder), `make pretrained-wam`:
-# post-trained on demonstrations of its own (seed 100), so every demo frame is one it never saw (docs/wam.md)
-PRETRAINED_WAMS = {"tabletop": Path(__file__).resolve().parent / "pretrained" / "tabletop_wam"}
-# per suite (Metaworld's: `make pretrained-encoder-metaworld`, docs/metaworld.md)
-PRETRAINED_ENCODERS = {"tabletop": PRETRAINED_ENCODER,
-                       "metaworld": Path(__file__).resolve().parent / "pretrained" / "metaworld_encoder"}
+from worldpilot.errors import UserError
+from worldpilot.experiments.recipe import (
+    PRETRAINED_ENCODER,
+    PRETRAINED_ENCODERS,
+    PRETRAINED_WAMS,
+    Recipe,
+    eval_command,
+    train_command,
+)
+from worldpilot.experiments.stages import Stages
+
+__all__ = ["PRESETS", "PRETRAINED_ENCODER", "PRETRAINED_ENCODERS", "PRETRAINED_WAMS", "preset_for", "run"]
+
 # --suite metaworld: episodes run at 80 Hz for up to 500 steps; evaluation stops them here (the scripted experts
 # need 53-153 steps on average, docs/metaworld.md)
 METAWORLD_EVAL_MAX_STEPS = 250
 
 
-@dataclass(frozen=True)
-class DemoPreset:
-    demos: int  # expert demonstrations (the VLA's and the WAM's action post-training data)
-    corpus: int  # visually randomized action-free episodes (the WAM's "video pretraining")
-    wam_steps: int  # total over the WAM's three phases (VAE, pretraining, action post-training)
-    policy_steps: int
-    batch_size: int
-    eval_episodes: int  # per group and level
-    eval_workers: int = 2
-    eval_envs: int = 16  # envs a worker steps in lockstep (the policy's batch)
-    # DART-style shoves near each approach's end in the demonstrations (`collect --kick`), and closed-loop
-    # execution (replan every 2 actions): together 107/140 fresh scenes against 87/140 without either (recipe
-    # probe, README); either alone moved little
-    kick: float = 0.5
-    replan_every: int = 2
-    # the chunk loss weighs the replan_every actions that get executed this many times the others (`train
-    # --lead-weight`): 129/140 fresh scenes against 107/140 with the uniform loss (4: 121, 16: 120; recipe probe)
-    lead_weight: float = 8.0
-    videos: int = 4
-    lr: float = 5e-4
-    eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
-    scenes: int = 40000  # grounding set for pretraining the encoder (--encoder train only)
-    encoder_steps: int = 2500  # (--encoder train only)
-    wam_only_episodes: int = 14  # per level of the unperturbed group (x 5 levels)
-    encoder: str = "pretrained"  # "pretrained": start from PRETRAINED_ENCODER; "train": pretrain it in the demo
-    # "shipped": steer by the suite's shipped feature WAM (PRETRAINED_WAMS); "train": train the VAE WAM in the demo
-    # on its demonstrations and randomized corpus (the suites without a shipped WAM)
-    wam: str = "shipped"
-    # learning curve: snapshots of each policy at this many evenly spaced steps (`train --snapshot-every`), each
-    # evaluated unperturbed on curve_episodes per level (x 5 levels); 0 = none
-    curve_points: int = 0
-    curve_episodes: int = 14
-
-
 PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
-    "smoke": DemoPreset(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
+    "smoke": Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
                         videos=1, eval_max_steps=15, scenes=600, encoder_steps=20, wam_only_episodes=1,
                         encoder="train", curve_points=2, curve_episodes=1),
     # <= 30 minutes on a 2-core CPU (from the shipped encoder)
-    "default": DemoPreset(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
+    "default": Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
                           eval_episodes=20),
     # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations, ~3x the steps (with --encoder train also
     # the shipped encoder's grounding set and steps)
-    "long": DemoPreset(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
+    "long": Recipe(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
                        scenes=100000, encoder_steps=6000, curve_points=6),
 }
 
@@ -115,16 +82,16 @@ LIBERO_EVAL_MAX_STEPS = 220  # the expert needs ~145 (docs/libero.md)
 LIBERO_PRESETS = {
     "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3,
                      wam="train"),
-    "default": DemoPreset(demos=100, corpus=20, wam_steps=1500, policy_steps=1200, batch_size=64, eval_episodes=1,
+    "default": Recipe(demos=100, corpus=20, wam_steps=1500, policy_steps=1200, batch_size=64, eval_episodes=1,
                           eval_envs=3, wam_only_episodes=1, videos=2, scenes=2400, encoder_steps=1500,
                           encoder="train", wam="train"),
-    "long": DemoPreset(demos=200, corpus=40, wam_steps=3000, policy_steps=4000, batch_size=64, eval_episodes=4,
+    "long": Recipe(demos=200, corpus=40, wam_steps=3000, policy_steps=4000, batch_size=64, eval_episodes=4,
                        eval_envs=3, wam_only_episodes=4, videos=2, scenes=4000, encoder_steps=3000, encoder="train",
                        wam="train"),
 }
 
 
-def preset_for(suite: str, name: str) -> DemoPreset:
+def preset_for(suite: str, name: str) -> Recipe:
     return {"metaworld": METAWORLD_PRESETS, "libero": LIBERO_PRESETS}.get(suite, PRESETS)[name]
 
 
@@ -147,72 +114,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "where one ships (the tabletop), else train")
 
 
-class Stages:
-    """Run-once stages with settings markers: done + same settings -> skip; not done -> run (resuming)."""
-
-    def __init__(self, out: Path, tag: str = "demo"):
-        self.out, self.tag = out, tag  # tag: the prefix of the lines it prints
-        self.dir = out / ".stages"
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self.timings: dict[str, float] = {}
-        tf = out / "timings.json"
-        if tf.exists():
-            self.timings = json.loads(tf.read_text())
-
-    def made_with(self, name: str) -> dict | None:
-        """The settings stage `name` was finished with, None when it was not."""
-        marker = self.dir / f"{name}.json"
-        return json.loads(marker.read_text())["settings"] if marker.exists() else None
-
-    def done(self, name: str, settings: dict) -> bool:
-        old = self.made_with(name)
-        if old is None:
-            return False
-        if old != settings:
-            diff = {k: (old.get(k), settings.get(k)) for k in set(old) | set(settings) if old.get(k) != settings.get(k)}
-            raise SystemExit(f"demo: stage {name!r} in {self.out} was made with other settings {diff} "
-                             f"(old, new); use another --out or delete {self.dir / f'{name}.json'} and its output")
-        return True
-
-    def mark(self, name: str, settings: dict, seconds: float) -> None:
-        (self.dir / f"{name}.json").write_text(json.dumps({"settings": settings, "seconds": seconds}))
-        self.timings[name] = round(seconds, 1)
-        (self.out / "timings.json").write_text(json.dumps(self.timings, indent=2))
-
-    def run(self, name: str, settings: dict, commands: list) -> None:
-        """Run `commands` side by side, one process each; an entry that is a list of commands (a *lane*) runs
-        them one after another (e.g. train the WAM, then precompute its priors, while the encoder trains)."""
-        if self.done(name, settings):
-            print(f"[{self.tag}] {name}: done earlier ({self.timings.get(name, '?')} s), skipped", flush=True)
-            return
-        lanes = [c if c and isinstance(c[0], list) else [c] for c in commands]
-        print(f"[{self.tag}] {name}: {' & '.join(' ; '.join(' '.join(c) for c in lane) for lane in lanes)}",
-              flush=True)
-        t0 = time.time()
-        env = {**os.environ, "OMP_NUM_THREADS": "1"}
-
-        def lane_code(lane: list[list[str]]) -> int:
-            for c in lane:
-                code = subprocess.Popen([sys.executable, "-m", "worldpilot.cli", *c], env=env).wait()
-                if code:
-                    return code
-            return 0
-
-        with ThreadPoolExecutor(len(lanes)) as pool:
-            codes = list(pool.map(lane_code, lanes))
-        if any(codes):
-            raise SystemExit(f"demo: stage {name!r} failed (exit codes {codes}); fix the cause and re-run the same "
-                             "command: finished stages are skipped and this one resumes")
-        self.mark(name, settings, time.time() - t0)
-
-
 def _needs_prior(preset: str) -> bool:
     from worldpilot.config import make_config
 
     return make_config(preset).needs_prior
 
 
-def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_lane: list,
+def _encoder(st: Stages, pr: Recipe, mode: str, out: Path, seed: int, wam_lane: list,
              suite: str = "tabletop") -> Path:
     """The pretrained encoder's directory. `train` renders the grounding set (both cores), then pretrains the
     encoder on one core while `wam_lane` (the WAM, its prior cache) runs on the other; `pretrained` is the
@@ -229,7 +137,7 @@ def _encoder(st: Stages, pr: DemoPreset, mode: str, out: Path, seed: int, wam_la
             ok = False
         if not ok:
             make = "pretrained-encoder" + ("" if suite == "tabletop" else f"-{suite}")
-            raise SystemExit(f"demo: the shipped encoder in {shipped} is missing or damaged (encoder.json "
+            raise UserError(f"demo: the shipped encoder in {shipped} is missing or damaged (encoder.json "
                              f"unreadable, or encoder.safetensors' sha256 differs from it); rebuild it with "
                              f"`make {make}` or run the demo with --encoder train")
         return shipped
@@ -250,29 +158,27 @@ def _shipped_wam(suite: str) -> Path:
 
     shipped = PRETRAINED_WAMS.get(suite)
     if shipped is None:
-        raise SystemExit(f"demo: --wam shipped: no WAM ships for suite {suite!r} (only for {sorted(PRETRAINED_WAMS)}); "
+        raise UserError(f"demo: --wam shipped: no WAM ships for suite {suite!r} (only for {sorted(PRETRAINED_WAMS)}); "
                          "run it with --wam train")
     try:
         ok = matches_sha256(shipped / "model.safetensors", json.loads((shipped / "wam.json").read_text())["hash"])
     except (OSError, ValueError, KeyError, TypeError):
         ok = False
     if not ok:
-        raise SystemExit(f"demo: the shipped WAM in {shipped} is missing or damaged (wam.json unreadable, or "
+        raise UserError(f"demo: the shipped WAM in {shipped} is missing or damaged (wam.json unreadable, or "
                          "model.safetensors' sha256 differs from it); rebuild it with `make pretrained-wam` or run the "
                          "demo with --wam train")
     return shipped
 
 
-def _eval_cmd(out: Path, name: str, pr: DemoPreset, wam: Path | None, workers: int, extra: list,
+def _eval_cmd(out: Path, name: str, pr: Recipe, wam: Path | None, workers: int, extra: list,
               suite: str = "tabletop") -> list[str]:
     cap = pr.eval_max_steps or {"metaworld": METAWORLD_EVAL_MAX_STEPS, "libero": LIBERO_EVAL_MAX_STEPS}.get(suite)
-    return ["eval", "--checkpoint", str(out / "runs" / name), "--suite", suite,
-            *(["--wam", str(wam)] if wam else []), "--out", str(out / "eval" / name), "--workers", str(workers),
-            "--envs-per-worker", str(pr.eval_envs), "--replan-every", str(pr.replan_every), *extra,
-            *(["--max-steps", str(cap)] if cap else [])]
+    return eval_command(pr, out / "runs" / name, out / "eval" / name, wam=wam, workers=workers, suite=suite,
+                        max_steps=cap, more=extra)
 
 
-def _collect(st: Stages, pr: DemoPreset, args, demos: Path, corpus: Path, tag: dict, wam_mode: str) -> None:
+def _collect(st: Stages, pr: Recipe, args, demos: Path, corpus: Path, tag: dict, wam_mode: str) -> None:
     """The demonstrations and (for a WAM trained here) its visually randomized corpus (`tag`: the suite, when not the
     tabletop)."""
     kick = pr.kick if args.suite == "tabletop" else 0.0  # the kicks are the tabletop expert's
@@ -297,7 +203,7 @@ def run(args) -> int:
     t_start = time.time()
     mode = args.encoder or pr.encoder
     if mode == "pretrained" and args.suite not in PRETRAINED_ENCODERS:  # before anything runs
-        raise SystemExit(f"demo: --encoder pretrained: no encoder ships for suite {args.suite!r} (only for "
+        raise UserError(f"demo: --encoder pretrained: no encoder ships for suite {args.suite!r} (only for "
                          f"{sorted(PRETRAINED_ENCODERS)}); run it with --encoder train")
     tag = {} if args.suite == "tabletop" else {"suite": args.suite}
     wam_mode = args.wam or pr.wam
@@ -317,13 +223,10 @@ def run(args) -> int:
     def train_cmd(name: str) -> list[str]:
         run_dir = out / "runs" / name
         resume = ["--resume"] if (run_dir / "state" / "state.json").exists() else []
-        steering = ["--priors", str(priors), "--wam", str(wam)] if _needs_prior(name) else []
-        return ["train", "--data", str(demos), *steering, "--preset", name, "--out", str(run_dir),
-                "--steps", str(pr.policy_steps), "--batch-size", str(pr.batch_size), "--lr", str(pr.lr),
-                "--seed", str(args.seed), "--threads", "1", "--save-every", str(max(50, pr.policy_steps // 10)),
-                "--lead-weight", str(pr.lead_weight), "--lead-steps", str(pr.replan_every),
-                *(["--snapshot-every", str(max(1, pr.policy_steps // pr.curve_points))] if pr.curve_points else []),
-                *(["--encoder", str(enc)] if enc else []), *resume]
+        steering = {"priors": priors, "wam": wam} if _needs_prior(name) else {}
+        snapshots = ["--snapshot-every", str(max(1, pr.policy_steps // pr.curve_points))] if pr.curve_points else []
+        return train_command(pr, name, demos, run_dir, args.seed, encoder=enc, **steering,
+                             more=["--save-every", str(max(50, pr.policy_steps // 10)), *snapshots, *resume])
 
     steered = [n for n in policies if _needs_prior(n)]
     free = [n for n in policies if not _needs_prior(n)]
@@ -350,7 +253,7 @@ def run(args) -> int:
     return 0
 
 
-def _lanes(out: Path, pr: DemoPreset, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],
+def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],
            free: list[str], evals: list[str]) -> list[list[list[str]]]:
     """One core: the WAM, its priors, the steered policies; the other: the prior-free ones, trained and evaluated.
     Where evaluation outweighs training (LIBERO's heavy envs), the steered ones are evaluated in their lane too,
@@ -362,18 +265,16 @@ def _lanes(out: Path, pr: DemoPreset, suite: str, wam: Path, wam_lane: list, tra
             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals, suite) for n in free]]
 
 
-def _curve(st: Stages, out: Path, pr: DemoPreset, policies: list[str], wam: Path, base: dict, suite: str) -> None:
+def _curve(st: Stages, out: Path, pr: Recipe, policies: list[str], wam: Path, base: dict, suite: str) -> None:
     """The learning curve: every policy's snapshots evaluated unperturbed (one lane, one worker, per policy), then
     out/curve.json and out/curve.png (success against training minutes)."""
     snaps = {name: sorted((out / "runs" / name / "snapshots").glob("step_[0-9]*[0-9]")) for name in policies}
     lanes = []
     for name in policies:
-        lanes.append([["eval", "--checkpoint", str(s), "--suite", suite,
-                       *(["--wam", str(wam)] if _needs_prior(name) else []),
-                       "--out", str(out / "eval" / "curve" / name / s.name), "--workers", "1",
-                       "--envs-per-worker", str(pr.eval_envs), "--replan-every", str(pr.replan_every), "--axes", "",
-                       "--episodes", str(pr.curve_episodes), "--videos", "0",
-                       *(["--max-steps", str(pr.eval_max_steps)] if pr.eval_max_steps else [])] for s in snaps[name]])
+        lanes.append([eval_command(pr, s, out / "eval" / "curve" / name / s.name, workers=1, suite=suite,
+                                   wam=wam if _needs_prior(name) else None,
+                                   more=["--axes", "", "--episodes", str(pr.curve_episodes), "--videos", "0"])
+                      for s in snaps[name]])
     st.run("curve", {**base, "policies": policies}, [ln for ln in lanes if ln])
     from worldpilot.eval import report
 

@@ -24,13 +24,14 @@ import hashlib
 import json
 import os
 import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from worldpilot.demo import PRETRAINED_ENCODER, PRETRAINED_WAMS, Stages
+from worldpilot.errors import UserError
+from worldpilot.experiments.recipe import PRETRAINED_ENCODER, PRETRAINED_WAMS, Recipe, eval_command, train_command
+from worldpilot.experiments.stages import Stages, cli
 
 
 @dataclass(frozen=True)
@@ -50,24 +51,6 @@ class Cell:
     @property
     def datasets(self) -> tuple[str, ...]:
         return (self.data, *self.extra)
-
-
-@dataclass(frozen=True)
-class Sizes:
-    demos: int
-    corpus: int
-    wam_steps: int
-    policy_steps: int
-    batch_size: int
-    eval_episodes: int  # per (axis, level); the unperturbed group gets 5x
-    eval_envs: int = 16
-    lead_weight: float = 8.0
-    kick: float = 0.5
-    replan_every: int = 2
-    lr: float = 5e-4
-    eval_max_steps: int | None = None
-    encoder_scenes: int = 40000  # an encoder the study pretrains (a cell's `encoder`): its grounding set and steps
-    encoder_steps: int = 2500
 
 
 # prior caches: name -> (WAM, latent step, decode images)
@@ -121,15 +104,15 @@ STEERING_CELLS = (
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
-PAPER_SIZES = Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
-GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Sizes]] = {
+PAPER_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
+GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Recipe]] = {
     "smoke": ((Cell("baseline", "baseline", None), Cell("full", "full")), (0,),
-              Sizes(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
+              Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
                     eval_max_steps=12)),
     "paper": (PAPER_CELLS, (0, 1), PAPER_SIZES),
     "breadth": (BREADTH_CELLS, (0, 1), PAPER_SIZES),  # the same sizes: its `baseline` cells are the paper grid's
     "steering": (STEERING_CELLS, (0, 1),
-                 Sizes(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=20)),
+                 Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=20)),
 }
 
 
@@ -152,11 +135,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "holds, a study directory or an exported --results one")
 
 
-def _cli(args: list[str]) -> list[str]:
-    return [sys.executable, "-m", "worldpilot.cli", *args]
-
-
-def _data(st: Stages, out: Path, sz: Sizes, grid_cells: list[Cell]) -> None:
+def _data(st: Stages, out: Path, sz: Recipe, grid_cells: list[Cell]) -> None:
     """The demonstrations and the corpus, and the datasets any cell of the grid adds to them. The randomized
     demonstrations are collected beside the corpus in a fresh study directory; in one whose `data` stage was made
     without them, in a stage of their own. A `data` stage made with them stays valid for a grid that does not read
@@ -179,14 +158,14 @@ def _data(st: Stages, out: Path, sz: Sizes, grid_cells: list[Cell]) -> None:
                [[*coll, "--out", str(out / "data/demos-appearance"), "--randomize", "appearance"]])
 
 
-def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: list[Cell]) -> None:
+def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: list[Cell]) -> None:
     """The data (`_data`), the encoders, then the WAMs, then their prior caches that `cells` need, two processes at
     a time."""
     demos, corpus = out / "data/demos", out / "data/corpus"
     _data(st, out, sz, grid_cells)
     for name in sorted({c.encoder for c in cells if c.encoder}):  # both cores: it runs alone
-        st.run(f"encoder-{name}", {"scenes": sz.encoder_scenes, "steps": sz.encoder_steps, "seed": 0},
-               [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.encoder_scenes),
+        st.run(f"encoder-{name}", {"scenes": sz.scenes, "steps": sz.encoder_steps, "seed": 0},
+               [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.scenes),
                  "--steps", str(sz.encoder_steps), "--seed", "0", "--workers", "2", "--threads", "2", "--quiet",
                  *ENCODERS[name]]])
     priors = sorted({c.prior for c in cells if c.prior} | {DERIVED_PRIORS[c.prior] for c in cells
@@ -224,7 +203,7 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Sizes, grid_cells: lis
                  "--out", str(out / "priors" / p)]])
 
 
-def _balanced(st: Stages, name: str, sz: Sizes, jobs: list[tuple[float, list[str]]]) -> None:
+def _balanced(st: Stages, name: str, sz: Recipe, jobs: list[tuple[float, list[str]]]) -> None:
     """`jobs` (relative cost, command) in two lanes of about equal cost (longest first), as one stage whose marker
     names its commands (another set of cells needs another set of runs)."""
     lanes: list[list[list[str]]] = [[], []]
@@ -246,30 +225,25 @@ def _complete(cache: Path) -> bool:
         return False
 
 
-def _cell_commands(out: Path, c: Cell, seed: int, sz: Sizes, record: bool = False) -> list[list[str]]:
+def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = False) -> list[list[str]]:
     """The commands still to run for a cell (resuming what a killed study left); `record`: the commands of a fresh
     cell, as the report states them."""
     d = out / "cells" / f"{c.name}_s{seed}"
-    data = ["--data", str(out / "data" / c.data)]
-    for x in c.extra:  # frames added to the clean ones (baseline@breadth, baseline@appearance)
-        data += ["--extra-data", str(out / "data" / x)]
     wam = wam_dir(out, PRIORS[c.prior][0]) if c.prior else None
-    prior = ["--priors", str(out / "priors" / c.prior), "--wam", str(wam)] if c.prior else []
+    priors = out / "priors" / c.prior if c.prior else None
     resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() and not record else []
-    train = ["train", *data, *prior, "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
     trained = None if record else _trained_steps(d / "run")
     if c.preset == "wam-only":  # nothing to optimize: its checkpoint (step 0) is the whole training
         trained = sz.policy_steps if trained is not None else None
-    else:
-        train += ["--steps", str(sz.policy_steps), "--batch-size", str(sz.batch_size), "--lr", str(sz.lr),
-                  "--seed", str(seed), "--threads", "1", "--lead-weight", str(sz.lead_weight),
-                  "--lead-steps", str(sz.replan_every),
-                  "--encoder", str(out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODER),
-                  "--feature-cache", str(out / "features"), *c.train_args, *resume]  # one dataset: encoded once
-    ev = ["eval", "--checkpoint", str(d / "run"), *(["--wam", str(wam)] if wam else []), "--out", str(d / "eval"),
-          "--workers", "1", "--envs-per-worker", str(sz.eval_envs), "--replan-every", str(sz.replan_every),
-          "--episodes", str(sz.eval_episodes), "--videos", "0", "--no-progress", *c.eval_args,
-          *(["--max-steps", str(sz.eval_max_steps)] if sz.eval_max_steps else [])]
+        train = ["train", "--data", str(out / "data" / c.data), "--priors", str(priors), "--wam", str(wam),
+                 "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
+    else:  # one dataset: encoded once (--feature-cache)
+        train = train_command(sz, c.preset, out / "data" / c.data, d / "run", seed, priors=priors, wam=wam,
+                              extra_data=tuple(out / "data" / x for x in c.extra),  # baseline@breadth, ...
+                              encoder=out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODER,
+                              more=["--quiet", "--feature-cache", str(out / "features"), *c.train_args, *resume])
+    ev = eval_command(sz, d / "run", d / "eval", wam=wam, more=["--episodes", str(sz.eval_episodes), "--videos", "0",
+                                                                "--no-progress", *c.eval_args])
     return [ev] if trained is not None and trained >= sz.policy_steps else [train, ev]
 
 
@@ -281,7 +255,7 @@ def _trained_steps(run: Path) -> int | None:
         return None
 
 
-def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Sizes, jobs: int) -> None:
+def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int) -> None:
     """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log."""
     from tqdm import tqdm
 
@@ -294,7 +268,7 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Sizes, jobs: int) ->
         d.mkdir(parents=True, exist_ok=True)
         with open(d / "cell.log", "a") as log:
             for cmd in _cell_commands(out, c, seed, sz):
-                code = subprocess.Popen(_cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
+                code = subprocess.Popen(cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
                 if code:
                     return f"{c.name}_s{seed}", code
         bar.update()
@@ -304,23 +278,23 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Sizes, jobs: int) ->
         failed = [(n, code) for n, code in pool.map(one, todo) if code]
     bar.close()
     if failed:
-        raise SystemExit(f"study: {len(failed)} cell(s) failed: " + ", ".join(f"{n} (exit {c}, see "
+        raise UserError(f"study: {len(failed)} cell(s) failed: " + ", ".join(f"{n} (exit {c}, see "
                          f"{out / 'cells' / n / 'cell.log'})" for n, c in failed) + "; re-run the same command to "
                          "retry them (finished cells are skipped)")
 
 
-def _selection(args) -> tuple[tuple[Cell, ...], tuple[int, ...], Sizes]:
+def _selection(args) -> tuple[tuple[Cell, ...], tuple[int, ...], Recipe]:
     cells, seeds, sz = GRIDS[args.grid]
     if args.seeds:
         try:
             seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
         except ValueError:
-            raise SystemExit(f"study: --seeds expects comma-separated integers, found {args.seeds!r}") from None
+            raise UserError(f"study: --seeds expects comma-separated integers, found {args.seeds!r}") from None
     if args.cells:
         want = [n for n in args.cells.split(",") if n]
         bad = [n for n in want if n not in {c.name for c in cells}]
         if bad:
-            raise SystemExit(f"study: --cells {bad} not in grid {args.grid!r} ({[c.name for c in cells]})")
+            raise UserError(f"study: --cells {bad} not in grid {args.grid!r} ({[c.name for c in cells]})")
         cells = tuple(c for c in cells if c.name in want)
     return cells, seeds, sz
 
@@ -337,7 +311,7 @@ def _stray_cells(out: Path, cells: tuple[Cell, ...]) -> tuple[Cell, ...]:
 
 
 def run(args) -> int:
-    from worldpilot.study_export import export, history, report_only
+    from worldpilot.experiments.study_export import export, history, report_only
 
     cells, seeds, sz = _selection(args)
     out = Path(args.out)
@@ -353,7 +327,7 @@ def run(args) -> int:
     print(f"[study] {len(grid) - len(todo)} of {len(grid)} cells done earlier; running {len(todo)}, "
           f"{args.jobs} at a time", flush=True)
     _run_cells(out, todo, sz, args.jobs)
-    from worldpilot.study_report import write_report
+    from worldpilot.experiments.study_report import write_report
 
     runs = history(out, t0, len(todo), len(grid))
     # the wall time of the invocations that ran anything (a killed study and its resumption add up)

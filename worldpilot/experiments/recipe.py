@@ -1,0 +1,79 @@
+"""The recipe an experiment trains and evaluates with, and the one builder of its `train` and `eval` commands.
+
+The demo (`worldpilot demo`) and the study (`worldpilot study`) size their runs with the same `Recipe` (the demo's
+presets, the study's grids) and build every policy's command lines here, so a setting of the recipe (the lead
+weight, the replan interval, ...) is written once and reaches both the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
+# the shipped encoder (encoder.json + encoder.safetensors), made by `make pretrained-encoder`
+PRETRAINED_ENCODER = PRETRAINED / "tabletop_encoder"
+# the shipped feature WAM (wam.json + model.safetensors; its encoder in tabletop_wam_encoder), `make pretrained-wam`:
+# post-trained on demonstrations of its own (seed 100), so every demo frame is one it never saw (docs/wam.md)
+PRETRAINED_WAMS = {"tabletop": PRETRAINED / "tabletop_wam"}
+# per suite (Metaworld's: `make pretrained-encoder-metaworld`, docs/metaworld.md)
+PRETRAINED_ENCODERS = {"tabletop": PRETRAINED_ENCODER, "metaworld": PRETRAINED / "metaworld_encoder"}
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How much data, training and evaluation a run gets, and the recipe's settings (README, "the recipe")."""
+
+    demos: int  # expert demonstrations (the VLA's and the WAM's action post-training data)
+    corpus: int  # visually randomized action-free episodes (the VAE WAM's "video pretraining")
+    wam_steps: int  # a WAM trained in the run: total over its three phases (VAE, pretraining, action post-training)
+    policy_steps: int
+    batch_size: int
+    eval_episodes: int  # per (axis, level); the unperturbed group gets 5x
+    eval_workers: int = 2
+    eval_envs: int = 16  # envs a worker steps in lockstep (the policy's batch)
+    # DART-style shoves near each approach's end in the demonstrations (`collect --kick`), and closed-loop
+    # execution (replan every 2 actions): together 107/140 fresh scenes against 87/140 without either (recipe
+    # probe, README); either alone moved little
+    kick: float = 0.5
+    replan_every: int = 2
+    # the chunk loss weighs the replan_every actions that get executed this many times the others (`train
+    # --lead-weight`): 129/140 fresh scenes against 107/140 with the uniform loss (4: 121, 16: 120; recipe probe)
+    lead_weight: float = 8.0
+    videos: int = 4
+    lr: float = 5e-4
+    eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
+    scenes: int = 40000  # grounding set for an encoder pretrained in the run (demo --encoder train, a study cell's)
+    encoder_steps: int = 2500  # ... and its steps
+    wam_only_episodes: int = 14  # demo: per level of the unperturbed group (x 5 levels)
+    encoder: str = "pretrained"  # demo: "pretrained" starts from PRETRAINED_ENCODER; "train" pretrains it in the demo
+    # demo: "shipped" steers by the suite's shipped feature WAM (PRETRAINED_WAMS); "train" trains the VAE WAM in the
+    # demo on its demonstrations and randomized corpus (the suites without a shipped WAM)
+    wam: str = "shipped"
+    # demo: the learning curve, snapshots of each policy at this many evenly spaced steps (`train --snapshot-every`),
+    # each evaluated unperturbed on curve_episodes per level (x 5 levels); 0 = none
+    curve_points: int = 0
+    curve_episodes: int = 14
+
+
+def train_command(r: Recipe, preset: str, data: Path | str, out: Path | str, seed: int, *,
+                  priors: Path | str | None = None, wam: Path | str | None = None, encoder: Path | str | None = None,
+                  extra_data: tuple = (), more: tuple | list = ()) -> list[str]:
+    """`worldpilot train` for one policy of the recipe (one thread: runs share the cores), `more` appended."""
+    return ["train", "--data", str(data), *[a for d in extra_data for a in ("--extra-data", str(d))],
+            *(["--priors", str(priors), "--wam", str(wam)] if priors else []), "--preset", preset, "--out", str(out),
+            "--steps", str(r.policy_steps), "--batch-size", str(r.batch_size), "--lr", str(r.lr), "--seed", str(seed),
+            "--threads", "1", "--lead-weight", str(r.lead_weight), "--lead-steps", str(r.replan_every),
+            *(["--encoder", str(encoder)] if encoder else []), *more]
+
+
+def eval_command(r: Recipe, checkpoint: Path | str, out: Path | str, *, wam: Path | str | None = None,
+                 workers: int = 1, suite: str | None = None, max_steps: int | None = None,
+                 more: tuple | list = ()) -> list[str]:
+    """`worldpilot eval` of one checkpoint at the recipe's execution settings, `more` appended (episodes, axes...);
+    `max_steps` defaults to the recipe's cap."""
+    cap = max_steps or r.eval_max_steps
+    return ["eval", "--checkpoint", str(checkpoint), *(["--suite", suite] if suite else []),
+            *(["--wam", str(wam)] if wam else []), "--out", str(out), "--workers", str(workers),
+            "--envs-per-worker", str(r.eval_envs), "--replan-every", str(r.replan_every), *more,
+            *(["--max-steps", str(cap)] if cap else [])]
