@@ -48,7 +48,7 @@ step "install (make install; nothing else)" make install
 step "CUDA is visible to torch" $PY -c "import torch; assert torch.cuda.is_available(), 'torch.cuda.is_available() is False: a CPU torch build or no GPU'; print(torch.__version__, torch.version.cuda, torch.cuda.get_device_name(0), f'{torch.cuda.get_device_properties(0).total_memory / 1e9:.1f} GB'); print('bf16 supported:', torch.cuda.is_bf16_supported())"
 step "nccl all-reduce, one process via torchrun" $TORCHRUN -m worldpilot.train.distributed
 step "demonstrations (CPU, MuJoCo)" $WP collect --suite tabletop --episodes 24 --out "$W/data"
-step "tiny random Qwen3-VL directory (offline)" $PY -m worldpilot.model.hf_tiny "$W/tiny_qwen3vl"
+step "tiny random Qwen3-VL directory (offline)" $PY tests/fixtures/hf_tiny.py "$W/tiny_qwen3vl"
 step "tiny WAM (CPU; the prior source only)" $WP train-wam --kind vae --data "$W/data" --out "$W/wam" --steps 60 --no-progress
 step "prior cache on the GPU" $WP precompute --wam "$W/wam" --data "$W/data" --out "$W/priors" --device cuda --no-progress
 step "full, tiny backbone, 200 steps, DDP path, bf16 autocast" \

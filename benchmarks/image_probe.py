@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.data.normalize import ACTION_KEY
+from worldpilot.data.reader import LeRobotDataset
 from worldpilot.runtime.policy import Policy
 
 

@@ -28,8 +28,8 @@ import torch
 import torch.nn as nn
 
 from worldpilot.config import make_config
-from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.data.normalize import Normalizer
+from worldpilot.data.reader import LeRobotDataset
 from worldpilot.model.world_pilot import WorldPilot
 from worldpilot.train.loader import BatchLoader, encode_frames
 from worldpilot.train.pretrain_encoder import check_encoder_config, load_encoder

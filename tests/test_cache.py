@@ -6,12 +6,12 @@ import json
 import numpy as np
 import pytest
 import torch
+from fixtures.synthetic_wam import SyntheticDataset, random_wam
 
 from worldpilot.wam import CachedPriors, OnlineWam, PriorCache, PriorCacheError, load_wam, save_wam
 from worldpilot.wam import cache as C
 from worldpilot.wam.external import import_priors
 from worldpilot.wam.precompute import precompute
-from worldpilot.wam.synthetic import SyntheticDataset, random_wam
 
 SHARD = 16
 

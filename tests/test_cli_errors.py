@@ -21,7 +21,7 @@ def test_bad_paths_print_one_error_line(tmp_path, capsys, monkeypatch, argv, nam
 
 
 def test_the_traceback_is_one_variable_away(tmp_path, monkeypatch):
-    from worldpilot.data.dataset import DatasetError
+    from worldpilot.data.reader import DatasetError
 
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")
     with pytest.raises(DatasetError, match="info.json"):
@@ -35,9 +35,9 @@ def test_the_library_raises_user_errors_and_never_exits():
     from pathlib import Path
 
     from worldpilot.checkpoint import CheckpointError
-    from worldpilot.data.dataset import DatasetError
     from worldpilot.data.keymap import KeyMapError
     from worldpilot.data.normalize import NormalizationError
+    from worldpilot.data.reader import DatasetError
     from worldpilot.errors import UserError
     from worldpilot.runtime.policy import ObservationError
     from worldpilot.sim.collect import CollectError

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from worldpilot.data.dataset import LeRobotDataset
+from worldpilot.data.reader import LeRobotDataset
 from worldpilot.sim import collect
 
 TASKS = "push,close_drawer"  # the two shortest tasks (~25 steps)

@@ -11,8 +11,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from worldpilot.data.dataset import DatasetError, LeRobotDataset, decode_video
-from worldpilot.data.lerobot_format import LeRobotWriter
+from worldpilot.data.reader import DatasetError, LeRobotDataset, decode_video
+from worldpilot.data.writer import LeRobotWriter
 
 H = 32
 CAMS = ("observation.images.agentview", "observation.images.wrist")
@@ -229,7 +229,7 @@ def test_hard_kill_keeps_flushed_episodes(tmp_path):
         import os, sys
         sys.path.insert(0, {str(__file__.rsplit('/', 1)[0])!r})
         from test_data_format import FEATURES, _episodes, _write
-        from worldpilot.data.lerobot_format import LeRobotWriter
+        from worldpilot.data.writer import LeRobotWriter
         w = LeRobotWriter.create({str(root)!r}, fps=10, features=FEATURES, flush_every=2)
         _write(w, _episodes(5))
         os._exit(3)
@@ -286,7 +286,7 @@ def test_bad_files_raise_dataset_error_naming_the_file(video_ds, tmp_path):
 
 def test_reads_v21_layout(tmp_path):
     """A LeRobot v2.1 dataset: per-episode parquet + mp4, meta/*.jsonl."""
-    from worldpilot.data.lerobot_format import encode_video
+    from worldpilot.data.writer import encode_video
 
     root, episodes = tmp_path / "v21", _episodes(2)
     info = {"codebase_version": "v2.1", "fps": 10, "chunks_size": 1000, "total_episodes": 2,

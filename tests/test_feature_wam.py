@@ -30,7 +30,7 @@ def trained(tmp_path_factory):
 
 
 def test_trains_loads_and_predicts_deterministically(trained):
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     ds = LeRobotDataset(trained / "demos")
     wam = load_wam(trained / "wam")
@@ -54,7 +54,7 @@ def test_trains_loads_and_predicts_deterministically(trained):
 
 
 def test_cache_matches_online_and_train_full_reads_it(trained, tmp_path):
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     ds = LeRobotDataset(trained / "demos")
     wam = load_wam(trained / "wam")
@@ -76,7 +76,7 @@ def test_cache_matches_online_and_train_full_reads_it(trained, tmp_path):
 
 
 def test_null_control_carries_no_information(trained, tmp_path):
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     ds = LeRobotDataset(trained / "demos")
     wam = load_wam(trained / "wam")
@@ -93,7 +93,7 @@ def test_null_control_carries_no_information(trained, tmp_path):
 
 
 def test_float16_export_reads_its_encoder_from_the_shipped_directory(trained, tmp_path):
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     # the test WAM was trained on the shipped tabletop encoder, so that directory can stand as its encoder_ref
     export_wam(trained / "wam", tmp_path / "shipped", encoder_ref="tabletop_encoder")

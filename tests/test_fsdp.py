@@ -32,7 +32,7 @@ def data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tiny_dir(tmp_path_factory):
-    from worldpilot.model.hf_tiny import build_tiny_qwen3vl
+    from fixtures.hf_tiny import build_tiny_qwen3vl
 
     return build_tiny_qwen3vl(tmp_path_factory.mktemp("tiny_qwen3vl"))
 

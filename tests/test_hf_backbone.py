@@ -10,10 +10,10 @@ import time
 
 import pytest
 import torch
+from fixtures.hf_tiny import SPECIAL_TOKENS, build_tiny_qwen3vl, build_tiny_qwen_vl
 
 from worldpilot.config import BackboneConfig, make_config
 from worldpilot.model.hf_backbone import HFBackbone, QwenVLImagePrep
-from worldpilot.model.hf_tiny import SPECIAL_TOKENS, build_tiny_qwen3vl, build_tiny_qwen_vl
 from worldpilot.types import Batch, Observation, WamPrior
 
 TOKENS_PER_VIEW = 16  # 64x64 view, 8-pixel patches -> 8x8 grid, merged 2x2

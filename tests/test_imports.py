@@ -178,3 +178,29 @@ def test_checks_report_broken_rules_and_circles(tmp_path):
     assert not any(v.startswith("worldpilot.experiments.demo imports") for v in found)  # allowed
     assert cycles(graph) == [["worldpilot.eval.report", "worldpilot.eval.rollout"],
                              ["worldpilot.runtime.policy", "worldpilot.train.checkpoint"]]
+
+
+def test_every_atomic_write_goes_through_fileio():
+    """One atomic-write helper (fileio.atomic_write, atomic_dir): no other module moves a file into place itself."""
+    root = REPO / "worldpilot"
+    moves = []
+    for p in sorted(root.rglob("*.py")):
+        if p.name == "fileio.py":
+            continue
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr in (
+                    "replace", "rename") and ast.unparse(node.func.value) in ("os", "tmp", "path"):
+                moves.append(f"{p.relative_to(REPO)}:{node.lineno}")
+    assert moves == []
+
+
+def test_the_data_package_is_split_by_what_each_file_is():
+    """layout / reader / writer / video (and the writer's merge step): each under 300 lines, and the reader and the
+    writer never import each other (both build on the layout)."""
+    data = REPO / "worldpilot" / "data"
+    for name in ("layout", "reader", "writer", "video", "consolidate"):
+        assert len((data / f"{name}.py").read_text().splitlines()) < 300, name
+    graph = import_graph(REPO)
+    assert "worldpilot.data.writer" not in reachable(graph, "worldpilot.data.reader")
+    assert "worldpilot.data.reader" not in reachable(graph, "worldpilot.data.writer")
+    assert not (data / "dataset.py").exists() and not (data / "lerobot_format.py").exists()

@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="the optional `libero` extra is not installed")
 
-from worldpilot.data.dataset import LeRobotDataset  # noqa: E402
+from worldpilot.data.reader import LeRobotDataset  # noqa: E402
 from worldpilot.sim import collect  # noqa: E402
 from worldpilot.sim.libero import DEFAULT_TASKS, LiberoEnv, make_expert  # noqa: E402
 from worldpilot.sim.libero import scene as LS  # noqa: E402

@@ -16,9 +16,9 @@ import pytest
 from PIL import Image
 
 from worldpilot.cli import main
-from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.data.keymap import KeyMapError, parse_key_map
-from worldpilot.data.lerobot_format import LeRobotWriter
+from worldpilot.data.reader import LeRobotDataset
+from worldpilot.data.writer import LeRobotWriter
 
 SIDE, TASKS = 32, ["put the black bowl in the basket", "pick up the ketchup and place it in the basket"]
 

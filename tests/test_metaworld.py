@@ -5,7 +5,7 @@ import argparse
 import numpy as np
 import pytest
 
-from worldpilot.data.dataset import LeRobotDataset
+from worldpilot.data.reader import LeRobotDataset
 from worldpilot.sim import collect
 from worldpilot.sim.metaworld import ALL_TASKS, MT10, MetaworldEnv, make_expert
 from worldpilot.sim.metaworld.tasks import TRAIN_INSTRUCTIONS

@@ -36,7 +36,7 @@ def test_lookahead_leaves_the_episode_untouched_and_is_the_future(task):
 
 def test_oracle_cache_and_eval_oracle_prior(tmp_path):
     from worldpilot.cli import main
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.wam import PriorCache
 
     data = tmp_path / "demos"
@@ -73,7 +73,7 @@ def test_shuffled_cache_gives_each_frame_another_episodes_prior_of_the_same_task
     from helpers import write_full_run
 
     from worldpilot.cli import main
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.wam import PriorCache
     from worldpilot.wam.controls import word_overlap
 

@@ -24,7 +24,7 @@ def fresh(tmp_path_factory):
     out = tmp_path_factory.mktemp("fresh") / "demos"
     assert main(["collect", "--episodes", "7", "--out", str(out), "--seed", "4242", "--kick", "0.5",
                  "--no-progress"]) == 0
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     return LeRobotDataset(out, action_horizon=10)
 

@@ -20,18 +20,18 @@ import argparse
 import numpy as np
 import pytest
 import torch
+from fixtures.synthetic_wam import random_wam
 
 from worldpilot.checkpoint import save_policy
 from worldpilot.config import make_config
-from worldpilot.data.dataset import LeRobotDataset
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
+from worldpilot.data.reader import LeRobotDataset
 from worldpilot.model.world_pilot import WorldPilot
 from worldpilot.runtime.policy import Policy
 from worldpilot.sim import collect
 from worldpilot.train.loader import collate
 from worldpilot.train.priors import open_prior_source
 from worldpilot.wam.precompute import precompute
-from worldpilot.wam.synthetic import random_wam
 from worldpilot.wam.tiny_wam import load_wam, noise_seed, save_wam
 
 TASKS = "push,close_drawer"  # the two shortest tasks (~25-35 steps): 2 episodes, ~60 frames

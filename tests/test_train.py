@@ -173,7 +173,7 @@ def test_the_staleness_sampler_stays_in_its_episode(data):
     one before it: every source frame shares its sample's episode, lies k * stride frames back, k < max_age."""
     import numpy as np
 
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.train.loader import stale_sources
 
     ds = LeRobotDataset(data)
@@ -251,7 +251,7 @@ def test_two_datasets_are_one_union_of_frames_and_no_chunk_crosses_between_them(
     import numpy as np
 
     from worldpilot.data.concat import ConcatDataset
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.train.loader import batch_indices
 
     a, b = LeRobotDataset(data), LeRobotDataset(data_b)
@@ -290,7 +290,7 @@ def test_training_on_extra_data_uses_its_frames_and_its_own_feature_cache(data, 
     assert len(files) == 2 and only_a in files
     import torch
 
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     (both,) = [f for f in files if f != only_a]
     frames = len(LeRobotDataset(data)) + len(LeRobotDataset(data_b))
@@ -341,8 +341,8 @@ def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_r
     import numpy as np
     import torch
 
-    from worldpilot.data.dataset import LeRobotDataset
     from worldpilot.data.normalize import Normalizer
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.model.backbone import EncoderOutput
     from worldpilot.train.loader import VIEW_FIELDS, BatchLoader
 

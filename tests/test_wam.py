@@ -6,12 +6,12 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from fixtures.synthetic_wam import SyntheticDataset, random_wam
 
 from worldpilot.types import Observation
 from worldpilot.wam import TinyWAM, WamCheckpointError, load_wam, make_wam_config, save_wam
 from worldpilot.wam.dit import LatentDiT
 from worldpilot.wam.source import samples_to_observation
-from worldpilot.wam.synthetic import SyntheticDataset, random_wam
 from worldpilot.wam.vae import ConvVAE
 
 

@@ -19,7 +19,7 @@ def data(tmp_path_factory):
 
 
 def test_train_wam_precompute_and_import(data, tmp_path, capsys):
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     ds = LeRobotDataset(data)
     wam_dir, priors = tmp_path / "wam", tmp_path / "priors"

@@ -1,5 +1,5 @@
 """Small file helpers shared by every artifact writer and reader: a streaming sha256, the one atomic write
-(`atomic_write`, and `write_json` on top of it) and the one reader of a JSON manifest with a format check."""
+(`atomic_write`, `write_json` on top of it, and `atomic_dir` for a directory) and the one reader of a JSON manifest with a format check."""
 
 from __future__ import annotations
 
@@ -40,6 +40,20 @@ def atomic_write(path: str | Path, write: Callable[[Path], object]) -> Path:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    return path
+
+
+def atomic_dir(path: str | Path, write: Callable[[Path], object]) -> Path:
+    """`atomic_write` for a directory: `write(tmp)` fills `path.tmp` (emptied first), which then replaces `path`. A
+    crash leaves the old directory or the new one plus, at worst, the `.tmp` one, never half of `path`."""
+    import shutil
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write(tmp)
+    shutil.rmtree(path, ignore_errors=True)
+    tmp.rename(path)
     return path
 
 

@@ -17,7 +17,7 @@ import hashlib
 
 import numpy as np
 
-from worldpilot.data.dataset import DatasetError, EpisodeBounds
+from worldpilot.data.reader import DatasetError, EpisodeBounds
 from worldpilot.data.stats import aggregate_stats
 
 

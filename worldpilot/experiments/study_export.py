@@ -19,7 +19,7 @@ from pathlib import Path
 
 from worldpilot.errors import UserError
 from worldpilot.experiments.study_report import SLIM_KEYS, write_report
-from worldpilot.fileio import write_json
+from worldpilot.fileio import atomic_write, write_json
 
 EVAL_FILES = ("results.json", "table.md", "eval_config.json")
 
@@ -75,9 +75,7 @@ def history(out: Path, t0: float, ran: int, total: int) -> list[dict]:
 def _slim(src: Path, dst: Path) -> None:
     lines = [json.dumps({k: r[k] for k in SLIM_KEYS if k in r})
              for r in (json.loads(ln) for ln in src.read_text().splitlines() if ln.strip())]
-    tmp = dst.with_name(dst.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, dst)
+    atomic_write(dst, lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
 
 
 def _train_seconds(run: Path) -> float | None:

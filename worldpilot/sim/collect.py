@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from worldpilot.data.lerobot_format import CODECS, JSON_INDENT, LeRobotWriter
+from worldpilot.data.layout import JSON_INDENT
+from worldpilot.data.writer import CODECS, LeRobotWriter
 from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.sim.suites import SUITE_NAMES, get_suite

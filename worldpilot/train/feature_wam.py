@@ -139,7 +139,7 @@ def trajectory_errors(wam, ds, max_frames: int = 512, seed: int = 0, batch: int 
 
 def run_feature(args) -> int:
     from worldpilot.checkpoint import load_policy
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.train.loader import shared_encode_frames
 
     if args.threads:

@@ -9,7 +9,6 @@ killed one would have, and each rank reads its own shard of the frames.
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 import torch
 
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
+from worldpilot.fileio import atomic_write
 from worldpilot.types import Batch, Observation, WamPrior
 
 
@@ -125,10 +125,7 @@ def shared_encode_frames(encoder, dataset, cache_dir, progress: bool = True):
                              f"{len(dataset)}; delete the file to recompute it")
         return out
     out = encode_frames(encoder, dataset, progress=progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    torch.save({k: getattr(out, k) for k in FIELDS_ENC}, tmp)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: torch.save({k: getattr(out, k) for k in FIELDS_ENC}, tmp))
     return out
 
 

@@ -29,7 +29,7 @@ from worldpilot.config import ACTION_FREE_PRESETS, PRESETS, SIZES, make_config
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.errors import UserError
-from worldpilot.fileio import write_json
+from worldpilot.fileio import atomic_dir, write_json
 from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.train import distributed as D
 from worldpilot.train.loader import BatchLoader
@@ -299,7 +299,7 @@ def _train(job: TrainRun, info) -> Path:
 def training_dataset(job: TrainRun):
     """The frames to train on: the LeRobotDataset of --data, or with --extra-data the ConcatDataset of --data and
     every extra dataset (worldpilot/data/concat.py), after refusing what extra datasets cannot go with."""
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     if job.extra_data:
         _check_extra_data(job)
@@ -473,13 +473,11 @@ def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: T
 def _snapshot(out: Path, step: int, train_s: float) -> None:
     """RUN/checkpoint (just saved) copied to RUN/snapshots/step_N, with the training seconds it took
     (snapshot.json); written beside and renamed into place, so a crash leaves no half snapshot."""
-    final = out / "snapshots" / f"step_{step:06d}"
-    tmp = final.with_name(final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(out / "checkpoint", tmp)
-    write_json(tmp / "snapshot.json", {"step": step, "train_seconds": round(train_s, 3)})
-    shutil.rmtree(final, ignore_errors=True)
-    tmp.rename(final)
+    def write(tmp: Path) -> None:
+        shutil.copytree(out / "checkpoint", tmp)
+        write_json(tmp / "snapshot.json", {"step": step, "train_seconds": round(train_s, 3)})
+
+    atomic_dir(out / "snapshots" / f"step_{step:06d}", write)
 
 
 def _autocast(job: TrainRun, info):

@@ -55,7 +55,7 @@ def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
 def make_oracle_cache(priors: str | Path, data: str | Path, out: str | Path, horizon: int = 10) -> dict:
     """A copy of the prior cache `priors` (of dataset `data`) with trajectory = each frame's recorded next `horizon`
     actions (raw units) and trajectory_mask = which of them lie inside the episode; -> its manifest."""
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.wam.cache import CacheWriter, PriorCache
 
     ds = LeRobotDataset(data, action_horizon=horizon)
@@ -118,7 +118,7 @@ def shuffled_sources(ds, seed: int = 0) -> np.ndarray:
 def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, seed: int = 0) -> dict:
     """A copy of the prior cache `priors` (of dataset `data`) in which each frame carries the prior of
     `shuffled_sources`' frame; -> its manifest."""
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
     from worldpilot.wam.cache import INDEX_FIELDS, CacheWriter, PriorCache
 
     ds = LeRobotDataset(data)

@@ -179,7 +179,7 @@ def add_arguments(parser: argparse.ArgumentParser):
 
 
 def run(args) -> int:
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     overrides = {k: v for k, v in (("source", args.source_name), ("wam_hash", args.wam_hash)) if v is not None}
     header = import_priors(args.src, LeRobotDataset(args.data), args.out, args.shard_size, overrides,

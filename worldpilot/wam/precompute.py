@@ -121,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser):
 
 
 def run(args) -> int:
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     if args.threads:
         torch.set_num_threads(args.threads)

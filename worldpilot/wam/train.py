@@ -418,7 +418,7 @@ def options_from_args(args) -> TrainOptions:
 
 
 def run(args) -> int:
-    from worldpilot.data.dataset import LeRobotDataset
+    from worldpilot.data.reader import LeRobotDataset
 
     if getattr(args, "kind", "vae") != "vae":
         raise UserError(f"worldpilot.wam.train trains the VAE WAM; --kind {args.kind} is `worldpilot train-wam`'s "

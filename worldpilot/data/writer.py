@@ -5,101 +5,27 @@ parquet and NEW mp4 per camera (file-000, file-001, ...), then rewrites the meta
 through tmp + os.replace with `meta/info.json` last. info.json is the commit point: its
 `total_episodes` says which episodes are finished, readers ignore anything beyond it, and
 `LeRobotWriter.open` deletes the leftovers of an interrupted flush. `finalize` merges the files
-losslessly (parquet concat, mp4 packet remux) back into file-000 within LeRobot's size limits.
-
-The writer builds on the reader (`worldpilot.data.dataset`), never the other way: the reader owns parsing, its
-error type and the layout constants both need.
+losslessly back into file-000 within LeRobot's size limits (`data/consolidate.py`). The writer and the reader
+(`data/reader.py`) share the layout (`data/layout.py`) and the codecs (`data/video.py`).
 """
 
 from __future__ import annotations
 
-import io
-import os
 from pathlib import Path
 from typing import Self
 
-import av
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from worldpilot.data.dataset import CAMERA_DTYPES, CHUNKS_SIZE, DatasetError, read_meta
+from worldpilot.data import layout
+from worldpilot.data.consolidate import consolidate
+from worldpilot.data.layout import DatasetError, arrow_column, read_meta, split_file_number
 from worldpilot.data.stats import STAT_KEYS, aggregate_stats, compute_stats, sample_indices, stats_to_json
+from worldpilot.data.video import CODECS, encode_png, encode_video
 from worldpilot.fileio import atomic_write, write_json
 
-CODEBASE_VERSION = "v3.0"
-DATA_FILES_SIZE_IN_MB = 100
-VIDEO_FILES_SIZE_IN_MB = 200
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-DEFAULT_FEATURES = {
-    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-    "index": {"dtype": "int64", "shape": [1], "names": None},
-    "task_index": {"dtype": "int64", "shape": [1], "names": None},
-}
-JSON_INDENT = 4  # meta/*.json indented as LeRobot writes them
-# encoder -> (info.json "video.codec", options). AV1 as LeRobot writes it; x264 as the fallback.
-CODECS = {"libsvtav1": "av1", "libx264": "h264"}
-CODEC_OPTIONS = {"libsvtav1": {"g": "2", "crf": "30"}, "libx264": {"g": "2", "crf": "23", "preset": "veryfast"}}
-os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise
-
-
-def encode_video(path: Path, frames: np.ndarray, fps: int, codec: str) -> None:
-    """(N, H, W, 3) uint8 -> mp4 at `path` (yuv420p, frame k at pts k/fps), written atomically."""
-
-    def write(tmp: Path) -> None:
-        with av.open(str(tmp), "w", format="mp4") as out:
-            stream = out.add_stream(codec, rate=fps, options=CODEC_OPTIONS[codec])
-            stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
-            for img in frames:
-                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
-                    out.mux(packet)
-            for packet in stream.encode():
-                out.mux(packet)
-
-    atomic_write(path, write)
-
-
-def remux_videos(inputs: list[Path], starts: list[float], out_path: Path) -> None:
-    """Concatenate single-stream mp4s without re-encoding; input j starts at `starts[j]` seconds."""
-    with av.open(str(out_path), "w", format="mp4") as out:
-        ostream = None
-        for path, start in zip(inputs, starts):
-            with av.open(str(path)) as inp:
-                istream = inp.streams.video[0]
-                if ostream is None:
-                    ostream = out.add_stream_from_template(istream, opaque=True)  # no decoder-named encoder
-                shift = round(start / istream.time_base)  # in the input's time base; mux() rescales
-                for packet in inp.demux(istream):
-                    if packet.dts is None:  # the demuxer's end-of-stream marker
-                        continue
-                    packet.pts += shift
-                    packet.dts += shift
-                    packet.stream = ostream
-                    out.mux(packet)
-
-
-def _split(flat: int) -> tuple[int, int]:
-    """Flat file number -> (chunk_index, file_index), at most CHUNKS_SIZE files per chunk."""
-    return flat // CHUNKS_SIZE, flat % CHUNKS_SIZE
-
-
-def _png(img: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="PNG")
-    return buf.getvalue()
-
-
-def _arrow_column(x: np.ndarray, shape: list[int]) -> pa.Array:
-    """(N,) or (N, n) numpy -> scalar column for shape [1], fixed_size_list<dtype>[n] otherwise."""
-    if list(shape) == [1]:
-        return pa.array(x.reshape(-1))
-    return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), int(shape[0]))
+__all__ = ["CODECS", "LeRobotWriter", "encode_video"]
 
 
 class LeRobotWriter:
@@ -115,9 +41,9 @@ class LeRobotWriter:
         self._closed = False
         self._committed = len(episodes)  # episodes info.json on disk counts
         feats = info["features"]
-        self.camera_keys = [k for k, f in feats.items() if f["dtype"] in CAMERA_DTYPES]
+        self.camera_keys = [k for k, f in feats.items() if f["dtype"] in layout.CAMERA_DTYPES]
         self.video_keys = [k for k in self.camera_keys if feats[k]["dtype"] == "video"]
-        self.user_keys = [k for k in feats if k not in DEFAULT_FEATURES]
+        self.user_keys = [k for k in feats if k not in layout.DEFAULT_FEATURES]
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -141,10 +67,10 @@ class LeRobotWriter:
             raise ValueError(f"codec must be one of {sorted(CODECS)}, got {codec!r}")
         feats = {}
         for name, ft in features.items():
-            if name in DEFAULT_FEATURES:
+            if name in layout.DEFAULT_FEATURES:
                 raise ValueError(f"feature {name!r} is written by the writer itself")
             ft = {"dtype": ft["dtype"], "shape": [int(s) for s in ft["shape"]], "names": ft.get("names")}
-            if ft["dtype"] in CAMERA_DTYPES:
+            if ft["dtype"] in layout.CAMERA_DTYPES:
                 h, w, c = ft["shape"]
                 if c != 3:
                     raise ValueError(f"camera feature {name!r} must have shape (H, W, 3), got {ft['shape']}")
@@ -158,15 +84,15 @@ class LeRobotWriter:
                 raise ValueError(f"feature {name!r}: only 1-D vectors and cameras are supported, got {ft['shape']}")
             feats[name] = ft
         info = {
-            "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": 0, "total_frames": 0,
-            "total_tasks": 0, "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
-            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB, "fps": int(fps), "splits": {},
-            "data_path": DATA_PATH, "video_path": VIDEO_PATH if use_videos and any(
+            "codebase_version": layout.CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": 0, "total_frames": 0,
+            "total_tasks": 0, "chunks_size": layout.CHUNKS_SIZE, "data_files_size_in_mb": layout.DATA_FILES_SIZE_IN_MB,
+            "video_files_size_in_mb": layout.VIDEO_FILES_SIZE_IN_MB, "fps": int(fps), "splits": {},
+            "data_path": layout.DATA_PATH, "video_path": layout.VIDEO_PATH if use_videos and any(
                 f["dtype"] == "video" for f in feats.values()) else None,
-            "features": {**feats, **DEFAULT_FEATURES},
+            "features": {**feats, **layout.DEFAULT_FEATURES},
         }
         root.mkdir(parents=True, exist_ok=True)
-        write_json(root / "meta" / "info.json", info, indent=JSON_INDENT)
+        write_json(root / "meta" / "info.json", info, indent=layout.JSON_INDENT)
         return cls(root, info, {}, [], [], codec, flush_every)
 
     @classmethod
@@ -175,8 +101,8 @@ class LeRobotWriter:
         root = Path(root)
         meta = read_meta(root)
         info = meta.info
-        if info.get("codebase_version") != CODEBASE_VERSION:
-            raise DatasetError(f"{root / 'meta/info.json'}: can only append to {CODEBASE_VERSION}, "
+        if info.get("codebase_version") != layout.CODEBASE_VERSION:
+            raise DatasetError(f"{root / 'meta/info.json'}: can only append to {layout.CODEBASE_VERSION}, "
                                f"found {info.get('codebase_version')!r}")
         video_codec = next((f["info"].get("video.codec") for f in info["features"].values()
                             if f["dtype"] == "video" and "info" in f), "av1")
@@ -188,9 +114,9 @@ class LeRobotWriter:
         return writer
 
     def _check_same(self, fps: int, features: dict, use_videos: bool) -> None:
-        mine = {k: (f["shape"], f["dtype"] in CAMERA_DTYPES) for k, f in self.info["features"].items()
-                if k not in DEFAULT_FEATURES}
-        theirs = {k: ([int(s) for s in f["shape"]], f["dtype"] in CAMERA_DTYPES) for k, f in features.items()}
+        mine = {k: (f["shape"], f["dtype"] in layout.CAMERA_DTYPES) for k, f in self.info["features"].items()
+                if k not in layout.DEFAULT_FEATURES}
+        theirs = {k: ([int(s) for s in f["shape"]], f["dtype"] in layout.CAMERA_DTYPES) for k, f in features.items()}
         if mine != theirs or int(fps) != self.info["fps"] or bool(self.video_keys) != (
                 use_videos and any(c for _, c in theirs.values())):
             raise DatasetError(f"{self.root / 'meta/info.json'}: existing dataset has fps={self.info['fps']} and "
@@ -215,7 +141,7 @@ class LeRobotWriter:
         out = {}
         for k in self.user_keys:
             ft, v = feats[k], np.asarray(frame[k])
-            if ft["dtype"] in CAMERA_DTYPES:
+            if ft["dtype"] in layout.CAMERA_DTYPES:
                 if v.dtype != np.uint8 or list(v.shape) != ft["shape"]:
                     raise ValueError(f"{k}: expected uint8 {tuple(ft['shape'])}, got {v.dtype} {v.shape}")
             else:
@@ -258,14 +184,14 @@ class LeRobotWriter:
     def _last_file(self, kind: str) -> int:
         """Highest flat file number referenced for `kind` ("data" or a video key); -1 when none."""
         prefix = "data" if kind == "data" else f"videos/{kind}"
-        nums = [e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] for e in self.episodes]
+        nums = [e[f"{prefix}/chunk_index"] * layout.CHUNKS_SIZE + e[f"{prefix}/file_index"] for e in self.episodes]
         return max(nums, default=-1)
 
     def _path(self, kind: str, flat: int) -> Path:
-        ci, fi = _split(flat)
+        ci, fi = split_file_number(flat)
         if kind == "data":
-            return self.root / DATA_PATH.format(chunk_index=ci, file_index=fi)
-        return self.root / VIDEO_PATH.format(video_key=kind, chunk_index=ci, file_index=fi)
+            return self.root / layout.DATA_PATH.format(chunk_index=ci, file_index=fi)
+        return self.root / layout.VIDEO_PATH.format(video_key=kind, chunk_index=ci, file_index=fi)
 
     def flush(self) -> None:
         """Write the finished, buffered episodes into new files and commit them."""
@@ -278,7 +204,7 @@ class LeRobotWriter:
             flat = self._last_file(key) + 1
             frames = np.concatenate([p["data"][key] for p in self._pending])  # (sum T, H, W, 3)
             encode_video(self._path(key, flat), frames, self.info["fps"], self.codec)
-            ci, fi = _split(flat)
+            ci, fi = split_file_number(flat)
             before = 0  # frames of this file before the episode; times from counts, not running float sums
             for row, p in zip(video_cols, self._pending):
                 row.update({f"videos/{key}/chunk_index": ci, f"videos/{key}/file_index": fi,
@@ -291,13 +217,13 @@ class LeRobotWriter:
             x = np.concatenate([p["data"][k] for p in self._pending])
             if feats[k]["dtype"] == "image":
                 columns[k] = pa.StructArray.from_arrays(
-                    [pa.array([_png(im) for im in x], pa.binary()), pa.array([None] * len(x), pa.string())],
+                    [pa.array([encode_png(im) for im in x], pa.binary()), pa.array([None] * len(x), pa.string())],
                     names=["bytes", "path"])
             else:
-                columns[k] = _arrow_column(x, feats[k]["shape"])
+                columns[k] = arrow_column(x, feats[k]["shape"])
         table = pa.table(columns)
         atomic_write(self._path("data", flat), lambda p: pq.write_table(table, p, compression="snappy"))
-        ci, fi = _split(flat)
+        ci, fi = split_file_number(flat)
         new_rows = []
         for video, p in zip(video_cols, self._pending):  # columns in LeRobot's order
             head = {"episode_index": p["episode_index"], "tasks": [p["task"]], "length": p["length"],
@@ -331,22 +257,22 @@ class LeRobotWriter:
                               index=pd.Index(names, name="task", dtype=object))
             atomic_write(meta / "tasks.parquet", lambda p: df.to_parquet(p))
             table = pa.Table.from_pylist(self.episodes)
-            atomic_write(self.root / EPISODES_PATH.format(chunk_index=0, file_index=0),
+            atomic_write(self.root / layout.EPISODES_PATH.format(chunk_index=0, file_index=0),
                          lambda p: pq.write_table(table, p, compression="snappy"))
-            write_json(meta / "stats.json", self._dataset_stats(), indent=JSON_INDENT)
+            write_json(meta / "stats.json", self._dataset_stats(), indent=layout.JSON_INDENT)
         n = len(self.episodes)
         self.info.update(total_episodes=n, total_frames=sum(e["length"] for e in self.episodes),
                          total_tasks=len(self.tasks), splits={"train": f"0:{n}"} if n else {})
-        write_json(meta / "info.json", self.info, indent=JSON_INDENT)
+        write_json(meta / "info.json", self.info, indent=layout.JSON_INDENT)
         self._committed = n
 
     def _remove_unreferenced(self) -> None:
         """Delete data/video files no committed episode points at (an interrupted flush) and stray tmp files."""
         keep = set()
         for e in self.episodes:
-            keep.add(self._path("data", e["data/chunk_index"] * CHUNKS_SIZE + e["data/file_index"]))
+            keep.add(self._path("data", e["data/chunk_index"] * layout.CHUNKS_SIZE + e["data/file_index"]))
             for key in self.video_keys:
-                keep.add(self._path(key, e[f"videos/{key}/chunk_index"] * CHUNKS_SIZE + e[f"videos/{key}/file_index"]))
+                keep.add(self._path(key, e[f"videos/{key}/chunk_index"] * layout.CHUNKS_SIZE + e[f"videos/{key}/file_index"]))
         for pattern in ("data/chunk-*/file-*.parquet", "videos/*/chunk-*/file-*.mp4", "**/*.tmp*"):
             for p in self.root.glob(pattern):
                 if p not in keep:
@@ -358,66 +284,8 @@ class LeRobotWriter:
         if self._closed:
             return
         self.flush()
-        self._consolidate()
+        consolidate(self)
         self._closed = True
-
-    def _consolidate(self) -> None:
-        kinds = ["data", *self.video_keys]
-        plans = {}
-        for kind in kinds:
-            prefix = "data" if kind == "data" else f"videos/{kind}"
-            files = sorted({e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] for e in self.episodes})
-            limit = (DATA_FILES_SIZE_IN_MB if kind == "data" else VIDEO_FILES_SIZE_IN_MB) * 2**20
-            groups, size = [], 0
-            for f in files:
-                s = self._path(kind, f).stat().st_size
-                if not groups or size + s > limit:
-                    groups.append([])
-                    size = 0
-                groups[-1].append(f)
-                size += s
-            if groups != [[i] for i in range(len(groups))]:
-                plans[kind] = (prefix, groups, max(files) + 1)
-        if not plans:
-            return
-        # 1. merged files under fresh numbers, then commit: the old files are still intact until it lands
-        for kind, (prefix, groups, temp0) in plans.items():
-            for g, members in enumerate(groups):
-                offsets = self._merge(kind, members, self._path(kind, temp0 + g))
-                for e in self.episodes:
-                    old = e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"]
-                    if old in members:
-                        e[f"{prefix}/chunk_index"], e[f"{prefix}/file_index"] = _split(temp0 + g)
-                        if kind != "data":
-                            e[f"{prefix}/from_timestamp"] += offsets[members.index(old)]
-                            e[f"{prefix}/to_timestamp"] += offsets[members.index(old)]
-        self._commit()
-        self._remove_unreferenced()
-        # 2. give the merged files the low numbers (a hard link, so both names are valid meanwhile)
-        for kind, (prefix, groups, temp0) in plans.items():
-            for g in range(len(groups)):
-                src, dst = self._path(kind, temp0 + g), self._path(kind, g)
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                os.link(src, dst)
-                for e in self.episodes:
-                    if e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] == temp0 + g:
-                        e[f"{prefix}/chunk_index"], e[f"{prefix}/file_index"] = _split(g)
-        self._commit()
-        self._remove_unreferenced()
-
-    def _merge(self, kind: str, members: list[int], out: Path) -> list[float]:
-        """Concatenate files `members` of `kind` into `out`; returns each member's start time (videos)."""
-        paths = [self._path(kind, m) for m in members]
-        if kind == "data":
-            table = pa.concat_tables([pq.ParquetFile(p).read() for p in paths])
-            atomic_write(out, lambda p: pq.write_table(table, p, compression="snappy"))
-            return [0.0] * len(members)
-        prefix = f"videos/{kind}"
-        frames = [sum(e["length"] for e in self.episodes
-                      if e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] == m) for m in members]
-        starts = list(np.cumsum([0, *frames[:-1]]) / self.info["fps"])
-        atomic_write(out, lambda p: remux_videos(paths, starts, p))
-        return [float(s) for s in starts]
 
     # ------------------------------------------------------------------ context manager
     def __enter__(self) -> Self:
