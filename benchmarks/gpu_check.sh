@@ -40,7 +40,7 @@ step() {  # step NAME COMMAND...: print it; run it (unless --dry-run) under a ti
 }
 
 TRAIN_COMMON=(--data "$W/data" --priors "$W/priors" --preset full --batch-size 16 --log-every 20 --save-every 100
-              --warmup 20 --quiet --device cuda)
+              --warmup 20 --no-progress --device cuda)
 HF=(--backbone hf --hf-path "$W/tiny_qwen3vl")
 
 if [ "$DRY" = 0 ]; then rm -rf "$W"; fi

@@ -55,7 +55,7 @@ def make_tiny_checkpoint(directory: Path) -> Path:
 
 def start_server(args, checkpoint: Path) -> tuple[subprocess.Popen, int]:
     cmd = [sys.executable, "-m", "worldpilot.cli", "serve", "--checkpoint", str(checkpoint), "--host", args.host,
-           "--port", "0", "--torch-threads", str(args.torch_threads), "--max-batch", str(args.max_batch),
+           "--port", "0", "--threads", str(args.torch_threads), "--max-batch", str(args.max_batch),
            "--device", args.device]
     if args.wam:
         cmd += ["--wam", args.wam]
@@ -118,7 +118,7 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=10, help="requests per client before measuring")
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--max-batch", type=int, default=8)
-    ap.add_argument("--torch-threads", type=int, default=1)
+    ap.add_argument("--threads", dest="torch_threads", type=int, default=1, help="the server's torch CPU threads")
     ap.add_argument("--device", default="cpu", help="the server's torch device (cpu, cuda, ...)")
     ap.add_argument("--out", default=None, help="also write the figures as JSON here")
     args = ap.parse_args()

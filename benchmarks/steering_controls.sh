@@ -18,7 +18,7 @@ train() {  # NAME PRIORS WAM [more train flags]
   [ -f "$OUT/$name/checkpoint/config.json" ] && [ "$(python3 -c "import json;print(json.load(open('$OUT/$name/checkpoint/config.json'))['step'])")" = 3500 ] && return
   $WP train --data "$D" --priors "$priors" --wam "$wam" --preset full --out "$OUT/$name" --steps 3500 --batch-size 64 \
     --lr 5e-4 --seed 0 --threads 1 --save-every 350 --lead-weight 8 --lead-steps 2 \
-    --encoder worldpilot/pretrained/tabletop_encoder --quiet $( [ -f "$OUT/$name/state/state.json" ] && echo --resume ) "$@"
+    --encoder worldpilot/pretrained/tabletop_encoder --no-progress $( [ -f "$OUT/$name/state/state.json" ] && echo --resume ) "$@"
 }
 evaluate() {  # NAME CHECKPOINT WAM [more eval flags]
   local name=$1 ckpt=$2 wam=$3; shift 3

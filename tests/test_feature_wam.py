@@ -70,7 +70,7 @@ def test_cache_matches_online_and_train_full_reads_it(trained, tmp_path):
     run = tmp_path / "full"
     assert main(["train", "--data", str(trained / "demos"), "--priors", str(priors), "--preset", "full", "--out",
                  str(run), "--steps", "2", "--batch-size", "4", "--encoder", ENCODER, "--threads", "1",
-                 "--dropout-mode", "joint", "--quiet"]) == 0
+                 "--dropout-mode", "joint", "--no-progress"]) == 0
     cfg = json.loads((run / "checkpoint" / "config.json").read_text())["model"]
     assert cfg["steering"]["latent_dim"] == 64 and cfg["steering"]["dropout_mode"] == "joint"
 

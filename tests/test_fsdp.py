@@ -86,7 +86,7 @@ def test_fsdp_resume_continues_exactly_and_the_export_acts(data, tiny_dir, launc
     """A run stopped at step 2 of 4 and resumed in a new 2-process launch equals the worker's uninterrupted
     `straight` run (the same settings, through the Python API): the same loss curve and exported EMA weights."""
     args = ["-m", "worldpilot.cli", "train", "--data", str(data), "--preset", "baseline", "--batch-size", "2",
-            "--warmup", "1", "--threads", "1", "--quiet", "--device", "cpu", "--strategy", "fsdp", "--backbone",
+            "--warmup", "1", "--threads", "1", "--no-progress", "--device", "cpu", "--strategy", "fsdp", "--backbone",
             "hf", "--hf-path", tiny_dir, "--log-every", "1", "--save-every", "2", "--out", str(launched / "killed")]
     torchrun(*args, "--steps", "2")
     torchrun(*args, "--steps", "4", "--resume")
@@ -115,7 +115,7 @@ def test_fsdp_resume_continues_exactly_and_the_export_acts(data, tiny_dir, launc
 
 def train_args(data, out, *extra) -> list[str]:
     return ["train", "--data", str(data), "--preset", "baseline", "--out", str(out), "--batch-size", "4",
-            "--log-every", "1", "--warmup", "2", "--threads", "1", "--quiet", "--device", "cpu", "--steps", "2",
+            "--log-every", "1", "--warmup", "2", "--threads", "1", "--no-progress", "--device", "cpu", "--steps", "2",
             *extra]
 
 

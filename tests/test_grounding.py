@@ -270,7 +270,7 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
     out = tmp_path / "enc"
     t0 = time.time()
     rc = main(["pretrain-encoder", "--out", str(out), "--scenes", "400", "--steps", "150", "--batch-size", "32",
-               "--workers", "1", "--threads", "1", "--quiet"])
+               "--workers", "1", "--threads", "1", "--no-progress"])
     took = time.time() - t0  # measured 25-28 s here: ~6 s for the 400 scenes, ~20 s for 150 steps
     torch.set_num_threads(1)
     assert rc == 0
@@ -389,7 +389,7 @@ def test_pretrain_encoder_learns_to_ground_and_load_encoder_checks(tmp_path, cap
         load_encoder(tmp_path / "no-encoder", cfg)
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
     with pytest.raises(UserError, match="--scenes"):
-        main(["pretrain-encoder", "--out", str(tmp_path / "tiny"), "--scenes", "100", "--quiet"])
+        main(["pretrain-encoder", "--out", str(tmp_path / "tiny"), "--scenes", "100", "--no-progress"])
     with pytest.raises(UserError, match="expected no --randomize with --suite metaworld, found --randomize appearance"):
         main(["pretrain-encoder", "--out", str(tmp_path / "mw"), "--suite", "metaworld", "--randomize", "appearance"])
     assert not (tmp_path / "mw").exists()  # refused before anything is written
@@ -452,7 +452,7 @@ def test_pretrain_encoder_resumes_a_killed_run_exactly(tmp_path, monkeypatch):
     from worldpilot.train import pretrain_encoder as pe
 
     args = ["--scenes", "400", "--steps", "6", "--save-every", "3", "--batch-size", "8", "--workers", "1",
-            "--threads", "1", "--quiet"]
+            "--threads", "1", "--no-progress"]
     assert main(["pretrain-encoder", "--out", str(tmp_path / "straight"), *args]) == 0
     torch.set_num_threads(1)
     shutil.copytree(tmp_path / "straight" / "grounding", tmp_path / "killed" / "grounding")  # the same scenes

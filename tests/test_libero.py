@@ -283,7 +283,7 @@ def test_eval_cli_runs_a_checkpoint_trained_on_collected_libero_demos(demos, tmp
 
     run, out = tmp_path / "run", tmp_path / "eval"
     assert main(["train", "--data", str(demos), "--preset", "baseline", "--out", str(run), "--batch-size", "4",
-                 "--steps", "3", "--threads", "1", "--quiet"]) == 0
+                 "--steps", "3", "--threads", "1", "--no-progress"]) == 0
     cfg = json.loads((run / "checkpoint" / "config.json").read_text())
     assert cfg["step"] == 3 and cfg["model"]["action_dim"] == 7 and cfg["model"]["state_dim"] == 8
     rc = main(["eval", "--checkpoint", str(run), "--suite", "libero", "--out", str(out), "--tasks", TASK,

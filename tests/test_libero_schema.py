@@ -112,7 +112,7 @@ def test_train_on_it_and_serve_its_camera_names(libero, tmp_path):
     from worldpilot.runtime.policy import Policy
 
     args = ["train", "--data", str(libero), "--key-map", "libero", "--preset", "baseline", "--out", str(tmp_path / "r"),
-            "--batch-size", "4", "--steps", "2", "--threads", "1", "--quiet"]
+            "--batch-size", "4", "--steps", "2", "--threads", "1", "--no-progress"]
     assert main(args) == 0
     policy = Policy.from_checkpoint(tmp_path / "r")
     assert policy.metadata["camera_names"] == ["agentview", "wrist"] and policy.metadata["action_dim"] == 7
@@ -132,5 +132,5 @@ def test_bad_key_maps_name_the_key(libero, capsys, tmp_path):
     with pytest.raises(KeyMapError, match="expected KEY=ROLE"):
         parse_key_map("image")
     code = main(["train", "--data", str(libero), "--key-map", "image=agentview,depth=wrist,actions|action=action",
-                 "--preset", "baseline", "--out", str(tmp_path / "never"), "--steps", "1", "--quiet"])
+                 "--preset", "baseline", "--out", str(tmp_path / "never"), "--steps", "1", "--no-progress"])
     assert code != 0 and "'depth' is not a feature" in capsys.readouterr().err  # one line, no stack trace

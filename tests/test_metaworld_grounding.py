@@ -87,7 +87,7 @@ def test_pretrain_encoder_on_metaworld_reads_its_4_wide_state(tmp_path):
     p = argparse.ArgumentParser()
     P.add_arguments(p)
     args = p.parse_args(["--suite", "metaworld", "--out", str(tmp_path / "enc"), "--scenes", "200", "--steps", "3",
-                         "--workers", "1", "--quiet"])
+                         "--workers", "1", "--no-progress"])
     assert P.run(args) == 0
     meta = json.loads((tmp_path / "enc" / "encoder.json").read_text())
     assert meta["backbone"]["hand_state_dim"] == MetaworldEnv.state_dim and meta["settings"]["suite"] == "metaworld"

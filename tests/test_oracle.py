@@ -57,7 +57,7 @@ def test_oracle_cache_and_eval_oracle_prior(tmp_path):
     np.testing.assert_array_equal(got["latent"], PriorCache(tmp_path / "p").get_numpy(idx)["latent"])
     # wam-only executes whatever trajectory it is handed: with the oracle's it solves the scenes
     assert main(["train", "--data", str(data), "--priors", str(tmp_path / "oracle"), "--wam", str(root / "wam"),
-                 "--preset", "wam-only", "--out", str(tmp_path / "wo"), "--quiet"]) == 0
+                 "--preset", "wam-only", "--out", str(tmp_path / "wo"), "--no-progress"]) == 0
     assert main(["eval", "--checkpoint", str(tmp_path / "wo"), "--out", str(tmp_path / "ev"), "--axes", "",
                  "--episodes", "1", "--levels", "1,2", "--tasks", "open_drawer,push", "--replan-every", "2",
                  "--workers", "1", "--videos", "0", "--no-progress", "--oracle-prior"]) == 0

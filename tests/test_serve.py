@@ -339,7 +339,7 @@ def test_broker_over_the_wire(client, ref):
 
 def test_sigterm_shuts_the_cli_server_down_gracefully(run_dir):
     proc = subprocess.Popen([sys.executable, "-m", "worldpilot.cli", "serve", "--checkpoint", str(run_dir),
-                             "--port", "0", "--torch-threads", "1"],
+                             "--port", "0", "--threads", "1"],
                             cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
         port, log = None, []

@@ -25,7 +25,7 @@ def data(tmp_path_factory):
 
 def train(data, out, *extra):
     args = ["train", "--data", str(data), "--preset", "baseline", "--out", str(out), "--batch-size", "4",
-            "--log-every", "1", "--warmup", "2", "--threads", "1", "--quiet", *extra]
+            "--log-every", "1", "--warmup", "2", "--threads", "1", "--no-progress", *extra]
     assert main(args) == 0
 
 
@@ -90,7 +90,7 @@ def test_ddp_two_processes_keep_ranks_identical(data, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
            "-m", "worldpilot.cli", "train", "--data", str(data), "--preset", "baseline", "--out", str(tmp_path / "ddp"),
-           "--steps", "2", "--batch-size", "2", "--warmup", "1", "--threads", "1", "--quiet", "--verify-sync",
+           "--steps", "2", "--batch-size", "2", "--warmup", "1", "--threads", "1", "--no-progress", "--verify-sync",
            "--device", "cpu"]
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -196,7 +196,7 @@ def test_stale_prior_training_gives_the_model_the_age(data, tmp_path):
     torch.manual_seed(0)
     save_wam(tmp_path / "wam", TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
     args = ["train", "--data", str(data), "--preset", "full", "--online-wam", "--wam", str(tmp_path / "wam"),
-            "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--quiet",
+            "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--no-progress",
             "--stale-prior", "3"]
     assert main(args) == 0
     cfg = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
@@ -218,7 +218,7 @@ def test_uncertainty_gated_training_and_its_policy(data, tmp_path, monkeypatch):
     torch.manual_seed(0)
     save_wam(tmp_path / "wam", TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
     args = ["train", "--data", str(data), "--preset", "full", "--online-wam", "--wam", str(tmp_path / "wam"),
-            "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--quiet",
+            "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--no-progress",
             "--uncertainty-gate"]
     assert main(args) == 0
     cfg = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
@@ -306,7 +306,7 @@ def test_training_on_extra_data_uses_its_frames_and_its_own_feature_cache(data, 
     assert "extra_datasets" not in json.loads((tmp_path / "a" / "checkpoint" / "config.json").read_text())["extra"]
     capsys.readouterr()
     resume = ["train", "--data", str(data), "--preset", "baseline", "--out", str(tmp_path / "ab"), "--encoder",
-              str(PRETRAINED_ENCODER), "--steps", "3", "--batch-size", "4", "--warmup", "2", "--quiet", "--resume"]  # no B
+              str(PRETRAINED_ENCODER), "--steps", "3", "--batch-size", "4", "--warmup", "2", "--no-progress", "--resume"]  # no B
     assert main(resume) == 2
     assert f"cannot resume: setting 'extra_data' was ['{data_b}'], now None" in capsys.readouterr().err
 
@@ -316,7 +316,7 @@ def test_a_mismatched_extra_dataset_is_refused_naming_the_field(data, tmp_path, 
     assert main(["collect", "--suite", "tabletop", "--episodes", "1", "--image-size", "32", "--out", str(small)]) == 0
     capsys.readouterr()
     args = ["train", "--data", str(data), "--extra-data", str(small), "--preset", "baseline", "--out",
-            str(tmp_path / "run"), "--steps", "1", "--quiet"]
+            str(tmp_path / "run"), "--steps", "1", "--no-progress"]
     assert main(args) == 2
     err = capsys.readouterr().err
     assert f"--extra-data {small}: image shape expected (64, 64, 3) (as in --data {data}), found (32, 32, 3)" in err

@@ -346,7 +346,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--envs-per-worker", type=int, default=4, help="envs a worker steps in lockstep (batch size)")
     p.add_argument("--videos", type=int, default=4, help="episodes to record as mp4 (agentview | wrist)")
     p.add_argument("--server", default=None, help="ws://HOST:PORT of a `worldpilot serve` policy server")
-    p.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--threads", dest="torch_threads", type=int, default=1, help="torch CPU threads per worker")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_prior_arguments(p, "episode")
     p.add_argument("--shard", type=_shard, default=None,

@@ -235,7 +235,7 @@ def run(args) -> int:
     st.run("wam+train+eval-prior-free", {**base, "policies": policies}, [ln for ln in lanes if ln])
     st.run("wam-only", {"wam": str(wam)},
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
-             "--out", str(out / "runs" / "wam-only"), "--quiet"]])
+             "--out", str(out / "runs" / "wam-only"), "--no-progress"]])
     for name in steered:
         st.run(f"eval-{name}", {**base, "policy": name},
                [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite)])

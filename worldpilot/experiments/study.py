@@ -166,7 +166,7 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
     for name in sorted({c.encoder for c in cells if c.encoder}):  # both cores: it runs alone
         st.run(f"encoder-{name}", {"scenes": sz.scenes, "steps": sz.encoder_steps, "seed": 0},
                [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.scenes),
-                 "--steps", str(sz.encoder_steps), "--seed", "0", "--workers", "2", "--threads", "2", "--quiet",
+                 "--steps", str(sz.encoder_steps), "--seed", "0", "--workers", "2", "--threads", "2", "--no-progress",
                  *ENCODERS[name]]])
     priors = sorted({c.prior for c in cells if c.prior} | {DERIVED_PRIORS[c.prior] for c in cells
                                                            if c.prior in DERIVED_PRIORS})
@@ -236,12 +236,12 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = Fal
     if c.preset == "wam-only":  # nothing to optimize: its checkpoint (step 0) is the whole training
         trained = sz.policy_steps if trained is not None else None
         train = ["train", "--data", str(out / "data" / c.data), "--priors", str(priors), "--wam", str(wam),
-                 "--preset", c.preset, "--out", str(d / "run"), "--quiet"]
+                 "--preset", c.preset, "--out", str(d / "run"), "--no-progress"]
     else:  # one dataset: encoded once (--feature-cache)
         train = train_command(sz, c.preset, out / "data" / c.data, d / "run", seed, priors=priors, wam=wam,
                               extra_data=tuple(out / "data" / x for x in c.extra),  # baseline@breadth, ...
                               encoder=out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODER,
-                              more=["--quiet", "--feature-cache", str(out / "features"), *c.train_args, *resume])
+                              more=["--no-progress", "--feature-cache", str(out / "features"), *c.train_args, *resume])
     ev = eval_command(sz, d / "run", d / "eval", wam=wam, more=["--episodes", str(sz.eval_episodes), "--videos", "0",
                                                                 "--no-progress", *c.eval_args])
     return [ev] if trained is not None and trained >= sz.policy_steps else [train, ev]

@@ -318,7 +318,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="largest request answered; bigger ones get an error reply")
     parser.add_argument("--max-batch", type=int, default=8, help="most queued requests run as one infer_batch")
     parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, ...)")
-    parser.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads (None: torch's choice)")
+    parser.add_argument("--threads", dest="torch_threads", type=int, default=None,
+                        help="torch CPU threads (None: torch's choice)")
     add_prior_arguments(parser, "connection")
     parser.add_argument("--prior-async", action="store_true",
                         help="run the WAM beside the policy: each request uses its connection's freshest finished "

@@ -187,7 +187,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="processes that render the grounding set")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads for training (0: torch's default)")
     p.add_argument("--save-every", type=int, default=500, help="steps between resumable saves")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-progress", dest="quiet", action="store_true", help="no progress bars")
 
 
 def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:

@@ -207,7 +207,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue a killed or finished-early run in --out")
     p.add_argument("--device", default=TrainRun.device, help="auto | cpu | cuda")
     p.add_argument("--threads", type=int, default=TrainRun.threads, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", dest="quiet", action="store_true", help="no progress bar")
     p.add_argument("--verify-sync", action="store_true",
                    help="DDP: at the end, check that every rank holds identical weights (writes RUN/sync.json)")
     p.add_argument("--strategy", default=TrainRun.strategy, choices=["ddp", "fsdp"],
