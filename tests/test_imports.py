@@ -5,7 +5,8 @@ not from the design. A package `__init__` is a module of its own (`worldpilot.ev
 points at the submodule `pkg.name` when there is one, else at the package.
 
 The rules: only `train/` imports `worldpilot.train`; what `serve/` loads reaches neither `train/` nor `sim/`;
-`eval/` uses `serve/` only as a client of a server; the runtime (`runtime/`: policy, broker, prior plan) reaches
+`eval/` uses `serve/` only as a client of a server; `train/` reaches nothing of `sim/` (the grounding set is made
+by `worldpilot grounding-set` and read as data); the runtime (`runtime/`: policy, broker, prior plan) reaches
 none of `train/`, `sim/`, `eval/`, `serve/` and `experiments/`; nothing outside `experiments/` imports it (the
 demo and the study are built on the library, never the other way round); no two files import each other,
 directly or round a circle.
@@ -72,6 +73,9 @@ def rule_violations(graph: dict[str, set[str]]) -> list[str]:
             out += [f"{mod} reaches {t} (the server loads neither training nor the simulator)"
                     for t in sorted(reachable(graph, mod))
                     if in_package(t, "worldpilot.train") or in_package(t, "worldpilot.sim")]
+        if in_package(mod, "worldpilot.train"):
+            out += [f"{mod} reaches {t} (training reads what the simulator made as data: it renders nothing)"
+                    for t in sorted(reachable(graph, mod)) if in_package(t, "worldpilot.sim")]
         if in_package(mod, "worldpilot.runtime"):
             out += [f"{mod} reaches {t} (the runtime is loaded by eval and serve alike: it reaches no "
                     f"{t.split('.')[1]}/)" for t in sorted(reachable(graph, mod))
@@ -151,6 +155,8 @@ def test_checks_report_broken_rules_and_circles(tmp_path):
         "worldpilot/runtime/policy.py": "def f():\n    from worldpilot.train.checkpoint import load\n",
         "worldpilot/train/__init__.py": "",
         "worldpilot/train/checkpoint.py": "from worldpilot.runtime.policy import f\n",
+        "worldpilot/train/encoder.py": "def g():\n    from worldpilot.sim import grounding\n",
+        "worldpilot/sim/grounding.py": "",
         "worldpilot/serve/__init__.py": "",
         "worldpilot/serve/server.py": "import worldpilot.runtime.policy\n",
         "worldpilot/serve/client.py": "",
@@ -173,6 +179,7 @@ def test_checks_report_broken_rules_and_circles(tmp_path):
     assert any(v.startswith("worldpilot.eval.rollout imports worldpilot.serve.broker") for v in found)
     assert not any(v.startswith("worldpilot.eval.rollout imports worldpilot.serve.client") for v in found)  # allowed
     assert any(v.startswith("worldpilot.runtime.broker reaches worldpilot.eval.report") for v in found)
+    assert any(v.startswith("worldpilot.train.encoder reaches worldpilot.sim.grounding") for v in found)
     assert any(v.startswith("worldpilot.runtime.broker reaches worldpilot.sim") for v in found)  # through eval
     assert any(v.startswith("worldpilot.data.reader imports worldpilot.experiments.demo") for v in found)
     assert not any(v.startswith("worldpilot.experiments.demo imports") for v in found)  # allowed

@@ -16,6 +16,7 @@ from worldpilot.errors import UserError
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("worldpilot.sim.collect", "run the scripted experts and write a LeRobot v3.0 dataset"),
+    "grounding-set": ("worldpilot.sim.grounding", "render the labelled scenes an encoder is pretrained on (grounding)"),
     "pretrain-encoder": ("worldpilot.train.pretrain_encoder",
                          "pretrain the tiny backbone's image-language encoder on labelled scenes (grounding)"),
     "train-wam": ("worldpilot.train.wam_command", "train the embedded world-action model (feature-space, or VAE + latent DiT)"),

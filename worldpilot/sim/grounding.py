@@ -37,8 +37,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from worldpilot.errors import UserError
-from worldpilot.fileio import atomic_write, matches_sha256, read_format_json, sha256_file, write_json
+from worldpilot.data.grounding import FORMAT, GroundingError, load_grounding_set  # noqa: F401 (re-exported)
+from worldpilot.fileio import atomic_write, sha256_file, write_json
 from worldpilot.sim.shards import (  # noqa: F401 (the shard constants, re-exported)
     GEOMETRY_DIM,
     SEED_BASE,
@@ -50,12 +50,7 @@ from worldpilot.sim.shards import (  # noqa: F401 (the shard constants, re-expor
     build_shard,
 )
 
-FORMAT = "worldpilot-grounding/4"
 GOAL_TASKS = ("pick_place", "place_in_container", "stack", "drawer_place")
-
-
-class GroundingError(UserError, RuntimeError):
-    pass
 
 
 def _geoms(env, names: list[str]) -> list[int]:
@@ -295,20 +290,29 @@ def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_
     return manifest
 
 
-def load_grounding_set(directory: str | Path) -> dict[str, np.ndarray]:
-    """All shards of a finished grounding set, concatenated; every shard's hash is checked."""
-    directory = Path(directory)
-    mpath = directory / "grounding.json"
-    manifest = read_format_json(mpath, FORMAT, GroundingError, "make it with `worldpilot pretrain-encoder`")
-    want = manifest["settings"]["scenes"]
-    if sum(s["scenes"] for s in manifest["shards"]) != want:
-        raise GroundingError(f"{mpath}: {sum(s['scenes'] for s in manifest['shards'])} of {want} scenes written; "
-                             "re-run the same command to finish it")
-    parts = []
-    for s in manifest["shards"]:
-        path = directory / s["file"]
-        if not matches_sha256(path, s["sha256"]):
-            raise GroundingError(f"{path}: missing or its sha256 differs from {mpath}; delete it and re-run")
-        with np.load(path) as z:
-            parts.append({k: z[k] for k in z.files})
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+# ---- `worldpilot grounding-set` --------------------------------------------------------------------------------
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", required=True, type=Path, help="the set's directory (created, or resumed)")
+    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld", "libero"),
+                   help="whose scenes: the tabletop's 7 tasks, Metaworld's MT10 or LIBERO-Object's 10")
+    p.add_argument("--scenes", type=int, default=60000, help="labelled scenes (>= 200)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=64, help="camera resolution (square)")
+    p.add_argument("--grid", type=int, default=None, help="label cells per side (default: image size / 8, the "
+                                                           "tiny encoder's patch grid)")
+    p.add_argument("--randomize", default=None, choices=("appearance", "visual"),
+                   help="tabletop only: every scene under collect's visual randomization (appearance: light and "
+                        "background; visual: those and the camera)")
+    p.add_argument("--workers", type=int, default=2, help="processes that render the scenes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    if args.scenes < 200:
+        raise GroundingError(f"grounding-set: --scenes must be >= 200, found {args.scenes}")
+    m = make_grounding_set(args.out, args.scenes, args.seed, args.image_size, args.grid or args.image_size // 8,
+                           args.workers, progress=not args.no_progress, suite=args.suite, randomize=args.randomize)
+    print(f"grounding-set: {args.out}: {sum(s['scenes'] for s in m['shards'])} scenes ({args.suite})")
+    return 0

@@ -228,23 +228,37 @@ def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
             "held_out_scenes": len(tasks)}
 
 
+def make_grounding(args, grid: int) -> None:
+    """The grounding set in OUT/grounding, made (or finished) by `worldpilot grounding-set` in its own process: the
+    scenes are the simulator's, and training reads them as data (it imports nothing from the simulator)."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "worldpilot.cli", "grounding-set", "--out", str(args.out / "grounding"),
+           "--suite", args.suite, "--scenes", str(args.scenes), "--seed", str(args.seed), "--image-size",
+           str(args.image_size), "--grid", str(grid), "--workers", str(args.workers),
+           *(["--randomize", args.randomize] if args.randomize else []), *(["--no-progress"] if args.quiet else [])]
+    code = subprocess.run(cmd).returncode
+    if code:
+        raise UserError(f"pretrain-encoder: making the grounding set failed (`worldpilot {' '.join(cmd[3:])}` exited "
+                        f"{code}); fix what it printed and re-run: finished shards are kept")
+
+
 def run(args) -> int:
-    from worldpilot.sim.grounding import load_grounding_set, make_grounding_set
-    from worldpilot.sim.suites import get_suite
+    from worldpilot.data.grounding import grounding_state_width, load_grounding_set
 
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.scenes < 200 or args.steps < 0:
         raise UserError(f"pretrain-encoder: --scenes must be >= 200 (found {args.scenes}) and --steps >= 0 "
-                         f"(found {args.steps})")
-    suite = get_suite(args.suite)  # the grounding set stores the suite's proprio state
-    cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=len(suite.state_names) if args.hand_state else 0)
-    grid = cfg.image_size // cfg.patch
+                        f"(found {args.steps})")
     if args.randomize and args.suite != "tabletop":
         raise UserError(f"pretrain-encoder --randomize: the tabletop's modes; expected no --randomize with --suite "
-                         f"{args.suite}, found --randomize {args.randomize}")
-    make_grounding_set(args.out / "grounding", args.scenes, args.seed, cfg.image_size, grid, args.workers,
-                       progress=not args.quiet, suite=args.suite, randomize=args.randomize)
+                        f"{args.suite}, found --randomize {args.randomize}")
+    make_grounding(args, args.image_size // BackboneConfig().patch)
+    # the grounding set stores the suite's proprio state: the geometry heads read that width
+    hand = grounding_state_width(args.out / "grounding") if args.hand_state else 0
+    cfg = BackboneConfig(image_size=args.image_size, hand_state_dim=hand)
     if args.steps == 0:
         print(f"pretrain-encoder: grounding set ready in {args.out / 'grounding'} (--steps 0: no training)")
         return 0
