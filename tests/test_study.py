@@ -198,3 +198,10 @@ def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_pa
     assert oracle[oracle.index("--priors") + 1] == str(tmp_path / "priors" / "feature")
     train, ev = study._cell_commands(tmp_path, by_name["full@oracle-prior"], 0, sizes, True)
     assert train[train.index("--priors") + 1] == str(tmp_path / "priors" / "oracle") and "--oracle-prior" in ev
+    # the shuffled control is derived from the same cache; its policy is evaluated with the real WAM online
+    ((shuffled,),) = [cmds for name, cmds in ran if name == "priors-shuffled"]
+    assert shuffled[:3] == ["wam-control", "--kind", "shuffled"]
+    train, ev = study._cell_commands(tmp_path, by_name["full@shuffled-prior"], 0, sizes, True)
+    assert train[train.index("--priors") + 1] == str(tmp_path / "priors" / "shuffled")
+    assert ev[ev.index("--wam") + 1] == str(PRETRAINED_WAMS["tabletop"]) and "--oracle-prior" not in ev
+    assert job("full@view-swap").view_swap == 0.25 and full.view_swap == 0.0

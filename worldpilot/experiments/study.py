@@ -59,10 +59,10 @@ PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("ma
           "demos-only": ("demos-only", 5, False),
           # the shipped feature WAM (`make demo`'s) and its null-information control (`wam-control --kind null`)
           "feature": ("feature", 1, False), "null-feature": ("null-feature", 1, False),
-          "oracle": ("feature", 1, False)}  # derived from the feature cache (DERIVED_PRIORS), not precomputed
+          "oracle": ("feature", 1, False), "shuffled": ("feature", 1, False)}  # derived (DERIVED_PRIORS)
 # caches made from another one: name -> the cache it copies (`wam-control --kind oracle`: the recorded future actions
-# as the trajectory, the latents kept)
-DERIVED_PRIORS = {"oracle": "feature"}
+# as the trajectory, the latents kept; `--kind shuffled`: every frame's prior from another episode of its task)
+DERIVED_PRIORS = {"oracle": "feature", "shuffled": "feature"}
 # WAMs: name -> train-wam options beyond data, steps and seed ("CORPUS": the randomized corpus)
 # (the first edition's VAE WAMs; the feature WAM that `make demo` ships is the second edition's, issue 29)
 WAMS = {"main": ["--kind", "vae", "--pretrain-data", "CORPUS"],
@@ -99,6 +99,8 @@ STEERING_CELLS = (
     Cell("baseline", "baseline", None), Cell("latent", "latent", FEATURE), Cell("action", "action", FEATURE),
     Cell("full", "full", FEATURE), Cell("full@null-wam", "full", "null-feature"),
     Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint")),
+    Cell("full@shuffled-prior", "full", "shuffled"),
+    Cell("full@view-swap", "full", FEATURE, train_args=("--view-swap", "0.25")),
     Cell("full@oracle-prior", "full", "oracle", eval_args=("--oracle-prior",)),
     Cell("wam-only", "wam-only", FEATURE),
 )
