@@ -365,6 +365,14 @@ def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_r
             assert torch.equal(getattr(b.obs.encoded, k)[i], getattr(a.obs.encoded, k)[j]), k
         assert torch.equal(b.obs.images[i], a.obs.images[j])
     assert torch.equal(swapped(3).obs.encoded.features, b.obs.encoded.features)  # seeded by the step
+    # --view-swap-views agentview: only the first view (and its geometry) moves; the wrist view stays the sample's
+    c = BatchLoader(ds, norm, None, 64, 0, 5, 8, features=feats, view_swap=0.5, swap_views="agentview")(3)
+    moved = ~own.numpy()
+    assert torch.equal(c.obs.encoded.features[:, 0], b.obs.encoded.features[:, 0])  # the same draw as "all"
+    assert torch.equal(c.obs.encoded.geometry, b.obs.encoded.geometry)
+    assert torch.equal(c.obs.encoded.features[:, 1], a.obs.encoded.features[:, 1])
+    assert torch.equal(c.obs.images[:, 1], a.obs.images[:, 1]) and torch.equal(c.obs.images[:, 0], b.obs.images[:, 0])
+    assert moved.any() and torch.equal(c.obs.encoded.keypoints[:, 1], a.obs.encoded.keypoints[:, 1])
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
     with pytest.raises(UserError, match=r"--view-swap: expected a share in \[0, 1\), found 1.5"):
         train(data, "unused", "--steps", "1", "--view-swap", "1.5")

@@ -71,6 +71,30 @@ def view_swap_sources(batch_size: int, rate: float, rng: np.random.Generator) ->
 VIEW_FIELDS = ("features", "ground", "geometry", "keypoints")  # what the encoder read from the images
 
 
+def swap_views(obs: Observation, src: torch.Tensor, views: str = "all") -> Observation:
+    """`obs` with each sample's view taken from sample `src[i]`: every view ("all"), or only the first
+    ("agentview": the view a moved camera changes; the wrist camera rides on the arm), with the geometry the
+    encoder read from it. The images and, with a feature cache, the encoder's outputs both follow."""
+    images = obs.images.clone()
+    if views == "all":
+        images = images[src]
+    else:
+        images[:, 0] = obs.images[src, 0]
+    enc = obs.encoded
+    if enc is not None:
+        per_view = {}
+        for k in VIEW_FIELDS:
+            x = getattr(enc, k)
+            if views == "all" or k == "geometry":  # geometry (B, 14): positions from the agentview
+                per_view[k] = x[src]
+            else:
+                y = x.clone()
+                y[:, 0] = x[src, 0]
+                per_view[k] = y
+        enc = replace(enc, **per_view)
+    return replace(obs, images=images, encoded=enc)
+
+
 @torch.no_grad()
 def encode_frames(encoder, dataset, batch_size: int = 256, progress: bool = True):
     """The frozen encoder's outputs for every frame of `dataset` (float16 features): the feature cache.
@@ -144,7 +168,7 @@ class BatchLoader:
 
     def __init__(self, dataset, normalizer: Normalizer, priors, batch_size: int, seed: int, action_dim: int,
                  state_dim: int, rank: int = 0, world: int = 1, shift: int = 0, features=None,
-                 stale: tuple[int, int] | None = None, view_swap: float = 0.0):
+                 stale: tuple[int, int] | None = None, view_swap: float = 0.0, swap_views: str = "all"):
         self.ds, self.normalizer, self.priors = dataset, normalizer, priors
         self.batch_size, self.seed, self.rank, self.world = batch_size, seed, rank, world
         self.action_dim, self.state_dim, self.shift = action_dim, state_dim, shift
@@ -154,6 +178,7 @@ class BatchLoader:
         self.features = features
         self.stale = stale  # (max_age, stride): priors from up to max_age - 1 decisions of stride frames back
         self.view_swap = view_swap  # share of samples whose images (their encoding) are another sample's
+        self.swap_views = swap_views  # "all", or "agentview": only the first view (and the geometry it gives)
 
     def __call__(self, step: int, micro: int = 0) -> Batch:
         idx = batch_indices(len(self.ds), self.batch_size, step * 1000 + micro, self.seed, self.rank, self.world)
@@ -177,8 +202,5 @@ class BatchLoader:
             # the sample keeps its instruction, state, actions and priors; only what it sees is another scene's
             src = torch.from_numpy(view_swap_sources(len(idx), self.view_swap,
                                                      np.random.default_rng([self.seed, step, micro, self.rank, 13])))
-            batch.obs.images = batch.obs.images[src]
-            if batch.obs.encoded is not None:
-                enc = batch.obs.encoded
-                batch.obs.encoded = replace(enc, **{k: getattr(enc, k)[src] for k in VIEW_FIELDS})
+            batch.obs = swap_views(batch.obs, src, self.swap_views)
         return batch

@@ -97,6 +97,7 @@ class TrainRun:
     dropout_mode: str = "independent"  # SteeringConfig.dropout_mode: "joint" drops both priors with one draw
     shift_aug: int = 0
     view_swap: float = 0.0  # share of samples shown another sample's view (the priors kept): BatchLoader.view_swap
+    view_swap_views: str = "all"  # which views --view-swap swaps: "all" or "agentview"
     action_horizon: int = 10
     optim: TrainConfig = TrainConfig()
     resume: bool = False
@@ -166,6 +167,9 @@ def _add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="share of training samples whose images (their encoding) are another sample's, the "
                         "instruction, state, actions and WAM priors kept: teaches a steered policy to fall back "
                         "on the priors when its own view disagrees with them (0 = off; docs/design.md)")
+    p.add_argument("--view-swap-views", default=TrainRun.view_swap_views, choices=("all", "agentview"),
+                   help="which views --view-swap swaps: all, or the agentview only (what a moved camera changes; "
+                        "the wrist camera rides on the arm)")
     p.add_argument("--action-horizon", type=int, default=TrainRun.action_horizon, help="K")
 
 
@@ -358,6 +362,8 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
         settings["stale"] = list(job.stale)
     if job.view_swap:  # the same
         settings["view_swap"] = job.view_swap
+        if job.view_swap_views != "all":
+            settings["view_swap_views"] = job.view_swap_views
     if job.strategy != "ddp":
         settings["strategy"] = job.strategy
         settings["fsdp"] = {"param_dtype": job.fsdp_param_dtype,
@@ -428,7 +434,7 @@ def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> Ba
     tc = job.optim
     return BatchLoader(ds, normalizer, priors, tc.batch_size, tc.seed, cfg.action_dim, cfg.state_dim,
                        info.rank, info.world_size, shift=job.shift_aug, features=features, stale=job.stale,
-                       view_swap=job.view_swap)
+                       view_swap=job.view_swap, swap_views=job.view_swap_views)
 
 
 def _fit(job: TrainRun, model, step_fn, loader, opt, params, ema: dict, state: TrainState, save, info) -> None:
