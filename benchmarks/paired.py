@@ -40,6 +40,23 @@ def row(name_a: str, a: list[dict], name_b: str, b: list[dict]) -> str:
             f"{rate(a, keys, True):.1f} / {rate(b, keys, True):.1f} | {cell('id')} | {cell('total')} |")
 
 
+GROUPS = ("id", "camera", "robot", "language", "light", "background", "noise", "layout")
+
+
+def group_table(recs: dict, name: dict) -> list[str]:
+    """Success per group (%) of every evaluation on the episodes all of them share."""
+    keys = set.intersection(*({r["key"] for r in rs} for rs in recs.values()))
+    out = [f"Success per group on the {len(keys)} episodes all share, %:", "",
+           "| eval | " + " | ".join(GROUPS) + " |", "| --- |" + " ---: |" * len(GROUPS)]
+    for d, rs in recs.items():
+        cells = []
+        for g in GROUPS:
+            sel = [r["success"] for r in rs if r["key"] in keys and r["group"] == g]
+            cells.append(f"{100 * sum(sel) / len(sel):.0f}" if sel else "—")
+        out.append(f"| {name[d]} | " + " | ".join(cells) + " |")
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -57,6 +74,7 @@ def main() -> None:
     if len(args.evals) > 2:
         for d in args.evals[2:]:
             print(row(name[second], recs[second], name[d], recs[d]))
+    print("\n" + "\n".join(group_table(recs, name)))
 
 
 if __name__ == "__main__":
