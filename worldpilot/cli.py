@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain-encoder": ("worldpilot.train.pretrain_encoder",
                          "pretrain the tiny backbone's image-language encoder on labelled scenes (grounding)"),
     "train-wam": ("worldpilot.train.wam_command", "train the embedded world-action model (feature-space, or VAE + latent DiT)"),
-    "wam-control": ("worldpilot.wam.controls", "a WAM that carries no information (the full@null-wam control)"),
+    "wam-control": ("worldpilot.wam.controls", "the steering controls: a null-information WAM, the oracle and shuffled prior caches"),
     "precompute": ("worldpilot.wam.precompute", "run the frozen WAM over a dataset into the prior cache"),
     "import-priors": ("worldpilot.wam.external", "import priors computed elsewhere into the prior cache"),
     "train": ("worldpilot.train.trainer", "train a World Pilot policy (any preset) on a dataset + prior cache"),

@@ -1,4 +1,4 @@
-"""`worldpilot wam-control`: WAMs that carry no information, to tell a steering gain from extra capacity.
+"""`worldpilot wam-control`: the steering controls, to tell a steering gain from extra capacity or a plausible signal.
 
     --kind null   the null-information WAM of a feature WAM: the same encoder and shapes, but Z is the current
                   frame's world tokens (no prediction) and Ã the post-training data's mean action chunk, whatever
