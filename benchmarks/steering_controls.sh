@@ -3,11 +3,12 @@
 # plan), in lanes: 1 full@null-wam; 2 full@oracle-prior then wam-only on the camera / light / background axes (with
 # DROP=1 also the demo's `full` with each prior dropped at test time, `eval --drop-prior`); 3 full@view-swap (`train
 # --view-swap ${VIEW_SWAP:-0.25}`); 4 full@joint-dropout; 5 full@shuffled-prior (trained on `wam-control --kind
-# shuffled`'s cache, evaluated with the real WAM online). LANES picks them (default "1 2"; each lane is one process). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
+# shuffled`'s cache, evaluated with the real WAM online); 6 full@view-swap-0.1; 7 full@view-swap-agentview
+# (`--view-swap 0.25 --view-swap-views agentview`). LANES picks them (default "1 2"; each lane is one process). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
 # lead weight 8, seed 0, the shipped encoder) and evaluated on the first EPISODES (default 10) of the demo's 20
 # episodes per (axis, level), so every episode pairs with the demo's `baseline` and `full` ones
 # (benchmarks/paired.py prints the differences). The same rows as the `steering` study grid (docs/study.md).
-#   [LANES="1 2 3 4 5"] [DROP=1] [VIEW_SWAP=P] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
+#   [LANES="1 2 3 4 5 6 7"] [DROP=1] [VIEW_SWAP=P] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
 set -euo pipefail
 DEMO=${1:-runs/demo}; OUT=${2:-runs/controls}; EP=${3:-10}
 WP=".venv/bin/worldpilot"; WAM=worldpilot/pretrained/tabletop_wam; D=$DEMO/data/demos
@@ -57,8 +58,24 @@ lane5() {
   train full@shuffled-prior "$OUT/priors-shuffled" $WAM
   evaluate full@shuffled-prior "$OUT/full@shuffled-prior" $WAM
 }
+lane6() {
+  train full@view-swap-0.1 "$DEMO/priors" $WAM --view-swap 0.1
+  evaluate full@view-swap-0.1 "$OUT/full@view-swap-0.1" $WAM
+}
+lane7() {
+  train full@view-swap-agentview "$DEMO/priors" $WAM --view-swap 0.25 --view-swap-views agentview
+  evaluate full@view-swap-agentview "$OUT/full@view-swap-agentview" $WAM
+}
 for lane in ${LANES:-1 2}; do
   (lane$lane > "$OUT/lane$lane.log" 2>&1; echo "lane$lane exit $?" >> "$OUT/lane$lane.log") &
 done
 wait
+lane6() {
+  train full@view-swap-0.1 "$DEMO/priors" $WAM --view-swap 0.1
+  evaluate full@view-swap-0.1 "$OUT/full@view-swap-0.1" $WAM
+}
+lane7() {
+  train full@view-swap-agentview "$DEMO/priors" $WAM --view-swap 0.25 --view-swap-views agentview
+  evaluate full@view-swap-agentview "$OUT/full@view-swap-agentview" $WAM
+}
 for lane in ${LANES:-1 2}; do tail -n 3 "$OUT/lane$lane.log"; done
