@@ -44,38 +44,23 @@ lane2() {
     done
   fi
 }
-lane3() {
-  train full@view-swap "$DEMO/priors" $WAM --view-swap "${VIEW_SWAP:-0.25}"
-  evaluate full@view-swap "$OUT/full@view-swap" $WAM
+steered() {  # NAME [more train flags]: trained on the demo's own prior cache, evaluated with the shipped WAM
+  local name=$1; shift
+  train "$name" "$DEMO/priors" $WAM "$@"
+  evaluate "$name" "$OUT/$name" $WAM
 }
-lane4() {
-  train full@joint-dropout "$DEMO/priors" $WAM --dropout-mode joint
-  evaluate full@joint-dropout "$OUT/full@joint-dropout" $WAM
-}
+lane3() { steered full@view-swap --view-swap "${VIEW_SWAP:-0.25}"; }
+lane4() { steered full@joint-dropout --dropout-mode joint; }
 lane5() {
   [ -f "$OUT/priors-shuffled/manifest.json" ] && grep -q '"complete": true' "$OUT/priors-shuffled/manifest.json" ||
     $WP wam-control --kind shuffled --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-shuffled"
   train full@shuffled-prior "$OUT/priors-shuffled" $WAM
   evaluate full@shuffled-prior "$OUT/full@shuffled-prior" $WAM
 }
-lane6() {
-  train full@view-swap-0.1 "$DEMO/priors" $WAM --view-swap 0.1
-  evaluate full@view-swap-0.1 "$OUT/full@view-swap-0.1" $WAM
-}
-lane7() {
-  train full@view-swap-agentview "$DEMO/priors" $WAM --view-swap 0.25 --view-swap-views agentview
-  evaluate full@view-swap-agentview "$OUT/full@view-swap-agentview" $WAM
-}
+lane6() { steered full@view-swap-0.1 --view-swap 0.1; }
+lane7() { steered full@view-swap-agentview --view-swap 0.25 --view-swap-views agentview; }
 for lane in ${LANES:-1 2}; do
   (lane$lane > "$OUT/lane$lane.log" 2>&1; echo "lane$lane exit $?" >> "$OUT/lane$lane.log") &
 done
 wait
-lane6() {
-  train full@view-swap-0.1 "$DEMO/priors" $WAM --view-swap 0.1
-  evaluate full@view-swap-0.1 "$OUT/full@view-swap-0.1" $WAM
-}
-lane7() {
-  train full@view-swap-agentview "$DEMO/priors" $WAM --view-swap 0.25 --view-swap-views agentview
-  evaluate full@view-swap-agentview "$OUT/full@view-swap-agentview" $WAM
-}
 for lane in ${LANES:-1 2}; do tail -n 3 "$OUT/lane$lane.log"; done
