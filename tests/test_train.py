@@ -376,3 +376,46 @@ def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_r
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
     with pytest.raises(UserError, match=r"--view-swap: expected a share in \[0, 1\), found 1.5"):
         train(data, "unused", "--steps", "1", "--view-swap", "1.5")
+
+
+def test_grad_accum_equals_the_larger_batch():
+    """`--grad-accum N`: N micro-batches of B make one optimizer step equal to a step on their union (batch N*B):
+    each micro-batch's mean loss is scaled by 1/N, the gradients add, the logs are averaged."""
+    import contextlib
+    from types import SimpleNamespace
+
+    import torch
+
+    from worldpilot.train.trainer import TrainConfig, _optimizer_step
+
+    class Micro:  # what the loader hands out: a batch that moves to a device
+        def __init__(self, x, y):
+            self.x, self.y = x, y
+
+        def to(self, device):
+            return self
+
+    class Loss(torch.nn.Module):  # a deterministic per-sample-mean loss, as the policy's is in expectation
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(3, 2)
+
+        def forward(self, b):
+            loss = ((self.lin(b.x) - b.y) ** 2).mean()
+            return loss, {"loss": loss.item()}
+
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(8, 3, generator=g), torch.randn(8, 2, generator=g)
+    info = SimpleNamespace(device="cpu", enabled=False)
+    out = {}
+    for accum, loader in ((1, lambda step, micro: Micro(x, y)),
+                          (2, lambda step, micro: Micro(x[4 * micro:4 * micro + 4], y[4 * micro:4 * micro + 4]))):
+        torch.manual_seed(1)
+        f = Loss()
+        opt = torch.optim.SGD(f.parameters(), lr=0.1)
+        tc = TrainConfig(steps=1, batch_size=8 // accum, grad_accum=accum, clip=1e9)
+        logs, norm = _optimizer_step(f, loader, opt, list(f.parameters()), 0, tc, info, contextlib.nullcontext())
+        out[accum] = ([p.detach().clone() for p in f.parameters()], logs["loss"], norm)
+    for a, b in zip(out[1][0], out[2][0]):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    assert abs(out[1][1] - out[2][1]) < 1e-6 and abs(out[1][2] - out[2][2]) < 1e-5
