@@ -75,7 +75,6 @@ class Policy:
         if plan.stop_step is not None and plan.stop_step > wam_steps:
             raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
                              f"found {plan.stop_step}")
-        self.wam_stop_step = self.plan.stop_step
         self.reuse = PriorReuse(self.plan.every, self.plan.trigger, self.plan.feature_trigger)
         self.async_priors = AsyncPriors(self.prior_for) if self.plan.asynchronous and self.wam is not None else None
         # an uncertainty-gated policy gets the WAM's spread over as many draws as it was trained with
@@ -113,7 +112,7 @@ class Policy:
                 "state_dim": cfg.state_dim, "preset": cfg.preset, "version": worldpilot.__version__,
                 **({"prior_reuse": self.reuse.settings} if self.reuse.active and self.wam is not None else {}),
                 **({"prior_async": True} if self.async_priors is not None else {}),
-                **({"wam_stop_step": self.wam_stop_step} if self.wam_stop_step is not None and self.wam is not None
+                **({"wam_stop_step": self.plan.stop_step} if self.plan.stop_step is not None and self.wam is not None
                    else {})}
 
     def reset(self) -> None:
@@ -187,9 +186,9 @@ class Policy:
             noise = torch.randn(len(obs.instruction), n, generator=self._gen)
         with torch.no_grad():
             prior = self.wam.predict(obs, steps=self.wam_steps, latent_step=self.latent_step, noise=noise,
-                                     stop_step=self.wam_stop_step)
+                                     stop_step=self.plan.stop_step)
         prior = with_uncertainty(self.wam, obs, prior, noise, self.uncertainty_draws, self.wam_steps,
-                                 self.latent_step, self.wam_stop_step)
+                                 self.latent_step, self.plan.stop_step)
         prior = normalize_prior(prior, self.normalizer, cfg.action_dim,
                                 decode=self.wam.decode if cfg.needs_image else None)
         return prior.without(self.plan.drop)  # `--drop-prior`: the learned null in their place

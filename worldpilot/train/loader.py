@@ -75,23 +75,17 @@ def swap_views(obs: Observation, src: torch.Tensor, views: str = "all") -> Obser
     """`obs` with each sample's view taken from sample `src[i]`: every view ("all"), or only the first
     ("agentview": the view a moved camera changes; the wrist camera rides on the arm), with the geometry the
     encoder read from it. The images and, with a feature cache, the encoder's outputs both follow."""
-    images = obs.images.clone()
-    if views == "all":
-        images = images[src]
-    else:
-        images[:, 0] = obs.images[src, 0]
+    def take(x: torch.Tensor, whole: bool = False) -> torch.Tensor:
+        if whole or views == "all":
+            return x[src]
+        out = x.clone()
+        out[:, 0] = x[src, 0]
+        return out
+
     enc = obs.encoded
-    if enc is not None:
-        per_view = {}
-        for k in VIEW_FIELDS:
-            x = getattr(enc, k)
-            if views == "all" or k == "geometry":  # geometry (B, 14): positions from the agentview
-                per_view[k] = x[src]
-            else:
-                y = x.clone()
-                y[:, 0] = x[src, 0]
-                per_view[k] = y
-        enc = replace(enc, **per_view)
+    if enc is not None:  # geometry (B, 14) is read from the agentview: it moves with it
+        enc = replace(enc, **{k: take(getattr(enc, k), whole=k == "geometry") for k in VIEW_FIELDS})
+    images = take(obs.images)
     return replace(obs, images=images, encoded=enc)
 
 

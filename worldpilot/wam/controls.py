@@ -127,16 +127,19 @@ def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, s
     header = {k: v for k, v in m.items() if k not in ("shards", "complete")}
     header.update(source="shuffled", shuffled_of=m.get("source"), shuffle_seed=seed)
     prior_fields = tuple(f for f in m["fields"] if f not in INDEX_FIELDS)
-    sources, global_index = shuffled_sources(ds, seed), np.array([ds[i]["index"] for i in range(len(ds))])
+    # per position: global index, episode index, frame index, from the episode table (no frame is decoded)
+    eps = ds.episodes
+    table = {"index": np.concatenate([e["dataset_from_index"] + np.arange(e["length"]) for e in eps]),
+             "episode_index": np.concatenate([np.full(e["length"], e["episode_index"]) for e in eps]),
+             "frame_index": np.concatenate([np.arange(e["length"]) for e in eps])}
+    sources = shuffled_sources(ds, seed)
     writer = CacheWriter(out, header)
     for shard in range(writer.num_shards):
         if writer.is_done(shard):
             continue
         rows = np.asarray(writer.rows(shard))
-        arrays = src.get_numpy(global_index[sources[rows]], prior_fields)
-        writer.write_shard(shard, {"index": global_index[rows],
-                                   "episode_index": np.array([ds[int(i)]["episode_index"] for i in rows]),
-                                   "frame_index": np.array([ds[int(i)]["frame_index"] for i in rows]),
+        arrays = src.get_numpy(table["index"][sources[rows]], prior_fields)
+        writer.write_shard(shard, {**{k: v[rows] for k, v in table.items()},
                                    **{f: np.asarray(arrays[f]) for f in prior_fields}})
     writer.finalize()
     return PriorCache(out).manifest
