@@ -69,11 +69,11 @@ def _complete(cache: Path) -> bool:
 
 def _commands(args) -> tuple[list[list[str]], list[list[str]]]:
     """(training commands, evaluation commands) still to run."""
-    sizes = GRIDS["paper"][2]
+    sizes = GRIDS["paper-v1"].sizes
     train, evals = [], []
     for seed in args.seeds:
         cell = args.out / f"gated_s{seed}"
-        tr, ev = _cell_commands(args.study, Cell("full", "full"), seed, sizes, record=True)
+        tr, ev = _cell_commands(args.study, Cell("full", "full"), seed, sizes, record=True, scenes_per_seed=False)
         tr = _swap(_swap(tr, "--priors", str(_cache(args))), "--out", str(cell / "run"))
         tr += ["--uncertainty-gate", *(["--resume"] if (cell / "run" / "state" / "state.json").exists() else [])]
         ckpt = cell / "run" / "checkpoint" / "config.json"

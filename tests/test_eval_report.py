@@ -114,3 +114,49 @@ def test_paired_difference_is_paired_and_pools_the_perturbed_groups():
         paired_difference(a, [{**r, "key": r["key"] + "x"} for r in b])
     res = {"preset": "p", "tasks": {"push": {"id": {"success_rate": 0.5, "episodes": 4}, "perturbed": {}}}}
     assert "| p | 50 (4) |" in task_table([res])
+
+
+def test_a_bootstrap_over_scenes_widens_when_two_seeds_share_the_scenes():
+    """Two training seeds evaluated on the same 60 scenes, with the same outcome on each scene: the pairs are not
+    120 independent draws. Clustered by scene, the interval is as wide as one seed's (and wider than the episode
+    bootstrap's); with scenes of their own per seed (the second edition) clustering changes nothing."""
+    from worldpilot.eval.report import paired_difference
+
+    rng = np.random.default_rng(1)
+    wins_a, wins_b = rng.random(60) < 0.7, rng.random(60) < 0.5
+
+    def recs(wins, same_scenes):
+        return [{"key": f"s{s}/camera/1/{i}/{0 if same_scenes else s}", "scene": f"camera/1/{i}/{0 if same_scenes else s}",
+                 "group": "camera", "success": bool(w)} for s in (0, 1) for i, w in enumerate(wins)]
+
+    shared_a, shared_b = recs(wins_a, True), recs(wins_b, True)
+    by_scene = paired_difference(shared_a, shared_b, cluster="scene")["total"]
+    by_episode = paired_difference(shared_a, shared_b)["total"]
+    one_seed = paired_difference(shared_a[:60], shared_b[:60])["total"]
+    width = lambda d: d["ci95"][1] - d["ci95"][0]  # noqa: E731
+    assert by_scene["diff"] == by_episode["diff"] == one_seed["diff"] and by_scene["episodes"] == 120
+    assert width(by_scene) > 1.3 * width(by_episode)  # sqrt(2) in expectation
+    assert abs(width(by_scene) - width(one_seed)) < 0.25 * width(one_seed)
+    own_a, own_b = recs(wins_a, False), recs(wins_b, False)
+    assert abs(width(paired_difference(own_a, own_b, cluster="scene")["total"])
+               - width(paired_difference(own_a, own_b)["total"])) < 0.2 * width(by_episode)
+
+
+def test_holm_adjusts_step_down_and_keeps_the_order():
+    from worldpilot.eval.report import holm
+
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])  # 3*0.01, max(2*0.03, .03), max(.04, .06)
+    assert holm([0.5]) == [0.5] and holm([]) == []
+    assert holm([0.4, 0.6]) == pytest.approx([0.8, 0.8])  # monotone, capped at 1
+    assert holm([0.9, 0.9, 0.9]) == [1.0, 1.0, 1.0]
+
+
+def test_the_bootstrap_p_value_reads_like_the_interval():
+    from worldpilot.eval.report import paired_difference
+
+    a = [{"key": f"camera/1/{i}", "group": "camera", "success": i % 10 < 8} for i in range(200)]
+    b = [{"key": f"camera/1/{i}", "group": "camera", "success": i % 10 < 4} for i in range(200)]
+    clear = paired_difference(a, b, n_boot=2000)["total"]
+    assert clear["ci95"][0] > 0 and clear["p"] == pytest.approx(1 / 2000)
+    level = paired_difference(a, a, n_boot=2000)["total"]
+    assert level["diff"] == 0 and level["p"] == 1.0

@@ -1,5 +1,6 @@
 """World Pilot's pathways, dropout, presets and a tiny overfit."""
 
+import dataclasses
 
 import pytest
 import torch
@@ -136,6 +137,28 @@ def test_flow_init_starts_from_the_prior():
     # with no trajectory it samples from the given noise at tau = 0, like the other presets
     m0 = model("flow-init").eval()  # zero-init head: predicts 0 from any start
     assert m0.sample_actions(b.obs, WamPrior(b.prior.latent), noise=torch.randn(8, 10, 5)).abs().max() < 1e-6
+
+
+def test_flow_init_trains_on_the_path_it_samples():
+    """flow-init's flow starts from b * Align_K(Ã) + (1 - b) * eps in training as in sampling (the paper's row
+    trains with the WAM's trajectory as the source; a test-time-only injection would be another method)."""
+    b = synthetic_batch()
+    eps = torch.randn(8, 10, 5)
+    aligned = align_k(b.prior.trajectory, 10, 5)[0]
+    m = model("flow-init", steering=dict(dropout=0.0, flow_init_tau=0.5)).train()
+    torch.testing.assert_close(m.flow_source(eps, b.prior), 0.5 * aligned + 0.5 * eps)
+    torch.testing.assert_close(m.eval().flow_source(eps, b.prior), 0.5 * aligned + 0.5 * eps)
+    torch.testing.assert_close(m.flow_source(eps, WamPrior(b.prior.latent)), eps)  # no trajectory: the noise
+    dropped = model("flow-init", steering=dict(dropout=1.0)).train()  # every trajectory dropped: the noise
+    torch.testing.assert_close(dropped.flow_source(eps, b.prior), eps)
+    assert model("full").flow_source(eps, b.prior) is eps  # the other presets start from the noise
+    # the training loss sees the trajectory: the same noise and tau, another Ã, another loss
+    live = make_head_live(model("flow-init", steering=dict(dropout=0.0))).train()
+    losses = []
+    for traj in (b.prior.trajectory, b.prior.trajectory + 2):
+        torch.manual_seed(0)
+        losses.append(live.compute_loss(dataclasses.replace(b, prior=WamPrior(b.prior.latent, traj)))[0])
+    assert not torch.isclose(losses[0], losses[1])
 
 
 def test_wam_only_executes_the_aligned_trajectory():

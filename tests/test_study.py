@@ -59,8 +59,8 @@ def test_the_breadth_grid_trains_baseline_at_breadth_on_the_clean_and_the_random
     from worldpilot.experiments.study import GRIDS, _cell_commands
     from worldpilot.train.trainer import add_arguments, run_from_args
 
-    paper = {c.name: c for c in GRIDS["paper"][0]}
-    cells, _, sizes = GRIDS["breadth"]
+    paper = {c.name: c for c in GRIDS["paper-v1"].cells}
+    cells, sizes = GRIDS["breadth-v1"].cells, GRIDS["breadth-v1"].sizes
     by_name = {c.name: c for c in cells}
     assert "baseline@randomized" not in by_name and "baseline@breadth" not in paper
     train, ev = _cell_commands(tmp_path, by_name["baseline@breadth"], 0, sizes, record=True)
@@ -96,7 +96,7 @@ def test_the_appearance_demonstrations_are_their_own_shared_stage(tmp_path, monk
 
     ran = []
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
-    cells, _, sizes = study.GRIDS["breadth"]
+    cells, sizes = study.GRIDS["breadth-v1"].cells, study.GRIDS["breadth-v1"].sizes
     plain = [c for c in cells if c.name == "baseline"]
     study._shared(study.Stages(tmp_path), tmp_path, plain, sizes, plain)
     assert [n for n, _ in ran] == ["data"]
@@ -146,8 +146,8 @@ def test_a_study_directory_resumes_whichever_grid_made_its_data(tmp_path, monkey
     real_done = study.Stages.done
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append(name)
                         if not real_done(self, name, settings) else None)
-    paper, _, sizes = study.GRIDS["paper"]
-    breadth = list(study.GRIDS["breadth"][0])
+    paper, sizes = study.GRIDS["paper-v1"].cells, study.GRIDS["paper-v1"].sizes
+    breadth = list(study.GRIDS["breadth-v1"].cells)
     plain = [c for c in breadth if c.name == "baseline"]
     settings = {"demos": sizes.demos, "corpus": sizes.corpus, "kick": sizes.kick}
     old = study.Stages(tmp_path / "old")
@@ -163,8 +163,8 @@ def test_a_study_directory_resumes_whichever_grid_made_its_data(tmp_path, monkey
     assert ran == ["data", "data-appearance"]
 
 
-def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path, monkeypatch):
-    """`steering`: `full` on the shipped feature WAM's cache, `full@null-wam` on the cache of the null control the
+def test_the_paper_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path, monkeypatch):
+    """`paper` (second edition): `full` on the shipped feature WAM's cache, `full@null-wam` on the cache of the null control the
     study makes from it (`wam-control --kind null`; no WAM is trained), `full@joint-dropout` with one dropout draw."""
     import argparse
 
@@ -172,7 +172,7 @@ def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_pa
     from worldpilot.experiments.demo import PRETRAINED_WAMS
     from worldpilot.train.trainer import add_arguments, run_from_args
 
-    cells, _, sizes = study.GRIDS["steering"]
+    cells, sizes = study.GRIDS["paper"].cells, study.GRIDS["paper"].sizes
     by_name = {c.name: c for c in cells}
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -182,7 +182,7 @@ def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_pa
     assert full.wam == str(PRETRAINED_WAMS["tabletop"]) and full.priors == str(tmp_path / "priors" / "feature")
     assert null.wam == str(tmp_path / "wam" / "null-feature") and null.preset == "full"
     assert (joint.dropout_mode, full.dropout_mode) == ("joint", "independent") and joint.priors == full.priors
-    assert full.optim.steps == 3500 and sizes.eval_episodes == 20  # the demo's sizes
+    assert full.optim.steps == 3500 and sizes.eval_episodes == 10  # the demo's recipe, half its episodes
     ran = []
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
     study._shared(study.Stages(tmp_path), tmp_path, list(cells), sizes, list(cells))
@@ -205,3 +205,56 @@ def test_the_steering_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_pa
     assert train[train.index("--priors") + 1] == str(tmp_path / "priors" / "shuffled")
     assert ev[ev.index("--wam") + 1] == str(PRETRAINED_WAMS["tabletop"]) and "--oracle-prior" not in ev
     assert job("full@view-swap").view_swap == 0.25 and full.view_swap == 0.0
+
+
+def test_each_seed_meets_its_own_scenes_in_the_second_edition(tmp_path):
+    """`paper`: a cell of seed 1 is evaluated with `--seeds 1`, and the plans of two base seeds share no scene;
+    the first edition's grids keep seed 0's scenes for every seed (their committed results were made so)."""
+    from worldpilot.eval.rollout import plan_episodes
+    from worldpilot.experiments import study
+
+    def eval_seeds(grid, seed):
+        g = study.GRIDS[grid]
+        full = next(c for c in g.cells if c.name == "full")
+        ev = study._cell_commands(tmp_path, full, seed, g.sizes, True, g.scenes_per_seed)[-1]
+        return ev[ev.index("--seeds") + 1]
+
+    assert [eval_seeds("paper", s) for s in (0, 1, 2)] == ["0", "1", "2"]
+    assert [eval_seeds("paper-v1", s) for s in (0, 1)] == ["0", "0"]
+    tasks = ["push", "stack"]
+    scenes = [{(e.group, e.level, e.seed) for e in plan_episodes(tasks, ["id", "camera"], [1, 2], 10, [s])}
+              for s in (0, 1)]
+    assert len(scenes[0]) == 40 and not scenes[0] & scenes[1]
+    # the controls run at all three seeds, the other rows at two
+    g = study.GRIDS["paper"]
+    by_name = {c.name: c for c in g.cells}
+    for name in ("baseline", "latent", "action", "full", "full@null-wam", "full@shuffled-prior"):
+        assert g.seeds_of(by_name[name]) == (0, 1, 2), name
+    assert g.seeds_of(by_name["flow-init"]) == (0, 1) and g.seeds_of(by_name["flow-init"], (5,)) == (5,)
+
+
+def test_the_orderings_carry_a_holm_adjusted_verdict(tmp_path):
+    """Three orderings that ran: the raw interval of each, and the verdict after Holm's correction, which can only
+    be as strong as the raw one (a claim at raw p 0.03 among three is within noise after it)."""
+    import random
+
+    rnd = random.Random(0)
+    rates = {"baseline": 0.5, "latent": 0.62, "action": 0.5, "full": 0.9}
+    for name, rate in rates.items():
+        d = tmp_path / "cells" / f"{name}_s0"
+        d.mkdir(parents=True)
+        recs = [{"key": f"camera/1/{i}/0", "group": "camera", "level": 1, "episode": i, "task": "push",
+                 "success": rnd.random() < rate, "steps": 20} for i in range(150)]
+        (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert main(["study", "--grid", "paper", "--out", str(tmp_path), "--seeds", "0", "--report-only"]) == 0
+    data = json.loads((tmp_path / "study.json").read_text())
+    paper = [o for o in data["orderings"] if o["kind"] == "paper"]
+    assert {(o["a"], o["b"]) for o in paper} >= {("full", "baseline"), ("latent", "baseline"), ("action", "baseline")}
+    strength = {"reproduces": 2, "refuted": 2, "within noise": 1, "not run": 0}
+    for o in paper:
+        assert o["family"] == len(paper) and o["p_holm"] >= o["p"]
+        assert strength[o["verdict"]] <= strength[o["raw_verdict"]]
+    full = next(o for o in paper if (o["a"], o["b"]) == ("full", "baseline"))
+    assert full["verdict"] == "reproduces"  # 0.9 against 0.5 survives any correction
+    md = (tmp_path / "study.md").read_text()
+    assert "| p (Holm) | verdict |" in md and "Holm's correction" in md

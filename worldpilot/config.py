@@ -75,7 +75,8 @@ class SteeringConfig:
     # "independent": each pathway draws its own mask (both priors present in (1 - p)^2 = 49 % of samples at 0.3);
     # "joint": one draw per sample drops both together, so 1 - p = 70 % of samples train the test regime (both)
     dropout_mode: str = "independent"
-    flow_init_tau: float = 0.5  # flow-init: the sampler starts at this tau from tau*Align_K(Ã) + (1-tau)*eps
+    # flow-init: the flow's source, in training and sampling, is b*Align_K(Ã) + (1-b)*eps with b = flow_init_tau
+    flow_init_tau: float = 0.5
     trajectory_rate: float | None = None  # Align_K time grid: None stretches Tw over K (paper); r = WAM steps
     #                                       per policy step (1.0: same control rate, crop/pad in time)
     uncertainty_gate: bool = False  # a learned gate, fed the WAM's uncertainty (WamPrior.uncertainty), scales

@@ -72,37 +72,76 @@ def summarize(records: Sequence[dict], *, groups: Sequence[str], levels: Sequenc
 
 
 def paired_difference(records_a: Sequence[dict], records_b: Sequence[dict], n_boot: int = 5000,
-                      seed: int = 0) -> dict:
+                      seed: int = 0, cluster: str | None = None) -> dict:
     """Success of A minus success of B on the episodes both evaluated (same key: group, level, episode, seed).
 
     Both policies meet the same scenes, so the per-episode differences are paired; the 95 % interval is the
-    percentile bootstrap over episodes (resampled within each group, so every group keeps its weight). Returns
-    {group: {"diff", "ci95", "episodes"}} for every group, plus "total" (the perturbed episodes, as Total) and
-    "all". Fractions in [-1, 1].
+    percentile bootstrap over episodes (resampled within each group, so every group keeps its weight). `cluster`:
+    a record field naming each episode's scene; pairs that share a scene (two training seeds evaluated on the same
+    draw) are resampled together, so the interval counts scenes, not episodes. Returns {group: {"diff", "ci95",
+    "episodes", "p"}} for every group, plus "total" (the perturbed episodes, as Total) and "all". Fractions in
+    [-1, 1]; "p" is the two-sided bootstrap p-value of "no difference" (twice the share of draws on the far side of
+    0, at least 1 / n_boot).
     """
     b_by_key = {r["key"]: r for r in records_b}
-    pairs = [(r["group"], float(r["success"]) - float(b_by_key[r["key"]]["success"]))
-             for r in records_a if r["key"] in b_by_key]
+    pairs = [(r["group"], float(r["success"]) - float(b_by_key[r["key"]]["success"]),
+              r["key"] if cluster is None else r[cluster]) for r in records_a if r["key"] in b_by_key]
     if not pairs:
         raise ValueError("paired_difference: the two evaluations share no episode (different plans or seeds?)")
     rng = np.random.default_rng(seed)
-    groups = sorted({g for g, _ in pairs}, key=lambda g: [c for c, _ in TABLE_COLUMNS].index(g)
+    groups = sorted({g for g, _, _ in pairs}, key=lambda g: [c for c, _ in TABLE_COLUMNS].index(g)
                     if g in dict(TABLE_COLUMNS) else 99)
-    diffs = {g: np.array([d for gg, d in pairs if gg == g]) for g in groups}
+    if cluster is None:
+        diffs = {g: np.array([d for gg, d, _ in pairs if gg == g]) for g in groups}
+        counts = {g: None for g in groups}
+    else:  # per group: each scene's summed difference and its number of pairs
+        diffs, counts = {}, {}
+        for g in groups:
+            by_scene: dict = {}
+            for gg, d, c in pairs:
+                if gg == g:
+                    tot, n = by_scene.get(c, (0.0, 0))
+                    by_scene[c] = (tot + d, n + 1)
+            diffs[g] = np.array([v[0] for v in by_scene.values()])
+            counts[g] = np.array([v[1] for v in by_scene.values()], dtype=np.float64)
 
-    def summary(parts: list[np.ndarray]) -> dict:
-        n = sum(len(p) for p in parts)
-        boot = sum(rng.choice(p, size=(n_boot, len(p))).sum(1) for p in parts) / n  # (n_boot,)
+    def summary(gs: list[str]) -> dict:
+        if cluster is None:
+            n = sum(len(diffs[g]) for g in gs)
+            boot = sum(rng.choice(diffs[g], size=(n_boot, len(diffs[g]))).sum(1) for g in gs) / n  # (n_boot,)
+            point = sum(diffs[g].sum() for g in gs) / n
+        else:  # a ratio: the drawn scenes' differences over their pairs
+            n = int(sum(counts[g].sum() for g in gs))
+            num, den = np.zeros(n_boot), np.zeros(n_boot)
+            for g in gs:
+                idx = rng.integers(0, len(diffs[g]), size=(n_boot, len(diffs[g])))
+                num += diffs[g][idx].sum(1)
+                den += counts[g][idx].sum(1)
+            boot = num / den
+            point = sum(diffs[g].sum() for g in gs) / n
         lo, hi = np.percentile(boot, [2.5, 97.5])
-        return {"diff": round(float(sum(p.sum() for p in parts) / n), 6), "ci95": [round(float(lo), 6),
-                round(float(hi), 6)], "episodes": int(n)}
+        p = min(1.0, max(2 * min(float(np.mean(boot <= 0)), float(np.mean(boot >= 0))), 1.0 / n_boot))
+        return {"diff": round(float(point), 6), "ci95": [round(float(lo), 6), round(float(hi), 6)],
+                "episodes": int(n), "p": round(p, 6)}
 
-    out = {g: summary([diffs[g]]) for g in groups}
-    perturbed = [diffs[g] for g in groups if g != "id"]
+    out = {g: summary([g]) for g in groups}
+    perturbed = [g for g in groups if g != "id"]
     if perturbed:
         out["total"] = summary(perturbed)
-    out["all"] = summary(list(diffs.values()))
+    out["all"] = summary(groups)
     return out
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values, in the input's order: the family-wise error stays at alpha when each
+    claim is read as significant for an adjusted p below alpha."""
+    m = len(pvalues)
+    order = sorted(range(m), key=lambda i: pvalues[i])
+    adjusted, running = [0.0] * m, 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * float(pvalues[i])))
+        adjusted[i] = running
+    return adjusted
 
 
 def paired_markdown(diff: dict, name_a: str, name_b: str) -> str:

@@ -1,20 +1,25 @@
 """`worldpilot study`: the paper's tables as a grid of (preset, seed) cells, each trained and evaluated in its own
 process, two at a time, resumable per cell.
 
-    worldpilot study --grid paper --out runs/study          # the tables 1-5 cells x 2 seeds (docs/study.md)
-    worldpilot study --grid breadth --out runs/study-breadth  # the data-breadth controls without a WAM
+    worldpilot study --grid paper --out runs/study          # the second edition: the shipped feature WAM, the
+                                                            # demo's recipe, 3 seeds, the controls (docs/study.md)
+    worldpilot study --grid paper-v1 --out runs/study-v1    # the first edition: VAE WAMs, 1,500-step policies
+    worldpilot study --grid breadth-v1 --out runs/study-breadth  # its data-breadth controls without a WAM
     worldpilot study --grid smoke --out runs/study-smoke    # 2 presets x 1 seed, tiny (the test suite runs it)
 
 Shared first (stages of `worldpilot demo`, skipped when done): the demonstrations, the WAM's randomized corpus,
-and only the WAMs, prior caches, datasets and encoders the grid's cells need (the main WAM; the action-free one;
-the action-free one pretrained on the corpus alone; the WAM trained on the demonstrations alone; latents from
-denoising step 1 / 3; demonstrations collected under the corpus's visual randomization, added to the clean ones
-for `baseline@breadth`; the same with the camera kept, for `baseline@appearance`; an encoder pretrained on
-grounding scenes under that randomization, for the `...-encoder` cells). Then every cell trains its policy
-(`train`, its seed) and evaluates it on the same scenes and seeds as every other cell (`eval`);
-a cell whose eval/results.json exists is skipped, a killed one resumes. At the end DIR/study.md holds the tables
-(mean over seeds, pooled 95 % Wilson interval over seeds and episodes, paired differences against `baseline`
-of the same seed) and DIR/study.json every cell's summary.
+and only the WAMs, prior caches, datasets and encoders the grid's cells need (the shipped feature WAM and the
+controls made from it; the first edition's VAE WAMs: the main one, the action-free one, the action-free one
+pretrained on the corpus alone, the one trained on the demonstrations alone, latents from denoising step 1 / 3;
+demonstrations collected under the corpus's visual randomization, added to the clean ones for `baseline@breadth`;
+the same with the camera kept, for `baseline@appearance`; an encoder pretrained on grounding scenes under that
+randomization, for the `...-encoder` cells). Then every cell trains its policy (`train`, its seed) and evaluates it
+(`eval`): in the second edition on the scenes of its own seed (`eval --seeds SEED`), in the first edition on seed
+0's scenes whatever its seed. A cell whose eval/results.json exists is skipped, a killed one resumes. The rows
+run at every seed go first, seed by seed (a grid cut short has whole seeds of them), then the others. At the end
+DIR/study.md holds the tables (mean over seeds, pooled 95 % Wilson interval, paired differences against `baseline`
+of the same seed with a bootstrap over scenes, Holm-adjusted verdicts over the paper's orderings) and
+DIR/study.json every cell's summary.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ class Cell:
     encoder: str | None = None  # an encoder pretrained by the study (ENCODERS, DIR/encoders/<name>); None: the shipped
     train_args: tuple[str, ...] = ()  # more `train` flags, e.g. ("--dropout-mode", "joint")
     eval_args: tuple[str, ...] = ()  # more `eval` flags, e.g. ("--oracle-prior",)
+    seeds: int | None = None  # run on the grid's first this-many seeds only (None: all of them)
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -91,30 +97,57 @@ BREADTH_CELLS = (
     Cell("baseline@appearance-encoder", "baseline", None, encoder="appearance"),
     Cell("baseline@appearance+encoder", "baseline", None, extra=("demos-appearance",), encoder="appearance"),
 )
-# the shipped feature WAM's steering against its controls, at the demo's sizes (issue 28): the gain counts only above
-# `full@null-wam` (every extra parameter, no information); `full@joint-dropout` trains the test regime (both priors
-# present in 70 % of samples, against 49 %)
+# the second edition (issue 29): the shipped feature WAM at the demo's recipe. The rows that decide the paper's
+# claim and the gain's controls at every seed (the gain counts only above `full@null-wam`, every extra parameter and
+# no information, and `full@shuffled-prior`, another episode's prior); the other paper rows the feature WAM can
+# express, the ceiling (`full@oracle-prior`), the dropout and view-swap levers and the data-breadth control at two.
+# Table 3's action-free rows and table 4's latent steps have no feature-WAM analogue (its Z comes from a world model
+# that reads no action and takes one step; the decoded image needs the VAE WAM): the first edition's stand.
 FEATURE = "feature"
-STEERING_CELLS = (
+PAPER2_CELLS = (
     Cell("baseline", "baseline", None), Cell("latent", "latent", FEATURE), Cell("action", "action", FEATURE),
     Cell("full", "full", FEATURE), Cell("full@null-wam", "full", "null-feature"),
-    Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint")),
     Cell("full@shuffled-prior", "full", "shuffled"),
-    Cell("full@view-swap", "full", FEATURE, train_args=("--view-swap", "0.25")),
-    Cell("full@oracle-prior", "full", "oracle", eval_args=("--oracle-prior",)),
-    Cell("wam-only", "wam-only", FEATURE),
+    Cell("wam-only", "wam-only", FEATURE, seeds=2),
+    Cell("flow-init", "flow-init", FEATURE, seeds=2), Cell("per-step", "per-step", FEATURE, seeds=2),
+    Cell("raw-prior", "raw-prior", FEATURE, seeds=2),
+    Cell("full@oracle-prior", "full", "oracle", eval_args=("--oracle-prior",), seeds=2),
+    Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint"), seeds=2),
+    Cell("full@view-swap", "full", FEATURE, train_args=("--view-swap", "0.25"), seeds=2),
+    Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",), seeds=2),
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
 PAPER_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
-GRIDS: dict[str, tuple[tuple[Cell, ...], tuple[int, ...], Recipe]] = {
-    "smoke": ((Cell("baseline", "baseline", None), Cell("full", "full")), (0,),
-              Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
-                    eval_max_steps=12)),
-    "paper": (PAPER_CELLS, (0, 1), PAPER_SIZES),
-    "breadth": (BREADTH_CELLS, (0, 1), PAPER_SIZES),  # the same sizes: its `baseline` cells are the paper grid's
-    "steering": (STEERING_CELLS, (0, 1),
-                 Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=20)),
+# the demo's recipe (`demo --preset default`) at half its evaluation: 10 episodes per (axis, level), 50
+# unperturbed, 400 a cell, so three seeds pool 1,200 a row; 20 would double the evaluation, the larger part of a
+# cell's ~50 core-minutes (docs/study.md)
+PAPER2_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=10)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The cells of a grid, its policy seeds, its sizes, and whether each seed meets its own scenes."""
+
+    cells: tuple[Cell, ...]
+    seeds: tuple[int, ...]
+    sizes: Recipe
+    scenes_per_seed: bool = True  # eval --seeds <the cell's seed>; the first edition's grids shared seed 0's scenes
+
+    def seeds_of(self, c: Cell, seeds: tuple[int, ...] | None = None) -> tuple[int, ...]:
+        """The seeds cell `c` runs at, of `seeds` (default: the grid's)."""
+        seeds = self.seeds if seeds is None else seeds
+        return seeds if c.seeds is None else seeds[: c.seeds]
+
+
+GRIDS: dict[str, Grid] = {
+    "smoke": Grid((Cell("baseline", "baseline", None), Cell("full", "full")), (0,),
+                  Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
+                         eval_max_steps=12)),
+    "paper": Grid(PAPER2_CELLS, (0, 1, 2), PAPER2_SIZES),
+    "paper-v1": Grid(PAPER_CELLS, (0, 1), PAPER_SIZES, scenes_per_seed=False),
+    # the same sizes: its `baseline` cells are the first edition's paper grid's
+    "breadth-v1": Grid(BREADTH_CELLS, (0, 1), PAPER_SIZES, scenes_per_seed=False),
 }
 
 
@@ -124,7 +157,9 @@ def wam_dir(out: Path, name: str) -> Path:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--grid", default="paper", choices=sorted(GRIDS), help="which cells (docs/study.md)")
+    p.add_argument("--grid", default="paper", choices=sorted(GRIDS),
+                   help="which cells: paper (the second edition), paper-v1 and breadth-v1 (the first), smoke "
+                        "(docs/study.md)")
     p.add_argument("--out", default="runs/study", help="study directory (re-use it to resume)")
     p.add_argument("--seeds", default=None, help="comma-separated policy seeds (default: the grid's)")
     p.add_argument("--cells", default=None, help="comma-separated cell names to run (default: all of the grid)")
@@ -227,9 +262,10 @@ def _complete(cache: Path) -> bool:
         return False
 
 
-def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = False) -> list[list[str]]:
+def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = False,
+                   scenes_per_seed: bool = True) -> list[list[str]]:
     """The commands still to run for a cell (resuming what a killed study left); `record`: the commands of a fresh
-    cell, as the report states them."""
+    cell, as the report states them; `scenes_per_seed`: evaluate on the scenes of `seed` (else seed 0's)."""
     d = out / "cells" / f"{c.name}_s{seed}"
     wam = wam_dir(out, PRIORS[c.prior][0]) if c.prior else None
     priors = out / "priors" / c.prior if c.prior else None
@@ -245,7 +281,8 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = Fal
                               encoder=out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODER,
                               more=["--no-progress", "--feature-cache", str(out / "features"), *c.train_args, *resume])
     ev = eval_command(sz, d / "run", d / "eval", wam=wam, more=["--episodes", str(sz.eval_episodes), "--videos", "0",
-                                                                "--no-progress", *c.eval_args])
+                                                                "--no-progress", "--seeds",
+                                                                str(seed if scenes_per_seed else 0), *c.eval_args])
     return [ev] if trained is not None and trained >= sz.policy_steps else [train, ev]
 
 
@@ -257,7 +294,7 @@ def _trained_steps(run: Path) -> int | None:
         return None
 
 
-def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int) -> None:
+def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, scenes_per_seed: bool) -> None:
     """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log."""
     from tqdm import tqdm
 
@@ -269,7 +306,7 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int) -
         d = out / "cells" / f"{c.name}_s{seed}"
         d.mkdir(parents=True, exist_ok=True)
         with open(d / "cell.log", "a") as log:
-            for cmd in _cell_commands(out, c, seed, sz):
+            for cmd in _cell_commands(out, c, seed, sz, scenes_per_seed=scenes_per_seed):
                 code = subprocess.Popen(cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
                 if code:
                     return f"{c.name}_s{seed}", code
@@ -285,8 +322,12 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int) -
                          "retry them (finished cells are skipped)")
 
 
-def _selection(args) -> tuple[tuple[Cell, ...], tuple[int, ...], Recipe]:
-    cells, seeds, sz = GRIDS[args.grid]
+def _selection(args) -> tuple[Grid, tuple[int, ...]]:
+    """The grid with only the chosen cells (--cells), and the seeds asked for (--seeds, else the grid's)."""
+    from dataclasses import replace
+
+    grid = GRIDS[args.grid]
+    seeds = grid.seeds
     if args.seeds:
         try:
             seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
@@ -294,11 +335,11 @@ def _selection(args) -> tuple[tuple[Cell, ...], tuple[int, ...], Recipe]:
             raise UserError(f"study: --seeds expects comma-separated integers, found {args.seeds!r}") from None
     if args.cells:
         want = [n for n in args.cells.split(",") if n]
-        bad = [n for n in want if n not in {c.name for c in cells}]
+        bad = [n for n in want if n not in {c.name for c in grid.cells}]
         if bad:
-            raise UserError(f"study: --cells {bad} not in grid {args.grid!r} ({[c.name for c in cells]})")
-        cells = tuple(c for c in cells if c.name in want)
-    return cells, seeds, sz
+            raise UserError(f"study: --cells {bad} not in grid {args.grid!r} ({[c.name for c in grid.cells]})")
+        grid = replace(grid, cells=tuple(c for c in grid.cells if c.name in want))
+    return grid, seeds
 
 
 def _stray_cells(out: Path, cells: tuple[Cell, ...]) -> tuple[Cell, ...]:
@@ -315,23 +356,26 @@ def _stray_cells(out: Path, cells: tuple[Cell, ...]) -> tuple[Cell, ...]:
 def run(args) -> int:
     from worldpilot.experiments.study_export import export, history, report_only
 
-    cells, seeds, sz = _selection(args)
+    grid, seeds = _selection(args)
+    cells, sz = grid.cells, grid.sizes
     out = Path(args.out)
     if args.report_only:
         strays = () if args.cells else _stray_cells(out, cells)
         return report_only(out, args.grid, [*cells, *strays], list(seeds), sz)
     st = Stages(out, tag="study")
     t0 = time.time()
-    _shared(st, out, list(cells), sz, list(GRIDS[args.grid][0]))
-    grid = [(c, s) for s in seeds for c in cells]
-    todo = [(c, s) for c, s in grid if not (out / "cells" / f"{c.name}_s{s}" / "eval" / "results.json").exists()]
-    todo.sort(key=lambda cs: -CELL_COST.get(cs[0].preset, 1.0))  # the longest first: the two lanes end together
-    print(f"[study] {len(grid) - len(todo)} of {len(grid)} cells done earlier; running {len(todo)}, "
+    _shared(st, out, list(cells), sz, list(GRIDS[args.grid].cells))
+    plan = [(c, s) for s in seeds for c in cells if s in grid.seeds_of(c, seeds)]
+    todo = [(c, s) for c, s in plan if not (out / "cells" / f"{c.name}_s{s}" / "eval" / "results.json").exists()]
+    # the rows run at every seed first, seed by seed (a grid cut short has whole seeds of them), then the others;
+    # the longest first within a seed: the two lanes end together
+    todo.sort(key=lambda cs: (cs[0].seeds is not None, seeds.index(cs[1]), -CELL_COST.get(cs[0].preset, 1.0)))
+    print(f"[study] {len(plan) - len(todo)} of {len(plan)} cells done earlier; running {len(todo)}, "
           f"{args.jobs} at a time", flush=True)
-    _run_cells(out, todo, sz, args.jobs)
+    _run_cells(out, todo, sz, args.jobs, grid.scenes_per_seed)
     from worldpilot.experiments.study_report import write_report
 
-    runs = history(out, t0, len(todo), len(grid))
+    runs = history(out, t0, len(todo), len(plan))
     # the wall time of the invocations that ran anything (a killed study and its resumption add up)
     spent = round(sum(h["seconds"] for h in runs if h.get("cells_run", 1)), 1)
     meta = {"grid": args.grid, "sizes": asdict(sz), "seconds": spent, "history": runs}
@@ -339,6 +383,7 @@ def run(args) -> int:
     print(f"[study] wrote {out / 'study.md'} and {out / 'study.json'}")
     if args.results:
         dest = export(out, Path(args.results), list(cells), list(seeds), meta,
-                      {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True) for c, s in grid})
+                      {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True,
+                                                        scenes_per_seed=grid.scenes_per_seed) for c, s in plan})
         print(f"[study] exported the report, cell summaries and commands to {dest}")
     return 0

@@ -1,9 +1,13 @@
-"""The report of `worldpilot study`: the paper's tables 1-5 (and the data-breadth control) from the cells' evaluations.
+"""The report of `worldpilot study`: the paper's tables 1-5 (and the controls) from the cells' evaluations.
 
-Every cell of one seed meets the same scenes (the same eval plan), so a preset's episodes pair with `baseline`'s
-of the same seed; across seeds the pairs are pooled (keys prefixed by the seed). Rates pool every episode of every
-seed, with the 95 % Wilson interval over them; "per seed" lists each seed's own rate, so the spread between
-trained policies can be read beside the interval.
+A preset's episodes pair with `baseline`'s of the same seed on the same scenes; across seeds the pairs are pooled
+(keys prefixed by the seed). In the second edition every seed meets its own scenes; in the first, every seed met
+seed 0's, so a scene's pairs from two seeds are correlated: every interval is a bootstrap over scenes (a scene's
+pairs drawn together), which is the bootstrap over episodes when no two pairs share a scene. Rates pool every
+episode of every seed, with the 95 % Wilson interval over them; "per seed" lists each seed's own rate, so the
+spread between trained policies can be read beside the interval. The paper's orderings are a family of tests: each
+gets its raw interval and a verdict after Holm's correction over the family (the controls are a family of their
+own), and the text reads the adjusted verdict.
 """
 
 from __future__ import annotations
@@ -27,6 +31,9 @@ TABLES = (
      ("full@step1", "full@step3", "full", "decoded-image")),
     ("Table 5: how the trajectory enters (single token, flow init, per-step tokens, raw)",
      ("full", "flow-init", "per-step", "raw-prior")),
+    ("Controls: what the WAM predicts, or extra parameters? (and the ceiling)",
+     ("baseline", "full", "full@null-wam", "full@shuffled-prior", "full@joint-dropout", "full@view-swap",
+      "full@oracle-prior")),
     ("Data breadth: the WAM's broader data or steering?",
      ("baseline", "baseline@breadth", "baseline@appearance", "baseline@appearance-encoder",
       "baseline@appearance+encoder", "latent", "latent@demos-only-wam", "full", "full@demos-only-wam")),
@@ -54,7 +61,9 @@ CONTROLS = (("full", "full@demos-only-wam"), ("latent", "latent@demos-only-wam")
             ("full", "baseline@breadth"), ("latent", "baseline@breadth"), ("baseline@appearance", "baseline"),
             ("full", "baseline@appearance"), ("latent", "baseline@appearance"),
             ("baseline@appearance-encoder", "baseline"), ("baseline@appearance+encoder", "baseline@appearance-encoder"),
-            ("baseline@appearance+encoder", "baseline"))
+            ("baseline@appearance+encoder", "baseline"),
+            ("full", "full@null-wam"), ("full", "full@shuffled-prior"), ("full@shuffled-prior", "baseline"),
+            ("full@oracle-prior", "full"), ("full@joint-dropout", "full"), ("full@view-swap", "full"))
 # what each control asks, printed under the report's table of orderings
 CONTROL_QUESTIONS = {
     ("full", "full@demos-only-wam"): "does `full`'s steering need the WAM's broader data (a WAM that saw only the "
@@ -76,6 +85,15 @@ CONTROL_QUESTIONS = {
                                                                     "do the randomized demonstrations help?",
     ("baseline@appearance+encoder", "baseline"): "do the randomized demonstrations and that encoder together beat "
                                                  "the shipped recipe?",
+    ("full", "full@null-wam"): "does `full` gain from what the WAM predicts (the null-information WAM steers with "
+                               "every parameter and no information: Z the present, Ã the mean chunk)?",
+    ("full", "full@shuffled-prior"): "does `full` use its own episode's prior (the control row is steered by another "
+                                     "episode's of the same task)?",
+    ("full@shuffled-prior", "baseline"): "does a wrong episode's prior cost the policy anything?",
+    ("full@oracle-prior", "full"): "how far below the ceiling is the WAM (the expert's own next actions as Ã)?",
+    ("full@joint-dropout", "full"): "does one dropout draw for both priors (the test regime trained more often) help?",
+    ("full@view-swap", "full"): "does training on another episode's views (so that only the WAM's prior tells the "
+                                "scene) make `full` lean on the WAM where its own encoder fails?",
 }
 SLIM_KEYS = ("key", "group", "level", "episode", "task", "success", "steps")  # what results/study keeps per episode
 
@@ -88,7 +106,9 @@ def _records(out: Path, name: str, seed: int) -> list[dict] | None:
     if path is None:
         return None
     recs = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
-    return [{**r, "key": f"s{seed}/{r['key']}"} for r in recs]
+    # the eval's own key names the scene (group, level, episode and the plan's base seed): seeds evaluated on the
+    # same draw share it, seeds with their own scenes do not
+    return [{**r, "key": f"s{seed}/{r['key']}", "scene": r["key"]} for r in recs]
 
 
 def _rate(recs: list[dict]) -> dict:
@@ -130,36 +150,53 @@ def _differences(pooled: dict[str, list[dict]]):
     def diff(a: str, b: str) -> dict | None:
         if (a, b) not in memo:
             ra, rb = pooled.get(a), pooled.get(b)
-            memo[(a, b)] = report.paired_difference(ra, rb).get("total") if ra and rb else None
+            memo[(a, b)] = report.paired_difference(ra, rb, cluster="scene").get("total") if ra and rb else None
         return memo[(a, b)]
 
     return diff
 
 
-def verdict(d: dict | None) -> str:
-    """A paired difference a − b (its 95 % interval) read against the paper's claim a > b."""
+def verdict(d: dict | None, p: float | None = None, alpha: float = 0.05) -> str:
+    """A paired difference a − b read against the paper's claim a > b: by its 95 % interval, or, given `p` (its
+    Holm-adjusted p-value), by whether that is below `alpha`, with the sign of the difference."""
     if not d:
         return "not run"
+    if p is not None:
+        return "within noise" if p >= alpha else "reproduces" if d["diff"] > 0 else "refuted"
     lo, hi = d["ci95"]
     return "reproduces" if lo > 0 else "refuted" if hi < 0 else "within noise"
 
 
+def _control_reading(d: dict | None, p: float | None = None, alpha: float = 0.05) -> str:
+    if not d:
+        return "not run"
+    if p is not None:
+        return "level within noise" if p >= alpha else "a above b" if d["diff"] > 0 else "a below b"
+    lo, hi = d["ci95"]
+    return "a above b" if lo > 0 else "a below b" if hi < 0 else "level within noise"
+
+
 def _orderings(pooled: dict[str, list[dict]], diff) -> tuple[str, list[dict]]:
-    """The paper's orderings (and the data-breadth controls) as paired differences between the two rows."""
-    rows, lines = [], ["| claim | ours: a − b, Total (paired 95 % interval) | paper: a − b | verdict |",
-                       "| --- | ---: | ---: | --- |"]
+    """The paper's orderings (and the controls) as paired differences between the two rows: the raw interval, the
+    raw reading, and the reading after Holm's correction within each family (the paper's orderings; the controls)."""
+    rows = []
     for pairs, kind in ((ORDERINGS, "paper"), (CONTROLS, "control")):
-        for a, b in pairs:
-            if not pooled.get(a) or not pooled.get(b):
-                continue
-            d = diff(a, b)
+        ran = [(a, b) for a, b in pairs if pooled.get(a) and pooled.get(b)]
+        ds = [diff(a, b) for a, b in ran]
+        adj = report.holm([d.get("p", 1.0) if d else 1.0 for d in ds]) if ran else []
+        read = verdict if kind == "paper" else _control_reading
+        for (a, b), d, pa in zip(ran, ds, adj):
             paper = PAPER[a] - PAPER[b] if a in PAPER and b in PAPER else None
-            v = verdict(d) if kind == "paper" else ("a above b" if d and d["ci95"][0] > 0 else "a below b"
-                                                      if d and d["ci95"][1] < 0 else "level within noise")
-            rows.append({"a": a, "b": b, "kind": kind, "diff": d, "paper_diff": paper, "verdict": v})
-            ours = _fmt(d)
-            claim = f"{a} > {b}" if kind == "paper" else f"{a} vs {b} (control)"
-            lines.append(f"| {claim} | {ours} | {'—' if paper is None else f'{paper:+.1f}'} | {v} |")
+            rows.append({"a": a, "b": b, "kind": kind, "diff": d, "paper_diff": paper, "raw_verdict": read(d),
+                         "p": d.get("p") if d else None, "p_holm": round(pa, 6), "family": len(ran),
+                         "verdict": read(d, pa)})
+    lines = ["| claim | ours: a − b, Total (paired 95 % interval) | paper: a − b | raw | p (Holm) | verdict |",
+             "| --- | ---: | ---: | --- | ---: | --- |"]
+    for r in rows:
+        claim = f"{r['a']} > {r['b']}" if r["kind"] == "paper" else f"{r['a']} vs {r['b']} (control)"
+        paper = "—" if r["paper_diff"] is None else f"{r['paper_diff']:+.1f}"
+        lines.append(f"| {claim} | {_fmt(r['diff'])} | {paper} | {r['raw_verdict']} | {r['p_holm']:.3f} | "
+                     f"{r['verdict']} |")
     return "\n".join(lines) + "\n", rows
 
 
@@ -181,8 +218,8 @@ def _table(rows: tuple[str, ...], summaries: dict, diffs: dict[str, str]) -> str
              "| --- | ---: | ---: | --- | ---: | ---: |"]
     for name in [r for r in rows if r in summaries]:
         sm = summaries[name]
-        per = ", ".join(f"{100 * v['id']:.0f} / {100 * v['total']:.0f}" if v["total"] is not None
-                        else f"{100 * v['id']:.0f} / —" for v in sm["per_seed"].values())
+        pc = lambda x: "—" if x is None else f"{100 * x:.0f}"  # noqa: E731  (a seed without that group)
+        per = ", ".join(f"{pc(v['id'])} / {pc(v['total'])}" for v in sm["per_seed"].values())
         paper = PAPER.get(name)
         lines.append(f"| {name} | {_pct(sm['id'])} | {_pct(sm['total'])} | {per} | {diffs[name]} | "
                      f"{'—' if paper is None else f'{paper:.1f}'} |")
@@ -199,7 +236,7 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     data = {**meta, "seeds": seeds, "cells": summaries}
     parts = [f"# World Pilot study (grid `{meta.get('grid')}`, seeds {seeds})\n",
              "Success in % ± half the 95 % Wilson interval over every episode of every seed; the paired difference "
-             "pairs each episode with `baseline`'s on the same scene and seed (95 % bootstrap interval).\n"]
+             "pairs each episode with `baseline`'s on the same scene and seed (95 % bootstrap interval over scenes).\n"]
     for title, rows in TABLES:
         if any(r in summaries for r in rows if r != "baseline"):
             parts.append(f"## {title}\n\n" + _table(rows, summaries, diffs))
@@ -208,8 +245,11 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
         parts.append("## Other cells\n\n" + _table(tuple(extra), summaries, diffs))
     text, data["orderings"] = _orderings(pooled, diff)
     parts.append("## The paper's orderings, tested\n\nEach claim \"a > b\" as the paired difference of Total "
-                 "(each of a's episodes against b's on the same scene and seed): *reproduces* when its 95 % interval "
-                 "lies above 0, *refuted* when below, else *within noise*.\n\n" + text)
+                 "(each of a's episodes against b's on the same scene and seed; the interval a bootstrap over "
+                 "scenes). *raw*: reproduces when the 95 % interval lies above 0, refuted when below, else within "
+                 "noise. *verdict*: the same reading after Holm's correction over the family (the paper's "
+                 "orderings that ran; the controls apart), by the adjusted bootstrap p-value against 0.05; the "
+                 "verdict is the one to quote.\n\n" + text)
     if notes := _control_notes(data["orderings"]):
         parts.append(notes)
     from worldpilot.experiments.study_plots import plot_axes, plot_latent_step

@@ -3,7 +3,8 @@
 Align_K resamples any WAM trajectory (Tw, Aw) to the policy's (K, A): linear interpolation in time,
 zero-pad or crop in the action dimension, with a validity mask. The variants of table 5 live here too:
 `per-step` (one encoded token per resampled step) and `raw` (Align_K(Ã) and its mask as they are, the
-rest of width d a sinusoidal step position, no encoder). `flow-init` needs no encoder: the sampler starts from Align_K(Ã) (see world_pilot.py).
+rest of width d a sinusoidal step position, no encoder). `flow-init` needs no encoder: the flow's source, in training as in
+sampling, is Align_K(Ã) blended with the noise (`WorldPilot.flow_source`).
 """
 
 from __future__ import annotations

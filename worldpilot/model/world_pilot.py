@@ -193,7 +193,7 @@ class WorldPilot(nn.Module):
         a_star = batch.actions  # (B, K, A) expert chunk, normalized
         tau = self.flow.sample_tau(a_star.shape[0], a_star.device)  # (B,)
         eps = torch.randn_like(a_star)
-        x_tau = self.flow.interpolate(a_star, eps, tau)  # (B, K, A)
+        x_tau = self.flow.interpolate(a_star, self.flow_source(eps, batch.prior), tau)  # (B, K, A)
         a_hat = self.head(x_tau, tau, prefix, h, mask)  # (B, K, A) clean-action prediction
         loss = self.flow.loss(a_hat, a_star, tau, batch.action_mask, self._lead_weights(a_star))
         with torch.no_grad():
@@ -228,11 +228,21 @@ class WorldPilot(nn.Module):
         x0 = noise if noise is not None else torch.randn(shape, device=h.device, dtype=h.dtype)
         if tuple(x0.shape) != shape:
             raise ValueError(f"sample_actions: noise must have shape {shape}, found {tuple(x0.shape)}")
-        tau0 = 0.0
-        if cfg.steering.action == "flow-init" and prior.trajectory is not None:
-            tau0 = cfg.steering.flow_init_tau  # start part-way, from the WAM's trajectory blended with noise
-            aligned, _ = align_k(prior.trajectory, cfg.action_horizon, cfg.action_dim, prior.trajectory_mask,
-                                 cfg.steering.trajectory_rate)
-            x0 = self.flow.interpolate(aligned.to(x0.dtype), x0, torch.full((b,), tau0, device=x0.device))
         steps = num_steps or cfg.flow.num_steps
-        return self.flow.euler(lambda x, tau: self.head(x, tau, prefix, h, mask), x0, steps, tau0)
+        return self.flow.euler(lambda x, tau: self.head(x, tau, prefix, h, mask), self.flow_source(x0, prior), steps)
+
+    def flow_source(self, eps: torch.Tensor, prior: WamPrior) -> torch.Tensor:
+        """Where the flow starts (tau = 0), in training and in sampling alike: the noise `eps` (B, K, A), or for
+        `flow-init` the WAM's trajectory blended with it, b * Align_K(Ã) + (1 - b) * eps with b =
+        SteeringConfig.flow_init_tau, so the head learns to carry the WAM's chunk to the expert's (the paper's
+        "flow-matching initialization from Ã"). A sample whose trajectory is dropped (condition dropout, training
+        only) or absent starts from the noise alone, so the policy also acts without a WAM."""
+        cfg = self.cfg
+        if cfg.steering.action != "flow-init" or prior.trajectory is None:
+            return eps
+        aligned, _ = align_k(prior.trajectory, cfg.action_horizon, cfg.action_dim, prior.trajectory_mask,
+                             cfg.steering.trajectory_rate)
+        b = cfg.steering.flow_init_tau
+        src = b * aligned.to(eps.dtype) + (1 - b) * eps
+        drop = self._drop_mask(eps.shape[0], eps.device)
+        return src if drop is None else torch.where(drop[:, None, None], eps, src)
