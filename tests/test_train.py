@@ -119,7 +119,7 @@ def test_random_shift_translates_each_view():
 def test_one_learning_rate_schedule_for_the_policy_and_the_wam():
     from worldpilot.schedule import warmup_cosine_lr
     from worldpilot.train.trainer import TrainConfig
-    from worldpilot.wam.train import lr_at
+    from worldpilot.train.vae_wam import lr_at
 
     tc = TrainConfig(steps=100, lr=1e-3, warmup=10, min_lr_ratio=0.1)
     assert [tc.lr_at(s) for s in (0, 9)] == pytest.approx([1e-4, 1e-3])  # linear warmup to the peak
@@ -386,6 +386,7 @@ def test_grad_accum_equals_the_larger_batch():
 
     import torch
 
+    from worldpilot.train.strategy import Ddp
     from worldpilot.train.trainer import TrainConfig, _optimizer_step
 
     class Micro:  # what the loader hands out: a batch that moves to a device
@@ -414,7 +415,8 @@ def test_grad_accum_equals_the_larger_batch():
         f = Loss()
         opt = torch.optim.SGD(f.parameters(), lr=0.1)
         tc = TrainConfig(steps=1, batch_size=8 // accum, grad_accum=accum, clip=1e9)
-        logs, norm = _optimizer_step(f, loader, opt, list(f.parameters()), 0, tc, info, contextlib.nullcontext())
+        logs, norm = _optimizer_step(Ddp(None, info), f, loader, opt, list(f.parameters()), 0, tc, info,
+                                     contextlib.nullcontext())
         out[accum] = ([p.detach().clone() for p in f.parameters()], logs["loss"], norm)
     for a, b in zip(out[1][0], out[2][0]):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)

@@ -139,7 +139,7 @@ def test_bad_observation_is_rejected(ds):
 
 
 def test_train_wam_resumes_exactly_after_a_kill(tmp_path, monkeypatch):
-    from worldpilot.wam import train as T
+    from worldpilot.train import vae_wam as T
 
     demos = SyntheticDataset(num_episodes=4, episode_len=14, seed=1)
     corpus = SyntheticDataset(num_episodes=2, episode_len=14, seed=2, randomize=True)

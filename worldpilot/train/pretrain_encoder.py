@@ -36,7 +36,7 @@ from worldpilot.errors import UserError
 from worldpilot.fileio import matches_sha256, read_format_json, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
 from worldpilot.schedule import warmup_cosine_lr
-from worldpilot.train.state import _optimizer_tensors, optimizer_state
+from worldpilot.train.state import load_state, read_state, save_state
 
 FORMAT = "worldpilot-encoder/3"  # /2: the fine map and its keypoints; /3: the geometry heads read the hand state
 WARMUP_STEPS = 100  # the learning rate rises linearly over these, then falls along a half cosine to 0
@@ -344,23 +344,18 @@ def _new_encoder(cfg: BackboneConfig, data: dict, train_idx: torch.Tensor, seed:
 
 def _resume(enc: GroundedEncoder, opt: torch.optim.Optimizer, state_dir: Path, settings: dict) -> int:
     """Load a killed run's weights and AdamW moments from `state_dir` if there are any; -> the step to go on from."""
-    if not (state_dir / "state.json").exists():
+    meta = read_state(state_dir)
+    if meta is None:
         return 0
-    meta = json.loads((state_dir / "state.json").read_text())
     if meta["settings"] != settings:
         raise UserError(f"pretrain-encoder: {state_dir} was made with {meta['settings']}, asked {settings}; "
                          "use another --out")
-    enc.load_state_dict(load_file(state_dir / "encoder.safetensors"))
-    opt.load_state_dict(optimizer_state(load_file(state_dir / "optimizer.safetensors"), meta["param_groups"]))
+    enc.load_state_dict(load_state(state_dir, meta, ("encoder",), opt)["encoder"])
     return int(meta["step"])
 
 
 def _save_state(enc: GroundedEncoder, opt: torch.optim.Optimizer, state_dir: Path, step: int, settings: dict) -> None:
-    tensors, groups = _optimizer_tensors(opt)
-    state_dir.mkdir(parents=True, exist_ok=True)
-    save_tensors(state_dir / "encoder.safetensors", enc.state_dict())
-    save_tensors(state_dir / "optimizer.safetensors", tensors)
-    write_json(state_dir / "state.json", {"step": step, "param_groups": groups, "settings": settings})
+    save_state(state_dir, {"encoder": enc.state_dict()}, opt, step, settings)
 
 
 def _report(out: Path, step: int, metrics: dict) -> None:

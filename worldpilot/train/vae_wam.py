@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.errors import UserError
-from worldpilot.fileio import atomic_write, write_json
+from worldpilot.fileio import write_json
 from worldpilot.schedule import warmup_cosine_lr
+from worldpilot.train import state as S
 from worldpilot.wam.config import WAM_SIZES, make_wam_config
 from worldpilot.wam.data import FrameTable, load_frames, split_episodes
 from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize
@@ -170,42 +170,30 @@ def evaluate(wam: TinyWAM, table: FrameTable, latents: torch.Tensor, opts: Train
 # ---- resumable training state ----------------------------------------------------------------------------
 def save_state(out: Path, wam: TinyWAM, opt: torch.optim.Optimizer | None, phase: str, step: int,
                opts: TrainOptions, reports: dict, timings: dict):
-    d = out / "train_state"
-    d.mkdir(parents=True, exist_ok=True)
-    tensors = {f"model.{k}": v for k, v in wam.state_dict().items()}
-    opt_meta = None
-    if opt is not None:
-        sd = opt.state_dict()
-        for pid, st in sd["state"].items():
-            for k, v in st.items():
-                tensors[f"opt.{pid}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-        opt_meta = sd["param_groups"]
-    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    atomic_write(d / "state.safetensors", lambda tmp: save_file(tensors, str(tmp)))
-    write_json(d / "state.json", {"phase": phase, "step": step, "config": wam.cfg.to_dict(), "options": asdict(opts),
-                                  "param_groups": opt_meta, "reports": reports, "timings": timings})
+    """OUT/train_state in the trainers' one format (train/state.py), the phase, config and reports beside."""
+    S.save_state(out / "train_state", {"model": wam.state_dict()}, opt, step, json.loads(json.dumps(asdict(opts))),
+                 {"phase": phase, "config": wam.cfg.to_dict(), "reports": reports, "timings": timings})
 
 
 RESUMABLE_CHANGES = ("save_every", "eval_frames")  # options a resumed run may change
 
 
 def load_state(out: Path, wam: TinyWAM, opts: TrainOptions) -> dict:
+    """OUT/train_state's state.json with "opt_state" (the optimizer's state dict, or None), its weights loaded
+    into `wam` after checking its config, options and files."""
     d = out / "train_state"
-    meta = json.loads((d / "state.json").read_text())
-    if meta["config"] != json.loads(json.dumps(wam.cfg.to_dict())):
+    meta = S.read_state(d)
+    if meta is None:
+        raise WamCheckpointError(f"{d}: no state.json; nothing to resume")
+    if meta.get("config") != json.loads(json.dumps(wam.cfg.to_dict())):
         raise WamCheckpointError(f"{d}: the saved WAM config differs from the requested one; use a new --out")
-    now = json.loads(json.dumps(asdict(opts)))
-    changed = sorted(k for k in now if k not in RESUMABLE_CHANGES and meta["options"].get(k) != now[k])
+    now, saved = json.loads(json.dumps(asdict(opts))), meta["settings"]
+    changed = sorted(k for k in now if k not in RESUMABLE_CHANGES and saved.get(k) != now[k])
     if changed:
         raise WamCheckpointError(f"{d}: cannot resume with other settings: "
-                                 + ", ".join(f"{k} was {meta['options'].get(k)!r}, now {now[k]!r}" for k in changed))
-    tensors = load_file(str(d / "state.safetensors"))
-    wam.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    meta["opt_state"] = {}
-    for k, v in tensors.items():
-        if k.startswith("opt."):
-            _, pid, name = k.split(".", 2)
-            meta["opt_state"].setdefault(int(pid), {})[name] = v
+                                 + ", ".join(f"{k} was {saved.get(k)!r}, now {now[k]!r}" for k in changed))
+    wam.load_state_dict(S.load_state(d, meta, ("model",))["model"])
+    meta["opt_state"] = S.optimizer_state_of(d, meta)
     return meta
 
 
@@ -302,7 +290,7 @@ def _starting_point(out: Path, wam: TinyWAM, opts: TrainOptions, resume: bool, t
     phase, start, reports, timings = meta["phase"], meta["step"], meta["reports"], meta["timings"]
     timings["read_s"] = timings.get("read_s", 0.0) + time.time() - t_start
     print(f"resuming at phase {phase}, step {start}")
-    return phase, start, reports, timings, {"state": meta["opt_state"], "param_groups": meta["param_groups"]}
+    return phase, start, reports, timings, meta["opt_state"]
 
 
 def _new_wam(opts: TrainOptions, post: FrameTable) -> TinyWAM:
@@ -323,7 +311,7 @@ def _train_phase(wam: TinyWAM, ph: str, start: int, opt_state: dict | None, tabl
     `checkpoint(opt, ph, step)` every `save_every` steps before the last."""
     total = opts.steps(ph)
     opt = make_optimizer(wam, ph, opts)
-    if opt_state is not None and opt_state["param_groups"] is not None:
+    if opt_state is not None:
         opt.load_state_dict(opt_state)
     wam.train()
     bar = tqdm(range(start, total), desc=f"train-wam {ph}", disable=not progress, initial=start, total=total,
@@ -421,7 +409,7 @@ def run(args) -> int:
     from worldpilot.data.reader import LeRobotDataset
 
     if getattr(args, "kind", "vae") != "vae":
-        raise UserError(f"worldpilot.wam.train trains the VAE WAM; --kind {args.kind} is `worldpilot train-wam`'s "
+        raise UserError(f"worldpilot.train.vae_wam trains the VAE WAM; --kind {args.kind} is `worldpilot train-wam`'s "
                          "(worldpilot.train.wam_command)")
     d = TrainOptions()
     args.batch_size, args.lr, args.traj_len = args.batch_size or d.batch, args.lr or d.lr, args.traj_len or d.traj_len
