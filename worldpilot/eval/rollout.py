@@ -97,10 +97,11 @@ def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[
 # ---- where the actions come from -------------------------------------------------------------------------------
 
 
-def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int, prior=None):
+def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int, prior=None, device: str = "cpu"):
     from worldpilot.runtime.policy import Policy
 
-    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, **({} if prior is None else {"plan": prior}))
+    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, device=device,
+                                  **({} if prior is None else {"plan": prior}))
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,7 @@ class PolicySource:
     server: str | None = None
     seed: int = 0
     prior: object = None  # a PriorPlan: how a checkpoint's Policy gets its WAM priors (None: every decision)
+    device: str = "cpu"  # where a checkpoint's policy (and its WAM) runs, in every worker
 
     def __post_init__(self):
         if sum(x is not None for x in (self.checkpoint, self.factory, self.server)) != 1:
@@ -127,7 +129,7 @@ class PolicySource:
             return lambda: WebsocketClientPolicy(self.server)
         if self.factory is not None:
             return self.factory()
-        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed, self.prior)
+        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed, self.prior, self.device)
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
              workers: int = 2, envs_per_worker: int = 4, videos: int = 4, max_steps: int | None = None,
              wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
              progress: bool = True, record_actions: bool = False, label: str | None = None,
-             shard: tuple[int, int] | None = None, prior=None) -> dict:
+             shard: tuple[int, int] | None = None, prior=None, device: str = "cpu") -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
@@ -60,7 +60,8 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     `prior`: a `worldpilot.runtime.prior_reuse.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior, its
     triggers, the WAM's stop step; None: the paper's fresh prior at every decision). An asynchronous plan is taken
     here (benchmarks/prior_budget.py measures it) but not offered by the CLI: what its policy gets depends on
-    timing, so such an evaluation does not repeat exactly."""
+    timing, so such an evaluation does not repeat exactly. `device`: where a checkpoint's policy runs ("auto":
+    cuda when there is one); it is not part of the evaluation's identity, so a run resumes on another device."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
@@ -69,6 +70,10 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
 
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
     source, checkpoint = _source(policy, wam_dir, server)
+    if source.checkpoint is not None:
+        from worldpilot.runtime.policy import resolve_device
+
+        source = dataclasses.replace(source, device=resolve_device(device))
     reuse = _prior_reuse(source, prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
@@ -347,6 +352,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--videos", type=int, default=4, help="episodes to record as mp4 (agentview | wrist)")
     p.add_argument("--server", default=None, help="ws://HOST:PORT of a `worldpilot serve` policy server")
     p.add_argument("--threads", dest="torch_threads", type=int, default=1, help="torch CPU threads per worker")
+    p.add_argument("--device", default="cpu",
+                   help="where the checkpoint's policy and its WAM run, in every worker: cpu, cuda, cuda:N or auto "
+                        "(cuda when there is one); the simulator renders on the CPU either way")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_prior_arguments(p, "episode")
     p.add_argument("--shard", type=_shard, default=None,
@@ -381,7 +389,7 @@ def run(args) -> int:
                    replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
                    torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
-                   prior=plan_from_args(args))
+                   prior=plan_from_args(args), device=args.device)
     print(report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0

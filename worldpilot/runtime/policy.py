@@ -40,6 +40,32 @@ def pooled_features(h: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     return (h.float() * m).sum(1) / m.sum(1).clamp_min(1.0)
 
 
+class DeviceError(UserError, ValueError):
+    """A --device this machine cannot run on."""
+
+
+def resolve_device(text: str, flag: str = "--device") -> str:
+    """`text` as a torch device string: "auto" is cuda when there is one, else cpu; a device this machine lacks
+    (cuda without a GPU, cuda:3 on two) is refused, naming `flag`."""
+    text = (text or "cpu").strip()
+    if text == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise DeviceError(f"{flag}: expected cpu, cuda, cuda:N, mps or auto, found {text!r}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"{flag} {text}: this machine has no CUDA device (torch {torch.__version__} sees "
+                              "none); use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise DeviceError(f"{flag} {text}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+                              f"numbered from 0")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise DeviceError(f"{flag} {text}: MPS is not available here; use --device cpu")
+    return str(dev)
+
+
 class ObservationError(UserError, ValueError):
     """A bad observation dict; `field` names the offending key."""
 

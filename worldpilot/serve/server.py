@@ -317,7 +317,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES,
                         help="largest request answered; bigger ones get an error reply")
     parser.add_argument("--max-batch", type=int, default=8, help="most queued requests run as one infer_batch")
-    parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, ...)")
+    parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, auto)")
     parser.add_argument("--threads", dest="torch_threads", type=int, default=None,
                         help="torch CPU threads (None: torch's choice)")
     add_prior_arguments(parser, "connection")
@@ -332,9 +332,9 @@ def run(args) -> int:
         import torch
 
         torch.set_num_threads(args.torch_threads)
-    from worldpilot.runtime.policy import Policy
+    from worldpilot.runtime.policy import Policy, resolve_device
 
-    policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=args.device,
+    policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=resolve_device(args.device),
                                     plan=plan_from_args(args, args.prior_async))
     api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,

@@ -1,0 +1,132 @@
+"""`worldpilot compare EVAL_A EVAL_B`: two evaluations side by side, on the same scenes.
+
+    worldpilot compare runs/demo/eval/full runs/demo/eval/baseline
+    worldpilot compare EVAL_A EVAL_B --shared-only      # a subset of the other's plan: compare on the shared episodes
+    worldpilot compare EVAL_A EVAL_B --json diff.json   # the table's numbers as JSON too
+
+Prints success per group (ID, the seven axes) and Total for each, with 95 % Wilson intervals, then A − B per
+group and Total: the episodes are paired by their key (group, level, episode, base seed) and the interval is the
+percentile bootstrap over those pairs, with its two-sided p-value. Two evaluations are only compared on the same
+scenes: the same suite, and every shared key naming the same task and scene seed. Different plans (other
+episodes, seeds or levels) are refused unless --shared-only, which pairs the episodes both ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from worldpilot.errors import UserError
+from worldpilot.eval.report import TABLE_COLUMNS, cell, format_cell, paired_difference
+
+
+class CompareError(UserError):
+    """Two evaluations that cannot be compared: a missing file, another suite, other scenes."""
+
+
+def load_eval(directory: Path) -> tuple[dict, list[dict]]:
+    """(eval_config.json, the episode records) of an `eval --out` directory."""
+    directory = Path(directory)
+    path = directory / "episodes.jsonl"
+    if not path.is_file():
+        raise CompareError(f"compare: {path} not found; give an `eval --out` directory (it holds episodes.jsonl)")
+    recs = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except ValueError as e:
+            raise CompareError(f"compare: {path}, line {i}: not JSON ({e})") from None
+        missing = [k for k in ("key", "group", "success") if k not in r]
+        if missing:
+            raise CompareError(f"compare: {path}, line {i}: fields {missing} missing; expected an episode record")
+        recs.append(r)
+    if not recs:
+        raise CompareError(f"compare: {path} holds no episode; the evaluation has not run yet")
+    cfg_path = directory / "eval_config.json"
+    config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
+    return config, recs
+
+
+def check_same_scenes(name_a: str, a: tuple[dict, list[dict]], name_b: str, b: tuple[dict, list[dict]],
+                      shared_only: bool) -> set[str]:
+    """The keys to pair; refuses other suites, a key that names another task or scene seed in the two, and (unless
+    `shared_only`) key sets that differ."""
+    (ca, ra), (cb, rb) = a, b
+    sa, sb = ca.get("suite", "tabletop"), cb.get("suite", "tabletop")
+    if sa != sb:
+        raise CompareError(f"compare: {name_a} is an evaluation on suite {sa!r}, {name_b} on {sb!r}; compare "
+                           "evaluations of one suite")
+    ka, kb = {r["key"]: r for r in ra}, {r["key"]: r for r in rb}
+    shared = set(ka) & set(kb)
+    if not shared:
+        raise CompareError(f"compare: {name_a} and {name_b} share no episode (other plans or seeds: eval_config.json "
+                           f"'plan' is {ca.get('plan')} and {cb.get('plan')})")
+    for k in sorted(shared):
+        for field in ("task", "seed"):
+            if field in ka[k] and field in kb[k] and ka[k][field] != kb[k][field]:
+                raise CompareError(f"compare: episode {k} has {field} {ka[k][field]!r} in {name_a} and "
+                                   f"{kb[k][field]!r} in {name_b}: not the same scenes (other task lists or "
+                                   "versions of the plan); re-evaluate one of them")
+    if not shared_only and (len(shared) != len(ka) or len(shared) != len(kb)):
+        raise CompareError(f"compare: the plans differ: {name_a} has {len(ka)} episodes, {name_b} {len(kb)}, "
+                           f"{len(shared)} shared; pass --shared-only to compare on the shared ones")
+    return shared
+
+
+def compare(dir_a: Path, dir_b: Path, shared_only: bool = False, n_boot: int = 5000) -> dict:
+    """{"a", "b": {group: Wilson cell, ..., "total"}, "diff": paired_difference, "episodes": pairs}."""
+    a, b = load_eval(dir_a), load_eval(dir_b)
+    keys = check_same_scenes(str(dir_a), a, str(dir_b), b, shared_only)
+    ra = [r for r in a[1] if r["key"] in keys]
+    rb = [r for r in b[1] if r["key"] in keys]
+
+    def rates(recs: list[dict]) -> dict:
+        out = {}
+        for g, _ in TABLE_COLUMNS:
+            sel = [r for r in recs if (r["group"] != "id" if g == "total" else r["group"] == g)]
+            if sel:
+                out[g] = cell(sum(bool(r["success"]) for r in sel), len(sel))
+        return out
+
+    return {"a": rates(ra), "b": rates(rb), "diff": paired_difference(ra, rb, n_boot=n_boot), "episodes": len(keys),
+            "dirs": [str(dir_a), str(dir_b)]}
+
+
+def markdown(res: dict, name_a: str, name_b: str) -> str:
+    cols = [(k, t) for k, t in TABLE_COLUMNS if k in res["a"] or k in res["b"]]
+    lines = ["| | " + " | ".join(t for _, t in cols) + " |", "| --- |" + " ---: |" * len(cols)]
+    for name, side in ((name_a, "a"), (name_b, "b")):
+        lines.append(f"| {name} | " + " | ".join(format_cell(res[side].get(k)) for k, _ in cols) + " |")
+    d = res["diff"]
+    cellf = lambda k: (f"{100 * d[k]['diff']:+.1f} [{100 * d[k]['ci95'][0]:+.1f}, {100 * d[k]['ci95'][1]:+.1f}]"  # noqa: E731
+                       if k in d else "—")
+    lines.append(f"| {name_a} − {name_b} | " + " | ".join(cellf(k) for k, _ in cols) + " |")
+    p = d.get("total", d["all"])["p"]
+    return (f"Success in % ± half the 95 % Wilson interval; the difference on {res['episodes']} paired episodes "
+            f"(95 % bootstrap interval; Total's two-sided p = {p:.3g}):\n\n" + "\n".join(lines) + "\n")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("eval_a", type=Path, metavar="EVAL_A", help="an `eval --out` directory (the row A of A − B)")
+    p.add_argument("eval_b", type=Path, metavar="EVAL_B", help="another, on the same scenes (B)")
+    p.add_argument("--shared-only", action="store_true",
+                   help="pair only the episodes both evaluated (else two plans that differ are refused)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers to FILE")
+    p.add_argument("--names", default=None, metavar="A,B",
+                   help="the two rows' names (default: the directories' names)")
+
+
+def run(args) -> int:
+    res = compare(args.eval_a, args.eval_b, args.shared_only)
+    names = args.names.split(",") if args.names else [args.eval_a.name, args.eval_b.name]
+    if len(names) != 2:
+        raise CompareError(f"compare: --names expects two comma-separated names, found {args.names!r}")
+    print(markdown(res, *names))
+    if args.json:
+        from worldpilot.fileio import write_json
+
+        write_json(args.json, res)
+    return 0
