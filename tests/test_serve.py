@@ -364,3 +364,52 @@ def test_sigterm_shuts_the_cli_server_down_gracefully(run_dir):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def _openpi_infer(ws, obs: dict) -> dict:
+    """What openpi's own client (openpi_client.websocket_client_policy.WebsocketClientPolicy.infer) does with a
+    reply: a text frame is an error it raises, anything else is unpacked."""
+    ws.send(msgpack_numpy.packb(obs))
+    response = ws.recv(timeout=20)
+    if isinstance(response, str):
+        raise RuntimeError(f"Error in inference server:\n{response}")
+    return msgpack_numpy.unpackb(response)
+
+
+def test_openpi_libero_client_messages_and_its_error_mode(run_dir, ref):
+    """`serve --request-keys openpi-libero --error-mode openpi`: the exact keys openpi's LIBERO example client
+    sends (its 8-D float64 state included) are answered as ours are; a bad one reaches that client as a text
+    frame it raises, naming the key it sent, and the connection goes on."""
+    srv = PolicyServer(load_policy(run_dir), port=0, request_keys="openpi-libero", error_mode="openpi").start()
+    try:
+        obs = make_obs(2)
+        k, a = ref.metadata["action_horizon"], ref.metadata["action_dim"]
+        openpi = {"observation/image": obs["agentview"], "observation/wrist_image": obs["wrist"],
+                  "observation/state": obs["state"].astype(np.float64), "prompt": obs["instruction"]}
+        with connect(f"ws://127.0.0.1:{srv.port}", compression=None, max_size=None) as ws:
+            meta = msgpack_numpy.unpackb(ws.recv(timeout=20))
+            assert meta["request_keys"] == {"observation/image": "agentview", "observation/wrist_image": "wrist",
+                                            "observation/state": "state"} and meta["error_mode"] == "openpi"
+            out = _openpi_infer(ws, {**openpi, "seed": 5})
+            np.testing.assert_array_equal(out["actions"], ref.infer(obs, noise=seed_noise(5, k, a))["actions"])
+            with pytest.raises(RuntimeError, match=r"field 'observation/state'.*\[bad_shape\].*\(8,\)"):
+                _openpi_infer(ws, {**openpi, "observation/state": np.zeros(7)})
+            with pytest.raises(RuntimeError, match=r"field 'observation/wrist_image'.*\[missing\]"):
+                _openpi_infer(ws, {k_: v for k_, v in openpi.items() if k_ != "observation/wrist_image"})
+            with pytest.raises(RuntimeError, match=r"\[conflict\]"):  # both names of one field
+                _openpi_infer(ws, {**openpi, "state": obs["state"]})
+            assert _openpi_infer(ws, openpi)["actions"].shape == (k, a)  # still usable
+    finally:
+        srv.stop()
+
+
+def test_request_key_maps_are_checked():
+    from worldpilot.serve.protocol import KeyMapError, request_key_map
+
+    assert request_key_map("img=agentview,s=state", CAMS) == {"img": "agentview", "s": "state"}
+    assert request_key_map("openpi-libero", ("front",)) == {"observation/image": "front", "observation/state": "state"}
+    assert request_key_map(None, CAMS) == {}
+    for bad, match in (("img", "KEY=FIELD"), ("img=top", "FIELD must be one of"), ("a=state,a=wrist", "twice"),
+                       ("a=state,b=state", "two keys map to one field")):
+        with pytest.raises(KeyMapError, match=match):
+            request_key_map(bad, CAMS)

@@ -6,8 +6,13 @@ float state under "state", the instruction under "instruction" (or openpi's "pro
 as `np.random.default_rng(seed).standard_normal((K, A), dtype=np.float32)`). Anything else is refused.
 
 Every check names the field it failed on, so a client sees `{"error": {"field": "wrist", "code": "bad_shape",
-"message": "..."}}` rather than a traceback, and can fix the request and go on on the same connection.
-Imports only numpy (the light client uses `ServerError`).
+"message": "..."}}` rather than a traceback, and can fix the request and go on on the same connection (or, in
+the server's openpi error mode, the same words as a text frame, which openpi's client raises as an exception).
+
+A server may also take other clients' key names (`request_keys`, `serve --request-keys`): "openpi-libero" is
+what openpi's LIBERO example client sends (`observation/image`, `observation/wrist_image`, `observation/state`,
+`prompt`), mapped onto the policy's first and second camera and its state; `KEY=FIELD,...` names a map of one's
+own. Imports only numpy (the light client uses `ServerError`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from worldpilot.errors import UserError
 from worldpilot.serve.msgpack_numpy import InvalidArray
 
 PROTOCOL_VERSION = 1
@@ -43,6 +49,44 @@ class ServerError(RuntimeError):
         super().__init__(f"policy server refused the request{where}: [{self.code}] {self.message}")
 
 
+# openpi's LIBERO example client (examples/libero/main.py): its two images and its 8-D state (end-effector
+# position, axis-angle, the two gripper joints); the prompt is a key of ours already
+OPENPI_LIBERO_KEYS = ("observation/image", "observation/wrist_image", "observation/state")
+REQUEST_KEY_PRESETS = ("openpi-libero",)
+
+
+class KeyMapError(UserError, ValueError):
+    """A --request-keys the server cannot use."""
+
+
+def request_key_map(text: str | None, camera_names: tuple[str, ...]) -> dict[str, str]:
+    """--request-keys as {client key: our field}: "openpi-libero", or "KEY=FIELD,..." with FIELD one of the
+    policy's cameras, "state" or "instruction"; "" or None: no renaming."""
+    if not text:
+        return {}
+    fields = (*camera_names, "state", "instruction")
+    if text == "openpi-libero":
+        if not camera_names:
+            raise KeyMapError("--request-keys openpi-libero: the policy has no camera to map observation/image to")
+        out = {OPENPI_LIBERO_KEYS[0]: camera_names[0], OPENPI_LIBERO_KEYS[2]: "state"}
+        if len(camera_names) > 1:
+            out[OPENPI_LIBERO_KEYS[1]] = camera_names[1]
+        return out
+    out = {}
+    for part in (x.strip() for x in text.split(",") if x.strip()):
+        key, eq, field = part.partition("=")
+        if not eq or not key or not field:
+            raise KeyMapError(f"--request-keys: expected {REQUEST_KEY_PRESETS[0]!r} or KEY=FIELD,..., found {part!r}")
+        if field not in fields:
+            raise KeyMapError(f"--request-keys {part}: FIELD must be one of {list(fields)}, found {field!r}")
+        if key in out:
+            raise KeyMapError(f"--request-keys: key {key!r} given twice")
+        out[key] = field
+    if len(set(out.values())) != len(out):
+        raise KeyMapError(f"--request-keys: two keys map to one field in {text!r}")
+    return out
+
+
 @dataclass(frozen=True)
 class ObsSpec:
     """The shapes a request must have, taken from the policy's metadata."""
@@ -52,6 +96,7 @@ class ObsSpec:
     state_dim: int
     action_horizon: int
     action_dim: int
+    request_keys: tuple[tuple[str, str], ...] = ()  # (client key, our field): see request_key_map
 
     @staticmethod
     def from_metadata(meta: dict) -> ObsSpec:
@@ -99,17 +144,37 @@ def _float_array(msg: dict, field: str, shape: tuple[int, ...], what: str) -> np
 
 
 def parse_request(msg, spec: ObsSpec) -> Request:
-    """Check one decoded message against `spec`; raise RequestError naming the first bad field."""
+    """Check one decoded message against `spec`; raise RequestError naming the first bad field (as the client
+    named it, when the server renames keys)."""
+    try:
+        return _parse(msg, spec)
+    except RequestError as err:
+        theirs = {ours: key for key, ours in spec.request_keys}
+        if err.field in theirs:
+            raise RequestError(theirs[err.field], err.code, f"{err.message} (sent as {theirs[err.field]!r})") from None
+        raise
+
+
+def _parse(msg, spec: ObsSpec) -> Request:
     if not isinstance(msg, dict):
         raise RequestError("message", "bad_message", f"expected a msgpack map (the observation), found {type(msg).__name__}")
     msg = {(k.decode() if isinstance(k, bytes) else k): v for k, v in msg.items()}
+    if spec.request_keys:  # another client's names for our fields (errors name the key the client sent)
+        renamed = {}
+        for key, v in msg.items():
+            ours = dict(spec.request_keys).get(key, key)
+            if ours in renamed:
+                raise RequestError(key, "conflict", f"{key!r} and another key both give {ours!r}; send one")
+            renamed[ours] = v
+        msg = renamed
     allowed = {*spec.camera_names, "state", "instruction", "prompt", *OPTIONAL_KEYS}
     for key in msg:
         if key not in allowed:
             if isinstance(msg[key], np.ndarray) and msg[key].ndim == 3:
                 raise RequestError(str(key), "unknown_camera",
                                    f"unknown camera {key!r}; this policy's cameras are {list(spec.camera_names)}")
-            raise RequestError(str(key), "unknown_key", f"unknown key {key!r}; expected {sorted(allowed)}")
+            extra = f" (or, renamed, {sorted(k for k, _ in spec.request_keys)})" if spec.request_keys else ""
+            raise RequestError(str(key), "unknown_key", f"unknown key {key!r}; expected {sorted(allowed)}{extra}")
     obs = {}
     h, w = spec.image_hw
     for cam in spec.camera_names:

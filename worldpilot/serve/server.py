@@ -2,7 +2,9 @@
 
 On connect the server sends the policy's metadata; then each binary message is one observation (see
 `worldpilot.serve.protocol`) and each reply is `{"actions": (K, A) float32, "server_timing": {...}}` or
-`{"error": {"field", "code", "message"}}`. A bad request never closes the connection.
+`{"error": {"field", "code", "message"}}`. A bad request never closes the connection. `--request-keys
+openpi-libero` takes openpi's LIBERO client's key names; `--error-mode openpi` sends an error as a text frame
+(openpi's client raises it as `RuntimeError`, where a map would fail later on a missing "actions" key).
 
 Inference runs on one worker thread. Requests that arrive while it is busy wait in a queue and are run
 together through `policy.infer_batch` (up to `max_batch`; the policy is a `BatchPolicy`,
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import concurrent.futures
+import dataclasses
 import hmac
 import http
 import logging
@@ -33,7 +36,15 @@ from websockets.asyncio.server import ServerConnection, serve
 from worldpilot.runtime.interface import require_batch_policy
 from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
 from worldpilot.serve import msgpack_numpy
-from worldpilot.serve.protocol import PROTOCOL_VERSION, ObsSpec, Request, RequestError, parse_request
+from worldpilot.serve.protocol import (
+    PROTOCOL_VERSION,
+    ObsSpec,
+    Request,
+    RequestError,
+    ServerError,
+    parse_request,
+    request_key_map,
+)
 
 log = logging.getLogger("worldpilot.serve")
 DEFAULT_MAX_MESSAGE_BYTES = 16 << 20  # 16 MiB: 3 cameras at 224x224 are 0.45 MB
@@ -148,14 +159,20 @@ class PolicyServer:
 
     def __init__(self, policy, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None, *,
                  max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_batch: int = 8,
-                 drain_timeout_s: float = 30.0, extra_metadata: dict | None = None):
+                 drain_timeout_s: float = 30.0, extra_metadata: dict | None = None,
+                 request_keys: str | None = None, error_mode: str = "worldpilot"):
         if max_message_bytes < 1 or max_batch < 1:
             raise ValueError("max_message_bytes and max_batch must be >= 1")
+        if error_mode not in ERROR_MODES:
+            raise ValueError(f"error_mode: expected one of {ERROR_MODES}, found {error_mode!r}")
         self.policy = require_batch_policy(policy, "PolicyServer")
         self.host, self.port, self.api_key = host, port, api_key or None
         self.max_message_bytes, self.max_batch = max_message_bytes, max_batch
         self.drain_timeout_s = drain_timeout_s
-        self.spec = ObsSpec.from_metadata(policy.metadata)  # fails here, not at the first request
+        spec = ObsSpec.from_metadata(policy.metadata)  # fails here, not at the first request
+        keys = request_key_map(request_keys, spec.camera_names)
+        self.spec = dataclasses.replace(spec, request_keys=tuple(keys.items()))
+        self.error_mode = error_mode
         self._extra = dict(extra_metadata or {})
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop_event: asyncio.Event | None = None
@@ -242,7 +259,9 @@ class PolicyServer:
         meta.update(server="worldpilot", protocol_version=PROTOCOL_VERSION, max_message_bytes=self.max_message_bytes,
                     batching="infer_batch" if self.max_batch > 1 and callable(getattr(self.policy, "infer_batch", None))
                     else "queue",
-                    max_batch=self.max_batch)
+                    max_batch=self.max_batch, error_mode=self.error_mode)
+        if self.spec.request_keys:
+            meta["request_keys"] = dict(self.spec.request_keys)
         return meta
 
     def _process_request(self, connection: ServerConnection, request: HttpRequest):
@@ -268,7 +287,10 @@ class PolicyServer:
                 self._idle.clear()
                 try:
                     reply = await self._answer(message, received, stream)
-                    await ws.send(msgpack_numpy.packb(reply))
+                    if "error" in reply and self.error_mode == "openpi":  # a text frame: openpi's client raises it
+                        await ws.send(error_text(reply["error"]))
+                    else:
+                        await ws.send(msgpack_numpy.packb(reply))
                 finally:
                     self._inflight -= 1
                     if self._inflight == 0:
@@ -300,6 +322,15 @@ class PolicyServer:
         return reply
 
 
+ERROR_MODES = ("worldpilot", "openpi")
+
+
+def error_text(error: dict) -> str:
+    """An error reply as the one readable line openpi's client raises (`RuntimeError: Error in inference
+    server: ...`); the same words as the light client's ServerError."""
+    return str(ServerError(error))
+
+
 def _api_key(header: str) -> str:
     """The key from `Authorization: Api-Key KEY` (openpi's client) or `Authorization: Bearer KEY`."""
     scheme, _, value = header.strip().partition(" ")
@@ -317,6 +348,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES,
                         help="largest request answered; bigger ones get an error reply")
     parser.add_argument("--max-batch", type=int, default=8, help="most queued requests run as one infer_batch")
+    parser.add_argument("--request-keys", default=None, metavar="MAP",
+                        help="take another client's key names: openpi-libero (openpi's LIBERO example client: "
+                             "observation/image and observation/wrist_image onto the policy's first and second "
+                             "camera, observation/state onto state; prompt is ours already), or KEY=FIELD,... "
+                             "(docs/serve.md)")
+    parser.add_argument("--error-mode", default="worldpilot", choices=ERROR_MODES,
+                        help="worldpilot: an error is a msgpack map {'error': {field, code, message}}; openpi: a "
+                             "text frame, which openpi's client raises as an exception (the connection stays open)")
     parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, auto)")
     parser.add_argument("--threads", dest="torch_threads", type=int, default=None,
                         help="torch CPU threads (None: torch's choice)")
@@ -338,6 +377,7 @@ def run(args) -> int:
                                     plan=plan_from_args(args, args.prior_async))
     api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
-                          max_batch=args.max_batch, extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})
+                          max_batch=args.max_batch, request_keys=args.request_keys, error_mode=args.error_mode,
+                          extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})
     server.serve_forever()
     return 0
