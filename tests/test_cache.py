@@ -189,3 +189,34 @@ def test_import_external_priors_of_another_horizon_and_width(ds, tmp_path):
     np.savez(tmp_path / "dup.npz", index=np.r_[np.arange(n), 5], trajectory=traj[np.r_[np.arange(n), 5]])
     with pytest.raises(PriorCacheError, match="appears twice"):
         import_priors(tmp_path / "dup.npz", ds, tmp_path / "r", progress=False)
+
+
+def test_import_keeps_the_trajectorys_rate_and_align_k_samples_at_it(ds, tmp_path):
+    """A 16-step 20 Hz trajectory (Cosmos Policy LIBERO) on a 10 Hz dataset: the cache records 2 trajectory
+    steps per frame, the trainer hands that rate to the policy, and Align_K takes every second step (the first 8
+    cover a chunk of K = 10 at 0, 2, ..., 14 and 16 + are past the trajectory: invalid), instead of stretching."""
+    from worldpilot.model.action_steering import align_k
+    from worldpilot.train.priors import open_prior_source
+
+    n = len(ds)
+    ramp = np.broadcast_to(np.arange(16, dtype=np.float32)[None, :, None], (n, 16, 7)).copy()  # step t holds t
+    np.savez(tmp_path / "cosmos.npz", index=np.arange(n), trajectory=ramp)
+    header = import_priors(tmp_path / "cosmos.npz", ds, tmp_path / "p", shard_size=SHARD, progress=False,
+                           meta_overrides={"trajectory_fps": 20})
+    assert header["trajectory_rate"] == 2.0 and header["dataset_fps"] == ds.fps == 10
+    _, info = open_prior_source(ds, priors=str(tmp_path / "p"), wam=None, online=False, need_image=False)
+    assert info["trajectory_rate"] == 2.0
+    aligned, valid = align_k(torch.from_numpy(ramp[:2]), 10, 5, rate=info["trajectory_rate"])
+    assert aligned[0, :8, 0].tolist() == [0, 2, 4, 6, 8, 10, 12, 14] and valid[0, :8].all()
+    assert not valid[0, 8:].any()  # steps 16 and 18 lie past the trajectory's 15
+    stretched, _ = align_k(torch.from_numpy(ramp[:2]), 10, 5)  # no rate: the paper's stretch over the chunk
+    assert stretched[0, -1, 0] == 15 and stretched[0, 1, 0] == pytest.approx(15 / 9)
+    # without a rate the manifest says nothing and the trainer stretches
+    plain = import_priors(tmp_path / "cosmos.npz", ds, tmp_path / "q", shard_size=SHARD, progress=False)
+    assert "trajectory_rate" not in plain
+    assert open_prior_source(ds, priors=str(tmp_path / "q"), wam=None, online=False,
+                             need_image=False)[1]["trajectory_rate"] is None
+    for bad, match in (({"trajectory_fps": 20, "trajectory_rate": 2}, "not both"),
+                       ({"trajectory_fps": -5}, "trajectory_fps': expected a positive")):
+        with pytest.raises(PriorCacheError, match=match):
+            import_priors(tmp_path / "cosmos.npz", ds, tmp_path / "r", progress=False, meta_overrides=bad)

@@ -12,8 +12,14 @@ order plus an optional meta.json. Each .npz holds, for N frames,
     meta             optional 0-d string array with the meta.json content (single-file form)
 
 with at least one of latent / trajectory. meta.json keys (all optional): source, wam_hash, steps,
-latent_step, action_free, trajectory_units ("raw" | "normalized"), description. Every frame of the
-dataset must be covered exactly once; the result is an ordinary cache that `PriorCache` opens.
+latent_step, action_free, trajectory_units ("raw" | "normalized"), trajectory_fps (the trajectory's steps per
+second) or trajectory_rate (its steps per dataset frame), description. Every frame of the dataset must be
+covered exactly once; the result is an ordinary cache that `PriorCache` opens.
+
+The trajectory's rate: with trajectory_fps (or --trajectory-fps) the cache records trajectory_rate =
+trajectory_fps / the dataset's fps, and the policy's Align_K samples the trajectory at that rate (a 16-step
+20 Hz Cosmos trajectory on a 10 Hz dataset: every second step, the first 8 covering the chunk's 10 steps, the
+rest marked invalid). Without either, the trajectory is stretched over the chunk (the paper's resampling).
 """
 
 from __future__ import annotations
@@ -122,12 +128,30 @@ def _cache_header(meta: dict, files: list[Path], fields: dict[str, tuple[int, ..
     }
 
 
+def trajectory_rate(meta: dict, dataset_fps: float) -> float | None:
+    """WAM trajectory steps per dataset frame from meta's trajectory_fps or trajectory_rate; None: stretch."""
+    fps, rate = meta.get("trajectory_fps"), meta.get("trajectory_rate")
+    if fps is not None and rate is not None:
+        raise PriorCacheError(f"meta: give trajectory_fps ({fps}) or trajectory_rate ({rate}), not both")
+    if fps is not None:
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or fps <= 0:
+            raise PriorCacheError(f"meta 'trajectory_fps': expected a positive number of steps per second, found {fps!r}")
+        return float(fps) / float(dataset_fps)
+    if rate is not None and (not isinstance(rate, (int, float)) or isinstance(rate, bool) or rate <= 0):
+        raise PriorCacheError(f"meta 'trajectory_rate': expected a positive number of trajectory steps per dataset "
+                              f"frame, found {rate!r}")
+    return None if rate is None else float(rate)
+
+
 def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1024, meta_overrides: dict | None = None,
                   progress: bool = True) -> dict:
     """Write the priors in `src` as a prior cache at `out`; returns the manifest header."""
     src = Path(src)
     files, meta = _source_files(src)
     meta = {**meta, **(meta_overrides or {})}
+    if "trajectory_fps" in (meta_overrides or {}) and "trajectory_rate" not in (meta_overrides or {}):
+        meta.pop("trajectory_rate", None)  # --trajectory-fps wins over a file's rate
+    rate = trajectory_rate(meta, dataset.fps)
     g_index, g_episode, g_frame = dataset_frames(dataset)
     start_of = {int(e["episode_index"]): int(e["dataset_from_index"]) for e in dataset.episodes}
 
@@ -138,7 +162,10 @@ def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1
         raise PriorCacheError(f"{src}: {len(missing)} of {len(g_index)} dataset frames have no prior "
                               f"(first: index {int(g_index[missing[0]])}); every frame must be covered")
 
-    writer = CacheWriter(out, _cache_header(meta, files, fields, dataset.fingerprint, len(g_index), shard_size))
+    header = _cache_header(meta, files, fields, dataset.fingerprint, len(g_index), shard_size)
+    if rate is not None and "trajectory" in fields:  # Align_K's time grid (SteeringConfig.trajectory_rate)
+        header.update(trajectory_rate=rate, trajectory_fps=meta.get("trajectory_fps"), dataset_fps=dataset.fps)
+    writer = CacheWriter(out, header)
 
     # pass 2: shard by shard, each gathered from the few files that hold its frames (two kept open)
     loaded: dict[int, dict[str, np.ndarray]] = {}
@@ -175,15 +202,24 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--shard-size", type=int, default=1024)
     parser.add_argument("--source-name", default=None, help="override meta.json 'source'")
     parser.add_argument("--wam-hash", default=None, help="override meta.json 'wam_hash' (default: hash of the files)")
+    parser.add_argument("--trajectory-fps", type=float, default=None, metavar="HZ",
+                        help="the trajectory's steps per second (Cosmos Policy LIBERO: 20); the policy then samples "
+                             "it at HZ / the dataset's fps steps per frame; default: meta.json's, else stretch the "
+                             "trajectory over the chunk (the paper)")
     parser.add_argument("--no-progress", action="store_true")
 
 
 def run(args) -> int:
     from worldpilot.data.reader import LeRobotDataset
 
-    overrides = {k: v for k, v in (("source", args.source_name), ("wam_hash", args.wam_hash)) if v is not None}
+    overrides = {k: v for k, v in (("source", args.source_name), ("wam_hash", args.wam_hash),
+                                   ("trajectory_fps", args.trajectory_fps)) if v is not None}
     header = import_priors(args.src, LeRobotDataset(args.data), args.out, args.shard_size, overrides,
                            progress=not args.no_progress)
     shapes = ", ".join(f"{k} {tuple(v['shape'])}" for k, v in header["fields"].items() if k in PRIOR_FIELDS)
-    print(f"prior cache {args.out}: {header['num_frames']} frames from {header['source']} ({shapes})")
+    rate = header.get("trajectory_rate")
+    timing = ("" if "trajectory" not in header["fields"] else
+              f"; trajectory sampled at {rate:g} steps per dataset frame" if rate is not None else
+              "; trajectory stretched over the policy's chunk (no trajectory_fps given)")
+    print(f"prior cache {args.out}: {header['num_frames']} frames from {header['source']} ({shapes}){timing}")
     return 0
