@@ -99,7 +99,7 @@ demo: install
 	$(VENV)/bin/worldpilot demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)
 
 lint: install
-	$(VENV)/bin/ruff check worldpilot tests benchmarks
+	$(VENV)/bin/ruff check worldpilot tests benchmarks examples
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -127,7 +127,7 @@ def test_the_graph_is_read():
     graph = import_graph(REPO)
     assert "worldpilot.eval.rollout" in graph["worldpilot.eval.suite"]  # a top-level import
     assert "worldpilot.runtime.policy" in graph["worldpilot.serve.server"]  # an import inside a function
-    assert "worldpilot.serve.msgpack_numpy" in graph["worldpilot.serve.client"]  # from a package import a module
+    assert "worldpilot.msgpack_numpy" in graph["worldpilot.serve.client"]  # from a package import a module
 
 
 def test_import_rules_hold():

@@ -20,8 +20,8 @@ import torch
 import websockets
 from websockets.sync.client import connect
 
+from worldpilot import msgpack_numpy
 from worldpilot.runtime.broker import ActionChunkBroker
-from worldpilot.serve import msgpack_numpy
 from worldpilot.serve.client import ServerError, WebsocketClientPolicy
 from worldpilot.serve.protocol import seed_noise
 from worldpilot.serve.server import PolicyServer

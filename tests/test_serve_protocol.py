@@ -9,8 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
+from worldpilot import msgpack_numpy
 from worldpilot.runtime.broker import ActionChunkBroker
-from worldpilot.serve import msgpack_numpy
 from worldpilot.serve.protocol import ObsSpec, RequestError, parse_request, seed_noise
 
 REPO = Path(__file__).resolve().parents[1]

@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("worldpilot.experiments.demo", "the whole chain on the embedded default: collect, WAM, priors, train, eval"),
     "study": ("worldpilot.experiments.study", "the paper's tables as a grid of (preset, seed) cells, trained and evaluated, resumable"),
     "serve": ("worldpilot.serve.server", "serve a checkpoint over websocket + msgpack (openpi-compatible)"),
+    "serve-wam": ("worldpilot.serve.wam_server", "serve a WAM over websocket + msgpack: --wam ws://HOST:PORT elsewhere"),
 }
 
 

@@ -422,5 +422,9 @@ def worker_main(worker: int, source: PolicySource, specs: list[EpisodeSpec], set
         for rec in run_episodes(policy, specs, settings, make_client):
             queue.put(("episode", worker, rec))
         queue.put(("done", worker, None))
-    except BaseException:  # noqa: BLE001 - reported to the parent, which raises
-        queue.put(("error", worker, traceback.format_exc()))
+    except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises
+        from worldpilot.errors import UserError
+
+        # a UserError (a WAM server gone, a bad checkpoint) is one line for the user; anything else, its traceback
+        queue.put(("error", worker, {"user_error": isinstance(err, UserError), "message": str(err),
+                                     "traceback": traceback.format_exc()}))

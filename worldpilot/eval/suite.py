@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from worldpilot.errors import UserError
 from worldpilot.eval import report
 from worldpilot.eval.rollout import (
     AXES,
@@ -60,8 +61,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     `prior`: a `worldpilot.runtime.prior_reuse.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior, its
     triggers, the WAM's stop step; None: the paper's fresh prior at every decision). An asynchronous plan is taken
     here (benchmarks/prior_budget.py measures it) but not offered by the CLI: what its policy gets depends on
-    timing, so such an evaluation does not repeat exactly. `device`: where a checkpoint's policy runs ("auto":
-    cuda when there is one); it is not part of the evaluation's identity, so a run resumes on another device."""
+    timing, so such an evaluation does not repeat exactly. `device`: a checkpoint policy's (a run resumes on another)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
@@ -69,11 +69,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     from worldpilot.sim.suites import get_suite
 
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
-    source, checkpoint = _source(policy, wam_dir, server)
-    if source.checkpoint is not None:
-        from worldpilot.runtime.policy import resolve_device
-
-        source = dataclasses.replace(source, device=resolve_device(device))
+    source, checkpoint = _source(policy, wam_dir, server, device)
     reuse = _prior_reuse(source, prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
@@ -177,7 +173,7 @@ def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     return _write_report(out, records, config, ref.get("policy") or {}, layout)
 
 
-def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
+def _source(policy, wam_dir, server, device: str = "cpu") -> tuple[PolicySource, str | None]:
     if server is not None:
         return PolicySource(server=server), str(policy) if policy is not None else server
     if policy is None:
@@ -187,8 +183,10 @@ def _source(policy, wam_dir, server) -> tuple[PolicySource, str | None]:
     path = Path(policy)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint: {path} does not exist")
-    return PolicySource(checkpoint=str(path.resolve()), wam_dir=None if wam_dir is None else str(wam_dir)), \
-        str(path.resolve())
+    from worldpilot.runtime.policy import resolve_device
+
+    return PolicySource(checkpoint=str(path.resolve()), wam_dir=None if wam_dir is None else str(wam_dir),
+                        device=resolve_device(device)), str(path.resolve())
 
 
 ORACLE_HORIZON = 10  # steps of the expert lookahead `--oracle-prior` gives the policy (the policy's K)
@@ -240,6 +238,10 @@ def _read_done(path: Path, plan) -> dict[str, dict]:
     return done
 
 
+class EvalInterrupted(UserError):
+    """An evaluation stopped by a user-facing error (a WAM server gone, ...); its finished episodes are kept."""
+
+
 def _run(source: PolicySource, todo, settings: RolloutSettings, workers: int, torch_threads: int, jsonl: Path,
          done: dict, planned: int, progress: bool) -> dict | None:
     """Run the unfinished episodes, appending each record to episodes.jsonl as it arrives. Returns the metadata."""
@@ -272,6 +274,9 @@ def _run(source: PolicySource, todo, settings: RolloutSettings, workers: int, to
                     record(rec)
                 return meta
             return _run_workers(source, todo, settings, workers, torch_threads, record)
+        except UserError as err:  # e.g. the WAM server died: one line, and what is kept
+            raise EvalInterrupted(f"{err} ({len(done)} of {planned} episodes finished and kept in {jsonl}; run the "
+                                  "same command to resume)") from None
         finally:
             bar.close()
 
@@ -305,8 +310,10 @@ def _run_workers(source, todo, settings, workers, torch_threads, record) -> dict
                 record(payload)
             elif kind == "done":
                 finished.add(w)
+            elif payload["user_error"]:
+                raise UserError(f"eval worker {w}: {payload['message']}")
             else:
-                raise RuntimeError(f"eval worker {w} failed:\n{payload}")
+                raise RuntimeError(f"eval worker {w} failed:\n{payload['traceback']}")
     finally:
         for p in procs:
             if p.pid is None:  # never started
@@ -338,7 +345,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, help="training run directory (RUN or RUN/checkpoint)")
     p.add_argument("--suite", default="tabletop", choices=list(SUITES), help="benchmark suite")
     p.add_argument("--out", required=True, type=Path, help="evaluation directory (created, or resumed)")
-    p.add_argument("--wam", default=None, help="WAM directory, if the checkpoint does not name one")
+    p.add_argument("--wam", default=None, help="WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), if the "
+                   "checkpoint does not name one")
     p.add_argument("--episodes", type=int, default=10, help="episodes per (axis, level); 'id' gets this x #levels")
     p.add_argument("--axes", type=_names, default=list(AXES), help="comma-separated perturbation axes, or 'all'")
     p.add_argument("--no-id", action="store_true", help="skip the unperturbed 'id' group")

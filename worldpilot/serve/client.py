@@ -20,7 +20,7 @@ from typing import Self
 import websockets
 from websockets.sync.client import ClientConnection, connect
 
-from worldpilot.serve import msgpack_numpy
+from worldpilot import msgpack_numpy
 from worldpilot.serve.protocol import ServerError
 
 __all__ = ["ServerError", "WebsocketClientPolicy"]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from worldpilot.errors import UserError
-from worldpilot.serve.msgpack_numpy import InvalidArray
+from worldpilot.msgpack_numpy import InvalidArray
 
 PROTOCOL_VERSION = 1
 OPTIONAL_KEYS = ("reset", "noise", "seed")

@@ -33,9 +33,9 @@ import websockets
 from websockets.asyncio.server import Request as HttpRequest
 from websockets.asyncio.server import ServerConnection, serve
 
+from worldpilot import msgpack_numpy
 from worldpilot.runtime.interface import require_batch_policy
 from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
-from worldpilot.serve import msgpack_numpy
 from worldpilot.serve.protocol import (
     PROTOCOL_VERSION,
     ObsSpec,
@@ -340,7 +340,8 @@ def _api_key(header: str) -> str:
 # ---- command line ---------------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="training run directory (Policy.from_checkpoint)")
-    parser.add_argument("--wam", default=None, help="WAM directory, if the checkpoint does not name one")
+    parser.add_argument("--wam", default=None, help="WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), "
+                        "if the checkpoint does not name one")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (0.0.0.0 for all interfaces)")
     parser.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port)")
     parser.add_argument("--api-key", default=None,

@@ -33,7 +33,7 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
         draws = UNCERTAINTY_DRAWS if need_uncertainty else 0
         return OnlineWam(model, cfg.num_steps, cfg.num_steps, seed, decode_images=need_image,
                          uncertainty_draws=draws), {
-            "latent_dim": cfg.token_dim, "wam_dir": str(Path(wam_dir).resolve()), "steps": cfg.num_steps,
+            "latent_dim": cfg.token_dim, "wam_dir": _location(wam_dir), "steps": cfg.num_steps,
             "latent_step": cfg.num_steps, "action_free": cfg.action_free, "trajectory_rate": 1.0,
             "uncertainty_draws": draws}
 
@@ -64,3 +64,8 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
     fields = tuple(f for f in PRIOR_FIELDS if f in cache.fields
                    and (f != "image" or need_image) and (f != "uncertainty" or need_uncertainty))
     return CachedPriors(cache, fields), info
+
+
+def _location(wam: str) -> str:
+    """A WAM directory, resolved; a server address (ws://...) as given."""
+    return str(wam) if str(wam).startswith(("ws://", "wss://")) else str(Path(wam).resolve())

@@ -155,7 +155,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ablation preset (docs/design.md §3)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--size", default=TrainRun.size, choices=sorted(SIZES), help="model size")
-    p.add_argument("--wam", help="WAM checkpoint for --online-wam and for evaluation (default: the cache's)")
+    p.add_argument("--wam", help="WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`) for --online-wam and "
+                   "for evaluation (default: the cache's)")
     p.add_argument("--online-wam", action="store_true", help="run the WAM in the loop instead of the cache")
     p.add_argument("--backbone", default=TrainRun.backbone, choices=["tiny", "hf"])
     p.add_argument("--hf-path", help="local transformers VLM directory for --backbone hf (Qwen3-VL)")

@@ -41,7 +41,8 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
     return {**extra,
         "source": "tiny-wam",
         "wam_hash": wam.hash,
-        "wam_dir": None if wam_dir is None else str(Path(wam_dir).resolve()),  # informational
+        "wam_dir": (None if wam_dir is None else str(wam_dir) if str(wam_dir).startswith(("ws://", "wss://"))
+                    else str(Path(wam_dir).resolve())),  # informational
         "steps": int(steps),
         "latent_step": int(latent_step),
         "seed": int(seed),
@@ -100,7 +101,8 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = 5, latent_st
 
 
 def add_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("--wam", required=True, help="WAM directory (from `worldpilot train-wam`)")
+    parser.add_argument("--wam", required=True,
+                        help="WAM directory (from `worldpilot train-wam`), or ws://HOST:PORT of `worldpilot serve-wam`")
     parser.add_argument("--data", required=True, help="dataset (LeRobot) whose frames get priors")
     parser.add_argument("--key-map", default=None,
                         help=KEY_MAP_HELP)

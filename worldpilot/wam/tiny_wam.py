@@ -246,7 +246,12 @@ def read_wam_json(directory: str | Path) -> dict:
 
 def load_wam(directory: str | Path, device: str | torch.device = "cpu", frozen: bool = True):
     """Rebuild a WAM from its directory (a TinyWAM, or a FeatureWAM when wam.json's 'kind' is 'feature'); verifies
-    the weights' sha256. frozen: eval() + requires_grad False."""
+    the weights' sha256. frozen: eval() + requires_grad False. A ws:// or wss:// address instead of a directory
+    gives a `RemoteWam` (wam/remote.py): the WAM a `worldpilot serve-wam` process serves there."""
+    if isinstance(directory, str) and directory.startswith(("ws://", "wss://")):
+        from worldpilot.wam.remote import RemoteWam
+
+        return RemoteWam(directory)
     directory = Path(directory)
     meta = read_wam_json(directory)
     weights = directory / "model.safetensors"
