@@ -1,7 +1,9 @@
 """Reading LeRobot datasets from local disk (v3.0, and v2.0/v2.1 where the layout allows).
 
-`LeRobotDataset` loads everything once: vectors from the data parquet files, camera frames decoded
-from each mp4 (or PNG column) exactly once and kept as uint8 arrays (the datasets here are small).
+`LeRobotDataset` loads the vectors from the data parquet files once. The camera frames are decoded from each mp4
+(or PNG column) exactly once and kept as uint8 arrays (the default: fastest on small datasets), or with
+`streaming=True` read on demand, frame by frame, through a small cache (data/frames.py: memory that does not grow
+with the dataset, for openpi's LIBERO and larger).
 `ds[i]` is the training sample of docs/INTERFACES.md: the frame's images and state, and the action
 chunk of `action_horizon` steps starting at frame i, padded past the episode's end by repeating its
 last action (`action_mask` False there). Every unreadable or inconsistent file raises `DatasetError`
@@ -19,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from worldpilot.data.keymap import parse_key_map, resolve
-from worldpilot.data.layout import CAMERA_DTYPES, DatasetError, read_meta, to_numpy
+from worldpilot.data.layout import CAMERA_DTYPES, DatasetError, read_meta, read_parquet, to_numpy
 from worldpilot.data.stats import compute_stats, stats_from_json, stats_to_json
 from worldpilot.data.video import decode_video
 
@@ -53,9 +55,11 @@ class LeRobotDataset(EpisodeBounds):
 
     def __init__(self, root, action_horizon: int = 10, camera_keys: list[str] | None = None,
                  episodes: list[int] | None = None, state_key: str | None = None, action_key: str | None = None,
-                 key_map: str | dict | None = None):
+                 key_map: str | dict | None = None, streaming: bool = False):
         """`key_map` ('libero', 'KEY=ROLE,...', `worldpilot.data.keymap`) picks the cameras (and names them), the
-        state and the action of a foreign dataset; it overrides camera_keys, state_key and action_key."""
+        state and the action of a foreign dataset; it overrides camera_keys, state_key and action_key.
+        `streaming`: decode each frame when it is read instead of all of them here."""
+        self.streaming = bool(streaming)
         self.root = Path(root)
         self.meta = read_meta(self.root)
         self.info, self.fps = self.meta.info, int(self.meta.info["fps"])
@@ -78,7 +82,7 @@ class LeRobotDataset(EpisodeBounds):
         rows = self._rows = self._select_episodes(episodes)
 
         vec_keys = [k for k in (self.state_key, self.action_key) if k] + ["task_index", "index", "timestamp"]
-        img_cols = [k for k in self.camera_keys if self.features[k]["dtype"] == "image"]
+        img_cols = [k for k in self.camera_keys if self.features[k]["dtype"] == "image"] if not streaming else []
         tables = self.meta.read_episodes(rows, [*vec_keys, *img_cols])
         cols = {k: np.concatenate([to_numpy(t.column(k), self.meta.data_file(r), k) for t, r in zip(tables, rows)])
                 for k in vec_keys}
@@ -93,8 +97,12 @@ class LeRobotDataset(EpisodeBounds):
 
         self._index_episodes(rows)
 
-        self._images = {k: self._load_camera(k, tables) for k in self.camera_keys}  # key -> (N, H, W, 3) uint8
-        shapes = {k: v.shape[1:] for k, v in self._images.items()}
+        if streaming:
+            self._images, self._frames = {}, self._stream_cameras()
+            shapes = {k: tuple(self.features[k]["shape"]) for k in self.camera_keys}
+        else:
+            self._images = {k: self._load_camera(k, tables) for k in self.camera_keys}  # key -> (N, H, W, 3) uint8
+            shapes = {k: v.shape[1:] for k, v in self._images.items()}
         if len(set(shapes.values())) > 1:
             raise ValueError(f"cameras differ in shape {shapes}; pass camera_keys= to pick same-shaped ones")
         self.image_shape = next(iter(shapes.values()), (0, 0, 3))
@@ -186,6 +194,39 @@ class LeRobotDataset(EpisodeBounds):
                 out[ep["from"]:ep["to"]] = frames[k]
         return out
 
+    def _stream_cameras(self):
+        """Where each camera frame lives (video: file and time; PNG column: file and row), for reads on demand."""
+        from worldpilot.data.frames import StreamingFrames
+
+        frames = StreamingFrames({k: tuple(self.features[k]["shape"]) for k in self.camera_keys}, self.fps)
+        frames.set_positions(self._episode_index, self._frame_index)
+        for key in self.camera_keys:
+            files: list[Path] = []
+            fid, where = np.empty(self.num_frames, np.int64), np.empty(self.num_frames, np.float64)
+            if self.features[key]["dtype"] == "image":
+                per_file: dict[Path, np.ndarray] = {}
+                for ep, row in zip(self.episodes, self._rows):
+                    path = self.meta.data_file(row)
+                    if path not in per_file:
+                        per_file[path] = to_numpy(read_parquet(path, ["episode_index"]).column("episode_index"),
+                                                  path, "episode_index")
+                        files.append(path)
+                    take = np.flatnonzero(per_file[path] == ep["episode_index"])
+                    fid[ep["from"]:ep["to"]], where[ep["from"]:ep["to"]] = files.index(path), take[:ep["length"]]
+                frames.add_image_column(key, files, fid, where.astype(np.int64))
+                continue
+            for ep, row in zip(self.episodes, self._rows):
+                path, t0 = self.meta.video_file(row, key)
+                if path not in files:
+                    files.append(path)
+                fid[ep["from"]:ep["to"]] = files.index(path)
+                where[ep["from"]:ep["to"]] = t0 + self._timestamp[ep["from"]:ep["to"]]
+            missing = [p for p in files if not p.is_file()]
+            if missing:
+                raise DatasetError(f"{missing[0]}: missing ({key}); {len(missing)} of {len(files)} video files absent")
+            frames.add_video(key, files, fid, where)
+        return frames
+
     def _fingerprint(self) -> str:
         parts = [self.info, self.meta.episode_rows, sorted(self.meta.tasks.items(), key=lambda t: t[1])]
         if self.key_map is not None:  # another reading of the same files is another dataset to a prior cache
@@ -197,10 +238,17 @@ class LeRobotDataset(EpisodeBounds):
     def __len__(self) -> int:
         return self.num_frames
 
+    def close_files(self) -> None:
+        """Streaming: close the open video files (before forking DataLoader workers); a no-op in RAM."""
+        if self.streaming:
+            self._frames.close()
+
     def frame_images(self, i: int) -> np.ndarray:
         """(V, H, W, 3) uint8, cameras in `camera_keys` order."""
         if not self.camera_keys:
             return np.zeros((0, *self.image_shape), np.uint8)
+        if self.streaming:
+            return np.stack([self._frames.read(k, int(i)) for k in self.camera_keys])
         return np.stack([self._images[k][i] for k in self.camera_keys])
 
     def __getitem__(self, i: int) -> dict:

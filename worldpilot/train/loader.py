@@ -198,3 +198,55 @@ class BatchLoader:
                                                      np.random.default_rng([self.seed, step, micro, self.rank, 13])))
             batch.obs = swap_views(batch.obs, src, self.swap_views)
         return batch
+
+
+class _StepKeys(torch.utils.data.Dataset):
+    """Item k: the batch of the k-th (step, micro-batch) of the run, made by the BatchLoader in a worker."""
+
+    def __init__(self, loader: BatchLoader, keys: list[tuple[int, int]]):
+        self.loader, self.keys = loader, keys
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __getitem__(self, k: int) -> Batch:
+        return self.loader(*self.keys[k])
+
+
+def _as_is(batch):  # the DataLoader's collate_fn: a Batch is made whole by the BatchLoader
+    return batch
+
+
+def _worker_init(_worker_id: int) -> None:
+    torch.set_num_threads(1)
+
+
+class PrefetchedBatches:
+    """`BatchLoader`'s batches made ahead by `workers` DataLoader processes (`train --loader-workers N`), in step
+    order: the same batches as calling the BatchLoader in the training process, so results do not depend on N.
+    A worker that dies or stalls past `timeout_s` ends training with the DataLoader's error naming it."""
+
+    def __init__(self, loader: BatchLoader, start: int, steps: int, grad_accum: int, workers: int,
+                 timeout_s: float = 600.0):
+        keys = [(s, m) for s in range(start, steps) for m in range(grad_accum)]
+        self._keys = iter(keys)
+        ds = getattr(loader, "ds", None)
+        streaming = any(getattr(d, "streaming", False) for d in getattr(ds, "datasets", [ds]))
+        # a streaming reader decodes in the workers: they are spawned, since FFmpeg's decoder and scaler threads
+        # do not survive a fork (a forked worker hangs in its first frame); an in-RAM dataset is forked (shared,
+        # not copied), its workers never decode
+        dl = torch.utils.data.DataLoader(_StepKeys(loader, keys), batch_size=None, shuffle=False, num_workers=workers,
+                                         collate_fn=_as_is, timeout=timeout_s if workers else 0,
+                                         worker_init_fn=_worker_init, prefetch_factor=2 if workers else None,
+                                         multiprocessing_context=("spawn" if streaming else None) if workers else None,
+                                         # its own generator: the workers' base seed must not be drawn from the
+                                         # global RNG, which the model's flow noise and dropout go on drawing from
+                                         generator=torch.Generator().manual_seed(0))
+        self._batches = iter(dl)
+
+    def __call__(self, step: int, micro: int = 0) -> Batch:
+        want = next(self._keys, None)
+        if want != (step, micro):
+            raise RuntimeError(f"PrefetchedBatches: asked for step {step} micro-batch {micro}, the next made is "
+                               f"{want}; batches are made in step order")
+        return next(self._batches)

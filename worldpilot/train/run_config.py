@@ -80,6 +80,8 @@ class TrainRun:
     view_swap_views: str = "all"  # which views --view-swap swaps: "all" or "agentview"
     action_horizon: int = 10
     optim: TrainConfig = TrainConfig()
+    streaming: bool = False  # read camera frames on demand (data/frames.py) instead of decoding all at open
+    loader_workers: int = 0  # DataLoader processes making batches ahead (0: in the training process)
     resume: bool = False
     device: str = "auto"
     threads: int = 0  # torch CPU threads (0: torch's default)
@@ -91,6 +93,8 @@ class TrainRun:
 
     def __post_init__(self):
         object.__setattr__(self, "extra_data", tuple(str(d) for d in self.extra_data or ()))
+        if self.loader_workers < 0:
+            raise UserError(f"--loader-workers: expected >= 0, found {self.loader_workers}")
         if not 0.0 <= self.view_swap < 1.0:
             raise UserError(f"--view-swap: expected a share in [0, 1), found {self.view_swap}")
 
@@ -178,6 +182,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "for a learning curve: `worldpilot eval --checkpoint RUN/snapshots/step_N`); 0 = off")
     for f in ("lr", "weight_decay", "min_lr_ratio", "clip", "ema_decay"):
         p.add_argument(f"--{f.replace('_', '-')}", type=float, default=getattr(TrainConfig, f))
+    p.add_argument("--streaming", action="store_true",
+                   help="read camera frames on demand through a small cache instead of decoding every frame into RAM "
+                        "at open (memory stays flat with the dataset's size; docs/data.md)")
+    p.add_argument("--loader-workers", type=int, default=TrainRun.loader_workers, metavar="N",
+                   help="DataLoader processes that make the batches ahead of the step (0: in this process); the "
+                        "batches are the same for any N")
     p.add_argument("--resume", action="store_true", help="continue a killed or finished-early run in --out")
     p.add_argument("--device", default=TrainRun.device, help="auto | cpu | cuda")
     p.add_argument("--threads", type=int, default=TrainRun.threads, help="torch CPU threads (0: torch's default)")

@@ -27,7 +27,7 @@ from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.train import distributed as D
-from worldpilot.train.loader import BatchLoader
+from worldpilot.train.loader import BatchLoader, PrefetchedBatches
 from worldpilot.train.run_config import TrainConfig, TrainRun, add_arguments, run_from_args  # noqa: F401 - the API
 from worldpilot.train.run_log import RunLog, snapshot
 from worldpilot.train.state import TrainState, ema_update
@@ -109,12 +109,13 @@ def training_dataset(job: TrainRun):
 
     if job.extra_data:
         _check_extra_data(job)
-    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon, key_map=job.key_map)
+    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon, key_map=job.key_map, streaming=job.streaming)
     if not job.extra_data:
         return ds
     from worldpilot.data.concat import ConcatDataset
 
-    extras = [LeRobotDataset(d, action_horizon=job.action_horizon, key_map=job.key_map) for d in job.extra_data]
+    extras = [LeRobotDataset(d, action_horizon=job.action_horizon, key_map=job.key_map, streaming=job.streaming)
+              for d in job.extra_data]
     return ConcatDataset([ds, *extras], [str(job.data), *job.extra_data])
 
 
@@ -207,6 +208,8 @@ def _fit(job: TrainRun, strategy, model, step_fn, loader, opt, params, ema: dict
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {job.preset}", unit="step", mininterval=2.0,
                disable=not info.is_main or job.quiet, dynamic_ncols=True)
     autocast = strategy.autocast()
+    if job.loader_workers:  # the same batches, made ahead in worker processes
+        loader = PrefetchedBatches(loader, state.step, tc.steps, tc.grad_accum, job.loader_workers)
     live = model.state_dict()  # after any resume: load_state_dict copies in place
     model.train()
     t_last, n_last = time.perf_counter(), 0
