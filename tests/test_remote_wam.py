@@ -224,3 +224,18 @@ def test_the_cosmos_adapter_skeleton_serves_its_handshake_and_says_what_to_fill_
             remote.predict(obs, noise=torch.zeros(1, remote.noise_dim()))
     finally:
         srv.stop()
+
+
+def test_training_online_through_the_server_sees_the_in_process_priors(wam_dir, served):
+    """`train --online-wam --wam ws://...`: the prior source's priors equal the local WAM's for the same samples,
+    and the run records the address as its WAM."""
+    from worldpilot.train.priors import open_prior_source
+
+    ds = SyntheticDataset(num_episodes=1, episode_len=6, seed=2)
+    local, _ = open_prior_source(ds, priors=None, wam=str(wam_dir), online=True, need_image=False)
+    remote, info = open_prior_source(ds, priors=None, wam=served, online=True, need_image=False)
+    assert info["wam_dir"] == served and isinstance(remote.wam, RemoteWam)
+    samples = [ds[i] for i in range(4)]
+    a, b = local.priors(samples), remote.priors(samples)
+    torch.testing.assert_close(b.latent, a.latent, rtol=0, atol=0)
+    torch.testing.assert_close(b.trajectory, a.trajectory, rtol=0, atol=0)
