@@ -156,24 +156,21 @@ def _differences(pooled: dict[str, list[dict]]):
     return diff
 
 
-def verdict(d: dict | None, p: float | None = None, alpha: float = 0.05) -> str:
-    """A paired difference a − b read against the paper's claim a > b: by its 95 % interval, or, given `p` (its
-    Holm-adjusted p-value), by whether that is below `alpha`, with the sign of the difference."""
-    if not d:
-        return "not run"
-    if p is not None:
-        return "within noise" if p >= alpha else "reproduces" if d["diff"] > 0 else "refuted"
-    lo, hi = d["ci95"]
-    return "reproduces" if lo > 0 else "refuted" if hi < 0 else "within noise"
+PAPER_WORDS = ("reproduces", "refuted", "within noise")  # a > b holds, a < b holds, neither
+CONTROL_WORDS = ("a above b", "a below b", "level within noise")
 
 
-def _control_reading(d: dict | None, p: float | None = None, alpha: float = 0.05) -> str:
+def verdict(d: dict | None, p: float | None = None, alpha: float = 0.05, words: tuple = PAPER_WORDS) -> str:
+    """A paired difference a − b read against the claim a > b: by its 95 % interval, or, given `p` (its
+    Holm-adjusted p-value), by whether that is below `alpha`, with the sign of the difference. `words`: how the
+    three outcomes read (the paper's orderings, or the controls' CONTROL_WORDS)."""
     if not d:
         return "not run"
+    above, below, level = words
     if p is not None:
-        return "level within noise" if p >= alpha else "a above b" if d["diff"] > 0 else "a below b"
+        return level if p >= alpha else above if d["diff"] > 0 else below
     lo, hi = d["ci95"]
-    return "a above b" if lo > 0 else "a below b" if hi < 0 else "level within noise"
+    return above if lo > 0 else below if hi < 0 else level
 
 
 def _orderings(pooled: dict[str, list[dict]], diff) -> tuple[str, list[dict]]:
@@ -184,12 +181,12 @@ def _orderings(pooled: dict[str, list[dict]], diff) -> tuple[str, list[dict]]:
         ran = [(a, b) for a, b in pairs if pooled.get(a) and pooled.get(b)]
         ds = [diff(a, b) for a, b in ran]
         adj = report.holm([d.get("p", 1.0) if d else 1.0 for d in ds]) if ran else []
-        read = verdict if kind == "paper" else _control_reading
+        words = PAPER_WORDS if kind == "paper" else CONTROL_WORDS
         for (a, b), d, pa in zip(ran, ds, adj):
             paper = PAPER[a] - PAPER[b] if a in PAPER and b in PAPER else None
-            rows.append({"a": a, "b": b, "kind": kind, "diff": d, "paper_diff": paper, "raw_verdict": read(d),
-                         "p": d.get("p") if d else None, "p_holm": round(pa, 6), "family": len(ran),
-                         "verdict": read(d, pa)})
+            rows.append({"a": a, "b": b, "kind": kind, "diff": d, "paper_diff": paper,
+                         "raw_verdict": verdict(d, words=words), "p": d.get("p") if d else None,
+                         "p_holm": round(pa, 6), "family": len(ran), "verdict": verdict(d, pa, words=words)})
     lines = ["| claim | ours: a − b, Total (paired 95 % interval) | paper: a − b | raw | p (Holm) | verdict |",
              "| --- | ---: | ---: | --- | ---: | --- |"]
     for r in rows:
