@@ -80,10 +80,10 @@ def run_steps(model, step_module, rank: int, world: int, all_reduce=None) -> lis
 
 def resume_job(data: str, out: str, tiny_dir: str, steps: int):
     """The TrainRun of `RESUME_ARGS` (tests/test_fsdp.py) with --out `out` and --steps `steps`."""
-    from worldpilot.train.trainer import TrainConfig, TrainRun
+    from worldpilot.train.trainer import ModelOptions, TrainConfig, TrainRun
 
-    return TrainRun(data=data, out=out, preset="baseline", backbone="hf", hf_path=tiny_dir, threads=1, quiet=True,
-                    device="cpu", strategy="fsdp",
+    return TrainRun(data=data, out=out, preset="baseline", model=ModelOptions(backbone="hf", hf_path=tiny_dir),
+                    threads=1, quiet=True, device="cpu", strategy="fsdp",
                     optim=TrainConfig(steps=steps, batch_size=2, warmup=1, log_every=1, save_every=2))
 
 

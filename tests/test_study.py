@@ -73,7 +73,7 @@ def test_the_breadth_grid_trains_baseline_at_breadth_on_the_clean_and_the_random
     assert (job.preset, job.priors, job.wam) == ("baseline", None, None)
     assert job.feature_cache == str(tmp_path / "features")
     plain = run_from_args(parser.parse_args(_cell_commands(tmp_path, by_name["baseline"], 0, sizes, True)[0][1:]))
-    assert plain.extra_data == () and plain.data == job.data and plain.encoder == str(PRETRAINED_ENCODER)
+    assert plain.extra_data == () and plain.data == job.data and plain.model.encoder == str(PRETRAINED_ENCODER)
     latent = run_from_args(parser.parse_args(
         _cell_commands(tmp_path, paper["latent@demos-only-wam"], 0, sizes, True)[0][1:]))
     assert latent.preset == "latent" and latent.priors == str(tmp_path / "priors" / "demos-only")
@@ -81,11 +81,11 @@ def test_the_breadth_grid_trains_baseline_at_breadth_on_the_clean_and_the_random
     appearance = run_from_args(parser.parse_args(
         _cell_commands(tmp_path, by_name["baseline@appearance"], 0, sizes, True)[0][1:]))
     assert appearance.extra_data == (str(tmp_path / "data" / "demos-appearance"),) and appearance.priors is None
-    assert appearance.encoder == str(PRETRAINED_ENCODER)
+    assert appearance.model.encoder == str(PRETRAINED_ENCODER)
     for name, extra in (("baseline@appearance-encoder", ()),
                         ("baseline@appearance+encoder", (str(tmp_path / "data" / "demos-appearance"),))):
         enc = run_from_args(parser.parse_args(_cell_commands(tmp_path, by_name[name], 0, sizes, True)[0][1:]))
-        assert enc.encoder == str(tmp_path / "encoders" / "appearance") and enc.extra_data == extra, name
+        assert enc.model.encoder == str(tmp_path / "encoders" / "appearance") and enc.extra_data == extra, name
         assert enc.priors is None and enc.data == job.data
 
 
@@ -181,7 +181,7 @@ def test_the_paper_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path,
     full, null, joint = job("full"), job("full@null-wam"), job("full@joint-dropout")
     assert full.wam == str(PRETRAINED_WAMS["tabletop"]) and full.priors == str(tmp_path / "priors" / "feature")
     assert null.wam == str(tmp_path / "wam" / "null-feature") and null.preset == "full"
-    assert (joint.dropout_mode, full.dropout_mode) == ("joint", "independent") and joint.priors == full.priors
+    assert (joint.model.dropout_mode, full.model.dropout_mode) == ("joint", "independent") and joint.priors == full.priors
     assert full.optim.steps == 3500 and sizes.eval_episodes == 10  # the demo's recipe, half its episodes
     ran = []
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))

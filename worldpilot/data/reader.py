@@ -97,15 +97,7 @@ class LeRobotDataset(EpisodeBounds):
 
         self._index_episodes(rows)
 
-        if streaming:
-            self._images, self._frames = {}, self._stream_cameras()
-            shapes = {k: tuple(self.features[k]["shape"]) for k in self.camera_keys}
-        else:
-            self._images = {k: self._load_camera(k, tables) for k in self.camera_keys}  # key -> (N, H, W, 3) uint8
-            shapes = {k: v.shape[1:] for k, v in self._images.items()}
-        if len(set(shapes.values())) > 1:
-            raise ValueError(f"cameras differ in shape {shapes}; pass camera_keys= to pick same-shaped ones")
-        self.image_shape = next(iter(shapes.values()), (0, 0, 3))
+        self._cameras(tables)
         stats = self.meta.stats()
         if stats is None:  # a foreign dataset without stats: compute the vectors' from the data
             stats = {k: compute_stats(cols[k]) for k in (self.state_key, self.action_key) if k}
@@ -193,6 +185,19 @@ class LeRobotDataset(EpisodeBounds):
                                        f" (the file has {len(times)} frames up to {times[-1]:.3f}s; truncated?)")
                 out[ep["from"]:ep["to"]] = frames[k]
         return out
+
+    def _cameras(self, tables: list[pa.Table]) -> None:
+        """The camera frames: decoded here (`_images`, key -> (N, H, W, 3) uint8), or located for reads on demand
+        (`_frames`, streaming); `image_shape`, the cameras' one shape."""
+        if self.streaming:
+            self._images, self._frames = {}, self._stream_cameras()
+            shapes = {k: tuple(self.features[k]["shape"]) for k in self.camera_keys}
+        else:
+            self._images = {k: self._load_camera(k, tables) for k in self.camera_keys}
+            shapes = {k: v.shape[1:] for k, v in self._images.items()}
+        if len(set(shapes.values())) > 1:
+            raise ValueError(f"cameras differ in shape {shapes}; pass camera_keys= to pick same-shaped ones")
+        self.image_shape = next(iter(shapes.values()), (0, 0, 3))
 
     def _stream_cameras(self):
         """Where each camera frame lives (video: file and time; PNG column: file and row), for reads on demand."""

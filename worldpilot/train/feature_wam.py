@@ -35,15 +35,17 @@ PRETRAINED_WAM_ENCODER = Path(__file__).resolve().parents[1] / "pretrained" / "t
 
 def train_action_model(args, out: Path) -> Path:
     """Part 1: `worldpilot train --preset baseline` into out/action; -> its checkpoint directory."""
-    from worldpilot.train.trainer import TrainConfig, TrainRun, train
+    from worldpilot.train.trainer import ModelOptions, TrainConfig, TrainRun, train
 
     run = out / "action"
     optim = TrainConfig(steps=args.action_steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                         save_every=max(50, args.action_steps // 10))
-    job = TrainRun(data=args.data, out=str(run), key_map=args.key_map, preset="baseline", encoder=str(args.encoder),
-                   feature_cache=str(out / "features"), lead_weight=args.lead_weight, lead_steps=args.lead_steps,
-                   action_horizon=args.traj_len, optim=optim, resume=(run / "state" / "state.json").exists(),
-                   device="cpu", threads=args.threads, quiet=args.no_progress)
+    model = ModelOptions(encoder=str(args.encoder), lead_weight=args.lead_weight, lead_steps=args.lead_steps,
+                         action_horizon=args.traj_len)
+    job = TrainRun(data=args.data, out=str(run), key_map=args.key_map, preset="baseline",
+                   feature_cache=str(out / "features"), model=model, optim=optim,
+                   resume=(run / "state" / "state.json").exists(), device="cpu", threads=args.threads,
+                   quiet=args.no_progress)
     train(job)
     return run / "checkpoint"
 

@@ -28,7 +28,7 @@ from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.train import distributed as D
 from worldpilot.train.loader import BatchLoader, PrefetchedBatches
-from worldpilot.train.run_config import TrainConfig, TrainRun, add_arguments, run_from_args  # noqa: F401 - the API
+from worldpilot.train.run_config import ModelOptions, TrainConfig, TrainRun, add_arguments, run_from_args  # noqa: F401 - the API
 from worldpilot.train.run_log import RunLog, snapshot
 from worldpilot.train.state import TrainState, ema_update
 
@@ -68,7 +68,7 @@ def _train(job: TrainRun, info, strategy) -> Path:
     tc = job.optim
     out = Path(job.out)
     ds = training_dataset(job)
-    priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam, job.uncertainty_gate)
+    priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam, job.model.uncertainty_gate)
     image_size = int(ds[0]["images"].shape[1])
     encoder = _pretrained_encoder(job)
     cfg = _model_config(job, ds, prior_info, image_size, None if encoder is None else encoder[1])
@@ -109,12 +109,12 @@ def training_dataset(job: TrainRun):
 
     if job.extra_data:
         _check_extra_data(job)
-    ds = LeRobotDataset(job.data, action_horizon=job.action_horizon, key_map=job.key_map, streaming=job.streaming)
+    ds = LeRobotDataset(job.data, action_horizon=job.model.action_horizon, key_map=job.key_map, streaming=job.streaming)
     if not job.extra_data:
         return ds
     from worldpilot.data.concat import ConcatDataset
 
-    extras = [LeRobotDataset(d, action_horizon=job.action_horizon, key_map=job.key_map, streaming=job.streaming)
+    extras = [LeRobotDataset(d, action_horizon=job.model.action_horizon, key_map=job.key_map, streaming=job.streaming)
               for d in job.extra_data]
     return ConcatDataset([ds, *extras], [str(job.data), *job.extra_data])
 
@@ -135,12 +135,12 @@ def _check_extra_data(job: TrainRun) -> None:
 
 
 def _pretrained_encoder(job: TrainRun) -> tuple[dict, dict] | None:
-    """(weights, encoder.json) of `job.encoder`, read and hash-checked once; None without one."""
-    if not job.encoder:
+    """(weights, encoder.json) of `job.model.encoder`, read and hash-checked once; None without one."""
+    if not job.model.encoder:
         return None
     from worldpilot.train.pretrain_encoder import load_encoder
 
-    return load_encoder(job.encoder)
+    return load_encoder(job.model.encoder)
 
 
 def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, world_size: int) -> tuple[dict, dict]:
@@ -154,13 +154,13 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     if job.extra_data:  # only then, so that a one-dataset run records and resumes as before
         extra["extra_datasets"] = list(job.extra_data)
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
-                "shift_aug": job.shift_aug, "encoder": job.encoder,
+                "shift_aug": job.shift_aug, "encoder": job.model.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
     if job.key_map:
         settings["key_map"] = job.key_map
     if job.extra_data:
         settings["extra_data"] = list(job.extra_data)
-    if job.stale_prior:  # only then, so that runs from before the option resume as they were
+    if job.model.stale_prior:  # only then, so that runs from before the option resume as they were
         settings["stale"] = list(job.stale)
     if job.view_swap:  # the same
         settings["view_swap"] = job.view_swap
@@ -248,37 +248,26 @@ def _model_config(job: TrainRun, ds, prior_info: dict, image_size: int, enc_meta
     if enc_meta is not None:  # a pretrained encoder that reads the hand state fixes its width
         hand_dim = int(enc_meta["backbone"].get("hand_state_dim", 0))
         if hand_dim and hand_dim != ds.state_dim:
-            raise UserError(f"train: --encoder {job.encoder} reads a proprio state of width {hand_dim}, the dataset's "
+            raise UserError(f"train: --encoder {job.model.encoder} reads a proprio state of width {hand_dim}, the dataset's "
                              f"observation.state has width {ds.state_dim}; pretrain an encoder with --no-hand-state")
         hand = {"hand_state_dim": hand_dim}
     return make_config(job.preset, job.size, action_dim=ds.action_dim, state_dim=ds.state_dim,
-                       action_horizon=job.action_horizon,
-                       backbone=dict(kind=job.backbone, hf_path=job.hf_path, freeze=job.freeze_backbone,
-                                     patch=job.patch, num_views=len(ds.camera_keys), image_size=image_size, **hand,
-                                     **(dict(encoder_path=str(job.encoder), freeze_encoder=not job.tune_encoder)
-                                        if job.encoder else {})),
-                       head=dict(state_dropout=job.state_dropout, lead_weight=job.lead_weight,
-                                 lead_steps=job.lead_steps),
-                       flow=dict(min_one_minus_tau=job.min_one_minus_tau),
-                       steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=job.dropout,
-                                     dropout_mode=job.dropout_mode,
-                                     trajectory_rate=prior_info.get("trajectory_rate"),
-                                     max_prior_age=job.stale_prior, uncertainty_gate=job.uncertainty_gate))
+                       **job.model.overrides(len(ds.camera_keys), image_size, hand, prior_info))
 
 
 def _build_model(job: TrainRun, cfg, seed: int, encoder: tuple[dict, dict] | None):
     """The initial policy: the same weights on every rank (seeded here), the tiny backbone's encoder from
-    `encoder` = (weights, encoder.json) of `job.encoder`."""
+    `encoder` = (weights, encoder.json) of `job.model.encoder`."""
     from worldpilot.model.world_pilot import WorldPilot
 
     torch.manual_seed(seed)  # identical initial weights on every rank
     model = WorldPilot(cfg)
     if encoder is not None:
-        if job.backbone != "tiny":
+        if job.model.backbone != "tiny":
             raise UserError("train: --encoder is for the tiny backbone (an hf VLM is pretrained already)")
         from worldpilot.train.pretrain_encoder import check_encoder_config
 
-        check_encoder_config(encoder[1], cfg.backbone, Path(job.encoder) / "encoder.json")
+        check_encoder_config(encoder[1], cfg.backbone, Path(job.model.encoder) / "encoder.json")
         model.load_encoder(encoder[0])
     return model
 
