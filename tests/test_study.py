@@ -258,3 +258,19 @@ def test_the_orderings_carry_a_holm_adjusted_verdict(tmp_path):
     assert full["verdict"] == "reproduces"  # 0.9 against 0.5 survives any correction
     md = (tmp_path / "study.md").read_text()
     assert "| p (Holm) | verdict |" in md and "Holm's correction" in md
+
+
+def test_a_cell_still_evaluating_is_left_out_of_the_report(tmp_path):
+    """A study directory's cell whose eval/results.json is not written yet (its evaluation running, part of its
+    episodes in eval/episodes.jsonl) is not reported on that part."""
+    recs = [{"key": f"id/0/{i}/0", "group": "id", "level": 0, "episode": i, "task": "push", "success": True,
+             "steps": 20} for i in range(4)]
+    for name, finished in (("baseline", True), ("full", False)):
+        d = tmp_path / "cells" / f"{name}_s0" / "eval"
+        d.mkdir(parents=True)
+        (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+        if finished:
+            (d / "results.json").write_text("{}")
+    assert main(["study", "--grid", "paper", "--out", str(tmp_path), "--seeds", "0", "--report-only"]) == 0
+    data = json.loads((tmp_path / "study.json").read_text())
+    assert sorted(data["cells"]) == ["baseline"]

@@ -99,10 +99,14 @@ SLIM_KEYS = ("key", "group", "level", "episode", "task", "success", "steps")  # 
 
 
 def _records(out: Path, name: str, seed: int) -> list[dict] | None:
-    """A cell's episodes: DIR/cells/<cell>_s<seed>/eval/episodes.jsonl of a study directory, or the slim
-    .../episodes.jsonl of an exported one (`--results`)."""
+    """A cell's episodes: DIR/cells/<cell>_s<seed>/eval/episodes.jsonl of a study directory once its evaluation
+    is finished (eval/results.json written; a cell still evaluating is left out, not reported on part of its
+    plan), or the slim .../episodes.jsonl of an exported one (`--results`)."""
     d = out / "cells" / f"{name}_s{seed}"
-    path = next((p for p in (d / "eval" / "episodes.jsonl", d / "episodes.jsonl") if p.is_file()), None)
+    if (d / "eval").is_dir():
+        path = d / "eval" / "episodes.jsonl" if (d / "eval" / "results.json").is_file() else None
+    else:
+        path = d / "episodes.jsonl" if (d / "episodes.jsonl").is_file() else None
     if path is None:
         return None
     recs = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
