@@ -5,8 +5,9 @@ nesting `ModelOptions` (the policy's model and loss options, mapped onto `ModelC
 Every field carries its default, its help and, where it is not the field's name, its flag (`setting(...)`); the
 command line is derived from the three dataclasses (`add_arguments`, `run_from_args`), so a setting is one field:
 its flag, default and help come with it, and the trainer reads it as `job.model.lead_weight`. A small generator of
-our own rather than tyro or draccus: those are not installed here (no network beyond the package index at build
-time, and the CLI must keep every flag name it had); what it needs is 40 lines below.
+our own rather than tyro or draccus: either would be a new dependency for one command, and spells nested flags its
+own way (`--model.lead-weight`), where every flag name the demo, the study and users type must stay as it was;
+what it needs is the 40 lines below.
 """
 
 from __future__ import annotations
