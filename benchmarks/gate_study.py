@@ -108,12 +108,6 @@ def _rate(recs: list[dict], group: str, level: int | None = None) -> str:
     return report.format_cell(report.cell(ok, len(sel)))
 
 
-def _diff_cell(d: dict | None) -> str:
-    if d is None:
-        return "—"
-    return f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
-
-
 def table(recs: dict[str, list[dict]], columns: list[tuple[str, int | None]]) -> str:
     """Rows baseline / full / gated, then gated − full and gated − baseline (paired); columns (group, level)."""
     head = [g if lv is None else f"{g} {lv}" for g, lv in columns]
@@ -125,7 +119,7 @@ def table(recs: dict[str, list[dict]], columns: list[tuple[str, int | None]]) ->
         for g, lv in columns:
             a = [r for r in recs["gated"] if lv is None or r.get("level") == lv]
             b = [r for r in recs[other] if lv is None or r.get("level") == lv]
-            cells.append(_diff_cell(report.paired_difference(a, b).get(g)))
+            cells.append(report.format_diff(report.paired_difference(a, b).get(g)))
         lines.append(f"| gated − {other}, paired | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -12,18 +12,18 @@ success of both on those shared episodes, so a control evaluated on a subset of 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from worldpilot.eval.report import paired_difference
+from worldpilot.eval.compare import CompareError, load_eval
+from worldpilot.eval.report import format_diff, paired_difference
 
 
 def records(d: Path) -> list[dict]:
-    path = d / "episodes.jsonl"
-    if not path.is_file():
-        sys.exit(f"paired: {path} not found (an `eval --out` directory holds it)")
-    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    try:
+        return load_eval(d)[1]
+    except CompareError as e:
+        sys.exit(str(e).replace("compare:", "paired:", 1))
 
 
 def rate(recs: list[dict], keys: set[str], perturbed: bool) -> float:
@@ -34,10 +34,8 @@ def rate(recs: list[dict], keys: set[str], perturbed: bool) -> float:
 def row(name_a: str, a: list[dict], name_b: str, b: list[dict]) -> str:
     keys = {r["key"] for r in a} & {r["key"] for r in b}
     d = paired_difference([r for r in a if r["key"] in keys], [r for r in b if r["key"] in keys])
-    cell = lambda g: (f"{100 * d[g]['diff']:+.1f} [{100 * d[g]['ci95'][0]:+.1f}, {100 * d[g]['ci95'][1]:+.1f}]"  # noqa: E731
-                      if g in d else "—")
     return (f"| {name_a} − {name_b} | {len(keys)} | {rate(a, keys, False):.1f} / {rate(b, keys, False):.1f} | "
-            f"{rate(a, keys, True):.1f} / {rate(b, keys, True):.1f} | {cell('id')} | {cell('total')} |")
+            f"{rate(a, keys, True):.1f} / {rate(b, keys, True):.1f} | {format_diff(d.get('id'))} | {format_diff(d.get('total'))} |")
 
 
 GROUPS = ("id", "camera", "robot", "language", "light", "background", "noise", "layout")

@@ -122,8 +122,7 @@ def _run(args, s: Setting) -> dict:
 
 
 def _diff(a: list[dict], b: list[dict]) -> str:
-    d = report.paired_difference(a, b)["total"]
-    return f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+    return report.format_diff(report.paired_difference(a, b)["total"])
 
 
 def _cells(r: dict, base: dict, full: dict) -> list[str]:

@@ -65,7 +65,6 @@ class ConcatDataset(EpisodeBounds):
                              f"{len(datasets)} datasets and {len(names)} names")
         check_compatible(datasets, names)
         self.datasets, self.names = list(datasets), list(names)
-        self.close_files = lambda: [d.close_files() for d in self.datasets]  # streaming: before forking workers
         first = datasets[0]
         self.fps, self.action_horizon = first.fps, first.action_horizon
         self.camera_keys, self.camera_names = list(first.camera_keys), list(first.camera_names)

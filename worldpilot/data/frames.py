@@ -4,14 +4,14 @@ A video camera's frame is found by seeking its mp4 to the keyframe at or before 
 to it (LeRobot writes a keyframe every 2 frames, so one or two frames are decoded per read); the frames decoded on
 the way are kept in a small LRU cache, so neighbours and the other camera's frame cost little. An image camera
 (PNG bytes in the data parquet) reads its file's column once into a small LRU of files and decodes one PNG per
-read. Open files and caches are per process: a DataLoader worker opens its own. A frame that cannot be decoded
-raises `DatasetError` naming the file, the episode and the frame.
+read. Open files and caches are per process and are not pickled: a DataLoader worker (spawned, train/loader.py:
+FFmpeg's threads do not survive a fork) opens its own. A frame that cannot be decoded raises `DatasetError` naming
+the file, the episode and the frame.
 """
 
 from __future__ import annotations
 
 import io
-import os
 from collections import OrderedDict
 from pathlib import Path
 
@@ -38,8 +38,8 @@ class _Lru(OrderedDict):
 
 
 def _open_video(path: Path):
-    """An mp4 for frame-by-frame reads: one decoding thread (a read decodes one or two frames, and FFmpeg's
-    decoder threads do not survive the fork of a DataLoader worker: a decoder opened with them hangs there)."""
+    """An mp4 for frame-by-frame reads, on one decoding thread: a read decodes one or two frames, where frame
+    threads would only add latency, and each DataLoader worker is a process of its own."""
     import av
 
     container = av.open(str(path))
@@ -60,31 +60,15 @@ class StreamingFrames:
         self._init_caches()
 
     def _init_caches(self) -> None:
-        self._pid = os.getpid()
         self._containers = _Lru(self.open_files, on_evict=lambda c: c.close())
         self._frames = _Lru(self.cached_frames)
         self._columns = _Lru(2)
 
-    def _own_caches(self) -> None:
-        """A forked process (a DataLoader worker) must not touch its parent's open decoders (their threads did not
-        come along): it keeps them unreferenced-but-alive and opens its own."""
-        if self._pid != os.getpid():
-            self._inherited = (getattr(self, "_inherited", ()), self._containers)  # never closed here
-            self._init_caches()
-
     def __getstate__(self):  # a worker process opens its own files
-        return {k: v for k, v in self.__dict__.items()
-                if k not in ("_containers", "_frames", "_columns", "_inherited", "_pid")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("_containers", "_frames", "_columns")}
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._init_caches()
-
-    def close(self) -> None:
-        """Close the open videos (their decoder threads end): call before forking worker processes, which must
-        not inherit a decoder mid-use; the next read reopens what it needs."""
-        for c in self._containers.values():
-            c.close()
         self._init_caches()
 
     def set_positions(self, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
@@ -102,7 +86,6 @@ class StreamingFrames:
         return f"episode {int(self._where[0][i])} frame {int(self._where[1][i])}"
 
     def read(self, key: str, i: int) -> np.ndarray:
-        self._own_caches()
         if key in self._video:
             files, fid, sec = self._video[key]
             return self._video_frame(files[fid[i]], float(sec[i]), key, i)

@@ -243,11 +243,6 @@ class LeRobotDataset(EpisodeBounds):
     def __len__(self) -> int:
         return self.num_frames
 
-    def close_files(self) -> None:
-        """Streaming: close the open video files (before forking DataLoader workers); a no-op in RAM."""
-        if self.streaming:
-            self._frames.close()
-
     def frame_images(self, i: int) -> np.ndarray:
         """(V, H, W, 3) uint8, cameras in `camera_keys` order."""
         if not self.camera_keys:

@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 
 from worldpilot.errors import UserError
-from worldpilot.eval.report import TABLE_COLUMNS, cell, format_cell, paired_difference
+from worldpilot.eval.report import TABLE_COLUMNS, cell, format_cell, format_diff, paired_difference
 
 
 class CompareError(UserError):
@@ -101,9 +101,7 @@ def markdown(res: dict, name_a: str, name_b: str) -> str:
     for name, side in ((name_a, "a"), (name_b, "b")):
         lines.append(f"| {name} | " + " | ".join(format_cell(res[side].get(k)) for k, _ in cols) + " |")
     d = res["diff"]
-    cellf = lambda k: (f"{100 * d[k]['diff']:+.1f} [{100 * d[k]['ci95'][0]:+.1f}, {100 * d[k]['ci95'][1]:+.1f}]"  # noqa: E731
-                       if k in d else "—")
-    lines.append(f"| {name_a} − {name_b} | " + " | ".join(cellf(k) for k, _ in cols) + " |")
+    lines.append(f"| {name_a} − {name_b} | " + " | ".join(format_diff(d.get(k)) for k, _ in cols) + " |")
     p = d.get("total", d["all"])["p"]
     return (f"Success in % ± half the 95 % Wilson interval; the difference on {res['episodes']} paired episodes "
             f"(95 % bootstrap interval; Total's two-sided p = {p:.3g}):\n\n" + "\n".join(lines) + "\n")

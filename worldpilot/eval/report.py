@@ -144,13 +144,17 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     return adjusted
 
 
+def format_diff(d: dict | None) -> str:
+    """One paired difference (`paired_difference`'s group entry) in points with its 95 % interval; — without one."""
+    return "—" if not d else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+
+
 def paired_markdown(diff: dict, name_a: str, name_b: str) -> str:
     """One row of `name_a − name_b` in points with the paired 95 % interval, in the table's column order."""
     cols = [(k, t) for k, t in TABLE_COLUMNS if k in diff]
     head = "| difference | " + " | ".join(t for _, t in cols) + " |"
     sep = "| --- | " + " | ".join("---:" for _ in cols) + " |"
-    cells = [f"{100 * diff[k]['diff']:+.1f} [{100 * diff[k]['ci95'][0]:+.1f}, {100 * diff[k]['ci95'][1]:+.1f}]"
-             for k, _ in cols]
+    cells = [format_diff(diff[k]) for k, _ in cols]
     return "\n".join([head, sep, f"| {name_a} − {name_b} | " + " | ".join(cells) + " |"])
 
 

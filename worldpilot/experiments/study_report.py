@@ -141,11 +141,6 @@ def _pct(c: dict | None) -> str:
     return "—" if not c or not c.get("episodes") or c.get("success_rate") is None else report.format_cell(c)
 
 
-def _fmt(d: dict | None) -> str:
-    """A paired difference of Total in points with its 95 % interval; — without pairs."""
-    return "—" if not d else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
-
-
 def _differences(pooled: dict[str, list[dict]]):
     """diff(a, b): Total of row a minus row b on the same episodes (None without pairs), each pair bootstrapped
     once however many tables ask for it."""
@@ -196,14 +191,14 @@ def _orderings(pooled: dict[str, list[dict]], diff) -> tuple[str, list[dict]]:
     for r in rows:
         claim = f"{r['a']} > {r['b']}" if r["kind"] == "paper" else f"{r['a']} vs {r['b']} (control)"
         paper = "—" if r["paper_diff"] is None else f"{r['paper_diff']:+.1f}"
-        lines.append(f"| {claim} | {_fmt(r['diff'])} | {paper} | {r['raw_verdict']} | {r['p_holm']:.3f} | "
+        lines.append(f"| {claim} | {report.format_diff(r['diff'])} | {paper} | {r['raw_verdict']} | {r['p_holm']:.3f} | "
                      f"{r['verdict']} |")
     return "\n".join(lines) + "\n", rows
 
 
 def _control_notes(rows: list[dict]) -> str:
     """What each data-breadth control in `rows` (the orderings' records) asks, and what this grid says."""
-    lines = [f"- `{r['a']}` vs `{r['b']}`: {CONTROL_QUESTIONS[(r['a'], r['b'])]} {_fmt(r['diff'])}: {r['verdict']}."
+    lines = [f"- `{r['a']}` vs `{r['b']}`: {CONTROL_QUESTIONS[(r['a'], r['b'])]} {report.format_diff(r['diff'])}: {r['verdict']}."
              for r in rows if r["kind"] == "control"]
     if not lines:
         return ""
@@ -233,7 +228,7 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     summaries = {n: sm for n, per in records.items() if (sm := cell_summary(per)) is not None}
     pooled = {n: [r for rs in per.values() for r in rs or []] for n, per in records.items()}
     diff = _differences(pooled)
-    diffs = {n: "—" if n == "baseline" else _fmt(diff(n, "baseline")) for n in summaries}
+    diffs = {n: "—" if n == "baseline" else report.format_diff(diff(n, "baseline")) for n in summaries}
     data = {**meta, "seeds": seeds, "cells": summaries}
     parts = [f"# World Pilot study (grid `{meta.get('grid')}`, seeds {seeds})\n",
              "Success in % ± half the 95 % Wilson interval over every episode of every seed; the paired difference "

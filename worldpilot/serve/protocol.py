@@ -160,9 +160,9 @@ def _parse(msg, spec: ObsSpec) -> Request:
         raise RequestError("message", "bad_message", f"expected a msgpack map (the observation), found {type(msg).__name__}")
     msg = {(k.decode() if isinstance(k, bytes) else k): v for k, v in msg.items()}
     if spec.request_keys:  # another client's names for our fields (errors name the key the client sent)
-        renamed = {}
+        renamed, keys = {}, dict(spec.request_keys)
         for key, v in msg.items():
-            ours = dict(spec.request_keys).get(key, key)
+            ours = keys.get(key, key)
             if ours in renamed:
                 raise RequestError(key, "conflict", f"{key!r} and another key both give {ours!r}; send one")
             renamed[ours] = v

@@ -28,6 +28,7 @@ from websockets.asyncio.server import serve
 from worldpilot import msgpack_numpy
 from worldpilot.serve.protocol import RequestError
 from worldpilot.types import Observation, ShapeError
+from worldpilot.wam.common import is_remote
 from worldpilot.wam.remote import CONFIG_KEYS, PROTOCOL_VERSION, prior_to_reply
 
 log = logging.getLogger("worldpilot.serve_wam")
@@ -189,7 +190,7 @@ def run(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    if str(args.wam).startswith(("ws://", "wss://")):
+    if is_remote(args.wam):
         from worldpilot.errors import UserError
 
         raise UserError("serve-wam --wam: expected a WAM directory, found a server address (serve that one)")

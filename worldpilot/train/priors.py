@@ -7,8 +7,6 @@ trajectory's step rate relative to the policy (Align_K's time grid).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from worldpilot.errors import UserError
 
 UNCERTAINTY_DRAWS = 4  # the online WAM's draws for an uncertainty-gated policy trained without a cache
@@ -17,6 +15,7 @@ UNCERTAINTY_DRAWS = 4  # the online WAM's draws for an uncertainty-gated policy 
 def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool, need_image: bool,
                       seed: int = 0, need_uncertainty: bool = False):
     from worldpilot.wam.cache import PRIOR_FIELDS, PriorCache, PriorCacheError
+    from worldpilot.wam.common import wam_location
     from worldpilot.wam.source import CachedPriors, OnlineWam
     from worldpilot.wam.tiny_wam import load_wam
 
@@ -33,7 +32,7 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
         draws = UNCERTAINTY_DRAWS if need_uncertainty else 0
         return OnlineWam(model, cfg.num_steps, cfg.num_steps, seed, decode_images=need_image,
                          uncertainty_draws=draws), {
-            "latent_dim": cfg.token_dim, "wam_dir": _location(wam_dir), "steps": cfg.num_steps,
+            "latent_dim": cfg.token_dim, "wam_dir": wam_location(wam_dir), "steps": cfg.num_steps,
             "latent_step": cfg.num_steps, "action_free": cfg.action_free, "trajectory_rate": 1.0,
             "uncertainty_draws": draws}
 
@@ -64,8 +63,3 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
     fields = tuple(f for f in PRIOR_FIELDS if f in cache.fields
                    and (f != "image" or need_image) and (f != "uncertainty" or need_uncertainty))
     return CachedPriors(cache, fields), info
-
-
-def _location(wam: str) -> str:
-    """A WAM directory, resolved; a server address (ws://...) as given."""
-    return str(wam) if str(wam).startswith(("ws://", "wss://")) else str(Path(wam).resolve())

@@ -90,11 +90,13 @@ def check_files(directory: Path, meta: dict) -> None:
 
 
 def load_state(directory: Path, meta: dict, names: tuple[str, ...], optimizer: torch.optim.Optimizer | None = None,
-               device: str = "cpu") -> dict[str, dict[str, torch.Tensor]]:
+               device: str = "cpu", checked: bool = False) -> dict[str, dict[str, torch.Tensor]]:
     """The weight sets `names` of a state whose state.json is `meta` (from `read_state`, its settings checked by
-    the caller), after checking the files' hashes; `optimizer`, when given and saved, is loaded in place."""
+    the caller), after checking the files' hashes (`checked`: the caller did, `check_resume`); `optimizer`, when
+    given and saved, is loaded in place."""
     directory = Path(directory)
-    check_files(directory, meta)
+    if not checked:
+        check_files(directory, meta)
     out = {}
     for name in names:
         path = directory / f"{name}.safetensors"
@@ -167,7 +169,7 @@ def load_rng(directory: Path, info) -> None:
 
 def load_train_state(directory: Path, model, opt, ema: dict, settings: dict, info) -> TrainState:
     meta = check_resume(directory, settings)
-    tensors = load_state(directory, meta, ("model", "ema"), opt, device=info.device)
+    tensors = load_state(directory, meta, ("model", "ema"), opt, device=info.device, checked=True)
     model.load_state_dict(tensors["model"], strict=False)
     for k, v in tensors["ema"].items():
         ema[k].copy_(v)

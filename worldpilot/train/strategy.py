@@ -1,6 +1,6 @@
 """How the policy trainer lays a run over its devices: everything DDP and FSDP do differently, in one place.
 
-`Strategy.of(job, info)` gives `Ddp` (one process, or torchrun DDP: every rank a full replica) or `Fsdp` (FSDP2:
+`for_job(job, info)` gives `Ddp` (one process, or torchrun DDP: every rank a full replica) or `Fsdp` (FSDP2:
 parameters, gradients and AdamW moments sharded, train/fsdp.py). The trainer asks it, in order: `session()` (the
 process group's lifetime), `settings()` (what a --resume must match beyond the model), `wrap(model)` (the module
 whose forward is the loss; FSDP wraps after the loader is built, `wraps_first`), `resume(...)`, per step
@@ -48,14 +48,6 @@ class Ddp:
 
     def __init__(self, job, info):
         self.job, self.info = job, info
-
-    @staticmethod
-    def of(job, info) -> Ddp:
-        """The strategy `job.strategy` names, its options checked."""
-        from worldpilot.train import fsdp
-
-        fsdp.check_strategy(job.strategy, job.fsdp_param_dtype, job.activation_checkpointing, job.verify_sync)
-        return Fsdp(job, info) if job.strategy == "fsdp" else Ddp(job, info)
 
     @contextlib.contextmanager
     def session(self):
@@ -190,4 +182,9 @@ class Fsdp(Ddp):
         torch.distributed.barrier()
 
 
-Strategy = Ddp  # the base type: `Strategy.of(job, info)`
+def for_job(job, info) -> Ddp:
+    """The strategy `job.strategy` names (a `Ddp`, or its subclass `Fsdp`), its options checked."""
+    from worldpilot.train import fsdp
+
+    fsdp.check_strategy(job.strategy, job.fsdp_param_dtype, job.activation_checkpointing, job.verify_sync)
+    return Fsdp(job, info) if job.strategy == "fsdp" else Ddp(job, info)

@@ -54,10 +54,10 @@ def build_priors(dataset, preset: str, priors: str | None = None, wam: str | Non
 
 def train(job: TrainRun) -> Path:
     """Train `job` into `job.out`; -> the run directory (RUN/checkpoint is the policy to evaluate or serve)."""
-    from worldpilot.train.strategy import Strategy
+    from worldpilot.train import strategy as S
 
     info = D.init_distributed(job.device)
-    strategy = Strategy.of(job, info)
+    strategy = S.for_job(job, info)
     with strategy.session():
         return _train(job, info, strategy)
 
@@ -166,7 +166,7 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
         settings["view_swap"] = job.view_swap
         if job.view_swap_views != "all":
             settings["view_swap_views"] = job.view_swap_views
-    return extra, settings  # the strategy adds its own (Strategy.settings)
+    return extra, settings  # the strategy adds its own (its settings())
 
 
 def _start_or_resume(job: TrainRun, strategy, model, opt, ema: dict, settings: dict, info) -> TrainState:

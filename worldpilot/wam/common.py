@@ -1,4 +1,5 @@
-"""What both embedded WAM kinds share: the checkpoint format name, its error, and the per-frame noise seed."""
+"""What both embedded WAM kinds share: the checkpoint format name, its error, the per-frame noise seed, and how a
+`--wam` value names a server (`ws://HOST:PORT`, wam/remote.py) rather than a directory."""
 
 from __future__ import annotations
 
@@ -9,6 +10,18 @@ FORMAT = "worldpilot-wam/1"  # wam.json's "format", whatever the kind
 
 class WamCheckpointError(UserError, RuntimeError):
     pass
+
+
+def is_remote(location) -> bool:
+    """Whether a --wam value is a `worldpilot serve-wam` address rather than a directory."""
+    return isinstance(location, str) and location.startswith(("ws://", "wss://"))
+
+
+def wam_location(location) -> str:
+    """What a run records as its WAM: a directory resolved to an absolute path, a server address as given."""
+    from pathlib import Path
+
+    return str(location) if is_remote(str(location)) else str(Path(location).resolve())
 
 
 def config_from_dict(cls, d: dict):

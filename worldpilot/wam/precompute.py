@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.wam.cache import CacheWriter
+from worldpilot.wam.common import wam_location
 from worldpilot.wam.source import OnlineWam
 from worldpilot.wam.tiny_wam import TinyWAM, load_wam
 
@@ -41,8 +42,7 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
     return {**extra,
         "source": "tiny-wam",
         "wam_hash": wam.hash,
-        "wam_dir": (None if wam_dir is None else str(wam_dir) if str(wam_dir).startswith(("ws://", "wss://"))
-                    else str(Path(wam_dir).resolve())),  # informational
+        "wam_dir": None if wam_dir is None else wam_location(wam_dir),  # informational
         "steps": int(steps),
         "latent_step": int(latent_step),
         "seed": int(seed),

@@ -51,11 +51,6 @@ class WamServerError(UserError, RuntimeError):
     """The WAM server could not be reached, stalled, closed the connection or refused a request."""
 
 
-def is_remote(location) -> bool:
-    """Whether a --wam value is a server address rather than a directory."""
-    return isinstance(location, str) and location.startswith(("ws://", "wss://"))
-
-
 def _parse(uri: str) -> tuple[str, float]:
     parts = urlsplit(uri)
     query = parse_qs(parts.query)
@@ -103,9 +98,7 @@ class RemoteWam:
             hello = msgpack_numpy.unpackb(self._ws.recv(timeout=self.connect_timeout_s))
         except TimeoutError:
             raise WamServerError(f"--wam {self.uri}: no handshake within {self.connect_timeout_s:g} s") from None
-        except (OSError, Exception) as err:  # refused, unreachable, closed during the handshake
-            if isinstance(err, WamServerError):
-                raise
+        except Exception as err:  # noqa: BLE001 - refused, unreachable, closed during the handshake
             raise WamServerError(f"--wam {self.uri}: cannot connect to the WAM server ({type(err).__name__}: "
                                  f"{err}); start it with `worldpilot serve-wam --wam DIR --port PORT`") from None
         self._pid = os.getpid()

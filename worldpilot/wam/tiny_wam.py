@@ -27,7 +27,7 @@ from torch import nn
 from worldpilot.fileio import atomic_write, read_format_json, sha256_file, write_json
 from worldpilot.model.flow_matching import FlowMatching
 from worldpilot.types import Observation, ShapeError, WamPrior
-from worldpilot.wam.common import FORMAT, WamCheckpointError, noise_seed  # noqa: F401 - re-exported
+from worldpilot.wam.common import FORMAT, WamCheckpointError, is_remote, noise_seed  # noqa: F401 - re-exported
 from worldpilot.wam.config import WamConfig
 from worldpilot.wam.dit import LatentDiT
 from worldpilot.wam.vae import ConvVAE
@@ -248,7 +248,7 @@ def load_wam(directory: str | Path, device: str | torch.device = "cpu", frozen: 
     """Rebuild a WAM from its directory (a TinyWAM, or a FeatureWAM when wam.json's 'kind' is 'feature'); verifies
     the weights' sha256. frozen: eval() + requires_grad False. A ws:// or wss:// address instead of a directory
     gives a `RemoteWam` (wam/remote.py): the WAM a `worldpilot serve-wam` process serves there."""
-    if isinstance(directory, str) and directory.startswith(("ws://", "wss://")):
+    if is_remote(directory):
         from worldpilot.wam.remote import RemoteWam
 
         return RemoteWam(directory)
