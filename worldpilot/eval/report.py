@@ -281,6 +281,83 @@ def results_markdown(res: dict, style: str = "pm") -> str:
     return "\n".join(parts) + "\n"
 
 
+# ---- LIBERO-Plus's released instances ------------------------------------------------------------------------
+
+PLUS_COLUMNS = [(k, n) for k, n in TABLE_COLUMNS if k != "id"]  # the benchmark's leaderboard: no ID column
+
+
+def plus_counts(records: Sequence[dict], cfg: dict) -> dict:
+    """Per category: the instances selected, run (a record), skipped (the simulator lacks what they need) and still
+    to run; `complete` only when every selected instance has a record (so a partial Total is never read as one)."""
+    planned = {d["axis"]: 0 for d in cfg["instances"]}
+    for d in cfg["instances"]:
+        planned[d["axis"]] += 1
+    out = {}
+    for key, _ in PLUS_COLUMNS[:-1]:
+        run = sum(1 for r in records if r["group"] == key)
+        skipped = sum(1 for d in cfg["skipped"] if d["axis"] == key)
+        out[key] = {"selected": planned.get(key, 0) + skipped, "run": run, "skipped": skipped}
+    needs: dict[str, int] = {}
+    from worldpilot.sim.libero.plus import need_kind
+
+    for d in cfg["skipped"]:
+        why = f"{d['axis']}: {need_kind(d['needs'])}"
+        needs[why] = needs.get(why, 0) + 1
+    selected = sum(c["selected"] for c in out.values())
+    return {"categories": out, "selected": selected, "run": len(records), "skipped": len(cfg["skipped"]),
+            "complete": len(records) == selected, "suites": cfg.get("suites"), "limit": cfg.get("limit"),
+            "instruction": cfg.get("instruction"), "root": cfg.get("root"), "skipped_needs": needs}
+
+
+def plus_table(results: Sequence[dict], labels: Sequence[str] | None = None, style: str = "pm") -> str:
+    """The benchmark's leaderboard: one row per results dict, Camera .. Layout and Total (every instance run, one
+    trial each), then a row of instances run / selected per category."""
+    head = ["Model"] + [n for _, n in PLUS_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([" --- "] + [" ---: "] * len(PLUS_COLUMNS)) + "|"]
+    for i, res in enumerate(results):
+        row = [labels[i] if labels is not None else _label(res)]
+        for key, _ in PLUS_COLUMNS:
+            row.append(format_cell(res.get("total") if key == "total" else res.get("groups", {}).get(key), style))
+        lines.append("| " + " | ".join(row) + " |")
+    counts = results[0].get("libero_plus", {})
+    if counts:
+        cats = counts["categories"]
+        row = ["instances run / selected"] + [f"{cats[k]['run']} / {cats[k]['selected']}" for k, _ in PLUS_COLUMNS[:-1]]
+        row.append(f"{counts['run']} / {counts['selected']}" + ("" if counts["complete"] else " (partial)"))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plus_markdown(res: dict, style: str = "pm") -> str:
+    """table.md of a `--suite libero-plus` evaluation: the leaderboard row, success by difficulty level, what was
+    skipped and why."""
+    c = res.get("libero_plus", {})
+    parts = [f"# LIBERO-Plus instances: {_label(res)}\n",
+             (f"Checkpoint `{res.get('checkpoint')}`; suites {', '.join(c.get('suites') or [])}; "
+              f"{c.get('run')} of {c.get('selected')} selected instances run, one trial each"
+              + (f" (at most {c['limit']} of each category's runnable instances, evenly spaced over its ids)" if c.get("limit") else "")
+              + f"; instruction: {c.get('instruction')}. Success in percent ± half the 95% Wilson interval; Total "
+              "pools every instance run, as the benchmark's Total does.\n"),
+             plus_table([res], style=style)]
+    if not c.get("complete", True):
+        parts.append(f"\n**Partial:** {c['selected'] - c['run']} selected instances have no result "
+                     f"({c['skipped']} skipped because this simulator lacks what they need); the Total covers the "
+                     "instances run only.\n")
+    axes = [k for k, _ in PLUS_COLUMNS[:-1] if res.get("groups", {}).get(k, {}).get("episodes")]
+    if axes:
+        parts.append("\n## Success by difficulty level (the benchmark's labels)\n")
+        parts.append("| Category | " + " | ".join(f"L{lv}" for lv in range(1, 6)) + " |")
+        parts.append("| --- |" + " ---: |" * 5)
+        for a in axes:
+            lv = res["groups"][a].get("levels", {})
+            parts.append(f"| {a} | " + " | ".join(format_cell(lv.get(str(k)), style) for k in range(1, 6)) + " |")
+    if c.get("skipped_needs"):
+        parts.append("\n## Skipped\n")
+        for why, n in c["skipped_needs"].items():
+            parts.append(f"- {n} instance(s): need {why}")
+    return "\n".join(parts) + "\n"
+
+
 # ---- plots --------------------------------------------------------------------------------------------------
 
 

@@ -45,9 +45,12 @@ class EpisodeSpec:
     seed: int  # scene + perturbation + noise seed of this episode
     base_seed: int = 0
     video: bool = False
+    instance: object = None  # a LIBERO-Plus `Instance` (worldpilot/sim/libero/plus.py): the benchmark's own condition
 
     @property
     def key(self) -> str:
+        if self.instance is not None:
+            return self.instance.key
         return episode_key(self.group, self.level, self.base_seed, self.episode)
 
 
@@ -157,7 +160,17 @@ class RolloutSettings:
 # ---- envs ------------------------------------------------------------------------------------------------------
 
 
+def plan_instances(instances, videos: int = 0) -> list[EpisodeSpec]:
+    """One episode per LIBERO-Plus instance (the benchmark's one trial), grouped under its category and
+    difficulty level; `videos` of them, spread evenly, are recorded."""
+    marked = set(np.linspace(0, len(instances) - 1, videos).round().astype(int).tolist()) if videos > 0 else set()
+    return [EpisodeSpec(inst.axis, inst.level, inst.id, inst.task, episode_seed(0, inst.axis, inst.level, inst.id), 0,
+                        i in marked, inst) for i, inst in enumerate(instances)]
+
+
 def make_perturbation(spec: EpisodeSpec):
+    if spec.instance is not None:
+        return spec.instance
     if spec.group == "id":
         return None
     return Perturbation(spec.group, spec.level, spec.seed)
@@ -375,7 +388,8 @@ def _frame(obs: dict) -> np.ndarray:
 def _finish(s: _Slot, settings: RolloutSettings) -> dict:
     spec = s.spec
     rec = {"key": spec.key, "group": spec.group, "level": spec.level, "episode": spec.episode,
-           "base_seed": spec.base_seed, "task": spec.task, "seed": spec.seed, "success": bool(s.success),
+           "base_seed": spec.base_seed, "task": spec.task,
+           **({"instance": spec.instance.name, "suite": spec.instance.suite} if spec.instance is not None else {}), "seed": spec.seed, "success": bool(s.success),
            "steps": s.t, "max_steps": s.max_steps, "instruction": s.env.instruction,
            "wall_s": round(time.perf_counter() - s.started, 3), "decisions": len(s.timing), "wam_calls": s.wam_calls,
            "timing": {name: [round(row[j], 3) for row in s.timing] for j, name in
@@ -384,6 +398,9 @@ def _finish(s: _Slot, settings: RolloutSettings) -> dict:
     if s.frames is not None:
         name = f"{spec.group}_L{spec.level}_s{spec.base_seed}_ep{spec.episode:03d}_{spec.task.replace('/', '-')}_" \
                f"{'success' if s.success else 'failure'}.mp4"
+        if spec.instance is not None:
+            name = f"{spec.instance.suite}_{spec.instance.id:05d}_{spec.group}_L{spec.level}_" \
+                   f"{'success' if s.success else 'failure'}.mp4"
         path = Path(settings.video_dir) / name
         write_video(path, s.frames)
         rec["video"] = str(path)

@@ -34,15 +34,17 @@ from worldpilot.eval.rollout import (
     RolloutSettings,
     open_policy,
     plan_episodes,
+    plan_instances,
     run_episodes,
     worker_main,
 )
 from worldpilot.fileio import write_json
 from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
 
-SUITES = ("tabletop", "metaworld", "libero")
+SUITES = ("tabletop", "metaworld", "libero", "libero-plus")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
-_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard", "prior_reuse")
+_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard", "prior_reuse",
+                "libero_plus")
 
 
 def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = "tabletop",
@@ -51,7 +53,8 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
              workers: int = 2, envs_per_worker: int = 4, videos: int = 4, max_steps: int | None = None,
              wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
              progress: bool = True, record_actions: bool = False, label: str | None = None,
-             shard: tuple[int, int] | None = None, prior=None, device: str = "cpu") -> dict:
+             shard: tuple[int, int] | None = None, prior=None, device: str = "cpu",
+             libero_plus: dict | None = None) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
@@ -61,18 +64,29 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     `prior`: a `worldpilot.runtime.prior_reuse.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior, its
     triggers, the WAM's stop step; None: the paper's fresh prior at every decision). An asynchronous plan is taken
     here (benchmarks/prior_budget.py measures it) but not offered by the CLI: what its policy gets depends on
-    timing, so such an evaluation does not repeat exactly. `device`: a checkpoint policy's (a run resumes on another)."""
+    timing, so such an evaluation does not repeat exactly. `device`: a checkpoint policy's (a run resumes on another).
+
+    `suite="libero-plus"`: the benchmark's released instances instead of the seeded axes, one episode each;
+    `libero_plus` = {"root": a clone of LIBERO-Plus, "suites": [...], "categories": [...], "limit": n or None,
+    "instruction": "benchmark" | "base"}, with `levels` the difficulty labels kept (worldpilot/sim/libero/plus.py).
+    Instances the installed simulator cannot build are listed as skipped and counted in the report."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
         raise ValueError(f"suite: expected one of {SUITES}, found {suite!r}")
     from worldpilot.sim.suites import get_suite
 
+    instances, skipped = None, []
+    if suite == "libero-plus":
+        instances, skipped = _plus_instances(libero_plus, levels)
+        tasks = sorted({i.task for i in instances}, key=get_suite(suite).all_tasks.index)
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
     source, checkpoint = _source(policy, wam_dir, server, device)
     reuse = _prior_reuse(source, prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
+    if instances is not None:
+        include_id, axes = False, sorted({i.axis for i in instances} | {i.axis for i in skipped}, key=AXES.index)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
         raise ValueError("nothing to evaluate: no axes and include_id=False")
@@ -87,9 +101,17 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
               "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,
               "shard": None if shard is None else list(shard), "prior_reuse": reuse,
               "plan": {"groups": groups, "levels": levels, "episodes": episodes, "seeds": seeds, "videos": videos}}
+    if instances is not None:
+        config = _with_instances(config, libero_plus, instances, skipped)
     config = _check_resume(out / "eval_config.json", config)
+    return _execute(out, config, source, settings, workers, envs_per_worker, torch_threads, progress, label)
 
-    plan = plan_episodes(tasks, groups, levels, episodes, seeds, videos)
+
+def _execute(out: Path, config: dict, source: PolicySource, settings: RolloutSettings, workers: int,
+             envs_per_worker: int, torch_threads: int, progress: bool, label: str | None) -> dict:
+    """Run what eval_config.json plans that out/episodes.jsonl lacks, then write the report."""
+    plan = _plan(config)
+    shard = config["shard"]
     if shard is not None:
         plan = plan[shard[0]::shard[1]]
     done = _read_done(out / "episodes.jsonl", plan)
@@ -107,6 +129,55 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     return _write_report(out, records, config, meta or {}, layout)
 
 
+def _plan(config: dict) -> list:
+    """The episodes an eval_config.json plans: the seeded axes' cells, or one per LIBERO-Plus instance."""
+    p = config["plan"]
+    if config.get("libero_plus"):
+        from worldpilot.sim.libero.plus import Instance
+
+        insts = [Instance(**{**d, "view": tuple(d["view"]), "needs": tuple(d["needs"])})
+                 for d in config["libero_plus"]["instances"]]
+        return plan_instances(insts, p["videos"])
+    return plan_episodes(config["tasks"], p["groups"], p["levels"], p["episodes"], p["seeds"], p["videos"])
+
+
+def _with_instances(config: dict, opts: dict, instances, skipped) -> dict:
+    """eval_config.json of a LIBERO-Plus evaluation: the selection, every instance planned and every one skipped, in
+    the form the file holds (tuples as lists), so a resumed run compares equal."""
+    config = {**config, "plan": {**config["plan"], "episodes": 1, "seeds": [0]},
+              "libero_plus": {**{k: v for k, v in opts.items() if k != "root"}, "root": str(Path(opts["root"]).resolve()),
+                              "instances": [dataclasses.asdict(i) for i in instances],
+                              "skipped": [{"key": i.key, "axis": i.axis, "level": i.level, "needs": list(i.needs)}
+                                          for i in skipped]}}
+    return json.loads(json.dumps(config))
+
+
+def _plus_instances(opts: dict | None, levels) -> tuple[list, list]:
+    """(runnable, skipped) LIBERO-Plus instances for `opts` (evaluate's `libero_plus`); prints one line per reason
+    an instance is skipped."""
+    from worldpilot.sim.libero import plus
+
+    if not opts or not opts.get("root"):
+        raise ValueError("--suite libero-plus: expected --libero-plus-root DIR (a clone of "
+                         "https://github.com/sylvestf/LIBERO-plus), found none")
+    cats = list(opts.get("categories") or plus.COLUMNS)
+    everything = plus.catalog(opts["root"], suites=opts.get("suites") or ("libero_object",), categories=cats,
+                              levels=tuple(levels), limit=opts.get("limit"),
+                              instruction=opts.get("instruction", "benchmark"))
+    run = [i for i in everything if i.runnable]
+    skipped = [i for i in everything if not i.runnable]
+    reasons: dict[tuple[str, str], int] = {}
+    for i in skipped:
+        why = plus.need_kind(i.needs)
+        reasons[(i.axis, why)] = reasons.get((i.axis, why), 0) + 1
+    for (axis, why), n in sorted(reasons.items()):
+        print(f"[libero-plus] skipping {n} {axis} instance(s): need {why}", file=sys.stderr)
+    if not run:
+        raise ValueError(f"--suite libero-plus: none of the {len(everything)} selected instances can run here "
+                         "(see the lines above)")
+    return run, skipped
+
+
 def _write_report(out: Path, records: list[dict], config: dict, meta: dict, layout: dict) -> dict:
     """results.json, table.md and the plots of `records` (in plan order) under `config` (eval_config.json's)."""
     plan, seeds = config["plan"], config["plan"]["seeds"]
@@ -117,8 +188,11 @@ def _write_report(out: Path, records: list[dict], config: dict, meta: dict, layo
                "action_horizon": meta.get("action_horizon"), "levels": plan["levels"],
                "axes": [g for g in plan["groups"] if g != "id"], "episodes_per_cell": plan["episodes"], **layout,
                "videos": sorted(r["video"] for r in records if r.get("video"))})
+    if config.get("libero_plus"):
+        results["libero_plus"] = report.plus_counts(records, config["libero_plus"])
     write_json(out / "results.json", results)
-    (out / "table.md").write_text(report.results_markdown(results))
+    (out / "table.md").write_text(report.plus_markdown(results) if config.get("libero_plus")
+                                  else report.results_markdown(results))
     report.plot_axes(results, out / "plots")
     return results
 
@@ -152,8 +226,7 @@ def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     if got != [(i, n) for i in range(n)]:
         raise ValueError(f"merge: expected the shards 0/{n} .. {n - 1}/{n} once each, found "
                          f"{', '.join(f'{i}/{m}' for i, m in got)}")
-    p = ref["plan"]
-    plan = plan_episodes(ref["tasks"], p["groups"], p["levels"], p["episodes"], p["seeds"], p["videos"])
+    plan = _plan(ref)
     done: dict[str, dict] = {}
     for d in dirs:
         done.update(_read_done(d / "episodes.jsonl", plan))
@@ -209,11 +282,20 @@ def _check_resume(path: Path, config: dict) -> dict:
         diff = _differing(old, config, _RESUME_KEYS)
         if diff:
             raise ValueError(f"{path.parent} holds an evaluation with other settings "
-                             f"({', '.join(f'{k}: {old.get(k)!r} vs {config.get(k)!r}' for k in diff)}); "
+                             f"({', '.join(_setting_diff(k, old.get(k), config.get(k)) for k in diff)}); "
                              "use another --out or delete it")
         return {**old, **config}
     write_json(path, config)
     return config
+
+
+def _setting_diff(key: str, old, new) -> str:
+    """`key: old vs new`, or for a LIBERO-Plus selection the fields that differ and the instance counts."""
+    if key == "libero_plus" and isinstance(old, dict) and isinstance(new, dict):
+        fields = [k for k in sorted(set(old) | set(new)) if k not in ("instances", "skipped") and old.get(k) != new.get(k)]
+        return (f"libero_plus: {', '.join(f'{k} {old.get(k)!r} vs {new.get(k)!r}' for k in fields) or 'the instances'}"
+                f" ({len(old.get('instances', []))} vs {len(new.get('instances', []))} instances)")
+    return f"{key}: {old!r} vs {new!r}"
 
 
 def _differing(a: dict, b: dict, keys) -> list[str]:
@@ -343,7 +425,8 @@ def _names(text: str) -> list[str]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, help="training run directory (RUN or RUN/checkpoint)")
-    p.add_argument("--suite", default="tabletop", choices=list(SUITES), help="benchmark suite")
+    p.add_argument("--suite", default="tabletop", choices=list(SUITES),
+                   help="benchmark suite; libero-plus: LIBERO-Plus's released instances (needs --libero-plus-root)")
     p.add_argument("--out", required=True, type=Path, help="evaluation directory (created, or resumed)")
     p.add_argument("--wam", default=None, help="WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), if the "
                    "checkpoint does not name one")
@@ -368,8 +451,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shard", type=_shard, default=None,
                    help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
                         "rank); join the n --out directories with --merge")
+    g = p.add_argument_group("LIBERO-Plus's released instances (--suite libero-plus; docs/libero.md)")
+    g.add_argument("--libero-plus-root", type=Path, default=None,
+                   help="a clone of https://github.com/sylvestf/LIBERO-plus (its asset archive unpacked or not)")
+    g.add_argument("--suites", type=_plus_suites, default=["libero_object"],
+                   help="comma-separated LIBERO suites whose instances run (default libero_object)")
+    g.add_argument("--categories", type=_plus_categories, default=None,
+                   help="comma-separated categories: camera, robot, language, light, background, noise, layout "
+                        "(default all); --levels keeps those difficulty labels")
+    g.add_argument("--limit", type=int, default=None,
+                   help="at most n of each (suite, category)'s runnable instances, evenly spaced over its ids "
+                        "(default: all); those that cannot run here are counted as skipped either way")
+    g.add_argument("--libero-plus-instruction", choices=["benchmark", "base"], default="benchmark",
+                   help="benchmark: the instruction the benchmark gives (built from the instance's file name, "
+                        "suffix included, except language instances); base: the task's own")
     p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
                    help="join the shard directories of one evaluation into --out (the tables of one unsharded run)")
+
+
+def _plus_suites(text: str) -> list[str]:
+    from worldpilot.sim.libero.plus import SUITES as PLUS_SUITES
+
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [n for n in names if n not in PLUS_SUITES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"expected some of {list(PLUS_SUITES)}, found {bad or text!r}")
+    return names
+
+
+def _plus_categories(text: str) -> list[str]:
+    from worldpilot.sim.libero.plus import COLUMNS
+
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [n for n in names if n not in COLUMNS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"expected some of {list(COLUMNS)}, found {bad or text!r}")
+    return names
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -385,7 +502,7 @@ def _shard(text: str) -> tuple[int, int]:
 def run(args) -> int:
     if args.merge:
         res = merge(args.merge, args.out)
-        print(report.comparison_table([res]))
+        print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
         print(f"merged {len(args.merge)} shards into {args.out / 'results.json'}, {args.out / 'table.md'}")
         return 0
     if args.checkpoint is None and args.server is None:
@@ -397,7 +514,10 @@ def run(args) -> int:
                    replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
                    torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
-                   prior=plan_from_args(args), device=args.device)
-    print(report.comparison_table([res]))
+                   prior=plan_from_args(args), device=args.device,
+                   libero_plus=None if args.suite != "libero-plus" else {
+                       "root": args.libero_plus_root, "suites": args.suites, "categories": args.categories,
+                       "limit": args.limit, "instruction": args.libero_plus_instruction})
+    print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0

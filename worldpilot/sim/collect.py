@@ -39,7 +39,8 @@ class CollectError(UserError):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES), help="benchmark suite")
+    p.add_argument("--suite", default="tabletop", choices=[s for s in SUITE_NAMES if s != "libero-plus"],
+                   help="benchmark suite (LIBERO-Plus instances are evaluation conditions: eval --suite libero-plus)")
     p.add_argument("--episodes", type=int, default=50, help="total number of episodes wanted in --out")
     p.add_argument("--out", required=True, type=Path, help="dataset directory (created, or resumed)")
     p.add_argument("--randomize", default=None, choices=["visual", "appearance"],

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-SUITE_NAMES = ("tabletop", "metaworld", "libero")
+SUITE_NAMES = ("tabletop", "metaworld", "libero", "libero-plus")
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,16 @@ def _libero() -> Suite:
                  LiberoEnv.metadata["render_fps"], "panda", heavy_envs=True)
 
 
-_BUILDERS = {"tabletop": _tabletop, "metaworld": _metaworld, "libero": _libero}
+def _libero_plus() -> Suite:
+    """LIBERO-Plus's released instances (worldpilot/sim/libero/plus.py): LIBERO's envs, every LIBERO task; an
+    evaluation's episodes carry their instance (eval --suite libero-plus --libero-plus-root DIR)."""
+    from dataclasses import replace
+
+    lib = _libero()
+    return replace(lib, name="libero-plus", default_tasks=lib.all_tasks)
+
+
+_BUILDERS = {"tabletop": _tabletop, "metaworld": _metaworld, "libero": _libero, "libero-plus": _libero_plus}
 _CACHE: dict[str, Suite] = {}
 
 

@@ -96,9 +96,14 @@ def write_bddl(base_path: str, categories) -> str:
     """A temporary BDDL file: `base_path`'s scene with `categories` added (the caller deletes it once built)."""
     with open(base_path) as f:
         text = f.read()
+    return write_text_bddl(add_objects(text, categories))
+
+
+def write_text_bddl(text: str) -> str:
+    """A temporary BDDL file holding `text` (the caller deletes it once built)."""
     fd, path = tempfile.mkstemp(prefix="worldpilot_layout_", suffix=".bddl")
     with os.fdopen(fd, "w") as f:
-        f.write(add_objects(text, categories))
+        f.write(text)
     return path
 
 

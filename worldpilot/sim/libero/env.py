@@ -18,6 +18,7 @@ project's `FastRenderer` on the robosuite simulator's MuJoCo model (robosuite's 
 from __future__ import annotations
 
 import os
+import re
 from typing import ClassVar
 
 import gymnasium as gym
@@ -25,7 +26,9 @@ import mujoco
 import numpy as np
 
 from worldpilot.sim.libero import distractors as LD
+from worldpilot.sim.libero import plus, plus_noise
 from worldpilot.sim.libero import scene as LS
+from worldpilot.sim.libero.plus import Instance
 from worldpilot.sim.libero.tasks import ALL_TASKS, check_task, instruction, paraphrase, split
 from worldpilot.sim.libero.tasks import max_steps as task_max_steps
 from worldpilot.sim.metaworld import scene as MS
@@ -60,9 +63,12 @@ def _bddl_path(task: str) -> str:
     return os.path.join(get_libero_path("bddl_files"), suite, f"{task.split('/', 1)[1]}.bddl")
 
 
-def _make_control_env(task: str, added: tuple[str, ...] = ()):
+def _make_control_env(task: str, added: tuple[str, ...] = (), bddl_file: str | None = None,
+                      init_file: str | None = None, styles: tuple[str, ...] = ()):
     """LIBERO's ControlEnv for `task` (with the layout axis's `added` object categories in its scene) without
-    robosuite's renderer or camera observables (we render), and the benchmark's initial states."""
+    robosuite's renderer or camera observables (we render), and the benchmark's initial states. `bddl_file` /
+    `init_file`: another BDDL and initial-state file (a LIBERO-Plus instance's, `plus.py`); `styles` = (problem
+    class, floor style, wall style): build the BDDL as that problem class with those styles."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         from libero.libero import get_libero_path
@@ -74,12 +80,25 @@ def _make_control_env(task: str, added: tuple[str, ...] = ()):
 
     suite, _ = split(task)
     name = task.split("/", 1)[1]
-    init = load_initial_states(os.path.join(get_libero_path("init_states"), suite, f"{name}.pruned_init"))
-    bddl = LD.write_bddl(_bddl_path(task), added) if added else _bddl_path(task)
+    if init_file is not None:  # a LIBERO-Plus clone's file (LIBERO's own format)
+        init = plus.load_states(init_file)
+    else:
+        init = np.asarray(load_initial_states(os.path.join(get_libero_path("init_states"), suite,
+                                                           f"{name}.pruned_init")))
+    base = bddl_file or _bddl_path(task)
+    extra = {}
+    if styles:
+        with open(base) as f:
+            text = re.sub(r"\(problem\s+[^)\s]+\)", f"(problem {styles[0]})", f.read(), count=1)
+        bddl = LD.write_text_bddl(text)
+        extra["scene_properties"] = {"floor_style": styles[1], "wall_style": styles[2]}
+    else:
+        bddl = LD.write_bddl(base, added) if added else base
     try:
-        env = ControlEnv(bddl_file_name=bddl, has_offscreen_renderer=False, use_camera_obs=False, hard_reset=False)
+        env = ControlEnv(bddl_file_name=bddl, has_offscreen_renderer=False, use_camera_obs=False, hard_reset=False,
+                         **extra)
     finally:
-        if added:
+        if added or styles:
             os.unlink(bddl)
     env.seed(0)
     env.reset()
@@ -105,7 +124,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.mesh_cell, self.lib, self._renderer = float(mesh_cell), None, None
         with open(_bddl_path(task)) as f:
             self.present = LD.scene_categories(f.read())  # the layout axis adds other objects than these
-        self._build(self._wanted(self.perturbation))
+        self.scene_file: str | None = None  # a LIBERO-Plus instance's own scene (BDDL), else the task's
+        self._build(self._wanted(self.perturbation), self._scene_of(self.perturbation))
         img = gym.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict({
             "agentview": img, "wrist": img,
@@ -118,15 +138,21 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self._t = 0
         self._noise_rng = np.random.default_rng(0)
 
-    def _build(self, added: tuple[str, ...]) -> None:
-        """(Re)build the simulator: the task's scene, with the layout axis's `added` object categories in it."""
+    def _build(self, added: tuple[str, ...], scene: tuple[str, str] | None = None) -> None:
+        """(Re)build the simulator: the task's scene, with the layout axis's `added` object categories in it, or
+        `scene` = (BDDL, initial-state file) of a LIBERO-Plus instance that has its own."""
         if self.lib is not None:
             self._renderer.close()
             self.lib.close()
-        self.lib, self.init_states = _make_control_env(self.task, added)
+        self.lib, self.init_states = _make_control_env(self.task, added, *(scene or (None, None, ())))
+        self.scene_file = scene[0] if scene else None
+        self._home_qpos = np.array(self.lib.env.robots[0].init_qpos, float)
         self.added, self.added_names = added, [LD.instance_name(c) for c in added]
         self.model, self.data = self.lib.sim.model._model, self.lib.sim.data._data
         self.model.vis.quality.offsamples = 0
+        self.agent_cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, LS.AGENT_CAMERA)
+        self._agent_default = (self.model.cam_pos[self.agent_cam].copy(), self.model.cam_quat[self.agent_cam].copy())
+        self.fixed_agentview = False  # True: the agentview is LIBERO's own camera (moved by an official instance)
         self.mesh_faces = LS.decimate_meshes(self.model, self.mesh_cell)  # before the renderer uploads them
         self._defaults = {k: getattr(self.model, k).copy() for k in LS.MUTABLE}
         self._headlight = MS.headlight(self.model)
@@ -140,11 +166,25 @@ class LiberoEnv(RenderedEnv, gym.Env):
 
     def _wanted(self, p) -> tuple[str, ...]:
         """The object categories the scene needs for perturbation `p`: the layout axis's added ones, else none."""
-        return LD.added_categories(self.task, p.level, self.present) if p is not None and p.axis == "layout" else ()
+        if p is None or isinstance(p, Instance) or p.axis != "layout":
+            return ()
+        return LD.added_categories(self.task, p.level, self.present)
+
+    @staticmethod
+    def _scene_of(p) -> tuple | None:
+        """(BDDL, initial-state file, styles) of a LIBERO-Plus instance; its BDDL only when it builds its own scene
+        (None: the task's)."""
+        if not isinstance(p, Instance):
+            return None
+        return (p.bddl if p.own_scene else None, p.init, tuple(p.styles))
 
     def rebuilds_for(self, perturbation) -> bool:
         """Whether a reset under `perturbation` rebuilds the scene (the eval's env pool prefers envs that do not)."""
-        return self._wanted(perturbation if perturbation is None or perturbation.active else None) != self.added
+        p = perturbation
+        if not isinstance(p, Instance) and p is not None and not p.active:
+            p = None
+        scene = self._scene_of(p)
+        return self._wanted(p) != self.added or (scene[0] if scene else None) != self.scene_file
 
     def _set_init(self, flat: np.ndarray) -> dict:
         """Put the scene into a saved initial state of the task's scene (the added objects, if any, where they are)."""
@@ -177,13 +217,17 @@ class LiberoEnv(RenderedEnv, gym.Env):
         k = (options or {}).get("init_state", ep_seed % len(self.init_states))
         if not 0 <= int(k) < len(self.init_states):
             raise ValueError(f"options['init_state']: expected 0..{len(self.init_states) - 1}, found {k}")
+        if self.rebuilds_for(p):  # the layout axis adds objects, an official instance its own scene (~6 s to build)
+            self._build(self._wanted(p), self._scene_of(p))
+        if isinstance(p, Instance):
+            return self._reset_instance(p, ep_seed)
         self.init_index = int(k)
-        if self.rebuilds_for(p):  # the layout axis adds objects: another scene (~6 s to build)
-            self._build(self._wanted(p))
         m = self.model
         for name, v in self._defaults.items():
             getattr(m, name)[:] = v
         MS.restore_headlight(m, self._headlight)
+        self._restore_agentview()
+        self.lib.env.robots[0].init_qpos = self._home_qpos.copy()
         self.lib.reset()
         gripper = self.lib.env.robots[0].gripper
         gripper.current_action = np.zeros(gripper.dof)  # robosuite keeps the last episode's (the settling differs)
@@ -200,6 +244,37 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.camera_pose = pose
         self._renderer.set_pose(pose)
         self._noise_rng = np.random.default_rng([ep_seed, 11] + ([p.seed] if p is not None else []))
+        self._t = 0
+        return self._obs(), self._info()
+
+    def _restore_agentview(self) -> None:
+        self.model.cam_pos[self.agent_cam], self.model.cam_quat[self.agent_cam] = self._agent_default
+        self.fixed_agentview = False
+
+    def _reset_instance(self, inst: Instance, ep_seed: int):
+        """A LIBERO-Plus instance, the way the benchmark runs it (LIBERO's evaluation loop): the robot variant's
+        initial joints set before the reset (robosuite puts the arm there and starts its controller from them),
+        then the instance's first saved initial state, then the settling steps; the agentview moved by its view,
+        its noise on every agentview frame, its instruction."""
+        m = self.model
+        for name, v in self._defaults.items():
+            getattr(m, name)[:] = v
+        MS.restore_headlight(m, self._headlight)
+        robot = self.lib.env.robots[0]
+        robot.init_qpos = plus.robot_init_qpos(inst.robot) if inst.robot else self._home_qpos.copy()
+        self.lib.reset()
+        gripper = robot.gripper
+        gripper.current_action = np.zeros(gripper.dof)
+        self.init_index = int(inst.init_index)
+        self.raw_obs = self._set_init(self.init_states[self.init_index])
+        for _ in range(SETTLE_STEPS):
+            self.raw_obs, _, _, _ = self.lib.step(SETTLE_ACTION)
+        pos, quat = plus.camera_pose(*self._agent_default, inst.view)
+        m.cam_pos[self.agent_cam], m.cam_quat[self.agent_cam] = pos, quat
+        self.fixed_agentview = True
+        mujoco.mj_forward(m, self.data)
+        self.instruction = inst.instruction
+        self._noise_rng = np.random.default_rng([ep_seed, 11, inst.id])
         self._t = 0
         return self._obs(), self._info()
 
@@ -275,9 +350,13 @@ class LiberoEnv(RenderedEnv, gym.Env):
     def _obs(self) -> dict:
         # mujoco.Renderer's frames are upright; robosuite's are upside down and the datasets turn those by 180
         # degrees, so the datasets' frames are ours mirrored left-right
-        agent = np.ascontiguousarray(self._renderer.render(self.data)[:, ::-1])
+        agent = self._renderer.render(self.data, self.agent_cam if self.fixed_agentview else None)
+        agent = np.ascontiguousarray(agent[:, ::-1])
         wrist = np.ascontiguousarray(self._renderer.render(self.data, self.wrist_cam)[:, ::-1])
-        if self.perturbation is not None:
+        if isinstance(self.perturbation, Instance):
+            if self.perturbation.noise:
+                agent = plus_noise.corrupt(agent, self.perturbation.noise, self._noise_rng)
+        elif self.perturbation is not None:
             agent = self.perturbation.corrupt_image(agent, self._noise_rng)
         return {"agentview": agent, "wrist": wrist, "state": self._state(), "instruction": self.instruction}
 
