@@ -1,74 +1,49 @@
 #!/usr/bin/env bash
-# One-GPU check of the CUDA paths (docs/scale.md), unattended, in about 5 minutes (at most 8) on one GPU:
-#   bf16 autocast training steps (DDP path, world of one), FSDP2 with bf16 parameters over nccl (torchrun, one
-#   process) including a sharded --resume, `precompute --device cuda`, `serve --device cuda` under load, and
-#   200 steps of `full` with the tiny backbone and with the tiny random Qwen3-VL (`--backbone hf`).
-# Prints throughput, peak GPU memory and a finite-loss check per run; the summary table is pasteable into the README.
+# The one-GPU check for a bare machine (docs/scale.md): the machine's own python3 and PyTorch, no `make install`;
+# transformers and what it imports come from a folder of wheels made here (benchmarks/gpu_check_wheels.sh). Runs
+# benchmarks/gpu_check.py: a Qwen3-VL-2B-shaped `full` under FSDP2 bf16 on one GPU, CPU-vs-CUDA and bf16-vs-fp32
+# loss checks, the WAM's decision latency; one table at the end. About 5 minutes, at most 8 (then it is stopped).
 #
-#   benchmarks/gpu_check.sh            # run it (first step: `make install`; installs nothing else)
-#   benchmarks/gpu_check.sh --dry-run  # print every step it would take, run nothing (works without a GPU)
-#   GPU_CHECK_OUT=DIR benchmarks/gpu_check.sh   # work directory (default runs/gpu_check; removed first)
+#   benchmarks/gpu_check.sh [--wheels DIR]              # on the GPU machine (DIR default .whl, if there)
+#   benchmarks/gpu_check.sh --dry-run [--wheels DIR]    # every step at toy sizes on the CPU (no GPU needed)
+#   PYTHON=/path/to/python3 GPU_CHECK_OUT=DIR ...       # another interpreter; work directory (default /tmp/gpu_check)
+#
+# The first step that fails ends it with one line (GPU_CHECK_TRACEBACK=1 for the traceback), so a rerun fits the
+# same loan.
 set -euo pipefail
-
-DRY=0
-for arg in "$@"; do
-  case "$arg" in
-    --dry-run) DRY=1 ;;
-    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
-    *) echo "gpu_check.sh: unknown argument '$arg' (expected --dry-run or --help)" >&2; exit 2 ;;
+DRY=()
+WHEELS=.whl
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --dry-run) DRY=(--dry-run) ;;
+    --wheels) WHEELS="$2"; shift ;;
+    -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+    *) echo "gpu_check.sh: unknown argument '$1' (expected --dry-run, --wheels DIR or --help)" >&2; exit 2 ;;
   esac
+  shift
 done
-
 cd "$(dirname "$0")/.."
-W="${GPU_CHECK_OUT:-runs/gpu_check}"
-PY=.venv/bin/python
-WP="$PY -m worldpilot.cli"
-TORCHRUN="$PY -m torch.distributed.run --standalone --nproc_per_node=1"
-STEP_TIMEOUT=300  # seconds any one step may take before the check fails
-T0=$(date +%s)
-N=0
-
-step() {  # step NAME COMMAND...: print it; run it (unless --dry-run) under a timeout, with its wall time
-  local name="$1"; shift
-  N=$((N + 1))
-  echo "### [$N] $name"
-  echo "+ $*"
-  if [ "$DRY" = 1 ]; then return 0; fi
-  local t=$(date +%s)
-  timeout "$STEP_TIMEOUT" "$@"
-  echo "    ($name: $(( $(date +%s) - t )) s)"
-}
-
-TRAIN_COMMON=(--data "$W/data" --priors "$W/priors" --preset full --batch-size 16 --log-every 20 --save-every 100
-              --warmup 20 --no-progress --device cuda)
-HF=(--backbone hf --hf-path "$W/tiny_qwen3vl")
-
-if [ "$DRY" = 0 ]; then rm -rf "$W"; fi
-step "install (make install; nothing else)" make install
-step "CUDA is visible to torch" $PY -c "import torch; assert torch.cuda.is_available(), 'torch.cuda.is_available() is False: a CPU torch build or no GPU'; print(torch.__version__, torch.version.cuda, torch.cuda.get_device_name(0), f'{torch.cuda.get_device_properties(0).total_memory / 1e9:.1f} GB'); print('bf16 supported:', torch.cuda.is_bf16_supported())"
-step "nccl all-reduce, one process via torchrun" $TORCHRUN -m worldpilot.train.distributed
-step "demonstrations (CPU, MuJoCo)" $WP collect --suite tabletop --episodes 24 --out "$W/data"
-step "tiny random Qwen3-VL directory (offline)" $PY tests/fixtures/hf_tiny.py "$W/tiny_qwen3vl"
-step "tiny WAM (CPU; the prior source only)" $WP train-wam --kind vae --data "$W/data" --out "$W/wam" --steps 60 --no-progress
-step "prior cache on the GPU" $WP precompute --wam "$W/wam" --data "$W/data" --out "$W/priors" --device cuda --no-progress
-step "full, tiny backbone, 200 steps, DDP path, bf16 autocast" \
-  $WP train "${TRAIN_COMMON[@]}" --steps 200 --out "$W/full_tiny"
-step "full, hf tiny Qwen3-VL, 200 steps, DDP path, bf16 autocast" \
-  $WP train "${TRAIN_COMMON[@]}" "${HF[@]}" --steps 200 --out "$W/full_hf"
-step "full, hf, FSDP2 bf16 params + activation checkpointing, nccl, 100 of 200 steps" \
-  $TORCHRUN -m worldpilot.cli train "${TRAIN_COMMON[@]}" "${HF[@]}" --strategy fsdp --fsdp-param-dtype bfloat16 \
-  --activation-checkpointing --steps 100 --out "$W/full_hf_fsdp"
-step "the same FSDP run resumed from its sharded state to 200 steps" \
-  $TORCHRUN -m worldpilot.cli train "${TRAIN_COMMON[@]}" "${HF[@]}" --strategy fsdp --fsdp-param-dtype bfloat16 \
-  --activation-checkpointing --steps 200 --resume --out "$W/full_hf_fsdp"
-step "serve --device cuda (the FSDP run's export), 2 clients x 50 requests" \
-  $PY benchmarks/serve_load.py --checkpoint "$W/full_hf_fsdp/checkpoint" --device cuda --clients 2 --requests 50 \
-  --out "$W/serve.json"
-step "summary (throughput, peak memory, finite losses)" \
-  $PY benchmarks/gpu_check_summary.py "$W/full_tiny" "$W/full_hf" "$W/full_hf_fsdp"
-
-if [ "$DRY" = 1 ]; then
-  echo "dry run: $N steps printed, none run"
+PY="${PYTHON:-python3}"
+W="${GPU_CHECK_OUT:-/tmp/gpu_check}"
+mkdir -p "$W"
+if [ -d "$WHEELS" ] && ls "$WHEELS"/*.whl >/dev/null 2>&1; then
+  todo=()
+  for f in "$WHEELS"/*.whl; do  # the machine's own numpy and torch stay (its PyTorch was built against them)
+    case "$(basename "$f")" in
+      numpy-*) "$PY" -c "import numpy" 2>/dev/null && continue ;;
+      torch-*) continue ;;
+    esac
+    todo+=("$f")
+  done
+  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$W/site" "${todo[@]}" \
+    || { echo "gpu_check: installing the wheels of $WHEELS into $W/site failed" >&2; exit 1; }
+  export PYTHONPATH="$W/site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 else
-  echo "gpu_check: all $N steps passed in $(( $(date +%s) - T0 )) s"
+  export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 fi
+"$PY" -c "import torch, numpy, transformers, tokenizers, safetensors, PIL" 2>/dev/null || {
+  echo "gpu_check: $PY lacks one of torch, numpy, transformers, tokenizers, safetensors, pillow; make the wheels here with" \
+       "benchmarks/gpu_check_wheels.sh PYTHON_VERSION DIR and pass --wheels DIR" >&2; exit 1; }
+export PYTHONUNBUFFERED=1 TOKENIZERS_PARALLELISM=false HF_HUB_OFFLINE=1
+timeout 480 "$PY" benchmarks/gpu_check.py "${DRY[@]}" --out "$W/results.json" || {
+  rc=$?; [ "$rc" = 124 ] && echo "gpu_check: stopped after 480 s" >&2; exit "$rc"; }

@@ -1,4 +1,4 @@
-"""The summary of benchmarks/gpu_check.sh: one markdown row per training run, from its RUN/log.jsonl.
+"""The summary of benchmarks/gpu_check_cli.sh: one markdown row per training run, from its RUN/log.jsonl.
 
     python benchmarks/gpu_check_summary.py RUN [RUN ...]
 

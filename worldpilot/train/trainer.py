@@ -226,7 +226,7 @@ def _fit(job: TrainRun, strategy, model, step_fn, loader, opt, params, ema: dict
             row = {"step": state.step, **{k: D.all_reduce_mean(v, info) for k, v in logs_acc.items()},
                    "lr": opt.param_groups[0]["lr"], "grad_norm": grad_norm, "samples_per_s": n_last / max(dt, 1e-9),
                    "train_s": time.perf_counter() - t_run}
-            if info.device.startswith("cuda"):  # this rank's peak, for benchmarks/gpu_check.sh
+            if info.device.startswith("cuda"):  # this rank's peak, for benchmarks/gpu_check_cli.sh
                 row["peak_mem_gb"] = torch.cuda.max_memory_allocated() / 1e9
             log.write(row)
             bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{row['samples_per_s']:.0f}")
