@@ -201,16 +201,16 @@ def _label(res: dict) -> str:
 
 
 def comparison_table(results: Sequence[dict], labels: Sequence[str] | None = None, style: str = "pm",
-                     first_column: str = "Model") -> str:
+                     first_column: str = "Model", columns=TABLE_COLUMNS) -> str:
     """Markdown shaped like the paper's Table 1: one row per results dict (labelled by its preset unless
-    `labels` are given), columns ID, the seven axes, Total; cells `rate ±half-width` in percent."""
+    `labels` are given), columns ID, the seven axes, Total (or `columns`); cells `rate ±half-width` in percent."""
     if labels is not None and len(labels) != len(results):
         raise ValueError(f"comparison_table: {len(labels)} labels for {len(results)} results")
-    head = [first_column] + [name for _, name in TABLE_COLUMNS]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([" --- "] + [" ---: "] * len(TABLE_COLUMNS)) + "|"]
+    head = [first_column] + [name for _, name in columns]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([" --- "] + [" ---: "] * len(columns)) + "|"]
     for i, res in enumerate(results):
         row = [labels[i] if labels is not None else _label(res)]
-        for key, _ in TABLE_COLUMNS:
+        for key, _ in columns:
             row.append(format_cell(res.get("total") if key == "total" else res.get("groups", {}).get(key), style))
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
@@ -312,13 +312,7 @@ def plus_counts(records: Sequence[dict], cfg: dict) -> dict:
 def plus_table(results: Sequence[dict], labels: Sequence[str] | None = None, style: str = "pm") -> str:
     """The benchmark's leaderboard: one row per results dict, Camera .. Layout and Total (every instance run, one
     trial each), then a row of instances run / selected per category."""
-    head = ["Model"] + [n for _, n in PLUS_COLUMNS]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([" --- "] + [" ---: "] * len(PLUS_COLUMNS)) + "|"]
-    for i, res in enumerate(results):
-        row = [labels[i] if labels is not None else _label(res)]
-        for key, _ in PLUS_COLUMNS:
-            row.append(format_cell(res.get("total") if key == "total" else res.get("groups", {}).get(key), style))
-        lines.append("| " + " | ".join(row) + " |")
+    lines = comparison_table(results, labels, style, columns=PLUS_COLUMNS).rstrip("\n").split("\n")
     counts = results[0].get("libero_plus", {})
     if counts:
         cats = counts["categories"]

@@ -454,9 +454,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("LIBERO-Plus's released instances (--suite libero-plus; docs/libero.md)")
     g.add_argument("--libero-plus-root", type=Path, default=None,
                    help="a clone of https://github.com/sylvestf/LIBERO-plus (its asset archive unpacked or not)")
-    g.add_argument("--suites", type=_plus_suites, default=["libero_object"],
+    g.add_argument("--suites", type=_plus_names("SUITES"), default=["libero_object"],
                    help="comma-separated LIBERO suites whose instances run (default libero_object)")
-    g.add_argument("--categories", type=_plus_categories, default=None,
+    g.add_argument("--categories", type=_plus_names("COLUMNS"), default=None,
                    help="comma-separated categories: camera, robot, language, light, background, noise, layout "
                         "(default all); --levels keeps those difficulty labels")
     g.add_argument("--limit", type=int, default=None,
@@ -469,24 +469,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="join the shard directories of one evaluation into --out (the tables of one unsharded run)")
 
 
-def _plus_suites(text: str) -> list[str]:
-    from worldpilot.sim.libero.plus import SUITES as PLUS_SUITES
+def _listed(allowed_of):
+    """An argparse type: a comma-separated list of names from `allowed_of()` (imported when the flag is read)."""
 
-    names = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [n for n in names if n not in PLUS_SUITES]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"expected some of {list(PLUS_SUITES)}, found {bad or text!r}")
-    return names
+    def parse(text: str) -> list[str]:
+        allowed = list(allowed_of())
+        names = [x.strip() for x in text.split(",") if x.strip()]
+        bad = [n for n in names if n not in allowed]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"expected some of {allowed}, found {bad or text!r}")
+        return names
+
+    return parse
 
 
-def _plus_categories(text: str) -> list[str]:
-    from worldpilot.sim.libero.plus import COLUMNS
-
-    names = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [n for n in names if n not in COLUMNS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"expected some of {list(COLUMNS)}, found {bad or text!r}")
-    return names
+def _plus_names(attr: str):
+    return _listed(lambda: getattr(__import__("worldpilot.sim.libero.plus", fromlist=[attr]), attr))
 
 
 def _shard(text: str) -> tuple[int, int]:
