@@ -3,6 +3,7 @@
     python benchmarks/libero_plus.py --root /data/LIBERO-plus counts        # instances per category, run here / all
     MUJOCO_GL=egl python benchmarks/libero_plus.py --root /data/LIBERO-plus robot [--per-block 3]
     MUJOCO_GL=egl python benchmarks/libero_plus.py --root /data/LIBERO-plus smoke --out runs/plus-smoke
+    MUJOCO_GL=egl python benchmarks/libero_plus.py --root /data/LIBERO-plus builds   # one instance per kind and suite
 
 `robot`: for robot instances of LIBERO-Object's first task, how far the arm's joints (rad) and end effector (cm)
 are from the unperturbed start after the reset's settling steps and after 50 more no-op steps, per block of 100
@@ -17,6 +18,7 @@ import argparse
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +68,24 @@ def robot(root: str, per_block: int) -> None:
         print(f"| {100 * b + 1}-{100 * b + 100} | {0.1 * (b + 1):.1f} | {r[0]:.3f} | {r[1]:.3f} | {r[2]:.1f} |")
 
 
+def builds(root: str) -> None:
+    """Build, reset and step one camera, noise and layout instance of every suite (the scenes beyond LIBERO-Object)."""
+    from worldpilot.sim.libero import LiberoEnv, plus
+
+    for suite in plus.SUITES:
+        for inst in [i for i in plus.catalog(root, suites=(suite,), categories=("camera", "noise", "layout"), limit=1)
+                     if i.runnable]:
+            t = time.perf_counter()
+            env = LiberoEnv(inst.task, image_size=128, perturbation=inst)
+            obs = env.reset(seed=0)[0]
+            for _ in range(3):
+                obs = env.step(np.zeros(7))[0]
+            print(f"{suite} {inst.axis} {inst.id} {inst.name}: built, reset and stepped in {time.perf_counter() - t:.1f} s;"
+                  f" agentview at {np.round(env.model.cam_pos[env.agent_cam], 3).tolist()}, frame std "
+                  f"{obs['agentview'].std():.1f}")
+            env.close()
+
+
 def smoke(root: str, out: Path) -> None:
     task = "libero_object/pick_up_the_alphabet_soup_and_place_it_in_the_basket"
     wp = [sys.executable, "-m", "worldpilot.cli"]
@@ -83,13 +103,13 @@ def smoke(root: str, out: Path) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", required=True, help="a clone of https://github.com/sylvestf/LIBERO-plus")
-    p.add_argument("what", choices=["counts", "robot", "smoke"])
+    p.add_argument("what", choices=["counts", "robot", "smoke", "builds"])
     p.add_argument("--per-block", type=int, default=3, help="robot: variants measured per block of 100")
     p.add_argument("--out", type=Path, default=Path("runs/plus-smoke"), help="smoke: its working directory")
     a = p.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     {"counts": lambda: counts(a.root), "robot": lambda: robot(a.root, a.per_block),
-     "smoke": lambda: smoke(a.root, a.out)}[a.what]()
+     "smoke": lambda: smoke(a.root, a.out), "builds": lambda: builds(a.root)}[a.what]()
     return 0
 
 
