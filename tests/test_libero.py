@@ -298,9 +298,10 @@ def test_eval_cli_runs_a_checkpoint_trained_on_collected_libero_demos(demos, tmp
 
 
 def test_eval_runs_libero_plus_instances_and_reports_the_skipped(demos, tmp_path):
-    """`eval --suite libero-plus` on a fixture clone (tests/plus_fixture.py): one trial per runnable instance, the
-    light, one background and the `_add_` instance skipped and counted, the leaderboard table marked partial; a re-run
-    resumes (nothing left to do)."""
+    """`eval --suite libero-plus` on a fixture clone (tests/plus_fixture.py), three of its categories: one trial per
+    runnable instance (a layout instance on a scene of its own), the light and `_add_` instances skipped and counted,
+    the leaderboard table marked partial; a re-run resumes (nothing left to do); another selection is refused. (Every
+    category's effect in the simulator: tests/test_libero_plus.py.)"""
     import json
 
     from tests.plus_fixture import make_clone
@@ -310,25 +311,27 @@ def test_eval_runs_libero_plus_instances_and_reports_the_skipped(demos, tmp_path
     assert main(["train", "--data", str(demos), "--preset", "baseline", "--out", str(run), "--batch-size", "4",
                  "--steps", "2", "--threads", "1", "--no-progress"]) == 0
     cmd = ["eval", "--checkpoint", str(run), "--suite", "libero-plus", "--libero-plus-root", str(clone), "--out",
-           str(out), "--max-steps", "3", "--workers", "1", "--envs-per-worker", "2", "--videos", "1", "--no-progress"]
+           str(out), "--categories", "camera,light,layout", "--max-steps", "3", "--workers", "1",
+           "--envs-per-worker", "2", "--videos", "1", "--no-progress"]
     assert main(cmd) == 0
     res = json.loads((out / "results.json").read_text())
     c = res["libero_plus"]
-    assert (c["run"], c["skipped"], c["selected"], c["complete"]) == (9, 3, 12, False)
+    assert (c["run"], c["skipped"], c["selected"], c["complete"]) == (3, 2, 5, False)
     assert c["categories"]["camera"] == {"selected": 2, "run": 2, "skipped": 0}
-    assert c["categories"]["background"] == {"selected": 2, "run": 1, "skipped": 1}
+    assert c["categories"]["layout"] == {"selected": 2, "run": 1, "skipped": 1}
+    assert c["categories"]["robot"] == {"selected": 0, "run": 0, "skipped": 0}
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert len(records) == 9 and all(r["key"].startswith("plus/libero_object/") for r in records)
+    assert len(records) == 3 and all(r["key"].startswith("plus/libero_object/") for r in records)
     by = {r["key"]: r for r in records}
-    assert by["plus/libero_object/1"]["instruction"].endswith("initstate 0 noise 12")
-    assert res["total"]["episodes"] == 9 and len(res["videos"]) == 1
+    assert by["plus/libero_object/4"]["instruction"].endswith("view 0 0 150 0 0 initstate 0")
+    assert res["total"]["episodes"] == 3 and len(res["videos"]) == 1
     table = (out / "table.md").read_text()
-    assert "9 / 12 (partial)" in table and "| Model | Camera |" in table
+    assert "3 / 5 (partial)" in table and "| Model | Camera |" in table
     assert main(cmd) == 0  # resumes: every instance has its record
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 9
-    with pytest.raises(ValueError, match="libero_plus: limit None vs 1 .9 vs 6 instances"):
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 3
+    with pytest.raises(ValueError, match="libero_plus: limit None vs 1 .3 vs 2 instances"):
         main(cmd + ["--limit", "1"])  # another selection in the same --out: refused, nothing lost
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 9
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 3
 
 
 # ---- the render's simplified meshes, the grounding set ------------------------------------------------------------
