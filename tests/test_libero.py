@@ -332,6 +332,10 @@ def test_eval_runs_libero_plus_instances_and_reports_the_skipped(demos, tmp_path
     with pytest.raises(ValueError, match="libero_plus: limit None vs 1 .3 vs 2 instances"):
         main(cmd + ["--limit", "1"])  # another selection in the same --out: refused, nothing lost
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 3
+    # `compare` pairs two evaluations by instance (here the same one twice: every difference 0)
+    assert main(["compare", str(out), str(out), "--json", str(tmp_path / "cmp.json")]) == 0
+    cmp = json.loads((tmp_path / "cmp.json").read_text())
+    assert cmp["episodes"] == 3 and "id" not in cmp["a"] and cmp["diff"]["total"]["diff"] == 0.0
 
 
 # ---- the render's simplified meshes, the grounding set ------------------------------------------------------------
