@@ -338,6 +338,30 @@ def test_eval_runs_libero_plus_instances_and_reports_the_skipped(demos, tmp_path
     assert cmp["episodes"] == 3 and "id" not in cmp["a"] and cmp["diff"]["total"]["diff"] == 0.0
 
 
+def test_collect_on_libero_plus_instances(tmp_path):
+    """`collect --suite libero-plus`: expert demonstrations under the fixture's camera and robot instances, one per
+    slot in the catalog's order, each with the instruction the benchmark gives; the instances are the dataset's
+    recorded setting, and a bad selection is named."""
+    import json
+
+    from tests.plus_fixture import make_clone
+    from worldpilot.cli import main
+
+    clone, out = make_clone(tmp_path / "clone"), tmp_path / "plus-demos"
+    args = ["collect", "--suite", "libero-plus", "--libero-plus-root", str(clone), "--categories", "camera,robot",
+            "--limit", "1", "--episodes", "2", "--out", str(out), "--image-size", str(SIZE), "--noise", "0",
+            "--no-progress"]
+    assert main(args) == 0
+    ds = LeRobotDataset(out, action_horizon=4)
+    assert ds.meta.info["total_episodes"] == 2 and ds.meta.info["robot_type"] == "panda"
+    cfg = json.loads((out / collect.CONFIG_FILE).read_text())
+    assert cfg["suite"] == "libero-plus" and cfg["tasks"] == ["plus/libero_object/3", "plus/libero_object/5"]
+    instructions = {ds[i]["instruction"] for i in range(0, len(ds), 7)} | {ds[len(ds) - 1]["instruction"]}
+    base = "pick up the alphabet soup and place it in the basket"
+    assert instructions == {f"{base} view 30 15 100 0 0 initstate 0", f"{base} view 0 0 100 0 0 initstate 7"}
+    assert main(["collect", "--suite", "libero-plus", "--episodes", "1", "--out", str(tmp_path / "x")]) == 2
+
+
 # ---- the render's simplified meshes, the grounding set ------------------------------------------------------------
 
 

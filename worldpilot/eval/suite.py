@@ -451,40 +451,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shard", type=_shard, default=None,
                    help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
                         "rank); join the n --out directories with --merge")
-    g = p.add_argument_group("LIBERO-Plus's released instances (--suite libero-plus; docs/libero.md)")
-    g.add_argument("--libero-plus-root", type=Path, default=None,
-                   help="a clone of https://github.com/sylvestf/LIBERO-plus (its asset archive unpacked or not)")
-    g.add_argument("--suites", type=_plus_names("SUITES"), default=["libero_object"],
-                   help="comma-separated LIBERO suites whose instances run (default libero_object)")
-    g.add_argument("--categories", type=_plus_names("COLUMNS"), default=None,
-                   help="comma-separated categories: camera, robot, language, light, background, noise, layout "
-                        "(default all); --levels keeps those difficulty labels")
-    g.add_argument("--limit", type=int, default=None,
-                   help="at most n of each (suite, category)'s runnable instances, evenly spaced over its ids "
-                        "(default: all); those that cannot run here are counted as skipped either way")
-    g.add_argument("--libero-plus-instruction", choices=["benchmark", "base"], default="benchmark",
-                   help="benchmark: the instruction the benchmark gives (built from the instance's file name, "
-                        "suffix included, except language instances); base: the task's own")
+    from worldpilot.sim.libero.plus import add_arguments as add_plus_arguments
+
+    add_plus_arguments(p, "eval")
     p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
                    help="join the shard directories of one evaluation into --out (the tables of one unsharded run)")
-
-
-def _listed(allowed_of):
-    """An argparse type: a comma-separated list of names from `allowed_of()` (imported when the flag is read)."""
-
-    def parse(text: str) -> list[str]:
-        allowed = list(allowed_of())
-        names = [x.strip() for x in text.split(",") if x.strip()]
-        bad = [n for n in names if n not in allowed]
-        if bad or not names:
-            raise argparse.ArgumentTypeError(f"expected some of {allowed}, found {bad or text!r}")
-        return names
-
-    return parse
-
-
-def _plus_names(attr: str):
-    return _listed(lambda: getattr(__import__("worldpilot.sim.libero.plus", fromlist=[attr]), attr))
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -498,6 +469,8 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def run(args) -> int:
+    from worldpilot.sim.libero.plus import selection as plus_selection
+
     if args.merge:
         res = merge(args.merge, args.out)
         print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
@@ -513,9 +486,7 @@ def run(args) -> int:
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
                    torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
                    prior=plan_from_args(args), device=args.device,
-                   libero_plus=None if args.suite != "libero-plus" else {
-                       "root": args.libero_plus_root, "suites": args.suites, "categories": args.categories,
-                       "limit": args.limit, "instruction": args.libero_plus_instruction})
+                   libero_plus=plus_selection(args))
     print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0

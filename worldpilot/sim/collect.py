@@ -39,8 +39,9 @@ class CollectError(UserError):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="tabletop", choices=[s for s in SUITE_NAMES if s != "libero-plus"],
-                   help="benchmark suite (LIBERO-Plus instances are evaluation conditions: eval --suite libero-plus)")
+    p.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES),
+                   help="benchmark suite; libero-plus: expert demonstrations on LIBERO-Plus's released instances "
+                        "(LIBERO-Object's, where the expert runs; needs --libero-plus-root)")
     p.add_argument("--episodes", type=int, default=50, help="total number of episodes wanted in --out")
     p.add_argument("--out", required=True, type=Path, help="dataset directory (created, or resumed)")
     p.add_argument("--randomize", default=None, choices=["visual", "appearance"],
@@ -62,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--codec", default="libsvtav1", choices=sorted(CODECS), help="video encoder (--storage video)")
     p.add_argument("--flush-every", type=int, default=10, help="episodes per crash-safe flush to disk")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from worldpilot.sim.libero.plus import add_arguments as add_plus_arguments
+
+    add_plus_arguments(p, "collect")
 
 
 def episode_seed(base: int, slot: int, attempt: int) -> int:
@@ -71,14 +75,18 @@ def episode_seed(base: int, slot: int, attempt: int) -> int:
 _ENVS: dict = {}  # per process: (suite, task, image_size, randomize) -> env, so the scene is built once
 
 
-def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = 0.0,
+def rollout(task, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = 0.0,
             suite: str = "tabletop") -> dict:
-    """One expert episode: observations and clean actions per step, and whether it succeeded."""
+    """One expert episode: observations and clean actions per step, and whether it succeeded. `task`: a task name, or
+    a LIBERO-Plus `Instance` (its task's scene under the instance's condition)."""
     s = get_suite(suite)
+    instance, task = (task, task.task) if not isinstance(task, str) else (None, task)
     key = (suite, task, image_size, randomize)
     if key not in _ENVS:
         _ENVS[key] = s.make_env(task, image_size=image_size, randomize=randomize)
     env = _ENVS[key]
+    if instance is not None or suite == "libero-plus":
+        env.set_perturbation(instance)
     obs, info = env.reset(seed=seed)
     expert = s.make_expert(env, noise=noise, seed=seed, **({"kick": kick} if kick else {}))  # kicks: tabletop only
     expert.reset()
@@ -95,7 +103,8 @@ def rollout(task: str, seed: int, image_size: int, randomize: str | None, noise:
             break
     success = bool(info["success"])
     out = {k: np.stack(v) for k, v in frames.items()}
-    return {**out, "instruction": instruction, "success": success, "task": task, "seed": seed}
+    return {**out, "instruction": instruction, "success": success, "task": task, "seed": seed,
+            **({"instance": instance.name} if instance is not None else {})}
 
 
 def _features(image_size: int, suite: str = "tabletop") -> dict:
@@ -109,10 +118,29 @@ def _features(image_size: int, suite: str = "tabletop") -> dict:
     }
 
 
-def _config(args, tasks: list[str]) -> dict:
-    return {"suite": args.suite, "tasks": tasks, "randomize": args.randomize, "image_size": args.image_size,
+def _config(args, tasks: list) -> dict:
+    names = [t if isinstance(t, str) else t.key for t in tasks]  # a LIBERO-Plus instance by its key
+    return {"suite": args.suite, "tasks": names, "randomize": args.randomize, "image_size": args.image_size,
             "seed": args.seed, "noise": args.noise, "kick": args.kick, "keep_failures": args.keep_failures, "codec": args.codec,
             "storage": args.storage}
+
+
+def _instances(args, suite) -> list:
+    """`collect --suite libero-plus`: the selected runnable instances whose task has an expert (LIBERO-Object's)."""
+    from worldpilot.sim.libero import plus
+
+    sel = plus.selection(args)
+    if not sel["root"]:
+        raise CollectError("--suite libero-plus: expected --libero-plus-root DIR (a clone of "
+                           "https://github.com/sylvestf/LIBERO-plus), found none")
+    insts = plus.catalog(sel["root"], suites=sel["suites"], categories=sel["categories"] or plus.COLUMNS,
+                         limit=sel["limit"], instruction=sel["instruction"])
+    usable = [i for i in insts if i.runnable and i.task in suite.default_tasks and i.task.startswith("libero_object/")]
+    if not usable:
+        raise CollectError(f"--suite libero-plus: none of the {len(insts)} selected instances can be collected here "
+                           "(the expert is LIBERO-Object's; the others need the benchmark's assets)")
+    print(f"[libero-plus] collecting on {len(usable)} of {len(insts)} selected instances", file=sys.stderr)
+    return usable
 
 
 def _open_writer(args, config: dict) -> LeRobotWriter:
@@ -181,8 +209,10 @@ def run(args) -> int:
     if bad:
         print(f"worldpilot collect: {bad}", file=sys.stderr)
         return 2
-    config = _config(args, tasks)
     try:
+        if args.suite == "libero-plus":  # the instances take the tasks' place, one after another per slot
+            tasks = _instances(args, suite)
+        config = _config(args, tasks)
         writer = _open_writer(args, config)
     except (CollectError, FileExistsError) as err:
         print(f"worldpilot collect: {err}", file=sys.stderr)
@@ -256,6 +286,9 @@ def _bad_args(args, tasks: list[str], suite) -> str | None:
         return f"--kick: only the tabletop's experts take kicks; expected 0 with --suite {suite.name}, found {args.kick}"
     if args.randomize == "appearance" and suite.name != "tabletop":
         return f"--randomize: appearance is the tabletop's; expected visual or none with --suite {suite.name}"
+    if suite.name == "libero-plus" and (args.randomize or args.tasks):
+        return "--randomize / --tasks: --suite libero-plus collects under the instances' own conditions; choose them " \
+               "with --suites, --categories and --limit"
     return None
 
 

@@ -427,3 +427,46 @@ def summary(instances) -> dict[str, dict[str, int]]:
         out[i.axis]["selected"] += 1
         out[i.axis]["runnable"] += i.runnable
     return out
+
+
+# --- the command line (eval and collect) ----------------------------------------------------------------------
+
+
+def _listed(allowed) -> "callable":
+    """An argparse type: a comma-separated list of names from `allowed`."""
+    import argparse
+
+    def parse(text: str) -> list[str]:
+        names = [x.strip() for x in text.split(",") if x.strip()]
+        bad = [n for n in names if n not in allowed]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"expected some of {list(allowed)}, found {bad or text!r}")
+        return names
+
+    return parse
+
+
+def add_arguments(p, what: str) -> None:
+    """The selection flags of `--suite libero-plus` (`what`: "eval" or "collect", for the help)."""
+    g = p.add_argument_group("LIBERO-Plus's released instances (--suite libero-plus; docs/libero.md)")
+    g.add_argument("--libero-plus-root", type=Path, default=None,
+                   help="a clone of https://github.com/sylvestf/LIBERO-plus (its asset archive unpacked or not)")
+    g.add_argument("--suites", type=_listed(SUITES), default=["libero_object"],
+                   help=f"comma-separated LIBERO suites whose instances {what} uses")
+    g.add_argument("--categories", type=_listed(COLUMNS), default=None,
+                   help="comma-separated categories: camera, robot, language, light, background, noise, layout "
+                        "(None: all)" + ("; --levels keeps those difficulty labels" if what == "eval" else ""))
+    g.add_argument("--limit", type=int, default=None,
+                   help="at most n of each (suite, category)'s runnable instances, evenly spaced over its ids "
+                        "(None: all); those that cannot run here are counted as skipped either way")
+    g.add_argument("--libero-plus-instruction", choices=["benchmark", "base"], default="benchmark",
+                   help="benchmark: the instruction the benchmark gives (built from the instance's file name, "
+                        "suffix included, except language instances); base: the task's own")
+
+
+def selection(args) -> dict | None:
+    """The `libero_plus` selection of a `--suite libero-plus` command line (None for another suite)."""
+    if args.suite != "libero-plus":
+        return None
+    return {"root": args.libero_plus_root, "suites": args.suites, "categories": args.categories, "limit": args.limit,
+            "instruction": args.libero_plus_instruction}
