@@ -131,6 +131,24 @@ def test_freezing_and_checkpoint_round_trip(ds, tmp_path):
         load_wam(tmp_path / "wam")
 
 
+def test_the_null_control_of_a_vae_wam_carries_no_information(ds, tmp_path):
+    """`wam-control --kind null` on a VAE WAM (the suites without a feature WAM: Metaworld's, LIBERO's): Z is its
+    encoding of the current frame, Ã the data's mean chunk for every scene; same shapes, a hash of its own."""
+    from worldpilot.cli import main
+
+    wam = random_wam(ds)
+    save_wam(tmp_path / "wam", wam, step=3)
+    assert main(["wam-control", "--kind", "null", "--wam", str(tmp_path / "wam"), "--out", str(tmp_path / "null")]) == 0
+    null = load_wam(tmp_path / "null")
+    assert null.cfg.null_information and null.hash != load_wam(tmp_path / "wam").hash
+    obs = obs_of(ds, [0, 7, 20])
+    p, real = null.predict(obs), wam.predict(obs, generator=torch.Generator().manual_seed(0))
+    assert p.latent.shape == real.latent.shape and p.trajectory.shape == real.trajectory.shape
+    torch.testing.assert_close(p.latent, wam.encode(obs.images))  # the present, not a prediction
+    assert torch.equal(p.trajectory[0], p.trajectory[1]) and torch.equal(p.trajectory[1], p.trajectory[2])
+    torch.testing.assert_close(p.trajectory[0], wam.action_mean.expand_as(p.trajectory[0]))
+
+
 def test_bad_observation_is_rejected(ds):
     wam = random_wam(ds)
     obs = Observation(torch.zeros(1, 1, 64, 64, 3, dtype=torch.uint8), ["x"], None)  # one view, WAM expects two

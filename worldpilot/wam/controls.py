@@ -1,8 +1,8 @@
 """`worldpilot wam-control`: the steering controls, to tell a steering gain from extra capacity or a plausible signal.
 
-    --kind null   the null-information WAM of a feature WAM: the same encoder and shapes, but Z is the current
-                  frame's world tokens (no prediction) and Ã the post-training data's mean action chunk, whatever
-                  the scene. A policy trained and evaluated on it exactly like `full` is the `full@null-wam` control:
+    --kind null   the null-information WAM of a WAM (feature or VAE): the same encoder and shapes, but Z is the
+                  current frame's world tokens or latent (no prediction) and Ã the post-training data's mean action
+                  chunk, whatever the scene. A policy trained and evaluated on it exactly like `full` is the `full@null-wam` control:
                   it has every extra parameter and the WAM's image path, and none of what the WAM predicts.
 
     --kind oracle the training half of the `full@oracle-prior` ceiling: a copy of a prior cache whose trajectory is
@@ -42,10 +42,18 @@ def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
     from worldpilot.wam.tiny_wam import WamCheckpointError, load_wam
 
     wam = load_wam(wam_dir)
-    if not isinstance(wam, FeatureWAM):
-        raise WamCheckpointError(f"{Path(wam_dir) / 'wam.json'}: field 'kind' is 'vae'; the null-information control "
-                                 "is made from a feature WAM (`worldpilot train-wam --kind feature`)")
     meta = json.loads((Path(wam_dir) / "wam.json").read_text())
+    if not isinstance(wam, FeatureWAM):  # the VAE WAM: Z its encoding of the current frame, Ã its mean chunk
+        import dataclasses
+
+        from worldpilot.wam.tiny_wam import TinyWAM, save_wam
+
+        if not isinstance(wam, TinyWAM):
+            raise WamCheckpointError(f"{wam_dir}: expected a WAM directory (feature or vae), found {type(wam).__name__}")
+        null = TinyWAM(dataclasses.replace(wam.cfg, null_information=True))
+        null.load_state_dict(wam.state_dict())
+        return save_wam(out, null, meta.get("step", 0), {**meta.get("extra", {}), "control": "null",
+                                                         "from": str(wam_dir), "from_hash": wam.hash})
     ref = (meta.get("encoder_ref") or {}).get("dir")
     dtype = torch.float16 if meta.get("stored_dtype") == "float16" else torch.float32
     return save_feature_wam(out, wam.as_null(), meta.get("step", 0), {"control": "null", "from": str(wam_dir),

@@ -207,6 +207,11 @@ class TinyWAM(nn.Module):
             noise = torch.randn(b, n, generator=generator)
         elif tuple(noise.shape) != (b, n):
             raise ShapeError(f"TinyWAM.predict: noise expected ({b}, {n}), found {tuple(noise.shape)}")
+        if self.cfg.null_information:  # the control: the present as the future, the mean chunk as the trajectory
+            traj = None if self.cfg.action_free else torch.zeros(b, self.cfg.traj_len, self.cfg.action_dim, device=dev)
+            return WamPrior(latent=z_now.contiguous(),
+                            trajectory=None if traj is None else self.unnormalize_action(traj).contiguous(),
+                            image=self.decode(z_now) if decode else None)
         latent, traj = self.sample(z_now, text, state, noise.to(dev, torch.float32), steps, latent_step, stop_step)
         return WamPrior(latent=latent.contiguous(),
                         trajectory=None if traj is None else self.unnormalize_action(traj).contiguous(),
@@ -221,7 +226,9 @@ def save_wam(directory: str | Path, wam: TinyWAM, step: int = 0, extra: dict | N
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous().cpu() for k, v in wam.state_dict().items()}
-    atomic_write(directory / "model.safetensors", lambda tmp: save_file(tensors, str(tmp), metadata={"format": FORMAT}))
+    # the null control's file says so: its hash (which caches and policies record) is not its source WAM's
+    meta = {"format": FORMAT, **({"control": "null"} if wam.cfg.null_information else {})}
+    atomic_write(directory / "model.safetensors", lambda tmp: save_file(tensors, str(tmp), metadata=meta))
     digest = sha256_file(directory / "model.safetensors")
     write_json(directory / "wam.json", {
         "format": FORMAT,
