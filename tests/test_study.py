@@ -207,6 +207,46 @@ def test_the_paper_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path,
     assert job("full@view-swap").view_swap == 0.25 and full.view_swap == 0.0
 
 
+def test_the_metaworld_grid_collects_trains_and_evaluates_on_metaworld(tmp_path, monkeypatch):
+    """`metaworld` (issue 29): Metaworld's demonstrations and corpus, the VAE WAM trained on them and then its
+    null-information control (after it: it is made from it), the shipped Metaworld encoder, `eval --suite metaworld`
+    at the demo's episode cap, the Metaworld demo's recipe, three seeds."""
+    from worldpilot.experiments import study
+    from worldpilot.experiments.demo import METAWORLD_EVAL_MAX_STEPS
+    from worldpilot.experiments.recipe import PRETRAINED_ENCODERS
+
+    grid = study.GRIDS["metaworld"]
+    assert grid.suite == "metaworld" and grid.seeds == (0, 1, 2)
+    assert [c.name for c in grid.cells] == ["baseline", "latent", "action", "full", "full@null-wam"]
+    ran = []
+    monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, settings, commands)))
+    study._shared(study.Stages(tmp_path), tmp_path, list(grid.cells), grid.sizes, list(grid.cells), grid.suite)
+    names = [n for n, _, _ in ran]
+    assert names[0] == "data" and ran[0][1]["suite"] == "metaworld"
+    demos, corpus = ran[0][2][0][0], ran[0][2][1][0]
+    assert demos[:6] == ["collect", "--suite", "metaworld", "--workers", "2", "--episodes"] and "350" in demos
+    assert corpus[:3] == ["collect", "--suite", "metaworld"] and "--randomize" in corpus
+    wams, made = (next(c for n, _, c in ran if n.startswith(k)) for k in ("wams-", "made-wams-"))
+    assert names.index(next(n for n in names if n.startswith("wams-"))) < names.index(
+        next(n for n in names if n.startswith("made-wams-")))  # the control is made from the trained WAM
+    (train_wam,) = [c for lane in wams for c in lane]
+    assert train_wam[:3] == ["train-wam", "--data", str(tmp_path / "data/demos")] and "--pretrain-data" in train_wam
+    assert [c for lane in made for c in lane] == [["wam-control", "--kind", "null", "--wam", str(tmp_path / "wam/mw"),
+                                                   "--out", str(tmp_path / "wam/mw-null")]]
+    caches = [c for n, _, lanes in ran if n.startswith("priors-") for lane in lanes for c in lane]
+    assert sorted(c[c.index("--wam") + 1] for c in caches) == [str(tmp_path / "wam/mw"), str(tmp_path / "wam/mw-null")]
+    by_name = {c.name: c for c in grid.cells}
+    train, ev = study._cell_commands(tmp_path, by_name["full@null-wam"], 1, grid.sizes, True, suite=grid.suite)
+    assert train[train.index("--encoder") + 1] == str(PRETRAINED_ENCODERS["metaworld"])
+    assert train[train.index("--priors") + 1] == str(tmp_path / "priors/mw-null") and "2500" in train
+    assert ev[ev.index("--suite") + 1] == "metaworld" and ev[ev.index("--max-steps") + 1] == str(METAWORLD_EVAL_MAX_STEPS)
+    assert ev[ev.index("--seeds") + 1] == "1" and ev[ev.index("--episodes") + 1] == "6"
+    # the tabletop grids' commands did not change: no --suite, the tabletop encoder
+    tt_train, tt_ev = study._cell_commands(tmp_path, study.GRIDS["paper"].cells[3], 0, study.GRIDS["paper"].sizes, True)
+    assert "--suite" not in tt_ev and "--max-steps" not in tt_ev
+    assert tt_train[tt_train.index("--encoder") + 1] == str(PRETRAINED_ENCODERS["tabletop"])
+
+
 def test_each_seed_meets_its_own_scenes_in_the_second_edition(tmp_path):
     """`paper`: a cell of seed 1 is evaluated with `--seeds 1`, and the plans of two base seeds share no scene;
     the first edition's grids keep seed 0's scenes for every seed (their committed results were made so)."""

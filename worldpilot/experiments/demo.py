@@ -79,6 +79,8 @@ METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, cur
 # wall time, and the intervals so few episodes give); `long` (about 5 h) doubles the data, ~3x the policy steps, 4x
 # the episodes
 LIBERO_EVAL_MAX_STEPS = 220  # the expert needs ~145 (docs/libero.md)
+# the evaluation's episode cap per suite (the tabletop: each task's own)
+SUITE_EVAL_MAX_STEPS = {"metaworld": METAWORLD_EVAL_MAX_STEPS, "libero": LIBERO_EVAL_MAX_STEPS}
 LIBERO_PRESETS = {
     "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3,
                      wam="train"),
@@ -173,7 +175,7 @@ def _shipped_wam(suite: str) -> Path:
 
 def _eval_cmd(out: Path, name: str, pr: Recipe, wam: Path | None, workers: int, extra: list,
               suite: str = "tabletop") -> list[str]:
-    cap = pr.eval_max_steps or {"metaworld": METAWORLD_EVAL_MAX_STEPS, "libero": LIBERO_EVAL_MAX_STEPS}.get(suite)
+    cap = pr.eval_max_steps or SUITE_EVAL_MAX_STEPS.get(suite)
     return eval_command(pr, out / "runs" / name, out / "eval" / name, wam=wam, workers=workers, suite=suite,
                         max_steps=cap, more=extra)
 

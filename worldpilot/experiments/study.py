@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from worldpilot.errors import UserError
-from worldpilot.experiments.recipe import PRETRAINED_ENCODER, PRETRAINED_WAMS, Recipe, eval_command, train_command
+from worldpilot.experiments.recipe import PRETRAINED_ENCODERS, PRETRAINED_WAMS, Recipe, eval_command, train_command
 from worldpilot.experiments.stages import Stages, cli
 
 
@@ -65,7 +65,9 @@ PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("ma
           "demos-only": ("demos-only", 5, False),
           # the shipped feature WAM (`make demo`'s) and its null-information control (`wam-control --kind null`)
           "feature": ("feature", 1, False), "null-feature": ("null-feature", 1, False),
-          "oracle": ("feature", 1, False), "shuffled": ("feature", 1, False)}  # derived (DERIVED_PRIORS)
+          "oracle": ("feature", 1, False), "shuffled": ("feature", 1, False),  # derived (DERIVED_PRIORS)
+          # Metaworld's grid: the VAE WAM its demo trains, and that WAM's null-information control
+          "mw": ("mw", 5, False), "mw-null": ("mw-null", 5, False)}
 # caches made from another one: name -> the cache it copies (`wam-control --kind oracle`: the recorded future actions
 # as the trajectory, the latents kept; `--kind shuffled`: every frame's prior from another episode of its task)
 DERIVED_PRIORS = {"oracle": "feature", "shuffled": "feature"}
@@ -74,9 +76,11 @@ DERIVED_PRIORS = {"oracle": "feature", "shuffled": "feature"}
 WAMS = {"main": ["--kind", "vae", "--pretrain-data", "CORPUS"],
         "action-free": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free"],
         "action-free-pretrain": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free", "--posttrain-steps", "0"],
-        "demos-only": ["--kind", "vae"]}
+        "demos-only": ["--kind", "vae"],
+        "mw": ["--kind", "vae", "--pretrain-data", "CORPUS"]}
 # WAMs that are not trained here: the shipped one, and controls made from it (name -> the command's flags)
-MADE_WAMS = {"feature": None, "null-feature": ["wam-control", "--kind", "null", "--wam", "SHIPPED"]}
+MADE_WAMS = {"feature": None, "null-feature": ["wam-control", "--kind", "null", "--wam", "SHIPPED"],
+             "mw-null": ["wam-control", "--kind", "null", "--wam", "WAM:mw"]}  # WAM:<name>: one trained here first
 # encoders the study pretrains: name -> pretrain-encoder options beyond sizes and seed (the shipped one is the default)
 ENCODERS = {"appearance": ["--randomize", "appearance"]}
 
@@ -116,6 +120,12 @@ PAPER2_CELLS = (
     Cell("full@view-swap", "full", FEATURE, train_args=("--view-swap", "0.25"), seeds=2),
     Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",), seeds=2),
 )
+# Metaworld (issue 29): the claim's rows and the null control, steered by the VAE WAM Metaworld's demo trains (no
+# feature WAM ships for it), at the Metaworld demo's recipe (docs/metaworld.md), three seeds
+METAWORLD_CELLS = (
+    Cell("baseline", "baseline", None), Cell("latent", "latent", "mw"), Cell("action", "action", "mw"),
+    Cell("full", "full", "mw"), Cell("full@null-wam", "full", "mw-null"),
+)
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
 PAPER_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
@@ -123,6 +133,10 @@ PAPER_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, ba
 # unperturbed, 400 a cell, so three seeds pool 1,200 a row; 20 would double the evaluation, the larger part of a
 # cell's ~50 core-minutes (docs/study.md)
 PAPER2_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=10)
+# `demo --suite metaworld`'s default: 350 demonstrations (35 per MT10 task), 2,500 policy steps, 6 episodes per
+# (axis, level), no kicks (the tabletop expert's)
+METAWORLD_SIZES = Recipe(demos=350, corpus=80, wam_steps=1900, policy_steps=2500, batch_size=64, eval_episodes=6,
+                         kick=0.0)
 
 
 @dataclass(frozen=True)
@@ -133,6 +147,7 @@ class Grid:
     seeds: tuple[int, ...]
     sizes: Recipe
     scenes_per_seed: bool = True  # eval --seeds <the cell's seed>; the first edition's grids shared seed 0's scenes
+    suite: str = "tabletop"  # the benchmark its data, encoder and evaluation are on
 
     def seeds_of(self, c: Cell, seeds: tuple[int, ...] | None = None) -> tuple[int, ...]:
         """The seeds cell `c` runs at, of `seeds` (default: the grid's)."""
@@ -148,6 +163,7 @@ GRIDS: dict[str, Grid] = {
     "paper-v1": Grid(PAPER_CELLS, (0, 1), PAPER_SIZES, scenes_per_seed=False),
     # the same sizes: its `baseline` cells are the first edition's paper grid's
     "breadth-v1": Grid(BREADTH_CELLS, (0, 1), PAPER_SIZES, scenes_per_seed=False),
+    "metaworld": Grid(METAWORLD_CELLS, (0, 1, 2), METAWORLD_SIZES, suite="metaworld"),
 }
 
 
@@ -158,8 +174,8 @@ def wam_dir(out: Path, name: str) -> Path:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", default="paper", choices=sorted(GRIDS),
-                   help="which cells: paper (the second edition), paper-v1 and breadth-v1 (the first), smoke "
-                        "(docs/study.md)")
+                   help="which cells: paper (the second edition), paper-v1 and breadth-v1 (the first), metaworld "
+                        "(the claim's rows and the null control on Metaworld), smoke (docs/study.md)")
     p.add_argument("--out", default="runs/study", help="study directory (re-use it to resume)")
     p.add_argument("--seeds", default=None, help="comma-separated policy seeds (default: the grid's)")
     p.add_argument("--cells", default=None, help="comma-separated cell names to run (default: all of the grid)")
@@ -172,21 +188,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "holds, a study directory or an exported --results one")
 
 
-def _data(st: Stages, out: Path, sz: Recipe, grid_cells: list[Cell]) -> None:
+def _data(st: Stages, out: Path, sz: Recipe, grid_cells: list[Cell], suite: str = "tabletop") -> None:
     """The demonstrations and the corpus, and the datasets any cell of the grid adds to them. The randomized
     demonstrations are collected beside the corpus in a fresh study directory; in one whose `data` stage was made
     without them, in a stage of their own. A `data` stage made with them stays valid for a grid that does not read
     them (the `paper` grid since the breadth cells left it), so a study directory resumes whatever grid made it."""
     coll = ["collect", "--episodes", str(sz.demos), "--seed", "0", "--kick", str(sz.kick)]
+    if suite != "tabletop":  # another suite's demonstrations: its own stage names, two collect workers
+        coll[1:1] = ["--suite", suite, "--workers", "2"]
     wanted = any("demos-randomized" in c.datasets for c in grid_cells)
     made = st.made_with("data")
     randomized = wanted if made is None else bool(made.get("randomized"))
     rand_cmd = [*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"]
-    second = [["collect", "--episodes", str(sz.corpus), "--out", str(out / "data/corpus"), "--randomize", "visual",
-               "--seed", "1000"]]
+    second = [["collect", *(["--suite", suite] if suite != "tabletop" else []), "--episodes", str(sz.corpus), "--out",
+               str(out / "data/corpus"), "--randomize", "visual", "--seed", "1000"]]
     if randomized:
         second.append(rand_cmd)
-    st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick, "randomized": randomized},
+    st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick, "randomized": randomized,
+                    **({"suite": suite} if suite != "tabletop" else {})},
            [[[*coll, "--out", str(out / "data/demos")]], second])
     if wanted and not randomized:
         st.run("data-randomized", {"demos": sz.demos, "kick": sz.kick}, [rand_cmd])
@@ -195,11 +214,12 @@ def _data(st: Stages, out: Path, sz: Recipe, grid_cells: list[Cell]) -> None:
                [[*coll, "--out", str(out / "data/demos-appearance"), "--randomize", "appearance"]])
 
 
-def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: list[Cell]) -> None:
+def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: list[Cell],
+            suite: str = "tabletop") -> None:
     """The data (`_data`), the encoders, then the WAMs, then their prior caches that `cells` need, two processes at
     a time."""
     demos, corpus = out / "data/demos", out / "data/corpus"
-    _data(st, out, sz, grid_cells)
+    _data(st, out, sz, grid_cells, suite)
     for name in sorted({c.encoder for c in cells if c.encoder}):  # both cores: it runs alone
         st.run(f"encoder-{name}", {"scenes": sz.scenes, "steps": sz.encoder_steps, "seed": 0},
                [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.scenes),
@@ -209,13 +229,16 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
                                                            if c.prior in DERIVED_PRIORS})
     wams = sorted({PRIORS[p][0] for p in priors})
     images = any(c.preset == "decoded-image" for c in cells)
-    train = []  # a finished WAM (report.json) or prior cache (manifest complete) is skipped
+    train, made = [], []  # a finished WAM (report.json) or prior cache (manifest complete) is skipped
     for w in wams:
         wdir = wam_dir(out, w)
         if w in MADE_WAMS:
             if MADE_WAMS[w] and not (wdir / "wam.json").exists():
-                shipped = str(PRETRAINED_WAMS["tabletop"])
-                train.append((0.1, [*[shipped if x == "SHIPPED" else x for x in MADE_WAMS[w]], "--out", str(wdir)]))
+                # made from the shipped WAM (beside the training), or from one trained here (after it)
+                src = next((x for x in MADE_WAMS[w] if x.startswith("WAM:")), None)
+                cmd = [str(PRETRAINED_WAMS["tabletop"]) if x == "SHIPPED" else str(wam_dir(out, x[4:]))
+                       if x.startswith("WAM:") else x for x in MADE_WAMS[w]]
+                (made if src else train).append((0.1, [*cmd, "--out", str(wdir)]))
             continue
         if not (wdir / "report.json").exists():
             resume = ["--resume"] if (wdir / "train_state").exists() else []
@@ -229,9 +252,9 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
         caches.append((step / 5 + decode, ["precompute", "--wam", str(wam_dir(out, w)), "--data", str(demos), "--out",
                                            str(out / "priors" / p), "--latent-step", str(step), "--threads", "1",
                                            "--no-progress", *(["--decode-images"] if decode else [])]))
-    if not train and not caches:
+    if not train and not made and not caches:
         print(f"[study] WAMs {wams} and prior caches {priors}: done earlier, skipped", flush=True)
-    for name, jobs in (("wams", train), ("priors", caches)):
+    for name, jobs in (("wams", train), ("made-wams", made), ("priors", caches)):
         if jobs:
             _balanced(st, name, sz, jobs)
     for p in [p for p in priors if p in DERIVED_PRIORS and not _complete(out / "priors" / p)]:
@@ -263,9 +286,10 @@ def _complete(cache: Path) -> bool:
 
 
 def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = False,
-                   scenes_per_seed: bool = True) -> list[list[str]]:
+                   scenes_per_seed: bool = True, suite: str = "tabletop") -> list[list[str]]:
     """The commands still to run for a cell (resuming what a killed study left); `record`: the commands of a fresh
-    cell, as the report states them; `scenes_per_seed`: evaluate on the scenes of `seed` (else seed 0's)."""
+    cell, as the report states them; `scenes_per_seed`: evaluate on the scenes of `seed` (else seed 0's); `suite`:
+    the grid's (its shipped encoder, `eval --suite` and the demo's episode cap)."""
     d = out / "cells" / f"{c.name}_s{seed}"
     wam = wam_dir(out, PRIORS[c.prior][0]) if c.prior else None
     priors = out / "priors" / c.prior if c.prior else None
@@ -278,9 +302,12 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = Fal
     else:  # one dataset: encoded once (--feature-cache)
         train = train_command(sz, c.preset, out / "data" / c.data, d / "run", seed, priors=priors, wam=wam,
                               extra_data=tuple(out / "data" / x for x in c.extra),  # baseline@breadth, ...
-                              encoder=out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODER,
+                              encoder=out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODERS[suite],
                               more=["--no-progress", "--feature-cache", str(out / "features"), *c.train_args, *resume])
-    ev = eval_command(sz, d / "run", d / "eval", wam=wam, more=["--episodes", str(sz.eval_episodes), "--videos", "0",
+    from worldpilot.experiments.demo import SUITE_EVAL_MAX_STEPS
+
+    ev = eval_command(sz, d / "run", d / "eval", wam=wam, suite=None if suite == "tabletop" else suite,
+                      max_steps=SUITE_EVAL_MAX_STEPS.get(suite), more=["--episodes", str(sz.eval_episodes), "--videos", "0",
                                                                 "--no-progress", "--seeds",
                                                                 str(seed if scenes_per_seed else 0), *c.eval_args])
     return [ev] if trained is not None and trained >= sz.policy_steps else [train, ev]
@@ -294,7 +321,8 @@ def _trained_steps(run: Path) -> int | None:
         return None
 
 
-def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, scenes_per_seed: bool) -> None:
+def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, scenes_per_seed: bool,
+               suite: str = "tabletop") -> None:
     """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log."""
     from tqdm import tqdm
 
@@ -306,7 +334,7 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, s
         d = out / "cells" / f"{c.name}_s{seed}"
         d.mkdir(parents=True, exist_ok=True)
         with open(d / "cell.log", "a") as log:
-            for cmd in _cell_commands(out, c, seed, sz, scenes_per_seed=scenes_per_seed):
+            for cmd in _cell_commands(out, c, seed, sz, scenes_per_seed=scenes_per_seed, suite=suite):
                 code = subprocess.Popen(cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
                 if code:
                     return f"{c.name}_s{seed}", code
@@ -364,7 +392,7 @@ def run(args) -> int:
         return report_only(out, args.grid, [*cells, *strays], list(seeds), sz)
     st = Stages(out, tag="study")
     t0 = time.time()
-    _shared(st, out, list(cells), sz, list(GRIDS[args.grid].cells))
+    _shared(st, out, list(cells), sz, list(GRIDS[args.grid].cells), grid.suite)
     plan = [(c, s) for s in seeds for c in cells if s in grid.seeds_of(c, seeds)]
     todo = [(c, s) for c, s in plan if not (out / "cells" / f"{c.name}_s{s}" / "eval" / "results.json").exists()]
     # the rows run at every seed first, seed by seed (a grid cut short has whole seeds of them), then the others;
@@ -372,7 +400,7 @@ def run(args) -> int:
     todo.sort(key=lambda cs: (cs[0].seeds is not None, seeds.index(cs[1]), -CELL_COST.get(cs[0].preset, 1.0)))
     print(f"[study] {len(plan) - len(todo)} of {len(plan)} cells done earlier; running {len(todo)}, "
           f"{args.jobs} at a time", flush=True)
-    _run_cells(out, todo, sz, args.jobs, grid.scenes_per_seed)
+    _run_cells(out, todo, sz, args.jobs, grid.scenes_per_seed, grid.suite)
     from worldpilot.experiments.study_report import write_report
 
     runs = history(out, t0, len(todo), len(plan))
@@ -383,7 +411,7 @@ def run(args) -> int:
     print(f"[study] wrote {out / 'study.md'} and {out / 'study.json'}")
     if args.results:
         dest = export(out, Path(args.results), list(cells), list(seeds), meta,
-                      {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True,
-                                                        scenes_per_seed=grid.scenes_per_seed) for c, s in plan})
+                      {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True, scenes_per_seed=grid.scenes_per_seed,
+                                                        suite=grid.suite) for c, s in plan})
         print(f"[study] exported the report, cell summaries and commands to {dest}")
     return 0
