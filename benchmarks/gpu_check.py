@@ -105,18 +105,10 @@ def _batch(cfg, n: int, views: int, size: int, device: str, seed: int = 7):
 
 
 def _loss(model, batch, tau, eps):
-    h, mask, prefix = model.context(batch.obs, batch.prior)
-    a_hat = model.head(model.flow.interpolate(batch.actions, eps, tau), tau, prefix, h, mask)
-    return model.flow.loss(a_hat, batch.actions, tau, batch.action_mask)
+    """`full`'s training loss with the flow times and noise given (the FSDP parity test's loss module)."""
+    from tests.fsdp_parity_worker import FixedNoiseLoss
 
-
-class _Loss(torch.nn.Module):
-    def __init__(self, model):
-        super().__init__()
-        self.model = model
-
-    def forward(self, batch, tau, eps):
-        return _loss(self.model, batch, tau, eps)
+    return FixedNoiseLoss(model)(batch, tau, eps)
 
 
 def step_env(ctx: dict) -> dict:
@@ -155,7 +147,9 @@ def step_fsdp(ctx: dict) -> dict:
             auto.from_pretrained = original
         params = sum(p.numel() for p in model.parameters())
         info = type("Info", (), {"world_size": 1, "device": dev, "rank": 0})()
-        step_module = shard(_Loss(model), model, FsdpOptions(param_dtype="bfloat16", activation_checkpointing=True),
+        from tests.fsdp_parity_worker import FixedNoiseLoss
+
+        step_module = shard(FixedNoiseLoss(model), model, FsdpOptions(param_dtype="bfloat16", activation_checkpointing=True),
                             info)
         opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
         batch, tau, eps = _batch(cfg, batch_size, 2, sizes["image_size"], dev)

@@ -77,16 +77,15 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     from worldpilot.sim.suites import get_suite
 
     instances, skipped = None, []
-    if suite == "libero-plus":
+    if suite == "libero-plus":  # the instances decide the tasks and the groups (no unperturbed one)
         instances, skipped = _plus_instances(libero_plus, levels)
         tasks = sorted({i.task for i in instances}, key=get_suite(suite).all_tasks.index)
+        include_id, axes = False, sorted({i.axis for i in instances + skipped}, key=AXES.index)
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
     source, checkpoint = _source(policy, wam_dir, server, device)
     reuse = _prior_reuse(source, prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
-    if instances is not None:
-        include_id, axes = False, sorted({i.axis for i in instances} | {i.axis for i in skipped}, key=AXES.index)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
         raise ValueError("nothing to evaluate: no axes and include_id=False")
@@ -135,9 +134,7 @@ def _plan(config: dict) -> list:
     if config.get("libero_plus"):
         from worldpilot.sim.libero.plus import Instance
 
-        insts = [Instance(**{**d, "view": tuple(d["view"]), "needs": tuple(d["needs"])})
-                 for d in config["libero_plus"]["instances"]]
-        return plan_instances(insts, p["videos"])
+        return plan_instances([Instance.from_dict(d) for d in config["libero_plus"]["instances"]], p["videos"])
     return plan_episodes(config["tasks"], p["groups"], p["levels"], p["episodes"], p["seeds"], p["videos"])
 
 
@@ -153,27 +150,12 @@ def _with_instances(config: dict, opts: dict, instances, skipped) -> dict:
 
 
 def _plus_instances(opts: dict | None, levels) -> tuple[list, list]:
-    """(runnable, skipped) LIBERO-Plus instances for `opts` (evaluate's `libero_plus`); prints one line per reason
-    an instance is skipped."""
+    """(runnable, skipped) LIBERO-Plus instances of evaluate's `libero_plus` selection; an error when none runs."""
     from worldpilot.sim.libero import plus
 
-    if not opts or not opts.get("root"):
-        raise ValueError("--suite libero-plus: expected --libero-plus-root DIR (a clone of "
-                         "https://github.com/sylvestf/LIBERO-plus), found none")
-    cats = list(opts.get("categories") or plus.COLUMNS)
-    everything = plus.catalog(opts["root"], suites=opts.get("suites") or ("libero_object",), categories=cats,
-                              levels=tuple(levels), limit=opts.get("limit"),
-                              instruction=opts.get("instruction", "benchmark"))
-    run = [i for i in everything if i.runnable]
-    skipped = [i for i in everything if not i.runnable]
-    reasons: dict[tuple[str, str], int] = {}
-    for i in skipped:
-        why = plus.need_kind(i.needs)
-        reasons[(i.axis, why)] = reasons.get((i.axis, why), 0) + 1
-    for (axis, why), n in sorted(reasons.items()):
-        print(f"[libero-plus] skipping {n} {axis} instance(s): need {why}", file=sys.stderr)
+    run, skipped = plus.select(opts, levels)
     if not run:
-        raise ValueError(f"--suite libero-plus: none of the {len(everything)} selected instances can run here "
+        raise ValueError(f"--suite libero-plus: none of the {len(skipped)} selected instances can run here "
                          "(see the lines above)")
     return run, skipped
 

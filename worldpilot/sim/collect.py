@@ -85,7 +85,7 @@ def rollout(task, seed: int, image_size: int, randomize: str | None, noise: floa
     if key not in _ENVS:
         _ENVS[key] = s.make_env(task, image_size=image_size, randomize=randomize)
     env = _ENVS[key]
-    if instance is not None or suite == "libero-plus":
+    if instance is not None:
         env.set_perturbation(instance)
     obs, info = env.reset(seed=seed)
     expert = s.make_expert(env, noise=noise, seed=seed, **({"kick": kick} if kick else {}))  # kicks: tabletop only
@@ -129,17 +129,15 @@ def _instances(args, suite) -> list:
     """`collect --suite libero-plus`: the selected runnable instances whose task has an expert (LIBERO-Object's)."""
     from worldpilot.sim.libero import plus
 
-    sel = plus.selection(args)
-    if not sel["root"]:
-        raise CollectError("--suite libero-plus: expected --libero-plus-root DIR (a clone of "
-                           "https://github.com/sylvestf/LIBERO-plus), found none")
-    insts = plus.catalog(sel["root"], suites=sel["suites"], categories=sel["categories"] or plus.COLUMNS,
-                         limit=sel["limit"], instruction=sel["instruction"])
-    usable = [i for i in insts if i.runnable and i.task in suite.default_tasks and i.task.startswith("libero_object/")]
+    try:
+        run, skipped = plus.select(plus.selection(args))
+    except ValueError as err:
+        raise CollectError(str(err)) from None
+    usable = [i for i in run if i.task.startswith("libero_object/")]
     if not usable:
-        raise CollectError(f"--suite libero-plus: none of the {len(insts)} selected instances can be collected here "
-                           "(the expert is LIBERO-Object's; the others need the benchmark's assets)")
-    print(f"[libero-plus] collecting on {len(usable)} of {len(insts)} selected instances", file=sys.stderr)
+        raise CollectError(f"--suite libero-plus: none of the {len(run) + len(skipped)} selected instances can be "
+                           "collected here (the expert is LIBERO-Object's; the others need the benchmark's assets)")
+    print(f"[libero-plus] collecting on {len(usable)} of {len(run) + len(skipped)} selected instances", file=sys.stderr)
     return usable
 
 

@@ -18,7 +18,6 @@ project's `FastRenderer` on the robosuite simulator's MuJoCo model (robosuite's 
 from __future__ import annotations
 
 import os
-import re
 from typing import ClassVar
 
 import gymnasium as gym
@@ -26,7 +25,7 @@ import mujoco
 import numpy as np
 
 from worldpilot.sim.libero import distractors as LD
-from worldpilot.sim.libero import plus, plus_noise
+from worldpilot.sim.libero import plus
 from worldpilot.sim.libero import scene as LS
 from worldpilot.sim.libero.plus import Instance
 from worldpilot.sim.libero.tasks import ALL_TASKS, check_task, instruction, paraphrase, split
@@ -90,8 +89,7 @@ def _make_control_env(task: str, added: tuple[str, ...] = (), bddl_file: str | N
     extra = {}
     if styles:
         with open(base) as f:
-            text = re.sub(r"\(problem\s+[^)\s]+\)", f"(problem {styles[0]})", f.read(), count=1)
-        bddl = LD.write_text_bddl(text)
+            bddl = LD.write_text_bddl(plus.as_problem(f.read(), styles[0]))
         extra["scene_properties"] = {"floor_style": styles[1], "wall_style": styles[2]}
     else:
         bddl = LD.write_bddl(base, added) if added else base
@@ -222,20 +220,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
             self._build(self._wanted(p), self._scene_of(p))
         if isinstance(p, Instance):
             return self._reset_instance(p, ep_seed)
-        self.init_index = int(k)
+        self._start(int(k), self._home_qpos, lambda: self._edit_start(p, ep_seed))
         m = self.model
-        for name, v in self._defaults.items():
-            getattr(m, name)[:] = v
-        MS.restore_headlight(m, self._headlight)
-        self._restore_agentview()
-        self.lib.env.robots[0].init_qpos = self._home_qpos.copy()
-        self.lib.reset()
-        gripper = self.lib.env.robots[0].gripper
-        gripper.current_action = np.zeros(gripper.dof)  # robosuite keeps the last episode's (the settling differs)
-        self.raw_obs = self._set_init(self.init_states[self.init_index])
-        self._edit_start(p, ep_seed)
-        for _ in range(SETTLE_STEPS):
-            self.raw_obs, _, _, _ = self.lib.step(SETTLE_ACTION)
         pose = self.base_pose
         if self.randomize == "visual":
             pose = LS.randomize_visual(m, self.background_geoms, np.random.default_rng([ep_seed, 7]), pose)
@@ -248,28 +234,33 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self._t = 0
         return self._obs(), self._info()
 
-    def _restore_agentview(self) -> None:
-        self.model.cam_pos[self.agent_cam], self.model.cam_quat[self.agent_cam] = self._agent_default
-        self.fixed_agentview = False
-
-    def _reset_instance(self, inst: Instance, ep_seed: int):
-        """A LIBERO-Plus instance, the way the benchmark runs it (LIBERO's evaluation loop): the robot variant's
-        initial joints set before the reset (robosuite puts the arm there and starts its controller from them),
-        then the instance's first saved initial state, then the settling steps; the agentview moved by its view,
-        its noise on every agentview frame, its instruction."""
+    def _start(self, init_index: int, init_qpos: np.ndarray, edit=None) -> None:
+        """The scene's defaults back, the robot reset with its initial joints `init_qpos` (robosuite puts the arm
+        there and starts its controller from them), saved initial state `init_index`, `edit()` on it, then the
+        settling steps."""
         m = self.model
         for name, v in self._defaults.items():
             getattr(m, name)[:] = v
         MS.restore_headlight(m, self._headlight)
+        m.cam_pos[self.agent_cam], m.cam_quat[self.agent_cam] = self._agent_default
+        self.fixed_agentview = False
         robot = self.lib.env.robots[0]
-        robot.init_qpos = plus.robot_init_qpos(inst.robot) if inst.robot else self._home_qpos.copy()
+        robot.init_qpos = np.array(init_qpos, float)
         self.lib.reset()
-        gripper = robot.gripper
-        gripper.current_action = np.zeros(gripper.dof)
-        self.init_index = int(inst.init_index)
+        robot.gripper.current_action = np.zeros(robot.gripper.dof)  # robosuite keeps the last episode's
+        self.init_index = int(init_index)
         self.raw_obs = self._set_init(self.init_states[self.init_index])
+        if edit is not None:
+            edit()
         for _ in range(SETTLE_STEPS):
             self.raw_obs, _, _, _ = self.lib.step(SETTLE_ACTION)
+
+    def _reset_instance(self, inst: Instance, ep_seed: int):
+        """A LIBERO-Plus instance, the way the benchmark runs it (LIBERO's evaluation loop): the robot variant's
+        initial joints, the instance's first saved initial state and the settling steps (`_start`); the agentview
+        moved by its view, its noise on every agentview frame (`Instance.corrupt_image`), its instruction."""
+        m = self.model
+        self._start(inst.init_index, plus.robot_init_qpos(inst.robot) if inst.robot else self._home_qpos)
         pos, quat = plus.camera_pose(*self._agent_default, inst.view)
         m.cam_pos[self.agent_cam], m.cam_quat[self.agent_cam] = pos, quat
         self.fixed_agentview = True
@@ -354,10 +345,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         agent = self._renderer.render(self.data, self.agent_cam if self.fixed_agentview else None)
         agent = np.ascontiguousarray(agent[:, ::-1])
         wrist = np.ascontiguousarray(self._renderer.render(self.data, self.wrist_cam)[:, ::-1])
-        if isinstance(self.perturbation, Instance):
-            if self.perturbation.noise:
-                agent = plus_noise.corrupt(agent, self.perturbation.noise, self._noise_rng)
-        elif self.perturbation is not None:
+        if self.perturbation is not None:
             agent = self.perturbation.corrupt_image(agent, self._noise_rng)
         return {"agentview": agent, "wrist": wrist, "state": self._state(), "instruction": self.instruction}
 

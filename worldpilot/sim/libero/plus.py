@@ -26,13 +26,15 @@ import json
 import os
 import pickle
 import re
+import sys
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from worldpilot.sim.libero.tasks import MAX_STEPS, SUITE_TASKS
+from worldpilot.sim.libero.tasks import instruction as task_instruction
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 CATEGORIES = {"Camera Viewpoints": "camera", "Robot Initial States": "robot", "Language Instructions": "language",
@@ -99,6 +101,17 @@ class Instance:
     @property
     def active(self) -> bool:  # an env's `set_perturbation` keeps it (as an active `Perturbation`)
         return True
+
+    @staticmethod
+    def from_dict(d: dict) -> Instance:
+        """An Instance from `dataclasses.asdict` (as eval_config.json holds it: tuples as lists)."""
+        return Instance(**{k: tuple(v) if k in ("view", "needs", "styles") else v for k, v in d.items()})
+
+    def corrupt_image(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The agentview frame under the instance's sensor noise (as `Perturbation.corrupt_image`)."""
+        from worldpilot.sim.libero.plus_noise import corrupt
+
+        return corrupt(img, self.noise, rng) if self.noise else img
 
 
 class _ArrayUnpickler(pickle.Unpickler):
@@ -205,14 +218,19 @@ def bddl_language(path: str | Path) -> str:
     return " ".join(m.group(1).split())
 
 
-def bddl_problem(path: str | Path) -> str:
-    m = re.search(r"\(problem\s+([^)\s]+)\)", Path(path).read_text())
+def _problem_of(text: str) -> str:
+    """A BDDL's problem class."""
+    m = re.search(r"\(problem\s+([^)\s]+)\)", text)
     return m.group(1) if m else ""
 
 
-def _objects(path: str | Path) -> list[str]:
+def as_problem(text: str, problem: str) -> str:
+    """The BDDL `text` with its problem class replaced by `problem`."""
+    return re.sub(r"\(problem\s+[^)\s]+\)", f"(problem {problem})", text, count=1)
+
+
+def _objects_of(text: str) -> list[str]:
     """The object categories a BDDL's (:objects ...) block declares."""
-    text = Path(path).read_text()
     m = re.search(r"\(:objects(.*?)\)", text, re.S)
     return [] if m is None else re.findall(r"-\s*([A-Za-z0-9_]+)", m.group(1))
 
@@ -226,6 +244,8 @@ def _level(entry: dict) -> int:
 
 def parse(root: str | Path, suite: str, entry: dict, instruction: str = "benchmark") -> Instance:
     """One task_classification.json entry of `suite` -> an Instance (its `needs` not yet checked)."""
+    if instruction not in ("benchmark", "base"):
+        raise ValueError(f"instruction: expected 'benchmark' or 'base', found {instruction!r}")
     root = Path(root)
     name, axis = entry["name"], CATEGORIES.get(entry.get("category"))
     if axis is None:
@@ -257,19 +277,9 @@ def parse(root: str | Path, suite: str, entry: dict, instruction: str = "benchma
     if inst.task.split("/", 1)[1] not in SUITE_TASKS[suite]:
         raise ValueError(f"{CLASSIFICATION} {suite} id {entry['id']}: name {name!r}: its task "
                          f"{inst.task.split('/', 1)[1]!r} is not one of {suite}'s")
-    if instruction == "base":
-        from worldpilot.sim.libero.tasks import instruction as task_instruction
-
-        inst = _replace(inst, instruction=bddl_language(inst.bddl) if axis == "language" else task_instruction(inst.task))
-    elif instruction != "benchmark":
-        raise ValueError(f"instruction: expected 'benchmark' or 'base', found {instruction!r}")
+    if instruction == "base" and axis != "language":  # a language instance's is its own BDDL's either way
+        inst = replace(inst, instruction=task_instruction(inst.task))
     return inst
-
-
-def _replace(inst: Instance, **kw) -> Instance:
-    from dataclasses import replace
-
-    return replace(inst, **kw)
 
 
 def read_classification(root: str | Path) -> dict:
@@ -278,9 +288,11 @@ def read_classification(root: str | Path) -> dict:
         raise FileNotFoundError(f"--libero-plus-root: expected a clone of LIBERO-Plus with {CLASSIFICATION}, found "
                                 f"no {path} (git clone https://github.com/sylvestf/LIBERO-plus)")
     data = json.loads(path.read_text())
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping of suites {list(SUITES)}, found a {type(data).__name__}")
     bad = [s for s in data if s not in SUITES and s != "libero_90"]
-    if bad or not isinstance(data, dict):
-        raise ValueError(f"{path}: expected suites {list(SUITES)}, found {bad or type(data).__name__}")
+    if bad:
+        raise ValueError(f"{path}: expected suites {list(SUITES)}, found {bad}")
     return data
 
 
@@ -317,51 +329,55 @@ def catalog(root: str | Path, suites=("libero_object",), categories=COLUMNS, lev
 def _checked(root, inst: Instance, check) -> Instance:
     """`inst` with its problem class and what it lacks here (a background instance whose styles the installed
     simulator has is built from them instead: `style_emulation`)."""
-    inst = _replace(inst, problem=bddl_problem(inst.bddl) if os.path.isfile(inst.bddl) else "",
-                    needs=tuple(check(inst)))
+    inst = replace(inst, problem=_problem_of(Path(inst.bddl).read_text()) if os.path.isfile(inst.bddl) else "")
+    inst = replace(inst, needs=tuple(check(inst)))
     if inst.needs and inst.axis == "background" and check is requirements:
         styles = style_emulation(root, inst.problem)
         if styles:
-            inst = _replace(inst, needs=(), styles=styles)
+            inst = replace(inst, needs=(), styles=styles)
     return inst
 
 
 # --- what an instance needs ---------------------------------------------------------------------------------------
 
 
-def _simulator_registry() -> tuple[set[str], set[str], str]:
-    """The installed simulator's problem classes and object categories (lower case) and its asset directory."""
-    from libero.libero import get_libero_path
-    from libero.libero.envs import objects as lib_objects
-    from libero.libero.envs.bddl_base_domain import TASK_MAPPING
-
-    objs = getattr(lib_objects, "OBJECTS_DICT", None) or lib_objects.get_object_dict()
-    return {k.lower() for k in TASK_MAPPING}, {k.lower() for k in objs}, get_libero_path("assets")
+_REGISTRY: dict = {}
 
 
-_REGISTRY: tuple | None = None
+def _registry() -> tuple[set[str], set[str], dict] | None:
+    """The installed simulator's problem classes and object categories (lower case) and its floor / wall styles
+    (read once); None without a simulator (the reason in `_REGISTRY["error"]`)."""
+    if not _REGISTRY:
+        try:
+            from libero.libero.envs import objects as lib_objects
+            from libero.libero.envs.arenas.style import STYLE_MAPPING
+            from libero.libero.envs.bddl_base_domain import TASK_MAPPING
+        except ImportError as err:
+            _REGISTRY["error"] = str(err)
+            return None
+        objs = getattr(lib_objects, "OBJECTS_DICT", None) or lib_objects.get_object_dict()
+        _REGISTRY["found"] = ({k.lower() for k in TASK_MAPPING}, {k.lower() for k in objs}, STYLE_MAPPING)
+    return _REGISTRY.get("found")
 
 
 def requirements(inst: Instance) -> list[str]:
     """What is missing to run `inst` here: its files in the clone, its problem class or object categories in the
     installed simulator (light and background instances need LIBERO-Plus's own package, `_add_` ones its new
     objects), one line each."""
-    global _REGISTRY
     missing = [f"file {p}" for p in (inst.bddl, inst.init) if not os.path.isfile(p)]
     if missing:
         return missing
-    if _REGISTRY is None:
-        try:
-            _REGISTRY = _simulator_registry()
-        except ImportError as err:
-            return [f"the LIBERO simulator (make install-libero; {err})"]
-    problems, objects, _ = _REGISTRY
-    problem = bddl_problem(inst.bddl)
+    reg = _registry()
+    if reg is None:
+        return [f"the LIBERO simulator (make install-libero; {_REGISTRY['error']})"]
+    problems, objects, _ = reg
+    text = Path(inst.bddl).read_text()
+    problem = inst.problem or _problem_of(text)
     needs = []
     if problem.lower() not in problems:
         needs.append(f"problem class {problem} (LIBERO-Plus's simulator package: pip install -e <clone>, with its "
                      "asset archive unpacked into <clone>/libero/libero/assets)")
-    absent = sorted({o for o in _objects(inst.bddl) if o.lower() not in objects})
+    absent = sorted({o for o in _objects_of(text) if o.lower() not in objects})
     if absent:
         needs.append(f"objects {', '.join(absent)} (LIBERO-Plus's asset archive and simulator package)")
     return needs
@@ -389,20 +405,13 @@ def style_emulation(root: str | Path, problem: str) -> tuple[str, str, str] | No
     """(parent class, floor style, wall style) when `problem` (a background instance's class) only sets floor and
     wall styles that the installed simulator has, on a parent class it has: then the instance is that parent with
     those styles, the same scene. None otherwise (a scene XML or a texture of the asset archive)."""
-    global _REGISTRY
     entry = _problem_classes(root).get(problem.lower())
-    if entry is None or set(entry[1]) != {"floor_style", "wall_style"}:
+    reg = _registry()
+    if entry is None or set(entry[1]) != {"floor_style", "wall_style"} or reg is None:
         return None
-    try:
-        from libero.libero.envs.arenas.style import STYLE_MAPPING
-
-        if _REGISTRY is None:
-            _REGISTRY = _simulator_registry()
-    except ImportError:
-        return None
-    parent, props = entry
-    if parent.lower() not in _REGISTRY[0] or props["floor_style"] not in STYLE_MAPPING["floor"] \
-            or props["wall_style"] not in STYLE_MAPPING["wall"]:
+    (parent, props), (problems, _, styles) = entry, reg
+    if parent.lower() not in problems or props["floor_style"] not in styles["floor"] \
+            or props["wall_style"] not in styles["wall"]:
         return None
     return parent, props["floor_style"], props["wall_style"]
 
@@ -462,6 +471,25 @@ def add_arguments(p, what: str) -> None:
     g.add_argument("--libero-plus-instruction", choices=["benchmark", "base"], default="benchmark",
                    help="benchmark: the instruction the benchmark gives (built from the instance's file name, "
                         "suffix included, except language instances); base: the task's own")
+
+
+def select(opts: dict | None, levels=(1, 2, 3, 4, 5)) -> tuple[list[Instance], list[Instance]]:
+    """(runnable, skipped) instances of a `--suite libero-plus` selection (`selection`'s dict); prints one line per
+    kind of reason an instance is skipped."""
+    if not opts or not opts.get("root"):
+        raise ValueError("--suite libero-plus: expected --libero-plus-root DIR (a clone of "
+                         "https://github.com/sylvestf/LIBERO-plus), found none")
+    everything = catalog(opts["root"], suites=opts.get("suites") or ("libero_object",),
+                         categories=opts.get("categories") or COLUMNS, levels=tuple(levels), limit=opts.get("limit"),
+                         instruction=opts.get("instruction", "benchmark"))
+    run = [i for i in everything if i.runnable]
+    skipped = [i for i in everything if not i.runnable]
+    reasons: dict[tuple[str, str], int] = {}
+    for i in skipped:
+        reasons[(i.axis, need_kind(i.needs))] = reasons.get((i.axis, need_kind(i.needs)), 0) + 1
+    for (axis, why), n in sorted(reasons.items()):
+        print(f"[libero-plus] skipping {n} {axis} instance(s): need {why}", file=sys.stderr)
+    return run, skipped
 
 
 def selection(args) -> dict | None:
