@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 DEMO_PRESET ?= default
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld pretrained-wam
+.PHONY: demo test test-slow install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld pretrained-wam
 
 install: $(STAMP) $(GL_STAMP)
 
@@ -55,9 +55,14 @@ $(LIBERO_STAMP): pyproject.toml $(STAMP)
 
 # the tests cover the LIBERO suite too, so they install its extra (about 40 s, 1.2 GB)
 # two pytest workers, a test file each at a time (module fixtures such as the LIBERO env are built once): most tests
-# hold one core, so a serial run left the other one idle; `pytest tests` alone runs them one by one
+# hold one core, so a serial run left the other one idle; `pytest tests` alone runs them one by one.
+# `make test` leaves out the tests marked slow (whole end-to-end runs whose every command a faster test of the default
+# run also covers, docs/measurements.md); `make test-slow` runs them, and CI runs both
 test: install-libero
-	$(PY) -m pytest -n 2 --dist loadfile tests
+	$(PY) -m pytest -n 2 --dist loadfile -m "not slow" tests
+
+test-slow: install-libero
+	$(PY) -m pytest -n 2 --dist loadfile -m slow tests
 
 # The encoder `make demo` starts from (worldpilot/pretrained/tabletop_encoder; docs/encoder.md): render 100,000
 # grounding scenes, pretrain 6,000 steps on both cores, ship the weights as float16. Resumable.

@@ -238,15 +238,15 @@ def step_wam(ctx: dict) -> dict:
     obs = Observation(torch.randint(0, 256, (1, c.num_views, c.image_size, c.image_size, 3), dtype=torch.uint8,
                                     generator=g), ["put the red block in the bowl"], torch.randn(1, c.state_dim,
                                                                                                  generator=g)).to(dev)
-    times = []
-    for i in range(60):
+    times, (calls, warm) = [], ((12, 2) if ctx["dry"] else (60, 10))  # the dry run only shows that it runs
+    for i in range(calls):
         if dev == "cuda":
             torch.cuda.synchronize()
         t = time.perf_counter()
         prior = wam.predict(obs)
         if dev == "cuda":
             torch.cuda.synchronize()
-        if i >= 10:
+        if i >= warm:
             times.append(1000 * (time.perf_counter() - t))
     times.sort()
     return {"median_ms": times[len(times) // 2], "p95_ms": times[int(0.95 * len(times))],

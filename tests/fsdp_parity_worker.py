@@ -110,9 +110,12 @@ def main(tiny_dir: str, out: str, data: str) -> None:
     dist.barrier()
     from worldpilot.train.trainer import train
 
-    # on the same process group (train leaves an initialized one as it is, and destroys it at the end; a second
-    # group in one torchrun launch would have to rendezvous again)
+    # on the same process group (train leaves a group its caller made to the caller): the uninterrupted run, then
+    # the first half of the run that tests/test_fsdp.py resumes in a launch of its own
     train(resume_job(data, str(Path(out) / "straight"), tiny_dir, 4))
+    train(resume_job(data, str(Path(out) / "killed"), tiny_dir, 2))
+    assert dist.is_initialized()  # neither run destroyed the launch's group
+    dist.destroy_process_group()
 
 
 if __name__ == "__main__":

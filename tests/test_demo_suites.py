@@ -3,10 +3,13 @@ parallel test run can put them beside the tabletop's demo)."""
 
 import json
 
+import pytest
+
 from worldpilot.cli import main
 from worldpilot.errors import UserError
 
 
+@pytest.mark.slow
 def test_demo_smoke_on_metaworld_from_its_shipped_encoder_reports_mt10(tmp_path, capsys):
     """`demo --suite metaworld --preset smoke --encoder pretrained`: every stage on Metaworld from the shipped
     Metaworld encoder (pretraining one on MT10 scenes: tests/test_metaworld_grounding.py; the demo's own pretraining
@@ -28,11 +31,44 @@ def test_demo_smoke_on_metaworld_from_its_shipped_encoder_reports_mt10(tmp_path,
     assert "Pretrained encoder (shipped)" in summary
 
 
+def test_the_metaworld_chain_with_its_own_vae_wam_from_the_shipped_encoder(tmp_path, capsys):
+    """What the Metaworld demo (`make test-slow`, above) runs, each command once at toy sizes: Metaworld
+    demonstrations, the VAE WAM trained on them (no WAM ships for Metaworld), its prior cache, a `full` policy on the
+    shipped Metaworld encoder, and `eval --suite metaworld` with that WAM online; the demo's Metaworld commands and
+    sizes from the same builders."""
+    from worldpilot.experiments.demo import METAWORLD_EVAL_MAX_STEPS, _eval_cmd, preset_for
+    from worldpilot.experiments.recipe import PRETRAINED_ENCODERS
+
+    d, wam, priors, run, ev = (tmp_path / n for n in ("demos", "wam", "priors", "run", "eval"))
+    assert main(["collect", "--suite", "metaworld", "--tasks", "reach-v3,push-v3", "--episodes", "2", "--workers", "1",
+                 "--out", str(d), "--no-progress"]) == 0
+    assert main(["train-wam", "--kind", "vae", "--data", str(d), "--out", str(wam), "--steps", "6", "--threads", "1",
+                 "--no-progress"]) == 0
+    assert main(["precompute", "--wam", str(wam), "--data", str(d), "--out", str(priors), "--threads", "1",
+                 "--no-progress"]) == 0
+    manifest = json.loads((priors / "manifest.json").read_text())
+    assert manifest["wam_dir"] == str(wam) and manifest["complete"] and "wam_kind" not in manifest  # the VAE WAM's
+    assert main(["train", "--data", str(d), "--priors", str(priors), "--wam", str(wam), "--preset", "full", "--out",
+                 str(run), "--steps", "2", "--batch-size", "4", "--threads", "1", "--no-progress", "--encoder",
+                 str(PRETRAINED_ENCODERS["metaworld"])]) == 0
+    cfg = json.loads((run / "checkpoint" / "config.json").read_text())
+    assert cfg["model"]["action_dim"] == 4 and cfg["model"]["backbone"]["freeze_encoder"]
+    assert cfg["model"]["backbone"]["hand_state_dim"] == 4
+    assert main(["eval", "--checkpoint", str(run), "--suite", "metaworld", "--tasks", "reach-v3", "--episodes", "1",
+                 "--axes", "camera", "--levels", "1", "--max-steps", "4", "--workers", "1", "--envs-per-worker", "2",
+                 "--videos", "0", "--out", str(ev), "--no-progress"]) == 0
+    res = json.loads((ev / "results.json").read_text())
+    assert res["suite"] == "metaworld" and {g: r["episodes"] for g, r in res["groups"].items()} == {"id": 1, "camera": 1}
+    assert res["timing"]["wam_calls_per_episode"] > 0  # the VAE WAM ran online
+    cmd = _eval_cmd(tmp_path, "full", preset_for("metaworld", "smoke"), wam, 2, [], "metaworld")
+    assert cmd[cmd.index("--suite") + 1] == "metaworld" and cmd[cmd.index("--wam") + 1] == str(wam)
+    assert cmd[cmd.index("--max-steps") + 1] == str(preset_for("metaworld", "smoke").eval_max_steps)
+    assert preset_for("metaworld", "default").wam == "train" and METAWORLD_EVAL_MAX_STEPS == 250
+
+
 def test_libero_presets_fit_its_envs_and_refuse_a_shipped_encoder(tmp_path, capsys, monkeypatch):
     """`demo --suite libero`: its own sizes (an env holds ~0.9 GB, so few in lockstep; its encoder trained in the
     demo), and `--encoder pretrained` names the missing encoder before anything runs."""
-    import pytest
-
     from worldpilot.experiments.demo import LIBERO_EVAL_MAX_STEPS, preset_for
 
     for name in ("smoke", "default", "long"):

@@ -55,7 +55,8 @@ def log(run: Path) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def launched(data, tiny_dir, tmp_path_factory):
-    """One 2-process launch of tests/fsdp_parity_worker.py: the parity steps, then the straight run."""
+    """One 2-process launch of tests/fsdp_parity_worker.py: the parity steps, the straight run, and the first two
+    steps of the run the resume test continues (through the Python API, on the launch's group)."""
     out = tmp_path_factory.mktemp("fsdp")
     torchrun(str(REPO / "tests" / "fsdp_parity_worker.py"), tiny_dir, str(out), str(data))
     return out
@@ -83,12 +84,12 @@ def test_fsdp_two_processes_match_one_process_on_the_same_global_batch(tiny_dir,
 
 
 def test_fsdp_resume_continues_exactly_and_the_export_acts(data, tiny_dir, launched):
-    """A run stopped at step 2 of 4 and resumed in a new 2-process launch equals the worker's uninterrupted
-    `straight` run (the same settings, through the Python API): the same loss curve and exported EMA weights."""
+    """A run stopped at step 2 of 4 (the worker's `killed`) and resumed from the command line in a new 2-process
+    launch equals the worker's uninterrupted `straight` run: the same loss curve and exported EMA weights."""
     args = ["-m", "worldpilot.cli", "train", "--data", str(data), "--preset", "baseline", "--batch-size", "2",
             "--warmup", "1", "--threads", "1", "--no-progress", "--device", "cpu", "--strategy", "fsdp", "--backbone",
             "hf", "--hf-path", tiny_dir, "--log-every", "1", "--save-every", "2", "--out", str(launched / "killed")]
-    torchrun(*args, "--steps", "2")
+    assert [r["step"] for r in log(launched / "killed")] == [1, 2]
     torchrun(*args, "--steps", "4", "--resume")
     a, b = log(launched / "straight"), log(launched / "killed")
     assert [r["step"] for r in b] == [1, 2, 3, 4]

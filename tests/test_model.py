@@ -200,13 +200,13 @@ def test_instruction_changes_the_hidden_states():
 
 
 def test_overfit_full_model_on_a_fixed_batch():
-    """The `full` model fits 8 fixed samples: sampled chunks reach MSE < 0.05 (from ~1.3) within 250 steps (~50 s on
-    the 2-core machine; not asserted: the tests run two at a time beside other jobs)."""
+    """The `full` model fits 8 fixed samples: sampled chunks reach MSE < 0.05 (from ~1.3) within 150 steps (measured
+    0.015 at 150 steps, 23 s on the loaded 2-core machine; the time is not asserted)."""
     torch.manual_seed(0)
     b = synthetic_batch(seed=3, image_size=32)
     m = WorldPilot(make_config("full", steering=dict(dropout=0.0), backbone=dict(image_size=32)))
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    steps = 250
+    steps = 150
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps, pct_start=0.1)
     noise = torch.randn(8, 10, 5, generator=torch.Generator().manual_seed(0))
     initial = (m.eval().sample_actions(b.obs, b.prior, noise=noise) - b.actions).pow(2).mean().item()

@@ -156,9 +156,10 @@ class Grid:
 
 
 GRIDS: dict[str, Grid] = {
-    "smoke": Grid((Cell("baseline", "baseline", None), Cell("full", "full")), (0,),
+    # the paper grid's chain at toy sizes (the shipped feature WAM steers, as there); episodes stop after 3 decisions
+    "smoke": Grid((Cell("baseline", "baseline", None), Cell("full", "full", FEATURE)), (0,),
                   Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
-                         eval_max_steps=12)),
+                         eval_max_steps=6)),
     "paper": Grid(PAPER2_CELLS, (0, 1, 2), PAPER2_SIZES),
     "paper-v1": Grid(PAPER_CELLS, (0, 1), PAPER_SIZES, scenes_per_seed=False),
     # the same sizes: its `baseline` cells are the first edition's paper grid's

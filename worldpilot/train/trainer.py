@@ -54,12 +54,19 @@ def build_priors(dataset, preset: str, priors: str | None = None, wam: str | Non
 
 def train(job: TrainRun) -> Path:
     """Train `job` into `job.out`; -> the run directory (RUN/checkpoint is the policy to evaluate or serve)."""
+    import torch.distributed as dist
+
     from worldpilot.train import strategy as S
 
+    # a process group the caller made (a script under torchrun that trains twice) stays the caller's to destroy
+    owned = not dist.is_initialized()
     info = D.init_distributed(job.device)
     strategy = S.for_job(job, info)
     with strategy.session():
-        return _train(job, info, strategy)
+        out = _train(job, info, strategy)
+    if owned:
+        D.cleanup(info)
+    return out
 
 
 def _train(job: TrainRun, info, strategy) -> Path:
@@ -81,7 +88,6 @@ def _train(job: TrainRun, info, strategy) -> Path:
     if cfg.wam_only:  # nothing to train: the checkpoint carries the statistics and the WAM to execute
         if info.is_main:
             save_policy(out / "checkpoint", model, 0, normalizer, extra)
-        D.cleanup(info)
         return out
     if strategy.wraps_first:  # the loader first: a frozen encoder's feature cache runs the encoder outside the root
         loader = _batch_loader(job, cfg, model, ds, normalizer, priors, info)
@@ -98,7 +104,6 @@ def _train(job: TrainRun, info, strategy) -> Path:
     _fit(job, strategy, model, step_fn, loader, opt, params, ema, state, save, info)
     if job.verify_sync:
         strategy.verify_sync(model, out, state.step)
-    D.cleanup(info)
     return out
 
 
