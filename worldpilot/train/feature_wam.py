@@ -33,20 +33,19 @@ from worldpilot.wam.feature_wam import FeatureWAM, FeatureWamConfig, pooled_text
 PRETRAINED_WAM_ENCODER = Path(__file__).resolve().parents[1] / "pretrained" / "tabletop_wam_encoder"
 
 
-def train_action_model(args, out: Path) -> Path:
+def train_action_model(job, encoder: Path, out: Path) -> Path:
     """Part 1: `worldpilot train --preset baseline` into out/action; -> its checkpoint directory."""
     from worldpilot.train.trainer import ModelOptions, TrainConfig, TrainRun, train
 
-    run = out / "action"
-    optim = TrainConfig(steps=args.action_steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                        save_every=max(50, args.action_steps // 10))
-    model = ModelOptions(encoder=str(args.encoder), lead_weight=args.lead_weight, lead_steps=args.lead_steps,
-                         action_horizon=args.traj_len)
-    job = TrainRun(data=args.data, out=str(run), key_map=args.key_map, preset="baseline",
+    run, f = out / "action", job.feature
+    optim = TrainConfig(steps=f.action_steps, batch_size=job.batch_size, lr=job.lr, seed=job.seed,
+                        save_every=max(50, f.action_steps // 10))
+    model = ModelOptions(encoder=str(encoder), lead_weight=f.lead_weight, lead_steps=f.lead_steps,
+                         action_horizon=job.traj_len)
+    train(TrainRun(data=job.data, out=str(run), key_map=job.key_map, preset="baseline",
                    feature_cache=str(out / "features"), model=model, optim=optim,
-                   resume=(run / "state" / "state.json").exists(), device="cpu", threads=args.threads,
-                   quiet=args.no_progress)
-    train(job)
+                   resume=(run / "state" / "state.json").exists(), device="cpu", threads=job.threads,
+                   quiet=job.no_progress))
     return run / "checkpoint"
 
 
@@ -68,11 +67,11 @@ def mean_chunk(ds, horizon: int) -> np.ndarray:
     return np.stack([acts[np.minimum(pos + k, ds._ep_end[pos])].mean(0) for k in range(horizon)]).astype(np.float32)
 
 
-def train_world(wam: FeatureWAM, ds, feats, args, progress: bool) -> dict:
+def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
     """Part 2, in place on `wam.world` (+ its token statistics); -> the held-out report."""
     cfg = wam.cfg
     tokens = world_tokens(feats, cfg.pool)  # (N, Nz, Cz) raw
-    train_pos, val_pos = episode_split(ds, args.holdout, args.seed)
+    train_pos, val_pos = episode_split(ds, job.holdout, job.seed)
     t = tokens[torch.from_numpy(train_pos)]
     std = t.std(0)
     wam.z_mean.copy_(t.mean(0))
@@ -81,15 +80,15 @@ def train_world(wam: FeatureWAM, ds, feats, args, progress: bool) -> dict:
     future = torch.from_numpy(ds.future_frame_index(np.arange(len(ds)), cfg.future_offset))
     text = pooled_text(feats)  # (N, dt)
     state = (wam.normalize_state(torch.from_numpy(np.asarray(ds._state, np.float32))) if cfg.state_dim else None)
-    opt = torch.optim.AdamW(wam.world.parameters(), lr=args.world_lr, weight_decay=1e-4)
-    torch.manual_seed(args.seed)
+    opt = torch.optim.AdamW(wam.world.parameters(), lr=job.feature.world_lr, weight_decay=1e-4)
+    torch.manual_seed(job.seed)
     wam.world.train()
-    bar = tqdm(range(args.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
+    bar = tqdm(range(job.feature.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = warmup_cosine_lr(step, args.world_steps, args.world_lr, 50, 0.05)
-        rng = np.random.default_rng([args.seed, step, 23])
-        idx = torch.from_numpy(train_pos[rng.integers(0, len(train_pos), args.world_batch)])
+            g["lr"] = warmup_cosine_lr(step, job.feature.world_steps, job.feature.world_lr, 50, 0.05)
+        rng = np.random.default_rng([job.seed, step, 23])
+        idx = torch.from_numpy(train_pos[rng.integers(0, len(train_pos), job.feature.world_batch)])
         pred = wam.world(z[idx], text[idx], None if state is None else state[idx])
         loss = (pred - z[future[idx]]).pow(2).mean()
         opt.zero_grad(set_to_none=True)
@@ -139,42 +138,44 @@ def trajectory_errors(wam, ds, max_frames: int = 512, seed: int = 0, batch: int 
             "traj_mse_mean_chunk": round(sq_base / max(n, 1), 5)}
 
 
-def run_feature(args) -> int:
+def run_feature(job) -> int:
+    """`train-wam --kind feature` (`job`: a resolved WamRun, train/wam_command.py)."""
     from worldpilot.checkpoint import load_policy
     from worldpilot.data.reader import LeRobotDataset
     from worldpilot.train.loader import shared_encode_frames
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    args.encoder = Path(args.encoder or PRETRAINED_WAM_ENCODER)
-    if not (args.encoder / "encoder.json").is_file():
-        raise UserError(f"train-wam --encoder {args.encoder}: expected a pretrained encoder directory with "
+    if job.threads:
+        torch.set_num_threads(job.threads)
+    out = Path(job.out)
+    encoder = Path(job.feature.encoder or PRETRAINED_WAM_ENCODER)
+    if not (encoder / "encoder.json").is_file():
+        raise UserError(f"train-wam --encoder {encoder}: expected a pretrained encoder directory with "
                          "encoder.json (`worldpilot pretrain-encoder`, or `make pretrained-wam-encoder`)")
     t0 = time.time()
-    ckpt = train_action_model(args, out)
+    ckpt = train_action_model(job, encoder, out)
     policy, meta, normalizer = load_policy(ckpt)
-    ds = LeRobotDataset(args.data, action_horizon=args.traj_len, key_map=args.key_map)
+    ds = LeRobotDataset(job.data, action_horizon=job.traj_len, key_map=job.key_map)
     cfg = FeatureWamConfig(num_views=len(ds.camera_keys), image_size=int(ds[0]["images"].shape[1]),
-                           state_dim=ds.state_dim, action_dim=ds.action_dim, traj_len=args.traj_len,
-                           future_offset=args.future_offset, grid=policy.backbone.encoder.grid,
-                           feature_channels=policy.backbone.encoder.out_channels, traj_sampling=args.traj_sampling)
+                           state_dim=ds.state_dim, action_dim=ds.action_dim, traj_len=job.traj_len,
+                           future_offset=job.future_offset, grid=policy.backbone.encoder.grid,
+                           feature_channels=policy.backbone.encoder.out_channels,
+                           traj_sampling=job.feature.traj_sampling)
     wam = FeatureWAM(cfg, policy.cfg, normalizer)
     wam.policy.load_state_dict(policy.state_dict())
     wam.mean_chunk.copy_(torch.from_numpy(mean_chunk(ds, cfg.traj_len)))
     t1 = time.time()
-    feats = shared_encode_frames(wam.policy.backbone.encoder, ds, out / "features", progress=not args.no_progress)
-    world = train_world(wam, ds, feats, args, progress=not args.no_progress)
+    feats = shared_encode_frames(wam.policy.backbone.encoder, ds, out / "features", progress=not job.no_progress)
+    world = train_world(wam, ds, feats, job, progress=not job.no_progress)
     wam.eval().requires_grad_(False)
     report = {"kind": "feature", "world_held_out": world,
-              "trajectory_in_sample": trajectory_errors(wam, ds, seed=args.seed),
+              "trajectory_in_sample": trajectory_errors(wam, ds, seed=job.seed),
               "action_model": {"checkpoint": str(ckpt), "step": meta["step"]},
               "timings": {"action_model_s": round(t1 - t0, 1), "world_s": round(time.time() - t1, 1)}}
-    if args.eval_data:
-        held = LeRobotDataset(args.eval_data, action_horizon=args.traj_len, key_map=args.key_map)
-        report["trajectory_held_out"] = {"data": str(args.eval_data), **trajectory_errors(wam, held, seed=args.seed)}
-    dtype = torch.float16 if args.store_dtype == "float16" else torch.float32
-    digest = save_feature_wam(out, wam, meta["step"], {"report": report, "encoder": str(args.encoder)}, dtype)
+    if job.feature.eval_data:
+        held = LeRobotDataset(job.feature.eval_data, action_horizon=job.traj_len, key_map=job.key_map)
+        report["trajectory_held_out"] = {"data": str(job.feature.eval_data), **trajectory_errors(wam, held, seed=job.seed)}
+    dtype = torch.float16 if job.feature.store_dtype == "float16" else torch.float32
+    digest = save_feature_wam(out, wam, meta["step"], {"report": report, "encoder": str(encoder)}, dtype)
     report["wam_hash"] = digest
     write_json(out / "report.json", report)
     print(f"feature WAM written to {out} (hash {digest[:12]}); {json.dumps(report, indent=None)}")

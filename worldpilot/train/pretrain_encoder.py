@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,7 @@ from worldpilot.errors import UserError
 from worldpilot.fileio import matches_sha256, read_format_json, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
 from worldpilot.schedule import warmup_cosine_lr
+from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.train.state import load_state, read_state, save_state
 
 FORMAT = "worldpilot-encoder/3"  # /2: the fine map and its keypoints; /3: the geometry heads read the hand state
@@ -161,33 +163,46 @@ def held_out_split(data: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.setdiff1d(np.arange(n), val), val
 
 
+@dataclass(frozen=True)
+class EncoderRun:
+    """One `worldpilot pretrain-encoder` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    out: Path = setting(None, "encoder directory (created, or resumed)", kind=Path, required=True)
+    suite: str = setting("tabletop", "whose scenes: the tabletop's 7 tasks, Metaworld's MT10 (docs/metaworld.md) or "
+                                     "LIBERO-Object's 10 (docs/libero.md)", choices=("tabletop", "metaworld", "libero"))
+    scenes: int = setting(60000, "labelled scenes in the grounding set")
+    randomize: str | None = setting(None, "tabletop only: render every grounding scene under collect's visual "
+                                          "randomization (appearance: light and background; visual: those and the "
+                                          "camera), for an encoder that reads randomized frames (the study's breadth "
+                                          "controls, docs/study.md)", kind=str, choices=("appearance", "visual"))
+    steps: int = setting(2500, "training steps (0: only make the grounding set)")
+    init: Path | None = setting(None, "start from this encoder's weights (e.g. the shipped one, fine-tuned under "
+                                      "--randomize) instead of a seeded random encoder; its hand-state statistics are "
+                                      "kept", kind=Path, metavar="ENC")
+    batch_size: int = setting(64)
+    lr: float = setting(2e-3)
+    seed: int = setting(0)
+    geometry_weight: float = setting(1.0, "weight of the geometry loss (squared dm) against the grounding "
+                                          "cross-entropies")
+    image_size: int = setting(64)
+    hand_state: bool = setting(True, "geometry from images and words only (by default the geometry heads also read "
+                                     "the raw proprio state, which puts positions seen in the wrist view in the world "
+                                     "frame)", flag="--no-hand-state", dest_off=True)
+    workers: int = setting(2, "processes that render the grounding set")
+    threads: int = setting(0, "torch CPU threads for training (0: torch's default)")
+    save_every: int = setting(500, "steps between resumable saves")
+    quiet: bool = setting(False, "no progress bars", flag="--no-progress")
+
+    def __post_init__(self):
+        if self.out is None:
+            raise UserError("EncoderRun: out is required (--out DIR)")
+        object.__setattr__(self, "out", Path(self.out))  # a str from Python works too
+        if self.init is not None:
+            object.__setattr__(self, "init", Path(self.init))
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, type=Path, help="encoder directory (created, or resumed)")
-    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld", "libero"),
-                   help="whose scenes: the tabletop's 7 tasks, Metaworld's MT10 (docs/metaworld.md) or LIBERO-Object's "
-                        "10 (docs/libero.md)")
-    p.add_argument("--scenes", type=int, default=60000, help="labelled scenes in the grounding set")
-    p.add_argument("--randomize", default=None, choices=("appearance", "visual"),
-                   help="tabletop only: render every grounding scene under collect's visual randomization "
-                        "(appearance: light and background; visual: those and the camera), for an encoder that reads "
-                        "randomized frames (the study's breadth controls, docs/study.md)")
-    p.add_argument("--steps", type=int, default=2500, help="training steps (0: only make the grounding set)")
-    p.add_argument("--init", type=Path, default=None, metavar="ENC",
-                   help="start from this encoder's weights (e.g. the shipped one, fine-tuned under --randomize) "
-                        "instead of a seeded random encoder; its hand-state statistics are kept")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--geometry-weight", type=float, default=1.0,
-                   help="weight of the geometry loss (squared dm) against the grounding cross-entropies")
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--no-hand-state", dest="hand_state", action="store_false",
-                   help="geometry from images and words only (by default the geometry heads also read the raw "
-                        "proprio state, which puts positions seen in the wrist view in the world frame)")
-    p.add_argument("--workers", type=int, default=2, help="processes that render the grounding set")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads for training (0: torch's default)")
-    p.add_argument("--save-every", type=int, default=500, help="steps between resumable saves")
-    p.add_argument("--no-progress", dest="quiet", action="store_true", help="no progress bars")
+    add_fields(p, EncoderRun)
 
 
 def _evaluate(enc: GroundedEncoder, val: dict, tasks: np.ndarray) -> dict:
@@ -246,6 +261,8 @@ def make_grounding(args, grid: int) -> None:
 
 def run(args) -> int:
     from worldpilot.data.grounding import grounding_state_width, load_grounding_set
+
+    args = from_args(args, EncoderRun) if isinstance(args, argparse.Namespace) else args  # or an EncoderRun
 
     if args.threads:
         torch.set_num_threads(args.threads)

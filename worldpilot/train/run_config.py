@@ -2,32 +2,22 @@
 nesting `ModelOptions` (the policy's model and loss options, mapped onto `ModelConfig` in one place,
 `ModelOptions.overrides`) and `TrainConfig` (the optimization).
 
-Every field carries its default, its help and, where it is not the field's name, its flag (`setting(...)`); the
-command line is derived from the three dataclasses (`add_arguments`, `run_from_args`), so a setting is one field:
-its flag, default and help come with it, and the trainer reads it as `job.model.lead_weight`. A small generator of
-our own rather than tyro or draccus: either would be a new dependency for one command, and spells nested flags its
-own way (`--model.lead-weight`), where every flag name the demo, the study and users type must stay as it was;
-what it needs is the 40 lines below.
+Every field carries its default, its help and, where it is not the field's name, its flag (`setting(...)`, from
+worldpilot/settings.py); the command line is derived from the three dataclasses (`add_arguments`, `run_from_args`),
+so a setting is one field: its flag, default and help come with it, and the trainer reads it as
+`job.model.lead_weight`.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from dataclasses import dataclass, field
 
 from worldpilot.config import PRESETS, SIZES
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.errors import UserError
 from worldpilot.schedule import warmup_cosine_lr
-
-
-def setting(default, help: str = "", *, flag: str | None = None, choices=None, metavar: str | None = None,
-            kind=None, repeat: bool = False, required: bool = False):
-    """A dataclass field that is also a command-line flag: `--<name with dashes>` unless `flag`; its type from
-    `kind` or the default's (a bool is a switch); `repeat`: the flag may be given several times (a tuple)."""
-    return field(default=default, metadata={"help": help, "flag": flag, "choices": choices, "metavar": metavar,
-                                            "kind": kind, "repeat": repeat, "required": required})
+from worldpilot.settings import add_fields, from_args, setting
 
 
 @dataclass(frozen=True)
@@ -182,39 +172,11 @@ class TrainRun:
 NESTED = {"model": ModelOptions, "optim": TrainConfig}
 
 
-def _add(p: argparse.ArgumentParser, f: dataclasses.Field) -> None:
-    md = f.metadata
-    flag = md.get("flag") or f"--{f.name.replace('_', '-')}"
-    kw = {"dest": f.name, "help": md.get("help") or None}
-    if md.get("required"):
-        kw["required"] = True
-    elif isinstance(f.default, bool):
-        kw.update(action="store_true")
-    elif md.get("repeat"):
-        kw.update(action="append", default=None)
-    else:
-        kw.update(default=f.default, type=md.get("kind") or type(f.default))
-    if md.get("choices"):
-        kw["choices"] = list(md["choices"])
-    if md.get("metavar"):
-        kw["metavar"] = md["metavar"]
-    p.add_argument(flag, **kw)
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Every field of TrainRun and of the dataclasses it nests, as a flag (`setting`'s metadata)."""
-    for f in dataclasses.fields(TrainRun):
-        if f.name in NESTED:
-            for g in dataclasses.fields(NESTED[f.name]):
-                _add(p, g)
-        else:
-            _add(p, f)
+    add_fields(p, TrainRun, NESTED)
 
 
 def run_from_args(args: argparse.Namespace) -> TrainRun:
     """The parsed command line (`add_arguments`) as a TrainRun."""
-    nested = {name: cls(**{g.name: getattr(args, g.name) for g in dataclasses.fields(cls)})
-              for name, cls in NESTED.items()}
-    top = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainRun) if f.name not in NESTED}
-    top["extra_data"] = tuple(top["extra_data"] or ())
-    return TrainRun(**top, **nested)
+    return from_args(args, TrainRun, NESTED)

@@ -238,10 +238,11 @@ def _fit(job: TrainRun, strategy, model, step_fn, loader, opt, params, ema: dict
             t_last, n_last = time.perf_counter(), 0
         bar.update(1)
         snap = tc.snapshot_every and (state.step % tc.snapshot_every == 0 or state.step == tc.steps)
+        snap_s = time.perf_counter() - t_run  # the snapshot's training seconds, before this step's save
         if state.step % tc.save_every == 0 or state.step == tc.steps or snap:
             save(state)
         if snap and info.is_main:
-            snapshot(out, state.step, time.perf_counter() - t_run)
+            snapshot(out, state.step, snap_s)
     bar.close()
     log.close()
 

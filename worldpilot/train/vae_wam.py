@@ -15,7 +15,6 @@ the WAM itself (OUT/model.safetensors + OUT/wam.json) and OUT/report.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -26,12 +25,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from worldpilot.data.keymap import KEY_MAP_HELP
-from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.train import state as S
-from worldpilot.wam.config import WAM_SIZES, make_wam_config
+from worldpilot.wam.config import make_wam_config
 from worldpilot.wam.data import FrameTable, load_frames, split_episodes
 from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize
 
@@ -340,87 +337,35 @@ def _final_report(cfg, opts: TrainOptions, reports: dict, timings: dict, demos, 
                        "trajectory": None if cfg.action_free else [cfg.traj_len, cfg.action_dim]}}
 
 
-def add_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("--kind", default="feature", choices=("feature", "vae"),
-                        help="feature (default): predicts in a frozen pretrained encoder's feature space, its trajectory "
-                             "from an action model trained with the policy's recipe (docs/wam.md); vae: the conv VAE + "
-                             "latent DiT (needed by the decoded-image preset)")
-    parser.add_argument("--data", required=True, help="demonstrations (LeRobot dataset) for action post-training")
-    parser.add_argument("--key-map", default=None,
-                        help=KEY_MAP_HELP)
-    parser.add_argument("--pretrain-data", default=None, help="visually randomized corpus for phase 1 (action-free);"
-                        " default: the demonstrations themselves (in-distribution control WAM)")
-    parser.add_argument("--out", required=True, help="output WAM directory")
-    d = TrainOptions()
-    parser.add_argument("--steps", type=int, default=None,
-                        help="total optimizer steps, split over vae/pretrain/posttrain like the defaults "
-                             f"({d.vae_steps}/{d.pretrain_steps}/{d.posttrain_steps}); the per-phase flags win")
-    for ph in PHASES:
-        parser.add_argument(f"--{ph}-steps", type=int, default=None,
-                            help=f"steps of phase {ph} (unset: {d.steps(ph)}, or its share of --steps)")
-    parser.add_argument("--action-free", action="store_true", help="no trajectory: the Cosmos-Predict analogue")
-    parser.add_argument("--size", default=d.size, choices=sorted(WAM_SIZES))
-    parser.add_argument("--batch-size", type=int, default=None, help=f"(default: vae {d.batch}, feature 64)")
-    parser.add_argument("--lr", type=float, default=None, help=f"(default: vae {d.lr}, feature 5e-4)")
-    parser.add_argument("--traj-len", type=int, default=None,
-                        help=f"Tw, the trajectory horizon (default: vae {d.traj_len}; feature 10, the policy's K)")
-    parser.add_argument("--future-offset", type=int, default=d.future_offset, help="frames ahead of the future latent")
-    parser.add_argument("--holdout", type=float, default=d.holdout, help="fraction of demo episodes held out")
-    parser.add_argument("--max-frames", type=int, default=d.max_frames, help="cap per dataset (whole episodes)")
-    parser.add_argument("--save-every", type=int, default=d.save_every)
-    parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--resume", action="store_true", help="continue OUT/train_state")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    parser.add_argument("--no-progress", action="store_true")
-    f = parser.add_argument_group("--kind feature")
-    f.add_argument("--encoder", default=None, help="the frozen pretrained encoder (default: the shipped WAM encoder, "
-                                                   "worldpilot/pretrained/tabletop_wam_encoder)")
-    f.add_argument("--action-steps", type=int, default=3500, help="training steps of the action model")
-    f.add_argument("--lead-weight", type=float, default=8.0, help="the action model's weight on its executed actions")
-    f.add_argument("--lead-steps", type=int, default=2, help="... its first this many actions (eval's --replan-every)")
-    f.add_argument("--world-steps", type=int, default=1500, help="training steps of the world predictor")
-    f.add_argument("--world-lr", type=float, default=1e-3)
-    f.add_argument("--world-batch", type=int, default=128)
-    f.add_argument("--traj-sampling", default="mean", choices=("mean", "euler"),
-                   help="mean: the clean prediction at tau = 0 from zero noise (one call); euler: the whole flow from "
-                        "zero noise; both deterministic")
-    f.add_argument("--eval-data", default=None, help="another dataset whose frames the WAM never saw: its trajectory "
-                                                     "error there is the held-out figure of report.json")
-    f.add_argument("--store-dtype", default="float32", choices=("float32", "float16"),
-                   help="weights on disk (float16 for a shipped WAM)")
-
-
-def options_from_args(args) -> TrainOptions:
+def options_of(job) -> TrainOptions:
+    """The VAE WAM's options from a `train-wam` run (train/wam_command.py's WamRun, its kind defaults resolved): the
+    three phases' steps (the defaults, or their shares of --steps; a phase's own flag wins) and the shared options."""
     d = TrainOptions()
     steps = {ph: d.steps(ph) for ph in PHASES}
-    if args.steps is not None:
+    if job.steps is not None:
         total = sum(steps.values())
-        steps = {ph: max(1, round(args.steps * s / total)) for ph, s in steps.items()}
+        steps = {ph: max(1, round(job.steps * s / total)) for ph, s in steps.items()}
     for ph in PHASES:
-        if getattr(args, f"{ph}_steps") is not None:
-            steps[ph] = getattr(args, f"{ph}_steps")
-    return TrainOptions(**{f"{ph}_steps": s for ph, s in steps.items()}, batch=args.batch_size, lr=args.lr,
-                        size=args.size, action_free=args.action_free, traj_len=args.traj_len,
-                        future_offset=args.future_offset, holdout=args.holdout, max_frames=args.max_frames,
-                        save_every=args.save_every, seed=args.seed)
+        if getattr(job, f"{ph}_steps") is not None:
+            steps[ph] = getattr(job, f"{ph}_steps")
+    return TrainOptions(**{f"{ph}_steps": s for ph, s in steps.items()}, batch=job.batch_size, lr=job.lr,
+                        size=job.size, action_free=job.action_free, traj_len=job.traj_len,
+                        future_offset=job.future_offset, holdout=job.holdout, max_frames=job.max_frames,
+                        save_every=job.save_every, seed=job.seed)
 
 
-def run(args) -> int:
+def run_vae(job) -> int:
+    """`train-wam --kind vae` (`job`: a resolved WamRun)."""
     from worldpilot.data.reader import LeRobotDataset
 
-    if getattr(args, "kind", "vae") != "vae":
-        raise UserError(f"worldpilot.train.vae_wam trains the VAE WAM; --kind {args.kind} is `worldpilot train-wam`'s "
-                         "(worldpilot.train.wam_command)")
-    d = TrainOptions()
-    args.batch_size, args.lr, args.traj_len = args.batch_size or d.batch, args.lr or d.lr, args.traj_len or d.traj_len
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    opts = options_from_args(args)
-    demos = LeRobotDataset(args.data, key_map=args.key_map)
-    pretrain = LeRobotDataset(args.pretrain_data, key_map=args.key_map) if args.pretrain_data else None
-    report = train_wam(demos, args.out, pretrain, opts, resume=args.resume, progress=not args.no_progress)
+    if job.threads:
+        torch.set_num_threads(job.threads)
+    opts = options_of(job)
+    demos = LeRobotDataset(job.data, key_map=job.key_map)
+    pretrain = LeRobotDataset(job.pretrain_data, key_map=job.key_map) if job.pretrain_data else None
+    report = train_wam(demos, job.out, pretrain, opts, resume=job.resume, progress=not job.no_progress)
     post = report["held_out"]["posttrain"]
-    print(f"WAM written to {args.out} (hash {report['wam_hash'][:12]}, {report['timings']['total_s']:.0f} s)")
+    print(f"WAM written to {job.out} (hash {report['wam_hash'][:12]}, {report['timings']['total_s']:.0f} s)")
     print(f"held-out: future-latent mse {post['latent_mse_step5']:.4f} (copy-current {post['latent_mse_copy_current']:.4f})"
           + (f", trajectory mse {post['traj_mse']:.4f} (mean action {post['traj_mse_mean_action']:.4f})"
              if "traj_mse" in post else "") + f", VAE PSNR {post['vae_psnr_db']:.1f} dB")
