@@ -314,3 +314,26 @@ def test_a_cell_still_evaluating_is_left_out_of_the_report(tmp_path):
     assert main(["study", "--grid", "paper", "--out", str(tmp_path), "--seeds", "0", "--report-only"]) == 0
     data = json.loads((tmp_path / "study.json").read_text())
     assert sorted(data["cells"]) == ["baseline"]
+
+
+def test_the_report_reads_table_1_axis_by_axis_beside_the_papers(tmp_path):
+    """`full` beats `baseline` on the camera axis only (every camera scene it solves, baseline fails): the per-axis
+    table gives +100 there and 0 elsewhere, each paired on the same scenes, with the paper's row beside it."""
+    groups = ("id", "camera", "robot")
+    for name in ("baseline", "full"):
+        d = tmp_path / "cells" / f"{name}_s0"
+        d.mkdir(parents=True)
+        recs = [{"key": f"{g}/1/{i}/0", "group": g, "level": 1, "episode": i, "task": "push", "steps": 20,
+                 "success": (g == "camera" and name == "full") or (g != "camera" and i % 2 == 0)}
+                for g in groups for i in range(20)]
+        (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert main(["study", "--grid", "paper", "--out", str(tmp_path), "--seeds", "0", "--report-only"]) == 0
+    data = json.loads((tmp_path / "study.json").read_text())
+    (row,) = [r for r in data["per_axis"] if (r["a"], r["b"]) == ("full", "baseline")]
+    assert row["groups"]["camera"]["diff"] == 1.0 and row["groups"]["camera"]["ci95"][0] == 1.0
+    assert row["groups"]["robot"]["diff"] == 0.0 and row["groups"]["id"]["diff"] == 0.0
+    assert row["groups"]["total"]["diff"] == 0.5 and row["paper"]["camera"] == 22.4
+    md = (tmp_path / "study.md").read_text()
+    assert "## Axis by axis (Table 1's columns)" in md
+    assert "| full − baseline | +0.0 [+0.0, +0.0] | +100.0 [+100.0, +100.0] | +0.0 [+0.0, +0.0] | +50.0" in md
+    assert "| *paper* | *-0.1* | *+22.4* | *-7.3* |" in md

@@ -95,6 +95,17 @@ CONTROL_QUESTIONS = {
     ("full@view-swap", "full"): "does training on another episode's views (so that only the WAM's prior tells the "
                                 "scene) make `full` lean on the WAM where its own encoder fails?",
 }
+# Table 1's per-axis columns: the comparisons read axis by axis, and the paper's own per-axis differences where it
+# has both rows (World Pilot and Cosmos Policy against ABot-M0, the baseline it builds on; its "LIBERO" column, the
+# unperturbed suite, as ID)
+AXIS_DIFFS = (("full", "baseline"), ("latent", "baseline"), ("action", "baseline"), ("wam-only", "baseline"),
+              ("full", "full@null-wam"), ("full@oracle-prior", "baseline"), ("full@oracle-prior", "full"))
+PAPER_AXES = {
+    ("full", "baseline"): {"id": -0.1, "camera": 22.4, "robot": -7.3, "language": 0.8, "light": 2.4,
+                           "background": 4.8, "noise": 7.2, "layout": -2.1, "total": 4.2},
+    ("wam-only", "baseline"): {"id": -0.1, "camera": 9.2, "robot": -16.9, "language": 3.2, "light": 1.5,
+                               "background": -5.9, "noise": 0.9, "layout": 1.1, "total": -0.8},
+}
 SLIM_KEYS = ("key", "group", "level", "episode", "task", "success", "steps")  # what results/study keeps per episode
 
 
@@ -209,6 +220,28 @@ def _control_notes(rows: list[dict]) -> str:
             "policy. Each a − b of Total with its paired 95 % interval:\n\n" + "\n".join(lines) + "\n")
 
 
+def per_axis(pooled: dict[str, list[dict]]) -> tuple[str, list[dict]]:
+    """AXIS_DIFFS that ran, axis by axis: each a − b per group (paired, a bootstrap over scenes), the paper's beside
+    where it has one. -> (markdown, records)."""
+    rows = []
+    for a, b in AXIS_DIFFS:
+        if pooled.get(a) and pooled.get(b):
+            d = report.paired_difference(pooled[a], pooled[b], cluster="scene")
+            rows.append({"a": a, "b": b, "groups": {g: d[g] for g, _ in report.TABLE_COLUMNS if g in d},
+                         "paper": PAPER_AXES.get((a, b))})
+    if not rows:
+        return "", rows
+    cols = [(g, t) for g, t in report.TABLE_COLUMNS if any(g in r["groups"] for r in rows)]
+    lines = ["| a − b | " + " | ".join(t for _, t in cols) + " |", "| --- | " + " | ".join("---:" for _ in cols) + " |"]
+    for r in rows:
+        lines.append(f"| {r['a']} − {r['b']} | " + " | ".join(report.format_diff(r["groups"].get(g)) for g, _ in cols)
+                     + " |")
+        if r["paper"]:
+            lines.append("| *paper* | " + " | ".join(f"*{r['paper'][g]:+.1f}*" if g in r["paper"] else "—"
+                                                       for g, _ in cols) + " |")
+    return "\n".join(lines) + "\n", rows
+
+
 def _table(rows: tuple[str, ...], summaries: dict, diffs: dict[str, str]) -> str:
     lines = ["| row | ID | Total | per seed (ID / Total) | Total − baseline, paired | paper (LIBERO-Plus Total) |",
              "| --- | ---: | ---: | --- | ---: | ---: |"]
@@ -248,6 +281,13 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
                  "verdict is the one to quote.\n\n" + text)
     if notes := _control_notes(data["orderings"]):
         parts.append(notes)
+    text, data["per_axis"] = per_axis(pooled)
+    if text:
+        parts.append("## Axis by axis (Table 1's columns)\n\nEach a − b in points per axis, paired on the same scenes "
+                     "and seeds (95 % bootstrap interval over scenes; a single axis holds a seventh of the episodes, so "
+                     "its intervals are wide and are read without a correction). In italics, the paper's own "
+                     "difference on LIBERO-Plus where it reports both rows (World Pilot, and Cosmos Policy executed "
+                     "alone, against ABot-M0; its unperturbed LIBERO column as ID).\n\n" + text)
     from worldpilot.experiments.study_plots import plot_axes, plot_latent_step
 
     figs = [f for f in (plot_axes(summaries, out / "axes.png"), plot_latent_step(summaries, out / "latent_step.png", PAPER))
