@@ -2,7 +2,7 @@
 
 A field made with `setting(default, help, ...)` carries its flag (`--<name with dashes>` unless `flag=`), its type
 (`kind=` or the default's; a bool is a switch), choices, metavar, and whether it repeats or is required.
-`add_fields(parser, cls, nested)` adds every field of `cls` as a flag (the fields of a nested dataclass too, in an
+`add_fields(parser, cls, nested)` adds every such field of `cls` as a flag (the fields of a nested dataclass too, in an
 argument group when one is named), and `from_args(args, cls, nested)` builds `cls` back from the parsed flags, so a
 command's settings are its config dataclass and nothing else (`train`: train/run_config.py; `train-wam`:
 train/wam_command.py; `pretrain-encoder`: train/pretrain_encoder.py).
@@ -55,10 +55,19 @@ def add_fields(p: argparse.ArgumentParser, cls, nested: dict | None = None) -> N
         if f.name in nested:
             sub, title = nested[f.name] if isinstance(nested[f.name], tuple) else (nested[f.name], None)
             group = p.add_argument_group(title) if title else p
-            for g in dataclasses.fields(sub):
+            for g in _flags(sub):
                 _add(group, g)
-        else:
+        elif _is_flag(f):
             _add(p, f)
+
+
+def _is_flag(f: dataclasses.Field) -> bool:
+    """A field made by `setting` (a plain field, e.g. one another flag of the command sets, stays off the line)."""
+    return "help" in f.metadata
+
+
+def _flags(cls) -> list:
+    return [f for f in dataclasses.fields(cls) if _is_flag(f)]
 
 
 def from_args(args: argparse.Namespace, cls, nested: dict | None = None):
@@ -68,8 +77,8 @@ def from_args(args: argparse.Namespace, cls, nested: dict | None = None):
     for f in dataclasses.fields(cls):
         if f.name in nested:
             sub = nested[f.name][0] if isinstance(nested[f.name], tuple) else nested[f.name]
-            kw[f.name] = sub(**{g.name: _value(args, g) for g in dataclasses.fields(sub)})
-        else:
+            kw[f.name] = sub(**{g.name: _value(args, g) for g in _flags(sub)})
+        elif _is_flag(f):
             kw[f.name] = _value(args, f)
     return cls(**kw)
 

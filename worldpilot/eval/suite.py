@@ -429,7 +429,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where the checkpoint's policy and its WAM run, in every worker: cpu, cuda, cuda:N or auto "
                         "(cuda when there is one); the simulator renders on the CPU either way")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_prior_arguments(p, "episode")
+    add_prior_arguments(p)
     p.add_argument("--shard", type=_shard, default=None,
                    help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
                         "rank); join the n --out directories with --merge")

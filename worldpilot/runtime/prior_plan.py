@@ -6,9 +6,17 @@ machinery that acts on a plan is `worldpilot.runtime.prior_reuse` (reuse, trigge
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import argparse
+from dataclasses import dataclass, replace
+
+from worldpilot.settings import add_fields, from_args, setting
 
 DROPPABLE = ("latent", "trajectory")  # what `--drop-prior` can remove from the WAM's prior at test time
+
+
+def _names(text: str) -> tuple[str, ...]:
+    """`--drop-prior latent,trajectory` -> ("latent", "trajectory")."""
+    return tuple(d for d in text.split(",") if d)
 
 
 def check_reuse(every, trigger, feature_trigger) -> None:
@@ -36,13 +44,29 @@ class PriorPlan:
     asynchronous     the WAM on a background thread, each decision taking the freshest finished prior (`serve`)
     """
 
-    every: int = 1
-    trigger: float | None = None
-    feature_trigger: float | None = None
-    stop_step: int | None = None
-    asynchronous: bool = False
-    drop: tuple[str, ...] = ()  # priors removed at test time ("latent", "trajectory"): the learned null takes their place
-    oracle: bool = False  # Ã is the scripted expert's own next actions (observation key "oracle_trajectory")
+    every: int = setting(1, "reuse each episode's (eval) or connection's (serve) WAM prior for up to N decisions (1: "
+                            "a fresh prior at every decision, as the paper; docs/adaptive_priors.md)",
+                         flag="--prior-every", metavar="N")
+    trigger: float | None = setting(None, "with reuse: also re-query the WAM when the robot state moved more than "
+                                          "this (L2 in normalized units) since the held prior", kind=float,
+                                    flag="--prior-trigger", metavar="DIST")
+    feature_trigger: float | None = setting(None, "with reuse: also re-query the WAM when the VLA's own (mean-pooled) "
+                                                  "features moved more than this fraction of their norm since the "
+                                                  "held prior (e.g. 0.1)", kind=float, flag="--prior-feature-trigger",
+                                            metavar="FRAC")
+    stop_step: int | None = setting(None, "run only the WAM's first k denoising steps: the prior is its clean "
+                                          "prediction after step k (cheaper; docs/adaptive_priors.md). Default: the "
+                                          "whole schedule", kind=int, flag="--wam-stop-step", metavar="K")
+    asynchronous: bool = False  # serve's own --prior-async sets it (`plan_from_args`)
+    # priors removed at test time ("latent", "trajectory"): the learned null takes their place
+    drop: tuple[str, ...] = setting((), "remove these priors (comma-separated) at test time: the policy's learned "
+                                        "null takes their place, as for a dropped condition in training; shows what "
+                                        "a steered policy uses (docs/wam.md)", kind=_names,
+                                    flag="--drop-prior", metavar="latent|trajectory")
+    # Ã is the scripted expert's own next actions (observation key "oracle_trajectory")
+    oracle: bool = setting(False, "the trajectory prior is the scripted expert's own next actions, run forward on a "
+                                  "copy of the simulator's state (the full@oracle-prior ceiling; tabletop; the WAM "
+                                  "still gives Z)", flag="--oracle-prior")
 
     def __post_init__(self):
         object.__setattr__(self, "drop", tuple(self.drop or ()))
@@ -74,30 +98,11 @@ class PriorPlan:
         return rec
 
 
-def add_prior_arguments(p, stream: str) -> None:
-    """The flags of a `PriorPlan` (all but async) on an argparse parser; `stream`: what holds one prior ("episode",
-    "connection"). `plan_from_args` reads them back."""
-    p.add_argument("--prior-every", type=int, default=1,
-                   help=f"reuse each {stream}'s WAM prior for up to N decisions (1: a fresh prior at every decision, "
-                        "as the paper; docs/adaptive_priors.md)")
-    p.add_argument("--prior-trigger", type=float, default=None,
-                   help="with reuse: also re-query the WAM when the robot state moved more than this (L2 in "
-                        "normalized units) since the held prior")
-    p.add_argument("--prior-feature-trigger", type=float, default=None,
-                   help="with reuse: also re-query the WAM when the VLA's own (mean-pooled) features moved more than "
-                        "this fraction of their norm since the held prior (e.g. 0.1)")
-    p.add_argument("--wam-stop-step", type=int, default=None,
-                   help="run only the WAM's first k denoising steps: the prior is its clean prediction after step k "
-                        "(cheaper; docs/adaptive_priors.md). Default: the whole schedule")
-    p.add_argument("--drop-prior", default="", metavar="latent|trajectory",
-                   help="remove these priors (comma-separated) at test time: the policy's learned null takes their "
-                        "place, as for a dropped condition in training; shows what a steered policy uses (docs/wam.md)")
-    p.add_argument("--oracle-prior", action="store_true",
-                   help="the trajectory prior is the scripted expert's own next actions, run forward on a copy of the "
-                        "simulator's state (the full@oracle-prior ceiling; tabletop; the WAM still gives Z)")
+def add_prior_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of a `PriorPlan` (all but async) on an argparse parser, derived from its fields (worldpilot/
+    settings.py); `plan_from_args` reads them back."""
+    add_fields(p, PriorPlan)
 
 
 def plan_from_args(args, asynchronous: bool = False) -> PriorPlan:
-    drop = tuple(d for d in getattr(args, "drop_prior", "").split(",") if d)
-    return PriorPlan(args.prior_every, args.prior_trigger, args.prior_feature_trigger, args.wam_stop_step,
-                     asynchronous, drop, bool(getattr(args, "oracle_prior", False)))
+    return replace(from_args(args, PriorPlan), asynchronous=asynchronous)

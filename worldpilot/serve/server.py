@@ -360,7 +360,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, auto)")
     parser.add_argument("--threads", dest="torch_threads", type=int, default=None,
                         help="torch CPU threads (None: torch's choice)")
-    add_prior_arguments(parser, "connection")
+    add_prior_arguments(parser)
     parser.add_argument("--prior-async", action="store_true",
                         help="run the WAM beside the policy: each request uses its connection's freshest finished "
                              "prior and starts the next (a connection's first request waits); latency is the VLA's")
