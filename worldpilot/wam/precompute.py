@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ import torch
 from tqdm import tqdm
 
 from worldpilot.data.keymap import KEY_MAP_HELP
+from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.wam.cache import CacheWriter
 from worldpilot.wam.common import wam_location
 from worldpilot.wam.source import OnlineWam
@@ -60,14 +62,43 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
     }
 
 
+@dataclass(frozen=True)
+class PrecomputeRun:
+    """One `worldpilot precompute` run; its flags are derived from these fields (worldpilot/settings.py), and
+    `precompute`'s keyword defaults are theirs."""
+
+    wam: str = setting(None, "WAM directory (from `worldpilot train-wam`), or ws://HOST:PORT of `worldpilot "
+                             "serve-wam`", kind=str, required=True)
+    data: str = setting(None, "dataset (LeRobot) whose frames get priors", kind=str, required=True)
+    key_map: str | None = setting(None, KEY_MAP_HELP, kind=str)
+    out: str = setting(None, "prior cache directory (created; an existing one is resumed)", kind=str, required=True)
+    steps: int = setting(5, "WAM denoising steps")
+    latent_step: int = setting(5, "take the latent after this step (1, 3 or 5)")
+    seed: int = setting(0, "noise seed (per frame: seed and frame index)")
+    decode_images: bool = setting(False, "also store decoded future images")
+    uncertainty_draws: int = setting(0, "also store the WAM's uncertainty: the spread over this many more noise draws "
+                                        "per frame (for an uncertainty-gated policy, `train --uncertainty-gate`; "
+                                        "costs draws x the WAM)")
+    batch_size: int = setting(64)
+    shard_size: int = setting(1024, "frames per shard")
+    max_shards: int | None = setting(None, "stop after this many shards (resume later)", kind=int)
+    device: str = setting("cpu")
+    threads: int = setting(0, "torch threads (0: torch's default)")
+    no_progress: bool = setting(False)
+
+
+_D = PrecomputeRun(wam="", data="", out="")  # the defaults `precompute` takes
+
+
 def dist_rank() -> tuple[int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
 
 
-def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = 5, latent_step: int = 5, seed: int = 0,
-               decode_images: bool = False, batch_size: int = 64, shard_size: int = 1024, rank: int | None = None,
-               world_size: int | None = None, max_shards: int | None = None, progress: bool = True,
-               wam_dir: str | Path | None = None, uncertainty_draws: int = 0) -> dict:
+def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.steps, latent_step: int = _D.latent_step,
+               seed: int = _D.seed, decode_images: bool = _D.decode_images, batch_size: int = _D.batch_size,
+               shard_size: int = _D.shard_size, rank: int | None = None, world_size: int | None = None,
+               max_shards: int | None = _D.max_shards, progress: bool = True, wam_dir: str | Path | None = None,
+               uncertainty_draws: int = _D.uncertainty_draws) -> dict:
     """Fill `out` with priors for every frame of `dataset`; returns {"written", "skipped", "complete"}."""
     env_rank, env_world = dist_rank()
     rank = env_rank if rank is None else rank
@@ -100,38 +131,25 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = 5, latent_st
     return {"written": len(todo), "skipped": len(mine) - len(pending), "complete": writer.finalize()}
 
 
-def add_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("--wam", required=True,
-                        help="WAM directory (from `worldpilot train-wam`), or ws://HOST:PORT of `worldpilot serve-wam`")
-    parser.add_argument("--data", required=True, help="dataset (LeRobot) whose frames get priors")
-    parser.add_argument("--key-map", default=None,
-                        help=KEY_MAP_HELP)
-    parser.add_argument("--out", required=True, help="prior cache directory (created; an existing one is resumed)")
-    parser.add_argument("--steps", type=int, default=5, help="WAM denoising steps")
-    parser.add_argument("--latent-step", type=int, default=5, help="take the latent after this step (1, 3 or 5)")
-    parser.add_argument("--seed", type=int, default=0, help="noise seed (per frame: seed and frame index)")
-    parser.add_argument("--decode-images", action="store_true", help="also store decoded future images")
-    parser.add_argument("--uncertainty-draws", type=int, default=0,
-                        help="also store the WAM's uncertainty: the spread over this many more noise draws per frame "
-                             "(for an uncertainty-gated policy, `train --uncertainty-gate`; costs draws x the WAM)")
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--shard-size", type=int, default=1024, help="frames per shard")
-    parser.add_argument("--max-shards", type=int, default=None, help="stop after this many shards (resume later)")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    parser.add_argument("--no-progress", action="store_true")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_fields(parser, PrecomputeRun)
 
 
 def run(args) -> int:
+    return run_job(from_args(args, PrecomputeRun))
+
+
+def run_job(job: PrecomputeRun) -> int:
+    """`worldpilot precompute` from Python: `run_job(PrecomputeRun(wam=..., data=..., out=...))`."""
     from worldpilot.data.reader import LeRobotDataset
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    wam = load_wam(args.wam, device=args.device)
-    dataset = LeRobotDataset(args.data, key_map=args.key_map)
-    res = precompute(wam, dataset, args.out, args.steps, args.latent_step, args.seed, args.decode_images,
-                     args.batch_size, args.shard_size, max_shards=args.max_shards, progress=not args.no_progress,
-                     wam_dir=args.wam, uncertainty_draws=args.uncertainty_draws)
+    if job.threads:
+        torch.set_num_threads(job.threads)
+    wam = load_wam(job.wam, device=job.device)
+    dataset = LeRobotDataset(job.data, key_map=job.key_map)
+    res = precompute(wam, dataset, job.out, job.steps, job.latent_step, job.seed, job.decode_images,
+                     job.batch_size, job.shard_size, max_shards=job.max_shards, progress=not job.no_progress,
+                     wam_dir=job.wam, uncertainty_draws=job.uncertainty_draws)
     state = "complete" if res["complete"] else "not complete yet (other ranks or a re-run will finish it)"
-    print(f"prior cache {args.out}: {res['written']} shards written, {res['skipped']} already done; {state}")
+    print(f"prior cache {job.out}: {res['written']} shards written, {res['skipped']} already done; {state}")
     return 0
