@@ -36,8 +36,8 @@ def test_the_metaworld_chain_with_its_own_vae_wam_from_the_shipped_encoder(tmp_p
     demonstrations, the VAE WAM trained on them (no WAM ships for Metaworld), its prior cache, a `full` policy on the
     shipped Metaworld encoder, and `eval --suite metaworld` with that WAM online; the demo's Metaworld commands and
     sizes from the same builders."""
-    from worldpilot.experiments.demo import METAWORLD_EVAL_MAX_STEPS, _eval_cmd, preset_for
-    from worldpilot.experiments.recipe import PRETRAINED_ENCODERS
+    from worldpilot.experiments.demo import _eval_cmd, preset_for
+    from worldpilot.experiments.recipe import METAWORLD_EVAL_MAX_STEPS, PRETRAINED_ENCODERS
 
     d, wam, priors, run, ev = (tmp_path / n for n in ("demos", "wam", "priors", "run", "eval"))
     assert main(["collect", "--suite", "metaworld", "--tasks", "reach-v3,push-v3", "--episodes", "2", "--workers", "1",
@@ -69,7 +69,8 @@ def test_the_metaworld_chain_with_its_own_vae_wam_from_the_shipped_encoder(tmp_p
 def test_libero_presets_fit_its_envs_and_refuse_a_shipped_encoder(tmp_path, capsys, monkeypatch):
     """`demo --suite libero`: its own sizes (an env holds ~0.9 GB, so few in lockstep; its encoder trained in the
     demo), and `--encoder pretrained` names the missing encoder before anything runs."""
-    from worldpilot.experiments.demo import LIBERO_EVAL_MAX_STEPS, preset_for
+    from worldpilot.experiments.demo import preset_for
+    from worldpilot.experiments.recipe import LIBERO_EVAL_MAX_STEPS
 
     for name in ("smoke", "default", "long"):
         pr = preset_for("libero", name)

@@ -212,8 +212,7 @@ def test_the_metaworld_grid_collects_trains_and_evaluates_on_metaworld(tmp_path,
     null-information control (after it: it is made from it), the shipped Metaworld encoder, `eval --suite metaworld`
     at the demo's episode cap, the Metaworld demo's recipe, three seeds."""
     from worldpilot.experiments import study
-    from worldpilot.experiments.demo import METAWORLD_EVAL_MAX_STEPS
-    from worldpilot.experiments.recipe import PRETRAINED_ENCODERS
+    from worldpilot.experiments.recipe import METAWORLD_EVAL_MAX_STEPS, PRETRAINED_ENCODERS
 
     grid = study.GRIDS["metaworld"]
     assert grid.suite == "metaworld" and grid.seeds == (0, 1, 2)

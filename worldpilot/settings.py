@@ -5,7 +5,8 @@ A field made with `setting(default, help, ...)` carries its flag (`--<name with 
 `add_fields(parser, cls, nested)` adds every such field of `cls` as a flag (the fields of a nested dataclass too, in an
 argument group when one is named), and `from_args(args, cls, nested)` builds `cls` back from the parsed flags, so a
 command's settings are its config dataclass and nothing else (`train`: train/run_config.py; `train-wam`:
-train/wam_command.py; `pretrain-encoder`: train/pretrain_encoder.py).
+train/wam_command.py; `pretrain-encoder`: train/pretrain_encoder.py; `precompute`: wam/precompute.py; the prior-plan
+flags of `eval` and `serve`: runtime/prior_plan.py).
 
 A small generator of our own rather than tyro or draccus: either would be a new dependency and spells nested
 flags its own way (`--model.lead-weight`), where every flag name the demo, the study and users type stays as it was.
@@ -53,12 +54,17 @@ def add_fields(p: argparse.ArgumentParser, cls, nested: dict | None = None) -> N
     nested = nested or {}
     for f in dataclasses.fields(cls):
         if f.name in nested:
-            sub, title = nested[f.name] if isinstance(nested[f.name], tuple) else (nested[f.name], None)
+            sub, title = _nested(nested[f.name])
             group = p.add_argument_group(title) if title else p
             for g in _flags(sub):
                 _add(group, g)
         elif _is_flag(f):
             _add(p, f)
+
+
+def _nested(entry) -> tuple:
+    """A `nested` entry, a class or (class, group title), as (class, title or None)."""
+    return entry if isinstance(entry, tuple) else (entry, None)
 
 
 def _is_flag(f: dataclasses.Field) -> bool:
@@ -76,7 +82,7 @@ def from_args(args: argparse.Namespace, cls, nested: dict | None = None):
     kw = {}
     for f in dataclasses.fields(cls):
         if f.name in nested:
-            sub = nested[f.name][0] if isinstance(nested[f.name], tuple) else nested[f.name]
+            sub, _ = _nested(nested[f.name])
             kw[f.name] = sub(**{g.name: _value(args, g) for g in _flags(sub)})
         elif _is_flag(f):
             kw[f.name] = _value(args, f)

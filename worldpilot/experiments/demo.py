@@ -29,6 +29,7 @@ from worldpilot.experiments.recipe import (
     PRETRAINED_ENCODER,
     PRETRAINED_ENCODERS,
     PRETRAINED_WAMS,
+    SUITE_EVAL_MAX_STEPS,
     Recipe,
     eval_command,
     train_command,
@@ -36,10 +37,6 @@ from worldpilot.experiments.recipe import (
 from worldpilot.experiments.stages import Stages
 
 __all__ = ["PRESETS", "PRETRAINED_ENCODER", "PRETRAINED_ENCODERS", "PRETRAINED_WAMS", "preset_for", "run"]
-
-# --suite metaworld: episodes run at 80 Hz for up to 500 steps; evaluation stops them here (the scripted experts
-# need 53-153 steps on average, docs/metaworld.md)
-METAWORLD_EVAL_MAX_STEPS = 250
 
 
 PRESETS = {
@@ -78,9 +75,6 @@ METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, cur
 # at 220 steps where LIBERO-Object's limit is 280) is sized to <= 2 h on 2 cores (docs/libero.md has the measured
 # wall time, and the intervals so few episodes give); `long` (about 5 h) doubles the data, ~3x the policy steps, 4x
 # the episodes
-LIBERO_EVAL_MAX_STEPS = 220  # the expert needs ~145 (docs/libero.md)
-# the evaluation's episode cap per suite (the tabletop: each task's own)
-SUITE_EVAL_MAX_STEPS = {"metaworld": METAWORLD_EVAL_MAX_STEPS, "libero": LIBERO_EVAL_MAX_STEPS}
 LIBERO_PRESETS = {
     "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3,
                      wam="train"),

@@ -18,6 +18,12 @@ PRETRAINED_ENCODER = PRETRAINED / "tabletop_encoder"
 PRETRAINED_WAMS = {"tabletop": PRETRAINED / "tabletop_wam"}
 # per suite (Metaworld's: `make pretrained-encoder-metaworld`, docs/metaworld.md)
 PRETRAINED_ENCODERS = {"tabletop": PRETRAINED_ENCODER, "metaworld": PRETRAINED / "metaworld_encoder"}
+# the evaluation's episode cap per suite, where the demo and the study stop episodes (the tabletop: each task's own).
+# Metaworld's episodes run at 80 Hz for up to 500 steps (the scripted experts need 53-153 on average,
+# docs/metaworld.md); LIBERO-Object's expert needs ~145 of the suite's 280 (docs/libero.md)
+METAWORLD_EVAL_MAX_STEPS = 250
+LIBERO_EVAL_MAX_STEPS = 220
+SUITE_EVAL_MAX_STEPS = {"metaworld": METAWORLD_EVAL_MAX_STEPS, "libero": LIBERO_EVAL_MAX_STEPS}
 
 
 @dataclass(frozen=True)

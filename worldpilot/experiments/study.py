@@ -35,7 +35,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from worldpilot.errors import UserError
-from worldpilot.experiments.recipe import PRETRAINED_ENCODERS, PRETRAINED_WAMS, Recipe, eval_command, train_command
+from worldpilot.experiments.recipe import (
+    PRETRAINED_ENCODERS,
+    PRETRAINED_WAMS,
+    SUITE_EVAL_MAX_STEPS,
+    Recipe,
+    eval_command,
+    train_command,
+)
 from worldpilot.experiments.stages import Stages, cli
 
 
@@ -305,8 +312,6 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = Fal
                               extra_data=tuple(out / "data" / x for x in c.extra),  # baseline@breadth, ...
                               encoder=out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODERS[suite],
                               more=["--no-progress", "--feature-cache", str(out / "features"), *c.train_args, *resume])
-    from worldpilot.experiments.demo import SUITE_EVAL_MAX_STEPS
-
     ev = eval_command(sz, d / "run", d / "eval", wam=wam, suite=None if suite == "tabletop" else suite,
                       max_steps=SUITE_EVAL_MAX_STEPS.get(suite), more=["--episodes", str(sz.eval_episodes), "--videos", "0",
                                                                 "--no-progress", "--seeds",

@@ -69,7 +69,7 @@ def mean_chunk(ds, horizon: int) -> np.ndarray:
 
 def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
     """Part 2, in place on `wam.world` (+ its token statistics); -> the held-out report."""
-    cfg = wam.cfg
+    cfg, f = wam.cfg, job.feature
     tokens = world_tokens(feats, cfg.pool)  # (N, Nz, Cz) raw
     train_pos, val_pos = episode_split(ds, job.holdout, job.seed)
     t = tokens[torch.from_numpy(train_pos)]
@@ -80,15 +80,15 @@ def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
     future = torch.from_numpy(ds.future_frame_index(np.arange(len(ds)), cfg.future_offset))
     text = pooled_text(feats)  # (N, dt)
     state = (wam.normalize_state(torch.from_numpy(np.asarray(ds._state, np.float32))) if cfg.state_dim else None)
-    opt = torch.optim.AdamW(wam.world.parameters(), lr=job.feature.world_lr, weight_decay=1e-4)
+    opt = torch.optim.AdamW(wam.world.parameters(), lr=f.world_lr, weight_decay=1e-4)
     torch.manual_seed(job.seed)
     wam.world.train()
-    bar = tqdm(range(job.feature.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
+    bar = tqdm(range(f.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = warmup_cosine_lr(step, job.feature.world_steps, job.feature.world_lr, 50, 0.05)
+            g["lr"] = warmup_cosine_lr(step, f.world_steps, f.world_lr, 50, 0.05)
         rng = np.random.default_rng([job.seed, step, 23])
-        idx = torch.from_numpy(train_pos[rng.integers(0, len(train_pos), job.feature.world_batch)])
+        idx = torch.from_numpy(train_pos[rng.integers(0, len(train_pos), f.world_batch)])
         pred = wam.world(z[idx], text[idx], None if state is None else state[idx])
         loss = (pred - z[future[idx]]).pow(2).mean()
         opt.zero_grad(set_to_none=True)
