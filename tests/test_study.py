@@ -44,9 +44,49 @@ def test_study_smoke_grid_end_to_end_then_resume(tmp_path, capsys):
     assert not list(res.rglob("*.safetensors"))
     episode = json.loads((res / "cells" / "full_s0" / "episodes.jsonl").read_text().splitlines()[0])
     assert "timing" not in episode and {"key", "group", "success"} <= set(episode)
+    assert cell["inputs"]["commands"][0][0] == "train" and "OUT/cells/full_s0/run" in cell["inputs"]["commands"][0]
+    assert any(k.endswith("model.safetensors") for k in cell["inputs"]["files"])  # the WAM's weights, by sha256
     (res / "study.md").unlink()
     assert main(["study", "--grid", "smoke", "--out", str(res), "--report-only"]) == 0
     assert (res / "study.md").read_text() == md  # the same tables and paired intervals from the slim files
+
+    # a new checkout has only the committed export: its cells come back from it and nothing is run again
+    import shutil
+
+    shutil.rmtree(out / "cells")
+    (out / "history.json").unlink()
+    capsys.readouterr()
+    assert main(["study", "--grid", "smoke", "--out", str(out), "--results", str(res)]) == 0
+    printed = capsys.readouterr().out
+    assert "restored 2 finished cells" in printed and "2 of 2 cells done earlier; running 0" in printed
+    back = json.loads((out / "study.json").read_text())
+    assert back["cells"] == data["cells"] and back["history"][0]["cells_run"] == 2  # the earlier wall time counts
+
+
+def test_an_exported_cell_comes_back_only_with_the_same_commands_and_weights(tmp_path):
+    from worldpilot.experiments.study_export import EVAL_FILES, cell_inputs, restore_cells
+
+    out, dest = tmp_path / "study", tmp_path / "results"
+    weights = tmp_path / "wam"
+    weights.mkdir()
+    (weights / "model.safetensors").write_bytes(b"one")
+    cmds = [["train", "--out", str(out / "cells" / "full_s0" / "run")]]
+    inputs = cell_inputs(out, cmds, [weights])
+    assert inputs["commands"] == [["train", "--out", "OUT/cells/full_s0/run"]]
+    d = dest / "cells" / "full_s0"
+    d.mkdir(parents=True)
+    for f in (*EVAL_FILES, "episodes.jsonl"):
+        (d / f).write_text("{}")
+    (d / "cell.json").write_text(json.dumps({"commands": cmds, "inputs": inputs}))
+    (weights / "model.safetensors").write_bytes(b"two")  # another WAM now: the cell is not this grid's
+    assert restore_cells(out, dest, {"full_s0": cell_inputs(out, cmds, [weights])}) == []
+    other = cell_inputs(tmp_path / "elsewhere", [["train", "--out", str(tmp_path / "elsewhere/cells/full_s0/run")]],
+                        [])
+    assert restore_cells(out, dest, {"full_s0": other}) == []  # other weights (none)
+    (weights / "model.safetensors").write_bytes(b"one")
+    assert restore_cells(out, dest, {"full_s0": cell_inputs(out, cmds, [weights])}) == ["full_s0"]
+    assert (out / "cells" / "full_s0" / "eval" / "results.json").is_file()
+    assert restore_cells(out, dest, {"full_s0": inputs}) == []  # already there
 
 
 def test_the_breadth_grid_trains_baseline_at_breadth_on_the_clean_and_the_randomized_demos(tmp_path):

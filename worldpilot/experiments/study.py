@@ -327,9 +327,16 @@ def _trained_steps(run: Path) -> int | None:
         return None
 
 
+def _cell_files(out: Path, c: Cell, suite: str) -> list[Path]:
+    """The weight directories cell `c` reads: its WAM's (the prior's) and its policy encoder's."""
+    enc = out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODERS[suite]
+    return ([wam_dir(out, PRIORS[c.prior][0])] if c.prior else []) + [enc]
+
+
 def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, scenes_per_seed: bool,
-               suite: str = "tabletop") -> None:
-    """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log."""
+               suite: str = "tabletop", finished=None) -> None:
+    """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log; `finished(cell, seed)` is
+    called as each one ends well (the export of --results)."""
     from tqdm import tqdm
 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -344,6 +351,8 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, s
                 code = subprocess.Popen(cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
                 if code:
                     return f"{c.name}_s{seed}", code
+        if finished:
+            finished(c, seed)
         bar.update()
         return f"{c.name}_s{seed}", 0
 
@@ -387,8 +396,30 @@ def _stray_cells(out: Path, cells: tuple[Cell, ...]) -> tuple[Cell, ...]:
     return tuple(Cell(n, "unknown", None) for n in names)
 
 
+def _results_hooks(out: Path, results: str | None, commands: dict, inputs: dict, t0: float):
+    """With --results DIR: bring back the cells an earlier session exported there with the same inputs, and -> the
+    hook that exports each cell as it ends (and this invocation's wall time so far), so a session's end loses no
+    finished cell; None without --results."""
+    from worldpilot.experiments.study_export import export_cell, history, restore_cells
+
+    if not results:
+        return None
+    restored = restore_cells(out, Path(results), inputs)
+    if restored:
+        print(f"[study] restored {len(restored)} finished cells from {results} (the same commands and weights): "
+              f"{', '.join(restored)}", flush=True)
+    done_now = []
+
+    def finished(c: Cell, s: int) -> None:
+        name = f"{c.name}_s{s}"
+        done_now.append(name)
+        history(out, t0, len(done_now), len(commands))
+        export_cell(out, Path(results), name, commands[name], inputs[name])
+    return finished
+
+
 def run(args) -> int:
-    from worldpilot.experiments.study_export import export, history, report_only
+    from worldpilot.experiments.study_export import cell_inputs, export, history, report_only
 
     grid, seeds = _selection(args)
     cells, sz = grid.cells, grid.sizes
@@ -400,13 +431,18 @@ def run(args) -> int:
     t0 = time.time()
     _shared(st, out, list(cells), sz, list(GRIDS[args.grid].cells), grid.suite)
     plan = [(c, s) for s in seeds for c in cells if s in grid.seeds_of(c, seeds)]
+    commands = {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True, scenes_per_seed=grid.scenes_per_seed,
+                                                 suite=grid.suite) for c, s in plan}
+    inputs = {f"{c.name}_s{s}": cell_inputs(out, commands[f"{c.name}_s{s}"], _cell_files(out, c, grid.suite))
+              for c, s in plan}
+    finished = _results_hooks(out, args.results, commands, inputs, t0)
     todo = [(c, s) for c, s in plan if not (out / "cells" / f"{c.name}_s{s}" / "eval" / "results.json").exists()]
     # the rows run at every seed first, seed by seed (a grid cut short has whole seeds of them), then the others;
     # the longest first within a seed: the two lanes end together
     todo.sort(key=lambda cs: (cs[0].seeds is not None, seeds.index(cs[1]), -CELL_COST.get(cs[0].preset, 1.0)))
     print(f"[study] {len(plan) - len(todo)} of {len(plan)} cells done earlier; running {len(todo)}, "
           f"{args.jobs} at a time", flush=True)
-    _run_cells(out, todo, sz, args.jobs, grid.scenes_per_seed, grid.suite)
+    _run_cells(out, todo, sz, args.jobs, grid.scenes_per_seed, grid.suite, finished)
     from worldpilot.experiments.study_report import write_report
 
     runs = history(out, t0, len(todo), len(plan))
@@ -416,8 +452,6 @@ def run(args) -> int:
     write_report(out, list(cells), list(seeds), meta)
     print(f"[study] wrote {out / 'study.md'} and {out / 'study.json'}")
     if args.results:
-        dest = export(out, Path(args.results), list(cells), list(seeds), meta,
-                      {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True, scenes_per_seed=grid.scenes_per_seed,
-                                                        suite=grid.suite) for c, s in plan})
+        dest = export(out, Path(args.results), list(cells), list(seeds), meta, commands, inputs)
         print(f"[study] exported the report, cell summaries and commands to {dest}")
     return 0

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from worldpilot.errors import UserError
 from worldpilot.experiments.study_report import SLIM_KEYS, write_report
-from worldpilot.fileio import atomic_write, write_json
+from worldpilot.fileio import atomic_write, sha256_file, write_json
 
 EVAL_FILES = ("results.json", "table.md", "eval_config.json")
 
@@ -66,8 +66,10 @@ def history(out: Path, t0: float, ran: int, total: int) -> list[dict]:
         if "seconds" in old:
             runs.append({"seconds": old["seconds"], "note": "a run before history.json was kept (its study.json)"})
     now = time.time()
-    runs.append({"started": _iso(t0), "ended": _iso(now), "seconds": round(now - t0, 1), "cells_run": ran,
-                 "cells": total, "git": git_revision()})
+    entry = {"started": _iso(t0), "ended": _iso(now), "seconds": round(now - t0, 1), "cells_run": ran,
+             "cells": total, "git": git_revision()}
+    # written again after every finished cell: an invocation the session's end kills keeps its entry so far
+    runs = [r for r in runs if r.get("started") != entry["started"]] + [entry]
     write_json(path, runs)
     return runs
 
@@ -86,21 +88,76 @@ def _train_seconds(run: Path) -> float | None:
         return None
 
 
-def export(out: Path, dest: Path, cells: list, seeds: list[int], meta: dict, commands: dict) -> Path:
+def cell_inputs(out: Path, commands: list[list[str]], files: list[Path]) -> dict:
+    """What a cell's result depends on, comparable across machines and sessions: its commands with the study
+    directory written as OUT, and the sha256 of the weight files it reads (its WAM's, its encoder's), so a cell
+    made with another WAM never counts as this one."""
+    root, pkg = str(out), str(Path(__file__).resolve().parents[1])  # the package's shipped weights: PKG
+    cmds = [[a.replace(pkg, "PKG").replace(root, "OUT") for a in cmd] for cmd in commands]
+    digests = {}
+    for d in files:
+        for f in sorted(Path(d).glob("*.safetensors")):  # the weights, not the records beside them (dates, paths)
+            digests[f"{Path(d).name}/{f.name}"] = sha256_file(f)
+    return {"commands": cmds, "files": digests}
+
+
+def export_cell(out: Path, dest: Path, name: str, commands: list[list[str]], inputs: dict | None) -> bool:
+    """Copy finished cell `name` of study `out` to `dest` (results, table, eval config, slim episodes, cell.json
+    with its commands, seconds and inputs); -> False when it has no finished evaluation."""
+    src, d = out / "cells" / name, dest / "cells" / name
+    if not (src / "eval" / "results.json").is_file():
+        return False
+    d.mkdir(parents=True, exist_ok=True)
+    for f in EVAL_FILES:
+        shutil.copyfile(src / "eval" / f, d / f)
+    _slim(src / "eval" / "episodes.jsonl", d / "episodes.jsonl")
+    res = json.loads((src / "eval" / "results.json").read_text())
+    rec = {"commands": [["worldpilot", *cmd] for cmd in commands], "train_s": _train_seconds(src / "run"),
+           "eval_s": res.get("wall_s")}
+    if (src / "restored.json").is_file():  # brought back from an earlier session's export: keep its record
+        rec = json.loads((src / "restored.json").read_text())
+    elif inputs is not None:
+        rec["inputs"] = inputs
+    write_json(d / "cell.json", rec)
+    if (out / "history.json").is_file():
+        shutil.copyfile(out / "history.json", dest / "history.json")
+    return True
+
+
+def restore_cells(out: Path, dest: Path, names_inputs: dict[str, dict]) -> list[str]:
+    """Bring back into study `out` the cells an earlier session exported to `dest` (`--results`) whose inputs
+    (`cell_inputs`) are this grid's: a session's finished cells survive a new checkout that has only the committed
+    export. A cell exported without inputs, or with others (another WAM, other commands), is run again. -> the
+    names restored."""
+    restored = []
+    for name, inputs in names_inputs.items():
+        src, d = dest / "cells" / name, out / "cells" / name
+        if (d / "eval" / "results.json").is_file() or not (src / "cell.json").is_file():
+            continue
+        rec = json.loads((src / "cell.json").read_text())
+        if rec.get("inputs") != inputs or not all((src / f).is_file() for f in (*EVAL_FILES, "episodes.jsonl")):
+            continue
+        (d / "eval").mkdir(parents=True, exist_ok=True)
+        for f in (*EVAL_FILES, "episodes.jsonl"):
+            shutil.copyfile(src / f, d / "eval" / f)
+        write_json(d / "restored.json", rec)
+        restored.append(name)
+    if restored and not (out / "history.json").is_file():  # the earlier sessions' wall times count on
+        if (dest / "history.json").is_file():
+            shutil.copyfile(dest / "history.json", out / "history.json")
+        elif (dest / "run.json").is_file() and json.loads((dest / "run.json").read_text()).get("history"):
+            write_json(out / "history.json", json.loads((dest / "run.json").read_text())["history"])
+    return restored
+
+
+def export(out: Path, dest: Path, cells: list, seeds: list[int], meta: dict, commands: dict,
+           inputs: dict | None = None) -> Path:
     """Copy what the report needs from study directory `out` to `dest` and write the report there from it."""
     for c in cells:
         for s in seeds:
             name = f"{c.name}_s{s}"
-            src, d = out / "cells" / name, dest / "cells" / name
-            if not (src / "eval" / "results.json").is_file():
-                continue
-            d.mkdir(parents=True, exist_ok=True)
-            for f in EVAL_FILES:
-                shutil.copyfile(src / "eval" / f, d / f)
-            _slim(src / "eval" / "episodes.jsonl", d / "episodes.jsonl")
-            res = json.loads((src / "eval" / "results.json").read_text())
-            write_json(d / "cell.json", {"commands": [["worldpilot", *cmd] for cmd in commands[name]],
-                                         "train_s": _train_seconds(src / "run"), "eval_s": res.get("wall_s")})
+            if name in commands:
+                export_cell(out, dest, name, commands[name], (inputs or {}).get(name))
     stages = json.loads((out / "timings.json").read_text()) if (out / "timings.json").is_file() else {}
     cmd = f"worldpilot study --grid {meta['grid']} --out {out} --results {dest}"
     run = {"command": cmd, "git": git_revision(), "machine": machine(), "exported": _iso(time.time()), **meta,

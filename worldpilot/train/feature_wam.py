@@ -42,7 +42,7 @@ def train_action_model(job, encoder: Path, out: Path) -> Path:
                         save_every=max(50, f.action_steps // 10))
     model = ModelOptions(encoder=str(encoder), lead_weight=f.lead_weight, lead_steps=f.lead_steps,
                          action_horizon=job.traj_len)
-    train(TrainRun(data=job.data, out=str(run), key_map=job.key_map, preset="baseline",
+    train(TrainRun(data=job.data, extra_data=f.extra_data, out=str(run), key_map=job.key_map, preset="baseline",
                    feature_cache=str(out / "features"), model=model, optim=optim,
                    resume=(run / "state" / "state.json").exists(), device="cpu", threads=job.threads,
                    quiet=job.no_progress))

@@ -32,6 +32,10 @@ class FeatureOptions:
     encoder: str | None = setting(None, "the frozen pretrained encoder (default: the shipped WAM encoder, "
                                         "worldpilot/pretrained/tabletop_wam_encoder)", kind=str)
     action_steps: int = setting(3500, "training steps of the action model")
+    extra_data: tuple[str, ...] = setting(
+        (), "another demonstration dataset the action model also trains on (repeat for more; e.g. demonstrations "
+            "collected with `collect --randomize visual`, the shipped WAM's broad data, docs/wam.md); the world "
+            "predictor and the mean chunk use --data only", repeat=True, metavar="DATA")
     lead_weight: float = setting(8.0, "the action model's weight on its executed actions")
     lead_steps: int = setting(2, "... its first this many actions (eval's --replan-every)")
     world_steps: int = setting(1500, "training steps of the world predictor")
