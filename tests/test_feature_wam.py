@@ -23,7 +23,11 @@ def trained(tmp_path_factory):
     data = root / "demos"
     assert main(["collect", "--suite", "tabletop", "--episodes", "4", "--out", str(data), "--seed", "3",
                  "--no-progress"]) == 0
-    assert main(["train-wam", "--data", str(data), "--out", str(root / "wam"), "--encoder", ENCODER,
+    rand = root / "demos-rand"  # the action model's extra, visually randomized demonstrations (the shipped WAM's)
+    assert main(["collect", "--suite", "tabletop", "--episodes", "2", "--out", str(rand), "--seed", "4",
+                 "--randomize", "visual", "--no-progress"]) == 0
+    assert main(["train-wam", "--data", str(data), "--extra-data", str(rand), "--out", str(root / "wam"),
+                 "--encoder", ENCODER,
                  "--action-steps", "20", "--world-steps", "40", "--batch-size", "16", "--threads", "1",
                  "--eval-data", str(data), "--no-progress"]) == 0
     return root
@@ -36,7 +40,10 @@ def test_trains_loads_and_predicts_deterministically(trained):
     wam = load_wam(trained / "wam")
     assert isinstance(wam, FeatureWAM) and not any(p.requires_grad for p in wam.parameters())
     report = json.loads((trained / "wam" / "report.json").read_text())
+    action_run = json.loads((trained / "wam" / "action" / "train_config.json").read_text())
+    assert action_run["extra_data"] == [str(trained / "demos-rand")]  # the action model trained on both
     world = report["world_held_out"]
+    assert world["train_frames"] + world["held_out_frames"] == len(ds)  # the world predictor: --data only
     assert world["held_out_frames"] > 0 and world["latent_mse"] < world["latent_mse_copy_current"]
     assert report["trajectory_held_out"]["frames"] > 0 and "traj_mse_mean_chunk" in report["trajectory_in_sample"]
     samples = [ds[i] for i in (0, len(ds) // 2, len(ds) - 1)]
