@@ -125,6 +125,9 @@ PAPER2_CELLS = (
     Cell("full@oracle-prior", "full", "oracle", eval_args=("--oracle-prior",), seeds=2),
     Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint"), seeds=2),
     Cell("full@view-swap", "full", FEATURE, train_args=("--view-swap", "0.25"), seeds=2),
+    # its null-information control, trained the same way: does the view-swap gain need what the WAM predicts, or
+    # only a second, robust reading of the present (the null WAM's Z is the current frame through the WAM encoder)?
+    Cell("full@null-wam@view-swap", "full", "null-feature", train_args=("--view-swap", "0.25"), seeds=2),
     Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",), seeds=2),
 )
 # Metaworld (issue 29): the claim's rows and the null control, steered by the VAE WAM Metaworld's demo trains (no
