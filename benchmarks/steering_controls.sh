@@ -5,7 +5,8 @@
 # --view-swap ${VIEW_SWAP:-0.25}`); 4 full@joint-dropout; 5 full@shuffled-prior (trained on `wam-control --kind
 # shuffled`'s cache, evaluated with the real WAM online); 6 full@view-swap-0.1; 7 full@view-swap-agentview
 # (`--view-swap 0.25 --view-swap-views agentview`). LANES picks them (default "1 2"; each lane is one process). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
-# lead weight 8, seed 0, the shipped encoder) and evaluated on the first EPISODES (default 10) of the demo's 20
+# lead weight 8, seed 0, the shipped encoder, the recipe's view swaps `--view-swap ${RECIPE_VIEW_SWAP:-0.25}`, which
+# a lane's own --view-swap overrides; RECIPE_VIEW_SWAP=0 gives the recipe before 2026-12-23) and evaluated on the first EPISODES (default 10) of the demo's 20
 # episodes per (axis, level), so every episode pairs with the demo's `baseline` and `full` ones
 # (benchmarks/paired.py prints the differences). The same rows as the `steering` study grid (docs/study.md).
 #   [LANES="1 2 3 4 5 6 7"] [DROP=1] [VIEW_SWAP=P] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
@@ -19,7 +20,8 @@ train() {  # NAME PRIORS WAM [more train flags]
   [ -f "$OUT/$name/checkpoint/config.json" ] && [ "$(python3 -c "import json;print(json.load(open('$OUT/$name/checkpoint/config.json'))['step'])")" = 3500 ] && return
   $WP train --data "$D" --priors "$priors" --wam "$wam" --preset full --out "$OUT/$name" --steps 3500 --batch-size 64 \
     --lr 5e-4 --seed 0 --threads 1 --save-every 350 --lead-weight 8 --lead-steps 2 \
-    --encoder worldpilot/pretrained/tabletop_encoder --no-progress $( [ -f "$OUT/$name/state/state.json" ] && echo --resume ) "$@"
+    --encoder worldpilot/pretrained/tabletop_encoder --no-progress --view-swap "${RECIPE_VIEW_SWAP:-0.25}" \
+    $( [ -f "$OUT/$name/state/state.json" ] && echo --resume ) "$@"
 }
 evaluate() {  # NAME CHECKPOINT WAM [more eval flags]
   local name=$1 ckpt=$2 wam=$3; shift 3

@@ -244,7 +244,9 @@ def test_the_paper_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path,
     train, ev = study._cell_commands(tmp_path, by_name["full@shuffled-prior"], 0, sizes, True)
     assert train[train.index("--priors") + 1] == str(tmp_path / "priors" / "shuffled")
     assert ev[ev.index("--wam") + 1] == str(PRETRAINED_WAMS["tabletop"]) and "--oracle-prior" not in ev
-    assert job("full@view-swap").view_swap == 0.25 and full.view_swap == 0.0
+    # the recipe's view swaps reach every steered cell, and only those; `full@no-view-swap` takes them out
+    assert full.view_swap == job("full@null-wam").view_swap == job("full@shuffled-prior").view_swap == 0.25
+    assert job("baseline").view_swap == 0.0 and job("full@no-view-swap").view_swap == 0.0
 
 
 def test_the_metaworld_grid_collects_trains_and_evaluates_on_metaworld(tmp_path, monkeypatch):

@@ -43,14 +43,14 @@ PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
     "smoke": Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
                         videos=1, eval_max_steps=15, scenes=600, encoder_steps=20, wam_only_episodes=1,
-                        encoder="train", curve_points=2, curve_episodes=1),
+                        encoder="train", curve_points=2, curve_episodes=1, view_swap=0.25),
     # <= 30 minutes on a 2-core CPU (from the shipped encoder)
     "default": Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
-                          eval_episodes=20),
+                          eval_episodes=20, view_swap=0.25),
     # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations, ~3x the steps (with --encoder train also
     # the shipped encoder's grounding set and steps)
     "long": Recipe(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
-                       scenes=100000, encoder_steps=6000, curve_points=6),
+                       scenes=100000, encoder_steps=6000, curve_points=6, view_swap=0.25),
 }
 
 
@@ -58,8 +58,9 @@ PRESETS = {
 # physics, ~81 frames a demonstration to precompute): the default at 350 demonstrations (35 per MT10 task), 2,500
 # policy steps and 6 episodes per (axis, level) (30 unperturbed) fits 30 minutes; with 490, 3,500 and 10 it took
 # 37 (docs/metaworld.md). The other presets only evaluate fewer episodes
+# (no view swaps: the tabletop's shipped WAM is what they lean on; the VAE WAM these suites train is not measured so)
 METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 6),
-                                   wam_only_episodes=min(pr.wam_only_episodes, 6), wam="train")
+                                   wam_only_episodes=min(pr.wam_only_episodes, 6), wam="train", view_swap=0.0)
                      for name, pr in PRESETS.items()}
 METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], demos=350, policy_steps=2500)
 # Metaworld's smoke run checks the chain on its suite; the learning curve is the same code as the tabletop's (tested
@@ -77,7 +78,7 @@ METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, cur
 # the episodes
 LIBERO_PRESETS = {
     "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3,
-                     wam="train"),
+                     wam="train", view_swap=0.0),
     "default": Recipe(demos=100, corpus=20, wam_steps=1500, policy_steps=1200, batch_size=64, eval_episodes=1,
                           eval_envs=3, wam_only_episodes=1, videos=2, scenes=2400, encoder_steps=1500,
                           encoder="train", wam="train"),

@@ -46,6 +46,11 @@ class Recipe:
     # the chunk loss weighs the replan_every actions that get executed this many times the others (`train
     # --lead-weight`): 129/140 fresh scenes against 107/140 with the uniform loss (4: 121, 16: 120; recipe probe)
     lead_weight: float = 8.0
+    # the steered policies' share of training samples that see another sample's images, the prior kept (`train
+    # --view-swap`): where the policy's own view is wrong, only the WAM's prior tells the scene. With the shipped
+    # WAM v2, `full` + 0.25 gained +8.0 [+3.1, +12.9] Total over `baseline` where `full` without gained +4.0
+    # (docs/measurements.md, "The view-swap lever"); the prior-free policies never get it
+    view_swap: float = 0.0
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
@@ -70,6 +75,7 @@ def train_command(r: Recipe, preset: str, data: Path | str, out: Path | str, see
             *(["--priors", str(priors), "--wam", str(wam)] if priors else []), "--preset", preset, "--out", str(out),
             "--steps", str(r.policy_steps), "--batch-size", str(r.batch_size), "--lr", str(r.lr), "--seed", str(seed),
             "--threads", "1", "--lead-weight", str(r.lead_weight), "--lead-steps", str(r.replan_every),
+            *(["--view-swap", str(r.view_swap)] if priors and r.view_swap else []),
             *(["--encoder", str(encoder)] if encoder else []), *more]
 
 

@@ -124,10 +124,8 @@ PAPER2_CELLS = (
     Cell("raw-prior", "raw-prior", FEATURE, seeds=2),
     Cell("full@oracle-prior", "full", "oracle", eval_args=("--oracle-prior",), seeds=2),
     Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint"), seeds=2),
-    Cell("full@view-swap", "full", FEATURE, train_args=("--view-swap", "0.25"), seeds=2),
-    # its null-information control, trained the same way: does the view-swap gain need what the WAM predicts, or
-    # only a second, robust reading of the present (the null WAM's Z is the current frame through the WAM encoder)?
-    Cell("full@null-wam@view-swap", "full", "null-feature", train_args=("--view-swap", "0.25"), seeds=2),
+    # the recipe's view swaps (every steered cell trains with `--view-swap 0.25`, PAPER2_SIZES) taken out again
+    Cell("full@no-view-swap", "full", FEATURE, train_args=("--view-swap", "0"), seeds=2),
     Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",), seeds=2),
 )
 # Metaworld (issue 29): the claim's rows and the null control, steered by the VAE WAM Metaworld's demo trains (no
@@ -142,7 +140,8 @@ PAPER_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, ba
 # the demo's recipe (`demo --preset default`) at half its evaluation: 10 episodes per (axis, level), 50
 # unperturbed, 400 a cell, so three seeds pool 1,200 a row; 20 would double the evaluation, the larger part of a
 # cell's ~50 core-minutes (docs/study.md)
-PAPER2_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=10)
+PAPER2_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=10,
+                      view_swap=0.25)
 # `demo --suite metaworld`'s default: 350 demonstrations (35 per MT10 task), 2,500 policy steps, 6 episodes per
 # (axis, level), no kicks (the tabletop expert's)
 METAWORLD_SIZES = Recipe(demos=350, corpus=80, wam_steps=1900, policy_steps=2500, batch_size=64, eval_episodes=6,

@@ -32,8 +32,8 @@ TABLES = (
     ("Table 5: how the trajectory enters (single token, flow init, per-step tokens, raw)",
      ("full", "flow-init", "per-step", "raw-prior")),
     ("Controls: what the WAM predicts, or extra parameters? (and the ceiling)",
-     ("baseline", "full", "full@null-wam", "full@shuffled-prior", "full@joint-dropout", "full@view-swap",
-      "full@null-wam@view-swap", "full@oracle-prior")),
+     ("baseline", "full", "full@null-wam", "full@shuffled-prior", "full@joint-dropout",
+      "full@no-view-swap", "full@oracle-prior")),
     ("Data breadth: the WAM's broader data or steering?",
      ("baseline", "baseline@breadth", "baseline@appearance", "baseline@appearance-encoder",
       "baseline@appearance+encoder", "latent", "latent@demos-only-wam", "full", "full@demos-only-wam")),
@@ -63,8 +63,7 @@ CONTROLS = (("full", "full@demos-only-wam"), ("latent", "latent@demos-only-wam")
             ("baseline@appearance-encoder", "baseline"), ("baseline@appearance+encoder", "baseline@appearance-encoder"),
             ("baseline@appearance+encoder", "baseline"),
             ("full", "full@null-wam"), ("full", "full@shuffled-prior"), ("full@shuffled-prior", "baseline"),
-            ("full@oracle-prior", "full"), ("full@joint-dropout", "full"), ("full@view-swap", "full"),
-            ("full@view-swap", "baseline"), ("full@view-swap", "full@null-wam@view-swap"))
+            ("full@oracle-prior", "full"), ("full@joint-dropout", "full"), ("full", "full@no-view-swap"))
 # what each control asks, printed under the report's table of orderings
 CONTROL_QUESTIONS = {
     ("full", "full@demos-only-wam"): "does `full`'s steering need the WAM's broader data (a WAM that saw only the "
@@ -93,11 +92,8 @@ CONTROL_QUESTIONS = {
     ("full@shuffled-prior", "baseline"): "does a wrong episode's prior cost the policy anything?",
     ("full@oracle-prior", "full"): "how far below the ceiling is the WAM (the expert's own next actions as Ã)?",
     ("full@joint-dropout", "full"): "does one dropout draw for both priors (the test regime trained more often) help?",
-    ("full@view-swap", "full"): "does training on another episode's views (so that only the WAM's prior tells the "
-                                "scene) make `full` lean on the WAM where its own encoder fails?",
-    ("full@view-swap", "baseline"): "does `full` trained with view swaps beat the policy without a WAM?",
-    ("full@view-swap", "full@null-wam@view-swap"): "does the view-swap gain come from what the WAM predicts (the "
-                                                   "null WAM trained the same way steers the control row)?",
+    ("full", "full@no-view-swap"): "do the recipe's view swaps (a quarter of the training samples see another "
+                                   "sample's images, the prior kept) help `full`?",
 }
 # Table 1's per-axis columns: the comparisons read axis by axis, and the paper's own per-axis differences where it
 # has both rows (World Pilot and Cosmos Policy against ABot-M0, the baseline it builds on; its "LIBERO" column, the
