@@ -177,10 +177,11 @@ def test_skipped_instances_are_named_and_counted(clone):
         import libero.libero  # noqa: F401
 
         assert by[9].runnable and by[9].styles == ("Libero_Floor_Manipulation", "dark", "dark-blue")
-    except ImportError:
+        assert any("jar_of_fixture" in n for n in by[11].needs)
+        assert any("Libero_Floor_Manipulation_floor_light_sync_fixture_1" in n for n in by[8].needs)
+    except ImportError:  # without it, what every instance lacks is the simulator itself, named with its install
         assert not by[9].runnable
-    assert any("jar_of_fixture" in n for n in by[11].needs)
-    assert any("Libero_Floor_Manipulation_floor_light_sync_fixture_1" in n for n in by[8].needs)
+        assert all(any("make install-libero" in n for n in by[i].needs) for i in (8, 9, 10, 11))
     counts = plus.summary(insts)
     assert counts["light"] == {"selected": 1, "runnable": 0} and counts["background"]["runnable"] == int(by[9].runnable)
     # the report of an evaluation that ran the rest
