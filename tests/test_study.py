@@ -378,3 +378,28 @@ def test_the_report_reads_table_1_axis_by_axis_beside_the_papers(tmp_path):
     assert "## Axis by axis (Table 1's columns)" in md
     assert "| full − baseline | +0.0 [+0.0, +0.0] | +100.0 [+100.0, +100.0] | +0.0 [+0.0, +0.0] | +50.0" in md
     assert "| *paper* | *-0.1* | *+22.4* | *-7.3* |" in md
+
+
+def test_a_cell_begun_under_another_recipe_is_not_resumed_as_this_one(tmp_path, monkeypatch):
+    """A cell directory records the commands it was started with; when the grid's recipe has changed since (e.g.
+    the steered cells' view swaps), the study refuses it, naming the cell, instead of evaluating its stale
+    checkpoint."""
+    import pytest
+
+    from worldpilot.errors import UserError
+    from worldpilot.experiments import study
+
+    grid = study.GRIDS["smoke"]
+    cell = grid.cells[1]
+    d = tmp_path / "cells" / f"{cell.name}_s0"
+    d.mkdir(parents=True)
+    (d / "commands.json").write_text(json.dumps([["train", "--preset", "full", "--view-swap", "0"]]))
+    monkeypatch.setattr(study.subprocess, "Popen", lambda *a, **k: pytest.fail("a stale cell was run"))
+    with pytest.raises(UserError, match=f"{cell.name}_s0"):
+        study._run_cells(tmp_path, [(cell, 0)], grid.sizes, 1, True)
+    assert "started with other commands" in (d / "cell.log").read_text()
+    (d / "commands.json").unlink()  # a fresh cell records its commands before it runs anything
+    ran = []
+    monkeypatch.setattr(study.subprocess, "Popen", lambda cmd, **k: ran.append(cmd) or type("P", (), {"wait": lambda s: 0})())
+    study._run_cells(tmp_path, [(cell, 0)], grid.sizes, 1, True)
+    assert json.loads((d / "commands.json").read_text())[0][0] == "train" and len(ran) == 2

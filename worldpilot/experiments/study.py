@@ -335,6 +335,21 @@ def _cell_files(out: Path, c: Cell, suite: str) -> list[Path]:
     return ([wam_dir(out, PRIORS[c.prior][0])] if c.prior else []) + [enc]
 
 
+def _same_commands(d: Path, commands: list[list[str]], log) -> bool:
+    """Whether cell directory `d` was started with `commands` (recorded in d/commands.json on its first start): a
+    cell begun under another recipe must not be resumed, or its finished checkpoint evaluated, as this one's."""
+    from worldpilot.fileio import write_json
+
+    rec = d / "commands.json"
+    if rec.is_file() and json.loads(rec.read_text()) != commands:
+        log.write(f"[study] {d.name}: started with other commands than this grid's ({rec}); delete {d} to run it "
+                  "afresh, or use another --out\n")
+        log.flush()
+        return False
+    write_json(rec, commands)
+    return True
+
+
 def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, scenes_per_seed: bool,
                suite: str = "tabletop", finished=None) -> None:
     """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log; `finished(cell, seed)` is
@@ -349,6 +364,9 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, s
         d = out / "cells" / f"{c.name}_s{seed}"
         d.mkdir(parents=True, exist_ok=True)
         with open(d / "cell.log", "a") as log:
+            if not _same_commands(d, _cell_commands(out, c, seed, sz, record=True, scenes_per_seed=scenes_per_seed,
+                                                    suite=suite), log):
+                return f"{c.name}_s{seed}", 2
             for cmd in _cell_commands(out, c, seed, sz, scenes_per_seed=scenes_per_seed, suite=suite):
                 code = subprocess.Popen(cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
                 if code:
