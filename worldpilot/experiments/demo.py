@@ -58,7 +58,7 @@ PRESETS = {
 # physics, ~81 frames a demonstration to precompute): the default at 350 demonstrations (35 per MT10 task), 2,500
 # policy steps and 6 episodes per (axis, level) (30 unperturbed) fits 30 minutes; with 490, 3,500 and 10 it took
 # 37 (docs/metaworld.md). The other presets only evaluate fewer episodes
-# (no view swaps: the tabletop's shipped WAM is what they lean on; the VAE WAM these suites train is not measured so)
+# (no view swaps: they were measured with the tabletop's shipped WAM only, not with the VAE WAM these suites train)
 METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 6),
                                    wam_only_episodes=min(pr.wam_only_episodes, 6), wam="train", view_swap=0.0)
                      for name, pr in PRESETS.items()}
