@@ -351,9 +351,10 @@ def _same_commands(d: Path, commands: list[list[str]], log) -> bool:
 
 
 def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, scenes_per_seed: bool,
-               suite: str = "tabletop", finished=None) -> None:
+               suite: str = "tabletop", finished=None, recorded: dict | None = None) -> None:
     """Every unfinished cell, `jobs` at a time; each one's output goes to its cell.log; `finished(cell, seed)` is
-    called as each one ends well (the export of --results)."""
+    called as each one ends well (the export of --results); `recorded`: each cell's commands as a fresh cell's
+    (`_cell_commands(record=True)`, by cell name), when the caller has them already."""
     from tqdm import tqdm
 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -364,8 +365,9 @@ def _run_cells(out: Path, todo: list[tuple[Cell, int]], sz: Recipe, jobs: int, s
         d = out / "cells" / f"{c.name}_s{seed}"
         d.mkdir(parents=True, exist_ok=True)
         with open(d / "cell.log", "a") as log:
-            if not _same_commands(d, _cell_commands(out, c, seed, sz, record=True, scenes_per_seed=scenes_per_seed,
-                                                    suite=suite), log):
+            fresh = (recorded or {}).get(d.name) or _cell_commands(out, c, seed, sz, record=True,
+                                                                   scenes_per_seed=scenes_per_seed, suite=suite)
+            if not _same_commands(d, fresh, log):
                 return f"{c.name}_s{seed}", 2
             for cmd in _cell_commands(out, c, seed, sz, scenes_per_seed=scenes_per_seed, suite=suite):
                 code = subprocess.Popen(cli(cmd), env=env, stdout=log, stderr=subprocess.STDOUT).wait()
@@ -453,7 +455,8 @@ def run(args) -> int:
     plan = [(c, s) for s in seeds for c in cells if s in grid.seeds_of(c, seeds)]
     commands = {f"{c.name}_s{s}": _cell_commands(out, c, s, sz, record=True, scenes_per_seed=grid.scenes_per_seed,
                                                  suite=grid.suite) for c, s in plan}
-    inputs = {f"{c.name}_s{s}": cell_inputs(out, commands[f"{c.name}_s{s}"], _cell_files(out, c, grid.suite))
+    known = {}  # the grid's few weight files, hashed once
+    inputs = {f"{c.name}_s{s}": cell_inputs(out, commands[f"{c.name}_s{s}"], _cell_files(out, c, grid.suite), known)
               for c, s in plan}
     finished = _results_hooks(out, args.results, commands, inputs, t0)
     todo = [(c, s) for c, s in plan if not (out / "cells" / f"{c.name}_s{s}" / "eval" / "results.json").exists()]
@@ -462,7 +465,7 @@ def run(args) -> int:
     todo.sort(key=lambda cs: (cs[0].seeds is not None, seeds.index(cs[1]), -CELL_COST.get(cs[0].preset, 1.0)))
     print(f"[study] {len(plan) - len(todo)} of {len(plan)} cells done earlier; running {len(todo)}, "
           f"{args.jobs} at a time", flush=True)
-    _run_cells(out, todo, sz, args.jobs, grid.scenes_per_seed, grid.suite, finished)
+    _run_cells(out, todo, sz, args.jobs, grid.scenes_per_seed, grid.suite, finished, commands)
     from worldpilot.experiments.study_report import write_report
 
     runs = history(out, t0, len(todo), len(plan))

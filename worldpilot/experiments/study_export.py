@@ -88,16 +88,20 @@ def _train_seconds(run: Path) -> float | None:
         return None
 
 
-def cell_inputs(out: Path, commands: list[list[str]], files: list[Path]) -> dict:
+def cell_inputs(out: Path, commands: list[list[str]], files: list[Path], known: dict | None = None) -> dict:
     """What a cell's result depends on, comparable across machines and sessions: its commands with the study
     directory written as OUT, and the sha256 of the weight files it reads (its WAM's, its encoder's), so a cell
-    made with another WAM never counts as this one."""
+    made with another WAM never counts as this one. `known`: digests already computed (file -> sha256), shared by
+    the cells of one grid, which read the same few weight files."""
     root, pkg = str(out), str(Path(__file__).resolve().parents[1])  # the package's shipped weights: PKG
     cmds = [[a.replace(pkg, "PKG").replace(root, "OUT") for a in cmd] for cmd in commands]
+    known = {} if known is None else known
     digests = {}
     for d in files:
         for f in sorted(Path(d).glob("*.safetensors")):  # the weights, not the records beside them (dates, paths)
-            digests[f"{Path(d).name}/{f.name}"] = sha256_file(f)
+            if f not in known:
+                known[f] = sha256_file(f)
+            digests[f"{Path(d).name}/{f.name}"] = known[f]
     return {"commands": cmds, "files": digests}
 
 
@@ -145,8 +149,10 @@ def restore_cells(out: Path, dest: Path, names_inputs: dict[str, dict]) -> list[
     if restored and not (out / "history.json").is_file():  # the earlier sessions' wall times count on
         if (dest / "history.json").is_file():
             shutil.copyfile(dest / "history.json", out / "history.json")
-        elif (dest / "run.json").is_file() and json.loads((dest / "run.json").read_text()).get("history"):
-            write_json(out / "history.json", json.loads((dest / "run.json").read_text())["history"])
+        elif (dest / "run.json").is_file():
+            earlier = json.loads((dest / "run.json").read_text()).get("history")
+            if earlier:
+                write_json(out / "history.json", earlier)
     return restored
 
 
