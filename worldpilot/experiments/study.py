@@ -126,6 +126,8 @@ PAPER2_CELLS = (
     Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint"), seeds=2),
     # the recipe's view swaps (every steered cell trains with `--view-swap 0.25`, PAPER2_SIZES) taken out again
     Cell("full@no-view-swap", "full", FEATURE, train_args=("--view-swap", "0"), seeds=2),
+    # `latent` has no trajectory prior to act from when its view is swapped: do the swaps cost it?
+    Cell("latent@no-view-swap", "latent", FEATURE, train_args=("--view-swap", "0"), seeds=2),
     Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",), seeds=2),
 )
 # Metaworld (issue 29): the claim's rows and the null control, steered by the VAE WAM Metaworld's demo trains (no
