@@ -8,9 +8,9 @@ paired difference, per-task success and `wam-only` (the WAM's own trajectory exe
 The encoder is the analogue of the paper's pretrained VLM: by default the demo starts from the one shipped in
 `worldpilot/pretrained/tabletop_encoder` (built by `make pretrained-encoder`, docs/encoder.md), as a VLA
 starts from downloaded VLM weights; `--encoder train` renders the grounding set and pretrains it inside the
-demo instead (the smoke preset does, on a tiny set). Two lanes share the two cores: the WAM, its prior cache
-and the policies that need priors on one; the prior-free policies (`baseline`), trained and then evaluated on
-one worker, on the other.
+demo instead (the smoke preset does, on a tiny set). Two lanes share the two cores: the WAM's prior cache and
+the policies that need priors on one, the prior-free policies (`baseline`) on the other, each trained and then
+evaluated on one worker.
 
 Every stage runs as its own process (so memory is returned between stages), shows its progress, is
 skipped when its output exists and was made with the same settings, and resumes after a crash.
@@ -229,7 +229,7 @@ def run(args) -> int:
     free = [n for n in policies if not _needs_prior(n)]
     evals = ["--episodes", str(pr.eval_episodes), "--videos", str(pr.videos)]
     lanes = _lanes(out, pr, args.suite, wam, wam_lane, train_cmd, steered, free, evals)
-    st.run("wam+train+eval-prior-free", {**base, "policies": policies}, [ln for ln in lanes if ln])
+    st.run("wam+train+eval", {**base, "policies": policies}, [ln for ln in lanes if ln])
     st.run("wam-only", {"wam": str(wam)},
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
              "--out", str(out / "runs" / "wam-only"), "--no-progress"]])
@@ -252,12 +252,11 @@ def run(args) -> int:
 
 def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],
            free: list[str], evals: list[str]) -> list[list[list[str]]]:
-    """One core: the WAM, its priors, the steered policies; the other: the prior-free ones, trained and evaluated.
-    Where evaluation outweighs training (LIBERO's heavy envs), the steered ones are evaluated in their lane too,
-    one worker, beside the prior-free ones' evaluation; their eval stages then find every episode done."""
-    from worldpilot.sim.suites import get_suite
-
-    steered_evals = [_eval_cmd(out, n, pr, wam, 1, evals, suite) for n in steered] if get_suite(suite).heavy_envs else []
+    """One core: the WAM, its priors, the steered policies, trained and then evaluated (one worker); the other: the
+    prior-free ones, trained and evaluated. The steered lane's training ends first (the prior-free one has the longer
+    evaluation ahead of it), so its evaluation fills the core that would idle; the later eval stages find every
+    episode done."""
+    steered_evals = [_eval_cmd(out, n, pr, wam, 1, evals, suite) for n in steered]
     return [wam_lane + [train_cmd(n) for n in steered] + steered_evals,
             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals, suite) for n in free]]
 
