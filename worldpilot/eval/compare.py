@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 from worldpilot.errors import UserError
 from worldpilot.eval.report import TABLE_COLUMNS, cell, format_cell, format_diff, paired_difference
+from worldpilot.settings import add_fields, from_args, setting
 
 
 class CompareError(UserError):
@@ -107,24 +109,32 @@ def markdown(res: dict, name_a: str, name_b: str) -> str:
             f"(95 % bootstrap interval; Total's two-sided p = {p:.3g}):\n\n" + "\n".join(lines) + "\n")
 
 
+@dataclass(frozen=True)
+class CompareRun:
+    """One `worldpilot compare` run; its arguments are derived from these fields (worldpilot/settings.py)."""
+
+    eval_a: Path = setting(None, "an `eval --out` directory (the row A of A − B)", kind=Path, metavar="EVAL_A",
+                           positional=True)
+    eval_b: Path = setting(None, "another, on the same scenes (B)", kind=Path, metavar="EVAL_B", positional=True)
+    shared_only: bool = setting(False, "pair only the episodes both evaluated (else two plans that differ are refused)")
+    json: Path | None = setting(None, "also write the numbers to FILE", kind=Path, metavar="FILE")
+    names: str | None = setting(None, "the two rows' names (default: the directories' names)", kind=str,
+                                metavar="A,B")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("eval_a", type=Path, metavar="EVAL_A", help="an `eval --out` directory (the row A of A − B)")
-    p.add_argument("eval_b", type=Path, metavar="EVAL_B", help="another, on the same scenes (B)")
-    p.add_argument("--shared-only", action="store_true",
-                   help="pair only the episodes both evaluated (else two plans that differ are refused)")
-    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers to FILE")
-    p.add_argument("--names", default=None, metavar="A,B",
-                   help="the two rows' names (default: the directories' names)")
+    add_fields(p, CompareRun)
 
 
 def run(args) -> int:
-    res = compare(args.eval_a, args.eval_b, args.shared_only)
-    names = args.names.split(",") if args.names else [args.eval_a.name, args.eval_b.name]
+    job = from_args(args, CompareRun)  # a parsed command line, or a CompareRun
+    res = compare(job.eval_a, job.eval_b, job.shared_only)
+    names = job.names.split(",") if job.names else [Path(job.eval_a).name, Path(job.eval_b).name]
     if len(names) != 2:
-        raise CompareError(f"compare: --names expects two comma-separated names, found {args.names!r}")
+        raise CompareError(f"compare: --names expects two comma-separated names, found {job.names!r}")
     print(markdown(res, *names))
-    if args.json:
+    if job.json:
         from worldpilot.fileio import write_json
 
-        write_json(args.json, res)
+        write_json(job.json, res)
     return 0

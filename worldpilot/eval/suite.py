@@ -22,6 +22,7 @@ import queue as queue_lib
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from worldpilot.errors import UserError
@@ -39,7 +40,9 @@ from worldpilot.eval.rollout import (
     worker_main,
 )
 from worldpilot.fileio import write_json
-from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
+from worldpilot.runtime.prior_plan import PriorPlan
+from worldpilot.settings import add_fields, from_args, setting
+from worldpilot.sim.libero.plus import PLUS_GROUP, PlusSelection
 
 SUITES = ("tabletop", "metaworld", "libero", "libero-plus")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
@@ -47,14 +50,81 @@ _RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every",
                 "libero_plus")
 
 
-def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = "tabletop",
-             episodes: int = 10, axes: Sequence[str] = AXES, levels: Sequence[int] = LEVELS, include_id: bool = True,
-             tasks: Sequence[str] | None = None, seeds: Sequence[int] = (0,), replan_every: int = 5,
-             workers: int = 2, envs_per_worker: int = 4, videos: int = 4, max_steps: int | None = None,
-             wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
-             progress: bool = True, record_actions: bool = False, label: str | None = None,
-             shard: tuple[int, int] | None = None, prior=None, device: str = "cpu",
-             libero_plus: dict | None = None) -> dict:
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in text.split(",") if x.strip())
+
+
+def _names(text: str) -> tuple[str, ...]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    if names == ["all"]:
+        return AXES
+    bad = [n for n in names if n not in GROUPS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown axes {bad}; choose from {list(AXES)} (or 'all')")
+    return tuple(names)
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/4), found {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"expected i/n with 0 <= i < n, found {text!r}")
+    return i, n
+
+
+_R = RolloutSettings()  # the rollout's own defaults (chunk execution, lockstep envs, the episode cap)
+
+
+@dataclass(frozen=True)
+class EvalRun:
+    """One `worldpilot eval` run; its flags are derived from these fields (worldpilot/settings.py), and `evaluate`'s
+    keyword defaults are theirs. From Python: `run(EvalRun(checkpoint=..., out=...))`, or `evaluate(...)`."""
+
+    checkpoint: str | None = setting(None, "training run directory (RUN or RUN/checkpoint)", kind=str)
+    suite: str = setting("tabletop", "benchmark suite; libero-plus: LIBERO-Plus's released instances (needs "
+                                     "--libero-plus-root)", choices=SUITES)
+    out: Path = setting(None, "evaluation directory (created, or resumed)", kind=Path, required=True)
+    wam: str | None = setting(None, "WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), if the checkpoint "
+                                    "does not name one", kind=str)
+    episodes: int = setting(10, "episodes per (axis, level); 'id' gets this x #levels")
+    axes: tuple[str, ...] = setting(AXES, "comma-separated perturbation axes, or 'all'", kind=_names)
+    no_id: bool = setting(False, "skip the unperturbed 'id' group")
+    levels: tuple[int, ...] = setting(LEVELS, "comma-separated levels (1..5)", kind=_ints)
+    seeds: tuple[int, ...] = setting((0,), "comma-separated base seeds; each repeats the plan", kind=_ints)
+    tasks: str | None = setting(None, "comma-separated task names; all tasks when omitted", kind=str)
+    replan_every: int = setting(_R.replan_every, "execute the first n actions of a chunk, then replan")
+    max_steps: int | None = setting(_R.max_steps, "cap on episode length (default: each task's own)", kind=int)
+    workers: int = setting(2, "rollout processes (1 = in this process)")
+    envs_per_worker: int = setting(_R.envs, "envs a worker steps in lockstep (batch size)")
+    videos: int = setting(4, "episodes to record as mp4 (agentview | wrist)")
+    server: str | None = setting(None, "ws://HOST:PORT of a `worldpilot serve` policy server", kind=str)
+    torch_threads: int = setting(1, "torch CPU threads per worker", flag="--threads")
+    device: str = setting("cpu", "where the checkpoint's policy and its WAM run, in every worker: cpu, cuda, cuda:N "
+                                 "or auto (cuda when there is one); the simulator renders on the CPU either way")
+    no_progress: bool = setting(False, "no progress bar")
+    prior: PriorPlan = field(default_factory=PriorPlan)  # how the policy gets its WAM priors (--prior-every, ...)
+    shard: tuple[int, int] | None = setting(None, "i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM "
+                                                  "array task or a torchrun rank); join the n --out directories with "
+                                                  "--merge", kind=_shard)
+    plus: PlusSelection = field(default_factory=PlusSelection)  # --suite libero-plus: which instances
+    merge: tuple[Path, ...] | None = setting(None, "join the shard directories of one evaluation into --out (the "
+                                                   "tables of one unsharded run)", kind=Path, nargs="+", metavar="DIR")
+
+
+NESTED = {"prior": PriorPlan, "plus": PLUS_GROUP}
+_D = EvalRun()  # the defaults `evaluate` takes
+
+
+def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = _D.suite,
+             episodes: int = _D.episodes, axes: Sequence[str] = _D.axes, levels: Sequence[int] = _D.levels,
+             include_id: bool = True, tasks: Sequence[str] | None = None, seeds: Sequence[int] = _D.seeds,
+             replan_every: int = _D.replan_every, workers: int = _D.workers, envs_per_worker: int = _D.envs_per_worker,
+             videos: int = _D.videos, max_steps: int | None = _D.max_steps, wam_dir: str | Path | None = None,
+             server: str | None = None, torch_threads: int = _D.torch_threads, progress: bool = True,
+             record_actions: bool = False, label: str | None = None, shard: tuple[int, int] | None = None,
+             prior=None, device: str = _D.device, libero_plus: dict | None = None) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
@@ -391,84 +461,27 @@ def _run_workers(source, todo, settings, workers, torch_threads, record) -> dict
 # ---- command line ---------------------------------------------------------------------------------------------
 
 
-def _ints(text: str) -> list[int]:
-    return [int(x) for x in text.split(",") if x.strip()]
-
-
-def _names(text: str) -> list[str]:
-    names = [x.strip() for x in text.split(",") if x.strip()]
-    if names == ["all"]:
-        return list(AXES)
-    bad = [n for n in names if n not in GROUPS]
-    if bad:
-        raise argparse.ArgumentTypeError(f"unknown axes {bad}; choose from {list(AXES)} (or 'all')")
-    return names
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default=None, help="training run directory (RUN or RUN/checkpoint)")
-    p.add_argument("--suite", default="tabletop", choices=list(SUITES),
-                   help="benchmark suite; libero-plus: LIBERO-Plus's released instances (needs --libero-plus-root)")
-    p.add_argument("--out", required=True, type=Path, help="evaluation directory (created, or resumed)")
-    p.add_argument("--wam", default=None, help="WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), if the "
-                   "checkpoint does not name one")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per (axis, level); 'id' gets this x #levels")
-    p.add_argument("--axes", type=_names, default=list(AXES), help="comma-separated perturbation axes, or 'all'")
-    p.add_argument("--no-id", action="store_true", help="skip the unperturbed 'id' group")
-    p.add_argument("--levels", type=_ints, default=list(LEVELS), help="comma-separated levels (1..5)")
-    p.add_argument("--seeds", type=_ints, default=[0], help="comma-separated base seeds; each repeats the plan")
-    p.add_argument("--tasks", default=None, help="comma-separated task names; all tasks when omitted")
-    p.add_argument("--replan-every", type=int, default=5, help="execute the first n actions of a chunk, then replan")
-    p.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: each task's own)")
-    p.add_argument("--workers", type=int, default=2, help="rollout processes (1 = in this process)")
-    p.add_argument("--envs-per-worker", type=int, default=4, help="envs a worker steps in lockstep (batch size)")
-    p.add_argument("--videos", type=int, default=4, help="episodes to record as mp4 (agentview | wrist)")
-    p.add_argument("--server", default=None, help="ws://HOST:PORT of a `worldpilot serve` policy server")
-    p.add_argument("--threads", dest="torch_threads", type=int, default=1, help="torch CPU threads per worker")
-    p.add_argument("--device", default="cpu",
-                   help="where the checkpoint's policy and its WAM run, in every worker: cpu, cuda, cuda:N or auto "
-                        "(cuda when there is one); the simulator renders on the CPU either way")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_prior_arguments(p)
-    p.add_argument("--shard", type=_shard, default=None,
-                   help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
-                        "rank); join the n --out directories with --merge")
-    from worldpilot.sim.libero.plus import add_arguments as add_plus_arguments
-
-    add_plus_arguments(p, "eval")
-    p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
-                   help="join the shard directories of one evaluation into --out (the tables of one unsharded run)")
-
-
-def _shard(text: str) -> tuple[int, int]:
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/4), found {text!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise argparse.ArgumentTypeError(f"expected i/n with 0 <= i < n, found {text!r}")
-    return i, n
+    add_fields(p, EvalRun, NESTED)
 
 
 def run(args) -> int:
-    from worldpilot.sim.libero.plus import selection as plus_selection
-
-    if args.merge:
-        res = merge(args.merge, args.out)
+    job = from_args(args, EvalRun, NESTED)  # a parsed command line, or an EvalRun
+    if job.merge:
+        res = merge(job.merge, job.out)
         print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
-        print(f"merged {len(args.merge)} shards into {args.out / 'results.json'}, {args.out / 'table.md'}")
+        print(f"merged {len(job.merge)} shards into {job.out / 'results.json'}, {job.out / 'table.md'}")
         return 0
-    if args.checkpoint is None and args.server is None:
+    if job.checkpoint is None and job.server is None:
         print("worldpilot eval: give --checkpoint RUN or --server ws://HOST:PORT", file=sys.stderr)
         return 2
-    res = evaluate(args.checkpoint, args.out, suite=args.suite, episodes=args.episodes, axes=args.axes,
-                   levels=args.levels, include_id=not args.no_id,
-                   tasks=args.tasks.split(",") if args.tasks else None, seeds=args.seeds,
-                   replan_every=args.replan_every, workers=args.workers, envs_per_worker=args.envs_per_worker,
-                   videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
-                   torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
-                   prior=plan_from_args(args), device=args.device,
-                   libero_plus=plus_selection(args))
+    res = evaluate(job.checkpoint, job.out, suite=job.suite, episodes=job.episodes, axes=job.axes,
+                   levels=job.levels, include_id=not job.no_id,
+                   tasks=job.tasks.split(",") if job.tasks else None, seeds=job.seeds,
+                   replan_every=job.replan_every, workers=job.workers, envs_per_worker=job.envs_per_worker,
+                   videos=job.videos, max_steps=job.max_steps, wam_dir=job.wam, server=job.server,
+                   torch_threads=job.torch_threads, progress=not job.no_progress, shard=job.shard,
+                   prior=job.prior, device=job.device, libero_plus=job.plus.opts(job.suite))
     print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
-    print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
+    print(f"wrote {job.out / 'results.json'}, {job.out / 'table.md'}")
     return 0

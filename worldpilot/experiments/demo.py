@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from worldpilot.errors import UserError
@@ -35,6 +35,7 @@ from worldpilot.experiments.recipe import (
     train_command,
 )
 from worldpilot.experiments.stages import Stages
+from worldpilot.settings import add_fields, from_args, setting
 
 __all__ = ["PRESETS", "PRETRAINED_ENCODER", "PRETRAINED_ENCODERS", "PRETRAINED_WAMS", "preset_for", "run"]
 
@@ -92,23 +93,29 @@ def preset_for(suite: str, name: str) -> Recipe:
     return {"metaworld": METAWORLD_PRESETS, "libero": LIBERO_PRESETS}.get(suite, PRESETS)[name]
 
 
+@dataclass(frozen=True)
+class DemoRun:
+    """One `worldpilot demo` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    preset: str = setting("default", "demo size", choices=sorted(PRESETS))
+    out: str = setting("runs/demo", "output directory (re-use it to resume or skip stages)")
+    policies: str = setting("baseline,full", "presets to train and compare")
+    seed: int = setting(0)
+    suite: str = setting("tabletop", "benchmark: the embedded tabletop, Metaworld's MT10 (its own shipped encoder and "
+                                     "sizes, docs/metaworld.md) or LIBERO-Object (the `libero` extra; its encoder "
+                                     "pretrained in the demo, docs/libero.md)", choices=("tabletop", "metaworld", "libero"))
+    encoder: str | None = setting(None, "start from the suite's shipped pretrained encoder, or render the suite's "
+                                        "grounding set and pretrain one inside the demo (about 20 more minutes on 2 "
+                                        "cores); default: the preset's (smoke, and every LIBERO preset: train)",
+                                  kind=str, choices=("pretrained", "train"))
+    wam: str | None = setting(None, "steer by the suite's shipped feature WAM (the tabletop's, `make pretrained-wam`), "
+                                    "or train the VAE WAM inside the demo on its demonstrations and randomized corpus; "
+                                    "default: shipped where one ships (the tabletop), else train",
+                              kind=str, choices=("shipped", "train"))
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="demo size")
-    p.add_argument("--out", default="runs/demo", help="output directory (re-use it to resume or skip stages)")
-    p.add_argument("--policies", default="baseline,full", help="presets to train and compare")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld", "libero"),
-                   help="benchmark: the embedded tabletop, Metaworld's MT10 (its own shipped encoder and sizes, "
-                        "docs/metaworld.md) or LIBERO-Object (the `libero` extra; its encoder pretrained in the demo, "
-                        "docs/libero.md)")
-    p.add_argument("--encoder", choices=("pretrained", "train"), default=None,
-                   help="start from the suite's shipped pretrained encoder, or render the suite's grounding set and "
-                        "pretrain one inside the demo (about 20 more minutes on 2 cores); default: the preset's "
-                        "(smoke, and every LIBERO preset: train)")
-    p.add_argument("--wam", choices=("shipped", "train"), default=None,
-                   help="steer by the suite's shipped feature WAM (the tabletop's, `make pretrained-wam`), or train "
-                        "the VAE WAM inside the demo on its demonstrations and randomized corpus; default: shipped "
-                        "where one ships (the tabletop), else train")
+    add_fields(p, DemoRun)
 
 
 def _needs_prior(preset: str) -> bool:
@@ -192,6 +199,7 @@ def _collect(st: Stages, pr: Recipe, args, demos: Path, corpus: Path, tag: dict,
 
 
 def run(args) -> int:
+    args = from_args(args, DemoRun)  # a parsed command line, or a DemoRun
     pr = preset_for(args.suite, args.preset)
     out = Path(args.out)
     st = Stages(out)

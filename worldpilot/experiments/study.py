@@ -44,6 +44,7 @@ from worldpilot.experiments.recipe import (
     train_command,
 )
 from worldpilot.experiments.stages import Stages, cli
+from worldpilot.settings import add_fields, from_args, setting
 
 
 @dataclass(frozen=True)
@@ -184,20 +185,26 @@ def wam_dir(out: Path, name: str) -> Path:
     return PRETRAINED_WAMS["tabletop"] if name == FEATURE else out / "wam" / name
 
 
+@dataclass(frozen=True)
+class StudyRun:
+    """One `worldpilot study` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    grid: str = setting("paper", "which cells: paper (the second edition), paper-v1 and breadth-v1 (the first), "
+                                 "metaworld (the claim's rows and the null control on Metaworld), smoke "
+                                 "(docs/study.md)", choices=sorted(GRIDS))
+    out: str = setting("runs/study", "study directory (re-use it to resume)")
+    seeds: str | None = setting(None, "comma-separated policy seeds (default: the grid's)", kind=str)
+    cells: str | None = setting(None, "comma-separated cell names to run (default: all of the grid)", kind=str)
+    jobs: int = setting(2, "cells trained and evaluated at the same time (one core each)")
+    results: str | None = setting(None, "also export the report, every cell's summary and episodes (slim), its "
+                                        "commands and timings, the git revision, machine and date to DIR (small "
+                                        "enough to commit, e.g. results/study)", kind=str, metavar="DIR")
+    report_only: bool = setting(False, "run nothing: rewrite the report (study.md, study.json, figures) of --out from "
+                                       "the cells it holds, a study directory or an exported --results one")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--grid", default="paper", choices=sorted(GRIDS),
-                   help="which cells: paper (the second edition), paper-v1 and breadth-v1 (the first), metaworld "
-                        "(the claim's rows and the null control on Metaworld), smoke (docs/study.md)")
-    p.add_argument("--out", default="runs/study", help="study directory (re-use it to resume)")
-    p.add_argument("--seeds", default=None, help="comma-separated policy seeds (default: the grid's)")
-    p.add_argument("--cells", default=None, help="comma-separated cell names to run (default: all of the grid)")
-    p.add_argument("--jobs", type=int, default=2, help="cells trained and evaluated at the same time (one core each)")
-    p.add_argument("--results", default=None, metavar="DIR",
-                   help="also export the report, every cell's summary and episodes (slim), its commands and timings, "
-                        "the git revision, machine and date to DIR (small enough to commit, e.g. results/study)")
-    p.add_argument("--report-only", action="store_true",
-                   help="run nothing: rewrite the report (study.md, study.json, figures) of --out from the cells it "
-                        "holds, a study directory or an exported --results one")
+    add_fields(p, StudyRun)
 
 
 def _data(st: Stages, out: Path, sz: Recipe, grid_cells: list[Cell], suite: str = "tabletop") -> None:
@@ -445,6 +452,7 @@ def _results_hooks(out: Path, results: str | None, commands: dict, inputs: dict,
 def run(args) -> int:
     from worldpilot.experiments.study_export import cell_inputs, export, history, report_only
 
+    args = from_args(args, StudyRun)  # a parsed command line, or a StudyRun
     grid, seeds = _selection(args)
     cells, sz = grid.cells, grid.sizes
     out = Path(args.out)

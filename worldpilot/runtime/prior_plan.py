@@ -1,15 +1,15 @@
 """How an online policy gets its WAM priors, as settings: `PriorPlan`, its command-line flags and their checks.
 
-Torch-free, so the command-line parsers of `eval` and `serve` can take the flags without importing torch; the
+Torch-free, so the command-line parsers of `eval` and `serve` can take the flags without importing torch (each
+nests a `PriorPlan` in its settings: `EvalRun`, `ServeRun`; worldpilot/settings.py derives the flags); the
 machinery that acts on a plan is `worldpilot.runtime.prior_reuse` (reuse, triggers, async) and `worldpilot.runtime.policy`.
 """
 
 from __future__ import annotations
 
-import argparse
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
-from worldpilot.settings import add_fields, from_args, setting
+from worldpilot.settings import setting
 
 DROPPABLE = ("latent", "trajectory")  # what `--drop-prior` can remove from the WAM's prior at test time
 
@@ -57,7 +57,7 @@ class PriorPlan:
     stop_step: int | None = setting(None, "run only the WAM's first k denoising steps: the prior is its clean "
                                           "prediction after step k (cheaper; docs/adaptive_priors.md). Default: the "
                                           "whole schedule", kind=int, flag="--wam-stop-step", metavar="K")
-    asynchronous: bool = False  # serve's own --prior-async sets it (`plan_from_args`)
+    asynchronous: bool = False  # serve's own --prior-async sets it (serve/server.py's `ServeRun`)
     # priors removed at test time ("latent", "trajectory"): the learned null takes their place
     drop: tuple[str, ...] = setting((), "remove these priors (comma-separated) at test time: the policy's learned "
                                         "null takes their place, as for a dropped condition in training; shows what "
@@ -96,13 +96,3 @@ class PriorPlan:
                                       ("drop", list(self.drop) or None), ("oracle", self.oracle or None))
                     if v is not None})
         return rec
-
-
-def add_prior_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags of a `PriorPlan` (all but async) on an argparse parser, derived from its fields (worldpilot/
-    settings.py); `plan_from_args` reads them back."""
-    add_fields(p, PriorPlan)
-
-
-def plan_from_args(args, asynchronous: bool = False) -> PriorPlan:
-    return replace(from_args(args, PriorPlan), asynchronous=asynchronous)

@@ -35,7 +35,7 @@ from websockets.asyncio.server import ServerConnection, serve
 
 from worldpilot import msgpack_numpy
 from worldpilot.runtime.interface import require_batch_policy
-from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
+from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.serve.protocol import (
     PROTOCOL_VERSION,
     ObsSpec,
@@ -45,6 +45,7 @@ from worldpilot.serve.protocol import (
     parse_request,
     request_key_map,
 )
+from worldpilot.settings import add_fields, from_args, setting
 
 log = logging.getLogger("worldpilot.serve")
 DEFAULT_MAX_MESSAGE_BYTES = 16 << 20  # 16 MiB: 3 cameras at 224x224 are 0.45 MB
@@ -338,47 +339,58 @@ def _api_key(header: str) -> str:
 
 
 # ---- command line ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ServeRun:
+    """One `worldpilot serve` run; its flags are derived from these fields (worldpilot/settings.py). From Python:
+    `run(ServeRun(checkpoint=..., port=...))`, or `PolicyServer(policy, ...)`."""
+
+    checkpoint: str = setting(None, "training run directory (Policy.from_checkpoint)", kind=str, required=True)
+    wam: str | None = setting(None, "WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), if the checkpoint "
+                                    "does not name one", kind=str)
+    host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
+    port: int = setting(8000, "TCP port (0 = any free port)")
+    api_key: str | None = setting(None, "require 'Authorization: Api-Key KEY' in the handshake; or set "
+                                        "$WORLDPILOT_API_KEY", kind=str)
+    max_message_bytes: int = setting(DEFAULT_MAX_MESSAGE_BYTES, "largest request answered; bigger ones get an error "
+                                                                "reply")
+    max_batch: int = setting(8, "most queued requests run as one infer_batch")
+    request_keys: str | None = setting(None, "take another client's key names: openpi-libero (openpi's LIBERO example "
+                                             "client: observation/image and observation/wrist_image onto the "
+                                             "policy's first and second camera, observation/state onto state; prompt "
+                                             "is ours already), or KEY=FIELD,... (docs/serve.md)", kind=str,
+                                       metavar="MAP")
+    error_mode: str = setting("worldpilot", "worldpilot: an error is a msgpack map {'error': {field, code, message}}; "
+                                            "openpi: a text frame, which openpi's client raises as an exception (the "
+                                            "connection stays open)", choices=ERROR_MODES)
+    device: str = setting("cpu", "torch device for the policy (cpu, cuda, cuda:1, auto)")
+    torch_threads: int | None = setting(None, "torch CPU threads (None: torch's choice)", kind=int, flag="--threads")
+    prior: PriorPlan = field(default_factory=PriorPlan)  # how the policy gets its WAM priors (--prior-every, ...)
+    prior_async: bool = setting(False, "run the WAM beside the policy: each request uses its connection's freshest "
+                                       "finished prior and starts the next (a connection's first request waits); "
+                                       "latency is the VLA's")
+
+
+NESTED = {"prior": PriorPlan}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="training run directory (Policy.from_checkpoint)")
-    parser.add_argument("--wam", default=None, help="WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), "
-                        "if the checkpoint does not name one")
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (0.0.0.0 for all interfaces)")
-    parser.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port)")
-    parser.add_argument("--api-key", default=None,
-                        help="require 'Authorization: Api-Key KEY' in the handshake; or set $WORLDPILOT_API_KEY")
-    parser.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES,
-                        help="largest request answered; bigger ones get an error reply")
-    parser.add_argument("--max-batch", type=int, default=8, help="most queued requests run as one infer_batch")
-    parser.add_argument("--request-keys", default=None, metavar="MAP",
-                        help="take another client's key names: openpi-libero (openpi's LIBERO example client: "
-                             "observation/image and observation/wrist_image onto the policy's first and second "
-                             "camera, observation/state onto state; prompt is ours already), or KEY=FIELD,... "
-                             "(docs/serve.md)")
-    parser.add_argument("--error-mode", default="worldpilot", choices=ERROR_MODES,
-                        help="worldpilot: an error is a msgpack map {'error': {field, code, message}}; openpi: a "
-                             "text frame, which openpi's client raises as an exception (the connection stays open)")
-    parser.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda, cuda:1, auto)")
-    parser.add_argument("--threads", dest="torch_threads", type=int, default=None,
-                        help="torch CPU threads (None: torch's choice)")
-    add_prior_arguments(parser)
-    parser.add_argument("--prior-async", action="store_true",
-                        help="run the WAM beside the policy: each request uses its connection's freshest finished "
-                             "prior and starts the next (a connection's first request waits); latency is the VLA's")
+    add_fields(parser, ServeRun, NESTED)
 
 
 def run(args) -> int:
+    job = from_args(args, ServeRun, NESTED)  # a parsed command line, or a ServeRun
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if args.torch_threads:
+    if job.torch_threads:
         import torch
 
-        torch.set_num_threads(args.torch_threads)
+        torch.set_num_threads(job.torch_threads)
     from worldpilot.runtime.policy import Policy, resolve_device
 
-    policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam, device=resolve_device(args.device),
-                                    plan=plan_from_args(args, args.prior_async))
-    api_key = args.api_key or os.environ.get("WORLDPILOT_API_KEY")
-    server = PolicyServer(policy, args.host, args.port, api_key, max_message_bytes=args.max_message_bytes,
-                          max_batch=args.max_batch, request_keys=args.request_keys, error_mode=args.error_mode,
-                          extra_metadata={"checkpoint": os.path.basename(os.path.normpath(args.checkpoint))})
+    policy = Policy.from_checkpoint(job.checkpoint, wam_dir=job.wam, device=resolve_device(job.device),
+                                    plan=dataclasses.replace(job.prior, asynchronous=job.prior_async))
+    api_key = job.api_key or os.environ.get("WORLDPILOT_API_KEY")
+    server = PolicyServer(policy, job.host, job.port, api_key, max_message_bytes=job.max_message_bytes,
+                          max_batch=job.max_batch, request_keys=job.request_keys, error_mode=job.error_mode,
+                          extra_metadata={"checkpoint": os.path.basename(os.path.normpath(job.checkpoint))})
     server.serve_forever()
     return 0

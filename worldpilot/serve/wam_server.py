@@ -19,6 +19,7 @@ import http
 import logging
 import signal
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from websockets.asyncio.server import serve
 
 from worldpilot import msgpack_numpy
 from worldpilot.serve.protocol import RequestError
+from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.types import Observation, ShapeError
 from worldpilot.wam.common import is_remote
 from worldpilot.wam.remote import CONFIG_KEYS, PROTOCOL_VERSION, prior_to_reply
@@ -175,25 +177,33 @@ class WamServer:
             executor.shutdown(wait=True)
 
 
+@dataclass(frozen=True)
+class WamServeRun:
+    """One `worldpilot serve-wam` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    wam: str = setting(None, "WAM directory (`worldpilot train-wam`, or a shipped one)", kind=str, required=True)
+    host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
+    port: int = setting(8100, "TCP port (0 = any free port, printed at start)")
+    device: str = setting("cpu", "where the WAM runs: cpu, cuda, cuda:N or auto")
+    threads: int = setting(0, "torch CPU threads (0: torch's default)")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--wam", required=True, help="WAM directory (`worldpilot train-wam`, or a shipped one)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (0.0.0.0 for all interfaces)")
-    p.add_argument("--port", type=int, default=8100, help="TCP port (0 = any free port, printed at start)")
-    p.add_argument("--device", default="cpu", help="where the WAM runs: cpu, cuda, cuda:N or auto")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    add_fields(p, WamServeRun)
 
 
 def run(args) -> int:
+    job = from_args(args, WamServeRun)  # a parsed command line, or a WamServeRun
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from worldpilot.runtime.policy import resolve_device
     from worldpilot.wam.tiny_wam import load_wam
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if is_remote(args.wam):
+    if job.threads:
+        torch.set_num_threads(job.threads)
+    if is_remote(job.wam):
         from worldpilot.errors import UserError
 
         raise UserError("serve-wam --wam: expected a WAM directory, found a server address (serve that one)")
-    wam = load_wam(args.wam, device=resolve_device(args.device))
-    WamServer(wam, args.host, args.port, settings={"wam_dir": str(args.wam)}).serve_forever()
+    wam = load_wam(job.wam, device=resolve_device(job.device))
+    WamServer(wam, job.host, job.port, settings={"wam_dir": str(job.wam)}).serve_forever()
     return 0

@@ -18,6 +18,7 @@ import json
 import sys
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,8 @@ from worldpilot.data.layout import JSON_INDENT
 from worldpilot.data.writer import CODECS, LeRobotWriter
 from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
+from worldpilot.settings import add_fields, from_args, setting
+from worldpilot.sim.libero.plus import PLUS_GROUP, PlusSelection
 from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
@@ -38,34 +41,42 @@ class CollectError(UserError):
     """A problem with the command's inputs (reported without a traceback)."""
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="tabletop", choices=list(SUITE_NAMES),
-                   help="benchmark suite; libero-plus: expert demonstrations on LIBERO-Plus's released instances "
-                        "(LIBERO-Object's, where the expert runs; needs --libero-plus-root)")
-    p.add_argument("--episodes", type=int, default=50, help="total number of episodes wanted in --out")
-    p.add_argument("--out", required=True, type=Path, help="dataset directory (created, or resumed)")
-    p.add_argument("--randomize", default=None, choices=["visual", "appearance"],
-                   help="per-episode visual randomization: camera, light and background (visual), or light and "
-                        "background with the camera kept (appearance; the tabletop only)")
-    p.add_argument("--tasks", default=None, help="comma-separated task names; all tasks of the suite when omitted")
-    p.add_argument("--image-size", type=int, default=64, help="camera resolution (square)")
-    p.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds")
-    p.add_argument("--noise", type=float, default=0.2, help="std of the noise on executed (not recorded) actions")
-    p.add_argument("--kick", type=float, default=0.0,
-                   help="per-step chance of a DART-style lateral shove of the executed action near an approach's end "
-                        "(the recorded action is the expert's correction; 0 = none)")
-    p.add_argument("--workers", type=int, default=1, help="rollout processes")
-    p.add_argument("--keep-failures", action="store_true", help="keep episodes the expert failed")
-    p.add_argument("--max-attempts", type=int, default=10, help="attempts per episode slot before giving up")
-    p.add_argument("--storage", default="image", choices=["image", "video"],
-                   help="camera frames as lossless PNG images (default: training sees exactly the pixels evaluation "
-                        "renders) or as LeRobot's lossy AV1/H.264 video (smaller files)")
-    p.add_argument("--codec", default="libsvtav1", choices=sorted(CODECS), help="video encoder (--storage video)")
-    p.add_argument("--flush-every", type=int, default=10, help="episodes per crash-safe flush to disk")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from worldpilot.sim.libero.plus import add_arguments as add_plus_arguments
+@dataclass(frozen=True)
+class CollectRun:
+    """One `worldpilot collect` run; its flags are derived from these fields (worldpilot/settings.py). From Python:
+    `run(CollectRun(out=..., episodes=...))`."""
 
-    add_plus_arguments(p, "collect")
+    suite: str = setting("tabletop", "benchmark suite; libero-plus: expert demonstrations on LIBERO-Plus's released "
+                                     "instances (LIBERO-Object's, where the expert runs; needs --libero-plus-root)",
+                         choices=SUITE_NAMES)
+    episodes: int = setting(50, "total number of episodes wanted in --out")
+    out: Path = setting(None, "dataset directory (created, or resumed)", kind=Path, required=True)
+    randomize: str | None = setting(None, "per-episode visual randomization: camera, light and background (visual), "
+                                          "or light and background with the camera kept (appearance; the tabletop "
+                                          "only)", kind=str, choices=("visual", "appearance"))
+    tasks: str | None = setting(None, "comma-separated task names; all tasks of the suite when omitted", kind=str)
+    image_size: int = setting(64, "camera resolution (square)")
+    seed: int = setting(0, "base seed of the episode seeds")
+    noise: float = setting(0.2, "std of the noise on executed (not recorded) actions")
+    kick: float = setting(0.0, "per-step chance of a DART-style lateral shove of the executed action near an "
+                               "approach's end (the recorded action is the expert's correction; 0 = none)")
+    workers: int = setting(1, "rollout processes")
+    keep_failures: bool = setting(False, "keep episodes the expert failed")
+    max_attempts: int = setting(10, "attempts per episode slot before giving up")
+    storage: str = setting("image", "camera frames as lossless PNG images (default: training sees exactly the pixels "
+                                    "evaluation renders) or as LeRobot's lossy AV1/H.264 video (smaller files)",
+                           choices=("image", "video"))
+    codec: str = setting("libsvtav1", "video encoder (--storage video)", choices=sorted(CODECS))
+    flush_every: int = setting(10, "episodes per crash-safe flush to disk")
+    no_progress: bool = setting(False, "no progress bar")
+    plus: PlusSelection = field(default_factory=PlusSelection)  # --suite libero-plus: which instances
+
+
+NESTED = {"plus": PLUS_GROUP}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_fields(p, CollectRun, NESTED)
 
 
 def episode_seed(base: int, slot: int, attempt: int) -> int:
@@ -118,19 +129,19 @@ def _features(image_size: int, suite: str = "tabletop") -> dict:
     }
 
 
-def _config(args, tasks: list) -> dict:
+def _config(args: CollectRun, tasks: list) -> dict:
     names = [t if isinstance(t, str) else t.key for t in tasks]  # a LIBERO-Plus instance by its key
     return {"suite": args.suite, "tasks": names, "randomize": args.randomize, "image_size": args.image_size,
             "seed": args.seed, "noise": args.noise, "kick": args.kick, "keep_failures": args.keep_failures, "codec": args.codec,
             "storage": args.storage}
 
 
-def _instances(args, suite) -> list:
+def _instances(args: CollectRun, suite) -> list:
     """`collect --suite libero-plus`: the selected runnable instances whose task has an expert (LIBERO-Object's)."""
     from worldpilot.sim.libero import plus
 
     try:
-        run, skipped = plus.select(plus.selection(args))
+        run, skipped = plus.select(args.plus.opts(args.suite))
     except ValueError as err:
         raise CollectError(str(err)) from None
     usable = [i for i in run if i.task.startswith("libero_object/")]
@@ -141,7 +152,7 @@ def _instances(args, suite) -> list:
     return usable
 
 
-def _open_writer(args, config: dict) -> LeRobotWriter:
+def _open_writer(args: CollectRun, config: dict) -> LeRobotWriter:
     """A new dataset, or the existing one at --out when it was collected with the same settings."""
     out: Path = args.out
     cfg_path = out / CONFIG_FILE
@@ -201,6 +212,7 @@ def run(args) -> int:
     next attempt's seed) are checked by reading them together."""
     from tqdm import tqdm
 
+    args = from_args(args, CollectRun, NESTED)  # a parsed command line, or a CollectRun
     suite = get_suite(args.suite)
     tasks = list(suite.default_tasks) if not args.tasks else [t.strip() for t in args.tasks.split(",") if t.strip()]
     bad = _bad_args(args, tasks, suite)
@@ -271,7 +283,7 @@ def run(args) -> int:
     return 0
 
 
-def _bad_args(args, tasks: list[str], suite) -> str | None:
+def _bad_args(args: CollectRun, tasks: list[str], suite) -> str | None:
     """What is wrong with the command line, or None."""
     unknown = [t for t in tasks if t not in suite.all_tasks]
     if unknown or not tasks:

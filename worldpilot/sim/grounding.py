@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
@@ -39,6 +40,7 @@ import numpy as np
 
 from worldpilot.data.grounding import FORMAT, GroundingError, load_grounding_set  # noqa: F401 (re-exported)
 from worldpilot.fileio import atomic_write, sha256_file, write_json
+from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.sim.shards import (  # noqa: F401 (the shard constants, re-exported)
     GEOMETRY_DIM,
     SEED_BASE,
@@ -293,26 +295,34 @@ def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_
 # ---- `worldpilot grounding-set` --------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class GroundingRun:
+    """One `worldpilot grounding-set` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    out: Path = setting(None, "the set's directory (created, or resumed)", kind=Path, required=True)
+    suite: str = setting("tabletop", "whose scenes: the tabletop's 7 tasks, Metaworld's MT10 or LIBERO-Object's 10",
+                         choices=("tabletop", "metaworld", "libero"))
+    scenes: int = setting(60000, "labelled scenes (>= 200)")
+    seed: int = setting(0)
+    image_size: int = setting(64, "camera resolution (square)")
+    grid: int | None = setting(None, "label cells per side (default: image size / 8, the tiny encoder's patch grid)",
+                               kind=int)
+    randomize: str | None = setting(None, "tabletop only: every scene under collect's visual randomization "
+                                          "(appearance: light and background; visual: those and the camera)",
+                                    kind=str, choices=("appearance", "visual"))
+    workers: int = setting(2, "processes that render the scenes")
+    no_progress: bool = setting(False, "no progress bar")
+
+
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, type=Path, help="the set's directory (created, or resumed)")
-    p.add_argument("--suite", default="tabletop", choices=("tabletop", "metaworld", "libero"),
-                   help="whose scenes: the tabletop's 7 tasks, Metaworld's MT10 or LIBERO-Object's 10")
-    p.add_argument("--scenes", type=int, default=60000, help="labelled scenes (>= 200)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--image-size", type=int, default=64, help="camera resolution (square)")
-    p.add_argument("--grid", type=int, default=None, help="label cells per side (default: image size / 8, the "
-                                                           "tiny encoder's patch grid)")
-    p.add_argument("--randomize", default=None, choices=("appearance", "visual"),
-                   help="tabletop only: every scene under collect's visual randomization (appearance: light and "
-                        "background; visual: those and the camera)")
-    p.add_argument("--workers", type=int, default=2, help="processes that render the scenes")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_fields(p, GroundingRun)
 
 
 def run(args) -> int:
-    if args.scenes < 200:
-        raise GroundingError(f"grounding-set: --scenes must be >= 200, found {args.scenes}")
-    m = make_grounding_set(args.out, args.scenes, args.seed, args.image_size, args.grid or args.image_size // 8,
-                           args.workers, progress=not args.no_progress, suite=args.suite, randomize=args.randomize)
-    print(f"grounding-set: {args.out}: {sum(s['scenes'] for s in m['shards'])} scenes ({args.suite})")
+    job = from_args(args, GroundingRun)  # a parsed command line, or a GroundingRun
+    if job.scenes < 200:
+        raise GroundingError(f"grounding-set: --scenes must be >= 200, found {job.scenes}")
+    m = make_grounding_set(job.out, job.scenes, job.seed, job.image_size, job.grid or job.image_size // 8,
+                           job.workers, progress=not job.no_progress, suite=job.suite, randomize=job.randomize)
+    print(f"grounding-set: {job.out}: {sum(s['scenes'] for s in m['shards'])} scenes ({job.suite})")
     return 0

@@ -25,11 +25,13 @@ the oracle one an ordinary prior cache (`train --priors`).
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from worldpilot.errors import UserError
+from worldpilot.settings import add_fields, from_args, setting
 
 
 def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
@@ -153,28 +155,36 @@ def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, s
     return PriorCache(out).manifest
 
 
+@dataclass(frozen=True)
+class ControlRun:
+    """One `worldpilot wam-control` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    kind: str = setting("null", "which control (see above)", choices=("null", "oracle", "shuffled"))
+    wam: str | None = setting(None, "null: the feature WAM the control stands beside", kind=str)
+    priors: str | None = setting(None, "oracle, shuffled: the prior cache it is made from", kind=str)
+    data: str | None = setting(None, "oracle, shuffled: the dataset of that cache (its recorded actions, its episodes "
+                                     "and tasks)", kind=str)
+    seed: int = setting(0, "shuffled: the seed of the episode pairing")
+    out: str = setting(None, "the control's WAM directory (null) or prior cache (oracle, shuffled)", kind=str,
+                       required=True)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--kind", default="null", choices=("null", "oracle", "shuffled"),
-                   help="which control (see above)")
-    p.add_argument("--wam", default=None, help="null: the feature WAM the control stands beside")
-    p.add_argument("--priors", default=None, help="oracle, shuffled: the prior cache it is made from")
-    p.add_argument("--data", default=None, help="oracle, shuffled: the dataset of that cache (its recorded actions, "
-                                                "its episodes and tasks)")
-    p.add_argument("--seed", type=int, default=0, help="shuffled: the seed of the episode pairing")
-    p.add_argument("--out", required=True, help="the control's WAM directory (null) or prior cache (oracle, shuffled)")
+    add_fields(p, ControlRun)
 
 
 def run(args) -> int:
-    if args.kind in ("oracle", "shuffled"):
-        if not (args.priors and args.data):
-            raise UserError(f"wam-control --kind {args.kind}: expected --priors CACHE and --data DATASET, found "
-                             f"--priors {args.priors!r} --data {args.data!r}")
-        m = (make_oracle_cache(args.priors, args.data, args.out) if args.kind == "oracle"
-             else make_shuffled_cache(args.priors, args.data, args.out, args.seed))
-        print(f"{args.kind} prior cache written to {args.out} ({m['num_frames']} frames)")
+    job = from_args(args, ControlRun)  # a parsed command line, or a ControlRun
+    if job.kind in ("oracle", "shuffled"):
+        if not (job.priors and job.data):
+            raise UserError(f"wam-control --kind {job.kind}: expected --priors CACHE and --data DATASET, found "
+                             f"--priors {job.priors!r} --data {job.data!r}")
+        m = (make_oracle_cache(job.priors, job.data, job.out) if job.kind == "oracle"
+             else make_shuffled_cache(job.priors, job.data, job.out, job.seed))
+        print(f"{job.kind} prior cache written to {job.out} ({m['num_frames']} frames)")
         return 0
-    if not args.wam:
+    if not job.wam:
         raise UserError("wam-control --kind null: expected --wam WAM (a feature WAM directory), found none")
-    digest = make_null_wam(args.wam, args.out)
-    print(f"null-information WAM written to {args.out} (hash {digest[:12]})")
+    digest = make_null_wam(job.wam, job.out)
+    print(f"null-information WAM written to {job.out} (hash {digest[:12]})")
     return 0

@@ -27,12 +27,14 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from worldpilot.fileio import sha256_file
+from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.wam.cache import DTYPES, PRIOR_FIELDS, CacheWriter, PriorCacheError
 
 
@@ -195,31 +197,39 @@ def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1
     return writer.header
 
 
+@dataclass(frozen=True)
+class ImportRun:
+    """One `worldpilot import-priors` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    src: str = setting(None, "a .npz file or a directory of .npz files (+ meta.json)", kind=str, required=True)
+    data: str = setting(None, "the dataset (LeRobot) the priors belong to", kind=str, required=True)
+    out: str = setting(None, "prior cache directory", kind=str, required=True)
+    shard_size: int = setting(1024)
+    source_name: str | None = setting(None, "override meta.json 'source'", kind=str)
+    wam_hash: str | None = setting(None, "override meta.json 'wam_hash' (default: hash of the files)", kind=str)
+    trajectory_fps: float | None = setting(None, "the trajectory's steps per second (Cosmos Policy LIBERO: 20); the "
+                                                 "policy then samples it at HZ / the dataset's fps steps per frame; "
+                                                 "default: meta.json's, else stretch the trajectory over the chunk "
+                                                 "(the paper)", kind=float, metavar="HZ")
+    no_progress: bool = setting(False)
+
+
 def add_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("--src", required=True, help="a .npz file or a directory of .npz files (+ meta.json)")
-    parser.add_argument("--data", required=True, help="the dataset (LeRobot) the priors belong to")
-    parser.add_argument("--out", required=True, help="prior cache directory")
-    parser.add_argument("--shard-size", type=int, default=1024)
-    parser.add_argument("--source-name", default=None, help="override meta.json 'source'")
-    parser.add_argument("--wam-hash", default=None, help="override meta.json 'wam_hash' (default: hash of the files)")
-    parser.add_argument("--trajectory-fps", type=float, default=None, metavar="HZ",
-                        help="the trajectory's steps per second (Cosmos Policy LIBERO: 20); the policy then samples "
-                             "it at HZ / the dataset's fps steps per frame; default: meta.json's, else stretch the "
-                             "trajectory over the chunk (the paper)")
-    parser.add_argument("--no-progress", action="store_true")
+    add_fields(parser, ImportRun)
 
 
 def run(args) -> int:
     from worldpilot.data.reader import LeRobotDataset
 
-    overrides = {k: v for k, v in (("source", args.source_name), ("wam_hash", args.wam_hash),
-                                   ("trajectory_fps", args.trajectory_fps)) if v is not None}
-    header = import_priors(args.src, LeRobotDataset(args.data), args.out, args.shard_size, overrides,
-                           progress=not args.no_progress)
+    job = from_args(args, ImportRun)  # a parsed command line, or an ImportRun
+    overrides = {k: v for k, v in (("source", job.source_name), ("wam_hash", job.wam_hash),
+                                   ("trajectory_fps", job.trajectory_fps)) if v is not None}
+    header = import_priors(job.src, LeRobotDataset(job.data), job.out, job.shard_size, overrides,
+                           progress=not job.no_progress)
     shapes = ", ".join(f"{k} {tuple(v['shape'])}" for k, v in header["fields"].items() if k in PRIOR_FIELDS)
     rate = header.get("trajectory_rate")
     timing = ("" if "trajectory" not in header["fields"] else
               f"; trajectory sampled at {rate:g} steps per dataset frame" if rate is not None else
               "; trajectory stretched over the policy's chunk (no trajectory_fps given)")
-    print(f"prior cache {args.out}: {header['num_frames']} frames from {header['source']} ({shapes}){timing}")
+    print(f"prior cache {job.out}: {header['num_frames']} frames from {header['source']} ({shapes}){timing}")
     return 0

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from worldpilot.settings import setting
 from worldpilot.sim.libero.tasks import MAX_STEPS, SUITE_TASKS
 from worldpilot.sim.libero.tasks import instruction as task_instruction
 
@@ -442,39 +443,52 @@ def summary(instances) -> dict[str, dict[str, int]]:
 
 
 def _listed(allowed) -> "callable":
-    """An argparse type: a comma-separated list of names from `allowed`."""
+    """A flag's parser: a comma-separated list of names from `allowed`, as a tuple."""
     import argparse
 
-    def parse(text: str) -> list[str]:
+    def parse(text: str) -> tuple[str, ...]:
         names = [x.strip() for x in text.split(",") if x.strip()]
         bad = [n for n in names if n not in allowed]
         if bad or not names:
             raise argparse.ArgumentTypeError(f"expected some of {list(allowed)}, found {bad or text!r}")
-        return names
+        return tuple(names)
 
     return parse
 
 
-def add_arguments(p, what: str) -> None:
-    """The selection flags of `--suite libero-plus` (`what`: "eval" or "collect", for the help)."""
-    g = p.add_argument_group("LIBERO-Plus's released instances (--suite libero-plus; docs/libero.md)")
-    g.add_argument("--libero-plus-root", type=Path, default=None,
-                   help="a clone of https://github.com/sylvestf/LIBERO-plus (its asset archive unpacked or not)")
-    g.add_argument("--suites", type=_listed(SUITES), default=["libero_object"],
-                   help=f"comma-separated LIBERO suites whose instances {what} uses")
-    g.add_argument("--categories", type=_listed(COLUMNS), default=None,
-                   help="comma-separated categories: camera, robot, language, light, background, noise, layout "
-                        "(None: all)" + ("; --levels keeps those difficulty labels" if what == "eval" else ""))
-    g.add_argument("--limit", type=int, default=None,
-                   help="at most n of each (suite, category)'s runnable instances, evenly spaced over its ids "
-                        "(None: all); those that cannot run here are counted as skipped either way")
-    g.add_argument("--libero-plus-instruction", choices=["benchmark", "base"], default="benchmark",
-                   help="benchmark: the instruction the benchmark gives (built from the instance's file name, "
-                        "suffix included, except language instances); base: the task's own")
+@dataclass(frozen=True)
+class PlusSelection:
+    """Which of LIBERO-Plus's released instances `--suite libero-plus` takes (`eval`, `collect`): the flags of a
+    group of their own (worldpilot/settings.py); `opts` is the dict `select` and `evaluate(libero_plus=...)` take."""
+
+    libero_plus_root: Path | None = setting(None, "a clone of https://github.com/sylvestf/LIBERO-plus (its asset "
+                                                  "archive unpacked or not)", kind=Path)
+    suites: tuple[str, ...] = setting(("libero_object",), "comma-separated LIBERO suites whose instances are taken",
+                                      kind=_listed(SUITES))
+    categories: tuple[str, ...] | None = setting(None, "comma-separated categories: camera, robot, language, light, "
+                                                       "background, noise, layout (None: all); eval's --levels keeps "
+                                                       "those difficulty labels", kind=_listed(COLUMNS))
+    limit: int | None = setting(None, "at most n of each (suite, category)'s runnable instances, evenly spaced over "
+                                      "its ids (None: all); those that cannot run here are counted as skipped either "
+                                      "way", kind=int)
+    libero_plus_instruction: str = setting("benchmark", "benchmark: the instruction the benchmark gives (built from "
+                                                        "the instance's file name, suffix included, except language "
+                                                        "instances); base: the task's own",
+                                           choices=("benchmark", "base"))
+
+    def opts(self, suite: str) -> dict | None:
+        """The `libero_plus` selection of a command run on `suite` (None for another suite than libero-plus)."""
+        if suite != "libero-plus":
+            return None
+        return {"root": self.libero_plus_root, "suites": self.suites, "categories": self.categories,
+                "limit": self.limit, "instruction": self.libero_plus_instruction}
+
+
+PLUS_GROUP = (PlusSelection, "LIBERO-Plus's released instances (--suite libero-plus; docs/libero.md)")  # `nested`
 
 
 def select(opts: dict | None, levels=(1, 2, 3, 4, 5)) -> tuple[list[Instance], list[Instance]]:
-    """(runnable, skipped) instances of a `--suite libero-plus` selection (`selection`'s dict); prints one line per
+    """(runnable, skipped) instances of a `--suite libero-plus` selection (`PlusSelection.opts`' dict); prints one line per
     kind of reason an instance is skipped."""
     if not opts or not opts.get("root"):
         raise ValueError("--suite libero-plus: expected --libero-plus-root DIR (a clone of "
@@ -490,11 +504,3 @@ def select(opts: dict | None, levels=(1, 2, 3, 4, 5)) -> tuple[list[Instance], l
     for (axis, why), n in sorted(reasons.items()):
         print(f"[libero-plus] skipping {n} {axis} instance(s): need {why}", file=sys.stderr)
     return run, skipped
-
-
-def selection(args) -> dict | None:
-    """The `libero_plus` selection of a `--suite libero-plus` command line (None for another suite)."""
-    if args.suite != "libero-plus":
-        return None
-    return {"root": args.libero_plus_root, "suites": args.suites, "categories": args.categories, "limit": args.limit,
-            "instruction": args.libero_plus_instruction}
