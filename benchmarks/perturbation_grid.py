@@ -2,7 +2,8 @@
 
     python benchmarks/perturbation_grid.py [--task pick_place] [--seed 0] [--size 64] [--out docs/perturbation_grid.png]
     python benchmarks/perturbation_grid.py --suite metaworld --task pick-place-v3 --out docs/metaworld_perturbation_grid.png
-    python benchmarks/perturbation_grid.py --suite libero --size 128 --scale 1 --out docs/libero_perturbation_grid.png
+    python benchmarks/perturbation_grid.py --suite libero --size 128 --scale 1 --out docs/libero_perturbation_grid.png \
+        [--libero-axes official|worldpilot]
 
 Agentview only; the language row prints the instruction under each frame instead of changing pixels. One env
 renders every cell (`set_perturbation` before each reset, as evaluation's env pool does).
@@ -29,6 +30,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=64, help="render size")
     ap.add_argument("--scale", type=int, default=2, help="nearest-neighbour upscale in the figure")
     ap.add_argument("--out", default="docs/perturbation_grid.png")
+    ap.add_argument("--libero-axes", default="official", choices=["official", "worldpilot"],
+                    help="--suite libero: the seeded axes' mechanisms (LIBERO-Plus's own, or the earlier ones)")
     args = ap.parse_args()
     suite = get_suite(args.suite)
     task = args.task or {"tabletop": "pick_place", "metaworld": "pick-place-v3"}.get(args.suite, suite.default_tasks[0])
@@ -38,7 +41,7 @@ def main() -> None:
     cols = (0, *LEVELS)
     fig = Image.new("RGB", (label_w + len(cols) * (cell + pad), 18 + len(AXES) * (cell + text_h + pad)), "white")
     draw = ImageDraw.Draw(fig)
-    env = suite.make_env(task, image_size=args.size)
+    env = suite.make_env(task, image_size=args.size, **({"axes": args.libero_axes} if args.suite == "libero" else {}))
     font = ImageFont.load_default()
     for j, level in enumerate(cols):
         draw.text((label_w + j * (cell + pad) + cell // 2 - 14, 3), f"level {level}", fill="black", font=font)

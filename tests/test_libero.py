@@ -11,7 +11,8 @@ pytest.importorskip("libero.libero", reason="the optional `libero` extra is not 
 
 from worldpilot.data.reader import LeRobotDataset  # noqa: E402
 from worldpilot.sim import collect  # noqa: E402
-from worldpilot.sim.libero import DEFAULT_TASKS, LiberoEnv, make_expert  # noqa: E402
+from worldpilot.sim.libero import DEFAULT_TASKS, LiberoEnv, make_expert, plus, plus_noise  # noqa: E402
+from worldpilot.sim.libero import axes as LA  # noqa: E402
 from worldpilot.sim.libero import scene as LS  # noqa: E402
 from worldpilot.sim.libero.tasks import ALL_TASKS, MAX_STEPS, instruction, paraphrase  # noqa: E402
 from worldpilot.sim.perturbations import Perturbation  # noqa: E402
@@ -132,14 +133,58 @@ def test_language_rewords_the_instruction_only(env, clean):
 
 
 def test_robot_axis_moves_the_start_joints_more_with_level(env, clean):
+    """Official (the default): the arm starts from robot variant I's joints, the benchmark's home + 0.1 L rad; the
+    earlier mechanism (axes="worldpilot"): a seeded offset in its level band, without contact."""
     env.reset(seed=0)
     start = env.joint_pos
-    shift = []
-    for lv in (1, 3, 5):
-        _perturbed(env, "robot", lv)
-        shift.append(float(np.linalg.norm(env.joint_pos - start)))
-    assert 0.02 < shift[0] < shift[1] < shift[2] < 0.6, shift
-    assert LS.robot_contacts(env.model, env.data) == 0
+    assert np.allclose(env._home_qpos, plus.PANDA_HOME)
+    shift = {"official": [], "worldpilot": []}
+    try:
+        for style in shift:
+            env.axes = style
+            for lv in (1, 3, 5):
+                _perturbed(env, "robot", lv)
+                shift[style].append(float(np.linalg.norm(env.joint_pos - start)))
+                if style == "official":
+                    variant = LA.official(Perturbation("robot", lv, 0))["variant"]
+                    assert env.official == {"variant": variant} and 100 * (lv - 1) < variant <= 100 * lv
+                    assert np.array_equal(env.lib.env.robots[0].init_qpos, plus.robot_init_qpos(variant))
+                else:
+                    assert env.official == {} and LS.robot_contacts(env.model, env.data) == 0
+    finally:
+        env.axes = "official"
+    for style, got in shift.items():
+        assert 0.02 < got[0] < got[1] < got[2] < 0.6, (style, got)
+
+
+def test_official_camera_and_noise_are_the_benchmarks_and_worldpilot_keeps_the_earlier(env, clean):
+    """The official camera moves LIBERO's own agentview by `plus.camera_pose` of the drawn view (the wrist view and
+    the state untouched); the official noise is `plus_noise.corrupt` of the drawn _noise_N on the clean frame, with
+    the episode's generator. axes="worldpilot": the free camera orbits by `Perturbation.camera_pose`, the noise is
+    image_noise's."""
+    from worldpilot.sim import image_noise
+
+    cam = Perturbation("camera", 3, seed=0)
+    obs = _perturbed(env, "camera", 3)
+    pos, quat = plus.camera_pose(*env._agent_default, LA.official(cam)["view"])
+    assert env.fixed_agentview and np.allclose(env.model.cam_pos[env.agent_cam], pos)
+    assert np.allclose(env.model.cam_quat[env.agent_cam], quat) and np.allclose(env.data.cam_xpos[env.agent_cam], pos)
+    assert np.array_equal(obs["wrist"], clean["wrist"]) and np.array_equal(obs["state"], clean["state"])
+    noise = Perturbation("noise", 3, seed=0)
+    obs = _perturbed(env, "noise", 3)
+    n = LA.official(noise)["noise"]
+    assert np.array_equal(obs["agentview"], plus_noise.corrupt(clean["agentview"], n, np.random.default_rng([0, 11, 0])))
+    env.axes = "worldpilot"
+    try:
+        obs = _perturbed(env, "camera", 3)
+        assert not env.fixed_agentview and env.camera_pose == cam.camera_pose(env.base_pose)
+        assert _diff(obs["agentview"], clean["agentview"]) > 2.0 and np.array_equal(obs["wrist"], clean["wrist"])
+        obs = _perturbed(env, "noise", 3)
+        want = image_noise.corrupt(clean["agentview"], noise.params["kind"], 3, noise.params["angle"],
+                                   np.random.default_rng([0, 11, 0]))
+        assert np.array_equal(obs["agentview"], want)
+    finally:
+        env.axes = "official"
 
 
 def _segmentation(env) -> np.ndarray:
@@ -166,7 +211,8 @@ def test_layout_axis_adds_objects_and_moves_them_not_the_robot(env, clean):
     added = env.added_names
     assert len(added) == 2 and [n for n, _ in env.objects if n not in added] == names
     moved = np.linalg.norm((np.stack([env.object_pos(n) for n in names]) - before)[:, :2], axis=1)
-    assert np.all(moved > 0.01) and np.all(moved < 0.08), moved  # from the same initial state, displaced
+    # from the same initial state, displaced by 1.5-3 L cm (official: the benchmark's region shift of up to 3L cm)
+    assert np.all(moved > 0.04) and np.all(moved < 0.1), moved
     assert np.abs(env.joint_pos - joints).max() < 0.02 and _diff(obs["agentview"], clean["agentview"]) > 1.0
     seg = _segmentation(env)
     for a in added:  # on the floor among the others, in view, apart from every other object
@@ -286,15 +332,20 @@ def test_eval_cli_runs_a_checkpoint_trained_on_collected_libero_demos(demos, tmp
                  "--steps", "3", "--threads", "1", "--no-progress"]) == 0
     cfg = json.loads((run / "checkpoint" / "config.json").read_text())
     assert cfg["step"] == 3 and cfg["model"]["action_dim"] == 7 and cfg["model"]["state_dim"] == 8
-    rc = main(["eval", "--checkpoint", str(run), "--suite", "libero", "--out", str(out), "--tasks", TASK,
-               "--episodes", "1", "--axes", "camera", "--levels", "1", "--max-steps", "4", "--workers", "1",
-               "--envs-per-worker", "1", "--videos", "1", "--no-progress"])
-    assert rc == 0
+    argv = ["eval", "--checkpoint", str(run), "--suite", "libero", "--out", str(out), "--tasks", TASK,
+            "--episodes", "1", "--axes", "camera", "--levels", "1", "--max-steps", "4", "--workers", "1",
+            "--envs-per-worker", "1", "--videos", "1", "--no-progress"]
+    assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["suite"] == "libero" and res["episodes"] == 2 and len(res["videos"]) == 1
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert {r["group"] for r in records} == {"id", "camera"} and all(r["steps"] == 4 for r in records)
     assert all(r["instruction"] == instruction(TASK) for r in records)
+    assert json.loads((out / "eval_config.json").read_text())["libero_axes"] == "official"  # the default
+    with pytest.raises(ValueError, match="libero_axes: 'official' vs 'worldpilot'"):  # its episodes ran the official
+        main([*argv, "--libero-axes", "worldpilot"])
+    assert main([*argv, "--libero-axes", "official"]) == 0  # the same setting resumes: nothing left to run
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 2
 
 
 def test_eval_runs_libero_plus_instances_and_reports_the_skipped(demos, tmp_path):

@@ -256,8 +256,8 @@ def test_instances_in_the_simulator(sim_env, clone):
     plain = _reset(env, by[7])  # language: view (0, 0, 100, 0, 0), no robot variant, no noise
     assert plain["instruction"] == REWRITE and env.fixed_agentview
     assert _mean_diff(plain["agentview"], clean["agentview"]) < 2.0  # LIBERO's camera where our free camera is
-    # the same scene (recomputing the kinematics after moving the camera flips a few edge pixels of the wrist view)
-    assert _mean_diff(plain["wrist"], clean["wrist"]) < 0.1 and np.allclose(plain["state"], clean["state"], atol=1e-6)
+    # the same scene: moving the camera recomputes only the cameras' poses, so the wrist view is the same to the pixel
+    assert np.array_equal(plain["wrist"], clean["wrist"]) and np.allclose(plain["state"], clean["state"], atol=1e-6)
     far = _reset(env, by[4])  # distance x1.5
     assert np.allclose(env.model.cam_pos[env.agent_cam], [1.3449, 0.0, 0.575])
     assert _mean_diff(far["agentview"], plain["agentview"]) > 10 and np.array_equal(far["wrist"], plain["wrist"])

@@ -146,11 +146,26 @@ class RolloutSettings:
     # > 0: every observation carries "oracle_trajectory", the scripted expert's own next this-many actions from the
     # simulator's state (`eval --oracle-prior`, the full@oracle-prior ceiling; the tabletop only)
     oracle_horizon: int = 0
+    # the mechanisms of suite libero's seeded axes (`eval --libero-axes`): "official" (LIBERO-Plus's) or "worldpilot"
+    # (the earlier ones; worldpilot/sim/libero/axes.py); None for the other suites
+    libero_axes: str | None = None
 
     def __post_init__(self):
         if self.oracle_horizon and self.suite != "tabletop":
             raise ValueError(f"oracle_horizon: the expert lookahead runs on the tabletop only, found suite "
                              f"{self.suite!r}")
+        if self.libero_axes is not None:
+            from worldpilot.sim.libero.axes import check_style
+
+            check_style(self.libero_axes, "libero_axes")
+            if self.suite != "libero":
+                raise ValueError(f"libero_axes: only suite libero's seeded axes have two styles; expected None with "
+                                 f"suite {self.suite!r}, found {self.libero_axes!r}")
+
+    @property
+    def env_options(self) -> dict:
+        """What every env of the evaluation is built with beyond the task, size and perturbation."""
+        return {} if self.libero_axes is None else {"axes": self.libero_axes}
         if self.replan_every < 1 or self.envs < 1:
             raise ValueError(f"replan_every and envs must be >= 1, found {self.replan_every}, {self.envs}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -184,18 +199,20 @@ class EnvPool:
     `max_free` idle envs are kept (the oldest of the task with the most idle ones is closed first): without a cap
     the pool grows to (tasks x slots) envs, ~50 MB each on Metaworld (an eval worker reached 10 GB)."""
 
-    def __init__(self, image_size: int, suite: str = "tabletop", max_free: int = 16):
+    def __init__(self, image_size: int, suite: str = "tabletop", max_free: int = 16, env_options: dict | None = None):
         from worldpilot.sim.suites import get_suite
 
         self.image_size = image_size
         self.suite = get_suite(suite)
         self.max_free = int(max_free)
+        self.env_options = dict(env_options or {})  # e.g. LIBERO's axes style (`RolloutSettings.env_options`)
         self._free: dict[str, list] = {}
 
     def get(self, task: str, perturbation):
         free = self._free.get(task)
         if not free:
-            return self.suite.make_env(task, image_size=self.image_size, perturbation=perturbation)
+            return self.suite.make_env(task, image_size=self.image_size, perturbation=perturbation,
+                                       **self.env_options)
         # one whose scene fits the perturbation, if any (LIBERO's layout axis rebuilds the scene with added objects)
         env = next((e for e in reversed(free) if not getattr(e, "rebuilds_for", lambda p: False)(perturbation)), free[-1])
         free.remove(env)
@@ -270,7 +287,8 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     if heavy:  # and its layout episodes last, by level (LIBERO rebuilds the scene with added objects per level)
         specs = sorted(specs, key=lambda sp: (sp.task, sp.group == "layout", sp.level if sp.group == "layout" else 0))
     pool = EnvPool(_image_size(meta), settings.suite,
-                   max_free=min(settings.envs, len(specs), *([HEAVY_IDLE_ENVS] if heavy else [])))
+                   max_free=min(settings.envs, len(specs), *([HEAVY_IDLE_ENVS] if heavy else [])),
+                   env_options=settings.env_options)
     if width != len(pool.suite.action_names):
         raise ValueError(f"action_dim: the {settings.suite} suite takes {len(pool.suite.action_names)}-D actions "
                          f"{pool.suite.action_names}, found a policy with {width}")

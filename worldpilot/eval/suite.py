@@ -44,7 +44,7 @@ from worldpilot.runtime.prior_plan import add_prior_arguments, plan_from_args
 SUITES = ("tabletop", "metaworld", "libero", "libero-plus")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
 _RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard", "prior_reuse",
-                "libero_plus")
+                "libero_plus", "libero_axes")
 
 
 def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = "tabletop",
@@ -54,7 +54,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
              wam_dir: str | Path | None = None, server: str | None = None, torch_threads: int = 1,
              progress: bool = True, record_actions: bool = False, label: str | None = None,
              shard: tuple[int, int] | None = None, prior=None, device: str = "cpu",
-             libero_plus: dict | None = None) -> dict:
+             libero_plus: dict | None = None, libero_axes: str | None = None) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
@@ -69,11 +69,13 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     `suite="libero-plus"`: the benchmark's released instances instead of the seeded axes, one episode each;
     `libero_plus` = {"root": a clone of LIBERO-Plus, "suites": [...], "categories": [...], "limit": n or None,
     "instruction": "benchmark" | "base"}, with `levels` the difficulty labels kept (worldpilot/sim/libero/plus.py).
-    Instances the installed simulator cannot build are listed as skipped and counted in the report."""
+    Instances the installed simulator cannot build are listed as skipped and counted in the report. `libero_axes`
+    (suite libero only): its seeded axes' mechanisms, "official" (the default) or "worldpilot" (sim/libero/axes.py)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
         raise ValueError(f"suite: expected one of {SUITES}, found {suite!r}")
+    libero_axes = _axes_style(suite, libero_axes)
     from worldpilot.sim.suites import get_suite
 
     instances, skipped = None, []
@@ -94,16 +96,38 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = RolloutSettings(replan_every, envs_per_worker, max_steps, str(out / "videos") if videos else None,
-                               record_actions, suite, ORACLE_HORIZON if getattr(prior, "oracle", False) else 0)
+                               record_actions, suite, ORACLE_HORIZON if getattr(prior, "oracle", False) else 0,
+                               libero_axes)
     shard = _check_shard(shard)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
               "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,
-              "shard": None if shard is None else list(shard), "prior_reuse": reuse,
+              "shard": None if shard is None else list(shard), "prior_reuse": reuse, "libero_axes": libero_axes,
               "plan": {"groups": groups, "levels": levels, "episodes": episodes, "seeds": seeds, "videos": videos}}
     if instances is not None:
         config = _with_instances(config, libero_plus, instances, skipped)
     config = _check_resume(out / "eval_config.json", config)
     return _execute(out, config, source, settings, workers, envs_per_worker, torch_threads, progress, label)
+
+
+def _axes_style(suite: str, style: str | None) -> str | None:
+    """The seeded LIBERO axes' mechanisms an evaluation of `suite` runs with (`--libero-axes`; None: the default
+    for suite libero, nothing for the others, whose axes have one style)."""
+    from worldpilot.sim.libero.axes import DEFAULT_STYLE, check_style
+
+    if suite == "libero":
+        return check_style(DEFAULT_STYLE if style is None else style, "--libero-axes")
+    if style is not None:
+        raise UserError(f"--libero-axes: only --suite libero's seeded axes have two styles (libero-plus runs the "
+                        f"benchmark's own instances); expected it unset with --suite {suite}, found {style!r}")
+    return None
+
+
+def _with_defaults(config: dict) -> dict:
+    """An eval_config.json as read, with the settings added since filled in with what it was run with: a LIBERO
+    evaluation from before `--libero-axes` ran the earlier mechanisms ("worldpilot")."""
+    if config.get("suite") == "libero" and "libero_axes" not in config:
+        return {**config, "libero_axes": "worldpilot"}
+    return config
 
 
 def _execute(out: Path, config: dict, source: PolicySource, settings: RolloutSettings, workers: int,
@@ -197,7 +221,7 @@ def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
         path = d / "eval_config.json"
         if not path.is_file():
             raise FileNotFoundError(f"merge: {path} not found; is {d} a `worldpilot eval --shard` directory?")
-        cfgs.append(json.loads(path.read_text()))
+        cfgs.append(_with_defaults(json.loads(path.read_text())))
     ref = cfgs[0]
     for d, c in zip(dirs[1:], cfgs[1:]):
         for k in _differing(c, ref, [k for k in _RESUME_KEYS if k != "shard"] + ["plan"])[:1]:
@@ -260,7 +284,7 @@ def _prior_reuse(source: PolicySource, prior) -> dict | None:
 
 def _check_resume(path: Path, config: dict) -> dict:
     if path.is_file():
-        old = json.loads(path.read_text())
+        old = _with_defaults(json.loads(path.read_text()))
         diff = _differing(old, config, _RESUME_KEYS)
         if diff:
             raise ValueError(f"{path.parent} holds an evaluation with other settings "
@@ -433,6 +457,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shard", type=_shard, default=None,
                    help="i/n: run only the plan's episodes k with k %% n == i (e.g. a SLURM array task or a torchrun "
                         "rank); join the n --out directories with --merge")
+    p.add_argument("--libero-axes", default=None, metavar="official|worldpilot",
+                   help="--suite libero: the mechanisms of the seeded camera, robot, noise and layout axes. official "
+                        "(the default): LIBERO-Plus's own (its camera formula, its 500 robot variants, its five noise "
+                        "kernels, its region shifts of up to 3L cm), level L mapped into a band of each official "
+                        "range; worldpilot: this project's earlier ones, which docs/libero.md's LIBERO figures were "
+                        "measured with. Language, light and background are the same in both (docs/libero.md)")
     from worldpilot.sim.libero.plus import add_arguments as add_plus_arguments
 
     add_plus_arguments(p, "eval")
@@ -468,7 +498,7 @@ def run(args) -> int:
                    videos=args.videos, max_steps=args.max_steps, wam_dir=args.wam, server=args.server,
                    torch_threads=args.torch_threads, progress=not args.no_progress, shard=args.shard,
                    prior=plan_from_args(args), device=args.device,
-                   libero_plus=plus_selection(args))
+                   libero_plus=plus_selection(args), libero_axes=args.libero_axes)
     print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
     print(f"wrote {args.out / 'results.json'}, {args.out / 'table.md'}")
     return 0

@@ -105,6 +105,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start from the suite's shipped pretrained encoder, or render the suite's grounding set and "
                         "pretrain one inside the demo (about 20 more minutes on 2 cores); default: the preset's "
                         "(smoke, and every LIBERO preset: train)")
+    p.add_argument("--libero-axes", default=None, metavar="official|worldpilot",
+                   help="--suite libero: the seeded axes' mechanisms its evaluations use, as `eval --libero-axes` "
+                        "(official, LIBERO-Plus's own, by default; worldpilot: the earlier ones, which docs/libero.md's "
+                        "demo figures were measured with)")
     p.add_argument("--wam", choices=("shipped", "train"), default=None,
                    help="steer by the suite's shipped feature WAM (the tabletop's, `make pretrained-wam`), or train "
                         "the VAE WAM inside the demo on its demonstrations and randomized corpus; default: shipped "
@@ -206,7 +210,9 @@ def run(args) -> int:
     wam_mode = args.wam or pr.wam
     if wam_mode == "shipped":
         wam = _shipped_wam(args.suite)
-    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, "wam": wam_mode, **tag}
+    axes = _libero_axes(args.suite, args.libero_axes)  # before anything runs
+    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, "wam": wam_mode, **tag,
+            **({"libero_axes": axes[1]} if axes else {})}
     _collect(st, pr, args, demos, corpus, tag, wam_mode)
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
     wam_lane = [] if wam_mode == "shipped" else [
@@ -227,7 +233,7 @@ def run(args) -> int:
 
     steered = [n for n in policies if _needs_prior(n)]
     free = [n for n in policies if not _needs_prior(n)]
-    evals = ["--episodes", str(pr.eval_episodes), "--videos", str(pr.videos)]
+    evals = ["--episodes", str(pr.eval_episodes), "--videos", str(pr.videos), *axes]
     lanes = _lanes(out, pr, args.suite, wam, wam_lane, train_cmd, steered, free, evals)
     st.run("wam+train+eval", {**base, "policies": policies}, [ln for ln in lanes if ln])
     st.run("wam-only", {"wam": str(wam)},
@@ -238,7 +244,7 @@ def run(args) -> int:
                [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite)])
     st.run("eval-wam-only", {**base, "policy": "wam-only"},
            [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
-                      ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0"], args.suite)])
+                      ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0", *axes], args.suite)])
 
     if pr.curve_points:
         _curve(st, out, pr, policies, wam, base, args.suite)
@@ -248,6 +254,18 @@ def run(args) -> int:
     print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "
           f"{out}/runs/<preset>/checkpoint, {out}/wam, {out}/priors")
     return 0
+
+
+def _libero_axes(suite: str, style: str | None) -> list[str]:
+    """The `--libero-axes STYLE` flag the demo's evaluations get (suite libero: the given style or the default)."""
+    from worldpilot.sim.libero.axes import DEFAULT_STYLE, check_style
+
+    if suite != "libero":
+        if style is not None:
+            raise UserError(f"demo: --libero-axes: only --suite libero's seeded axes have two styles; expected it "
+                            f"unset with --suite {suite}, found {style!r}")
+        return []
+    return ["--libero-axes", check_style(DEFAULT_STYLE if style is None else style, "demo: --libero-axes")]
 
 
 def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],

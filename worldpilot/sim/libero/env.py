@@ -11,7 +11,9 @@ position (3, m), its orientation as an axis-angle vector (3, rad), the two finge
 `options={"init_state": k}` one, else number `seed % 50`; then the robot and layout axes edit it (the layout axis
 first rebuilds the scene with added objects, `distractors.py`, the initial state mapped onto it) and the objects
 settle for `SETTLE_STEPS` no-op steps (openpi's evaluation waits the same 10 steps), which the episode does not
-count. Success is LIBERO's own goal check (the task's BDDL predicates). Rendering goes through the
+count. `axes` picks the mechanisms of the seeded camera, robot, noise and layout axes: "official" (LIBERO-Plus's,
+the default) or "worldpilot" (this project's earlier ones; `axes.py`). Success is LIBERO's own goal check (the
+task's BDDL predicates). Rendering goes through the
 project's `FastRenderer` on the robosuite simulator's MuJoCo model (robosuite's own renderer is not created).
 """
 
@@ -24,8 +26,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from worldpilot.sim.libero import axes as LA
 from worldpilot.sim.libero import distractors as LD
-from worldpilot.sim.libero import plus
+from worldpilot.sim.libero import plus, plus_noise
 from worldpilot.sim.libero import scene as LS
 from worldpilot.sim.libero.plus import Instance
 from worldpilot.sim.libero.tasks import ALL_TASKS, check_task, instruction, paraphrase, split
@@ -38,8 +41,10 @@ STATE_NAMES = ("eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y"
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
 SETTLE_STEPS = 10
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])  # hold still, gripper open
-ROBOT_BAND_RAD = (0.1, 0.08)  # robot axis: joint-space offset norm in [0.1 + 0.08 (L-1), 0.1 + 0.08 L] rad
-LAYOUT_STEP_M = 0.02  # layout axis: each movable object moves by up to 2 cm per level
+# axes="worldpilot" (the earlier mechanisms; the official ones: axes.py): the robot axis's joint-space offset norm in
+# [0.1 + 0.08 (L-1), 0.1 + 0.08 L] rad, the layout axis's shift of each movable object up to 2 cm per level
+ROBOT_BAND_RAD = (0.1, 0.08)
+LAYOUT_STEP_M = 0.02
 # drawn-only meshes simplified on a 5 mm grid (`scene.decimate_meshes`): ~383k faces -> ~100k, the two cameras
 # ~106 -> ~25 ms a step, at 64 px a mean pixel change of ~2 of 255 (docs/libero.md); 0 draws the full meshes
 MESH_CELL_M = 0.005
@@ -113,9 +118,10 @@ class LiberoEnv(RenderedEnv, gym.Env):
     action_dim = len(ACTION_NAMES)
 
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None,
-                 max_steps: int | None = None, mesh_cell: float = MESH_CELL_M):
+                 max_steps: int | None = None, mesh_cell: float = MESH_CELL_M, axes: str = LA.DEFAULT_STYLE):
         check_task(task)
         self.check_randomize(randomize)
+        self.axes = LA.check_style(axes)  # read at each reset, as the perturbation is
         self.task, self.image_size, self.randomize = task, int(image_size), randomize
         self.max_steps = int(max_steps) if max_steps is not None else task_max_steps(task)
         self.set_perturbation(perturbation)
@@ -136,6 +142,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.init_index = 0
         self._t = 0
         self._noise_rng = np.random.default_rng(0)
+        self.official: dict = {}  # the official mechanism's parameters of this episode's perturbation (`axes.official`)
 
     def _build(self, added: tuple[str, ...], scene: tuple[str, str] | None = None) -> None:
         """(Re)build the simulator: the task's scene, with the layout axis's `added` object categories in it, or
@@ -220,7 +227,10 @@ class LiberoEnv(RenderedEnv, gym.Env):
             self._build(self._wanted(p), self._scene_of(p))
         if isinstance(p, Instance):
             return self._reset_instance(p, ep_seed)
-        self._start(int(k), self._home_qpos, lambda: self._edit_start(p, ep_seed))
+        self.official = LA.official(p) if self.axes == "official" else {}
+        variant = self.official.get("variant")
+        self._start(int(k), plus.robot_init_qpos(variant) if variant else self._home_qpos,
+                    lambda: self._edit_start(p, ep_seed))
         m = self.model
         pose = self.base_pose
         if self.randomize == "visual":
@@ -228,6 +238,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.instruction = instruction(self.task)
         if p is not None:
             pose = self._apply_scene(p, pose)
+        if "view" in self.official:  # the benchmark's camera: LIBERO's own agentview moved by its formula
+            self._move_agentview(self.official["view"])
         self.camera_pose = pose
         self._renderer.set_pose(pose)
         self._noise_rng = np.random.default_rng([ep_seed, 11] + ([p.seed] if p is not None else []))
@@ -259,16 +271,23 @@ class LiberoEnv(RenderedEnv, gym.Env):
         """A LIBERO-Plus instance, the way the benchmark runs it (LIBERO's evaluation loop): the robot variant's
         initial joints, the instance's first saved initial state and the settling steps (`_start`); the agentview
         moved by its view, its noise on every agentview frame (`Instance.corrupt_image`), its instruction."""
-        m = self.model
+        self.official = {}
         self._start(inst.init_index, plus.robot_init_qpos(inst.robot) if inst.robot else self._home_qpos)
-        pos, quat = plus.camera_pose(*self._agent_default, inst.view)
-        m.cam_pos[self.agent_cam], m.cam_quat[self.agent_cam] = pos, quat
-        self.fixed_agentview = True
-        mujoco.mj_forward(m, self.data)
+        self._move_agentview(inst.view)
         self.instruction = inst.instruction
         self._noise_rng = np.random.default_rng([ep_seed, 11, inst.id])
         self._t = 0
         return self._obs(), self._info()
+
+    def _move_agentview(self, view) -> None:
+        """LIBERO's own agentview camera moved by the benchmark's formula for `view` = (H, V, S, ER, EV), and drawn
+        instead of the free orbit camera (until the next reset). Only the cameras' poses are recomputed (mj_camlight),
+        so the bodies are drawn where the unperturbed reset draws them (a full mj_forward after the settling steps
+        moves them by their last substep: a few edge pixels of the wrist view)."""
+        pos, quat = plus.camera_pose(*self._agent_default, view)
+        self.model.cam_pos[self.agent_cam], self.model.cam_quat[self.agent_cam] = pos, quat
+        self.fixed_agentview = True
+        mujoco.mj_camlight(self.model, self.data)
 
     def _advance(self, action) -> bool:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -308,9 +327,11 @@ class LiberoEnv(RenderedEnv, gym.Env):
     # --- internals -----------------------------------------------------------------------------------------------
 
     def _edit_start(self, p, ep_seed: int) -> None:
-        """The robot axis (a joint-space offset of the arm's start) and the layout axis (the added objects placed,
-        then all objects moved), on the initial state; redrawn while the robot touches the scene / objects overlap."""
-        if p is None or p.axis not in ("robot", "layout"):
+        """The layout axis (the added objects placed, then all objects moved by up to 3 L cm, or 2 L cm with
+        axes="worldpilot"; redrawn while objects overlap) and, with axes="worldpilot", the robot axis (a joint-space
+        offset of the arm's start, redrawn while it touches the scene), on the initial state. The official robot
+        axis is the variant's initial joints, set before the reset (`reset`)."""
+        if p is None or p.axis not in ("robot", "layout") or (p.axis == "robot" and self.official):
             return
         rng = np.random.default_rng([p.seed, p.level, ep_seed, 13])
         if p.axis == "robot":
@@ -320,7 +341,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
             if self.added_names:
                 LS.place_objects(self.model, self.data, self.objects, self._radius, self.added_names,
                                  self.background_geoms[0], rng)
-            LS.displace_objects(self.data, self.objects, self._radius, rng, LAYOUT_STEP_M * p.level)
+            LS.displace_objects(self.data, self.objects, self._radius, rng,
+                                self.official.get("max_shift", LAYOUT_STEP_M * p.level))
         mujoco.mj_forward(self.model, self.data)
 
     def _apply_scene(self, p, pose: CameraPose) -> CameraPose:
@@ -332,7 +354,7 @@ class LiberoEnv(RenderedEnv, gym.Env):
                               LS.pick_material(prm["room_mat"]), prm["room_tint"])
         elif p.axis == "language":
             self.instruction = paraphrase(self.task, p.level, p._rng(ALL_TASKS.index(self.task)))
-        return p.camera_pose(pose)
+        return pose if "view" in self.official else p.camera_pose(pose)  # the official one moves LIBERO's (`reset`)
 
     def _state(self) -> np.ndarray:
         o = self.raw_obs
@@ -345,7 +367,9 @@ class LiberoEnv(RenderedEnv, gym.Env):
         agent = self._renderer.render(self.data, self.agent_cam if self.fixed_agentview else None)
         agent = np.ascontiguousarray(agent[:, ::-1])
         wrist = np.ascontiguousarray(self._renderer.render(self.data, self.wrist_cam)[:, ::-1])
-        if self.perturbation is not None:
+        if "noise" in self.official:  # the benchmark's kernel at its severity
+            agent = plus_noise.corrupt(agent, self.official["noise"], self._noise_rng)
+        elif self.perturbation is not None:
             agent = self.perturbation.corrupt_image(agent, self._noise_rng)
         return {"agentview": agent, "wrist": wrist, "state": self._state(), "instruction": self.instruction}
 
