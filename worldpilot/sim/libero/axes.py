@@ -7,14 +7,14 @@ shifts), their magnitude drawn from the seeded `Perturbation(axis, level, seed)`
 `Perturbation.params`), with which docs/libero.md's LIBERO figures were measured. Language, light and background
 are the same in both (they need the benchmark's rewrites or its asset archive).
 
-The benchmark's difficulty labels are not magnitude bands (its level 1 already reaches 72 deg of azimuth); ours
-are: level L draws inside a band of the official range that grows with L.
+The benchmark's difficulty labels are not magnitude bands (its level-1 instances already reach 72 deg of azimuth);
+ours are: level L draws inside a band of the official range that grows with L.
 
 - camera: the seed picks one of the benchmark's four families, each instance varying one, as its released ones do;
   the view (H, V, S, ER, EV) goes through `plus.camera_pose` on LIBERO's own agentview camera:
   azimuth                 |H| in [15 (L-1) + 1, 15 L] deg (level 1 from 4, the benchmark's least), either sign
-  azimuth + elevation     the same |H| with V = 15 (every released instance of the family has V = 15)
-  distance                S in [115 + 17 (L-1), 115 + 17 L] (x1.15 to x2.0; above a level's lower bound from 2 up)
+  azimuth + elevation     the same |H| (level 1 from 1) with V = 15, as every released instance of the family has
+  distance                S in [115, 132] at level 1, then (115 + 17 (L-1), 115 + 17 L]: x1.15 to x2.0
   orientation             ER and EV even, nonzero, either sign: one of them +-2 L deg, the other +-2 .. +-2 L
 - robot: variant I drawn from (100 (L-1), 100 L], so the joint offset is 0.1 L rad (`plus.robot_init_qpos`)
 - noise: one of the five kernel families, chosen by the seed, at severity 2 L - 1 or 2 L (`_noise_N`,
