@@ -175,6 +175,19 @@ def test_style_errors_name_the_flag_expected_and_found():
         eval_suite.evaluate(lambda: None, "unused", suite="libero", libero_axes="official-ish")
 
 
+def test_the_demo_hands_the_style_to_its_evaluations_and_checks_it_first(tmp_path, monkeypatch):
+    from worldpilot.cli import main
+    from worldpilot.experiments import demo
+
+    assert demo._libero_axes("libero", None) == ["--libero-axes", "official"]
+    assert demo._libero_axes("libero", "worldpilot") == ["--libero-axes", "worldpilot"]
+    assert demo._libero_axes("metaworld", None) == []
+    monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
+    with pytest.raises(UserError, match="demo: --libero-axes: expected one of.*found 'both'"):
+        main(["demo", "--suite", "libero", "--preset", "smoke", "--libero-axes", "both", "--out", str(tmp_path / "d")])
+    assert not (tmp_path / "d" / "data").exists()  # nothing collected
+
+
 def test_the_setting_reaches_the_envs_and_the_help():
     from worldpilot.cli import build_parser
 
