@@ -200,6 +200,8 @@ def test_the_setting_reaches_the_envs_and_the_help():
     assert RolloutSettings(suite="libero").env_options == {}
     with pytest.raises(ValueError, match="libero_axes"):
         RolloutSettings(suite="tabletop", libero_axes="official")
+    with pytest.raises(ValueError, match="replan_every"):  # the other settings are still checked
+        RolloutSettings(suite="libero", libero_axes="official", replan_every=0)
     made = []
     pool = EnvPool(32, "tabletop", env_options={"marker": 1})
     pool.suite = type("S", (), {"make_env": staticmethod(lambda task, **kw: made.append((task, kw)))})()

@@ -161,15 +161,15 @@ class RolloutSettings:
             if self.suite != "libero":
                 raise ValueError(f"libero_axes: only suite libero's seeded axes have two styles; expected None with "
                                  f"suite {self.suite!r}, found {self.libero_axes!r}")
+        if self.replan_every < 1 or self.envs < 1:
+            raise ValueError(f"replan_every and envs must be >= 1, found {self.replan_every}, {self.envs}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps: expected >= 1, found {self.max_steps}")
 
     @property
     def env_options(self) -> dict:
         """What every env of the evaluation is built with beyond the task, size and perturbation."""
         return {} if self.libero_axes is None else {"axes": self.libero_axes}
-        if self.replan_every < 1 or self.envs < 1:
-            raise ValueError(f"replan_every and envs must be >= 1, found {self.replan_every}, {self.envs}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max_steps: expected >= 1, found {self.max_steps}")
 
 
 # ---- envs ------------------------------------------------------------------------------------------------------
