@@ -10,7 +10,8 @@ The encoder is the analogue of the paper's pretrained VLM: by default the demo s
 starts from downloaded VLM weights; `--encoder train` renders the grounding set and pretrains it inside the
 demo instead (the smoke preset does, on a tiny set). Two lanes share the two cores: the WAM's prior cache and
 the policies that need priors on one, the prior-free policies (`baseline`) on the other, each trained and then
-evaluated on one worker.
+evaluated on one worker (a steered policy's first half of episodes there, the second half after the lanes on both
+cores, the halves then merged).
 
 Every stage runs as its own process (so memory is returned between stages), shows its progress, is
 skipped when its output exists and was made with the same settings, and resumes after a crash.
@@ -179,11 +180,28 @@ def _shipped_wam(suite: str) -> Path:
     return shipped
 
 
+# a steered policy's evaluation in two halves: shard 0 in its own lane once it is trained (one worker, beside
+# `baseline`'s evaluation), shard 1 after the lanes on both cores; then merged into eval/<name> (`eval --merge`)
+EVAL_SHARDS = 2
+
+
 def _eval_cmd(out: Path, name: str, pr: Recipe, wam: Path | None, workers: int, extra: list,
-              suite: str = "tabletop") -> list[str]:
+              suite: str = "tabletop", shard: int | None = None) -> list[str]:
     cap = pr.eval_max_steps or SUITE_EVAL_MAX_STEPS.get(suite)
-    return eval_command(pr, out / "runs" / name, out / "eval" / name, wam=wam, workers=workers, suite=suite,
-                        max_steps=cap, more=extra)
+    dest, part = out / "eval" / name, []
+    if shard is not None:
+        dest, part = _shard_dir(out, name, shard), ["--shard", f"{shard}/{EVAL_SHARDS}"]
+    return eval_command(pr, out / "runs" / name, dest, wam=wam, workers=workers, suite=suite,
+                        max_steps=cap, more=[*extra, *part])
+
+
+def _shard_dir(out: Path, name: str, shard: int) -> Path:
+    return out / "eval" / "shards" / name / str(shard)
+
+
+def _merge_cmd(out: Path, name: str) -> list[str]:
+    return ["eval", "--merge", *(str(_shard_dir(out, name, i)) for i in range(EVAL_SHARDS)),
+            "--out", str(out / "eval" / name)]
 
 
 def _collect(st: Stages, pr: Recipe, args, demos: Path, corpus: Path, tag: dict, wam_mode: str) -> None:
@@ -247,9 +265,9 @@ def run(args) -> int:
     st.run("wam-only", {"wam": str(wam)},
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
              "--out", str(out / "runs" / "wam-only"), "--no-progress"]])
-    for name in steered:
+    for name in steered:  # the second half of its evaluation on both cores, then the halves merged
         st.run(f"eval-{name}", {**base, "policy": name},
-               [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite)])
+               [[_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite, shard=1), _merge_cmd(out, name)]])
     st.run("eval-wam-only", {**base, "policy": "wam-only"},
            [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
                       ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0", *axes], args.suite)])
@@ -278,11 +296,11 @@ def _libero_axes(suite: str, style: str | None) -> list[str]:
 
 def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],
            free: list[str], evals: list[str]) -> list[list[list[str]]]:
-    """One core: the WAM, its priors, the steered policies, trained and then evaluated (one worker); the other: the
-    prior-free ones, trained and evaluated. The steered lane's training ends first (the prior-free one has the longer
-    evaluation ahead of it), so its evaluation fills the core that would idle; the later eval stages find every
-    episode done."""
-    steered_evals = [_eval_cmd(out, n, pr, wam, 1, evals, suite) for n in steered]
+    """One core: the WAM's priors and the steered policies, trained, then the first half of each one's evaluation
+    (one worker); the other: the prior-free ones, trained and evaluated. A steered evaluation (the WAM online at
+    every decision) costs more than the prior-free one, so half of it fills the steered lane while `baseline`
+    evaluates, and the other half runs on both cores after the lanes (`run`'s eval stages)."""
+    steered_evals = [_eval_cmd(out, n, pr, wam, 1, evals, suite, shard=0) for n in steered]
     return [wam_lane + [train_cmd(n) for n in steered] + steered_evals,
             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals, suite) for n in free]]
 
