@@ -33,6 +33,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Each flag's default after its help, unless it is None (its help says what then) or the help names it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.default is None or "default" in text.lower():
+            return text
+        return super()._get_help_string(action)
+
+
 def _not_built(name: str, err: Exception):
     def run(args) -> int:
         print(f"worldpilot {name}: not built yet ({err.__class__.__name__}: {err})", file=sys.stderr)
@@ -63,7 +73,7 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
             p.set_defaults(func=_not_built(name, err))
             continue
         p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip().split("\n\n")[0],
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=_Help)
         add(p)
         p.set_defaults(func=run)
     return parser
