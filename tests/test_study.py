@@ -403,3 +403,27 @@ def test_a_cell_begun_under_another_recipe_is_not_resumed_as_this_one(tmp_path, 
     monkeypatch.setattr(study.subprocess, "Popen", lambda cmd, **k: ran.append(cmd) or type("P", (), {"wait": lambda s: 0})())
     study._run_cells(tmp_path, [(cell, 0)], grid.sizes, 1, True)
     assert json.loads((d / "commands.json").read_text())[0][0] == "train" and len(ran) == 2
+
+
+def test_heartbeat_keeps_a_running_invocations_wall_time(tmp_path):
+    """A study killed between two cells keeps its history entry up to the last beat (and its copy in --results)."""
+    import time
+
+    from worldpilot.experiments.study_export import heartbeat
+
+    out, results = tmp_path / "study", tmp_path / "results"
+    out.mkdir()
+    t0, ran = time.time() - 5.0, []
+    stop = heartbeat(out, results, t0, lambda: len(ran), 4, every=0.05)
+    time.sleep(0.3)
+    ran.append("a_s0")
+    time.sleep(0.3)
+    stop.set()
+    time.sleep(0.1)
+    runs = json.loads((out / "history.json").read_text())
+    assert len(runs) == 1 and runs[0]["cells_run"] == 1 and runs[0]["cells"] == 4
+    assert 5.5 <= runs[0]["seconds"] < 30  # the beats' wall time, not the start's
+    assert json.loads((results / "history.json").read_text()) == runs
+    before = (out / "history.json").read_text()
+    time.sleep(0.2)
+    assert (out / "history.json").read_text() == before  # stopped: no more beats

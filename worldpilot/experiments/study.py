@@ -431,7 +431,7 @@ def _results_hooks(out: Path, results: str | None, commands: dict, inputs: dict,
     """With --results DIR: bring back the cells an earlier session exported there with the same inputs, and -> the
     hook that exports each cell as it ends (and this invocation's wall time so far), so a session's end loses no
     finished cell; None without --results."""
-    from worldpilot.experiments.study_export import export_cell, history, restore_cells
+    from worldpilot.experiments.study_export import export_cell, heartbeat, history, restore_cells
 
     if not results:
         return None
@@ -440,6 +440,7 @@ def _results_hooks(out: Path, results: str | None, commands: dict, inputs: dict,
         print(f"[study] restored {len(restored)} finished cells from {results} (the same commands and weights): "
               f"{', '.join(restored)}", flush=True)
     done_now = []
+    heartbeat(out, Path(results), t0, lambda: len(done_now), len(commands))  # a daemon: it ends with the study
 
     def finished(c: Cell, s: int) -> None:
         name = f"{c.name}_s{s}"

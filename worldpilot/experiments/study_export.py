@@ -14,6 +14,7 @@ import os
 import platform
 import shutil
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -57,8 +58,34 @@ def machine() -> dict:
             "memory": mem, "os": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
 
 
+HEARTBEAT_S = 120.0  # how often a running study rewrites its history entry (`heartbeat`)
+_HISTORY = threading.Lock()  # the cell hook and the heartbeat both rewrite history.json
+
+
+def heartbeat(out: Path, results: Path | None, t0: float, ran, total: int,
+              every: float = HEARTBEAT_S) -> threading.Event:
+    """Rewrite this invocation's history entry (and its copy in `results`) every `every` seconds from a daemon
+    thread, `ran()` cells run so far, until the returned event is set: an invocation killed between two cells (a
+    session's end) keeps its wall time up to the last beat, not only up to its last finished cell."""
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(every):
+            history(out, t0, ran(), total)
+            if results is not None:
+                results.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(out / "history.json", results / "history.json")
+    threading.Thread(target=beat, name="study-heartbeat", daemon=True).start()
+    return stop
+
+
 def history(out: Path, t0: float, ran: int, total: int) -> list[dict]:
     """DIR/history.json with this invocation appended (start, end, wall seconds, cells run, git revision)."""
+    with _HISTORY:
+        return _history(out, t0, ran, total)
+
+
+def _history(out: Path, t0: float, ran: int, total: int) -> list[dict]:
     path = out / "history.json"
     runs = json.loads(path.read_text()) if path.is_file() else []
     if not runs and (out / "study.json").is_file():  # a study run before the history was kept: its own record
@@ -68,7 +95,7 @@ def history(out: Path, t0: float, ran: int, total: int) -> list[dict]:
     now = time.time()
     entry = {"started": _iso(t0), "ended": _iso(now), "seconds": round(now - t0, 1), "cells_run": ran,
              "cells": total, "git": git_revision()}
-    # written again after every finished cell: an invocation the session's end kills keeps its entry so far
+    # written again after every finished cell and every heartbeat: a killed invocation keeps its entry so far
     runs = [r for r in runs if r.get("started") != entry["started"]] + [entry]
     write_json(path, runs)
     return runs
