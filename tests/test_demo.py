@@ -40,3 +40,25 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     # and wam-only, the learning curve
     assert capsys.readouterr().out.count("skipped") == 8
     assert time.time() - t0 < first / 3
+
+
+def test_a_steered_evaluation_is_split_in_halves_except_on_heavy_envs(tmp_path):
+    """The tabletop: the steered lane evaluates shard 0/2 of `full` once trained, and eval-full runs shard 1/2 and
+    merges; LIBERO (~0.9 GB an env): the whole evaluation stays in the lane, on one worker."""
+    from worldpilot.experiments import demo
+
+    pr = demo.preset_for("tabletop", "smoke")
+    train = lambda name: ["train", "--preset", name]  # noqa: E731
+    steered, free = demo._lanes(tmp_path, pr, "tabletop", tmp_path / "wam", [["precompute"]], train, ["full"],
+                                ["baseline"], [])
+    assert steered[:2] == [["precompute"], ["train", "--preset", "full"]]
+    ev = steered[2]
+    assert ev[ev.index("--shard") + 1] == "0/2" and ev[ev.index("--workers") + 1] == "1"
+    assert ev[ev.index("--out") + 1] == str(tmp_path / "eval" / "shards" / "full" / "0")
+    assert "--shard" not in free[1] and free[1][free[1].index("--out") + 1] == str(tmp_path / "eval" / "baseline")
+    merge = demo._merge_cmd(tmp_path, "full")
+    assert merge[:2] == ["eval", "--merge"] and merge[-1] == str(tmp_path / "eval" / "full")
+    assert merge[2:4] == [str(tmp_path / "eval" / "shards" / "full" / i) for i in ("0", "1")]
+    lib = demo._lanes(tmp_path, demo.preset_for("libero", "smoke"), "libero", tmp_path / "wam", [], train, ["full"],
+                      [], [])[0]
+    assert "--shard" not in lib[-1] and lib[-1][lib[-1].index("--out") + 1] == str(tmp_path / "eval" / "full")

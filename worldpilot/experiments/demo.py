@@ -195,6 +195,14 @@ def _eval_cmd(out: Path, name: str, pr: Recipe, wam: Path | None, workers: int, 
                         max_steps=cap, more=[*extra, *part])
 
 
+def _halves(suite: str) -> bool:
+    """Whether a steered evaluation is split in halves: not where envs are heavy (LIBERO: ~0.9 GB each, so two
+    workers after the lanes would double the memory; its lane evaluates the whole and the eval stage finds it done)."""
+    from worldpilot.sim.suites import get_suite
+
+    return not get_suite(suite).heavy_envs
+
+
 def _shard_dir(out: Path, name: str, shard: int) -> Path:
     return out / "eval" / "shards" / name / str(shard)
 
@@ -266,8 +274,9 @@ def run(args) -> int:
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
              "--out", str(out / "runs" / "wam-only"), "--no-progress"]])
     for name in steered:  # the second half of its evaluation on both cores, then the halves merged
-        st.run(f"eval-{name}", {**base, "policy": name},
-               [[_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite, shard=1), _merge_cmd(out, name)]])
+        rest = ([_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite, shard=1), _merge_cmd(out, name)]
+                if _halves(args.suite) else [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite)])
+        st.run(f"eval-{name}", {**base, "policy": name}, [rest])
     st.run("eval-wam-only", {**base, "policy": "wam-only"},
            [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
                       ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0", *axes], args.suite)])
@@ -300,7 +309,8 @@ def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_c
     (one worker); the other: the prior-free ones, trained and evaluated. A steered evaluation (the WAM online at
     every decision) costs more than the prior-free one, so half of it fills the steered lane while `baseline`
     evaluates, and the other half runs on both cores after the lanes (`run`'s eval stages)."""
-    steered_evals = [_eval_cmd(out, n, pr, wam, 1, evals, suite, shard=0) for n in steered]
+    shard = 0 if _halves(suite) else None  # LIBERO's heavy envs: the whole evaluation in the lane, as before
+    steered_evals = [_eval_cmd(out, n, pr, wam, 1, evals, suite, shard=shard) for n in steered]
     return [wam_lane + [train_cmd(n) for n in steered] + steered_evals,
             [train_cmd(n) for n in free] + [_eval_cmd(out, n, pr, None, 1, evals, suite) for n in free]]
 
