@@ -195,6 +195,16 @@ def _eval_cmd(out: Path, name: str, pr: Recipe, wam: Path | None, workers: int, 
                         max_steps=cap, more=[*extra, *part])
 
 
+def _eval_steered(st: Stages, out: Path, pr: Recipe, wam: Path, steered: list[str], evals: list[str], base: dict,
+                  suite: str) -> None:
+    """Each steered policy's eval stage: the second half of its evaluation on both cores, then the halves merged
+    (where its lane evaluated the whole, `_halves`, the same evaluation, which finds every episode done)."""
+    for name in steered:
+        rest = ([_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, suite, shard=1), _merge_cmd(out, name)]
+                if _halves(suite) else [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, suite)])
+        st.run(f"eval-{name}", {**base, "policy": name}, [rest])
+
+
 def _halves(suite: str) -> bool:
     """Whether a steered evaluation is split in halves: not where envs are heavy (LIBERO: ~0.9 GB each, so two
     workers after the lanes would double the memory; its lane evaluates the whole and the eval stage finds it done)."""
@@ -273,10 +283,7 @@ def run(args) -> int:
     st.run("wam-only", {"wam": str(wam)},
            [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
              "--out", str(out / "runs" / "wam-only"), "--no-progress"]])
-    for name in steered:  # the second half of its evaluation on both cores, then the halves merged
-        rest = ([_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite, shard=1), _merge_cmd(out, name)]
-                if _halves(args.suite) else [_eval_cmd(out, name, pr, wam, pr.eval_workers, evals, args.suite)])
-        st.run(f"eval-{name}", {**base, "policy": name}, [rest])
+    _eval_steered(st, out, pr, wam, steered, evals, base, args.suite)
     st.run("eval-wam-only", {**base, "policy": "wam-only"},
            [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
                       ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0", *axes], args.suite)])
