@@ -166,11 +166,11 @@ def test_style_errors_name_the_flag_expected_and_found():
     assert LA.check_style("official") == "official" and LA.check_style("worldpilot") == "worldpilot"
     with pytest.raises(UserError, match=r"--libero-axes: expected one of \['official', 'worldpilot'\].*found 'plus'"):
         LA.check_style("plus", "--libero-axes")
-    assert eval_suite._axes_style("libero", None) == "official"
-    assert eval_suite._axes_style("libero", "worldpilot") == "worldpilot"
-    assert eval_suite._axes_style("tabletop", None) is None
+    assert LA.style_for("libero", None) == "official"
+    assert LA.style_for("libero", "worldpilot") == "worldpilot"
+    assert LA.style_for("tabletop", None) is None
     with pytest.raises(UserError, match="--libero-axes: only --suite libero.*found 'worldpilot'"):
-        eval_suite._axes_style("tabletop", "worldpilot")
+        LA.style_for("tabletop", "worldpilot")
     with pytest.raises(UserError, match="--libero-axes: expected one of"):
         eval_suite.evaluate(lambda: None, "unused", suite="libero", libero_axes="official-ish")
 

@@ -42,6 +42,7 @@ from worldpilot.eval.rollout import (
 from worldpilot.fileio import write_json
 from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.settings import add_fields, from_args, setting
+from worldpilot.sim.libero.axes import style_for
 from worldpilot.sim.libero.plus import PLUS_GROUP, PlusSelection
 
 SUITES = ("tabletop", "metaworld", "libero", "libero-plus")
@@ -148,7 +149,8 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     "instruction": "benchmark" | "base"}, with `levels` the difficulty labels kept (worldpilot/sim/libero/plus.py).
     Instances the installed simulator cannot build are listed as skipped and counted in the report. `libero_axes`
     (suite libero only): its seeded axes' mechanisms, "official" (the default) or "worldpilot" (sim/libero/axes.py)."""
-    libero_axes = _axes_style(suite, libero_axes)
+    _check_suite(suite)
+    libero_axes = style_for(suite, libero_axes)  # the seeded LIBERO axes' mechanisms (None on the other suites)
     from worldpilot.sim.suites import get_suite
 
     instances, skipped = None, []
@@ -182,22 +184,11 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     return _execute(out, config, source, settings, workers, envs_per_worker, torch_threads, progress, label)
 
 
-def _axes_style(suite: str, style: str | None) -> str | None:
-    """The seeded LIBERO axes' mechanisms an evaluation of `suite` runs with (`--libero-axes`; None: the default
-    for suite libero, nothing for the others, whose axes have one style); checks the suite and sets the renderer
-    first."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
+def _check_suite(suite: str) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # the renderer, before any env is built
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
         raise ValueError(f"suite: expected one of {SUITES}, found {suite!r}")
-    from worldpilot.sim.libero.axes import DEFAULT_STYLE, check_style
-
-    if suite == "libero":
-        return check_style(DEFAULT_STYLE if style is None else style, "--libero-axes")
-    if style is not None:
-        raise UserError(f"--libero-axes: only --suite libero's seeded axes have two styles (libero-plus runs the "
-                        f"benchmark's own instances); expected it unset with --suite {suite}, found {style!r}")
-    return None
 
 
 def _with_defaults(config: dict) -> dict:

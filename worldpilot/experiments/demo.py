@@ -300,14 +300,10 @@ def run(args) -> int:
 
 def _libero_axes(suite: str, style: str | None) -> list[str]:
     """The `--libero-axes STYLE` flag the demo's evaluations get (suite libero: the given style or the default)."""
-    from worldpilot.sim.libero.axes import DEFAULT_STYLE, check_style
+    from worldpilot.sim.libero.axes import style_for
 
-    if suite != "libero":
-        if style is not None:
-            raise UserError(f"demo: --libero-axes: only --suite libero's seeded axes have two styles; expected it "
-                            f"unset with --suite {suite}, found {style!r}")
-        return []
-    return ["--libero-axes", check_style(DEFAULT_STYLE if style is None else style, "demo: --libero-axes")]
+    style = style_for(suite, style, "demo: --libero-axes")
+    return [] if style is None else ["--libero-axes", style]
 
 
 def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],

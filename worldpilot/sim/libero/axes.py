@@ -52,6 +52,17 @@ def check_style(style, field: str = "axes") -> str:
     return style
 
 
+def style_for(suite: str, style: str | None, field: str = "--libero-axes") -> str | None:
+    """The style a command on `suite` runs its seeded axes with: `style` or the default on suite libero, None on
+    the others (whose axes have one style; a style given there is a UserError naming `field`)."""
+    if suite == "libero":
+        return check_style(DEFAULT_STYLE if style is None else style, field)
+    if style is not None:
+        raise UserError(f"{field}: only --suite libero's seeded axes have two styles (libero-plus runs the "
+                        f"benchmark's own instances); expected it unset with --suite {suite}, found {style!r}")
+    return None
+
+
 def _sign(rng: np.random.Generator) -> int:
     return 1 if rng.random() < 0.5 else -1
 
