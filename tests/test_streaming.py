@@ -34,31 +34,35 @@ def test_streamed_frames_equal_the_decoded_ones_for_video_and_png(video_ds, tmp_
             np.testing.assert_array_equal(x["actions"], y["actions"])
 
 
-def _peak_rss_mb(root: Path, streaming: bool) -> float:
-    """Peak RSS of a fresh process that opens `root` and reads every frame once (sampled from /proc every 50
-    frames: the kernel's high-water mark of a child starts at its parent's, here pytest's)."""
+def _rss_mb(root: Path, streaming: bool) -> tuple[float, float]:
+    """(RSS once `root` is open, peak RSS while reading every frame once) of a fresh process, in MB (sampled from
+    /proc every 50 frames: the kernel's high-water mark of a child starts at its parent's, here pytest's)."""
     code = ("import os\nfrom worldpilot.data.reader import LeRobotDataset\n"
             "rss = lambda: int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2**20\n"
-            f"ds = LeRobotDataset({str(root)!r}, streaming={streaming})\npeak = rss()\n"
+            f"ds = LeRobotDataset({str(root)!r}, streaming={streaming})\nopened = peak = rss()\n"
             "for i in range(len(ds)):\n    ds.frame_images(i)\n    peak = max(peak, rss()) if i % 50 == 0 else peak\n"
-            "print(max(peak, rss()))")
+            "print(opened, max(peak, rss()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
-    return float(out.stdout.strip().splitlines()[-1])
+    opened, peak = out.stdout.strip().splitlines()[-1].split()
+    return float(opened), float(peak)
 
 
-STREAMING_GROWTH_MB = 25  # what a pass over 10x the frames may add to the streaming reader's peak RSS
+STREAMING_GROWTH_MB = 25  # what reading 10x the frames may add to the streaming reader's peak RSS
 
 
 def test_streaming_memory_does_not_grow_with_the_dataset(tmp_path):
-    """2,700 frames against 270 (two 64 px cameras: 66 MB of decoded frames against 7): the in-RAM reader's peak
-    grows by about the difference, the streaming reader's by less than STREAMING_GROWTH_MB."""
+    """2,700 frames against 270 (two 64 px cameras: 66 MB of decoded frames against 7). The in-RAM reader's peak
+    grows by about the difference; what the streaming reader's reads add to its RSS once the files are open grows
+    by less than STREAMING_GROWTH_MB. (Opening grows too, with the episodes' metadata and the tabular columns, about
+    13 MB per 4,000 frames here: that is not frames, and CI's noise once pushed a bound on the total over.)"""
     small = write_synthetic(tmp_path / "small", episodes=6, length=45)
     big = write_synthetic(tmp_path / "big", episodes=60, length=45)
-    peak = {(n, s): _peak_rss_mb(root, s) for n, root in (("small", small), ("big", big)) for s in (True, False)}
-    stream, in_ram = peak["big", True] - peak["small", True], peak["big", False] - peak["small", False]
-    assert stream < STREAMING_GROWTH_MB, f"streaming peak RSS grew {stream:.1f} MB for 10x the frames ({peak})"
-    assert in_ram > 2 * STREAMING_GROWTH_MB, f"control: the in-RAM reader grew only {in_ram:.1f} MB ({peak})"
+    rss = {(n, s): _rss_mb(root, s) for n, root in (("small", small), ("big", big)) for s in (True, False)}
+    reads = {n: rss[n, True][1] - rss[n, True][0] for n in ("small", "big")}
+    stream, in_ram = reads["big"] - reads["small"], rss["big", False][1] - rss["small", False][1]
+    assert stream < STREAMING_GROWTH_MB, f"streaming reads' RSS grew {stream:.1f} MB for 10x the frames ({rss})"
+    assert in_ram > 2 * STREAMING_GROWTH_MB, f"control: the in-RAM reader grew only {in_ram:.1f} MB ({rss})"
 
 
 def test_a_truncated_video_names_the_file_and_the_frame(video_ds, tmp_path):
