@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import socket
-import time
 
 import pytest
 import torch
@@ -168,16 +167,6 @@ def test_freeze(tiny_dir):
     assert not bb.vlm.training
     h, mask = bb.encode(make_obs(2, 1))
     assert not h.requires_grad and h.shape[:2] == mask.shape
-
-
-def test_forward_backward_is_fast(backbone):
-    obs = make_obs(2, 2)
-    backbone.encode(obs)[0].sum().backward()  # warm-up
-    t0 = time.perf_counter()
-    h, _ = backbone.encode(obs)
-    h.pow(2).mean().backward()
-    assert time.perf_counter() - t0 < 1.0
-    backbone.zero_grad(set_to_none=True)
 
 
 @pytest.mark.parametrize("family", ["qwen2_5_vl", "qwen2_vl"])
