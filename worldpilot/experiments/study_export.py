@@ -73,10 +73,19 @@ def heartbeat(out: Path, results: Path | None, t0: float, ran, total: int,
         while not stop.wait(every):
             history(out, t0, ran(), total)
             if results is not None:
-                results.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(out / "history.json", results / "history.json")
+                copy_history(out, results)
     threading.Thread(target=beat, name="study-heartbeat", daemon=True).start()
     return stop
+
+
+def copy_history(src: Path, dest: Path) -> bool:
+    """DEST/history.json := SRC/history.json, whole or not at all (the cell hook and the heartbeat both copy it, and
+    a kill mid-copy must not truncate the committed record); -> False when SRC has none."""
+    if not (src / "history.json").is_file():
+        return False
+    with _HISTORY:
+        atomic_write(dest / "history.json", lambda tmp: shutil.copyfile(src / "history.json", tmp))
+    return True
 
 
 def history(out: Path, t0: float, ran: int, total: int) -> list[dict]:
@@ -150,8 +159,7 @@ def export_cell(out: Path, dest: Path, name: str, commands: list[list[str]], inp
     elif inputs is not None:
         rec["inputs"] = inputs
     write_json(d / "cell.json", rec)
-    if (out / "history.json").is_file():
-        shutil.copyfile(out / "history.json", dest / "history.json")
+    copy_history(out, dest)
     return True
 
 
@@ -174,9 +182,7 @@ def restore_cells(out: Path, dest: Path, names_inputs: dict[str, dict]) -> list[
         write_json(d / "restored.json", rec)
         restored.append(name)
     if restored and not (out / "history.json").is_file():  # the earlier sessions' wall times count on
-        if (dest / "history.json").is_file():
-            shutil.copyfile(dest / "history.json", out / "history.json")
-        elif (dest / "run.json").is_file():
+        if not copy_history(dest, out) and (dest / "run.json").is_file():
             earlier = json.loads((dest / "run.json").read_text()).get("history")
             if earlier:
                 write_json(out / "history.json", earlier)
