@@ -1,0 +1,56 @@
+"""The committed study grids rebuild from their committed cells, and the README's headline is their verdict.
+
+`worldpilot study --report-only` reads only the exported cells, so a change to the report's code that would alter
+a committed table (a row added, a verdict drawn differently) shows here, and the committed `study.md` must be
+rebuilt with it.
+"""
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from worldpilot.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("grid,folder", [("paper", "study"), ("paper-v1", "study-v1"),
+                                         ("breadth-v1", "study-breadth-v1")])
+def test_a_committed_grid_rebuilds_its_report_byte_for_byte(tmp_path, grid, folder):
+    src = ROOT / "results" / folder
+    out = tmp_path / folder
+    shutil.copytree(src, out)
+    (out / "study.md").unlink()
+    assert main(["study", "--grid", grid, "--out", str(out), "--report-only"]) == 0
+    assert (out / "study.md").read_text() == (src / "study.md").read_text(), (
+        f"results/{folder}/study.md is not what its cells give: rebuild it with "
+        f"`worldpilot study --grid {grid} --out results/{folder} --report-only`")
+
+
+def _fmt(x: float) -> str:
+    return f"{100 * x:+.1f}".replace("-", "−")
+
+
+def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
+    data = json.loads((ROOT / "results" / "study" / "study.json").read_text())
+    orderings = {(o["a"], o["b"]): o for o in data["orderings"]}
+    head = orderings[("full", "baseline")]
+    assert head["family"] >= 9  # the paper's orderings that ran, one Holm family
+    readme = (ROOT / "README.md").read_text()
+    m = re.search(r"\*\*Does steering pay\?\*\*(.*?)\n\n", readme, re.S)
+    assert m, "README: the headline paragraph '**Does steering pay?**' is missing"
+    text = " ".join(m.group(1).split())
+    d = head["diff"]
+    quoted = f"{_fmt(d['diff'])} [{_fmt(d['ci95'][0])}, {_fmt(d['ci95'][1])}]"
+    assert quoted in text, f"README headline should quote full − baseline {quoted} (results/study/study.json)"
+    assert f"p {head['p_holm']:.3f}" in text
+    word = {"reproduces": "reproduced", "refuted": "refuted", "within noise": "within noise"}[head["verdict"]]
+    assert word in text
+    wam = orderings[("full", "wam-only")]
+    d = wam["diff"]
+    assert f"{_fmt(d['diff'])} [{_fmt(d['ci95'][0])}, {_fmt(d['ci95'][1])}]" in text
+    assert wam["verdict"] in text or (wam["verdict"] == "reproduces" and "above" in text)
+    assert "worldpilot study --grid paper --out runs/study2 --results results/study" in text
