@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from worldpilot.cli import main
+from worldpilot.eval.report import format_diff
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,8 +31,9 @@ def test_a_committed_grid_rebuilds_its_report_byte_for_byte(tmp_path, grid, fold
         f"`worldpilot study --grid {grid} --out results/{folder} --report-only`")
 
 
-def _fmt(x: float) -> str:
-    return f"{100 * x:+.1f}".replace("-", "−")
+def _quoted(d: dict) -> str:
+    """`format_diff` as the docs print it, with the typographic minus."""
+    return format_diff(d).replace("-", "−")
 
 
 def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
@@ -43,14 +45,12 @@ def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
     m = re.search(r"\*\*Does steering pay\?\*\*(.*?)\n\n", readme, re.S)
     assert m, "README: the headline paragraph '**Does steering pay?**' is missing"
     text = " ".join(m.group(1).split())
-    d = head["diff"]
-    quoted = f"{_fmt(d['diff'])} [{_fmt(d['ci95'][0])}, {_fmt(d['ci95'][1])}]"
+    quoted = _quoted(head["diff"])
     assert quoted in text, f"README headline should quote full − baseline {quoted} (results/study/study.json)"
     assert f"p {head['p_holm']:.3f}" in text
     word = {"reproduces": "reproduced", "refuted": "refuted", "within noise": "within noise"}[head["verdict"]]
     assert word in text
     wam = orderings[("full", "wam-only")]
-    d = wam["diff"]
-    assert f"{_fmt(d['diff'])} [{_fmt(d['ci95'][0])}, {_fmt(d['ci95'][1])}]" in text
+    assert _quoted(wam["diff"]) in text
     assert wam["verdict"] in text or (wam["verdict"] == "reproduces" and "above" in text)
     assert "worldpilot study --grid paper --out runs/study2 --results results/study" in text
