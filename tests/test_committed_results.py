@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("grid,folder", [("paper", "study"), ("paper-v1", "study-v1"),
-                                         ("breadth-v1", "study-breadth-v1")])
+                                         ("breadth-v1", "study-breadth-v1"),
+                                         ("metaworld", "study-metaworld")])
 def test_a_committed_grid_rebuilds_its_report_byte_for_byte(tmp_path, grid, folder):
     src = ROOT / "results" / folder
     out = tmp_path / folder

@@ -18,7 +18,9 @@ def test_study_smoke_grid_end_to_end_then_resume(tmp_path, capsys):
         cfg = json.loads((out / "cells" / f"{name}_s0" / "run" / "checkpoint" / "config.json").read_text())
         assert cfg["model"]["preset"] == name and cfg["step"] == 20
     md = (out / "study.md").read_text()
-    assert "## Table 2: the two pathways" in md and "| full |" in md and "84.7" in md  # the paper's number beside
+    assert "## Table 1: against executing the WAM itself" in md and "| full |" in md and "84.7" in md  # the paper's
+    # a table appears for a row of its own: tables 2-5 would repeat table 1's two rows, as if their ablations ran
+    assert "## Table 2" not in md and "## Table 4" not in md and "## Controls" not in md and md.count("| full |") == 1
     assert "Total − baseline, paired" in md
     assert "## The paper's orderings, tested" in md and "| full > baseline |" in md
     assert [(o["a"], o["b"]) for o in data["orderings"]] == [("full", "baseline")]

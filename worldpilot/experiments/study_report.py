@@ -216,11 +216,10 @@ def _control_notes(rows: list[dict]) -> str:
              for r in rows if r["kind"] == "control"]
     if not lines:
         return ""
-    return ("### The data-breadth controls, read\n\nA steered row against the same row steered by the WAM trained on "
-            "the demonstrations alone separates \"the WAM saw broader data\" from the steering itself: a gap above 0 "
-            "credits the randomized corpus, a level one says the steering helps as much without it. `baseline@breadth` (the clean demonstrations plus "
-            "the randomized ones, no WAM) against `baseline` tells whether the randomized frames alone help the "
-            "policy. Each a − b of Total with its paired 95 % interval:\n\n" + "\n".join(lines) + "\n")
+    return ("### The controls, read\n\nEach control asks one question of the grid: whether what the WAM predicts "
+            "matters (against a WAM that predicts nothing), whether the WAM's broader data does (against a WAM that "
+            "saw only the demonstrations, or a policy without a WAM that saw the same breadth). Each a − b of Total "
+            "with its paired 95 % interval:\n\n" + "\n".join(lines) + "\n")
 
 
 def per_axis(pooled: dict[str, list[dict]]) -> tuple[str, list[dict]]:
@@ -269,9 +268,11 @@ def write_report(out: Path, cells: list, seeds: list[int], meta: dict) -> dict:
     parts = [f"# World Pilot study (grid `{meta.get('grid')}`, seeds {seeds})\n",
              "Success in % ± half the 95 % Wilson interval over every episode of every seed; the paired difference "
              "pairs each episode with `baseline`'s on the same scene and seed (95 % bootstrap interval over scenes).\n"]
+    shown: set[str] = {"baseline"}  # a table appears for a row of its own that ran, not for rows shown above
     for title, rows in TABLES:
-        if any(r in summaries for r in rows if r != "baseline"):
+        if any(r in summaries and r not in shown for r in rows):
             parts.append(f"## {title}\n\n" + _table(rows, summaries, diffs))
+            shown.update(r for r in rows if r in summaries)
     extra = [c.name for c in cells if c.name in summaries and not any(c.name in rows for _, rows in TABLES)]
     if extra:
         parts.append("## Other cells\n\n" + _table(tuple(extra), summaries, diffs))
