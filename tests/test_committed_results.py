@@ -55,3 +55,17 @@ def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
     assert _quoted(wam["diff"]) in text
     assert wam["verdict"] in text or (wam["verdict"] == "reproduces" and "above" in text)
     assert "worldpilot study --grid paper --out runs/study2 --results results/study" in text
+
+
+def test_the_readme_quotes_the_metaworld_grids_verdict():
+    data = json.loads((ROOT / "results" / "study-metaworld" / "study.json").read_text())
+    orderings = {(o["a"], o["b"]): o for o in data["orderings"]}
+    head, null = orderings[("full", "baseline")], orderings[("full", "full@null-wam")]
+    text = " ".join(re.search(r"\*\*Does steering pay\?\*\*(.*?)\n\n", (ROOT / "README.md").read_text(),
+                              re.S).group(1).split())
+    mw = text[text.index("On Metaworld"):]
+    assert _quoted(head["diff"]) in mw and f"p {head['p_holm']:.3f}" in mw
+    # the README reads a within-noise verdict as "does not pay"; another verdict needs the sentence rewritten
+    assert head["verdict"] == "within noise" and "does not pay" in mw
+    assert _quoted(null["diff"]) in mw and null["verdict"] == "level within noise" and "level with" in mw
+    assert "worldpilot study --grid metaworld --out runs/study-metaworld --results results/study-metaworld" in mw
