@@ -136,6 +136,10 @@ PAPER2_CELLS = (
 METAWORLD_CELLS = (
     Cell("baseline", "baseline", None), Cell("latent", "latent", "mw"), Cell("action", "action", "mw"),
     Cell("full", "full", "mw"), Cell("full@null-wam", "full", "mw-null"),
+    # the tabletop recipe's view swaps, which Metaworld's recipe leaves out: do they make `full` read its WAM here?
+    # (one seed: the three-seed rows found `full` ignoring its prior, docs/study.md)
+    Cell("full@view-swap", "full", "mw", train_args=("--view-swap", "0.25"), seeds=1),
+    Cell("full@null-wam+view-swap", "full", "mw-null", train_args=("--view-swap", "0.25"), seeds=1),
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}

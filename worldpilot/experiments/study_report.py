@@ -33,7 +33,8 @@ TABLES = (
      ("full", "flow-init", "per-step", "raw-prior")),
     ("Controls: what the WAM predicts, or extra parameters? (and the ceiling)",
      ("baseline", "full", "full@null-wam", "full@shuffled-prior", "full@joint-dropout",
-      "full@no-view-swap", "latent", "latent@no-view-swap", "full@oracle-prior")),
+      "full@no-view-swap", "latent", "latent@no-view-swap", "full@view-swap", "full@null-wam+view-swap",
+      "full@oracle-prior")),
     ("Data breadth: the WAM's broader data or steering?",
      ("baseline", "baseline@breadth", "baseline@appearance", "baseline@appearance-encoder",
       "baseline@appearance+encoder", "latent", "latent@demos-only-wam", "full", "full@demos-only-wam")),
@@ -64,7 +65,7 @@ CONTROLS = (("full", "full@demos-only-wam"), ("latent", "latent@demos-only-wam")
             ("baseline@appearance+encoder", "baseline"),
             ("full", "full@null-wam"), ("full", "full@shuffled-prior"), ("full@shuffled-prior", "baseline"),
             ("full@oracle-prior", "full"), ("full@joint-dropout", "full"), ("full", "full@no-view-swap"),
-            ("latent", "latent@no-view-swap"))
+            ("latent", "latent@no-view-swap"), ("full@view-swap", "full"), ("full@view-swap", "full@null-wam+view-swap"))
 # what each control asks, printed under the report's table of orderings
 CONTROL_QUESTIONS = {
     ("full", "full@demos-only-wam"): "does `full`'s steering need the WAM's broader data (a WAM that saw only the "
@@ -97,6 +98,9 @@ CONTROL_QUESTIONS = {
                                    "sample's images, the prior kept) help `full`?",
     ("latent", "latent@no-view-swap"): "do the view swaps help or cost `latent`, which has no trajectory prior to act "
                                        "from when its view is another sample's?",
+    ("full@view-swap", "full"): "do view swaps, left out of this recipe, help `full` (a quarter of the training "
+                                "samples see another sample's images, the prior kept)?",
+    ("full@view-swap", "full@null-wam+view-swap"): "with view swaps, does `full` gain from what the WAM predicts?",
 }
 # Table 1's per-axis columns: the comparisons read axis by axis, and the paper's own per-axis differences where it
 # has both rows (World Pilot and Cosmos Policy against ABot-M0, the baseline it builds on; its "LIBERO" column, the
