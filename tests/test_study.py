@@ -260,7 +260,9 @@ def test_the_metaworld_grid_collects_trains_and_evaluates_on_metaworld(tmp_path,
 
     grid = study.GRIDS["metaworld"]
     assert grid.suite == "metaworld" and grid.seeds == (0, 1, 2)
-    assert [c.name for c in grid.cells] == ["baseline", "latent", "action", "full", "full@null-wam"]
+    assert [c.name for c in grid.cells] == ["baseline", "latent", "action", "full", "full@null-wam", "full@view-swap",
+                                            "full@null-wam+view-swap"]
+    assert [grid.seeds_of(c) for c in grid.cells[-2:]] == [(0,), (0,)]  # the view-swap rows: seed 0 only
     ran = []
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, settings, commands)))
     study._shared(study.Stages(tmp_path), tmp_path, list(grid.cells), grid.sizes, list(grid.cells), grid.suite)
@@ -284,6 +286,11 @@ def test_the_metaworld_grid_collects_trains_and_evaluates_on_metaworld(tmp_path,
     assert train[train.index("--priors") + 1] == str(tmp_path / "priors/mw-null") and "2500" in train
     assert ev[ev.index("--suite") + 1] == "metaworld" and ev[ev.index("--max-steps") + 1] == str(METAWORLD_EVAL_MAX_STEPS)
     assert ev[ev.index("--seeds") + 1] == "1" and ev[ev.index("--episodes") + 1] == "6"
+    assert "--view-swap" not in train  # Metaworld's recipe trains without view swaps; only its view-swap rows add them
+    vs_train, _ = study._cell_commands(tmp_path, by_name["full@null-wam+view-swap"], 0, grid.sizes, True,
+                                       suite=grid.suite)
+    assert vs_train[vs_train.index("--view-swap") + 1] == "0.25"
+    assert vs_train[vs_train.index("--priors") + 1] == str(tmp_path / "priors/mw-null")
     # the tabletop grids' commands did not change: no --suite, the tabletop encoder
     tt_train, tt_ev = study._cell_commands(tmp_path, study.GRIDS["paper"].cells[3], 0, study.GRIDS["paper"].sizes, True)
     assert "--suite" not in tt_ev and "--max-steps" not in tt_ev
