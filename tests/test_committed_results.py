@@ -37,15 +37,27 @@ def _quoted(d: dict) -> str:
     return format_diff(d).replace("-", "−")
 
 
-def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
-    data = json.loads((ROOT / "results" / "study" / "study.json").read_text())
-    orderings = {(o["a"], o["b"]): o for o in data["orderings"]}
-    head = orderings[("full", "baseline")]
-    assert head["family"] >= 9  # the paper's orderings that ran, one Holm family
-    readme = (ROOT / "README.md").read_text()
-    m = re.search(r"\*\*Does steering pay\?\*\*(.*?)\n\n", readme, re.S)
+def _orderings(folder: str) -> dict:
+    """A committed grid's orderings and controls, by (a, b)."""
+    data = json.loads((ROOT / "results" / folder / "study.json").read_text())
+    return {(o["a"], o["b"]): o for o in data["orderings"]}
+
+
+def _headline() -> tuple[str, str]:
+    """The README's '**Does steering pay?**' paragraph, whitespace folded: (the tabletop part, the Metaworld part)."""
+    m = re.search(r"\*\*Does steering pay\?\*\*(.*?)\n\n", (ROOT / "README.md").read_text(), re.S)
     assert m, "README: the headline paragraph '**Does steering pay?**' is missing"
     text = " ".join(m.group(1).split())
+    assert "On Metaworld" in text, "README headline: the Metaworld sentence ('On Metaworld ...') is missing"
+    tabletop, metaworld = text.split("On Metaworld", 1)
+    return tabletop, metaworld
+
+
+def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
+    orderings = _orderings("study")
+    head = orderings[("full", "baseline")]
+    assert head["family"] >= 9  # the paper's orderings that ran, one Holm family
+    text, _ = _headline()
     quoted = _quoted(head["diff"])
     assert quoted in text, f"README headline should quote full − baseline {quoted} (results/study/study.json)"
     assert f"p {head['p_holm']:.3f}" in text
@@ -58,12 +70,9 @@ def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
 
 
 def test_the_readme_quotes_the_metaworld_grids_verdict():
-    data = json.loads((ROOT / "results" / "study-metaworld" / "study.json").read_text())
-    orderings = {(o["a"], o["b"]): o for o in data["orderings"]}
+    orderings = _orderings("study-metaworld")
     head, null = orderings[("full", "baseline")], orderings[("full", "full@null-wam")]
-    text = " ".join(re.search(r"\*\*Does steering pay\?\*\*(.*?)\n\n", (ROOT / "README.md").read_text(),
-                              re.S).group(1).split())
-    mw = text[text.index("On Metaworld"):]
+    _, mw = _headline()
     assert _quoted(head["diff"]) in mw and f"p {head['p_holm']:.3f}" in mw
     # the README reads a within-noise verdict as "does not pay"; another verdict needs the sentence rewritten
     assert head["verdict"] == "within noise" and "does not pay" in mw
