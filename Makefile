@@ -81,22 +81,22 @@ pretrained-encoder-metaworld: install
 	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
 	  export_encoder('$(ENCODER_BUILD_MW)', 'worldpilot/pretrained/metaworld_encoder')"
 
-# The WAM `make demo` steers by (worldpilot/pretrained/tabletop_wam + its encoder tabletop_wam_encoder; docs/wam.md):
-# the shipped encoder fine-tuned on 50,000 grounding scenes under the corpus's camera / light / background
-# randomization, then a feature-space WAM post-trained on demonstrations of its own, none of the demo's scenes: 490
-# clean ones (seed 100) and 980 under the same visual randomization (seed 200), the embedded analogue of a WAM's
-# broad data; shipped as float16. Resumable.
+# The WAM `make demo` steers by (worldpilot/pretrained/tabletop_wam + its encoder tabletop_wam_encoder; docs/wam.md),
+# built from the training pool only (docs/protocol.md): the shipped encoder fine-tuned on 25,000 grounding scenes
+# under the training pool's camera / light / background randomization, then a feature-space WAM post-trained on
+# demonstrations of its own, none of the demo's scenes: 490 clean ones (seed 100) and 980 under the same training-pool
+# randomization (seed 200), the embedded analogue of a WAM's broad data; shipped as float16. Resumable.
 WAM_BUILD ?= runs/pretrained-wam
 pretrained-wam: install
 	$(VENV)/bin/worldpilot pretrain-encoder --out $(WAM_BUILD)/encoder --randomize visual --init worldpilot/pretrained/tabletop_encoder \
-	  --scenes 50000 --steps 2000 --lr 5e-4 --seed 3 --threads 2
+	  --scenes 25000 --steps 1000 --lr 5e-4 --seed 3 --threads 2
 	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
 	  export_encoder('$(WAM_BUILD)/encoder', 'worldpilot/pretrained/tabletop_wam_encoder')"
 	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 490 --out $(WAM_BUILD)/demos --seed 100 --kick 0.5 --workers 2
 	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 980 --out $(WAM_BUILD)/demos-rand --seed 200 --kick 0.5 \
 	  --randomize visual --workers 2
-	@# the demo's own demonstrations (seed 0), which the WAM never sees: its held-out trajectory error in report.json
-	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 490 --out $(WAM_BUILD)/heldout --seed 0 --kick 0.5 --workers 2
+	@# 98 of the demo's own demonstrations (seed 0), which the WAM never sees: its held-out trajectory error in report.json
+	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 98 --out $(WAM_BUILD)/heldout --seed 0 --kick 0.5 --workers 2
 	$(VENV)/bin/worldpilot train-wam --kind feature --data $(WAM_BUILD)/demos --extra-data $(WAM_BUILD)/demos-rand \
 	  --out $(WAM_BUILD)/wam --encoder worldpilot/pretrained/tabletop_wam_encoder --action-steps 7000 --seed 0 --threads 1 \
 	  --eval-data $(WAM_BUILD)/heldout

@@ -58,10 +58,20 @@ def episode_key(group: str, level: int, base_seed: int, episode: int) -> str:
     return f"{group}/{level}/{base_seed}/{episode}"
 
 
-def episode_seed(base_seed: int, group: str, level: int, episode: int) -> int:
-    """A 31-bit seed that depends only on (base seed, group, level, episode)."""
-    ss = np.random.SeedSequence([int(base_seed), GROUPS.index(group), int(level), int(episode)])
-    return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+# The evaluation's scene seeds, per split (`eval --split`): disjoint ranges above every training scene's (collect's
+# seeds lie below 2**29, the encoder's grounding scenes in [10**9, 1.6 * 10**9)); docs/protocol.md
+SPLIT_SEED_RANGES = {"val": (2**31 - 2**29, 2**31 - 2**28), "test": (2**31 - 2**28, 2**31)}
+SPLITS = tuple(SPLIT_SEED_RANGES)
+_SPLIT_TAG = {"val": 0x7A11D, "test": 0x7E57}  # a word of its own per split, so the two never draw alike
+
+
+def episode_seed(base_seed: int, group: str, level: int, episode: int, split: str = "test") -> int:
+    """A 31-bit seed that depends only on (split, base seed, group, level, episode), inside the split's range."""
+    if split not in SPLIT_SEED_RANGES:
+        raise ValueError(f"split: expected one of {list(SPLITS)}, found {split!r}")
+    lo, hi = SPLIT_SEED_RANGES[split]
+    ss = np.random.SeedSequence([_SPLIT_TAG[split], int(base_seed), GROUPS.index(group), int(level), int(episode)])
+    return lo + int(ss.generate_state(1)[0] % (hi - lo))
 
 
 def episode_task(tasks: Sequence[str], group: str, level: int, episode: int) -> str:
@@ -74,9 +84,9 @@ def episode_task(tasks: Sequence[str], group: str, level: int, episode: int) -> 
 
 
 def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[int], episodes: int,
-                  seeds: Sequence[int] = (0,), videos: int = 0) -> list[EpisodeSpec]:
+                  seeds: Sequence[int] = (0,), videos: int = 0, split: str = "test") -> list[EpisodeSpec]:
     """Every episode of an evaluation. "id" gets `episodes * len(levels)` episodes, so it weighs as much as an axis.
-    `videos` episodes, spread evenly over the plan, are marked to be recorded."""
+    `videos` episodes, spread evenly over the plan, are marked to be recorded. `split`: the scene seeds' range."""
     if episodes < 1:
         raise ValueError(f"episodes: expected >= 1, found {episodes}")
     unknown = [g for g in groups if g not in GROUPS]
@@ -93,7 +103,8 @@ def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[
             else:
                 cells += [(g, lv, s, e) for lv in levels for e in range(episodes)]
     marked = set(np.linspace(0, len(cells) - 1, videos).round().astype(int).tolist()) if videos > 0 else set()
-    return [EpisodeSpec(g, lv, e, episode_task(tasks, g, lv, e), episode_seed(s, g, lv, e), s, i in marked)
+    return [EpisodeSpec(g, lv, e, episode_task(tasks, g, lv, e), episode_seed(s, g, lv, e, split), s,
+                        i in marked)
             for i, (g, lv, s, e) in enumerate(cells)]
 
 

@@ -31,6 +31,7 @@ from worldpilot.eval.rollout import (
     AXES,
     GROUPS,
     LEVELS,
+    SPLITS,
     PolicySource,
     RolloutSettings,
     open_policy,
@@ -94,6 +95,8 @@ class EvalRun:
     no_id: bool = setting(False, "skip the unperturbed 'id' group")
     levels: tuple[int, ...] = setting(LEVELS, "comma-separated levels (1..5)", kind=_ints)
     seeds: tuple[int, ...] = setting((0,), "comma-separated base seeds; each repeats the plan", kind=_ints)
+    split: str = setting("test", "which scenes: test (the figures to report) or val (disjoint scene seeds, for every "
+                                 "choice that is tuned; docs/protocol.md)", choices=SPLITS)
     tasks: str | None = setting(None, "comma-separated task names; all tasks when omitted", kind=str)
     replan_every: int = setting(_R.replan_every, "execute the first n actions of a chunk, then replan")
     max_steps: int | None = setting(_R.max_steps, "cap on episode length (default: each task's own)", kind=int)
@@ -132,7 +135,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
              server: str | None = None, torch_threads: int = _D.torch_threads, progress: bool = True,
              record_actions: bool = False, label: str | None = None, shard: tuple[int, int] | None = None,
              prior=None, device: str = _D.device, libero_plus: dict | None = None,
-             libero_axes: str | None = _D.libero_axes) -> dict:
+             libero_axes: str | None = _D.libero_axes, split: str = _D.split) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
@@ -148,8 +151,11 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     `libero_plus` = {"root": a clone of LIBERO-Plus, "suites": [...], "categories": [...], "limit": n or None,
     "instruction": "benchmark" | "base"}, with `levels` the difficulty labels kept (worldpilot/sim/libero/plus.py).
     Instances the installed simulator cannot build are listed as skipped and counted in the report. `libero_axes`
-    (suite libero only): its seeded axes' mechanisms, "official" (the default) or "worldpilot" (sim/libero/axes.py)."""
+    (suite libero only): its seeded axes' mechanisms, "official" (the default) or "worldpilot" (sim/libero/axes.py).
+    `split`: "test" (the reported scenes) or "val" (disjoint scene seeds, for tuning; eval/rollout.py)."""
     _check_suite(suite)
+    if split not in SPLITS:
+        raise ValueError(f"split: expected one of {list(SPLITS)}, found {split!r}")
     libero_axes = style_for(suite, libero_axes)  # the seeded LIBERO axes' mechanisms (None on the other suites)
     from worldpilot.sim.suites import get_suite
 
@@ -177,7 +183,8 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
               "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,
               "shard": None if shard is None else list(shard), "prior_reuse": reuse, "libero_axes": libero_axes,
-              "plan": {"groups": groups, "levels": levels, "episodes": episodes, "seeds": seeds, "videos": videos}}
+              "plan": {"groups": groups, "levels": levels, "episodes": episodes, "seeds": seeds, "videos": videos,
+                       "split": split}}
     if instances is not None:
         config = _with_instances(config, libero_plus, instances, skipped)
     config = _check_resume(out / "eval_config.json", config)
@@ -228,7 +235,8 @@ def _plan(config: dict) -> list:
         from worldpilot.sim.libero.plus import Instance
 
         return plan_instances([Instance.from_dict(d) for d in config["libero_plus"]["instances"]], p["videos"])
-    return plan_episodes(config["tasks"], p["groups"], p["levels"], p["episodes"], p["seeds"], p["videos"])
+    return plan_episodes(config["tasks"], p["groups"], p["levels"], p["episodes"], p["seeds"], p["videos"],
+                         p.get("split", "test"))
 
 
 def _with_instances(config: dict, opts: dict, instances, skipped) -> dict:
@@ -505,7 +513,7 @@ def run(args) -> int:
                    videos=job.videos, max_steps=job.max_steps, wam_dir=job.wam, server=job.server,
                    torch_threads=job.torch_threads, progress=not job.no_progress, shard=job.shard,
                    prior=job.prior, device=job.device, libero_plus=job.plus.opts(job.suite),
-                   libero_axes=job.libero_axes)
+                   libero_axes=job.libero_axes, split=job.split)
     print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
     print(f"wrote {job.out / 'results.json'}, {job.out / 'table.md'}")
     return 0

@@ -45,14 +45,15 @@ PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
     "smoke": Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
                         videos=1, eval_max_steps=15, scenes=600, encoder_steps=20, wam_only_episodes=1,
-                        encoder="train", curve_points=2, curve_episodes=1, view_swap=0.25),
-    # <= 30 minutes on a 2-core CPU (from the shipped encoder)
+                        encoder="train", curve_points=2, curve_episodes=1),
+    # <= 30 minutes on a 2-core CPU (from the shipped encoder). The paper's recipe: no view swaps (`train
+    # --view-swap`, an extension the prior-free arms never got; docs/protocol.md)
     "default": Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
-                          eval_episodes=20, view_swap=0.25),
+                          eval_episodes=20),
     # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations, ~3x the steps (with --encoder train also
     # the shipped encoder's grounding set and steps)
     "long": Recipe(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
-                       scenes=100000, encoder_steps=6000, curve_points=6, view_swap=0.25),
+                       scenes=100000, encoder_steps=6000, curve_points=6),
 }
 
 

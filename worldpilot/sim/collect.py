@@ -79,8 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_fields(p, CollectRun, NESTED)
 
 
+# Training scenes' seeds lie below 2**29: grounding scenes start at 10**9 (sim/shards.py) and evaluation's at
+# 2**31 - 2**29 (eval/rollout.py, SPLIT_SEED_RANGES), so no training scene is ever an evaluation scene
+COLLECT_SEED_LIMIT = 2**29
+
+
 def episode_seed(base: int, slot: int, attempt: int) -> int:
-    return int(np.random.SeedSequence([base, slot, attempt]).generate_state(1)[0] & 0x7FFFFFFF)
+    return int(np.random.SeedSequence([base, slot, attempt]).generate_state(1)[0] % COLLECT_SEED_LIMIT)
 
 
 _ENVS: dict = {}  # per process: (suite, task, image_size, randomize) -> env, so the scene is built once

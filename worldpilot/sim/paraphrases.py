@@ -51,7 +51,7 @@ PARAPHRASES: dict[str, tuple[tuple[str, ...], ...]] = {
         ("place the {obj} on top of the {base}", "set the {obj} onto the {base}"),
         ("can you stack the {obj} on the {base}", "the {obj} goes on top of the {base}"),
         ("pick up the {obj} and stack it on the {base}", "build a tower with the {obj} on the {base}"),
-        ("put the {obj} on top of the {base}", "rest the {obj} on the {base}"),
+        ("perch the {obj} on top of the {base}", "rest the {obj} on the {base}"),
         ("make a little tower: the {obj} balanced on the {base}",
          "I want the {obj} sitting on top of the {base}, please"),
     ),

@@ -34,7 +34,10 @@ TASK_ORDER = ("pick_place", "place_in_container", "push", "stack", "open_drawer"
 
 LAYOUT_EXTRA = {1: 1, 2: 2, 3: 2, 4: 3, 5: 4}  # added distractor objects (level 4+ also adds a plate)
 LAYOUT_DISPLACED_FROM = 3
-BACKGROUND_ALTERNATIVES = ("m_check", "m_grad", "m_noise", "m_stripe", "m_plain", "m_floor")
+BACKGROUND_ALTERNATIVES = ("m_check", "m_grad", "m_noise", "m_stripe", "m_plain", "m_floor")  # the evaluation's
+TRAIN_MATERIALS = ("m_tr_cross", "m_tr_edge", "m_tr_speck", "m_tr_grad", "m_tr_tile")  # training randomization's
+TRAIN_START_JITTER = 0.01  # every training episode's hand starts within +-1 cm of TCP_START per coordinate
+ROBOT_MIN_OFFSET = 0.021  # the robot axis's smallest start offset (m): outside that box
 
 
 def _band(rng: np.random.Generator, level: int, step: float, signed: bool = True) -> float:
@@ -115,7 +118,9 @@ class Perturbation:
                     "look_azimuth": look_mag * np.cos(look_dir), "look_elevation": look_mag * np.sin(look_dir)}
         if self.axis == "robot":
             d = rng.normal(size=3) * np.array([1.0, 1.0, 0.6])
-            norm = float(rng.uniform(0.03 * lv - 0.02, 0.03 * lv))
+            # level 1 starts at 0.021 m: every offset then leaves the training starts' +-1 cm box in some coordinate
+            # (|v|_inf >= |v|_2 / sqrt 3 > 0.012), and the env adds no start jitter under it (docs/protocol.md)
+            norm = float(rng.uniform(max(ROBOT_MIN_OFFSET, 0.03 * lv - 0.02), 0.03 * lv))
             return {"offset": d / np.linalg.norm(d) * norm, "d_yaw": _band(rng, lv, 0.1)}
         if self.axis == "light":
             axis = np.array([*rng.normal(size=2), 0.0])
@@ -175,7 +180,77 @@ class Perturbation:
 
 NONE = Perturbation(None, 0, 0)
 
-# randomize="visual": broad ranges for a world-model pretraining corpus (wider than any single level on
+# ---- the training pool (the tabletop's): what randomized training data may draw ----------------------------------
+# Zero-shot protocol (docs/protocol.md): every training-time randomization draws from these, the evaluation's axes
+# never do. Camera and light are regions of the drawn parameters chosen off the evaluation's level bands (which move
+# every parameter up together: level L has |d_azimuth| in [15(L-1), 15L], |d_elevation| in [3(L-1), 3L], distance
+# scale in [1 + 0.2(L-1), 1 + 0.2L]; |log intensity| in [0.15(L-1), 0.15L] with a turn of [12(L-1), 12L] degrees):
+# camera A turns far with little tilt, camera B moves closer than the base view (every evaluation view is farther);
+# light A turns far with little change of intensity, light B changes intensity much with little turn. Backgrounds
+# swap only in TRAIN_MATERIALS, and a surface kept on its default material keeps its default colour (the evaluation's
+# levels 1-2 tint the default table). `test_protocol.py` draws both sides and proves them disjoint.
+TRAIN_CAMERA_REGIONS = (
+    {"abs_d_azimuth": (32.0, 60.0), "abs_d_elevation": (0.0, 5.0), "distance_scale": (0.85, 1.5)},
+    {"abs_d_azimuth": (0.0, 60.0), "abs_d_elevation": (0.0, 15.0), "distance_scale": (0.80, 0.97)},
+)
+TRAIN_LIGHT_REGIONS = (
+    {"abs_log_intensity": (0.0, 0.27), "angle_deg": (27.0, 50.0)},
+    {"abs_log_intensity": (0.33, 0.7), "angle_deg": (0.0, 21.0)},
+)
+TRAIN_POOL = {
+    "look_offset": (-5.0, 5.0),
+    "lookat_jitter": 0.04,
+    "light_tint": (0.0, 0.35),
+    "background_tint": (0.0, 0.45),
+    "p_material_swap": 0.6,
+}
+
+
+def _draw_region(rng: np.random.Generator, regions: tuple[dict, ...]) -> dict:
+    """One point of one of `regions` (picked uniformly): each "abs_" range is drawn with a random sign."""
+    region = regions[int(rng.integers(len(regions)))]
+    out = {}
+    for k, (lo, hi) in region.items():
+        v = float(rng.uniform(lo, hi))
+        if k.startswith("abs_"):
+            k, v = k[4:], v if rng.random() < 0.5 else -v
+        out[k] = v
+    return out
+
+
+def in_region(point: dict, regions: tuple[dict, ...]) -> bool:
+    """Whether `point` (signed values) lies inside any of `regions`."""
+    def inside(region):
+        for k, (lo, hi) in region.items():
+            v = abs(point[k[4:]]) if k.startswith("abs_") else point[k]
+            if not lo <= v <= hi:
+                return False
+        return True
+    return any(inside(r) for r in regions)
+
+
+def train_draws(rng: np.random.Generator) -> dict:
+    """The parameters of one training-pool randomization (the tabletop's `randomize="visual"`), in the order
+    `randomize_visual` draws them."""
+    r = TRAIN_POOL
+    jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
+    cam = _draw_region(rng, TRAIN_CAMERA_REGIONS)
+    look = (float(rng.uniform(*r["look_offset"])), float(rng.uniform(*r["look_offset"])))
+    light = _draw_region(rng, TRAIN_LIGHT_REGIONS)
+    tint, tint_strength = _hue(rng), float(rng.uniform(*r["light_tint"]))
+    axis = np.array([*rng.normal(size=2), 0.0])
+    surfaces = []
+    for _ in range(2):  # table, room
+        if rng.random() < r["p_material_swap"]:
+            surfaces.append((TRAIN_MATERIALS[int(rng.integers(len(TRAIN_MATERIALS)))],
+                             _tint(rng, rng.uniform(*r["background_tint"]))))
+        else:
+            surfaces.append((None, None))  # the default material, its default colour
+    return {"lookat_jitter": jitter, **cam, "look": look, **light, "tint": tint, "tint_strength": tint_strength,
+            "axis": axis, "table": surfaces[0], "room": surfaces[1]}
+
+
+# randomize="visual" on Metaworld and LIBERO (sim/metaworld/scene.py, sim/libero/scene.py): broad ranges for a world-model pretraining corpus (wider than any single level on
 # camera azimuth / distance, and mixing light and background changes in every episode).
 VISUAL_RANGES = {
     "d_azimuth": (-60.0, 60.0),
@@ -193,20 +268,15 @@ VISUAL_RANGES = {
 
 def randomize_visual(model: mujoco.MjModel, ids: S.SceneIds, rng: np.random.Generator,
                      pose: CameraPose, move_camera: bool = True) -> CameraPose:
-    """Draw camera, light and background for one episode; edits `model` in place, returns the camera pose (`pose`
-    itself with move_camera=False: the light and background draws stay those of the same seed's moved camera)."""
-    r = VISUAL_RANGES
+    """Draw camera, light and background for one episode from the training pool (`train_draws`); edits `model` in
+    place, returns the camera pose (`pose` itself with move_camera=False: the light and background draws stay those
+    of the same seed's moved camera)."""
+    d = train_draws(rng)
     given = pose
-    jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
-    pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + jitter), pose.distance, pose.azimuth,
-                      pose.elevation)
-    pose = pose.orbit(rng.uniform(*r["d_azimuth"]), rng.uniform(*r["d_elevation"]), rng.uniform(*r["distance_scale"]))
-    pose = pose.look_offset(rng.uniform(*r["look_offset"]), rng.uniform(*r["look_offset"]))
-    set_light(model, ids, float(np.exp(rng.uniform(*r["log_intensity"]))), _hue(rng),
-              float(rng.uniform(*r["light_tint"])), np.array([*rng.normal(size=2), 0.0]),
-              float(np.deg2rad(rng.uniform(*r["light_angle_deg"]))))
-    mats = [None, *BACKGROUND_ALTERNATIVES]
-    pick = [mats[int(rng.integers(1, len(mats)))] if rng.random() < r["p_material_swap"] else None for _ in range(2)]
-    set_background(model, ids, pick[0], _tint(rng, rng.uniform(*r["background_tint"])), pick[1],
-                   _tint(rng, rng.uniform(*r["background_tint"])))
+    pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + d["lookat_jitter"]), pose.distance,
+                      pose.azimuth, pose.elevation)
+    pose = pose.orbit(d["d_azimuth"], d["d_elevation"], d["distance_scale"]).look_offset(*d["look"])
+    set_light(model, ids, float(np.exp(d["log_intensity"])), d["tint"], d["tint_strength"], d["axis"],
+              float(np.deg2rad(d["angle_deg"])))
+    set_background(model, ids, d["table"][0], d["table"][1], d["room"][0], d["room"][1])
     return pose if move_camera else given

@@ -101,7 +101,10 @@ class TabletopEnv(RenderedEnv, gym.Env):
         self.episode = sample_episode(self.task, rng, extra_distractors=extra, displaced=displaced)
         self._lay_out(self.episode)
         offset, dyaw = p.robot_offset() if p is not None else (np.zeros(3), 0.0)
-        tcp0 = np.clip(TCP_START + rng.uniform(-0.01, 0.01, 3) + offset, WORKSPACE_LO, WORKSPACE_HI)
+        jitter = rng.uniform(-_pert.TRAIN_START_JITTER, _pert.TRAIN_START_JITTER, 3)
+        if np.any(offset):  # the robot axis: its offset alone, so the start leaves the training starts' box
+            jitter = np.zeros(3)
+        tcp0 = np.clip(TCP_START + jitter + offset, WORKSPACE_LO, WORKSPACE_HI)
         self._set_hand(tcp0, float(np.clip(dyaw, -YAW_LIMIT, YAW_LIMIT)))
         if p is not None:
             p.apply_scene(m, self.ids)

@@ -100,6 +100,13 @@ def _assets() -> str:
         "t_grad": 'builtin="gradient" rgb1=".9 .5 .2" rgb2=".1 .2 .5" width="64" height="64"',
         "t_noise": 'builtin="flat" rgb1=".5 .5 .5" width="64" height="64" mark="random" random="0.6" markrgb="1 1 1"',
         "t_stripe": 'builtin="checker" rgb1=".2 .6 .3" rgb2=".8 .8 .3" width="8" height="256"',
+        # the training pool's looks (perturbations.TRAIN_MATERIALS): randomized training data swaps only these in,
+        # the evaluation's background axis only the ones above (docs/protocol.md)
+        "t_tr_cross": 'builtin="flat" rgb1=".35 .45 .55" width="64" height="64" mark="cross" markrgb=".85 .8 .7"',
+        "t_tr_edge": 'builtin="checker" rgb1=".6 .3 .35" rgb2=".5 .25 .3" width="64" height="64" mark="edge" markrgb=".1 .1 .1"',
+        "t_tr_speck": 'builtin="flat" rgb1=".25 .35 .2" width="64" height="64" mark="random" random="0.3" markrgb=".9 .7 .2"',
+        "t_tr_grad": 'builtin="gradient" rgb1=".3 .8 .7" rgb2=".4 .1 .3" width="64" height="64"',
+        "t_tr_tile": 'builtin="checker" rgb1=".75 .7 .6" rgb2=".45 .5 .6" width="128" height="32"',
     }
     tex = [f'<texture name="{n}" type="2d" {a}/>' for n, a in tex_attrs.items()]
     mats = [
@@ -111,6 +118,11 @@ def _assets() -> str:
         '<material name="m_noise" texture="t_noise" texrepeat="4 4"/>',
         '<material name="m_stripe" texture="t_stripe" texrepeat="4 4"/>',
         '<material name="m_plain" rgba="1 1 1 1"/>',
+        '<material name="m_tr_cross" texture="t_tr_cross" texrepeat="5 5"/>',
+        '<material name="m_tr_edge" texture="t_tr_edge" texrepeat="3 3"/>',
+        '<material name="m_tr_speck" texture="t_tr_speck" texrepeat="4 4"/>',
+        '<material name="m_tr_grad" texture="t_tr_grad" texrepeat="2 2"/>',
+        '<material name="m_tr_tile" texture="t_tr_tile" texrepeat="4 4"/>',
     ]
     return "<asset>" + "".join(tex + mats) + "</asset>"
 

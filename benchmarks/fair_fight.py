@@ -1,0 +1,115 @@
+"""The fair fight's extra arms beside a finished `worldpilot demo` (docs/protocol.md, "Matched arms").
+
+    python benchmarks/fair_fight.py --demo runs/demo --wam-data runs/pretrained-wam [--out runs/fair-fight]
+
+Two arms the demo does not train, on the demo's own evaluation plan (the same scenes, the same execution settings):
+
+- `baseline@matched`: the `baseline` preset given what the WAM saw: the demo's demonstrations plus the WAM's own
+  post-training sets (`--wam-data`/demos, clean, and /demos-rand, under the training pool's visual randomization),
+  read through the WAM's encoder (`worldpilot/pretrained/tabletop_wam_encoder`: the policy's encoder fine-tuned on the
+  training pool's randomized grounding scenes). It has every frame and every action the WAM learned from; it only
+  lacks the steering.
+- `wam-only` on every axis (the demo evaluates it unperturbed only): the WAM's own trajectory executed.
+
+Then the paired differences the fair fight's targets name (full − baseline, full − wam-only, full −
+baseline@matched; Total and per axis, 95 % bootstrap over episodes) and the per-axis check `full` >= max(`baseline`,
+`wam-only`) − 3, into OUT/fair_fight.md. Every stage is skipped when done with the same settings and resumes after
+a crash (`experiments/stages.py`). Two lanes share the two cores: the matched baseline trains on one while
+`wam-only` evaluates on the other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from worldpilot.eval.compare import load_eval
+from worldpilot.eval.report import format_diff, paired_difference
+from worldpilot.experiments.demo import preset_for
+from worldpilot.experiments.recipe import PRETRAINED, eval_command, train_command
+from worldpilot.experiments.stages import Stages
+
+AXES = ("camera", "robot", "language", "light", "background", "noise", "layout")
+WAM_ENCODER = PRETRAINED / "tabletop_wam_encoder"
+
+
+def _eval(pr, checkpoint: Path, out: Path, workers: int, wam: Path | None) -> list[str]:
+    return eval_command(pr, checkpoint, out, wam=wam, workers=workers, suite="tabletop",
+                        more=["--episodes", str(pr.eval_episodes), "--videos", "0"])
+
+
+def _rate(recs: list[dict], group: str | None) -> float:
+    sel = [r["success"] for r in recs if (r["group"] == group if group else r["group"] != "id")]
+    return 100.0 * sum(sel) / max(1, len(sel))
+
+
+def report(evals: dict[str, Path]) -> str:
+    recs = {name: load_eval(d)[1] for name, d in evals.items()}
+    keys = set.intersection(*({r["key"] for r in rs} for rs in recs.values()))
+    recs = {n: [r for r in rs if r["key"] in keys] for n, rs in recs.items()}
+    groups = ("id", *AXES)
+    lines = [f"Success, % (the {len(keys)} episodes every arm evaluated):", "",
+             "| arm | " + " | ".join(groups) + " | Total |", "| --- |" + " ---: |" * (len(groups) + 1)]
+    for n, rs in recs.items():
+        lines.append(f"| {n} | " + " | ".join(f"{_rate(rs, g):.0f}" for g in groups) + f" | {_rate(rs, None):.1f} |")
+    lines += ["", "Paired differences (points, 95 % bootstrap interval over episodes; p two-sided):", "",
+              "| difference | " + " | ".join(groups) + " | Total | p (Total) |", "| --- |" + " ---: |" * (len(groups) + 2)]
+    for other in [n for n in recs if n != "full"]:
+        d = paired_difference(recs["full"], recs[other])
+        lines.append(f"| full − {other} | " + " | ".join(format_diff(d.get(g)) for g in groups)
+                     + f" | {format_diff(d['total'])} | {d['total']['p']:.4f} |")
+    if {"baseline", "wam-only"} <= set(recs):
+        lines += ["", "Per axis, `full` against the better parent (target: full >= max(baseline, wam-only) − 3):", "",
+                  "| axis | full | max(baseline, wam-only) | margin | holds |", "| --- | ---: | ---: | ---: | :---: |"]
+        for g in AXES:
+            f, best = _rate(recs["full"], g), max(_rate(recs["baseline"], g), _rate(recs["wam-only"], g))
+            lines.append(f"| {g} | {f:.0f} | {best:.0f} | {f - best:+.0f} | {'yes' if f >= best - 3 else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--demo", type=Path, default=Path("runs/demo"), help="a finished `worldpilot demo --out` directory")
+    p.add_argument("--wam-data", type=Path, default=Path("runs/pretrained-wam"),
+                   help="the WAM's build directory (`make pretrained-wam`): its demos/ and demos-rand/ datasets")
+    p.add_argument("--out", type=Path, default=None, help="where the arms go (default: DEMO/fair-fight)")
+    p.add_argument("--preset", default="default", help="the demo's preset (its recipe sizes the arms)")
+    p.add_argument("--seed", type=int, default=0, help="the demo's seed")
+    args = p.parse_args()
+    out = args.out or args.demo / "fair-fight"
+    demo, pr = args.demo, preset_for("tabletop", args.preset)
+    needed = [demo / "data/demos", demo / "runs/full/checkpoint", demo / "runs/wam-only/checkpoint",
+              demo / "eval/baseline/episodes.jsonl", demo / "eval/full/episodes.jsonl",
+              args.wam_data / "demos", args.wam_data / "demos-rand", WAM_ENCODER / "encoder.json"]
+    missing = [str(x) for x in needed if not x.exists()]
+    if missing:
+        sys.exit(f"fair_fight: expected a finished demo and the WAM's build data; missing {missing} (run `make demo` "
+                 "and `make pretrained-wam`, or pass --demo / --wam-data)")
+    # the WAM the demo steered by: its stage marker holds the mode (shipped, or trained in the demo)
+    stamp = json.loads((demo / ".stages" / "wam+train+eval.json").read_text())["settings"]
+    wam = PRETRAINED / "tabletop_wam" if stamp.get("wam", "shipped") == "shipped" else demo / "wam"
+    st = Stages(out, tag="fair-fight")
+    base = {"demo": str(demo), "preset": args.preset, "seed": args.seed, "wam": str(wam)}
+    matched = out / "runs" / "baseline@matched"
+    resume = ["--resume"] if (matched / "state" / "state.json").exists() else []
+    train = train_command(pr, "baseline", demo / "data/demos", matched, args.seed, encoder=WAM_ENCODER,
+                          extra_data=(args.wam_data / "demos", args.wam_data / "demos-rand"),
+                          more=["--save-every", str(max(50, pr.policy_steps // 10)), "--no-progress", *resume])
+    t0 = time.time()
+    st.run("train-matched+eval-wam-only", base,
+           [[train], [_eval(pr, demo / "runs/wam-only", out / "eval/wam-only", 1, wam)]])
+    st.run("eval-matched", base, [_eval(pr, matched, out / "eval/baseline@matched", pr.eval_workers, None)])
+    text = report({"baseline": demo / "eval/baseline", "full": demo / "eval/full",
+                   "wam-only": out / "eval/wam-only", "baseline@matched": out / "eval/baseline@matched"})
+    text = f"# The fair fight's arms ({demo}, preset {args.preset})\n\n{text}\nthis invocation: {time.time() - t0:.0f} s\n"
+    (out / "fair_fight.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
