@@ -137,6 +137,28 @@ def test_joint_dropout_drops_both_priors_together():
         make_config("full", steering=dict(dropout_mode="sometimes"))
 
 
+
+def test_joint_dropout_reaches_flow_init():
+    """`flow-init` takes its trajectory in through the flow's start: under joint dropout a sample whose latent is
+    dropped starts from the noise alone, and one whose latent is kept starts from the blend."""
+    from worldpilot.config import make_config
+    from worldpilot.model.world_pilot import WorldPilot
+    from worldpilot.types import WamPrior
+
+    torch.manual_seed(0)
+    m = WorldPilot(make_config("flow-init", steering=dict(dropout_mode="joint"))).train()
+    cfg = m.cfg
+    lat, act = m._drop_masks(400, "cpu")
+    assert act is lat and 0 < int(lat.sum()) < 400
+    traj = torch.randn(400, cfg.action_horizon, cfg.action_dim)
+    eps = torch.randn(400, cfg.action_horizon, cfg.action_dim)
+    src = m.flow_source(eps, WamPrior(trajectory=traj), act)
+    same = (src - eps).abs().amax(dim=(1, 2)) < 1e-7
+    assert torch.equal(same, lat)
+    # apart (the default), flow-init draws its own mask: it is not the latent's
+    apart = WorldPilot(make_config("flow-init")).train()
+    assert apart._drop_masks(400, "cpu")[1] is None
+
 def test_drop_prior_puts_the_null_in_place(tmp_path):
     from helpers import write_full_run
 

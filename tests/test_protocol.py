@@ -198,3 +198,15 @@ def test_split_flag_changes_the_scenes():
     assert not {s.seed for s in val} & {s.seed for s in test}
     with pytest.raises(ValueError, match="split"):
         episode_seed(0, "id", 0, 0, "train")
+
+
+def test_resuming_into_the_other_split_is_refused(tmp_path):
+    from worldpilot.eval.suite import _check_resume
+
+    cfg = {"suite": "tabletop", "checkpoint": "c", "plan": {"groups": ["id"], "levels": [1], "episodes": 1,
+                                                            "seeds": [0], "videos": 0, "split": "val"}}
+    _check_resume(tmp_path / "eval_config.json", cfg)
+    assert _check_resume(tmp_path / "eval_config.json", cfg)["plan"]["split"] == "val"
+    other = {**cfg, "plan": {**cfg["plan"], "split": "test"}}
+    with pytest.raises(ValueError, match="split: 'val' vs 'test'"):
+        _check_resume(tmp_path / "eval_config.json", other)

@@ -363,6 +363,10 @@ def _check_resume(path: Path, config: dict) -> dict:
     if path.is_file():
         old = _with_defaults(json.loads(path.read_text()))
         diff = _differing(old, config, _RESUME_KEYS)
+        old_split, new_split = (c.get("plan", {}).get("split", "test") for c in (old, config))
+        if old_split != new_split:  # the two splits' scenes are disjoint: their episodes must not mix
+            diff.append("split")
+            old, config = {**old, "split": old_split}, {**config, "split": new_split}
         if diff:
             raise ValueError(f"{path.parent} holds an evaluation with other settings "
                              f"({', '.join(_setting_diff(k, old.get(k), config.get(k)) for k in diff)}); "

@@ -118,8 +118,11 @@ class WorldPilot(nn.Module):
         lat = act = None  # drawn only for the pathways that exist, in data-flow order (latent first)
         if self.latent_steering is not None:
             lat = self._drop_mask(batch, device)
+        joint = self.cfg.steering.dropout_mode == "joint" and lat is not None
         if self.action_steering is not None:
-            act = lat if self.cfg.steering.dropout_mode == "joint" and lat is not None else self._drop_mask(batch, device)
+            act = lat if joint else self._drop_mask(batch, device)
+        elif joint and self.cfg.steering.action == "flow-init":  # its trajectory enters through the flow's start
+            act = lat
         return lat, act
 
     def steer_latents(self, h: torch.Tensor, obs: Observation, prior: WamPrior,
@@ -173,11 +176,13 @@ class WorldPilot(nn.Module):
             s = g[:, 1:, None] * s + (1 - g[:, 1:, None]) * self.action_steering.null
         return s
 
-    def context(self, obs: Observation, prior: WamPrior, encoded: tuple[torch.Tensor, torch.Tensor] | None = None):
+    def context(self, obs: Observation, prior: WamPrior, encoded: tuple[torch.Tensor, torch.Tensor] | None = None,
+                drops: tuple[torch.Tensor | None, torch.Tensor | None] | None = None):
         """Everything that does not change across flow steps: H̄, its mask and the head's prefix [u ; s ; Q].
-        `encoded`: the backbone's (H, mask) of `obs` when the caller has them already (`Policy`'s feature trigger)."""
+        `encoded`: the backbone's (H, mask) of `obs` when the caller has them already (`Policy`'s feature trigger);
+        `drops`: the (latent, action) dropout masks of `_drop_masks`, drawn here when None."""
         h, mask = self.backbone.encode(obs) if encoded is None else encoded  # (B, L, d)
-        drop_lat, drop_act = self._drop_masks(obs.batch_size, h.device)
+        drop_lat, drop_act = self._drop_masks(obs.batch_size, h.device) if drops is None else drops
         h = self.steer_latents(h, obs, prior, drop_lat)  # (B, L, d)
         s = self.prior_tokens(prior, obs.batch_size, drop_act)  # (B, 1, d) or None
         drop_state = None
@@ -189,11 +194,13 @@ class WorldPilot(nn.Module):
     def compute_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         if self.cfg.wam_only:
             raise RuntimeError("compute_loss: the wam-only preset has no trainable policy (it executes Align_K(Ã))")
-        h, mask, prefix = self.context(batch.obs, batch.prior)
+        encoded = self.backbone.encode(batch.obs)  # (B, L, d), then the masks: the draws keep their order
+        drops = self._drop_masks(batch.obs.batch_size, encoded[0].device)
+        h, mask, prefix = self.context(batch.obs, batch.prior, encoded, drops)
         a_star = batch.actions  # (B, K, A) expert chunk, normalized
         tau = self.flow.sample_tau(a_star.shape[0], a_star.device)  # (B,)
         eps = torch.randn_like(a_star)
-        x_tau = self.flow.interpolate(a_star, self.flow_source(eps, batch.prior), tau)  # (B, K, A)
+        x_tau = self.flow.interpolate(a_star, self.flow_source(eps, batch.prior, drops[1]), tau)  # (B, K, A)
         a_hat = self.head(x_tau, tau, prefix, h, mask)  # (B, K, A) clean-action prediction
         loss = self.flow.loss(a_hat, a_star, tau, batch.action_mask, self._lead_weights(a_star))
         with torch.no_grad():
@@ -231,12 +238,13 @@ class WorldPilot(nn.Module):
         steps = num_steps or cfg.flow.num_steps
         return self.flow.euler(lambda x, tau: self.head(x, tau, prefix, h, mask), self.flow_source(x0, prior), steps)
 
-    def flow_source(self, eps: torch.Tensor, prior: WamPrior) -> torch.Tensor:
+    def flow_source(self, eps: torch.Tensor, prior: WamPrior, drop: torch.Tensor | None = None) -> torch.Tensor:
         """Where the flow starts (tau = 0), in training and in sampling alike: the noise `eps` (B, K, A), or for
         `flow-init` the WAM's trajectory blended with it, b * Align_K(Ã) + (1 - b) * eps with b =
         SteeringConfig.flow_init_tau, so the head learns to carry the WAM's chunk to the expert's (the paper's
         "flow-matching initialization from Ã"). A sample whose trajectory is dropped (condition dropout, training
-        only) or absent starts from the noise alone, so the policy also acts without a WAM."""
+        only; `drop`: the action mask of `_drop_masks`, which with dropout_mode "joint" is the latent's, else drawn
+        here) or absent starts from the noise alone, so the policy also acts without a WAM."""
         cfg = self.cfg
         if cfg.steering.action != "flow-init" or prior.trajectory is None:
             return eps
@@ -244,5 +252,6 @@ class WorldPilot(nn.Module):
                              cfg.steering.trajectory_rate)
         b = cfg.steering.flow_init_tau
         src = b * aligned.to(eps.dtype) + (1 - b) * eps
-        drop = self._drop_mask(eps.shape[0], eps.device)
+        if drop is None:
+            drop = self._drop_mask(eps.shape[0], eps.device)
         return src if drop is None else torch.where(drop[:, None, None], eps, src)
