@@ -137,7 +137,6 @@ def test_joint_dropout_drops_both_priors_together():
         make_config("full", steering=dict(dropout_mode="sometimes"))
 
 
-
 def test_joint_dropout_reaches_flow_init():
     """`flow-init` takes its trajectory in through the flow's start: under joint dropout a sample whose latent is
     dropped starts from the noise alone, and one whose latent is kept starts from the blend."""
@@ -158,6 +157,7 @@ def test_joint_dropout_reaches_flow_init():
     # apart (the default), flow-init draws its own mask: it is not the latent's
     apart = WorldPilot(make_config("flow-init")).train()
     assert apart._drop_masks(400, "cpu")[1] is None
+
 
 def test_drop_prior_puts_the_null_in_place(tmp_path):
     from helpers import write_full_run

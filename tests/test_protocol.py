@@ -179,6 +179,7 @@ def test_scene_seeds_disjoint():
     train = _training_seeds()
     assert max(train) < collect.COLLECT_SEED_LIMIT <= SEED_BASE  # grounding scenes start at 10**9
     (v_lo, v_hi), (t_lo, t_hi) = SPLIT_SEED_RANGES["val"], SPLIT_SEED_RANGES["test"]
+    assert t_hi <= 2**31
     assert v_hi <= t_lo and SEED_BASE + 6 * 10**8 <= v_lo  # grounding seeds stay below 1.6e9 (sim/grounding.py)
     by_split = {}
     for split in SPLITS:
