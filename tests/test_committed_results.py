@@ -1,4 +1,4 @@
-"""The committed study grids rebuild from their committed cells, and the README's headline is their verdict.
+"""The committed study grids rebuild from their committed cells, and docs/study.md quotes their verdicts.
 
 `worldpilot study --report-only` reads only the exported cells, so a change to the report's code that would alter
 a committed table (a row added, a verdict drawn differently) shows here, and the committed `study.md` must be
@@ -44,22 +44,25 @@ def _orderings(folder: str) -> dict:
 
 
 def _headline() -> tuple[str, str]:
-    """The README's '**Does steering pay?**' paragraph, whitespace folded: (the tabletop part, the Metaworld part)."""
-    m = re.search(r"\*\*Does steering pay\?\*\*(.*?)\n\n", (ROOT / "README.md").read_text(), re.S)
-    assert m, "README: the headline paragraph '**Does steering pay?**' is missing"
+    """docs/study.md's '**Before the zero-shot protocol: did steering pay?**' paragraph (the README's headline before
+    the protocol, kept with the lesson of a WAM trained on the test generator), whitespace folded: (the tabletop
+    part, the Metaworld part)."""
+    m = re.search(r"\*\*Before the zero-shot protocol: did steering pay\?\*\*(.*?)\n\n",
+                  (ROOT / "docs" / "study.md").read_text(), re.S)
+    assert m, "docs/study.md: the paragraph '**Before the zero-shot protocol: did steering pay?**' is missing"
     text = " ".join(m.group(1).split())
-    assert "On Metaworld" in text, "README headline: the Metaworld sentence ('On Metaworld ...') is missing"
+    assert "On Metaworld" in text, "docs/study.md: the Metaworld sentence ('On Metaworld ...') is missing"
     tabletop, metaworld = text.split("On Metaworld", 1)
     return tabletop, metaworld
 
 
-def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
+def test_the_study_doc_quotes_the_second_editions_adjusted_verdict():
     orderings = _orderings("study")
     head = orderings[("full", "baseline")]
     assert head["family"] >= 9  # the paper's orderings that ran, one Holm family
     text, _ = _headline()
     quoted = _quoted(head["diff"])
-    assert quoted in text, f"README headline should quote full − baseline {quoted} (results/study/study.json)"
+    assert quoted in text, f"docs/study.md should quote full − baseline {quoted} (results/study/study.json)"
     assert f"p {head['p_holm']:.3f}" in text
     word = {"reproduces": "reproduced", "refuted": "refuted", "within noise": "within noise"}[head["verdict"]]
     assert word in text
@@ -69,12 +72,12 @@ def test_the_readme_headline_is_the_second_editions_adjusted_verdict():
     assert "worldpilot study --grid paper --out runs/study2 --results results/study" in text
 
 
-def test_the_readme_quotes_the_metaworld_grids_verdict():
+def test_the_study_doc_quotes_the_metaworld_grids_verdict():
     orderings = _orderings("study-metaworld")
     head, null = orderings[("full", "baseline")], orderings[("full", "full@null-wam")]
     _, mw = _headline()
     assert _quoted(head["diff"]) in mw and f"p {head['p_holm']:.3f}" in mw
-    # the README reads a within-noise verdict as "does not pay"; another verdict needs the sentence rewritten
+    # the doc reads a within-noise verdict as "does not pay"; another verdict needs the sentence rewritten
     assert head["verdict"] == "within noise" and "does not pay" in mw
     assert _quoted(null["diff"]) in mw and null["verdict"] == "level within noise" and "level with" in mw
     assert "worldpilot study --grid metaworld --out runs/study-metaworld --results results/study-metaworld" in mw
