@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# The fair fight end to end on a fresh clone (docs/protocol.md): the WAM rebuilt from the training pool only
+# (`make pretrained-wam`'s steps), `make demo` on it, then benchmarks/fair_fight.py's extra arms.
+#   bash benchmarks/fair_fight_pipeline.sh [BUILD=runs/pretrained-wam] [DEMO=runs/demo]
+# Each stage leaves a marker and is skipped when rerun, so a crash loses only the stage it was in; the exported WAM
+# and encoder are committed as soon as they exist (COMMIT=0 to skip that).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BUILD=${1:-runs/pretrained-wam}
+DEMO=${2:-runs/demo}
+COMMIT=${COMMIT:-1}
+WP=.venv/bin/worldpilot
+PY=.venv/bin/python
+mkdir -p "$BUILD"
+stage() { echo "[$(date -u +%H:%M:%S)] $*"; }
+commit_paths() {  # commit only the named paths; retry while another commit holds the index
+  [ "$COMMIT" = 1 ] || return 0
+  local msg=$1; shift
+  git add -- "$@"
+  for _ in 1 2 3 4 5; do git commit -q -m "$msg" -- "$@" && return 0; sleep 5; done
+}
+collect() {  # name episodes seed [more]
+  local name=$1 n=$2 seed=$3; shift 3
+  if [ ! -f "$BUILD/$name.done" ]; then
+    stage "collect $name"
+    $WP collect --suite tabletop --episodes "$n" --out "$BUILD/$name" --seed "$seed" --kick 0.5 --workers 2 \
+      --no-progress "$@"
+    touch "$BUILD/$name.done"
+  fi
+}
+collect demos 490 100
+collect demos-rand 980 200 --randomize visual
+collect heldout 98 0
+if [ ! -f "$BUILD/encoder.exported" ]; then
+  stage "pretrain-encoder"
+  $WP pretrain-encoder --out "$BUILD/encoder" --randomize visual --init worldpilot/pretrained/tabletop_encoder \
+    --scenes 25000 --steps 1000 --lr 5e-4 --seed 3 --threads 2 --no-progress
+  $PY -c "from worldpilot.train.pretrain_encoder import export_encoder; \
+export_encoder('$BUILD/encoder', 'worldpilot/pretrained/tabletop_wam_encoder')"
+  touch "$BUILD/encoder.exported"
+fi
+if [ ! -f "$BUILD/wam.exported" ]; then
+  stage "train-wam"
+  $WP train-wam --kind feature --data "$BUILD/demos" --extra-data "$BUILD/demos-rand" --out "$BUILD/wam" \
+    --encoder worldpilot/pretrained/tabletop_wam_encoder --action-steps 7000 --seed 0 --threads 1 \
+    --eval-data "$BUILD/heldout" --no-progress
+  $PY -c "from worldpilot.train.feature_wam import export_wam; \
+export_wam('$BUILD/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabletop_wam_encoder')"
+  touch "$BUILD/wam.exported"
+  mkdir -p results/zero-shot-demo/wam
+  cp "$BUILD/wam/report.json" results/zero-shot-demo/wam/report.json 2>/dev/null || true
+  commit_paths "The shipped feature WAM and its encoder rebuilt from the training pool only (benchmarks/fair_fight_pipeline.sh)" \
+    worldpilot/pretrained/tabletop_wam worldpilot/pretrained/tabletop_wam_encoder results/zero-shot-demo/wam
+fi
+if [ ! -f "$DEMO.done" ]; then
+  stage "demo"
+  /usr/bin/time -v $WP demo --preset default --out "$DEMO" 2> "$BUILD/demo.time"
+  touch "$DEMO.done"
+fi
+if [ ! -f "$DEMO.fair.done" ]; then
+  stage "fair fight"
+  $PY benchmarks/fair_fight.py --demo "$DEMO" --wam-data "$BUILD"
+  touch "$DEMO.fair.done"
+fi
+stage "done"
