@@ -1,6 +1,7 @@
 """`worldpilot eval` end to end on a tiny real checkpoint: every group, resume, batched-vs-per-env parity, server."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -217,3 +218,51 @@ def test_env_pool_keeps_at_most_max_free_idle_envs_and_closes_the_rest():
     assert len(closed) == 2 and all(e.task == "push" for e in closed)  # the task with the most idle envs gives way
     assert pool.get("stack", None) is envs[3]  # a kept env is reused
     pool.close()
+
+
+def test_eval_runs_a_checkpoint_as_it_records(run_dir, tmp_path, capsys):
+    """A checkpoint's extra.run_with is how eval runs it when no flag says otherwise (and says so); a flag wins;
+    a checkpoint from before the record gets the default; a malformed record is named."""
+    from worldpilot.checkpoint import CheckpointError
+    from worldpilot.eval.rollout import RolloutSettings
+
+    recorded = tmp_path / "recorded"
+    shutil.copytree(run_dir, recorded)
+    cfg_path = recorded / "checkpoint" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["extra"]["run_with"] = {"replan_every": 3, "prior_every": 1}
+    cfg_path.write_text(json.dumps(cfg))
+    kw = {"episodes": 1, "axes": [], "levels": [1], "max_steps": 4, "workers": 1, "videos": 0, "progress": False}
+    evaluate(str(recorded), tmp_path / "a", **kw)
+    assert json.loads((tmp_path / "a" / "eval_config.json").read_text())["replan_every"] == 3
+    assert "replan every 3 actions (the checkpoint's" in capsys.readouterr().err
+    evaluate(str(recorded), tmp_path / "b", **kw, replan_every=2)
+    assert json.loads((tmp_path / "b" / "eval_config.json").read_text())["replan_every"] == 2
+    evaluate(str(run_dir), tmp_path / "c", **kw)  # no record: the rollout's default
+    default = RolloutSettings().replan_every
+    assert json.loads((tmp_path / "c" / "eval_config.json").read_text())["replan_every"] == default
+    assert f"replan every {default} actions (the default" in capsys.readouterr().err
+    cfg["extra"]["run_with"] = {"replan_every": 0}
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=r"extra\.run_with\.replan_every.*integer >= 1.*found 0"):
+        evaluate(str(recorded), tmp_path / "d", **kw)
+
+
+def test_broker_takes_the_policys_recorded_replan_interval():
+    from worldpilot.runtime.broker import ActionChunkBroker
+
+    class Fake:
+        metadata = {"replan_every": 3}
+
+        def infer(self, obs):
+            return {"actions": np.arange(10, dtype=np.float32)[:, None]}
+
+        def reset(self):
+            pass
+
+    b = ActionChunkBroker(Fake())
+    assert [float(b.act({})[0]) for _ in range(4)] == [0.0, 1.0, 2.0, 0.0]
+    assert ActionChunkBroker(Fake(), replan_every=5).replan_every == 5
+    Fake.metadata = {"replan_every": "3"}
+    with pytest.raises(ValueError, match="metadata 'replan_every'"):
+        ActionChunkBroker(Fake())

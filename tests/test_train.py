@@ -197,10 +197,18 @@ def test_stale_prior_training_gives_the_model_the_age(data, tmp_path):
     save_wam(tmp_path / "wam", TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
     args = ["train", "--data", str(data), "--preset", "full", "--online-wam", "--wam", str(tmp_path / "wam"),
             "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--no-progress",
-            "--stale-prior", "3"]
+            "--stale-prior", "3", "--lead-steps", "4"]
     assert main(args) == 0
     cfg = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
     assert cfg["model"]["steering"]["max_prior_age"] == 3
+    # the checkpoint records how it is meant to run, and a Policy built from it runs so unless told otherwise
+    assert cfg["extra"]["run_with"] == {"replan_every": 4, "prior_every": 3}
+    from worldpilot.runtime.policy import Policy
+    from worldpilot.runtime.prior_plan import PriorPlan
+
+    policy = Policy.from_checkpoint(tmp_path / "run")
+    assert policy.plan.every == 3 and policy.metadata["replan_every"] == 4
+    assert Policy.from_checkpoint(tmp_path / "run", plan=PriorPlan(every=1)).plan.every == 1
     weights = load_file(tmp_path / "run" / "checkpoint" / "model.safetensors")
     assert weights["age_dyn.weight"].shape[0] == 3 and weights["age_act.weight"].shape[0] == 3
 

@@ -7,6 +7,9 @@ that loads.
 
     RUN/checkpoint/config.json        {"format", "model", "step", "normalizer", "files": {name: sha256}, "extra"}
     RUN/checkpoint/model.safetensors  theta (EMA weights when the trainer keeps an EMA)
+
+"extra" holds what the trainer knew beside the weights; its "run_with" ({"replan_every", "prior_every"}) is how the
+policy is meant to run: `eval` and `serve` take it unless a flag says otherwise (`run_with`).
 """
 
 from __future__ import annotations
@@ -58,6 +61,31 @@ def read_policy_config(directory: str | Path) -> dict:
     hint = f"is {directory} a World Pilot checkpoint directory? `worldpilot train` writes RUN/checkpoint"
     return read_format_json(directory / "config.json", FORMAT, CheckpointError, hint,
                             required=("model", "step", "normalizer", "files"))
+
+
+RUN_WITH = ("replan_every", "prior_every")  # what a checkpoint's extra.run_with may hold
+
+
+def run_with(directory: str | Path) -> dict:
+    """How the checkpoint in `directory` (RUN or RUN/checkpoint) is meant to run: its config.json's extra.run_with,
+    {"replan_every": n, "prior_every": m} (`train` records its --lead-steps and --stale-prior); {} for a checkpoint
+    written before the record. A CheckpointError names a malformed entry."""
+    directory = Path(directory)
+    if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
+        directory = directory / "checkpoint"
+    rec = read_policy_config(directory).get("extra", {}).get("run_with") or {}
+    where = directory / "config.json"
+    if not isinstance(rec, dict):
+        raise CheckpointError(f"{where}: field 'extra.run_with': expected a mapping, found {type(rec).__name__}")
+    out = {}
+    for key in RUN_WITH:
+        v = rec.get(key)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise CheckpointError(f"{where}: field 'extra.run_with.{key}': expected an integer >= 1, found {v!r}")
+        out[key] = v
+    return out
 
 
 def load_policy(directory: str | Path, map_location: str = "cpu", verify: bool = True):

@@ -98,7 +98,9 @@ class EvalRun:
     split: str = setting("test", "which scenes: test (the figures to report) or val (disjoint scene seeds, for every "
                                  "choice that is tuned; docs/protocol.md)", choices=SPLITS)
     tasks: str | None = setting(None, "comma-separated task names; all tasks when omitted", kind=str)
-    replan_every: int = setting(_R.replan_every, "execute the first n actions of a chunk, then replan")
+    replan_every: int | None = setting(None, "execute the first n actions of a chunk, then replan (default: the "
+                                             "checkpoint's, which `train --lead-steps` records, else "
+                                             f"{_R.replan_every})", kind=int)
     max_steps: int | None = setting(_R.max_steps, "cap on episode length (default: each task's own)", kind=int)
     workers: int = setting(2, "rollout processes (1 = in this process)")
     envs_per_worker: int = setting(_R.envs, "envs a worker steps in lockstep (batch size)")
@@ -130,7 +132,7 @@ _D = EvalRun()  # the defaults `evaluate` takes
 def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = _D.suite,
              episodes: int = _D.episodes, axes: Sequence[str] = _D.axes, levels: Sequence[int] = _D.levels,
              include_id: bool = True, tasks: Sequence[str] | None = None, seeds: Sequence[int] = _D.seeds,
-             replan_every: int = _D.replan_every, workers: int = _D.workers, envs_per_worker: int = _D.envs_per_worker,
+             replan_every: int | None = _D.replan_every, workers: int = _D.workers, envs_per_worker: int = _D.envs_per_worker,
              videos: int = _D.videos, max_steps: int | None = _D.max_steps, wam_dir: str | Path | None = None,
              server: str | None = None, torch_threads: int = _D.torch_threads, progress: bool = True,
              record_actions: bool = False, label: str | None = None, shard: tuple[int, int] | None = None,
@@ -153,9 +155,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     Instances the installed simulator cannot build are listed as skipped and counted in the report. `libero_axes`
     (suite libero only): its seeded axes' mechanisms, "official" (the default) or "worldpilot" (sim/libero/axes.py).
     `split`: "test" (the reported scenes) or "val" (disjoint scene seeds, for tuning; eval/rollout.py)."""
-    _check_suite(suite)
-    if split not in SPLITS:
-        raise ValueError(f"split: expected one of {list(SPLITS)}, found {split!r}")
+    _check_suite(suite, split)
     libero_axes = style_for(suite, libero_axes)  # the seeded LIBERO axes' mechanisms (None on the other suites)
     from worldpilot.sim.suites import get_suite
 
@@ -166,7 +166,7 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
         include_id, axes = False, sorted({i.axis for i in instances + skipped}, key=AXES.index)
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
     source, checkpoint = _source(policy, wam_dir, server, device)
-    reuse = _prior_reuse(source, prior)
+    replan_every, prior, reuse = _execution(source, replan_every, prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
@@ -191,7 +191,9 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     return _execute(out, config, source, settings, workers, envs_per_worker, torch_threads, progress, label)
 
 
-def _check_suite(suite: str) -> None:
+def _check_suite(suite: str, split: str = "test") -> None:
+    if split not in SPLITS:
+        raise ValueError(f"split: expected one of {list(SPLITS)}, found {split!r}")
     os.environ.setdefault("MUJOCO_GL", "egl")  # the renderer, before any env is built
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if suite not in SUITES:
@@ -343,6 +345,32 @@ def _source(policy, wam_dir, server, device: str = "cpu") -> tuple[PolicySource,
 
     return PolicySource(checkpoint=str(path.resolve()), wam_dir=None if wam_dir is None else str(wam_dir),
                         device=resolve_device(device)), str(path.resolve())
+
+
+def _execution(source: PolicySource, replan_every: int | None, prior):
+    """(the replan interval, the prior plan, its eval_config record) this evaluation runs with: the flags where
+    given, else what the checkpoint records it is meant to run with (`worldpilot.checkpoint.run_with`), else the
+    defaults (replan every 5, a fresh prior at every decision); printed, so that no one reads a figure at settings
+    they did not see."""
+    recorded = {}
+    if source.checkpoint is not None:
+        from worldpilot.checkpoint import run_with
+
+        recorded = run_with(source.checkpoint)
+    said = []
+    if replan_every is None:
+        replan_every = recorded.get("replan_every", _R.replan_every)
+        said.append(f"replan every {replan_every} actions (" + ("the checkpoint's" if "replan_every" in recorded
+                                                                 else "the default") + "; --replan-every to change)")
+    if prior is None or prior.every is None:
+        resolved = (prior or PriorPlan()).resolved(recorded)
+        if resolved.every > 1:
+            said.append(f"a fresh WAM prior every {resolved.every} decisions (the checkpoint's; --prior-every 1 "
+                        "for every decision)")
+        prior = resolved if prior is not None or resolved.every > 1 else None
+    if said:
+        print("eval: " + "; ".join(said), file=sys.stderr)
+    return replan_every, prior, _prior_reuse(source, prior)
 
 
 ORACLE_HORIZON = 10  # steps of the expert lookahead `--oracle-prior` gives the policy (the policy's K)

@@ -4,8 +4,8 @@
     broker.reset()
     action = broker.act(obs)                             # (A,) float32 for this step
 
-The policy returns a (K, A) chunk; the broker executes its first `replan_every` actions (K by default, the
-whole chunk) and then asks again with the observation of that step. Keeping this out of the model is the
+The policy returns a (K, A) chunk; the broker executes its first `replan_every` actions (by default the policy's
+metadata's `replan_every`, how its checkpoint is meant to run, else K, the whole chunk) and then asks again with the observation of that step. Keeping this out of the model is the
 openpi convention (openpi's action-chunk broker). Numpy only, so the light client can use it.
 
 A caller that computes the chunks itself (evaluation asks for many envs' chunks in one batched call) passes no
@@ -26,6 +26,11 @@ class ActionChunkBroker:
     def __init__(self, policy=None, replan_every: int | None = None):
         if replan_every is not None and replan_every < 1:
             raise ValueError(f"replan_every: expected >= 1, found {replan_every}")
+        if replan_every is None and policy is not None:  # the checkpoint's record, sent in the metadata
+            meta = getattr(policy, "metadata", None)
+            replan_every = meta.get("replan_every") if isinstance(meta, dict) else None
+            if replan_every is not None and (not isinstance(replan_every, int) or replan_every < 1):
+                raise ValueError(f"policy metadata 'replan_every': expected an integer >= 1, found {replan_every!r}")
         self.policy, self.replan_every = policy, replan_every
         self._chunk: dict | None = None
         self._step = 0  # index of the next action in the current chunk

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 import worldpilot
-from worldpilot.checkpoint import load_policy
+from worldpilot.checkpoint import load_policy, run_with
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.errors import UserError
 from worldpilot.runtime.prior_plan import PriorPlan
@@ -80,8 +80,13 @@ class Policy:
 
     def __init__(self, model, normalizer: Normalizer | None, wam=None, *, plan: PriorPlan = PriorPlan(),
                  camera_names=("agentview", "wrist"), image_size: int = 64, wam_steps: int = 5, latent_step: int = 5,
-                 seed: int = 0, device: str = "cpu", checkpoint: str | None = None, uncertainty_draws: int = 0):
+                 seed: int = 0, device: str = "cpu", checkpoint: str | None = None, uncertainty_draws: int = 0,
+                 run_with: dict | None = None):
         cfg = model.cfg
+        # how the checkpoint is meant to run (worldpilot.checkpoint.run_with): fills the plan's unset reuse
+        # interval here, and its replan interval goes out in `metadata` for a client's chunk broker
+        self.run_with = dict(run_with or {})
+        plan = plan.resolved(self.run_with)
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
         if cfg.state_dim and STATE_KEY not in normalizer:
@@ -119,6 +124,7 @@ class Policy:
             directory = directory / "checkpoint"
         model, meta, normalizer = load_policy(directory)
         extra = meta.get("extra", {})
+        recorded = run_with(directory)
         wam = None
         wam_dir = wam_dir or extra.get("wam_dir")
         if wam_dir and model.cfg.needs_prior:
@@ -128,7 +134,7 @@ class Policy:
         return cls(model, normalizer, wam, plan=plan, camera_names=extra.get("camera_names", ("agentview", "wrist")),
                    image_size=extra.get("image_size", 64), wam_steps=extra.get("wam_steps", 5),
                    latent_step=extra.get("latent_step", 5), seed=seed, device=device, checkpoint=str(directory),
-                   uncertainty_draws=extra.get("uncertainty_draws", 0))
+                   uncertainty_draws=extra.get("uncertainty_draws", 0), run_with=recorded)
 
     @property
     def metadata(self) -> dict:
@@ -136,6 +142,7 @@ class Policy:
         return {"action_horizon": cfg.action_horizon, "action_dim": cfg.action_dim,
                 "camera_names": list(self.camera_names), "image_size": [self.image_size, self.image_size],
                 "state_dim": cfg.state_dim, "preset": cfg.preset, "version": worldpilot.__version__,
+                **({"replan_every": self.run_with["replan_every"]} if "replan_every" in self.run_with else {}),
                 **({"prior_reuse": self.reuse.settings} if self.reuse.active and self.wam is not None else {}),
                 **({"prior_async": True} if self.async_priors is not None else {}),
                 **({"wam_stop_step": self.plan.stop_step} if self.plan.stop_step is not None and self.wam is not None

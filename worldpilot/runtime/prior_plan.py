@@ -7,6 +7,7 @@ machinery that acts on a plan is `worldpilot.runtime.prior_reuse` (reuse, trigge
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from worldpilot.settings import setting
@@ -44,9 +45,10 @@ class PriorPlan:
     asynchronous     the WAM on a background thread, each decision taking the freshest finished prior (`serve`)
     """
 
-    every: int = setting(1, "reuse each episode's (eval) or connection's (serve) WAM prior for up to N decisions (1: "
-                            "a fresh prior at every decision, as the paper; docs/adaptive_priors.md)",
-                         flag="--prior-every", metavar="N")
+    every: int | None = setting(None, "reuse each episode's (eval) or connection's (serve) WAM prior for up to N "
+                                      "decisions (1: a fresh prior at every decision, as the paper; default: the "
+                                      "checkpoint's, which `train --stale-prior M` records as M, else 1; "
+                                      "docs/adaptive_priors.md)", kind=int, flag="--prior-every", metavar="N")
     trigger: float | None = setting(None, "with reuse: also re-query the WAM when the robot state moved more than "
                                           "this (L2 in normalized units) since the held prior", kind=float,
                                     flag="--prior-trigger", metavar="DIST")
@@ -68,12 +70,20 @@ class PriorPlan:
                                   "copy of the simulator's state (the full@oracle-prior ceiling; tabletop; the WAM "
                                   "still gives Z)", flag="--oracle-prior")
 
+    def resolved(self, run_with: dict) -> PriorPlan:
+        """This plan with `every` filled in where no flag set it: the checkpoint's recorded `prior_every`
+        (`worldpilot.checkpoint.run_with`), else 1; an asynchronous plan reuses nothing."""
+        if self.every is not None:
+            return self
+        every = 1 if self.asynchronous else int(run_with.get("prior_every", 1))
+        return dataclasses.replace(self, every=every)
+
     def __post_init__(self):
         object.__setattr__(self, "drop", tuple(self.drop or ()))
         bad = [d for d in self.drop if d not in DROPPABLE]
         if bad:
             raise ValueError(f"drop_prior: expected names from {list(DROPPABLE)}, found {bad}")
-        check_reuse(self.every, self.trigger, self.feature_trigger)
+        check_reuse(1 if self.every is None else self.every, self.trigger, self.feature_trigger)
         if self.stop_step is not None and (not isinstance(self.stop_step, int) or self.stop_step < 1):
             raise ValueError(f"wam_stop_step: expected an integer >= 1 (the WAM's last denoising step) or None, "
                              f"found {self.stop_step!r}")
@@ -83,14 +93,14 @@ class PriorPlan:
 
     @property
     def reuses(self) -> bool:
-        return self.every > 1 or self.trigger is not None or self.feature_trigger is not None
+        return (self.every or 1) > 1 or self.trigger is not None or self.feature_trigger is not None
 
     @property
     def record(self) -> dict | None:
         """What an evaluation's eval_config.json records (None: the paper's setting)."""
         if not (self.reuses or self.stop_step is not None or self.asynchronous or self.drop or self.oracle):
             return None
-        rec = {"every": self.every, "trigger": self.trigger}  # the two keys records before the others had
+        rec = {"every": self.every or 1, "trigger": self.trigger}  # the two keys records before the others had
         rec.update({k: v for k, v in (("feature_trigger", self.feature_trigger), ("stop_step", self.stop_step),
                                       ("asynchronous", self.asynchronous or None),
                                       ("drop", list(self.drop) or None), ("oracle", self.oracle or None))

@@ -388,6 +388,13 @@ def run(args) -> int:
 
     policy = Policy.from_checkpoint(job.checkpoint, wam_dir=job.wam, device=resolve_device(job.device),
                                     plan=dataclasses.replace(job.prior, asynchronous=job.prior_async))
+    log.info("%s: meant to replan every %s actions (%s; clients read it from the metadata's 'replan_every'); a "
+                "fresh WAM prior every %d decision(s) (%s)", job.checkpoint,
+                policy.run_with.get("replan_every", "<unrecorded>"),
+                "the checkpoint's record" if "replan_every" in policy.run_with else "a checkpoint from before the "
+                "record: the client decides", policy.plan.every,
+                "--prior-every" if job.prior.every is not None else "the checkpoint's" if "prior_every" in
+                policy.run_with else "the default")
     api_key = job.api_key or os.environ.get("WORLDPILOT_API_KEY")
     server = PolicyServer(policy, job.host, job.port, api_key, max_message_bytes=job.max_message_bytes,
                           max_batch=job.max_batch, request_keys=job.request_keys, error_mode=job.error_mode,

@@ -66,13 +66,15 @@ class ModelOptions:
     lead_weight: float = setting(1.0, "weight of the chunk's first --lead-steps actions in the loss against the "
                                       "others (those executed before the next replan; 1 = the paper's uniform loss; "
                                       "the demo uses 8)")
-    lead_steps: int = setting(2, "how many leading actions --lead-weight covers (set it to eval's --replan-every)")
+    lead_steps: int = setting(2, "how many leading actions --lead-weight covers; also the replan interval the "
+                                 "checkpoint records, which eval and serve take unless given --replan-every")
     uncertainty_gate: bool = setting(False, "learn a gate that scales the steering down when the WAM is unsure (its "
                                             "spread over noise draws, from a cache made with `precompute "
                                             "--uncertainty-draws N`; docs/adaptive_priors.md)")
     stale_prior: int = setting(0, "train the policy to read reused priors: each sample's prior comes from k "
                                   "decisions earlier in its episode (k uniform in 0..M-1), its age k given to the "
-                                  "model; pair with eval/serve --prior-every M (0 = off, the paper)", metavar="M")
+                                  "model; the checkpoint records M as eval's and serve's default --prior-every (0 = "
+                                  "off, the paper)", metavar="M")
     min_one_minus_tau: float = setting(0.05, "clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on "
                                              "nearly clean samples)")
     dropout: float = setting(0.3, "condition dropout per sample")

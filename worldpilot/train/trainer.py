@@ -155,7 +155,10 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
              "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
              "uncertainty_draws": prior_info.get("uncertainty_draws", 0),
-             "dataset_fingerprint": ds.fingerprint, "train": asdict(tc)}
+             "dataset_fingerprint": ds.fingerprint, "train": asdict(tc),
+             # how the policy is meant to run (eval and serve take it unless a flag says otherwise): the replan
+             # interval its loss weighted for, the prior reuse it was trained to read
+             "run_with": {"replan_every": job.model.lead_steps, "prior_every": max(1, job.model.stale_prior)}}
     if job.extra_data:  # only then, so that a one-dataset run records and resumes as before
         extra["extra_datasets"] = list(job.extra_data)
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
