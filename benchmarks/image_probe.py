@@ -40,8 +40,8 @@ from worldpilot.runtime.policy import Policy
 def load(checkpoint: str, wam: str | None) -> tuple[Policy, str | None]:
     """The policy, with its WAM when the preset uses one (--wam, else the checkpoint's); exits with a one-line
     error when it cannot be loaded. Returns (policy, the WAM directory in use or None)."""
-    from worldpilot.checkpoint import CheckpointError, read_policy_config
     from worldpilot.config import ModelConfig
+    from worldpilot.model.checkpoint import CheckpointError, read_policy_config
     from worldpilot.wam.tiny_wam import WamCheckpointError
 
     d = Path(checkpoint)

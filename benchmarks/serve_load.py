@@ -35,9 +35,9 @@ def make_tiny_checkpoint(directory: Path) -> Path:
     """The embedded-default baseline model (tiny size, 64x64 images) with random weights: serving cost, not skill."""
     import torch
 
-    from worldpilot.checkpoint import save_policy
     from worldpilot.config import make_config
     from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.checkpoint import save_policy
     from worldpilot.model.world_pilot import WorldPilot
 
     cfg = make_config("baseline")

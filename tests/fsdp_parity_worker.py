@@ -90,7 +90,7 @@ def resume_job(data: str, out: str, tiny_dir: str, steps: int):
 def main(tiny_dir: str, out: str, data: str) -> None:
     import torch.distributed as dist
 
-    from worldpilot.checkpoint import save_tensors
+    from worldpilot.model.checkpoint import save_tensors
     from worldpilot.train import distributed as D
     from worldpilot.train.fsdp import FsdpOptions, full_state, shard
 

@@ -24,9 +24,9 @@ def synthetic_batch(b=8, k=10, a=5, s=8, nz=32, cz=16, tw=16, aw=5, seed=0, imag
 def write_full_run(root):
     """A tiny random `full` policy run at root/run with its tiny WAM at root/wam (weights off the zero init, so
     the WAM's prior reaches the actions); -> root."""
-    from worldpilot.checkpoint import save_policy
     from worldpilot.config import make_config
     from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.checkpoint import save_policy
     from worldpilot.model.world_pilot import WorldPilot
     from worldpilot.wam.config import WamConfig
     from worldpilot.wam.tiny_wam import TinyWAM, save_wam

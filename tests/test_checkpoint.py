@@ -7,9 +7,9 @@ import pytest
 import torch
 from helpers import synthetic_batch
 
-from worldpilot.checkpoint import CheckpointError, load_policy, save_policy
 from worldpilot.config import make_config
 from worldpilot.data.normalize import NormalizationError, Normalizer
+from worldpilot.model.checkpoint import CheckpointError, load_policy, save_policy
 from worldpilot.model.world_pilot import WorldPilot
 
 

@@ -34,11 +34,11 @@ def test_the_library_raises_user_errors_and_never_exits():
     import ast
     from pathlib import Path
 
-    from worldpilot.checkpoint import CheckpointError
     from worldpilot.data.keymap import KeyMapError
     from worldpilot.data.normalize import NormalizationError
     from worldpilot.data.reader import DatasetError
     from worldpilot.errors import UserError
+    from worldpilot.model.checkpoint import CheckpointError
     from worldpilot.runtime.policy import ObservationError
     from worldpilot.sim.collect import CollectError
     from worldpilot.sim.grounding import GroundingError

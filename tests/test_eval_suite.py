@@ -17,9 +17,9 @@ TABLE_HEAD = "| Model | ID | Camera | Robot | Language | Light | Background | No
 
 def make_checkpoint(directory: Path) -> Path:
     """A loadable baseline-preset RUN (no WAM) for the tabletop env: A = 5, S = 8, two 64-pixel cameras."""
-    from worldpilot.checkpoint import save_policy
     from worldpilot.config import make_config
     from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.checkpoint import save_policy
     from worldpilot.model.world_pilot import WorldPilot
     from worldpilot.sim.tabletop import TabletopEnv
 
@@ -223,8 +223,8 @@ def test_env_pool_keeps_at_most_max_free_idle_envs_and_closes_the_rest():
 def test_eval_runs_a_checkpoint_as_it_records(run_dir, tmp_path, capsys):
     """A checkpoint's extra.run_with is how eval runs it when no flag says otherwise (and says so); a flag wins;
     a checkpoint from before the record gets the default; a malformed record is named."""
-    from worldpilot.checkpoint import CheckpointError
     from worldpilot.eval.rollout import RolloutSettings
+    from worldpilot.model.checkpoint import CheckpointError
 
     recorded = tmp_path / "recorded"
     shutil.copytree(run_dir, recorded)

@@ -18,10 +18,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from worldpilot.checkpoint import CheckpointError
 from worldpilot.config import BackboneConfig
 from worldpilot.errors import UserError
 from worldpilot.model.backbone import FILM_RANGE, FiLMConvBlock, GroundedEncoder
+from worldpilot.model.checkpoint import CheckpointError
 from worldpilot.sim import grounding as G
 from worldpilot.sim.grounding import (
     GOAL_TASKS,

@@ -229,7 +229,7 @@ def test_world_pilot_full_trains_on_qwen3vl(tiny_dir):
 
 
 def test_policy_checkpoint_round_trip_keeps_the_fine_tuned_vlm(tiny_dir, tmp_path):
-    from worldpilot.checkpoint import load_policy, save_policy
+    from worldpilot.model.checkpoint import load_policy, save_policy
     from worldpilot.model.world_pilot import WorldPilot
 
     cfg = make_config("full", backbone={"kind": "hf", "hf_path": tiny_dir, "num_views": 2})

@@ -211,3 +211,9 @@ def test_the_data_package_is_split_by_what_each_file_is():
     assert "worldpilot.data.writer" not in reachable(graph, "worldpilot.data.reader")
     assert "worldpilot.data.reader" not in reachable(graph, "worldpilot.data.writer")
     assert not (data / "dataset.py").exists() and not (data / "lerobot_format.py").exists()
+
+
+def test_the_package_root_holds_at_most_eight_modules():
+    """Each module lives with the part that owns it; the root keeps only what every part shares."""
+    root = sorted(p.name for p in (REPO / "worldpilot").glob("*.py"))
+    assert len(root) <= 8, f"worldpilot/ holds {len(root)} modules ({root}): move each to the package that owns it"

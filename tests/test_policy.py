@@ -52,7 +52,7 @@ def test_bad_observations_name_the_field(policy_dirs):
 
 
 def test_a_preset_that_needs_a_wam_refuses_to_run_without_one(policy_dirs):
-    from worldpilot.checkpoint import load_policy
+    from worldpilot.model.checkpoint import load_policy
 
     model, _, norm = load_policy(policy_dirs / "run" / "checkpoint")
     with pytest.raises(ValueError, match="needs a WAM"):

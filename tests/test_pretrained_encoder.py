@@ -11,10 +11,10 @@ import json
 import pytest
 import torch
 
-from worldpilot.checkpoint import CheckpointError
 from worldpilot.config import make_config
 from worldpilot.errors import UserError
 from worldpilot.experiments.demo import PRESETS, PRETRAINED_ENCODER
+from worldpilot.model.checkpoint import CheckpointError
 from worldpilot.sim.grounding import make_shard
 from worldpilot.sim.tabletop.tasks import TASKS
 from worldpilot.train.pretrain_encoder import _evaluate, check_encoder_config, load_encoder, load_grounded_encoder

@@ -22,10 +22,10 @@ import pytest
 import torch
 from fixtures.synthetic_wam import random_wam
 
-from worldpilot.checkpoint import save_policy
 from worldpilot.config import make_config
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.data.reader import LeRobotDataset
+from worldpilot.model.checkpoint import save_policy
 from worldpilot.model.world_pilot import WorldPilot
 from worldpilot.runtime.policy import Policy
 from worldpilot.sim import collect

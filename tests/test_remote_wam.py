@@ -82,9 +82,9 @@ def test_precompute_through_the_server_writes_the_same_cache(wam_dir, served, tm
 
 def steered_checkpoint(directory: Path, wam_dir: Path) -> Path:
     """A loadable `full` RUN for the tabletop env (random weights off the zero init), steered by `wam_dir`."""
-    from worldpilot.checkpoint import save_policy
     from worldpilot.config import make_config
     from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.checkpoint import save_policy
     from worldpilot.model.world_pilot import WorldPilot
 
     wam = load_wam(wam_dir)

@@ -33,9 +33,9 @@ MAX_BYTES = 256 << 10
 
 def make_tiny_checkpoint(directory: Path) -> Path:
     """A loadable baseline-preset run directory (no WAM needed), small enough to load in ~50 ms."""
-    from worldpilot.checkpoint import save_policy
     from worldpilot.config import make_config
     from worldpilot.data.normalize import Normalizer
+    from worldpilot.model.checkpoint import save_policy
     from worldpilot.model.world_pilot import WorldPilot
 
     cfg = make_config("baseline", backbone={"width": 32, "depth": 1, "heads": 2, "image_size": SIDE, "patch": 8},

@@ -52,7 +52,7 @@ def test_resume_continues_exactly(data, tmp_path, monkeypatch):
 
 
 def test_snapshots_keep_the_policy_and_its_training_seconds_across_a_resume(data, tmp_path):
-    from worldpilot.checkpoint import load_policy
+    from worldpilot.model.checkpoint import load_policy
 
     run = tmp_path / "r"
     train(data, run, "--steps", "2", "--snapshot-every", "2")
@@ -117,7 +117,7 @@ def test_random_shift_translates_each_view():
 
 
 def test_one_learning_rate_schedule_for_the_policy_and_the_wam():
-    from worldpilot.schedule import warmup_cosine_lr
+    from worldpilot.train.schedule import warmup_cosine_lr
     from worldpilot.train.trainer import TrainConfig
     from worldpilot.train.vae_wam import lr_at
 

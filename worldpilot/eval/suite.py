@@ -349,12 +349,12 @@ def _source(policy, wam_dir, server, device: str = "cpu") -> tuple[PolicySource,
 
 def _execution(source: PolicySource, replan_every: int | None, prior):
     """(the replan interval, the prior plan, its eval_config record) this evaluation runs with: the flags where
-    given, else what the checkpoint records it is meant to run with (`worldpilot.checkpoint.run_with`), else the
+    given, else what the checkpoint records it is meant to run with (`worldpilot.model.checkpoint.run_with`), else the
     defaults (replan every 5, a fresh prior at every decision); printed, so that no one reads a figure at settings
     they did not see."""
     recorded = {}
     if source.checkpoint is not None:
-        from worldpilot.checkpoint import run_with
+        from worldpilot.model.checkpoint import run_with
 
         recorded = run_with(source.checkpoint)
     said = []

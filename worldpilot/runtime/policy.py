@@ -23,9 +23,9 @@ import numpy as np
 import torch
 
 import worldpilot
-from worldpilot.checkpoint import load_policy, run_with
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.errors import UserError
+from worldpilot.model.checkpoint import load_policy, run_with
 from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.runtime.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
@@ -83,7 +83,7 @@ class Policy:
                  seed: int = 0, device: str = "cpu", checkpoint: str | None = None, uncertainty_draws: int = 0,
                  run_with: dict | None = None):
         cfg = model.cfg
-        # how the checkpoint is meant to run (worldpilot.checkpoint.run_with): fills the plan's unset reuse
+        # how the checkpoint is meant to run (worldpilot.model.checkpoint.run_with): fills the plan's unset reuse
         # interval here, and its replan interval goes out in `metadata` for a client's chunk broker
         self.run_with = dict(run_with or {})
         plan = plan.resolved(self.run_with)

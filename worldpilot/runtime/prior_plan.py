@@ -72,7 +72,7 @@ class PriorPlan:
 
     def resolved(self, run_with: dict) -> PriorPlan:
         """This plan with `every` filled in where no flag set it: the checkpoint's recorded `prior_every`
-        (`worldpilot.checkpoint.run_with`), else 1; an asynchronous plan reuses nothing."""
+        (`worldpilot.model.checkpoint.run_with`), else 1; an asynchronous plan reuses nothing."""
         if self.every is not None:
             return self
         every = 1 if self.asynchronous else int(run_with.get("prior_every", 1))

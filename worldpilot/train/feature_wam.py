@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
-from worldpilot.schedule import warmup_cosine_lr
+from worldpilot.train.schedule import warmup_cosine_lr
 from worldpilot.wam.feature_wam import FeatureWAM, FeatureWamConfig, pooled_text, save_feature_wam, world_tokens
 
 PRETRAINED_WAM_ENCODER = Path(__file__).resolve().parents[1] / "pretrained" / "tabletop_wam_encoder"
@@ -140,8 +140,8 @@ def trajectory_errors(wam, ds, max_frames: int = 512, seed: int = 0, batch: int 
 
 def run_feature(job) -> int:
     """`train-wam --kind feature` (`job`: a resolved WamRun, train/wam_command.py)."""
-    from worldpilot.checkpoint import load_policy
     from worldpilot.data.reader import LeRobotDataset
+    from worldpilot.model.checkpoint import load_policy
     from worldpilot.train.loader import shared_encode_frames
 
     if job.threads:

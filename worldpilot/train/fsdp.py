@@ -28,9 +28,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from worldpilot.checkpoint import CheckpointError
 from worldpilot.errors import UserError
 from worldpilot.fileio import sha256_file, write_json
+from worldpilot.model.checkpoint import CheckpointError
 
 STRATEGIES = ("ddp", "fsdp")
 PARAM_DTYPES = ("float32", "bfloat16")

@@ -31,13 +31,13 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
-from worldpilot.checkpoint import CheckpointError, save_tensors
 from worldpilot.config import BackboneConfig
 from worldpilot.errors import UserError
 from worldpilot.fileio import matches_sha256, read_format_json, write_json
 from worldpilot.model.backbone import GroundedEncoder, soft_argmax
-from worldpilot.schedule import warmup_cosine_lr
+from worldpilot.model.checkpoint import CheckpointError, save_tensors
 from worldpilot.settings import add_fields, from_args, setting
+from worldpilot.train.schedule import warmup_cosine_lr
 from worldpilot.train.state import load_state, read_state, save_state
 
 FORMAT = "worldpilot-encoder/3"  # /2: the fine map and its keypoints; /3: the geometry heads read the hand state

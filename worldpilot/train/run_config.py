@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from worldpilot.config import PRESETS, SIZES
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.errors import UserError
-from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.settings import add_fields, from_args, setting
+from worldpilot.train.schedule import warmup_cosine_lr
 
 
 @dataclass(frozen=True)

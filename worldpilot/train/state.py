@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-from worldpilot.checkpoint import CheckpointError, save_tensors
 from worldpilot.fileio import sha256_file, write_json
+from worldpilot.model.checkpoint import CheckpointError, save_tensors
 
 
 @dataclass

@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from worldpilot.checkpoint import save_policy
 from worldpilot.fileio import write_json
+from worldpilot.model.checkpoint import save_policy
 from worldpilot.train import distributed as D
 from worldpilot.train.state import (
     TrainState,

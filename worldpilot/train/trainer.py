@@ -21,11 +21,11 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from worldpilot.checkpoint import save_policy
 from worldpilot.config import ACTION_FREE_PRESETS, make_config
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer
 from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
+from worldpilot.model.checkpoint import save_policy
 from worldpilot.train import distributed as D
 from worldpilot.train.loader import BatchLoader, PrefetchedBatches
 from worldpilot.train.run_config import ModelOptions, TrainConfig, TrainRun, add_arguments, run_from_args  # noqa: F401 - the API

@@ -26,8 +26,8 @@ import torch
 from tqdm import tqdm
 
 from worldpilot.fileio import write_json
-from worldpilot.schedule import warmup_cosine_lr
 from worldpilot.train import state as S
+from worldpilot.train.schedule import warmup_cosine_lr
 from worldpilot.wam.config import make_wam_config
 from worldpilot.wam.data import FrameTable, load_frames, split_episodes
 from worldpilot.wam.tiny_wam import TinyWAM, WamCheckpointError, save_wam, tokenize
