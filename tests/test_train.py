@@ -197,10 +197,10 @@ def test_stale_prior_training_gives_the_model_the_age(data, tmp_path):
     save_wam(tmp_path / "wam", TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
     args = ["train", "--data", str(data), "--preset", "full", "--online-wam", "--wam", str(tmp_path / "wam"),
             "--out", str(tmp_path / "run"), "--batch-size", "4", "--steps", "2", "--threads", "1", "--no-progress",
-            "--stale-prior", "3", "--lead-steps", "4"]
+            "--stale-prior", "3", "--lead-steps", "4", "--euler-steps", "2"]
     assert main(args) == 0
     cfg = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
-    assert cfg["model"]["steering"]["max_prior_age"] == 3
+    assert cfg["model"]["steering"]["max_prior_age"] == 3 and cfg["model"]["flow"]["num_steps"] == 2
     # the checkpoint records how it is meant to run, and a Policy built from it runs so unless told otherwise
     assert cfg["extra"]["run_with"] == {"replan_every": 4, "prior_every": 3}
     from worldpilot.runtime.policy import Policy

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 
-from worldpilot.config import PRESETS, SIZES
+from worldpilot.config import PRESETS, SIZES, FlowConfig
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.errors import UserError
 from worldpilot.settings import add_fields, from_args, setting
@@ -77,6 +77,9 @@ class ModelOptions:
                                   "off, the paper)", metavar="M")
     min_one_minus_tau: float = setting(0.05, "clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on "
                                              "nearly clean samples)")
+    euler_steps: int = setting(FlowConfig.num_steps, "the policy's Euler integration steps from noise to the clean "
+                                                     "chunk at inference (recorded in the checkpoint, so eval and "
+                                                     "serve run it so)")
     dropout: float = setting(0.3, "condition dropout per sample")
     dropout_mode: str = setting("independent", "independent: each prior dropped on its own draw (both present in "
                                                "49 %% of samples at 0.3); joint: one draw drops both (both present "
@@ -93,7 +96,7 @@ class ModelOptions:
                                   patch=self.patch, num_views=num_views, image_size=image_size, **hand, **enc),
                     head=dict(state_dropout=self.state_dropout, lead_weight=self.lead_weight,
                               lead_steps=self.lead_steps),
-                    flow=dict(min_one_minus_tau=self.min_one_minus_tau),
+                    flow=dict(min_one_minus_tau=self.min_one_minus_tau, num_steps=self.euler_steps),
                     steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=self.dropout,
                                   dropout_mode=self.dropout_mode, trajectory_rate=prior_info.get("trajectory_rate"),
                                   max_prior_age=self.stale_prior, uncertainty_gate=self.uncertainty_gate))
