@@ -266,3 +266,33 @@ def test_broker_takes_the_policys_recorded_replan_interval():
     Fake.metadata = {"replan_every": "3"}
     with pytest.raises(ValueError, match="metadata 'replan_every'"):
         ActionChunkBroker(Fake())
+
+
+def test_rendering_only_the_frames_a_decision_reads_gives_the_same_episodes(run_dir):
+    """Between decisions the env skips its renders (eval/rollout.py `_step_slot`); the episodes, the noise axis's
+    included (its noise stream advances per rendered frame, so those frames are rendered anyway), are the same
+    action for action as with every frame rendered, and fewer frames are rendered."""
+    from worldpilot.runtime.policy import Policy
+    from worldpilot.sim.tabletop import TASKS, TabletopEnv
+
+    specs = plan_episodes(list(TASKS)[:2], ["id", "noise", "camera"], [3], episodes=1)
+    policy = Policy.from_checkpoint(run_dir)
+    renders = {"n": 0}
+    real = TabletopEnv._obs
+
+    def counted(self):
+        renders["n"] += 1
+        return real(self)
+
+    def run(every: bool) -> tuple[dict, int]:
+        renders["n"] = 0
+        settings = RolloutSettings(replan_every=3, envs=2, max_steps=7, record_actions=True, render_every_step=every)
+        return {r["key"]: (r["actions"], r["success"]) for r in run_episodes(policy, specs, settings)}, renders["n"]
+
+    TabletopEnv._obs = counted
+    try:
+        (all_frames, n_all), (needed, n_needed) = run(True), run(False)
+    finally:
+        TabletopEnv._obs = real
+    assert all_frames == needed and len(needed) == len(specs)
+    assert n_needed < n_all

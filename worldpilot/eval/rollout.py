@@ -160,6 +160,9 @@ class RolloutSettings:
     # the mechanisms of suite libero's seeded axes (`eval --libero-axes`): "official" (LIBERO-Plus's) or "worldpilot"
     # (the earlier ones; worldpilot/sim/libero/axes.py); None for the other suites
     libero_axes: str | None = None
+    # render every control step's images, also those after which the policy is not asked (parity tests; the
+    # default renders only the frames a decision or a video reads, which gives the same episodes)
+    render_every_step: bool = False
 
     def __post_init__(self):
         if self.oracle_horizon and self.suite != "tabletop":
@@ -318,7 +321,7 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
                     _add_oracle(deciding, settings.oracle_horizon)
                 _hand_out_chunks(deciding, None if clients else policy, horizon, width)
             for i, s in enumerate(slots):
-                if s is not None and _step_slot(s):
+                if s is not None and _step_slot(s, settings.render_every_step):
                     yield _finish(s, settings)
                     pool.put(s.env)
                     slots[i] = None
@@ -395,12 +398,15 @@ def _wam_ran(out: dict) -> bool:
     return bool(out.get("timing", {}).get("wam_ms"))
 
 
-def _step_slot(s: _Slot) -> bool:
-    """The slot's env takes its broker's next action; -> whether the episode is over."""
+def _step_slot(s: _Slot, render_every_step: bool = False) -> bool:
+    """The slot's env takes its broker's next action; -> whether the episode is over. The images are rendered only
+    when something reads them: the next decision (the broker's chunk is used up), or the episode's video."""
     action = np.asarray(s.broker.step()["actions"], dtype=np.float32)
     if s.expert is not None:  # the oracle's expert follows the episode: its plan advances with the real state
         s.expert.act()
-    s.obs, _, terminated, truncated, info = s.env.step(action)
+    render = render_every_step or s.broker.needs_chunk or s.frames is not None
+    step = s.env.step(action) if render or not hasattr(s.env, "frames_draw_noise") else s.env.step(action, render=False)
+    s.obs, _, terminated, truncated, info = step
     s.t += 1
     s.success = s.success or bool(info.get("success", terminated))
     if s.frames is not None:

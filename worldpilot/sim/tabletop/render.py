@@ -141,11 +141,25 @@ class RenderedEnv:
                              f"{type(self).__name__}, found {randomize!r}")
         return randomize
 
-    def step(self, action):
-        """gym's step: `_advance` (one control step, -> success), then the observation; success terminates."""
+    def step(self, action, render: bool = True):
+        """gym's step: `_advance` (one control step, -> success), then the observation; success terminates.
+
+        `render=False` (evaluation, on a step after which the policy is not asked): the observation holds the state
+        and the instruction but no images, which are most of a step's cost. Frames drawn with image noise are
+        rendered anyway: their noise stream advances once per frame, so a skipped frame would change the next."""
         success = self._advance(action)
         truncated = self._t >= self.max_steps and not success
-        return self._obs(), float(success), success, truncated, self._info(success)
+        obs = self._obs() if render or self.frames_draw_noise else {"state": self._state(),
+                                                                     "instruction": self.instruction}
+        return obs, float(success), success, truncated, self._info(success)
+
+    @property
+    def frames_draw_noise(self) -> bool:
+        """Whether each rendered frame draws from the episode's noise stream (the noise axis, or LIBERO-Plus's own
+        noise kernels)."""
+        p = self.perturbation
+        return (p is not None and getattr(p, "axis", None) == "noise") or "noise" in (getattr(self, "official", None)
+                                                                                      or {})
 
     def set_perturbation(self, perturbation) -> None:
         """Use `perturbation` (a `Perturbation`, or None) from the next `reset` on; level 0 means none."""
