@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
+from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior, trajectory_units
 from worldpilot.fileio import atomic_write
 from worldpilot.types import Batch, Observation, WamPrior
 
@@ -30,8 +30,9 @@ def batch_indices(num_frames: int, batch_size: int, step: int, seed: int, rank: 
 
 
 def collate(samples: list[dict], normalizer: Normalizer, prior: WamPrior | None, action_dim: int,
-            state_dim: int) -> Batch:
-    """Dataset sample dicts (see LeRobotDataset.__getitem__) -> a normalized Batch."""
+            state_dim: int, units: dict | None = None) -> Batch:
+    """Dataset sample dicts (see LeRobotDataset.__getitem__) -> a normalized Batch; `units`: the prior's trajectory
+    units (`trajectory_units` of its cache's manifest; None: raw, as a WAM run online sends)."""
     images = torch.from_numpy(np.stack([s["images"] for s in samples]))  # (B, V, H, W, 3) uint8
     state = proprio = None
     if state_dim:
@@ -40,7 +41,7 @@ def collate(samples: list[dict], normalizer: Normalizer, prior: WamPrior | None,
     actions = torch.from_numpy(normalizer.normalize(ACTION_KEY, np.stack([s["actions"] for s in samples])))
     mask = torch.from_numpy(np.stack([s["action_mask"] for s in samples]).astype(bool))
     obs = Observation(images, [s["instruction"] for s in samples], state, proprio=proprio)
-    prior = normalize_prior(prior, normalizer, action_dim) if prior is not None else WamPrior()
+    prior = normalize_prior(prior, normalizer, action_dim, units=units) if prior is not None else WamPrior()
     return Batch(obs, actions, mask, prior)
 
 
@@ -164,6 +165,8 @@ class BatchLoader:
                  state_dim: int, rank: int = 0, world: int = 1, shift: int = 0, features=None,
                  stale: tuple[int, int] | None = None, view_swap: float = 0.0, swap_views: str = "all"):
         self.ds, self.normalizer, self.priors = dataset, normalizer, priors
+        # the units the cache's trajectory is in (its manifest's trajectory_units); an online WAM's are raw
+        self.units = trajectory_units(getattr(getattr(priors, "cache", None), "manifest", None))
         self.batch_size, self.seed, self.rank, self.world = batch_size, seed, rank, world
         self.action_dim, self.state_dim, self.shift = action_dim, state_dim, shift
         if features is not None and shift:
@@ -184,7 +187,7 @@ class BatchLoader:
             prior = self.priors.priors([s if j == i else self.ds[int(j)] for s, i, j in zip(samples, idx, src)])
         else:
             prior = self.priors.priors(samples) if self.priors is not None else None  # from the unshifted frames
-        batch = collate(samples, self.normalizer, prior, self.action_dim, self.state_dim)
+        batch = collate(samples, self.normalizer, prior, self.action_dim, self.state_dim, self.units)
         if ages is not None:
             batch.prior = replace(batch.prior, age=torch.from_numpy(ages.astype(np.int64)))
         if self.features is not None:
