@@ -75,6 +75,16 @@ def test_one_name_per_meaning_and_every_flag_is_used_somewhere():
     assert "--no-progress" in every["train"] and "--threads" in every["eval"] and "--threads" in every["serve"]
 
 
+
+def test_the_readmes_no_progress_claim_is_true():
+    """The README names the commands that take `--no-progress`: exactly those whose parser has it."""
+    text = " ".join((REPO / "README.md").read_text().split())
+    m = re.search(r"The commands that draw progress bars take `--no-progress`: ([a-z, -]+);", text)
+    assert m, "README.md: the sentence naming the commands that take --no-progress is missing"
+    claimed = {c.strip() for c in m.group(1).split(",")}
+    assert claimed == {c for c, fs in flags().items() if "--no-progress" in fs}
+
+
 if __name__ == "__main__" and sys.argv[1:] == ["--write"]:
     RECORDED.write_text(json.dumps(flag_table(), indent=1, sort_keys=True) + "\n")
     print(f"wrote {RECORDED}")
