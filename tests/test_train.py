@@ -333,14 +333,55 @@ def test_a_mismatched_extra_dataset_is_refused_naming_the_field(data, tmp_path, 
 
 def test_extra_data_is_refused_with_priors_and_twice_the_same_dataset(data, data_b, tmp_path, monkeypatch):
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
-    with pytest.raises(UserError, match=r"--extra-data: WAM priors are cached per dataset.*found --preset baseline "
-                                         r"--priors"):
+    with pytest.raises(UserError, match=r"--extra-data: preset 'baseline' reads no WAM prior; drop --priors"):
         train(data, tmp_path / "p", "--extra-data", str(data_b), "--priors", str(tmp_path / "priors"))
-    with pytest.raises(UserError, match=r"found --preset full$"):
+    with pytest.raises(UserError, match=r"expected --priors for --data and one --extra-priors per --extra-data \(1, "
+                                         r"in the same order\), found no --priors and 0 --extra-priors"):
         train(data, tmp_path / "f", "--extra-data", str(data_b), "--preset", "full")
+    with pytest.raises(UserError, match=r"found --online-wam"):
+        train(data, tmp_path / "o", "--extra-data", str(data_b), "--preset", "full", "--online-wam")
     with pytest.raises(UserError, match=r"the same directory as --data"):
         train(data, tmp_path / "twice", "--extra-data", str(data))
-    assert not any((tmp_path / d).exists() for d in ("p", "f", "twice"))
+    assert not any((tmp_path / d).exists() for d in ("p", "f", "o", "twice"))
+
+
+def test_a_steered_policy_trains_on_extra_data_with_each_datasets_own_priors(data, data_b, tmp_path, monkeypatch):
+    """`train --extra-data B --priors PA --extra-priors PB`: each sample's prior is its own dataset's cache row; a
+    cache of another WAM is refused naming the field; the run records both caches."""
+    import torch
+
+    from worldpilot.data.concat import ConcatDataset
+    from worldpilot.data.reader import LeRobotDataset
+    from worldpilot.train.priors import open_concat_priors
+    from worldpilot.wam.cache import PriorCache, PriorCacheError
+    from worldpilot.wam.config import WamConfig
+    from worldpilot.wam.precompute import precompute
+    from worldpilot.wam.tiny_wam import TinyWAM, save_wam
+
+    torch.manual_seed(0)
+    wams = []
+    for name in ("wam", "other"):
+        save_wam(tmp_path / name, TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
+        wams.append(tmp_path / name)
+    from worldpilot.wam.tiny_wam import load_wam
+
+    a, b = LeRobotDataset(data, action_horizon=10), LeRobotDataset(data_b, action_horizon=10)
+    for ds, out, w in ((a, "pa", wams[0]), (b, "pb", wams[0]), (b, "pb-other", wams[1])):
+        precompute(load_wam(w), ds, tmp_path / out, steps=2, latent_step=2, seed=0, progress=False)
+    both = ConcatDataset([a, b], [str(data), str(data_b)])
+    source, info = open_concat_priors(both, (str(tmp_path / "pa"), str(tmp_path / "pb")), None, False, False)
+    picks = [0, len(a) + 3, 5, len(a)]
+    got = source.priors([both[i] for i in picks])
+    pa, pb = PriorCache(tmp_path / "pa"), PriorCache(tmp_path / "pb")
+    want = [pa.get([0]), pb.get([3]), pa.get([5]), pb.get([0])]
+    for k, w in enumerate(want):
+        assert torch.equal(got.latent[k], w.latent[0]) and torch.equal(got.trajectory[k], w.trajectory[0])
+    with pytest.raises(PriorCacheError, match=r"--extra-priors .*pb-other: 'wam_hash' expected"):
+        open_concat_priors(both, (str(tmp_path / "pa"), str(tmp_path / "pb-other")), None, False, False)
+    train(data, tmp_path / "run", "--preset", "full", "--steps", "2", "--priors", str(tmp_path / "pa"),
+          "--extra-data", str(data_b), "--extra-priors", str(tmp_path / "pb"))
+    cfg = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
+    assert cfg["extra"]["extra_priors"] == [str(tmp_path / "pb")]
 
 
 def test_view_swap_gives_a_share_of_samples_another_samples_view_and_keeps_the_rest(data, monkeypatch):

@@ -63,3 +63,29 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
     fields = tuple(f for f in PRIOR_FIELDS if f in cache.fields
                    and (f != "image" or need_image) and (f != "uncertainty" or need_uncertainty))
     return CachedPriors(cache, fields), info
+
+
+# what every cache of one training run must agree on (a sample's prior must not depend on which dataset it is from)
+_AGREE = ("latent_dim", "steps", "latent_step", "action_free", "trajectory_rate")
+
+
+def open_concat_priors(dataset, caches: tuple, wam: str | None, need_image: bool, need_uncertainty: bool):
+    """(source, info) for a ConcatDataset (`train --extra-data`): dataset j's samples read cache `caches[j]`,
+    each checked against its own dataset's fingerprint; the caches must come from the same WAM with the same
+    settings, fields and trajectory units, else a PriorCacheError names the first that differs."""
+    from worldpilot.wam.cache import PriorCacheError
+    from worldpilot.wam.source import ConcatPriors
+
+    parts = [open_prior_source(d, priors=c, wam=wam, online=False, need_image=need_image,
+                               need_uncertainty=need_uncertainty) for d, c in zip(dataset.datasets, caches, strict=True)]
+    (first, info), first_dir = parts[0], caches[0]
+    for (src, other), where in zip(parts[1:], caches[1:]):
+        m0, m = first.cache.manifest, src.cache.manifest
+        checks = [(k, info.get(k), other.get(k)) for k in _AGREE] + [
+            (k, m0.get(k), m.get(k)) for k in ("wam_hash", "trajectory_units", "source")] + [
+            ("fields", sorted(first.fields), sorted(src.fields))]
+        for key, want, found in checks:
+            if want != found:
+                raise PriorCacheError(f"--extra-priors {where}: '{key}' expected {want!r} (as in --priors {first_dir}), "
+                                      f"found {found!r}; every dataset's cache must come from the same WAM and settings")
+    return ConcatPriors([p[0] for p in parts]), info

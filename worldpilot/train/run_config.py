@@ -115,8 +115,12 @@ class TrainRun:
     extra_data: tuple[str, ...] = setting(
         (), "another dataset whose frames are added to --data's (repeat for more): batches are drawn from the union, "
             "normalized with the frame-weighted merge of their statistics; the datasets must agree on cameras, image "
-            "shape, state and action widths and fps. Only for presets without a WAM (baseline): prior caches are per "
-            "dataset, so --priors and --online-wam are refused", repeat=True, metavar="DATA")
+            "shape, state and action widths and fps. A preset with a WAM takes each one's own prior cache "
+            "(--extra-priors, in the same order); --online-wam is refused", repeat=True, metavar="DATA")
+    extra_priors: tuple[str, ...] = setting(
+        (), "the prior cache of each --extra-data dataset, in the same order (from `worldpilot precompute` on that "
+            "dataset, by the same WAM as --priors): a sample's prior comes from its own dataset's cache",
+        repeat=True, metavar="DIR")
     key_map: str | None = setting(None, KEY_MAP_HELP, kind=str)
     preset: str = setting("full", "ablation preset (docs/design.md §3)", choices=tuple(sorted(PRESETS)))
     priors: str | None = setting(None, "prior cache directory (from `worldpilot precompute`); not needed by baseline",
@@ -160,6 +164,7 @@ class TrainRun:
 
     def __post_init__(self):
         object.__setattr__(self, "extra_data", tuple(str(d) for d in self.extra_data or ()))
+        object.__setattr__(self, "extra_priors", tuple(str(d) for d in self.extra_priors or ()))
         if self.data is None or self.out is None:
             raise UserError("TrainRun: data and out are required (--data DIR --out DIR)")
         if self.loader_workers < 0:

@@ -144,7 +144,7 @@ def check_resume(directory: Path, settings: dict) -> dict:
     if a != b:
         raise CheckpointError(f"{directory}: cannot resume: setting 'strategy' was {a!r}, now {b!r} (a state "
                               f"saved by --strategy {a} resumes with --strategy {a}; start a new --out to switch)")
-    for key in ("preset", "size", "model", "train", "world_size", "fsdp", "extra_data"):
+    for key in ("preset", "size", "model", "train", "world_size", "fsdp", "extra_data", "extra_priors"):
         if key == "train":
             a = {k: v for k, v in saved["train"].items() if k not in RESUMABLE}
             b = {k: v for k, v in settings["train"].items() if k not in RESUMABLE}

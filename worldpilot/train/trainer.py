@@ -34,18 +34,22 @@ from worldpilot.train.state import TrainState, ema_update
 
 
 def build_priors(dataset, preset: str, priors: str | None = None, wam: str | None = None, online: bool = False,
-                 uncertainty: bool = False):
+                 uncertainty: bool = False, extra_priors: tuple = ()):
     """The prior source for a preset: None (no WAM needed), the cache, or the WAM online (`uncertainty`: with the
-    WAM's uncertainty, for an uncertainty-gated policy)."""
+    WAM's uncertainty, for an uncertainty-gated policy); with `extra_priors` (a ConcatDataset `dataset`), each
+    dataset's own cache (`open_concat_priors`)."""
     cfg = make_config(preset)
     if not cfg.needs_prior:
         if uncertainty:
             raise UserError(f"--uncertainty-gate: preset {preset!r} reads no WAM prior, so there is nothing to gate")
         return None, {}
-    from worldpilot.train.priors import open_prior_source
+    from worldpilot.train.priors import open_concat_priors, open_prior_source
 
-    source, info = open_prior_source(dataset, priors=priors, wam=wam, online=online, need_image=cfg.needs_image,
-                                     need_uncertainty=uncertainty)
+    if extra_priors:
+        source, info = open_concat_priors(dataset, (priors, *extra_priors), wam, cfg.needs_image, uncertainty)
+    else:
+        source, info = open_prior_source(dataset, priors=priors, wam=wam, online=online, need_image=cfg.needs_image,
+                                         need_uncertainty=uncertainty)
     if preset in ACTION_FREE_PRESETS and not info.get("action_free"):
         print(f"warning: preset {preset!r} stands for an action-free WAM, but the priors come from a WAM trained "
               "with actions (train one with `worldpilot train-wam --action-free`)")
@@ -75,7 +79,8 @@ def _train(job: TrainRun, info, strategy) -> Path:
     tc = job.optim
     out = Path(job.out)
     ds = training_dataset(job)
-    priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam, job.model.uncertainty_gate)
+    priors, prior_info = build_priors(ds, job.preset, job.priors, job.wam, job.online_wam, job.model.uncertainty_gate,
+                                      job.extra_priors)
     image_size = int(ds[0]["images"].shape[1])
     encoder = _pretrained_encoder(job)
     cfg = _model_config(job, ds, prior_info, image_size, None if encoder is None else encoder[1])
@@ -125,12 +130,20 @@ def training_dataset(job: TrainRun):
 
 
 def _check_extra_data(job: TrainRun) -> None:
-    """--extra-data: no WAM prior (its caches are per dataset) and no dataset twice."""
-    wam = [f for f, on in (("--priors", job.priors), ("--online-wam", job.online_wam)) if on]
-    if make_config(job.preset).needs_prior or wam:
-        found = " ".join([f"--preset {job.preset}", *wam])
-        raise UserError("train --extra-data: WAM priors are cached per dataset, so extra datasets need a preset "
-                         f"without a WAM (e.g. --preset baseline) and no --priors or --online-wam; found {found}")
+    """--extra-data: with a WAM, one prior cache per dataset (--priors, then --extra-priors in order), never the
+    WAM online; and no dataset twice."""
+    if job.online_wam:
+        raise UserError("train --extra-data: WAM priors come per dataset from their caches (--priors and "
+                         "--extra-priors); found --online-wam")
+    if make_config(job.preset).needs_prior:
+        if not job.priors or len(job.extra_priors) != len(job.extra_data):
+            raise UserError(f"train --extra-data with --preset {job.preset}: expected --priors for --data and one "
+                             f"--extra-priors per --extra-data ({len(job.extra_data)}, in the same order), found "
+                             f"{'--priors and ' if job.priors else 'no --priors and '}{len(job.extra_priors)} "
+                             "--extra-priors")
+    elif job.priors or job.extra_priors:
+        found = " ".join(f for f, on in (("--priors", job.priors), ("--extra-priors", job.extra_priors)) if on)
+        raise UserError(f"train --extra-data: preset {job.preset!r} reads no WAM prior; drop {found}")
     seen = {Path(job.data).resolve(): "--data"}
     for d in job.extra_data:
         if Path(d).resolve() in seen:
@@ -161,6 +174,8 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
              "run_with": {"replan_every": job.model.lead_steps, "prior_every": max(1, job.model.stale_prior)}}
     if job.extra_data:  # only then, so that a one-dataset run records and resumes as before
         extra["extra_datasets"] = list(job.extra_data)
+    if job.extra_priors:
+        extra["extra_priors"] = list(job.extra_priors)
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
                 "shift_aug": job.shift_aug, "encoder": job.model.encoder,
                 "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
@@ -168,6 +183,8 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
         settings["key_map"] = job.key_map
     if job.extra_data:
         settings["extra_data"] = list(job.extra_data)
+    if job.extra_priors:
+        settings["extra_priors"] = list(job.extra_priors)
     if job.model.stale_prior:  # only then, so that runs from before the option resume as they were
         settings["stale"] = list(job.stale)
     if job.view_swap:  # the same

@@ -35,6 +35,27 @@ class CachedPriors:
         return self.cache.get([int(s["index"]) for s in samples], self.fields)
 
 
+class ConcatPriors:
+    """The priors of a ConcatDataset's samples (`train --extra-data`): each read from its own dataset's cache (the
+    sample's "dataset", its global frame index within that dataset). `cache` is the first dataset's, whose manifest
+    (units, rate) every cache shares (train/priors.py checks it)."""
+
+    def __init__(self, sources: list[CachedPriors]):
+        self.sources, self.cache = list(sources), sources[0].cache
+
+    def priors(self, samples: list[dict]) -> WamPrior:
+        which = np.array([int(s.get("dataset", 0)) for s in samples])
+        out: dict[str, np.ndarray] = {}
+        for j in np.unique(which):
+            sel = np.flatnonzero(which == j)
+            src = self.sources[int(j)]
+            for f, a in src.cache.get_numpy([int(samples[i]["index"]) for i in sel], src.fields).items():
+                if f not in out:
+                    out[f] = np.empty((len(samples), *a.shape[1:]), a.dtype)
+                out[f][sel] = a
+        return WamPrior(**{f: torch.from_numpy(a) for f, a in out.items()})
+
+
 class OnlineWam:
     """Priors computed by the frozen WAM on the fly, deterministically per sample index."""
 
