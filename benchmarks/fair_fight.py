@@ -9,13 +9,18 @@ Two arms the demo does not train, on the demo's own evaluation plan (the same sc
   read through the WAM's encoder (`worldpilot/pretrained/tabletop_wam_encoder`: the policy's encoder fine-tuned on the
   training pool's randomized grounding scenes). It has every frame and every action the WAM learned from; it only
   lacks the steering.
+- `full@matched`: `full` given the same: the demo's demonstrations plus the WAM's post-training sets, each with
+  its prior cache from the shipped WAM (`train --extra-priors`), through the WAM's encoder. Against
+  `baseline@matched` it asks whether steering pays once both arms have every frame the WAM learned from (the
+  policy's priors on the WAM's own training frames, as Cosmos Policy's on its LIBERO demonstrations).
 - `wam-only` on every axis (the demo evaluates it unperturbed only): the WAM's own trajectory executed.
 
 Then the paired differences the fair fight's targets name (full − baseline, full − wam-only, full −
-baseline@matched; Total and per axis, 95 % bootstrap over episodes) and the per-axis check `full` >= max(`baseline`,
+baseline@matched, and full@matched − baseline@matched; Total and per axis, 95 % bootstrap over episodes) and the per-axis check `full` >= max(`baseline`,
 `wam-only`) − 3, into OUT/fair_fight.md. Every stage is skipped when done with the same settings and resumes after
 a crash (`experiments/stages.py`). Two lanes share the two cores: the matched baseline trains on one while
-`wam-only` evaluates on the other.
+`wam-only` evaluates and the extra sets' priors are computed on the other, then `full@matched` trains beside the
+matched baseline's evaluation.
 """
 
 from __future__ import annotations
@@ -57,9 +62,11 @@ def report(evals: dict[str, Path]) -> str:
         lines.append(f"| {n} | " + " | ".join(f"{_rate(rs, g):.0f}" for g in groups) + f" | {_rate(rs, None):.1f} |")
     lines += ["", "Paired differences (points, 95 % bootstrap interval over episodes; p two-sided):", "",
               "| difference | " + " | ".join(groups) + " | Total | p (Total) |", "| --- |" + " ---: |" * (len(groups) + 2)]
-    for other in [n for n in recs if n != "full"]:
-        d = paired_difference(recs["full"], recs[other])
-        lines.append(f"| full − {other} | " + " | ".join(format_diff(d.get(g)) for g in groups)
+    pairs = [("full", n) for n in recs if n not in ("full", "full@matched")]
+    pairs += [("full@matched", n) for n in ("baseline@matched", "full") if "full@matched" in recs and n in recs]
+    for a, b in pairs:
+        d = paired_difference(recs[a], recs[b])
+        lines.append(f"| {a} − {b} | " + " | ".join(format_diff(d.get(g)) for g in groups)
                      + f" | {format_diff(d['total'])} | {d['total']['p']:.4f} |")
     if {"baseline", "wam-only"} <= set(recs):
         lines += ["", "Per axis, `full` against the better parent (target: full >= max(baseline, wam-only) − 3):", "",
@@ -79,6 +86,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None, help="where the arms go (default: DEMO/fair-fight)")
     p.add_argument("--preset", default="default", help="the demo's preset (its recipe sizes the arms)")
     p.add_argument("--seed", type=int, default=0, help="the demo's seed")
+    p.add_argument("--no-full-matched", dest="full_matched", action="store_false",
+                   help="skip the `full@matched` arm (about a third of the time)")
     args = p.parse_args()
     out = args.out or args.demo / "fair-fight"
     demo, pr = args.demo, preset_for("tabletop", args.preset)
@@ -94,17 +103,34 @@ def main() -> int:
     wam = PRETRAINED / "tabletop_wam" if stamp.get("wam", "shipped") == "shipped" else demo / "wam"
     st = Stages(out, tag="fair-fight")
     base = {"demo": str(demo), "preset": args.preset, "seed": args.seed, "wam": str(wam)}
-    matched = out / "runs" / "baseline@matched"
-    resume = ["--resume"] if (matched / "state" / "state.json").exists() else []
-    train = train_command(pr, "baseline", demo / "data/demos", matched, args.seed, encoder=WAM_ENCODER,
-                          extra_data=(args.wam_data / "demos", args.wam_data / "demos-rand"),
-                          more=["--save-every", str(max(50, pr.policy_steps // 10)), "--no-progress", *resume])
+    extra = (args.wam_data / "demos", args.wam_data / "demos-rand")
+    extra_priors = [out / "priors" / d.name for d in extra]
+    matched, full_matched = out / "runs" / "baseline@matched", out / "runs" / "full@matched"
+
+    def train(preset: str, run: Path, steering: dict, more: list) -> list[str]:
+        resume = ["--resume"] if (run / "state" / "state.json").exists() else []
+        return train_command(pr, preset, demo / "data/demos", run, args.seed, encoder=WAM_ENCODER, extra_data=extra,
+                             **steering, more=[*more, "--save-every", str(max(50, pr.policy_steps // 10)),
+                                               "--no-progress", *resume])
+
     t0 = time.time()
     st.run("train-matched+eval-wam-only", base,
-           [[train], [_eval(pr, demo / "runs/wam-only", out / "eval/wam-only", 1, wam)]])
-    st.run("eval-matched", base, [_eval(pr, matched, out / "eval/baseline@matched", pr.eval_workers, None)])
-    text = report({"baseline": demo / "eval/baseline", "full": demo / "eval/full",
-                   "wam-only": out / "eval/wam-only", "baseline@matched": out / "eval/baseline@matched"})
+           [[train("baseline", matched, {}, [])],
+            [_eval(pr, demo / "runs/wam-only", out / "eval/wam-only", 1, wam),
+             *[["precompute", "--wam", str(wam), "--data", str(d), "--out", str(p), "--no-progress"]
+               for d, p in zip(extra, extra_priors)]]])
+    evals = {"baseline": demo / "eval/baseline", "full": demo / "eval/full", "wam-only": out / "eval/wam-only",
+             "baseline@matched": out / "eval/baseline@matched"}
+    if args.full_matched:
+        full_train = train("full", full_matched, {"priors": demo / "priors", "wam": wam},
+                           [a for p in extra_priors for a in ("--extra-priors", str(p))])
+        st.run("train-full-matched+eval-matched", base,
+               [[full_train], [_eval(pr, matched, out / "eval/baseline@matched", 1, None)]])
+        st.run("eval-full-matched", base, [_eval(pr, full_matched, out / "eval/full@matched", pr.eval_workers, wam)])
+        evals["full@matched"] = out / "eval/full@matched"
+    else:
+        st.run("eval-matched", base, [_eval(pr, matched, out / "eval/baseline@matched", pr.eval_workers, None)])
+    text = report(evals)
     text = f"# The fair fight's arms ({demo}, preset {args.preset})\n\n{text}\nthis invocation: {time.time() - t0:.0f} s\n"
     (out / "fair_fight.md").write_text(text)
     print(text)
