@@ -1,85 +1,84 @@
-"""Skeleton: Cosmos Policy (or any WAM that cannot live in World Pilot's process) behind `worldpilot serve-wam`'s
-protocol, so `worldpilot eval/serve/precompute --wam ws://HOST:PORT` steer by it online.
+"""Steer a World Pilot policy by the release's Cosmos world-model server: `--wam cosmos-bridge://HOST:PORT`.
 
-NOT RUN HERE: Cosmos Policy needs its own Python, torch, transformers and a GPU. This file shows what an adapter
-must return; fill in the three marked places with Cosmos Policy's own loading, preprocessing and sampling code.
+The paper's authors serve Cosmos Policy (LIBERO) behind their `cosmos_bridge` websocket server; World Pilot talks
+to it directly (worldpilot/wam/cosmos_bridge.py; docs/wam.md, "The release's Cosmos server: cosmos-bridge://").
+Nothing of Cosmos runs in World Pilot's process, and no adapter is to be written.
 
-Run it in Cosmos Policy's environment, with World Pilot importable there without its dependencies
-(`pip install --no-deps -e /path/to/world-pilot` plus `pip install websockets msgpack`); the server side needs
-only torch, numpy, websockets and msgpack from World Pilot's stack. Or implement the protocol yourself: it is
-written down in worldpilot/wam/remote.py (a handshake map, then one request map -> one reply map).
+On the GPU machine (Cosmos's own Python, torch and transformers; see the authors' repository ZefuLin/WorldPilot,
+its `cosmos_bridge/` directory and README): install Cosmos Policy as they describe, fetch the Cosmos Policy LIBERO
+checkpoint and the dataset statistics JSON it was trained with (`libero_dataset_statistics.json`: per-dimension
+`actions_min`/`actions_max`), and start their server with that checkpoint and that statistics file; it listens on
+port 8002 by default and answers in about 1.4 s a chunk. Copy the same statistics JSON to the World Pilot machine:
+the server answers actions in Cosmos's normalized [-1, 1] units and the client needs it to bring them back to raw
+robot units. Then, from the World Pilot machine:
 
-    python examples/cosmos_wam_server.py --checkpoint /ckpt/cosmos-policy-libero --port 8100
-    worldpilot eval --suite libero --checkpoint RUN --wam ws://GPU_HOST:8100?timeout=300 --out EVAL
+    python examples/cosmos_wam_server.py check "cosmos-bridge://GPU_HOST:8002?stats=libero_dataset_statistics.json"
+    worldpilot precompute --wam "cosmos-bridge://GPU_HOST:8002?stats=libero_dataset_statistics.json&timeout=300" \\
+        --data DATA --out PRIORS            # a cache from the server (a policy trained on it steers by the same)
+    worldpilot eval --suite libero --checkpoint RUN --out EVAL \\
+        --wam "cosmos-bridge://GPU_HOST:8002?stats=libero_dataset_statistics.json&timeout=300"
 
-What the policy expects back, per request of B observations (docs/wam.md, "External priors" and "A WAM in another
-process"):
-- latent: (B, Nz, Cz) float32. The scene-evolution latent as tokens; Cz must equal the policy's
-  SteeringConfig.latent_dim (the width it was trained on; `import-priors` made its cache from the same WAM).
-- trajectory: (B, Tw, Aw) float32 in RAW robot units (the dataset's action units: LIBERO's 7-D delta EEF + gripper),
-  or absent for an action-free WAM. The policy normalizes it with its own action statistics.
-- the trajectory's RATE: Cosmos Policy LIBERO predicts 16 steps at 20 Hz; openpi's LIBERO data is 10 Hz. The
-  policy samples the trajectory at the rate its training cache recorded (`import-priors --trajectory-fps 20`),
-  so import the cache with that flag; the server sends only the steps.
-- images arrive as (B, V, H, W, 3) uint8 in the policy's camera order and orientation (LIBERO: turned by 180
-  degrees as openpi's datasets are), at the policy's image size: resize for Cosmos yourself.
-- the state arrives in raw robot units (the dataset's observation.state), `noise` is the policy's draw (ignore it
-  for a deterministic sampler, as Cosmos Policy's own evaluation does).
+(`check` connects, prints the server's metadata and the shapes and ranges of one prior for a grey frame.) The
+policy must have been trained on priors of the same layout: latent tokens of width 16 (SteeringConfig.latent_dim
+= 16; 98 tokens at the default `?pool=4`), a 16 x 7 trajectory in raw units at Cosmos's 20 Hz.
+
+Without a GPU, one of our WAMs stands in for Cosmos, speaking the same protocol (what the tests run against):
+
+    python examples/cosmos_wam_server.py standin --wam DIR --stats STATS.json --port 8002
+    # = worldpilot serve-wam --protocol cosmos-bridge --wam DIR --stats STATS.json --port 8002
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
-from types import SimpleNamespace
-
-import torch
-
-from worldpilot.serve.wam_server import WamServer
-from worldpilot.types import Observation, WamPrior
+import sys
 
 
-class CosmosWam:
-    """The WAM interface WamServer serves: cfg, hash, kind, noise_dim, predict (and decode, unused here)."""
+def check(address: str) -> int:
+    """Connect to a cosmos-bridge server, print its metadata and one prior's shapes and ranges."""
+    import torch
 
-    kind = "cosmos-policy"
+    from worldpilot.errors import UserError
+    from worldpilot.types import Observation
+    from worldpilot.wam.tiny_wam import load_wam
 
-    def __init__(self, checkpoint: str, device: str = "cuda"):
-        self.device = device
-        # (1) LOAD: build Cosmos Policy from `checkpoint` here (its own loader), e.g. self.model = ...
-        self.model = None
-        self.cfg = SimpleNamespace(num_views=2, image_size=224, num_tokens=256, token_dim=64, traj_len=16,
-                                   action_dim=7, action_free=False, num_steps=1)  # set from the loaded model
-        self.hash = "cosmos:" + hashlib.sha256(checkpoint.encode()).hexdigest()  # better: the weights' sha256
-
-    def noise_dim(self, with_actions=None) -> int:
-        return self.cfg.traj_len * self.cfg.action_dim  # the policy sends noise of this width; it may be ignored
-
-    @torch.no_grad()
-    def predict(self, obs: Observation, steps: int = 1, latent_step: int = 1, noise=None, decode: bool = False,
-                stop_step=None) -> WamPrior:
-        if self.model is None:
-            raise RuntimeError("CosmosWam: fill in (1) LOAD, (2) PREPROCESS and (3) SAMPLE with Cosmos Policy's code")
-        images = obs.images.to(self.device)  # noqa: F841 - (B, V, H, W, 3) uint8, for (2)
-        # (2) PREPROCESS: images / instructions / raw state into Cosmos Policy's inputs (resize, normalize)
-        # (3) SAMPLE: run it; take its latent after the denoising step you steer by and its action chunk
-        latent, actions = None, None  # (B, Nz, Cz) float, (B, 16, 7) float in raw robot units
-        return WamPrior(latent=latent.float().cpu(), trajectory=actions.float().cpu())
-
-    def decode(self, latent):
-        raise ValueError("CosmosWam: no decoded-image prior from this adapter")
+    torch.set_num_threads(1)
+    try:
+        wam = load_wam(address)
+        obs = Observation(torch.full((1, 2, 224, 224, 3), 128, dtype=torch.uint8), ["pick up the black bowl"])
+        prior = wam.predict(obs)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"metadata: {wam.metadata}")
+    print(f"hash: {wam.hash}")
+    print(f"latent {tuple(prior.latent.shape)} in [{prior.latent.min():.3f}, {prior.latent.max():.3f}]")
+    if prior.trajectory is not None:
+        t = prior.trajectory[0]
+        print(f"trajectory {tuple(prior.trajectory.shape)} (raw units), first step {t[0].numpy().round(4).tolist()}")
+    return 0
 
 
-def main() -> None:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--host", default="0.0.0.0")
-    p.add_argument("--port", type=int, default=8100)
-    p.add_argument("--device", default="cuda")
-    args = p.parse_args()
-    WamServer(CosmosWam(args.checkpoint, args.device), args.host, args.port,
-              settings={"checkpoint": args.checkpoint}).serve_forever()
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("check", help="connect to a cosmos-bridge server and print one prior")
+    c.add_argument("address", help="cosmos-bridge://HOST:PORT?stats=PATH[&...]")
+    s = sub.add_parser("standin", help="serve one of our WAMs as a cosmos-bridge server")
+    s.add_argument("--wam", required=True)
+    s.add_argument("--stats", default=None)
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8002)
+    s.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    if args.command == "check":
+        return check(args.address)
+    from worldpilot.cli import main as worldpilot
+
+    argv = ["serve-wam", "--protocol", "cosmos-bridge", "--wam", args.wam, "--host", args.host, "--port",
+            str(args.port), "--threads", str(args.threads)] + (["--stats", args.stats] if args.stats else [])
+    return worldpilot(argv)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -8,6 +8,9 @@ The protocol (handshake, requests, replies) is in worldpilot/wam/remote.py, the 
 a time on one worker thread (the WAM is not shared between threads); each connection waits for its reply.
 `GET /healthz` answers 200. SIGTERM stops accepting connections, answers what is in flight, then closes.
 A bad request gets an error reply naming its field and the connection stays open.
+
+`--protocol cosmos-bridge` speaks the release's Cosmos protocol instead (serve/cosmos_bridge_server.py: the WAM
+stands in for the authors' Cosmos server; clients use `--wam cosmos-bridge://HOST:PORT?pool=P&stats=PATH`).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import websockets
 from websockets.asyncio.server import serve
 
 from worldpilot import msgpack_numpy
+from worldpilot.errors import UserError
 from worldpilot.serve.protocol import RequestError
 from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.types import Observation, ShapeError
@@ -109,9 +113,12 @@ def answer(wam, msg) -> dict:
 class WamServer:
     """Serves `wam` (a loaded WAM) on host:port; `start()`/`stop()` for tests, `serve_forever()` for the CLI."""
 
-    def __init__(self, wam, host: str = "127.0.0.1", port: int = 8100, settings: dict | None = None):
-        self.wam, self.host, self.port = wam, host, port
-        self.hello = handshake(wam, settings)
+    def __init__(self, wam, host: str = "127.0.0.1", port: int = 8100, settings: dict | None = None,
+                 protocol=None):
+        """protocol: None for protocol 1, or an object with `hello`, `answer(msg)`, `error_reply(RequestError)` and
+        `describe(host, port)` (serve/cosmos_bridge_server.py's BridgeProtocol)."""
+        self.wam, self.host, self.port, self.protocol = wam, host, port, protocol
+        self.hello = handshake(wam, settings) if protocol is None else protocol.hello
         self.stats = {"connections": 0, "requests": 0}
         self._loop = self._stop = self._thread = None
 
@@ -133,6 +140,12 @@ class WamServer:
         if self._thread is not None:
             self._thread.join(timeout_s)
 
+    def _answer(self, msg) -> dict:
+        return answer(self.wam, msg) if self.protocol is None else self.protocol.answer(msg)
+
+    def _error(self, err: RequestError) -> dict:
+        return err.reply() if self.protocol is None else self.protocol.error_reply(err)
+
     async def serve(self, ready=None, install_signal_handlers: bool = False) -> None:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="worldpilot-wam")
@@ -151,14 +164,14 @@ class WamServer:
                 await ws.send(msgpack_numpy.packb(self.hello))
                 async for message in ws:
                     if isinstance(message, str):
-                        reply = RequestError("message", "not_binary", "expected a binary msgpack frame").reply()
+                        reply = self._error(RequestError("message", "not_binary", "expected a binary msgpack frame"))
                     else:
                         try:
                             decoded = msgpack_numpy.unpackb(message)
                         except Exception as err:  # noqa: BLE001
-                            reply = RequestError("message", "not_msgpack", f"{type(err).__name__}: {err}").reply()
+                            reply = self._error(RequestError("message", "not_msgpack", f"{type(err).__name__}: {err}"))
                         else:
-                            reply = await self._loop.run_in_executor(executor, answer, self.wam, decoded)
+                            reply = await self._loop.run_in_executor(executor, self._answer, decoded)
                     self.stats["requests"] += 1
                     await ws.send(msgpack_numpy.packb(reply))
             except websockets.ConnectionClosed:
@@ -166,7 +179,11 @@ class WamServer:
 
         server = await serve(handle, self.host, self.port, process_request=health, compression=None, max_size=None)
         self.port = server.sockets[0].getsockname()[1]
-        log.info("serving WAM %s (%s) on ws://%s:%d", self.hello["hash"][:12], self.hello["kind"], self.host, self.port)
+        if self.protocol is None:
+            log.info("serving WAM %s (%s) on ws://%s:%d", self.hello["hash"][:12], self.hello["kind"], self.host,
+                     self.port)
+        else:
+            log.info("serving %s", self.protocol.describe(self.host, self.port))
         if ready:
             ready()
         try:
@@ -186,6 +203,11 @@ class WamServeRun:
     port: int = setting(8100, "TCP port (0 = any free port, printed at start)")
     device: str = setting("cpu", "where the WAM runs: cpu, cuda, cuda:N or auto")
     threads: int = setting(0, "torch CPU threads (0: torch's default)")
+    protocol: str = setting("worldpilot", "the wire protocol: worldpilot (protocol 1, clients --wam ws://HOST:PORT) or "
+                            "cosmos-bridge (the release's Cosmos server's, clients --wam cosmos-bridge://HOST:PORT)",
+                            choices=("worldpilot", "cosmos-bridge"))
+    stats: str | None = setting(None, "--protocol cosmos-bridge: the action statistics JSON (7 dimensions) that "
+                                "express the trajectory in Cosmos's [-1, 1] units", kind=str)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -201,9 +223,17 @@ def run(args) -> int:
     if job.threads:
         torch.set_num_threads(job.threads)
     if is_remote(job.wam):
-        from worldpilot.errors import UserError
-
         raise UserError("serve-wam --wam: expected a WAM directory, found a server address (serve that one)")
     wam = load_wam(job.wam, device=resolve_device(job.device))
-    WamServer(wam, job.host, job.port, settings={"wam_dir": str(job.wam)}).serve_forever()
+    protocol = None
+    if job.protocol == "cosmos-bridge":
+        from worldpilot.serve.cosmos_bridge_server import BridgeProtocol
+        from worldpilot.wam.cosmos_bridge import load_action_stats
+
+        stats = None if job.stats is None else load_action_stats(job.stats, 7, "serve-wam --stats")
+        try:
+            protocol = BridgeProtocol(wam, stats)
+        except ValueError as err:
+            raise UserError(str(err)) from None
+    WamServer(wam, job.host, job.port, settings={"wam_dir": str(job.wam)}, protocol=protocol).serve_forever()
     return 0

@@ -1,5 +1,6 @@
 """What both embedded WAM kinds share: the checkpoint format name, its error, the per-frame noise seed, and how a
-`--wam` value names a server (`ws://HOST:PORT`, wam/remote.py) rather than a directory."""
+`--wam` value names a server (`ws://HOST:PORT`, wam/remote.py; `cosmos-bridge://HOST:PORT`, the release's Cosmos
+server, wam/cosmos_bridge.py) rather than a directory."""
 
 from __future__ import annotations
 
@@ -12,16 +13,28 @@ class WamCheckpointError(UserError, RuntimeError):
     pass
 
 
+REMOTE_SCHEMES = ("ws://", "wss://", "cosmos-bridge://")
+
+
 def is_remote(location) -> bool:
-    """Whether a --wam value is a `worldpilot serve-wam` address rather than a directory."""
-    return isinstance(location, str) and location.startswith(("ws://", "wss://"))
+    """Whether a --wam value is a server's address (`worldpilot serve-wam`, or the release's Cosmos server) rather
+    than a directory."""
+    return isinstance(location, str) and location.startswith(REMOTE_SCHEMES)
 
 
 def wam_location(location) -> str:
-    """What a run records as its WAM: a directory resolved to an absolute path, a server address as given."""
+    """What a run records as its WAM: a directory resolved to an absolute path, a server address as given (a
+    cosmos-bridge address's `?stats=` path made absolute, so the record works from any directory)."""
     from pathlib import Path
 
-    return str(location) if is_remote(str(location)) else str(Path(location).resolve())
+    location = str(location)
+    if location.startswith("cosmos-bridge://"):
+        from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+        parts = urlsplit(location)
+        query = [(k, str(Path(v).resolve()) if k == "stats" and v else v) for k, v in parse_qsl(parts.query, True)]
+        return urlunsplit(parts._replace(query=urlencode(query, safe="/:,")))
+    return location if is_remote(location) else str(Path(location).resolve())
 
 
 def config_from_dict(cls, d: dict):

@@ -254,7 +254,12 @@ def read_wam_json(directory: str | Path) -> dict:
 def load_wam(directory: str | Path, device: str | torch.device = "cpu", frozen: bool = True):
     """Rebuild a WAM from its directory (a TinyWAM, or a FeatureWAM when wam.json's 'kind' is 'feature'); verifies
     the weights' sha256. frozen: eval() + requires_grad False. A ws:// or wss:// address instead of a directory
-    gives a `RemoteWam` (wam/remote.py): the WAM a `worldpilot serve-wam` process serves there."""
+    gives a `RemoteWam` (wam/remote.py): the WAM a `worldpilot serve-wam` process serves there; a cosmos-bridge://
+    address a `CosmosBridgeWam` (wam/cosmos_bridge.py): the release's Cosmos server there."""
+    if isinstance(directory, str) and directory.startswith("cosmos-bridge://"):
+        from worldpilot.wam.cosmos_bridge import CosmosBridgeWam
+
+        return CosmosBridgeWam(directory)
     if is_remote(directory):
         from worldpilot.wam.remote import RemoteWam
 
