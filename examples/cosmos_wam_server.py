@@ -19,8 +19,9 @@ robot units. Then, from the World Pilot machine:
         --wam "cosmos-bridge://GPU_HOST:8002?stats=libero_dataset_statistics.json&timeout=300"
 
 (`check` connects, prints the server's metadata and the shapes and ranges of one prior for a grey frame.) The
-policy must have been trained on priors of the same layout: latent tokens of width 16 (SteeringConfig.latent_dim
-= 16; 98 tokens at the default `?pool=4`), a 16 x 7 trajectory in raw units at Cosmos's 20 Hz.
+policy must have been trained on priors of the same layout: by default two latent tokens of width 12,544 (one per
+camera, [wrist, primary], as `import-priors --format worldpilot-release` lays out the release's cache), or with
+`?pool=P` tokens of width 16; a 16 x 7 trajectory in raw units, one step per control step.
 
 Without a GPU, one of our WAMs stands in for Cosmos, speaking the same protocol (what the tests run against):
 

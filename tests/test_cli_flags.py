@@ -75,7 +75,6 @@ def test_one_name_per_meaning_and_every_flag_is_used_somewhere():
     assert "--no-progress" in every["train"] and "--threads" in every["eval"] and "--threads" in every["serve"]
 
 
-
 def test_the_readmes_no_progress_claim_is_true():
     """The README names the commands that take `--no-progress`: exactly those whose parser has it."""
     text = " ".join((REPO / "README.md").read_text().split())

@@ -143,8 +143,9 @@ def test_a_dropped_connection_is_reopened_once_and_a_dead_server_is_named(stats)
     try:
         wam = load_wam(addr)
         prior = wam.predict(_obs(2))  # request 2 drops: reconnect, request 3 answers it
-        assert fake.count == 3 and prior.latent.shape == (2, 98, 16)
-        assert (prior.latent[0, :49] == 1).all() and (prior.latent[1, :49] == 3).all() and (prior.latent[:, 49:] == -1).all()
+        # the default layout: one token per camera, [wrist, primary] as the release (and the imported cache) orders them
+        assert fake.count == 3 and prior.latent.shape == (2, 2, 16 * 28 * 28)
+        assert (prior.latent[:, 0] == -1).all() and (prior.latent[0, 1] == 1).all() and (prior.latent[1, 1] == 3).all()
         torch.testing.assert_close(prior.trajectory[0, 0], torch.tensor(HIGH, dtype=torch.float32))
     finally:
         fake.stop()

@@ -118,6 +118,10 @@ def test_the_release_imports_into_an_ordinary_cache(world):
         np.testing.assert_array_equal(got.latent.numpy(), want["future_image_latents"].astype(np.float32)
                                       .reshape(LENGTHS[ep], 2, -1))
         np.testing.assert_array_equal(got.trajectory.numpy(), want["action_chunk"].astype(np.float32))
+        # the online client (`--wam cosmos-bridge://`, its default layout) hands a policy the same tokens
+        from worldpilot.wam.cosmos_bridge import tokens_from_release
+
+        np.testing.assert_array_equal(tokens_from_release(want["future_image_latents"][0], 0), got.latent.numpy()[0])
     # the trainer opens it and hands the policy the rate: one trajectory step per dataset frame
     from worldpilot.train.priors import open_prior_source
 

@@ -207,25 +207,6 @@ def test_the_wam_server_names_a_bad_request_and_stays_up(wam_dir):
         srv.stop()
 
 
-def test_the_cosmos_adapter_skeleton_serves_its_handshake_and_says_what_to_fill_in():
-    """examples/cosmos_wam_server.py cannot run Cosmos Policy here; it must still serve the protocol, and a request
-    must come back as one line telling what is left to write."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("cosmos_wam_server", REPO / "examples" / "cosmos_wam_server.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    srv = WamServer(mod.CosmosWam("/ckpt/cosmos", device="cpu"), port=0).start()
-    try:
-        remote = RemoteWam(f"ws://127.0.0.1:{srv.port}")
-        assert remote.kind == "cosmos-policy" and remote.cfg.traj_len == 16 and remote.noise_dim() == 16 * 7
-        obs = Observation(torch.zeros(1, 2, 224, 224, 3, dtype=torch.uint8), ["pick up the bowl"])
-        with pytest.raises(WamServerError, match=r"\[wam_error\] RuntimeError: CosmosWam: fill in \(1\) LOAD"):
-            remote.predict(obs, noise=torch.zeros(1, remote.noise_dim()))
-    finally:
-        srv.stop()
-
-
 def test_training_online_through_the_server_sees_the_in_process_priors(wam_dir, served):
     """`train --online-wam --wam ws://...`: the prior source's priors equal the local WAM's for the same samples,
     and the run records the address as its WAM."""

@@ -21,9 +21,11 @@ frame (the server's handler raised: its traceback).
   (bilinear) unless already that size; `flip_images` from `?flip=1` (default 0: our frames are upright).
 - proprio: `?proprio=none` (default: None, as the release's cache was made) or `pad` (the raw state, zero-padded
   to 9; for a state already in Cosmos's proprio order).
-- latent: tokens [primary cells, wrist cells], each camera's 28 x 28 grid average-pooled over `pool` x `pool`
-  cells (`?pool=P`, P dividing 28, default 4), a cell's 16 channels its token: Nz = 2 (28/P)^2, Cz = 16
-  (`tokens_from_release`; default 98 x 16). The policy's SteeringConfig.latent_dim must be 16.
+- latent: by default one token per camera, [wrist, primary] as the release orders them, each its 16 x 28 x 28
+  latent flattened: Nz = 2, Cz = 12,544, the layout `import-priors --format worldpilot-release` gives the
+  release's cache (and the release's own fusion reads), so a policy trained on that cache steers online by the
+  same tokens. `?pool=P` (P dividing 28) instead: tokens [primary cells, wrist cells], each camera's 28 x 28 grid
+  average-pooled over P x P cells, a cell's 16 channels its token: Nz = 2 (28/P)^2, Cz = 16 (`tokens_from_release`).
 - trajectory: `action_chunk` to raw robot units with the action statistics (`?stats=PATH` or
   $WORLDPILOT_COSMOS_STATS): raw = (x + 1) / 2 (max - min) + min, per dimension (`ActionStats`). `?trajectory=0`
   drops it (an action-free WAM; then no statistics are needed).
@@ -81,7 +83,7 @@ class BridgeOptions:
     url: str  # ws://HOST:PORT
     timeout_s: float = DEFAULT_TIMEOUT_S
     stats: str | None = None
-    pool: int = 4
+    pool: int = 0  # 0: one token per camera (the release cache's layout); P > 0: the grid pooled over P x P cells
     flip: bool = False
     proprio: str = "none"
     views: tuple[int, int] = (0, 1)
@@ -120,13 +122,15 @@ def parse_address(uri: str) -> BridgeOptions:
     kw = {"url": f"ws://{parts.netloc}{parts.path}", "stats": q.get("stats") or os.environ.get(STATS_ENV) or None,
           "timeout_s": _number(uri, "timeout", q.get("timeout", os.environ.get("WORLDPILOT_WAM_TIMEOUT_S",
                                                                              str(DEFAULT_TIMEOUT_S))), float)}
-    for name in ("pool", "chunk_size", "action_dim"):
+    for name in ("chunk_size", "action_dim"):
         if name in q:
             kw[name] = _number(uri, name, q[name])
+    if "pool" in q:
+        kw["pool"] = 0 if q["pool"] == "0" else _number(uri, "pool", q["pool"])
     for name in ("flip", "trajectory"):
         if name in q:
             kw[name] = _flag(uri, name, q[name])
-    if LATENT_GRID % kw.get("pool", 4):
+    if kw.get("pool") and LATENT_GRID % kw["pool"]:
         raise CosmosBridgeError(f"--wam {uri}: ?pool= must divide {LATENT_GRID} (1, 2, 4, 7, 14, 28), found {kw['pool']}")
     if q.get("proprio", "none") not in ("none", "pad"):
         raise CosmosBridgeError(f"--wam {uri}: ?proprio= expects 'none' or 'pad', found {q['proprio']!r}")
@@ -209,9 +213,20 @@ def resize_image(img: np.ndarray, side: int) -> np.ndarray:
     return y[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+def latent_shape(pool: int) -> tuple[int, int]:
+    """(tokens, width) of the latent a `?pool=` gives (module docstring)."""
+    if not pool:
+        return 2, LATENT_CHANNELS * LATENT_GRID * LATENT_GRID
+    g = LATENT_GRID // pool
+    return 2 * g * g, LATENT_CHANNELS
+
+
 def tokens_from_release(latents: np.ndarray, pool: int) -> np.ndarray:
-    """(2, 16, 28, 28) [wrist, primary] -> (2 (28/pool)^2, 16) tokens: primary's cells then wrist's, row-major, each
-    cell the mean over pool x pool grid cells, its 16 channels the token."""
+    """(2, 16, 28, 28) [wrist, primary] -> with pool 0, (2, 12544): one token per camera in the release's order, its
+    latent flattened (import-priors --format worldpilot-release's layout); with pool P > 0, (2 (28/P)^2, 16) tokens:
+    primary's cells then wrist's, row-major, each cell the mean over P x P grid cells, its 16 channels the token."""
+    if not pool:
+        return np.ascontiguousarray(np.asarray(latents, np.float32).reshape(2, -1))
     x = np.asarray(latents, np.float64)[::-1]  # -> [primary, wrist]; float64: a constant cell pools to itself exactly
     g = LATENT_GRID // pool
     x = x.reshape(2, LATENT_CHANNELS, g, pool, g, pool).mean(axis=(3, 5))  # (2, 16, g, g)
@@ -268,8 +283,8 @@ class CosmosBridgeWam(RemoteWam):
             self.stats = load_action_stats(self.opts.stats, self.opts.action_dim, f"--wam {uri}")
         self._ws, self._pid, self._lock = None, None, threading.Lock()
         self.metadata = self._connect()
-        g = LATENT_GRID // self.opts.pool
-        self.cfg = SimpleNamespace(num_views=2, image_size=SIDE, num_tokens=2 * g * g, token_dim=LATENT_CHANNELS,
+        tokens, width = latent_shape(self.opts.pool)
+        self.cfg = SimpleNamespace(num_views=2, image_size=SIDE, num_tokens=tokens, token_dim=width,
                                    traj_len=self.opts.chunk_size, action_dim=self.opts.action_dim,
                                    action_free=not self.opts.trajectory, num_steps=1)
         self.settings = {k: v for k, v in asdict(self.opts).items() if k not in ("url", "timeout_s")}

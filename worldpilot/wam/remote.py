@@ -3,7 +3,8 @@
 
 Every command that takes `--wam DIR` takes `--wam ws://HOST:PORT` too: `load_wam` returns a `RemoteWam` for a
 ws:// or wss:// address. A WAM that needs its own Python, torch and transformers (Cosmos Policy) runs in its own
-process behind a server that speaks this protocol (examples/cosmos_wam_server.py is the skeleton).
+process behind a server that speaks this protocol; the authors' Cosmos server speaks their own, which
+`cosmos-bridge://HOST:PORT` reads (wam/cosmos_bridge.py).
 
 The protocol, version 1. On connect the server sends one msgpack map, the handshake:
 
@@ -78,7 +79,9 @@ class RemoteWam:
         hello = self._connect()
         if hello.get("server") != "worldpilot-wam" or hello.get("protocol_version") != PROTOCOL_VERSION:
             raise WamServerError(f"--wam {self.uri}: not a WAM server of protocol {PROTOCOL_VERSION} (its handshake "
-                                 f"says server={hello.get('server')!r}, protocol_version={hello.get('protocol_version')!r})")
+                                 f"says server={hello.get('server')!r}, protocol_version={hello.get('protocol_version')!r})"
+                                 + ("; it is the release's Cosmos server: give it as cosmos-bridge://HOST:PORT"
+                                    if hello.get("env") == "cosmos_advisor" else ""))
         missing = [k for k in ("hash", "kind", "config", "noise_dim") if k not in hello]
         cfg_missing = [k for k in CONFIG_KEYS if k not in hello.get("config", {})]
         if missing or cfg_missing:
