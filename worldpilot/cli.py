@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "study": ("worldpilot.experiments.study", "the paper's tables as a grid of (preset, seed) cells, trained and evaluated, resumable"),
     "serve": ("worldpilot.serve.server", "serve a checkpoint over websocket + msgpack (openpi-compatible)"),
     "serve-wam": ("worldpilot.serve.wam_server", "serve a WAM over websocket + msgpack: --wam ws://HOST:PORT elsewhere"),
+    "plan": ("worldpilot.experiments.plan", "a real-scale run's parameters, memory per GPU and throughput needed, from "
+                                            "the model built on the meta device (--dry-run)"),
 }
 
 

@@ -13,6 +13,10 @@ from dataclasses import dataclass, field
 
 ACTION_MODES = ("off", "token", "per-step", "flow-init", "raw")
 LATENT_SOURCES = ("off", "latent", "decoded-image")
+DROPOUT_MODES = ("independent", "joint", "per-batch")
+LATENT_PROJS = ("mlp", "linear")
+LATENT_RESIDUALS = ("pre-norm", "post-norm")
+HEAD_BLOCKS = ("self+cross", "alternating")
 
 
 @dataclass(frozen=True)
@@ -73,7 +77,10 @@ class SteeringConfig:
     heads: int = 4  # Latent Steering cross-attention heads
     dropout: float = 0.3  # condition dropout per sample, training only; dropped -> learned null embedding
     # "independent": each pathway draws its own mask (both priors present in (1 - p)^2 = 49 % of samples at 0.3);
-    # "joint": one draw per sample drops both together, so 1 - p = 70 % of samples train the test regime (both)
+    # "joint": one draw per sample drops both together, so 1 - p = 70 % of samples train the test regime (both);
+    # "per-batch" (the authors' release): one draw per batch (under torch.distributed, rank 0's, broadcast: one per
+    # global batch) drops both priors of every sample together, and a dropped or missing prior is removed, not
+    # replaced by the null (H̄ = H, no token s), as the release does
     dropout_mode: str = "independent"
     # flow-init: the flow's source, in training and sampling, is b*Align_K(Ã) + (1-b)*eps with b = flow_init_tau
     flow_init_tau: float = 0.5
@@ -83,6 +90,13 @@ class SteeringConfig:
     #                                 Latent Steering's residual and blends s toward its null; False: the paper
     max_prior_age: int = 0  # > 0: the prior's age in decisions (0 .. max - 1, WamPrior.age) is embedded and added
     #                         to its tokens, for a policy that reuses priors (train --stale-prior); 0: the paper
+    # the release's choices (docs/libero.md, "The paper and the authors' release"); the defaults are the paper's:
+    latent_proj: str = "mlp"  # f_dyn: "mlp" (Linear, GELU, Linear) or "linear" (one Linear, the release's projector)
+    latent_positions: bool = True  # fixed sinusoidal positions on D (False: rho_fut alone, as the release's tokens)
+    # "pre-norm": H̄ = H + CrossAttn(LN(H), LN(D)) (the paper's residual); "post-norm": H̄ = LN(H + CrossAttn(H, D)),
+    # the release's VGGT-style fuser (post-LayerNorm residual, no norm on q or kv)
+    latent_residual: str = "pre-norm"
+    trajectory_steps: int = 0  # > 0: Ã truncated to its first N steps before Align_K (the release: 10); 0: all
 
     def __post_init__(self):
         if self.latent not in LATENT_SOURCES:
@@ -91,9 +105,17 @@ class SteeringConfig:
             raise ValueError(f"SteeringConfig.action: expected one of {ACTION_MODES}, found {self.action!r}")
         if not 0.0 <= self.flow_init_tau < 1.0:
             raise ValueError(f"SteeringConfig.flow_init_tau: expected in [0, 1), found {self.flow_init_tau}")
-        if self.dropout_mode not in ("independent", "joint"):
-            raise ValueError(f"SteeringConfig.dropout_mode: expected 'independent' or 'joint', found "
+        if self.dropout_mode not in DROPOUT_MODES:
+            raise ValueError(f"SteeringConfig.dropout_mode: expected one of {DROPOUT_MODES}, found "
                              f"{self.dropout_mode!r}")
+        if self.latent_proj not in LATENT_PROJS:
+            raise ValueError(f"SteeringConfig.latent_proj: expected one of {LATENT_PROJS}, found {self.latent_proj!r}")
+        if self.latent_residual not in LATENT_RESIDUALS:
+            raise ValueError(f"SteeringConfig.latent_residual: expected one of {LATENT_RESIDUALS}, found "
+                             f"{self.latent_residual!r}")
+        if not isinstance(self.trajectory_steps, int) or self.trajectory_steps < 0:
+            raise ValueError(f"SteeringConfig.trajectory_steps: expected an integer >= 0, found "
+                             f"{self.trajectory_steps!r}")
         if not 0.0 <= self.dropout <= 1.0:
             raise ValueError(f"SteeringConfig.dropout: expected a probability in [0, 1], found {self.dropout}")
         if not isinstance(self.max_prior_age, int) or self.max_prior_age < 0:
@@ -120,8 +142,16 @@ class HeadConfig:
     # loss. The embedded demo uses 8 over 2 steps: 129/140 fresh scenes against 107/140 uniform (README)
     lead_weight: float = 1.0
     lead_steps: int = 2
+    # "self+cross": every block self-attends, cross-attends to H̄ and runs its MLP, all adaLN-Zero (the paper's DiT);
+    # "alternating": the release's DiT-B layout, one attention per block, cross to H̄ in even blocks and self in odd
+    # ones, adaLN (shift, scale) before it and a plain LayerNorm before the MLP (GR00T's BasicTransformerBlock)
+    block_layout: str = "self+cross"
 
     def __post_init__(self):
+        if self.block_layout not in HEAD_BLOCKS:
+            raise ValueError(f"HeadConfig.block_layout: expected one of {HEAD_BLOCKS}, found {self.block_layout!r}")
+        if self.width % self.heads:
+            raise ValueError(f"HeadConfig.width ({self.width}) must be divisible by heads ({self.heads})")
         if not 0.0 <= self.state_dropout <= 1.0:
             raise ValueError(f"HeadConfig.state_dropout: expected a probability in [0, 1], found {self.state_dropout}")
         if not self.lead_weight > 0:
@@ -141,8 +171,13 @@ class FlowConfig:
     # which the first Euler steps need) or for tau itself ("tau", which favours nearly clean samples)
     beta_on: str = "noise"
     min_one_minus_tau: float = 0.05  # clamp of (1 - tau) in w(tau) and in the velocity
+    # training only: flow times (and noises) drawn per sample per forward pass, the head run on the batch repeated
+    # that many times over one backbone pass (the release's repeated_diffusion_steps, 4); 1: the paper
+    tau_draws: int = 1
 
     def __post_init__(self):
+        if not isinstance(self.tau_draws, int) or self.tau_draws < 1:
+            raise ValueError(f"FlowConfig.tau_draws: expected an integer >= 1, found {self.tau_draws!r}")
         if self.num_steps < 1:
             raise ValueError(f"FlowConfig.num_steps: expected >= 1, found {self.num_steps}")
         if self.beta_on not in ("noise", "tau"):
@@ -231,17 +266,41 @@ SIZES: dict[str, dict] = {
     "small": dict(backbone=dict(width=256, depth=4, heads=8), head=dict(width=256, depth=4, heads=8)),
 }
 
+# named variants of a preset, "<preset>@<variant>": the preset's pathways with these options over the size's (a
+# variant may set the head's size too), the user's overrides last. docs/libero.md, "The paper and the authors' release"
+RELEASE_LATENT_DIM = 16 * 28 * 28  # one token per camera: Cosmos's 16 x 28 x 28 future latent, flattened
+VARIANTS: dict[str, tuple[str, dict]] = {
+    # the authors' public release (ZefuLin/WorldPilot, examples/LIBERO/train_files/WorldPilot.yaml and the modules
+    # it names): 2 latent tokens through one Linear and a post-LayerNorm cross-attention fuser (8 heads), Ã cut to
+    # its first 10 steps, prior dropout 0.2 drawn once per global batch for both priors together, removing them, a
+    # DiT-B head (width 768, 12 heads, 16 blocks alternating cross- and self-attention, 32 queries, no state token)
+    # and 4 flow-time draws per forward pass. The optimizer's recipe is the trainer's (docs/libero.md)
+    "full@release": ("full", dict(
+        steering=dict(latent_dim=RELEASE_LATENT_DIM, heads=8, dropout=0.2, dropout_mode="per-batch",
+                      latent_proj="linear", latent_positions=False, latent_residual="post-norm", trajectory_steps=10),
+        head=dict(width=768, depth=16, heads=12, num_queries=32, block_layout="alternating", use_state=False),
+        flow=dict(tau_draws=4),
+        action_dim=7)),
+}
+
 
 def make_config(preset: str = "full", size: str = "tiny", **overrides) -> ModelConfig:
-    """Build the ModelConfig of a named preset. `overrides` may set top-level fields, or sub-configs as dicts:
-    make_config("full", action_dim=7, steering=dict(dropout=0.1), backbone=dict(kind="hf", hf_path=...))."""
-    if preset not in PRESETS:
-        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, found {preset!r}")
+    """Build the ModelConfig of a named preset (config.PRESETS) or variant (config.VARIANTS, e.g. "full@release").
+    `overrides` may set top-level fields, or sub-configs as dicts: make_config("full", action_dim=7,
+    steering=dict(dropout=0.1), backbone=dict(kind="hf", hf_path=...))."""
+    if preset not in PRESETS and preset not in VARIANTS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS) + sorted(VARIANTS)}, found {preset!r}")
     if size not in SIZES:
         raise ValueError(f"size: expected one of {sorted(SIZES)}, found {size!r}")
-    latent, action, wam_only = PRESETS[preset]
+    base, variant = VARIANTS.get(preset, (preset, {}))
+    latent, action, wam_only = PRESETS[base]
     parts = {k: dict(v) for k, v in SIZES[size].items()}
     parts.setdefault("steering", {}).update(latent=latent, action=action)
+    for k, v in variant.items():
+        if isinstance(v, dict):
+            parts.setdefault(k, {}).update(v)
+        else:
+            overrides.setdefault(k, v)
     for k in ("backbone", "steering", "head", "flow"):
         if k in overrides:
             parts.setdefault(k, {}).update(overrides.pop(k))

@@ -4,6 +4,9 @@ Self-attention over [u ; s ; Q ; X_tau] (state token, prior token(s), learned fu
 chunk), cross-attention to H̄, adaLN-Zero conditioning on the flow time tau (DiT) and, with `cond_token`, on
 the first token of H̄ as well. It predicts the clean
 chunk Â from the X_tau positions; the prior tokens condition it through self-attention without being denoised.
+
+HeadConfig.block_layout "alternating" is the authors' release's DiT-B layout instead (`AlternatingBlock`): one
+attention per block, cross-attention to H̄ in even blocks and self-attention in odd ones.
 """
 
 from __future__ import annotations
@@ -50,6 +53,30 @@ class DiTBlock(nn.Module):
         return x + g3.unsqueeze(1) * self.mlp(h)
 
 
+class AlternatingBlock(nn.Module):
+    """One attention, then an MLP: cross-attention to the condition (`cross`) or self-attention, after an adaLN
+    (shift, scale from c); the MLP after a plain LayerNorm; both residuals ungated (the release's DiT-B block,
+    GR00T's BasicTransformerBlock with ada_norm)."""
+
+    def __init__(self, width: int, heads: int, cross: bool):
+        super().__init__()
+        self.cross = cross
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(approximate="tanh"), nn.Linear(4 * width, width))
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 2 * width))
+
+    def forward(self, x, c, ctx, ctx_pad):
+        shift, scale = self.ada(c).chunk(2, dim=-1)  # (B, d) each
+        h = modulate(self.norm1(x), shift, scale)
+        if self.cross:
+            x = x + self.attn(h, ctx, ctx, key_padding_mask=ctx_pad, need_weights=False)[0]
+        else:
+            x = x + self.attn(h, h, h, need_weights=False)[0]
+        return x + self.mlp(self.norm2(x))
+
+
 class ActionHead(nn.Module):
     def __init__(self, cfg: HeadConfig, action_dim: int, horizon: int, state_dim: int, cond_width: int):
         super().__init__()
@@ -64,7 +91,10 @@ class ActionHead(nn.Module):
         self.ctx_proj = nn.Linear(cond_width, d) if cond_width != d else nn.Identity()
         self.time = TimeEmbedding(d)
         self.cond_proj = nn.Linear(cond_width, d) if cfg.cond_token else None
-        self.blocks = nn.ModuleList(DiTBlock(d, cfg.heads) for _ in range(cfg.depth))
+        if cfg.block_layout == "alternating":
+            self.blocks = nn.ModuleList(AlternatingBlock(d, cfg.heads, cross=i % 2 == 0) for i in range(cfg.depth))
+        else:
+            self.blocks = nn.ModuleList(DiTBlock(d, cfg.heads) for _ in range(cfg.depth))
         self.final_norm = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.final_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.out = nn.Linear(d, action_dim)

@@ -16,25 +16,31 @@ from worldpilot.model.layers import sinusoidal
 
 
 def align_k(traj: torch.Tensor, k: int, a: int, traj_mask: torch.Tensor | None = None,
-            rate: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+            rate: float | None = None, steps: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Align_K: (B, Tw, Aw) -> aligned (B, K, A) and validity mask (B, K, A) bool.
+
+    `steps` = N > 0 first truncates Ã to its first N steps (SteeringConfig.trajectory_steps; the authors' release
+    keeps the first 10 of Cosmos's 16 and never reads the rest), then aligns what is left; 0 keeps every step.
 
     Time: the K output steps sit at WAM times t_k = k * r, linearly interpolated, where r = (Tw - 1) / (K - 1)
     stretches the whole trajectory over the chunk (the paper's resampling, the default) and a given `rate`
     r = WAM steps per policy step keeps the control rate (1.0: crop or pad in time). Steps past the
     trajectory's last valid step are padded with it and marked invalid. Dims: crop to A or zero-pad (invalid).
     """
+    if steps:
+        traj = traj[:, :steps]
+        traj_mask = None if traj_mask is None else traj_mask[:, :steps]
     b, tw, aw = traj.shape
     if traj_mask is None:
         n_valid = torch.full((b,), tw, device=traj.device)
     else:
         n_valid = traj_mask.sum(1).clamp_min(1)  # a mask is a valid prefix (padding at the end)
     last = (n_valid - 1).to(traj.dtype)  # (B,)
-    steps = torch.arange(k, device=traj.device, dtype=traj.dtype)  # (K,)
+    ks = torch.arange(k, device=traj.device, dtype=traj.dtype)  # (K,)
     if rate is None:
-        t = steps[None, :] * (last[:, None] / max(k - 1, 1))  # (B, K)
+        t = ks[None, :] * (last[:, None] / max(k - 1, 1))  # (B, K)
     else:
-        t = steps[None, :].expand(b, k) * rate
+        t = ks[None, :].expand(b, k) * rate
     time_valid = t <= last[:, None] + 1e-6  # (B, K)
     t = torch.minimum(t, last[:, None])
     lo = t.floor().long().clamp(0, tw - 1)
@@ -55,13 +61,13 @@ def align_k(traj: torch.Tensor, k: int, a: int, traj_mask: torch.Tensor | None =
 class ActionSteering(nn.Module):
     """Encodes Align_K(Ã) into prior tokens: 1 (`token`), K (`per-step`) or K unencoded (`raw`)."""
 
-    def __init__(self, mode: str, k: int, a: int, width: int, rate: float | None = None):
+    def __init__(self, mode: str, k: int, a: int, width: int, rate: float | None = None, steps: int = 0):
         super().__init__()
         if mode not in ("token", "per-step", "raw"):
             raise ValueError(f"ActionSteering.mode: expected 'token', 'per-step' or 'raw', found {mode!r}")
         if mode == "raw" and 2 * a > width:
             raise ValueError(f"raw prior: action width {a} (x2 with its mask) must fit the head width {width}")
-        self.mode, self.k, self.a, self.width, self.rate = mode, k, a, width, rate
+        self.mode, self.k, self.a, self.width, self.rate, self.steps = mode, k, a, width, rate, steps
         self.num_tokens = 1 if mode == "token" else k
         if mode == "token":
             self.f_act = nn.Sequential(nn.Linear(2 * k * a, width), nn.GELU(), nn.Linear(width, width))
@@ -75,7 +81,7 @@ class ActionSteering(nn.Module):
         null = self.null.expand(batch, self.num_tokens, self.width)
         if traj is None:
             return null
-        aligned, valid = align_k(traj, self.k, self.a, traj_mask, self.rate)  # (B, K, A) each
+        aligned, valid = align_k(traj, self.k, self.a, traj_mask, self.rate, self.steps)  # (B, K, A) each
         x = torch.cat([aligned, valid.to(aligned.dtype)], dim=-1)  # (B, K, 2A)
         if self.mode == "token":
             s = self.f_act(x.flatten(1)).unsqueeze(1)  # (B, 1, d) the single prior token

@@ -13,6 +13,7 @@ parameters and state dict are theta alone.
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 import torch.nn as nn
 
 from worldpilot.config import ModelConfig
@@ -25,23 +26,26 @@ from worldpilot.types import Batch, Observation, WamPrior
 
 
 class WorldPilot(nn.Module):
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig, backbone: nn.Module | None = None):
+        """`backbone`: an already built backbone (with `.width`) in place of `build_backbone(cfg.backbone)`, e.g. a
+        VLM built from its config alone on the meta device (`worldpilot plan`)."""
         super().__init__()
         self.cfg = cfg
         self.flow = FlowMatching(cfg.flow)
         if cfg.wam_only:  # Cosmos Policy analogue: executes Align_K(Ã); nothing to learn
             return
         st = cfg.steering
-        self.backbone = build_backbone(cfg.backbone, cfg.state_dim)
+        self.backbone = build_backbone(cfg.backbone, cfg.state_dim) if backbone is None else backbone
         d = self.backbone.width
         self.latent_steering = None
         if st.latent != "off":
             in_dim = st.latent_dim if st.latent == "latent" else d  # decoded images arrive as backbone tokens
-            self.latent_steering = LatentSteering(in_dim, d, st.heads)
+            self.latent_steering = LatentSteering(in_dim, d, st.heads, st.latent_proj, st.latent_positions,
+                                                  st.latent_residual)
         self.action_steering = None
         if st.action in ("token", "per-step", "raw"):
             self.action_steering = ActionSteering(st.action, cfg.action_horizon, cfg.action_dim, cfg.head.width,
-                                                  st.trajectory_rate)
+                                                  st.trajectory_rate, st.trajectory_steps)
         self.head = ActionHead(cfg.head, cfg.action_dim, cfg.action_horizon, cfg.state_dim, d)
         # a reused prior's age (decisions since the WAM ran), added to the prior's tokens; zero-init: a fresh
         # prior is read as the paper reads it
@@ -113,8 +117,29 @@ class WorldPilot(nn.Module):
             return None
         return torch.rand(batch, device=device) < p
 
+    @property
+    def _removes(self) -> bool:
+        """dropout_mode "per-batch" (the release's): a dropped or missing prior is removed, not replaced by nulls."""
+        return self.cfg.steering.dropout_mode == "per-batch"
+
+    def _batch_drop(self, batch: int, device) -> torch.Tensor | None:
+        """dropout_mode "per-batch": one draw for the whole batch, (B,) all True or all False; under torch.distributed
+        rank 0's draw is broadcast, so every rank drops together (one draw per global batch, as the release)."""
+        p = self.cfg.steering.dropout
+        if not self.training or p == 0.0:
+            return None
+        flag = (torch.rand(1, device=device) < p).to(torch.int32)
+        if dist.is_available() and dist.is_initialized():
+            dist.broadcast(flag, src=0)
+        return flag.bool().expand(batch)
+
     def _drop_masks(self, batch: int, device) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """(latent mask, action mask): drawn apart, or with dropout_mode "joint" one draw for both."""
+        """(latent mask, action mask): drawn apart, or with dropout_mode "joint" one draw for both, or with
+        "per-batch" one draw for both and the whole batch."""
+        if self._removes:
+            drop = self._batch_drop(batch, device)
+            takes_traj = self.action_steering is not None or self.cfg.steering.action == "flow-init"
+            return (drop if self.latent_steering is not None else None), (drop if takes_traj else None)
         lat = act = None  # drawn only for the pathways that exist, in data-flow order (latent first)
         if self.latent_steering is not None:
             lat = self._drop_mask(batch, device)
@@ -133,6 +158,11 @@ class WorldPilot(nn.Module):
             return h
         b = h.shape[0]
         ls, kv_mask = self.latent_steering, None
+        if self._removes:  # the release: a dropped or missing prior leaves H as it is
+            drop = self._batch_drop(b, h.device) if drop is None else drop
+            source = prior.latent if self.cfg.steering.latent == "latent" else prior.image
+            if source is None or (drop is not None and bool(drop[0])):
+                return h
         if self.cfg.steering.latent == "latent" and prior.latent is not None:
             d = ls.dynamics_tokens(prior.latent.to(h.dtype))  # (B, Nz, d)
         elif self.cfg.steering.latent == "decoded-image" and prior.image is not None:
@@ -167,7 +197,10 @@ class WorldPilot(nn.Module):
         if self.action_steering is None:
             return None
         if drop is None:
-            drop = self._drop_mask(batch, self.head.queries.device)
+            draw = self._batch_drop if self._removes else self._drop_mask
+            drop = draw(batch, self.head.queries.device)
+        if self._removes and (prior.trajectory is None or (drop is not None and bool(drop[0]))):
+            return None  # the release: no token s at all
         s = self.action_steering(prior.trajectory, prior.trajectory_mask, batch, drop)
         if self.age_act is not None and prior.trajectory is not None:
             s = s + self._age(self.age_act, prior, batch, s.device)[:, None]
@@ -197,16 +230,27 @@ class WorldPilot(nn.Module):
         encoded = self.backbone.encode(batch.obs)  # (B, L, d), then the masks: the draws keep their order
         drops = self._drop_masks(batch.obs.batch_size, encoded[0].device)
         h, mask, prefix = self.context(batch.obs, batch.prior, encoded, drops)
-        a_star = batch.actions  # (B, K, A) expert chunk, normalized
+        a_star, a_mask, prior, drop_act = batch.actions, batch.action_mask, batch.prior, drops[1]  # A* (B, K, A)
+        if self.cfg.flow.tau_draws > 1:  # R flow times per sample over one backbone pass: the head sees B * R rows
+            h, mask, prefix, a_star, a_mask, prior, drop_act = self._repeat_draws(
+                self.cfg.flow.tau_draws, h, mask, prefix, a_star, a_mask, prior, drop_act)
         tau = self.flow.sample_tau(a_star.shape[0], a_star.device)  # (B,)
         eps = torch.randn_like(a_star)
-        x_tau = self.flow.interpolate(a_star, self.flow_source(eps, batch.prior, drops[1]), tau)  # (B, K, A)
+        x_tau = self.flow.interpolate(a_star, self.flow_source(eps, prior, drop_act), tau)  # (B, K, A)
         a_hat = self.head(x_tau, tau, prefix, h, mask)  # (B, K, A) clean-action prediction
-        loss = self.flow.loss(a_hat, a_star, tau, batch.action_mask, self._lead_weights(a_star))
+        loss = self.flow.loss(a_hat, a_star, tau, a_mask, self._lead_weights(a_star))
         with torch.no_grad():
-            m = batch.action_mask.unsqueeze(-1).to(a_hat.dtype)
+            m = a_mask.unsqueeze(-1).to(a_hat.dtype)
             mse = ((a_hat - a_star).pow(2) * m).sum() / (m.sum() * a_hat.shape[-1]).clamp_min(1)
         return loss, {"loss": loss.item(), "action_mse": mse.item(), "tau_mean": tau.mean().item()}
+
+    @staticmethod
+    def _repeat_draws(r: int, h, mask, prefix, a_star, a_mask, prior: WamPrior, drop_act):
+        """FlowConfig.tau_draws = r: everything the head and the flow's source read, repeated r times along the batch
+        (row i * B + j is sample j), so each sample gets r independent (tau, eps) draws."""
+        rep = lambda t: None if t is None else t.repeat(r, *([1] * (t.ndim - 1)))  # noqa: E731
+        src = WamPrior(trajectory=rep(prior.trajectory), trajectory_mask=rep(prior.trajectory_mask))  # flow-init's
+        return rep(h), rep(mask), rep(prefix), rep(a_star), rep(a_mask), src, rep(drop_act)
 
     def _lead_weights(self, a_star: torch.Tensor) -> torch.Tensor | None:
         """HeadConfig.lead_weight on the chunk's first lead_steps positions, mean 1 over the chunk; None if 1."""
@@ -229,7 +273,7 @@ class WorldPilot(nn.Module):
             if prior.trajectory is None:
                 raise ValueError("sample_actions: the wam-only preset needs WamPrior.trajectory")
             return align_k(prior.trajectory, cfg.action_horizon, cfg.action_dim, prior.trajectory_mask,
-                           cfg.steering.trajectory_rate)[0]
+                           cfg.steering.trajectory_rate, cfg.steering.trajectory_steps)[0]
         h, mask, prefix = self.context(obs, prior, encoded)
         shape = (b, cfg.action_horizon, cfg.action_dim)
         x0 = noise if noise is not None else torch.randn(shape, device=h.device, dtype=h.dtype)
@@ -249,9 +293,9 @@ class WorldPilot(nn.Module):
         if cfg.steering.action != "flow-init" or prior.trajectory is None:
             return eps
         aligned, _ = align_k(prior.trajectory, cfg.action_horizon, cfg.action_dim, prior.trajectory_mask,
-                             cfg.steering.trajectory_rate)
+                             cfg.steering.trajectory_rate, cfg.steering.trajectory_steps)
         b = cfg.steering.flow_init_tau
         src = b * aligned.to(eps.dtype) + (1 - b) * eps
         if drop is None:
-            drop = self._drop_mask(eps.shape[0], eps.device)
+            drop = (self._batch_drop if self._removes else self._drop_mask)(eps.shape[0], eps.device)
         return src if drop is None else torch.where(drop[:, None, None], eps, src)
