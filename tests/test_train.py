@@ -470,3 +470,31 @@ def test_grad_accum_equals_the_larger_batch():
     for a, b in zip(out[1][0], out[2][0]):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
     assert abs(out[1][1] - out[2][1]) < 1e-6 and abs(out[1][2] - out[2][2]) < 1e-5
+
+
+def test_the_release_recipe_trains_with_its_own_dropout_and_optimizer(data, tmp_path):
+    """`train --preset full@release` takes the variant's prior dropout (0.2, per batch) unless a flag says
+    otherwise; `--backbone-lr` gives the backbone its own group on the schedule and `--beta2` AdamW's beta2."""
+    import torch
+
+    from worldpilot.wam.config import WamConfig
+    from worldpilot.wam.tiny_wam import TinyWAM, save_wam
+
+    torch.manual_seed(0)
+    save_wam(tmp_path / "wam", TinyWAM(WamConfig(width=32, depth=1, heads=2, traj_len=16, action_dim=5)))
+    online = ("--online-wam", "--wam", str(tmp_path / "wam"), "--steps", "1")
+    train(data, tmp_path / "rel", "--preset", "full@release", *online, "--backbone-lr", "3e-5", "--lr", "1e-4",
+          "--beta2", "0.95", "--save-every", "1")
+    cfg = json.loads((tmp_path / "rel" / "checkpoint" / "config.json").read_text())
+    steer, head = cfg["model"]["steering"], cfg["model"]["head"]
+    assert cfg["model"]["preset"] == "full@release" and (steer["dropout"], steer["dropout_mode"]) == (0.2, "per-batch")
+    assert (head["width"], head["block_layout"]) == (768, "alternating")
+    groups = json.loads((tmp_path / "rel" / "state" / "state.json").read_text())["param_groups"]
+    assert [g["betas"] for g in groups] == [[0.9, 0.95]] * 2
+    assert [round(g["lr_scale"], 6) for g in groups] == [0.3, 1.0] and len(groups[0]["params"]) > 0
+    train(data, tmp_path / "flag", "--preset", "full@release", *online, "--dropout", "0.1")
+    steer = json.loads((tmp_path / "flag" / "checkpoint" / "config.json").read_text())["model"]["steering"]
+    assert (steer["dropout"], steer["dropout_mode"]) == (0.1, "per-batch")
+    train(data, tmp_path / "plain", "--steps", "1")  # the old options' record is unchanged by the new ones
+    rec = json.loads((tmp_path / "plain" / "checkpoint" / "config.json").read_text())["extra"]["train"]
+    assert "beta2" not in rec and "backbone_lr" not in rec

@@ -11,9 +11,9 @@ so a setting is one field: its flag, default and help come with it, and the trai
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
-from worldpilot.config import PRESETS, SIZES, FlowConfig
+from worldpilot.config import PRESETS, SIZES, VARIANTS, FlowConfig, SteeringConfig
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.errors import UserError
 from worldpilot.settings import add_fields, from_args, setting
@@ -26,6 +26,10 @@ class TrainConfig:
     batch_size: int = setting(32, "per rank, per micro-step")
     grad_accum: int = setting(1, "micro-batches per optimizer step (their union is the step's batch)")
     lr: float = setting(3e-4)
+    backbone_lr: float | None = setting(None, "peak learning rate of the VLM backbone's parameters, the rest taking "
+                                              "--lr on the same schedule (default: --lr for every parameter; the "
+                                              "authors' release: 3e-5 beside --lr 1e-4)", kind=float)
+    beta2: float = setting(0.999, "AdamW's beta2 (the authors' release: 0.95)")
     weight_decay: float = setting(0.01)
     warmup: int = setting(100)
     min_lr_ratio: float = setting(0.1)
@@ -44,6 +48,19 @@ class TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')}: expected a positive integer, found {getattr(self, name)}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"--ema-decay: expected in [0, 1), found {self.ema_decay}")
+        if not 0 < self.beta2 < 1:
+            raise ValueError(f"--beta2: expected in (0, 1), found {self.beta2}")
+        if self.backbone_lr is not None and not self.backbone_lr > 0:
+            raise ValueError(f"--backbone-lr: expected a positive learning rate, found {self.backbone_lr}")
+
+    def record(self) -> dict:
+        """What a run records of its optimization (and a --resume must match); the options added since runs were
+        first recorded appear only when set, so that those runs resume as they were."""
+        rec = asdict(self)
+        for name in ("backbone_lr", "beta2"):
+            if rec[name] == getattr(TrainConfig, name):
+                del rec[name]
+        return rec
 
     def lr_at(self, step: int) -> float:
         return warmup_cosine_lr(step, self.steps, self.lr, self.warmup, self.min_lr_ratio)
@@ -80,11 +97,15 @@ class ModelOptions:
     euler_steps: int = setting(FlowConfig.num_steps, "the policy's Euler integration steps from noise to the clean "
                                                      "chunk at inference (recorded in the checkpoint, so eval and "
                                                      "serve run it so)")
-    dropout: float = setting(0.3, "condition dropout per sample")
-    dropout_mode: str = setting("independent", "independent: each prior dropped on its own draw (both present in "
-                                               "49 %% of samples at 0.3); joint: one draw drops both (both present "
-                                               "in 70 %%, as at test time); docs/design.md",
-                                choices=("independent", "joint"))
+    dropout: float | None = setting(None, f"condition dropout per sample (default: the preset's, "
+                                          f"{SteeringConfig.dropout}; full@release 0.2)", kind=float)
+    dropout_mode: str | None = setting(None, "independent: each prior dropped on its own draw (both present in "
+                                             "49 %% of samples at 0.3); joint: one draw drops both (both present in "
+                                             "70 %%, as at test time); per-batch: one draw for the whole (global) "
+                                             "batch drops both, removing their tokens (the authors' release); "
+                                             f"docs/design.md (default: the preset's, {SteeringConfig.dropout_mode}; "
+                                             "full@release per-batch)",
+                                       kind=str, choices=("independent", "joint", "per-batch"))
     action_horizon: int = setting(10, "K")
 
     def overrides(self, num_views: int, image_size: int, hand: dict, prior_info: dict) -> dict:
@@ -97,9 +118,11 @@ class ModelOptions:
                     head=dict(state_dropout=self.state_dropout, lead_weight=self.lead_weight,
                               lead_steps=self.lead_steps),
                     flow=dict(min_one_minus_tau=self.min_one_minus_tau, num_steps=self.euler_steps),
-                    steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)), dropout=self.dropout,
-                                  dropout_mode=self.dropout_mode, trajectory_rate=prior_info.get("trajectory_rate"),
-                                  max_prior_age=self.stale_prior, uncertainty_gate=self.uncertainty_gate))
+                    steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)),
+                                  trajectory_rate=prior_info.get("trajectory_rate"), max_prior_age=self.stale_prior,
+                                  uncertainty_gate=self.uncertainty_gate,
+                                  **{k: v for k, v in (("dropout", self.dropout), ("dropout_mode", self.dropout_mode))
+                                     if v is not None}))
 
 
 @dataclass(frozen=True)
@@ -122,7 +145,8 @@ class TrainRun:
             "dataset, by the same WAM as --priors): a sample's prior comes from its own dataset's cache",
         repeat=True, metavar="DIR")
     key_map: str | None = setting(None, KEY_MAP_HELP, kind=str)
-    preset: str = setting("full", "ablation preset (docs/design.md §3)", choices=tuple(sorted(PRESETS)))
+    preset: str = setting("full", "ablation preset (docs/design.md §3), or a variant of one (full@release: the "
+                                  "authors' release, docs/libero.md)", choices=tuple(sorted(PRESETS) + sorted(VARIANTS)))
     priors: str | None = setting(None, "prior cache directory (from `worldpilot precompute`); not needed by baseline",
                                  kind=str)
     size: str = setting("tiny", "model size", choices=tuple(sorted(SIZES)))

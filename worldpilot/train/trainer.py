@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -98,7 +97,7 @@ def _train(job: TrainRun, info, strategy) -> Path:
         loader = _batch_loader(job, cfg, model, ds, normalizer, priors, info)
         step_fn = strategy.wrap(model)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    opt = torch.optim.AdamW(param_groups(model, tc), lr=tc.lr, betas=(0.9, tc.beta2), weight_decay=tc.weight_decay)
     ema = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
     torch.manual_seed(tc.seed + 1 + info.rank)  # flow noise, tau and dropout differ across ranks
     state = _start_or_resume(job, strategy, model, opt, ema, settings, info)
@@ -110,6 +109,17 @@ def _train(job: TrainRun, info, strategy) -> Path:
     if job.verify_sync:
         strategy.verify_sync(model, out, state.step)
     return out
+
+
+def param_groups(model, tc) -> list[dict]:
+    """AdamW's parameter groups: one, or with --backbone-lr the backbone's parameters apart, their learning rate
+    that share of --lr's at every step ("lr_scale")."""
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if tc.backbone_lr is None:
+        return [{"params": [p for _, p in named]}]
+    inside = [p for n, p in named if n.split(".")[0] == "backbone"]
+    return [{"params": inside, "lr_scale": tc.backbone_lr / tc.lr},
+            {"params": [p for n, p in named if n.split(".")[0] != "backbone"], "lr_scale": 1.0}]
 
 
 def training_dataset(job: TrainRun):
@@ -168,7 +178,7 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
              "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
              "uncertainty_draws": prior_info.get("uncertainty_draws", 0),
-             "dataset_fingerprint": ds.fingerprint, "train": asdict(tc),
+             "dataset_fingerprint": ds.fingerprint, "train": tc.record(),
              # how the policy is meant to run (eval and serve take it unless a flag says otherwise): the replan
              # interval its loss weighted for, the prior reuse it was trained to read
              "run_with": {"replan_every": job.model.lead_steps, "prior_every": max(1, job.model.stale_prior)}}
@@ -178,7 +188,7 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
         extra["extra_priors"] = list(job.extra_priors)
     settings = {"preset": job.preset, "size": job.size, "data": str(job.data), "priors": job.priors,
                 "shift_aug": job.shift_aug, "encoder": job.model.encoder,
-                "model": cfg.to_dict(), "train": asdict(tc), "world_size": world_size}
+                "model": cfg.to_dict(), "train": tc.record(), "world_size": world_size}
     if job.key_map:
         settings["key_map"] = job.key_map
     if job.extra_data:
@@ -240,7 +250,7 @@ def _fit(job: TrainRun, strategy, model, step_fn, loader, opt, params, ema: dict
     t_last, n_last = time.perf_counter(), 0
     while state.step < tc.steps:
         for g in opt.param_groups:
-            g["lr"] = tc.lr_at(state.step)
+            g["lr"] = tc.lr_at(state.step) * g.get("lr_scale", 1.0)
         logs_acc, grad_norm = _optimizer_step(strategy, step_fn, loader, opt, params, state.step, tc, info,
                                               autocast)
         state.step += 1
