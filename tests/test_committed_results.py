@@ -81,3 +81,41 @@ def test_the_study_doc_quotes_the_metaworld_grids_verdict():
     assert head["verdict"] == "within noise" and "does not pay" in mw
     assert _quoted(null["diff"]) in mw and null["verdict"] == "level within noise" and "level with" in mw
     assert "worldpilot study --grid metaworld --out runs/study-metaworld --results results/study-metaworld" in mw
+
+
+ZERO_SHOT = ROOT / "results" / "zero-shot-demo"
+
+
+def _zero_shot_arms() -> dict[str, Path]:
+    """The committed zero-shot demo's evaluations (`make demo` and `benchmarks/fair_fight.py` on the WAM built from
+    the training pool), by arm."""
+    arms = {"baseline": ZERO_SHOT / "eval" / "baseline", "full": ZERO_SHOT / "eval" / "full"}
+    arms.update({a: ZERO_SHOT / "fair-fight" / "eval" / a for a in ("wam-only", "baseline@matched", "full@matched")})
+    missing = [str(d) for d in arms.values() if not (d / "episodes.jsonl").is_file()]
+    assert not missing, f"results/zero-shot-demo is incomplete: {missing}"
+    return arms
+
+
+def test_the_fair_fights_report_rebuilds_from_its_committed_episodes():
+    """results/zero-shot-demo/fair-fight/fair_fight.md is what benchmarks/fair_fight.py's report gives from the
+    committed episodes."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fair_fight", ROOT / "benchmarks" / "fair_fight.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = mod.report(_zero_shot_arms())
+    assert text in (ZERO_SHOT / "fair-fight" / "fair_fight.md").read_text()
+
+
+def test_the_readme_leads_with_the_committed_zero_shot_result():
+    """The README's first screen quotes the zero-shot demo's paired differences as its episodes give them."""
+    from worldpilot.eval.compare import load_eval
+    from worldpilot.eval.report import paired_difference
+
+    recs = {a: load_eval(d)[1] for a, d in _zero_shot_arms().items()}
+    first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
+    for a, b in (("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched"),
+                 ("full@matched", "baseline@matched")):
+        quoted = _quoted(paired_difference(recs[a], recs[b])["total"])
+        assert quoted in first, f"README's first 40 lines: `{a} − {b}` should read {quoted}"
