@@ -14,6 +14,9 @@ Two arms the demo does not train, on the demo's own evaluation plan (the same sc
   `baseline@matched` it asks whether steering pays once both arms have every frame the WAM learned from (the
   policy's priors on the WAM's own training frames, as Cosmos Policy's on its LIBERO demonstrations).
 - `wam-only` on every axis (the demo evaluates it unperturbed only): the WAM's own trajectory executed.
+- with `--view-swap P`, the extension rows: `full@view-swap` (the demo's `full` trained with `train --view-swap P`:
+  a share P of its samples see another sample's images, the prior kept) and `baseline@view-swap`, the same
+  augmentation given to `baseline`, both on the demo's data through the policy's encoder.
 
 Then the paired differences the fair fight's targets name (full − baseline, full − wam-only, full −
 baseline@matched, and full@matched − baseline@matched; Total and per axis, 95 % bootstrap over episodes) and the per-axis check `full` >= max(`baseline`,
@@ -62,8 +65,10 @@ def report(evals: dict[str, Path]) -> str:
         lines.append(f"| {n} | " + " | ".join(f"{_rate(rs, g):.0f}" for g in groups) + f" | {_rate(rs, None):.1f} |")
     lines += ["", "Paired differences (points, 95 % bootstrap interval over episodes; p two-sided):", "",
               "| difference | " + " | ".join(groups) + " | Total | p (Total) |", "| --- |" + " ---: |" * (len(groups) + 2)]
-    pairs = [("full", n) for n in recs if n not in ("full", "full@matched")]
+    pairs = [("full", n) for n in recs if n not in ("full", "full@matched", "full@view-swap", "baseline@view-swap")]
     pairs += [("full@matched", n) for n in ("baseline@matched", "full") if "full@matched" in recs and n in recs]
+    pairs += [("full@view-swap", n) for n in ("baseline@view-swap", "wam-only", "full")
+              if "full@view-swap" in recs and n in recs]
     for a, b in pairs:
         d = paired_difference(recs[a], recs[b])
         lines.append(f"| {a} − {b} | " + " | ".join(format_diff(d.get(g)) for g in groups)
@@ -77,6 +82,28 @@ def report(evals: dict[str, Path]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _view_swap_arms(st: Stages, pr, args, demo: Path, wam: Path, out: Path, evals: dict) -> None:
+    """full@view-swap and baseline@view-swap: the demo's two arms with `train --view-swap P`, on the demo's data and
+    its encoder; trained side by side, evaluated side by side."""
+    from worldpilot.experiments.demo import PRETRAINED_ENCODER
+
+    settings = {"demo": str(demo), "preset": args.preset, "seed": args.seed, "wam": str(wam), "view_swap": args.view_swap}
+    runs = {n: out / "runs" / n for n in ("full@view-swap", "baseline@view-swap")}
+
+    def train(preset: str, run: Path, steering: dict) -> list[str]:
+        resume = ["--resume"] if (run / "state" / "state.json").exists() else []
+        return train_command(pr, preset, demo / "data/demos", run, args.seed, encoder=PRETRAINED_ENCODER, **steering,
+                             more=["--view-swap", str(args.view_swap), "--save-every",
+                                   str(max(50, pr.policy_steps // 10)), "--no-progress", *resume])
+
+    st.run("train-view-swap", settings, [[train("full", runs["full@view-swap"], {"priors": demo / "priors", "wam": wam})],
+                                         [train("baseline", runs["baseline@view-swap"], {})]])
+    st.run("eval-view-swap", settings, [[_eval(pr, runs["full@view-swap"], out / "eval/full@view-swap", 1, wam)],
+                                        [_eval(pr, runs["baseline@view-swap"], out / "eval/baseline@view-swap", 1,
+                                               None)]])
+    evals.update({n: out / "eval" / n for n in runs})
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -86,6 +113,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None, help="where the arms go (default: DEMO/fair-fight)")
     p.add_argument("--preset", default="default", help="the demo's preset (its recipe sizes the arms)")
     p.add_argument("--seed", type=int, default=0, help="the demo's seed")
+    p.add_argument("--view-swap", type=float, default=0.0, metavar="P",
+                   help="also train and evaluate full@view-swap and baseline@view-swap at this share (0: not)")
     p.add_argument("--no-full-matched", dest="full_matched", action="store_false",
                    help="skip the `full@matched` arm (about a third of the time)")
     args = p.parse_args()
@@ -130,6 +159,8 @@ def main() -> int:
         evals["full@matched"] = out / "eval/full@matched"
     else:
         st.run("eval-matched", base, [_eval(pr, matched, out / "eval/baseline@matched", pr.eval_workers, None)])
+    if args.view_swap:
+        _view_swap_arms(st, pr, args, demo, wam, out, evals)
     text = report(evals)
     text = f"# The fair fight's arms ({demo}, preset {args.preset})\n\n{text}\nthis invocation: {time.time() - t0:.0f} s\n"
     (out / "fair_fight.md").write_text(text)

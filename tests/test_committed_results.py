@@ -93,7 +93,8 @@ def _zero_shot_arms() -> dict[str, Path]:
     arms.update({a: ZERO_SHOT / "fair-fight" / "eval" / a for a in ("wam-only", "baseline@matched", "full@matched")})
     missing = [str(d) for d in arms.values() if not (d / "episodes.jsonl").is_file()]
     assert not missing, f"results/zero-shot-demo is incomplete: {missing}"
-    return arms
+    extension = {a: ZERO_SHOT / "fair-fight" / "eval" / a for a in ("full@view-swap", "baseline@view-swap")}
+    return {**arms, **{a: d for a, d in extension.items() if (d / "episodes.jsonl").is_file()}}
 
 
 def test_the_fair_fights_report_rebuilds_from_its_committed_episodes():
