@@ -116,7 +116,8 @@ def test_the_readme_leads_with_the_committed_zero_shot_result():
 
     recs = {a: load_eval(d)[1] for a, d in _zero_shot_arms().items()}
     first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
-    for a, b in (("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched"),
-                 ("full@matched", "baseline@matched")):
+    pairs = [("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched"),
+             ("full@matched", "baseline@matched")] + ([("full@view-swap", "wam-only")] if "full@view-swap" in recs else [])
+    for a, b in pairs:
         quoted = _quoted(paired_difference(recs[a], recs[b])["total"])
         assert quoted in first, f"README's first 40 lines: `{a} − {b}` should read {quoted}"
