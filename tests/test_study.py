@@ -223,7 +223,8 @@ def test_the_paper_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path,
     full, null, joint = job("full"), job("full@null-wam"), job("full@joint-dropout")
     assert full.wam == str(PRETRAINED_WAMS["tabletop"]) and full.priors == str(tmp_path / "priors" / "feature")
     assert null.wam == str(tmp_path / "wam" / "null-feature") and null.preset == "full"
-    assert (joint.model.dropout_mode, full.model.dropout_mode) == ("joint", "independent") and joint.priors == full.priors
+    # full takes the preset's dropout mode (None: SteeringConfig's, independent), the cell its own
+    assert (joint.model.dropout_mode, full.model.dropout_mode) == ("joint", None) and joint.priors == full.priors
     assert full.optim.steps == 3500 and sizes.eval_episodes == 10  # the demo's recipe, half its episodes
     ran = []
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
