@@ -405,8 +405,7 @@ def _step_slot(s: _Slot, render_every_step: bool = False) -> bool:
     if s.expert is not None:  # the oracle's expert follows the episode: its plan advances with the real state
         s.expert.act()
     render = render_every_step or s.broker.needs_chunk or s.frames is not None
-    step = s.env.step(action) if render or not hasattr(s.env, "frames_draw_noise") else s.env.step(action, render=False)
-    s.obs, _, terminated, truncated, info = step
+    s.obs, _, terminated, truncated, info = s.env.step(action, render=render)  # every suite's env: a RenderedEnv
     s.t += 1
     s.success = s.success or bool(info.get("success", terminated))
     if s.frames is not None:

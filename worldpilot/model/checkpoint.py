@@ -66,14 +66,20 @@ def read_policy_config(directory: str | Path) -> dict:
 RUN_WITH = ("replan_every", "prior_every")  # what a checkpoint's extra.run_with may hold
 
 
-def run_with(directory: str | Path) -> dict:
+def checkpoint_dir(directory: str | Path) -> Path:
+    """RUN or RUN/checkpoint -> the checkpoint directory."""
+    directory = Path(directory)
+    return directory / "checkpoint" if (directory / "checkpoint" / "config.json").is_file() else directory
+
+
+def run_with(directory: str | Path, meta: dict | None = None) -> dict:
     """How the checkpoint in `directory` (RUN or RUN/checkpoint) is meant to run: its config.json's extra.run_with,
     {"replan_every": n, "prior_every": m} (`train` records its --lead-steps and --stale-prior); {} for a checkpoint
-    written before the record. A CheckpointError names a malformed entry."""
-    directory = Path(directory)
-    if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
-        directory = directory / "checkpoint"
-    rec = read_policy_config(directory).get("extra", {}).get("run_with") or {}
+    written before the record. `meta`: that config.json already read (`load_policy`'s). A CheckpointError names a
+    malformed entry."""
+    directory = checkpoint_dir(directory)
+    meta = read_policy_config(directory) if meta is None else meta
+    rec = meta.get("extra", {}).get("run_with") or {}
     where = directory / "config.json"
     if not isinstance(rec, dict):
         raise CheckpointError(f"{where}: field 'extra.run_with': expected a mapping, found {type(rec).__name__}")

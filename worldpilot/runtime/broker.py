@@ -5,8 +5,9 @@
     action = broker.act(obs)                             # (A,) float32 for this step
 
 The policy returns a (K, A) chunk; the broker executes its first `replan_every` actions (by default the policy's
-metadata's `replan_every`, how its checkpoint is meant to run, else K, the whole chunk) and then asks again with the observation of that step. Keeping this out of the model is the
-openpi convention (openpi's action-chunk broker). Numpy only, so the light client can use it.
+metadata's `replan_every`, how its checkpoint is meant to run, else K, the whole chunk) and then asks again with
+the observation of that step. Keeping this out of the model is the openpi convention (openpi's action-chunk
+broker). Numpy only, so the light client can use it.
 
 A caller that computes the chunks itself (evaluation asks for many envs' chunks in one batched call) passes no
 policy and drives the same schedule by hand: `needs_chunk` says when to replan, `set_chunk(chunk)` hands the

@@ -25,7 +25,7 @@ import torch
 import worldpilot
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.errors import UserError
-from worldpilot.model.checkpoint import load_policy, run_with
+from worldpilot.model.checkpoint import checkpoint_dir, load_policy, run_with
 from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.runtime.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
@@ -119,12 +119,10 @@ class Policy:
                         plan: PriorPlan = PriorPlan(), device: str = "cpu", seed: int = 0) -> Policy:
         """The policy of a RUN (or RUN/checkpoint) directory; its WAM from `wam_dir`, else the one it was trained
         with (the checkpoint records it)."""
-        directory = Path(directory)
-        if (directory / "checkpoint" / "config.json").is_file():  # a RUN directory
-            directory = directory / "checkpoint"
+        directory = checkpoint_dir(directory)
         model, meta, normalizer = load_policy(directory)
         extra = meta.get("extra", {})
-        recorded = run_with(directory)
+        recorded = run_with(directory, meta)
         wam = None
         wam_dir = wam_dir or extra.get("wam_dir")
         if wam_dir and model.cfg.needs_prior:

@@ -66,6 +66,11 @@ class TrainConfig:
         return warmup_cosine_lr(step, self.steps, self.lr, self.warmup, self.min_lr_ratio)
 
 
+def _given(**options) -> dict:
+    """The options a flag set (not None): the rest keep the preset's own defaults (worldpilot/config.py)."""
+    return {k: v for k, v in options.items() if v is not None}
+
+
 @dataclass(frozen=True)
 class ModelOptions:
     """The policy's model and loss options a run sets; `overrides` maps them onto the ModelConfig sub-configs."""
@@ -94,9 +99,9 @@ class ModelOptions:
                                   "off, the paper)", metavar="M")
     min_one_minus_tau: float = setting(0.05, "clamp of (1 - tau) in w(tau) = 1/(1 - tau)^2 (larger: less weight on "
                                              "nearly clean samples)")
-    euler_steps: int = setting(FlowConfig.num_steps, "the policy's Euler integration steps from noise to the clean "
-                                                     "chunk at inference (recorded in the checkpoint, so eval and "
-                                                     "serve run it so)")
+    euler_steps: int | None = setting(None, "the policy's Euler integration steps from noise to the clean chunk at "
+                                            "inference, recorded in the checkpoint, so eval and serve run it so "
+                                            f"(default: the preset's, {FlowConfig.num_steps})", kind=int)
     dropout: float | None = setting(None, f"condition dropout per sample (default: the preset's, "
                                           f"{SteeringConfig.dropout}; full@release 0.2)", kind=float)
     dropout_mode: str | None = setting(None, "independent: each prior dropped on its own draw (both present in "
@@ -117,12 +122,11 @@ class ModelOptions:
                                   patch=self.patch, num_views=num_views, image_size=image_size, **hand, **enc),
                     head=dict(state_dropout=self.state_dropout, lead_weight=self.lead_weight,
                               lead_steps=self.lead_steps),
-                    flow=dict(min_one_minus_tau=self.min_one_minus_tau, num_steps=self.euler_steps),
+                    flow=dict(min_one_minus_tau=self.min_one_minus_tau, **_given(num_steps=self.euler_steps)),
                     steering=dict(latent_dim=int(prior_info.get("latent_dim", 16)),
                                   trajectory_rate=prior_info.get("trajectory_rate"), max_prior_age=self.stale_prior,
                                   uncertainty_gate=self.uncertainty_gate,
-                                  **{k: v for k, v in (("dropout", self.dropout), ("dropout_mode", self.dropout_mode))
-                                     if v is not None}))
+                                  **_given(dropout=self.dropout, dropout_mode=self.dropout_mode)))
 
 
 @dataclass(frozen=True)

@@ -361,6 +361,11 @@ class LiberoEnv(RenderedEnv, gym.Env):
         return np.concatenate([o["robot0_eef_pos"], _quat2axisangle(o["robot0_eef_quat"]),
                                o["robot0_gripper_qpos"]]).astype(np.float32)
 
+    @property
+    def frames_draw_noise(self) -> bool:
+        """The noise axis, or LIBERO-Plus's own noise kernel (its official mechanism), draws per rendered frame."""
+        return super().frames_draw_noise or "noise" in self.official
+
     def _obs(self) -> dict:
         # mujoco.Renderer's frames are upright; robosuite's are upside down and the datasets turn those by 180
         # degrees, so the datasets' frames are ours mirrored left-right

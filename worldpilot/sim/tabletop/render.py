@@ -155,11 +155,10 @@ class RenderedEnv:
 
     @property
     def frames_draw_noise(self) -> bool:
-        """Whether each rendered frame draws from the episode's noise stream (the noise axis, or LIBERO-Plus's own
-        noise kernels)."""
+        """Whether each rendered frame draws from the episode's noise stream (the noise axis; an env with noise of
+        its own extends this)."""
         p = self.perturbation
-        return (p is not None and getattr(p, "axis", None) == "noise") or "noise" in (getattr(self, "official", None)
-                                                                                      or {})
+        return p is not None and getattr(p, "axis", None) == "noise"
 
     def set_perturbation(self, perturbation) -> None:
         """Use `perturbation` (a `Perturbation`, or None) from the next `reset` on; level 0 means none."""
