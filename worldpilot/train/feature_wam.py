@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from worldpilot.data.normalize import ACTION_KEY
 from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.train.schedule import warmup_cosine_lr
@@ -38,14 +39,15 @@ def train_action_model(job, encoder: Path, out: Path) -> Path:
     from worldpilot.train.trainer import ModelOptions, TrainConfig, TrainRun, train
 
     run, f = out / "action", job.feature
-    optim = TrainConfig(steps=f.action_steps, batch_size=job.batch_size, lr=job.lr, seed=job.seed,
-                        save_every=max(50, f.action_steps // 10))
+    steps = 0 if f.trajectory == "inverse" else f.action_steps  # inverse: the checkpoint only lends its encoder
+    optim = TrainConfig(steps=steps, batch_size=job.batch_size, lr=job.lr, seed=job.seed,
+                        save_every=max(50, steps // 10))
     model = ModelOptions(encoder=str(encoder), lead_weight=f.lead_weight, lead_steps=f.lead_steps,
                          action_horizon=job.traj_len)
     train(TrainRun(data=job.data, extra_data=f.extra_data, out=str(run), key_map=job.key_map, preset="baseline",
                    feature_cache=str(out / "features"), model=model, optim=optim,
                    resume=(run / "state" / "state.json").exists(), device="cpu", threads=job.threads,
-                   quiet=job.no_progress))
+                   no_progress=job.no_progress))
     return run / "checkpoint"
 
 
@@ -83,10 +85,11 @@ def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
     opt = torch.optim.AdamW(wam.world.parameters(), lr=f.world_lr, weight_decay=1e-4)
     torch.manual_seed(job.seed)
     wam.world.train()
-    bar = tqdm(range(f.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
+    steps = f.resolved_world_steps("policy")
+    bar = tqdm(range(steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = warmup_cosine_lr(step, f.world_steps, f.world_lr, 50, 0.05)
+            g["lr"] = warmup_cosine_lr(step, steps, f.world_lr, 50, 0.05)
         rng = np.random.default_rng([job.seed, step, 23])
         idx = torch.from_numpy(train_pos[rng.integers(0, len(train_pos), f.world_batch)])
         pred = wam.world(z[idx], text[idx], None if state is None else state[idx])
@@ -111,6 +114,106 @@ def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
 
 
 @torch.no_grad()
+def chunk_targets(ds, pos: np.ndarray, horizon: int) -> np.ndarray:
+    """(N, K, A) raw expert chunks at frame positions `pos` (the last action repeated past an episode's end)."""
+    acts = np.asarray(ds._actions, np.float32)
+    return np.stack([acts[np.minimum(pos + k, ds._ep_end[pos])] for k in range(horizon)], axis=1)
+
+
+class _Frames:
+    """One dataset's world-model inputs on the frozen encoder's feature cache: standardized tokens, pooled text,
+    normalized state, the future frame of each frame, its training positions (and, with actions, its normalized
+    chunks)."""
+
+    def __init__(self, wam: FeatureWAM, ds, feats, job, with_actions: bool):
+        cfg = wam.cfg
+        self.tokens = world_tokens(feats, cfg.pool)
+        self.text = pooled_text(feats)
+        self.state = (wam.normalize_state(torch.from_numpy(np.asarray(ds._state, np.float32))) if cfg.state_dim
+                      else None)
+        self.future = torch.from_numpy(ds.future_frame_index(np.arange(len(ds)), cfg.future_offset))
+        self.train_pos, self.val_pos = episode_split(ds, job.holdout, job.seed)
+        self.actions = None
+        if with_actions:
+            raw = chunk_targets(ds, np.arange(len(ds)), cfg.traj_len)
+            self.actions = torch.from_numpy(wam.normalizer.normalize(ACTION_KEY, raw).astype(np.float32))
+
+    def batch(self, z: torch.Tensor, idx: torch.Tensor):
+        return z[idx], self.text[idx], None if self.state is None else self.state[idx], z[self.future[idx]]
+
+
+def train_joint(wam: FeatureWAM, sets: list, job, progress: bool) -> dict:
+    """trajectory "inverse": the world predictor and the inverse dynamics trained together, in place. The world
+    loss (MSE to the encoder's tokens `future_offset` ahead) on frames of every dataset in `sets` (the action-free
+    corpus too), the action loss (MSE of the chunk, the first `lead_steps` actions weighted `lead_weight`) on the
+    datasets with actions, read from the *predicted* future so that it trains on what it will see at run time;
+    its gradient reaches the predictor. -> the held-out report."""
+    cfg, f = wam.cfg, job.feature
+    t = torch.cat([s.tokens[torch.from_numpy(s.train_pos)] for s in sets])
+    std = t.std(0)
+    wam.z_mean.copy_(t.mean(0))
+    wam.z_std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
+    zs = [wam.standardize(s.tokens) for s in sets]
+    acted = [j for j, s in enumerate(sets) if s.actions is not None]
+    lw = torch.ones(cfg.traj_len)
+    lw[:f.lead_steps] = f.lead_weight
+    lw = (lw / lw.mean())[None, :, None]
+    params = [*wam.world.parameters(), *wam.inverse.parameters()]
+    opt = torch.optim.AdamW(params, lr=f.world_lr, weight_decay=1e-4)
+    torch.manual_seed(job.seed)
+    wam.world.train(), wam.inverse.train()
+    steps = f.resolved_world_steps("inverse")
+    bar = tqdm(range(steps), desc="world-action model", unit="step", disable=not progress, mininterval=2.0)
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = warmup_cosine_lr(step, steps, f.world_lr, 100, 0.05)
+        rng = np.random.default_rng([job.seed, step, 29])
+        world_loss = 0.0
+        for j, s in enumerate(sets):  # every dataset its share of the world batch
+            idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), f.world_batch // len(sets))])
+            z, text, state, target = s.batch(zs[j], idx)
+            world_loss = world_loss + (wam.world(z, text, state) - target).pow(2).mean() / len(sets)
+        action_loss = 0.0
+        for j in acted:
+            s = sets[j]
+            idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), f.world_batch // len(acted))])
+            z, text, state, _ = s.batch(zs[j], idx)
+            pred = wam.inverse(z, wam.world(z, text, state), text, state)
+            action_loss = action_loss + ((pred - s.actions[idx]).pow(2) * lw).mean() / len(acted)
+        loss = world_loss + f.action_weight * action_loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        if step % 50 == 0:
+            bar.set_postfix(world=f"{float(world_loss.detach()):.4f}", action=f"{float(action_loss.detach()):.4f}")
+    wam.world.eval(), wam.inverse.eval()
+    return _joint_report(wam, sets, zs)
+
+
+@torch.no_grad()
+def _joint_report(wam: FeatureWAM, sets: list, zs: list) -> dict:
+    """Held-out figures of the first dataset (the demonstrations): the world tokens' MSE against copying the
+    present, and the chunk's MSE (normalized units) from the predicted future against the true future."""
+    s, z = sets[0], zs[0]
+    out = {"train_frames": int(sum(len(x.train_pos) for x in sets)), "held_out_frames": int(len(s.val_pos)),
+           "datasets": len(sets), "with_actions": int(sum(x.actions is not None for x in sets))}
+    if not len(s.val_pos):
+        return out
+    idx = torch.from_numpy(s.val_pos)
+    zn, text, state, target = s.batch(z, idx)
+    pred = wam.world(zn, text, state)
+    out["latent_mse"] = round(float((pred - target).pow(2).mean()), 4)
+    out["latent_mse_copy_current"] = round(float((zn - target).pow(2).mean()), 4)
+    if s.actions is not None:
+        a = s.actions[idx]
+        out["chunk_mse_normalized"] = round(float((wam.inverse(zn, pred, text, state) - a).pow(2).mean()), 4)
+        out["chunk_mse_normalized_true_future"] = round(float((wam.inverse(zn, target, text, state) - a)
+                                                              .pow(2).mean()), 4)
+        out["chunk_mse_normalized_zero"] = round(float(a.pow(2).mean()), 4)
+    return out
+
+
 def trajectory_errors(wam, ds, max_frames: int = 512, seed: int = 0, batch: int = 64) -> dict:
     """The WAM's trajectory against the dataset's recorded chunk, on up to `max_frames` seeded frames (raw units,
     steps past an episode's end masked): MSE over the chunk, over its first 2 actions, and the mean-chunk
@@ -138,6 +241,25 @@ def trajectory_errors(wam, ds, max_frames: int = 512, seed: int = 0, batch: int 
             "traj_mse_mean_chunk": round(sq_base / max(n, 1), 5)}
 
 
+def _joint_sets(wam: FeatureWAM, ds, feats, job, out: Path) -> list:
+    """The joint training's datasets: --data first (the report's held-out frames), then --extra-data (with actions),
+    then --pretrain-data (action-free: its actions, if it has any, are never read)."""
+    from worldpilot.data.reader import LeRobotDataset
+    from worldpilot.train.loader import shared_encode_frames
+
+    sets = [_Frames(wam, ds, feats, job, with_actions=True)]
+    enc = wam.policy.backbone.encoder
+    more = [(d, True) for d in job.feature.extra_data] + ([(job.pretrain_data, False)] if job.pretrain_data else [])
+    for path, with_actions in more:
+        other = LeRobotDataset(path, action_horizon=job.traj_len, key_map=job.key_map)
+        if with_actions and other.action_dim != ds.action_dim:
+            raise UserError(f"train-wam --extra-data {path}: expected action width {ds.action_dim} (as --data), "
+                             f"found {other.action_dim}")
+        f = shared_encode_frames(enc, other, out / "features", progress=not job.no_progress)
+        sets.append(_Frames(wam, other, f, job, with_actions))
+    return sets
+
+
 def run_feature(job) -> int:
     """`train-wam --kind feature` (`job`: a resolved WamRun, train/wam_command.py)."""
     from worldpilot.data.reader import LeRobotDataset
@@ -159,13 +281,16 @@ def run_feature(job) -> int:
                            state_dim=ds.state_dim, action_dim=ds.action_dim, traj_len=job.traj_len,
                            future_offset=job.future_offset, grid=policy.backbone.encoder.grid,
                            feature_channels=policy.backbone.encoder.out_channels,
-                           traj_sampling=job.feature.traj_sampling)
+                           traj_sampling=job.feature.traj_sampling, trajectory=job.feature.trajectory)
     wam = FeatureWAM(cfg, policy.cfg, normalizer)
     wam.policy.load_state_dict(policy.state_dict())
     wam.mean_chunk.copy_(torch.from_numpy(mean_chunk(ds, cfg.traj_len)))
     t1 = time.time()
     feats = shared_encode_frames(wam.policy.backbone.encoder, ds, out / "features", progress=not job.no_progress)
-    world = train_world(wam, ds, feats, job, progress=not job.no_progress)
+    if cfg.trajectory == "inverse":
+        world = train_joint(wam, _joint_sets(wam, ds, feats, job, out), job, progress=not job.no_progress)
+    else:
+        world = train_world(wam, ds, feats, job, progress=not job.no_progress)
     wam.eval().requires_grad_(False)
     report = {"kind": "feature", "world_held_out": world,
               "trajectory_in_sample": trajectory_errors(wam, ds, seed=job.seed),

@@ -273,6 +273,8 @@ def _fit(job: TrainRun, strategy, model, step_fn, loader, opt, params, ema: dict
             save(state)
         if snap and info.is_main:
             snapshot(out, state.step, snap_s)
+    if tc.steps == 0 and state.step == 0:  # `--steps 0`: the initialized policy (and its statistics) written
+        save(state)
     bar.close()
     log.close()
 

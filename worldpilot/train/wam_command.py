@@ -31,14 +31,22 @@ class FeatureOptions:
 
     encoder: str | None = setting(None, "the frozen pretrained encoder (default: the shipped WAM encoder, "
                                         "worldpilot/pretrained/tabletop_wam_encoder)", kind=str)
-    action_steps: int = setting(3500, "training steps of the action model")
+    trajectory: str = setting("policy", "where the trajectory comes from. inverse: the world model itself, inverse "
+                                        "dynamics on its own predicted future, trained jointly with the world "
+                                        "predictor on --data (+ --extra-data) with actions and --pretrain-data "
+                                        "without (a world-action model, docs/wam.md v4); policy: a separate action "
+                                        "model, a `baseline` policy trained on --data + --extra-data (v3)",
+                              choices=("policy", "inverse"))
+    action_steps: int = setting(3500, "training steps of the action model (trajectory policy)")
     extra_data: tuple[str, ...] = setting(
         (), "another demonstration dataset the action model also trains on (repeat for more; e.g. demonstrations "
             "collected with `collect --randomize visual`, the shipped WAM's broad data, docs/wam.md); the world "
             "predictor and the mean chunk use --data only", repeat=True, metavar="DATA")
     lead_weight: float = setting(8.0, "the action model's weight on its executed actions")
     lead_steps: int = setting(2, "... its first this many actions (eval's --replan-every)")
-    world_steps: int = setting(1500, "training steps of the world predictor")
+    world_steps: int | None = setting(None, "training steps of the world predictor (default: 1500; with trajectory "
+                                            "inverse, of the joint world-action training: 8000)", kind=int)
+    action_weight: float = setting(1.0, "trajectory inverse: the action loss's weight beside the world loss")
     world_lr: float = setting(1e-3)
     world_batch: int = setting(128)
     traj_sampling: str = setting("mean", "mean: the clean prediction at tau = 0 from zero noise (one call); euler: the "
@@ -46,6 +54,11 @@ class FeatureOptions:
     eval_data: str | None = setting(None, "another dataset whose frames the WAM never saw: its trajectory error there "
                                           "is the held-out figure of report.json", kind=str)
     store_dtype: str = setting("float32", "weights on disk (float16 for a shipped WAM)", choices=("float32", "float16"))
+
+    def resolved_world_steps(self, trajectory: str | None = None) -> int:
+        if self.world_steps is not None:
+            return self.world_steps
+        return 8000 if (trajectory or self.trajectory) == "inverse" else 1500
 
 
 @dataclass(frozen=True)
@@ -103,10 +116,11 @@ def run_job(job: WamRun) -> int:
     if job.kind == "feature":
         from worldpilot.train.feature_wam import run_feature
 
-        if job.pretrain_data or job.action_free:
-            raise UserError("train-wam --kind feature: its pretraining is the encoder's (pretrain-encoder --randomize "
-                             "visual), and it has no action-free variant; found --pretrain-data or --action-free, "
-                             "which are for --kind vae")
+        if job.action_free or (job.pretrain_data and job.feature.trajectory != "inverse"):
+            raise UserError("train-wam --kind feature: --pretrain-data (an action-free corpus for the world "
+                             "predictor) needs --trajectory inverse, and --action-free is for --kind vae; found "
+                             f"--pretrain-data {job.pretrain_data!r}, --action-free {job.action_free}, "
+                             f"--trajectory {job.feature.trajectory}")
         return run_feature(job)
     from worldpilot.train.vae_wam import run_vae
 

@@ -11,10 +11,13 @@ deterministically, competent enough to act alone). Reads in data-flow order:
         (token, channel) with statistics of the post-training frames (checkpoint buffers)
     Z = Z_now + Delta(Z_now, instruction, state): the predicted world tokens `future_offset` frames ahead
         (a small transformer, zero-initialized: untrained it is the copy-current baseline)
-    Ã: the action model, a World Pilot `baseline` policy on the same frozen encoder trained with the policy's
-        recipe (kicked demonstrations, lead weighting, EMA); sampled deterministically: "mean" is the head's
-        clean prediction at tau = 0 from zero noise (one head call, the conditional mean E[A | o]); "euler" the
-        whole flow from zero noise
+    Ã, trajectory "inverse" (v4, a world-action model): inverse dynamics on the world model's own prediction,
+        Ã = InverseDynamics(Z_now, Z, instruction, state), trained jointly with the world predictor (the action loss
+        reaches the predictor through Z); the predictor also learns from an action-free corpus
+    Ã, trajectory "policy" (v3): a separate action model, a World Pilot `baseline` policy on the same frozen
+        encoder trained with the policy's recipe (kicked demonstrations, lead weighting, EMA); sampled
+        deterministically: "mean" is the head's clean prediction at tau = 0 from zero noise (one head call, the
+        conditional mean E[A | o]); "euler" the whole flow from zero noise
 
 The instruction reaches both parts through the encoder's own language path (its FiLM-conditioned CNN and text
 tokens), not a bag of words. With `null_information` the same checkpoint stands for the null-information control
@@ -41,6 +44,9 @@ from worldpilot.wam.common import FORMAT, WamCheckpointError, config_from_dict, 
 KIND = "feature"
 GEOMETRY_DIM = 14  # = model.backbone.GEOMETRY_DIM
 TRAJ_SAMPLING = ("mean", "euler")
+# where Ã comes from: "policy", a separate action model (a `baseline` policy on the same encoder, v3); "inverse",
+# the world model itself (inverse dynamics on its own predicted future, trained jointly with it, v4)
+TRAJECTORY_SOURCES = ("policy", "inverse")
 
 
 @dataclass(frozen=True)
@@ -62,8 +68,14 @@ class FeatureWamConfig:
     num_steps: int = 1  # what caches record as the WAM's denoising steps (the trajectory is one head call)
     action_free: bool = False
     null_information: bool = False  # the control: Z = Z_now, Ã = the mean action chunk
+    trajectory: str = "policy"  # TRAJECTORY_SOURCES
+    inverse_width: int = 128  # the inverse-dynamics readout ("inverse" only)
+    inverse_depth: int = 3
 
     def __post_init__(self):
+        if self.trajectory not in TRAJECTORY_SOURCES:
+            raise ValueError(f"FeatureWamConfig.trajectory: expected one of {TRAJECTORY_SOURCES}, "
+                             f"found {self.trajectory!r}")
         if self.traj_sampling not in TRAJ_SAMPLING:
             raise ValueError(f"FeatureWamConfig.traj_sampling: expected one of {TRAJ_SAMPLING}, "
                              f"found {self.traj_sampling!r}")
@@ -127,6 +139,35 @@ class WorldPredictor(nn.Module):
         return z_now + self.out(x)  # (B, Nz, Cz)
 
 
+class InverseDynamics(nn.Module):
+    """Ã from the world model: (Z_now, the predicted Z, instruction, state) -> the normalized action chunk (B, K, A)
+    that takes the scene from Z_now toward Z. K learned queries read the two token sets (each with its position and
+    a now / future embedding) and the condition token through a small transformer."""
+
+    def __init__(self, cfg: FeatureWamConfig, text_width: int):
+        super().__init__()
+        w, nz = cfg.inverse_width, cfg.num_tokens
+        self.inp = nn.Linear(cfg.token_dim, w)
+        self.pos = nn.Parameter(torch.randn(nz, w) * 0.02)
+        self.when = nn.Parameter(torch.randn(2, w) * 0.02)  # now, future
+        self.queries = nn.Parameter(torch.randn(cfg.traj_len, w) * 0.02)
+        self.cond = nn.Linear(text_width + max(cfg.state_dim, 0), w)
+        layer = nn.TransformerEncoderLayer(w, cfg.heads, 2 * w, dropout=0.0, batch_first=True, norm_first=True)
+        self.blocks = nn.TransformerEncoder(layer, cfg.inverse_depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(w)
+        self.out = nn.Linear(w, cfg.action_dim)
+
+    def forward(self, z_now: torch.Tensor, z_future: torch.Tensor, text: torch.Tensor,
+                state: torch.Tensor | None) -> torch.Tensor:
+        b = z_now.shape[0]
+        cond = text if state is None else torch.cat([text, state], dim=-1)
+        now = self.inp(z_now) + self.pos + self.when[0]
+        fut = self.inp(z_future) + self.pos + self.when[1]
+        x = torch.cat([self.cond(cond)[:, None], now, fut, self.queries.expand(b, -1, -1)], dim=1)
+        k = self.queries.shape[0]
+        return self.out(self.norm(self.blocks(x))[:, -k:])  # (B, K, A) normalized action units
+
+
 def pooled_text(e) -> torch.Tensor:
     """(B, dt) the mean of the encoder's instruction token states (its language path)."""
     m = e.text_mask.unsqueeze(-1).float()
@@ -149,6 +190,8 @@ class FeatureWAM(nn.Module):
         self.cfg, self.policy_cfg, self.normalizer = cfg, policy_cfg, normalizer
         self.policy = WorldPilot(policy_cfg)
         self.world = WorldPredictor(cfg, policy_cfg.backbone.text_width)
+        if cfg.trajectory == "inverse":  # the policy then only lends its encoder (its head stays untrained, unused)
+            self.inverse = InverseDynamics(cfg, policy_cfg.backbone.text_width)
         self.register_buffer("z_mean", torch.zeros(cfg.num_tokens, cfg.token_dim))
         self.register_buffer("z_std", torch.ones(cfg.num_tokens, cfg.token_dim))
         self.register_buffer("mean_chunk", torch.zeros(cfg.traj_len, cfg.action_dim))  # raw units (the control)
@@ -186,11 +229,16 @@ class FeatureWAM(nn.Module):
         return self.world(z_now, pooled_text(e), state)
 
     # ---- the action side ----------------------------------------------------------------------------------
-    def trajectory(self, obs: Observation, e, state: torch.Tensor | None) -> torch.Tensor:
-        """(B, Tw, Aw) raw action units, deterministic (no noise is drawn)."""
+    def trajectory(self, obs: Observation, e, state: torch.Tensor | None, z_now: torch.Tensor | None = None,
+                   z_future: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, Tw, Aw) raw action units, deterministic (no noise is drawn). With trajectory "inverse" it reads the
+        world tokens now and predicted (`z_now`, `z_future`)."""
         b, cfg = obs.batch_size, self.cfg
         if cfg.null_information:
             return self.mean_chunk.expand(b, -1, -1).clone()
+        if cfg.trajectory == "inverse":
+            a = self.inverse(z_now, z_future, pooled_text(e), state)
+            return torch.from_numpy(self.normalizer.unnormalize(ACTION_KEY, a.float().cpu().numpy())).to(a.device)
         p = self.policy
         o = Observation(obs.images.to(e.features.device), obs.instruction, state, encoded=e)
         h, mask, prefix = p.context(o, WamPrior())
@@ -222,7 +270,7 @@ class FeatureWAM(nn.Module):
                              "decoded-image preset needs a VAE WAM (`worldpilot train-wam --kind vae`)")
         e, z_now, state = self.encode(obs)
         latent = self.predict_world(e, z_now, state)
-        traj = self.trajectory(obs, e, state)
+        traj = self.trajectory(obs, e, state, z_now, latent)
         return WamPrior(latent=latent.contiguous(), trajectory=traj.contiguous())
 
     def decode(self, latent: torch.Tensor):
