@@ -13,6 +13,10 @@ Two arms the demo does not train, on the demo's own evaluation plan (the same sc
   its prior cache from the shipped WAM (`train --extra-priors`), through the WAM's encoder. Against
   `baseline@matched` it asks whether steering pays once both arms have every frame the WAM learned from (the
   policy's priors on the WAM's own training frames, as Cosmos Policy's on its LIBERO demonstrations).
+  With a world-action WAM (`train-wam --trajectory inverse`, whose actions came from the demo's own demonstrations
+  and whose corpus was action-free) the WAM's action data are the demo's: both matched arms then train on the demo's
+  demonstrations alone, through the WAM's encoder (what the WAM saw beyond the policy is its encoder and the
+  action-free corpus, which no prior-free policy can learn actions from).
 - `wam-only` on every axis (the demo evaluates it unperturbed only): the WAM's own trajectory executed.
 - with `--view-swap P`, the extension rows: `full@view-swap` (the demo's `full` trained with `train --view-swap P`:
   a share P of its samples see another sample's images, the prior kept) and `baseline@view-swap`, the same
@@ -120,19 +124,24 @@ def main() -> int:
     args = p.parse_args()
     out = args.out or args.demo / "fair-fight"
     demo, pr = args.demo, preset_for("tabletop", args.preset)
+    # the WAM the demo steered by: its stage marker holds the mode (shipped, or trained in the demo)
+    stamp_file = demo / ".stages" / "wam+train+eval.json"
+    stamp = json.loads(stamp_file.read_text())["settings"] if stamp_file.exists() else {}
+    wam = PRETRAINED / "tabletop_wam" if stamp.get("wam", "shipped") == "shipped" else demo / "wam"
+    world_action = (wam / "wam.json").exists() and \
+        json.loads((wam / "wam.json").read_text())["config"].get("trajectory", "policy") == "inverse"
+    # the WAM's own action data beyond the demo's: none for a world-action WAM (its actions were the demo's)
+    extra = () if world_action else (args.wam_data / "demos", args.wam_data / "demos-rand")
     needed = [demo / "data/demos", demo / "runs/full/checkpoint", demo / "runs/wam-only/checkpoint",
-              demo / "eval/baseline/episodes.jsonl", demo / "eval/full/episodes.jsonl",
-              args.wam_data / "demos", args.wam_data / "demos-rand", WAM_ENCODER / "encoder.json"]
+              demo / "eval/baseline/episodes.jsonl", demo / "eval/full/episodes.jsonl", stamp_file,
+              *extra, WAM_ENCODER / "encoder.json"]
     missing = [str(x) for x in needed if not x.exists()]
     if missing:
         sys.exit(f"fair_fight: expected a finished demo and the WAM's build data; missing {missing} (run `make demo` "
                  "and `make pretrained-wam`, or pass --demo / --wam-data)")
-    # the WAM the demo steered by: its stage marker holds the mode (shipped, or trained in the demo)
-    stamp = json.loads((demo / ".stages" / "wam+train+eval.json").read_text())["settings"]
-    wam = PRETRAINED / "tabletop_wam" if stamp.get("wam", "shipped") == "shipped" else demo / "wam"
     st = Stages(out, tag="fair-fight")
-    base = {"demo": str(demo), "preset": args.preset, "seed": args.seed, "wam": str(wam)}
-    extra = (args.wam_data / "demos", args.wam_data / "demos-rand")
+    base = {"demo": str(demo), "preset": args.preset, "seed": args.seed, "wam": str(wam),
+            **({"world_action": True} if world_action else {})}
     extra_priors = [out / "priors" / d.name for d in extra]
     matched, full_matched = out / "runs" / "baseline@matched", out / "runs" / "full@matched"
 
