@@ -9,7 +9,8 @@ GL_STAMP := $(VENV)/.gl-ok
 DEBIAN_GL := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
-DEMO_PRESET ?= default
+# the demo's size (`demo --recipe`); DEMO_PRESET, its former name, is still read
+DEMO_RECIPE ?= $(or $(DEMO_PRESET),default)
 DEMO_OUT ?= runs/demo
 
 .PHONY: demo test test-slow install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld pretrained-wam
@@ -104,7 +105,7 @@ pretrained-wam: install
 	  export_wam('$(WAM_BUILD)/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabletop_wam_encoder')"
 
 demo: install
-	$(VENV)/bin/worldpilot demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)
+	$(VENV)/bin/worldpilot demo --recipe $(DEMO_RECIPE) --out $(DEMO_OUT)
 
 lint: install
 	$(VENV)/bin/ruff check worldpilot tests benchmarks examples

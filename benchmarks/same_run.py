@@ -3,7 +3,7 @@ with the wall times, latencies and paths left out (they differ between any two r
 
     python benchmarks/same_run.py runs/smoke-before runs/smoke-after
 
-Used to check that a refactor left behaviour unchanged: a seeded `demo --preset smoke` before and after must give
+Used to check that a refactor left behaviour unchanged: a seeded `demo --recipe smoke` before and after must give
 the same weights and the same results. Exits 1 when anything differs, naming it.
 """
 

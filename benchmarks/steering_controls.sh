@@ -2,7 +2,7 @@
 # The steering controls of issue 28 on a finished `make demo` directory (its demonstrations, prior cache and eval
 # plan), in lanes: 1 full@null-wam; 2 full@oracle-prior then wam-only on the camera / light / background axes (with
 # DROP=1 also the demo's `full` with each prior dropped at test time, `eval --drop-prior`); 3 full@view-swap (`train
-# --view-swap ${VIEW_SWAP:-0.25}`); 4 full@joint-dropout; 5 full@shuffled-prior (trained on `wam-control --kind
+# --view-swap ${VIEW_SWAP:-0.25}`); 4 full@joint-dropout; 5 full@shuffled-prior (trained on `wam-control --control
 # shuffled`'s cache, evaluated with the real WAM online); 6 full@view-swap-0.1; 7 full@view-swap-agentview
 # (`--view-swap 0.25 --view-swap-views agentview`). LANES picks them (default "1 2"; each lane is one process). Each policy is trained exactly like the demo's `full` (3,500 steps, batch 64,
 # lead weight 8, seed 0, the shipped encoder, the recipe's view swaps `--view-swap ${RECIPE_VIEW_SWAP:-0.25}`, which
@@ -29,13 +29,13 @@ evaluate() {  # NAME CHECKPOINT WAM [more eval flags]
     --replan-every 2 --episodes "$EP" --videos 0 --no-progress "$@"
 }
 lane1() {
-  [ -f "$OUT/null-wam/wam.json" ] || $WP wam-control --kind null --wam $WAM --out "$OUT/null-wam"
+  [ -f "$OUT/null-wam/wam.json" ] || $WP wam-control --control null --from-wam $WAM --out "$OUT/null-wam"
   $WP precompute --wam "$OUT/null-wam" --data "$D" --out "$OUT/priors-null" --no-progress
   train full@null-wam "$OUT/priors-null" "$OUT/null-wam"
   evaluate full@null-wam "$OUT/full@null-wam" "$OUT/null-wam"
 }
 lane2() {
-  $WP wam-control --kind oracle --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-oracle"
+  $WP wam-control --control oracle --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-oracle"
   train full@oracle-prior "$OUT/priors-oracle" $WAM
   evaluate full@oracle-prior "$OUT/full@oracle-prior" $WAM --oracle-prior
   evaluate wam-only-axes "$DEMO/runs/wam-only" $WAM --no-id --axes camera,light,background
@@ -55,7 +55,7 @@ lane3() { steered full@view-swap --view-swap "${VIEW_SWAP:-0.25}"; }
 lane4() { steered full@joint-dropout --dropout-mode joint; }
 lane5() {
   [ -f "$OUT/priors-shuffled/manifest.json" ] && grep -q '"complete": true' "$OUT/priors-shuffled/manifest.json" ||
-    $WP wam-control --kind shuffled --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-shuffled"
+    $WP wam-control --control shuffled --priors "$DEMO/priors" --data "$D" --out "$OUT/priors-shuffled"
   train full@shuffled-prior "$OUT/priors-shuffled" $WAM
   evaluate full@shuffled-prior "$OUT/full@shuffled-prior" $WAM
 }

@@ -83,7 +83,7 @@ def resume_job(data: str, out: str, tiny_dir: str, steps: int):
     from worldpilot.train.trainer import ModelOptions, TrainConfig, TrainRun
 
     return TrainRun(data=data, out=out, preset="baseline", model=ModelOptions(backbone="hf", hf_path=tiny_dir),
-                    threads=1, quiet=True, device="cpu", strategy="fsdp",
+                    threads=1, no_progress=True, device="cpu", strategy="fsdp",
                     optim=TrainConfig(steps=steps, batch_size=2, warmup=1, log_every=1, save_every=2))
 
 

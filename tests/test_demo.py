@@ -1,4 +1,4 @@
-"""`worldpilot demo --preset smoke`: the whole chain end to end, then a re-run that skips every stage."""
+"""`worldpilot demo --recipe smoke`: the whole chain end to end, then a re-run that skips every stage."""
 
 import json
 import time
@@ -9,7 +9,7 @@ from worldpilot.cli import main
 def test_demo_smoke_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     t0 = time.time()
-    assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0
+    assert main(["demo", "--recipe", "smoke", "--out", str(out)]) == 0
     first = time.time() - t0
     for name in ("baseline", "full"):
         res = json.loads((out / "eval" / name / "results.json").read_text())
@@ -35,7 +35,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert (out / "curve.png").stat().st_size > 0 and "training min" in summary
     capsys.readouterr()
     t0 = time.time()
-    assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0  # everything is skipped now
+    assert main(["demo", "--recipe", "smoke", "--out", str(out)]) == 0  # everything is skipped now
     # collect (the demonstrations), grounding set, encoder+wam+priors, train (+ baseline's eval), wam-only, eval full
     # and wam-only, the learning curve
     assert capsys.readouterr().out.count("skipped") == 8

@@ -11,13 +11,13 @@ from worldpilot.errors import UserError
 
 @pytest.mark.slow
 def test_demo_smoke_on_metaworld_from_its_shipped_encoder_reports_mt10(tmp_path, capsys):
-    """`demo --suite metaworld --preset smoke --encoder pretrained`: every stage on Metaworld from the shipped
+    """`demo --suite metaworld --recipe smoke --encoder-source pretrained`: every stage on Metaworld from the shipped
     Metaworld encoder (pretraining one on MT10 scenes: tests/test_metaworld_grounding.py; the demo's own pretraining
     stages: the tabletop's smoke demo)."""
     from worldpilot.sim.metaworld import MT10
 
     out = tmp_path / "demo-mw"
-    assert main(["demo", "--suite", "metaworld", "--preset", "smoke", "--encoder", "pretrained",
+    assert main(["demo", "--suite", "metaworld", "--recipe", "smoke", "--encoder-source", "pretrained",
                  "--out", str(out)]) == 0
     assert not (out / "encoder").exists()
     for name in ("baseline", "full"):
@@ -63,21 +63,21 @@ def test_the_metaworld_chain_with_its_own_vae_wam_from_the_shipped_encoder(tmp_p
     cmd = _eval_cmd(tmp_path, "full", preset_for("metaworld", "smoke"), wam, 2, [], "metaworld")
     assert cmd[cmd.index("--suite") + 1] == "metaworld" and cmd[cmd.index("--wam") + 1] == str(wam)
     assert cmd[cmd.index("--max-steps") + 1] == str(preset_for("metaworld", "smoke").eval_max_steps)
-    assert preset_for("metaworld", "default").wam == "train" and METAWORLD_EVAL_MAX_STEPS == 250
+    assert preset_for("metaworld", "default").wam_source == "train" and METAWORLD_EVAL_MAX_STEPS == 250
 
 
 def test_libero_presets_fit_its_envs_and_refuse_a_shipped_encoder(tmp_path, capsys, monkeypatch):
     """`demo --suite libero`: its own sizes (an env holds ~0.9 GB, so few in lockstep; its encoder trained in the
-    demo), and `--encoder pretrained` names the missing encoder before anything runs."""
+    demo), and `--encoder-source pretrained` names the missing encoder before anything runs."""
     from worldpilot.experiments.demo import preset_for
     from worldpilot.experiments.recipe import LIBERO_EVAL_MAX_STEPS
 
     for name in ("smoke", "default", "long"):
         pr = preset_for("libero", name)
-        assert pr.encoder == "train" and pr.eval_envs <= 4 and pr.curve_points == 0
+        assert pr.encoder_source == "train" and pr.eval_envs <= 4 and pr.curve_points == 0
     assert preset_for("libero", "default").demos < preset_for("libero", "long").demos
     assert LIBERO_EVAL_MAX_STEPS <= 280  # LIBERO-Object's own limit
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
     with pytest.raises(UserError, match="no encoder ships for suite 'libero'"):
-        main(["demo", "--suite", "libero", "--preset", "smoke", "--encoder", "pretrained",
+        main(["demo", "--suite", "libero", "--recipe", "smoke", "--encoder-source", "pretrained",
               "--out", str(tmp_path / "d")])

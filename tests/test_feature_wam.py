@@ -87,7 +87,7 @@ def test_null_control_carries_no_information(trained, tmp_path):
 
     ds = LeRobotDataset(trained / "demos")
     wam = load_wam(trained / "wam")
-    assert main(["wam-control", "--kind", "null", "--wam", str(trained / "wam"), "--out", str(tmp_path / "null")]) == 0
+    assert main(["wam-control", "--control", "null", "--from-wam", str(trained / "wam"), "--out", str(tmp_path / "null")]) == 0
     null = load_wam(tmp_path / "null")
     assert null.hash != wam.hash and null.cfg.null_information
     obs = samples_to_observation([ds[i] for i in (0, len(ds) // 3, len(ds) - 1)])

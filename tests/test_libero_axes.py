@@ -184,7 +184,7 @@ def test_the_demo_hands_the_style_to_its_evaluations_and_checks_it_first(tmp_pat
     assert demo._libero_axes("metaworld", None) == []
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
     with pytest.raises(UserError, match="demo: --libero-axes: expected one of.*found 'both'"):
-        main(["demo", "--suite", "libero", "--preset", "smoke", "--libero-axes", "both", "--out", str(tmp_path / "d")])
+        main(["demo", "--suite", "libero", "--recipe", "smoke", "--libero-axes", "both", "--out", str(tmp_path / "d")])
     assert not (tmp_path / "d" / "data").exists()  # nothing collected
 
 

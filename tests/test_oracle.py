@@ -45,8 +45,8 @@ def test_oracle_cache_and_eval_oracle_prior(tmp_path):
 
     root = write_full_run(tmp_path / "r")  # its tiny VAE WAM gives the latents the oracle cache keeps
     assert main(["precompute", "--wam", str(root / "wam"), "--data", str(data), "--out", str(tmp_path / "p"),
-                 "--steps", "2", "--latent-step", "2", "--no-progress"]) == 0
-    assert main(["wam-control", "--kind", "oracle", "--priors", str(tmp_path / "p"), "--data", str(data),
+                 "--wam-steps", "2", "--latent-step", "2", "--no-progress"]) == 0
+    assert main(["wam-control", "--control", "oracle", "--priors", str(tmp_path / "p"), "--data", str(data),
                  "--out", str(tmp_path / "oracle")]) == 0
     ds = LeRobotDataset(data)
     cache = PriorCache(tmp_path / "oracle", expect={"dataset_fingerprint": ds.fingerprint, "source": "oracle"})
@@ -68,7 +68,7 @@ def test_oracle_cache_and_eval_oracle_prior(tmp_path):
 
 
 def test_shuffled_cache_gives_each_frame_another_episodes_prior_of_the_same_task(tmp_path):
-    """`wam-control --kind shuffled` (the `full@shuffled-prior` control): every frame carries the cached prior of the
+    """`wam-control --control shuffled` (the `full@shuffled-prior` control): every frame carries the cached prior of the
     same frame index (clamped) of another episode of its task; nothing else of the cache changes."""
     from helpers import write_full_run
 
@@ -82,8 +82,8 @@ def test_shuffled_cache_gives_each_frame_another_episodes_prior_of_the_same_task
                  "--no-progress"]) == 0
     root = write_full_run(tmp_path / "r")
     assert main(["precompute", "--wam", str(root / "wam"), "--data", str(data), "--out", str(tmp_path / "p"),
-                 "--steps", "2", "--latent-step", "2", "--no-progress"]) == 0
-    assert main(["wam-control", "--kind", "shuffled", "--priors", str(tmp_path / "p"), "--data", str(data),
+                 "--wam-steps", "2", "--latent-step", "2", "--no-progress"]) == 0
+    assert main(["wam-control", "--control", "shuffled", "--priors", str(tmp_path / "p"), "--data", str(data),
                  "--out", str(tmp_path / "s")]) == 0
     ds = LeRobotDataset(data)
     src, out = PriorCache(tmp_path / "p"), PriorCache(tmp_path / "s", expect={"source": "shuffled"})

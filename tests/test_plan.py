@@ -70,7 +70,7 @@ def test_strategies_shard_what_they_shard():
 
 
 def test_cli_prints_the_table(tiny_dir, capsys):
-    assert main(["plan", "--preset", "full", "--backbone", tiny_dir, "--gpus", "2", "--dry-run"]) == 0
+    assert main(["plan", "--preset", "full", "--vlm", tiny_dir, "--gpus", "2", "--dry-run"]) == 0
     out = capsys.readouterr().out
     real = WorldPilot(make_config("full", backbone=dict(kind="hf", hf_path=tiny_dir)))
     total = sum(p.numel() for p in real.parameters())
@@ -80,7 +80,7 @@ def test_cli_prints_the_table(tiny_dir, capsys):
 
 
 @pytest.mark.parametrize("argv,named", [(["--gpus", "0"], "--gpus"), (["--batch-size", "0"], "--batch-size"),
-                                        (["--hours", "0"], "--hours"), (["--backbone", "/no/such/dir"], "--backbone")])
+                                        (["--hours", "0"], "--hours"), (["--vlm", "/no/such/dir"], "--vlm")])
 def test_bad_flags_are_named(argv, named, capsys):
     assert main(["plan", "--dry-run", *argv]) == 2
     err = capsys.readouterr().err

@@ -28,7 +28,7 @@ def test_shipped_encoder_loads_and_matches_the_policy_backbone():
     cfg = make_config("baseline", backbone=dict(hand_state_dim=meta["backbone"]["hand_state_dim"]))
     check_encoder_config(meta, cfg.backbone, PRETRAINED_ENCODER)  # raises when the settings drifted apart
     assert any(k.startswith("keypoint_head") for k in sd)
-    assert all(PRESETS[p].encoder == "pretrained" for p in ("default", "long"))
+    assert all(PRESETS[p].encoder_source == "pretrained" for p in ("default", "long"))
 
 
 def test_shipped_encoder_still_sees_the_current_sim():

@@ -207,7 +207,7 @@ def test_a_study_directory_resumes_whichever_grid_made_its_data(tmp_path, monkey
 
 def test_the_paper_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path, monkeypatch):
     """`paper` (second edition): `full` on the shipped feature WAM's cache, `full@null-wam` on the cache of the null control the
-    study makes from it (`wam-control --kind null`; no WAM is trained), `full@joint-dropout` with one dropout draw."""
+    study makes from it (`wam-control --control null`; no WAM is trained), `full@joint-dropout` with one dropout draw."""
     import argparse
 
     from worldpilot.experiments import study
@@ -230,20 +230,20 @@ def test_the_paper_grid_steers_by_the_shipped_wam_and_its_null_control(tmp_path,
     monkeypatch.setattr(study.Stages, "run", lambda self, name, settings, commands: ran.append((name, commands)))
     study._shared(study.Stages(tmp_path), tmp_path, list(cells), sizes, list(cells))
     made = [c for name, lanes in ran if name.startswith("wams") for lane in lanes for c in lane]
-    assert made == [["wam-control", "--kind", "null", "--wam", str(PRETRAINED_WAMS["tabletop"]), "--out",
+    assert made == [["wam-control", "--control", "null", "--from-wam", str(PRETRAINED_WAMS["tabletop"]), "--out",
                      str(tmp_path / "wam" / "null-feature")]]  # nothing trained: the shipped WAM and its control
     caches = [c for name, lanes in ran if name.startswith("priors") for lane in lanes for c in lane]
     assert sorted(c[c.index("--wam") + 1] for c in caches if c[0] == "precompute") == sorted(
         [str(PRETRAINED_WAMS["tabletop"]), str(tmp_path / "wam" / "null-feature")])
     # the oracle's training cache is the feature cache with the recorded future actions; its eval gets the expert's
     ((oracle,),) = [cmds for name, cmds in ran if name == "priors-oracle"]
-    assert oracle[:3] == ["wam-control", "--kind", "oracle"]
+    assert oracle[:3] == ["wam-control", "--control", "oracle"]
     assert oracle[oracle.index("--priors") + 1] == str(tmp_path / "priors" / "feature")
     train, ev = study._cell_commands(tmp_path, by_name["full@oracle-prior"], 0, sizes, True)
     assert train[train.index("--priors") + 1] == str(tmp_path / "priors" / "oracle") and "--oracle-prior" in ev
     # the shuffled control is derived from the same cache; its policy is evaluated with the real WAM online
     ((shuffled,),) = [cmds for name, cmds in ran if name == "priors-shuffled"]
-    assert shuffled[:3] == ["wam-control", "--kind", "shuffled"]
+    assert shuffled[:3] == ["wam-control", "--control", "shuffled"]
     train, ev = study._cell_commands(tmp_path, by_name["full@shuffled-prior"], 0, sizes, True)
     assert train[train.index("--priors") + 1] == str(tmp_path / "priors" / "shuffled")
     assert ev[ev.index("--wam") + 1] == str(PRETRAINED_WAMS["tabletop"]) and "--oracle-prior" not in ev
@@ -277,7 +277,7 @@ def test_the_metaworld_grid_collects_trains_and_evaluates_on_metaworld(tmp_path,
         next(n for n in names if n.startswith("made-wams-")))  # the control is made from the trained WAM
     (train_wam,) = [c for lane in wams for c in lane]
     assert train_wam[:3] == ["train-wam", "--data", str(tmp_path / "data/demos")] and "--pretrain-data" in train_wam
-    assert [c for lane in made for c in lane] == [["wam-control", "--kind", "null", "--wam", str(tmp_path / "wam/mw"),
+    assert [c for lane in made for c in lane] == [["wam-control", "--control", "null", "--from-wam", str(tmp_path / "wam/mw"),
                                                    "--out", str(tmp_path / "wam/mw-null")]]
     caches = [c for n, _, lanes in ran if n.startswith("priors-") for lane in lanes for c in lane]
     assert sorted(c[c.index("--wam") + 1] for c in caches) == [str(tmp_path / "wam/mw"), str(tmp_path / "wam/mw-null")]

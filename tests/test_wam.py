@@ -132,13 +132,13 @@ def test_freezing_and_checkpoint_round_trip(ds, tmp_path):
 
 
 def test_the_null_control_of_a_vae_wam_carries_no_information(ds, tmp_path):
-    """`wam-control --kind null` on a VAE WAM (the suites without a feature WAM: Metaworld's, LIBERO's): Z is its
+    """`wam-control --control null` on a VAE WAM (the suites without a feature WAM: Metaworld's, LIBERO's): Z is its
     encoding of the current frame, Ã the data's mean chunk for every scene; same shapes, a hash of its own."""
     from worldpilot.cli import main
 
     wam = random_wam(ds)
     save_wam(tmp_path / "wam", wam, step=3)
-    assert main(["wam-control", "--kind", "null", "--wam", str(tmp_path / "wam"), "--out", str(tmp_path / "null")]) == 0
+    assert main(["wam-control", "--control", "null", "--from-wam", str(tmp_path / "wam"), "--out", str(tmp_path / "null")]) == 0
     null = load_wam(tmp_path / "null")
     assert null.cfg.null_information and null.hash != load_wam(tmp_path / "wam").hash
     obs = obs_of(ds, [0, 7, 20])

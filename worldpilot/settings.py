@@ -21,23 +21,44 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from dataclasses import field
+from dataclasses import dataclass, field
 
 
 def setting(default, help: str = "", *, flag: str | None = None, choices=None, metavar: str | None = None,
             kind=None, repeat: bool = False, required: bool = False, dest_off: bool = False,
-            nargs: str | int | None = None, positional: bool = False):
+            nargs: str | int | None = None, positional: bool = False, was: str | None = None):
     """A dataclass field that is also a command-line flag: `--<name with dashes>` unless `flag`; its type from
     `kind` (any callable from the flag's text to the value, e.g. `Path` or a list parser) or the default's (a bool
     is a switch: `dest_off` makes the flag switch a True default off); `repeat`: the flag may be given several
     times (a tuple); `nargs` (argparse's: "+", "*", N): the flag takes several values (a tuple); `positional`: an
-    argument named by its place on the line (metavar: its name in the help), not a flag."""
+    argument named by its place on the line (metavar: its name in the help), not a flag; `was`: the flag's former
+    spelling in this command, which for one release answers with an error naming the new one."""
     return field(default=default, metadata={"help": help, "flag": flag, "choices": choices, "metavar": metavar,
                                             "kind": kind, "repeat": repeat, "required": required,
-                                            "dest_off": dest_off, "nargs": nargs, "positional": positional})
+                                            "dest_off": dest_off, "nargs": nargs, "positional": positional,
+                                            "was": was})
 
 
-def _add(p, f: dataclasses.Field) -> None:
+class Renamed(argparse.Action):
+    """A flag's former spelling (`setting(..., was=...)`): hidden from the help, it stops the command with an error
+    that names the new spelling (kept for one release, so that a script written for the old one says what to change)."""
+
+    def __init__(self, option_strings, dest, new: str, **kw):
+        super().__init__(option_strings, dest=argparse.SUPPRESS, nargs="?", default=argparse.SUPPRESS,
+                         help=argparse.SUPPRESS)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} was renamed {self.new} in `{parser.prog}` (the old spelling will be dropped "
+                     f"in the next release)")
+
+
+def flag_of(f: dataclasses.Field) -> str:
+    """The flag a `setting` field is spelled as on the command line."""
+    return f.metadata.get("flag") or f"--{f.name.replace('_', '-')}"
+
+
+def _add(p, f: dataclasses.Field, owner: str = "") -> None:
     md = f.metadata
     kind = md.get("kind") or (None if f.default is None else type(f.default))
     kw = {"help": md.get("help") or None}
@@ -58,9 +79,12 @@ def _add(p, f: dataclasses.Field) -> None:
     if md.get("metavar"):
         kw["metavar"] = md["metavar"]
     if md.get("positional"):
-        p.add_argument(f.name, **kw)
+        action = p.add_argument(f.name, **kw)
     else:
-        p.add_argument(md.get("flag") or f"--{f.name.replace('_', '-')}", dest=f.name, **kw)
+        action = p.add_argument(flag_of(f), dest=f.name, **kw)
+    action.owner, action.setting = owner, f  # the dataclass field declaring it (tests/test_flag_meanings.py reads it)
+    if md.get("was"):
+        p.add_argument(md["was"], action=Renamed, new=flag_of(f))
 
 
 def add_fields(p: argparse.ArgumentParser, cls, nested: dict | None = None) -> None:
@@ -72,9 +96,9 @@ def add_fields(p: argparse.ArgumentParser, cls, nested: dict | None = None) -> N
             sub, title = _nested(nested[f.name])
             group = p.add_argument_group(title) if title else p
             for g in _flags(sub):
-                _add(group, g)
+                _add(group, g, f"{sub.__qualname__}.{g.name}")
         elif _is_flag(f):
-            _add(p, f)
+            _add(p, f, f"{cls.__qualname__}.{f.name}")
 
 
 def _nested(entry) -> tuple:
@@ -112,3 +136,93 @@ def _value(args, f: dataclasses.Field):
     if f.metadata.get("repeat"):
         return tuple(v or ())
     return tuple(v) if f.metadata.get("nargs") is not None and v is not None else v
+
+
+@dataclass(frozen=True)
+class Meaning:
+    """What a flag name means in every command that has it (MEANINGS). `differs`: the commands where its default,
+    choices or parsed type are each command's own, with `why`; a flag without it has one default and one type
+    wherever it appears, and a command outside `differs` taking the flag is a new meaning to look at."""
+
+    text: str
+    differs: tuple[str, ...] = ()
+    why: str = ""
+
+
+_TRAINERS = ("train", "train-wam", "pretrain-encoder")
+
+# Every flag name that more than one command takes, and its one meaning (tests/test_flag_meanings.py checks the
+# parsers against it). A name that meant two things was renamed (`setting(..., was=...)` keeps the old spelling
+# answering with the new one for a release): precompute --steps is --wam-steps (the WAM's denoising steps, not
+# training steps), demo --preset --recipe (its size, not a policy preset), demo --encoder and --wam --encoder-source
+# and --wam-source (where they come from, not a directory), grounding-set --grid --label-grid (label cells, not a
+# study grid), wam-control --kind --control and --wam --from-wam, plan --backbone --vlm (a VLM name or directory,
+# not train's backbone kind).
+MEANINGS: dict[str, Meaning] = {
+    "--batch-size": Meaning("samples per step of the model the command trains or runs", (*_TRAINERS, "precompute",
+                            "plan"), "each command batches a different model (plan: per GPU of the run it sizes)"),
+    "--categories": Meaning("LIBERO-Plus: which perturbation categories' released instances"),
+    "--checkpoint": Meaning("the policy's RUN (or RUN/checkpoint) directory"),
+    "--data": Meaning("the LeRobot dataset directory the command reads"),
+    "--device": Meaning("where the model runs (cpu, cuda, ...)", ("train", "eval", "precompute", "serve", "serve-wam"),
+                        "train takes the GPU by itself (auto); the commands that run a trained model stay on the CPU "
+                        "unless told"),
+    "--drop-prior": Meaning("priors withheld from the policy at test time (its learned null instead)"),
+    "--encoder": Meaning("a pretrained encoder directory (`worldpilot pretrain-encoder`)"),
+    "--episodes": Meaning("how many episodes the command runs", ("collect", "eval"),
+                          "collect: in all; eval: per (axis, level)"),
+    "--extra-data": Meaning("another dataset whose frames are added to --data's (repeatable)"),
+    "--host": Meaning("the interface a server listens on"),
+    "--image-size": Meaning("the camera images' side, pixels", ("collect", "grounding-set", "pretrain-encoder",
+                            "plan"), "plan sizes a real-scale run (224 px), the others render the embedded 64 px"),
+    "--json": Meaning("also write the numbers to this JSON file"),
+    "--key-map": Meaning("a dataset's own column names mapped onto ours"),
+    "--lead-steps": Meaning("the leading actions of a chunk --lead-weight covers"),
+    "--lead-weight": Meaning("the loss weight of a chunk's leading actions", ("train", "train-wam"),
+                             "train: the paper's uniform loss (1); train-wam: its action model's (8)"),
+    "--libero-axes": Meaning("LIBERO: the seeded axes' mechanisms (official or worldpilot)"),
+    "--libero-plus-instruction": Meaning("LIBERO-Plus: which instruction an instance is given"),
+    "--libero-plus-root": Meaning("LIBERO-Plus: the released instances' directory"),
+    "--limit": Meaning("LIBERO-Plus: at most n instances of each (suite, category)"),
+    "--lr": Meaning("the peak learning rate", _TRAINERS, "each trains a different model (train-wam: its kind's)"),
+    "--no-progress": Meaning("no progress bar"),
+    "--oracle-prior": Meaning("hand the policy the expert's next actions as its trajectory prior"),
+    "--out": Meaning("the command's output directory", ("collect", "demo", "eval", "grounding-set", "import-priors",
+                     "precompute", "pretrain-encoder", "study", "train", "train-wam", "wam-control"),
+                     "demo and study have one under runs/, the others ask for it"),
+    "--port": Meaning("the port a server listens on", ("serve", "serve-wam"),
+                      "a policy server and its WAM server run side by side on one host"),
+    "--preset": Meaning("the policy's ablation preset (docs/design.md §3)", ("train", "plan"),
+                        "plan sizes the authors' release (full@release) by default"),
+    "--prior-every": Meaning("ask the WAM for priors every n decisions, reusing them between"),
+    "--prior-feature-trigger": Meaning("with reuse: ask the WAM again when the policy's features moved this far"),
+    "--prior-trigger": Meaning("with reuse: ask the WAM again when the robot state moved this far"),
+    "--priors": Meaning("a prior cache directory (`worldpilot precompute`)"),
+    "--randomize": Meaning("collect's visual randomization (appearance or visual)"),
+    "--resume": Meaning("continue a killed or finished-early run in --out"),
+    "--save-every": Meaning("steps between resumable saves", _TRAINERS, "each trains a different model"),
+    "--scenes": Meaning("labelled scenes in the grounding set"),
+    "--seed": Meaning("the seed of what the command draws"),
+    "--seeds": Meaning("the seeds the command repeats its work at, comma-separated", ("eval", "study"),
+                       "eval: its scenes' base seeds, (0,); study: its cells' policy seeds, the grid's by default "
+                       "(parsed by the study, which names a bad one)"),
+    "--shard-size": Meaning("frames per shard of a prior cache"),
+    "--size": Meaning("the model size of what the command trains"),
+    "--steps": Meaning("optimizer steps of the model the command trains", (*_TRAINERS, "plan"),
+                       "each trains a different model (plan: the steps of the run it sizes)"),
+    "--strategy": Meaning("how training is spread over GPUs", ("train", "plan"),
+                          "plan also sizes the release's DeepSpeed ZeRO-2, which train does not run, and sizes FSDP "
+                          "by default"),
+    "--suite": Meaning("the benchmark", ("collect", "demo", "eval", "grounding-set", "pretrain-encoder"),
+                       "libero-plus only where its released instances are read (collect, eval)"),
+    "--suites": Meaning("LIBERO-Plus: which LIBERO suites' instances"),
+    "--tasks": Meaning("comma-separated task names (default: all)"),
+    "--threads": Meaning("torch CPU threads (0: torch's default)", ("eval", "precompute", "pretrain-encoder",
+                         "serve", "serve-wam", "train", "train-wam"),
+                         "eval's are per rollout worker (two by default): 1 keeps them off each other's cores"),
+    "--wam": Meaning("the WAM: a WAM directory, or where a WAM is used (not served) also ws://HOST:PORT of "
+                     "`worldpilot serve-wam` or a cosmos-bridge:// address"),
+    "--wam-stop-step": Meaning("run only the WAM's first k denoising steps"),
+    "--workers": Meaning("processes the command's work is spread over", ("collect", "eval", "grounding-set",
+                         "pretrain-encoder"), "collect runs its episodes in this process unless told; the others use two"),
+}

@@ -7,8 +7,8 @@ paired difference, per-task success and `wam-only` (the WAM's own trajectory exe
 
 The encoder is the analogue of the paper's pretrained VLM: by default the demo starts from the one shipped in
 `worldpilot/pretrained/tabletop_encoder` (built by `make pretrained-encoder`, docs/encoder.md), as a VLA
-starts from downloaded VLM weights; `--encoder train` renders the grounding set and pretrains it inside the
-demo instead (the smoke preset does, on a tiny set). Two lanes share the two cores: the WAM's prior cache and
+starts from downloaded VLM weights; `--encoder-source train` renders the grounding set and pretrains it inside the
+demo instead (the smoke recipe does, on a tiny set). Two lanes share the two cores: the WAM's prior cache and
 the policies that need priors on one, the prior-free policies (`baseline`) on the other, each trained and then
 evaluated on one worker (a steered policy's first half of episodes there, the second half after the lanes on both
 cores, the halves then merged).
@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from worldpilot.errors import UserError
@@ -43,16 +43,16 @@ __all__ = ["PRESETS", "PRETRAINED_ENCODER", "PRETRAINED_ENCODERS", "PRETRAINED_W
 
 PRESETS = {
     # <= 3 minutes: every stage runs end to end on tiny amounts; the numbers mean nothing
-    "smoke": Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
+    "smoke": Recipe(demos=8, corpus=4, wam_train_steps=20, policy_steps=30, batch_size=8, eval_episodes=1,
                         videos=1, eval_max_steps=15, scenes=600, encoder_steps=20, wam_only_episodes=1,
-                        encoder="train", curve_points=2, curve_episodes=1),
+                        encoder_source="train", curve_points=2, curve_episodes=1),
     # <= 30 minutes on a 2-core CPU (from the shipped encoder). The paper's recipe: no view swaps (`train
     # --view-swap`, an extension the prior-free arms never got; docs/protocol.md)
-    "default": Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64,
+    "default": Recipe(demos=490, corpus=80, wam_train_steps=1900, policy_steps=3500, batch_size=64,
                           eval_episodes=20),
-    # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations, ~3x the steps (with --encoder train also
-    # the shipped encoder's grounding set and steps)
-    "long": Recipe(demos=980, corpus=160, wam_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
+    # the longer recipe (<= 2 h on a 2-core CPU): twice the demonstrations, ~3x the steps (with --encoder-source train
+    # also the shipped encoder's grounding set and steps)
+    "long": Recipe(demos=980, corpus=160, wam_train_steps=4000, policy_steps=12000, batch_size=64, eval_episodes=20,
                        scenes=100000, encoder_steps=6000, curve_points=6),
 }
 
@@ -63,7 +63,8 @@ PRESETS = {
 # 37 (docs/metaworld.md). The other presets only evaluate fewer episodes
 # (no view swaps: they were measured with the tabletop's shipped WAM only, not with the VAE WAM these suites train)
 METAWORLD_PRESETS = {name: replace(pr, eval_episodes=min(pr.eval_episodes, 6),
-                                   wam_only_episodes=min(pr.wam_only_episodes, 6), wam="train", view_swap=0.0)
+                                   wam_only_episodes=min(pr.wam_only_episodes, 6), wam_source="train",
+                                   view_swap=0.0)
                      for name, pr in PRESETS.items()}
 METAWORLD_PRESETS["default"] = replace(METAWORLD_PRESETS["default"], demos=350, policy_steps=2500)
 # Metaworld's smoke run checks the chain on its suite; the learning curve is the same code as the tabletop's (tested
@@ -81,13 +82,13 @@ METAWORLD_PRESETS["smoke"] = replace(METAWORLD_PRESETS["smoke"], scenes=600, cur
 # the episodes
 LIBERO_PRESETS = {
     "smoke": replace(PRESETS["smoke"], demos=4, corpus=2, scenes=200, eval_max_steps=10, curve_points=0, eval_envs=3,
-                     wam="train", view_swap=0.0),
-    "default": Recipe(demos=100, corpus=20, wam_steps=1500, policy_steps=1200, batch_size=64, eval_episodes=1,
-                          eval_envs=3, wam_only_episodes=1, videos=2, scenes=2400, encoder_steps=1500,
-                          encoder="train", wam="train"),
-    "long": Recipe(demos=200, corpus=40, wam_steps=3000, policy_steps=4000, batch_size=64, eval_episodes=4,
-                       eval_envs=3, wam_only_episodes=4, videos=2, scenes=4000, encoder_steps=3000, encoder="train",
-                       wam="train"),
+                     wam_source="train", view_swap=0.0),
+    "default": Recipe(demos=100, corpus=20, wam_train_steps=1500, policy_steps=1200, batch_size=64,
+                      eval_episodes=1, eval_envs=3, wam_only_episodes=1, videos=2, scenes=2400, encoder_steps=1500,
+                      encoder_source="train", wam_source="train"),
+    "long": Recipe(demos=200, corpus=40, wam_train_steps=3000, policy_steps=4000, batch_size=64, eval_episodes=4,
+                   eval_envs=3, wam_only_episodes=4, videos=2, scenes=4000, encoder_steps=3000, encoder_source="train",
+                   wam_source="train"),
 }
 
 
@@ -99,25 +100,28 @@ def preset_for(suite: str, name: str) -> Recipe:
 class DemoRun:
     """One `worldpilot demo` run; its flags are derived from these fields (worldpilot/settings.py)."""
 
-    preset: str = setting("default", "demo size", choices=sorted(PRESETS))
+    recipe: str = setting("default", "the demo's size: its data, training and evaluation budget (smoke: minutes, "
+                                     "the numbers mean nothing)", choices=sorted(PRESETS), was="--preset")
     out: str = setting("runs/demo", "output directory (re-use it to resume or skip stages)")
     policies: str = setting("baseline,full", "presets to train and compare")
     seed: int = setting(0)
     suite: str = setting("tabletop", "benchmark: the embedded tabletop, Metaworld's MT10 (its own shipped encoder and "
                                      "sizes, docs/metaworld.md) or LIBERO-Object (the `libero` extra; its encoder "
                                      "pretrained in the demo, docs/libero.md)", choices=("tabletop", "metaworld", "libero"))
-    encoder: str | None = setting(None, "start from the suite's shipped pretrained encoder, or render the suite's "
-                                        "grounding set and pretrain one inside the demo (about 20 more minutes on 2 "
-                                        "cores); default: the preset's (smoke, and every LIBERO preset: train)",
-                                  kind=str, choices=("pretrained", "train"))
+    encoder_source: str | None = setting(None, "start from the suite's shipped pretrained encoder, or render the "
+                                               "suite's grounding set and pretrain one inside the demo (about 20 more "
+                                               "minutes on 2 cores); default: the recipe's (smoke, and every LIBERO "
+                                               "recipe: train)", kind=str, choices=("pretrained", "train"),
+                                         was="--encoder")
     libero_axes: str | None = setting(None, "--suite libero: the seeded axes' mechanisms its evaluations use, as `eval "
                                             "--libero-axes` (official, LIBERO-Plus's own, by default; worldpilot: the "
                                             "earlier ones, which docs/libero.md's demo figures were measured with)",
                                       kind=str, metavar="official|worldpilot")
-    wam: str | None = setting(None, "steer by the suite's shipped feature WAM (the tabletop's, `make pretrained-wam`), "
-                                    "or train the VAE WAM inside the demo on its demonstrations and randomized corpus; "
-                                    "default: shipped where one ships (the tabletop), else train",
-                              kind=str, choices=("shipped", "train"))
+    wam_source: str | None = setting(None, "steer by the suite's shipped feature WAM (the tabletop's, `make "
+                                           "pretrained-wam`), or train the VAE WAM inside the demo on its "
+                                           "demonstrations and randomized corpus; default: shipped where one ships "
+                                           "(the tabletop), else train", kind=str, choices=("shipped", "train"),
+                                     was="--wam")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -149,7 +153,7 @@ def _encoder(st: Stages, pr: Recipe, mode: str, out: Path, seed: int, wam_lane: 
             make = "pretrained-encoder" + ("" if suite == "tabletop" else f"-{suite}")
             raise UserError(f"demo: the shipped encoder in {shipped} is missing or damaged (encoder.json "
                              f"unreadable, or encoder.safetensors' sha256 differs from it); rebuild it with "
-                             f"`make {make}` or run the demo with --encoder train")
+                             f"`make {make}` or run the demo with --encoder-source train")
         return shipped
     enc = out / "encoder"
     enc_cmd = ["pretrain-encoder", "--suite", suite, "--out", str(enc), "--scenes", str(pr.scenes),
@@ -157,7 +161,7 @@ def _encoder(st: Stages, pr: Recipe, mode: str, out: Path, seed: int, wam_lane: 
     st.run("grounding-set", {"scenes": pr.scenes, "seed": seed},
            [[*enc_cmd, "--steps", "0", "--workers", "2"]])  # --steps 0: render the set only, on both cores
     st.run("encoder+wam+priors", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps,
-                                  "wam_steps": pr.wam_steps, "seed": seed},
+                                  "wam_steps": pr.wam_train_steps, "seed": seed},
            [[*enc_cmd, "--workers", "1"], wam_lane])
     return enc
 
@@ -168,8 +172,8 @@ def _shipped_wam(suite: str) -> Path:
 
     shipped = PRETRAINED_WAMS.get(suite)
     if shipped is None:
-        raise UserError(f"demo: --wam shipped: no WAM ships for suite {suite!r} (only for {sorted(PRETRAINED_WAMS)}); "
-                         "run it with --wam train")
+        raise UserError(f"demo: --wam-source shipped: no WAM ships for suite {suite!r} (only for "
+                         f"{sorted(PRETRAINED_WAMS)}); run it with --wam-source train")
     try:
         ok = matches_sha256(shipped / "model.safetensors", json.loads((shipped / "wam.json").read_text())["hash"])
     except (OSError, ValueError, KeyError, TypeError):
@@ -177,7 +181,7 @@ def _shipped_wam(suite: str) -> Path:
     if not ok:
         raise UserError(f"demo: the shipped WAM in {shipped} is missing or damaged (wam.json unreadable, or "
                          "model.safetensors' sha256 differs from it); rebuild it with `make pretrained-wam` or run the "
-                         "demo with --wam train")
+                         "demo with --wam-source train")
     return shipped
 
 
@@ -241,28 +245,28 @@ def _collect(st: Stages, pr: Recipe, args, demos: Path, corpus: Path, tag: dict,
 
 def run(args) -> int:
     args = from_args(args, DemoRun)  # a parsed command line, or a DemoRun
-    pr = preset_for(args.suite, args.preset)
+    pr = preset_for(args.suite, args.recipe)
     out = Path(args.out)
     st = Stages(out)
     policies = [p for p in args.policies.split(",") if p]
     demos, corpus, wam, priors = out / "data/demos", out / "data/corpus", out / "wam", out / "priors"
     t_start = time.time()
-    mode = args.encoder or pr.encoder
+    mode = args.encoder_source or pr.encoder_source
     if mode == "pretrained" and args.suite not in PRETRAINED_ENCODERS:  # before anything runs
-        raise UserError(f"demo: --encoder pretrained: no encoder ships for suite {args.suite!r} (only for "
-                         f"{sorted(PRETRAINED_ENCODERS)}); run it with --encoder train")
+        raise UserError(f"demo: --encoder-source pretrained: no encoder ships for suite {args.suite!r} (only for "
+                         f"{sorted(PRETRAINED_ENCODERS)}); run it with --encoder-source train")
     tag = {} if args.suite == "tabletop" else {"suite": args.suite}
-    wam_mode = args.wam or pr.wam
+    wam_mode = args.wam_source or pr.wam_source
     if wam_mode == "shipped":
         wam = _shipped_wam(args.suite)
     axes = _libero_axes(args.suite, args.libero_axes)  # before anything runs
-    base = {"preset": args.preset, "seed": args.seed, **asdict(pr), "encoder": mode, "wam": wam_mode, **tag,
+    base = {"preset": args.recipe, "seed": args.seed, **pr.record(), "encoder": mode, "wam": wam_mode, **tag,
             **({"libero_axes": axes[1]} if axes else {})}
     _collect(st, pr, args, demos, corpus, tag, wam_mode)
     resume_wam = ["--resume"] if (wam / "train_state").exists() else []
     wam_lane = [] if wam_mode == "shipped" else [
         ["train-wam", "--kind", "vae", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
-         "--steps", str(pr.wam_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam]]
+         "--steps", str(pr.wam_train_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam]]
     wam_lane.append(["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)])
     enc = _encoder(st, pr, mode, out, args.seed, wam_lane, args.suite)
     if mode == "train":
@@ -291,7 +295,7 @@ def run(args) -> int:
 
     if pr.curve_points:
         _curve(st, out, pr, policies, wam, base, args.suite)
-    summary = _summary(out, policies, args.preset, st.timings, time.time() - t_start, enc, wam)
+    summary = _summary(out, policies, args.recipe, st.timings, time.time() - t_start, enc, wam)
     (out / "summary.md").write_text(summary)
     print("\n" + summary)
     print(f"files: {out}/summary.md, {out}/eval/<preset>/(results.json, table.md, *.png, videos/), "

@@ -1,11 +1,11 @@
 """`worldpilot plan`: what a real-scale training run needs, from the model built on the meta device (nothing allocated).
 
-    worldpilot plan --preset full@release --backbone qwen3-vl-4b --gpus 8 --dry-run
+    worldpilot plan --preset full@release --vlm qwen3-vl-4b --gpus 8 --dry-run
 
 The policy is built as `worldpilot train` builds it (`make_config(preset)` with an `hf` backbone, `WorldPilot`), but
 under `torch.device("meta")` and with the VLM made from its config alone (`MetaVLM`: the same `vlm` module tree as
 `HFBackbone`, no tokenizer, no weights): `qwen3-vl-4b` is Qwen3-VL-4B-Instruct's published config.json, written
-below (there is no hub access), or `--backbone DIR` reads DIR/config.json only. Printed, per GPU where it says so:
+below (there is no hub access), or `--vlm DIR` reads DIR/config.json only. Printed, per GPU where it says so:
 
 - parameters: total, trainable, and per part (backbone, steering = Latent + Action Steering, head);
 - state bytes, as docs/scale.md counts them: float32 master weights (4 B/param), the bfloat16 compute copy (2 B, with
@@ -69,8 +69,9 @@ class PlanError(UserError):
 class PlanRun:
     preset: str = setting("full@release", "preset or variant (docs/design.md §3)",
                           choices=tuple(sorted(PRESETS)) + tuple(sorted(VARIANTS)))
-    backbone: str = setting("qwen3-vl-4b", "the VLM: qwen3-vl-4b (its published config, built in) or a local model "
-                                           "directory, of which only config.json is read", metavar="NAME|DIR")
+    vlm: str = setting("qwen3-vl-4b", "the VLM: qwen3-vl-4b (its published config, built in) or a local model "
+                                      "directory, of which only config.json is read", metavar="NAME|DIR",
+                       was="--backbone")
     gpus: int = setting(8, "GPUs the run is spread over")
     strategy: str = setting("fsdp", "fsdp: weights, gradients and AdamW moments sharded over --gpus; zero2 (the "
                                     "release's DeepSpeed ZeRO-2): gradients and moments sharded; ddp: nothing "
@@ -91,7 +92,7 @@ class PlanRun:
                                              dest_off=True)
     dry_run: bool = setting(False, "build on the meta device and print the plan (the only mode: plan never "
                                    "allocates weights or runs a step)")
-    json: str | None = setting(None, "also write the numbers to this JSON file", kind=str, metavar="FILE")
+    json: Path | None = setting(None, "also write the numbers to this JSON file", kind=Path, metavar="FILE")
 
     def __post_init__(self):
         for name in ("gpus", "batch_size", "views", "image_size", "steps"):
@@ -114,11 +115,11 @@ def vlm_config(backbone: str):
         return Qwen3VLConfig(**copy.deepcopy(KNOWN_BACKBONES[backbone]))
     path = Path(backbone)
     if not (path / "config.json").is_file():
-        raise PlanError(f"plan: --backbone: expected one of {sorted(KNOWN_BACKBONES)} or a model directory with a "
+        raise PlanError(f"plan: --vlm: expected one of {sorted(KNOWN_BACKBONES)} or a model directory with a "
                         f"config.json, found {backbone!r}")
     config = AutoConfig.from_pretrained(path, local_files_only=True)
     if config.model_type not in QWEN_VL_TYPES:
-        raise PlanError(f"plan: --backbone: model_type {config.model_type!r} in {str(path)!r} is not supported "
+        raise PlanError(f"plan: --vlm: model_type {config.model_type!r} in {str(path)!r} is not supported "
                         f"(supported: {QWEN_VL_TYPES})")
     return config
 
@@ -227,15 +228,15 @@ def activation_estimate(cfg: ModelConfig, config, job: PlanRun, seq: int) -> dic
 
 def make_plan(job: PlanRun) -> dict:
     """Everything `plan` prints, as numbers."""
-    config = vlm_config(job.backbone)
-    cfg = plan_config(job.preset, job.backbone)
+    config = vlm_config(job.vlm)
+    cfg = plan_config(job.preset, job.vlm)
     model = build_meta(cfg, config)
     meta = all(p.is_meta for p in model.parameters())
     counts = parameter_counts(model)
     seq = sequence_length(job, config)
     tokens = job.steps * job.batch_size * seq
     seconds = job.hours * 3600
-    return {"preset": job.preset, "backbone": job.backbone, "gpus": job.gpus, "strategy": job.strategy,
+    return {"preset": job.preset, "backbone": job.vlm, "gpus": job.gpus, "strategy": job.strategy,
             "dtype": job.dtype, "batch_size": job.batch_size, "seq_len": seq, "steps": job.steps, "hours": job.hours,
             "meta": meta, "parameters": counts, "state_bytes_per_gpu": state_bytes(counts, job),
             "activation_bytes_per_gpu": activation_estimate(cfg, config, job, seq),

@@ -7,7 +7,7 @@ weight, the replan interval, ...) is written once and reaches both the same way.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
@@ -32,7 +32,8 @@ class Recipe:
 
     demos: int  # expert demonstrations (the VLA's and the WAM's action post-training data)
     corpus: int  # visually randomized action-free episodes (the VAE WAM's "video pretraining")
-    wam_steps: int  # a WAM trained in the run: total over its three phases (VAE, pretraining, action post-training)
+    # a WAM trained in the run: its training steps, in all over its three phases (VAE, pretraining, action post-training)
+    wam_train_steps: int
     policy_steps: int
     batch_size: int
     eval_episodes: int  # per (axis, level); the unperturbed group gets 5x
@@ -54,17 +55,29 @@ class Recipe:
     videos: int = 4
     lr: float = 5e-4
     eval_max_steps: int | None = None  # cap on episode length (smoke only: untrained policies run to the limit)
-    scenes: int = 40000  # grounding set for an encoder pretrained in the run (demo --encoder train, a study cell's)
+    # grounding set for an encoder pretrained in the run (demo --encoder-source train, a study cell's)
+    scenes: int = 40000
     encoder_steps: int = 2500  # ... and its steps
     wam_only_episodes: int = 14  # demo: per level of the unperturbed group (x 5 levels)
-    encoder: str = "pretrained"  # demo: "pretrained" starts from PRETRAINED_ENCODER; "train" pretrains it in the demo
-    # demo: "shipped" steers by the suite's shipped feature WAM (PRETRAINED_WAMS); "train" trains the VAE WAM in the
-    # demo on its demonstrations and randomized corpus (the suites without a shipped WAM)
-    wam: str = "shipped"
+    # demo (--encoder-source): "pretrained" starts from PRETRAINED_ENCODER; "train" pretrains it in the demo
+    encoder_source: str = "pretrained"
+    # demo (--wam-source): "shipped" steers by the suite's shipped feature WAM (PRETRAINED_WAMS); "train" trains the
+    # VAE WAM in the demo on its demonstrations and randomized corpus (the suites without a shipped WAM)
+    wam_source: str = "shipped"
     # demo: the learning curve, snapshots of each policy at this many evenly spaced steps (`train --snapshot-every`),
     # each evaluated unperturbed on curve_episodes per level (x 5 levels); 0 = none
     curve_points: int = 0
     curve_episodes: int = 14
+
+    def record(self) -> dict:
+        """The recipe as the demo's and the study's stage records (and study.json's "sizes") hold it: under the
+        names those were first written with (RECORD_KEYS), so that a finished stage still resumes as done."""
+        return {RECORD_KEYS.get(k, k): v for k, v in asdict(self).items()}
+
+
+# a Recipe field -> its key in the records written before it was renamed (a WAM's training steps were `wam_steps`,
+# the name the checkpoint gives the WAM's denoising steps)
+RECORD_KEYS = {"wam_train_steps": "wam_steps", "encoder_source": "encoder", "wam_source": "wam"}
 
 
 def train_command(r: Recipe, preset: str, data: Path | str, out: Path | str, seed: int, *,

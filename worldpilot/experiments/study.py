@@ -31,7 +31,7 @@ import os
 import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 from worldpilot.errors import UserError
@@ -71,13 +71,13 @@ class Cell:
 PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("main", 3, False),
           "action-free": ("action-free", 5, False), "action-free-pretrain": ("action-free-pretrain", 5, False),
           "demos-only": ("demos-only", 5, False),
-          # the shipped feature WAM (`make demo`'s) and its null-information control (`wam-control --kind null`)
+          # the shipped feature WAM (`make demo`'s) and its null-information control (`wam-control --control null`)
           "feature": ("feature", 1, False), "null-feature": ("null-feature", 1, False),
           "oracle": ("feature", 1, False), "shuffled": ("feature", 1, False),  # derived (DERIVED_PRIORS)
           # Metaworld's grid: the VAE WAM its demo trains, and that WAM's null-information control
           "mw": ("mw", 5, False), "mw-null": ("mw-null", 5, False)}
-# caches made from another one: name -> the cache it copies (`wam-control --kind oracle`: the recorded future actions
-# as the trajectory, the latents kept; `--kind shuffled`: every frame's prior from another episode of its task)
+# caches made from another one: name -> the cache it copies (`wam-control --control oracle`: the recorded future actions
+# as the trajectory, the latents kept; `--control shuffled`: every frame's prior from another episode of its task)
 DERIVED_PRIORS = {"oracle": "feature", "shuffled": "feature"}
 # WAMs: name -> train-wam options beyond data, steps and seed ("CORPUS": the randomized corpus)
 # (the first edition's VAE WAMs; the feature WAM that `make demo` ships is the second edition's, issue 29)
@@ -87,8 +87,9 @@ WAMS = {"main": ["--kind", "vae", "--pretrain-data", "CORPUS"],
         "demos-only": ["--kind", "vae"],
         "mw": ["--kind", "vae", "--pretrain-data", "CORPUS"]}
 # WAMs that are not trained here: the shipped one, and controls made from it (name -> the command's flags)
-MADE_WAMS = {"feature": None, "null-feature": ["wam-control", "--kind", "null", "--wam", "SHIPPED"],
-             "mw-null": ["wam-control", "--kind", "null", "--wam", "WAM:mw"]}  # WAM:<name>: one trained here first
+MADE_WAMS = {"feature": None, "null-feature": ["wam-control", "--control", "null", "--from-wam", "SHIPPED"],
+             # WAM:<name>: one trained here first
+             "mw-null": ["wam-control", "--control", "null", "--from-wam", "WAM:mw"]}
 # encoders the study pretrains: name -> pretrain-encoder options beyond sizes and seed (the shipped one is the default)
 ENCODERS = {"appearance": ["--randomize", "appearance"]}
 
@@ -143,15 +144,15 @@ METAWORLD_CELLS = (
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
-PAPER_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
-# the demo's recipe (`demo --preset default`) at half its evaluation: 10 episodes per (axis, level), 50
+PAPER_SIZES = Recipe(demos=490, corpus=80, wam_train_steps=1900, policy_steps=1500, batch_size=64, eval_episodes=5)
+# the demo's recipe (`demo --recipe default`) at half its evaluation: 10 episodes per (axis, level), 50
 # unperturbed, 400 a cell, so three seeds pool 1,200 a row; 20 would double the evaluation, the larger part of a
 # cell's ~50 core-minutes (docs/study.md)
-PAPER2_SIZES = Recipe(demos=490, corpus=80, wam_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=10,
+PAPER2_SIZES = Recipe(demos=490, corpus=80, wam_train_steps=1900, policy_steps=3500, batch_size=64, eval_episodes=10,
                       view_swap=0.25)
 # `demo --suite metaworld`'s default: 350 demonstrations (35 per MT10 task), 2,500 policy steps, 6 episodes per
 # (axis, level), no kicks (the tabletop expert's)
-METAWORLD_SIZES = Recipe(demos=350, corpus=80, wam_steps=1900, policy_steps=2500, batch_size=64, eval_episodes=6,
+METAWORLD_SIZES = Recipe(demos=350, corpus=80, wam_train_steps=1900, policy_steps=2500, batch_size=64, eval_episodes=6,
                          kick=0.0)
 
 
@@ -174,7 +175,7 @@ class Grid:
 GRIDS: dict[str, Grid] = {
     # the paper grid's chain at toy sizes (the shipped feature WAM steers, as there); episodes stop after 3 decisions
     "smoke": Grid((Cell("baseline", "baseline", None), Cell("full", "full", FEATURE)), (0,),
-                  Recipe(demos=8, corpus=4, wam_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
+                  Recipe(demos=8, corpus=4, wam_train_steps=20, policy_steps=20, batch_size=8, eval_episodes=1,
                          eval_max_steps=6)),
     "paper": Grid(PAPER2_CELLS, (0, 1, 2), PAPER2_SIZES),
     "paper-v1": Grid(PAPER_CELLS, (0, 1), PAPER_SIZES, scenes_per_seed=False),
@@ -265,7 +266,8 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
             continue
         if not (wdir / "report.json").exists():
             resume = ["--resume"] if (wdir / "train_state").exists() else []
-            train.append((1.0, ["train-wam", "--data", str(demos), "--out", str(wdir), "--steps", str(sz.wam_steps),
+            train.append((1.0, ["train-wam", "--data", str(demos), "--out", str(wdir), "--steps",
+                                str(sz.wam_train_steps),
                                 "--seed", "0", "--threads", "1", "--no-progress",
                                 *[str(corpus) if x == "CORPUS" else x for x in WAMS[w]], *resume]))
     caches = []
@@ -282,8 +284,8 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
             _balanced(st, name, sz, jobs)
     for p in [p for p in priors if p in DERIVED_PRIORS and not _complete(out / "priors" / p)]:
         st.run(f"priors-{p}", {"from": DERIVED_PRIORS[p]},
-               [["wam-control", "--kind", p, "--priors", str(out / "priors" / DERIVED_PRIORS[p]), "--data", str(demos),
-                 "--out", str(out / "priors" / p)]])
+               [["wam-control", "--control", p, "--priors", str(out / "priors" / DERIVED_PRIORS[p]), "--data",
+                 str(demos), "--out", str(out / "priors" / p)]])
 
 
 def _balanced(st: Stages, name: str, sz: Recipe, jobs: list[tuple[float, list[str]]]) -> None:
@@ -298,7 +300,7 @@ def _balanced(st: Stages, name: str, sz: Recipe, jobs: list[tuple[float, list[st
     lanes = [ln for ln in lanes if ln]
     todo = [c for ln in lanes for c in ln]
     tag = hashlib.sha1(json.dumps(todo).encode()).hexdigest()[:8]
-    st.run(f"{name}-{tag}", {"wam_steps": sz.wam_steps, "run": todo}, lanes)
+    st.run(f"{name}-{tag}", {"wam_steps": sz.wam_train_steps, "run": todo}, lanes)
 
 
 def _complete(cache: Path) -> bool:
@@ -486,7 +488,7 @@ def run(args) -> int:
     runs = history(out, t0, len(todo), len(plan))
     # the wall time of the invocations that ran anything (a killed study and its resumption add up)
     spent = round(sum(h["seconds"] for h in runs if h.get("cells_run", 1)), 1)
-    meta = {"grid": args.grid, "sizes": asdict(sz), "seconds": spent, "history": runs}
+    meta = {"grid": args.grid, "sizes": sz.record(), "seconds": spent, "history": runs}
     write_report(out, list(cells), list(seeds), meta)
     print(f"[study] wrote {out / 'study.md'} and {out / 'study.json'}")
     if args.results:

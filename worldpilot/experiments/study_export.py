@@ -209,12 +209,10 @@ def export(out: Path, dest: Path, cells: list, seeds: list[int], meta: dict, com
 
 def report_only(out: Path, grid: str, cells: list, seeds: list[int], sizes) -> int:
     """Rewrite the report of `out` (a study or an exported directory) from its cells; run nothing."""
-    from dataclasses import asdict
-
     if not (out / "cells").is_dir():
         raise UserError(f"study --report-only: {out / 'cells'} not found; --out must be a study directory or one "
                          "exported with --results")
-    meta = {"grid": grid, "sizes": asdict(sizes)}
+    meta = {"grid": grid, "sizes": sizes.record()}
     for name in ("run.json", "history.json"):
         if (out / name).is_file():
             rec = json.loads((out / name).read_text())

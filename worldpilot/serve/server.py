@@ -363,7 +363,7 @@ class ServeRun:
                                             "openpi: a text frame, which openpi's client raises as an exception (the "
                                             "connection stays open)", choices=ERROR_MODES)
     device: str = setting("cpu", "torch device for the policy (cpu, cuda, cuda:1, auto)")
-    torch_threads: int | None = setting(None, "torch CPU threads (None: torch's choice)", kind=int, flag="--threads")
+    threads: int = setting(0, "torch CPU threads (0: torch's default)")
     prior: PriorPlan = field(default_factory=PriorPlan)  # how the policy gets its WAM priors (--prior-every, ...)
     prior_async: bool = setting(False, "run the WAM beside the policy: each request uses its connection's freshest "
                                        "finished prior and starts the next (a connection's first request waits); "
@@ -380,10 +380,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     job = from_args(args, ServeRun, NESTED)  # a parsed command line, or a ServeRun
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if job.torch_threads:
+    if job.threads:
         import torch
 
-        torch.set_num_threads(job.torch_threads)
+        torch.set_num_threads(job.threads)
     from worldpilot.runtime.policy import Policy, resolve_device
 
     policy = Policy.from_checkpoint(job.checkpoint, wam_dir=job.wam, device=resolve_device(job.device),

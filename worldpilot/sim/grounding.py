@@ -305,8 +305,8 @@ class GroundingRun:
     scenes: int = setting(60000, "labelled scenes (>= 200)")
     seed: int = setting(0)
     image_size: int = setting(64, "camera resolution (square)")
-    grid: int | None = setting(None, "label cells per side (default: image size / 8, the tiny encoder's patch grid)",
-                               kind=int)
+    label_grid: int | None = setting(None, "label cells per side (default: image size / 8, the tiny encoder's patch "
+                                           "grid)", kind=int, was="--grid")
     randomize: str | None = setting(None, "tabletop only: every scene under collect's visual randomization "
                                           "(appearance: light and background; visual: those and the camera)",
                                     kind=str, choices=("appearance", "visual"))
@@ -322,7 +322,7 @@ def run(args) -> int:
     job = from_args(args, GroundingRun)  # a parsed command line, or a GroundingRun
     if job.scenes < 200:
         raise GroundingError(f"grounding-set: --scenes must be >= 200, found {job.scenes}")
-    m = make_grounding_set(job.out, job.scenes, job.seed, job.image_size, job.grid or job.image_size // 8,
+    m = make_grounding_set(job.out, job.scenes, job.seed, job.image_size, job.label_grid or job.image_size // 8,
                            job.workers, progress=not job.no_progress, suite=job.suite, randomize=job.randomize)
     print(f"grounding-set: {job.out}: {sum(s['scenes'] for s in m['shards'])} scenes ({job.suite})")
     return 0

@@ -191,7 +191,7 @@ class EncoderRun:
     workers: int = setting(2, "processes that render the grounding set")
     threads: int = setting(0, "torch CPU threads for training (0: torch's default)")
     save_every: int = setting(500, "steps between resumable saves")
-    quiet: bool = setting(False, "no progress bars", flag="--no-progress")
+    no_progress: bool = setting(False, "no progress bars")
 
     def __post_init__(self):
         if self.out is None:
@@ -251,8 +251,9 @@ def make_grounding(args, grid: int) -> None:
 
     cmd = [sys.executable, "-m", "worldpilot.cli", "grounding-set", "--out", str(args.out / "grounding"),
            "--suite", args.suite, "--scenes", str(args.scenes), "--seed", str(args.seed), "--image-size",
-           str(args.image_size), "--grid", str(grid), "--workers", str(args.workers),
-           *(["--randomize", args.randomize] if args.randomize else []), *(["--no-progress"] if args.quiet else [])]
+           str(args.image_size), "--label-grid", str(grid), "--workers", str(args.workers),
+           *(["--randomize", args.randomize] if args.randomize else []),
+           *(["--no-progress"] if args.no_progress else [])]
     code = subprocess.run(cmd).returncode
     if code:
         raise UserError(f"pretrain-encoder: making the grounding set failed (`worldpilot {' '.join(cmd[3:])}` exited "
@@ -324,7 +325,7 @@ def _train_steps(enc: GroundedEncoder, opt: torch.optim.Optimizer, data: dict, t
     fine, geom = torch.from_numpy(data["fine"]), torch.from_numpy(data["geometry"])
     has_goal, instr = torch.from_numpy(data["has_goal"]), list(data["instruction"])
     proprio = torch.from_numpy(data["state"])
-    bar = tqdm(total=args.steps, initial=step, desc="pretrain-encoder", unit="step", disable=args.quiet)
+    bar = tqdm(total=args.steps, initial=step, desc="pretrain-encoder", unit="step", disable=args.no_progress)
     while step < args.steps:
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, args.steps, args.lr, WARMUP_STEPS, 0.0)

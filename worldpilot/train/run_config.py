@@ -180,7 +180,7 @@ class TrainRun:
     resume: bool = setting(False, "continue a killed or finished-early run in --out")
     device: str = setting("auto", "auto | cpu | cuda")
     threads: int = setting(0, "torch CPU threads (0: torch's default)")
-    quiet: bool = setting(False, "no progress bar", flag="--no-progress")
+    no_progress: bool = setting(False, "no progress bar")
     verify_sync: bool = setting(False, "DDP: at the end, check that every rank holds identical weights (writes "
                                        "RUN/sync.json)")
     strategy: str = setting("ddp", "ddp: every rank a full replica; fsdp: FSDP2, parameters, gradients and AdamW "

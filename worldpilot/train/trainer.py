@@ -224,7 +224,7 @@ def _batch_loader(job: TrainRun, cfg, model, ds, normalizer, priors, info) -> Ba
     if cfg.backbone.kind == "tiny" and cfg.backbone.freeze_encoder:
         from worldpilot.train.loader import encode_frames, shared_encode_frames
 
-        progress = info.is_main and not job.quiet
+        progress = info.is_main and not job.no_progress
         features = (shared_encode_frames(model.backbone.encoder, ds, job.feature_cache, progress) if job.feature_cache
                     else encode_frames(model.backbone.encoder, ds, progress=progress))
     tc = job.optim
@@ -241,7 +241,7 @@ def _fit(job: TrainRun, strategy, model, step_fn, loader, opt, params, ema: dict
     log = RunLog(out, info.is_main, state.step)
     t_run = time.perf_counter() - log.train_s  # training seconds so far count across --resume
     bar = tqdm(total=tc.steps, initial=state.step, desc=f"train {job.preset}", unit="step", mininterval=2.0,
-               disable=not info.is_main or job.quiet, dynamic_ncols=True)
+               disable=not info.is_main or job.no_progress, dynamic_ncols=True)
     autocast = strategy.autocast()
     if job.loader_workers:  # the same batches, made ahead in worker processes
         loader = PrefetchedBatches(loader, state.step, tc.steps, tc.grad_accum, job.loader_workers)

@@ -44,7 +44,7 @@ class WamConfig:
     loss_weighting: str = "clean"
     num_steps: int = 5  # default denoising steps
     flow: FlowConfig = field(default_factory=lambda: FlowConfig(num_steps=5))
-    # the null-information control (`wam-control --kind null`): Z = the current frame's latent, Ã = the post-training
+    # the null-information control (`wam-control --control null`): Z = the current frame's latent, Ã = the post-training
     # data's mean action chunk; the same weights, shapes and image path, none of the prediction
     null_information: bool = False
 

@@ -1,17 +1,17 @@
 """`worldpilot wam-control`: the steering controls, to tell a steering gain from extra capacity or a plausible signal.
 
-    --kind null   the null-information WAM of a WAM (feature or VAE): the same encoder and shapes, but Z is the
+    --control null  the null-information WAM of a WAM (feature or VAE): the same encoder and shapes, but Z is the
                   current frame's world tokens or latent (no prediction) and Ã the post-training data's mean action
                   chunk, whatever the scene. A policy trained and evaluated on it exactly like `full` is the `full@null-wam` control:
                   it has every extra parameter and the WAM's image path, and none of what the WAM predicts.
 
-    --kind oracle the training half of the `full@oracle-prior` ceiling: a copy of a prior cache whose trajectory is
+    --control oracle  the training half of the `full@oracle-prior` ceiling: a copy of a prior cache whose trajectory is
                   each frame's recorded future actions (the demonstration's own next K actions, the expert's clean
                   ones), its latent the WAM's. Evaluate the policy trained on it with `eval --oracle-prior`, which
                   hands it the expert's next actions from the simulator's state. If steering by the oracle does not
                   beat `baseline`, the steering itself is the bottleneck, not the WAM.
 
-    --kind shuffled  the training half of `full@shuffled-prior`: a copy of a prior cache in which every frame's prior
+    --control shuffled  the training half of `full@shuffled-prior`: a copy of a prior cache in which every frame's prior
                   (latent and trajectory) is the one cached for the same frame index of another episode of the same
                   task (the last frame when that episode is shorter): the same instruction, or for an instruction
                   no other episode has, the one sharing the most words with it. The priors keep their statistics and their
@@ -100,7 +100,7 @@ def word_overlap(a: str, b: str) -> float:
 
 
 def shuffled_sources(ds, seed: int = 0) -> np.ndarray:
-    """Per frame position of `ds`, the position whose prior it gets under `--kind shuffled`: the same frame index
+    """Per frame position of `ds`, the position whose prior it gets under `--control shuffled`: the same frame index
     (clamped to the other episode's last frame) of another episode of the same task. Episodes with the same
     instruction are paired by a seeded derangement; an episode whose instruction no other episode has takes the
     episode whose instruction shares the most words with its own (the same task family: "slide the red cylinder
@@ -159,8 +159,10 @@ def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, s
 class ControlRun:
     """One `worldpilot wam-control` run; its flags are derived from these fields (worldpilot/settings.py)."""
 
-    kind: str = setting("null", "which control (see above)", choices=("null", "oracle", "shuffled"))
-    wam: str | None = setting(None, "null: the feature WAM the control stands beside", kind=str)
+    control: str = setting("null", "which control (see above)", choices=("null", "oracle", "shuffled"),
+                           was="--kind")
+    from_wam: str | None = setting(None, "null: the WAM directory (feature or VAE) the control stands beside",
+                                   kind=str, was="--wam")
     priors: str | None = setting(None, "oracle, shuffled: the prior cache it is made from", kind=str)
     data: str | None = setting(None, "oracle, shuffled: the dataset of that cache (its recorded actions, its episodes "
                                      "and tasks)", kind=str)
@@ -175,16 +177,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     job = from_args(args, ControlRun)  # a parsed command line, or a ControlRun
-    if job.kind in ("oracle", "shuffled"):
+    if job.control in ("oracle", "shuffled"):
         if not (job.priors and job.data):
-            raise UserError(f"wam-control --kind {job.kind}: expected --priors CACHE and --data DATASET, found "
+            raise UserError(f"wam-control --control {job.control}: expected --priors CACHE and --data DATASET, found "
                              f"--priors {job.priors!r} --data {job.data!r}")
-        m = (make_oracle_cache(job.priors, job.data, job.out) if job.kind == "oracle"
+        m = (make_oracle_cache(job.priors, job.data, job.out) if job.control == "oracle"
              else make_shuffled_cache(job.priors, job.data, job.out, job.seed))
-        print(f"{job.kind} prior cache written to {job.out} ({m['num_frames']} frames)")
+        print(f"{job.control} prior cache written to {job.out} ({m['num_frames']} frames)")
         return 0
-    if not job.wam:
-        raise UserError("wam-control --kind null: expected --wam WAM (a feature WAM directory), found none")
-    digest = make_null_wam(job.wam, job.out)
+    if not job.from_wam:
+        raise UserError("wam-control --control null: expected --from-wam WAM (a feature WAM directory), found none")
+    digest = make_null_wam(job.from_wam, job.out)
     print(f"null-information WAM written to {job.out} (hash {digest[:12]})")
     return 0

@@ -72,7 +72,7 @@ class PrecomputeRun:
     data: str = setting(None, "dataset (LeRobot) whose frames get priors", kind=str, required=True)
     key_map: str | None = setting(None, KEY_MAP_HELP, kind=str)
     out: str = setting(None, "prior cache directory (created; an existing one is resumed)", kind=str, required=True)
-    steps: int = setting(5, "WAM denoising steps")
+    wam_steps: int = setting(5, "the WAM's denoising steps per prediction", was="--steps")
     latent_step: int = setting(5, "take the latent after this step (1, 3 or 5)")
     seed: int = setting(0, "noise seed (per frame: seed and frame index)")
     decode_images: bool = setting(False, "also store decoded future images")
@@ -94,7 +94,7 @@ def dist_rank() -> tuple[int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
 
 
-def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.steps, latent_step: int = _D.latent_step,
+def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps, latent_step: int = _D.latent_step,
                seed: int = _D.seed, decode_images: bool = _D.decode_images, batch_size: int = _D.batch_size,
                shard_size: int = _D.shard_size, rank: int | None = None, world_size: int | None = None,
                max_shards: int | None = _D.max_shards, progress: bool = True, wam_dir: str | Path | None = None,
@@ -147,7 +147,7 @@ def run_job(job: PrecomputeRun) -> int:
         torch.set_num_threads(job.threads)
     wam = load_wam(job.wam, device=job.device)
     dataset = LeRobotDataset(job.data, key_map=job.key_map)
-    res = precompute(wam, dataset, job.out, job.steps, job.latent_step, job.seed, job.decode_images,
+    res = precompute(wam, dataset, job.out, job.wam_steps, job.latent_step, job.seed, job.decode_images,
                      job.batch_size, job.shard_size, max_shards=job.max_shards, progress=not job.no_progress,
                      wam_dir=job.wam, uncertainty_draws=job.uncertainty_draws)
     state = "complete" if res["complete"] else "not complete yet (other ranks or a re-run will finish it)"

@@ -1,0 +1,114 @@
+"""One name per meaning, one home per setting (issue 46): every command's flags against the registry of meanings.
+
+Each flag is a `setting` field of the command's config dataclass (worldpilot/settings.py), the one place its default,
+help and type are written: the parser's default must be that field's. A flag name that several commands take is in
+`MEANINGS` (worldpilot/settings.py) with its one meaning, and has the same destination, type, choices and default in
+every one of them, unless MEANINGS names the commands where those are each command's own and says why. A name that
+meant two things was renamed; its old spelling answers, for one release, with an error that names the new one.
+"""
+
+import dataclasses
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from worldpilot.cli import COMMANDS, build_parser, main
+from worldpilot.settings import MEANINGS, Renamed
+
+# (command, old spelling, new spelling, a value to give it) of every renamed flag
+RENAMED = [("precompute", "--steps", "--wam-steps", "5"), ("demo", "--preset", "--recipe", "smoke"),
+           ("demo", "--encoder", "--encoder-source", "train"), ("demo", "--wam", "--wam-source", "train"),
+           ("grounding-set", "--grid", "--label-grid", "8"), ("wam-control", "--kind", "--control", "null"),
+           ("wam-control", "--wam", "--from-wam", "W"), ("plan", "--backbone", "--vlm", "qwen3-vl-4b")]
+
+
+def _command(name: str):
+    parser = build_parser(name)
+    return next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction").choices[name]
+
+
+def _flags(name: str) -> list:
+    """The command's flags (not --help, not a renamed flag's old spelling)."""
+    return [a for a in _command(name)._actions if a.option_strings and a.dest != "help" and not isinstance(a, Renamed)]
+
+
+def _type(a) -> str | None:
+    """The parsed type's name; a str and a Path read the same text (which one the code holds is its own choice)."""
+    t = a.type
+    return None if t in (None, str, Path) else getattr(t, "__name__", repr(t))
+
+
+def _signature(a) -> tuple:
+    return (a.dest, type(a).__name__, _type(a), a.nargs, None if a.choices is None else frozenset(a.choices),
+            repr(a.default))
+
+
+@pytest.fixture(scope="module")
+def every():
+    """{flag: {command: its argparse action}} over every command."""
+    out = defaultdict(dict)
+    for name in COMMANDS:
+        for a in _flags(name):
+            out[a.option_strings[0]][name] = a
+    return out
+
+
+def test_every_command_is_built():
+    """A command whose module fails to import would show as "not built yet" and take no flags at all."""
+    broken = [n for n in COMMANDS if _command(n).get_default("func").__qualname__.startswith("_not_built")]
+    assert broken == []
+
+
+def test_every_flag_has_one_home_and_its_default():
+    """Each flag is declared by a `setting` field, and argparse's default is the field's (a repeatable flag's is
+    None, read back as the field's empty tuple; a required one has none)."""
+    homeless, moved = [], []
+    for name in COMMANDS:
+        for a in _flags(name):
+            f = getattr(a, "setting", None)
+            if not isinstance(f, dataclasses.Field):
+                homeless.append((name, a.option_strings[0]))
+                continue
+            md = f.metadata
+            expected = None if md.get("repeat") or md.get("required") else f.default
+            if a.default != expected:
+                moved.append((name, a.option_strings[0], a.default, f"{a.owner} = {f.default!r}"))
+    assert homeless == [], "flags not declared by a setting field (worldpilot/settings.py)"
+    assert moved == [], "flags whose parsed default is not their field's"
+
+
+def test_a_shared_flag_name_has_one_meaning(every):
+    shared = {flag: by for flag, by in every.items() if len(by) > 1}
+    assert sorted(set(shared) - set(MEANINGS)) == [], "flags several commands take, without a meaning in MEANINGS"
+    assert sorted(set(MEANINGS) - set(shared)) == [], "MEANINGS entries for flags no two commands share"
+    differ = {}
+    for flag, by in shared.items():
+        meaning = MEANINGS[flag]
+        assert bool(meaning.differs) == bool(meaning.why), f"{flag}: MEANINGS' differs and why come together"
+        if len({_signature(a) for a in by.values()}) > 1:
+            outside = sorted(set(by) - set(meaning.differs))
+            if outside:
+                differ[flag] = {c: _signature(a) for c, a in by.items()}
+    assert differ == {}, ("a flag whose dest, type, choices or default differ between commands MEANINGS does not "
+                          "list as its own (`differs`): one name, two meanings or two defaults")
+
+
+def test_a_per_command_flag_keeps_its_type_and_destination(every):
+    """Where the defaults are each command's own, the flag still stores the same kind of value under one name
+    (the study parses its --seeds itself, MEANINGS says why)."""
+    split = {flag: {(a.dest, type(a).__name__, a.nargs) for a in by.values()} for flag, by in every.items()
+             if len(by) > 1}
+    assert {f: s for f, s in split.items() if len(s) > 1} == {}
+
+
+@pytest.mark.parametrize("command,old,new,value", RENAMED)
+def test_an_old_spelling_names_the_new_one(command, old, new, value, capsys):
+    assert any(new in a.option_strings for a in _flags(command))
+    assert not any(old in a.option_strings for a in _flags(command))
+    with pytest.raises(SystemExit) as e:
+        main([command, old, value])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{old} was renamed {new}" in err and command in err
+    assert old not in _command(command).format_help().replace(new, "")  # hidden from the help
