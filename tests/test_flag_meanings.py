@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from worldpilot.cli import COMMANDS, build_parser, main
-from worldpilot.settings import MEANINGS, Renamed
+from worldpilot.settings import ANY, MEANINGS, Renamed
 
 # (command, old spelling, new spelling, a value to give it) of every renamed flag
 RENAMED = [("precompute", "--steps", "--wam-steps", "5"), ("demo", "--preset", "--recipe", "smoke"),
@@ -87,7 +87,7 @@ def test_a_shared_flag_name_has_one_meaning(every):
         meaning = MEANINGS[flag]
         assert bool(meaning.differs) == bool(meaning.why), f"{flag}: MEANINGS' differs and why come together"
         if len({_signature(a) for a in by.values()}) > 1:
-            outside = sorted(set(by) - set(meaning.differs))
+            outside = [] if meaning.differs == ANY else sorted(set(by) - set(meaning.differs))
             if outside:
                 differ[flag] = {c: _signature(a) for c, a in by.items()}
     assert differ == {}, ("a flag whose dest, type, choices or default differ between commands MEANINGS does not "

@@ -141,8 +141,9 @@ def _value(args, f: dataclasses.Field):
 @dataclass(frozen=True)
 class Meaning:
     """What a flag name means in every command that has it (MEANINGS). `differs`: the commands where its default,
-    choices or parsed type are each command's own, with `why`; a flag without it has one default and one type
-    wherever it appears, and a command outside `differs` taking the flag is a new meaning to look at."""
+    choices or parsed type are each command's own (ANY: in every command that takes it), with `why`; a flag without
+    it has one default and one type wherever it appears, and a command outside `differs` taking the flag is a new
+    meaning to look at."""
 
     text: str
     differs: tuple[str, ...] = ()
@@ -150,6 +151,7 @@ class Meaning:
 
 
 _TRAINERS = ("train", "train-wam", "pretrain-encoder")
+ANY = ("*",)  # Meaning.differs: whichever command takes the flag
 
 # Every flag name that more than one command takes, and its one meaning (tests/test_flag_meanings.py checks the
 # parsers against it). A name that meant two things was renamed (`setting(..., was=...)` keeps the old spelling
@@ -187,9 +189,8 @@ MEANINGS: dict[str, Meaning] = {
     "--lr": Meaning("the peak learning rate", _TRAINERS, "each trains a different model (train-wam: its kind's)"),
     "--no-progress": Meaning("no progress bar"),
     "--oracle-prior": Meaning("hand the policy the expert's next actions as its trajectory prior"),
-    "--out": Meaning("the command's output directory", ("collect", "demo", "eval", "grounding-set", "import-priors",
-                     "precompute", "pretrain-encoder", "study", "train", "train-wam", "wam-control"),
-                     "demo and study have one under runs/, the others ask for it"),
+    "--out": Meaning("the command's output directory", ANY,
+                     "demo and study have one under runs/, the others ask for it (every command that writes one)"),
     "--port": Meaning("the port a server listens on", ("serve", "serve-wam"),
                       "a policy server and its WAM server run side by side on one host"),
     "--preset": Meaning("the policy's ablation preset (docs/design.md §3)", ("train", "plan"),
