@@ -54,7 +54,7 @@ export_wam('$BUILD/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabl
 fi
 if [ ! -f "$DEMO.done" ]; then
   stage "demo"
-  /usr/bin/time -v $WP demo --preset default --out "$DEMO" 2> "$BUILD/demo.time"
+  /usr/bin/time -v $WP demo --recipe default --out "$DEMO" 2> "$BUILD/demo.time"
   touch "$DEMO.done"
 fi
 if [ ! -f "$DEMO.fair.done" ]; then
