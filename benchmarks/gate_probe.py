@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(1)
-    policy = Policy.from_checkpoint(args.checkpoint, wam_dir=args.wam)
+    policy = Policy.from_checkpoint(args.checkpoint, wam=args.wam)
     if policy.model.gate is None:
         p.error(f"--checkpoint: {args.checkpoint} has no uncertainty gate (train it with --uncertainty-gate)")
     print("| condition | latent spread | trajectory spread | g_latent | g_action |\n| --- | ---: | ---: | ---: | ---: |")

@@ -35,6 +35,7 @@ import torch
 from worldpilot.data.normalize import ACTION_KEY
 from worldpilot.data.reader import LeRobotDataset
 from worldpilot.runtime.policy import Policy
+from worldpilot.wam.common import recorded_wam
 
 
 def load(checkpoint: str, wam: str | None) -> tuple[Policy, str | None]:
@@ -51,11 +52,11 @@ def load(checkpoint: str, wam: str | None) -> tuple[Policy, str | None]:
         cfg = ModelConfig.from_dict(meta["model"])
         if not (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
             return Policy.from_checkpoint(d), None
-        named = meta.get("extra", {}).get("wam_dir")
+        named = recorded_wam(meta.get("extra", {}))
         if not (wam or named):
             sys.exit(f"image_probe: preset {cfg.preset!r} uses a WAM prior and {d} names no WAM: pass --wam DIR")
         try:
-            return Policy.from_checkpoint(d, wam_dir=wam or named), str(wam or named)
+            return Policy.from_checkpoint(d, wam=wam or named), str(wam or named)
         except WamCheckpointError as e:
             how = "--wam" if wam else "the WAM the checkpoint names (pass --wam DIR for another)"
             sys.exit(f"image_probe: {how}: {e}")
@@ -79,7 +80,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the shared flow (and WAM) noise")
     args = p.parse_args()
     torch.set_num_threads(1)
-    policy, wam_dir = load(args.checkpoint, args.wam)
+    policy, wam = load(args.checkpoint, args.wam)
     ds = LeRobotDataset(args.data, action_horizon=policy.model.cfg.action_horizon)
     words = [w for w in args.words.split(",") if w]
     eps = [e for e in ds.episodes if not words or any(w in e["task"] for w in words)][: args.episodes]
@@ -114,7 +115,7 @@ def main() -> None:
     base = predict(obs)
     img = swap(*policy.camera_names)
     rows = [("error vs expert", d(base, expert)), ("  (predicting zeros)", d(0 * expert, expert))]
-    if wam_dir is None:
+    if wam is None:
         rows += [("swap images", d(base, predict(img))), ("swap instructions", d(base, predict(swap("instruction"))))]
     else:
         rows += [("swap images, policy + WAM (prior recomputed)", d(base, predict(img))),
@@ -124,7 +125,7 @@ def main() -> None:
                  ("swap prior only (the other frame's prior)", d(base, predict(obs, prior_batch=[obs[j] for j in perm]))),
                  ("drop the latent prior (null in its place)", d(base, predict(obs, drop=("latent",)))),
                  ("drop the trajectory prior (null in its place)", d(base, predict(obs, drop=("trajectory",))))]
-    print(f"# image_probe: {args.checkpoint} (preset {policy.model.cfg.preset}, WAM {wam_dir or 'none'}) on "
+    print(f"# image_probe: {args.checkpoint} (preset {policy.model.cfg.preset}, WAM {wam or 'none'}) on "
           f"{len(obs)} samples of {args.data}, frame {args.frame}, noise seed {args.seed}")
     print(f"{'':46s} mean |Δ xyz|, first 5 actions")
     for name, v in rows:

@@ -40,6 +40,6 @@ def write_full_run(root):
     stats = {"action": {"mean": np.full(5, 0.1), "std": np.full(5, 0.5)},
              "observation.state": {"mean": np.zeros(8), "std": np.ones(8)}}
     save_policy(root / "run" / "checkpoint", model, 7, Normalizer(stats),
-                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": str(root / "wam"),
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam": str(root / "wam"),
                        "wam_steps": 2, "latent_step": 2})
     return root

@@ -47,7 +47,7 @@ def test_the_metaworld_chain_with_its_own_vae_wam_from_the_shipped_encoder(tmp_p
     assert main(["precompute", "--wam", str(wam), "--data", str(d), "--out", str(priors), "--threads", "1",
                  "--no-progress"]) == 0
     manifest = json.loads((priors / "manifest.json").read_text())
-    assert manifest["wam_dir"] == str(wam) and manifest["complete"] and "wam_kind" not in manifest  # the VAE WAM's
+    assert manifest["wam"] == str(wam) and manifest["complete"] and "wam_kind" not in manifest  # the VAE WAM's
     assert main(["train", "--data", str(d), "--priors", str(priors), "--wam", str(wam), "--preset", "full", "--out",
                  str(run), "--steps", "2", "--batch-size", "4", "--threads", "1", "--no-progress", "--encoder",
                  str(PRETRAINED_ENCODERS["metaworld"])]) == 0

@@ -112,3 +112,30 @@ def test_an_old_spelling_names_the_new_one(command, old, new, value, capsys):
     err = capsys.readouterr().err
     assert f"{old} was renamed {new}" in err and command in err
     assert old not in _command(command).format_help().replace(new, "")  # hidden from the help
+
+
+def test_a_record_written_before_the_rename_still_names_its_wam(tmp_path):
+    """The WAM reference is recorded as `wam` (a checkpoint's extra, a prior cache's manifest); records written as
+    `wam_dir` still name their WAM, and an old cache resumes under the new header."""
+    import json
+
+    from helpers import write_full_run
+
+    from worldpilot.runtime.policy import Policy
+    from worldpilot.wam.cache import CacheWriter
+    from worldpilot.wam.common import recorded_wam
+
+    assert recorded_wam({"wam": "ws://h:1"}) == "ws://h:1" and recorded_wam({"wam_dir": "/w"}) == "/w"
+    assert recorded_wam({}) is None
+    root = write_full_run(tmp_path)
+    config = root / "run" / "checkpoint" / "config.json"  # rewritten as a run from before the rename has it
+    meta = json.loads(config.read_text())
+    meta["extra"]["wam_dir"] = meta["extra"].pop("wam")
+    config.write_text(json.dumps(meta))
+    assert Policy.from_checkpoint(root / "run").wam is not None
+    header = {"source": "tiny-wam", "num_frames": 4,
+              "shard_size": 2, "fields": {}, "wam": str(root / "wam")}
+    new = CacheWriter(tmp_path / "p", header).header  # the manifest a cache is first written with
+    old = {k: v for k, v in new.items() if k != "wam"} | {"wam_dir": "/elsewhere"}
+    (tmp_path / "p" / "manifest.json").write_text(json.dumps({**old, "complete": False, "shards": []}))
+    CacheWriter(tmp_path / "p", header)  # resumes: the WAM's key is informational, old or new

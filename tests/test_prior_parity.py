@@ -58,7 +58,7 @@ def world(tmp_path_factory):
     save_wam(root / "wam", wam)
     wam = load_wam(root / "wam")  # precompute needs the hash
     res = precompute(wam, ds, root / "priors", steps=STEPS, latent_step=LATENT_STEP, seed=SEED, batch_size=16,
-                     shard_size=32, progress=False, wam_dir=root / "wam")
+                     shard_size=32, progress=False, wam_ref=root / "wam")
     assert res["complete"]
     # what `worldpilot train` does with a cache: open it, build the model and the checkpoint's extra from it
     source, info = open_prior_source(ds, priors=str(root / "priors"), wam=None, online=False, need_image=False)
@@ -66,7 +66,7 @@ def world(tmp_path_factory):
                       steering=dict(latent_dim=info["latent_dim"], trajectory_rate=info["trajectory_rate"]))
     normalizer = Normalizer.from_dataset_stats(ds.stats, {ACTION_KEY: "mean_std", STATE_KEY: "mean_std"})
     save_policy(root / "run" / "checkpoint", WorldPilot(cfg), 0, normalizer,
-                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": info["wam_dir"],
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam": info["wam"],
                        "wam_steps": info["steps"], "latent_step": info["latent_step"]})
     policy = Policy.from_checkpoint(root / "run")  # evaluation's loader: finds the WAM through the checkpoint
     return {"ds": ds, "source": source, "policy": policy, "normalizer": normalizer, "cfg": cfg}
@@ -150,9 +150,9 @@ def test_the_uncertainty_gate_input_is_the_same_cached_and_online(world, tmp_pat
     """An uncertainty-gated policy reads the WAM's spread over noise draws: the cache (`precompute
     --uncertainty-draws`, read as training reads it) and the online Policy compute it identically per frame."""
     ds = world["ds"]
-    wam_dir = world["source"].cache.manifest["wam_dir"]
+    wam_dir = world["source"].cache.manifest["wam"]
     res = precompute(load_wam(wam_dir), ds, tmp_path / "priors", steps=STEPS, latent_step=LATENT_STEP, seed=SEED,
-                     batch_size=16, shard_size=32, progress=False, wam_dir=wam_dir, uncertainty_draws=3)
+                     batch_size=16, shard_size=32, progress=False, wam_ref=wam_dir, uncertainty_draws=3)
     assert res["complete"]
     source, info = open_prior_source(ds, priors=str(tmp_path / "priors"), wam=None, online=False, need_image=False,
                                      need_uncertainty=True)
@@ -161,7 +161,7 @@ def test_the_uncertainty_gate_input_is_the_same_cached_and_online(world, tmp_pat
                       steering=dict(latent_dim=info["latent_dim"], trajectory_rate=info["trajectory_rate"],
                                     uncertainty_gate=True))
     save_policy(tmp_path / "run" / "checkpoint", WorldPilot(cfg), 0, world["normalizer"],
-                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": info["wam_dir"],
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam": info["wam"],
                        "wam_steps": info["steps"], "latent_step": info["latent_step"], "uncertainty_draws": 3})
     policy = Policy.from_checkpoint(tmp_path / "run")
     pick = [40, 0, 17, len(ds) - 1]

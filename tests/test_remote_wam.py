@@ -70,10 +70,10 @@ def test_remote_priors_equal_in_process_ones(wam_dir, served):
 def test_precompute_through_the_server_writes_the_same_cache(wam_dir, served, tmp_path):
     ds = SyntheticDataset(num_episodes=2, episode_len=10, seed=1)
     kw = {"steps": 2, "latent_step": 2, "seed": 7, "shard_size": 8, "progress": False}
-    precompute(load_wam(wam_dir), ds, tmp_path / "local", wam_dir=wam_dir, **kw)
-    precompute(load_wam(served), ds, tmp_path / "remote", wam_dir=served, **kw)
+    precompute(load_wam(wam_dir), ds, tmp_path / "local", wam_ref=wam_dir, **kw)
+    precompute(load_wam(served), ds, tmp_path / "remote", wam_ref=served, **kw)
     ml, mr = (json.loads((tmp_path / d / "manifest.json").read_text()) for d in ("local", "remote"))
-    assert ml["wam_hash"] == mr["wam_hash"] and mr["wam_dir"] == served and mr["complete"]
+    assert ml["wam_hash"] == mr["wam_hash"] and mr["wam"] == served and mr["complete"]
     for shard in sorted((tmp_path / "local").glob("shard-*")):
         a, b = np.load(shard), np.load(tmp_path / "remote" / shard.name)
         for k in a.files:
@@ -100,7 +100,7 @@ def steered_checkpoint(directory: Path, wam_dir: Path) -> Path:
     stats = {"action": {"mean": np.zeros(5), "std": np.ones(5)},
              "observation.state": {"mean": np.zeros(8), "std": np.ones(8)}}
     save_policy(directory / "checkpoint", model, 0, Normalizer(stats),
-                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": str(wam_dir),
+                extra={"camera_names": ["agentview", "wrist"], "image_size": 64, "wam_dir": str(wam_dir),  # the old key
                        "wam_steps": 2, "latent_step": 2})
     return directory
 
@@ -215,7 +215,7 @@ def test_training_online_through_the_server_sees_the_in_process_priors(wam_dir, 
     ds = SyntheticDataset(num_episodes=1, episode_len=6, seed=2)
     local, _ = open_prior_source(ds, priors=None, wam=str(wam_dir), online=True, need_image=False)
     remote, info = open_prior_source(ds, priors=None, wam=served, online=True, need_image=False)
-    assert info["wam_dir"] == served and isinstance(remote.wam, RemoteWam)
+    assert info["wam"] == served and isinstance(remote.wam, RemoteWam)
     samples = [ds[i] for i in range(4)]
     a, b = local.priors(samples), remote.priors(samples)
     torch.testing.assert_close(b.latent, a.latent, rtol=0, atol=0)

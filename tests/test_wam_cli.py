@@ -36,7 +36,7 @@ def test_train_wam_precompute_and_import(data, tmp_path, capsys):
                  "50", "--latent-step", "3", "--threads", "1", "--no-progress"]) == 0
     cache = PriorCache(priors, expect={"dataset_fingerprint": ds.fingerprint, "wam_hash": wam.hash, "steps": 5,
                                        "latent_step": 3})
-    assert cache.manifest["wam_dir"] == str(wam_dir.resolve())
+    assert cache.manifest["wam"] == str(wam_dir.resolve())
     idx = [0, len(ds) // 2, len(ds) - 1]
     samples = [ds[i] for i in idx]
     online = OnlineWam(wam, 5, 3, seed=0).priors(samples)

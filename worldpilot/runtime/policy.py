@@ -115,21 +115,26 @@ class Policy:
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, directory: str | Path, wam_dir: str | Path | None = None, *,
-                        plan: PriorPlan = PriorPlan(), device: str = "cpu", seed: int = 0) -> Policy:
-        """The policy of a RUN (or RUN/checkpoint) directory; its WAM from `wam_dir`, else the one it was trained
-        with (the checkpoint records it)."""
+    def from_checkpoint(cls, directory: str | Path, wam: str | Path | None = None, *,
+                        plan: PriorPlan = PriorPlan(), device: str = "cpu", seed: int = 0,
+                        wam_dir: str | Path | None = None) -> Policy:
+        """The policy of a RUN (or RUN/checkpoint) directory; its WAM from `wam` (a WAM directory, ws://HOST:PORT or
+        a cosmos-bridge:// address), else the one it was trained with (the checkpoint records it). `wam_dir`:
+        `wam`'s former name, still taken for one release."""
+        from worldpilot.wam.common import recorded_wam
+
         directory = checkpoint_dir(directory)
         model, meta, normalizer = load_policy(directory)
         extra = meta.get("extra", {})
         recorded = run_with(directory, meta)
-        wam = None
-        wam_dir = wam_dir or extra.get("wam_dir")
-        if wam_dir and model.cfg.needs_prior:
+        ref = wam or wam_dir or recorded_wam(extra)
+        model_wam = None
+        if ref and model.cfg.needs_prior:
             from worldpilot.wam.tiny_wam import load_wam
 
-            wam = load_wam(wam_dir)
-        return cls(model, normalizer, wam, plan=plan, camera_names=extra.get("camera_names", ("agentview", "wrist")),
+            model_wam = load_wam(ref)
+        return cls(model, normalizer, model_wam, plan=plan,
+                   camera_names=extra.get("camera_names", ("agentview", "wrist")),
                    image_size=extra.get("image_size", 64), wam_steps=extra.get("wam_steps", 5),
                    latent_step=extra.get("latent_step", 5), seed=seed, device=device, checkpoint=str(directory),
                    uncertainty_draws=extra.get("uncertainty_draws", 0), run_with=recorded)

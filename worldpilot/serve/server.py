@@ -386,7 +386,7 @@ def run(args) -> int:
         torch.set_num_threads(job.threads)
     from worldpilot.runtime.policy import Policy, resolve_device
 
-    policy = Policy.from_checkpoint(job.checkpoint, wam_dir=job.wam, device=resolve_device(job.device),
+    policy = Policy.from_checkpoint(job.checkpoint, wam=job.wam, device=resolve_device(job.device),
                                     plan=dataclasses.replace(job.prior, asynchronous=job.prior_async))
     log.info("%s: meant to replan every %s actions (%s; clients read it from the metadata's 'replan_every'); a "
                 "fresh WAM prior every %d decision(s) (%s)", job.checkpoint,

@@ -235,5 +235,5 @@ def run(args) -> int:
             protocol = BridgeProtocol(wam, stats)
         except ValueError as err:
             raise UserError(str(err)) from None
-    WamServer(wam, job.host, job.port, settings={"wam_dir": str(job.wam)}, protocol=protocol).serve_forever()
+    WamServer(wam, job.host, job.port, settings={"wam": str(job.wam)}, protocol=protocol).serve_forever()
     return 0

@@ -15,24 +15,23 @@ UNCERTAINTY_DRAWS = 4  # the online WAM's draws for an uncertainty-gated policy 
 def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool, need_image: bool,
                       seed: int = 0, need_uncertainty: bool = False):
     from worldpilot.wam.cache import PRIOR_FIELDS, PriorCache, PriorCacheError
-    from worldpilot.wam.common import wam_location
+    from worldpilot.wam.common import recorded_wam, wam_location
     from worldpilot.wam.source import CachedPriors, OnlineWam
     from worldpilot.wam.tiny_wam import load_wam
 
     if online:
-        wam_dir = wam
-        if wam_dir is None and priors:
+        if wam is None and priors:
             from worldpilot.wam.cache import read_manifest
 
-            wam_dir = read_manifest(priors).get("wam_dir")
-        if wam_dir is None:
+            wam = recorded_wam(read_manifest(priors))
+        if wam is None:
             raise UserError("--online-wam needs --wam DIR (or --priors whose manifest names the WAM)")
-        model = load_wam(wam_dir)
+        model = load_wam(wam)
         cfg = model.cfg
         draws = UNCERTAINTY_DRAWS if need_uncertainty else 0
         return OnlineWam(model, cfg.num_steps, cfg.num_steps, seed, decode_images=need_image,
                          uncertainty_draws=draws), {
-            "latent_dim": cfg.token_dim, "wam_dir": wam_location(wam_dir), "steps": cfg.num_steps,
+            "latent_dim": cfg.token_dim, "wam": wam_location(wam), "steps": cfg.num_steps,
             "latent_step": cfg.num_steps, "action_free": cfg.action_free, "trajectory_rate": 1.0,
             "uncertainty_draws": draws}
 
@@ -47,14 +46,14 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
     if need_uncertainty and "uncertainty" not in cache.fields:
         raise PriorCacheError(f"{priors}/manifest.json: --uncertainty-gate needs the WAM's uncertainty in the cache "
                               "(field 'uncertainty'); precompute it with `worldpilot precompute --uncertainty-draws 4`")
-    wam_dir = wam or m.get("wam_dir")
+    ref = wam or recorded_wam(m)
     if wam and m.get("source") == "tiny-wam":
         wam_hash = load_wam(wam).hash
         if wam_hash != m.get("wam_hash"):
             raise PriorCacheError(f"{priors}/manifest.json: field 'wam_hash' is {m.get('wam_hash')!r} but --wam {wam} "
                                   f"has {wam_hash!r}; the cache was made by another WAM")
     latent = cache.fields.get("latent")
-    info = {"latent_dim": int(latent["shape"][-1]) if latent else 16, "wam_dir": wam_dir,
+    info = {"latent_dim": int(latent["shape"][-1]) if latent else 16, "wam": ref,
             "steps": m.get("steps", 5), "latent_step": m.get("latent_step", 5),
             "action_free": bool(m.get("action_free", "trajectory" not in cache.fields)),
             # the tiny WAM predicts at the control rate; external priors say so in their manifest (or are stretched)

@@ -175,7 +175,7 @@ def _run_records(job: TrainRun, ds, cfg, prior_info: dict, image_size: int, worl
     """(what the policy checkpoint records beside the weights, the settings a --resume must match)."""
     tc = job.optim
     extra = {"camera_names": ds.camera_names, "image_size": image_size,
-             "wam_dir": prior_info.get("wam_dir"), "wam_steps": prior_info.get("steps", 5),
+             "wam": prior_info.get("wam"), "wam_steps": prior_info.get("steps", 5),
              "latent_step": prior_info.get("latent_step", 5), "dataset": str(job.data),
              "uncertainty_draws": prior_info.get("uncertainty_draws", 0),
              "dataset_fingerprint": ds.fingerprint, "train": tc.record(),

@@ -33,7 +33,7 @@ PRIOR_FIELDS = ("latent", "trajectory", "trajectory_mask", "image", "uncertainty
 DTYPES = {"index": "int64", "episode_index": "int64", "frame_index": "int64", "latent": "float32",
           "trajectory": "float32", "trajectory_mask": "bool", "image": "uint8", "uncertainty": "float32"}
 # manifest keys that do not take part in the resume check (everything else must match to resume)
-VOLATILE = ("complete", "shards", "wam_dir")
+VOLATILE = ("complete", "shards", "wam", "wam_dir")  # wam_dir: the WAM reference's key before issue 46
 
 
 class PriorCacheError(UserError, RuntimeError):

@@ -37,6 +37,12 @@ def wam_location(location) -> str:
     return location if is_remote(location) else str(Path(location).resolve())
 
 
+def recorded_wam(record: dict):
+    """The WAM reference a checkpoint's extra or a prior cache's manifest records: its `wam` (a directory or a
+    server's address), or `wam_dir`, the key records were written with before that name held addresses too."""
+    return record.get("wam", record.get("wam_dir"))
+
+
 def config_from_dict(cls, d: dict):
     """A frozen config dataclass from its JSON dict, refusing keys it does not know (named, with the known ones)."""
     import dataclasses

@@ -26,8 +26,9 @@ from worldpilot.wam.tiny_wam import TinyWAM, load_wam
 
 
 def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int, decode_images: bool,
-                 shard_size: int, wam_dir: str | None = None, uncertainty_draws: int = 0) -> dict:
-    """The manifest of a tiny-WAM cache (less shards/complete)."""
+                 shard_size: int, wam_ref: str | None = None, uncertainty_draws: int = 0) -> dict:
+    """The manifest of a tiny-WAM cache (less shards/complete); `wam_ref`: the reference `wam` was loaded from (a
+    directory or a server's address), recorded as the cache's `wam`."""
     cfg = wam.cfg
     if wam.hash is None:
         raise ValueError("precompute: the WAM has no hash — load it with load_wam(dir) (or save it with save_wam)")
@@ -44,7 +45,7 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
     return {**extra,
         "source": "tiny-wam",
         "wam_hash": wam.hash,
-        "wam_dir": None if wam_dir is None else wam_location(wam_dir),  # informational
+        "wam": None if wam_ref is None else wam_location(wam_ref),  # informational (before issue 46: "wam_dir")
         "steps": int(steps),
         "latent_step": int(latent_step),
         "seed": int(seed),
@@ -97,16 +98,17 @@ def dist_rank() -> tuple[int, int]:
 def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps, latent_step: int = _D.latent_step,
                seed: int = _D.seed, decode_images: bool = _D.decode_images, batch_size: int = _D.batch_size,
                shard_size: int = _D.shard_size, rank: int | None = None, world_size: int | None = None,
-               max_shards: int | None = _D.max_shards, progress: bool = True, wam_dir: str | Path | None = None,
+               max_shards: int | None = _D.max_shards, progress: bool = True, wam_ref: str | Path | None = None,
                uncertainty_draws: int = _D.uncertainty_draws) -> dict:
-    """Fill `out` with priors for every frame of `dataset`; returns {"written", "skipped", "complete"}."""
+    """Fill `out` with priors for every frame of `dataset` by `wam` (loaded from `wam_ref`, which the manifest
+    records); returns {"written", "skipped", "complete"}."""
     env_rank, env_world = dist_rank()
     rank = env_rank if rank is None else rank
     world = env_world if world_size is None else world_size
     if not 0 <= rank < world:
         raise ValueError(f"precompute: rank {rank} is not in 0..{world - 1}")
     writer = CacheWriter(out, cache_header(wam, dataset, steps, latent_step, seed, decode_images, shard_size,
-                                                  wam_dir, uncertainty_draws))
+                                                  wam_ref, uncertainty_draws))
     source = OnlineWam(wam, steps, latent_step, seed, decode_images, uncertainty_draws)
     mine = [s for s in range(writer.num_shards) if s % world == rank]
     pending = [s for s in mine if not writer.is_done(s)]
@@ -149,7 +151,7 @@ def run_job(job: PrecomputeRun) -> int:
     dataset = LeRobotDataset(job.data, key_map=job.key_map)
     res = precompute(wam, dataset, job.out, job.wam_steps, job.latent_step, job.seed, job.decode_images,
                      job.batch_size, job.shard_size, max_shards=job.max_shards, progress=not job.no_progress,
-                     wam_dir=job.wam, uncertainty_draws=job.uncertainty_draws)
+                     wam_ref=job.wam, uncertainty_draws=job.uncertainty_draws)
     state = "complete" if res["complete"] else "not complete yet (other ranks or a re-run will finish it)"
     print(f"prior cache {job.out}: {res['written']} shards written, {res['skipped']} already done; {state}")
     return 0
