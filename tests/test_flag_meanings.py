@@ -1,13 +1,17 @@
 """One name per meaning, one home per setting (issue 46): every command's flags against the registry of meanings.
 
 Each flag is a `setting` field of the command's config dataclass (worldpilot/settings.py), the one place its default,
-help and type are written: the parser's default must be that field's. A flag name that several commands take is in
+help and type are written: the parser's default must be that field's, and a function of the command's module that
+takes the same setting as a parameter must not default to another value. A flag name that several commands take is in
 `MEANINGS` (worldpilot/settings.py) with its one meaning, and has the same destination, type, choices and default in
 every one of them, unless MEANINGS names the commands where those are each command's own and says why. A name that
-meant two things was renamed; its old spelling answers, for one release, with an error that names the new one.
+meant two things was renamed; its old spelling answers, for one release, with an error that names the new one. The
+WAM reference is recorded as `wam`; records written as `wam_dir` before still name their WAM.
 """
 
 import dataclasses
+import importlib
+import inspect
 from collections import defaultdict
 from pathlib import Path
 
@@ -76,6 +80,26 @@ def test_every_flag_has_one_home_and_its_default():
                 moved.append((name, a.option_strings[0], a.default, f"{a.owner} = {f.default!r}"))
     assert homeless == [], "flags not declared by a setting field (worldpilot/settings.py)"
     assert moved == [], "flags whose parsed default is not their field's"
+
+
+def test_a_function_of_a_command_takes_its_flags_defaults():
+    """A function in a command's module whose parameter is named as one of the command's settings defaults to that
+    setting's default (or to none): the same knob must not start from two values, one on the command line and one
+    from Python."""
+    second = []
+    for name, (module, _) in COMMANDS.items():
+        fields = {a.dest: a.setting for a in _flags(name) if hasattr(a, "setting")}
+        mod = importlib.import_module(module)
+        for fn in [v for v in vars(mod).values() if inspect.isfunction(v) and v.__module__ == mod.__name__]:
+            for p in inspect.signature(fn).parameters.values():
+                f = fields.get(p.name)
+                if f is None or p.default is inspect.Parameter.empty or f.metadata.get("required"):
+                    continue
+                same = p.default == f.default or (isinstance(f.default, tuple) and tuple(p.default or ()) == f.default)
+                if not same:
+                    second.append((name, f"{fn.__name__}({p.name}={p.default!r})", f"{name} "
+                                   f"--{p.name.replace('_', '-')} {f.default!r}"))
+    assert second == []
 
 
 def test_a_shared_flag_name_has_one_meaning(every):

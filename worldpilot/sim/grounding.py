@@ -242,9 +242,31 @@ def suite_shard(suite: str, index: int, n: int, *job, randomize: str | None = No
     return shard(index, n, *job, **({"randomize": randomize} if randomize is not None else {}))
 
 
-def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_size: int = 64, grid: int = 8,
-                       workers: int = 1, tasks: list[str] | None = None, progress: bool = True,
-                       shard_size: int = SHARD, suite: str = "tabletop", randomize: str | None = None) -> dict:
+@dataclass(frozen=True)
+class GroundingRun:
+    """One `worldpilot grounding-set` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    out: Path = setting(None, "the set's directory (created, or resumed)", kind=Path, required=True)
+    suite: str = setting("tabletop", "whose scenes: the tabletop's 7 tasks, Metaworld's MT10 or LIBERO-Object's 10",
+                         choices=("tabletop", "metaworld", "libero"))
+    scenes: int = setting(60000, "labelled scenes (>= 200)")
+    seed: int = setting(0)
+    image_size: int = setting(64, "camera resolution (square)")
+    label_grid: int | None = setting(None, "label cells per side (default: image size / 8, the tiny encoder's patch "
+                                           "grid)", kind=int, was="--grid")
+    randomize: str | None = setting(None, "tabletop only: every scene under collect's visual randomization "
+                                          "(appearance: light and background; visual: those and the camera)",
+                                    kind=str, choices=("appearance", "visual"))
+    workers: int = setting(2, "processes that render the scenes")
+    no_progress: bool = setting(False, "no progress bar")
+
+
+_D = GroundingRun()  # the defaults `make_grounding_set` takes
+
+
+def make_grounding_set(directory: str | Path, scenes: int, seed: int = _D.seed, image_size: int = _D.image_size,
+                       grid: int = 8, workers: int = _D.workers, tasks: list[str] | None = None, progress: bool = True,
+                       shard_size: int = SHARD, suite: str = _D.suite, randomize: str | None = _D.randomize) -> dict:
     """Create (or finish) the grounding set of `suite` in `directory` (default tasks: the suite's), its scenes under
     the tabletop's `randomize` mode if given; -> its manifest."""
     from tqdm import tqdm
@@ -293,25 +315,6 @@ def make_grounding_set(directory: str | Path, scenes: int, seed: int = 0, image_
 
 
 # ---- `worldpilot grounding-set` --------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class GroundingRun:
-    """One `worldpilot grounding-set` run; its flags are derived from these fields (worldpilot/settings.py)."""
-
-    out: Path = setting(None, "the set's directory (created, or resumed)", kind=Path, required=True)
-    suite: str = setting("tabletop", "whose scenes: the tabletop's 7 tasks, Metaworld's MT10 or LIBERO-Object's 10",
-                         choices=("tabletop", "metaworld", "libero"))
-    scenes: int = setting(60000, "labelled scenes (>= 200)")
-    seed: int = setting(0)
-    image_size: int = setting(64, "camera resolution (square)")
-    label_grid: int | None = setting(None, "label cells per side (default: image size / 8, the tiny encoder's patch "
-                                           "grid)", kind=int, was="--grid")
-    randomize: str | None = setting(None, "tabletop only: every scene under collect's visual randomization "
-                                          "(appearance: light and background; visual: those and the camera)",
-                                    kind=str, choices=("appearance", "visual"))
-    workers: int = setting(2, "processes that render the scenes")
-    no_progress: bool = setting(False, "no progress bar")
 
 
 def add_arguments(p) -> None:
