@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("worldpilot.train.trainer", "train a World Pilot policy (any preset) on a dataset + prior cache"),
     "eval": ("worldpilot.eval.suite", "evaluate a checkpoint on a suite (tabletop, metaworld, libero) and its 7 perturbation axes"),
     "compare": ("worldpilot.eval.compare", "two evaluations side by side on the same scenes, with the paired difference"),
+    "import-eval": ("worldpilot.eval.import_eval", "read the release's LIBERO-Plus evaluation logs into our tables (per "
+                                                   "category and Total), for compare"),
     "demo": ("worldpilot.experiments.demo", "the whole chain on the embedded default: collect, WAM, priors, train, eval"),
     "study": ("worldpilot.experiments.study", "the paper's tables as a grid of (preset, seed) cells, trained and evaluated, resumable"),
     "serve": ("worldpilot.serve.server", "serve a checkpoint over websocket + msgpack (openpi-compatible)"),

@@ -9,6 +9,10 @@ group and Total: the episodes are paired by their key (group, level, episode, ba
 percentile bootstrap over those pairs, with its two-sided p-value. Two evaluations are only compared on the same
 scenes: the same suite, and every shared key naming the same task and scene seed. Different plans (other
 episodes, seeds or levels) are refused unless --shared-only, which pairs the episodes both ran.
+
+An `import-eval` directory of the release's LIBERO-Plus results pairs by instance (its records carry no scene seed:
+the release's runner seeds its own simulator); one that holds category totals only (no per-instance outcomes) is
+shown beside the other, unpaired: the two rows with their Wilson intervals and no difference row.
 """
 
 from __future__ import annotations
@@ -19,7 +23,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from worldpilot.errors import UserError
-from worldpilot.eval.report import TABLE_COLUMNS, cell, format_cell, format_diff, paired_difference
+from worldpilot.eval.report import (
+    PLUS_COLUMNS,
+    TABLE_COLUMNS,
+    cell,
+    comparison_table,
+    format_cell,
+    format_diff,
+    paired_difference,
+)
 from worldpilot.settings import add_fields, from_args, setting
 
 
@@ -97,6 +109,44 @@ def compare(dir_a: Path, dir_b: Path, shared_only: bool = False, n_boot: int = 5
             "dirs": [str(dir_a), str(dir_b)]}
 
 
+def totals_only(directory: Path) -> dict | None:
+    """The results.json of an `import-eval` directory that holds category totals only (nothing to pair), else None."""
+    directory = Path(directory)
+    path = directory / "results.json"
+    if (directory / "episodes.jsonl").is_file() or not path.is_file():
+        return None
+    res = json.loads(path.read_text())
+    source = res.get("source") if isinstance(res.get("source"), dict) else {}
+    return res if source.get("format") and not source.get("paired") else None
+
+
+def unpaired(dir_a: Path, dir_b: Path) -> dict | None:
+    """{"a", "b": results.json, "reason"} when one of the two holds totals only (the two cannot be paired); None
+    when both hold episodes. Another suite is refused either way."""
+    totals = [totals_only(d) for d in (dir_a, dir_b)]
+    if not any(totals):
+        return None
+    res = []
+    for d, t in zip((dir_a, dir_b), totals):
+        path = Path(d) / "results.json"
+        if t is None and not path.is_file():
+            raise CompareError(f"compare: {path} not found; give an `eval --out` or `import-eval --out` directory")
+        res.append(t or json.loads(path.read_text()))
+    if res[0].get("suite") != res[1].get("suite"):
+        raise CompareError(f"compare: {dir_a} is an evaluation on suite {res[0].get('suite')!r}, {dir_b} on "
+                           f"{res[1].get('suite')!r}; compare evaluations of one suite")
+    d, t = next((d, t) for d, t in zip((dir_a, dir_b), totals) if t)
+    return {"a": res[0], "b": res[1], "paired": False,
+            "reason": f"{d} holds category totals only ({t['source'].get('reason') or 'no per-instance outcomes'})"}
+
+
+def unpaired_markdown(res: dict, name_a: str, name_b: str) -> str:
+    columns = PLUS_COLUMNS if res["a"].get("suite") == "libero-plus" else TABLE_COLUMNS
+    table = comparison_table([res["a"], res["b"]], labels=[name_a, name_b], columns=columns)
+    return (f"The two cannot be paired: {res['reason']}. Side by side, unpaired (success in % ± half the 95 % Wilson "
+            f"interval; no paired difference):\n\n{table}")
+
+
 def markdown(res: dict, name_a: str, name_b: str) -> str:
     cols = [(k, t) for k, t in TABLE_COLUMNS if k in res["a"] or k in res["b"]]
     lines = ["| | " + " | ".join(t for _, t in cols) + " |", "| --- |" + " ---: |" * len(cols)]
@@ -128,11 +178,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     job = from_args(args, CompareRun)  # a parsed command line, or a CompareRun
-    res = compare(job.eval_a, job.eval_b, job.shared_only)
     names = job.names.split(",") if job.names else [Path(job.eval_a).name, Path(job.eval_b).name]
     if len(names) != 2:
         raise CompareError(f"compare: --names expects two comma-separated names, found {job.names!r}")
-    print(markdown(res, *names))
+    res = unpaired(job.eval_a, job.eval_b)
+    if res is not None:
+        print(unpaired_markdown(res, *names))
+    else:
+        res = compare(job.eval_a, job.eval_b, job.shared_only)
+        print(markdown(res, *names))
     if job.json:
         from worldpilot.fileio import write_json
 

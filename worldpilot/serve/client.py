@@ -7,7 +7,8 @@
     out["actions"]           # (K, A) float32; out["server_timing"]: wam_ms, vla_ms, infer_ms, queue_ms, total_ms
 
 An error reply raises `ServerError` (its `.field` names the bad field) and leaves the connection usable.
-A dropped connection is reopened with exponential backoff and the request sent once more. One client per
+A dropped connection is reopened with exponential backoff and the request sent once more; a reply that does not
+come within `request_timeout_s` raises `TimeoutError` (the connection is closed, nothing is resent). One client per
 thread; for one action per control step wrap it in `worldpilot.runtime.broker.ActionChunkBroker`.
 """
 
@@ -88,6 +89,9 @@ class WebsocketClientPolicy:
                 self._ws.send(data)
                 reply = _decode(self._ws.recv(timeout=self.request_timeout_s))
                 break
+            except TimeoutError:  # a stalled server would stall a resent request too; a late reply must not
+                self._drop()      # answer the next request, so the connection goes
+                raise TimeoutError(f"no reply from {self.uri} within {self.request_timeout_s:g} s") from None
             except (websockets.ConnectionClosed, OSError) as err:
                 self._drop()
                 if attempt == self.retries:
