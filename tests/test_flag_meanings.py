@@ -163,3 +163,18 @@ def test_a_record_written_before_the_rename_still_names_its_wam(tmp_path):
     old = {k: v for k, v in new.items() if k != "wam"} | {"wam_dir": "/elsewhere"}
     (tmp_path / "p" / "manifest.json").write_text(json.dumps({**old, "complete": False, "shards": []}))
     CacheWriter(tmp_path / "p", header)  # resumes: the WAM's key is informational, old or new
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "precompute", "serve", "serve-wam"])
+def test_the_wam_reference_is_one_typed_value(command, capsys):
+    """--wam is the same typed value in every command: a directory or a ws://, wss:// or cosmos-bridge:// address;
+    another scheme stops the command naming the flag and what it expected."""
+    from worldpilot.wam.common import wam_ref
+
+    assert [a.type for a in _flags(command) if "--wam" in a.option_strings] == [wam_ref]
+    for ok in ("runs/wam", "/abs/wam", "ws://h:8100", "wss://h:8100", "cosmos-bridge://h:8002?stats=/s.json"):
+        assert wam_ref(ok) == ok
+    with pytest.raises(SystemExit):
+        main([command, "--wam", "http://h:1"])
+    err = capsys.readouterr().err
+    assert "argument --wam: expected a WAM directory, ws://HOST:PORT" in err and "'http://h:1'" in err

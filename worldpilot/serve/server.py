@@ -46,6 +46,7 @@ from worldpilot.serve.protocol import (
     request_key_map,
 )
 from worldpilot.settings import add_fields, from_args, setting
+from worldpilot.wam.common import WAM_HELP, wam_ref
 
 log = logging.getLogger("worldpilot.serve")
 DEFAULT_MAX_MESSAGE_BYTES = 16 << 20  # 16 MiB: 3 cameras at 224x224 are 0.45 MB
@@ -345,8 +346,7 @@ class ServeRun:
     `run(ServeRun(checkpoint=..., port=...))`, or `PolicyServer(policy, ...)`."""
 
     checkpoint: str = setting(None, "training run directory (Policy.from_checkpoint)", kind=str, required=True)
-    wam: str | None = setting(None, "WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), if the checkpoint "
-                                    "does not name one", kind=str)
+    wam: str | None = setting(None, f"the WAM, if the checkpoint does not name one: {WAM_HELP}", kind=wam_ref)
     host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
     port: int = setting(8000, "TCP port (0 = any free port)")
     api_key: str | None = setting(None, "require 'Authorization: Api-Key KEY' in the handshake; or set "

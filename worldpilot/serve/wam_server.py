@@ -34,7 +34,7 @@ from worldpilot.errors import UserError
 from worldpilot.serve.protocol import RequestError
 from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.types import Observation, ShapeError
-from worldpilot.wam.common import is_remote
+from worldpilot.wam.common import is_remote, wam_ref
 from worldpilot.wam.remote import CONFIG_KEYS, PROTOCOL_VERSION, prior_to_reply
 
 log = logging.getLogger("worldpilot.serve_wam")
@@ -198,7 +198,8 @@ class WamServer:
 class WamServeRun:
     """One `worldpilot serve-wam` run; its flags are derived from these fields (worldpilot/settings.py)."""
 
-    wam: str = setting(None, "WAM directory (`worldpilot train-wam`, or a shipped one)", kind=str, required=True)
+    wam: str = setting(None, "the WAM to serve: a WAM directory (`worldpilot train-wam`, or a shipped one)",
+                       kind=wam_ref, required=True)
     host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
     port: int = setting(8100, "TCP port (0 = any free port, printed at start)")
     device: str = setting("cpu", "where the WAM runs: cpu, cuda, cuda:N or auto")

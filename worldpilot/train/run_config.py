@@ -18,6 +18,7 @@ from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.errors import UserError
 from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.train.schedule import warmup_cosine_lr
+from worldpilot.wam.common import WAM_HELP, wam_ref
 
 
 @dataclass(frozen=True)
@@ -154,8 +155,8 @@ class TrainRun:
     priors: str | None = setting(None, "prior cache directory (from `worldpilot precompute`); not needed by baseline",
                                  kind=str)
     size: str = setting("tiny", "model size", choices=tuple(sorted(SIZES)))
-    wam: str | None = setting(None, "WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`) for --online-wam and "
-                                    "for evaluation (default: the cache's)", kind=str)
+    wam: str | None = setting(None, f"the WAM for --online-wam and for evaluation: {WAM_HELP} (default: the "
+                                    "cache's)", kind=wam_ref)
     online_wam: bool = setting(False, "run the WAM in the loop instead of the cache")
     feature_cache: str | None = setting(None, "keep the frozen encoder's feature cache in DIR (keyed by encoder "
                                               "weights and dataset) and reuse it in later runs on the same encoder "

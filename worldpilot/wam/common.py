@@ -4,6 +4,8 @@ server, wam/cosmos_bridge.py) rather than a directory."""
 
 from __future__ import annotations
 
+import argparse
+
 from worldpilot.errors import UserError
 
 FORMAT = "worldpilot-wam/1"  # wam.json's "format", whatever the kind
@@ -14,6 +16,20 @@ class WamCheckpointError(UserError, RuntimeError):
 
 
 REMOTE_SCHEMES = ("ws://", "wss://", "cosmos-bridge://")
+
+
+# what a --wam value may be, in every command that takes one (`wam_ref` checks it)
+WAM_HELP = ("a WAM directory (`worldpilot train-wam`, or a shipped one), ws://HOST:PORT of `worldpilot serve-wam`, or "
+            "cosmos-bridge://HOST:PORT[?options] of the release's Cosmos server (docs/wam.md)")
+
+
+def wam_ref(text: str) -> str:
+    """A --wam value as the command line gives it, checked: a WAM directory's path or a server's address (ws://,
+    wss://, cosmos-bridge://); an address of another scheme is refused naming what was expected."""
+    if "://" in text and not text.startswith(REMOTE_SCHEMES):
+        raise argparse.ArgumentTypeError(f"expected a WAM directory, ws://HOST:PORT, wss://HOST:PORT or "
+                                         f"cosmos-bridge://HOST:PORT, found {text!r}")
+    return text
 
 
 def is_remote(location) -> bool:

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from worldpilot.data.keymap import KEY_MAP_HELP
 from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.wam.cache import CacheWriter
-from worldpilot.wam.common import wam_location
+from worldpilot.wam.common import WAM_HELP, wam_location, wam_ref
 from worldpilot.wam.source import OnlineWam
 from worldpilot.wam.tiny_wam import TinyWAM, load_wam
 
@@ -68,8 +68,7 @@ class PrecomputeRun:
     """One `worldpilot precompute` run; its flags are derived from these fields (worldpilot/settings.py), and
     `precompute`'s keyword defaults are theirs."""
 
-    wam: str = setting(None, "WAM directory (from `worldpilot train-wam`), or ws://HOST:PORT of `worldpilot "
-                             "serve-wam`", kind=str, required=True)
+    wam: str = setting(None, f"the WAM: {WAM_HELP}", kind=wam_ref, required=True)
     data: str = setting(None, "dataset (LeRobot) whose frames get priors", kind=str, required=True)
     key_map: str | None = setting(None, KEY_MAP_HELP, kind=str)
     out: str = setting(None, "prior cache directory (created; an existing one is resumed)", kind=str, required=True)
