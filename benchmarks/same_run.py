@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-VOLATILE = ("checkpoint", "timing", "wall_s", "seconds", "wam", "wam_dir", "videos", "video", "out")
+VOLATILE = ("checkpoint", "timing", "wall_s", "seconds", "wam_dir", "videos", "video", "out")
 
 
 def digest(path: Path) -> str:
