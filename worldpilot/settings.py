@@ -13,6 +13,11 @@ command's settings are its config dataclass and nothing else. Every command's ar
 (experiments/study.py); the prior-plan flags of `eval` and `serve` (runtime/prior_plan.py) and the LIBERO-Plus
 selection of `eval` and `collect` (sim/libero/plus.py) are dataclasses those commands nest.
 
+One name per meaning: `MEANINGS` holds what each flag name several commands take means, and where its default is
+each command's own (tests/test_flag_meanings.py walks every parser against it); a flag renamed because its name
+meant two things keeps its old spelling for one release (`setting(..., was="--old")`), answering with an error that
+names the new one.
+
 A small generator of our own rather than tyro or draccus: either would be a new dependency and spells nested
 flags its own way (`--model.lead-weight`), where every flag name the demo, the study and users type stays as it was.
 """
