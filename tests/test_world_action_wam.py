@@ -26,7 +26,7 @@ def trained(tmp_path_factory):
     assert main(["collect", "--suite", "tabletop", "--episodes", "2", "--out", str(free), "--seed", "4",
                  "--randomize", "visual", "--no-progress"]) == 0
     assert main(["train-wam", "--data", str(data), "--pretrain-data", str(free), "--trajectory", "inverse",
-                 "--out", str(root / "wam"), "--encoder", ENCODER, "--world-steps", "60", "--world-batch", "32",
+                 "--out", str(root / "wam"), "--encoder", ENCODER, "--world-steps", "40", "--world-batch", "32", "--inverse-steps", "150",
                  "--threads", "1", "--no-progress"]) == 0
     return root
 

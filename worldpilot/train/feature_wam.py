@@ -85,7 +85,7 @@ def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
     opt = torch.optim.AdamW(wam.world.parameters(), lr=f.world_lr, weight_decay=1e-4)
     torch.manual_seed(job.seed)
     wam.world.train()
-    steps = f.resolved_world_steps("policy")
+    steps = f.world_steps
     bar = tqdm(range(steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
     for step in bar:
         for g in opt.param_groups:
@@ -143,58 +143,89 @@ class _Frames:
 
 
 def train_joint(wam: FeatureWAM, sets: list, job, progress: bool) -> dict:
-    """trajectory "inverse": the world predictor and the inverse dynamics trained together, in place. The world
-    loss (MSE to the encoder's tokens `future_offset` ahead) on frames of every dataset in `sets` (the action-free
-    corpus too), the action loss (MSE of the chunk, the first `lead_steps` actions weighted `lead_weight`) on the
-    datasets with actions, read from the *predicted* future so that it trains on what it will see at run time;
-    its gradient reaches the predictor. -> the held-out report."""
-    cfg, f = wam.cfg, job.feature
+    """trajectory "inverse", in place, in two stages. 1: the world predictor (MSE to the encoder's tokens
+    `future_offset` ahead) on frames of every dataset in `sets`, the action-free corpus too, each its share of the
+    batch. 2: its predictions for the frames with actions, cached, and the inverse dynamics trained on them (MSE of
+    the normalized chunk, the first `lead_steps` actions weighted `lead_weight`): it learns from the future the
+    predictor will hand it at run time, not the true one. -> the held-out report."""
     t = torch.cat([s.tokens[torch.from_numpy(s.train_pos)] for s in sets])
     std = t.std(0)
     wam.z_mean.copy_(t.mean(0))
     wam.z_std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
     zs = [wam.standardize(s.tokens) for s in sets]
+    _fit_world(wam, sets, zs, job, progress)
     acted = [j for j, s in enumerate(sets) if s.actions is not None]
-    lw = torch.ones(cfg.traj_len)
-    lw[:f.lead_steps] = f.lead_weight
-    lw = (lw / lw.mean())[None, :, None]
-    params = [*wam.world.parameters(), *wam.inverse.parameters()]
-    opt = torch.optim.AdamW(params, lr=f.world_lr, weight_decay=1e-4)
+    preds = {j: _predicted(wam, sets[j], zs[j]) for j in acted}
+    _fit_inverse(wam, sets, zs, preds, job, progress)
+    return _joint_report(wam, sets, zs, preds)
+
+
+def _fit_world(wam: FeatureWAM, sets: list, zs: list, job, progress: bool) -> None:
+    f = job.feature
+    opt = torch.optim.AdamW(wam.world.parameters(), lr=f.world_lr, weight_decay=1e-4)
     torch.manual_seed(job.seed)
-    wam.world.train(), wam.inverse.train()
-    steps = f.resolved_world_steps("inverse")
-    bar = tqdm(range(steps), desc="world-action model", unit="step", disable=not progress, mininterval=2.0)
+    wam.world.train()
+    bar = tqdm(range(f.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = warmup_cosine_lr(step, steps, f.world_lr, 100, 0.05)
+            g["lr"] = warmup_cosine_lr(step, f.world_steps, f.world_lr, 50, 0.05)
         rng = np.random.default_rng([job.seed, step, 29])
-        world_loss = 0.0
-        for j, s in enumerate(sets):  # every dataset its share of the world batch
-            idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), f.world_batch // len(sets))])
+        loss = 0.0
+        for j, s in enumerate(sets):  # every dataset its share of the batch
+            idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), max(1, f.world_batch // len(sets)))])
             z, text, state, target = s.batch(zs[j], idx)
-            world_loss = world_loss + (wam.world(z, text, state) - target).pow(2).mean() / len(sets)
-        action_loss = 0.0
-        for j in acted:
-            s = sets[j]
-            idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), f.world_batch // len(acted))])
-            z, text, state, _ = s.batch(zs[j], idx)
-            pred = wam.inverse(z, wam.world(z, text, state), text, state)
-            action_loss = action_loss + ((pred - s.actions[idx]).pow(2) * lw).mean() / len(acted)
-        loss = world_loss + f.action_weight * action_loss
+            loss = loss + (wam.world(z, text, state) - target).pow(2).mean() / len(sets)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         if step % 50 == 0:
-            bar.set_postfix(world=f"{float(world_loss.detach()):.4f}", action=f"{float(action_loss.detach()):.4f}")
-    wam.world.eval(), wam.inverse.eval()
-    return _joint_report(wam, sets, zs)
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+    wam.world.eval()
 
 
 @torch.no_grad()
-def _joint_report(wam: FeatureWAM, sets: list, zs: list) -> dict:
+def _predicted(wam: FeatureWAM, s, z: torch.Tensor, batch: int = 512) -> torch.Tensor:
+    """The world predictor's Z for every frame of `s` (standardized tokens)."""
+    out = []
+    for i in range(0, len(z), batch):
+        idx = torch.arange(i, min(i + batch, len(z)))
+        zn, text, state, _ = s.batch(z, idx)
+        out.append(wam.world(zn, text, state))
+    return torch.cat(out)
+
+
+def _fit_inverse(wam: FeatureWAM, sets: list, zs: list, preds: dict, job, progress: bool) -> None:
+    cfg, f = wam.cfg, job.feature
+    lw = torch.ones(cfg.traj_len)
+    lw[:f.lead_steps] = f.lead_weight
+    lw = (lw / lw.mean())[None, :, None]
+    opt = torch.optim.AdamW(wam.inverse.parameters(), lr=f.inverse_lr, weight_decay=1e-2)
+    torch.manual_seed(job.seed + 1)
+    wam.inverse.train()
+    bar = tqdm(range(f.inverse_steps), desc="inverse dynamics", unit="step", disable=not progress, mininterval=2.0)
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = warmup_cosine_lr(step, f.inverse_steps, f.inverse_lr, 100, 0.02)
+        rng = np.random.default_rng([job.seed, step, 31])
+        loss = 0.0
+        for j in preds:
+            s = sets[j]
+            idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), max(1, f.inverse_batch // len(preds)))])
+            z, text, state, _ = s.batch(zs[j], idx)
+            pred = wam.inverse(z, preds[j][idx], text, state)
+            loss = loss + ((pred - s.actions[idx]).pow(2) * lw).mean() / len(preds)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+    wam.inverse.eval()
+
+
+@torch.no_grad()
+def _joint_report(wam: FeatureWAM, sets: list, zs: list, preds: dict) -> dict:
     """Held-out figures of the first dataset (the demonstrations): the world tokens' MSE against copying the
-    present, and the chunk's MSE (normalized units) from the predicted future against the true future."""
+    present, and the chunk's MSE (normalized units) from the predicted future and from the true one."""
     s, z = sets[0], zs[0]
     out = {"train_frames": int(sum(len(x.train_pos) for x in sets)), "held_out_frames": int(len(s.val_pos)),
            "datasets": len(sets), "with_actions": int(sum(x.actions is not None for x in sets))}
@@ -202,7 +233,7 @@ def _joint_report(wam: FeatureWAM, sets: list, zs: list) -> dict:
         return out
     idx = torch.from_numpy(s.val_pos)
     zn, text, state, target = s.batch(z, idx)
-    pred = wam.world(zn, text, state)
+    pred = preds[0][idx] if 0 in preds else wam.world(zn, text, state)
     out["latent_mse"] = round(float((pred - target).pow(2).mean()), 4)
     out["latent_mse_copy_current"] = round(float((zn - target).pow(2).mean()), 4)
     if s.actions is not None:

@@ -44,21 +44,18 @@ class FeatureOptions:
             "predictor and the mean chunk use --data only", repeat=True, metavar="DATA")
     lead_weight: float = setting(8.0, "the action model's weight on its executed actions")
     lead_steps: int = setting(2, "... its first this many actions (eval's --replan-every)")
-    world_steps: int | None = setting(None, "training steps of the world predictor (default: 1500; with trajectory "
-                                            "inverse, of the joint world-action training: 8000)", kind=int)
-    action_weight: float = setting(1.0, "trajectory inverse: the action loss's weight beside the world loss")
+    world_steps: int = setting(1500, "training steps of the world predictor")
     world_lr: float = setting(1e-3)
-    world_batch: int = setting(128)
+    world_batch: int = setting(128, "(with --pretrain-data, half of it from the action-free corpus)")
+    inverse_steps: int = setting(4000, "trajectory inverse: training steps of the inverse dynamics, on the world "
+                                       "predictor's cached predictions")
+    inverse_lr: float = setting(1e-3)
+    inverse_batch: int = setting(256)
     traj_sampling: str = setting("mean", "mean: the clean prediction at tau = 0 from zero noise (one call); euler: the "
                                          "whole flow from zero noise; both deterministic", choices=("mean", "euler"))
     eval_data: str | None = setting(None, "another dataset whose frames the WAM never saw: its trajectory error there "
                                           "is the held-out figure of report.json", kind=str)
     store_dtype: str = setting("float32", "weights on disk (float16 for a shipped WAM)", choices=("float32", "float16"))
-
-    def resolved_world_steps(self, trajectory: str | None = None) -> int:
-        if self.world_steps is not None:
-            return self.world_steps
-        return 8000 if (trajectory or self.trajectory) == "inverse" else 1500
 
 
 @dataclass(frozen=True)

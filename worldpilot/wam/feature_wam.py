@@ -12,8 +12,8 @@ deterministically, competent enough to act alone). Reads in data-flow order:
     Z = Z_now + Delta(Z_now, instruction, state): the predicted world tokens `future_offset` frames ahead
         (a small transformer, zero-initialized: untrained it is the copy-current baseline)
     Ã, trajectory "inverse" (v4, a world-action model): inverse dynamics on the world model's own prediction,
-        Ã = InverseDynamics(Z_now, Z, instruction, state), trained jointly with the world predictor (the action loss
-        reaches the predictor through Z); the predictor also learns from an action-free corpus
+        Ã = InverseDynamics(Z_now, Z, instruction, state), trained on the predictor's predictions for the
+        demonstrations (what it reads at run time); the predictor also learns from an action-free corpus
     Ã, trajectory "policy" (v3): a separate action model, a World Pilot `baseline` policy on the same frozen
         encoder trained with the policy's recipe (kicked demonstrations, lead weighting, EMA); sampled
         deterministically: "mean" is the head's clean prediction at tau = 0 from zero noise (one head call, the
@@ -45,7 +45,7 @@ KIND = "feature"
 GEOMETRY_DIM = 14  # = model.backbone.GEOMETRY_DIM
 TRAJ_SAMPLING = ("mean", "euler")
 # where Ã comes from: "policy", a separate action model (a `baseline` policy on the same encoder, v3); "inverse",
-# the world model itself (inverse dynamics on its own predicted future, trained jointly with it, v4)
+# the world model itself (inverse dynamics on its own predicted future, trained on its predictions, v4)
 TRAJECTORY_SOURCES = ("policy", "inverse")
 
 
@@ -69,8 +69,9 @@ class FeatureWamConfig:
     action_free: bool = False
     null_information: bool = False  # the control: Z = Z_now, Ã = the mean action chunk
     trajectory: str = "policy"  # TRAJECTORY_SOURCES
-    inverse_width: int = 128  # the inverse-dynamics readout ("inverse" only)
-    inverse_depth: int = 3
+    inverse_width: int = 512  # the inverse-dynamics readout ("inverse" only): hidden width, layers,
+    inverse_depth: int = 2  # and the channels each token is projected to
+    inverse_channels: int = 16
 
     def __post_init__(self):
         if self.trajectory not in TRAJECTORY_SOURCES:
@@ -141,31 +142,26 @@ class WorldPredictor(nn.Module):
 
 class InverseDynamics(nn.Module):
     """Ã from the world model: (Z_now, the predicted Z, instruction, state) -> the normalized action chunk (B, K, A)
-    that takes the scene from Z_now toward Z. K learned queries read the two token sets (each with its position and
-    a now / future embedding) and the condition token through a small transformer."""
+    that takes the scene from Z_now toward Z. Every token of both sets is projected to a few channels (one linear
+    map shared by the tokens), the two sets flattened with the condition into an MLP: an inverse-dynamics readout
+    that costs a tenth of the world predictor, so that it trains on its cached predictions in minutes on a CPU."""
 
     def __init__(self, cfg: FeatureWamConfig, text_width: int):
         super().__init__()
-        w, nz = cfg.inverse_width, cfg.num_tokens
-        self.inp = nn.Linear(cfg.token_dim, w)
-        self.pos = nn.Parameter(torch.randn(nz, w) * 0.02)
-        self.when = nn.Parameter(torch.randn(2, w) * 0.02)  # now, future
-        self.queries = nn.Parameter(torch.randn(cfg.traj_len, w) * 0.02)
-        self.cond = nn.Linear(text_width + max(cfg.state_dim, 0), w)
-        layer = nn.TransformerEncoderLayer(w, cfg.heads, 2 * w, dropout=0.0, batch_first=True, norm_first=True)
-        self.blocks = nn.TransformerEncoder(layer, cfg.inverse_depth, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(w)
-        self.out = nn.Linear(w, cfg.action_dim)
+        w, nz, c = cfg.inverse_width, cfg.num_tokens, cfg.inverse_channels
+        self.squeeze = nn.Linear(cfg.token_dim, c)
+        layers, width = [], 2 * nz * c + text_width + max(cfg.state_dim, 0)
+        for _ in range(cfg.inverse_depth):
+            layers += [nn.Linear(width, w), nn.LayerNorm(w), nn.GELU()]
+            width = w
+        self.mlp = nn.Sequential(*layers, nn.Linear(w, cfg.traj_len * cfg.action_dim))
+        self.shape = (cfg.traj_len, cfg.action_dim)
 
     def forward(self, z_now: torch.Tensor, z_future: torch.Tensor, text: torch.Tensor,
                 state: torch.Tensor | None) -> torch.Tensor:
-        b = z_now.shape[0]
-        cond = text if state is None else torch.cat([text, state], dim=-1)
-        now = self.inp(z_now) + self.pos + self.when[0]
-        fut = self.inp(z_future) + self.pos + self.when[1]
-        x = torch.cat([self.cond(cond)[:, None], now, fut, self.queries.expand(b, -1, -1)], dim=1)
-        k = self.queries.shape[0]
-        return self.out(self.norm(self.blocks(x))[:, -k:])  # (B, K, A) normalized action units
+        parts = [self.squeeze(z_now).flatten(1), self.squeeze(z_future).flatten(1), text]
+        x = torch.cat(parts if state is None else [*parts, state], dim=-1)
+        return self.mlp(x).view(-1, *self.shape)  # (B, K, A) normalized action units
 
 
 def pooled_text(e) -> torch.Tensor:
