@@ -9,6 +9,7 @@ meant two things was renamed; its old spelling answers, for one release, with an
 WAM reference is recorded as `wam`; records written as `wam_dir` before still name their WAM.
 """
 
+import ast
 import dataclasses
 import importlib
 import inspect
@@ -100,6 +101,34 @@ def test_a_function_of_a_command_takes_its_flags_defaults():
                     second.append((name, f"{fn.__name__}({p.name}={p.default!r})", f"{name} "
                                    f"--{p.name.replace('_', '-')} {f.default!r}"))
     assert second == []
+
+
+def _literal_defaults(tree: ast.Module):
+    """(qualified name, parameter, default) of every literal default of a public function or class's __init__."""
+    for node in tree.body:
+        if not isinstance(node, (ast.FunctionDef, ast.ClassDef)) or node.name.startswith("_"):
+            continue
+        fns = [(node.name, node)] if isinstance(node, ast.FunctionDef) else [
+            (f"{node.name}.__init__", n) for n in node.body if isinstance(n, ast.FunctionDef) and n.name == "__init__"]
+        for qual, fn in fns:
+            a = fn.args
+            pos = a.posonlyargs + a.args
+            pairs = [*zip(pos[len(pos) - len(a.defaults):], a.defaults), *zip(a.kwonlyargs, a.kw_defaults)]
+            for arg, d in pairs:
+                if isinstance(d, ast.Constant) and d.value is not None:
+                    yield qual, arg.arg, d.value
+
+
+def test_a_library_default_is_read_from_its_setting():
+    """Where a command's module offers the same setting to Python (a public function's or class's parameter named as
+    the flag's field), its default is the field's read back (`_D.port`, `_D = ServeRun()`), never a second literal."""
+    written_twice = []
+    for name, (module, _) in COMMANDS.items():
+        dests = {a.dest for a in _flags(name) if hasattr(a, "setting")}
+        tree = ast.parse(inspect.getsource(importlib.import_module(module)))
+        written_twice += [(name, f"{qual}({arg}={value!r})") for qual, arg, value in _literal_defaults(tree)
+                          if arg in dests]
+    assert written_twice == []
 
 
 def test_a_shared_flag_name_has_one_meaning(every):

@@ -90,7 +90,23 @@ def check_same_scenes(name_a: str, a: tuple[dict, list[dict]], name_b: str, b: t
     return shared
 
 
-def compare(dir_a: Path, dir_b: Path, shared_only: bool = False, n_boot: int = 5000) -> dict:
+@dataclass(frozen=True)
+class CompareRun:
+    """One `worldpilot compare` run; its arguments are derived from these fields (worldpilot/settings.py)."""
+
+    eval_a: Path = setting(None, "an `eval --out` directory (the row A of A − B)", kind=Path, metavar="EVAL_A",
+                           positional=True)
+    eval_b: Path = setting(None, "another, on the same scenes (B)", kind=Path, metavar="EVAL_B", positional=True)
+    shared_only: bool = setting(False, "pair only the episodes both evaluated (else two plans that differ are refused)")
+    json: Path | None = setting(None, "also write the numbers to FILE", kind=Path, metavar="FILE")
+    names: str | None = setting(None, "the two rows' names (default: the directories' names)", kind=str,
+                                metavar="A,B")
+
+
+_D = CompareRun()  # the defaults `compare` takes
+
+
+def compare(dir_a: Path, dir_b: Path, shared_only: bool = _D.shared_only, n_boot: int = 5000) -> dict:
     """{"a", "b": {group: Wilson cell, ..., "total"}, "diff": paired_difference, "episodes": pairs}."""
     a, b = load_eval(dir_a), load_eval(dir_b)
     keys = check_same_scenes(str(dir_a), a, str(dir_b), b, shared_only)
@@ -157,19 +173,6 @@ def markdown(res: dict, name_a: str, name_b: str) -> str:
     p = d.get("total", d["all"])["p"]
     return (f"Success in % ± half the 95 % Wilson interval; the difference on {res['episodes']} paired episodes "
             f"(95 % bootstrap interval; Total's two-sided p = {p:.3g}):\n\n" + "\n".join(lines) + "\n")
-
-
-@dataclass(frozen=True)
-class CompareRun:
-    """One `worldpilot compare` run; its arguments are derived from these fields (worldpilot/settings.py)."""
-
-    eval_a: Path = setting(None, "an `eval --out` directory (the row A of A − B)", kind=Path, metavar="EVAL_A",
-                           positional=True)
-    eval_b: Path = setting(None, "another, on the same scenes (B)", kind=Path, metavar="EVAL_B", positional=True)
-    shared_only: bool = setting(False, "pair only the episodes both evaluated (else two plans that differ are refused)")
-    json: Path | None = setting(None, "also write the numbers to FILE", kind=Path, metavar="FILE")
-    names: str | None = setting(None, "the two rows' names (default: the directories' names)", kind=str,
-                                metavar="A,B")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

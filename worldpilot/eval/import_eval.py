@@ -203,7 +203,10 @@ class ImportEvalRun:
     label: str = setting("release", "the row's name in the tables")
 
 
-def import_release(paths, out_dir, root=None, label: str = "release") -> dict:
+_D = ImportEvalRun()  # the defaults `import_release` takes
+
+
+def import_release(paths, out_dir, root=None, label: str = _D.label) -> dict:
     """Read the release's evaluation files (module docstring) into `out_dir` in our format; returns results.json."""
     out = Path(out_dir)
     cfg = out / "eval_config.json"

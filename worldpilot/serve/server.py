@@ -50,6 +50,7 @@ from worldpilot.wam.common import WAM_HELP, wam_ref
 
 log = logging.getLogger("worldpilot.serve")
 DEFAULT_MAX_MESSAGE_BYTES = 16 << 20  # 16 MiB: 3 cameras at 224x224 are 0.45 MB
+ERROR_MODES = ("worldpilot", "openpi")
 
 
 @dataclass
@@ -151,6 +152,39 @@ class _Batcher:
         return reply
 
 
+@dataclass(frozen=True)
+class ServeRun:
+    """One `worldpilot serve` run; its flags are derived from these fields (worldpilot/settings.py). From Python:
+    `run(ServeRun(checkpoint=..., port=...))`, or `PolicyServer(policy, ...)`."""
+
+    checkpoint: str = setting(None, "training run directory (Policy.from_checkpoint)", kind=str, required=True)
+    wam: str | None = setting(None, f"the WAM, if the checkpoint does not name one: {WAM_HELP}", kind=wam_ref)
+    host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
+    port: int = setting(8000, "TCP port (0 = any free port)")
+    api_key: str | None = setting(None, "require 'Authorization: Api-Key KEY' in the handshake; or set "
+                                        "$WORLDPILOT_API_KEY", kind=str)
+    max_message_bytes: int = setting(DEFAULT_MAX_MESSAGE_BYTES, "largest request answered; bigger ones get an error "
+                                                                "reply")
+    max_batch: int = setting(8, "most queued requests run as one infer_batch")
+    request_keys: str | None = setting(None, "take another client's key names: openpi-libero (openpi's LIBERO example "
+                                             "client: observation/image and observation/wrist_image onto the "
+                                             "policy's first and second camera, observation/state onto state; prompt "
+                                             "is ours already), or KEY=FIELD,... (docs/serve.md)", kind=str,
+                                       metavar="MAP")
+    error_mode: str = setting("worldpilot", "worldpilot: an error is a msgpack map {'error': {field, code, message}}; "
+                                            "openpi: a text frame, which openpi's client raises as an exception (the "
+                                            "connection stays open)", choices=ERROR_MODES)
+    device: str = setting("cpu", "torch device for the policy (cpu, cuda, cuda:1, auto)")
+    threads: int = setting(0, "torch CPU threads (0: torch's default)")
+    prior: PriorPlan = field(default_factory=PriorPlan)  # how the policy gets its WAM priors (--prior-every, ...)
+    prior_async: bool = setting(False, "run the WAM beside the policy: each request uses its connection's freshest "
+                                       "finished prior and starts the next (a connection's first request waits); "
+                                       "latency is the VLA's")
+
+
+_D = ServeRun()  # the defaults `PolicyServer` takes
+
+
 class PolicyServer:
     """Serves `policy` (a `BatchPolicy`: `metadata`, `infer`, `infer_batch`, `reset`) on host:port.
 
@@ -159,10 +193,10 @@ class PolicyServer:
     (`srv.port`); `srv.stop()` shuts it down the same graceful way.
     """
 
-    def __init__(self, policy, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None, *,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_batch: int = 8,
+    def __init__(self, policy, host: str = _D.host, port: int = _D.port, api_key: str | None = None, *,
+                 max_message_bytes: int = _D.max_message_bytes, max_batch: int = _D.max_batch,
                  drain_timeout_s: float = 30.0, extra_metadata: dict | None = None,
-                 request_keys: str | None = None, error_mode: str = "worldpilot"):
+                 request_keys: str | None = None, error_mode: str = _D.error_mode):
         if max_message_bytes < 1 or max_batch < 1:
             raise ValueError("max_message_bytes and max_batch must be >= 1")
         if error_mode not in ERROR_MODES:
@@ -324,9 +358,6 @@ class PolicyServer:
         return reply
 
 
-ERROR_MODES = ("worldpilot", "openpi")
-
-
 def error_text(error: dict) -> str:
     """An error reply as the one readable line openpi's client raises (`RuntimeError: Error in inference
     server: ...`); the same words as the light client's ServerError."""
@@ -339,36 +370,7 @@ def _api_key(header: str) -> str:
     return value.strip() if scheme.lower() in ("api-key", "bearer") else ""
 
 
-# ---- command line ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ServeRun:
-    """One `worldpilot serve` run; its flags are derived from these fields (worldpilot/settings.py). From Python:
-    `run(ServeRun(checkpoint=..., port=...))`, or `PolicyServer(policy, ...)`."""
-
-    checkpoint: str = setting(None, "training run directory (Policy.from_checkpoint)", kind=str, required=True)
-    wam: str | None = setting(None, f"the WAM, if the checkpoint does not name one: {WAM_HELP}", kind=wam_ref)
-    host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
-    port: int = setting(8000, "TCP port (0 = any free port)")
-    api_key: str | None = setting(None, "require 'Authorization: Api-Key KEY' in the handshake; or set "
-                                        "$WORLDPILOT_API_KEY", kind=str)
-    max_message_bytes: int = setting(DEFAULT_MAX_MESSAGE_BYTES, "largest request answered; bigger ones get an error "
-                                                                "reply")
-    max_batch: int = setting(8, "most queued requests run as one infer_batch")
-    request_keys: str | None = setting(None, "take another client's key names: openpi-libero (openpi's LIBERO example "
-                                             "client: observation/image and observation/wrist_image onto the "
-                                             "policy's first and second camera, observation/state onto state; prompt "
-                                             "is ours already), or KEY=FIELD,... (docs/serve.md)", kind=str,
-                                       metavar="MAP")
-    error_mode: str = setting("worldpilot", "worldpilot: an error is a msgpack map {'error': {field, code, message}}; "
-                                            "openpi: a text frame, which openpi's client raises as an exception (the "
-                                            "connection stays open)", choices=ERROR_MODES)
-    device: str = setting("cpu", "torch device for the policy (cpu, cuda, cuda:1, auto)")
-    threads: int = setting(0, "torch CPU threads (0: torch's default)")
-    prior: PriorPlan = field(default_factory=PriorPlan)  # how the policy gets its WAM priors (--prior-every, ...)
-    prior_async: bool = setting(False, "run the WAM beside the policy: each request uses its connection's freshest "
-                                       "finished prior and starts the next (a connection's first request waits); "
-                                       "latency is the VLA's")
-
+# ---- command line (ServeRun, above) ----------------------------------------------------------------------------
 
 NESTED = {"prior": PriorPlan}
 

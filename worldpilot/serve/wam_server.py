@@ -110,10 +110,30 @@ def answer(wam, msg) -> dict:
         return {"error": {"field": "wam", "code": "wam_error", "message": f"{type(err).__name__}: {err}"}}
 
 
+@dataclass(frozen=True)
+class WamServeRun:
+    """One `worldpilot serve-wam` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    wam: str = setting(None, "the WAM to serve: a WAM directory (`worldpilot train-wam`, or a shipped one)",
+                       kind=wam_ref, required=True)
+    host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
+    port: int = setting(8100, "TCP port (0 = any free port, printed at start)")
+    device: str = setting("cpu", "where the WAM runs: cpu, cuda, cuda:N or auto")
+    threads: int = setting(0, "torch CPU threads (0: torch's default)")
+    protocol: str = setting("worldpilot", "the wire protocol: worldpilot (protocol 1, clients --wam ws://HOST:PORT) or "
+                            "cosmos-bridge (the release's Cosmos server's, clients --wam cosmos-bridge://HOST:PORT)",
+                            choices=("worldpilot", "cosmos-bridge"))
+    stats: str | None = setting(None, "--protocol cosmos-bridge: the action statistics JSON (7 dimensions) that "
+                                "express the trajectory in Cosmos's [-1, 1] units", kind=str)
+
+
+_D = WamServeRun()  # the defaults `WamServer` takes
+
+
 class WamServer:
     """Serves `wam` (a loaded WAM) on host:port; `start()`/`stop()` for tests, `serve_forever()` for the CLI."""
 
-    def __init__(self, wam, host: str = "127.0.0.1", port: int = 8100, settings: dict | None = None,
+    def __init__(self, wam, host: str = _D.host, port: int = _D.port, settings: dict | None = None,
                  protocol=None):
         """protocol: None for protocol 1, or an object with `hello`, `answer(msg)`, `error_reply(RequestError)` and
         `describe(host, port)` (serve/cosmos_bridge_server.py's BridgeProtocol)."""
@@ -192,23 +212,6 @@ class WamServer:
             await server.wait_closed()
         finally:
             executor.shutdown(wait=True)
-
-
-@dataclass(frozen=True)
-class WamServeRun:
-    """One `worldpilot serve-wam` run; its flags are derived from these fields (worldpilot/settings.py)."""
-
-    wam: str = setting(None, "the WAM to serve: a WAM directory (`worldpilot train-wam`, or a shipped one)",
-                       kind=wam_ref, required=True)
-    host: str = setting("127.0.0.1", "address to bind (0.0.0.0 for all interfaces)")
-    port: int = setting(8100, "TCP port (0 = any free port, printed at start)")
-    device: str = setting("cpu", "where the WAM runs: cpu, cuda, cuda:N or auto")
-    threads: int = setting(0, "torch CPU threads (0: torch's default)")
-    protocol: str = setting("worldpilot", "the wire protocol: worldpilot (protocol 1, clients --wam ws://HOST:PORT) or "
-                            "cosmos-bridge (the release's Cosmos server's, clients --wam cosmos-bridge://HOST:PORT)",
-                            choices=("worldpilot", "cosmos-bridge"))
-    stats: str | None = setting(None, "--protocol cosmos-bridge: the action statistics JSON (7 dimensions) that "
-                                "express the trajectory in Cosmos's [-1, 1] units", kind=str)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -73,6 +73,7 @@ class CollectRun:
 
 
 NESTED = {"plus": PLUS_GROUP}
+_D = CollectRun()  # the defaults `rollout` takes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -91,8 +92,8 @@ def episode_seed(base: int, slot: int, attempt: int) -> int:
 _ENVS: dict = {}  # per process: (suite, task, image_size, randomize) -> env, so the scene is built once
 
 
-def rollout(task, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = 0.0,
-            suite: str = "tabletop") -> dict:
+def rollout(task, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = _D.kick,
+            suite: str = _D.suite) -> dict:
     """One expert episode: observations and clean actions per step, and whether it succeeded. `task`: a task name, or
     a LIBERO-Plus `Instance` (its task's scene under the instance's condition)."""
     s = get_suite(suite)

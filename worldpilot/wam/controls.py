@@ -34,6 +34,25 @@ from worldpilot.errors import UserError
 from worldpilot.settings import add_fields, from_args, setting
 
 
+@dataclass(frozen=True)
+class ControlRun:
+    """One `worldpilot wam-control` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    control: str = setting("null", "which control (see above)", choices=("null", "oracle", "shuffled"),
+                           was="--kind")
+    from_wam: str | None = setting(None, "null: the WAM directory (feature or VAE) the control stands beside",
+                                   kind=str, was="--wam")
+    priors: str | None = setting(None, "oracle, shuffled: the prior cache it is made from", kind=str)
+    data: str | None = setting(None, "oracle, shuffled: the dataset of that cache (its recorded actions, its episodes "
+                                     "and tasks)", kind=str)
+    seed: int = setting(0, "shuffled: the seed of the episode pairing")
+    out: str = setting(None, "the control's WAM directory (null) or prior cache (oracle, shuffled)", kind=str,
+                       required=True)
+
+
+_D = ControlRun()  # the defaults the library functions take
+
+
 def make_null_wam(wam_dir: str | Path, out: str | Path) -> str:
     """Write the null-information control of the feature WAM in `wam_dir` to `out`; -> its hash."""
     import json
@@ -99,7 +118,7 @@ def word_overlap(a: str, b: str) -> float:
     return len(x & y) / max(1, len(x | y))
 
 
-def shuffled_sources(ds, seed: int = 0) -> np.ndarray:
+def shuffled_sources(ds, seed: int = _D.seed) -> np.ndarray:
     """Per frame position of `ds`, the position whose prior it gets under `--control shuffled`: the same frame index
     (clamped to the other episode's last frame) of another episode of the same task. Episodes with the same
     instruction are paired by a seeded derangement; an episode whose instruction no other episode has takes the
@@ -125,7 +144,7 @@ def shuffled_sources(ds, seed: int = 0) -> np.ndarray:
     return src
 
 
-def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, seed: int = 0) -> dict:
+def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, seed: int = _D.seed) -> dict:
     """A copy of the prior cache `priors` (of dataset `data`) in which each frame carries the prior of
     `shuffled_sources`' frame; -> its manifest."""
     from worldpilot.data.reader import LeRobotDataset
@@ -153,22 +172,6 @@ def make_shuffled_cache(priors: str | Path, data: str | Path, out: str | Path, s
                                    **{f: np.asarray(arrays[f]) for f in prior_fields}})
     writer.finalize()
     return PriorCache(out).manifest
-
-
-@dataclass(frozen=True)
-class ControlRun:
-    """One `worldpilot wam-control` run; its flags are derived from these fields (worldpilot/settings.py)."""
-
-    control: str = setting("null", "which control (see above)", choices=("null", "oracle", "shuffled"),
-                           was="--kind")
-    from_wam: str | None = setting(None, "null: the WAM directory (feature or VAE) the control stands beside",
-                                   kind=str, was="--wam")
-    priors: str | None = setting(None, "oracle, shuffled: the prior cache it is made from", kind=str)
-    data: str | None = setting(None, "oracle, shuffled: the dataset of that cache (its recorded actions, its episodes "
-                                     "and tasks)", kind=str)
-    seed: int = setting(0, "shuffled: the seed of the episode pairing")
-    out: str = setting(None, "the control's WAM directory (null) or prior cache (oracle, shuffled)", kind=str,
-                       required=True)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

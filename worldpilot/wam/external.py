@@ -366,9 +366,45 @@ def _with_overrides(meta: dict, overrides: dict) -> dict:
     return meta
 
 
-def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1024, meta_overrides: dict | None = None,
-                  progress: bool = True, fmt: str = "worldpilot", array_map: str | dict | None = None,
-                  release_dataset: str | None = None) -> dict:
+@dataclass(frozen=True)
+class ImportRun:
+    """One `worldpilot import-priors` run; its flags are derived from these fields (worldpilot/settings.py)."""
+
+    src: str = setting(None, "a .npz file or a directory of .npz files (+ meta.json); with --format "
+                             "worldpilot-release the release's cache directory (CACHE/<dataset>/episode_XXXXXX.npz)",
+                       kind=str, required=True)
+    data: str = setting(None, "the dataset (LeRobot) the priors belong to", kind=str, required=True)
+    out: str = setting(None, "prior cache directory", kind=str, required=True)
+    format: str = setting("worldpilot", "worldpilot: this project's arrays (docs/wam.md); worldpilot-release: the "
+                                        "World Pilot authors' precomputed Cosmos Policy cache (docs/libero.md)",
+                          choices=FORMATS)
+    key_map: str | None = setting(None, KEY_MAP_HELP + "; the cache records the dataset as read through it",
+                                  kind=str)
+    array_map: str | None = setting(None, "FIELD=ARRAY,...: the .npz arrays holding latent, trajectory, "
+                                          "trajectory_mask, image, index, episode_index, frame_index, meta under "
+                                          "other names (--format worldpilot)", kind=str, metavar="FIELD=ARRAY,...")
+    trajectory_stats: str | None = setting(None, "JSON of the statistics the trajectory was normalized with (Cosmos "
+                                                 "Policy's dataset statistics: actions_min / actions_max); the "
+                                                 "trajectory is then recorded as normalized with them; required by "
+                                                 "--format worldpilot-release", kind=str, metavar="FILE")
+    release_dataset: str | None = setting(None, "the release's dataset folder to read (default: the one named as "
+                                                "--data's folder, or the only one)", kind=str, metavar="NAME")
+    shard_size: int = setting(1024)
+    source_name: str | None = setting(None, "override meta.json 'source'", kind=str)
+    wam_hash: str | None = setting(None, "override meta.json 'wam_hash' (default: hash of the files)", kind=str)
+    trajectory_fps: float | None = setting(None, "the trajectory's steps per second; the policy then samples it at "
+                                                 "HZ / the dataset's fps steps per frame; default: meta.json's, else "
+                                                 "stretch the trajectory over the chunk (the paper); not with "
+                                                 "--format worldpilot-release (rate 1)", kind=float, metavar="HZ")
+    no_progress: bool = setting(False)
+
+
+_D = ImportRun()  # the defaults `import_priors` takes
+
+
+def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = _D.shard_size,
+                  meta_overrides: dict | None = None, progress: bool = True, fmt: str = _D.format,
+                  array_map: str | dict | None = None, release_dataset: str | None = None) -> dict:
     """Write the priors in `src` (format `fmt`, module docstring) as a prior cache at `out`; returns the manifest
     header. meta_overrides: meta.json entries set from the command line (trajectory_normalization: the
     `read_trajectory_stats` dict)."""
@@ -423,39 +459,6 @@ def import_priors(src: str | Path, dataset, out: str | Path, shard_size: int = 1
     _write_shards(writer, frames, where_file, where_row, fields, load, progress)
     writer.finalize()
     return writer.header
-
-
-@dataclass(frozen=True)
-class ImportRun:
-    """One `worldpilot import-priors` run; its flags are derived from these fields (worldpilot/settings.py)."""
-
-    src: str = setting(None, "a .npz file or a directory of .npz files (+ meta.json); with --format "
-                             "worldpilot-release the release's cache directory (CACHE/<dataset>/episode_XXXXXX.npz)",
-                       kind=str, required=True)
-    data: str = setting(None, "the dataset (LeRobot) the priors belong to", kind=str, required=True)
-    out: str = setting(None, "prior cache directory", kind=str, required=True)
-    format: str = setting("worldpilot", "worldpilot: this project's arrays (docs/wam.md); worldpilot-release: the "
-                                        "World Pilot authors' precomputed Cosmos Policy cache (docs/libero.md)",
-                          choices=FORMATS)
-    key_map: str | None = setting(None, KEY_MAP_HELP + "; the cache records the dataset as read through it",
-                                  kind=str)
-    array_map: str | None = setting(None, "FIELD=ARRAY,...: the .npz arrays holding latent, trajectory, "
-                                          "trajectory_mask, image, index, episode_index, frame_index, meta under "
-                                          "other names (--format worldpilot)", kind=str, metavar="FIELD=ARRAY,...")
-    trajectory_stats: str | None = setting(None, "JSON of the statistics the trajectory was normalized with (Cosmos "
-                                                 "Policy's dataset statistics: actions_min / actions_max); the "
-                                                 "trajectory is then recorded as normalized with them; required by "
-                                                 "--format worldpilot-release", kind=str, metavar="FILE")
-    release_dataset: str | None = setting(None, "the release's dataset folder to read (default: the one named as "
-                                                "--data's folder, or the only one)", kind=str, metavar="NAME")
-    shard_size: int = setting(1024)
-    source_name: str | None = setting(None, "override meta.json 'source'", kind=str)
-    wam_hash: str | None = setting(None, "override meta.json 'wam_hash' (default: hash of the files)", kind=str)
-    trajectory_fps: float | None = setting(None, "the trajectory's steps per second; the policy then samples it at "
-                                                 "HZ / the dataset's fps steps per frame; default: meta.json's, else "
-                                                 "stretch the trajectory over the chunk (the paper); not with "
-                                                 "--format worldpilot-release (rate 1)", kind=float, metavar="HZ")
-    no_progress: bool = setting(False)
 
 
 def add_arguments(parser: argparse.ArgumentParser):

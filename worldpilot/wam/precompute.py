@@ -25,8 +25,35 @@ from worldpilot.wam.source import OnlineWam
 from worldpilot.wam.tiny_wam import TinyWAM, load_wam
 
 
+@dataclass(frozen=True)
+class PrecomputeRun:
+    """One `worldpilot precompute` run; its flags are derived from these fields (worldpilot/settings.py), and
+    `precompute`'s keyword defaults are theirs."""
+
+    wam: str = setting(None, f"the WAM: {WAM_HELP}", kind=wam_ref, required=True)
+    data: str = setting(None, "dataset (LeRobot) whose frames get priors", kind=str, required=True)
+    key_map: str | None = setting(None, KEY_MAP_HELP, kind=str)
+    out: str = setting(None, "prior cache directory (created; an existing one is resumed)", kind=str, required=True)
+    wam_steps: int = setting(5, "the WAM's denoising steps per prediction", was="--steps")
+    latent_step: int = setting(5, "take the latent after this step (1, 3 or 5)")
+    seed: int = setting(0, "noise seed (per frame: seed and frame index)")
+    decode_images: bool = setting(False, "also store decoded future images")
+    uncertainty_draws: int = setting(0, "also store the WAM's uncertainty: the spread over this many more noise draws "
+                                        "per frame (for an uncertainty-gated policy, `train --uncertainty-gate`; "
+                                        "costs draws x the WAM)")
+    batch_size: int = setting(64)
+    shard_size: int = setting(1024, "frames per shard")
+    max_shards: int | None = setting(None, "stop after this many shards (resume later)", kind=int)
+    device: str = setting("cpu")
+    threads: int = setting(0, "torch threads (0: torch's default)")
+    no_progress: bool = setting(False)
+
+
+_D = PrecomputeRun(wam="", data="", out="")  # the defaults `precompute` and `cache_header` take
+
+
 def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int, decode_images: bool,
-                 shard_size: int, wam_ref: str | None = None, uncertainty_draws: int = 0) -> dict:
+                 shard_size: int, wam_ref: str | None = None, uncertainty_draws: int = _D.uncertainty_draws) -> dict:
     """The manifest of a tiny-WAM cache (less shards/complete); `wam_ref`: the reference `wam` was loaded from (a
     directory or a server's address), recorded as the cache's `wam`."""
     cfg = wam.cfg
@@ -61,33 +88,6 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
                          else "tiny-wam VAE mean, shifted and scaled to unit variance, 2x2 patches as tokens"),
         "noise": "per frame: torch.Generator seeded with (seed * 1000003 + index) % (2^63 - 1)",
     }
-
-
-@dataclass(frozen=True)
-class PrecomputeRun:
-    """One `worldpilot precompute` run; its flags are derived from these fields (worldpilot/settings.py), and
-    `precompute`'s keyword defaults are theirs."""
-
-    wam: str = setting(None, f"the WAM: {WAM_HELP}", kind=wam_ref, required=True)
-    data: str = setting(None, "dataset (LeRobot) whose frames get priors", kind=str, required=True)
-    key_map: str | None = setting(None, KEY_MAP_HELP, kind=str)
-    out: str = setting(None, "prior cache directory (created; an existing one is resumed)", kind=str, required=True)
-    wam_steps: int = setting(5, "the WAM's denoising steps per prediction", was="--steps")
-    latent_step: int = setting(5, "take the latent after this step (1, 3 or 5)")
-    seed: int = setting(0, "noise seed (per frame: seed and frame index)")
-    decode_images: bool = setting(False, "also store decoded future images")
-    uncertainty_draws: int = setting(0, "also store the WAM's uncertainty: the spread over this many more noise draws "
-                                        "per frame (for an uncertainty-gated policy, `train --uncertainty-gate`; "
-                                        "costs draws x the WAM)")
-    batch_size: int = setting(64)
-    shard_size: int = setting(1024, "frames per shard")
-    max_shards: int | None = setting(None, "stop after this many shards (resume later)", kind=int)
-    device: str = setting("cpu")
-    threads: int = setting(0, "torch threads (0: torch's default)")
-    no_progress: bool = setting(False)
-
-
-_D = PrecomputeRun(wam="", data="", out="")  # the defaults `precompute` takes
 
 
 def dist_rank() -> tuple[int, int]:
