@@ -212,7 +212,11 @@ def _fit_inverse(wam: FeatureWAM, sets: list, zs: list, preds: dict, job, progre
             s = sets[j]
             idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), max(1, f.inverse_batch // len(preds)))])
             z, text, state, _ = s.batch(zs[j], idx)
-            pred = wam.inverse(z, preds[j][idx], text, state)
+            fut = preds[j][idx]
+            if f.inverse_noise:  # the run-time future is off by the predictor's held-out error, not its in-sample one
+                z = z + f.inverse_noise * torch.randn_like(z)
+                fut = fut + f.inverse_noise * torch.randn_like(fut)
+            pred = wam.inverse(z, fut, text, state)
             loss = loss + ((pred - s.actions[idx]).pow(2) * lw).mean() / len(preds)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -50,6 +50,8 @@ class FeatureOptions:
     inverse_steps: int = setting(4000, "trajectory inverse: training steps of the inverse dynamics, on the world "
                                        "predictor's cached predictions")
     inverse_lr: float = setting(1e-3)
+    inverse_noise: float = setting(0.0, "trajectory inverse: Gaussian noise of this std (standardized token units) on "
+                                        "the inverse dynamics' inputs in training")
     inverse_batch: int = setting(256)
     traj_sampling: str = setting("mean", "mean: the clean prediction at tau = 0 from zero noise (one call); euler: the "
                                          "whole flow from zero noise; both deterministic", choices=("mean", "euler"))
