@@ -2,11 +2,13 @@
 
     python benchmarks/serve_load.py                       # tiny random-weight checkpoint, 4 clients x 100 requests
     python benchmarks/serve_load.py --checkpoint RUN [--wam WAM] --clients 8 --requests 200
+    python benchmarks/serve_load.py --clients 1,4,16      # a sweep: one fresh server and one table row per count
 
 Starts `python -m worldpilot.cli serve` as a subprocess (so its RSS is the server's alone), warms it up,
 then reports throughput, client-side latency p50/p95/p99, errors (must be 0), the server's batch sizes and
 its RSS before, half-way through and after the load (each client runs its requests in two halves, on two
-connections). Exit status 1 when any request failed.
+connections). With several client counts, each count gets its own server (so each row's RSS is its own) and the
+rows are printed as one Markdown table after the JSON. Exit status 1 when any request failed.
 """
 
 from __future__ import annotations
@@ -109,47 +111,32 @@ def run_load(uri: str, clients: int, requests: int, seed: int) -> tuple[list[dic
     return results, time.perf_counter() - t0
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", default=None, help="run directory (default: a tiny random-weight one)")
-    ap.add_argument("--wam", default=None)
-    ap.add_argument("--clients", type=int, default=4)
-    ap.add_argument("--requests", type=int, default=100, help="requests per client")
-    ap.add_argument("--warmup", type=int, default=10, help="requests per client before measuring")
-    ap.add_argument("--host", default="127.0.0.1")
-    ap.add_argument("--max-batch", type=int, default=8)
-    ap.add_argument("--threads", dest="torch_threads", type=int, default=1, help="the server's torch CPU threads")
-    ap.add_argument("--device", default="cpu", help="the server's torch device (cpu, cuda, ...)")
-    ap.add_argument("--out", default=None, help="also write the figures as JSON here")
-    args = ap.parse_args()
-
-    with tempfile.TemporaryDirectory() as tmp:
-        checkpoint = Path(args.checkpoint) if args.checkpoint else make_tiny_checkpoint(Path(tmp))
-        proc, port = start_server(args, checkpoint)
-        try:
-            uri = f"ws://{args.host}:{port}"
-            server = psutil.Process(proc.pid)
-            run_load(uri, args.clients, args.warmup, seed=10_000)
-            rss = [server.memory_info().rss]  # after warm-up, after the first half, after the second half
-            results, wall = [], 0.0
-            for half, n in enumerate((args.requests // 2, args.requests - args.requests // 2)):
-                res, dt = run_load(uri, args.clients, n, seed=1000 * half)
-                results, wall = results + res, wall + dt
-                rss.append(server.memory_info().rss)
-            with WebsocketClientPolicy(uri) as c:
-                meta = c.metadata
-        finally:
-            proc.terminate()
-            proc.wait(30)
-
+def measure(args, checkpoint: Path, clients: int) -> dict:
+    """One load run on a fresh server: `clients` concurrent clients, `args.requests` requests each."""
+    proc, port = start_server(args, checkpoint)
+    try:
+        uri = f"ws://{args.host}:{port}"
+        server = psutil.Process(proc.pid)
+        run_load(uri, clients, args.warmup, seed=10_000)
+        rss = [server.memory_info().rss]  # after warm-up, after the first half, after the second half
+        results, wall = [], 0.0
+        for half, n in enumerate((args.requests // 2, args.requests - args.requests // 2)):
+            res, dt = run_load(uri, clients, n, seed=1000 * half)
+            results, wall = results + res, wall + dt
+            rss.append(server.memory_info().rss)
+        with WebsocketClientPolicy(uri) as c:
+            meta = c.metadata
+    finally:
+        proc.terminate()
+        proc.wait(30)
     lat = np.concatenate([r["latency_ms"] for r in results])
     errors = [e for r in results for e in r["errors"]]
     done = len(lat)
-    report = {
+    return {
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "command": " ".join(sys.argv),
         "preset": meta["preset"], "batching": meta["batching"], "max_batch": meta["max_batch"],
-        "cameras": meta["camera_names"], "image_size": meta["image_size"], "clients": args.clients,
-        "requests": args.clients * args.requests, "answered": done, "errors": len(errors),
+        "cameras": meta["camera_names"], "image_size": meta["image_size"], "clients": clients,
+        "requests": clients * args.requests, "answered": done, "errors": len(errors), "error_samples": errors[:5],
         "throughput_rps": done / wall, "wall_s": wall,
         "latency_ms": {q: float(np.percentile(lat, p)) if done else None
                        for q, p in (("p50", 50), ("p95", 95), ("p99", 99))},
@@ -160,12 +147,55 @@ def main() -> int:
         "cpu_count": psutil.cpu_count(), "torch_threads": args.torch_threads,
         "load_average_1m_at_end": os.getloadavg()[0],  # other work on the machine skews every figure above
     }
-    print(json.dumps(report, indent=2))
-    for e in errors[:5]:
-        print("error:", e, file=sys.stderr)
+
+
+def table(reports: list[dict]) -> str:
+    """One Markdown row per client count."""
+    rows = ["| clients | requests | errors | requests/s | p50 ms | p95 ms | p99 ms | mean batch | server RSS MB "
+            "(after warm-up -> end) | RSS growth, second half MB |", "| ---: |" + " ---: |" * 9]
+    for r in reports:
+        lat, rss = r["latency_ms"], r["server_rss_mb"]
+        rows.append(f"| {r['clients']} | {r['requests']} | {r['errors']} | {r['throughput_rps']:.1f} | "
+                    f"{lat['p50']:.0f} | {lat['p95']:.0f} | {lat['p99']:.0f} | {r['batch_size_mean']:.1f} | "
+                    f"{rss['before']:.1f} -> {rss['after']:.1f} | {rss['growth_second_half']:+.1f} |")
+    return "\n".join(rows)
+
+
+def _counts(text: str) -> list[int]:
+    counts = [int(x) for x in text.split(",") if x.strip()]
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"expected client counts >= 1, comma-separated, found {text!r}")
+    return counts
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=None, help="run directory (default: a tiny random-weight one)")
+    ap.add_argument("--wam", default=None)
+    ap.add_argument("--clients", type=_counts, default=[4], help="concurrent clients; a comma-separated list "
+                    "(e.g. 1,4,16) runs one load per count, each on a fresh server, and prints a table row each")
+    ap.add_argument("--requests", type=int, default=100, help="requests per client")
+    ap.add_argument("--warmup", type=int, default=10, help="requests per client before measuring")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--max-batch", type=int, default=8)
+    ap.add_argument("--threads", dest="torch_threads", type=int, default=1, help="the server's torch CPU threads")
+    ap.add_argument("--device", default="cpu", help="the server's torch device (cpu, cuda, ...)")
+    ap.add_argument("--out", default=None, help="also write the figures as JSON here (a list with several counts)")
+    args = ap.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        checkpoint = Path(args.checkpoint) if args.checkpoint else make_tiny_checkpoint(Path(tmp))
+        reports = [measure(args, checkpoint, n) for n in args.clients]
+    for r in reports:
+        print(json.dumps({k: v for k, v in r.items() if k != "error_samples"}, indent=2))
+        for e in r["error_samples"]:
+            print(f"error ({r['clients']} clients):", e, file=sys.stderr)
+    if len(reports) > 1:
+        print(table(reports))
     if args.out:
-        Path(args.out).write_text(json.dumps(report, indent=2))
-    return 1 if errors or done != args.clients * args.requests else 0
+        Path(args.out).write_text(json.dumps(reports[0] if len(reports) == 1 else reports, indent=2))
+    failed = any(r["errors"] or r["answered"] != r["requests"] for r in reports)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

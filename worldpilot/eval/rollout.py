@@ -5,11 +5,15 @@ comes round-robin from the index, the scene seed is derived from the four number
 alone and gives the same scene. A worker owns `envs` env slots; every control step, the slots whose chunk is
 used up (its `ActionChunkBroker` says `needs_chunk`: every n steps) ask for a new chunk together, in one
 `policy.infer_batch`, each broker is handed its env's chunk, and every live slot then takes its next action from its
-own broker. A finished slot takes the next episode of the worker's share.
+own broker. A finished slot takes the next episode of the worker's share at the worker's next decision tick (every
+n control steps of its clock), so all live slots stay in phase and replan in one synchronised call: one policy
+call per n steps for the whole batch, not one per phase the slots drifted into (`RolloutSettings.aligned`).
 
-The flow's starting noise is drawn per episode from the episode seed and passed in explicitly, so an episode's
-actions do not depend on which other episodes share its batch (the WAM's own sampling noise comes from the
-policy's generator; see docs/eval.md). With `--server` each slot has its own websocket client and asks alone.
+The flow's starting noise is drawn per episode from the episode seed and passed in explicitly, and `Policy` seeds
+each sample's WAM noise from that sample's flow noise, so nothing an episode draws depends on which other episodes
+share its batch, nor on the batch size; the float32 rounding of batched matmuls does (about 1e-6 in the actions,
+which contact physics can grow into another episode over a long one: docs/eval.md, tests/test_eval_batch.py). With
+`--server` each slot has its own websocket client and asks alone.
 """
 
 from __future__ import annotations
@@ -146,10 +150,23 @@ class PolicySource:
         return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed, self.prior, self.device)
 
 
+# env slots an eval worker steps in lockstep by default, all replanned in one batched policy call: the demo's `full`
+# costs 27 ms a sample in a call of one, 12.5 in a call of 4, 8.5 of 16 and 7.5 of 32 on this project's CPU, and
+# 16 slots ran `full`'s episodes faster than 32 and `baseline`'s within 4 % (a shorter half-empty tail; measured by
+# benchmarks/eval_throughput.py, docs/eval.md); a suite with `heavy_envs` (LIBERO: ~0.9 GB an env) steps 3
+BATCH_ENVS, HEAVY_BATCH_ENVS = 16, 3
+
+
+def default_envs(suite) -> int:
+    """The env slots a worker steps on `suite` (a `worldpilot.sim.suites.Suite`) when none are asked for."""
+    return HEAVY_BATCH_ENVS if suite.heavy_envs else BATCH_ENVS
+
+
 @dataclass(frozen=True)
 class RolloutSettings:
     replan_every: int = 5  # n: execute the first n of the K actions, then replan
-    envs: int = 4  # env slots stepped in lockstep per worker
+    # env slots stepped in lockstep per worker (the batch of its policy calls); None: the suite's (`default_envs`)
+    envs: int | None = BATCH_ENVS
     max_steps: int | None = None  # cap on every episode's length (None: the task's max_steps)
     video_dir: str | None = None
     record_actions: bool = False  # put the executed actions in each record (parity tests)
@@ -163,8 +180,17 @@ class RolloutSettings:
     # render every control step's images, also those after which the policy is not asked (parity tests; the
     # default renders only the frames a decision or a video reads, which gives the same episodes)
     render_every_step: bool = False
+    # start episodes only on the worker's decision ticks (every replan_every control steps), so that every live slot
+    # replans in the same batched call; False: a finished slot starts its next episode at once and the slots drift
+    # into up to n phases, each asking in a call of its own (the ablation benchmarks/eval_throughput.py measures).
+    # Either way an episode's actions are its own: its flow noise and the WAM's come from its seed
+    aligned: bool = True
 
     def __post_init__(self):
+        if self.envs is None:
+            from worldpilot.sim.suites import get_suite
+
+            object.__setattr__(self, "envs", default_envs(get_suite(self.suite)))
         if self.oracle_horizon and self.suite != "tabletop":
             raise ValueError(f"oracle_horizon: the expert lookahead runs on the tabletop only, found suite "
                              f"{self.suite!r}")
@@ -311,10 +337,12 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     try:
         if policy is not None and not clients:  # the first call pays for lazy init; keep it out of the latencies
             _warm_up(policy, pool, specs[0].task, horizon, width, settings.oracle_horizon)
+        tick = 0  # the worker's clock, in control steps; decision ticks are its multiples of n
         while pending or any(slots):
-            for i, s in enumerate(slots):
-                if s is None and pending:
-                    slots[i] = _start_slot(pool, pending.popleft(), clients[i] if clients else None, settings)
+            if tick % n == 0 or not settings.aligned:  # a new episode decides with the slots already running
+                for i, s in enumerate(slots):
+                    if s is None and pending:
+                        slots[i] = _start_slot(pool, pending.popleft(), clients[i] if clients else None, settings)
             deciding = [s for s in slots if s is not None and s.broker.needs_chunk]
             if deciding:
                 if settings.oracle_horizon:
@@ -325,6 +353,7 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
                     yield _finish(s, settings)
                     pool.put(s.env)
                     slots[i] = None
+            tick += 1
     finally:
         pool.close()
         for c in clients:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from worldpilot.errors import UserError
 from worldpilot.eval import report
+from worldpilot.eval.remote_policy import SERVER_GROUP, RemoteSource, ServerOptions, format_record
 from worldpilot.eval.rollout import (
     AXES,
     GROUPS,
@@ -45,11 +46,12 @@ from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.sim.libero.axes import style_for
 from worldpilot.sim.libero.plus import PLUS_GROUP, PlusSelection
+from worldpilot.wam.common import WAM_HELP, wam_ref
 
 SUITES = ("tabletop", "metaworld", "libero", "libero-plus")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
-_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "tasks", "replan_every", "max_steps", "shard", "prior_reuse",
-                "libero_plus", "libero_axes")
+_RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "server_format", "tasks", "replan_every", "max_steps", "shard",
+                "prior_reuse", "libero_plus", "libero_axes")
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -88,8 +90,7 @@ class EvalRun:
     suite: str = setting("tabletop", "benchmark suite; libero-plus: LIBERO-Plus's released instances (needs "
                                      "--libero-plus-root)", choices=SUITES)
     out: Path = setting(None, "evaluation directory (created, or resumed)", kind=Path, required=True)
-    wam: str | None = setting(None, "WAM directory (or ws://HOST:PORT of `worldpilot serve-wam`), if the checkpoint "
-                                    "does not name one", kind=str)
+    wam: str | None = setting(None, f"the WAM, if the checkpoint does not name one: {WAM_HELP}", kind=wam_ref)
     episodes: int = setting(10, "episodes per (axis, level); 'id' gets this x #levels")
     axes: tuple[str, ...] = setting(AXES, "comma-separated perturbation axes, or 'all'", kind=_names)
     no_id: bool = setting(False, "skip the unperturbed 'id' group")
@@ -103,10 +104,14 @@ class EvalRun:
                                              f"{_R.replan_every})", kind=int)
     max_steps: int | None = setting(_R.max_steps, "cap on episode length (default: each task's own)", kind=int)
     workers: int = setting(2, "rollout processes (1 = in this process)")
-    envs_per_worker: int = setting(_R.envs, "envs a worker steps in lockstep (batch size)")
+    envs_per_worker: int | None = setting(None, "envs a worker steps in lockstep, all replanned in one batched "
+                                                "policy call (the batch size; default 16, 3 on the LIBERO suites, "
+                                                "whose envs hold ~0.9 GB each; docs/eval.md)", kind=int)
     videos: int = setting(4, "episodes to record as mp4 (agentview | wrist)")
-    server: str | None = setting(None, "ws://HOST:PORT of a `worldpilot serve` policy server", kind=str)
-    torch_threads: int = setting(1, "torch CPU threads per worker", flag="--threads")
+    server: str | None = setting(None, "ws://HOST:PORT of a policy server to evaluate instead of --checkpoint "
+                                       "(`worldpilot serve`, or the release's with --server-format)", kind=str)
+    remote: ServerOptions = field(default_factory=ServerOptions)  # --server's wire format and timeout
+    threads: int = setting(1, "torch CPU threads per worker")
     device: str = setting("cpu", "where the checkpoint's policy and its WAM run, in every worker: cpu, cuda, cuda:N "
                                  "or auto (cuda when there is one); the simulator renders on the CPU either way")
     no_progress: bool = setting(False, "no progress bar")
@@ -125,19 +130,19 @@ class EvalRun:
               "background are the same in both (docs/libero.md)", kind=str, metavar="official|worldpilot")
 
 
-NESTED = {"prior": PriorPlan, "plus": PLUS_GROUP}
+NESTED = {"prior": PriorPlan, "plus": PLUS_GROUP, "remote": SERVER_GROUP}
 _D = EvalRun()  # the defaults `evaluate` takes
 
 
 def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = _D.suite,
              episodes: int = _D.episodes, axes: Sequence[str] = _D.axes, levels: Sequence[int] = _D.levels,
              include_id: bool = True, tasks: Sequence[str] | None = None, seeds: Sequence[int] = _D.seeds,
-             replan_every: int | None = _D.replan_every, workers: int = _D.workers, envs_per_worker: int = _D.envs_per_worker,
+             replan_every: int | None = _D.replan_every, workers: int = _D.workers, envs_per_worker: int | None = _D.envs_per_worker,
              videos: int = _D.videos, max_steps: int | None = _D.max_steps, wam_dir: str | Path | None = None,
-             server: str | None = None, torch_threads: int = _D.torch_threads, progress: bool = True,
+             server: str | None = None, torch_threads: int = _D.threads, progress: bool = True,
              record_actions: bool = False, label: str | None = None, shard: tuple[int, int] | None = None,
              prior=None, device: str = _D.device, libero_plus: dict | None = None,
-             libero_axes: str | None = _D.libero_axes, split: str = _D.split) -> dict:
+             libero_axes: str | None = _D.libero_axes, split: str = _D.split, remote=None) -> dict:
     """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
@@ -154,7 +159,8 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
     "instruction": "benchmark" | "base"}, with `levels` the difficulty labels kept (worldpilot/sim/libero/plus.py).
     Instances the installed simulator cannot build are listed as skipped and counted in the report. `libero_axes`
     (suite libero only): its seeded axes' mechanisms, "official" (the default) or "worldpilot" (sim/libero/axes.py).
-    `split`: "test" (the reported scenes) or "val" (disjoint scene seeds, for tuning; eval/rollout.py)."""
+    `split`: "test" (the reported scenes) or "val" (disjoint scene seeds, for tuning; eval/rollout.py).
+    `server`: a policy server's address instead of `policy` (not both); `remote`: its ServerOptions (remote_policy)."""
     _check_suite(suite, split)
     libero_axes = style_for(suite, libero_axes)  # the seeded LIBERO axes' mechanisms (None on the other suites)
     from worldpilot.sim.suites import get_suite
@@ -165,15 +171,14 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
         tasks = sorted({i.task for i in instances}, key=get_suite(suite).all_tasks.index)
         include_id, axes = False, sorted({i.axis for i in instances + skipped}, key=AXES.index)
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
-    source, checkpoint = _source(policy, wam_dir, server, device)
+    source, checkpoint = _source(policy, wam_dir, server, device, remote)
     replan_every, prior, reuse = _execution(source, replan_every, prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
         raise ValueError("nothing to evaluate: no axes and include_id=False")
-    levels = sorted({int(lv) for lv in levels})
-    seeds = [int(s) for s in seeds]
+    levels, seeds = sorted({int(lv) for lv in levels}), [int(s) for s in seeds]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = RolloutSettings(replan_every, envs_per_worker, max_steps, str(out / "videos") if videos else None,
@@ -181,14 +186,14 @@ def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = 
                                libero_axes)
     shard = _check_shard(shard)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
-              "server": server, "tasks": tasks, "replan_every": replan_every, "max_steps": max_steps,
-              "shard": None if shard is None else list(shard), "prior_reuse": reuse, "libero_axes": libero_axes,
-              "plan": {"groups": groups, "levels": levels, "episodes": episodes, "seeds": seeds, "videos": videos,
-                       "split": split}}
+              "server": server, "server_format": format_record(source), "tasks": tasks, "replan_every": replan_every,
+              "max_steps": max_steps, "shard": None if shard is None else list(shard), "prior_reuse": reuse,
+              "libero_axes": libero_axes, "plan": {"groups": groups, "levels": levels, "episodes": episodes,
+                                                   "seeds": seeds, "videos": videos, "split": split}}
     if instances is not None:
         config = _with_instances(config, libero_plus, instances, skipped)
     config = _check_resume(out / "eval_config.json", config)
-    return _execute(out, config, source, settings, workers, envs_per_worker, torch_threads, progress, label)
+    return _execute(out, config, source, settings, workers, settings.envs, torch_threads, progress, label)
 
 
 def _check_suite(suite: str, split: str = "test") -> None:
@@ -331,9 +336,14 @@ def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     return _write_report(out, records, config, ref.get("policy") or {}, layout)
 
 
-def _source(policy, wam_dir, server, device: str = "cpu") -> tuple[PolicySource, str | None]:
+def _source(policy, wam_dir, server, device: str = "cpu", remote=None) -> tuple[PolicySource, str | None]:
     if server is not None:
-        return PolicySource(server=server), str(policy) if policy is not None else server
+        if policy is not None:
+            raise ValueError(f"evaluate: give a policy or server=, not both (found {policy!r} and {server!r})")
+        if wam_dir is not None:
+            raise ValueError("--wam: only for a --checkpoint policy (a policy server steers with its own WAM: "
+                             "`worldpilot serve --wam`)")
+        return (remote or ServerOptions()).source(server), server
     if policy is None:
         raise ValueError("evaluate: give a checkpoint directory, a policy factory, or server=")
     if callable(policy):
@@ -352,15 +362,17 @@ def _execution(source: PolicySource, replan_every: int | None, prior):
     given, else what the checkpoint records it is meant to run with (`worldpilot.model.checkpoint.run_with`), else the
     defaults (replan every 5, a fresh prior at every decision); printed, so that no one reads a figure at settings
     they did not see."""
-    recorded = {}
+    recorded, whose = {}, "the checkpoint's"
     if source.checkpoint is not None:
         from worldpilot.model.checkpoint import run_with
 
         recorded = run_with(source.checkpoint)
+    elif isinstance(source, RemoteSource):  # the server's metadata (this connects: an absent server fails here)
+        recorded, whose = source.run_with(), "the server's"
     said = []
     if replan_every is None:
         replan_every = recorded.get("replan_every", _R.replan_every)
-        said.append(f"replan every {replan_every} actions (" + ("the checkpoint's" if "replan_every" in recorded
+        said.append(f"replan every {replan_every} actions (" + (whose if "replan_every" in recorded
                                                                  else "the default") + "; --replan-every to change)")
     if prior is None or prior.every is None:
         resolved = (prior or PriorPlan()).resolved(recorded)
@@ -535,17 +547,18 @@ def run(args) -> int:
         print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
         print(f"merged {len(job.merge)} shards into {job.out / 'results.json'}, {job.out / 'table.md'}")
         return 0
-    if job.checkpoint is None and job.server is None:
-        print("worldpilot eval: give --checkpoint RUN or --server ws://HOST:PORT", file=sys.stderr)
+    if (job.checkpoint is None) == (job.server is None):
+        print("worldpilot eval: error: give --checkpoint RUN (the policy runs here) or --server ws://HOST:PORT (a "
+              "policy server runs it), " + ("not both" if job.server else "found neither"), file=sys.stderr)
         return 2
     res = evaluate(job.checkpoint, job.out, suite=job.suite, episodes=job.episodes, axes=job.axes,
                    levels=job.levels, include_id=not job.no_id,
                    tasks=job.tasks.split(",") if job.tasks else None, seeds=job.seeds,
                    replan_every=job.replan_every, workers=job.workers, envs_per_worker=job.envs_per_worker,
                    videos=job.videos, max_steps=job.max_steps, wam_dir=job.wam, server=job.server,
-                   torch_threads=job.torch_threads, progress=not job.no_progress, shard=job.shard,
+                   torch_threads=job.threads, progress=not job.no_progress, shard=job.shard,
                    prior=job.prior, device=job.device, libero_plus=job.plus.opts(job.suite),
-                   libero_axes=job.libero_axes, split=job.split)
+                   libero_axes=job.libero_axes, split=job.split, remote=job.remote)
     print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
     print(f"wrote {job.out / 'results.json'}, {job.out / 'table.md'}")
     return 0
