@@ -221,13 +221,15 @@ def test_a_server_killed_mid_run_stops_it_naming_the_server_and_a_rerun_finishes
 
     killer = threading.Thread(target=kill_after_the_first_episode, daemon=True)
     killer.start()
-    argv = ["eval", "--server", uri, "--server-timeout", "3", "--out", str(out), "--episodes", "1", "--axes",
+    # a generous reply timeout: a killed server closes the connection at once, and a loaded machine may take
+    # seconds to answer the first request
+    argv = ["eval", "--server", uri, "--server-timeout", "30", "--out", str(out), "--episodes", "1", "--axes",
             "camera,light", "--levels", "1,2", "--max-steps", "20", "--replan-every", "2", "--workers", "1",
             "--envs-per-worker", "1", "--videos", "0", "--no-progress"]
     try:
         with pytest.raises(EvalInterrupted, match=rf"--server {re.escape(uri)}: (the policy server went away|cannot "
                                                   r"reach).*episodes finished and kept in"):
-            evaluate(None, out, server=uri, remote=ServerOptions(server_timeout=3.0), **TABLE)
+            evaluate(None, out, server=uri, remote=ServerOptions(server_timeout=30.0), **TABLE)
     finally:
         killer.join(30)
         proc.kill()
