@@ -12,22 +12,7 @@ COMMIT=${COMMIT:-1}
 WP=.venv/bin/worldpilot
 PY=.venv/bin/python
 mkdir -p "$BUILD"
-stage() { echo "[$(date -u +%H:%M:%S)] $*"; }
-commit_paths() {  # commit only the named paths; retry while another commit holds the index
-  [ "$COMMIT" = 1 ] || return 0
-  local msg=$1; shift
-  git add -- "$@"
-  for _ in 1 2 3 4 5; do git commit -q -m "$msg" -- "$@" && return 0; sleep 5; done
-}
-collect() {  # name episodes seed [more]
-  local name=$1 n=$2 seed=$3; shift 3
-  if [ ! -f "$BUILD/$name.done" ]; then
-    stage "collect $name"
-    $WP collect --suite tabletop --episodes "$n" --out "$BUILD/$name" --seed "$seed" --kick 0.5 --workers 2 \
-      --no-progress "$@"
-    touch "$BUILD/$name.done"
-  fi
-}
+. benchmarks/pipeline_common.sh  # stage, commit_paths, collect
 collect demos 490 100
 collect demos-rand 980 200 --randomize visual
 collect heldout 98 0

@@ -6,7 +6,9 @@
 #    (seed 200; its actions are never read) and 98 held-out episodes (seed 300) for the report;
 # 2. `train-wam --trajectory inverse` on them: one model that predicts the encoder's world tokens ahead and the
 #    trajectory as inverse dynamics on that prediction, on the shipped WAM encoder (pretrained on training-pool
-#    grounding scenes only); exported as the shipped WAM (float16) and committed at once (COMMIT=0 to skip);
+#    grounding scenes only); exported (float16) over worldpilot/pretrained/tabletop_wam, the WAM `make demo` steers
+#    by, and copied to tabletop_wam_v4, which is committed at once (COMMIT=0 to skip). Run it in a worktree
+#    (`git worktree add ../wt HEAD`) or restore v3 afterwards (`git checkout worldpilot/pretrained/tabletop_wam`);
 # 3. `make demo` on it and benchmarks/fair_fight.py's arms (matched: the demo's demonstrations through the WAM's
 #    encoder, since the WAM's actions were the demo's).
 # Each stage leaves a marker and is skipped when rerun, so a crash loses only the stage it was in.
@@ -18,22 +20,7 @@ COMMIT=${COMMIT:-1}
 WP=.venv/bin/worldpilot
 PY=.venv/bin/python
 mkdir -p "$BUILD"
-stage() { echo "[$(date -u +%H:%M:%S)] $*"; }
-commit_paths() {  # commit only the named paths; retry while another commit holds the index
-  [ "$COMMIT" = 1 ] || return 0
-  local msg=$1; shift
-  git add -- "$@"
-  for _ in 1 2 3 4 5; do git commit -q -m "$msg" -- "$@" && return 0; sleep 5; done
-}
-collect() {  # name episodes seed [more]
-  local name=$1 n=$2 seed=$3; shift 3
-  if [ ! -f "$BUILD/$name.done" ]; then
-    stage "collect $name"
-    $WP collect --suite tabletop --episodes "$n" --out "$BUILD/$name" --seed "$seed" --kick 0.5 --workers 2 \
-      --no-progress "$@"
-    touch "$BUILD/$name.done"
-  fi
-}
+. benchmarks/pipeline_common.sh  # stage, commit_paths, collect
 collect demos 490 0
 collect corpus 980 200 --randomize visual
 collect heldout 98 300
@@ -44,11 +31,13 @@ if [ ! -f "$BUILD/wam.exported" ]; then
     --eval-data "$BUILD/heldout" --no-progress
   $PY -c "from worldpilot.train.feature_wam import export_wam; \
 export_wam('$BUILD/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabletop_wam_encoder')"
+  rm -rf worldpilot/pretrained/tabletop_wam_v4
+  cp -r worldpilot/pretrained/tabletop_wam worldpilot/pretrained/tabletop_wam_v4
   touch "$BUILD/wam.exported"
   mkdir -p results/world-action-demo/wam
   cp "$BUILD/wam/report.json" results/world-action-demo/wam/report.json
-  commit_paths "The shipped WAM is now a world-action model (v4, train-wam --trajectory inverse), from the training pool only (benchmarks/world_action_pipeline.sh)" \
-    worldpilot/pretrained/tabletop_wam results/world-action-demo/wam
+  commit_paths "The world-action WAM v4 (train-wam --trajectory inverse), from the training pool only (benchmarks/world_action_pipeline.sh)" \
+    worldpilot/pretrained/tabletop_wam_v4 results/world-action-demo/wam
 fi
 if [ ! -f "$DEMO.done" ]; then
   stage "demo"
@@ -57,7 +46,7 @@ if [ ! -f "$DEMO.done" ]; then
 fi
 if [ ! -f "$DEMO.fair.done" ]; then
   stage "fair fight"
-  $PY benchmarks/fair_fight.py --demo "$DEMO" --wam-data "$BUILD" --view-swap 0.25
+  $PY benchmarks/fair_fight.py --demo "$DEMO" --wam-data "$BUILD" --no-full-matched
   touch "$DEMO.fair.done"
 fi
 stage "done"

@@ -160,27 +160,39 @@ def train_joint(wam: FeatureWAM, sets: list, job, progress: bool) -> dict:
     return _joint_report(wam, sets, zs, preds)
 
 
-def _fit_world(wam: FeatureWAM, sets: list, zs: list, job, progress: bool) -> None:
-    f = job.feature
-    opt = torch.optim.AdamW(wam.world.parameters(), lr=f.world_lr, weight_decay=1e-4)
-    torch.manual_seed(job.seed)
-    wam.world.train()
-    bar = tqdm(range(f.world_steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
+def _minimize(module: torch.nn.Module, loss_at, steps: int, lr: float, weight_decay: float, warmup: int,
+              floor: float, seed: int, desc: str, progress: bool) -> None:
+    """AdamW on `module` for `steps` steps of warmup-cosine learning rate; `loss_at(step)` gives each step's loss.
+    `seed` seeds torch (the noise a loss draws); the module is left in eval mode."""
+    opt = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=weight_decay)
+    torch.manual_seed(seed)
+    module.train()
+    bar = tqdm(range(steps), desc=desc, unit="step", disable=not progress, mininterval=2.0)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = warmup_cosine_lr(step, f.world_steps, f.world_lr, 50, 0.05)
+            g["lr"] = warmup_cosine_lr(step, steps, lr, warmup, floor)
+        loss = loss_at(step)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+    module.eval()
+
+
+def _fit_world(wam: FeatureWAM, sets: list, zs: list, job, progress: bool) -> None:
+    f = job.feature
+
+    def loss_at(step: int) -> torch.Tensor:
         rng = np.random.default_rng([job.seed, step, 29])
         loss = 0.0
         for j, s in enumerate(sets):  # every dataset its share of the batch
             idx = torch.from_numpy(s.train_pos[rng.integers(0, len(s.train_pos), max(1, f.world_batch // len(sets)))])
             z, text, state, target = s.batch(zs[j], idx)
             loss = loss + (wam.world(z, text, state) - target).pow(2).mean() / len(sets)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-    wam.world.eval()
+        return loss
+
+    _minimize(wam.world, loss_at, f.world_steps, f.world_lr, 1e-4, 50, 0.05, job.seed, "world predictor", progress)
 
 
 @torch.no_grad()
@@ -199,13 +211,8 @@ def _fit_inverse(wam: FeatureWAM, sets: list, zs: list, preds: dict, job, progre
     lw = torch.ones(cfg.traj_len)
     lw[:f.lead_steps] = f.lead_weight
     lw = (lw / lw.mean())[None, :, None]
-    opt = torch.optim.AdamW(wam.inverse.parameters(), lr=f.inverse_lr, weight_decay=1e-2)
-    torch.manual_seed(job.seed + 1)
-    wam.inverse.train()
-    bar = tqdm(range(f.inverse_steps), desc="inverse dynamics", unit="step", disable=not progress, mininterval=2.0)
-    for step in bar:
-        for g in opt.param_groups:
-            g["lr"] = warmup_cosine_lr(step, f.inverse_steps, f.inverse_lr, 100, 0.02)
+
+    def loss_at(step: int) -> torch.Tensor:
         rng = np.random.default_rng([job.seed, step, 31])
         loss = 0.0
         for j in preds:
@@ -218,12 +225,10 @@ def _fit_inverse(wam: FeatureWAM, sets: list, zs: list, preds: dict, job, progre
                 fut = fut + f.inverse_noise * torch.randn_like(fut)
             pred = wam.inverse(z, fut, text, state)
             loss = loss + ((pred - s.actions[idx]).pow(2) * lw).mean() / len(preds)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-    wam.inverse.eval()
+        return loss
+
+    _minimize(wam.inverse, loss_at, f.inverse_steps, f.inverse_lr, 1e-2, 100, 0.02, job.seed + 1, "inverse dynamics",
+              progress)
 
 
 @torch.no_grad()

@@ -1,0 +1,18 @@
+# Shared by benchmarks/*_pipeline.sh (sourced): a stage's time stamp, committing only named paths, and collecting a
+# dataset once (a marker in $BUILD makes a rerun skip it). Needs BUILD, WP and COMMIT set by the caller.
+stage() { echo "[$(date -u +%H:%M:%S)] $*"; }
+commit_paths() {  # commit only the named paths; retry while another commit holds the index
+  [ "$COMMIT" = 1 ] || return 0
+  local msg=$1; shift
+  git add -- "$@"
+  for _ in 1 2 3 4 5; do git commit -q -m "$msg" -- "$@" && return 0; sleep 5; done
+}
+collect() {  # name episodes seed [more]
+  local name=$1 n=$2 seed=$3; shift 3
+  if [ ! -f "$BUILD/$name.done" ]; then
+    stage "collect $name"
+    $WP collect --suite tabletop --episodes "$n" --out "$BUILD/$name" --seed "$seed" --kick 0.5 --workers 2 \
+      --no-progress "$@"
+    touch "$BUILD/$name.done"
+  fi
+}
