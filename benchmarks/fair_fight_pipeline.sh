@@ -12,7 +12,7 @@ COMMIT=${COMMIT:-1}
 WP=.venv/bin/worldpilot
 PY=.venv/bin/python
 mkdir -p "$BUILD"
-. benchmarks/pipeline_common.sh  # stage, commit_paths, collect
+. benchmarks/pipeline_common.sh  # stage, commit_paths, collect, demo_and_fight
 collect demos 490 100
 collect demos-rand 980 200 --randomize visual
 collect heldout 98 0
@@ -37,14 +37,5 @@ export_wam('$BUILD/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabl
   commit_paths "The shipped feature WAM and its encoder rebuilt from the training pool only (benchmarks/fair_fight_pipeline.sh)" \
     worldpilot/pretrained/tabletop_wam worldpilot/pretrained/tabletop_wam_encoder results/zero-shot-demo/wam
 fi
-if [ ! -f "$DEMO.done" ]; then
-  stage "demo"
-  /usr/bin/time -v $WP demo --recipe default --out "$DEMO" 2> "$BUILD/demo.time"
-  touch "$DEMO.done"
-fi
-if [ ! -f "$DEMO.fair.done" ]; then
-  stage "fair fight"
-  $PY benchmarks/fair_fight.py --demo "$DEMO" --wam-data "$BUILD"
-  touch "$DEMO.fair.done"
-fi
+demo_and_fight "$DEMO"
 stage "done"

@@ -16,3 +16,16 @@ collect() {  # name episodes seed [more]
     touch "$BUILD/$name.done"
   fi
 }
+demo_and_fight() {  # DEMO [fair_fight.py flags...]: `make demo`'s run into DEMO, then the fair fight's arms beside it
+  local demo=$1; shift
+  if [ ! -f "$demo.done" ]; then
+    stage "demo"
+    /usr/bin/time -v $WP demo --recipe default --out "$demo" 2> "$BUILD/demo.time"
+    touch "$demo.done"
+  fi
+  if [ ! -f "$demo.fair.done" ]; then
+    stage "fair fight"
+    .venv/bin/python benchmarks/fair_fight.py --demo "$demo" --wam-data "$BUILD" "$@"
+    touch "$demo.fair.done"
+  fi
+}

@@ -20,7 +20,7 @@ COMMIT=${COMMIT:-1}
 WP=.venv/bin/worldpilot
 PY=.venv/bin/python
 mkdir -p "$BUILD"
-. benchmarks/pipeline_common.sh  # stage, commit_paths, collect
+. benchmarks/pipeline_common.sh  # stage, commit_paths, collect, demo_and_fight
 collect demos 490 0
 collect corpus 980 200 --randomize visual
 collect heldout 98 300
@@ -39,14 +39,5 @@ export_wam('$BUILD/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabl
   commit_paths "The world-action WAM v4 (train-wam --trajectory inverse), from the training pool only (benchmarks/world_action_pipeline.sh)" \
     worldpilot/pretrained/tabletop_wam_v4 results/world-action-demo/wam
 fi
-if [ ! -f "$DEMO.done" ]; then
-  stage "demo"
-  /usr/bin/time -v $WP demo --recipe default --out "$DEMO" 2> "$BUILD/demo.time"
-  touch "$DEMO.done"
-fi
-if [ ! -f "$DEMO.fair.done" ]; then
-  stage "fair fight"
-  $PY benchmarks/fair_fight.py --demo "$DEMO" --wam-data "$BUILD" --no-full-matched
-  touch "$DEMO.fair.done"
-fi
+demo_and_fight "$DEMO" --no-full-matched
 stage "done"
