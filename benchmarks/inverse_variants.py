@@ -56,15 +56,17 @@ def main() -> int:
     ds, held = LeRobotDataset(args.data), LeRobotDataset(args.heldout)
     feats = shared_encode_frames(wam.policy.backbone.encoder, ds, args.wam / "features", progress=False)
     rows = {"as trained": trajectory_errors(wam, held, seed=args.seed)}
+    # the frames, their tokens and the predictor's futures: the world predictor is kept, so they are every variant's
+    s = _Frames(wam, ds, feats, WamRun(data=str(args.data), out=str(args.out), seed=args.seed), with_actions=True)
+    z = wam.standardize(s.tokens)
+    futures = {0: _predicted(wam, s, z)}
     for text in args.variant:
         job = WamRun(data=str(args.data), out=str(args.out), seed=args.seed, traj_len=wam.cfg.traj_len,
                      feature=dataclasses.replace(FeatureOptions(), **_variant(text)))
-        s = _Frames(wam, ds, feats, job, with_actions=True)
-        z = wam.standardize(s.tokens)
         torch.manual_seed(args.seed)
         wam.inverse = InverseDynamics(wam.cfg, wam.policy_cfg.backbone.text_width)
         t0 = time.time()
-        _fit_inverse(wam, [s], [z], {0: _predicted(wam, s, z)}, job, progress=False)
+        _fit_inverse(wam, [s], [z], futures, job, progress=False)
         wam.eval().requires_grad_(False)
         rows[text] = {**trajectory_errors(wam, held, seed=args.seed), "seconds": round(time.time() - t0, 1)}
         save_feature_wam(args.out / text.replace("=", "-").replace(",", "_"), wam, 0, {"variant": text})

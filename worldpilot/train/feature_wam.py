@@ -64,9 +64,20 @@ def episode_split(ds, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray
 
 def mean_chunk(ds, horizon: int) -> np.ndarray:
     """(K, A) the mean expert chunk over every frame (raw units; the last action repeated past an episode's end)."""
-    pos = np.arange(len(ds))
-    acts = ds._actions
-    return np.stack([acts[np.minimum(pos + k, ds._ep_end[pos])].mean(0) for k in range(horizon)]).astype(np.float32)
+    return chunk_targets(ds, np.arange(len(ds)), horizon).mean(0).astype(np.float32)
+
+
+def chunk_targets(ds, pos: np.ndarray, horizon: int) -> np.ndarray:
+    """(N, K, A) raw expert chunks at frame positions `pos` (the last action repeated past an episode's end)."""
+    acts = np.asarray(ds._actions)
+    return np.stack([acts[np.minimum(pos + k, ds._ep_end[pos])] for k in range(horizon)], axis=1)
+
+
+def _set_token_stats(wam: FeatureWAM, tokens: torch.Tensor) -> None:
+    """The world tokens' per-(token, channel) mean and std from `tokens` (N, Nz, Cz), into the WAM's buffers."""
+    std = tokens.std(0)
+    wam.z_mean.copy_(tokens.mean(0))
+    wam.z_std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))  # a constant channel (the padding) passes
 
 
 def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
@@ -74,32 +85,19 @@ def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
     cfg, f = wam.cfg, job.feature
     tokens = world_tokens(feats, cfg.pool)  # (N, Nz, Cz) raw
     train_pos, val_pos = episode_split(ds, job.holdout, job.seed)
-    t = tokens[torch.from_numpy(train_pos)]
-    std = t.std(0)
-    wam.z_mean.copy_(t.mean(0))
-    wam.z_std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))  # a constant channel (the padding) passes
+    _set_token_stats(wam, tokens[torch.from_numpy(train_pos)])
     z = wam.standardize(tokens)
     future = torch.from_numpy(ds.future_frame_index(np.arange(len(ds)), cfg.future_offset))
     text = pooled_text(feats)  # (N, dt)
     state = (wam.normalize_state(torch.from_numpy(np.asarray(ds._state, np.float32))) if cfg.state_dim else None)
-    opt = torch.optim.AdamW(wam.world.parameters(), lr=f.world_lr, weight_decay=1e-4)
-    torch.manual_seed(job.seed)
-    wam.world.train()
-    steps = f.world_steps
-    bar = tqdm(range(steps), desc="world predictor", unit="step", disable=not progress, mininterval=2.0)
-    for step in bar:
-        for g in opt.param_groups:
-            g["lr"] = warmup_cosine_lr(step, steps, f.world_lr, 50, 0.05)
+
+    def loss_at(step: int) -> torch.Tensor:
         rng = np.random.default_rng([job.seed, step, 23])
         idx = torch.from_numpy(train_pos[rng.integers(0, len(train_pos), f.world_batch)])
         pred = wam.world(z[idx], text[idx], None if state is None else state[idx])
-        loss = (pred - z[future[idx]]).pow(2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-    wam.world.eval()
+        return (pred - z[future[idx]]).pow(2).mean()
+
+    _minimize(wam.world, loss_at, f.world_steps, f.world_lr, 1e-4, 50, 0.05, job.seed, "world predictor", progress)
     out = {"train_frames": int(len(train_pos)), "held_out_frames": int(len(val_pos))}
     if len(val_pos):
         idx = torch.from_numpy(val_pos)
@@ -111,13 +109,6 @@ def train_world(wam: FeatureWAM, ds, feats, job, progress: bool) -> dict:
         out["geometry_token_mse"] = round(float((pred[:, -1] - target[:, -1]).pow(2).mean()), 4)
         out["geometry_token_mse_copy_current"] = round(float((z[idx][:, -1] - target[:, -1]).pow(2).mean()), 4)
     return out
-
-
-@torch.no_grad()
-def chunk_targets(ds, pos: np.ndarray, horizon: int) -> np.ndarray:
-    """(N, K, A) raw expert chunks at frame positions `pos` (the last action repeated past an episode's end)."""
-    acts = np.asarray(ds._actions, np.float32)
-    return np.stack([acts[np.minimum(pos + k, ds._ep_end[pos])] for k in range(horizon)], axis=1)
 
 
 class _Frames:
@@ -135,7 +126,7 @@ class _Frames:
         self.train_pos, self.val_pos = episode_split(ds, job.holdout, job.seed)
         self.actions = None
         if with_actions:
-            raw = chunk_targets(ds, np.arange(len(ds)), cfg.traj_len)
+            raw = chunk_targets(ds, np.arange(len(ds)), cfg.traj_len).astype(np.float32)
             self.actions = torch.from_numpy(wam.normalizer.normalize(ACTION_KEY, raw).astype(np.float32))
 
     def batch(self, z: torch.Tensor, idx: torch.Tensor):
@@ -148,10 +139,7 @@ def train_joint(wam: FeatureWAM, sets: list, job, progress: bool) -> dict:
     batch. 2: its predictions for the frames with actions, cached, and the inverse dynamics trained on them (MSE of
     the normalized chunk, the first `lead_steps` actions weighted `lead_weight`): it learns from the future the
     predictor will hand it at run time, not the true one. -> the held-out report."""
-    t = torch.cat([s.tokens[torch.from_numpy(s.train_pos)] for s in sets])
-    std = t.std(0)
-    wam.z_mean.copy_(t.mean(0))
-    wam.z_std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
+    _set_token_stats(wam, torch.cat([s.tokens[torch.from_numpy(s.train_pos)] for s in sets]))
     zs = [wam.standardize(s.tokens) for s in sets]
     _fit_world(wam, sets, zs, job, progress)
     acted = [j for j, s in enumerate(sets) if s.actions is not None]
@@ -254,6 +242,7 @@ def _joint_report(wam: FeatureWAM, sets: list, zs: list, preds: dict) -> dict:
     return out
 
 
+@torch.no_grad()
 def trajectory_errors(wam, ds, max_frames: int = 512, seed: int = 0, batch: int = 64) -> dict:
     """The WAM's trajectory against the dataset's recorded chunk, on up to `max_frames` seeded frames (raw units,
     steps past an episode's end masked): MSE over the chunk, over its first 2 actions, and the mean-chunk

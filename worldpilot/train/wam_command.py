@@ -32,10 +32,11 @@ class FeatureOptions:
     encoder: str | None = setting(None, "the frozen pretrained encoder (default: the shipped WAM encoder, "
                                         "worldpilot/pretrained/tabletop_wam_encoder)", kind=str)
     trajectory: str = setting("policy", "where the trajectory comes from. inverse: the world model itself, inverse "
-                                        "dynamics on its own predicted future, trained jointly with the world "
-                                        "predictor on --data (+ --extra-data) with actions and --pretrain-data "
-                                        "without (a world-action model, docs/wam.md v4); policy: a separate action "
-                                        "model, a `baseline` policy trained on --data + --extra-data (v3)",
+                                        "dynamics on its own predicted future (the world predictor trained on --data, "
+                                        "--extra-data and the action-free --pretrain-data, then the inverse dynamics "
+                                        "on its predictions for the frames with actions: a world-action model, "
+                                        "docs/wam.md v4); policy: a separate action model, a `baseline` policy "
+                                        "trained on --data + --extra-data (v3)",
                               choices=("policy", "inverse"))
     action_steps: int = setting(3500, "training steps of the action model (trajectory policy)")
     extra_data: tuple[str, ...] = setting(
