@@ -17,6 +17,7 @@ against copying the present, and the trajectory's error on the training frames (
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from pathlib import Path
@@ -29,7 +30,15 @@ from worldpilot.data.normalize import ACTION_KEY
 from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.train.schedule import warmup_cosine_lr
-from worldpilot.wam.feature_wam import FeatureWAM, FeatureWamConfig, pooled_text, save_feature_wam, world_tokens
+from worldpilot.wam.feature_wam import (
+    FeatureWAM,
+    FeatureWamConfig,
+    InverseDynamics,
+    WorldPredictor,
+    pooled_text,
+    save_feature_wam,
+    world_tokens,
+)
 
 PRETRAINED_WAM_ENCODER = Path(__file__).resolve().parents[1] / "pretrained" / "tabletop_wam_encoder"
 
@@ -219,6 +228,74 @@ def _fit_inverse(wam: FeatureWAM, sets: list, zs: list, preds: dict, job, progre
               progress)
 
 
+CROSS_FIT = "cross_fit.json"  # in a WAM directory: its fold WAMs (cross_fit/fold_<k>) and which episodes each left out
+
+
+def episode_folds(n_episodes: int, folds: int, seed: int) -> np.ndarray:
+    """(n_episodes,) the fold of each episode (its position in the dataset): a seeded permutation dealt in turn."""
+    order = np.random.default_rng([seed, 41]).permutation(n_episodes)
+    fold = np.empty(n_episodes, np.int64)
+    fold[order] = np.arange(n_episodes) % folds
+    return fold
+
+
+def train_cross_fit(wam: FeatureWAM, sets: list, ds, job, out: Path, progress: bool) -> dict:
+    """--cross-fit K: K more WAMs like `wam`, fold k's trained on every demonstration episode but those of fold k
+    (the action-free corpus whole), into out/cross_fit/fold_<k>, then out/cross_fit.json. `precompute` computes each
+    demonstration's priors with the fold WAM that never saw it, so the policy trains on priors as good as the ones
+    it gets online (a WAM's priors on its own training frames are in-sample, better than it is). They share the
+    WAM's encoder and token statistics; a finished fold is kept on a rerun. -> the report: per fold the chunk MSE
+    (normalized) on its left-out frames, from the fold WAM (out of sample) and from `wam` (in sample)."""
+    k_folds, s0 = job.feature.cross_fit, sets[0]
+    fold_of = episode_folds(len(ds.episodes), k_folds, job.seed)
+    pos_fold = np.empty(len(ds), np.int64)
+    for j, ep in enumerate(ds.episodes):
+        pos_fold[ep["from"]:ep["to"]] = fold_of[j]
+    zs = [wam.standardize(s.tokens) for s in sets]
+    text_width = wam.policy_cfg.backbone.text_width
+    folds, report = [], []
+    for k in range(k_folds):
+        where = out / "cross_fit" / f"fold_{k}"
+        left_out = np.flatnonzero(pos_fold == k)
+        if (where / "wam.json").is_file():  # finished in an earlier run
+            from worldpilot.wam.tiny_wam import load_wam
+            fold = load_wam(where)
+        else:
+            fold = copy.deepcopy(wam)
+            torch.manual_seed(job.seed + 7919 * (k + 1))
+            fold.world = WorldPredictor(fold.cfg, text_width)
+            fold.inverse = InverseDynamics(fold.cfg, text_width)
+            mine = copy.copy(s0)
+            mine.train_pos = s0.train_pos[pos_fold[s0.train_pos] != k]
+            fold_sets = [mine, *sets[1:]]
+            _fit_world(fold, fold_sets, zs, job, progress)
+            _fit_inverse(fold, fold_sets, zs, {0: _predicted(fold, mine, zs[0])}, job, progress)
+            fold.eval().requires_grad_(False)
+            save_feature_wam(where, fold, 0, {"cross_fit": {"fold": k, "folds": k_folds}})
+        folds.append(fold)
+        report.append({"fold": k, "episodes": int((fold_of == k).sum()), "frames": int(len(left_out)),
+                       **_fold_errors(wam, fold, s0, zs[0], left_out)})
+    write_json(out / CROSS_FIT, {
+        "folds": k_folds, "seed": int(job.seed), "dataset_fingerprint": ds.fingerprint,
+        "fold_episodes": [[int(ds.episodes[j]["episode_index"]) for j in np.flatnonzero(fold_of == k)]
+                          for k in range(k_folds)],
+        "fold_hashes": [f.hash for f in folds], "report": report})
+    return {"folds": report}
+
+
+@torch.no_grad()
+def _fold_errors(wam: FeatureWAM, fold: FeatureWAM, s, z: torch.Tensor, pos: np.ndarray, cap: int = 4096) -> dict:
+    """The normalized chunk MSE on frames `pos` of `s` from `fold` (which left them out) and from `wam` (which
+    trained on them)."""
+    idx = torch.from_numpy(pos[np.linspace(0, len(pos) - 1, min(cap, len(pos))).astype(np.int64)])
+    zn, text, state, _ = s.batch(z, idx)
+    a = s.actions[idx]
+    out = {}
+    for name, m in (("chunk_mse_out_of_fold", fold), ("chunk_mse_in_sample", wam)):
+        out[name] = round(float((m.inverse(zn, m.world(zn, text, state), text, state) - a).pow(2).mean()), 4)
+    return out
+
+
 @torch.no_grad()
 def _joint_report(wam: FeatureWAM, sets: list, zs: list, preds: dict) -> dict:
     """Held-out figures of the first dataset (the demonstrations): the world tokens' MSE against copying the
@@ -317,7 +394,10 @@ def run_feature(job) -> int:
     t1 = time.time()
     feats = shared_encode_frames(wam.policy.backbone.encoder, ds, out / "features", progress=not job.no_progress)
     if cfg.trajectory == "inverse":
-        world = train_joint(wam, _joint_sets(wam, ds, feats, job, out), job, progress=not job.no_progress)
+        sets = _joint_sets(wam, ds, feats, job, out)
+        if job.resume and (out / "wam.json").is_file():  # the WAM is finished: only the missing folds are trained
+            return _resume_cross_fit(out, sets, ds, job)
+        world = train_joint(wam, sets, job, progress=not job.no_progress)
     else:
         world = train_world(wam, ds, feats, job, progress=not job.no_progress)
     wam.eval().requires_grad_(False)
@@ -332,7 +412,29 @@ def run_feature(job) -> int:
     digest = save_feature_wam(out, wam, meta["step"], {"report": report, "encoder": str(encoder)}, dtype)
     report["wam_hash"] = digest
     write_json(out / "report.json", report)
+    if job.feature.cross_fit:
+        report["cross_fit"] = train_cross_fit(wam, sets, ds, job, out, progress=not job.no_progress)
+        write_json(out / "report.json", report)
     print(f"feature WAM written to {out} (hash {digest[:12]}); {json.dumps(report, indent=None)}")
+    return 0
+
+
+def _resume_cross_fit(out: Path, sets: list, ds, job) -> int:
+    """train-wam --resume on a finished WAM: its folds (--cross-fit) trained where missing, the report updated."""
+    from worldpilot.wam.tiny_wam import load_wam
+
+    if not job.feature.cross_fit:
+        print(f"feature WAM {out} is finished (wam.json); nothing to resume (--cross-fit 0)")
+        return 0
+    wam = load_wam(out)
+    if wam.cfg.trajectory != "inverse":
+        raise UserError(f"train-wam --resume --cross-fit: {out} holds a WAM with trajectory "
+                         f"{wam.cfg.trajectory!r}; cross-fitting needs --trajectory inverse")
+    path = out / "report.json"
+    report = json.loads(path.read_text()) if path.is_file() else {}
+    report["cross_fit"] = train_cross_fit(wam, sets, ds, job, out, progress=not job.no_progress)
+    write_json(path, report)
+    print(f"cross-fit folds of {out}: {json.dumps(report['cross_fit'])}")
     return 0
 
 
@@ -344,6 +446,17 @@ def export_wam(src: str | Path, dst: str | Path, encoder_ref: str | None = None)
     from worldpilot.wam.feature_wam import save_feature_wam
     from worldpilot.wam.tiny_wam import load_wam
 
+    src, dst = Path(src), Path(dst)
     wam = load_wam(src)
-    meta = json.loads((Path(src) / "wam.json").read_text())
-    return save_feature_wam(dst, wam, meta.get("step", 0), meta.get("extra", {}), torch.float16, encoder_ref)
+    meta = json.loads((src / "wam.json").read_text())
+    digest = save_feature_wam(dst, wam, meta.get("step", 0), meta.get("extra", {}), torch.float16, encoder_ref)
+    if (src / CROSS_FIT).is_file():  # the fold WAMs go along, float16 too, their new hashes recorded
+        record = json.loads((src / CROSS_FIT).read_text())
+        hashes = []
+        for k in range(record["folds"]):
+            fold_src, fold_dst = src / "cross_fit" / f"fold_{k}", dst / "cross_fit" / f"fold_{k}"
+            fold_meta = json.loads((fold_src / "wam.json").read_text())
+            hashes.append(save_feature_wam(fold_dst, load_wam(fold_src), fold_meta.get("step", 0),
+                                           fold_meta.get("extra", {}), torch.float16, encoder_ref))
+        write_json(dst / CROSS_FIT, {**record, "fold_hashes": hashes})
+    return digest

@@ -54,6 +54,11 @@ class FeatureOptions:
     inverse_noise: float = setting(0.0, "trajectory inverse: Gaussian noise of this std (standardized token units) on "
                                         "the inverse dynamics' inputs in training")
     inverse_batch: int = setting(256)
+    cross_fit: int = setting(0, "trajectory inverse: also train this many fold WAMs (2 or more), fold k's without "
+                                "fold k's demonstration episodes, into OUT/cross_fit; `precompute` then gives each "
+                                "demonstration the priors of the fold WAM that never saw it, so a policy trains on "
+                                "out-of-sample priors, as it gets online (docs/wam.md, cross-fitting). With --resume "
+                                "on a finished WAM, only the missing folds are trained")
     traj_sampling: str = setting("mean", "mean: the clean prediction at tau = 0 from zero noise (one call); euler: the "
                                          "whole flow from zero noise; both deterministic", choices=("mean", "euler"))
     eval_data: str | None = setting(None, "another dataset whose frames the WAM never saw: its trajectory error there "
@@ -121,6 +126,9 @@ def run_job(job: WamRun) -> int:
                              "predictor) needs --trajectory inverse, and --action-free is for --kind vae; found "
                              f"--pretrain-data {job.pretrain_data!r}, --action-free {job.action_free}, "
                              f"--trajectory {job.feature.trajectory}")
+        if job.feature.cross_fit and (job.feature.cross_fit < 2 or job.feature.trajectory != "inverse"):
+            raise UserError(f"train-wam --cross-fit: expected 0, or 2 or more folds with --trajectory inverse; found "
+                             f"--cross-fit {job.feature.cross_fit} with --trajectory {job.feature.trajectory}")
         return run_feature(job)
     from worldpilot.train.vae_wam import run_vae
 

@@ -18,6 +18,7 @@ import torch
 from tqdm import tqdm
 
 from worldpilot.data.keymap import KEY_MAP_HELP
+from worldpilot.errors import UserError
 from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.wam.cache import CacheWriter
 from worldpilot.wam.common import WAM_HELP, wam_location, wam_ref
@@ -41,6 +42,10 @@ class PrecomputeRun:
     uncertainty_draws: int = setting(0, "also store the WAM's uncertainty: the spread over this many more noise draws "
                                         "per frame (for an uncertainty-gated policy, `train --uncertainty-gate`; "
                                         "costs draws x the WAM)")
+    cross_fit: bool = setting(True, "with a cross-fitted WAM (`train-wam --cross-fit`) and the dataset it was fitted on, "
+                                    "each episode's priors come from the fold WAM that never saw it (the cache "
+                                    "records the folds); --no-cross-fit: every frame from the WAM itself",
+                              flag="--no-cross-fit", dest_off=True)
     batch_size: int = setting(64)
     shard_size: int = setting(1024, "frames per shard")
     max_shards: int | None = setting(None, "stop after this many shards (resume later)", kind=int)
@@ -90,6 +95,72 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
     }
 
 
+class CrossFit:
+    """The fold WAMs of a cross-fitted WAM directory (`train-wam --cross-fit`, its cross_fit.json) and which
+    episodes each left out: `wam_for(episode_index)` is the fold WAM that never saw that episode."""
+
+    def __init__(self, directory: Path, record: dict, folds: list):
+        self.directory, self.record, self.folds = directory, record, folds
+        self.fold_of = {int(e): k for k, eps in enumerate(record["fold_episodes"]) for e in eps}
+
+    @staticmethod
+    def load(wam_dir: Path, dataset) -> CrossFit | None:
+        """The cross-fit of `wam_dir` when it has one fitted on `dataset` (same fingerprint), else None (a note
+        printed when the WAM has folds for another dataset); raises ValueError naming the field of a bad record."""
+        import json
+
+        path = Path(wam_dir) / "cross_fit.json"
+        if not path.is_file():
+            return None
+        record = json.loads(path.read_text())
+        for key, kind in (("folds", int), ("fold_episodes", list), ("fold_hashes", list),
+                          ("dataset_fingerprint", str)):
+            if not isinstance(record.get(key), kind):
+                raise ValueError(f"{path}: field {key!r} expected {kind.__name__}, found {record.get(key)!r}")
+        if record["dataset_fingerprint"] != dataset.fingerprint:
+            print(f"precompute: {path} was fitted on dataset {record['dataset_fingerprint']}, this one is "
+                  f"{dataset.fingerprint}: every frame gets the WAM's own priors (it never saw these episodes)")
+            return None
+        folds = []
+        for k in range(record["folds"]):
+            fold = load_wam(Path(wam_dir) / "cross_fit" / f"fold_{k}")
+            if fold.hash != record["fold_hashes"][k]:
+                raise ValueError(f"{path}: field 'fold_hashes'[{k}] expected the hash of cross_fit/fold_{k}, "
+                                 f"{fold.hash[:12]}…, found {str(record['fold_hashes'][k])[:12]}…")
+            folds.append(fold)
+        missing = [int(e["episode_index"]) for e in dataset.episodes
+                   if int(e["episode_index"]) not in {int(x) for eps in record["fold_episodes"] for x in eps}]
+        if missing:
+            raise ValueError(f"{path}: field 'fold_episodes' lacks episode {missing[0]} of the dataset "
+                             f"({len(missing)} missing)")
+        return CrossFit(Path(wam_dir), record, folds)
+
+    def header(self) -> dict:
+        return {"folds": len(self.folds), "fold_hashes": [f.hash for f in self.folds],
+                "meaning": "each episode's priors by the fold WAM that left it out; wam_hash is the WAM run online"}
+
+
+def _grouped_priors(sources: list, fold_ids: list[int], samples: list[dict]):
+    """Priors of `samples`, each by `sources[fold_ids[i]]` (consecutive samples of one fold in one call), joined
+    back in order."""
+    import dataclasses
+    from itertools import groupby
+
+    parts, at = [], 0
+    for k, run in groupby(fold_ids):
+        n = len(list(run))
+        parts.append(sources[k].priors(samples[at:at + n]))
+        at += n
+    if len(parts) == 1:
+        return parts[0]
+    joined = {}
+    for f in dataclasses.fields(parts[0]):
+        vals = [getattr(p, f.name) for p in parts]
+        joined[f.name] = None if vals[0] is None else (torch.cat(vals) if torch.is_tensor(vals[0])
+                                                       else np.concatenate(vals))
+    return type(parts[0])(**joined)
+
+
 def dist_rank() -> tuple[int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
 
@@ -98,17 +169,23 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps
                seed: int = _D.seed, decode_images: bool = _D.decode_images, batch_size: int = _D.batch_size,
                shard_size: int = _D.shard_size, rank: int | None = None, world_size: int | None = None,
                max_shards: int | None = _D.max_shards, progress: bool = True, wam_ref: str | Path | None = None,
-               uncertainty_draws: int = _D.uncertainty_draws) -> dict:
+               uncertainty_draws: int = _D.uncertainty_draws, cross_fit: CrossFit | None = None) -> dict:
     """Fill `out` with priors for every frame of `dataset` by `wam` (loaded from `wam_ref`, which the manifest
-    records); returns {"written", "skipped", "complete"}."""
+    records), or with `cross_fit` by its fold WAMs, each episode by the one that left it out; returns
+    {"written", "skipped", "complete"}."""
     env_rank, env_world = dist_rank()
     rank = env_rank if rank is None else rank
     world = env_world if world_size is None else world_size
     if not 0 <= rank < world:
         raise ValueError(f"precompute: rank {rank} is not in 0..{world - 1}")
-    writer = CacheWriter(out, cache_header(wam, dataset, steps, latent_step, seed, decode_images, shard_size,
-                                                  wam_ref, uncertainty_draws))
+    header = cache_header(wam, dataset, steps, latent_step, seed, decode_images, shard_size, wam_ref,
+                          uncertainty_draws)
+    if cross_fit is not None:
+        header["cross_fit"] = cross_fit.header()
+    writer = CacheWriter(out, header)
     source = OnlineWam(wam, steps, latent_step, seed, decode_images, uncertainty_draws)
+    fold_sources = None if cross_fit is None else [OnlineWam(f, steps, latent_step, seed, decode_images,
+                                                             uncertainty_draws) for f in cross_fit.folds]
     mine = [s for s in range(writer.num_shards) if s % world == rank]
     pending = [s for s in mine if not writer.is_done(s)]
     todo = pending if max_shards is None else pending[:max_shards]
@@ -119,7 +196,11 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps
         parts: dict[str, list[np.ndarray]] = {}
         for start in range(rows.start, rows.stop, batch_size):
             samples = [dataset[i] for i in range(start, min(start + batch_size, rows.stop))]
-            prior = source.priors(samples)
+            if fold_sources is None:
+                prior = source.priors(samples)
+            else:
+                prior = _grouped_priors(fold_sources, [cross_fit.fold_of[int(x["episode_index"])] for x in samples],
+                                        samples)
             arrays = {"index": [s["index"] for s in samples], "episode_index": [s["episode_index"] for s in samples],
                       "frame_index": [s["frame_index"] for s in samples], "latent": prior.latent,
                       "trajectory": prior.trajectory, "image": prior.image, "uncertainty": prior.uncertainty}
@@ -148,9 +229,16 @@ def run_job(job: PrecomputeRun) -> int:
         torch.set_num_threads(job.threads)
     wam = load_wam(job.wam, device=job.device)
     dataset = LeRobotDataset(job.data, key_map=job.key_map)
+    folds = None
+    if job.cross_fit and Path(str(job.wam)).is_dir():
+        try:
+            folds = CrossFit.load(Path(str(job.wam)), dataset)
+        except ValueError as e:
+            raise UserError(f"precompute --wam {job.wam}: {e} (or pass --no-cross-fit)") from e
     res = precompute(wam, dataset, job.out, job.wam_steps, job.latent_step, job.seed, job.decode_images,
                      job.batch_size, job.shard_size, max_shards=job.max_shards, progress=not job.no_progress,
-                     wam_ref=job.wam, uncertainty_draws=job.uncertainty_draws)
+                     wam_ref=job.wam, uncertainty_draws=job.uncertainty_draws, cross_fit=folds)
     state = "complete" if res["complete"] else "not complete yet (other ranks or a re-run will finish it)"
-    print(f"prior cache {job.out}: {res['written']} shards written, {res['skipped']} already done; {state}")
+    how = "" if folds is None else f" (cross-fitted: {len(folds.folds)} fold WAMs, each episode by the one that left it out)"
+    print(f"prior cache {job.out}: {res['written']} shards written, {res['skipped']} already done; {state}{how}")
     return 0
