@@ -229,13 +229,21 @@ def in_region(point: dict, regions: tuple[dict, ...]) -> bool:
     return any(inside(r) for r in regions)
 
 
-def train_draws(rng: np.random.Generator) -> dict:
+def train_camera_draw(rng: np.random.Generator, regions: tuple[dict, ...] = TRAIN_CAMERA_REGIONS) -> dict:
+    """The camera of one training-pool randomization: a look-at jitter (m), a point of one of `regions` (orbit
+    d_azimuth / d_elevation in degrees, distance_scale) and a look-direction turn `look` (degrees)."""
+    r = TRAIN_POOL
+    jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
+    cam = _draw_region(rng, regions)
+    look = (float(rng.uniform(*r["look_offset"])), float(rng.uniform(*r["look_offset"])))
+    return {"lookat_jitter": jitter, **cam, "look": look}
+
+
+def train_draws(rng: np.random.Generator, camera_regions: tuple[dict, ...] = TRAIN_CAMERA_REGIONS) -> dict:
     """The parameters of one training-pool randomization (the tabletop's `randomize="visual"`), in the order
     `randomize_visual` draws them."""
     r = TRAIN_POOL
-    jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
-    cam = _draw_region(rng, TRAIN_CAMERA_REGIONS)
-    look = (float(rng.uniform(*r["look_offset"])), float(rng.uniform(*r["look_offset"])))
+    cam = train_camera_draw(rng, camera_regions)
     light = _draw_region(rng, TRAIN_LIGHT_REGIONS)
     tint, tint_strength = _hue(rng), float(rng.uniform(*r["light_tint"]))
     axis = np.array([*rng.normal(size=2), 0.0])
@@ -246,24 +254,37 @@ def train_draws(rng: np.random.Generator) -> dict:
                              _tint(rng, rng.uniform(*r["background_tint"]))))
         else:
             surfaces.append((None, None))  # the default material, its default colour
-    return {"lookat_jitter": jitter, **cam, "look": look, **light, "tint": tint, "tint_strength": tint_strength,
-            "axis": axis, "table": surfaces[0], "room": surfaces[1]}
+    return {**cam, **light, "tint": tint, "tint_strength": tint_strength, "axis": axis, "table": surfaces[0],
+            "room": surfaces[1]}
 
 
-# randomize="visual" on Metaworld and LIBERO (sim/metaworld/scene.py, sim/libero/scene.py): broad ranges for a world-model pretraining corpus (wider than any single level on
-# camera azimuth / distance, and mixing light and background changes in every episode).
-VISUAL_RANGES = {
-    "d_azimuth": (-60.0, 60.0),
-    "d_elevation": (-15.0, 15.0),
-    "distance_scale": (0.85, 1.5),
-    "look_offset": (-5.0, 5.0),
-    "lookat_jitter": 0.04,
-    "log_intensity": (-0.7, 0.6),
-    "light_tint": (0.0, 0.35),
-    "light_angle_deg": (0.0, 50.0),
-    "background_tint": (0.0, 0.45),
-    "p_material_swap": 0.6,
-}
+# ---- Metaworld's and LIBERO's training pool (sim/metaworld/scene.py, sim/libero/scene.py `randomize_visual`) -------
+# Their light axis is the tabletop's (the same level bands through `Perturbation.params`), so their training light is
+# TRAIN_LIGHT_REGIONS. Metaworld's camera axis has the tabletop's bands too, so its training camera is
+# TRAIN_CAMERA_REGIONS; LIBERO's has its own regions (sim/libero/scene.py). Their background axis swaps the scenes'
+# own materials (Metaworld has three, all of them evaluation materials; LIBERO's five arena materials likewise), so
+# training swaps no material: it dims a surface's own material, each channel to at most TRAIN_DIM["brightness"][1] of
+# its default, where every evaluation tint, (1 - s) + s * hue with a fully saturated hue, keeps one channel at its
+# default (and a swapped surface carries an evaluation material).
+TRAIN_DIM = {"p_dim": 0.6, "brightness": (0.45, 0.85), "strength": (0.0, 0.5)}
+
+
+def train_dim_tint(rng: np.random.Generator) -> np.ndarray | None:
+    """One surface's training-pool tint on Metaworld or LIBERO: brightness * ((1 - s) + s * hue), or None (the
+    surface keeps its default colour)."""
+    r = TRAIN_DIM
+    if rng.random() >= r["p_dim"]:
+        return None
+    brightness, strength = float(rng.uniform(*r["brightness"])), float(rng.uniform(*r["strength"]))
+    return brightness * _tint(rng, strength)
+
+
+def train_suite_draws(rng: np.random.Generator, camera_regions: tuple[dict, ...] = TRAIN_CAMERA_REGIONS) -> dict:
+    """One training-pool randomization of Metaworld or LIBERO: `train_draws`'s camera and light (its tabletop
+    materials unused), then the two surfaces' `train_dim_tint`s as "dims" (table or support surface, room)."""
+    d = train_draws(rng, camera_regions)
+    del d["table"], d["room"]
+    return {**d, "dims": (train_dim_tint(rng), train_dim_tint(rng))}
 
 
 def randomize_visual(model: mujoco.MjModel, ids: S.SceneIds, rng: np.random.Generator,

@@ -7,8 +7,6 @@ LIBERO-Object's objects stand on the floor. The env restores the model arrays th
 
 from __future__ import annotations
 
-import colorsys
-
 import mujoco
 import numpy as np
 
@@ -268,24 +266,52 @@ def pick_material(tabletop_name: str | None) -> str | None:
     return ARENA_MATERIALS[BACKGROUND_ALTERNATIVES.index(tabletop_name) % len(ARENA_MATERIALS)]
 
 
+# randomize="visual"'s cameras (docs/protocol.md): only closer than the base view. The camera axis's worldpilot style
+# orbits the base view's pivot at a distance scale >= 1; its official style (`plus.camera_pose`, LIBERO-Plus's own
+# instances too) turns the camera about axes through LIBERO-Plus's PIVOT and scales its distance from PIVOT by
+# S / 100 >= 1. A training camera is drawn in the tabletop's closer region (TRAIN_CAMERA_REGIONS[1]) and kept only
+# when it is within TRAIN_CAMERA_MAX_RATIO of the base view's distance from both points (`camera_distance_ratios`),
+# else redrawn (TRAIN_CAMERA_TRIES draws, then the base view, the unperturbed one, is kept).
+TRAIN_CAMERA_MAX_RATIO = 0.97
+TRAIN_CAMERA_TRIES = 20
+
+
+def train_camera_regions() -> tuple[dict, ...]:
+    from worldpilot.sim.perturbations import TRAIN_CAMERA_REGIONS
+
+    return TRAIN_CAMERA_REGIONS[1:]  # |azimuth| <= 60, |elevation| <= 15 deg, distance x0.80-0.97
+
+
+def camera_distance_ratios(position, base: CameraPose) -> tuple[float, float]:
+    """How far a camera at `position` is from the base view's pivot and from LIBERO-Plus's PIVOT, each over the
+    base view's own distance from it."""
+    from worldpilot.sim.libero.plus import PIVOT
+
+    pos, base_pos, lookat = np.asarray(position, float), base.position(), np.asarray(base.lookat, float)
+    return (float(np.linalg.norm(pos - lookat) / np.linalg.norm(base_pos - lookat)),
+            float(np.linalg.norm(pos - PIVOT) / np.linalg.norm(base_pos - PIVOT)))
+
+
 def randomize_visual(model: mujoco.MjModel, geoms: tuple[np.ndarray, np.ndarray], rng: np.random.Generator,
                      pose: CameraPose) -> CameraPose:
-    """randomize="visual" (a pretraining corpus): camera, lights and surface / room over the tabletop's
-    VISUAL_RANGES; edits `model`, returns the camera pose."""
+    """randomize="visual" (a pretraining corpus) from the training pool only (docs/protocol.md;
+    `perturbations.train_suite_draws`): the lights in TRAIN_LIGHT_REGIONS, the surface / room on their own
+    materials, dimmed (TRAIN_DIM; the background axis swaps in the arena's materials), the camera closer than the
+    base view `pose` (TRAIN_CAMERA_MAX_RATIO above). Edits `model`, returns the camera pose."""
     from worldpilot.sim.metaworld.scene import set_light
-    from worldpilot.sim.perturbations import VISUAL_RANGES as r
+    from worldpilot.sim.perturbations import train_camera_draw, train_suite_draws
 
-    jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
-    pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + jitter), pose.distance, pose.azimuth,
-                      pose.elevation)
-    pose = pose.orbit(rng.uniform(*r["d_azimuth"]), rng.uniform(*r["d_elevation"]), rng.uniform(*r["distance_scale"]))
-    pose = pose.look_offset(rng.uniform(*r["look_offset"]), rng.uniform(*r["look_offset"]))
-    hue = np.array(colorsys.hsv_to_rgb(float(rng.random()), 1.0, 1.0))
-    set_light(model, float(np.exp(rng.uniform(*r["log_intensity"]))), hue, float(rng.uniform(*r["light_tint"])),
-              np.array([*rng.normal(size=2), 0.0]), float(np.deg2rad(rng.uniform(*r["light_angle_deg"]))))
-    mats = [ARENA_MATERIALS[int(rng.integers(len(ARENA_MATERIALS)))] if rng.random() < r["p_material_swap"] else None
-            for _ in range(2)]
-    tints = [(1 - s) + s * np.array(colorsys.hsv_to_rgb(float(rng.random()), 1.0, 1.0))
-             for s in rng.uniform(*r["background_tint"], 2)]
-    set_background(model, geoms, mats[0], tints[0], mats[1], tints[1])
+    regions = train_camera_regions()
+    d = train_suite_draws(rng, regions)
+    set_light(model, float(np.exp(d["log_intensity"])), d["tint"], d["tint_strength"], d["axis"],
+              float(np.deg2rad(d["angle_deg"])))
+    set_background(model, geoms, None, d["dims"][0], None, d["dims"][1])
+    cam = d
+    for _ in range(TRAIN_CAMERA_TRIES):
+        moved = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + cam["lookat_jitter"]), pose.distance,
+                           pose.azimuth, pose.elevation)
+        moved = moved.orbit(cam["d_azimuth"], cam["d_elevation"], cam["distance_scale"]).look_offset(*cam["look"])
+        if max(camera_distance_ratios(moved.position(), pose)) <= TRAIN_CAMERA_MAX_RATIO:
+            return moved
+        cam = train_camera_draw(rng, regions)
     return pose

@@ -7,8 +7,6 @@ so they apply to all 50 tasks; the env restores the model arrays they touch on e
 
 from __future__ import annotations
 
-import colorsys
-
 import mujoco
 import numpy as np
 
@@ -108,30 +106,19 @@ def restore_headlight(model: mujoco.MjModel, saved: tuple[np.ndarray, np.ndarray
     model.vis.headlight.diffuse[:], model.vis.headlight.ambient[:] = saved
 
 
-def _hue(rng: np.random.Generator) -> np.ndarray:
-    return np.array(colorsys.hsv_to_rgb(float(rng.random()), 1.0, 1.0))
-
-
-def _tint(rng: np.random.Generator, strength: float) -> np.ndarray:
-    return (1 - strength) + strength * _hue(rng)
-
-
 def randomize_visual(model: mujoco.MjModel, rng: np.random.Generator, pose: CameraPose) -> CameraPose:
-    """randomize="visual" (the WAM's pretraining corpus): camera, lights and table / room over the tabletop's
-    VISUAL_RANGES (the azimuth turned away from the robot, as on the camera axis); edits `model`, returns the pose."""
-    from worldpilot.sim.perturbations import VISUAL_RANGES as r
+    """randomize="visual" (the WAM's pretraining corpus) from the training pool only (docs/protocol.md;
+    `perturbations.train_suite_draws`): the camera in the tabletop's TRAIN_CAMERA_REGIONS (the axis has the same
+    bands; the azimuth turned away from the robot, as on the camera axis), the lights in TRAIN_LIGHT_REGIONS, the
+    table / room on their own materials, dimmed (TRAIN_DIM; the background axis swaps in this scene's other
+    materials). Edits `model`, returns the pose."""
+    from worldpilot.sim.perturbations import train_suite_draws
 
-    jitter = rng.uniform(-r["lookat_jitter"], r["lookat_jitter"], 3) * np.array([1.0, 1.0, 0.3])
-    pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + jitter), pose.distance, pose.azimuth,
-                      pose.elevation)
-    pose = pose.orbit(abs(rng.uniform(*r["d_azimuth"])), rng.uniform(*r["d_elevation"]),
-                      rng.uniform(*r["distance_scale"]))
-    pose = pose.look_offset(rng.uniform(*r["look_offset"]), rng.uniform(*r["look_offset"]))
-    set_light(model, float(np.exp(rng.uniform(*r["log_intensity"]))), _hue(rng), float(rng.uniform(*r["light_tint"])),
-              np.array([*rng.normal(size=2), 0.0]), float(np.deg2rad(rng.uniform(*r["light_angle_deg"]))))
-    swap = [rng.random() < r["p_material_swap"] for _ in range(2)]
-    table = TABLE_ALTERNATIVES[int(rng.integers(len(TABLE_ALTERNATIVES)))] if swap[0] else None
-    room = ROOM_ALTERNATIVES[int(rng.integers(len(ROOM_ALTERNATIVES)))] if swap[1] else None
-    set_background(model, table, _tint(rng, rng.uniform(*r["background_tint"])), room,
-                   _tint(rng, rng.uniform(*r["background_tint"])))
+    d = train_suite_draws(rng)
+    pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + d["lookat_jitter"]), pose.distance,
+                      pose.azimuth, pose.elevation)
+    pose = pose.orbit(abs(d["d_azimuth"]), d["d_elevation"], d["distance_scale"]).look_offset(*d["look"])
+    set_light(model, float(np.exp(d["log_intensity"])), d["tint"], d["tint_strength"], d["axis"],
+              float(np.deg2rad(d["angle_deg"])))
+    set_background(model, None, d["dims"][0], None, d["dims"][1])
     return pose
