@@ -196,6 +196,10 @@ MEANINGS: dict[str, Meaning] = {
     "--oracle-prior": Meaning("hand the policy the expert's next actions as its trajectory prior"),
     "--out": Meaning("the command's output directory", ANY,
                      "demo and study have one under runs/, the others ask for it (every command that writes one)"),
+    "--protocol": Meaning("whose conventions the command follows: worldpilot (this project's, the default) or the "
+                          "authors' release's", ("eval", "serve-wam"),
+                          "serve-wam: the WAM server's wire protocol (cosmos-bridge); eval: the evaluation protocol "
+                          "(release: the release's LIBERO-Plus runner)"),
     "--port": Meaning("the port a server listens on", ("serve", "serve-wam"),
                       "a policy server and its WAM server run side by side on one host"),
     "--preset": Meaning("the policy's ablation preset (docs/design.md §3)", ("train", "plan"),

@@ -304,7 +304,10 @@ def plus_counts(records: Sequence[dict], cfg: dict) -> dict:
         why = f"{d['axis']}: {need_kind(d['needs'])}"
         needs[why] = needs.get(why, 0) + 1
     selected = sum(c["selected"] for c in out.values())
-    return {"categories": out, "selected": selected, "run": len(records), "skipped": len(cfg["skipped"]),
+    from worldpilot.eval.release_protocol import totals
+
+    return {"totals": totals(records, [k for k, _ in PLUS_COLUMNS[:-1]]),
+            "categories": out, "selected": selected, "run": len(records), "skipped": len(cfg["skipped"]),
             "complete": len(records) == selected, "suites": cfg.get("suites"), "limit": cfg.get("limit"),
             "instruction": cfg.get("instruction"), "root": cfg.get("root"), "skipped_needs": needs}
 
@@ -322,6 +325,14 @@ def plus_table(results: Sequence[dict], labels: Sequence[str] | None = None, sty
     return "\n".join(lines) + "\n"
 
 
+def plus_totals_line(res: dict) -> str:
+    """The task-weighted Total and the unweighted mean of the categories, each named (release_protocol.totals)."""
+    from worldpilot.eval.release_protocol import totals, totals_line
+
+    c = res.get("libero_plus") or {}
+    return totals_line(c.get("totals") or totals([], []))
+
+
 def plus_markdown(res: dict, style: str = "pm") -> str:
     """table.md of a `--suite libero-plus` evaluation: the leaderboard row, success by difficulty level, what was
     skipped and why."""
@@ -332,7 +343,10 @@ def plus_markdown(res: dict, style: str = "pm") -> str:
               + (f" (at most {c['limit']} of each category's runnable instances, evenly spaced over its ids)" if c.get("limit") else "")
               + f"; instruction: {c.get('instruction')}. Success in percent ± half the 95% Wilson interval; Total "
               "pools every instance run, as the benchmark's Total does.\n"),
-             plus_table([res], style=style)]
+             plus_table([res], style=style), "\n" + plus_totals_line(res) + "\n"]
+    if res.get("protocol"):
+        parts.append(f"Protocol: {res['protocol']}; renderer: {res.get('renderer')}; seed {res.get('seed')}; replan "
+                     f"every {res.get('replan_every')}.\n")
     if not c.get("complete", True):
         parts.append(f"\n**Partial:** {c['selected'] - c['run']} selected instances have no result "
                      f"({c['skipped']} skipped because this simulator lacks what they need); the Total covers the "

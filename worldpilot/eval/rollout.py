@@ -177,6 +177,12 @@ class RolloutSettings:
     # the mechanisms of suite libero's seeded axes (`eval --libero-axes`): "official" (LIBERO-Plus's) or "worldpilot"
     # (the earlier ones; worldpilot/sim/libero/axes.py); None for the other suites
     libero_axes: str | None = None
+    # the LIBERO suites' renderer (`eval --renderer`): "fast" (the project's FastRenderer, simplified meshes, at the
+    # policy's size) or "native" (robosuite's, full meshes, 256 px resized as the authors' release does); and the
+    # evaluation protocol (`eval --protocol`): "worldpilot" or "release" (the release's LIBERO-Plus runner: its
+    # simulator seed 7, chunks of 10; worldpilot/sim/libero/env.py). None / "worldpilot" on the other suites
+    renderer: str | None = None
+    protocol: str = "worldpilot"
     # render every control step's images, also those after which the policy is not asked (parity tests; the
     # default renders only the frames a decision or a video reads, which gives the same episodes)
     render_every_step: bool = False
@@ -201,6 +207,13 @@ class RolloutSettings:
             if self.suite != "libero":
                 raise ValueError(f"libero_axes: only suite libero's seeded axes have two styles; expected None with "
                                  f"suite {self.suite!r}, found {self.libero_axes!r}")
+        libero = self.suite in ("libero", "libero-plus")
+        if self.renderer is not None and (not libero or self.renderer not in ("fast", "native")):
+            raise ValueError(f"renderer: expected None, or fast / native on the LIBERO suites, found {self.renderer!r} "
+                             f"with suite {self.suite!r}")
+        if self.protocol not in ("worldpilot", "release") or (self.protocol == "release" and self.suite != "libero-plus"):
+            raise ValueError(f"protocol: expected worldpilot, or release with suite libero-plus, found "
+                             f"{self.protocol!r} with suite {self.suite!r}")
         if self.replan_every < 1 or self.envs < 1:
             raise ValueError(f"replan_every and envs must be >= 1, found {self.replan_every}, {self.envs}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -209,18 +222,25 @@ class RolloutSettings:
     @property
     def env_options(self) -> dict:
         """What every env of the evaluation is built with beyond the task, size and perturbation."""
-        return {} if self.libero_axes is None else {"axes": self.libero_axes}
+        out = {} if self.libero_axes is None else {"axes": self.libero_axes}
+        if self.renderer is not None:
+            out["renderer"] = self.renderer
+        if self.protocol != "worldpilot":
+            out["protocol"] = self.protocol
+        return out
 
 
 # ---- envs ------------------------------------------------------------------------------------------------------
 
 
-def plan_instances(instances, videos: int = 0) -> list[EpisodeSpec]:
+def plan_instances(instances, videos: int = 0, base_seed: int = 0) -> list[EpisodeSpec]:
     """One episode per LIBERO-Plus instance (the benchmark's one trial), grouped under its category and
-    difficulty level; `videos` of them, spread evenly, are recorded."""
+    difficulty level; `videos` of them, spread evenly, are recorded. `base_seed` (the release's protocol: 7) seeds
+    each episode's flow noise and sensor noise through `episode_seed`."""
     marked = set(np.linspace(0, len(instances) - 1, videos).round().astype(int).tolist()) if videos > 0 else set()
-    return [EpisodeSpec(inst.axis, inst.level, inst.id, inst.task, episode_seed(0, inst.axis, inst.level, inst.id), 0,
-                        i in marked, inst) for i, inst in enumerate(instances)]
+    return [EpisodeSpec(inst.axis, inst.level, inst.id, inst.task,
+                        episode_seed(base_seed, inst.axis, inst.level, inst.id), base_seed, i in marked, inst)
+            for i, inst in enumerate(instances)]
 
 
 def make_perturbation(spec: EpisodeSpec):
@@ -320,6 +340,9 @@ def run_episodes(policy, specs: Sequence[EpisodeSpec], settings: RolloutSettings
     meta = clients[0].metadata if clients else policy.metadata
     horizon, width = int(meta["action_horizon"]), int(meta["action_dim"])
     if n > horizon:
+        from worldpilot.eval.release_protocol import check_chunk
+
+        check_chunk(settings.protocol, horizon)
         raise ValueError(f"replan_every ({n}) exceeds the policy's chunk of {horizon} actions")
     from worldpilot.sim.suites import get_suite
 
@@ -452,7 +475,9 @@ def _finish(s: _Slot, settings: RolloutSettings) -> dict:
     spec = s.spec
     rec = {"key": spec.key, "group": spec.group, "level": spec.level, "episode": spec.episode,
            "base_seed": spec.base_seed, "task": spec.task,
-           **({"instance": spec.instance.name, "suite": spec.instance.suite} if spec.instance is not None else {}), "seed": spec.seed, "success": bool(s.success),
+           **({"instance": spec.instance.name, "suite": spec.instance.suite, "instance_id": spec.instance.id,
+               "result": int(bool(s.success))} if spec.instance is not None else {}),
+           "seed": spec.seed, "success": bool(s.success),
            "steps": s.t, "max_steps": s.max_steps, "instruction": s.env.instruction,
            "wall_s": round(time.perf_counter() - s.started, 3), "decisions": len(s.timing), "wam_calls": s.wam_calls,
            "timing": {name: [round(row[j], 3) for row in s.timing] for j, name in

@@ -14,7 +14,12 @@ settle for `SETTLE_STEPS` no-op steps (openpi's evaluation waits the same 10 ste
 count. `axes` picks the mechanisms of the seeded camera, robot, noise and layout axes: "official" (LIBERO-Plus's,
 the default) or "worldpilot" (this project's earlier ones; `axes.py`). Success is LIBERO's own goal check (the
 task's BDDL predicates). Rendering goes through the
-project's `FastRenderer` on the robosuite simulator's MuJoCo model (robosuite's own renderer is not created).
+project's `FastRenderer` on the robosuite simulator's MuJoCo model (robosuite's own renderer is not created), or,
+with `renderer="native"`, through robosuite's own offscreen renderer on the full meshes at LIBERO's 256 px, each
+frame turned by 180 degrees and area-resized to 224 px as the authors' release does (then to `image_size`).
+`protocol="release"` is the release's LIBERO-Plus evaluation (docs/libero.md, "The release's protocol"): the
+simulator seeded with 7 before every reset, and the sensor noise of a frame drawn from (episode seed, instance,
+step), so that a frame nobody reads need not be rendered.
 """
 
 from __future__ import annotations
@@ -49,6 +54,27 @@ LAYOUT_STEP_M = 0.02
 # ~106 -> ~25 ms a step, at 64 px a mean pixel change of ~2 of 255 (docs/libero.md); 0 draws the full meshes
 MESH_CELL_M = 0.005
 _CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.'-!?;:"
+RENDERERS = ("fast", "native")
+PROTOCOLS = ("worldpilot", "release")
+# the authors' release (ZefuLin/WorldPilot, examples/LIBERO-plus/eval_files/eval_libero.py): LIBERO's
+# OffScreenRenderEnv at 256 px, the frames turned by 180 degrees and resized to 224 with OpenCV's INTER_AREA by its
+# client, `env.seed(7)` on the simulator
+NATIVE_PX, RELEASE_PX, RELEASE_SEED = 256, 224, 7
+
+
+def check_choice(value: str, allowed, name: str) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name}: expected one of {list(allowed)}, found {value!r}")
+    return value
+
+
+def area_resize(img: np.ndarray, size: int) -> np.ndarray:
+    """`img` resized to size x size with OpenCV's INTER_AREA (the release's client's resize); unchanged at that size."""
+    if img.shape[0] == size and img.shape[1] == size:
+        return img
+    import cv2
+
+    return np.ascontiguousarray(cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA))
 
 
 def _quat2axisangle(quat: np.ndarray) -> np.ndarray:
@@ -68,11 +94,14 @@ def _bddl_path(task: str) -> str:
 
 
 def _make_control_env(task: str, added: tuple[str, ...] = (), bddl_file: str | None = None,
-                      init_file: str | None = None, styles: tuple[str, ...] = ()):
+                      init_file: str | None = None, styles: tuple[str, ...] = (), native: bool = False,
+                      seed: int = 0):
     """LIBERO's ControlEnv for `task` (with the layout axis's `added` object categories in its scene) without
     robosuite's renderer or camera observables (we render), and the benchmark's initial states. `bddl_file` /
     `init_file`: another BDDL and initial-state file (a LIBERO-Plus instance's, `plus.py`); `styles` = (problem
-    class, floor style, wall style): build the BDDL as that problem class with those styles."""
+    class, floor style, wall style): build the BDDL as that problem class with those styles. `native`: with
+    robosuite's offscreen renderer (as LIBERO's OffScreenRenderEnv has it; frames drawn on demand, no camera
+    observables). `seed`: the simulator's (`env.seed`, numpy's global generator)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         from libero.libero import get_libero_path
@@ -99,12 +128,12 @@ def _make_control_env(task: str, added: tuple[str, ...] = (), bddl_file: str | N
     else:
         bddl = LD.write_bddl(base, added) if added else base
     try:
-        env = ControlEnv(bddl_file_name=bddl, has_offscreen_renderer=False, use_camera_obs=False, hard_reset=False,
-                         **extra)
+        env = ControlEnv(bddl_file_name=bddl, has_offscreen_renderer=native, use_camera_obs=False, hard_reset=False,
+                         camera_heights=NATIVE_PX, camera_widths=NATIVE_PX, **extra)
     finally:
         if added or styles:
             os.unlink(bddl)
-    env.seed(0)
+    env.seed(seed)
     env.reset()
     return env, np.asarray(init)
 
@@ -118,8 +147,14 @@ class LiberoEnv(RenderedEnv, gym.Env):
     action_dim = len(ACTION_NAMES)
 
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None,
-                 max_steps: int | None = None, mesh_cell: float = MESH_CELL_M, axes: str = LA.DEFAULT_STYLE):
+                 max_steps: int | None = None, mesh_cell: float = MESH_CELL_M, axes: str = LA.DEFAULT_STYLE,
+                 renderer: str = "fast", protocol: str = "worldpilot"):
         check_task(task)
+        self.renderer = check_choice(renderer, RENDERERS, "renderer")
+        self.protocol = check_choice(protocol, PROTOCOLS, "protocol")
+        self.sim_seed = RELEASE_SEED if protocol == "release" else 0
+        if self.renderer == "native":
+            mesh_cell = 0.0  # robosuite draws the model's own meshes
         self.check_randomize(randomize)
         self.axes = LA.check_style(axes)  # read at each reset, as the perturbation is
         self.task, self.image_size, self.randomize = task, int(image_size), randomize
@@ -148,14 +183,17 @@ class LiberoEnv(RenderedEnv, gym.Env):
         """(Re)build the simulator: the task's scene, with the layout axis's `added` object categories in it, or
         `scene` = (BDDL, initial-state file) of a LIBERO-Plus instance that has its own."""
         if self.lib is not None:
-            self._renderer.close()
+            if self._renderer is not None:
+                self._renderer.close()
             self.lib.close()
-        self.lib, self.init_states = _make_control_env(self.task, added, *(scene or (None, None, ())))
+        self.lib, self.init_states = _make_control_env(self.task, added, *(scene or (None, None, ())),
+                                                       native=self.renderer == "native", seed=self.sim_seed)
         self.scene_file = scene[0] if scene else None
         self._home_qpos = np.array(self.lib.env.robots[0].init_qpos, float)
         self.added, self.added_names = added, [LD.instance_name(c) for c in added]
         self.model, self.data = self.lib.sim.model._model, self.lib.sim.data._data
-        self.model.vis.quality.offsamples = 0
+        if self.renderer == "fast":  # robosuite's renderer keeps the model's multisampling
+            self.model.vis.quality.offsamples = 0
         self.agent_cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, LS.AGENT_CAMERA)
         self._agent_default = (self.model.cam_pos[self.agent_cam].copy(), self.model.cam_quat[self.agent_cam].copy())
         self.fixed_agentview = False  # True: the agentview is LIBERO's own camera (moved by an official instance)
@@ -201,12 +239,13 @@ class LiberoEnv(RenderedEnv, gym.Env):
 
     def _setup_renderer(self) -> None:
         m = self.model
-        self._renderer = FastRenderer(m, self.image_size)
-        self._renderer.option.geomgroup[LS.COLLISION_GROUP] = 0
         self.wrist_cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, LS.WRIST_CAMERA)
-        LS.group_arm_links(m)  # the arm behind the wrist camera: skipped there
-        self._renderer.option.geomgroup[LS.ARM_GROUP] = 1
-        self._renderer.skip_group(self.wrist_cam, LS.ARM_GROUP)
+        if self.renderer == "fast":  # native: robosuite's renderer draws the model as it is (nothing regrouped)
+            self._renderer = FastRenderer(m, self.image_size)
+            self._renderer.option.geomgroup[LS.COLLISION_GROUP] = 0
+            LS.group_arm_links(m)  # the arm behind the wrist camera: skipped there
+            self._renderer.option.geomgroup[LS.ARM_GROUP] = 1
+            self._renderer.skip_group(self.wrist_cam, LS.ARM_GROUP)
         own = [(n, a) for n, a in self.objects if n not in self.added_names]  # the pivot and surface: the task's
         centroid = np.mean([self.data.qpos[a:a + 3] for _, a in own], axis=0) if own else np.zeros(3)
         self.base_pose: CameraPose = LS.agentview_pose(m, self.data, centroid)
@@ -241,7 +280,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
         if "view" in self.official:  # the benchmark's camera: LIBERO's own agentview moved by its formula
             self._move_agentview(self.official["view"])
         self.camera_pose = pose
-        self._renderer.set_pose(pose)
+        if self._renderer is not None:
+            self._renderer.set_pose(pose)
         self._noise_rng = np.random.default_rng([ep_seed, 11] + ([p.seed] if p is not None else []))
         self._t = 0
         return self._obs(), self._info()
@@ -258,6 +298,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.fixed_agentview = False
         robot = self.lib.env.robots[0]
         robot.init_qpos = np.array(init_qpos, float)
+        if self.protocol == "release":  # as the release's freshly built env, seeded once, meets its one reset
+            self.lib.seed(self.sim_seed)
         self.lib.reset()
         robot.gripper.current_action = np.zeros(robot.gripper.dof)  # robosuite keeps the last episode's
         self.init_index = int(init_index)
@@ -363,19 +405,50 @@ class LiberoEnv(RenderedEnv, gym.Env):
 
     @property
     def frames_draw_noise(self) -> bool:
-        """The noise axis, or LIBERO-Plus's own noise kernel (its official mechanism), draws per rendered frame."""
+        """The noise axis, or LIBERO-Plus's own noise kernel (its official mechanism), draws per rendered frame;
+        under the release's protocol an instance's noise is drawn per step instead (`_frame_noise_rng`)."""
+        if self.protocol == "release" and isinstance(self.perturbation, Instance):
+            return False
         return super().frames_draw_noise or "noise" in self.official
+
+    def _frame_noise_rng(self) -> np.random.Generator:
+        """The generator of this frame's sensor noise: the episode's stream, or under the release's protocol one of
+        its own for (episode seed, instance, step), the same whichever frames were rendered before."""
+        p = self.perturbation
+        if self.protocol == "release" and isinstance(p, Instance):
+            return np.random.default_rng([self.episode_seed, 11, p.id, self._t])
+        return self._noise_rng
+
+    def _draw(self, camera: int | None) -> np.ndarray:
+        """One camera's frame in the datasets' orientation (mujoco.Renderer's upright frame mirrored left-right;
+        robosuite's upside-down one turned by 180 degrees, which is the same), at the renderer's own size."""
+        if self.renderer == "native":
+            name = LS.AGENT_CAMERA if camera is None or camera == self.agent_cam else LS.WRIST_CAMERA
+            # robosuite's renderer does not make its GL context current (the release has one per process; here other
+            # envs' renderers share the process)
+            self.lib.sim._render_context_offscreen.gl_ctx.make_current()
+            raw = self.lib.sim.render(camera_name=name, width=NATIVE_PX, height=NATIVE_PX)
+            return np.ascontiguousarray(raw[::-1, ::-1])
+        return np.ascontiguousarray(self._renderer.render(self.data, camera)[:, ::-1])
+
+    def _sized(self, img: np.ndarray) -> np.ndarray:
+        """A native 256 px frame as the release's client passes it on (INTER_AREA to 224 px), then to `image_size`."""
+        if self.renderer == "native":
+            img = area_resize(area_resize(img, RELEASE_PX), self.image_size)
+        return img
 
     def _obs(self) -> dict:
         # mujoco.Renderer's frames are upright; robosuite's are upside down and the datasets turn those by 180
         # degrees, so the datasets' frames are ours mirrored left-right
-        agent = self._renderer.render(self.data, self.agent_cam if self.fixed_agentview else None)
-        agent = np.ascontiguousarray(agent[:, ::-1])
-        wrist = np.ascontiguousarray(self._renderer.render(self.data, self.wrist_cam)[:, ::-1])
+        # (native: robosuite's frames, turned by 180 degrees as the release turns them); the noise goes on the frame
+        # as rendered (the benchmark's: 256 px), before the release's resize
+        agent = self._draw(self.agent_cam if self.fixed_agentview else None)
+        wrist = self._sized(self._draw(self.wrist_cam))
         if "noise" in self.official:  # the benchmark's kernel at its severity
             agent = plus_noise.corrupt(agent, self.official["noise"], self._noise_rng)
         elif self.perturbation is not None:
-            agent = self.perturbation.corrupt_image(agent, self._noise_rng)
+            agent = self.perturbation.corrupt_image(agent, self._frame_noise_rng())
+        agent = self._sized(agent)
         return {"agentview": agent, "wrist": wrist, "state": self._state(), "instruction": self.instruction}
 
     def _info(self, success: bool = False) -> dict:
