@@ -86,12 +86,12 @@ def _cpu_s() -> float:
 
 
 def one_eval(run: Path, workers: int, episodes: int, replan: int, envs: int, tmp: Path) -> dict:
-    from worldpilot.eval.suite import evaluate
+    from worldpilot.eval.suite import EvalRun, evaluate
 
     out = tmp / f"{run.name}-w{workers}-b{envs}"
     t0, c0, load0 = time.perf_counter(), _cpu_s(), os.getloadavg()[0]
-    evaluate(str(run), out, episodes=episodes, workers=workers, envs_per_worker=envs, replan_every=replan, videos=0,
-             progress=False)
+    evaluate(str(run), EvalRun(out=out, episodes=episodes, workers=workers, envs_per_worker=envs, replan_every=replan,
+                               videos=0, no_progress=True))
     wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
     recs = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines() if x.strip()]
     return {"arm": run.name, "workers": workers, "envs": envs, "wall_s": wall, "cpu_s": cpu,
@@ -103,12 +103,12 @@ def one_eval(run: Path, workers: int, episodes: int, replan: int, envs: int, tmp
 def startup(run: Path, workers: int, replan: int, tmp: Path) -> float:
     """Seconds of an evaluation of one 1-step episode per worker: the fixed cost every evaluation pays (spawning,
     imports, loading the policy and its WAM, an env, the warm-up call, the report)."""
-    from worldpilot.eval.suite import evaluate
+    from worldpilot.eval.suite import EvalRun, evaluate
 
     t0 = time.perf_counter()
-    evaluate(str(run), tmp / f"startup-{run.name}-w{workers}", episodes=workers, axes=["camera"], levels=[1],
-             include_id=False, workers=workers, envs_per_worker=1, replan_every=replan, videos=0, max_steps=1,
-             progress=False)
+    evaluate(str(run), EvalRun(out=tmp / f"startup-{run.name}-w{workers}", episodes=workers, axes=("camera",),
+                               levels=(1,), no_id=True, workers=workers, envs_per_worker=1, replan_every=replan,
+                               videos=0, max_steps=1, no_progress=True))
     return time.perf_counter() - t0
 
 

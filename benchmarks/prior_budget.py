@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from worldpilot.eval import report
-from worldpilot.eval.suite import evaluate
+from worldpilot.eval.suite import EvalRun, evaluate
 from worldpilot.runtime.prior_plan import PriorPlan
 
 
@@ -104,16 +104,16 @@ def _done(args, s: Setting) -> bool:
 
 def _run(args, s: Setting) -> dict:
     tag = _tag(s.label)
-    common = dict(replan_every=args.replan_every, videos=0, progress=False, prior=s.plan, torch_threads=1,
-                  wam_dir=None if s.label == "baseline" else args.wam)
+    common = dict(replan_every=args.replan_every, videos=0, no_progress=True, prior=s.plan, threads=1,
+                  wam=None if s.label == "baseline" else args.wam)
     t0 = time.time()
     res = recs = None
     if not s.batch1_only:
-        res = evaluate(s.checkpoint, args.out / tag, episodes=args.episodes, workers=args.workers,
-                       envs_per_worker=args.envs, **common)
+        res = evaluate(s.checkpoint, EvalRun(out=args.out / tag, episodes=args.episodes, workers=args.workers,
+                                             envs_per_worker=args.envs, **common))
         recs = _records(args.out / tag)
-    one = evaluate(s.checkpoint, args.out / f"{tag}_batch1", episodes=args.latency_episodes, axes=[], workers=1,
-                   envs_per_worker=1, **common)
+    one = evaluate(s.checkpoint, EvalRun(out=args.out / f"{tag}_batch1", episodes=args.latency_episodes, axes=(),
+                                         workers=1, envs_per_worker=1, **common))
     print(f"[prior_budget] {s.label}: {time.time() - t0:.0f} s", flush=True)
     recs1 = _records(args.out / f"{tag}_batch1")
     return {"label": s.label, "results": res, "records": recs, "batch1_results": one,

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from worldpilot.eval.suite import evaluate
+from worldpilot.eval.suite import EvalRun, evaluate
 from worldpilot.runtime.prior_plan import PriorPlan
 
 
@@ -32,9 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     print("| F | WAM calls / episode | decisions / episode |\n| ---: | ---: | ---: |")
     for f in args.thresholds:
-        res = evaluate(args.checkpoint, args.out / f"F{f:g}", episodes=args.episodes, axes=["camera", "layout"],
-                       levels=[3], replan_every=args.replan_every, workers=1, envs_per_worker=8, videos=0,
-                       progress=False, prior=PriorPlan(every=args.every, feature_trigger=f), wam_dir=args.wam)
+        res = evaluate(args.checkpoint, EvalRun(
+            out=args.out / f"F{f:g}", episodes=args.episodes, axes=("camera", "layout"), levels=(3,),
+            replan_every=args.replan_every, workers=1, envs_per_worker=8, videos=0, no_progress=True,
+            prior=PriorPlan(every=args.every, feature_trigger=f), wam=args.wam))
         t = res["timing"]
         print(f"| {f:g} | {t['wam_calls_per_episode']:.1f} | {t['decisions_per_episode']:.1f} |", flush=True)
     return 0

@@ -268,9 +268,9 @@ class Dying:
 
 def test_a_cosmos_server_dying_mid_evaluation_stops_it_naming_the_server_and_a_rerun_finishes(wam_dir, stats,
                                                                                              tmp_path):
-    from test_remote_wam import EVAL, _actions, steered_checkpoint
+    from test_remote_wam import _actions, _eval, steered_checkpoint
 
-    from worldpilot.eval.suite import EvalInterrupted, evaluate
+    from worldpilot.eval.suite import EvalInterrupted
 
     run = steered_checkpoint(tmp_path / "run", wam_dir)
     dying = Dying(load_wam(wam_dir), after=6)  # a first request, the first two episodes (2 decisions x 2 envs), one more
@@ -279,15 +279,15 @@ def test_a_cosmos_server_dying_mid_evaluation_stops_it_naming_the_server_and_a_r
     addr = f"cosmos-bridge://127.0.0.1:{srv.port}?pool=7&stats={stats}"
     with pytest.raises(EvalInterrupted, match=rf"--wam {re.escape(addr)}: .*Cosmos server.* episodes finished and "
                                               r"kept in .*; run the same command to resume"):
-        evaluate(str(run), tmp_path / "eval", wam_dir=addr, **EVAL)
+        _eval(run, tmp_path / "eval", wam=addr)
     srv.stop()
     kept = _actions(tmp_path / "eval")
     assert 0 < len(kept) < 4
     wam = load_wam(wam_dir)
     srv = WamServer(wam, port=srv.port, protocol=BridgeProtocol(wam, load_action_stats(stats, 7))).start()
     try:
-        again = evaluate(str(run), tmp_path / "eval", wam_dir=addr, **EVAL)
-        reference = evaluate(str(run), tmp_path / "reference", wam_dir=addr, **EVAL)  # uninterrupted
+        again = _eval(run, tmp_path / "eval", wam=addr)
+        reference = _eval(run, tmp_path / "reference", wam=addr)  # uninterrupted
     finally:
         srv.stop()
     assert json.loads((tmp_path / "eval" / "eval_config.json").read_text())["wam"] == addr

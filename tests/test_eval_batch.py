@@ -10,7 +10,7 @@ import pytest
 from helpers import write_full_run
 
 from worldpilot.eval.rollout import RolloutSettings, plan_episodes, run_episodes
-from worldpilot.eval.suite import evaluate
+from worldpilot.eval.suite import EvalRun, evaluate
 
 
 def read_jsonl(path: Path) -> list[dict]:
@@ -27,10 +27,10 @@ def full_run(tmp_path_factory):
 def test_full_batch_1_and_4_give_the_same_episodes(full_run, tmp_path):
     """The same 6 scenes (id, camera and noise at levels 1 and 4) at batch 1 and batch 4: the same successes and step counts, and the
     same actions up to float32 rounding of batched matmuls."""
-    kw = dict(episodes=1, axes=["camera", "noise"], levels=[1, 4], max_steps=8, replan_every=3, workers=1, videos=0,
-              progress=False, record_actions=True)
-    one = evaluate(str(full_run), tmp_path / "b1", envs_per_worker=1, **kw)
-    four = evaluate(str(full_run), tmp_path / "b4", envs_per_worker=4, **kw)
+    kw = dict(episodes=1, axes=("camera", "noise"), levels=(1, 4), max_steps=8, replan_every=3, workers=1, videos=0,
+              no_progress=True)
+    one = evaluate(str(full_run), EvalRun(out=tmp_path / "b1", envs_per_worker=1, **kw), record_actions=True)
+    four = evaluate(str(full_run), EvalRun(out=tmp_path / "b4", envs_per_worker=4, **kw), record_actions=True)
     assert one["preset"] == "full" and one["episodes"] == four["episodes"] == 6
     a = {r["key"]: r for r in read_jsonl(tmp_path / "b1" / "episodes.jsonl")}
     b = {r["key"]: r for r in read_jsonl(tmp_path / "b4" / "episodes.jsonl")}
@@ -116,16 +116,16 @@ def test_a_crash_mid_batch_keeps_every_finished_episode_and_resumes(tmp_path):
     episodes finished (3 calls) and while the next four are in flight (1 call). The four finished are in
     episodes.jsonl; the rerun runs only the other four."""
     kw = dict(episodes=4, axes=[], levels=[1, 2], max_steps=9, replan_every=3, workers=1, envs_per_worker=4,
-              videos=0, progress=False, tasks=["push", "close_drawer"])
+              videos=0, no_progress=True, tasks=("push", "close_drawer"))
     out = tmp_path / "eval"
     _CRASH_AFTER[0] = 4
     try:
         with pytest.raises(RuntimeError, match="simulated crash"):
-            evaluate(stub_factory, out, **kw)
+            evaluate(stub_factory, EvalRun(out=out, **kw))
         kept = read_jsonl(out / "episodes.jsonl")
         assert len(kept) == 4 and all(r["steps"] == 9 for r in kept)
         _CRASH_AFTER[0] = None
-        res = evaluate(stub_factory, out, **kw)
+        res = evaluate(stub_factory, EvalRun(out=out, **kw))
     finally:
         _CRASH_AFTER[0] = None
     recs = read_jsonl(out / "episodes.jsonl")

@@ -26,9 +26,10 @@ from tests.test_eval_suite import make_checkpoint, read_jsonl
 from worldpilot import msgpack_numpy
 from worldpilot.cli import main
 from worldpilot.eval.remote_policy import PolicyServerError, ReleaseClient, ServerOptions, read_release_run
-from worldpilot.eval.suite import EvalInterrupted, evaluate
+from worldpilot.eval.suite import EvalInterrupted, EvalRun, evaluate
 from worldpilot.runtime.policy import Policy
 from worldpilot.serve.server import PolicyServer
+from worldpilot.sim.libero.plus import PlusSelection
 
 REPO = Path(__file__).resolve().parents[1]
 SAME = ("key", "task", "seed", "success", "steps", "instruction")
@@ -67,9 +68,9 @@ def test_checkpoint_and_server_exclude_each_other(run_dir, tmp_path, capsys):
     assert main(["eval", "--out", out]) == 2
     assert "found neither" in capsys.readouterr().err
     with pytest.raises(ValueError, match="not both"):
-        evaluate(str(run_dir), tmp_path / "e", server="ws://127.0.0.1:1")
+        evaluate(str(run_dir), EvalRun(out=tmp_path / "e", server="ws://127.0.0.1:1"))
     with pytest.raises(ValueError, match="--wam: only for a --checkpoint policy"):
-        evaluate(None, tmp_path / "e", server="ws://127.0.0.1:1", wam_dir=str(run_dir))
+        evaluate(None, EvalRun(out=tmp_path / "e", server="ws://127.0.0.1:1", wam=str(run_dir)))
     # the release's format needs the release's run; our server's takes none; both named before anything runs
     assert main(["eval", "--server", "ws://127.0.0.1:1", "--server-format", "worldpilot-release", "--out", out]) == 2
     assert "expected --server-run PATH" in capsys.readouterr().err
@@ -123,17 +124,17 @@ def clone(tmp_path_factory):
     return make_clone(tmp_path_factory.mktemp("libero-plus"))
 
 
-PLUS = {"suite": "libero-plus", "max_steps": 4, "replan_every": 2, "workers": 1, "videos": 0, "progress": False,
-        "record_actions": True}
+PLUS = {"suite": "libero-plus", "max_steps": 4, "replan_every": 2, "workers": 1, "videos": 0, "no_progress": True}
 
 
 def test_libero_plus_through_our_server_equals_the_checkpoint(clone, tmp_path):
     run = libero_checkpoint(tmp_path / "run")
-    sel = {"root": clone, "suites": ["libero_object"], "categories": ["camera", "robot", "noise"], "limit": 1}
-    local = evaluate(str(run), tmp_path / "local", envs_per_worker=1, libero_plus=sel, **PLUS)
+    sel = PlusSelection(libero_plus_root=clone, categories=("camera", "robot", "noise"), limit=1)
+    local = evaluate(str(run), EvalRun(out=tmp_path / "local", envs_per_worker=1, plus=sel, **PLUS),
+                     record_actions=True)
     with PolicyServer(Policy.from_checkpoint(run), port=0) as srv:  # `worldpilot serve`'s server, on loopback
-        remote = evaluate(None, tmp_path / "remote", server=f"ws://127.0.0.1:{srv.port}", envs_per_worker=2,
-                          libero_plus=sel, **PLUS)
+        remote = evaluate(None, EvalRun(out=tmp_path / "remote", server=f"ws://127.0.0.1:{srv.port}",
+                                        envs_per_worker=2, plus=sel, **PLUS), record_actions=True)
     assert remote["episodes"] == local["episodes"] == 3
     assert remote["libero_plus"]["categories"] == local["libero_plus"]["categories"]
     for g in ("camera", "robot", "noise"):
@@ -146,8 +147,13 @@ def test_libero_plus_through_our_server_equals_the_checkpoint(clone, tmp_path):
 
 # ---- a server that stalls or dies: one line, the finished episodes kept, the same command finishes -----------------
 
-TABLE = {"episodes": 1, "axes": ["camera", "light"], "levels": [1, 2], "max_steps": 20, "replan_every": 2,
-         "workers": 1, "envs_per_worker": 1, "videos": 0, "progress": False, "record_actions": True}
+TABLE = {"episodes": 1, "axes": ("camera", "light"), "levels": (1, 2), "max_steps": 20, "replan_every": 2,
+         "workers": 1, "envs_per_worker": 1, "videos": 0, "no_progress": True}
+
+
+def _table(policy, out: Path, **kw) -> dict:
+    """`policy` (a RUN, or None with server=) evaluated as TABLE says (and `kw`), recording the actions."""
+    return evaluate(policy, EvalRun(out=out, **TABLE, **kw), record_actions=True)
 
 
 class Stalling:
@@ -171,21 +177,21 @@ class Stalling:
 
 
 def test_a_stalled_server_stops_the_run_naming_it_and_the_same_command_finishes_it(run_dir, tmp_path):
-    reference = evaluate(str(run_dir), tmp_path / "reference", **TABLE)
+    reference = _table(str(run_dir), tmp_path / "reference")
     stalling = Stalling(Policy.from_checkpoint(run_dir), after=25)  # ~2.5 episodes of 10 decisions
     srv = PolicyServer(stalling, port=0).start()
     uri, opts = f"ws://127.0.0.1:{srv.port}", ServerOptions(server_timeout=2.0)
     try:
         with pytest.raises(EvalInterrupted, match=rf"--server {re.escape(uri)}: no reply from {re.escape(uri)} within "
                                                   r"2 s .*episodes finished and kept in .*; run the same command"):
-            evaluate(None, tmp_path / "eval", server=uri, remote=opts, **TABLE)
+            _table(None, tmp_path / "eval", server=uri, remote=opts)
     finally:
         stalling.release.set()
         srv.stop()
     kept = read_jsonl(tmp_path / "eval" / "episodes.jsonl")
     assert 0 < len(kept) < reference["episodes"]
     with PolicyServer(Policy.from_checkpoint(run_dir), port=srv.port):  # back, on the same address
-        again = evaluate(None, tmp_path / "eval", server=uri, remote=opts, **TABLE)
+        again = _table(None, tmp_path / "eval", server=uri, remote=opts)
     assert again["total"] == reference["total"] and again["groups"] == reference["groups"]
     assert [json.dumps(r) for r in read_jsonl(tmp_path / "eval" / "episodes.jsonl")[:len(kept)]] == \
         [json.dumps(r) for r in kept]  # the finished ones kept as they were, not rerun
@@ -207,7 +213,7 @@ def _serve(run: Path, port: int) -> tuple[subprocess.Popen, str]:
 
 
 def test_a_server_killed_mid_run_stops_it_naming_the_server_and_a_rerun_finishes_it(run_dir, tmp_path):
-    reference = evaluate(str(run_dir), tmp_path / "reference", **TABLE)
+    reference = _table(str(run_dir), tmp_path / "reference")
     proc, uri = _serve(run_dir, 0)
     port, out = int(uri.rsplit(":", 1)[1]), tmp_path / "eval"
     jsonl = out / "episodes.jsonl"
@@ -229,7 +235,7 @@ def test_a_server_killed_mid_run_stops_it_naming_the_server_and_a_rerun_finishes
     try:
         with pytest.raises(EvalInterrupted, match=rf"--server {re.escape(uri)}: (the policy server went away|cannot "
                                                   r"reach).*episodes finished and kept in"):
-            evaluate(None, out, server=uri, remote=ServerOptions(server_timeout=30.0), **TABLE)
+            _table(None, out, server=uri, remote=ServerOptions(server_timeout=30.0))
     finally:
         killer.join(30)
         proc.kill()
@@ -397,18 +403,18 @@ def test_libero_plus_through_the_release_server(clone, tmp_path):
     run = release_run(tmp_path / "release")
     stand_in = ReleaseStandIn()
     uri = f"ws://127.0.0.1:{stand_in.port}"
-    sel = {"root": clone, "suites": ["libero_object"], "categories": ["camera", "language"], "limit": 1}
+    sel = PlusSelection(libero_plus_root=clone, categories=("camera", "language"), limit=1)
     opts = ServerOptions(server_format="worldpilot-release", server_run=str(run), server_unnorm_key="franka",
                          server_timeout=10.0)
     kw = {**PLUS, "max_steps": 12, "replan_every": None, "envs_per_worker": 2}
     try:
-        res = evaluate(None, tmp_path / "eval", server=uri, remote=opts, libero_plus=sel, **kw)
+        res = evaluate(None, EvalRun(out=tmp_path / "eval", server=uri, remote=opts, plus=sel, **kw), record_actions=True)
         other = ServerOptions(server_format="worldpilot-release", server_run=str(run), server_unnorm_key="other")
         with pytest.raises(ValueError, match="server_format: .*'unnorm_key': 'franka'.* vs .*'unnorm_key': 'other'"):
-            evaluate(None, tmp_path / "eval", server=uri, remote=other, libero_plus=sel, **kw)
+            evaluate(None, EvalRun(out=tmp_path / "eval", server=uri, remote=other, plus=sel, **kw))
         with pytest.raises(PolicyServerError, match="looks like the release's deployment/model_server: add "
                                                     "--server-format worldpilot-release"):
-            evaluate(None, tmp_path / "plain", server=uri, libero_plus=sel, **kw)
+            evaluate(None, EvalRun(out=tmp_path / "plain", server=uri, plus=sel, **kw))
     finally:
         stand_in.close()
     assert res["episodes"] == 2 and res["preset"] == "worldpilot-release"

@@ -10,7 +10,7 @@ import torch
 
 from worldpilot.eval.report import summarize, wilson
 from worldpilot.eval.rollout import AXES, LEVELS, RolloutSettings, plan_episodes, run_episodes
-from worldpilot.eval.suite import evaluate
+from worldpilot.eval.suite import EvalRun, eval_run, evaluate
 
 TABLE_HEAD = "| Model | ID | Camera | Robot | Language | Light | Background | Noise | Layout | Total |"
 
@@ -96,26 +96,30 @@ def test_cli_smoke_every_group_two_workers(run_dir, tmp_path):
 
 def test_resume_skips_finished_episodes(run_dir, tmp_path):
     out = tmp_path / "eval"
-    kw = {"episodes": 1, "axes": ["camera"], "levels": [1, 2], "max_steps": 2, "workers": 1, "videos": 0,
-          "progress": False}
-    evaluate(str(run_dir), out, **kw)
+    kw = {"episodes": 1, "axes": ("camera",), "levels": (1, 2), "max_steps": 2, "workers": 1, "videos": 0,
+          "no_progress": True}
+    evaluate(str(run_dir), EvalRun(out=out, **kw))
     jsonl = out / "episodes.jsonl"
     lines = jsonl.read_text().splitlines()
     assert len(lines) == 4  # id x 2 + camera x 2
     jsonl.write_text("\n".join(lines[:2]) + "\n" + lines[2][:17])  # a crash: two done, a torn third line
-    res = evaluate(str(run_dir), out, **kw)
+    res = evaluate(str(run_dir), EvalRun(out=out, **kw))
     recs = read_jsonl(jsonl)
     assert [json.dumps(r) for r in recs[:2]] == lines[:2]  # kept as they were, not rerun
     assert sorted(r["key"] for r in recs) == sorted(json.loads(x)["key"] for x in lines)
     assert res["episodes"] == 4
     before = jsonl.read_text()
-    evaluate(str(run_dir), out, **kw)  # nothing left to run
+    evaluate(str(run_dir), EvalRun(out=out, **kw))  # nothing left to run
+    assert jsonl.read_text() == before
+    # evaluate's former keyword form is the same evaluation: it resumes this one, with nothing left to run
+    evaluate(str(run_dir), out, episodes=1, axes=["camera"], levels=[1, 2], max_steps=2, workers=1, videos=0,
+             progress=False)
     assert jsonl.read_text() == before
     kw2 = {**kw, "episodes": 2}  # extending the run adds only the new episodes
-    res = evaluate(str(run_dir), out, **kw2)
+    res = evaluate(str(run_dir), EvalRun(out=out, **kw2))
     assert res["episodes"] == 8 and len(read_jsonl(jsonl)) == 8
     with pytest.raises(ValueError, match="replan_every"):
-        evaluate(str(run_dir), out, **{**kw, "replan_every": 3})
+        evaluate(str(run_dir), EvalRun(out=out, **{**kw, "replan_every": 3}))
 
 
 def test_batched_inference_matches_per_env(run_dir):
@@ -145,15 +149,38 @@ def test_batched_inference_matches_per_env(run_dir):
     assert not np.allclose(one[keys[0]]["actions"], one[keys[1]]["actions"])  # the policy does react
 
 
+def test_the_former_keyword_form_names_the_eval_run_it_means(tmp_path):
+    """`evaluate(policy, out_dir, **keywords)`, its signature before it took an EvalRun, still runs: `eval_run` turns
+    the keywords that are not EvalRun fields by name into the fields that hold them now."""
+    from worldpilot.runtime.prior_plan import PriorPlan
+    from worldpilot.sim.libero.plus import PlusSelection
+
+    sel = {"root": tmp_path, "suites": ["libero_object"], "categories": ["camera"], "limit": 1}
+    former = eval_run(tmp_path / "e", suite="libero-plus", episodes=2, include_id=False, progress=False,
+                      torch_threads=3, wam_dir="ws://h:1", tasks=["push"], libero_plus=sel, prior=None, remote=None)
+    assert former == EvalRun(out=tmp_path / "e", suite="libero-plus", episodes=2, no_id=True, no_progress=True,
+                             threads=3, wam="ws://h:1", tasks=["push"], prior=PriorPlan(),
+                             plus=PlusSelection(libero_plus_root=tmp_path, suites=["libero_object"],
+                                                categories=["camera"], limit=1))
+    assert former.plus.opts("libero-plus") == {**sel, "instruction": "benchmark"}
+    assert eval_run(tmp_path / "e") == EvalRun(out=tmp_path / "e")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'episode'"):
+        eval_run(tmp_path / "e", episode=1)
+    with pytest.raises(TypeError, match=r"the settings are the EvalRun's fields, found keywords \['episodes'\]"):
+        evaluate(None, EvalRun(out=tmp_path / "e"), episodes=1)
+
+
 def test_server_path_matches_in_process(run_dir, tmp_path):
     from worldpilot.runtime.policy import Policy
     from worldpilot.serve.server import PolicyServer
 
-    kw = {"episodes": 1, "axes": [], "levels": [1, 2], "max_steps": 6, "replan_every": 3, "workers": 1,
-          "videos": 0, "progress": False, "record_actions": True}
-    local = evaluate(str(run_dir), tmp_path / "local", envs_per_worker=1, **kw)  # batch 1, as each request is
+    kw = {"episodes": 1, "axes": (), "levels": (1, 2), "max_steps": 6, "replan_every": 3, "workers": 1,
+          "videos": 0, "no_progress": True}
+    local = evaluate(str(run_dir), EvalRun(out=tmp_path / "local", envs_per_worker=1, **kw),  # batch 1, as each
+                     record_actions=True)  # request is
     with PolicyServer(Policy.from_checkpoint(run_dir), port=0) as srv:  # two env slots, a client each
-        remote = evaluate(None, tmp_path / "remote", server=f"ws://127.0.0.1:{srv.port}", envs_per_worker=2, **kw)
+        remote = evaluate(None, EvalRun(out=tmp_path / "remote", server=f"ws://127.0.0.1:{srv.port}", envs_per_worker=2,
+                                        **kw), record_actions=True)
     assert remote["preset"] == local["preset"] == "baseline"
     assert "roundtrip_ms" in remote["timing"] and remote["timing"]["vla_ms"]["median"] > 0
     a = {r["key"]: r["actions"] for r in read_jsonl(tmp_path / "local" / "episodes.jsonl")}
@@ -167,11 +194,11 @@ def test_three_shards_merged_equal_one_unsharded_run(run_dir, tmp_path):
     from worldpilot.cli import main
     from worldpilot.eval.suite import merge
 
-    kw = dict(episodes=1, axes=["camera", "light"], levels=[1, 2], max_steps=6, workers=1, envs_per_worker=2,
-              videos=0, progress=False, record_actions=True)
-    whole = evaluate(run_dir, tmp_path / "whole", **kw)
+    kw = dict(episodes=1, axes=("camera", "light"), levels=(1, 2), max_steps=6, workers=1, envs_per_worker=2,
+              videos=0, no_progress=True)
+    whole = evaluate(run_dir, EvalRun(out=tmp_path / "whole", **kw), record_actions=True)
     for i in range(3):
-        evaluate(run_dir, tmp_path / f"s{i}", shard=(i, 3), **kw)
+        evaluate(run_dir, EvalRun(out=tmp_path / f"s{i}", shard=(i, 3), **kw), record_actions=True)
     parts = [read_jsonl(tmp_path / f"s{i}" / "episodes.jsonl") for i in range(3)]
     assert sorted(len(p) for p in parts) == [2, 2, 2]  # 6 planned episodes, a deterministic third each
     with pytest.raises(ValueError, match="once each"):
@@ -232,20 +259,20 @@ def test_eval_runs_a_checkpoint_as_it_records(run_dir, tmp_path, capsys):
     cfg = json.loads(cfg_path.read_text())
     cfg["extra"]["run_with"] = {"replan_every": 3, "prior_every": 1}
     cfg_path.write_text(json.dumps(cfg))
-    kw = {"episodes": 1, "axes": [], "levels": [1], "max_steps": 4, "workers": 1, "videos": 0, "progress": False}
-    evaluate(str(recorded), tmp_path / "a", **kw)
+    kw = {"episodes": 1, "axes": (), "levels": (1,), "max_steps": 4, "workers": 1, "videos": 0, "no_progress": True}
+    evaluate(str(recorded), EvalRun(out=tmp_path / "a", **kw))
     assert json.loads((tmp_path / "a" / "eval_config.json").read_text())["replan_every"] == 3
     assert "replan every 3 actions (the checkpoint's" in capsys.readouterr().err
-    evaluate(str(recorded), tmp_path / "b", **kw, replan_every=2)
+    evaluate(str(recorded), EvalRun(out=tmp_path / "b", **kw, replan_every=2))
     assert json.loads((tmp_path / "b" / "eval_config.json").read_text())["replan_every"] == 2
-    evaluate(str(run_dir), tmp_path / "c", **kw)  # no record: the rollout's default
+    evaluate(str(run_dir), EvalRun(out=tmp_path / "c", **kw))  # no record: the rollout's default
     default = RolloutSettings().replan_every
     assert json.loads((tmp_path / "c" / "eval_config.json").read_text())["replan_every"] == default
     assert f"replan every {default} actions (the default" in capsys.readouterr().err
     cfg["extra"]["run_with"] = {"replan_every": 0}
     cfg_path.write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match=r"extra\.run_with\.replan_every.*integer >= 1.*found 0"):
-        evaluate(str(recorded), tmp_path / "d", **kw)
+        evaluate(str(recorded), EvalRun(out=tmp_path / "d", **kw))
 
 
 def test_broker_takes_the_policys_recorded_replan_interval():

@@ -172,7 +172,7 @@ def test_style_errors_name_the_flag_expected_and_found():
     with pytest.raises(UserError, match="--libero-axes: only --suite libero.*found 'worldpilot'"):
         LA.style_for("tabletop", "worldpilot")
     with pytest.raises(UserError, match="--libero-axes: expected one of"):
-        eval_suite.evaluate(lambda: None, "unused", suite="libero", libero_axes="official-ish")
+        eval_suite.evaluate(lambda: None, eval_suite.EvalRun(out="unused", suite="libero", libero_axes="official-ish"))
 
 
 def test_the_demo_hands_the_style_to_its_evaluations_and_checks_it_first(tmp_path, monkeypatch):

@@ -214,22 +214,23 @@ class _ZeroPolicy:
 
 
 def test_eval_runs_the_metaworld_suite(tmp_path):
-    from worldpilot.eval.suite import evaluate
+    from worldpilot.eval.suite import EvalRun, evaluate
 
-    res = evaluate(_zero_policy, tmp_path / "ev", suite="metaworld", tasks=["reach-v3", "push-v3"], episodes=1,
-                   axes=["camera"], levels=[1], workers=1, envs_per_worker=2, videos=0, max_steps=6, progress=False,
-                   replan_every=2)
+    res = evaluate(_zero_policy, EvalRun(out=tmp_path / "ev", suite="metaworld", tasks=("reach-v3", "push-v3"),
+                                         episodes=1, axes=("camera",), levels=(1,), workers=1, envs_per_worker=2,
+                                         videos=0, max_steps=6, no_progress=True, replan_every=2))
     assert res["suite"] == "metaworld" and res["episodes"] == 2
     with pytest.raises(ValueError, match="unknown metaworld tasks"):
-        evaluate(_zero_policy, tmp_path / "ev2", suite="metaworld", tasks=["push"], workers=1)
+        evaluate(_zero_policy, EvalRun(out=tmp_path / "ev2", suite="metaworld", tasks="push", workers=1))
 
 
 def test_eval_refuses_a_policy_of_the_other_suite(tmp_path):
-    from worldpilot.eval.suite import evaluate
+    from worldpilot.eval.suite import EvalRun, evaluate
 
     with pytest.raises(ValueError, match="action_dim: the tabletop suite takes 5-D"):
-        evaluate(_zero_policy, tmp_path / "ev", suite="tabletop", tasks=["push"], episodes=1, axes=[], levels=[1],
-                 workers=1, videos=0, max_steps=2, progress=False, replan_every=2)
+        evaluate(_zero_policy, EvalRun(out=tmp_path / "ev", suite="tabletop", tasks=("push",), episodes=1, axes=(),
+                                       levels=(1,), workers=1, videos=0, max_steps=2, no_progress=True,
+                                       replan_every=2))
 
 
 def test_visual_randomization_draws_per_seed_and_keeps_state(clean):

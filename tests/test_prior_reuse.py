@@ -89,16 +89,16 @@ def test_bad_reuse_settings_name_the_flag():
 
 
 def test_eval_counts_wam_calls_and_records_the_reuse(run_dir, tmp_path):
-    from worldpilot.eval.suite import evaluate
+    from worldpilot.eval.suite import EvalRun, evaluate
 
-    kw = dict(episodes=1, axes=[], levels=[1], tasks=["open_drawer", "push"], replan_every=1, workers=1,
-              envs_per_worker=2, videos=0, max_steps=6, progress=False)
-    res = evaluate(run_dir, tmp_path / "reuse", prior=PriorPlan(every=3), **kw)
+    kw = dict(episodes=1, axes=(), levels=(1,), tasks=("open_drawer", "push"), replan_every=1, workers=1,
+              envs_per_worker=2, videos=0, max_steps=6, no_progress=True)
+    res = evaluate(run_dir, EvalRun(out=tmp_path / "reuse", prior=PriorPlan(every=3), **kw))
     assert res["timing"]["decisions_per_episode"] == 6 and res["timing"]["wam_calls_per_episode"] == 2
-    every = evaluate(run_dir, tmp_path / "every", **kw)
+    every = evaluate(run_dir, EvalRun(out=tmp_path / "every", **kw))
     assert every["timing"]["wam_calls_per_episode"] == 6
     with pytest.raises(ValueError, match="other settings.*prior_reuse"):  # a resumed eval keeps its reuse setting
-        evaluate(run_dir, tmp_path / "reuse", prior=PriorPlan(every=2), **kw)
+        evaluate(run_dir, EvalRun(out=tmp_path / "reuse", prior=PriorPlan(every=2), **kw))
 
 
 def test_the_server_holds_one_prior_per_connection(run_dir):

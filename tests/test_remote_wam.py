@@ -15,7 +15,7 @@ import pytest
 import torch
 from fixtures.synthetic_wam import SyntheticDataset, random_wam
 
-from worldpilot.eval.suite import EvalInterrupted, evaluate
+from worldpilot.eval.suite import EvalInterrupted, EvalRun, evaluate
 from worldpilot.serve.wam_server import WamServer
 from worldpilot.types import Observation
 from worldpilot.wam.precompute import precompute
@@ -105,8 +105,13 @@ def steered_checkpoint(directory: Path, wam_dir: Path) -> Path:
     return directory
 
 
-EVAL = {"episodes": 1, "axes": ["camera"], "levels": [1, 2], "max_steps": 6, "replan_every": 3, "workers": 1,
-        "envs_per_worker": 2, "videos": 0, "progress": False, "record_actions": True}
+EVAL = {"episodes": 1, "axes": ("camera",), "levels": (1, 2), "max_steps": 6, "replan_every": 3, "workers": 1,
+        "envs_per_worker": 2, "videos": 0, "no_progress": True}
+
+
+def _eval(run: Path, out: Path, **kw) -> dict:
+    """`run` evaluated as EVAL says (and `kw`), recording the actions."""
+    return evaluate(str(run), EvalRun(out=out, **EVAL, **kw), record_actions=True)
 
 
 def _actions(d: Path) -> dict:
@@ -116,8 +121,8 @@ def _actions(d: Path) -> dict:
 
 def test_an_evaluation_steered_through_the_server_equals_the_in_process_one(wam_dir, served, tmp_path):
     run = steered_checkpoint(tmp_path / "run", wam_dir)
-    local = evaluate(str(run), tmp_path / "local", **EVAL)
-    remote = evaluate(str(run), tmp_path / "remote", wam_dir=served, **EVAL)
+    local = _eval(run, tmp_path / "local")
+    remote = _eval(run, tmp_path / "remote", wam=served)
     assert local["total"] == remote["total"]
     a, b = _actions(tmp_path / "local"), _actions(tmp_path / "remote")
     assert set(a) == set(b) and len(a) == 4
@@ -147,7 +152,7 @@ class Stalling:
 
 def test_a_stalled_or_dead_wam_server_stops_the_evaluation_in_one_line_and_a_rerun_resumes(wam_dir, tmp_path):
     run = steered_checkpoint(tmp_path / "run", wam_dir)
-    full = evaluate(str(run), tmp_path / "reference", **EVAL)  # in process, uninterrupted
+    full = _eval(run, tmp_path / "reference")  # in process, uninterrupted
     stalling = Stalling(load_wam(wam_dir), after=3)  # a first call, then the first two episodes
     srv = WamServer(stalling, port=0).start()
     uri = f"ws://127.0.0.1:{srv.port}?timeout=2"
@@ -155,7 +160,7 @@ def test_a_stalled_or_dead_wam_server_stops_the_evaluation_in_one_line_and_a_rer
     try:
         with pytest.raises(EvalInterrupted, match=r"no reply within 2 s .* episodes finished and kept in .*; run the "
                                                   r"same command to resume"):
-            evaluate(str(run), tmp_path / "eval", wam_dir=uri, **EVAL)
+            _eval(run, tmp_path / "eval", wam=uri)
         assert time.monotonic() - t0 < 60
     finally:
         stalling.release.set()
@@ -169,7 +174,7 @@ def test_a_stalled_or_dead_wam_server_stops_the_evaluation_in_one_line_and_a_rer
     port = int(uri.split(":")[2].split("?")[0])
     srv = WamServer(load_wam(wam_dir), port=port).start()
     try:
-        again = evaluate(str(run), tmp_path / "eval", wam_dir=uri, **EVAL)
+        again = _eval(run, tmp_path / "eval", wam=uri)
     finally:
         srv.stop()
     assert again["total"] == full["total"]

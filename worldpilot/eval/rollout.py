@@ -115,10 +115,10 @@ def plan_episodes(tasks: Sequence[str], groups: Sequence[str], levels: Sequence[
 # ---- where the actions come from -------------------------------------------------------------------------------
 
 
-def _load_checkpoint_policy(checkpoint: str, wam_dir: str | None, seed: int, prior=None, device: str = "cpu"):
+def _load_checkpoint_policy(checkpoint: str, wam: str | None, seed: int, prior=None, device: str = "cpu"):
     from worldpilot.runtime.policy import Policy
 
-    return Policy.from_checkpoint(checkpoint, wam_dir=wam_dir, seed=seed, device=device,
+    return Policy.from_checkpoint(checkpoint, wam=wam, seed=seed, device=device,
                                   **({} if prior is None else {"plan": prior}))
 
 
@@ -128,7 +128,7 @@ class PolicySource:
     module-level `factory()` (a `BatchPolicy`, worldpilot/runtime/interface.py), or a server URI."""
 
     checkpoint: str | None = None
-    wam_dir: str | None = None
+    wam: str | None = None  # a checkpoint's WAM reference (a directory, ws:// or cosmos-bridge://), else its recorded one
     factory: Callable | None = None
     server: str | None = None
     seed: int = 0
@@ -147,7 +147,7 @@ class PolicySource:
             return lambda: WebsocketClientPolicy(self.server)
         if self.factory is not None:
             return self.factory()
-        return _load_checkpoint_policy(self.checkpoint, self.wam_dir, self.seed, self.prior, self.device)
+        return _load_checkpoint_policy(self.checkpoint, self.wam, self.seed, self.prior, self.device)
 
 
 # env slots an eval worker steps in lockstep by default, all replanned in one batched policy call: the demo's `full`

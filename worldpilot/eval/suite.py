@@ -7,7 +7,7 @@ LIBERO's tasks (LIBERO-Object by default; the optional `libero` extra, docs/libe
 
 Writes EVAL/episodes.jsonl (one line per finished episode; a re-run skips those), EVAL/results.json
 (docs/design.md §5), EVAL/table.md, EVAL/plots/<axis>.png and a few EVAL/videos/*.mp4. From Python:
-`evaluate(checkpoint_or_factory, out_dir, episodes=..., axes=..., levels=...) -> results dict`.
+`evaluate(checkpoint_or_factory, EvalRun(out=..., episodes=..., axes=..., levels=...)) -> results dict`.
 """
 
 from __future__ import annotations
@@ -83,8 +83,9 @@ _R = RolloutSettings()  # the rollout's own defaults (chunk execution, lockstep 
 
 @dataclass(frozen=True)
 class EvalRun:
-    """One `worldpilot eval` run; its flags are derived from these fields (worldpilot/settings.py), and `evaluate`'s
-    keyword defaults are theirs. From Python: `run(EvalRun(checkpoint=..., out=...))`, or `evaluate(...)`."""
+    """One `worldpilot eval` run; its flags are derived from these fields (worldpilot/settings.py), and `evaluate`
+    takes it whole. From Python: `run(EvalRun(checkpoint=..., out=...))`, or `evaluate(policy, EvalRun(out=...))`
+    (a policy factory in place of the checkpoint; `tasks` may be a sequence of names there)."""
 
     checkpoint: str | None = setting(None, "training run directory (RUN or RUN/checkpoint)", kind=str)
     suite: str = setting("tabletop", "benchmark suite; libero-plus: LIBERO-Plus's released instances (needs "
@@ -98,7 +99,7 @@ class EvalRun:
     seeds: tuple[int, ...] = setting((0,), "comma-separated base seeds; each repeats the plan", kind=_ints)
     split: str = setting("test", "which scenes: test (the figures to report) or val (disjoint scene seeds, for every "
                                  "choice that is tuned; docs/protocol.md)", choices=SPLITS)
-    tasks: str | None = setting(None, "comma-separated task names; all tasks when omitted", kind=str)
+    tasks: str | Sequence[str] | None = setting(None, "comma-separated task names; all tasks when omitted", kind=str)
     replan_every: int | None = setting(None, "execute the first n actions of a chunk, then replan (default: the "
                                              "checkpoint's, which `train --lead-steps` records, else "
                                              f"{_R.replan_every})", kind=int)
@@ -131,69 +132,91 @@ class EvalRun:
 
 
 NESTED = {"prior": PriorPlan, "plus": PLUS_GROUP, "remote": SERVER_GROUP}
-_D = EvalRun()  # the defaults `evaluate` takes
+_D = EvalRun()  # the defaults
 
 
-def evaluate(policy: str | Path | Callable | None = None, out_dir: str | Path = "eval", *, suite: str = _D.suite,
-             episodes: int = _D.episodes, axes: Sequence[str] = _D.axes, levels: Sequence[int] = _D.levels,
-             include_id: bool = True, tasks: Sequence[str] | None = None, seeds: Sequence[int] = _D.seeds,
-             replan_every: int | None = _D.replan_every, workers: int = _D.workers, envs_per_worker: int | None = _D.envs_per_worker,
-             videos: int = _D.videos, max_steps: int | None = _D.max_steps, wam_dir: str | Path | None = None,
-             server: str | None = None, torch_threads: int = _D.threads, progress: bool = True,
-             record_actions: bool = False, label: str | None = None, shard: tuple[int, int] | None = None,
-             prior=None, device: str = _D.device, libero_plus: dict | None = None,
-             libero_axes: str | None = _D.libero_axes, split: str = _D.split, remote=None) -> dict:
-    """Evaluate a policy and write the report into `out_dir`; returns the results.json dict.
+def evaluate(policy: str | Path | Callable | None = None, job: EvalRun | str | Path | None = None, *,
+             record_actions: bool = False, label: str | None = None, **former) -> dict:
+    """Evaluate a policy as `job` (an `EvalRun`: `worldpilot eval`'s settings) says and write the report into
+    `job.out`; returns the results.json dict.
 
     `policy`: a RUN (or RUN/checkpoint) directory, or a factory returning an object with `infer_batch`, `reset` and
-    `metadata` (module-level / functools.partial when workers > 1, since workers are spawned); None with `server`.
+    `metadata` (module-level / functools.partial when workers > 1, since workers are spawned); None: `job.checkpoint`,
+    or `job.server`'s policy. `record_actions` puts each episode's executed actions in its record (parity tests);
+    `label` names the arm in the report. Of the job's settings (each field's help says what it does):
     `episodes` per (axis, level) cell; "id" gets episodes x len(levels). `max_steps` caps every episode.
     `shard` = (i, n): only the plan's episodes k with k % n == i (`merge` joins the n shards' directories).
-    `prior`: a `worldpilot.runtime.prior_reuse.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior, its
-    triggers, the WAM's stop step; None: the paper's fresh prior at every decision). An asynchronous plan is taken
-    here (benchmarks/prior_budget.py measures it) but not offered by the CLI: what its policy gets depends on
+    `prior`: a `worldpilot.runtime.prior_plan.PriorPlan` for a checkpoint's policy (reuse of each episode's WAM prior,
+    its triggers, the WAM's stop step; the default: the paper's fresh prior at every decision). An asynchronous plan
+    is taken here (benchmarks/prior_budget.py measures it) but not offered by the CLI: what its policy gets depends on
     timing, so such an evaluation does not repeat exactly. `device`: a checkpoint policy's (a run resumes on another).
 
-    `suite="libero-plus"`: the benchmark's released instances instead of the seeded axes, one episode each;
-    `libero_plus` = {"root": a clone of LIBERO-Plus, "suites": [...], "categories": [...], "limit": n or None,
-    "instruction": "benchmark" | "base"}, with `levels` the difficulty labels kept (worldpilot/sim/libero/plus.py).
+    `suite="libero-plus"`: the benchmark's released instances instead of the seeded axes, one episode each, as
+    `plus` (a `PlusSelection`) selects them, with `levels` the difficulty labels kept (worldpilot/sim/libero/plus.py).
     Instances the installed simulator cannot build are listed as skipped and counted in the report. `libero_axes`
     (suite libero only): its seeded axes' mechanisms, "official" (the default) or "worldpilot" (sim/libero/axes.py).
     `split`: "test" (the reported scenes) or "val" (disjoint scene seeds, for tuning; eval/rollout.py).
-    `server`: a policy server's address instead of `policy` (not both); `remote`: its ServerOptions (remote_policy)."""
+    `server`: a policy server's address instead of `policy` (not both); `remote`: its ServerOptions (remote_policy).
+
+    The former keyword form, `evaluate(policy, out_dir, episodes=..., include_id=..., wam_dir=..., ...)`, still
+    runs: `eval_run` turns its keywords into the EvalRun."""
+    if not isinstance(job, EvalRun):
+        job = eval_run("eval" if job is None else job, **former)
+    elif former:
+        raise TypeError(f"evaluate(policy, job): the settings are the EvalRun's fields, found keywords "
+                        f"{sorted(former)} beside it (dataclasses.replace(job, ...) changes them)")
+    policy = job.checkpoint if policy is None else policy
+    suite, split, levels, axes, wam, server = job.suite, job.split, job.levels, job.axes, job.wam, job.server
+    include_id, episodes, videos, max_steps, shard = not job.no_id, job.episodes, job.videos, job.max_steps, job.shard
+    tasks = (job.tasks.split(",") if job.tasks else None) if isinstance(job.tasks, str) else job.tasks
     _check_suite(suite, split)
-    libero_axes = style_for(suite, libero_axes)  # the seeded LIBERO axes' mechanisms (None on the other suites)
+    libero_axes = style_for(suite, job.libero_axes)  # the seeded LIBERO axes' mechanisms (None on the other suites)
     from worldpilot.sim.suites import get_suite
 
     instances, skipped = None, []
     if suite == "libero-plus":  # the instances decide the tasks and the groups (no unperturbed one)
-        instances, skipped = _plus_instances(libero_plus, levels)
+        instances, skipped = _plus_instances(job.plus.opts(suite), levels)
         tasks = sorted({i.task for i in instances}, key=get_suite(suite).all_tasks.index)
         include_id, axes = False, sorted({i.axis for i in instances + skipped}, key=AXES.index)
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
-    source, checkpoint = _source(policy, wam_dir, server, device, remote)
-    replan_every, prior, reuse = _execution(source, replan_every, prior)
+    source, checkpoint = _source(policy, wam, server, job.device, job.remote)
+    replan_every, prior, reuse = _execution(source, job.replan_every, job.prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
         raise ValueError("nothing to evaluate: no axes and include_id=False")
-    levels, seeds = sorted({int(lv) for lv in levels}), [int(s) for s in seeds]
-    out = Path(out_dir)
+    levels, seeds = sorted({int(lv) for lv in levels}), [int(s) for s in job.seeds]
+    out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = RolloutSettings(replan_every, envs_per_worker, max_steps, str(out / "videos") if videos else None,
+    settings = RolloutSettings(replan_every, job.envs_per_worker, max_steps, str(out / "videos") if videos else None,
                                record_actions, suite, ORACLE_HORIZON if getattr(prior, "oracle", False) else 0,
                                libero_axes)
     shard = _check_shard(shard)
-    config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam_dir is None else str(wam_dir),
+    config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam is None else str(wam),
               "server": server, "server_format": format_record(source), "tasks": tasks, "replan_every": replan_every,
               "max_steps": max_steps, "shard": None if shard is None else list(shard), "prior_reuse": reuse,
               "libero_axes": libero_axes, "plan": {"groups": groups, "levels": levels, "episodes": episodes,
                                                    "seeds": seeds, "videos": videos, "split": split}}
     if instances is not None:
-        config = _with_instances(config, libero_plus, instances, skipped)
+        config = _with_instances(config, job.plus.opts(suite), instances, skipped)
     config = _check_resume(out / "eval_config.json", config)
-    return _execute(out, config, source, settings, workers, settings.envs, torch_threads, progress, label)
+    return _execute(out, config, source, settings, job.workers, settings.envs, job.threads, not job.no_progress, label)
+
+
+def eval_run(out_dir: str | Path, *, include_id: bool = True, progress: bool = True, torch_threads: int = _D.threads,
+             wam_dir: str | Path | None = None, libero_plus: dict | None = None, prior=None, remote=None,
+             **fields) -> EvalRun:
+    """The EvalRun of `evaluate`'s former keyword form: its keywords that are not EvalRun fields by name
+    (include_id, progress, torch_threads, wam_dir, the libero_plus dict) as the fields that hold them now; the others
+    are EvalRun's own."""
+    plus = PlusSelection() if libero_plus is None else PlusSelection(
+        libero_plus_root=libero_plus.get("root"), suites=libero_plus.get("suites") or PlusSelection().suites,
+        categories=libero_plus.get("categories"), limit=libero_plus.get("limit"),
+        libero_plus_instruction=libero_plus.get("instruction", PlusSelection().libero_plus_instruction))
+    return EvalRun(out=Path(out_dir), no_id=not include_id, no_progress=not progress, threads=torch_threads,
+                   plus=plus, prior=prior or PriorPlan(), remote=remote or ServerOptions(),
+                   **({} if wam_dir is None else {"wam": wam_dir}), **fields)
 
 
 def _check_suite(suite: str, split: str = "test") -> None:
@@ -336,11 +359,11 @@ def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     return _write_report(out, records, config, ref.get("policy") or {}, layout)
 
 
-def _source(policy, wam_dir, server, device: str = "cpu", remote=None) -> tuple[PolicySource, str | None]:
+def _source(policy, wam, server, device: str = "cpu", remote=None) -> tuple[PolicySource, str | None]:
     if server is not None:
         if policy is not None:
             raise ValueError(f"evaluate: give a policy or server=, not both (found {policy!r} and {server!r})")
-        if wam_dir is not None:
+        if wam is not None:
             raise ValueError("--wam: only for a --checkpoint policy (a policy server steers with its own WAM: "
                              "`worldpilot serve --wam`)")
         return (remote or ServerOptions()).source(server), server
@@ -353,7 +376,7 @@ def _source(policy, wam_dir, server, device: str = "cpu", remote=None) -> tuple[
         raise FileNotFoundError(f"checkpoint: {path} does not exist")
     from worldpilot.runtime.policy import resolve_device
 
-    return PolicySource(checkpoint=str(path.resolve()), wam_dir=None if wam_dir is None else str(wam_dir),
+    return PolicySource(checkpoint=str(path.resolve()), wam=None if wam is None else str(wam),
                         device=resolve_device(device)), str(path.resolve())
 
 
@@ -551,14 +574,7 @@ def run(args) -> int:
         print("worldpilot eval: error: give --checkpoint RUN (the policy runs here) or --server ws://HOST:PORT (a "
               "policy server runs it), " + ("not both" if job.server else "found neither"), file=sys.stderr)
         return 2
-    res = evaluate(job.checkpoint, job.out, suite=job.suite, episodes=job.episodes, axes=job.axes,
-                   levels=job.levels, include_id=not job.no_id,
-                   tasks=job.tasks.split(",") if job.tasks else None, seeds=job.seeds,
-                   replan_every=job.replan_every, workers=job.workers, envs_per_worker=job.envs_per_worker,
-                   videos=job.videos, max_steps=job.max_steps, wam_dir=job.wam, server=job.server,
-                   torch_threads=job.threads, progress=not job.no_progress, shard=job.shard,
-                   prior=job.prior, device=job.device, libero_plus=job.plus.opts(job.suite),
-                   libero_axes=job.libero_axes, split=job.split, remote=job.remote)
+    res = evaluate(job.checkpoint, job)
     print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
     print(f"wrote {job.out / 'results.json'}, {job.out / 'table.md'}")
     return 0
