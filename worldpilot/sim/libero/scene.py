@@ -292,26 +292,35 @@ def camera_distance_ratios(position, base: CameraPose) -> tuple[float, float]:
             float(np.linalg.norm(pos - PIVOT) / np.linalg.norm(base_pos - PIVOT)))
 
 
-def randomize_visual(model: mujoco.MjModel, geoms: tuple[np.ndarray, np.ndarray], rng: np.random.Generator,
-                     pose: CameraPose) -> CameraPose:
-    """randomize="visual" (a pretraining corpus) from the training pool only (docs/protocol.md;
-    `perturbations.train_suite_draws`): the lights in TRAIN_LIGHT_REGIONS, the surface / room on their own
-    materials, dimmed (TRAIN_DIM; the background axis swaps in the arena's materials), the camera closer than the
-    base view `pose` (TRAIN_CAMERA_MAX_RATIO above). Edits `model`, returns the camera pose."""
-    from worldpilot.sim.metaworld.scene import set_light
+def train_visual_draws(rng: np.random.Generator, pose: CameraPose) -> tuple[dict, CameraPose]:
+    """One training-pool randomization (`perturbations.train_suite_draws`, the camera closer than the base view
+    `pose`: TRAIN_CAMERA_MAX_RATIO above) -> (its draws, the camera draw kept among them; the camera pose)."""
     from worldpilot.sim.perturbations import train_camera_draw, train_suite_draws
 
     regions = train_camera_regions()
     d = train_suite_draws(rng, regions)
-    set_light(model, float(np.exp(d["log_intensity"])), d["tint"], d["tint_strength"], d["axis"],
-              float(np.deg2rad(d["angle_deg"])))
-    set_background(model, geoms, None, d["dims"][0], None, d["dims"][1])
     cam = d
     for _ in range(TRAIN_CAMERA_TRIES):
         moved = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + cam["lookat_jitter"]), pose.distance,
                            pose.azimuth, pose.elevation)
         moved = moved.orbit(cam["d_azimuth"], cam["d_elevation"], cam["distance_scale"]).look_offset(*cam["look"])
         if max(camera_distance_ratios(moved.position(), pose)) <= TRAIN_CAMERA_MAX_RATIO:
-            return moved
+            return {**d, **cam}, moved
         cam = train_camera_draw(rng, regions)
-    return pose
+    return {**d, "lookat_jitter": np.zeros(3), "d_azimuth": 0.0, "d_elevation": 0.0, "distance_scale": 1.0,
+            "look": (0.0, 0.0)}, pose
+
+
+def randomize_visual(model: mujoco.MjModel, geoms: tuple[np.ndarray, np.ndarray], rng: np.random.Generator,
+                     pose: CameraPose) -> CameraPose:
+    """randomize="visual" (a pretraining corpus) from the training pool only (docs/protocol.md;
+    `train_visual_draws`): the lights in TRAIN_LIGHT_REGIONS, the surface / room on their own materials, dimmed
+    (TRAIN_DIM; the background axis swaps in the arena's materials), the camera closer than the base view `pose`.
+    Edits `model`, returns the camera pose."""
+    from worldpilot.sim.metaworld.scene import set_light
+
+    d, moved = train_visual_draws(rng, pose)
+    set_light(model, float(np.exp(d["log_intensity"])), d["tint"], d["tint_strength"], d["axis"],
+              float(np.deg2rad(d["angle_deg"])))
+    set_background(model, geoms, None, d["dims"][0], None, d["dims"][1])
+    return moved

@@ -106,18 +106,23 @@ def restore_headlight(model: mujoco.MjModel, saved: tuple[np.ndarray, np.ndarray
     model.vis.headlight.diffuse[:], model.vis.headlight.ambient[:] = saved
 
 
-def randomize_visual(model: mujoco.MjModel, rng: np.random.Generator, pose: CameraPose) -> CameraPose:
-    """randomize="visual" (the WAM's pretraining corpus) from the training pool only (docs/protocol.md;
-    `perturbations.train_suite_draws`): the camera in the tabletop's TRAIN_CAMERA_REGIONS (the axis has the same
-    bands; the azimuth turned away from the robot, as on the camera axis), the lights in TRAIN_LIGHT_REGIONS, the
-    table / room on their own materials, dimmed (TRAIN_DIM; the background axis swaps in this scene's other
-    materials). Edits `model`, returns the pose."""
+def train_visual_draws(rng: np.random.Generator, pose: CameraPose) -> tuple[dict, CameraPose]:
+    """One training-pool randomization (`perturbations.train_suite_draws`) -> (its draws, the camera pose: `pose`
+    orbited with the azimuth turned away from the robot, as on the camera axis)."""
     from worldpilot.sim.perturbations import train_suite_draws
 
     d = train_suite_draws(rng)
     pose = CameraPose(tuple(float(v) for v in np.asarray(pose.lookat) + d["lookat_jitter"]), pose.distance,
                       pose.azimuth, pose.elevation)
-    pose = pose.orbit(abs(d["d_azimuth"]), d["d_elevation"], d["distance_scale"]).look_offset(*d["look"])
+    return d, pose.orbit(abs(d["d_azimuth"]), d["d_elevation"], d["distance_scale"]).look_offset(*d["look"])
+
+
+def randomize_visual(model: mujoco.MjModel, rng: np.random.Generator, pose: CameraPose) -> CameraPose:
+    """randomize="visual" (the WAM's pretraining corpus) from the training pool only (docs/protocol.md;
+    `train_visual_draws`): the camera in the tabletop's TRAIN_CAMERA_REGIONS (the axis has the same bands), the
+    lights in TRAIN_LIGHT_REGIONS, the table / room on their own materials, dimmed (TRAIN_DIM; the background axis
+    swaps in this scene's other materials). Edits `model`, returns the pose."""
+    d, pose = train_visual_draws(rng, pose)
     set_light(model, float(np.exp(d["log_intensity"])), d["tint"], d["tint_strength"], d["axis"],
               float(np.deg2rad(d["angle_deg"])))
     set_background(model, None, d["dims"][0], None, d["dims"][1])
