@@ -184,6 +184,22 @@ def test_background_tints_disjoint():
             assert LS.pick_material(p["room_mat"]) in (None, *LS.ARENA_MATERIALS)
 
 
+# --- language ------------------------------------------------------------------------------------------------------
+
+
+def test_paraphrases_are_never_the_training_instruction():
+    """Training episodes carry their task's own instruction; no evaluation paraphrase is one of them."""
+    from worldpilot.sim.libero import tasks as LT
+    from worldpilot.sim.metaworld import tasks as MT
+
+    for T, tasks in ((MT, MT10), (LT, LIBERO_TASKS)):
+        train = {T.instruction(t) for t in T.ALL_TASKS}
+        for s in _eval_specs(tasks, "language", episodes=4):
+            p = P.Perturbation("language", s.level, s.seed)
+            said = T.paraphrase(s.task, s.level, p._rng(T.ALL_TASKS.index(s.task)))  # as the envs draw it
+            assert said not in train, (s.task, s.level, said)
+
+
 # --- scene seeds ---------------------------------------------------------------------------------------------------
 
 
