@@ -6,7 +6,7 @@ Every training randomization (`collect --suite metaworld|libero --randomize visu
 suites' demo and study plans (their tasks, 20 episodes per (axis, level), base seeds 0-2, both splits; LIBERO's
 camera under both its mechanisms, the official and the worldpilot one). The test fails on a camera or light inside
 a training region, a training camera that is not closer than the base view, an evaluation material or tint drawn
-in training, or a reused scene seed. The parameter tests need neither simulator; the simulator tests read what the
+in training, a paraphrase that is a training instruction, or a reused scene seed. The parameter tests need neither simulator; the simulator tests read what the
 envs actually render with and are skipped where Metaworld or the `libero` extra is not installed.
 """
 

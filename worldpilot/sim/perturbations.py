@@ -1,4 +1,4 @@
-"""LIBERO-Plus-style perturbations of the tabletop suite, and broad visual randomization for pretraining.
+"""LIBERO-Plus-style perturbations of the tabletop suite, and the training pool that visual randomization draws from.
 
 `Perturbation(axis, level, seed)` is seeded and deterministic: everything it changes is drawn from
 (axis, level, seed) alone, except where it must fit the episode (layout places its extra objects with the
