@@ -27,6 +27,7 @@ from pathlib import Path
 
 from worldpilot.errors import UserError
 from worldpilot.eval import report
+from worldpilot.eval.release_protocol import PROTOCOLS, RENDERERS, resolve
 from worldpilot.eval.remote_policy import SERVER_GROUP, RemoteSource, ServerOptions, format_record
 from worldpilot.eval.rollout import (
     AXES,
@@ -51,7 +52,7 @@ from worldpilot.wam.common import WAM_HELP, wam_ref
 SUITES = ("tabletop", "metaworld", "libero", "libero-plus")
 # settings an episode's outcome depends on: a resumed EVAL must have been written with the same ones
 _RESUME_KEYS = ("suite", "checkpoint", "wam", "server", "server_format", "tasks", "replan_every", "max_steps", "shard",
-                "prior_reuse", "libero_plus", "libero_axes")
+                "prior_reuse", "libero_plus", "libero_axes", "protocol", "renderer")
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -129,6 +130,15 @@ class EvalRun:
               "region shifts of up to 3L cm), level L mapped into a band of each official range; worldpilot: this "
               "project's earlier ones, which docs/libero.md's LIBERO figures were measured with. Language, light and "
               "background are the same in both (docs/libero.md)", kind=str, metavar="official|worldpilot")
+    protocol: str = setting("worldpilot", "whose evaluation protocol: worldpilot (this project's) or release (--suite "
+                                          "libero-plus only: the authors' release's LIBERO-Plus runner: robosuite's "
+                                          "own rendering at 256 px resized to 224, seed 7, one trial per instance, "
+                                          "chunks of 10 executed whole, the benchmark's suffixed instruction; "
+                                          "docs/libero.md)", choices=PROTOCOLS)
+    renderer: str | None = setting(None, "the LIBERO suites' renderer: fast (the project's, simplified meshes, at the "
+                                         "policy's image size; the default) or native (robosuite's own on the full "
+                                         "meshes at 256 px, resized to 224 and then to the policy's size as the "
+                                         "release does; --protocol release's default)", kind=str, choices=RENDERERS)
 
 
 NESTED = {"prior": PriorPlan, "plus": PLUS_GROUP, "remote": SERVER_GROUP}
@@ -179,24 +189,27 @@ def evaluate(policy: str | Path | Callable | None = None, job: EvalRun | str | P
         tasks = sorted({i.task for i in instances}, key=get_suite(suite).all_tasks.index)
         include_id, axes = False, sorted({i.axis for i in instances + skipped}, key=AXES.index)
     tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
+    proto = resolve(job.protocol, suite, job.renderer, job.seeds, job.replan_every,
+                    job.plus.libero_plus_instruction if suite == "libero-plus" else None, _D.seeds)
     source, checkpoint = _source(policy, wam, server, job.device, job.remote)
-    replan_every, prior, reuse = _execution(source, job.replan_every, job.prior)
+    replan_every, prior, reuse = _execution(source, proto.replan_every, job.prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
     groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
     if not groups:
         raise ValueError("nothing to evaluate: no axes and include_id=False")
-    levels, seeds = sorted({int(lv) for lv in levels}), [int(s) for s in job.seeds]
+    levels, seeds = sorted({int(lv) for lv in levels}), list(proto.seeds)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = RolloutSettings(replan_every, job.envs_per_worker, max_steps, str(out / "videos") if videos else None,
                                record_actions, suite, ORACLE_HORIZON if getattr(prior, "oracle", False) else 0,
-                               libero_axes)
+                               libero_axes, renderer=proto.renderer, protocol=proto.protocol)
     shard = _check_shard(shard)
     config = {"suite": suite, "checkpoint": checkpoint, "wam": None if wam is None else str(wam),
               "server": server, "server_format": format_record(source), "tasks": tasks, "replan_every": replan_every,
               "max_steps": max_steps, "shard": None if shard is None else list(shard), "prior_reuse": reuse,
-              "libero_axes": libero_axes, "plan": {"groups": groups, "levels": levels, "episodes": episodes,
+              "libero_axes": libero_axes, "protocol": proto.protocol, "renderer": proto.renderer,
+              "plan": {"groups": groups, "levels": levels, "episodes": episodes,
                                                    "seeds": seeds, "videos": videos, "split": split}}
     if instances is not None:
         config = _with_instances(config, job.plus.opts(suite), instances, skipped)
@@ -232,7 +245,10 @@ def _with_defaults(config: dict) -> dict:
     """An eval_config.json as read, with the settings added since filled in with what it was run with: a LIBERO
     evaluation from before `--libero-axes` ran the earlier mechanisms ("worldpilot")."""
     if config.get("suite") == "libero" and "libero_axes" not in config:
-        return {**config, "libero_axes": "worldpilot"}
+        config = {**config, "libero_axes": "worldpilot"}
+    if "protocol" not in config:  # before `--protocol` / `--renderer`: ours, the fast renderer on the LIBERO suites
+        config = {**config, "protocol": "worldpilot",
+                  "renderer": "fast" if config.get("suite") in ("libero", "libero-plus") else None}
     return config
 
 
@@ -264,7 +280,8 @@ def _plan(config: dict) -> list:
     if config.get("libero_plus"):
         from worldpilot.sim.libero.plus import Instance
 
-        return plan_instances([Instance.from_dict(d) for d in config["libero_plus"]["instances"]], p["videos"])
+        return plan_instances([Instance.from_dict(d) for d in config["libero_plus"]["instances"]], p["videos"],
+                              base_seed=p["seeds"][0])
     return plan_episodes(config["tasks"], p["groups"], p["levels"], p["episodes"], p["seeds"], p["videos"],
                          p.get("split", "test"))
 
@@ -272,7 +289,8 @@ def _plan(config: dict) -> list:
 def _with_instances(config: dict, opts: dict, instances, skipped) -> dict:
     """eval_config.json of a LIBERO-Plus evaluation: the selection, every instance planned and every one skipped, in
     the form the file holds (tuples as lists), so a resumed run compares equal."""
-    config = {**config, "plan": {**config["plan"], "episodes": 1, "seeds": [0]},
+    seeds = [7] if config.get("protocol") == "release" else [0]  # one trial per instance, at the protocol's seed
+    config = {**config, "plan": {**config["plan"], "episodes": 1, "seeds": seeds},
               "libero_plus": {**{k: v for k, v in opts.items() if k != "root"}, "root": str(Path(opts["root"]).resolve()),
                               "instances": [dataclasses.asdict(i) for i in instances],
                               "skipped": [{"key": i.key, "axis": i.axis, "level": i.level, "needs": list(i.needs)}
@@ -298,6 +316,7 @@ def _write_report(out: Path, records: list[dict], config: dict, meta: dict, layo
         records, groups=plan["groups"], levels=plan["levels"], tasks=config["tasks"], suite=config["suite"],
         preset=meta.get("preset"), seed=seeds[0] if len(seeds) == 1 else seeds, checkpoint=config["checkpoint"],
         extra={"replan_every": config["replan_every"], "max_steps": config["max_steps"],
+               "protocol": config.get("protocol", "worldpilot"), "renderer": config.get("renderer"),
                "action_horizon": meta.get("action_horizon"), "levels": plan["levels"],
                "axes": [g for g in plan["groups"] if g != "id"], "episodes_per_cell": plan["episodes"], **layout,
                "videos": sorted(r["video"] for r in records if r.get("video"))})
@@ -568,6 +587,8 @@ def run(args) -> int:
     if job.merge:
         res = merge(job.merge, job.out)
         print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
+        if res.get("libero_plus"):
+            print(report.plus_totals_line(res))
         print(f"merged {len(job.merge)} shards into {job.out / 'results.json'}, {job.out / 'table.md'}")
         return 0
     if (job.checkpoint is None) == (job.server is None):
@@ -576,5 +597,7 @@ def run(args) -> int:
         return 2
     res = evaluate(job.checkpoint, job)
     print(report.plus_table([res]) if res.get("libero_plus") else report.comparison_table([res]))
+    if res.get("libero_plus"):
+        print(report.plus_totals_line(res))
     print(f"wrote {job.out / 'results.json'}, {job.out / 'table.md'}")
     return 0
