@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import sys
 import zlib
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -35,24 +34,21 @@ import torch
 from worldpilot.data.normalize import ACTION_KEY
 from worldpilot.data.reader import LeRobotDataset
 from worldpilot.runtime.policy import Policy
-from worldpilot.wam.common import recorded_wam
 
 
 def load(checkpoint: str, wam: str | None) -> tuple[Policy, str | None]:
     """The policy, with its WAM when the preset uses one (--wam, else the checkpoint's); exits with a one-line
     error when it cannot be loaded. Returns (policy, the WAM directory in use or None)."""
-    from worldpilot.config import ModelConfig
-    from worldpilot.model.checkpoint import CheckpointError, read_policy_config
+    from worldpilot.model.checkpoint import CheckpointError, checkpoint_dir, read_checkpoint
     from worldpilot.wam.tiny_wam import WamCheckpointError
 
-    d = Path(checkpoint)
-    d = d / "checkpoint" if (d / "checkpoint" / "config.json").is_file() else d
+    d = checkpoint_dir(checkpoint)
     try:
-        meta = read_policy_config(d)
-        cfg = ModelConfig.from_dict(meta["model"])
+        record = read_checkpoint(d)
+        cfg = record.model
         if not (cfg.needs_latent or cfg.needs_trajectory or cfg.needs_image):
             return Policy.from_checkpoint(d), None
-        named = recorded_wam(meta.get("extra", {}))
+        named = record.wam
         if not (wam or named):
             sys.exit(f"image_probe: preset {cfg.preset!r} uses a WAM prior and {d} names no WAM: pass --wam DIR")
         try:

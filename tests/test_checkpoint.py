@@ -9,7 +9,7 @@ from helpers import synthetic_batch
 
 from worldpilot.config import make_config
 from worldpilot.data.normalize import NormalizationError, Normalizer
-from worldpilot.model.checkpoint import CheckpointError, load_policy, save_policy
+from worldpilot.model.checkpoint import CheckpointError, load_policy, read_checkpoint, save_policy
 from worldpilot.model.world_pilot import WorldPilot
 
 
@@ -33,7 +33,8 @@ def test_round_trip_gives_identical_actions(tmp_path):
         noise = torch.randn(8, 10, 5)
         torch.testing.assert_close(m.eval().sample_actions(b.obs, b.prior, noise=noise),
                                    loaded.sample_actions(b.obs, b.prior, noise=noise), rtol=0, atol=0)
-        assert meta["step"] == 123 and loaded.cfg == m.cfg
+        assert meta.step == 123 and loaded.cfg == m.cfg == meta.model
+        assert meta["step"] == 123  # the dict it replaced reads the same (worldpilot/train/feature_wam.py)
         x = np.random.default_rng(1).normal(size=(4, 5)).astype(np.float32)
         np.testing.assert_allclose(norm2.normalize("action", x), norm.normalize("action", x))
     files = sorted(p.name for p in (tmp_path / "full").iterdir())
@@ -56,6 +57,59 @@ def test_damaged_checkpoints_raise_clear_errors(tmp_path):
         load_policy(tmp_path)
     with pytest.raises(CheckpointError, match="config.json: missing"):
         load_policy(tmp_path / "nowhere")
+
+
+def test_the_record_types_what_a_policy_reads_and_old_checkpoints_keep_their_defaults(tmp_path):
+    """config.json is read as a CheckpointRecord: the keys of extra a policy reads are typed, with the defaults a
+    checkpoint written before them (or, for the WAM, with its former key wam_dir) runs with."""
+    m = WorldPilot(make_config("baseline"))
+    save_policy(tmp_path, m, 3, Normalizer(stats()), extra={"camera_names": ["a", "b", "c"], "image_size": 32,
+                                                            "wam": "ws://h:1", "run_with": {"replan_every": 4}})
+    rec = read_checkpoint(tmp_path)
+    assert (rec.camera_names, rec.image_size, rec.wam, rec.run_with) == (("a", "b", "c"), 32, "ws://h:1",
+                                                                         {"replan_every": 4})
+    path = tmp_path / "config.json"
+    old = json.loads(path.read_text())
+    old["extra"] = {"wam_dir": "/w", "dataset": "d"}  # a checkpoint from before the keys (and the rename)
+    path.write_text(json.dumps(old))
+    rec = read_checkpoint(tmp_path)
+    assert (rec.camera_names, rec.image_size, rec.wam_steps, rec.latent_step, rec.uncertainty_draws, rec.wam,
+            rec.run_with) == (("agentview", "wrist"), 64, 5, 5, 0, "/w", {})
+    assert rec.extra == old["extra"] and rec.to_dict() == old  # kept as written
+    del old["extra"]
+    path.write_text(json.dumps(old))
+    assert read_checkpoint(tmp_path).extra == {} and load_policy(tmp_path)[1].step == 3
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("step", "12", "field 'step': expected an integer >= 0, found '12'"),
+    ("files", ["model.safetensors"], "field 'files': expected a mapping of file names to sha256 digests, found 'list'"),
+    ("normalizer", 3, r"field 'normalizer': expected a mapping \(Normalizer.to_dict\) or null, found 3"),
+    ("model", {"nonsense": 1}, r"field 'model' is not a valid ModelConfig \(ModelConfig: unknown keys"),
+    ("extra.image_size", 0, "field 'extra.image_size': expected an integer >= 1, found 0"),
+    ("extra.camera_names", "agentview", "field 'extra.camera_names': expected a non-empty list of camera names, "
+                                        "found 'agentview'"),
+    ("extra.wam", 7, r"field 'extra.wam': expected a WAM directory or address \(a string\) or null, found 7"),
+    ("extra.run_with", {"prior_every": True}, "field 'extra.run_with.prior_every': expected an integer >= 1, "
+                                              "found True"),
+])
+def test_a_malformed_record_names_its_field_what_it_expects_and_what_it_found(tmp_path, field, value, message):
+    m = WorldPilot(make_config("baseline"))
+    save_policy(tmp_path, m, 1, Normalizer(stats()))
+    path = tmp_path / "config.json"
+    meta = json.loads(path.read_text())
+    top, _, key = field.partition(".")
+    if key:
+        meta[top][key] = value
+    else:
+        meta[top] = value
+    path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=f"{path}: {message}"):
+        load_policy(tmp_path)
+    if key:  # the writer checks the same record, before it writes anything
+        with pytest.raises(CheckpointError, match=message):
+            save_policy(tmp_path / "new", m, 1, Normalizer(stats()), extra={key: value})
+        assert not (tmp_path / "new" / "model.safetensors").exists()
 
 
 def test_normalizer_modes_and_missing_keys():

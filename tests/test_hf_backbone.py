@@ -238,7 +238,7 @@ def test_policy_checkpoint_round_trip_keeps_the_fine_tuned_vlm(tiny_dir, tmp_pat
         model.backbone.vlm.language_model.norm.weight.mul_(1.5)
     save_policy(tmp_path / "ckpt", model, step=1, normalizer=None)
     loaded, meta, _ = load_policy(tmp_path / "ckpt")
-    assert meta["model"]["backbone"]["hf_path"] == tiny_dir
+    assert meta.model.backbone.hf_path == tiny_dir
     batch = full_model_batch(cfg)
     obs, prior = batch.obs, batch.prior
     with torch.no_grad():

@@ -150,9 +150,9 @@ def test_the_uncertainty_gate_input_is_the_same_cached_and_online(world, tmp_pat
     """An uncertainty-gated policy reads the WAM's spread over noise draws: the cache (`precompute
     --uncertainty-draws`, read as training reads it) and the online Policy compute it identically per frame."""
     ds = world["ds"]
-    wam_dir = world["source"].cache.manifest["wam"]
-    res = precompute(load_wam(wam_dir), ds, tmp_path / "priors", steps=STEPS, latent_step=LATENT_STEP, seed=SEED,
-                     batch_size=16, shard_size=32, progress=False, wam_ref=wam_dir, uncertainty_draws=3)
+    wam_ref = world["source"].cache.manifest["wam"]
+    res = precompute(load_wam(wam_ref), ds, tmp_path / "priors", steps=STEPS, latent_step=LATENT_STEP, seed=SEED,
+                     batch_size=16, shard_size=32, progress=False, wam_ref=wam_ref, uncertainty_draws=3)
     assert res["complete"]
     source, info = open_prior_source(ds, priors=str(tmp_path / "priors"), wam=None, online=False, need_image=False,
                                      need_uncertainty=True)

@@ -71,7 +71,7 @@ def test_snapshots_keep_the_policy_and_its_training_seconds_across_a_resume(data
     assert all((last[k] == final[k]).all() for k in final)
     assert any((first[k] != final[k]).any() for k in final if final[k].is_floating_point())
     model, m, _ = load_policy(run / "snapshots" / "step_000002")  # a snapshot is a checkpoint eval can load
-    assert m["step"] == 2
+    assert m.step == 2
 
 
 def test_resume_refuses_changed_settings(data, tmp_path):

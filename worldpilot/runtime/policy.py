@@ -25,7 +25,7 @@ import torch
 import worldpilot
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.errors import UserError
-from worldpilot.model.checkpoint import checkpoint_dir, load_policy, run_with
+from worldpilot.model.checkpoint import checkpoint_dir, load_policy
 from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.runtime.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
@@ -121,23 +121,18 @@ class Policy:
         """The policy of a RUN (or RUN/checkpoint) directory; its WAM from `wam` (a WAM directory, ws://HOST:PORT or
         a cosmos-bridge:// address), else the one it was trained with (the checkpoint records it). `wam_dir`:
         `wam`'s former name, still taken for one release."""
-        from worldpilot.wam.common import recorded_wam
-
         directory = checkpoint_dir(directory)
-        model, meta, normalizer = load_policy(directory)
-        extra = meta.get("extra", {})
-        recorded = run_with(directory, meta)
-        ref = wam or wam_dir or recorded_wam(extra)
+        model, record, normalizer = load_policy(directory)
+        ref = wam or wam_dir or record.wam
         model_wam = None
         if ref and model.cfg.needs_prior:
             from worldpilot.wam.tiny_wam import load_wam
 
             model_wam = load_wam(ref)
-        return cls(model, normalizer, model_wam, plan=plan,
-                   camera_names=extra.get("camera_names", ("agentview", "wrist")),
-                   image_size=extra.get("image_size", 64), wam_steps=extra.get("wam_steps", 5),
-                   latent_step=extra.get("latent_step", 5), seed=seed, device=device, checkpoint=str(directory),
-                   uncertainty_draws=extra.get("uncertainty_draws", 0), run_with=recorded)
+        return cls(model, normalizer, model_wam, plan=plan, camera_names=record.camera_names,
+                   image_size=record.image_size, wam_steps=record.wam_steps, latent_step=record.latent_step, seed=seed,
+                   device=device, checkpoint=str(directory), uncertainty_draws=record.uncertainty_draws,
+                   run_with=record.run_with)
 
     @property
     def metadata(self) -> dict:
