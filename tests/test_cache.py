@@ -2,6 +2,8 @@
 shards, rank splitting, manifest mismatches and damaged shards, and importing external priors (Tw=16, Aw=7)."""
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -73,6 +75,58 @@ def test_manifest_mismatch_names_the_field(ds, wam, cache_dir):
     # the writer refuses to resume into a cache made with other settings
     with pytest.raises(PriorCacheError, match="'steps'"):
         precompute(wam, ds, cache_dir, steps=4, latent_step=3, seed=11, shard_size=SHARD, progress=False)
+
+
+def _rewritten(cache_dir, tmp_path, change) -> Path:
+    """A copy of the cache whose manifest.json `change(manifest)` rewrote."""
+    out = tmp_path / "copy"
+    shutil.copytree(cache_dir, out)
+    m = json.loads((out / "manifest.json").read_text())
+    change(m)
+    (out / "manifest.json").write_text(json.dumps(m))
+    return out
+
+
+def test_the_manifest_is_a_typed_record_and_an_old_one_reads_with_its_defaults(ds, cache_dir, tmp_path):
+    rec = C.read_prior_record(cache_dir)
+    assert (rec.num_frames, rec.shard_size, rec.num_shards, rec.complete) == (60, SHARD, 4, True)
+    assert rec.fields["latent"] == C.CacheField((32, 16), "float32") and rec.shards[3].rows == 60 - 3 * SHARD
+    assert (rec.source, rec.steps, rec.latent_step, rec.action_free, rec.trajectory_rate) == ("tiny-wam", 5, 3,
+                                                                                              False, 1.0)
+    assert PriorCache(cache_dir).record == rec and rec.header == PriorCache(cache_dir).manifest  # as written
+
+    def before_the_keys(m):  # a cache written before those keys existed, and before `wam` was named so
+        for k in ("steps", "latent_step", "action_free", "uncertainty_draws", "trajectory_rate"):
+            m.pop(k, None)
+        m["wam_dir"] = m.pop("wam", None) or "/w"
+
+    old = C.read_prior_record(_rewritten(cache_dir, tmp_path, before_the_keys))
+    assert (old.steps, old.latent_step, old.action_free, old.uncertainty_draws, old.wam) == (5, 5, False, 0, "/w")
+    assert len(PriorCache(tmp_path / "copy", expect={"dataset_fingerprint": ds.fingerprint})) == 60
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda m: m.update(shard_size=0), "field 'shard_size': expected an integer >= 1, found 0"),
+    (lambda m: m.update(num_frames="60"), "field 'num_frames': expected an integer >= 0, found '60'"),
+    (lambda m: m["fields"]["latent"].update(shape=[32, "16"]),
+     r"field 'fields.latent.shape': expected a list of sizes \(integers >= 0\), found 'list'"),
+    (lambda m: m["fields"]["latent"].update(dtype="float77"),
+     "field 'fields.latent.dtype': expected a numpy dtype name, found 'float77'"),
+    (lambda m: m["fields"].update(value={"shape": []}), "field 'fields.value': expected a field named one of"),
+    (lambda m: m["fields"].pop("index"), "field 'fields': expected a mapping of field names to {shape, dtype}, "
+                                         "with 'index', found 'dict'"),
+    (lambda m: m["shards"].pop(), "field 'shards': expected 4 shards of 60 rows in all \\(the cache is complete\\), "
+                                  "found '3 of 48'"),
+    (lambda m: m["shards"][1].pop("files"), r"field 'shards\[1\]': expected {shard: 1, rows, files}, found 'dict'"),
+    (lambda m: m.update(steps=0), r"field 'steps': expected an integer >= 1 \(the WAM's denoising steps\), found 0"),
+    (lambda m: m.update(action_free="no"), "field 'action_free': expected true or false, found 'no'"),
+    (lambda m: m.update(trajectory_rate=-1), "field 'trajectory_rate': expected a positive number"),
+])
+def test_a_malformed_manifest_names_its_field_what_it_expects_and_what_it_found(cache_dir, tmp_path, change,
+                                                                                 message):
+    out = _rewritten(cache_dir, tmp_path, change)
+    with pytest.raises(PriorCacheError, match=f"{out / 'manifest.json'}: {message}"):
+        PriorCache(out)
 
 
 def test_damaged_shard_is_named(cache_dir, tmp_path):

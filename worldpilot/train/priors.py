@@ -15,15 +15,15 @@ UNCERTAINTY_DRAWS = 4  # the online WAM's draws for an uncertainty-gated policy 
 def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool, need_image: bool,
                       seed: int = 0, need_uncertainty: bool = False):
     from worldpilot.wam.cache import PRIOR_FIELDS, PriorCache, PriorCacheError
-    from worldpilot.wam.common import recorded_wam, wam_location
+    from worldpilot.wam.common import wam_location
     from worldpilot.wam.source import CachedPriors, OnlineWam
     from worldpilot.wam.tiny_wam import load_wam
 
     if online:
         if wam is None and priors:
-            from worldpilot.wam.cache import read_manifest
+            from worldpilot.wam.cache import read_prior_record
 
-            wam = recorded_wam(read_manifest(priors))
+            wam = read_prior_record(priors).wam
         if wam is None:
             raise UserError("--online-wam needs --wam DIR (or --priors whose manifest names the WAM)")
         model = load_wam(wam)
@@ -39,26 +39,23 @@ def open_prior_source(dataset, priors: str | None, wam: str | None, online: bool
         raise UserError("this preset needs WAM priors: pass --priors DIR (from `worldpilot precompute`) "
                          "or --online-wam --wam DIR")
     cache = PriorCache(priors, expect={"dataset_fingerprint": dataset.fingerprint})
-    m = cache.manifest
+    rec = cache.record
     if need_image and "image" not in cache.fields:
         raise PriorCacheError(f"{priors}/manifest.json: the decoded-image preset needs decoded future images; "
                               "re-run `worldpilot precompute --decode-images`")
     if need_uncertainty and "uncertainty" not in cache.fields:
         raise PriorCacheError(f"{priors}/manifest.json: --uncertainty-gate needs the WAM's uncertainty in the cache "
                               "(field 'uncertainty'); precompute it with `worldpilot precompute --uncertainty-draws 4`")
-    ref = wam or recorded_wam(m)
-    if wam and m.get("source") == "tiny-wam":
+    ref = wam or rec.wam
+    if wam and rec.source == "tiny-wam":
         wam_hash = load_wam(wam).hash
-        if wam_hash != m.get("wam_hash"):
-            raise PriorCacheError(f"{priors}/manifest.json: field 'wam_hash' is {m.get('wam_hash')!r} but --wam {wam} "
+        if wam_hash != rec.wam_hash:
+            raise PriorCacheError(f"{priors}/manifest.json: field 'wam_hash' is {rec.wam_hash!r} but --wam {wam} "
                                   f"has {wam_hash!r}; the cache was made by another WAM")
-    latent = cache.fields.get("latent")
-    info = {"latent_dim": int(latent["shape"][-1]) if latent else 16, "wam": ref,
-            "steps": m.get("steps", 5), "latent_step": m.get("latent_step", 5),
-            "action_free": bool(m.get("action_free", "trajectory" not in cache.fields)),
-            # the tiny WAM predicts at the control rate; external priors say so in their manifest (or are stretched)
-            "trajectory_rate": 1.0 if m.get("source") == "tiny-wam" else m.get("trajectory_rate"),
-            "uncertainty_draws": int(m.get("uncertainty_draws", 0)) if need_uncertainty else 0}
+    latent = cache.shape("latent")
+    info = {"latent_dim": int(latent[-1]) if latent is not None else 16, "wam": ref, "steps": rec.steps,
+            "latent_step": rec.latent_step, "action_free": rec.action_free, "trajectory_rate": rec.trajectory_rate,
+            "uncertainty_draws": rec.uncertainty_draws if need_uncertainty else 0}
     fields = tuple(f for f in PRIOR_FIELDS if f in cache.fields
                    and (f != "image" or need_image) and (f != "uncertainty" or need_uncertainty))
     return CachedPriors(cache, fields), info
