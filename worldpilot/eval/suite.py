@@ -170,35 +170,20 @@ def evaluate(policy: str | Path | Callable | None = None, job: EvalRun | str | P
 
     The former keyword form, `evaluate(policy, out_dir, episodes=..., include_id=..., wam_dir=..., ...)`, still
     runs: `eval_run` turns its keywords into the EvalRun."""
-    if not isinstance(job, EvalRun):
-        job = eval_run("eval" if job is None else job, **former)
-    elif former:
-        raise TypeError(f"evaluate(policy, job): the settings are the EvalRun's fields, found keywords "
-                        f"{sorted(former)} beside it (dataclasses.replace(job, ...) changes them)")
+    job = _as_job(job, former)
     policy = job.checkpoint if policy is None else policy
-    suite, split, levels, axes, wam, server = job.suite, job.split, job.levels, job.axes, job.wam, job.server
-    include_id, episodes, videos, max_steps, shard = not job.no_id, job.episodes, job.videos, job.max_steps, job.shard
-    tasks = (job.tasks.split(",") if job.tasks else None) if isinstance(job.tasks, str) else job.tasks
+    suite, split, wam, server = job.suite, job.split, job.wam, job.server
+    episodes, videos, max_steps, shard = job.episodes, job.videos, job.max_steps, job.shard
     _check_suite(suite, split)
     libero_axes = style_for(suite, job.libero_axes)  # the seeded LIBERO axes' mechanisms (None on the other suites)
-    from worldpilot.sim.suites import get_suite
-
-    instances, skipped = None, []
-    if suite == "libero-plus":  # the instances decide the tasks and the groups (no unperturbed one)
-        instances, skipped = _plus_instances(job.plus.opts(suite), levels)
-        tasks = sorted({i.task for i in instances}, key=get_suite(suite).all_tasks.index)
-        include_id, axes = False, sorted({i.axis for i in instances + skipped}, key=AXES.index)
-    tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
+    tasks, groups, instances, skipped = _what_to_run(job)
     proto = resolve(job.protocol, suite, job.renderer, job.seeds, job.replan_every,
                     job.plus.libero_plus_instruction if suite == "libero-plus" else None, _D.seeds)
     source, checkpoint = _source(policy, wam, server, job.device, job.remote)
     replan_every, prior, reuse = _execution(source, proto.replan_every, job.prior)
     if reuse is not None:
         source = dataclasses.replace(source, prior=prior)
-    groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
-    if not groups:
-        raise ValueError("nothing to evaluate: no axes and include_id=False")
-    levels, seeds = sorted({int(lv) for lv in levels}), list(proto.seeds)
+    levels, seeds = sorted({int(lv) for lv in job.levels}), list(proto.seeds)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = RolloutSettings(replan_every, job.envs_per_worker, max_steps, str(out / "videos") if videos else None,
@@ -215,6 +200,34 @@ def evaluate(policy: str | Path | Callable | None = None, job: EvalRun | str | P
         config = _with_instances(config, job.plus.opts(suite), instances, skipped)
     config = _check_resume(out / "eval_config.json", config)
     return _execute(out, config, source, settings, job.workers, settings.envs, job.threads, not job.no_progress, label)
+
+
+def _as_job(job, former: dict) -> EvalRun:
+    """`evaluate`'s job: the EvalRun given, or the one its former keyword form names (`eval_run`)."""
+    if not isinstance(job, EvalRun):
+        return eval_run("eval" if job is None else job, **former)
+    if former:
+        raise TypeError(f"evaluate(policy, job): the settings are the EvalRun's fields, found keywords "
+                        f"{sorted(former)} beside it (dataclasses.replace(job, ...) changes them)")
+    return job
+
+
+def _what_to_run(job: EvalRun) -> tuple[list[str], list[str], list | None, list]:
+    """(tasks, groups, LIBERO-Plus instances or None, the instances skipped) of `job`'s plan."""
+    from worldpilot.sim.suites import get_suite
+
+    suite, axes, include_id = job.suite, job.axes, not job.no_id
+    tasks = (job.tasks.split(",") if job.tasks else None) if isinstance(job.tasks, str) else job.tasks
+    instances, skipped = None, []
+    if suite == "libero-plus":  # the instances decide the tasks and the groups (no unperturbed one)
+        instances, skipped = _plus_instances(job.plus.opts(suite), job.levels)
+        tasks = sorted({i.task for i in instances}, key=get_suite(suite).all_tasks.index)
+        include_id, axes = False, sorted({i.axis for i in instances + skipped}, key=AXES.index)
+    tasks = get_suite(suite).check_tasks(tasks or get_suite(suite).default_tasks)
+    groups = (["id"] if include_id else []) + [a for a in AXES if a in axes and a != "id"]
+    if not groups:
+        raise ValueError("nothing to evaluate: no axes and include_id=False")
+    return tasks, groups, instances, skipped
 
 
 def eval_run(out_dir: str | Path, *, include_id: bool = True, progress: bool = True, torch_threads: int = _D.threads,
