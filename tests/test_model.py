@@ -229,7 +229,7 @@ def test_the_wam_stays_outside_the_policy_network_frozen():
     import numpy as np
 
     from worldpilot.data.normalize import Normalizer
-    from worldpilot.runtime.policy import Policy
+    from worldpilot.runtime.policy import Policy, PolicyOptions
     from worldpilot.wam.config import WamConfig
     from worldpilot.wam.tiny_wam import TinyWAM
 
@@ -239,7 +239,7 @@ def test_the_wam_stays_outside_the_policy_network_frozen():
     m = WorldPilot(make_config("full", steering=dict(latent_dim=wam.cfg.token_dim)))
     stats = {"action": {"mean": np.zeros(5), "std": np.ones(5)},
              "observation.state": {"mean": np.zeros(8), "std": np.ones(8)}}
-    policy = Policy(m, Normalizer(stats), wam, wam_steps=2, latent_step=2)
+    policy = Policy(m, Normalizer(stats), wam, PolicyOptions(wam_steps=2, latent_step=2))
     before = {k: v.clone() for k, v in wam.state_dict().items()}
     assert policy.wam is wam and not hasattr(m, "wam")
     assert not any(k.startswith("wam.") for k in m.state_dict())  # never saved with the policy

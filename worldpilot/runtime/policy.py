@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 import zlib
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import torch
 import worldpilot
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.errors import UserError
-from worldpilot.model.checkpoint import checkpoint_dir, load_policy
+from worldpilot.model.checkpoint import EXTRA_DEFAULTS, CheckpointRecord, checkpoint_dir, load_policy
 from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.runtime.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
@@ -74,19 +74,43 @@ class ObservationError(UserError, ValueError):
         self.field = field
 
 
+@dataclass(frozen=True)
+class PolicyOptions:
+    """How a loaded policy runs: what its checkpoint records (`recorded`: the cameras and image size it was trained
+    on, the WAM's schedule its priors were made with, the uncertainty draws it reads, `run_with`: how it is meant to
+    run, which fills the plan's unset reuse interval and whose replan interval goes out in `metadata` for a client's
+    chunk broker), and the caller's choices: the prior `plan`, the sampler `seed`, the `device`."""
+
+    plan: PriorPlan = field(default_factory=PriorPlan)
+    camera_names: tuple[str, ...] = EXTRA_DEFAULTS["camera_names"]
+    image_size: int = EXTRA_DEFAULTS["image_size"]
+    wam_steps: int = EXTRA_DEFAULTS["wam_steps"]
+    latent_step: int = EXTRA_DEFAULTS["latent_step"]
+    seed: int = 0
+    device: str = "cpu"
+    checkpoint: str | None = None  # the directory it was loaded from (None: built in memory)
+    uncertainty_draws: int = EXTRA_DEFAULTS["uncertainty_draws"]
+    run_with: dict = field(default_factory=dict)
+
+    @classmethod
+    def recorded(cls, record: CheckpointRecord, checkpoint: str | None = None, **choices) -> PolicyOptions:
+        """The options a checkpoint's record says, with the caller's `choices` (plan, seed, device)."""
+        return cls(camera_names=record.camera_names, image_size=record.image_size, wam_steps=record.wam_steps,
+                   latent_step=record.latent_step, checkpoint=checkpoint, uncertainty_draws=record.uncertainty_draws,
+                   run_with=record.run_with, **choices)
+
+
 class Policy:
     """A checkpoint loaded for inference: a `BatchPolicy` (runtime/interface.py) that runs the frozen WAM online
-    (when its preset reads priors) as `plan` says, and the model on its prior."""
+    (when its preset reads priors) as `options.plan` says, and the model on its prior; `options` (PolicyOptions)
+    says how it runs."""
 
-    def __init__(self, model, normalizer: Normalizer | None, wam=None, *, plan: PriorPlan = PriorPlan(),
-                 camera_names=("agentview", "wrist"), image_size: int = 64, wam_steps: int = 5, latent_step: int = 5,
-                 seed: int = 0, device: str = "cpu", checkpoint: str | None = None, uncertainty_draws: int = 0,
-                 run_with: dict | None = None):
+    def __init__(self, model, normalizer: Normalizer | None, wam=None, options: PolicyOptions | None = None):
         cfg = model.cfg
-        # how the checkpoint is meant to run (worldpilot.model.checkpoint.run_with): fills the plan's unset reuse
-        # interval here, and its replan interval goes out in `metadata` for a client's chunk broker
-        self.run_with = dict(run_with or {})
-        plan = plan.resolved(self.run_with)
+        options = PolicyOptions() if options is None else options
+        self.options = options
+        self.run_with = dict(options.run_with or {})
+        plan = options.plan.resolved(self.run_with)
         if normalizer is None or ACTION_KEY not in normalizer:
             raise ValueError(f"Policy: the checkpoint has no normalization statistics for {ACTION_KEY!r}")
         if cfg.state_dim and STATE_KEY not in normalizer:
@@ -95,21 +119,22 @@ class Policy:
         needs_wam = cfg.needs_prior
         if needs_wam and wam is None:
             raise ValueError(f"Policy: preset {cfg.preset!r} needs a WAM (pass wam=, or --wam DIR)")
+        device = options.device
         self.model = model.eval().to(device)
         # the WAM is W_phi, not part of the policy network: frozen here, its prior handed to the model
         self.wam = None if wam is None else wam.to(device).eval().requires_grad_(False)
         self.normalizer, self.device = normalizer, device
-        self.camera_names, self.image_size = tuple(camera_names), int(image_size)
-        self.wam_steps, self.latent_step, self.seed = wam_steps, latent_step, seed
-        self.checkpoint = checkpoint
+        self.camera_names, self.image_size = tuple(options.camera_names), int(options.image_size)
+        self.wam_steps, self.latent_step, self.seed = options.wam_steps, options.latent_step, options.seed
+        self.checkpoint = options.checkpoint
         self.plan = plan
-        if plan.stop_step is not None and plan.stop_step > wam_steps:
-            raise ValueError(f"wam_stop_step: the WAM runs {wam_steps} denoising steps; expected 1..{wam_steps}, "
-                             f"found {plan.stop_step}")
+        if plan.stop_step is not None and plan.stop_step > self.wam_steps:
+            raise ValueError(f"wam_stop_step: the WAM runs {self.wam_steps} denoising steps; expected "
+                             f"1..{self.wam_steps}, found {plan.stop_step}")
         self.reuse = PriorReuse(self.plan.every, self.plan.trigger, self.plan.feature_trigger)
         self.async_priors = AsyncPriors(self.prior_for) if self.plan.asynchronous and self.wam is not None else None
         # an uncertainty-gated policy gets the WAM's spread over as many draws as it was trained with
-        self.uncertainty_draws = int(uncertainty_draws) if cfg.steering.uncertainty_gate else 0
+        self.uncertainty_draws = int(options.uncertainty_draws) if cfg.steering.uncertainty_gate else 0
         if cfg.steering.uncertainty_gate and self.wam is not None and self.uncertainty_draws < 1:
             raise ValueError("Policy: the checkpoint is uncertainty-gated but names no uncertainty_draws (>= 1)")
         self.reset()
@@ -129,10 +154,8 @@ class Policy:
             from worldpilot.wam.tiny_wam import load_wam
 
             model_wam = load_wam(ref)
-        return cls(model, normalizer, model_wam, plan=plan, camera_names=record.camera_names,
-                   image_size=record.image_size, wam_steps=record.wam_steps, latent_step=record.latent_step, seed=seed,
-                   device=device, checkpoint=str(directory), uncertainty_draws=record.uncertainty_draws,
-                   run_with=record.run_with)
+        return cls(model, normalizer, model_wam,
+                   PolicyOptions.recorded(record, str(directory), plan=plan, seed=seed, device=device))
 
     @property
     def metadata(self) -> dict:
