@@ -168,6 +168,8 @@ def test_the_former_keyword_form_names_the_eval_run_it_means(tmp_path):
         eval_run(tmp_path / "e", episode=1)
     with pytest.raises(TypeError, match=r"the settings are the EvalRun's fields, found keywords \['episodes'\]"):
         evaluate(None, EvalRun(out=tmp_path / "e"), episodes=1)
+    with pytest.raises(ValueError, match="field 'out' of the EvalRun: expected the evaluation directory, found None"):
+        evaluate(None, EvalRun())
 
 
 def test_server_path_matches_in_process(run_dir, tmp_path):

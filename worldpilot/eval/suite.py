@@ -209,6 +209,8 @@ def _as_job(job, former: dict) -> EvalRun:
     if former:
         raise TypeError(f"evaluate(policy, job): the settings are the EvalRun's fields, found keywords "
                         f"{sorted(former)} beside it (dataclasses.replace(job, ...) changes them)")
+    if job.out is None:
+        raise ValueError("evaluate: field 'out' of the EvalRun: expected the evaluation directory, found None")
     return job
 
 
