@@ -403,13 +403,13 @@ def run_feature(job) -> int:
     wam.eval().requires_grad_(False)
     report = {"kind": "feature", "world_held_out": world,
               "trajectory_in_sample": trajectory_errors(wam, ds, seed=job.seed),
-              "action_model": {"checkpoint": str(ckpt), "step": meta["step"]},
+              "action_model": {"checkpoint": str(ckpt), "step": meta.step},
               "timings": {"action_model_s": round(t1 - t0, 1), "world_s": round(time.time() - t1, 1)}}
     if job.feature.eval_data:
         held = LeRobotDataset(job.feature.eval_data, action_horizon=job.traj_len, key_map=job.key_map)
         report["trajectory_held_out"] = {"data": str(job.feature.eval_data), **trajectory_errors(wam, held, seed=job.seed)}
     dtype = torch.float16 if job.feature.store_dtype == "float16" else torch.float32
-    digest = save_feature_wam(out, wam, meta["step"], {"report": report, "encoder": str(encoder)}, dtype)
+    digest = save_feature_wam(out, wam, meta.step, {"report": report, "encoder": str(encoder)}, dtype)
     report["wam_hash"] = digest
     write_json(out / "report.json", report)
     if job.feature.cross_fit:

@@ -169,9 +169,9 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps
                seed: int = _D.seed, decode_images: bool = _D.decode_images, batch_size: int = _D.batch_size,
                shard_size: int = _D.shard_size, rank: int | None = None, world_size: int | None = None,
                max_shards: int | None = _D.max_shards, progress: bool = True, wam_ref: str | Path | None = None,
-               uncertainty_draws: int = _D.uncertainty_draws, cross_fit: CrossFit | None = None) -> dict:
+               uncertainty_draws: int = _D.uncertainty_draws, folds: CrossFit | None = None) -> dict:
     """Fill `out` with priors for every frame of `dataset` by `wam` (loaded from `wam_ref`, which the manifest
-    records), or with `cross_fit` by its fold WAMs, each episode by the one that left it out; returns
+    records), or with `folds` (a cross-fitted WAM's) by its fold WAMs, each episode by the one that left it out; returns
     {"written", "skipped", "complete"}."""
     env_rank, env_world = dist_rank()
     rank = env_rank if rank is None else rank
@@ -180,12 +180,12 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps
         raise ValueError(f"precompute: rank {rank} is not in 0..{world - 1}")
     header = cache_header(wam, dataset, steps, latent_step, seed, decode_images, shard_size, wam_ref,
                           uncertainty_draws)
-    if cross_fit is not None:
-        header["cross_fit"] = cross_fit.header()
+    if folds is not None:
+        header["cross_fit"] = folds.header()
     writer = CacheWriter(out, header)
     source = OnlineWam(wam, steps, latent_step, seed, decode_images, uncertainty_draws)
-    fold_sources = None if cross_fit is None else [OnlineWam(f, steps, latent_step, seed, decode_images,
-                                                             uncertainty_draws) for f in cross_fit.folds]
+    fold_sources = None if folds is None else [OnlineWam(f, steps, latent_step, seed, decode_images,
+                                                         uncertainty_draws) for f in folds.folds]
     mine = [s for s in range(writer.num_shards) if s % world == rank]
     pending = [s for s in mine if not writer.is_done(s)]
     todo = pending if max_shards is None else pending[:max_shards]
@@ -199,7 +199,7 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps
             if fold_sources is None:
                 prior = source.priors(samples)
             else:
-                prior = _grouped_priors(fold_sources, [cross_fit.fold_of[int(x["episode_index"])] for x in samples],
+                prior = _grouped_priors(fold_sources, [folds.fold_of[int(x["episode_index"])] for x in samples],
                                         samples)
             arrays = {"index": [s["index"] for s in samples], "episode_index": [s["episode_index"] for s in samples],
                       "frame_index": [s["frame_index"] for s in samples], "latent": prior.latent,
@@ -237,7 +237,7 @@ def run_job(job: PrecomputeRun) -> int:
             raise UserError(f"precompute --wam {job.wam}: {e} (or pass --no-cross-fit)") from e
     res = precompute(wam, dataset, job.out, job.wam_steps, job.latent_step, job.seed, job.decode_images,
                      job.batch_size, job.shard_size, max_shards=job.max_shards, progress=not job.no_progress,
-                     wam_ref=job.wam, uncertainty_draws=job.uncertainty_draws, cross_fit=folds)
+                     wam_ref=job.wam, uncertainty_draws=job.uncertainty_draws, folds=folds)
     state = "complete" if res["complete"] else "not complete yet (other ranks or a re-run will finish it)"
     how = "" if folds is None else f" (cross-fitted: {len(folds.folds)} fold WAMs, each episode by the one that left it out)"
     print(f"prior cache {job.out}: {res['written']} shards written, {res['skipped']} already done; {state}{how}")
