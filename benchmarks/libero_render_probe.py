@@ -10,8 +10,9 @@ INTER_AREA-resized to 224, then to the policy's size). Reported per instance and
 difference (0: the same scene), the mean absolute pixel difference per camera (of 255), and the policy's first chunk
 on each frame with the same flow noise: the mean absolute difference of its arm actions, against the same policy's
 difference between two flow noises on the fast frame (the spread the policy has anyway), between the fast frame and
-black frames (whether it reads its images at all: a policy that does not is no probe of a renderer) and between two
-instances of the same category (what a perturbation changes). A renderer that is a valid stand-in moves the actions less than the
+black frames (whether it reads its images at all: a policy that does not is no probe of a renderer), and between
+consecutive instances of a category (`actions_between_instances_other_noise`: each instance draws its own flow noise,
+so this mixes the scene's change with the noise's). A renderer that is a valid stand-in moves the actions less than the
 policy's own spread. The episodes themselves are `eval --protocol release` with and without `--renderer fast`
 (docs/libero.md, "The release's protocol").
 """
@@ -84,13 +85,13 @@ def main(argv=None) -> int:
               f"{rows[-1]['actions_flow_noise']:.4f}", flush=True)
     for e in envs.values():
         e.close()
-    # between two instances of a category: the fast chunks of consecutive instances (same noise stream per id)
+    # between two instances of a category: the fast chunks of consecutive instances (each with its own flow noise)
     between = [float(np.abs(np.asarray(x["fast_chunk"]) - np.asarray(y["fast_chunk"]))[:, :6].mean())
                for x, y in zip(rows, rows[1:]) if x["axis"] == y["axis"]]
     mean = {m: float(np.mean([r[m] for r in rows])) for m in ("state_diff", "pixels_agentview", "pixels_wrist",
                                                              "actions_renderer", "actions_flow_noise", "actions_blank_images",
                                                              "grip_renderer")}
-    mean["actions_between_instances"] = float(np.mean(between)) if between else None
+    mean["actions_between_instances_other_noise"] = float(np.mean(between)) if between else None
     out = {"checkpoint": args.checkpoint, "instances": len(rows), "mean": mean, "wall_s": round(time.perf_counter() - t0, 1),
            "rows": [{k2: v for k2, v in r.items() if k2 != "fast_chunk"} for r in rows]}
     print(json.dumps(out["mean"], indent=1))
