@@ -10,6 +10,7 @@ import json
 import numpy as np
 import pytest
 
+from worldpilot.errors import UserError
 from worldpilot.eval.release_protocol import RELEASE_REPLAN, RELEASE_SEED, check_chunk, resolve, totals, totals_line
 from worldpilot.eval.rollout import episode_seed, plan_instances
 
@@ -47,6 +48,16 @@ def test_bad_flags_are_named(kw, match):
     with pytest.raises(ValueError, match="at least 10 actions .*found action_horizon 8"):
         check_chunk("release", 8)
     check_chunk("worldpilot", 8)
+
+
+def test_the_command_line_names_a_contradicting_flag_in_one_line(tmp_path, capsys):
+    from worldpilot.cli import main
+
+    assert main(["eval", "--checkpoint", str(tmp_path), "--suite", "tabletop", "--renderer", "native", "--out",
+                 str(tmp_path / "ev")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # the message, then where a traceback would be
+    assert err[0] == ("worldpilot eval: error: --renderer: expected only with --suite libero or libero-plus (the other "
+                      "suites have one renderer), found --suite tabletop") and "Traceback" not in "".join(err)
 
 
 def test_totals_task_weighted_and_unweighted():
@@ -147,7 +158,7 @@ def test_release_protocol_end_to_end_native_and_fast(tmp_path, capsys):
     with pytest.raises(ValueError, match="renderer: 'native' vs 'fast'"):
         evaluate(RecordingPolicy, EvalRun(out=tmp_path / "native", suite="libero-plus", plus=plus, protocol="release",
                                           renderer="fast", max_steps=12, workers=1, no_progress=True))
-    with pytest.raises(ValueError, match="--protocol release: expected a policy whose chunk has at least 10"):
+    with pytest.raises(UserError, match="--protocol release: expected a policy whose chunk has at least 10"):
         evaluate(ShortChunkPolicy, EvalRun(out=tmp_path / "short", suite="libero-plus", plus=plus,
                                            protocol="release", max_steps=12, workers=1, no_progress=True))
     capsys.readouterr()  # eval prints both numbers by name (here through --merge, which prints what eval prints)

@@ -22,12 +22,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from worldpilot.errors import UserError
+
 PROTOCOLS = ("worldpilot", "release")
 RENDERERS = ("fast", "native")
 RELEASE_SEED = 7  # the release's `seed: int = 7` (env.seed, np.random.seed)
 RELEASE_REPLAN = 10  # its chunk: future_action_window_size 9 + 1 (examples/LIBERO/train_files/WorldPilot.yaml)
 RELEASE_INSTRUCTION = "benchmark"  # task.language: the instance's file name's words, suffix included
 LIBERO_SUITES = ("libero", "libero-plus")
+
+
+class ProtocolError(UserError, ValueError):
+    """A flag that contradicts `--protocol` (or a bad `--protocol` / `--renderer`): `worldpilot` prints it on one
+    line and exits 2."""
 
 
 @dataclass(frozen=True)
@@ -44,27 +51,27 @@ def resolve(protocol: str, suite: str, renderer: str | None, seeds: Sequence[int
             instruction: str | None = None, default_seeds: Sequence[int] = (0,)) -> Resolved:
     """`--protocol` with the flags it fixes. `seeds` equal to `default_seeds` count as not given."""
     if protocol not in PROTOCOLS:
-        raise ValueError(f"--protocol: expected one of {list(PROTOCOLS)}, found {protocol!r}")
+        raise ProtocolError(f"--protocol: expected one of {list(PROTOCOLS)}, found {protocol!r}")
     if renderer is not None and renderer not in RENDERERS:
-        raise ValueError(f"--renderer: expected one of {list(RENDERERS)}, found {renderer!r}")
+        raise ProtocolError(f"--renderer: expected one of {list(RENDERERS)}, found {renderer!r}")
     if renderer is not None and suite not in LIBERO_SUITES:
-        raise ValueError(f"--renderer: expected only with --suite libero or libero-plus (the other suites have one "
+        raise ProtocolError(f"--renderer: expected only with --suite libero or libero-plus (the other suites have one "
                          f"renderer), found --suite {suite}")
     seeds = tuple(int(s) for s in seeds)
     if protocol == "worldpilot":
         return Resolved(protocol, renderer or ("fast" if suite in LIBERO_SUITES else None), seeds, replan_every)
     if suite != "libero-plus":
-        raise ValueError(f"--protocol release: expected --suite libero-plus (the release's protocol is its LIBERO-Plus "
+        raise ProtocolError(f"--protocol release: expected --suite libero-plus (the release's protocol is its LIBERO-Plus "
                          f"runner), found --suite {suite}")
     if seeds not in (tuple(default_seeds), (RELEASE_SEED,)):
-        raise ValueError(f"--seeds: --protocol release runs seed {RELEASE_SEED} (the release's env.seed(7)); expected "
+        raise ProtocolError(f"--seeds: --protocol release runs seed {RELEASE_SEED} (the release's env.seed(7)); expected "
                          f"{RELEASE_SEED} or no --seeds, found {','.join(map(str, seeds))}")
     if replan_every not in (None, RELEASE_REPLAN):
-        raise ValueError(f"--replan-every: --protocol release executes each chunk of {RELEASE_REPLAN} actions whole "
+        raise ProtocolError(f"--replan-every: --protocol release executes each chunk of {RELEASE_REPLAN} actions whole "
                          f"(the release's future_action_window_size + 1); expected {RELEASE_REPLAN} or no "
                          f"--replan-every, found {replan_every}")
     if instruction not in (None, RELEASE_INSTRUCTION):
-        raise ValueError(f"--libero-plus-instruction: --protocol release gives the benchmark's instruction (the "
+        raise ProtocolError(f"--libero-plus-instruction: --protocol release gives the benchmark's instruction (the "
                          f"instance file name's words, suffix included); expected {RELEASE_INSTRUCTION}, found "
                          f"{instruction}")
     return Resolved(protocol, renderer or "native", (RELEASE_SEED,), RELEASE_REPLAN)
@@ -73,7 +80,7 @@ def resolve(protocol: str, suite: str, renderer: str | None, seeds: Sequence[int
 def check_chunk(protocol: str, action_horizon: int) -> None:
     """The release's protocol executes chunks of 10: a policy with a shorter chunk cannot run under it."""
     if protocol == "release" and int(action_horizon) < RELEASE_REPLAN:
-        raise ValueError(f"--protocol release: expected a policy whose chunk has at least {RELEASE_REPLAN} actions "
+        raise ProtocolError(f"--protocol release: expected a policy whose chunk has at least {RELEASE_REPLAN} actions "
                          f"(the release executes {RELEASE_REPLAN} per query), found action_horizon {action_horizon}")
 
 
