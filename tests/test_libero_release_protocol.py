@@ -161,6 +161,12 @@ def test_release_protocol_end_to_end_native_and_fast(tmp_path, capsys):
     with pytest.raises(UserError, match="--protocol release: expected a policy whose chunk has at least 10"):
         evaluate(ShortChunkPolicy, EvalRun(out=tmp_path / "short", suite="libero-plus", plus=plus,
                                            protocol="release", max_steps=12, workers=1, no_progress=True))
+    from worldpilot.sim.libero.env import LiberoEnv
+
+    with pytest.raises(ValueError, match="renderer native: .*expected axes 'official' and no randomize, found axes "
+                                         "'worldpilot'"):
+        LiberoEnv("libero_object/pick_up_the_alphabet_soup_and_place_it_in_the_basket", renderer="native",
+                  axes="worldpilot")
     capsys.readouterr()  # eval prints both numbers by name (here through --merge, which prints what eval prints)
     assert main(["eval", "--merge", str(tmp_path / "native"), "--out", str(tmp_path / "merged")]) == 0
     out = capsys.readouterr().out

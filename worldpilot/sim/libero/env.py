@@ -155,6 +155,10 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.sim_seed = RELEASE_SEED if protocol == "release" else 0
         if self.renderer == "native":
             mesh_cell = 0.0  # robosuite draws the model's own meshes
+            if LA.check_style(axes) == "worldpilot" or randomize is not None:  # they move the free camera, not drawn here
+                raise ValueError(f"renderer native: draws LIBERO's own agentview camera, so it takes the official "
+                                 f"camera axis only; expected axes 'official' and no randomize, found axes "
+                                 f"{axes!r}, randomize {randomize!r}")
         self.check_randomize(randomize)
         self.axes = LA.check_style(axes)  # read at each reset, as the perturbation is
         self.task, self.image_size, self.randomize = task, int(image_size), randomize
@@ -430,6 +434,10 @@ class LiberoEnv(RenderedEnv, gym.Env):
             raw = self.lib.sim.render(camera_name=name, width=NATIVE_PX, height=NATIVE_PX)
             return np.ascontiguousarray(raw[::-1, ::-1])
         return np.ascontiguousarray(self._renderer.render(self.data, camera)[:, ::-1])
+
+    def render(self) -> np.ndarray:
+        """The agentview as the policy sees it (gym's render)."""
+        return self._obs()["agentview"]
 
     def _sized(self, img: np.ndarray) -> np.ndarray:
         """A native 256 px frame as the release's client passes it on (INTER_AREA to 224 px), then to `image_size`."""
