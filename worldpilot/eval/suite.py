@@ -459,7 +459,7 @@ def _prior_reuse(source: PolicySource, prior) -> dict | None:
 def _check_resume(path: Path, config: dict) -> dict:
     if path.is_file():
         old = _with_defaults(json.loads(path.read_text()))
-        diff = _differing(old, config, _RESUME_KEYS)
+        diff = _differing(old, _with_defaults(config), _RESUME_KEYS)  # a config without a newer key: its default
         old_split, new_split = (c.get("plan", {}).get("split", "test") for c in (old, config))
         if old_split != new_split:  # the two splits' scenes are disjoint: their episodes must not mix
             diff.append("split")
