@@ -6,7 +6,7 @@
 #    demonstrations (seed 0) and the 980-episode action-free corpus (seed 200, `--randomize visual`);
 # 2. `train-wam --trajectory inverse --cross-fit 2 --resume` on the shipped WAM v4 (copied into BUILD/wam: the
 #    WAM itself is kept bit for bit, only its two fold WAMs are trained, each on the demonstrations of the other
-#    fold plus the whole corpus); exported (float16) into worldpilot/pretrained/tabletop_wam_v4, committed at once
+#    fold plus the whole corpus); their float16 export put beside it in worldpilot/pretrained/tabletop_wam_v4 (the WAM's own files untouched), committed at once
 #    (COMMIT=0 to skip), and copied over worldpilot/pretrained/tabletop_wam, the WAM `make demo` steers by. Run it
 #    in a worktree (`git worktree add ../wt HEAD`) or restore v3 afterwards
 #    (`git checkout worldpilot/pretrained/tabletop_wam`);
@@ -35,11 +35,9 @@ if [ ! -f "$BUILD/wam.exported" ]; then
   $WP train-wam --kind feature --trajectory inverse --cross-fit 2 --resume --data "$BUILD/demos" \
     --pretrain-data "$BUILD/corpus" --out "$BUILD/wam" --encoder worldpilot/pretrained/tabletop_wam_encoder \
     --seed 0 --threads 2 --no-progress
-  before=$($PY -c "import json; print(json.load(open('$V4/wam.json'))['hash'])")
-  $PY -c "from worldpilot.train.feature_wam import export_wam; \
-export_wam('$BUILD/wam', '$V4', encoder_ref='tabletop_wam_encoder')"
-  after=$($PY -c "import json; print(json.load(open('$V4/wam.json'))['hash'])")
-  [ "$before" = "$after" ] || { echo "the WAM v4 changed on export ($before -> $after)"; exit 1; }
+  $PY -c "from worldpilot.train.feature_wam import export_cross_fit; \
+export_cross_fit('$BUILD/wam', '$V4', encoder_ref='tabletop_wam_encoder')"
+  git diff --quiet -- "$V4/model.safetensors" "$V4/wam.json" || { echo "the WAM v4 itself changed"; exit 1; }
   rm -rf worldpilot/pretrained/tabletop_wam
   cp -r "$V4" worldpilot/pretrained/tabletop_wam
   touch "$BUILD/wam.exported"

@@ -83,7 +83,7 @@ def test_another_dataset_gets_the_wams_own_priors(fitted, tmp_path, capsys):
 
 
 def test_resume_trains_only_missing_folds_and_export_carries_them(fitted, tmp_path):
-    from worldpilot.train.feature_wam import export_wam
+    from worldpilot.train.feature_wam import export_cross_fit, export_wam
 
     work = tmp_path / "wam"
     shutil.copytree(fitted / "wam", work)
@@ -102,6 +102,13 @@ def test_resume_trains_only_missing_folds_and_export_carries_them(fitted, tmp_pa
     assert exported["fold_episodes"] == json.loads((work / "cross_fit.json").read_text())["fold_episodes"]
     for k in range(2):
         assert load_wam(dst / "cross_fit" / f"fold_{k}").hash == exported["fold_hashes"][k]
+    beside = tmp_path / "shipped"  # the folds put beside a shipped WAM leave its own files as they are
+    beside.mkdir()
+    for name in ("model.safetensors", "wam.json"):
+        shutil.copy(work / name, beside / name)
+    before = {n: (beside / n).read_bytes() for n in ("model.safetensors", "wam.json")}
+    assert export_cross_fit(work, beside) == json.loads((beside / "cross_fit.json").read_text())["fold_hashes"]
+    assert {n: (beside / n).read_bytes() for n in before} == before
 
 
 def test_bad_cross_fit_requests_name_the_flag(fitted, tmp_path, capsys):

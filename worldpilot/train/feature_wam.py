@@ -450,13 +450,24 @@ def export_wam(src: str | Path, dst: str | Path, encoder_ref: str | None = None)
     wam = load_wam(src)
     meta = json.loads((src / "wam.json").read_text())
     digest = save_feature_wam(dst, wam, meta.get("step", 0), meta.get("extra", {}), torch.float16, encoder_ref)
-    if (src / CROSS_FIT).is_file():  # the fold WAMs go along, float16 too, their new hashes recorded
-        record = json.loads((src / CROSS_FIT).read_text())
-        hashes = []
-        for k in range(record["folds"]):
-            fold_src, fold_dst = src / "cross_fit" / f"fold_{k}", dst / "cross_fit" / f"fold_{k}"
-            fold_meta = json.loads((fold_src / "wam.json").read_text())
-            hashes.append(save_feature_wam(fold_dst, load_wam(fold_src), fold_meta.get("step", 0),
-                                           fold_meta.get("extra", {}), torch.float16, encoder_ref))
-        write_json(dst / CROSS_FIT, {**record, "fold_hashes": hashes})
+    if (src / CROSS_FIT).is_file():  # the fold WAMs go along
+        export_cross_fit(src, dst, encoder_ref)
     return digest
+
+
+def export_cross_fit(src: str | Path, dst: str | Path, encoder_ref: str | None = None) -> list[str]:
+    """The fold WAMs of `src` (train-wam --cross-fit) written beside the WAM in `dst` (float16, as export_wam), and
+    its cross_fit.json with their new hashes; the WAM in `dst` itself is left as it is (a shipped WAM keeps its
+    hash, which caches record). -> the fold hashes."""
+    from worldpilot.wam.tiny_wam import load_wam
+
+    src, dst = Path(src), Path(dst)
+    record = json.loads((src / CROSS_FIT).read_text())
+    hashes = []
+    for k in range(record["folds"]):
+        fold_src, fold_dst = src / "cross_fit" / f"fold_{k}", dst / "cross_fit" / f"fold_{k}"
+        fold_meta = json.loads((fold_src / "wam.json").read_text())
+        hashes.append(save_feature_wam(fold_dst, load_wam(fold_src), fold_meta.get("step", 0),
+                                       fold_meta.get("extra", {}), torch.float16, encoder_ref))
+    write_json(dst / CROSS_FIT, {**record, "fold_hashes": hashes})
+    return hashes
