@@ -70,7 +70,10 @@ def _close_live() -> None:
     interpreter exit finds the EGL display terminated and prints a traceback per renderer (mujoco 3.3). Registered
     after the first `mujoco.Renderer` exists, i.e. after mujoco's own exit hook, so that it runs before it."""
     for r in list(_LIVE):
-        r.close()
+        try:
+            r.close()
+        except Exception:  # noqa: BLE001 - at exit only: another library (robosuite's renderer) ended the display first
+            pass
 
 
 class FastRenderer:
