@@ -39,6 +39,7 @@ from worldpilot.wam.feature_wam import (
     save_feature_wam,
     world_tokens,
 )
+from worldpilot.wam.precompute import CROSS_FIT, fold_dir
 
 PRETRAINED_WAM_ENCODER = Path(__file__).resolve().parents[1] / "pretrained" / "tabletop_wam_encoder"
 
@@ -228,9 +229,6 @@ def _fit_inverse(wam: FeatureWAM, sets: list, zs: list, preds: dict, job, progre
               progress)
 
 
-CROSS_FIT = "cross_fit.json"  # in a WAM directory: its fold WAMs (cross_fit/fold_<k>) and which episodes each left out
-
-
 def episode_folds(n_episodes: int, folds: int, seed: int) -> np.ndarray:
     """(n_episodes,) the fold of each episode (its position in the dataset): a seeded permutation dealt in turn."""
     order = np.random.default_rng([seed, 41]).permutation(n_episodes)
@@ -255,7 +253,7 @@ def train_cross_fit(wam: FeatureWAM, sets: list, ds, job, out: Path, progress: b
     text_width = wam.policy_cfg.backbone.text_width
     folds, report = [], []
     for k in range(k_folds):
-        where = out / "cross_fit" / f"fold_{k}"
+        where = fold_dir(out, k)
         left_out = np.flatnonzero(pos_fold == k)
         if (where / "wam.json").is_file():  # finished in an earlier run
             from worldpilot.wam.tiny_wam import load_wam
@@ -438,19 +436,21 @@ def _resume_cross_fit(out: Path, sets: list, ds, job) -> int:
     return 0
 
 
-def export_wam(src: str | Path, dst: str | Path, encoder_ref: str | None = None) -> str:
-    """The feature WAM of `src` written to `dst` in float16 (the shipped form), its encoder read from the shipped
-    encoder directory `encoder_ref` instead of stored twice; -> the hash."""
-    import json
-
-    from worldpilot.wam.feature_wam import save_feature_wam
+def _export_one(src: Path, dst: Path, encoder_ref: str | None) -> str:
+    """The feature WAM of `src` written to `dst` in float16 (its step and extra kept); -> the hash."""
     from worldpilot.wam.tiny_wam import load_wam
 
-    src, dst = Path(src), Path(dst)
-    wam = load_wam(src)
     meta = json.loads((src / "wam.json").read_text())
-    digest = save_feature_wam(dst, wam, meta.get("step", 0), meta.get("extra", {}), torch.float16, encoder_ref)
-    if (src / CROSS_FIT).is_file():  # the fold WAMs go along
+    return save_feature_wam(dst, load_wam(src), meta.get("step", 0), meta.get("extra", {}), torch.float16,
+                            encoder_ref)
+
+
+def export_wam(src: str | Path, dst: str | Path, encoder_ref: str | None = None) -> str:
+    """The feature WAM of `src` written to `dst` in float16 (the shipped form), its encoder read from the shipped
+    encoder directory `encoder_ref` instead of stored twice, its cross-fit folds along; -> the hash."""
+    src, dst = Path(src), Path(dst)
+    digest = _export_one(src, dst, encoder_ref)
+    if (src / CROSS_FIT).is_file():
         export_cross_fit(src, dst, encoder_ref)
     return digest
 
@@ -459,15 +459,8 @@ def export_cross_fit(src: str | Path, dst: str | Path, encoder_ref: str | None =
     """The fold WAMs of `src` (train-wam --cross-fit) written beside the WAM in `dst` (float16, as export_wam), and
     its cross_fit.json with their new hashes; the WAM in `dst` itself is left as it is (a shipped WAM keeps its
     hash, which caches record). -> the fold hashes."""
-    from worldpilot.wam.tiny_wam import load_wam
-
     src, dst = Path(src), Path(dst)
     record = json.loads((src / CROSS_FIT).read_text())
-    hashes = []
-    for k in range(record["folds"]):
-        fold_src, fold_dst = src / "cross_fit" / f"fold_{k}", dst / "cross_fit" / f"fold_{k}"
-        fold_meta = json.loads((fold_src / "wam.json").read_text())
-        hashes.append(save_feature_wam(fold_dst, load_wam(fold_src), fold_meta.get("step", 0),
-                                       fold_meta.get("extra", {}), torch.float16, encoder_ref))
+    hashes = [_export_one(fold_dir(src, k), fold_dir(dst, k), encoder_ref) for k in range(record["folds"])]
     write_json(dst / CROSS_FIT, {**record, "fold_hashes": hashes})
     return hashes

@@ -95,12 +95,20 @@ def cache_header(wam: TinyWAM, dataset, steps: int, latent_step: int, seed: int,
     }
 
 
+CROSS_FIT = "cross_fit.json"  # in a WAM directory: its fold WAMs and which episodes each left out
+
+
+def fold_dir(wam_dir: str | Path, k: int) -> Path:
+    """Where fold k of a cross-fitted WAM directory lives (`train-wam --cross-fit`)."""
+    return Path(wam_dir) / "cross_fit" / f"fold_{k}"
+
+
 class CrossFit:
     """The fold WAMs of a cross-fitted WAM directory (`train-wam --cross-fit`, its cross_fit.json) and which
-    episodes each left out: `wam_for(episode_index)` is the fold WAM that never saw that episode."""
+    episodes each left out: `fold_of[episode_index]` is the fold whose WAM never saw that episode."""
 
-    def __init__(self, directory: Path, record: dict, folds: list):
-        self.directory, self.record, self.folds = directory, record, folds
+    def __init__(self, record: dict, folds: list):
+        self.folds = folds
         self.fold_of = {int(e): k for k, eps in enumerate(record["fold_episodes"]) for e in eps}
 
     @staticmethod
@@ -109,7 +117,7 @@ class CrossFit:
         printed when the WAM has folds for another dataset); raises ValueError naming the field of a bad record."""
         import json
 
-        path = Path(wam_dir) / "cross_fit.json"
+        path = Path(wam_dir) / CROSS_FIT
         if not path.is_file():
             return None
         record = json.loads(path.read_text())
@@ -123,17 +131,17 @@ class CrossFit:
             return None
         folds = []
         for k in range(record["folds"]):
-            fold = load_wam(Path(wam_dir) / "cross_fit" / f"fold_{k}")
+            fold = load_wam(fold_dir(wam_dir, k))
             if fold.hash != record["fold_hashes"][k]:
                 raise ValueError(f"{path}: field 'fold_hashes'[{k}] expected the hash of cross_fit/fold_{k}, "
                                  f"{fold.hash[:12]}…, found {str(record['fold_hashes'][k])[:12]}…")
             folds.append(fold)
-        missing = [int(e["episode_index"]) for e in dataset.episodes
-                   if int(e["episode_index"]) not in {int(x) for eps in record["fold_episodes"] for x in eps}]
+        cross_fit = CrossFit(record, folds)
+        missing = [int(e["episode_index"]) for e in dataset.episodes if int(e["episode_index"]) not in cross_fit.fold_of]
         if missing:
             raise ValueError(f"{path}: field 'fold_episodes' lacks episode {missing[0]} of the dataset "
                              f"({len(missing)} missing)")
-        return CrossFit(Path(wam_dir), record, folds)
+        return cross_fit
 
     def header(self) -> dict:
         return {"folds": len(self.folds), "fold_hashes": [f.hash for f in self.folds],
@@ -142,7 +150,7 @@ class CrossFit:
 
 def _grouped_priors(sources: list, fold_ids: list[int], samples: list[dict]):
     """Priors of `samples`, each by `sources[fold_ids[i]]` (consecutive samples of one fold in one call), joined
-    back in order."""
+    back in order; one source (no cross-fit): a single call."""
     import dataclasses
     from itertools import groupby
 
@@ -183,9 +191,8 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps
     if folds is not None:
         header["cross_fit"] = folds.header()
     writer = CacheWriter(out, header)
-    source = OnlineWam(wam, steps, latent_step, seed, decode_images, uncertainty_draws)
-    fold_sources = None if folds is None else [OnlineWam(f, steps, latent_step, seed, decode_images,
-                                                         uncertainty_draws) for f in folds.folds]
+    sources = [OnlineWam(w, steps, latent_step, seed, decode_images, uncertainty_draws)
+               for w in ([wam] if folds is None else folds.folds)]
     mine = [s for s in range(writer.num_shards) if s % world == rank]
     pending = [s for s in mine if not writer.is_done(s)]
     todo = pending if max_shards is None else pending[:max_shards]
@@ -196,11 +203,8 @@ def precompute(wam: TinyWAM, dataset, out: str | Path, steps: int = _D.wam_steps
         parts: dict[str, list[np.ndarray]] = {}
         for start in range(rows.start, rows.stop, batch_size):
             samples = [dataset[i] for i in range(start, min(start + batch_size, rows.stop))]
-            if fold_sources is None:
-                prior = source.priors(samples)
-            else:
-                prior = _grouped_priors(fold_sources, [folds.fold_of[int(x["episode_index"])] for x in samples],
-                                        samples)
+            which = [0 if folds is None else folds.fold_of[int(x["episode_index"])] for x in samples]
+            prior = _grouped_priors(sources, which, samples)
             arrays = {"index": [s["index"] for s in samples], "episode_index": [s["episode_index"] for s in samples],
                       "frame_index": [s["frame_index"] for s in samples], "latent": prior.latent,
                       "trajectory": prior.trajectory, "image": prior.image, "uncertainty": prior.uncertainty}
