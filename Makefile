@@ -13,7 +13,7 @@ export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 DEMO_RECIPE ?= $(or $(DEMO_PRESET),default)
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test test-slow install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld pretrained-wam
+.PHONY: demo test test-slow install install-libero gl lint clean pretrained-encoder pretrained-encoder-metaworld pretrained-wam-encoder pretrained-wam pretrained-wam-v3
 
 install: $(STAMP) $(GL_STAMP)
 
@@ -82,21 +82,42 @@ pretrained-encoder-metaworld: install
 	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
 	  export_encoder('$(ENCODER_BUILD_MW)', 'worldpilot/pretrained/metaworld_encoder')"
 
-# The WAM `make demo` steers by (worldpilot/pretrained/tabletop_wam + its encoder tabletop_wam_encoder; docs/wam.md),
-# built from the training pool only (docs/protocol.md): the shipped encoder fine-tuned on 25,000 grounding scenes
-# under the training pool's camera / light / background randomization, then a feature-space WAM post-trained on
-# demonstrations of its own, none of the demo's scenes: 490 clean ones (seed 100) and 980 under the same training-pool
-# randomization (seed 200), the embedded analogue of a WAM's broad data; shipped as float16. Resumable.
+# The WAM `make demo` steers by, v4 (worldpilot/pretrained/tabletop_wam_v4 + its encoder tabletop_wam_encoder;
+# docs/wam.md), built from the training pool only (docs/protocol.md): the shipped encoder fine-tuned on 25,000 grounding
+# scenes under the training pool's camera / light / background randomization, then a world-action WAM (its trajectory
+# is inverse dynamics on its own predicted future) trained on the demo's own 490 demonstrations (seed 0) and a
+# 980-episode action-free corpus under the same training-pool randomization (seed 200), and two cross-fit fold WAMs
+# (each without one half of the demonstrations: the demo's training priors come from the fold that never saw the
+# episode); 98 held-out episodes (seed 300) for its report; shipped as float16. Resumable.
 WAM_BUILD ?= runs/pretrained-wam
-pretrained-wam: install
+WAM_V4 = worldpilot/pretrained/tabletop_wam_v4
+pretrained-wam-encoder: install
 	$(VENV)/bin/worldpilot pretrain-encoder --out $(WAM_BUILD)/encoder --randomize visual --init worldpilot/pretrained/tabletop_encoder \
 	  --scenes 25000 --steps 1000 --lr 5e-4 --seed 3 --threads 2
 	$(PY) -c "from worldpilot.train.pretrain_encoder import export_encoder; \
 	  export_encoder('$(WAM_BUILD)/encoder', 'worldpilot/pretrained/tabletop_wam_encoder')"
+
+pretrained-wam: pretrained-wam-encoder
+	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 490 --out $(WAM_BUILD)/v4-demos --seed 0 --kick 0.5 --workers 2
+	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 980 --out $(WAM_BUILD)/v4-corpus --seed 200 --kick 0.5 \
+	  --randomize visual --workers 2
+	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 98 --out $(WAM_BUILD)/v4-heldout --seed 300 --kick 0.5 --workers 2
+	$(VENV)/bin/worldpilot train-wam --kind feature --trajectory inverse --cross-fit 2 --data $(WAM_BUILD)/v4-demos \
+	  --pretrain-data $(WAM_BUILD)/v4-corpus --eval-data $(WAM_BUILD)/v4-heldout --out $(WAM_BUILD)/v4 \
+	  --encoder worldpilot/pretrained/tabletop_wam_encoder --seed 0 --threads 2 $(if $(wildcard $(WAM_BUILD)/v4/wam.json),--resume)
+	$(PY) -c "from worldpilot.train.feature_wam import export_wam, export_cross_fit; \
+	  export_wam('$(WAM_BUILD)/v4', '$(WAM_V4)', encoder_ref='tabletop_wam_encoder'); \
+	  export_cross_fit('$(WAM_BUILD)/v4', '$(WAM_V4)', encoder_ref='tabletop_wam_encoder')"
+
+# v3 (worldpilot/pretrained/tabletop_wam), the WAM the demo steered by until 2026-12-25 and the one the earlier
+# figures in docs/ were measured with: a feature-space WAM whose trajectory comes from a separate baseline-preset
+# policy, post-trained on demonstrations of its own, none of the demo's scenes: 490 clean ones (seed 100) and 980
+# under the training-pool randomization (seed 200); 98 of the demo's own demonstrations (seed 0), which it never
+# sees, for its held-out trajectory error in report.json. Resumable.
+pretrained-wam-v3: pretrained-wam-encoder
 	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 490 --out $(WAM_BUILD)/demos --seed 100 --kick 0.5 --workers 2
 	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 980 --out $(WAM_BUILD)/demos-rand --seed 200 --kick 0.5 \
 	  --randomize visual --workers 2
-	@# 98 of the demo's own demonstrations (seed 0), which the WAM never sees: its held-out trajectory error in report.json
 	$(VENV)/bin/worldpilot collect --suite tabletop --episodes 98 --out $(WAM_BUILD)/heldout --seed 0 --kick 0.5 --workers 2
 	$(VENV)/bin/worldpilot train-wam --kind feature --data $(WAM_BUILD)/demos --extra-data $(WAM_BUILD)/demos-rand \
 	  --out $(WAM_BUILD)/wam --encoder worldpilot/pretrained/tabletop_wam_encoder --action-steps 7000 --seed 0 --threads 1 \

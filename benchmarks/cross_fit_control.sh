@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 DEMO=${1:-runs/demo-v4-xfit}
 OUT=${2:-runs/xfit-control}
 WP=.venv/bin/worldpilot
-WAM=worldpilot/pretrained/tabletop_wam
+WAM=worldpilot/pretrained/tabletop_wam_v4
 mkdir -p "$OUT"
 stage() { echo "[$(date -u +%H:%M:%S)] $*"; }
 if [ ! -f "$OUT/priors.done" ]; then

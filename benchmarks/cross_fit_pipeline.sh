@@ -6,10 +6,9 @@
 #    demonstrations (seed 0) and the 980-episode action-free corpus (seed 200, `--randomize visual`);
 # 2. `train-wam --trajectory inverse --cross-fit 2 --resume` on the shipped WAM v4 (copied into BUILD/wam: the
 #    WAM itself is kept bit for bit, only its two fold WAMs are trained, each on the demonstrations of the other
-#    fold plus the whole corpus); their float16 export put beside it in worldpilot/pretrained/tabletop_wam_v4 (the WAM's own files untouched), committed at once
-#    (COMMIT=0 to skip), and copied over worldpilot/pretrained/tabletop_wam, the WAM `make demo` steers by. Run it
-#    in a worktree (`git worktree add ../wt HEAD`) or restore v3 afterwards
-#    (`git checkout worldpilot/pretrained/tabletop_wam`);
+#    fold plus the whole corpus); their float16 export put beside it in worldpilot/pretrained/tabletop_wam_v4, the
+#    WAM `make demo` steers by (the WAM's own files untouched), committed at once (COMMIT=0 to skip). Before
+#    2026-12-25 the demo steered by v3 and this step also copied v4 over worldpilot/pretrained/tabletop_wam;
 # 3. `make demo` on it: its `precompute` finds the folds (the demo's demonstrations are the dataset they were fitted
 #    on: same fingerprint) and gives each episode the priors of the fold WAM that never saw it; evaluation runs the
 #    WAM itself, online, as before. Then benchmarks/fair_fight.py's arms.
@@ -38,8 +37,6 @@ if [ ! -f "$BUILD/wam.exported" ]; then
   $PY -c "from worldpilot.train.feature_wam import export_cross_fit; \
 export_cross_fit('$BUILD/wam', '$V4', encoder_ref='tabletop_wam_encoder')"
   git diff --quiet -- "$V4/model.safetensors" "$V4/wam.json" || { echo "the WAM v4 itself changed"; exit 1; }
-  rm -rf worldpilot/pretrained/tabletop_wam
-  cp -r "$V4" worldpilot/pretrained/tabletop_wam
   touch "$BUILD/wam.exported"
   mkdir -p results/cross-fit-demo/wam
   cp "$BUILD/wam/report.json" "$BUILD/wam/cross_fit.json" results/cross-fit-demo/wam/

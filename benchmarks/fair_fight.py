@@ -41,7 +41,7 @@ from pathlib import Path
 from worldpilot.eval.compare import load_eval
 from worldpilot.eval.report import format_diff, paired_difference
 from worldpilot.experiments.demo import preset_for
-from worldpilot.experiments.recipe import PRETRAINED, eval_command, train_command
+from worldpilot.experiments.recipe import PRETRAINED, PRETRAINED_WAMS, eval_command, train_command
 from worldpilot.experiments.stages import Stages
 
 AXES = ("camera", "robot", "language", "light", "background", "noise", "layout")
@@ -124,10 +124,14 @@ def main() -> int:
     args = p.parse_args()
     out = args.out or args.demo / "fair-fight"
     demo, pr = args.demo, preset_for("tabletop", args.preset)
-    # the WAM the demo steered by: its stage marker holds the mode (shipped, or trained in the demo)
+    # the WAM the demo steered by: its stage marker holds the mode (shipped, or trained in the demo), its prior
+    # cache's manifest the WAM itself (a demo made before the shipped default changed names the one it used)
     stamp_file = demo / ".stages" / "wam+train+eval.json"
     stamp = json.loads(stamp_file.read_text())["settings"] if stamp_file.exists() else {}
-    wam = PRETRAINED / "tabletop_wam" if stamp.get("wam", "shipped") == "shipped" else demo / "wam"
+    wam = PRETRAINED_WAMS["tabletop"] if stamp.get("wam", "shipped") == "shipped" else demo / "wam"
+    manifest = demo / "priors" / "manifest.json"
+    if manifest.exists() and Path(json.loads(manifest.read_text()).get("wam", "")).is_dir():
+        wam = Path(json.loads(manifest.read_text())["wam"])
     world_action = (wam / "wam.json").exists() and \
         json.loads((wam / "wam.json").read_text())["config"].get("trajectory", "policy") == "inverse"
     # the WAM's own action data beyond the demo's: none for a world-action WAM (its actions were the demo's)

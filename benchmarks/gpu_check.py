@@ -232,7 +232,7 @@ def step_wam(ctx: dict) -> dict:
     from worldpilot.wam.tiny_wam import load_wam
 
     dev = "cpu" if ctx["dry"] else "cuda"
-    wam = load_wam(REPO / "worldpilot" / "pretrained" / "tabletop_wam", device=dev)
+    wam = load_wam(REPO / "worldpilot" / "pretrained" / "tabletop_wam_v4", device=dev)
     c = wam.cfg
     g = torch.Generator().manual_seed(0)
     obs = Observation(torch.randint(0, 256, (1, c.num_views, c.image_size, c.image_size, 3), dtype=torch.uint8,

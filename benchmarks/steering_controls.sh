@@ -12,7 +12,7 @@
 #   [LANES="1 2 3 4 5 6 7"] [DROP=1] [VIEW_SWAP=P] bash benchmarks/steering_controls.sh [DEMO_DIR=runs/demo] [OUT=runs/controls] [EPISODES=10]
 set -euo pipefail
 DEMO=${1:-runs/demo}; OUT=${2:-runs/controls}; EP=${3:-10}
-WP=".venv/bin/worldpilot"; WAM=worldpilot/pretrained/tabletop_wam; D=$DEMO/data/demos
+WP=".venv/bin/worldpilot"; WAM=${WAM:-worldpilot/pretrained/tabletop_wam_v4}; D=$DEMO/data/demos
 export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$OUT"
 train() {  # NAME PRIORS WAM [more train flags]

@@ -1,7 +1,7 @@
 """The WAM's trajectory error online: on the states a closed-loop rollout visits, against the scripted expert's own
 next actions from the same state (the lookahead `eval --oracle-prior` uses), per perturbation axis.
 
-    python benchmarks/wam_online_error.py --wam worldpilot/pretrained/tabletop_wam --episodes 3 \
+    python benchmarks/wam_online_error.py --wam worldpilot/pretrained/tabletop_wam_v4 --episodes 3 \
         --axes id,camera,light,background [--driver wam|expert]
 
 The rollout is driven by the WAM's own chunk (`--driver wam`, replanning every 2 actions as the demo's evaluation:
@@ -69,7 +69,7 @@ def run_axis(wam, axis: str, levels: list[int], episodes: int, driver: str, repl
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--wam", default="worldpilot/pretrained/tabletop_wam")
+    p.add_argument("--wam", default="worldpilot/pretrained/tabletop_wam_v4")
     p.add_argument("--episodes", type=int, default=2, help="per task and level")
     p.add_argument("--axes", default="id,camera,light,background")
     p.add_argument("--levels", default="1,3,5", help="levels of the perturbed axes")

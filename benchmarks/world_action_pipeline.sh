@@ -6,9 +6,9 @@
 #    (seed 200; its actions are never read) and 98 held-out episodes (seed 300) for the report;
 # 2. `train-wam --trajectory inverse` on them: one model that predicts the encoder's world tokens ahead and the
 #    trajectory as inverse dynamics on that prediction, on the shipped WAM encoder (pretrained on training-pool
-#    grounding scenes only); exported (float16) over worldpilot/pretrained/tabletop_wam, the WAM `make demo` steers
-#    by, and copied to tabletop_wam_v4, which is committed at once (COMMIT=0 to skip). Run it in a worktree
-#    (`git worktree add ../wt HEAD`) or restore v3 afterwards (`git checkout worldpilot/pretrained/tabletop_wam`);
+#    grounding scenes only); exported (float16) over worldpilot/pretrained/tabletop_wam_v4, the WAM `make demo`
+#    steers by, which is committed at once (COMMIT=0 to skip); `make pretrained-wam` builds the same WAM and its
+#    cross-fit folds (benchmarks/cross_fit_pipeline.sh adds the folds to the shipped one);
 # 3. `make demo` on it and benchmarks/fair_fight.py's arms (matched: the demo's demonstrations through the WAM's
 #    encoder, since the WAM's actions were the demo's).
 # Each stage leaves a marker and is skipped when rerun, so a crash loses only the stage it was in.
@@ -30,9 +30,7 @@ if [ ! -f "$BUILD/wam.exported" ]; then
     --out "$BUILD/wam" --encoder worldpilot/pretrained/tabletop_wam_encoder --seed 0 --threads 2 \
     --eval-data "$BUILD/heldout" --no-progress
   $PY -c "from worldpilot.train.feature_wam import export_wam; \
-export_wam('$BUILD/wam', 'worldpilot/pretrained/tabletop_wam', encoder_ref='tabletop_wam_encoder')"
-  rm -rf worldpilot/pretrained/tabletop_wam_v4
-  cp -r worldpilot/pretrained/tabletop_wam worldpilot/pretrained/tabletop_wam_v4
+export_wam('$BUILD/wam', 'worldpilot/pretrained/tabletop_wam_v4', encoder_ref='tabletop_wam_encoder')"
   touch "$BUILD/wam.exported"
   mkdir -p results/world-action-demo/wam
   cp "$BUILD/wam/report.json" results/world-action-demo/wam/report.json

@@ -23,7 +23,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     # the shipped feature WAM steers (no WAM trained, no corpus collected in the demo); its priors cached here
     assert (out / "priors").is_dir() and not (out / "wam").exists() and not (out / "data" / "corpus").exists()
     manifest = json.loads((out / "priors" / "manifest.json").read_text())
-    assert manifest["wam_kind"] == "feature" and manifest["wam"].endswith("pretrained/tabletop_wam")
+    assert manifest["wam_kind"] == "feature" and manifest["wam"].endswith("pretrained/tabletop_wam_v4")
     # the learning curve: 2 snapshots per policy (steps 15, 30), each evaluated unperturbed, plotted
     curve = json.loads((out / "curve.json").read_text())
     assert sorted(curve) == ["baseline", "full"]

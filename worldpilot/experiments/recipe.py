@@ -13,9 +13,15 @@ from pathlib import Path
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 # the shipped encoder (encoder.json + encoder.safetensors), made by `make pretrained-encoder`
 PRETRAINED_ENCODER = PRETRAINED / "tabletop_encoder"
-# the shipped feature WAM (wam.json + model.safetensors; its encoder in tabletop_wam_encoder), `make pretrained-wam`:
-# post-trained on demonstrations of its own (seed 100), so every demo frame is one it never saw (docs/wam.md)
-PRETRAINED_WAMS = {"tabletop": PRETRAINED / "tabletop_wam"}
+# the shipped feature WAM the demo and the study steer by (wam.json + model.safetensors; its encoder in
+# tabletop_wam_encoder), `make pretrained-wam`: the world-action WAM v4, whose trajectory is inverse dynamics on its
+# own predicted future, trained on the demo's 490 demonstrations (seed 0) plus a 980-episode action-free corpus from
+# the training pool, with two cross-fit fold WAMs in cross_fit/ that give each of those demonstrations priors from a
+# model that never saw it (`precompute` finds them; docs/wam.md, "Cross-fitting")
+PRETRAINED_WAMS = {"tabletop": PRETRAINED / "tabletop_wam_v4"}
+# v3, the WAM the demo steered by until 2026-12-25 (its trajectory from a separate baseline-preset policy, trained
+# on demonstrations of its own, seed 100): the README's and docs' earlier figures were measured with it
+PRETRAINED_WAM_V3 = PRETRAINED / "tabletop_wam"
 # per suite (Metaworld's: `make pretrained-encoder-metaworld`, docs/metaworld.md)
 PRETRAINED_ENCODERS = {"tabletop": PRETRAINED_ENCODER, "metaworld": PRETRAINED / "metaworld_encoder"}
 # the evaluation's episode cap per suite, where the demo and the study stop episodes (the tabletop: each task's own).

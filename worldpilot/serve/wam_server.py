@@ -1,7 +1,7 @@
 """`worldpilot serve-wam`: a WAM behind a websocket + msgpack server, so a policy in another process (eval's
 workers, `worldpilot serve`, `precompute`, `train --online-wam`) steers by it with `--wam ws://HOST:PORT`.
 
-    worldpilot serve-wam --wam worldpilot/pretrained/tabletop_wam --port 8100
+    worldpilot serve-wam --wam worldpilot/pretrained/tabletop_wam_v4 --port 8100
     worldpilot eval --checkpoint RUN --wam ws://127.0.0.1:8100 --out EVAL
 
 The protocol (handshake, requests, replies) is in worldpilot/wam/remote.py, the client's side. Requests run one at
