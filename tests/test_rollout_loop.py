@@ -11,7 +11,8 @@ the same digests; each is the sha256 of an episode's (or a frame stream's) array
   envs): at every frame it hands out, the task, the instruction, the state and the agentview render, then every
   (executed, clean) action the experts returned;
 - the tabletop grounding set's expert frames (`grounding._trajectory_scenes`), the same way;
-- `expert_steps`: the state at every step it yields, then the experts' (executed, clean) actions.
+- `expert_steps`: the state at every step it yields, then the experts' (executed, clean) actions;
+- the oracle's `expert_lookahead`: its 8 clean actions from each of an episode's first 30 states.
 
 So the same episodes, frames, actions, success flags and noise draws (the executed actions carry them) come out.
 """
@@ -79,6 +80,21 @@ def _frames_digest(frames, log: list) -> str:
     return d.hex()
 
 
+def _lookahead_digest(env) -> str:
+    """The oracle's lookahead (8 clean steps) from each of an episode's first 30 states."""
+    from worldpilot.sim.tabletop.expert import make_expert
+    from worldpilot.sim.tabletop.oracle import expert_lookahead
+
+    env.reset(seed=7)
+    ex, d = make_expert(env, noise=0.2, seed=7), _Digest()
+    for _ in range(30):
+        d.add(expert_lookahead(env, ex, 8))
+        executed, clean = ex.act_pair()
+        d.add(executed, clean)
+        env._advance(executed)
+    return d.hex()
+
+
 def fingerprints() -> dict[str, str]:
     import torch
 
@@ -130,6 +146,8 @@ def fingerprints() -> dict[str, str]:
         for executed, clean in log:
             d.add(np.asarray(executed), np.asarray(clean))
         out["expert_steps/pick_place"] = d.hex()
+        log.clear()
+        out["oracle/lookahead"] = _lookahead_digest(envs["open_drawer"])
     finally:
         ScriptedExpert.act_pair = real
         for e in [*envs.values(), *mw.values()]:
