@@ -1,5 +1,6 @@
 """One rollout loop (issue 46, item 3): every caller that steps a sim env with an expert goes through
-`worldpilot.sim.rollout.Rollout`, and the refactor that made them do so changed nothing.
+`worldpilot.sim.rollout.Rollout` (every control step it takes runs in the loop's frame), and the refactor that
+made them do so changed nothing.
 
 The fingerprints in tests/data/rollout_fingerprints.json were recorded with the code *before* the refactor, at
 commit 3a0b3cdcad62dee5cbf7311138e5123cea2baa50 (`python tests/test_rollout_loop.py --record`), two runs giving
@@ -165,6 +166,53 @@ def test_every_caller_gives_what_it_gave_before_the_refactor(recomputed):
     assert recomputed.keys() == recorded.keys()
     diff = [k for k in recorded if recomputed[k] != recorded[k]]
     assert not diff, f"changed by the refactor: {diff}"
+
+
+def _in_the_loop() -> bool:
+    """Whether the caller runs inside `Rollout.__iter__` (its generator frame is on the stack)."""
+    from worldpilot.sim.rollout import Rollout
+
+    f = sys._getframe(1)
+    while f is not None and f.f_code is not Rollout.__iter__.__code__:
+        f = f.f_back
+    return f is not None
+
+
+def test_every_caller_steps_the_env_through_the_one_loop(monkeypatch):
+    """Every control step the callers take (`_advance`, which `env.step` runs too) comes from the loop's frame."""
+    from worldpilot.sim import collect, grounding, shards
+    from worldpilot.sim.metaworld import MetaworldEnv
+    from worldpilot.sim.tabletop import TabletopEnv, expert_steps, make_expert
+    from worldpilot.sim.tabletop.oracle import expert_lookahead
+
+    steps = {True: 0, False: 0}
+    for cls in (TabletopEnv, MetaworldEnv):
+        def counted(self, action, _real=cls._advance):
+            steps[_in_the_loop()] += 1
+            return _real(self, action)
+
+        monkeypatch.setattr(cls, "_advance", counted)
+
+    def check(what, run) -> None:
+        steps[True] = steps[False] = 0
+        run()
+        assert steps[True] > 0 and steps[False] == 0, f"{what}: {steps[False]} steps outside the loop"
+
+    check("collect.rollout", lambda: collect.rollout("push", 3, SIZE, None, 0.2, kick=0.5))
+    check("collect.rollout (metaworld)", lambda: collect.rollout("reach-v3", 3, SIZE, None, 0.2, suite="metaworld"))
+    envs = {t: TabletopEnv(t, image_size=SIZE) for t in ("push", "stack")}
+    try:
+        check("expert_frames", lambda: list(shards.expert_frames(envs, 8, 0, 0, make_expert, lambda d, e: "push")))
+        check("tabletop grounding", lambda: list(grounding._trajectory_scenes(envs, ["stack", "push"], 8, 0, 0)))
+        check("expert_steps", lambda: list(expert_steps(envs["push"], 1, 0.2)))
+        envs["stack"].reset(seed=2)
+        check("expert_lookahead", lambda: expert_lookahead(envs["stack"], make_expert(envs["stack"]), 6))
+        steps[False] = 0
+        envs["stack"].step(make_expert(envs["stack"]).act())  # the check sees a step taken elsewhere
+        assert steps[False] == 1
+    finally:
+        for e in envs.values():
+            e.close()
 
 
 if __name__ == "__main__":

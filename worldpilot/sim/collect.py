@@ -29,6 +29,7 @@ from worldpilot.errors import UserError
 from worldpilot.fileio import write_json
 from worldpilot.settings import add_fields, from_args, setting
 from worldpilot.sim.libero.plus import PLUS_GROUP, PlusSelection
+from worldpilot.sim.rollout import start_expert
 from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 CONFIG_FILE = "meta/worldpilot_collect.json"  # LeRobot ignores extra files in meta/
@@ -94,8 +95,8 @@ _ENVS: dict = {}  # per process: (suite, task, image_size, randomize) -> env, so
 
 def rollout(task, seed: int, image_size: int, randomize: str | None, noise: float, kick: float = _D.kick,
             suite: str = _D.suite) -> dict:
-    """One expert episode: observations and clean actions per step, and whether it succeeded. `task`: a task name, or
-    a LIBERO-Plus `Instance` (its task's scene under the instance's condition)."""
+    """One expert episode (sim/rollout.py's loop, rendered): observations and clean actions per step, and whether it
+    succeeded. `task`: a task name, or a LIBERO-Plus `Instance` (its task's scene under the instance's condition)."""
     s = get_suite(suite)
     instance, task = (task, task.task) if not isinstance(task, str) else (None, task)
     key = (suite, task, image_size, randomize)
@@ -104,23 +105,12 @@ def rollout(task, seed: int, image_size: int, randomize: str | None, noise: floa
     env = _ENVS[key]
     if instance is not None:
         env.set_perturbation(instance)
-    obs, info = env.reset(seed=seed)
-    expert = s.make_expert(env, noise=noise, seed=seed, **({"kick": kick} if kick else {}))  # kicks: tabletop only
-    expert.reset()
-    instruction = obs["instruction"]
-    frames: dict[str, list] = {"agentview": [], "wrist": [], "state": [], "action": []}
-    success = False
-    for _ in range(env.max_steps):
-        executed, clean = expert.act_pair(obs)
-        for k in ("agentview", "wrist", "state"):
-            frames[k].append(obs[k])
-        frames["action"].append(clean)
-        obs, _, terminated, truncated, info = env.step(executed)
-        if terminated or truncated:
-            break
-    success = bool(info["success"])
-    out = {k: np.stack(v) for k, v in frames.items()}
-    return {**out, "instruction": instruction, "success": success, "task": task, "seed": seed,
+    episode = start_expert(env, s.make_expert, seed, noise, **({"kick": kick} if kick else {}))  # kicks: tabletop only
+    instruction = episode.obs["instruction"]
+    steps = episode.run()  # every step's observation and the clean action taken from it
+    out = {k: np.stack([st.obs[k] for st in steps]) for k in ("agentview", "wrist", "state")}
+    return {**out, "action": np.stack([st.clean for st in steps]), "instruction": instruction,
+            "success": episode.success, "task": task, "seed": seed,
             **({"instance": instance.name} if instance is not None else {})}
 
 

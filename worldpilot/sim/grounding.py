@@ -50,6 +50,7 @@ from worldpilot.sim.shards import (  # noqa: F401 (the shard constants, re-expor
     TRAJ_SHARE,
     ShardKinds,
     build_shard,
+    expert_frames,
 )
 
 GOAL_TASKS = ("pick_place", "place_in_container", "stack", "drawer_place")
@@ -192,19 +193,9 @@ def _hold(env, name: str, yaw: float) -> None:
 
 def _trajectory_scenes(envs: dict, tasks: list[str], n: int, seed: int, index: int):
     """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes, n in all, tasks in turn."""
-    from worldpilot.sim.tabletop import expert_steps
+    from worldpilot.sim.tabletop.expert import make_expert
 
-    done, e = 0, 0
-    while done < n:
-        task = tasks[e % len(tasks)]
-        ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
-        for t in expert_steps(envs[task], ep_seed, TRAJ_NOISE):
-            if t % TRAJ_EVERY == 0:
-                yield task, envs[task]
-                done += 1
-                if done == n:
-                    return
-        e += 1
+    return expert_frames(envs, n, seed, index, make_expert, lambda done, e: tasks[e % len(tasks)])
 
 
 def make_shard(index: int, n: int, seed: int, image_size: int, grid: int, tasks: list[str],

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from worldpilot.sim.rollout import start_expert
+
 SEED_BASE = 10**9  # scene seeds start here, far from those of `collect` and `eval`
 SHARD = 2000  # scenes per shard
 GEOMETRY_DIM = 14  # [target - tcp (3), goal - tcp (3), sin 4θ, cos 4θ, target (3), goal (3)]
@@ -74,22 +76,16 @@ def expert_frames(envs, n: int, seed: int, index: int, make_expert: Callable, ta
                   finished: Callable = lambda env: False):
     """Yield (task, env) at every TRAJ_EVERY-th step of noisy expert episodes (physics only between the frames), n
     in all: episode e of the shard runs task `task_of(frames_so_far, e)` from seed SEED_BASE + 5e8 + ...; an
-    episode ends when the env says so or `finished(env)`."""
+    episode ends when the env says so or `finished(env)` (sim/rollout.py's loop, physics only)."""
     done, e = 0, 0
     while done < n:
         task = task_of(done, e)
         env = envs[task]
         ep_seed = SEED_BASE + 5 * 10**8 + seed * 10**7 + index * 10**4 + e
-        env.reset(seed=ep_seed)
-        expert = make_expert(env, noise=TRAJ_NOISE, seed=ep_seed)
-        expert.reset()
-        for t in range(env.max_steps):
-            if t % TRAJ_EVERY == 0:
+        for step in start_expert(env, make_expert, ep_seed, TRAJ_NOISE, render=False, until=finished):
+            if step.t % TRAJ_EVERY == 0:
                 yield task, env
                 done += 1
                 if done == n:
                     return
-            executed, _ = expert.act_pair()
-            if env._advance(executed) or finished(env):
-                break
         e += 1

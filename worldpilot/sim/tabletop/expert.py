@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from worldpilot.sim.rollout import start_expert
 from worldpilot.sim.tabletop import scene as S
 from worldpilot.sim.tabletop.env import POS_SCALE, YAW_LIMIT, YAW_SCALE, TabletopEnv
 from worldpilot.sim.tabletop.tasks import PUSH_TRAVEL, SUCCESS
@@ -163,14 +164,9 @@ def make_expert(env: TabletopEnv, noise: float = 0.0, seed: int = 0, retries: in
 def expert_steps(env: TabletopEnv, seed: int, noise: float = 0.0):
     """Reset `env` with `seed` and run its expert without rendering (the executed actions carry `noise`, seeded
     as `collect` seeds them); yields the step index before each action, in the state the action is taken from,
-    and ends with the episode (success or the step limit)."""
-    env.reset(seed=seed)
-    expert = make_expert(env, noise=noise, seed=seed)  # privileged: it needs no rendered observation
-    for t in range(env.max_steps):
-        yield t
-        executed, _ = expert.act_pair()
-        if env._advance(executed):  # success ends the episode (as `env.step`'s terminated)
-            return
+    and ends with the episode (success or the step limit). sim/rollout.py's loop, physics only."""
+    for step in start_expert(env, make_expert, seed, noise, render=False):  # privileged: no rendered observation
+        yield step.t
 
 
 def _xy_z(xy_fn: Callable[[], np.ndarray], z: float) -> Callable[[], np.ndarray]:

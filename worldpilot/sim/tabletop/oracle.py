@@ -14,6 +14,8 @@ import copy
 
 import numpy as np
 
+from worldpilot.sim.rollout import CleanActor, Rollout
+
 _ENV_FIELDS = ("_target", "_yaw_target", "_grip", "_t")
 _EXPERT_FIELDS = ("_i", "_n", "_hold", "_retries", "_kick_left", "_kicks", "_kick_xy", "_err", "phases",
                   "last_executed")  # (its `_episode` is compared by identity: kept as it is, never copied)
@@ -32,13 +34,8 @@ def expert_lookahead(env, expert, k: int) -> np.ndarray:
         expert.reset()
     saved_expert = {f: copy.copy(getattr(expert, f)) for f in _EXPERT_FIELDS}
     rng_state = copy.deepcopy(expert._rng.bit_generator.state)
-    out = []
-    try:
-        for _ in range(k):
-            a = expert.act()  # the clean action (collect records the same)
-            out.append(np.asarray(a, np.float32))
-            if env._advance(a):
-                break
+    try:  # the clean action, executed (collect records the same); sim/rollout.py's loop, physics only
+        steps = Rollout(env, CleanActor(expert), max_steps=k).run()
     finally:
         env.data = d
         for f, v in saved_env.items():
@@ -46,6 +43,7 @@ def expert_lookahead(env, expert, k: int) -> np.ndarray:
         for f, v in saved_expert.items():
             setattr(expert, f, v)
         expert._rng.bit_generator.state = rng_state
+    out = [np.asarray(step.clean, np.float32) for step in steps]
     while len(out) < k:
         out.append(out[-1])
     return np.stack(out)
