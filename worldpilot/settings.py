@@ -5,7 +5,9 @@ A field made with `setting(default, help, ...)` carries its flag (`--<name with 
 (`nargs=`), is required, or is a positional argument (`positional=True`).
 `add_fields(parser, cls, nested)` adds every such field of `cls` as a flag (the fields of a nested dataclass too, in an
 argument group when one is named), and `from_args(args, cls, nested)` builds `cls` back from the parsed flags, so a
-command's settings are its config dataclass and nothing else. Every command's are (docs/design.md §5 lists them):
+command's settings are its config dataclass and nothing else; `to_argv(obj)` writes a settings object back as the
+command line its parser reads as `obj` (`build(cls, **fields)` makes one from field names), so that a command run
+by another (the demo's, the study's) is a settings object too, never a string of flags. Every command's are (docs/design.md §5 lists them):
 `train` (train/run_config.py), `train-wam` (train/wam_command.py), `pretrain-encoder` (train/pretrain_encoder.py),
 `precompute` (wam/precompute.py), `eval` (eval/suite.py), `compare` (eval/compare.py), `serve` (serve/server.py),
 `serve-wam` (serve/wam_server.py), `collect` (sim/collect.py), `grounding-set` (sim/grounding.py), `wam-control`
@@ -96,6 +98,7 @@ def add_fields(p: argparse.ArgumentParser, cls, nested: dict | None = None) -> N
     """Every field of dataclass `cls` as a flag, in field order; `nested` maps a field holding a dataclass to that
     class, or to (class, group title) for its flags to be listed under a heading of their own."""
     nested = nested or {}
+    p.settings_class, p.settings_nested = cls, nested  # the command's settings (`command_settings`)
     for f in dataclasses.fields(cls):
         if f.name in nested:
             sub, title = _nested(nested[f.name])
@@ -104,6 +107,17 @@ def add_fields(p: argparse.ArgumentParser, cls, nested: dict | None = None) -> N
                 _add(group, g, f"{sub.__qualname__}.{g.name}")
         elif _is_flag(f):
             _add(p, f, f"{cls.__qualname__}.{f.name}")
+
+
+def command_settings(module: str):
+    """The settings dataclass of the command whose module is `module` (worldpilot.cli.COMMANDS): the class its
+    `add_arguments` gives `add_fields`. The module is imported by name, as the command line imports it, so that the
+    demo and the study build the settings of `train`'s commands without importing train/ (docs/design.md §7)."""
+    import importlib
+
+    p = argparse.ArgumentParser()
+    importlib.import_module(module).add_arguments(p)
+    return p.settings_class
 
 
 def _nested(entry) -> tuple:
@@ -141,6 +155,118 @@ def _value(args, f: dataclasses.Field):
     if f.metadata.get("repeat"):
         return tuple(v or ())
     return tuple(v) if f.metadata.get("nargs") is not None and v is not None else v
+
+
+def build(cls, **values):
+    """A `cls` from field names and values, a nested dataclass's fields named as their own (TrainRun's
+    `lead_weight=8` sets `model.lead_weight`, as `--lead-weight 8` does), the others at their defaults: a command's
+    settings written the way its command line names them. A name that is no flag of `cls` is an error."""
+    left = dict(values)
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if _is_flag(f):
+            if f.name in left:
+                kw[f.name] = left.pop(f.name)
+        elif isinstance(f.default_factory, type) and dataclasses.is_dataclass(f.default_factory):
+            sub = f.default_factory
+            mine = {g.name: left.pop(g.name) for g in _flags(sub) if g.name in left}
+            if mine:
+                kw[f.name] = build(sub, **mine)
+    if left:
+        raise TypeError(f"{cls.__qualname__}: no setting named {sorted(left)}")
+    return cls(**kw)
+
+
+def to_argv(obj, *, first=(), defaults: bool = False) -> list[str]:
+    """The command line that `obj`'s command parses back to `obj` (`add_fields(parser, type(obj), nested)`, then
+    `from_args`): its positional arguments, then every flag field, a nested dataclass's at its place, whose value is
+    not its default (with `defaults`: every one). `first`: fields by name (a nested dataclass's too) written ahead
+    of the others, in this order, and written even at their default: a caller keeps the order its recorded command
+    lines had (the study's cells resume only under the same commands).
+
+    Each value is written as its flag reads it: a switch as the flag alone where it differs from the parser's
+    default (never otherwise: argparse has no spelling for it), a repeated flag once per value, `nargs` values one
+    word each, a tuple joined by "," (or "/", whichever the field's `kind` reads back as the same tuple), anything
+    else by str(). None is "not given": never written. A former spelling (`was=`) never is either. A value the
+    parser cannot read back (a plain field off its default, a tuple no separator rebuilds) raises ValueError."""
+    leaves = _leaves(obj)
+    unknown = [n for n in first if n not in leaves]
+    if unknown:
+        raise ValueError(f"{type(obj).__qualname__}: no setting named {unknown}")
+    positional, flags = [], []
+    for name in [*first, *(n for n in leaves if n not in first)]:
+        f, v = leaves[name]
+        if f.metadata.get("positional"):
+            continue
+        if name in first or defaults or f.metadata.get("required") or not _same(v, f.default):
+            flags += _words(f, v)
+    for f, v in leaves.values():  # in field order, ahead of the flags
+        if f.metadata.get("positional") and v is not None:
+            positional += _words(f, v)
+    return positional + flags
+
+
+def _leaves(obj, into: dict | None = None) -> dict:
+    """Field name -> (field, value) of every flag field of `obj` and of the dataclasses it nests, in parser order."""
+    into = {} if into is None else into
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if _is_flag(f):
+            if f.name in into:
+                raise ValueError(f"{type(obj).__qualname__}: two settings named {f.name!r}")
+            into[f.name] = (f, v)
+        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
+            _leaves(v, into)
+        elif f.default is not dataclasses.MISSING and not _same(v, f.default):
+            raise ValueError(f"{type(obj).__qualname__}.{f.name} = {v!r} is no flag: the command line cannot say it")
+    return into
+
+
+def _same(v, default) -> bool:
+    return v == default or (isinstance(v, (tuple, list)) and isinstance(default, (tuple, list))
+                            and tuple(v) == tuple(default))
+
+
+def _words(f: dataclasses.Field, v) -> list[str]:
+    """A field's value as the words of its command line (none for None, for an empty repeat, for a switch left
+    where the parser leaves it)."""
+    md = f.metadata
+    if v is None:
+        return []
+    if md.get("positional"):
+        return [_text(f, x) for x in v] if md.get("nargs") is not None else [_text(f, v)]
+    flag = flag_of(f)
+    if isinstance(f.default, bool) and not md.get("required"):
+        on = not v if md.get("dest_off") else bool(v)  # whether the flag is given
+        if on:
+            return [flag]
+        if v != f.default:
+            raise ValueError(f"{flag}: {v!r} has no spelling (the flag switches {f.default!r} to {not f.default!r})")
+        return []
+    if md.get("repeat"):
+        return [w for x in v for w in (flag, _text(f, x))]
+    if md.get("nargs") is not None:
+        if not v and md["nargs"] == "+":
+            raise ValueError(f"{flag}: takes one value or more, found none")
+        return [flag, *(_text(f, x) for x in v)]
+    return [flag, _text(f, v)]
+
+
+def _text(f: dataclasses.Field, v) -> str:
+    """One value as the flag's text: str(), a tuple joined by the separator its `kind` reads back."""
+    if not isinstance(v, (tuple, list)):
+        return str(v)
+    kind = f.metadata.get("kind") or (None if f.default is None else type(f.default))
+    if kind in (None, str):  # a comma-separated list the command splits itself (eval's --tasks)
+        return ",".join(str(x) for x in v)
+    for sep in (",", "/"):
+        text = sep.join(str(x) for x in v)
+        try:
+            if kind is not None and tuple(kind(text)) == tuple(v):
+                return text
+        except (ValueError, TypeError, argparse.ArgumentTypeError):
+            pass
+    raise ValueError(f"{flag_of(f)}: no text that {getattr(kind, '__name__', kind)} reads back as {v!r}")
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,9 @@ from worldpilot.experiments.recipe import (
     PRETRAINED_WAMS,
     SUITE_EVAL_MAX_STEPS,
     Recipe,
+    command,
     eval_command,
+    settings_of,
     train_command,
 )
 from worldpilot.experiments.stages import Stages
@@ -156,13 +158,14 @@ def _encoder(st: Stages, pr: Recipe, mode: str, out: Path, seed: int, wam_lane: 
                              f"`make {make}` or run the demo with --encoder-source train")
         return shipped
     enc = out / "encoder"
-    enc_cmd = ["pretrain-encoder", "--suite", suite, "--out", str(enc), "--scenes", str(pr.scenes),
-               "--steps", str(pr.encoder_steps), "--seed", str(seed), "--threads", "1"]
+    enc_run = {"suite": suite, "out": enc, "scenes": pr.scenes, "steps": pr.encoder_steps, "seed": seed,
+               "threads": 1}
+    # steps 0: render the set only, on both cores
     st.run("grounding-set", {"scenes": pr.scenes, "seed": seed},
-           [[*enc_cmd, "--steps", "0", "--workers", "2"]])  # --steps 0: render the set only, on both cores
+           [command("pretrain-encoder", **{**enc_run, "steps": 0, "workers": 2})])
     st.run("encoder+wam+priors", {"scenes": pr.scenes, "encoder_steps": pr.encoder_steps,
                                   "wam_steps": pr.wam_train_steps, "seed": seed},
-           [[*enc_cmd, "--workers", "1"], wam_lane])
+           [command("pretrain-encoder", **enc_run, workers=1), wam_lane])
     return enc
 
 
@@ -190,17 +193,19 @@ def _shipped_wam(suite: str) -> Path:
 EVAL_SHARDS = 2
 
 
-def _eval_cmd(out: Path, name: str, pr: Recipe, wam: Path | None, workers: int, extra: list,
+def _eval_cmd(out: Path, name: str, pr: Recipe, wam: Path | None, workers: int, extra: dict,
               suite: str = "tabletop", shard: int | None = None) -> list[str]:
+    """`eval` of policy `name` with `extra` (eval's settings by field name: episodes, videos, ...), on its shard
+    of the episodes if one is given."""
     cap = pr.eval_max_steps or SUITE_EVAL_MAX_STEPS.get(suite)
-    dest, part = out / "eval" / name, []
+    dest, part = out / "eval" / name, {}
     if shard is not None:
-        dest, part = _shard_dir(out, name, shard), ["--shard", f"{shard}/{EVAL_SHARDS}"]
+        dest, part = _shard_dir(out, name, shard), {"shard": (shard, EVAL_SHARDS)}
     return eval_command(pr, out / "runs" / name, dest, wam=wam, workers=workers, suite=suite,
-                        max_steps=cap, more=[*extra, *part])
+                        max_steps=cap, also={**dict(extra), **part})
 
 
-def _eval_steered(st: Stages, out: Path, pr: Recipe, wam: Path, steered: list[str], evals: list[str], base: dict,
+def _eval_steered(st: Stages, out: Path, pr: Recipe, wam: Path, steered: list[str], evals: dict, base: dict,
                   suite: str) -> None:
     """Each steered policy's eval stage: the second half of its evaluation on both cores, then the halves merged
     (where its lane evaluated the whole, `_halves`, the same evaluation, which finds every episode done)."""
@@ -223,8 +228,8 @@ def _shard_dir(out: Path, name: str, shard: int) -> Path:
 
 
 def _merge_cmd(out: Path, name: str) -> list[str]:
-    return ["eval", "--merge", *(str(_shard_dir(out, name, i)) for i in range(EVAL_SHARDS)),
-            "--out", str(out / "eval" / name)]
+    return command("eval", merge=tuple(_shard_dir(out, name, i) for i in range(EVAL_SHARDS)),
+                   out=out / "eval" / name)
 
 
 def _collect(st: Stages, pr: Recipe, args, demos: Path, corpus: Path, tag: dict, wam_mode: str) -> None:
@@ -232,15 +237,14 @@ def _collect(st: Stages, pr: Recipe, args, demos: Path, corpus: Path, tag: dict,
     tabletop)."""
     kick = pr.kick if args.suite == "tabletop" else 0.0  # the kicks are the tabletop expert's
     # Metaworld's and LIBERO's episodes render every step (~1 s and ~8 s each): on both cores
-    workers = ["--workers", "2"] if args.suite in ("metaworld", "libero") else []
+    workers = {"workers": 2} if args.suite in ("metaworld", "libero") else {}
     st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, "kick": kick, **tag},
-           [["collect", "--suite", args.suite, "--episodes", str(pr.demos), "--out", str(demos),
-             "--seed", str(args.seed), "--kick", str(kick), *workers]])
+           [command("collect", suite=args.suite, episodes=pr.demos, out=demos, seed=args.seed, kick=kick, **workers)])
     if wam_mode == "shipped":  # the shipped WAM was pretrained elsewhere: no corpus to collect
         return
     st.run("collect-corpus", {"episodes": pr.corpus, "seed": args.seed, **tag},
-           [["collect", "--suite", args.suite, "--episodes", str(pr.corpus), "--out", str(corpus), "--randomize",
-             "visual", "--seed", str(args.seed + 1000), *workers]])
+           [command("collect", suite=args.suite, episodes=pr.corpus, out=corpus, randomize="visual",
+                    seed=args.seed + 1000, **workers)])
 
 
 def run(args) -> int:
@@ -259,39 +263,38 @@ def run(args) -> int:
     wam_mode = args.wam_source or pr.wam_source
     if wam_mode == "shipped":
         wam = _shipped_wam(args.suite)
-    axes = _libero_axes(args.suite, args.libero_axes)  # before anything runs
+    axes = _libero_style(args.suite, args.libero_axes)  # before anything runs
     base = {"preset": args.recipe, "seed": args.seed, **pr.record(), "encoder": mode, "wam": wam_mode, **tag,
-            **({"libero_axes": axes[1]} if axes else {})}
+            **axes}
     _collect(st, pr, args, demos, corpus, tag, wam_mode)
-    resume_wam = ["--resume"] if (wam / "train_state").exists() else []
     wam_lane = [] if wam_mode == "shipped" else [
-        ["train-wam", "--kind", "vae", "--data", str(demos), "--pretrain-data", str(corpus), "--out", str(wam),
-         "--steps", str(pr.wam_train_steps), "--seed", str(args.seed), "--threads", "1", *resume_wam]]
-    wam_lane.append(["precompute", "--wam", str(wam), "--data", str(demos), "--out", str(priors)])
+        command("train-wam", kind="vae", data=str(demos), pretrain_data=str(corpus), out=str(wam),
+                steps=pr.wam_train_steps, seed=args.seed, threads=1, resume=(wam / "train_state").exists())]
+    wam_lane.append(command("precompute", wam=str(wam), data=str(demos), out=str(priors)))
     enc = _encoder(st, pr, mode, out, args.seed, wam_lane, args.suite)
     if mode == "train":
         wam_lane = []  # done beside the encoder
 
     def train_cmd(name: str) -> list[str]:
         run_dir = out / "runs" / name
-        resume = ["--resume"] if (run_dir / "state" / "state.json").exists() else []
         steering = {"priors": priors, "wam": wam} if _needs_prior(name) else {}
-        snapshots = ["--snapshot-every", str(max(1, pr.policy_steps // pr.curve_points))] if pr.curve_points else []
+        snapshots = {"snapshot_every": max(1, pr.policy_steps // pr.curve_points)} if pr.curve_points else {}
         return train_command(pr, name, demos, run_dir, args.seed, encoder=enc, **steering,
-                             more=["--save-every", str(max(50, pr.policy_steps // 10)), *snapshots, *resume])
+                             also={"save_every": max(50, pr.policy_steps // 10), **snapshots,
+                                   "resume": (run_dir / "state" / "state.json").exists()})
 
     steered = [n for n in policies if _needs_prior(n)]
     free = [n for n in policies if not _needs_prior(n)]
-    evals = ["--episodes", str(pr.eval_episodes), "--videos", str(pr.videos), *axes]
+    evals = {"episodes": pr.eval_episodes, "videos": pr.videos, **axes}
     lanes = _lanes(out, pr, args.suite, wam, wam_lane, train_cmd, steered, free, evals)
     st.run("wam+train+eval", {**base, "policies": policies}, [ln for ln in lanes if ln])
     st.run("wam-only", {"wam": str(wam)},
-           [["train", "--data", str(demos), "--priors", str(priors), "--wam", str(wam), "--preset", "wam-only",
-             "--out", str(out / "runs" / "wam-only"), "--no-progress"]])
+           [command("train", data=str(demos), priors=str(priors), wam=str(wam), preset="wam-only",
+                    out=str(out / "runs" / "wam-only"), no_progress=True)])
     _eval_steered(st, out, pr, wam, steered, evals, base, args.suite)
     st.run("eval-wam-only", {**base, "policy": "wam-only"},
            [_eval_cmd(out, "wam-only", pr, wam, pr.eval_workers,
-                      ["--axes", "", "--episodes", str(pr.wam_only_episodes), "--videos", "0", *axes], args.suite)])
+                      {"axes": (), "episodes": pr.wam_only_episodes, "videos": 0, **axes}, args.suite)])
 
     if pr.curve_points:
         _curve(st, out, pr, policies, wam, base, args.suite)
@@ -303,16 +306,23 @@ def run(args) -> int:
     return 0
 
 
-def _libero_axes(suite: str, style: str | None) -> list[str]:
-    """The `--libero-axes STYLE` flag the demo's evaluations get (suite libero: the given style or the default)."""
+def _libero_style(suite: str, style: str | None) -> dict:
+    """The `libero_axes` setting the demo's evaluations get (suite libero: the given style or the default)."""
     from worldpilot.sim.libero.axes import style_for
 
     style = style_for(suite, style, "demo: --libero-axes")
-    return [] if style is None else ["--libero-axes", style]
+    return {} if style is None else {"libero_axes": style}
+
+
+def _libero_axes(suite: str, style: str | None) -> list[str]:
+    """... as the words of `eval`'s command line (`--libero-axes STYLE`, none for another suite)."""
+    from worldpilot.settings import build, to_argv
+
+    return to_argv(build(settings_of("eval"), **_libero_style(suite, style)))
 
 
 def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],
-           free: list[str], evals: list[str]) -> list[list[list[str]]]:
+           free: list[str], evals: dict) -> list[list[list[str]]]:
     """One core: the WAM's priors and the steered policies, trained, then the first half of each one's evaluation
     (one worker); the other: the prior-free ones, trained and evaluated. A steered evaluation (the WAM online at
     every decision) costs more than the prior-free one, so half of it fills the steered lane while `baseline`
@@ -331,7 +341,7 @@ def _curve(st: Stages, out: Path, pr: Recipe, policies: list[str], wam: Path, ba
     for name in policies:
         lanes.append([eval_command(pr, s, out / "eval" / "curve" / name / s.name, workers=1, suite=suite,
                                    wam=wam if _needs_prior(name) else None,
-                                   more=["--axes", "", "--episodes", str(pr.curve_episodes), "--videos", "0"])
+                                   also={"axes": (), "episodes": pr.curve_episodes, "videos": 0})
                       for s in snaps[name]])
     st.run("curve", {**base, "policies": policies}, [ln for ln in lanes if ln])
     from worldpilot.eval import report

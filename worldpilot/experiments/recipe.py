@@ -2,11 +2,14 @@
 
 The demo (`worldpilot demo`) and the study (`worldpilot study`) size their runs with the same `Recipe` (the demo's
 presets, the study's grids) and build every policy's command lines here, so a setting of the recipe (the lead
-weight, the replan interval, ...) is written once and reaches both the same way.
+weight, the replan interval, ...) is written once and reaches both the same way. Every command line they run is
+`command(NAME, **settings)`: the command's own settings dataclass, built from field names and written out by
+`worldpilot.settings.to_argv`, so that no flag is spelled by hand and each one parses back to what was meant.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -86,25 +89,49 @@ class Recipe:
 RECORD_KEYS = {"wam_train_steps": "wam_steps", "encoder_source": "encoder", "wam_source": "wam"}
 
 
+@functools.cache
+def settings_of(name: str):
+    """The settings dataclass of `worldpilot NAME` (`TrainRun` for train, `EvalRun` for eval, ...), found through the
+    command line's table as `worldpilot NAME` finds it (experiments/ imports no train/ module, docs/design.md §7)."""
+    from worldpilot.cli import COMMANDS
+    from worldpilot.settings import command_settings
+
+    return command_settings(COMMANDS[name][0])
+
+
+def command(name: str, **values) -> list[str]:
+    """`worldpilot NAME` with these settings (field names, a nested dataclass's too, as `build` takes them): the
+    command's settings object, written by `to_argv` with the given fields first, in their order and even at their
+    default (the study's cells resume only under the commands they were started with), None and a switch left off
+    not at all. The one way the demo and the study spell a command line: no flag is written by hand."""
+    from worldpilot.settings import build, to_argv
+
+    return [name, *to_argv(build(settings_of(name), **values), first=values)]
+
+
 def train_command(r: Recipe, preset: str, data: Path | str, out: Path | str, seed: int, *,
                   priors: Path | str | None = None, wam: Path | str | None = None, encoder: Path | str | None = None,
-                  extra_data: tuple = (), more: tuple | list = ()) -> list[str]:
-    """`worldpilot train` for one policy of the recipe (one thread: runs share the cores), `more` appended."""
-    return ["train", "--data", str(data), *[a for d in extra_data for a in ("--extra-data", str(d))],
-            *(["--priors", str(priors), "--wam", str(wam)] if priors else []), "--preset", preset, "--out", str(out),
-            "--steps", str(r.policy_steps), "--batch-size", str(r.batch_size), "--lr", str(r.lr), "--seed", str(seed),
-            "--threads", "1", "--lead-weight", str(r.lead_weight), "--lead-steps", str(r.replan_every),
-            *(["--view-swap", str(r.view_swap)] if priors and r.view_swap else []),
-            *(["--encoder", str(encoder)] if encoder else []), *more]
+                  extra_data: tuple = (), more: tuple | list = (), also: dict | None = None) -> list[str]:
+    """`worldpilot train` for one policy of the recipe (one thread: runs share the cores); `also`: more of train's
+    settings by field name (e.g. {"no_progress": True}), over the recipe's; `more`: flags appended as written."""
+    values = {"data": str(data), "extra_data": tuple(str(d) for d in extra_data),
+              **({"priors": str(priors), "wam": str(wam) if wam else None} if priors else {}),
+              "preset": preset, "out": str(out), "steps": r.policy_steps, "batch_size": r.batch_size, "lr": r.lr,
+              "seed": seed, "threads": 1, "lead_weight": r.lead_weight, "lead_steps": r.replan_every,
+              **({"view_swap": r.view_swap} if priors and r.view_swap else {}),
+              **({"encoder": str(encoder)} if encoder else {})}
+    return [*command("train", **{**values, **(also or {})}), *more]
 
 
 def eval_command(r: Recipe, checkpoint: Path | str, out: Path | str, *, wam: Path | str | None = None,
                  workers: int = 1, suite: str | None = None, max_steps: int | None = None,
-                 more: tuple | list = ()) -> list[str]:
-    """`worldpilot eval` of one checkpoint at the recipe's execution settings, `more` appended (episodes, axes...);
-    `max_steps` defaults to the recipe's cap."""
+                 more: tuple | list = (), also: dict | None = None) -> list[str]:
+    """`worldpilot eval` of one checkpoint at the recipe's execution settings; `also`: more of eval's settings by
+    field name (episodes, axes...), `more`: flags appended as written; `max_steps` defaults to the recipe's cap."""
     cap = max_steps or r.eval_max_steps
-    return ["eval", "--checkpoint", str(checkpoint), *(["--suite", suite] if suite else []),
-            *(["--wam", str(wam)] if wam else []), "--out", str(out), "--workers", str(workers),
-            "--envs-per-worker", str(r.eval_envs), "--replan-every", str(r.replan_every), *more,
-            *(["--max-steps", str(cap)] if cap else [])]
+    values = {"checkpoint": str(checkpoint), **({"suite": suite} if suite else {}),
+              **({"wam": str(wam)} if wam else {}), "out": Path(out), "workers": workers,
+              "envs_per_worker": r.eval_envs, "replan_every": r.replan_every}
+    argv = command("eval", **{**values, **(also or {}), **({"max_steps": cap} if cap else {})})
+    end = len(argv) - (2 if cap else 0)  # the cap's two words stay last, after `more` (`first` keeps the order)
+    return [*argv[:end], *more, *argv[end:]]

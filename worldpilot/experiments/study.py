@@ -40,6 +40,7 @@ from worldpilot.experiments.recipe import (
     PRETRAINED_WAMS,
     SUITE_EVAL_MAX_STEPS,
     Recipe,
+    command,
     eval_command,
     train_command,
 )
@@ -58,9 +59,15 @@ class Cell:
     data: str = "demos"  # a dataset under DIR/data
     extra: tuple[str, ...] = ()  # e.g. ("demos-randomized",)
     encoder: str | None = None  # an encoder pretrained by the study (ENCODERS, DIR/encoders/<name>); None: the shipped
-    train_args: tuple[str, ...] = ()  # more `train` flags, e.g. ("--dropout-mode", "joint")
-    eval_args: tuple[str, ...] = ()  # more `eval` flags, e.g. ("--oracle-prior",)
+    # more of `train`'s and `eval`'s settings, by field name (worldpilot/settings.py), e.g. {"dropout_mode": "joint"},
+    # {"oracle": True} (`eval --oracle-prior`); held as (name, value) pairs, so that a Cell stays hashable
+    train: dict | tuple = ()
+    eval: dict | tuple = ()
     seeds: int | None = None  # run on the grid's first this-many seeds only (None: all of them)
+
+    def __post_init__(self):
+        for name in ("train", "eval"):
+            object.__setattr__(self, name, tuple(dict(getattr(self, name)).items()))
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -79,19 +86,21 @@ PRIORS = {"main": ("main", 5, False), "step1": ("main", 1, False), "step3": ("ma
 # caches made from another one: name -> the cache it copies (`wam-control --control oracle`: the recorded future actions
 # as the trajectory, the latents kept; `--control shuffled`: every frame's prior from another episode of its task)
 DERIVED_PRIORS = {"oracle": "feature", "shuffled": "feature"}
-# WAMs: name -> train-wam options beyond data, steps and seed ("CORPUS": the randomized corpus)
+# WAMs: name -> train-wam settings beyond data, steps and seed, by field name ("CORPUS": the randomized corpus)
 # (the first edition's VAE WAMs; the feature WAM that `make demo` ships is the second edition's, issue 29)
-WAMS = {"main": ["--kind", "vae", "--pretrain-data", "CORPUS"],
-        "action-free": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free"],
-        "action-free-pretrain": ["--kind", "vae", "--pretrain-data", "CORPUS", "--action-free", "--posttrain-steps", "0"],
-        "demos-only": ["--kind", "vae"],
-        "mw": ["--kind", "vae", "--pretrain-data", "CORPUS"]}
-# WAMs that are not trained here: the shipped one, and controls made from it (name -> the command's flags)
-MADE_WAMS = {"feature": None, "null-feature": ["wam-control", "--control", "null", "--from-wam", "SHIPPED"],
-             # WAM:<name>: one trained here first
-             "mw-null": ["wam-control", "--control", "null", "--from-wam", "WAM:mw"]}
-# encoders the study pretrains: name -> pretrain-encoder options beyond sizes and seed (the shipped one is the default)
-ENCODERS = {"appearance": ["--randomize", "appearance"]}
+CORPUS = "CORPUS"
+WAMS = {"main": {"kind": "vae", "pretrain_data": CORPUS},
+        "action-free": {"kind": "vae", "pretrain_data": CORPUS, "action_free": True},
+        "action-free-pretrain": {"kind": "vae", "pretrain_data": CORPUS, "action_free": True, "posttrain_steps": 0},
+        "demos-only": {"kind": "vae"},
+        "mw": {"kind": "vae", "pretrain_data": CORPUS}}
+# WAMs that are not trained here: the shipped one, and controls made from it (name -> its `wam-control` settings;
+# from_wam "SHIPPED": the shipped WAM, "WAM:<name>": one trained here first)
+MADE_WAMS = {"feature": None, "null-feature": {"control": "null", "from_wam": "SHIPPED"},
+             "mw-null": {"control": "null", "from_wam": "WAM:mw"}}
+# encoders the study pretrains: name -> pretrain-encoder settings beyond sizes and seed (the shipped one is the
+# default)
+ENCODERS = {"appearance": {"randomize": "appearance"}}
 
 PAPER_CELLS = (
     Cell("baseline", "baseline", None), Cell("latent", "latent"), Cell("action", "action"), Cell("full", "full"),
@@ -124,12 +133,12 @@ PAPER2_CELLS = (
     Cell("wam-only", "wam-only", FEATURE, seeds=2),
     Cell("flow-init", "flow-init", FEATURE, seeds=2), Cell("per-step", "per-step", FEATURE, seeds=2),
     Cell("raw-prior", "raw-prior", FEATURE, seeds=2),
-    Cell("full@oracle-prior", "full", "oracle", eval_args=("--oracle-prior",), seeds=2),
-    Cell("full@joint-dropout", "full", FEATURE, train_args=("--dropout-mode", "joint"), seeds=2),
+    Cell("full@oracle-prior", "full", "oracle", eval={"oracle": True}, seeds=2),
+    Cell("full@joint-dropout", "full", FEATURE, train={"dropout_mode": "joint"}, seeds=2),
     # the recipe's view swaps (every steered cell trains with `--view-swap 0.25`, PAPER2_SIZES) taken out again
-    Cell("full@no-view-swap", "full", FEATURE, train_args=("--view-swap", "0"), seeds=2),
+    Cell("full@no-view-swap", "full", FEATURE, train={"view_swap": 0.0}, seeds=2),
     # `latent` has no trajectory prior to act from when its view is swapped: do the swaps cost it?
-    Cell("latent@no-view-swap", "latent", FEATURE, train_args=("--view-swap", "0"), seeds=2),
+    Cell("latent@no-view-swap", "latent", FEATURE, train={"view_swap": 0.0}, seeds=2),
     Cell("baseline@breadth", "baseline", None, extra=("demos-randomized",), seeds=2),
 )
 # Metaworld (issue 29): the claim's rows and the null control, steered by the VAE WAM Metaworld's demo trains (no
@@ -139,8 +148,8 @@ METAWORLD_CELLS = (
     Cell("full", "full", "mw"), Cell("full@null-wam", "full", "mw-null"),
     # the tabletop recipe's view swaps, which Metaworld's recipe leaves out: do they make `full` read its WAM here?
     # (one seed: the three-seed rows found `full` ignoring its prior, docs/study.md)
-    Cell("full@view-swap", "full", "mw", train_args=("--view-swap", "0.25"), seeds=1),
-    Cell("full@null-wam+view-swap", "full", "mw-null", train_args=("--view-swap", "0.25"), seeds=1),
+    Cell("full@view-swap", "full", "mw", train={"view_swap": 0.25}, seeds=1),
+    Cell("full@null-wam+view-swap", "full", "mw-null", train={"view_swap": 0.25}, seeds=1),
 )
 # a cell's relative wall time (decoded-image runs the encoder on the future image every step; wam-only only evaluates)
 CELL_COST = {"decoded-image": 1.5, "baseline": 0.75, "wam-only": 0.4}
@@ -217,25 +226,24 @@ def _data(st: Stages, out: Path, sz: Recipe, grid_cells: list[Cell], suite: str 
     demonstrations are collected beside the corpus in a fresh study directory; in one whose `data` stage was made
     without them, in a stage of their own. A `data` stage made with them stays valid for a grid that does not read
     them (the `paper` grid since the breadth cells left it), so a study directory resumes whatever grid made it."""
-    coll = ["collect", "--episodes", str(sz.demos), "--seed", "0", "--kick", str(sz.kick)]
-    if suite != "tabletop":  # another suite's demonstrations: its own stage names, two collect workers
-        coll[1:1] = ["--suite", suite, "--workers", "2"]
+    # another suite's demonstrations: its own stage names, two collect workers
+    other = {"suite": suite} if suite != "tabletop" else {}
+    coll = {**other, **({"workers": 2} if other else {}), "episodes": sz.demos, "seed": 0, "kick": sz.kick}
     wanted = any("demos-randomized" in c.datasets for c in grid_cells)
     made = st.made_with("data")
     randomized = wanted if made is None else bool(made.get("randomized"))
-    rand_cmd = [*coll, "--out", str(out / "data/demos-randomized"), "--randomize", "visual"]
-    second = [["collect", *(["--suite", suite] if suite != "tabletop" else []), "--episodes", str(sz.corpus), "--out",
-               str(out / "data/corpus"), "--randomize", "visual", "--seed", "1000"]]
+    rand_cmd = command("collect", **coll, out=out / "data/demos-randomized", randomize="visual")
+    second = [command("collect", **other, episodes=sz.corpus, out=out / "data/corpus", randomize="visual", seed=1000)]
     if randomized:
         second.append(rand_cmd)
     st.run("data", {"demos": sz.demos, "corpus": sz.corpus, "kick": sz.kick, "randomized": randomized,
                     **({"suite": suite} if suite != "tabletop" else {})},
-           [[[*coll, "--out", str(out / "data/demos")]], second])
+           [[command("collect", **coll, out=out / "data/demos")], second])
     if wanted and not randomized:
         st.run("data-randomized", {"demos": sz.demos, "kick": sz.kick}, [rand_cmd])
     if any("demos-appearance" in c.datasets for c in grid_cells):  # its own stage: older study dirs stay valid
         st.run("data-appearance", {"demos": sz.demos, "kick": sz.kick},
-               [[*coll, "--out", str(out / "data/demos-appearance"), "--randomize", "appearance"]])
+               [command("collect", **coll, out=out / "data/demos-appearance", randomize="appearance")])
 
 
 def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: list[Cell],
@@ -246,9 +254,8 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
     _data(st, out, sz, grid_cells, suite)
     for name in sorted({c.encoder for c in cells if c.encoder}):  # both cores: it runs alone
         st.run(f"encoder-{name}", {"scenes": sz.scenes, "steps": sz.encoder_steps, "seed": 0},
-               [["pretrain-encoder", "--out", str(out / "encoders" / name), "--scenes", str(sz.scenes),
-                 "--steps", str(sz.encoder_steps), "--seed", "0", "--workers", "2", "--threads", "2", "--no-progress",
-                 *ENCODERS[name]]])
+               [command("pretrain-encoder", out=out / "encoders" / name, scenes=sz.scenes, steps=sz.encoder_steps,
+                        seed=0, workers=2, threads=2, no_progress=True, **ENCODERS[name])])
     priors = sorted({c.prior for c in cells if c.prior} | {DERIVED_PRIORS[c.prior] for c in cells
                                                            if c.prior in DERIVED_PRIORS})
     wams = sorted({PRIORS[p][0] for p in priors})
@@ -259,24 +266,22 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
         if w in MADE_WAMS:
             if MADE_WAMS[w] and not (wdir / "wam.json").exists():
                 # made from the shipped WAM (beside the training), or from one trained here (after it)
-                src = next((x for x in MADE_WAMS[w] if x.startswith("WAM:")), None)
-                cmd = [str(PRETRAINED_WAMS["tabletop"]) if x == "SHIPPED" else str(wam_dir(out, x[4:]))
-                       if x.startswith("WAM:") else x for x in MADE_WAMS[w]]
-                (made if src else train).append((0.1, [*cmd, "--out", str(wdir)]))
+                src = MADE_WAMS[w]["from_wam"]
+                frm = str(PRETRAINED_WAMS["tabletop"]) if src == "SHIPPED" else str(wam_dir(out, src[4:]))
+                cmd = command("wam-control", **{**MADE_WAMS[w], "from_wam": frm}, out=str(wdir))
+                (made if src.startswith("WAM:") else train).append((0.1, cmd))
             continue
         if not (wdir / "report.json").exists():
-            resume = ["--resume"] if (wdir / "train_state").exists() else []
-            train.append((1.0, ["train-wam", "--data", str(demos), "--out", str(wdir), "--steps",
-                                str(sz.wam_train_steps),
-                                "--seed", "0", "--threads", "1", "--no-progress",
-                                *[str(corpus) if x == "CORPUS" else x for x in WAMS[w]], *resume]))
+            own = {k: str(corpus) if v == CORPUS else v for k, v in WAMS[w].items()}
+            train.append((1.0, command("train-wam", data=str(demos), out=str(wdir), steps=sz.wam_train_steps, seed=0,
+                                       threads=1, no_progress=True, **own, resume=(wdir / "train_state").exists())))
     caches = []
     for p in [p for p in priors if not _complete(out / "priors" / p) and p not in DERIVED_PRIORS]:
         w, step, decode = PRIORS[p]
         decode = decode or (images and p == "main")
-        caches.append((step / 5 + decode, ["precompute", "--wam", str(wam_dir(out, w)), "--data", str(demos), "--out",
-                                           str(out / "priors" / p), "--latent-step", str(step), "--threads", "1",
-                                           "--no-progress", *(["--decode-images"] if decode else [])]))
+        caches.append((step / 5 + decode, command("precompute", wam=str(wam_dir(out, w)), data=str(demos),
+                                                  out=str(out / "priors" / p), latent_step=step, threads=1,
+                                                  no_progress=True, decode_images=decode)))
     if not train and not made and not caches:
         print(f"[study] WAMs {wams} and prior caches {priors}: done earlier, skipped", flush=True)
     for name, jobs in (("wams", train), ("made-wams", made), ("priors", caches)):
@@ -284,8 +289,8 @@ def _shared(st: Stages, out: Path, cells: list[Cell], sz: Recipe, grid_cells: li
             _balanced(st, name, sz, jobs)
     for p in [p for p in priors if p in DERIVED_PRIORS and not _complete(out / "priors" / p)]:
         st.run(f"priors-{p}", {"from": DERIVED_PRIORS[p]},
-               [["wam-control", "--control", p, "--priors", str(out / "priors" / DERIVED_PRIORS[p]), "--data",
-                 str(demos), "--out", str(out / "priors" / p)]])
+               [command("wam-control", control=p, priors=str(out / "priors" / DERIVED_PRIORS[p]), data=str(demos),
+                        out=str(out / "priors" / p))])
 
 
 def _balanced(st: Stages, name: str, sz: Recipe, jobs: list[tuple[float, list[str]]]) -> None:
@@ -318,21 +323,22 @@ def _cell_commands(out: Path, c: Cell, seed: int, sz: Recipe, record: bool = Fal
     d = out / "cells" / f"{c.name}_s{seed}"
     wam = wam_dir(out, PRIORS[c.prior][0]) if c.prior else None
     priors = out / "priors" / c.prior if c.prior else None
-    resume = ["--resume"] if (d / "run" / "state" / "state.json").exists() and not record else []
+    resume = (d / "run" / "state" / "state.json").exists() and not record
     trained = None if record else _trained_steps(d / "run")
     if c.preset == "wam-only":  # nothing to optimize: its checkpoint (step 0) is the whole training
         trained = sz.policy_steps if trained is not None else None
-        train = ["train", "--data", str(out / "data" / c.data), "--priors", str(priors), "--wam", str(wam),
-                 "--preset", c.preset, "--out", str(d / "run"), "--no-progress"]
-    else:  # one dataset: encoded once (--feature-cache)
+        train = command("train", data=str(out / "data" / c.data), priors=str(priors), wam=str(wam), preset=c.preset,
+                        out=str(d / "run"), no_progress=True)
+    else:  # one dataset: encoded once (feature_cache)
         train = train_command(sz, c.preset, out / "data" / c.data, d / "run", seed, priors=priors, wam=wam,
                               extra_data=tuple(out / "data" / x for x in c.extra),  # baseline@breadth, ...
                               encoder=out / "encoders" / c.encoder if c.encoder else PRETRAINED_ENCODERS[suite],
-                              more=["--no-progress", "--feature-cache", str(out / "features"), *c.train_args, *resume])
+                              also={"no_progress": True, "feature_cache": str(out / "features"), **dict(c.train),
+                                    "resume": resume})
     ev = eval_command(sz, d / "run", d / "eval", wam=wam, suite=None if suite == "tabletop" else suite,
-                      max_steps=SUITE_EVAL_MAX_STEPS.get(suite), more=["--episodes", str(sz.eval_episodes), "--videos", "0",
-                                                                "--no-progress", "--seeds",
-                                                                str(seed if scenes_per_seed else 0), *c.eval_args])
+                      max_steps=SUITE_EVAL_MAX_STEPS.get(suite),
+                      also={"episodes": sz.eval_episodes, "videos": 0, "no_progress": True,
+                            "seeds": (seed if scenes_per_seed else 0,), **dict(c.eval)})
     return [ev] if trained is not None and trained >= sz.policy_steps else [train, ev]
 
 
