@@ -109,15 +109,46 @@ def test_the_fair_fights_report_rebuilds_from_its_committed_episodes():
     assert text in (ZERO_SHOT / "fair-fight" / "fair_fight.md").read_text()
 
 
+CROSS_FIT = ROOT / "results" / "cross-fit-demo"
+
+
+def _cross_fit_arms() -> dict[str, Path]:
+    """The committed demo on the WAM v4 with cross-fitted priors (`make demo` since 2026-12-25,
+    `benchmarks/fair_fight.py --no-full-matched`, `benchmarks/cross_fit_control.sh`), by arm."""
+    arms = {"baseline": CROSS_FIT / "eval" / "baseline", "full": CROSS_FIT / "eval" / "full",
+            "wam-only": CROSS_FIT / "fair-fight" / "eval" / "wam-only",
+            "baseline@matched": CROSS_FIT / "fair-fight" / "eval" / "baseline@matched",
+            "full-in-sample": CROSS_FIT / "control" / "eval" / "full-in-sample"}
+    missing = [str(d) for d in arms.values() if not (d / "episodes.jsonl").is_file()]
+    assert not missing, f"results/cross-fit-demo is incomplete: {missing}"
+    return arms
+
+
+def test_the_cross_fit_fair_fights_report_rebuilds_from_its_committed_episodes():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fair_fight", ROOT / "benchmarks" / "fair_fight.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    arms = {a: d for a, d in _cross_fit_arms().items() if a != "full-in-sample"}
+    assert mod.report(arms) in (CROSS_FIT / "fair-fight" / "fair_fight.md").read_text()
+
+
 def test_the_readme_leads_with_the_committed_zero_shot_result():
-    """The README's first screen quotes the zero-shot demo's paired differences as its episodes give them."""
+    """The README's first screen (40 lines) quotes the demo's paired differences as their committed episodes give
+    them, and the success rates of its table."""
     from worldpilot.eval.compare import load_eval
     from worldpilot.eval.report import paired_difference
 
-    recs = {a: load_eval(d)[1] for a, d in _zero_shot_arms().items()}
-    first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
-    pairs = [("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched"),
-             ("full@matched", "baseline@matched")] + ([("full@view-swap", "wam-only")] if "full@view-swap" in recs else [])
-    for a, b in pairs:
+    recs = {a: load_eval(d)[1] for a, d in _cross_fit_arms().items()}
+    lines = (ROOT / "README.md").read_text().splitlines()
+    first = " ".join("\n".join(lines[:40]).split())
+    for a, b in [("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched"), ("full", "full-in-sample")]:
         quoted = _quoted(paired_difference(recs[a], recs[b])["total"])
         assert quoted in first, f"README's first 40 lines: `{a} − {b}` should read {quoted}"
+    for arm, rec in recs.items():
+        total = [r for r in rec if r["group"] != "id"]
+        ident = [r for r in rec if r["group"] == "id"]
+        row = f"| {100 * sum(r['success'] for r in ident) / len(ident):.0f} | " \
+              f"{100 * sum(r['success'] for r in total) / len(total):.1f} |"
+        assert any(row in ln for ln in lines[:40]), f"README's table: {arm} should end {row}"
