@@ -294,6 +294,16 @@ REWORDED = ("demo/tabletop/smoke #1 grounding-set", "demo/metaworld/smoke #2 gro
             "latent@no-view-swap_s")
 
 
+# deliberate changes since the golden was recorded, (entry prefix, stage) -> the settings that now differ, as the
+# new command parses them: the demo's tabletop collect runs on both cores from 100 episodes (the files are
+# byte-identical at 1 and 2 workers, each episode seeded alone)
+CHANGED = {("demo/tabletop/default", "collect-demos"): {"workers": 2}}
+
+
+def _changed(key: str) -> dict:
+    return next((d for (prefix, stage), d in CHANGED.items() if key.startswith(prefix) and key.endswith(stage)), {})
+
+
 def test_the_demo_and_the_study_build_the_commands_they_built_before(tmp_path, monkeypatch):
     """Every command the demo and the study build parses, through the real `worldpilot` parser, to the same settings
     as the one recorded (tests/data/golden_commands.json, worldpilot/ at 3a0b3cd); the stages are the same, under
@@ -306,10 +316,13 @@ def test_the_demo_and_the_study_build_the_commands_they_built_before(tmp_path, m
         assert len(cmds) == len(golden[key]), key
         for new, old in zip(cmds, golden[key]):
             assert new[0] == old[0], key
-            assert vars(_parse(new)) == vars(_parse(old)), (key, new, old)
-            if new != old:
+            parsed, recorded, changed = vars(_parse(new)), vars(_parse(old)), _changed(key)
+            assert {k: parsed[k] for k in changed} == changed, key
+            assert {**parsed, **{k: recorded[k] for k in changed}} == recorded, (key, new, old)
+            if new != old and not changed:
                 reworded.append(key)
     assert all(k.startswith(REWORDED) for k in reworded), sorted(set(reworded))
+    assert all(any(k.startswith(p) and k.endswith(st) for k in now) for p, st in CHANGED), CHANGED
     assert any(k.startswith(REWORDED[-1]) for k in reworded)
 
 

@@ -236,8 +236,11 @@ def _collect(st: Stages, pr: Recipe, args, demos: Path, corpus: Path, tag: dict,
     """The demonstrations and (for a WAM trained here) its visually randomized corpus (`tag`: the suite, when not the
     tabletop)."""
     kick = pr.kick if args.suite == "tabletop" else 0.0  # the kicks are the tabletop expert's
-    # Metaworld's and LIBERO's episodes render every step (~1 s and ~8 s each): on both cores
-    workers = {"workers": 2} if args.suite in ("metaworld", "libero") else {}
+    # Metaworld's and LIBERO's episodes render every step (~1 s and ~8 s each): on both cores; the tabletop's too
+    # from 100 episodes (490 in 114 s on one worker; the files are byte-identical at 1 and 2 workers, each episode
+    # seeded alone), while a smoke run's few would wait longer for a second process than for its episodes
+    many = args.suite in ("metaworld", "libero") or pr.demos >= 100
+    workers = {"workers": 2} if many else {}
     st.run("collect-demos", {"episodes": pr.demos, "seed": args.seed, "kick": kick, **tag},
            [command("collect", suite=args.suite, episodes=pr.demos, out=demos, seed=args.seed, kick=kick, **workers)])
     if wam_mode == "shipped":  # the shipped WAM was pretrained elsewhere: no corpus to collect
