@@ -18,6 +18,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from worldpilot.config import BackboneConfig
+from worldpilot.model.layers import add_nearest, memo_of, weights_key
 from worldpilot.types import Observation
 
 _WORD = re.compile(r"[a-z0-9]+")
@@ -54,9 +55,19 @@ class FiLMConvBlock(nn.Module):
         """(B, C) the multiplicative FiLM factor per channel (for probes)."""
         return 1 + FILM_RANGE * torch.tanh(self.film(c)[:, : self.conv.out_channels])
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    def film_terms(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(scale, shift) (B, C, 1, 1) of the condition c: what `forward` multiplies and adds."""
         gamma, beta = self.film(c)[:, :, None, None].chunk(2, dim=1)  # (B, C, 1, 1) each
-        return F.silu(self.norm(self.conv(x)) * (1 + FILM_RANGE * torch.tanh(gamma)) + torch.tanh(beta))
+        return 1 + FILM_RANGE * torch.tanh(gamma), torch.tanh(beta)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor, terms: tuple[torch.Tensor, torch.Tensor] | None = None
+                ) -> torch.Tensor:
+        """`terms`: `film_terms(c)`, when the caller has them (the same values)."""
+        if terms is None:
+            gamma, beta = self.film(c)[:, :, None, None].chunk(2, dim=1)  # (B, C, 1, 1) each
+            return F.silu(self.norm(self.conv(x)) * (1 + FILM_RANGE * torch.tanh(gamma)) + torch.tanh(beta))
+        scale, shift = terms
+        return F.silu(self.norm(self.conv(x)) * scale + shift)
 
 
 @dataclass
@@ -191,6 +202,27 @@ class GroundedEncoder(nn.Module):
         self.keypoint_head = nn.Sequential(nn.Linear(cfg.num_views * 2 * 3 + dt + hs, 256), nn.SiLU(), nn.Linear(256, 256),
                                            nn.SiLU(), nn.Linear(256, GEOMETRY_DIM))
         nn.init.normal_(self.text_pos, std=0.02)
+        # the inference fast path's memo (layers.enable_fast_inference; None: off, as in training)
+        self.inference_cache = None
+
+    def condition(self, instruction: list[str], device, views: int):
+        """What the instruction alone decides (the fast path): (text (B, T, dt), mask (B, T), pooled (B, dt), "not in
+        view" logits (B, V, 2, 1), the FiLM terms of every stage of the first `views` views), remembered by the
+        batch's instructions (constant within an episode) and the weights."""
+        def make():
+            text, mask, pooled = self.encode_text(instruction, device)
+            not_in_view = self.not_in_view(pooled).view(len(instruction), -1, 2, 1)  # (B, V, 2, 1)
+            films = [[stage.film_terms(pooled) for stage in self.cnns[i]] for i in range(views)]
+            return text, mask, pooled, not_in_view, films
+
+        memo = memo_of(self)
+        if memo is None:
+            return make()
+        key = ("condition", tuple(instruction), str(device), views,
+               weights_key(self.word_emb, self.text_layer, self.not_in_view, *(
+                   stage.film for cnn in self.cnns[:views] for stage in cnn)), self.text_pos._version,
+               self.text_pos.data_ptr())
+        return memo.get(key, make)
 
     def encode_text(self, instruction: list[str], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         ids, mask = hash_tokens(instruction, self.cfg.text_vocab, self.cfg.text_len)
@@ -217,25 +249,40 @@ class GroundedEncoder(nn.Module):
         if (hh, ww) != (self.cfg.image_size, self.cfg.image_size):
             raise ValueError(f"images: expected {self.cfg.image_size}x{self.cfg.image_size} frames "
                              f"(BackboneConfig.image_size), found {hh}x{ww}")
-        text, mask, pooled = self.encode_text(instruction, images.device)
+        # the inference fast path (`Policy`: layers.enable_fast_inference, gradients off): the instruction's part
+        # remembered by the batch's instructions, the fine map's coarse levels added without up-sampling them first;
+        # the same values. Otherwise (training, probes) every op as it always ran, in its order
+        fast = memo_of(self) is not None
+        films = None
+        if fast:
+            text, mask, pooled, not_in_view, films = self.condition(instruction, images.device, v)
+        else:
+            text, mask, pooled = self.encode_text(instruction, images.device)
         x = images.permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0  # (B, V, 3, H, W)
         ys = torch.linspace(-1, 1, hh, device=x.device).view(1, 1, hh, 1).expand(b, 1, hh, ww)
         xs = torch.linspace(-1, 1, ww, device=x.device).view(1, 1, 1, ww).expand(b, 1, hh, ww)
-        not_in_view = self.not_in_view(pooled).view(b, -1, 2, 1)  # (B, V, 2, 1)
+        if not fast:
+            not_in_view = self.not_in_view(pooled).view(b, -1, 2, 1)  # (B, V, 2, 1)
         feats, ground, fine = [], [], []
         f = self.fine_grid
         for i in range(v):
             h = torch.cat([x[:, i], xs, ys], dim=1)  # (B, 5, H, W)
             levels = []
-            for stage in self.cnns[i]:
-                h = stage(h, pooled)
+            for j, stage in enumerate(self.cnns[i]):
+                h = stage(h, pooled) if films is None else stage(h, pooled, films[i][j])
                 levels.append(h)
             feats.append(h)  # (B, C, G, G)
             coarse = self.ground_heads[i](h)  # (B, 2, G, G)
             ground.append(torch.cat([coarse.flatten(2), not_in_view[:, i]], dim=-1))  # (B, 2, G*G+1)
-            up = sum(F.interpolate(proj(t), size=(f, f), mode="nearest") if t.shape[-1] != f else proj(t)
-                     for proj, t in zip(self.fine_proj[i], levels))  # (B, 16, F, F)
-            logit = self.fine_heads[i](F.silu(up)) + F.interpolate(coarse, size=(f, f), mode="nearest")
+            if not fast:
+                up = sum(F.interpolate(proj(t), size=(f, f), mode="nearest") if t.shape[-1] != f else proj(t)
+                         for proj, t in zip(self.fine_proj[i], levels))  # (B, 16, F, F)
+                logit = self.fine_heads[i](F.silu(up)) + F.interpolate(coarse, size=(f, f), mode="nearest")
+            else:  # the same sums, each coarse level added onto the fine cells it covers (add_nearest)
+                up = 0
+                for proj, t in zip(self.fine_proj[i], levels):
+                    up = add_nearest(up, proj(t), f)  # (B, 16, F, F)
+                logit = add_nearest(self.fine_heads[i](F.silu(up)), coarse, f)
             # a coarse cell is (F / G)^2 fine cells: the same "not in view" odds need its log added
             fine.append(torch.cat([logit.flatten(2), not_in_view[:, i] + 2 * math.log(f / self.grid)], dim=-1))  # (B, 2, F*F + 1)
         feats, ground = torch.stack(feats, 1), torch.stack(ground, 1)  # (B, V, C, G, G), (B, V, 2, N + 1)

@@ -280,7 +280,10 @@ class WorldPilot(nn.Module):
         if tuple(x0.shape) != shape:
             raise ValueError(f"sample_actions: noise must have shape {shape}, found {tuple(x0.shape)}")
         steps = num_steps or cfg.flow.num_steps
-        return self.flow.euler(lambda x, tau: self.head(x, tau, prefix, h, mask), self.flow_source(x0, prior), steps)
+        # on the inference fast path (`Policy`), what every Euler step shares is computed once: the same values
+        shared = self.head.step_context(h, mask, x0, prefix) if self.head.inference_cache is not None else None
+        return self.flow.euler(lambda x, tau: self.head(x, tau, prefix, h, mask, shared), self.flow_source(x0, prior),
+                               steps)
 
     def flow_source(self, eps: torch.Tensor, prior: WamPrior, drop: torch.Tensor | None = None) -> torch.Tensor:
         """Where the flow starts (tau = 0), in training and in sampling alike: the noise `eps` (B, K, A), or for

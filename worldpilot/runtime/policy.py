@@ -26,6 +26,7 @@ import worldpilot
 from worldpilot.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_prior
 from worldpilot.errors import UserError
 from worldpilot.model.checkpoint import EXTRA_DEFAULTS, CheckpointRecord, checkpoint_dir, load_policy
+from worldpilot.model.layers import clear_inference_caches, enable_fast_inference
 from worldpilot.runtime.prior_plan import PriorPlan
 from worldpilot.runtime.prior_reuse import AsyncPriors, PriorReuse, select_observation, select_prior
 from worldpilot.types import Observation, WamPrior
@@ -91,6 +92,11 @@ class PolicyOptions:
     checkpoint: str | None = None  # the directory it was loaded from (None: built in memory)
     uncertainty_draws: int = EXTRA_DEFAULTS["uncertainty_draws"]
     run_with: dict = field(default_factory=dict)
+    # the inference fast path (model/layers.py): what a decision shares with the last ones computed once (the
+    # instruction's encoding, the head's flow-time terms and, across Euler steps, its cross-attention's keys), the
+    # fine map summed without up-sampling, and no autograd bookkeeping (torch.inference_mode): the same actions bit
+    # for bit; False runs every op as training does (tests/test_eval_fast_path.py)
+    fast_inference: bool = True
 
     @classmethod
     def recorded(cls, record: CheckpointRecord, checkpoint: str | None = None, **choices) -> PolicyOptions:
@@ -123,6 +129,10 @@ class Policy:
         self.model = model.eval().to(device)
         # the WAM is W_phi, not part of the policy network: frozen here, its prior handed to the model
         self.wam = None if wam is None else wam.to(device).eval().requires_grad_(False)
+        self.fast_inference = bool(options.fast_inference)
+        for module in (self.model, self.wam):
+            if isinstance(module, torch.nn.Module):
+                enable_fast_inference(module, self.fast_inference)
         self.normalizer, self.device = normalizer, device
         self.camera_names, self.image_size = tuple(options.camera_names), int(options.image_size)
         self.wam_steps, self.latent_step, self.seed = options.wam_steps, options.latent_step, options.seed
@@ -174,6 +184,9 @@ class Policy:
         every stream's held prior."""
         self._gen = torch.Generator().manual_seed(self.seed)
         self.reuse.reset()
+        for module in (self.model, getattr(self, "wam", None)):
+            if isinstance(module, torch.nn.Module):
+                clear_inference_caches(module)
         if getattr(self, "async_priors", None) is not None:
             self.async_priors.reset()
 
@@ -280,6 +293,13 @@ class Policy:
                     streams: list[str] | None = None) -> list[dict]:
         """One chunk per observation. `streams` (one id per observation: its robot, env slot or episode) lets a
         reusing policy (prior_every > 1) keep each stream's prior apart; a new id starts with a fresh prior."""
+        # the fast path runs the decision under torch.inference_mode (no autograd bookkeeping: the same values as
+        # under no_grad, ~10 % less time on the demo's CPU); its tensors stay inside (out: numpy). Not prior_for,
+        # whose priors a caller may train on
+        with torch.inference_mode() if self.fast_inference else torch.no_grad():
+            return self._infer_batch(obs_list, noise, streams)
+
+    def _infer_batch(self, obs_list: list[dict], noise: np.ndarray | None, streams: list[str] | None) -> list[dict]:
         t0 = time.perf_counter()
         obs, wam_obs = self.to_observations(obs_list)
         cfg = self.model.cfg
