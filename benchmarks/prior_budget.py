@@ -16,7 +16,13 @@ Printed in one run, per policy setting:
     success run steps them) and at batch 1 (a separate run of --latency-episodes unperturbed episodes, one env:
     what one robot waits), and the batch-1 mean against `baseline`'s: with the same replanning, decisions per env
     step are the same for every setting, so this ratio is the amortized cost per env step.
---stale: a `full` run trained with `train --stale-prior M` (it is told its prior's age), evaluated at each m too.
+--stale: a `full` run trained with `train --stale-prior M` (it is told its prior's age), evaluated at each m too;
+`--stale M=RUN` (repeatable) evaluates that run at its own M only.
+--split: the scenes (`eval --split`); val by default, since this table chooses a default (docs/protocol.md: every
+choice is tuned on val, the README reports test).
+The chosen plan: of the settings with a success run, the one with the lowest batch-1 mean decision time whose
+Total stays within --tolerance points of every-decision `full` (the paired point estimate; its interval printed
+beside it), written under the table.
 --step1: a `full` run trained on the WAM's latent after denoising step 1 (the study's full@step1 cell): with WAM
 stop 1 its latent is the one it was trained on and the WAM runs one step instead of five.
 --async: batch-1 rows only; their WAM calls column counts the decisions that waited for the WAM (a stream's first),
@@ -83,8 +89,13 @@ def _settings(args) -> list[Setting]:
     for t in args.feature_trigger:
         rows.append(Setting(f"full, prior every {args.trigger_every} or features moved {t:g}", args.full,
                             PriorPlan(every=args.trigger_every, feature_trigger=t)))
-    if args.stale:
-        rows += [Setting(f"full stale-trained, prior every {m}", args.stale, PriorPlan(every=m)) for m in args.every]
+    for spec in args.stale:
+        m_own, _, run = spec.partition("=") if "=" in spec else ("", "", spec)
+        if m_own:  # M=RUN: that run at its own interval only
+            rows.append(Setting(f"full trained --stale-prior {m_own}, prior every {m_own}", run,
+                                PriorPlan(every=int(m_own))))
+        else:
+            rows += [Setting(f"full stale-trained, prior every {m}", run, PriorPlan(every=m)) for m in args.every]
     if args.asynchronous:
         rows.append(Setting("full, WAM beside the policy (async)", args.full, PriorPlan(asynchronous=True), True))
         if args.step1:
@@ -104,7 +115,7 @@ def _done(args, s: Setting) -> bool:
 
 def _run(args, s: Setting) -> dict:
     tag = _tag(s.label)
-    common = dict(replan_every=args.replan_every, videos=0, no_progress=True, prior=s.plan, threads=1,
+    common = dict(replan_every=args.replan_every, videos=0, no_progress=True, prior=s.plan, threads=1, split=args.split,
                   wam=None if s.label == "baseline" else args.wam)
     t0 = time.time()
     res = recs = None
@@ -149,11 +160,33 @@ def table(rows: list[dict], envs: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def choose(rows: list[dict], tolerance: float) -> tuple[dict, str]:
+    """The cheapest setting (batch-1 mean decision time) whose Total is within `tolerance` points of every-decision
+    `full` (rows[1]), paired; every-decision `full` itself when none is. Returns (row, a sentence saying why)."""
+    full = rows[1]
+    ok = [full]
+    for r in rows[2:]:
+        if r["results"] is None:
+            continue
+        d = report.paired_difference(r["records"], full["records"])["total"]
+        if 100 * d["diff"] >= -tolerance:
+            ok.append(r)
+    best = min(ok, key=lambda r: r["batch1"]["mean"])
+    base = rows[0]["batch1"]["mean"]
+    diff = "—" if best is full else _diff(best["records"], full["records"])
+    why = (f"chosen: **{best['label']}**: Total − every-decision full {diff} (within {tolerance:g} points, paired), "
+           f"batch-1 mean {best['batch1']['mean']:.1f} ms = {best['batch1']['mean'] / base:.2f}x baseline's "
+           f"{base:.1f} ms; {len(ok) - 1} cheaper setting(s) qualified")
+    return best, why
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", required=True, help="a baseline RUN directory")
     p.add_argument("--full", required=True, help="a full RUN directory (trained on fresh priors)")
-    p.add_argument("--stale", default=None, help="optional: a full RUN trained with `train --stale-prior M`")
+    p.add_argument("--stale", action="append", default=[], metavar="[M=]RUN",
+                   help="optional, repeatable: a full RUN trained with `train --stale-prior M`; RUN alone: evaluated "
+                        "at each --every; M=RUN: at its own M only")
     p.add_argument("--wam", default=None, help="the WAM for the full runs (default: the one each checkpoint names)")
     p.add_argument("--every", type=_ints, default=[2, 4],
                    help="comma-separated reuse intervals m (decisions) to measure besides 1")
@@ -172,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=5, help="episodes per (axis, level); ID gets 5x")
     p.add_argument("--latency-episodes", type=int, default=2, help="batch-1 run: unperturbed episodes x 5 levels")
     p.add_argument("--replan-every", type=int, default=2)
+    p.add_argument("--split", choices=("val", "test"), default="val",
+                   help="the scenes (`eval --split`): val to choose the default plan, test to report it")
+    p.add_argument("--tolerance", type=float, default=2.0,
+                   help="points of Total a cheaper plan may lose against every-decision full (paired point estimate)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--envs", type=int, default=16, help="envs per worker in the success run (the batch)")
     p.add_argument("--only", default=None,
@@ -189,8 +226,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[prior_budget] ran {[r['label'] for r in rows]}; the table needs baseline and full (run them too)")
         return 0
     text = table(rows, args.envs)
+    text += "\n" + choose(rows, args.tolerance)[1] + "\n"
     stamp = f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.processor() or platform.machine()}"
-    print(f"\n## Prior budget ({stamp}; replan every {args.replan_every}, {args.episodes} episodes per (axis, level))\n")
+    print(f"\n## Prior budget ({stamp}; split {args.split}, replan every {args.replan_every}, {args.episodes} episodes "
+          "per (axis, level))\n")
     print(text)
     (args.out / "prior_budget.md").write_text(text)
     return 0
