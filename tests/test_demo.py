@@ -1,9 +1,61 @@
-"""`worldpilot demo --recipe smoke`: the whole chain end to end, then a re-run that skips every stage."""
+"""`worldpilot demo --recipe smoke`: the whole chain end to end, its results pinned, then a re-run that skips every
+stage."""
 
+import hashlib
 import json
 import time
+from pathlib import Path
+
+import numpy as np
 
 from worldpilot.cli import main
+
+PIN = Path(__file__).parent / "data" / "smoke_pin.json"
+
+
+def _tree_sha256(d: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(x for x in d.rglob("*") if x.is_file()):
+        h.update(str(f.relative_to(d)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _probe_actions(out: Path) -> dict:
+    """Each trained policy's chunks on two fixed fresh scenes, from fixed noise (the policy's whole inference path,
+    the WAM online for `full`)."""
+    from worldpilot.runtime.policy import Policy
+    from worldpilot.sim.suites import get_suite
+
+    suite = get_suite("tabletop")
+    obs = [suite.make_env(task, image_size=64).reset(seed=1234 + i)[0]
+           for i, task in enumerate(["pick_place", "open_drawer"])]
+    res = {}
+    for arm in ("baseline", "full"):
+        pol = Policy.from_checkpoint(out / "runs" / arm / "checkpoint")
+        cfg = pol.model.cfg
+        noise = np.random.default_rng(0).standard_normal((len(obs), cfg.action_horizon, cfg.action_dim))
+        res[arm] = np.asarray([r["actions"] for r in pol.infer_batch(obs, noise=noise.astype(np.float32))])
+    return res
+
+
+def assert_smoke_run_as_pinned(out: Path) -> None:
+    """The seeded smoke run gives what tests/data/smoke_pin.json recorded at 3a0b3cd, before the refactors of issue
+    46 (one rollout loop, settings that write their own argv) and issue 47's inference fast path: byte-identical
+    demonstrations, every evaluation episode's scene seed, success and length, the training losses (float32
+    arithmetic: to 1e-4 relative, which a machine whose kernels sum in another order stays well inside) and the
+    policies' chunks on fixed scenes and noise (to 1e-4). Measured identical, bit for bit, at 80ccc4c."""
+    pin = json.loads(PIN.read_text())
+    assert _tree_sha256(out / "data" / "demos") == pin["demos_sha256"], "the smoke run's demonstrations changed"
+    for arm, want in pin["episodes"].items():
+        eps = [json.loads(ln) for ln in (out / "eval" / arm / "episodes.jsonl").read_text().splitlines() if ln]
+        got = sorted([e["key"], e.get("seed"), bool(e["success"]), e.get("steps")] for e in eps)
+        assert got == want, f"{arm}: the smoke evaluation's episodes changed"
+    for arm, want in pin["losses"].items():
+        rows = [json.loads(ln) for ln in (out / "runs" / arm / "log.jsonl").read_text().splitlines() if ln]
+        np.testing.assert_allclose([r["loss"] for r in rows if "loss" in r], want, rtol=1e-4, err_msg=arm)
+    for arm, chunks in _probe_actions(out).items():
+        np.testing.assert_allclose(chunks, pin["probe_actions"][arm], atol=1e-4, err_msg=arm)
 
 
 def test_demo_smoke_end_to_end(tmp_path, capsys):
@@ -11,6 +63,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     t0 = time.time()
     assert main(["demo", "--recipe", "smoke", "--out", str(out)]) == 0
     first = time.time() - t0
+    assert_smoke_run_as_pinned(out)
     for name in ("baseline", "full"):
         res = json.loads((out / "eval" / name / "results.json").read_text())
         assert set(res["groups"]) == {"id", "camera", "robot", "language", "light", "background", "noise", "layout"}
