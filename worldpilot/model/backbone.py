@@ -233,9 +233,9 @@ class GroundedEncoder(nn.Module):
         pooled = (t * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, dt) the FiLM condition
         return t, mask, pooled
 
-    def forward(self, images: torch.Tensor, instruction: list[str], proprio: torch.Tensor | None = None
-                ) -> EncoderOutput:
-        """images (B, V, H, W, 3) uint8 (+ the raw proprio state (B, hand_state_dim) if built for it) -> EncoderOutput."""
+    def _hand(self, images: torch.Tensor, proprio: torch.Tensor | None) -> torch.Tensor:
+        """The inputs checked against what the encoder was built for, and the normalized hand state (B, hand_dim)
+        (B, 0 when it reads none)."""
         b, v, hh, ww = images.shape[:4]
         hand = images.new_zeros(b, 0, dtype=torch.float32)
         if self.hand_dim:
@@ -249,6 +249,27 @@ class GroundedEncoder(nn.Module):
         if (hh, ww) != (self.cfg.image_size, self.cfg.image_size):
             raise ValueError(f"images: expected {self.cfg.image_size}x{self.cfg.image_size} frames "
                              f"(BackboneConfig.image_size), found {hh}x{ww}")
+        return hand
+
+    def _fine_logit(self, i: int, levels: list[torch.Tensor], coarse: torch.Tensor, fast: bool) -> torch.Tensor:
+        """View i's fine-map logits (B, 2, F, F): every CNN level projected and summed at the fine resolution, through
+        the fine head, plus the coarse logits; on the fast path each coarse level is added onto the fine cells it
+        covers (add_nearest), the same sums without up-sampling first."""
+        f = self.fine_grid
+        if not fast:
+            up = sum(F.interpolate(proj(t), size=(f, f), mode="nearest") if t.shape[-1] != f else proj(t)
+                     for proj, t in zip(self.fine_proj[i], levels))  # (B, 16, F, F)
+            return self.fine_heads[i](F.silu(up)) + F.interpolate(coarse, size=(f, f), mode="nearest")
+        up = 0
+        for proj, t in zip(self.fine_proj[i], levels):
+            up = add_nearest(up, proj(t), f)  # (B, 16, F, F)
+        return add_nearest(self.fine_heads[i](F.silu(up)), coarse, f)
+
+    def forward(self, images: torch.Tensor, instruction: list[str], proprio: torch.Tensor | None = None
+                ) -> EncoderOutput:
+        """images (B, V, H, W, 3) uint8 (+ the raw proprio state (B, hand_state_dim) if built for it) -> EncoderOutput."""
+        b, v, hh, ww = images.shape[:4]
+        hand = self._hand(images, proprio)
         # the inference fast path (`Policy`: layers.enable_fast_inference, gradients off): the instruction's part
         # remembered by the batch's instructions, the fine map's coarse levels added without up-sampling them first;
         # the same values. Otherwise (training, probes) every op as it always ran, in its order
@@ -274,15 +295,7 @@ class GroundedEncoder(nn.Module):
             feats.append(h)  # (B, C, G, G)
             coarse = self.ground_heads[i](h)  # (B, 2, G, G)
             ground.append(torch.cat([coarse.flatten(2), not_in_view[:, i]], dim=-1))  # (B, 2, G*G+1)
-            if not fast:
-                up = sum(F.interpolate(proj(t), size=(f, f), mode="nearest") if t.shape[-1] != f else proj(t)
-                         for proj, t in zip(self.fine_proj[i], levels))  # (B, 16, F, F)
-                logit = self.fine_heads[i](F.silu(up)) + F.interpolate(coarse, size=(f, f), mode="nearest")
-            else:  # the same sums, each coarse level added onto the fine cells it covers (add_nearest)
-                up = 0
-                for proj, t in zip(self.fine_proj[i], levels):
-                    up = add_nearest(up, proj(t), f)  # (B, 16, F, F)
-                logit = add_nearest(self.fine_heads[i](F.silu(up)), coarse, f)
+            logit = self._fine_logit(i, levels, coarse, fast)  # (B, 2, F, F)
             # a coarse cell is (F / G)^2 fine cells: the same "not in view" odds need its log added
             fine.append(torch.cat([logit.flatten(2), not_in_view[:, i] + 2 * math.log(f / self.grid)], dim=-1))  # (B, 2, F*F + 1)
         feats, ground = torch.stack(feats, 1), torch.stack(ground, 1)  # (B, V, C, G, G), (B, V, 2, N + 1)
