@@ -152,3 +152,27 @@ def test_the_readme_leads_with_the_committed_zero_shot_result():
         row = f"| {100 * sum(r['success'] for r in ident) / len(ident):.0f} | " \
               f"{100 * sum(r['success'] for r in total) / len(total):.1f} |"
         assert any(row in ln for ln in lines[:40]), f"README's table: {arm} should end {row}"
+
+
+def test_the_policy_seeds_report_rebuilds_and_the_readme_quotes_it():
+    """results/cross-fit-demo/policy-seeds/policy_seeds.md is what benchmarks/policy_seeds.py gives from the committed
+    evaluations (the demo's seed 0, seeds 1 and 2), and the README's first screen quotes its pooled `full − baseline`."""
+    import contextlib
+    import importlib.util
+    import io
+
+    spec = importlib.util.spec_from_file_location("policy_seeds", ROOT / "benchmarks" / "policy_seeds.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    seeds = CROSS_FIT / "policy-seeds"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        mod.main(["--demo", str(CROSS_FIT), "--seeds-dir", str(seeds / "eval"),
+                  "--wam-only", str(CROSS_FIT / "fair-fight" / "eval" / "wam-only"),
+                  "--matched", str(CROSS_FIT / "fair-fight" / "eval" / "baseline@matched")])
+    body = lambda text: text.split("\n", 1)[1]  # noqa: E731 (the first line names the demo's path as given)
+    assert body(buf.getvalue()) == body((seeds / "policy_seeds.md").read_text())
+    row = next(ln for ln in buf.getvalue().splitlines() if ln.startswith("| full − baseline |"))
+    pooled = row.split(" | ")[-3].replace("-", "−")
+    first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
+    assert f"**{pooled}**" in first, f"README's first 40 lines should quote the pooled full − baseline {pooled}"

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# More policy seeds of `make demo`'s recipe on the demo's own data and (cross-fitted) prior cache: `baseline` and
+# `full` trained with --seed S (S = 1 2 by default; the demo itself is seed 0), evaluated on the demo's test scenes
+# (scene seed 0, the same 800 episodes), then benchmarks/policy_seeds.py pools the seeds:
+#   bash benchmarks/policy_seeds.sh [DEMO=runs/demo] [OUT=runs/policy-seeds] [SEEDS="1 2"]
+# Only the policies' seed changes (initialization, batch order, noise); data, priors, WAM and scenes are the demo's.
+# Resumable: each training and evaluation leaves a marker.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DEMO=${1:-runs/demo}
+OUT=${2:-runs/policy-seeds}
+SEEDS=${3:-1 2}
+WP=.venv/bin/worldpilot
+WAM=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['wam'])" "$DEMO/priors/manifest.json")
+ENC=worldpilot/pretrained/tabletop_encoder
+mkdir -p "$OUT"
+for S in $SEEDS; do
+  if [ ! -f "$OUT/s$S.trained" ]; then
+    echo "[$(date -u +%H:%M:%S)] train baseline and full, seed $S (one core each)"
+    for P in baseline full; do
+      steer=(); [ $P = full ] && steer=(--priors "$DEMO/priors" --wam "$WAM")
+      resume=(); [ -f "$OUT/s$S/$P/state/state.json" ] && resume=(--resume)
+      $WP train --data "$DEMO/data/demos" "${steer[@]}" --preset $P --out "$OUT/s$S/$P" --steps 3500 --batch-size 64 \
+        --lr 0.0005 --seed "$S" --threads 1 --lead-weight 8.0 --lead-steps 2 --encoder $ENC --save-every 350 \
+        --no-progress "${resume[@]}" > "$OUT/s$S.$P.train.log" 2>&1 &
+    done
+    wait
+    touch "$OUT/s$S.trained"
+  fi
+  for P in baseline full; do
+    if [ ! -f "$OUT/s$S.$P.evaluated" ]; then
+      echo "[$(date -u +%H:%M:%S)] eval $P, seed $S"
+      w=(); [ $P = full ] && w=(--wam "$WAM")
+      $WP eval --checkpoint "$OUT/s$S/$P" --suite tabletop "${w[@]}" --out "$OUT/eval/s$S/$P" --workers 2 \
+        --envs-per-worker 16 --replan-every 2 --episodes 20 --videos 0 --no-progress > "$OUT/s$S.$P.eval.log" 2>&1
+      touch "$OUT/s$S.$P.evaluated"
+    fi
+  done
+done
+.venv/bin/python benchmarks/policy_seeds.py --demo "$DEMO" --seeds-dir "$OUT/eval" | tee "$OUT/policy_seeds.md"
