@@ -432,7 +432,9 @@ def test_heartbeat_keeps_a_running_invocations_wall_time(tmp_path):
     time.sleep(0.1)
     runs = json.loads((out / "history.json").read_text())
     assert len(runs) == 1 and runs[0]["cells_run"] == 1 and runs[0]["cells"] == 4
-    assert 5.5 <= runs[0]["seconds"] < 30  # the beats' wall time, not the start's
+    # the beats' wall time, not the start's (5.0): beats every 0.05 s over 0.6 s, of which a loaded machine may
+    # delay the last ones (5.4 seen with two other jobs on both cores), so only a beat's having run is asserted
+    assert 5.1 <= runs[0]["seconds"] < 30
     assert json.loads((results / "history.json").read_text()) == runs
     before = (out / "history.json").read_text()
     time.sleep(0.2)
