@@ -17,6 +17,7 @@ import numpy as np
 
 import worldpilot.sim  # noqa: F401  (headless GL defaults)
 from worldpilot.sim.perturbations import Perturbation
+from worldpilot.sim.rollout import Rollout
 from worldpilot.sim.suites import SUITE_NAMES, get_suite
 
 
@@ -27,25 +28,17 @@ def run_task(suite, task: str, seeds: int, noise: float, perturbation, verbose: 
     expert = suite.make_expert(env, noise=noise, seed=0, **({"patched": False} if unpatched else {}))
     successes, steps, failed, step_s, n_steps = 0, [], [], 0.0, 0
     for seed in range(seeds):
-        obs, info = env.reset(seed=seed)
+        obs, _ = env.reset(seed=seed)
         expert.reset()
-        done, t = False, 0
+        episode = Rollout(env, expert, obs if render else None)  # the one expert loop (worldpilot/sim/rollout.py)
         t0 = time.perf_counter()
-        while not done:
-            expert.act(obs)
-            if render:
-                obs, _, done, truncated, info = env.step(expert.last_executed)
-                done = done or truncated
-            else:
-                ok = env._advance(expert.last_executed)
-                t += 1
-                info = {"success": ok, "steps": t}
-                done = ok or t >= env.max_steps
+        for _ in episode:
+            pass
         step_s += time.perf_counter() - t0
-        n_steps += info["steps"]
-        successes += int(info["success"])
-        steps.append(info["steps"])
-        if not info["success"]:
+        n_steps += episode.t
+        successes += int(episode.success)
+        steps.append(episode.t)
+        if not episode.success:
             failed.append(seed)
             if verbose:
                 print(f"  {task} seed {seed} failed in phase {expert.phase}: {obs['instruction']}")

@@ -12,6 +12,7 @@ import argparse
 
 import numpy as np
 
+from worldpilot.sim.rollout import Rollout
 from worldpilot.sim.tabletop import TabletopEnv
 from worldpilot.sim.tabletop.expert import make_expert
 
@@ -23,17 +24,22 @@ def episode(env: TabletopEnv, seed: int, kind: str, cm: float) -> bool:
     ang = rng.uniform(0, 2 * np.pi)
     bias = cm / 100 * np.array([np.cos(ang), np.sin(ang), 0.0])
     true = env.object_pos
-    for _ in range(env.max_steps):
-        shift = bias if kind == "bias" else np.r_[rng.normal(0, cm / 100, 2), 0.0]
-        # only the expert reads the shifted position; the env's own step and success check read the true one
-        env.object_pos = lambda name, _s=shift: true(name) + (_s if name == target else 0.0)
-        try:
-            action = expert.act(None)
-        finally:
-            del env.__dict__["object_pos"]
-        if env._advance(action):
-            return True
-    return False
+
+    class Shifted:  # the expert, reading the target's position shifted (a fresh draw each step for `noise`)
+        def act_pair(self, obs=None):
+            shift = bias if kind == "bias" else np.r_[rng.normal(0, cm / 100, 2), 0.0]
+            # only the expert reads the shifted position; the env's own step and success check read the true one
+            env.object_pos = lambda name, _s=shift: true(name) + (_s if name == target else 0.0)
+            try:
+                action = expert.act(None)
+            finally:
+                del env.__dict__["object_pos"]
+            return action, action
+
+    run = Rollout(env, Shifted())  # physics only, until success or the step limit (worldpilot/sim/rollout.py)
+    for _ in run:
+        pass
+    return run.success
 
 
 def main() -> None:

@@ -22,18 +22,18 @@ def run_task(task: str, episodes: int, noise: float, verbose: bool = False, pert
              axes: str = "official") -> dict:
     from worldpilot.sim.libero import LiberoEnv
     from worldpilot.sim.libero.expert import make_expert
+    from worldpilot.sim.rollout import Rollout
 
     env = LiberoEnv(task, image_size=8, perturbation=perturbation, axes=axes)
     wins, steps, phases = 0, [], []
     for e in range(episodes):
         env.reset(seed=e, options={"init_state": e % len(env.init_states)})
         expert = make_expert(env, noise=noise, seed=e)
-        ok = False
-        for t in range(env.max_steps):
-            executed, _ = expert.act_pair()
-            if env._advance(executed):
-                ok = True
-                break
+        episode = Rollout(env, expert)  # physics only, until LIBERO's goal check or the step limit
+        for _ in episode:
+            pass
+        ok = episode.success
+        t = episode.t - 1
         wins += ok
         steps.append(t + 1)
         phases.append(expert.phase)
