@@ -166,7 +166,7 @@ class ActionHead(nn.Module):
         else:
             ctx, pad, kvs = steps["ctx"], steps["pad"], steps["kv"]
         for block, t, kv in zip(self.blocks, terms, kvs):
-            h = block(h, c, ctx, pad) if t is None and kv is None else block(h, c, ctx, pad, t, kv)
+            h = block(h, c, ctx, pad, t, kv)
         shift, scale = self.final_ada(c).chunk(2, dim=-1) if final is None else final
         h = modulate(self.final_norm(h[:, -self.horizon:]), shift, scale)  # only the chunk positions
         return self.out(h)  # (B, K, A) clean action chunk
@@ -203,9 +203,6 @@ class ActionHead(nn.Module):
                 return None
             kvs.append(kv)
         probe = next(((b.cross_module(), kv) for b, kv in zip(self.blocks, kvs) if kv is not None), None)
-        if probe is not None:
-            query = ctx.new_zeros(ctx.shape[0], prefix.shape[1] + x_tau.shape[1], ctx.shape[-1])
-            query.normal_(generator=torch.Generator(ctx.device).manual_seed(0))
-            if not replica_matches(probe[0], query, ctx, pad, probe[1]):
-                return None
+        if probe is not None and not replica_matches(probe[0], prefix.shape[1] + x_tau.shape[1], ctx, pad, probe[1]):
+            return None
         return {"ctx": ctx, "pad": pad, "kv": kvs}

@@ -63,10 +63,7 @@ class FiLMConvBlock(nn.Module):
     def forward(self, x: torch.Tensor, c: torch.Tensor, terms: tuple[torch.Tensor, torch.Tensor] | None = None
                 ) -> torch.Tensor:
         """`terms`: `film_terms(c)`, when the caller has them (the same values)."""
-        if terms is None:
-            gamma, beta = self.film(c)[:, :, None, None].chunk(2, dim=1)  # (B, C, 1, 1) each
-            return F.silu(self.norm(self.conv(x)) * (1 + FILM_RANGE * torch.tanh(gamma)) + torch.tanh(beta))
-        scale, shift = terms
+        scale, shift = self.film_terms(c) if terms is None else terms
         return F.silu(self.norm(self.conv(x)) * scale + shift)
 
 
@@ -206,9 +203,9 @@ class GroundedEncoder(nn.Module):
         self.inference_cache = None
 
     def condition(self, instruction: list[str], device, views: int):
-        """What the instruction alone decides (the fast path): (text (B, T, dt), mask (B, T), pooled (B, dt), "not in
-        view" logits (B, V, 2, 1), the FiLM terms of every stage of the first `views` views), remembered by the
-        batch's instructions (constant within an episode) and the weights."""
+        """What the instruction alone decides: (text (B, T, dt), mask (B, T), pooled (B, dt), "not in view" logits
+        (B, V, 2, 1), the FiLM terms of every stage of the first `views` views); on the inference fast path
+        remembered by the batch's instructions (constant within an episode) and the weights."""
         def make():
             text, mask, pooled = self.encode_text(instruction, device)
             not_in_view = self.not_in_view(pooled).view(len(instruction), -1, 2, 1)  # (B, V, 2, 1)
@@ -272,25 +269,19 @@ class GroundedEncoder(nn.Module):
         hand = self._hand(images, proprio)
         # the inference fast path (`Policy`: layers.enable_fast_inference, gradients off): the instruction's part
         # remembered by the batch's instructions, the fine map's coarse levels added without up-sampling them first;
-        # the same values. Otherwise (training, probes) every op as it always ran, in its order
+        # the same values either way
         fast = memo_of(self) is not None
-        films = None
-        if fast:
-            text, mask, pooled, not_in_view, films = self.condition(instruction, images.device, v)
-        else:
-            text, mask, pooled = self.encode_text(instruction, images.device)
+        text, mask, pooled, not_in_view, films = self.condition(instruction, images.device, v)
         x = images.permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0  # (B, V, 3, H, W)
         ys = torch.linspace(-1, 1, hh, device=x.device).view(1, 1, hh, 1).expand(b, 1, hh, ww)
         xs = torch.linspace(-1, 1, ww, device=x.device).view(1, 1, 1, ww).expand(b, 1, hh, ww)
-        if not fast:
-            not_in_view = self.not_in_view(pooled).view(b, -1, 2, 1)  # (B, V, 2, 1)
         feats, ground, fine = [], [], []
         f = self.fine_grid
         for i in range(v):
             h = torch.cat([x[:, i], xs, ys], dim=1)  # (B, 5, H, W)
             levels = []
             for j, stage in enumerate(self.cnns[i]):
-                h = stage(h, pooled) if films is None else stage(h, pooled, films[i][j])
+                h = stage(h, pooled, films[i][j])
                 levels.append(h)
             feats.append(h)  # (B, C, G, G)
             coarse = self.ground_heads[i](h)  # (B, 2, G, G)

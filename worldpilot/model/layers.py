@@ -171,13 +171,16 @@ def cross_attend(attn: torch.nn.MultiheadAttention, query: torch.Tensor, kv) -> 
 _REPLICA_CHECKED: dict = {}
 
 
-def replica_matches(attn: torch.nn.MultiheadAttention, query: torch.Tensor, ctx: torch.Tensor,
+def replica_matches(attn: torch.nn.MultiheadAttention, query_len: int, ctx: torch.Tensor,
                     pad: torch.Tensor | None, kv) -> bool:
     """Once per (torch version, shapes, dtype, device): whether `cross_attend` gives the module's own output bit for
-    bit here (a torch whose MultiheadAttention computes otherwise turns the replica off, not the results)."""
-    key = (torch.__version__, tuple(query.shape), tuple(ctx.shape), query.dtype, str(query.device), pad is None)
+    bit here, on a seeded random query of `query_len` tokens (a torch whose MultiheadAttention computes otherwise
+    turns the replica off, not the results). After the first call for a shape it is a dictionary lookup."""
+    key = (torch.__version__, query_len, tuple(ctx.shape), ctx.dtype, str(ctx.device), pad is None)
     ok = _REPLICA_CHECKED.get(key)
     if ok is None:
+        query = ctx.new_zeros(ctx.shape[0], query_len, ctx.shape[-1])
+        query.normal_(generator=torch.Generator(ctx.device).manual_seed(0))
         want = attn(query, ctx, ctx, key_padding_mask=pad, need_weights=False)[0]
         ok = _REPLICA_CHECKED[key] = bool(torch.equal(cross_attend(attn, query, kv), want))
     return ok
