@@ -178,10 +178,14 @@ def test_style_errors_name_the_flag_expected_and_found():
 def test_the_demo_hands_the_style_to_its_evaluations_and_checks_it_first(tmp_path, monkeypatch):
     from worldpilot.cli import main
     from worldpilot.experiments import demo
+    from worldpilot.experiments.recipe import command
 
-    assert demo._libero_axes("libero", None) == ["--libero-axes", "official"]
-    assert demo._libero_axes("libero", "worldpilot") == ["--libero-axes", "worldpilot"]
-    assert demo._libero_axes("metaworld", None) == []
+    def words(suite, style):  # the demo's evaluation flags for the style, as its eval commands write them
+        return command("eval", **demo._libero_style(suite, style))[1:]
+
+    assert words("libero", None) == ["--libero-axes", "official"]
+    assert words("libero", "worldpilot") == ["--libero-axes", "worldpilot"]
+    assert words("metaworld", None) == []
     monkeypatch.setenv("WORLDPILOT_TRACEBACK", "1")  # the library's UserError, not the CLI's exit 2
     with pytest.raises(UserError, match="demo: --libero-axes: expected one of.*found 'both'"):
         main(["demo", "--suite", "libero", "--recipe", "smoke", "--libero-axes", "both", "--out", str(tmp_path / "d")])

@@ -34,7 +34,6 @@ from worldpilot.experiments.recipe import (
     Recipe,
     command,
     eval_command,
-    settings_of,
     train_command,
 )
 from worldpilot.experiments.stages import Stages
@@ -315,13 +314,6 @@ def _libero_style(suite: str, style: str | None) -> dict:
 
     style = style_for(suite, style, "demo: --libero-axes")
     return {} if style is None else {"libero_axes": style}
-
-
-def _libero_axes(suite: str, style: str | None) -> list[str]:
-    """... as the words of `eval`'s command line (`--libero-axes STYLE`, none for another suite)."""
-    from worldpilot.settings import build, to_argv
-
-    return to_argv(build(settings_of("eval"), **_libero_style(suite, style)))
 
 
 def _lanes(out: Path, pr: Recipe, suite: str, wam: Path, wam_lane: list, train_cmd, steered: list[str],
