@@ -130,8 +130,9 @@ def main() -> int:
     stamp = json.loads(stamp_file.read_text())["settings"] if stamp_file.exists() else {}
     wam = PRETRAINED_WAMS["tabletop"] if stamp.get("wam", "shipped") == "shipped" else demo / "wam"
     manifest = demo / "priors" / "manifest.json"
-    if manifest.exists() and Path(json.loads(manifest.read_text()).get("wam", "")).is_dir():
-        wam = Path(json.loads(manifest.read_text())["wam"])
+    named = Path(json.loads(manifest.read_text()).get("wam") or "") if manifest.exists() else None
+    if named is not None and named.is_dir():
+        wam = named
     world_action = (wam / "wam.json").exists() and \
         json.loads((wam / "wam.json").read_text())["config"].get("trajectory", "policy") == "inverse"
     # the WAM's own action data beyond the demo's: none for a world-action WAM (its actions were the demo's)

@@ -164,16 +164,12 @@ def choose(rows: list[dict], tolerance: float) -> tuple[dict, str]:
     """The cheapest setting (batch-1 mean decision time) whose Total is within `tolerance` points of every-decision
     `full` (rows[1]), paired; every-decision `full` itself when none is. Returns (row, a sentence saying why)."""
     full = rows[1]
-    ok = [full]
-    for r in rows[2:]:
-        if r["results"] is None:
-            continue
-        d = report.paired_difference(r["records"], full["records"])["total"]
-        if 100 * d["diff"] >= -tolerance:
-            ok.append(r)
+    diffs = {id(r): report.paired_difference(r["records"], full["records"])["total"]
+             for r in rows[2:] if r["results"] is not None}
+    ok = [full, *(r for r in rows[2:] if id(r) in diffs and 100 * diffs[id(r)]["diff"] >= -tolerance)]
     best = min(ok, key=lambda r: r["batch1"]["mean"])
     base = rows[0]["batch1"]["mean"]
-    diff = "—" if best is full else _diff(best["records"], full["records"])
+    diff = "—" if best is full else report.format_diff(diffs[id(best)])
     why = (f"chosen: **{best['label']}**: Total − every-decision full {diff} (within {tolerance:g} points, paired), "
            f"batch-1 mean {best['batch1']['mean']:.1f} ms = {best['batch1']['mean'] / base:.2f}x baseline's "
            f"{base:.1f} ms; {len(ok) - 1} cheaper setting(s) qualified")
