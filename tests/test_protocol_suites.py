@@ -216,7 +216,51 @@ def test_scene_seeds_disjoint():
     assert episode_seed(0, "id", 0, 0, "val") != episode_seed(0, "id", 0, 0, "test")
 
 
+def test_metaworld_layout_draws_only_outside_the_training_box():
+    """The layout axis's sampler (`scene.outside_training_box`): every draw leaves the training box in a coordinate
+    the box lets vary, stays inside the widened box, and a box with no room outside is refused."""
+    rng = np.random.default_rng(0)
+    low0, high0 = np.array([-0.1, 0.6, 0.02, 0.0, 0.8, 0.1]), np.array([0.1, 0.7, 0.02, 0.0, 0.8, 0.1])
+    for level in (1, 3, 5):
+        low, high = MS.widen_reset_space(low0, high0, 1.0 + 0.2 * level)
+        for _ in range(500):
+            v = MS.outside_training_box(rng, low, high, low0, high0)
+            assert not MS.in_training_box(v, low0, high0) and np.all((v >= low) & (v <= high))
+    for _ in range(200):  # what a training scene draws is inside
+        assert MS.in_training_box(rng.uniform(low0, high0), low0, high0)
+    with pytest.raises(ValueError, match="does not reach outside"):
+        MS.outside_training_box(rng, low0, high0, low0, high0)
+
+
 # --- in the simulators -----------------------------------------------------------------------------------------
+
+
+def test_metaworld_layout_in_the_simulator():
+    """Every MT10 task: training resets put the objects and goal inside the task's own box; every evaluation layout
+    scene of the plans (a few per level) puts them outside it, inside the widened box."""
+    pytest.importorskip("metaworld", reason="Metaworld is not installed")
+    from worldpilot.sim.metaworld.env import MetaworldEnv
+
+    specs = _eval_specs(MT10, "layout", episodes=2)
+    for task in MT10:
+        env = MetaworldEnv(task)
+        low0, high0 = env.reset_space
+        for seed in range(20):
+            env.reset(seed=collect.episode_seed(0, seed, 0))
+            assert MS.in_training_box(env.mw._last_rand_vec, low0, high0), (task, seed)
+        for s in [s for s in specs if s.task == task][:10]:
+            env.set_perturbation(P.Perturbation("layout", s.level, s.seed))
+            env.reset(seed=s.seed)
+            low, high = env.reset_space
+            v = env.mw._last_rand_vec
+            assert not MS.in_training_box(v, low0, high0) and np.all((v >= low - 1e-12) & (v <= high + 1e-12)), \
+                (task, s.level, s.seed)
+        env.set_perturbation(None)
+        env.reset(seed=0)
+        assert MS.in_training_box(env.mw._last_rand_vec, low0, high0), task  # the task's own sampler is back
+        env.close()
+
+
 
 
 def _ratios(rgba: np.ndarray, default: np.ndarray) -> np.ndarray:

@@ -151,14 +151,23 @@ class MetaworldEnv(RenderedEnv, gym.Env):
     # --- internals -----------------------------------------------------------------------------------------------
 
     def _place_robot_and_layout(self, p) -> None:
-        """Robot axis: shift the hand's start; layout axis: widen the object / goal sampling box."""
+        """Robot axis: shift the hand's start; layout axis: widen the object / goal sampling box and draw only
+        outside the task's own box (where no training scene puts its objects and goal)."""
         from gymnasium.spaces import Box
 
         offset, _ = p.robot_offset() if p is not None else (np.zeros(3), 0.0)  # Metaworld's hand has no yaw
         self.mw.hand_init_pos = np.clip(self._hand_init + offset, self.mw.mocap_low, self.mw.mocap_high)
         low, high = self._reset_space
+        self.mw.__dict__.pop("_get_state_rand_vec", None)  # the task's own sampler, unless the layout axis is on
         if p is not None and p.axis == "layout":
             low, high = MS.widen_reset_space(low, high, 1.0 + LAYOUT_SCALE_PER_LEVEL * p.level)
+            train_low, train_high, mw = *self._reset_space, self.mw
+
+            def outside() -> np.ndarray:  # the evaluation pool: every draw outside the training scenes' box
+                mw._last_rand_vec = MS.outside_training_box(mw.np_random, low, high, train_low, train_high)
+                return mw._last_rand_vec
+
+            self.mw._get_state_rand_vec = outside
         self.mw._random_reset_space = Box(low, high, dtype=np.float64)
 
     def _apply_scene(self, p) -> None:

@@ -98,6 +98,28 @@ def widen_reset_space(low: np.ndarray, high: np.ndarray, scale: float) -> tuple[
     return new_low, new_high
 
 
+def outside_training_box(rng: np.random.Generator, low: np.ndarray, high: np.ndarray, train_low: np.ndarray,
+                         train_high: np.ndarray, tries: int = 1000) -> np.ndarray:
+    """A reset vector from the widened box [low, high] that no training scene draws: outside the task's own box
+    [train_low, train_high] in at least one coordinate that the box lets vary (the layout axis's evaluation pool; a
+    training scene's vector always lies inside). Draws as Metaworld does (`rng.uniform(low, high)`), rejecting the
+    vectors inside the training box. ValueError when the widened box has no room outside it."""
+    free = (train_high - train_low) > 0
+    if not np.any(free & ((low < train_low) | (high > train_high))):
+        raise ValueError("outside_training_box: the widened box does not reach outside the training box in any "
+                         f"coordinate (low {low}, high {high}, training low {train_low}, high {train_high})")
+    for _ in range(tries):
+        v = rng.uniform(low, high, size=low.size)
+        if np.any(free & ((v < train_low) | (v > train_high))):
+            return v
+    raise RuntimeError(f"outside_training_box: no draw left the training box in {tries} tries")
+
+
+def in_training_box(v: np.ndarray, train_low: np.ndarray, train_high: np.ndarray) -> bool:
+    """Whether a reset vector lies where a training scene can put it (every coordinate inside the task's box)."""
+    return bool(np.all((v >= train_low) & (v <= train_high)))
+
+
 def headlight(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
     return np.array(model.vis.headlight.diffuse), np.array(model.vis.headlight.ambient)
 
