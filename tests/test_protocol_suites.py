@@ -261,8 +261,6 @@ def test_metaworld_layout_in_the_simulator():
         env.close()
 
 
-
-
 def _ratios(rgba: np.ndarray, default: np.ndarray) -> np.ndarray:
     lit = default > 1e-3
     return rgba[lit] / default[lit]
