@@ -302,10 +302,17 @@ def _args(out, **kw):
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    """One expert episode of TASK, written by `collect --suite libero`."""
+def demos(env, tmp_path_factory):
+    """One expert episode of TASK, written by `collect --suite libero` (on the module's env, set to start as
+    collect's own envs do: `Suite.train_env`, a sampled scene rather than a saved initial state)."""
     out = tmp_path_factory.mktemp("libero-demos") / "libero"
-    assert collect.run(_args(out)) == 0
+    assert get_suite("libero").train_env == {"starts": "sampled"}
+    env.starts = "sampled"
+    try:
+        assert collect.run(_args(out)) == 0
+        assert env.init_index == -1  # the episode started from no saved state
+    finally:
+        env.starts = "benchmark"
     return out
 
 

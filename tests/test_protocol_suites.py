@@ -309,6 +309,43 @@ def libero_env():
     e.close()
 
 
+def test_libero_training_starts_are_not_the_benchmark_states(libero_env):
+    """`collect`'s LIBERO env (`Suite.train_env`: starts='sampled') starts each demonstration from a scene LIBERO's
+    placement sampler draws, seeded by the episode: never one of the benchmark's saved initial states, which every
+    evaluation reset starts from, and the same scene for the same seed. It refuses a perturbation."""
+    from worldpilot.sim.libero import DEFAULT_TASKS, LiberoEnv
+    from worldpilot.sim.suites import get_suite
+
+    assert get_suite("libero").train_env == {"starts": "sampled"} and get_suite("libero-plus").train_env == {}
+    saved = np.asarray(libero_env.init_states)
+    libero_env.randomize = None
+    for k in (0, 7, 49):  # an evaluation reset starts from the saved state seed % 50
+        libero_env.set_perturbation(None)
+        libero_env.reset(seed=k)
+        assert np.array_equal(libero_env.start_state[1:], saved[k % len(saved), 1:])
+    libero_env.randomize = "visual"
+    env = LiberoEnv(DEFAULT_TASKS[0], image_size=32, randomize="visual", starts="sampled")
+    qpos = [a for _, a in env.objects]
+    moved = [a for a in qpos if np.ptp(saved[:, 1 + a:3 + a], axis=0).max() > 1e-3]  # objects the states place apart
+    assert moved, "no object of this task moves between the saved states"
+
+    def objects(state):
+        return np.stack([state[1 + a:3 + a] for a in moved])
+
+    for k in range(4):
+        seed = collect.episode_seed(0, k, 0)
+        env.reset(seed=seed)
+        start = env.start_state.copy()
+        gaps = [np.abs(objects(start) - objects(s)).max() for s in saved]
+        assert min(gaps) > 1e-4, (seed, min(gaps))  # no saved state: some object at least 0.1 mm elsewhere
+        env.reset(seed=seed)
+        assert np.array_equal(env.start_state, start)  # seeded: the same scene again
+    with pytest.raises(ValueError, match="starts"):
+        env.set_perturbation(P.Perturbation("layout", 2, 0))
+        env.reset(seed=1)
+    env.close()
+
+
 def test_libero_in_the_simulator(libero_env):
     """What the LIBERO env renders with: a randomized reset keeps the arena's materials (dimmed or not) and moves the
     free camera closer; an evaluation reset under the official camera moves LIBERO's own camera no closer to PIVOT."""

@@ -100,8 +100,8 @@ def rollout(task, seed: int, image_size: int, randomize: str | None, noise: floa
     s = get_suite(suite)
     instance, task = (task, task.task) if not isinstance(task, str) else (None, task)
     key = (suite, task, image_size, randomize)
-    if key not in _ENVS:
-        _ENVS[key] = s.make_env(task, image_size=image_size, randomize=randomize)
+    if key not in _ENVS:  # a training env: the training side of every split pool (`Suite.train_env`)
+        _ENVS[key] = s.make_env(task, image_size=image_size, randomize=randomize, **s.train_env)
     env = _ENVS[key]
     if instance is not None:
         env.set_perturbation(instance)

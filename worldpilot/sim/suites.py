@@ -8,7 +8,7 @@ first use (Metaworld and LIBERO pull in their own packages; LIBERO's simulator o
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 SUITE_NAMES = ("tabletop", "metaworld", "libero", "libero-plus")
 
@@ -27,6 +27,9 @@ class Suite:
     # an env costs seconds to build and ~1 GB (LIBERO: robosuite's model, 140 MB of textures, a large data arena):
     # eval runs a worker's episodes grouped by task and keeps few idle envs
     heavy_envs: bool = False
+    # what `collect` builds its envs with, beyond the evaluation's (the training side of a split pool): LIBERO's
+    # demonstrations start from scenes its placement sampler draws, not from the benchmark's initial states
+    train_env: dict = field(default_factory=dict)
 
     def check_tasks(self, tasks) -> list[str]:
         """`tasks` as a list, or a ValueError naming the unknown ones and the valid ones."""
@@ -55,7 +58,7 @@ def _libero() -> Suite:
     from worldpilot.sim.libero import ACTION_NAMES, ALL_TASKS, DEFAULT_TASKS, STATE_NAMES, LiberoEnv, make_expert
 
     return Suite("libero", DEFAULT_TASKS, ALL_TASKS, LiberoEnv, make_expert, STATE_NAMES, ACTION_NAMES,
-                 LiberoEnv.metadata["render_fps"], "panda", heavy_envs=True)
+                 LiberoEnv.metadata["render_fps"], "panda", heavy_envs=True, train_env={"starts": "sampled"})
 
 
 def _libero_plus() -> Suite:
@@ -64,7 +67,7 @@ def _libero_plus() -> Suite:
     from dataclasses import replace
 
     lib = _libero()
-    return replace(lib, name="libero-plus", default_tasks=lib.all_tasks)
+    return replace(lib, name="libero-plus", default_tasks=lib.all_tasks, train_env={})  # the instances' own states
 
 
 _BUILDERS = {"tabletop": _tabletop, "metaworld": _metaworld, "libero": _libero, "libero-plus": _libero_plus}

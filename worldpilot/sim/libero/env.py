@@ -8,7 +8,10 @@ position (3, m), its orientation as an axis-angle vector (3, rad), the two finge
 [-1, 1] (robosuite scales it to 5 cm / 0.5 rad per step; grip -1 opens, +1 closes). Control at 20 Hz.
 
 `reset(seed)` puts the scene into one of the benchmark's fixed initial states (50 per task): the
-`options={"init_state": k}` one, else number `seed % 50`; then the robot and layout axes edit it (the layout axis
+`options={"init_state": k}` one, else number `seed % 50`. With `starts="sampled"` (what `collect` builds: the
+training pool) it puts none of them: LIBERO's own placement sampler draws the objects' poses from the task's
+regions, seeded by the episode's seed, as LIBERO's demonstrations were collected away from its evaluation's states.
+Then the robot and layout axes edit it (the layout axis
 first rebuilds the scene with added objects, `distractors.py`, the initial state mapped onto it) and the objects
 settle for `SETTLE_STEPS` no-op steps (openpi's evaluation waits the same 10 steps), which the episode does not
 count. `axes` picks the mechanisms of the seeded camera, robot, noise and layout axes: "official" (LIBERO-Plus's,
@@ -56,6 +59,7 @@ MESH_CELL_M = 0.005
 _CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.'-!?;:"
 RENDERERS = ("fast", "native")
 PROTOCOLS = ("worldpilot", "release")
+STARTS = ("benchmark", "sampled")  # the benchmark's saved initial states (evaluation), or sampled scenes (training)
 # the authors' release (ZefuLin/WorldPilot, examples/LIBERO-plus/eval_files/eval_libero.py): LIBERO's
 # OffScreenRenderEnv at 256 px, the frames turned by 180 degrees and resized to 224 with OpenCV's INTER_AREA by its
 # client, `env.seed(7)` on the simulator
@@ -148,8 +152,9 @@ class LiberoEnv(RenderedEnv, gym.Env):
 
     def __init__(self, task: str, image_size: int = 64, perturbation=None, randomize: str | None = None,
                  max_steps: int | None = None, mesh_cell: float = MESH_CELL_M, axes: str = LA.DEFAULT_STYLE,
-                 renderer: str = "fast", protocol: str = "worldpilot"):
+                 renderer: str = "fast", protocol: str = "worldpilot", starts: str = "benchmark"):
         check_task(task)
+        self.starts = check_choice(starts, STARTS, "starts")
         self.renderer = check_choice(renderer, RENDERERS, "renderer")
         self.protocol = check_choice(protocol, PROTOCOLS, "protocol")
         self.sim_seed = RELEASE_SEED if protocol == "release" else 0
@@ -266,14 +271,22 @@ class LiberoEnv(RenderedEnv, gym.Env):
         k = (options or {}).get("init_state", ep_seed % len(self.init_states))
         if not 0 <= int(k) < len(self.init_states):
             raise ValueError(f"options['init_state']: expected 0..{len(self.init_states) - 1}, found {k}")
+        if self.starts == "sampled":
+            if p is not None and (isinstance(p, Instance) or p.active):
+                raise ValueError(f"starts: 'sampled' is the training pool's (collect's envs), which carry no "
+                                 f"perturbation; found {p!r} (evaluate with starts='benchmark')")
+            if options and "init_state" in options:
+                raise ValueError("options['init_state']: starts='sampled' draws its own scene; build the env with "
+                                 "starts='benchmark' to start from a saved initial state")
+            k = None
         if self.rebuilds_for(p):  # the layout axis adds objects, an official instance its own scene (~6 s to build)
             self._build(self._wanted(p), self._scene_of(p))
         if isinstance(p, Instance):
             return self._reset_instance(p, ep_seed)
         self.official = LA.official(p) if self.axes == "official" else {}
         variant = self.official.get("variant")
-        self._start(int(k), plus.robot_init_qpos(variant) if variant else self._home_qpos,
-                    lambda: self._edit_start(p, ep_seed))
+        self._start(None if k is None else int(k), plus.robot_init_qpos(variant) if variant else self._home_qpos,
+                    lambda: self._edit_start(p, ep_seed), sample_seed=ep_seed)
         m = self.model
         pose = self.base_pose
         if self.randomize == "visual":
@@ -290,10 +303,10 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self._t = 0
         return self._obs(), self._info()
 
-    def _start(self, init_index: int, init_qpos: np.ndarray, edit=None) -> None:
+    def _start(self, init_index: int | None, init_qpos: np.ndarray, edit=None, sample_seed: int = 0) -> None:
         """The scene's defaults back, the robot reset with its initial joints `init_qpos` (robosuite puts the arm
-        there and starts its controller from them), saved initial state `init_index`, `edit()` on it, then the
-        settling steps."""
+        there and starts its controller from them), saved initial state `init_index` (None: the scene LIBERO's
+        placement sampler draws at the reset, seeded by `sample_seed`), `edit()` on it, then the settling steps."""
         m = self.model
         for name, v in self._defaults.items():
             getattr(m, name)[:] = v
@@ -304,10 +317,20 @@ class LiberoEnv(RenderedEnv, gym.Env):
         robot.init_qpos = np.array(init_qpos, float)
         if self.protocol == "release":  # as the release's freshly built env, seeded once, meets its one reset
             self.lib.seed(self.sim_seed)
-        self.lib.reset()
+        if init_index is None:  # LIBERO's samplers draw from numpy's global generator: seeded, then put back
+            saved = np.random.get_state()
+            np.random.seed(int(sample_seed) % 2**32)
+            try:
+                self.raw_obs = self.lib.reset()
+            finally:
+                np.random.set_state(saved)
+        else:
+            self.lib.reset()
         robot.gripper.current_action = np.zeros(robot.gripper.dof)  # robosuite keeps the last episode's
-        self.init_index = int(init_index)
-        self.raw_obs = self._set_init(self.init_states[self.init_index])
+        self.init_index = -1 if init_index is None else int(init_index)
+        if init_index is not None:
+            self.raw_obs = self._set_init(self.init_states[self.init_index])
+        self.start_state = self.lib.env.sim.get_state().flatten()  # where the episode starts, before edits and settling
         if edit is not None:
             edit()
         for _ in range(SETTLE_STEPS):

@@ -79,7 +79,7 @@ class _OneEnvAtATime:
         if task != self.task:
             if self.env is not None:
                 self.env.close()
-            self.task, self.env = task, LiberoEnv(task, image_size=self.image_size)
+            self.task, self.env = task, LiberoEnv(task, image_size=self.image_size, starts="sampled")  # training pool
         return self.env
 
     def values(self) -> list:
