@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.matched is not None and not (args.matched / "episodes.jsonl").is_file():
         sys.exit(f"wam_seeds: --matched: expected a finished evaluation (episodes.jsonl) in {args.matched}")
     try:
-        print(report(baseline, full, wam_only, args.matched))
+        print(report(baseline, full, wam_only, args.matched), end="")
     except ValueError as e:
         sys.exit(str(e))
     return 0

@@ -8,7 +8,8 @@
 # the demo's cross-fitted prior cache recomputed from its folds; `full` trained with each policy seed S on it; the
 # WAM's `wam-only`; each evaluated on the demo's 800 test scenes with WAM W online. `baseline` does not depend on the
 # WAM: its seeds are the demo's (S = 0) and benchmarks/policy_seeds.sh's. WAM seed 0 is the shipped v4 itself.
-# Then benchmarks/wam_seeds.py pools every (WAM seed, policy seed) pair.
+# Then benchmarks/wam_seeds.py pools every (WAM seed, policy seed) pair with WAM seed 0's committed evaluations
+# (W0_RESULTS, default results/cross-fit-demo) into OUT/wam_seeds.md.
 # Resumable: each stage leaves a marker; a crashed `train` or `train-wam` resumes from its last save.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -92,4 +93,16 @@ export_wam('$OUT/w$W/build', '$OUT/w$W/wam', encoder_ref='tabletop_wam_encoder')
     fi
   done
 done
+# pooled with WAM seed 0: the shipped v4's evaluations, as committed (the demo's and benchmarks/policy_seeds.sh's)
+R=${W0_RESULTS:-results/cross-fit-demo}
+if [ -d "$R/policy-seeds/eval" ] && [ -d "$R/fair-fight/eval/wam-only" ]; then
+  pool=(--baseline "0=$R/eval/baseline" --full "0,0=$R/eval/full" --wam-only "0=$R/fair-fight/eval/wam-only"
+        --matched "$R/fair-fight/eval/baseline@matched")
+  for S in 1 2; do pool+=(--baseline "$S=$R/policy-seeds/eval/s$S/baseline" --full "0,$S=$R/policy-seeds/eval/s$S/full"); done
+  for W in $WAM_SEEDS; do
+    pool+=(--wam-only "$W=$OUT/eval/w$W/wam-only")
+    for S in $POLICY_SEEDS; do pool+=(--full "$W,$S=$OUT/eval/w$W/full-s$S"); done
+  done
+  $PY benchmarks/wam_seeds.py "${pool[@]}" | tee "$OUT/wam_seeds.md"
+fi
 stage "done"

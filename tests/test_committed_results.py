@@ -176,3 +176,26 @@ def test_the_policy_seeds_report_rebuilds_and_the_readme_quotes_it():
     pooled = row.split(" | ")[-3].replace("-", "−")
     first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
     assert f"**{pooled}**" in first, f"README's first 40 lines should quote the pooled full − baseline {pooled}"
+
+
+def test_the_wam_seeds_report_rebuilds_and_the_readme_quotes_it():
+    """results/cross-fit-demo/wam-seeds/wam_seeds.md is what benchmarks/wam_seeds.py gives from the committed
+    evaluations (WAM seed 0: the demo's and the policy seeds'; WAM seed 1: benchmarks/wam_seeds.sh's), and the
+    README's first screen quotes its pooled `full − baseline`."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("wam_seeds", ROOT / "benchmarks" / "wam_seeds.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    seeds, w1 = CROSS_FIT / "policy-seeds" / "eval", CROSS_FIT / "wam-seeds" / "eval" / "w1"
+    baseline = {0: CROSS_FIT / "eval" / "baseline", **{s: seeds / f"s{s}" / "baseline" for s in (1, 2)}}
+    full = {(0, 0): CROSS_FIT / "eval" / "full", **{(0, s): seeds / f"s{s}" / "full" for s in (1, 2)},
+            **{(1, s): w1 / f"full-s{s}" for s in (0, 1, 2)}}
+    wam_only = {0: CROSS_FIT / "fair-fight" / "eval" / "wam-only", 1: w1 / "wam-only"}
+    text = mod.report(baseline, full, wam_only, CROSS_FIT / "fair-fight" / "eval" / "baseline@matched")
+    assert text == (CROSS_FIT / "wam-seeds" / "wam_seeds.md").read_text(), \
+        "results/cross-fit-demo/wam-seeds/wam_seeds.md is not what benchmarks/wam_seeds.py gives (docs/protocol.md)"
+    row = next(ln for ln in text.splitlines() if ln.startswith("| full − baseline |"))
+    pooled = row.split(" | ")[-3].replace("-", "−")
+    first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
+    assert f"**{pooled}**" in first, f"README's first 40 lines should quote the 2 x 3 pooled full − baseline {pooled}"
