@@ -199,3 +199,19 @@ def test_the_wam_seeds_report_rebuilds_and_the_readme_quotes_it():
     pooled = row.split(" | ")[-3].replace("-", "−")
     first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
     assert f"**{pooled}**" in first, f"README's first 40 lines should quote the 2 x 3 pooled full − baseline {pooled}"
+
+
+def test_the_v4_fair_fights_full_report_rebuilds_from_its_committed_episodes():
+    """results/cross-fit-demo/fair-fight-full/fair_fight.md (`benchmarks/fair_fight.py --view-swap 0.25` on a rerun of
+    the demo whose episodes equal the committed ones: full@matched and the view-swap rows) is what the report gives
+    from the committed episodes."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fair_fight", ROOT / "benchmarks" / "fair_fight.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ff = CROSS_FIT / "fair-fight-full" / "eval"
+    arms = {"baseline": CROSS_FIT / "eval" / "baseline", "full": CROSS_FIT / "eval" / "full",
+            **{a: ff / a for a in ("wam-only", "baseline@matched", "full@matched", "full@view-swap",
+                                   "baseline@view-swap")}}
+    assert mod.report(arms) in (CROSS_FIT / "fair-fight-full" / "fair_fight.md").read_text()
