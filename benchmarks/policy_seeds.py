@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from worldpilot.eval.compare import load_eval
-from worldpilot.eval.report import TABLE_COLUMNS, format_diff, holm, paired_difference
+from worldpilot.eval.report import TABLE_COLUMNS, format_diff, holm_table, paired_difference
 
 
 def _records(d: Path, seed: int) -> list[dict]:
@@ -77,13 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             comparisons[f"full − {name}"] = paired_difference(all_full, _fixed(_records(d, 0), seeds), cluster="scene")
     cols = [c for c, _ in TABLE_COLUMNS if c != "total" and c in comparisons["full − baseline"]]
     lines += ["", f"Pooled over the {len(seeds)} seeds (points; 95 % bootstrap over scenes, each scene's seeds together; "
-                  "p two-sided, Holm over the rows):", "",
-              "| difference | " + " | ".join(cols) + " | Total | p | p Holm |",
-              "| --- | " + " | ".join("---:" for _ in cols) + " | ---: | ---: | ---: |"]
-    adjusted = holm([c["total"]["p"] for c in comparisons.values()])
-    for (name, c), ph in zip(comparisons.items(), adjusted, strict=True):
-        lines.append(f"| {name} | " + " | ".join(format_diff(c[g]) for g in cols) +
-                     f" | {format_diff(c['total'])} | {c['total']['p']:.4f} | {ph:.4f} |")
+                  "p two-sided, Holm over the rows):", "", *holm_table(comparisons, cols)]
     print("\n".join(lines) + "\n")
     return 0
 

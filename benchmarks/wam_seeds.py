@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from worldpilot.eval.compare import load_eval
-from worldpilot.eval.report import TABLE_COLUMNS, format_diff, holm, paired_difference
+from worldpilot.eval.report import TABLE_COLUMNS, format_diff, holm_table, paired_difference
 
 
 def _parse(spec: str, flag: str, n_ids: int) -> tuple[tuple[int, ...], Path]:
@@ -92,13 +92,7 @@ def report(baseline: dict[int, Path], full: dict[tuple[int, int], Path], wam_onl
             all_full, [{**r, "key": f"{r['scene']}#{tag[p]}"} for p in pairs for r in m_once], cluster="scene")
     cols = [c for c, _ in TABLE_COLUMNS if c != "total" and c in comparisons["full − baseline"]]
     lines += ["", f"Pooled over the {len(pairs)} (WAM seed, policy seed) pairs (points; 95 % bootstrap over scenes, "
-                  "each scene's pairs together; p two-sided, Holm over the rows):", "",
-              "| difference | " + " | ".join(cols) + " | Total | p | p Holm |",
-              "| --- | " + " | ".join("---:" for _ in cols) + " | ---: | ---: | ---: |"]
-    adjusted = holm([c["total"]["p"] for c in comparisons.values()])
-    for (name, c), ph in zip(comparisons.items(), adjusted, strict=True):
-        lines.append(f"| {name} | " + " | ".join(format_diff(c[g]) for g in cols) +
-                     f" | {format_diff(c['total'])} | {c['total']['p']:.4f} | {ph:.4f} |")
+                  "each scene's pairs together; p two-sided, Holm over the rows):", "", *holm_table(comparisons, cols)]
     # the per-axis rule on pooled rates: each parent pooled over what it varies with
     all_base = [r for s in sorted({s for _, s in pairs}) for r in base_once[s]]
     all_wo = [r for w in sorted({w for w, _ in pairs}) for r in wo_once[w]]

@@ -144,6 +144,18 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     return adjusted
 
 
+def holm_table(comparisons: dict[str, dict], cols: Sequence[str]) -> list[str]:
+    """Markdown rows of a family of paired comparisons (name -> `paired_difference`'s result): each column's
+    difference, Total, its p and Holm's adjusted p over the family."""
+    lines = ["| difference | " + " | ".join(cols) + " | Total | p | p Holm |",
+             "| --- | " + " | ".join("---:" for _ in cols) + " | ---: | ---: | ---: |"]
+    adjusted = holm([c["total"]["p"] for c in comparisons.values()])
+    for (name, c), ph in zip(comparisons.items(), adjusted, strict=True):
+        lines.append(f"| {name} | " + " | ".join(format_diff(c[g]) for g in cols) +
+                     f" | {format_diff(c['total'])} | {c['total']['p']:.4f} | {ph:.4f} |")
+    return lines
+
+
 def format_diff(d: dict | None) -> str:
     """One paired difference (`paired_difference`'s group entry) in points with its 95 % interval; — without one."""
     return "—" if not d else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
