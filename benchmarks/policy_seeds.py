@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from worldpilot.eval.compare import load_eval
-from worldpilot.eval.report import TABLE_COLUMNS, format_diff, holm_table, paired_difference
+from worldpilot.eval.report import TABLE_COLUMNS, as_run, format_diff, holm_table, paired_difference
 
 
 def _records(d: Path, seed: int) -> list[dict]:
-    """An evaluation's episodes, each keyed by (scene, seed) and naming its scene, so seeds pool without colliding."""
-    return [{**r, "scene": r["key"], "key": f"{r['key']}#s{seed}"} for r in load_eval(d)[1]]
+    """An evaluation's episodes as seed `seed`'s run (`report.as_run`), so that seeds pool without colliding."""
+    return as_run(load_eval(d)[1], f"s{seed}")
 
 
 def _rates(recs: list[dict]) -> tuple[float, float]:
@@ -38,7 +38,7 @@ def _rates(recs: list[dict]) -> tuple[float, float]:
 def _fixed(recs: list[dict], seeds: list[int]) -> list[dict]:
     """One seed's evaluation of an arm that does not vary (the WAM executed), repeated under every seed's key, so
     that it pairs with each seed's `full` on the same scene."""
-    return [{**r, "key": f"{r['scene']}#s{s}"} for s in seeds for r in recs]
+    return [x for s in seeds for x in as_run(recs, f"s{s}")]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from worldpilot.eval.compare import load_eval
-from worldpilot.eval.report import TABLE_COLUMNS, format_diff, holm_table, paired_difference
+from worldpilot.eval.report import TABLE_COLUMNS, as_run, format_diff, holm_table, paired_difference
 
 
 def _parse(spec: str, flag: str, n_ids: int) -> tuple[tuple[int, ...], Path]:
@@ -39,11 +39,6 @@ def _parse(spec: str, flag: str, n_ids: int) -> tuple[tuple[int, ...], Path]:
     if not (path / "episodes.jsonl").is_file():
         sys.exit(f"wam_seeds: {flag} {spec}: expected a finished evaluation (episodes.jsonl) in {path}")
     return key, path
-
-
-def _records(d: Path, tag: str) -> list[dict]:
-    """An evaluation's episodes keyed by (scene, tag), naming their scene, so that runs pool without colliding."""
-    return [{**r, "scene": r["key"], "key": f"{r['key']}#{tag}"} for r in load_eval(d)[1]]
 
 
 def _rate(recs: list[dict], group: str | None = None) -> float:
@@ -64,12 +59,12 @@ def report(baseline: dict[int, Path], full: dict[tuple[int, int], Path], wam_onl
                          f"missing --baseline for {no_base}, --wam-only for {no_wo}")
     pairs = sorted(full)
     tag = {p: f"w{p[0]}s{p[1]}" for p in pairs}
-    base_once = {s: _records(d, f"s{s}") for s, d in baseline.items()}
-    wo_once = {w: _records(d, f"w{w}") for w, d in wam_only.items()}
-    full_r = {p: _records(full[p], tag[p]) for p in pairs}
+    base_once = {s: as_run(load_eval(d)[1], f"s{s}") for s, d in baseline.items()}
+    wo_once = {w: as_run(load_eval(d)[1], f"w{w}") for w, d in wam_only.items()}
+    full_r = {p: as_run(load_eval(full[p])[1], tag[p]) for p in pairs}
     # the parents' episodes repeated under each (W, S)'s key, so that they pair with that run's `full`
-    base_r = {p: [{**r, "key": f"{r['scene']}#{tag[p]}"} for r in base_once[p[1]]] for p in pairs}
-    wo_r = {p: [{**r, "key": f"{r['scene']}#{tag[p]}"} for r in wo_once[p[0]]] for p in pairs}
+    base_r = {p: as_run(base_once[p[1]], tag[p]) for p in pairs}
+    wo_r = {p: as_run(wo_once[p[0]], tag[p]) for p in pairs}
     lines = [f"# `full` over WAM seeds {sorted({w for w, _ in pairs})} × policy seeds {sorted({s for _, s in pairs})}",
              "", "| WAM seed | policy seed | full ID | full Total | full − baseline Total | full − wam-only Total |",
              "| ---: | ---: | ---: | ---: | ---: | ---: |"]
@@ -87,9 +82,9 @@ def report(baseline: dict[int, Path], full: dict[tuple[int, int], Path], wam_onl
     comparisons = {"full − baseline": paired_difference(all_full, [r for p in pairs for r in base_r[p]], cluster="scene"),
                    "full − wam-only": paired_difference(all_full, [r for p in pairs for r in wo_r[p]], cluster="scene")}
     if matched is not None:
-        m_once = _records(matched, "m")
+        m_once = load_eval(matched)[1]
         comparisons["full − baseline@matched"] = paired_difference(
-            all_full, [{**r, "key": f"{r['scene']}#{tag[p]}"} for p in pairs for r in m_once], cluster="scene")
+            all_full, [x for p in pairs for x in as_run(m_once, tag[p])], cluster="scene")
     cols = [c for c, _ in TABLE_COLUMNS if c != "total" and c in comparisons["full − baseline"]]
     lines += ["", f"Pooled over the {len(pairs)} (WAM seed, policy seed) pairs (points; 95 % bootstrap over scenes, "
                   "each scene's pairs together; p two-sided, Holm over the rows):", "", *holm_table(comparisons, cols)]

@@ -144,6 +144,14 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     return adjusted
 
 
+def as_run(records: Sequence[dict], tag: str) -> list[dict]:
+    """One run's episodes made ready to pool with other runs on the same scenes: each keyed `tag/<its key>` (unique
+    across runs) and naming its scene under "scene" (the eval's own key: group, level, episode, base seed), which
+    `paired_difference(cluster="scene")` resamples with all its runs together. Records already tagged keep their
+    scene, so a run can be re-tagged to pair with another."""
+    return [{**r, "key": f"{tag}/{r.get('scene', r['key'])}", "scene": r.get("scene", r["key"])} for r in records]
+
+
 def holm_table(comparisons: dict[str, dict], cols: Sequence[str]) -> list[str]:
     """Markdown rows of a family of paired comparisons (name -> `paired_difference`'s result): each column's
     difference, Total, its p and Holm's adjusted p over the family."""

@@ -130,7 +130,7 @@ def _records(out: Path, name: str, seed: int) -> list[dict] | None:
     recs = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
     # the eval's own key names the scene (group, level, episode and the plan's base seed): seeds evaluated on the
     # same draw share it, seeds with their own scenes do not
-    return [{**r, "key": f"s{seed}/{r['key']}", "scene": r["key"]} for r in recs]
+    return report.as_run(recs, f"s{seed}")
 
 
 def _rate(recs: list[dict]) -> dict:
