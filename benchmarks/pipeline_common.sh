@@ -29,3 +29,22 @@ demo_and_fight() {  # DEMO [fair_fight.py flags...]: `make demo`'s run into DEMO
     touch "$demo.fair.done"
   fi
 }
+recipe_train() {  # PRESET DATA OUT SEED PRIORS WAM [flags...]: `worldpilot train` as `make demo` trains (needs PY, WP)
+  # the demo's recipe through experiments/recipe.train_command (its steps, batch, lr, lead weight, one thread, the
+  # policy's shipped encoder, a save every tenth of the steps); PRIORS and WAM empty for an unsteered preset; the
+  # flags appended as given
+  local argv
+  mapfile -t argv < <($PY - "$@" <<'PYEOF'
+import sys
+from worldpilot.experiments.demo import preset_for
+from worldpilot.experiments.recipe import PRETRAINED, train_command
+preset, data, out, seed, priors, wam, *more = sys.argv[1:]
+r = preset_for("tabletop", "default")
+print("\n".join(train_command(r, preset, data, out, int(seed), priors=priors or None, wam=wam or None,
+                              encoder=PRETRAINED / "tabletop_encoder",
+                              more=["--save-every", str(max(50, r.policy_steps // 10)), *more])))
+PYEOF
+)
+  [ ${#argv[@]} -gt 0 ] || { echo "recipe_train: no command for $*" >&2; return 2; }
+  $WP "${argv[@]}"
+}

@@ -11,18 +11,18 @@ DEMO=${1:-runs/demo}
 OUT=${2:-runs/policy-seeds}
 SEEDS=${3:-1 2}
 WP=.venv/bin/worldpilot
-WAM=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['wam'])" "$DEMO/priors/manifest.json")
-ENC=worldpilot/pretrained/tabletop_encoder
+PY=.venv/bin/python
+. benchmarks/pipeline_common.sh  # recipe_train
+WAM=$($PY -c "import json,sys; print(json.load(open(sys.argv[1]))['wam'])" "$DEMO/priors/manifest.json")
 mkdir -p "$OUT"
 for S in $SEEDS; do
   if [ ! -f "$OUT/s$S.trained" ]; then
     echo "[$(date -u +%H:%M:%S)] train baseline and full, seed $S (one core each)"
     for P in baseline full; do
-      steer=(); [ $P = full ] && steer=(--priors "$DEMO/priors" --wam "$WAM")
+      priors=""; wam=""; [ $P = full ] && priors="$DEMO/priors" && wam="$WAM"
       resume=(); [ -f "$OUT/s$S/$P/state/state.json" ] && resume=(--resume)
-      $WP train --data "$DEMO/data/demos" "${steer[@]}" --preset $P --out "$OUT/s$S/$P" --steps 3500 --batch-size 64 \
-        --lr 0.0005 --seed "$S" --threads 1 --lead-weight 8.0 --lead-steps 2 --encoder $ENC --save-every 350 \
-        --no-progress "${resume[@]}" > "$OUT/s$S.$P.train.log" 2>&1 &
+      recipe_train $P "$DEMO/data/demos" "$OUT/s$S/$P" "$S" "$priors" "$wam" --no-progress "${resume[@]}" \
+        > "$OUT/s$S.$P.train.log" 2>&1 &
     done
     wait
     touch "$OUT/s$S.trained"
@@ -37,4 +37,4 @@ for S in $SEEDS; do
     fi
   done
 done
-.venv/bin/python benchmarks/policy_seeds.py --demo "$DEMO" --seeds-dir "$OUT/eval" | tee "$OUT/policy_seeds.md"
+$PY benchmarks/policy_seeds.py --demo "$DEMO" --seeds-dir "$OUT/eval" | tee "$OUT/policy_seeds.md"

@@ -19,11 +19,10 @@ WAM_SEEDS=${3:-1}
 POLICY_SEEDS=${4:-0 1 2}
 WP=.venv/bin/worldpilot
 PY=.venv/bin/python
-ENC=worldpilot/pretrained/tabletop_encoder
 BUILD=$OUT/data
 COMMIT=0
 mkdir -p "$BUILD"
-. benchmarks/pipeline_common.sh  # stage, collect
+. benchmarks/pipeline_common.sh  # stage, collect, recipe_train
 [ -f "$DEMO/data/demos/meta/info.json" ] || { echo "wam_seeds: expected the demo's demonstrations in $DEMO/data/demos (run \`make demo\`)"; exit 2; }
 collect corpus 980 200 --randomize visual
 collect heldout 98 300
@@ -31,9 +30,8 @@ collect heldout 98 300
 train_full() {  # W S: `full`, policy seed S, on WAM W's priors (the demo's training command)
   local W=$1 S=$2 run=$OUT/w$1/full-s$2 resume=()
   [ -f "$run/state/state.json" ] && resume=(--resume)
-  $WP train --data "$DEMO/data/demos" --priors "$OUT/w$W/priors" --wam "$OUT/w$W/wam" --preset full --out "$run" \
-    --steps 3500 --batch-size 64 --lr 0.0005 --seed "$S" --threads 1 --lead-weight 8.0 --lead-steps 2 --encoder $ENC \
-    --save-every 350 --no-progress "${resume[@]}" > "$run.train.log" 2>&1
+  recipe_train full "$DEMO/data/demos" "$run" "$S" "$OUT/w$W/priors" "$OUT/w$W/wam" --no-progress "${resume[@]}" \
+    > "$run.train.log" 2>&1
 }
 evaluate() {  # W RUN NAME WORKERS: the demo's evaluation (800 test scenes, replan 2) with WAM W online
   $WP eval --checkpoint "$2" --suite tabletop --wam "$OUT/w$1/wam" --out "$OUT/eval/w$1/$3" --workers "$4" \
