@@ -75,11 +75,12 @@ class _OneEnvAtATime:
 
     def __getitem__(self, task: str):
         from worldpilot.sim.libero.env import LiberoEnv
+        from worldpilot.sim.suites import get_suite
 
         if task != self.task:
             if self.env is not None:
                 self.env.close()
-            self.task, self.env = task, LiberoEnv(task, image_size=self.image_size, starts="sampled")  # training pool
+            self.task, self.env = task, LiberoEnv(task, image_size=self.image_size, **get_suite("libero").train_env)
         return self.env
 
     def values(self) -> list:

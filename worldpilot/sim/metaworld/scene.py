@@ -110,7 +110,7 @@ def outside_training_box(rng: np.random.Generator, low: np.ndarray, high: np.nda
                          f"coordinate (low {low}, high {high}, training low {train_low}, high {train_high})")
     for _ in range(tries):
         v = rng.uniform(low, high, size=low.size)
-        if np.any(free & ((v < train_low) | (v > train_high))):
+        if not in_training_box(v, train_low, train_high):  # a fixed coordinate is the same in both boxes
             return v
     raise RuntimeError(f"outside_training_box: no draw left the training box in {tries} tries")
 
