@@ -51,8 +51,9 @@ class FeatureOptions:
     inverse_steps: int = setting(4000, "trajectory inverse: training steps of the inverse dynamics, on the world "
                                        "predictor's cached predictions")
     inverse_lr: float = setting(1e-3)
-    inverse_noise: float = setting(0.0, "trajectory inverse: Gaussian noise of this std (standardized token units) on "
-                                        "the inverse dynamics' inputs in training")
+    inverse_noise: float = setting(0.3, "trajectory inverse: Gaussian noise of this std (standardized token units) on "
+                                        "the inverse dynamics' inputs in training (0.3 chosen on the validation "
+                                        "split, docs/wam.md; 0 fits its demonstrations tightest)")
     inverse_batch: int = setting(256)
     cross_fit: int = setting(0, "trajectory inverse: also train this many fold WAMs (2 or more), fold k's without "
                                 "fold k's demonstration episodes, into OUT/cross_fit; `precompute` then gives each "
