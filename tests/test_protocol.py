@@ -160,6 +160,57 @@ def test_layouts_disjoint():
         assert len(ep.objects) > 4 or moved or (displaced and ep.target is None), (s.task, s.level, s.seed)
 
 
+def _scene_colors():
+    """Every colour a training scene shows on an object-like thing: the objects, their plates, container, drawer."""
+    from worldpilot.sim.tabletop import scene as S
+
+    out = [np.array(c) for c in S.COLORS.values()]
+    out += [0.35 + 0.65 * np.array(c) for c in S.COLORS.values()]  # the plates' lighter shades
+    return out + [np.array((0.92, 0.92, 0.90)), np.array((0.60, 0.46, 0.32)), np.array((0.70, 0.55, 0.40))]
+
+
+def test_distractor_objects_disjoint():
+    """The layout axis's added objects and plate wear evaluation-only colours, far from every colour a training
+    scene shows; training scenes recolour nothing; the base scene under the layout edit is the training one."""
+    from worldpilot.sim.tabletop import scene as S
+
+    for c in S.EVAL_COLORS.values():
+        assert min(np.abs(np.array(c) - t).max() for t in _scene_colors()) > 0.2, c
+    for task in TASK_NAMES:
+        for seed in range(100):
+            assert L.sample_episode(task, np.random.default_rng(seed)).eval_colors == {}
+    n_layout = 0
+    for s in _eval_specs("layout", episodes=4):
+        extra, displaced = P.Perturbation("layout", s.level, s.seed).layout()
+        base = L.sample_episode(s.task, np.random.default_rng(s.seed))
+        ep = L.sample_episode(s.task, np.random.default_rng(s.seed), extra_distractors=extra, displaced=displaced)
+        added = {n for n in ep.objects if n not in base.objects} | {f"plate_{c}" for c in ep.plates
+                                                                       if c not in base.plates}
+        assert set(ep.eval_colors) == added and set(ep.eval_colors.values()) <= set(S.EVAL_COLORS), (s, ep.eval_colors)
+        assert ep.target not in ep.eval_colors and f"plate_{ep.goal}" not in ep.eval_colors
+        n_layout += len(added) > 0
+    assert n_layout > 0.9 * len(_eval_specs("layout", episodes=4))
+
+
+def test_distractor_colours_in_the_simulator():
+    """The env renders the added objects in their evaluation colour, and the next unperturbed episode in the
+    training colours again (geom_rgba is reset per episode)."""
+    from worldpilot.sim.tabletop import scene as S
+
+    env = TabletopEnv("pick_place")
+    env.set_perturbation(P.Perturbation("layout", 5, 3))
+    env.reset(seed=3)
+    assert len(env.episode.eval_colors) >= 3
+    for name, color in env.episode.eval_colors.items():
+        g = env.ids.plate_geom[name[6:]] if name.startswith("plate_") else env.ids.object_geom[name]
+        assert np.allclose(env.model.geom_rgba[g, :3], S.EVAL_COLORS[color])
+    env.set_perturbation(None)
+    env.reset(seed=3)
+    assert env.episode.eval_colors == {}
+    for name, g in env.ids.object_geom.items():
+        assert np.allclose(env.model.geom_rgba[g, :3], S.COLORS[name.split("_")[0]]), name
+
+
 def test_noise_is_never_drawn_in_training():
     """The noise axis's kinds and kernels are the evaluation's only: training envs carry no perturbation, so
     `corrupt_image` is never reached (a randomized env's agentview is the frame its renderer made)."""

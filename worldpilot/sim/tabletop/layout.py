@@ -40,6 +40,9 @@ class Episode:
     direction: str | None = None  # "left" / "right" (push)
     template: int = 0
     fields: dict[str, str] = field(default_factory=dict)
+    # the layout axis's additions, recoloured to an evaluation-only colour (scene.EVAL_COLORS): object name or
+    # "plate_<colour>" -> EVAL_COLORS key; empty in every training scene
+    eval_colors: dict[str, str] = field(default_factory=dict)
 
     @property
     def instruction(self) -> str:
@@ -228,12 +231,19 @@ def _edit_layout(ep: Episode, rng: np.random.Generator, n_extra: int, displaced:
             ep.plates[c] = xy
     pool = [n for n in S.object_names() if n not in ep.objects]
     rng.shuffle(pool)
+    added = []
     for n in pool[:n_extra]:  # a distractor that does not fit is dropped
         xy = pk.place(FOOTPRINT["object"], WIDE_X, WIDE_Y)
         if xy is not None:
             ep.objects[n] = (*xy, _yaw(rng, n))
+            added.append(n)
     if n_extra >= 3:
         spare = [c for c in S.COLORS if c not in ep.plates]
         xy = pk.place(FOOTPRINT["plate"], WIDE_X, WIDE_Y)
         if xy is not None:
-            ep.plates[spare[int(rng.integers(len(spare)))]] = xy
+            c = spare[int(rng.integers(len(spare)))]
+            ep.plates[c] = xy
+            added.append(f"plate_{c}")
+    # drawn last, so the placements above are the ones the layout axis always drew
+    colors = list(S.EVAL_COLORS)
+    ep.eval_colors = {n: colors[int(rng.integers(len(colors)))] for n in added}

@@ -21,6 +21,15 @@ COLORS: dict[str, tuple[float, float, float]] = {
     "blue": (0.12, 0.30, 0.90),
     "yellow": (0.95, 0.82, 0.10),
 }
+# The layout axis's extra objects and plate are recoloured to these at evaluation: colours no training scene shows
+# (the objects are the four above; the plates their lighter shades; the container white, the drawer brown), so an
+# evaluation distractor is an object the policy has never seen, as LIBERO-Plus's layout axis adds unseen objects.
+EVAL_COLORS: dict[str, tuple[float, float, float]] = {
+    "purple": (0.48, 0.16, 0.68),
+    "orange": (1.00, 0.50, 0.04),
+    "cyan": (0.04, 0.74, 0.80),
+    "magenta": (0.86, 0.08, 0.62),
+}
 SHAPES = ("block", "cylinder")
 OBJECT_HALF = 0.025  # blocks are 5 cm cubes, cylinders 5 cm tall with radius 2.4 cm
 CYL_RADIUS = 0.024
