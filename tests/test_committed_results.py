@@ -134,16 +134,39 @@ def test_the_cross_fit_fair_fights_report_rebuilds_from_its_committed_episodes()
     assert mod.report(arms) in (CROSS_FIT / "fair-fight" / "fair_fight.md").read_text()
 
 
+V4B = ROOT / "results" / "demo-v4b"
+
+
+def _v4b_arms() -> dict[str, Path]:
+    """The committed demo on v4 rebuilt with --inverse-noise 0.3 and the evaluation-only layout distractors (`make
+    demo` since 2026-12-25, benchmarks/policy_seeds.sh, benchmarks/wam_seeds.sh), by arm."""
+    arms = {"baseline": V4B / "eval" / "baseline", "full": V4B / "eval" / "full",
+            "wam-only": V4B / "fair-fight" / "eval" / "wam-only",
+            "baseline@matched": V4B / "fair-fight" / "eval" / "baseline@matched"}
+    missing = [str(d) for d in arms.values() if not (d / "episodes.jsonl").is_file()]
+    assert not missing, f"results/demo-v4b is incomplete: {missing}"
+    return arms
+
+
+def test_the_v4b_fair_fights_report_rebuilds_from_its_committed_episodes():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fair_fight", ROOT / "benchmarks" / "fair_fight.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.report(_v4b_arms()) in (V4B / "fair-fight" / "fair_fight.md").read_text()
+
+
 def test_the_readme_leads_with_the_committed_zero_shot_result():
     """The README's first screen (40 lines) quotes the demo's paired differences as their committed episodes give
     them, and the success rates of its table."""
     from worldpilot.eval.compare import load_eval
     from worldpilot.eval.report import paired_difference
 
-    recs = {a: load_eval(d)[1] for a, d in _cross_fit_arms().items()}
+    recs = {a: load_eval(d)[1] for a, d in _v4b_arms().items()}
     lines = (ROOT / "README.md").read_text().splitlines()
     first = " ".join("\n".join(lines[:40]).split())
-    for a, b in [("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched"), ("full", "full-in-sample")]:
+    for a, b in [("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched")]:
         quoted = _quoted(paired_difference(recs[a], recs[b])["total"])
         assert quoted in first, f"README's first 40 lines: `{a} − {b}` should read {quoted}"
     for arm, rec in recs.items():
@@ -154,9 +177,11 @@ def test_the_readme_leads_with_the_committed_zero_shot_result():
         assert any(row in ln for ln in lines[:40]), f"README's table: {arm} should end {row}"
 
 
-def test_the_policy_seeds_report_rebuilds_and_the_readme_quotes_it():
-    """results/cross-fit-demo/policy-seeds/policy_seeds.md is what benchmarks/policy_seeds.py gives from the committed
-    evaluations (the demo's seed 0, seeds 1 and 2), and the README's first screen quotes its pooled `full − baseline`."""
+@pytest.mark.parametrize("demo", [CROSS_FIT, V4B], ids=lambda p: p.name)
+def test_the_policy_seeds_report_rebuilds_and_the_readme_quotes_it(demo):
+    """results/<demo>/policy-seeds/policy_seeds.md is what benchmarks/policy_seeds.py gives from the committed
+    evaluations (the demo's seed 0, seeds 1 and 2), and the README's first screen quotes the current demo's (v4b)
+    pooled `full − baseline`."""
     import contextlib
     import importlib.util
     import io
@@ -164,37 +189,42 @@ def test_the_policy_seeds_report_rebuilds_and_the_readme_quotes_it():
     spec = importlib.util.spec_from_file_location("policy_seeds", ROOT / "benchmarks" / "policy_seeds.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    seeds = CROSS_FIT / "policy-seeds"
+    seeds = demo / "policy-seeds"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        mod.main(["--demo", str(CROSS_FIT), "--seeds-dir", str(seeds / "eval"),
-                  "--wam-only", str(CROSS_FIT / "fair-fight" / "eval" / "wam-only"),
-                  "--matched", str(CROSS_FIT / "fair-fight" / "eval" / "baseline@matched")])
+        mod.main(["--demo", str(demo), "--seeds-dir", str(seeds / "eval"),
+                  "--wam-only", str(demo / "fair-fight" / "eval" / "wam-only"),
+                  "--matched", str(demo / "fair-fight" / "eval" / "baseline@matched")])
     body = lambda text: text.split("\n", 1)[1]  # noqa: E731 (the first line names the demo's path as given)
     assert body(buf.getvalue()) == body((seeds / "policy_seeds.md").read_text())
+    if demo != V4B:
+        return
     row = next(ln for ln in buf.getvalue().splitlines() if ln.startswith("| full − baseline |"))
     pooled = row.split(" | ")[-3].replace("-", "−")
     first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())
     assert f"**{pooled}**" in first, f"README's first 40 lines should quote the pooled full − baseline {pooled}"
 
 
-def test_the_wam_seeds_report_rebuilds_and_the_readme_quotes_it():
-    """results/cross-fit-demo/wam-seeds/wam_seeds.md is what benchmarks/wam_seeds.py gives from the committed
-    evaluations (WAM seed 0: the demo's and the policy seeds'; WAM seed 1: benchmarks/wam_seeds.sh's), and the
-    README's first screen quotes its pooled `full − baseline`."""
+@pytest.mark.parametrize("demo", [CROSS_FIT, V4B], ids=lambda p: p.name)
+def test_the_wam_seeds_report_rebuilds_and_the_readme_quotes_it(demo):
+    """results/<demo>/wam-seeds/wam_seeds.md is what benchmarks/wam_seeds.py gives from the committed evaluations
+    (WAM seed 0: the demo's and the policy seeds'; WAM seed 1: benchmarks/wam_seeds.sh's), and the README's first
+    screen quotes the current demo's (v4b) pooled `full − baseline`."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("wam_seeds", ROOT / "benchmarks" / "wam_seeds.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    seeds, w1 = CROSS_FIT / "policy-seeds" / "eval", CROSS_FIT / "wam-seeds" / "eval" / "w1"
-    baseline = {0: CROSS_FIT / "eval" / "baseline", **{s: seeds / f"s{s}" / "baseline" for s in (1, 2)}}
-    full = {(0, 0): CROSS_FIT / "eval" / "full", **{(0, s): seeds / f"s{s}" / "full" for s in (1, 2)},
+    seeds, w1 = demo / "policy-seeds" / "eval", demo / "wam-seeds" / "eval" / "w1"
+    baseline = {0: demo / "eval" / "baseline", **{s: seeds / f"s{s}" / "baseline" for s in (1, 2)}}
+    full = {(0, 0): demo / "eval" / "full", **{(0, s): seeds / f"s{s}" / "full" for s in (1, 2)},
             **{(1, s): w1 / f"full-s{s}" for s in (0, 1, 2)}}
-    wam_only = {0: CROSS_FIT / "fair-fight" / "eval" / "wam-only", 1: w1 / "wam-only"}
-    text = mod.report(baseline, full, wam_only, CROSS_FIT / "fair-fight" / "eval" / "baseline@matched")
-    assert text == (CROSS_FIT / "wam-seeds" / "wam_seeds.md").read_text(), \
-        "results/cross-fit-demo/wam-seeds/wam_seeds.md is not what benchmarks/wam_seeds.py gives (docs/protocol.md)"
+    wam_only = {0: demo / "fair-fight" / "eval" / "wam-only", 1: w1 / "wam-only"}
+    text = mod.report(baseline, full, wam_only, demo / "fair-fight" / "eval" / "baseline@matched")
+    assert text == (demo / "wam-seeds" / "wam_seeds.md").read_text(), \
+        f"results/{demo.name}/wam-seeds/wam_seeds.md is not what benchmarks/wam_seeds.py gives (docs/protocol.md)"
+    if demo != V4B:
+        return
     row = next(ln for ln in text.splitlines() if ln.startswith("| full − baseline |"))
     pooled = row.split(" | ")[-3].replace("-", "−")
     first = " ".join("\n".join((ROOT / "README.md").read_text().splitlines()[:40]).split())

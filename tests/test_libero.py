@@ -263,6 +263,30 @@ def test_layout_bddl_adds_objects_on_the_scene_fixture():
         LD.added_categories(TASK, 6)
 
 
+def test_layout_footprints_bound_the_objects(env):
+    """The layout axis keeps objects apart by radii read off their collision geoms: the basket's spans its 14 cm
+    (robosuite's horizontal_radius says 2.5 cm), and no collision geom reaches past its object's radius."""
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    assert env._radius["basket_1"] > 0.06, env._radius
+    for name, _ in env.objects:
+        root = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")]
+        for g in np.flatnonzero((m.body_rootid[m.geom_bodyid] == root) & (m.geom_contype != 0)):
+            reach = np.linalg.norm(d.geom_xpos[g][:2] - d.xpos[root][:2])
+            assert reach <= env._radius[name] + 1e-9, (name, g, reach, env._radius[name])
+
+
+def test_layout_distractors_stand_in_no_scene_of_the_four_suites():
+    """The zero-shot protocol's distractor split: the layout axis adds only objects that no scene of LIBERO-Spatial,
+    -Object, -Goal or -10 holds, so no policy trained on any of them has seen one."""
+    from worldpilot.sim.libero import distractors as LD
+    from worldpilot.sim.libero.env import _bddl_path
+
+    for task in ALL_TASKS:
+        shown = LD.scene_categories(open(_bddl_path(task)).read())
+        assert not shown & set(LD.CATEGORIES), (task, shown & set(LD.CATEGORIES))
+
+
 def test_wrist_view_skips_the_arm_links_with_the_same_pixels(env):
     env.reset(seed=0)
     full = mujoco.MjvOption()

@@ -22,9 +22,11 @@ import zlib
 import mujoco
 import numpy as np
 
-# objects no LIBERO-Object task uses: two that LIBERO-PRO adds in its `_with_*` scenes (its red box and stickers
-# are not in the assets wheel) and three groceries of LIBERO's own object set that look like the tasks' ones
-CATEGORIES = ("libero_mug_yellow", "yellow_book", "cookies", "macaroni_and_cheese", "popcorn")
+# objects no scene of the four suites holds, so no LIBERO training scene shows them: two that LIBERO-PRO adds in
+# its `_with_*` scenes (its red box and stickers are not in the assets wheel) and two groceries of LIBERO's own
+# object set that look like the tasks' ones (the cookies box, a third until 2026-12-25, stands in every
+# LIBERO-Spatial scene)
+CATEGORIES = ("libero_mug_yellow", "yellow_book", "macaroni_and_cheese", "popcorn")
 ADDED_PER_LEVEL = (1, 1, 2, 2, 3)
 # where robosuite's placement sampler puts them at reset (a 1 cm box each, well away from the scene); the env
 # moves them to their drawn spots before the episode starts, so these only keep the sampler from failing

@@ -202,6 +202,22 @@ def _bottom_offset(model: mujoco.MjModel, data: mujoco.MjData, root: int, z: flo
     return z - low if np.isfinite(low) else 0.0
 
 
+def footprint_radius(model: mujoco.MjModel, data: mujoco.MjData, root: int) -> float:
+    """How far a movable object reaches in the table plane from its body origin: the farthest corner of its collision
+    geoms' bounding boxes (after mj_forward, as it stands). robosuite's `horizontal_radius` is no such bound for
+    every LIBERO object (the basket's is 2.5 cm across a 14 cm basket, the yellow mug's 0.5 cm), so the layout axis
+    reads this instead."""
+    geoms = np.flatnonzero((model.body_rootid[model.geom_bodyid] == root)
+                           & ((model.geom_contype != 0) | (model.geom_conaffinity != 0)))
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    far = 0.0
+    for g in geoms:
+        rot = np.asarray(data.geom_xmat[g]).reshape(3, 3)
+        pts = data.geom_xpos[g] + (model.geom_aabb[g, :3] + corners * model.geom_aabb[g, 3:]) @ rot.T
+        far = max(far, float(np.linalg.norm(pts[:, :2] - data.xpos[root][:2], axis=1).max()))
+    return far
+
+
 def support_height(model: mujoco.MjModel, data: mujoco.MjData, xy: np.ndarray, surface: np.ndarray) -> float | None:
     """The height of the scene's support surface (`surface`: its geom ids) straight below `xy`, or None where a ray
     cast down from above hits something else first (an object, a fixture) or nothing."""
