@@ -110,51 +110,33 @@ def test_the_fair_fights_report_rebuilds_from_its_committed_episodes():
 
 
 CROSS_FIT = ROOT / "results" / "cross-fit-demo"
-
-
-def _cross_fit_arms() -> dict[str, Path]:
-    """The committed demo on the WAM v4 with cross-fitted priors (`make demo` since 2026-12-25,
-    `benchmarks/fair_fight.py --no-full-matched`, `benchmarks/cross_fit_control.sh`), by arm."""
-    arms = {"baseline": CROSS_FIT / "eval" / "baseline", "full": CROSS_FIT / "eval" / "full",
-            "wam-only": CROSS_FIT / "fair-fight" / "eval" / "wam-only",
-            "baseline@matched": CROSS_FIT / "fair-fight" / "eval" / "baseline@matched",
-            "full-in-sample": CROSS_FIT / "control" / "eval" / "full-in-sample"}
-    missing = [str(d) for d in arms.values() if not (d / "episodes.jsonl").is_file()]
-    assert not missing, f"results/cross-fit-demo is incomplete: {missing}"
-    return arms
-
-
-def test_the_cross_fit_fair_fights_report_rebuilds_from_its_committed_episodes():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("fair_fight", ROOT / "benchmarks" / "fair_fight.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    arms = {a: d for a, d in _cross_fit_arms().items() if a != "full-in-sample"}
-    assert mod.report(arms) in (CROSS_FIT / "fair-fight" / "fair_fight.md").read_text()
-
-
+# the current demo: v4 rebuilt with --inverse-noise 0.3, the layout axis's evaluation-only distractors (`make demo`
+# since 2026-12-25, benchmarks/policy_seeds.sh, benchmarks/wam_seeds.sh); CROSS_FIT is the same on v4 before both
 V4B = ROOT / "results" / "demo-v4b"
 
 
-def _v4b_arms() -> dict[str, Path]:
-    """The committed demo on v4 rebuilt with --inverse-noise 0.3 and the evaluation-only layout distractors (`make
-    demo` since 2026-12-25, benchmarks/policy_seeds.sh, benchmarks/wam_seeds.sh), by arm."""
-    arms = {"baseline": V4B / "eval" / "baseline", "full": V4B / "eval" / "full",
-            "wam-only": V4B / "fair-fight" / "eval" / "wam-only",
-            "baseline@matched": V4B / "fair-fight" / "eval" / "baseline@matched"}
+def _demo_arms(demo: Path) -> dict[str, Path]:
+    """A committed demo on the WAM v4 with cross-fitted priors (`make demo`, `benchmarks/fair_fight.py
+    --no-full-matched`; on CROSS_FIT also `benchmarks/cross_fit_control.sh`'s in-sample arm), by arm."""
+    arms = {"baseline": demo / "eval" / "baseline", "full": demo / "eval" / "full",
+            "wam-only": demo / "fair-fight" / "eval" / "wam-only",
+            "baseline@matched": demo / "fair-fight" / "eval" / "baseline@matched"}
+    if demo == CROSS_FIT:
+        arms["full-in-sample"] = demo / "control" / "eval" / "full-in-sample"
     missing = [str(d) for d in arms.values() if not (d / "episodes.jsonl").is_file()]
-    assert not missing, f"results/demo-v4b is incomplete: {missing}"
+    assert not missing, f"results/{demo.name} is incomplete: {missing}"
     return arms
 
 
-def test_the_v4b_fair_fights_report_rebuilds_from_its_committed_episodes():
+@pytest.mark.parametrize("demo", [CROSS_FIT, V4B], ids=lambda p: p.name)
+def test_the_v4_fair_fights_report_rebuilds_from_its_committed_episodes(demo):
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("fair_fight", ROOT / "benchmarks" / "fair_fight.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    assert mod.report(_v4b_arms()) in (V4B / "fair-fight" / "fair_fight.md").read_text()
+    arms = {a: d for a, d in _demo_arms(demo).items() if a != "full-in-sample"}
+    assert mod.report(arms) in (demo / "fair-fight" / "fair_fight.md").read_text()
 
 
 def test_the_readme_leads_with_the_committed_zero_shot_result():
@@ -163,7 +145,7 @@ def test_the_readme_leads_with_the_committed_zero_shot_result():
     from worldpilot.eval.compare import load_eval
     from worldpilot.eval.report import paired_difference
 
-    recs = {a: load_eval(d)[1] for a, d in _v4b_arms().items()}
+    recs = {a: load_eval(d)[1] for a, d in _demo_arms(V4B).items()}
     lines = (ROOT / "README.md").read_text().splitlines()
     first = " ".join("\n".join(lines[:40]).split())
     for a, b in [("full", "baseline"), ("full", "wam-only"), ("full", "baseline@matched")]:
