@@ -93,14 +93,23 @@ def report(baseline: dict[int, Path], full: dict[tuple[int, int], Path], wam_onl
     all_wo = [r for w in sorted({w for w, _ in pairs}) for r in wo_once[w]]
     lines += ["", "Per axis, pooled `full` against the better pooled parent (target: full ≥ max(baseline, wam-only) − 3):",
               "", "| axis | full | baseline | wam-only | margin | holds |", "| --- | ---: | ---: | ---: | ---: | :---: |"]
-    held = 0
+    failed = []
     axes = [c for c in cols if c != "id"]
     for g in axes:
         f, b, w = _rate(all_full, g), _rate(all_base, g), _rate(all_wo, g)
         ok = f >= max(b, w) - 3 - 1e-9
-        held += ok
+        failed += [] if ok else [g]
         lines.append(f"| {g} | {f:.1f} | {b:.1f} | {w:.1f} | {f - max(b, w):+.1f} | {'yes' if ok else 'no'} |")
-    lines += ["", f"The rule holds on {held} of {len(axes)} axes."]
+    lines += ["", f"The rule holds on {len(axes) - len(failed)} of {len(axes)} axes."]
+    if failed:
+        levels = sorted({r["level"] for r in all_full if r["group"] in failed})
+        lines += ["", "Where it fails, by level (success %, each arm pooled as above):", "",
+                  "| axis | arm | " + " | ".join(f"L{lv}" for lv in levels) + " |",
+                  "| --- | --- |" + " ---: |" * len(levels)]
+        for g in failed:
+            for name, recs in (("baseline", all_base), ("full", all_full), ("wam-only", all_wo)):
+                at = [_rate([r for r in recs if r["level"] == lv], g) for lv in levels]
+                lines.append(f"| {g} | {name} | " + " | ".join(f"{x:.1f}" for x in at) + " |")
     return "\n".join(lines) + "\n"
 
 
