@@ -136,7 +136,11 @@ def test_the_v4_fair_fights_report_rebuilds_from_its_committed_episodes(demo):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     arms = {a: d for a, d in _demo_arms(demo).items() if a != "full-in-sample"}
-    assert mod.report(arms) in (demo / "fair-fight" / "fair_fight.md").read_text()
+    text = (demo / "fair-fight" / "fair_fight.md").read_text()
+    assert mod.report(arms) in text
+    extension = {a: demo / "fair-fight" / "eval" / a for a in ("full@view-swap", "baseline@view-swap")}
+    if demo == V4B:  # its extension rows, in the same file
+        assert mod.report({**arms, **extension}) in text
 
 
 def test_the_readme_leads_with_the_committed_zero_shot_result():
