@@ -231,3 +231,21 @@ def test_the_v4_fair_fights_full_report_rebuilds_from_its_committed_episodes():
             **{a: ff / a for a in ("wam-only", "baseline@matched", "full@matched", "full@view-swap",
                                    "baseline@view-swap")}}
     assert mod.report(arms) in (CROSS_FIT / "fair-fight-full" / "fair_fight.md").read_text()
+
+
+def test_the_val_view_swap_report_rebuilds_from_its_committed_episodes():
+    """results/demo-v4b/val-view-swap/report.md (the view-swap rows on the validation split) is what
+    benchmarks/fair_fight.py's report gives from its committed episodes, and they are val scenes only."""
+    import importlib.util
+
+    from worldpilot.eval.compare import load_eval
+
+    spec = importlib.util.spec_from_file_location("fair_fight", ROOT / "benchmarks" / "fair_fight.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    folder = V4B / "val-view-swap"
+    arms = {a: folder / "eval" / a for a in ("baseline", "full", "full@view-swap", "baseline@view-swap")}
+    assert mod.report(arms) in (folder / "report.md").read_text()
+    val = {r["seed"] for r in load_eval(arms["full"])[1]}
+    test = {r["seed"] for r in load_eval(V4B / "eval" / "full")[1]}
+    assert val and not val & test
