@@ -270,7 +270,7 @@ def test_layout_footprints_bound_the_objects(env):
     m, d = env.model, env.data
     assert env._radius["basket_1"] > 0.06, env._radius
     for name, _ in env.objects:
-        root = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")]
+        root = LS.object_root(m, name)
         for g in np.flatnonzero((m.body_rootid[m.geom_bodyid] == root) & (m.geom_contype != 0)):
             reach = np.linalg.norm(d.geom_xpos[g][:2] - d.xpos[root][:2])
             assert reach <= env._radius[name] + 1e-9, (name, g, reach, env._radius[name])

@@ -160,13 +160,11 @@ def test_layouts_disjoint():
         assert len(ep.objects) > 4 or moved or (displaced and ep.target is None), (s.task, s.level, s.seed)
 
 
-def _scene_colors():
-    """Every colour a training scene shows on an object-like thing: the objects, their plates, container, drawer."""
-    from worldpilot.sim.tabletop import scene as S
-
-    out = [np.array(c) for c in S.COLORS.values()]
-    out += [0.35 + 0.65 * np.array(c) for c in S.COLORS.values()]  # the plates' lighter shades
-    return out + [np.array((0.92, 0.92, 0.90)), np.array((0.60, 0.46, 0.32)), np.array((0.70, 0.55, 0.40))]
+def _scene_colors() -> np.ndarray:
+    """Every colour a training scene's model gives a geom of its own (objects, plates, container, drawer, gripper:
+    every geom without a textured material), read off the compiled model."""
+    m = TabletopEnv("push").model
+    return np.array([m.geom_rgba[g, :3] for g in range(m.ngeom) if m.geom_matid[g] < 0 and m.geom_rgba[g, 3] > 0])
 
 
 def test_distractor_objects_disjoint():
@@ -174,8 +172,9 @@ def test_distractor_objects_disjoint():
     scene shows; training scenes recolour nothing; the base scene under the layout edit is the training one."""
     from worldpilot.sim.tabletop import scene as S
 
+    shown = _scene_colors()
     for c in S.EVAL_COLORS.values():
-        assert min(np.abs(np.array(c) - t).max() for t in _scene_colors()) > 0.2, c
+        assert np.abs(shown - np.array(c)).max(axis=1).min() > 0.2, c
     for task in TASK_NAMES:
         for seed in range(100):
             assert L.sample_episode(task, np.random.default_rng(seed)).eval_colors == {}
@@ -202,8 +201,7 @@ def test_distractor_colours_in_the_simulator():
     env.reset(seed=3)
     assert len(env.episode.eval_colors) >= 3
     for name, color in env.episode.eval_colors.items():
-        g = env.ids.plate_geom[name[6:]] if name.startswith("plate_") else env.ids.object_geom[name]
-        assert np.allclose(env.model.geom_rgba[g, :3], S.EVAL_COLORS[color])
+        assert np.allclose(env.model.geom_rgba[env.ids.geom_of(name), :3], S.EVAL_COLORS[color])
     env.set_perturbation(None)
     env.reset(seed=3)
     assert env.episode.eval_colors == {}

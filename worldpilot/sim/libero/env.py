@@ -213,8 +213,8 @@ class LiberoEnv(RenderedEnv, gym.Env):
         self.robot_qpos = np.asarray(self.lib.env.robots[0]._ref_joint_pos_indexes, int)
         self._keep = LD.state_map(self.model, self.added_names) if added else None
         self.raw_obs: dict = self._set_init(self.init_states[0])  # the camera pivot, the surface: from state 0
-        self._radius = {n: LS.footprint_radius(self.model, self.data, self.model.body_rootid[
-            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"{n}_main")]) for n, _ in self.objects}
+        self._radius = {n: LS.footprint_radius(self.model, self.data, LS.object_root(self.model, n))
+                        for n, _ in self.objects}
         self._setup_renderer()
 
     def _wanted(self, p) -> tuple[str, ...]:

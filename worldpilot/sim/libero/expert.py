@@ -15,6 +15,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from worldpilot.sim.libero import scene as LS
+
 POS_GAIN = 12.0  # action per metre of position error (one action unit moves the OSC goal 5 cm)
 ROT_GAIN = 4.0  # action per radian of orientation error (one unit turns the goal 0.5 rad)
 CLEAR = 0.05  # the object's bottom passes this far above the basket's rim
@@ -28,12 +30,7 @@ def _body_extent(model: mujoco.MjModel, data: mujoco.MjData, body: str) -> tuple
     boxes), and the yaw of its narrower horizontal side (the direction the fingers should close along)."""
     b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
     geoms = [g for g in np.flatnonzero(model.geom_bodyid == b) if model.geom_contype[g] or model.geom_conaffinity[g]]
-    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-    pts = []
-    for g in geoms:
-        center, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
-        pts.append((center + signs * half) @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])
-    p = np.concatenate(pts)
+    p = LS.box_corners(model, data, geoms)
     rot = data.xmat[b].reshape(3, 3)
     local = (p - data.xpos[b]) @ rot  # in the body frame: which of its x / y sides is narrower
     axis = rot[:, 0] if np.ptp(local[:, 0]) < np.ptp(local[:, 1]) else rot[:, 1]

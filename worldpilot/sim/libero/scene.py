@@ -32,7 +32,7 @@ def surface_geoms(model: mujoco.MjModel, data: mujoco.MjData, objects: list[tupl
     the floor when no ray hits anything else."""
     hits, geom_id = set(), np.zeros(1, np.int32)
     visible = np.array([0, 1, 0, 0, 0, 0], np.uint8)
-    movable = {model.body_rootid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{n}_main")] for n, _ in objects}
+    movable = {object_root(model, n) for n, _ in objects}
     for name, adr in objects:
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")
         if mujoco.mj_ray(model, data, data.qpos[adr:adr + 3].copy(), np.array([0.0, 0.0, -1.0]), visible, 1, body,
@@ -202,6 +202,20 @@ def _bottom_offset(model: mujoco.MjModel, data: mujoco.MjData, root: int, z: flo
     return z - low if np.isfinite(low) else 0.0
 
 
+_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+
+
+def object_root(model: mujoco.MjModel, name: str) -> int:
+    """The root body of a LIBERO object instance (`<name>_main`'s tree: the body its free joint moves)."""
+    return int(model.body_rootid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")])
+
+
+def box_corners(model: mujoco.MjModel, data: mujoco.MjData, geoms) -> np.ndarray:
+    """(8 per geom, 3): the world corners of `geoms`' bounding boxes, as they stand (after mj_forward)."""
+    return np.concatenate([(model.geom_aabb[g, :3] + _SIGNS * model.geom_aabb[g, 3:]) @ data.geom_xmat[g].reshape(3, 3).T
+                           + data.geom_xpos[g] for g in geoms]) if len(geoms) else np.zeros((0, 3))
+
+
 def footprint_radius(model: mujoco.MjModel, data: mujoco.MjData, root: int) -> float:
     """How far a movable object reaches in the table plane from its body origin: the farthest corner of its collision
     geoms' bounding boxes (after mj_forward, as it stands). robosuite's `horizontal_radius` is no such bound for
@@ -209,13 +223,8 @@ def footprint_radius(model: mujoco.MjModel, data: mujoco.MjData, root: int) -> f
     reads this instead."""
     geoms = np.flatnonzero((model.body_rootid[model.geom_bodyid] == root)
                            & ((model.geom_contype != 0) | (model.geom_conaffinity != 0)))
-    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-    far = 0.0
-    for g in geoms:
-        rot = np.asarray(data.geom_xmat[g]).reshape(3, 3)
-        pts = data.geom_xpos[g] + (model.geom_aabb[g, :3] + corners * model.geom_aabb[g, 3:]) @ rot.T
-        far = max(far, float(np.linalg.norm(pts[:, :2] - data.xpos[root][:2], axis=1).max()))
-    return far
+    pts = box_corners(model, data, geoms)
+    return float(np.linalg.norm(pts[:, :2] - data.xpos[root][:2], axis=1).max()) if len(pts) else 0.0
 
 
 def support_height(model: mujoco.MjModel, data: mujoco.MjData, xy: np.ndarray, surface: np.ndarray) -> float | None:
@@ -243,9 +252,7 @@ def place_objects(model: mujoco.MjModel, data: mujoco.MjData, objects: list[tupl
     if not placed:
         raise ValueError("layout: expected objects of the task's own to place the added ones among, found none")
     mujoco.mj_forward(model, data)
-    lift = {n: _bottom_offset(model, data, model.body_rootid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY,
-                                                                                  f"{n}_main")], data.qpos[adr[n] + 2])
-            for n in new}
+    lift = {n: _bottom_offset(model, data, object_root(model, n), data.qpos[adr[n] + 2]) for n in new}
     xy = {n: np.array(data.qpos[adr[n]:adr[n] + 2]) for n in placed}
     pts = np.stack(list(xy.values()))
     low, high = pts.min(0) - margin, pts.max(0) + margin

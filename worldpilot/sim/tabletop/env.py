@@ -216,8 +216,7 @@ class TabletopEnv(RenderedEnv, gym.Env):
             if color not in ep.plates:
                 m.geom_group[self.ids.plate_geom[color]] = S.HIDDEN_GROUP
         for name, color in ep.eval_colors.items():  # the layout axis's evaluation-only objects (reset next episode)
-            g = ids.plate_geom[name[len("plate_"):]] if name.startswith("plate_") else ids.object_geom[name]
-            m.geom_rgba[g, :3] = S.EVAL_COLORS[color]
+            m.geom_rgba[ids.geom_of(name), :3] = S.EVAL_COLORS[color]
         m.body_pos[ids.container] = (*ep.container, 0.0)
         m.body_pos[ids.housing] = (*ep.housing, 0.0)
         d.qpos[ids.drawer_qpos] = ep.drawer_q

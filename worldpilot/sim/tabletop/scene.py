@@ -90,6 +90,10 @@ class SceneIds:
     table_geom: int
     room_geom: int
 
+    def geom_of(self, name: str) -> int:
+        """The geom of an object (`red_block`) or a plate (`plate_red`), by the name the scene gives it."""
+        return self.plate_geom[name.removeprefix("plate_")] if name.startswith("plate_") else self.object_geom[name]
+
 
 def object_names() -> list[str]:
     return [f"{c}_{s}" for c in COLORS for s in SHAPES]
