@@ -1,6 +1,8 @@
 """The fair fight's extra arms beside a finished `worldpilot demo` (docs/protocol.md, "Matched arms").
 
     python benchmarks/fair_fight.py --demo runs/demo --wam-data runs/pretrained-wam [--out runs/fair-fight]
+    python benchmarks/fair_fight.py --report baseline=DIR --report full=DIR [--report wam-only=DIR ...]
+      (the report alone, over finished evaluations, e.g. committed ones or another split's)
 
 Two arms the demo does not train, on the demo's own evaluation plan (the same scenes, the same execution settings):
 
@@ -121,7 +123,19 @@ def main() -> int:
                    help="also train and evaluate full@view-swap and baseline@view-swap at this share (0: not)")
     p.add_argument("--no-full-matched", dest="full_matched", action="store_false",
                    help="skip the `full@matched` arm (about a third of the time)")
+    p.add_argument("--report", action="append", default=[], metavar="ARM=DIR",
+                   help="print only the report over these finished evaluations (repeat; arms: baseline, full, "
+                        "wam-only, baseline@matched, full@matched, full@view-swap, baseline@view-swap); trains nothing")
     args = p.parse_args()
+    if args.report:
+        arms = dict(a.split("=", 1) for a in args.report if "=" in a)
+        bad = [a for a in args.report if "=" not in a] + [f"{n}={d}" for n, d in arms.items()
+                                                          if not (Path(d) / "episodes.jsonl").is_file()]
+        if bad or not {"baseline", "full"} <= set(arms):
+            sys.exit(f"fair_fight --report: expected ARM=DIR with a finished evaluation (episodes.jsonl) in DIR, "
+                     f"`baseline` and `full` among them; found {bad or sorted(arms)}")
+        print(report({n: Path(d) for n, d in arms.items()}), end="")
+        return 0
     out = args.out or args.demo / "fair-fight"
     demo, pr = args.demo, preset_for("tabletop", args.preset)
     # the WAM the demo steered by: its stage marker holds the mode (shipped, or trained in the demo), its prior
