@@ -124,3 +124,32 @@ def test_bad_cross_fit_requests_name_the_flag(fitted, tmp_path, capsys):
                  "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "fold_hashes" in err and "--no-cross-fit" in err
+
+
+def test_the_same_demonstrations_rendered_again_keep_their_folds(fitted, tmp_path, capsys):
+    """`precompute --folds-of`: the demonstrations collected again under the training pool's visual randomization
+    (same seed: the same episodes and actions, other pixels) get each episode's priors from the fold that left it
+    out, computed on the new frames; another dataset is refused, naming what differs."""
+    wam_dir, again = fitted / "wam", tmp_path / "again"
+    assert main(["collect", "--suite", "tabletop", "--episodes", "4", "--out", str(again), "--seed", "3",
+                 "--randomize", "visual", "--no-progress"]) == 0
+    ds, ds0 = LeRobotDataset(again), LeRobotDataset(fitted / "demos")
+    assert ds.fingerprint != ds0.fingerprint and np.array_equal(ds._actions, ds0._actions)
+    assert not np.array_equal(ds.frame_images(5), ds0.frame_images(5))  # the same episode, seen otherwise
+    assert main(["precompute", "--wam", str(wam_dir), "--data", str(again), "--folds-of", str(fitted / "demos"),
+                 "--out", str(tmp_path / "x"), "--no-progress"]) == 0
+    record = json.loads((wam_dir / "cross_fit.json").read_text())
+    cache = PriorCache(tmp_path / "x")
+    assert cache.manifest["cross_fit"]["fold_hashes"] == record["fold_hashes"]
+    for k, episodes in enumerate(record["fold_episodes"]):
+        fold = load_wam(wam_dir / "cross_fit" / f"fold_{k}")
+        ep = next(e for e in ds.episodes if e["episode_index"] == episodes[0])
+        frames = np.arange(ep["from"], ep["to"])[:: max(1, (ep["to"] - ep["from"]) // 5)]
+        cached = torch.from_numpy(cache.get_numpy(frames)["trajectory"]).float()
+        torch.testing.assert_close(cached, _trajectories(fold, ds, frames).float(), atol=1e-4, rtol=1e-4)
+    assert main(["precompute", "--wam", str(wam_dir), "--data", str(fitted / "other"), "--folds-of",
+                 str(fitted / "demos"), "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
+    assert "field 'episodes'" in capsys.readouterr().err
+    assert main(["precompute", "--wam", str(wam_dir), "--data", str(again), "--folds-of", str(fitted / "demos"),
+                 "--no-cross-fit", "--out", str(tmp_path / "bad2"), "--no-progress"]) == 2
+    assert "needs a cross-fitted WAM" in capsys.readouterr().err

@@ -46,6 +46,10 @@ class PrecomputeRun:
                                     "each episode's priors come from the fold WAM that never saw it (the cache "
                                     "records the folds); --no-cross-fit: every frame from the WAM itself",
                               flag="--no-cross-fit", dest_off=True)
+    folds_of: str | None = setting(None, "with a cross-fitted WAM: the dataset its folds were fitted on, when --data "
+                                         "holds the same episodes rendered again (`collect` with the same --seed and "
+                                         "another --randomize): each episode keeps the fold that left it out. "
+                                         "Checked: the same episodes, lengths and actions", kind=str)
     batch_size: int = setting(64)
     shard_size: int = setting(1024, "frames per shard")
     max_shards: int | None = setting(None, "stop after this many shards (resume later)", kind=int)
@@ -225,6 +229,28 @@ def run(args) -> int:
     return run_job(from_args(args, PrecomputeRun))
 
 
+def same_episodes(reference, dataset):
+    """`reference` when `dataset` holds its episodes again (the same indices, lengths and actions: another rendering
+    of the same demonstrations), else a UserError naming what differs."""
+    import numpy as np
+
+    where = f"precompute --folds-of {reference.root}"
+    ref_eps = [(int(e["episode_index"]), int(e["length"])) for e in reference.meta.episode_rows]
+    eps = [(int(e["episode_index"]), int(e["length"])) for e in dataset.meta.episode_rows]
+    if ref_eps != eps:
+        diff = next((i for i, (a, b) in enumerate(zip(ref_eps, eps)) if a != b), min(len(ref_eps), len(eps)))
+        raise UserError(f"{where}: field 'episodes' (index, length) expected those of --data {dataset.root} "
+                        f"({len(eps)} episodes), found {len(ref_eps)} that differ from entry {diff} on "
+                        f"({ref_eps[diff] if diff < len(ref_eps) else None} against "
+                        f"{eps[diff] if diff < len(eps) else None}): not the same demonstrations")
+    if reference._actions.shape != dataset._actions.shape or not np.array_equal(reference._actions, dataset._actions):
+        bad = int(np.argmax(np.any(reference._actions != dataset._actions, axis=1))) \
+            if reference._actions.shape == dataset._actions.shape else 0
+        raise UserError(f"{where}: field 'action' expected --data {dataset.root}'s actions, found other values "
+                        f"(first at frame {bad}): not the same demonstrations")
+    return reference
+
+
 def run_job(job: PrecomputeRun) -> int:
     """`worldpilot precompute` from Python: `run_job(PrecomputeRun(wam=..., data=..., out=...))`."""
     from worldpilot.data.reader import LeRobotDataset
@@ -234,11 +260,19 @@ def run_job(job: PrecomputeRun) -> int:
     wam = load_wam(job.wam, device=job.device)
     dataset = LeRobotDataset(job.data, key_map=job.key_map)
     folds = None
+    if job.folds_of and not (job.cross_fit and Path(str(job.wam)).is_dir()):
+        raise UserError(f"precompute --folds-of {job.folds_of}: needs a cross-fitted WAM directory as --wam "
+                        f"(found {job.wam!r}{', and --no-cross-fit' if not job.cross_fit else ''})")
     if job.cross_fit and Path(str(job.wam)).is_dir():
+        fitted_on = dataset if not job.folds_of else same_episodes(LeRobotDataset(job.folds_of, key_map=job.key_map,
+                                                                                  streaming=True), dataset)
         try:
-            folds = CrossFit.load(Path(str(job.wam)), dataset)
+            folds = CrossFit.load(Path(str(job.wam)), fitted_on)
         except ValueError as e:
             raise UserError(f"precompute --wam {job.wam}: {e} (or pass --no-cross-fit)") from e
+        if job.folds_of and folds is None:
+            raise UserError(f"precompute --folds-of {job.folds_of}: {job.wam} has no cross-fit fitted on that dataset "
+                            f"(fingerprint {fitted_on.fingerprint}); give the dataset `train-wam --cross-fit` read")
     res = precompute(wam, dataset, job.out, job.wam_steps, job.latent_step, job.seed, job.decode_images,
                      job.batch_size, job.shard_size, max_shards=job.max_shards, progress=not job.no_progress,
                      wam_ref=job.wam, uncertainty_draws=job.uncertainty_draws, folds=folds)
