@@ -1,7 +1,8 @@
 """What the online WAM costs, and what cheaper priors save and lose: `baseline`, `full` with a fresh prior at
 every decision (the paper), and `full` reusing each episode's prior for m decisions (`eval --prior-every m`),
 re-querying on a change of the VLA's features (`--prior-feature-trigger`), running fewer WAM steps
-(`--wam-stop-step`), or with the WAM beside the policy (async).
+(`--wam-stop-step`), with the WAM beside the policy (async), or with the WAM overlapped with the policy's encoder
+(`--wam-overlap`: the same actions, fresh priors).
 
     python benchmarks/prior_budget.py --baseline runs/demo/runs/baseline --full runs/demo/runs/full \
         --every 2,4 [--stop 1] [--step1 RUN] [--feature-trigger 0.1] [--async] [--stale runs/stale/run] \
@@ -25,6 +26,9 @@ Total stays within --tolerance points of every-decision `full` (the paired point
 beside it), written under the table.
 --step1: a `full` run trained on the WAM's latent after denoising step 1 (the study's full@step1 cell): with WAM
 stop 1 its latent is the one it was trained on and the WAM runs one step instead of five.
+--overlap: a batch-1 row of `full` with `--wam-overlap` (the WAM on a second thread while the policy's encoder
+reads the frames). Its actions are every-decision `full`'s by construction; the table checks it on the batch-1 run
+(every episode's success and steps equal to `full`'s) and, if so, lets it be chosen with `full`'s success.
 --async: batch-1 rows only; their WAM calls column counts the decisions that waited for the WAM (a stream's first),
 not the priors the background thread computed.
 --only LABELS: run just those settings (';'-separated labels, as the table prints them); the others are read from
@@ -96,12 +100,23 @@ def _settings(args) -> list[Setting]:
                                 PriorPlan(every=int(m_own))))
         else:
             rows += [Setting(f"full stale-trained, prior every {m}", run, PriorPlan(every=m)) for m in args.every]
+    if args.overlap:
+        rows.append(Setting(OVERLAP, args.full, PriorPlan(overlap=True), True))
     if args.asynchronous:
         rows.append(Setting("full, WAM beside the policy (async)", args.full, PriorPlan(asynchronous=True), True))
         if args.step1:
             rows.append(Setting("full@step1, WAM stop 1, async", args.step1,
                                 PriorPlan(stop_step=1, asynchronous=True), True))
     return rows
+
+
+OVERLAP = "full, WAM overlapped with the encoder"
+
+
+def _same_episodes(a: list[dict], b: list[dict]) -> bool:
+    """Every episode of `a` has `b`'s success and steps on the same scene (and they cover the same scenes)."""
+    key = {r["key"]: (bool(r["success"]), r["steps"]) for r in b}
+    return len(a) == len(key) and all(key.get(r["key"]) == (bool(r["success"]), r["steps"]) for r in a)
 
 
 def _tag(label: str) -> str:
@@ -128,7 +143,8 @@ def _run(args, s: Setting) -> dict:
     print(f"[prior_budget] {s.label}: {time.time() - t0:.0f} s", flush=True)
     recs1 = _records(args.out / f"{tag}_batch1")
     return {"label": s.label, "results": res, "records": recs, "batch1_results": one,
-            "calls": _calls(recs or recs1, s.label != "baseline"), "batched": None if recs is None else _latency(recs),
+            "batch1_records": recs1, "calls": _calls(recs or recs1, s.label != "baseline"),
+            "batched": None if recs is None else _latency(recs),
             "batch1": _latency(recs1)}
 
 
@@ -166,10 +182,14 @@ def choose(rows: list[dict], tolerance: float) -> tuple[dict, str]:
     full = rows[1]
     diffs = {id(r): report.paired_difference(r["records"], full["records"])["total"]
              for r in rows[2:] if r["results"] is not None}
-    ok = [full, *(r for r in rows[2:] if id(r) in diffs and 100 * diffs[id(r)]["diff"] >= -tolerance)]
+    # the overlapped WAM computes full's own actions: it qualifies with full's success once its batch-1 episodes
+    # are full's, episode by episode
+    same = [r for r in rows[2:] if r["label"] == OVERLAP and _same_episodes(r["batch1_records"], full["batch1_records"])]
+    ok = [full, *(r for r in rows[2:] if id(r) in diffs and 100 * diffs[id(r)]["diff"] >= -tolerance), *same]
     best = min(ok, key=lambda r: r["batch1"]["mean"])
     base = rows[0]["batch1"]["mean"]
-    diff = "—" if best is full else report.format_diff(diffs[id(best)])
+    diff = ("—" if best is full else "+0.0 (the same actions: its batch-1 episodes are full's, episode by episode)"
+            if best in same else report.format_diff(diffs[id(best)]))
     why = (f"chosen: **{best['label']}**: Total − every-decision full {diff} (within {tolerance:g} points, paired), "
            f"batch-1 mean {best['batch1']['mean']:.1f} ms = {best['batch1']['mean'] / base:.2f}x baseline's "
            f"{base:.1f} ms; {len(ok) - 1} cheaper setting(s) qualified")
@@ -195,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma-separated thresholds T: `full` re-querying when the VLA's pooled features moved by "
                         "more than T of their norm, or every --trigger-every decisions")
     p.add_argument("--trigger-every", type=int, default=8, help="the longest reuse with --feature-trigger")
+    p.add_argument("--overlap", action="store_true",
+                   help="add the batch-1 row of full with --wam-overlap (the same actions, the WAM on a second thread)")
     p.add_argument("--async", dest="asynchronous", action="store_true",
                    help="also the WAM beside the policy (batch-1 run only: its priors depend on timing)")
     p.add_argument("--out", type=Path, default=Path("runs/prior_budget"))

@@ -1,5 +1,7 @@
 """Adaptive WAM querying: a held prior is the prior the WAM gave, streams stay apart, the WAM runs when due."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -222,3 +224,24 @@ def test_the_wam_stop_step_runs_fewer_denoising_steps_and_returns_that_steps_pre
     assert cut.metadata["wam_stop_step"] == 1
     with pytest.raises(ValueError, match=f"wam_stop_step: .*1..{n}"):
         Policy.from_checkpoint(run_dir, plan=PriorPlan(stop_step=n + 1))
+
+
+def test_the_wam_overlapped_with_the_encoder_gives_the_same_actions(run_dir):
+    """wam_overlap: the WAM on a second thread while the policy's encoder reads the frames; every decision gets a
+    fresh prior and the very actions of the plan that runs them in turn, batched and with reuse alike."""
+    noise = np.random.default_rng(3).normal(size=(3, 10, 5)).astype(np.float32)
+    batch = [obs(i) for i in range(3)]
+    for plan in (PriorPlan(), PriorPlan(every=2)):
+        turn = Policy.from_checkpoint(run_dir, plan=plan)
+        both = Policy.from_checkpoint(run_dir, plan=dataclasses.replace(plan, overlap=True))
+        assert both._overlap_pool is not None and turn._overlap_pool is None
+        for step in range(3):
+            a = turn.infer_batch(batch, noise=noise, streams=["a", "b", "c"])
+            b = both.infer_batch(batch, noise=noise, streams=["a", "b", "c"])
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x["actions"], y["actions"])
+                assert x["prior"] == y["prior"] and y["timing"]["wam_ms"] > 0
+        one = both.infer(obs(5), noise=noise[0], stream="d")  # batch 1, serving's case
+        np.testing.assert_array_equal(one["actions"], turn.infer(obs(5), noise=noise[0], stream="d")["actions"])
+    with pytest.raises(ValueError, match="wam_overlap"):
+        PriorPlan(overlap=True, asynchronous=True)

@@ -143,6 +143,11 @@ class Policy:
                              f"1..{self.wam_steps}, found {plan.stop_step}")
         self.reuse = PriorReuse(self.plan.every, self.plan.trigger, self.plan.feature_trigger)
         self.async_priors = AsyncPriors(self.prior_for) if self.plan.asynchronous and self.wam is not None else None
+        self._overlap_pool = None
+        if self.plan.overlap and self.wam is not None and not cfg.wam_only:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._overlap_pool = ThreadPoolExecutor(1, thread_name_prefix="worldpilot-wam-overlap")
         # an uncertainty-gated policy gets the WAM's spread over as many draws as it was trained with
         self.uncertainty_draws = int(options.uncertainty_draws) if cfg.steering.uncertainty_gate else 0
         if cfg.steering.uncertainty_gate and self.wam is not None and self.uncertainty_draws < 1:
@@ -321,7 +326,22 @@ class Policy:
                 encoded = self.model.backbone.encode(obs)
             features = pooled_features(*encoded)
         t_enc = time.perf_counter()
-        prior, queried, ages = self._prior(wam_obs, obs.state, seeds, streams, features)
+        if self._overlap_pool is not None and encoded is None:
+            # the WAM on its own thread (under this thread's grad mode: modes are per thread) while the policy's
+            # encoder reads the frames here; the same values as in turn, the wall time the longer of the two
+            inference = torch.is_inference_mode_enabled()
+
+            def wam_side():
+                with torch.inference_mode() if inference else torch.no_grad():
+                    t = time.perf_counter()
+                    return self._prior(wam_obs, obs.state, seeds, streams, features), time.perf_counter() - t
+
+            future = self._overlap_pool.submit(wam_side)
+            encoded = self.model.backbone.encode(obs)
+            (prior, queried, ages), wam_s = future.result()
+            t_enc = time.perf_counter() - wam_s  # wam_ms: the WAM's own time on its thread
+        else:
+            prior, queried, ages = self._prior(wam_obs, obs.state, seeds, streams, features)
         if self.plan.oracle:
             prior = self._oracle_prior(prior, obs_list)
         t1 = time.perf_counter()

@@ -43,6 +43,8 @@ class PriorPlan:
     stop_step        run only the WAM's first k denoising steps; latent and trajectory are its clean predictions
                      after step k (the latent after min(k, the checkpoint's latent step)); None: all of them
     asynchronous     the WAM on a background thread, each decision taking the freshest finished prior (`serve`)
+    overlap          the WAM on a second thread while the policy's own encoder reads the same frames; the decision
+                     waits for both (fresh priors, the same values as in turn; pays where a second core is free)
     """
 
     every: int | None = setting(None, "reuse each episode's (eval) or connection's (serve) WAM prior for up to N "
@@ -60,6 +62,10 @@ class PriorPlan:
                                           "prediction after step k (cheaper; docs/adaptive_priors.md). Default: the "
                                           "whole schedule", kind=int, flag="--wam-stop-step", metavar="K")
     asynchronous: bool = False  # serve's own --prior-async sets it (serve/server.py's `ServeRun`)
+    overlap: bool = setting(False, "run the WAM on a second thread while the policy's own encoder reads the same "
+                                   "frames, then the head on both: the same actions, a fresh prior at every decision, "
+                                   "less latency where a second core is free (batch-1 serving); no gain with as many "
+                                   "eval workers as cores (docs/adaptive_priors.md)", flag="--wam-overlap")
     # priors removed at test time ("latent", "trajectory"): the learned null takes their place
     drop: tuple[str, ...] = setting((), "remove these priors (comma-separated) at test time: the policy's learned "
                                         "null takes their place, as for a dropped condition in training; shows what "
@@ -87,6 +93,8 @@ class PriorPlan:
         if self.stop_step is not None and (not isinstance(self.stop_step, int) or self.stop_step < 1):
             raise ValueError(f"wam_stop_step: expected an integer >= 1 (the WAM's last denoising step) or None, "
                              f"found {self.stop_step!r}")
+        if self.overlap and self.asynchronous:
+            raise ValueError("wam_overlap: the WAM already runs beside the policy with prior_async; give one of them")
         if self.asynchronous and self.reuses:
             raise ValueError("prior_async: the WAM beside the policy takes no prior_every / prior_trigger / "
                              "prior_feature_trigger (it refreshes each stream's prior as fast as it can)")
