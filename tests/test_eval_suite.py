@@ -325,3 +325,45 @@ def test_rendering_only_the_frames_a_decision_reads_gives_the_same_episodes(run_
         TabletopEnv._obs = real
     assert all_frames == needed and len(needed) == len(specs)
     assert n_needed < n_all
+
+
+def test_workers_end_when_eval_is_killed(run_dir, tmp_path):
+    """`kill -9` of a two-worker `eval` (no clean-up runs in it): its spawned workers notice within seconds and end,
+    instead of stepping on alone; the episodes they finished before stay in episodes.jsonl."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "worldpilot.cli", "eval", "--checkpoint", str(run_dir), "--suite",
+                             "tabletop", "--out", str(out), "--episodes", "20", "--max-steps", "40", "--workers", "2",
+                             "--videos", "0", "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+
+    def children() -> list[int]:
+        path = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+        return [int(x) for x in path.read_text().split()] if path.is_file() else []
+
+    try:
+        deadline = time.time() + 120
+        jsonl = out / "episodes.jsonl"
+        while time.time() < deadline and not (jsonl.is_file() and read_jsonl(jsonl)):  # the workers are stepping
+            assert proc.poll() is None, "eval ended before it was killed"
+            time.sleep(0.2)
+        kids = children()
+        assert read_jsonl(jsonl) and len(kids) >= 2
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    deadline = time.time() + 15
+    alive = kids
+    while alive and time.time() < deadline:
+        time.sleep(0.5)
+        alive = [k for k in kids if Path(f"/proc/{k}").exists()
+                 and "Z" not in Path(f"/proc/{k}/stat").read_text().split(")")[-1].split()[:1]]
+    for k in alive:  # do not leave them to the next test
+        os.kill(k, signal.SIGKILL)
+    assert not alive, f"workers {alive} outlived the killed eval"
+    assert read_jsonl(out / "episodes.jsonl")  # what was finished is kept

@@ -513,9 +513,29 @@ def open_policy(source: PolicySource):
     return opened, None, dict(opened.metadata)
 
 
+def exit_with_parent(every_s: float = 1.0) -> None:
+    """In a spawned worker: end this process once its parent is gone (`kill` of `eval`, which runs no clean-up), so
+    no orphan keeps stepping episodes nobody records. A background thread compares the parent's pid each second."""
+    import multiprocessing
+    import threading
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        while True:
+            time.sleep(every_s)
+            if os.getppid() != parent.pid:
+                os._exit(3)
+
+    threading.Thread(target=watch, name="worldpilot-parent-watch", daemon=True).start()
+
+
 def worker_main(worker: int, source: PolicySource, specs: list[EpisodeSpec], settings: RolloutSettings, queue,
                 torch_threads: int = 1) -> None:
     """Entry point of a spawned worker: build its own policy, run its share, stream records to `queue`."""
+    exit_with_parent()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     try:
