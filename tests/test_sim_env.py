@@ -192,3 +192,34 @@ def test_bad_arguments():
         TabletopEnv("fly")
     with pytest.raises(ValueError, match="randomize: expected None or one of"):
         TabletopEnv("push", randomize="everything")
+
+
+def test_renderers_sharing_a_gl_context_draw_what_one_of_their_own_draws():
+    """Every renderer of a thread draws in one GL context (each in its own offscreen buffer): two envs of different
+    tasks, rendered in turn and after a third was built and closed, give the pixels of a `mujoco.Renderer` with a GL
+    context of its own on the same state and camera."""
+    import mujoco
+
+    from worldpilot.sim.tabletop.render import _OFF_FLAGS, SharedContextRenderer
+
+    a, b = TabletopEnv("pick_place"), TabletopEnv("open_drawer")
+    try:
+        assert isinstance(a._renderer.renderer, SharedContextRenderer)
+        assert a._renderer.renderer._gl_context is b._renderer.renderer._gl_context
+        obs_a, _ = a.reset(seed=3)
+        obs_b, _ = b.reset(seed=4)
+        TabletopEnv("stack").close()  # freeing another renderer's context leaves these alone
+        for env, first in ((a, obs_a), (b, obs_b), (a, obs_a)):
+            own = mujoco.Renderer(env.model, env.image_size, env.image_size)
+            try:
+                own.update_scene(env.data, camera=env._renderer.free_cam, scene_option=env._renderer.option)
+                for f in _OFF_FLAGS:
+                    own.scene.flags[f] = 0
+                want = own.render().copy()
+            finally:
+                own.close()
+            np.testing.assert_array_equal(env.render(), want)
+            np.testing.assert_array_equal(first["agentview"], want)
+    finally:
+        a.close()
+        b.close()

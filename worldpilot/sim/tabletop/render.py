@@ -9,6 +9,7 @@ geometry.
 from __future__ import annotations
 
 import atexit
+import threading
 import weakref
 from dataclasses import dataclass, replace
 
@@ -74,6 +75,73 @@ def _close_live() -> None:
             r.close()
         except Exception:  # noqa: BLE001 - at exit only: another library (robosuite's renderer) ended the display first
             pass
+    for key, ctx in list(_SHARED_GL.items()):
+        _SHARED_GL.pop(key, None)
+        try:
+            ctx.free()
+        except Exception:  # noqa: BLE001 - as above
+            pass
+
+
+_SHARED_GL: dict[int, object] = {}  # thread id -> the GL context every renderer of that thread draws in
+
+
+def _shared_gl_context():
+    """This thread's GL context, made once. A renderer's first MuJoCo render context in a fresh GL context costs
+    ~50 ms (the software rasterizer sets itself up per GL context); in a context that already holds one, ~2 ms. An
+    eval worker builds an env per (task, slot), so the renderers of a thread share one GL context."""
+    from mujoco import gl_context
+
+    key = threading.get_ident()
+    ctx = _SHARED_GL.get(key)
+    if ctx is None and gl_context.GLContext is not None:
+        ctx = _SHARED_GL[key] = gl_context.GLContext(64, 64)  # draws go to each renderer's offscreen buffer
+    return ctx
+
+
+class SharedContextRenderer(mujoco.Renderer):
+    """`mujoco.Renderer` drawing in its thread's shared GL context (`_shared_gl_context`) into its own MuJoCo render
+    context (offscreen buffer, the model's textures and meshes); selects that buffer before each render, since
+    several renderers now take turns in one GL context. The same pixels as a renderer with a context of its own
+    (tests/test_sim_env.py)."""
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 10000):
+        from mujoco import _render
+
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ValueError(f"SharedContextRenderer: {width} x {height} exceeds the model's offscreen buffer "
+                             f"{model.vis.global_.offwidth} x {model.vis.global_.offheight}")
+        # mujoco.Renderer's own fields (mujoco 3.3, pinned), its GL context the shared one
+        self._width, self._height, self._model = width, height, model
+        self._scene = mujoco.MjvScene(model=model, maxgeom=max_geom)
+        self._scene_option = mujoco.MjvOption()
+        self._rect = _render.MjrRect(0, 0, width, height)
+        self._gl_context = _shared_gl_context()
+        if self._gl_context:
+            self._gl_context.make_current()
+        self._mjr_context = _render.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        _render.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
+        self._mjr_context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._depth_rendering = self._segmentation_rendering = False
+
+    def render(self, *, out: np.ndarray | None = None) -> np.ndarray:
+        from mujoco import _render
+
+        if self._mjr_context is None:
+            raise RuntimeError("render cannot be called after close.")
+        if self._gl_context:
+            self._gl_context.make_current()
+        _render.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
+        return super().render(out=out)
+
+    def close(self) -> None:
+        """Free this renderer's MuJoCo render context; the shared GL context stays for the thread's others."""
+        if getattr(self, "_mjr_context", None) is not None:
+            if self._gl_context:
+                self._gl_context.make_current()
+            self._mjr_context.free()
+        self._mjr_context = None
+        self._gl_context = None
 
 
 class FastRenderer:
@@ -86,7 +154,7 @@ class FastRenderer:
         # Same pixels (tests/test_metaworld.py, tests/test_sim_env.py)
         model.vis.global_.offwidth = model.vis.global_.offheight = size
         model.vis.quality.shadowsize = 0
-        self.renderer = mujoco.Renderer(model, size, size)
+        self.renderer = SharedContextRenderer(model, size, size)
         _LIVE.add(self)
         if not _HOOKED:
             atexit.register(_close_live)
