@@ -71,10 +71,13 @@ def report(evals: dict[str, Path]) -> str:
         lines.append(f"| {n} | " + " | ".join(f"{_rate(rs, g):.0f}" for g in groups) + f" | {_rate(rs, None):.1f} |")
     lines += ["", "Paired differences (points, 95 % bootstrap interval over episodes; p two-sided):", "",
               "| difference | " + " | ".join(groups) + " | Total | p (Total) |", "| --- |" + " ---: |" * (len(groups) + 2)]
-    pairs = [("full", n) for n in recs if n not in ("full", "full@matched", "full@view-swap", "baseline@view-swap")]
+    # an extension row full@X (any X but the matched arm, a target of its own) is paired with baseline@X (the same
+    # extra data or augmentation), wam-only and full, and both its arms stay out of the full − ... rows
+    ext = [n.removeprefix("full@") for n in recs if n.startswith("full@") and n != "full@matched"]
+    own = {f"{side}@{x}" for x in ext for side in ("full", "baseline")}
+    pairs = [("full", n) for n in recs if n not in ("full", "full@matched") and n not in own]
     pairs += [("full@matched", n) for n in ("baseline@matched", "full") if "full@matched" in recs and n in recs]
-    pairs += [("full@view-swap", n) for n in ("baseline@view-swap", "wam-only", "full")
-              if "full@view-swap" in recs and n in recs]
+    pairs += [(f"full@{x}", n) for x in ext for n in (f"baseline@{x}", "wam-only", "full") if n in recs]
     for a, b in pairs:
         d = paired_difference(recs[a], recs[b])
         lines.append(f"| {a} − {b} | " + " | ".join(format_diff(d.get(g)) for g in groups)

@@ -234,8 +234,9 @@ def test_the_v4_fair_fights_full_report_rebuilds_from_its_committed_episodes():
 
 
 def test_the_val_view_swap_report_rebuilds_from_its_committed_episodes():
-    """results/demo-v4b/val-view-swap/report.md (the view-swap rows on the validation split) is what
-    benchmarks/fair_fight.py's report gives from its committed episodes, and they are val scenes only."""
+    """results/demo-v4b/val-view-swap/report.md (the view-swap rows on the validation split) and val-rand/report.md
+    (the randomized renders' rows) are what benchmarks/fair_fight.py's report gives from their committed episodes,
+    and they are val scenes only."""
     import importlib.util
 
     from worldpilot.eval.compare import load_eval
@@ -249,3 +250,8 @@ def test_the_val_view_swap_report_rebuilds_from_its_committed_episodes():
     val = {r["seed"] for r in load_eval(arms["full"])[1]}
     test = {r["seed"] for r in load_eval(V4B / "eval" / "full")[1]}
     assert val and not val & test
+    rand = V4B / "val-rand"  # the randomized renders' rows, beside the same baseline and full
+    arms_rand = {"baseline": arms["baseline"], "full": arms["full"],
+                 **{a: rand / "eval" / a for a in ("wam-only", "full@rand", "baseline@rand")}}
+    assert mod.report(arms_rand) in (rand / "report.md").read_text()
+    assert all({r["seed"] for r in load_eval(d)[1]} <= val for d in arms_rand.values())
