@@ -3,7 +3,7 @@ speed").
 
     python benchmarks/eval_throughput.py --baseline runs/demo/runs/baseline --full runs/demo/runs/full \
         [--episodes 4] [--workers 1,2] [--replan 2] [--envs 1,16] [--sweep 1,4,8,16,32] [--loose 16] \
-        [--out runs/eval-throughput]
+        [--scale 1,4,16] [--out runs/eval-throughput]
 
 For `baseline` and `full` at each worker count and each batch (`--envs`: env slots a worker steps in lockstep; 1 is
 the serial loop, one batch-1 policy call per episode decision): `worldpilot eval`'s own `evaluate` on every axis
@@ -20,7 +20,9 @@ Then, in this process (one worker, `full`): the policy's call cost by batch size
 `full` episodes at each `--sweep` batch with the synchronised replanning (every live slot replans in one call, the
 default) and, at `--loose`, without it (a finished slot starts its next episode at once and the slots drift into
 several phases): seconds, calls, and whether the episodes are those of batch 1; and the render ablation
-(every frame rendered vs only the frames a decision reads). Writes OUT/eval_throughput.md and .json.
+(every frame rendered vs only the frames a decision reads). With --scale F1,F2,..: `full` at EPISODES x F per cell
+(the largest --envs) at each worker count: wall seconds, seconds per episode against the smallest size's (1.00:
+linear) and each size's speed-up of the most workers over one. Writes OUT/eval_throughput.md and .json.
 """
 
 from __future__ import annotations
@@ -250,6 +252,28 @@ def report(rows: list[dict], fl: dict, abl: dict | None, cores: int, starts: dic
     return "\n".join(lines) + "\n"
 
 
+def scale_report(rows: list[dict]) -> str:
+    """The --scale table: `full`'s wall time by size and workers, per episode against the smallest size's, and the
+    speed-up of the most workers over one at each size."""
+    sizes, workers = sorted({r["episodes"] for r in rows}), sorted({r["workers"] for r in rows})
+    at = {(r["episodes"], r["workers"]): r for r in rows}
+    lines = ["`full` by evaluation size (all axes, " + f"{max(r['envs'] for r in rows)} envs a worker):", "",
+             "| episodes (x cell size) | " + " | ".join(f"{w} worker{'s' if w > 1 else ''}: wall s (s/episode vs "
+                                                       "smallest)" for w in workers) +
+             (f" | {workers[-1]} workers vs 1 |" if len(workers) > 1 and workers[0] == 1 else " |"),
+             "| ---: |" + " ---: |" * (len(workers) + (len(workers) > 1 and workers[0] == 1))]
+    for n in sizes:
+        cells = []
+        for w in workers:
+            r, r0 = at.get((n, w)), at.get((sizes[0], w))
+            cells.append("—" if r is None else f"{r['wall_s']:.1f} ({(r['wall_s'] / n) / (r0['wall_s'] / sizes[0]):.2f})")
+        if len(workers) > 1 and workers[0] == 1:
+            one, most = at.get((n, 1)), at.get((n, workers[-1]))
+            cells.append("—" if one is None or most is None else f"{one['wall_s'] / most['wall_s']:.2f}x")
+        lines.append(f"| {n} (x{n // sizes[0]}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _same_outcomes(rows: list[dict]) -> list[str]:
     """For each (arm, workers, batch > 1) row with a batch-1 row beside it: how many episodes have its success and
     steps."""
@@ -282,6 +306,8 @@ def main() -> int:
     p.add_argument("--loose", type=int, default=16, help="the sweep's batch that also runs unsynchronised (0: none)")
     p.add_argument("--sweep-episodes", type=int, default=2, help="episodes per cell of the sweep (some must start "
                    "when others end, or there is nothing to synchronise)")
+    p.add_argument("--scale", type=_ints, default=[], help="comma-separated size factors: `full` at EPISODES x F per "
+                   "cell at each worker count (e.g. 1,4,16; empty: skip)")
     p.add_argument("--floor-steps", type=int, default=3000)
     p.add_argument("--ablation-episodes", type=int, default=1, help="episodes per cell of the render ablation "
                                                                      "(0: skip it)")
@@ -301,6 +327,11 @@ def main() -> int:
                 for envs in args.envs:
                     rows.append(one_eval(run, w, args.episodes, args.replan, envs, Path(tmp)))
                     print({k: v for k, v in rows[-1].items() if k != "outcomes"}, flush=True)
+        scaled = []
+        for f in sorted(set(args.scale)):
+            for w in args.workers:
+                scaled.append(one_eval(args.full, w, args.episodes * f, args.replan, max(args.envs), Path(tmp) / f"x{f}"))
+                print({k: v for k, v in scaled[-1].items() if k != "outcomes"}, flush=True)
     sweep = sorted(set(args.sweep), key=lambda b: (b != 1, b))
     cost = call_cost(args.full, sweep) if sweep else None
     sw = batch_sweep(args.full, args.sweep_episodes, args.replan, sweep, args.loose) if sweep else None
@@ -308,10 +339,13 @@ def main() -> int:
     meta = {"date": time.strftime("%Y-%m-%d %H:%M %Z"), "command": " ".join(sys.argv), "cores": cores,
             "cpu": _cpu_name()}
     text = report(rows, fl, abl, cores, starts, cost, sw, meta)
+    if scaled:
+        text += "\n" + scale_report(scaled)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "eval_throughput.md").write_text(text)
     (args.out / "eval_throughput.json").write_text(json.dumps(
-        {**meta, "floor": fl, "startup_s": starts, "rows": rows, "call_cost": cost, "sweep": sw, "ablation": abl},
+        {**meta, "floor": fl, "startup_s": starts, "rows": rows, "call_cost": cost, "sweep": sw, "ablation": abl,
+         "scale": [{k: v for k, v in r.items() if k != "outcomes"} for r in scaled]},
         indent=1))
     print(text)
     return 0
