@@ -36,6 +36,14 @@ def _trajectories(wam, ds, frames):
     return wam.predict(samples_to_observation([ds[int(i)] for i in frames])).trajectory
 
 
+def _fold_frames(wam_dir, record, ds):
+    """Per fold: its WAM and a few frames of the first episode it left out (every fifth of the episode)."""
+    for k, episodes in enumerate(record["fold_episodes"]):
+        ep = next(e for e in ds.episodes if e["episode_index"] == episodes[0])
+        frames = np.arange(ep["from"], ep["to"])[:: max(1, (ep["to"] - ep["from"]) // 5)]
+        yield load_wam(wam_dir / "cross_fit" / f"fold_{k}"), frames
+
+
 def test_folds_partition_the_episodes_and_leave_theirs_out(fitted):
     record = json.loads((fitted / "wam" / "cross_fit.json").read_text())
     ds = LeRobotDataset(fitted / "demos")
@@ -64,10 +72,7 @@ def test_precompute_gives_each_episode_the_fold_that_left_it_out(fitted, tmp_pat
     main_wam = load_wam(wam_dir)
     assert xfit.manifest["wam_hash"] == own.manifest["wam_hash"] == main_wam.hash  # a policy on it runs the main WAM
     assert xfit.manifest["cross_fit"]["fold_hashes"] == record["fold_hashes"] and "cross_fit" not in own.manifest
-    for k, episodes in enumerate(record["fold_episodes"]):
-        fold = load_wam(wam_dir / "cross_fit" / f"fold_{k}")
-        ep = next(e for e in ds.episodes if e["episode_index"] == episodes[0])
-        frames = np.arange(ep["from"], ep["to"])[:: max(1, (ep["to"] - ep["from"]) // 5)]
+    for fold, frames in _fold_frames(wam_dir, record, ds):
         cached = torch.from_numpy(xfit.get_numpy(frames)["trajectory"]).float()
         torch.testing.assert_close(cached, _trajectories(fold, ds, frames).float(), atol=1e-4, rtol=1e-4)
         plain = torch.from_numpy(own.get_numpy(frames)["trajectory"]).float()
@@ -141,10 +146,7 @@ def test_the_same_demonstrations_rendered_again_keep_their_folds(fitted, tmp_pat
     record = json.loads((wam_dir / "cross_fit.json").read_text())
     cache = PriorCache(tmp_path / "x")
     assert cache.manifest["cross_fit"]["fold_hashes"] == record["fold_hashes"]
-    for k, episodes in enumerate(record["fold_episodes"]):
-        fold = load_wam(wam_dir / "cross_fit" / f"fold_{k}")
-        ep = next(e for e in ds.episodes if e["episode_index"] == episodes[0])
-        frames = np.arange(ep["from"], ep["to"])[:: max(1, (ep["to"] - ep["from"]) // 5)]
+    for fold, frames in _fold_frames(wam_dir, record, ds):
         cached = torch.from_numpy(cache.get_numpy(frames)["trajectory"]).float()
         torch.testing.assert_close(cached, _trajectories(fold, ds, frames).float(), atol=1e-4, rtol=1e-4)
     assert main(["precompute", "--wam", str(wam_dir), "--data", str(fitted / "other"), "--folds-of",

@@ -358,6 +358,7 @@ MEANINGS: dict[str, Meaning] = {
                          "eval's are per rollout worker (two by default): 1 keeps them off each other's cores"),
     "--wam": Meaning("the WAM: a WAM directory, or where a WAM is used (not served) also ws://HOST:PORT of "
                      "`worldpilot serve-wam` or a cosmos-bridge:// address"),
+    "--wam-overlap": Meaning("run the WAM on a second thread beside the policy's own encoder (the same actions)"),
     "--wam-stop-step": Meaning("run only the WAM's first k denoising steps"),
     "--workers": Meaning("processes the command's work is spread over", ("collect", "eval", "grounding-set",
                          "pretrain-encoder"), "collect runs its episodes in this process unless told; the others use two"),

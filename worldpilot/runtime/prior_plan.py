@@ -44,7 +44,7 @@ class PriorPlan:
                      after step k (the latent after min(k, the checkpoint's latent step)); None: all of them
     asynchronous     the WAM on a background thread, each decision taking the freshest finished prior (`serve`)
     overlap          the WAM on a second thread while the policy's own encoder reads the same frames; the decision
-                     waits for both (fresh priors, the same values as in turn; pays where a second core is free)
+                     waits for both (fresh priors, the same values as in turn; meant for models whose ops are long)
     """
 
     every: int | None = setting(None, "reuse each episode's (eval) or connection's (serve) WAM prior for up to N "
@@ -63,9 +63,9 @@ class PriorPlan:
                                           "whole schedule", kind=int, flag="--wam-stop-step", metavar="K")
     asynchronous: bool = False  # serve's own --prior-async sets it (serve/server.py's `ServeRun`)
     overlap: bool = setting(False, "run the WAM on a second thread while the policy's own encoder reads the same "
-                                   "frames, then the head on both: the same actions, a fresh prior at every decision, "
-                                   "less latency where a second core is free (batch-1 serving); no gain with as many "
-                                   "eval workers as cores (docs/adaptive_priors.md)", flag="--wam-overlap")
+                                   "frames, then the head on both: the same actions, a fresh prior at every decision. "
+                                   "Meant for models whose ops are long (a transformers VLM, a GPU); on the embedded "
+                                   "tiny model it gave no reliable gain (docs/adaptive_priors.md)", flag="--wam-overlap")
     # priors removed at test time ("latent", "trajectory"): the learned null takes their place
     drop: tuple[str, ...] = setting((), "remove these priors (comma-separated) at test time: the policy's learned "
                                         "null takes their place, as for a dropped condition in training; shows what "

@@ -239,10 +239,10 @@ def same_episodes(reference, dataset):
     eps = [(int(e["episode_index"]), int(e["length"])) for e in dataset.meta.episode_rows]
     if ref_eps != eps:
         diff = next((i for i, (a, b) in enumerate(zip(ref_eps, eps)) if a != b), min(len(ref_eps), len(eps)))
-        raise UserError(f"{where}: field 'episodes' (index, length) expected those of --data {dataset.root} "
-                        f"({len(eps)} episodes), found {len(ref_eps)} that differ from entry {diff} on "
-                        f"({ref_eps[diff] if diff < len(ref_eps) else None} against "
-                        f"{eps[diff] if diff < len(eps) else None}): not the same demonstrations")
+        raise UserError(f"{where}: field 'episodes' (index, length) expected --data {dataset.root}'s "
+                        f"({len(eps)} episodes), found {len(ref_eps)} episodes, the first difference at entry {diff}: "
+                        f"{ref_eps[diff] if diff < len(ref_eps) else None} against "
+                        f"{eps[diff] if diff < len(eps) else None}: not the same demonstrations")
     if reference._actions.shape != dataset._actions.shape or not np.array_equal(reference._actions, dataset._actions):
         bad = int(np.argmax(np.any(reference._actions != dataset._actions, axis=1))) \
             if reference._actions.shape == dataset._actions.shape else 0
