@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ def main() -> int:
     import numpy as np
     import torch
 
+    from worldpilot.experiments.study_export import machine
     from worldpilot.runtime.policy import Policy
     from worldpilot.runtime.prior_plan import PriorPlan
     from worldpilot.sim.tabletop import TASKS, TabletopEnv
@@ -62,7 +62,7 @@ def main() -> int:
                 pol.infer(o, noise=n)
                 ms[name].append(1e3 * (time.perf_counter() - t))
     base = float(np.mean(ms["baseline"]))
-    stamp = f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {_cpu()} ({os.cpu_count()} cores)"
+    stamp = f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {machine()['cpu']} ({os.cpu_count()} cores)"
     lines = [f"Batch-1 decision time ({stamp}; `python benchmarks/decision_time.py --demo {args.demo} --repeats "
              f"{args.repeats}`; {len(ms['baseline'])} decisions per arm):", "",
              "| arm | p50 ms | p95 ms | mean ms | vs baseline |", "| --- | ---: | ---: | ---: | ---: |"]
@@ -75,13 +75,6 @@ def main() -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
     return 0 if same else 1
-
-
-def _cpu() -> str:
-    try:
-        return next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
 
 
 if __name__ == "__main__":

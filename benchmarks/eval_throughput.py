@@ -254,22 +254,19 @@ def report(rows: list[dict], fl: dict, abl: dict | None, cores: int, starts: dic
 
 def scale_report(rows: list[dict]) -> str:
     """The --scale table: `full`'s wall time by size and workers, per episode against the smallest size's, and the
-    speed-up of the most workers over one at each size."""
+    speed-up of the most workers over one at each size (every size ran at every worker count)."""
     sizes, workers = sorted({r["episodes"] for r in rows}), sorted({r["workers"] for r in rows})
-    at = {(r["episodes"], r["workers"]): r for r in rows}
-    lines = ["`full` by evaluation size (all axes, " + f"{max(r['envs'] for r in rows)} envs a worker):", "",
+    wall = {(r["episodes"], r["workers"]): r["wall_s"] for r in rows}
+    vs_one = len(workers) > 1 and workers[0] == 1
+    lines = [f"`full` by evaluation size (all axes, {max(r['envs'] for r in rows)} envs a worker):", "",
              "| episodes (x cell size) | " + " | ".join(f"{w} worker{'s' if w > 1 else ''}: wall s (s/episode vs "
                                                        "smallest)" for w in workers) +
-             (f" | {workers[-1]} workers vs 1 |" if len(workers) > 1 and workers[0] == 1 else " |"),
-             "| ---: |" + " ---: |" * (len(workers) + (len(workers) > 1 and workers[0] == 1))]
+             (f" | {workers[-1]} workers vs 1 |" if vs_one else " |"),
+             "| ---: |" + " ---: |" * (len(workers) + vs_one)]
     for n in sizes:
-        cells = []
-        for w in workers:
-            r, r0 = at.get((n, w)), at.get((sizes[0], w))
-            cells.append("—" if r is None else f"{r['wall_s']:.1f} ({(r['wall_s'] / n) / (r0['wall_s'] / sizes[0]):.2f})")
-        if len(workers) > 1 and workers[0] == 1:
-            one, most = at.get((n, 1)), at.get((n, workers[-1]))
-            cells.append("—" if one is None or most is None else f"{one['wall_s'] / most['wall_s']:.2f}x")
+        cells = [f"{wall[n, w]:.1f} ({(wall[n, w] / n) / (wall[sizes[0], w] / sizes[0]):.2f})" for w in workers]
+        if vs_one:
+            cells.append(f"{wall[n, 1] / wall[n, workers[-1]]:.2f}x")
         lines.append(f"| {n} (x{n // sizes[0]}) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -336,8 +333,10 @@ def main() -> int:
     cost = call_cost(args.full, sweep) if sweep else None
     sw = batch_sweep(args.full, args.sweep_episodes, args.replan, sweep, args.loose) if sweep else None
     abl = render_ablation(args.full, args.ablation_episodes, args.replan, max(args.envs)) if args.ablation_episodes else None
+    from worldpilot.experiments.study_export import machine
+
     meta = {"date": time.strftime("%Y-%m-%d %H:%M %Z"), "command": " ".join(sys.argv), "cores": cores,
-            "cpu": _cpu_name()}
+            "cpu": machine()["cpu"]}
     text = report(rows, fl, abl, cores, starts, cost, sw, meta)
     if scaled:
         text += "\n" + scale_report(scaled)
@@ -349,15 +348,6 @@ def main() -> int:
         indent=1))
     print(text)
     return 0
-
-
-def _cpu_name() -> str:
-    try:
-        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        import platform
-
-        return platform.processor() or "unknown"
 
 
 if __name__ == "__main__":

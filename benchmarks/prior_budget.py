@@ -81,6 +81,9 @@ class Setting:
     batch1_only: bool = False  # async: what it gets depends on timing, so only the one-robot run is measured
 
 
+OVERLAP = "full, WAM overlapped with the encoder"
+
+
 def _settings(args) -> list[Setting]:
     """Every setting, baseline and every-decision full first."""
     rows = [Setting("baseline", args.baseline, PriorPlan()), Setting("full", args.full, PriorPlan())]
@@ -108,9 +111,6 @@ def _settings(args) -> list[Setting]:
             rows.append(Setting("full@step1, WAM stop 1, async", args.step1,
                                 PriorPlan(stop_step=1, asynchronous=True), True))
     return rows
-
-
-OVERLAP = "full, WAM overlapped with the encoder"
 
 
 def _same_episodes(a: list[dict], b: list[dict]) -> bool:

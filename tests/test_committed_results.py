@@ -255,3 +255,19 @@ def test_the_val_view_swap_report_rebuilds_from_its_committed_episodes():
                  **{a: rand / "eval" / a for a in ("wam-only", "full@rand", "baseline@rand")}}
     assert mod.report(arms_rand) in (rand / "report.md").read_text()
     assert all({r["seed"] for r in load_eval(d)[1]} <= val for d in arms_rand.values())
+
+
+def test_the_eval_scaling_table_rebuilds_from_its_committed_rows():
+    """results/eval-throughput/s9's size-by-workers table is what benchmarks/eval_throughput.py prints from the rows
+    its JSON keeps (the figures the docs quote: 1.83x at 1,280 episodes)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("eval_throughput", ROOT / "benchmarks" / "eval_throughput.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["eval_throughput"] = mod
+    spec.loader.exec_module(mod)
+    folder = ROOT / "results" / "eval-throughput" / "s9"
+    rows = json.loads((folder / "eval_throughput.json").read_text())["scale"]
+    table = mod.scale_report(rows)
+    assert table in (folder / "eval_throughput.md").read_text() and "| 1280 (x16) |" in table and "1.83x" in table

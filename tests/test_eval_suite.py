@@ -346,6 +346,7 @@ def test_workers_end_when_eval_is_killed(run_dir, tmp_path):
         path = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
         return [int(x) for x in path.read_text().split()] if path.is_file() else []
 
+    kids: list[int] = []
     try:
         deadline = time.time() + 120
         jsonl = out / "episodes.jsonl"
@@ -357,12 +358,18 @@ def test_workers_end_when_eval_is_killed(run_dir, tmp_path):
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
+
+    def running(pid: int) -> bool:  # a process that exists and is not a zombie waiting to be reaped
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
     deadline = time.time() + 15
     alive = kids
     while alive and time.time() < deadline:
         time.sleep(0.5)
-        alive = [k for k in kids if Path(f"/proc/{k}").exists()
-                 and "Z" not in Path(f"/proc/{k}/stat").read_text().split(")")[-1].split()[:1]]
+        alive = [k for k in kids if running(k)]
     for k in alive:  # do not leave them to the next test
         os.kill(k, signal.SIGKILL)
     assert not alive, f"workers {alive} outlived the killed eval"

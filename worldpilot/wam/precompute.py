@@ -243,9 +243,9 @@ def same_episodes(reference, dataset):
                         f"({len(eps)} episodes), found {len(ref_eps)} episodes, the first difference at entry {diff}: "
                         f"{ref_eps[diff] if diff < len(ref_eps) else None} against "
                         f"{eps[diff] if diff < len(eps) else None}: not the same demonstrations")
-    if reference._actions.shape != dataset._actions.shape or not np.array_equal(reference._actions, dataset._actions):
-        bad = int(np.argmax(np.any(reference._actions != dataset._actions, axis=1))) \
-            if reference._actions.shape == dataset._actions.shape else 0
+    a, b = reference._actions, dataset._actions
+    if not np.array_equal(a, b):
+        bad = int(np.argmax(np.any(a != b, axis=1))) if a.shape == b.shape else 0
         raise UserError(f"{where}: field 'action' expected --data {dataset.root}'s actions, found other values "
                         f"(first at frame {bad}): not the same demonstrations")
     return reference
@@ -259,11 +259,11 @@ def run_job(job: PrecomputeRun) -> int:
         torch.set_num_threads(job.threads)
     wam = load_wam(job.wam, device=job.device)
     dataset = LeRobotDataset(job.data, key_map=job.key_map)
-    folds = None
-    if job.folds_of and not (job.cross_fit and Path(str(job.wam)).is_dir()):
+    folds, fold_wam = None, job.cross_fit and Path(str(job.wam)).is_dir()  # a WAM directory may hold folds
+    if job.folds_of and not fold_wam:
         raise UserError(f"precompute --folds-of {job.folds_of}: needs a cross-fitted WAM directory as --wam "
                         f"(found {job.wam!r}{', and --no-cross-fit' if not job.cross_fit else ''})")
-    if job.cross_fit and Path(str(job.wam)).is_dir():
+    if fold_wam:
         fitted_on = dataset if not job.folds_of else same_episodes(LeRobotDataset(job.folds_of, key_map=job.key_map,
                                                                                   streaming=True), dataset)
         try:
